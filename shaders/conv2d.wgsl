@@ -1,0 +1,274 @@
+// 2-D convolution, NCHW, as an implicit GEMM: M = output channels,
+// N = output pixels (batch folded in), K = cin * kh * kw.
+// Weights are pre-transposed on the host to wt[k][cout_pad] (cout_pad a
+// multiple of 8, zero-filled), so 8 output channels are two vec4 loads.
+// The epilogue adds bias, then a residual, then applies the activation, so a
+// ResNet block is two dispatches. Input and output may be channel slices of
+// larger tensors (in_c_offset/in_c_total, out_c_offset/out_c_total), which
+// is how concatenations are written without copies.
+
+struct Conv2dParams {
+    n: u32, cin: u32, h: u32, w: u32,
+    cout: u32, ho: u32, wo: u32, kh: u32,
+    kw: u32, stride_h: u32, stride_w: u32, pad_h: u32,
+    pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
+    out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
+    activation: u32, alpha: f32, _pad0: u32, _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Conv2dParams;
+@group(0) @binding(1) var<storage, read> input: array<f32>;
+@group(0) @binding(2) var<storage, read> wt: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read> residual: array<f32>;
+@group(0) @binding(5) var<storage, read_write> output: array<f32>;
+
+const ACT_NONE: u32 = 0u;
+const ACT_RELU: u32 = 1u;
+const ACT_LEAKY: u32 = 2u;
+
+fn weight(k: u32, co: u32) -> f32 {
+    let i = k * p.cout_pad + co;
+    return wt[i / 4u][i % 4u];
+}
+
+// Bias, residual and activation for output channel `co` of pixel `pix`
+// (pix = (img * ho + oy) * wo + ox), then the store.
+fn store(pix: u32, co: u32, acc: f32) {
+    let hw = p.ho * p.wo;
+    let img = pix / hw;
+    let r = pix % hw;
+    var v = acc;
+    if (p.has_bias != 0u) {
+        v += bias[co];
+    }
+    if (p.has_residual != 0u) {
+        v += residual[(img * p.cout + co) * hw + r];
+    }
+    if (p.activation == ACT_RELU) {
+        v = max(v, 0.0);
+    } else if (p.activation == ACT_LEAKY) {
+        v = select(v * p.alpha, v, v >= 0.0);
+    }
+    output[(img * p.out_c_total + p.out_c_offset + co) * hw + r] = v;
+}
+
+// Reference kernel: one invocation per output element.
+@compute @workgroup_size(64)
+fn conv2d_direct(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let pixels = p.n * p.ho * p.wo;
+    if (id >= pixels * p.cout) {
+        return;
+    }
+    let co = id / pixels;
+    let pix = id % pixels;
+    let hw = p.ho * p.wo;
+    let img = pix / hw;
+    let oy = (pix % hw) / p.wo;
+    let ox = pix % p.wo;
+    var acc = 0.0;
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = (img * p.in_c_total + p.in_c_offset + ci) * p.h * p.w;
+        for (var ky = 0u; ky < p.kh; ky++) {
+            let iy = i32(oy * p.stride_h + ky) - i32(p.pad_h);
+            if (iy < 0 || iy >= i32(p.h)) {
+                continue;
+            }
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let ix = i32(ox * p.stride_w + kx) - i32(p.pad_w);
+                if (ix < 0 || ix >= i32(p.w)) {
+                    continue;
+                }
+                let k = (ci * p.kh + ky) * p.kw + kx;
+                acc += input[cbase + u32(iy) * p.w + u32(ix)] * weight(k, co);
+            }
+        }
+    }
+    store(pix, co, acc);
+}
+
+// Register tiling: each invocation computes 8 output channels x 8 output
+// pixels (64 accumulators), so every input value loaded feeds 8 FMAs and
+// every weight vec4 feeds 8. No shared memory: on CPU adapters such as
+// lavapipe, workgroup barriers cost more than they save.
+@compute @workgroup_size(64)
+fn conv2d_register_tiled(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let pixels = p.n * p.ho * p.wo;
+    let pixel_tiles = (pixels + 7u) / 8u;
+    let co_tiles = p.cout_pad / 8u;
+    if (id >= pixel_tiles * co_tiles) {
+        return;
+    }
+    // Neighbouring invocations share a channel tile and read neighbouring pixels.
+    let pix0 = (id % pixel_tiles) * 8u;
+    let co4 = (id / pixel_tiles) * 2u;
+    let hw = p.ho * p.wo;
+    let in_hw = p.h * p.w;
+
+    var base: array<u32, 8>;
+    var iy0: array<i32, 8>;
+    var ix0: array<i32, 8>;
+    for (var j = 0u; j < 8u; j++) {
+        let pix = pix0 + j;
+        if (pix < pixels) {
+            let img = pix / hw;
+            let oy = (pix % hw) / p.wo;
+            let ox = pix % p.wo;
+            base[j] = (img * p.in_c_total + p.in_c_offset) * in_hw;
+            iy0[j] = i32(oy * p.stride_h) - i32(p.pad_h);
+            ix0[j] = i32(ox * p.stride_w) - i32(p.pad_w);
+        } else {
+            // Past the end: every tap falls outside the image and reads nothing.
+            base[j] = 0u;
+            iy0[j] = -1000000;
+            ix0[j] = -1000000;
+        }
+    }
+
+    var acc: array<vec4<f32>, 16>;
+    for (var i = 0u; i < 16u; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    let wrow = p.cout_pad / 4u;
+    var k = 0u;
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = ci * in_hw;
+        for (var ky = 0u; ky < p.kh; ky++) {
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let w0 = wt[k * wrow + co4];
+                let w1 = wt[k * wrow + co4 + 1u];
+                for (var j = 0u; j < 8u; j++) {
+                    let iy = iy0[j] + i32(ky);
+                    let ix = ix0[j] + i32(kx);
+                    var v = 0.0;
+                    if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
+                        v = input[base[j] + cbase + u32(iy) * p.w + u32(ix)];
+                    }
+                    acc[2u * j] = fma(vec4<f32>(v), w0, acc[2u * j]);
+                    acc[2u * j + 1u] = fma(vec4<f32>(v), w1, acc[2u * j + 1u]);
+                }
+                k++;
+            }
+        }
+    }
+
+    for (var j = 0u; j < 8u; j++) {
+        let pix = pix0 + j;
+        if (pix >= pixels) {
+            break;
+        }
+        for (var c = 0u; c < 8u; c++) {
+            let co = co4 * 4u + c;
+            if (co < p.cout) {
+                store(pix, co, acc[2u * j + c / 4u][c % 4u]);
+            }
+        }
+    }
+}
+
+// Workgroup tiling for discrete GPUs: a workgroup of 64 invocations computes
+// a 64-channel x 64-pixel tile; each step stages 8 K-rows of weights and of
+// the implicit im2col matrix in shared memory, then every invocation
+// accumulates its own 8x8 block from there.
+var<workgroup> tile_w: array<vec4<f32>, 128>; // [8 k][64 co] as vec4
+var<workgroup> tile_x: array<f32, 512>;       // [8 k][64 pixels]
+
+@compute @workgroup_size(64)
+fn conv2d_workgroup_tiled(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let tile_id = wid.x + wid.y * nwg.x;
+    let pixels = p.n * p.ho * p.wo;
+    let pixel_tiles = (pixels + 63u) / 64u;
+    let co_tiles = (p.cout_pad + 63u) / 64u;
+    // Uniform per workgroup, so the barriers below stay in uniform control flow.
+    let in_range = tile_id < pixel_tiles * co_tiles;
+    let pix_base = (tile_id % pixel_tiles) * 64u;
+    let co_base = (tile_id / pixel_tiles) * 64u;
+    let hw = p.ho * p.wo;
+    let in_hw = p.h * p.w;
+    let ksize = p.kh * p.kw;
+    let kdim = p.cin * ksize;
+
+    // The pixel this invocation stages into tile_x.
+    let my_pix = pix_base + lid;
+    var my_base = 0u;
+    var my_iy0 = -1000000;
+    var my_ix0 = -1000000;
+    if (my_pix < pixels) {
+        let img = my_pix / hw;
+        my_base = (img * p.in_c_total + p.in_c_offset) * in_hw;
+        my_iy0 = i32(((my_pix % hw) / p.wo) * p.stride_h) - i32(p.pad_h);
+        my_ix0 = i32((my_pix % p.wo) * p.stride_w) - i32(p.pad_w);
+    }
+    let ty = lid / 8u; // channel block
+    let tx = lid % 8u; // pixel block
+
+    var acc: array<vec4<f32>, 16>;
+    for (var i = 0u; i < 16u; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    let wrow = p.cout_pad / 4u;
+    let steps = select(0u, (kdim + 7u) / 8u, in_range);
+    for (var s = 0u; s < steps; s++) {
+        let k0 = s * 8u;
+        // Stage weights: 128 vec4 = 8 rows x 16 vec4; two per invocation.
+        for (var r = 0u; r < 2u; r++) {
+            let e = lid + r * 64u;
+            let kk = e / 16u;
+            let c4 = e % 16u;
+            let k = k0 + kk;
+            let co = co_base + c4 * 4u;
+            var v = vec4<f32>(0.0);
+            if (k < kdim && co < p.cout_pad) {
+                v = wt[k * wrow + co / 4u];
+            }
+            tile_w[e] = v;
+        }
+        // Stage inputs: this invocation's pixel for the 8 K-rows.
+        for (var kk = 0u; kk < 8u; kk++) {
+            let k = k0 + kk;
+            var v = 0.0;
+            if (k < kdim) {
+                let ci = k / ksize;
+                let kr = k % ksize;
+                let iy = my_iy0 + i32(kr / p.kw);
+                let ix = my_ix0 + i32(kr % p.kw);
+                if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
+                    v = input[my_base + ci * in_hw + u32(iy) * p.w + u32(ix)];
+                }
+            }
+            tile_x[kk * 64u + lid] = v;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < 8u; kk++) {
+            let w0 = tile_w[kk * 16u + ty * 2u];
+            let w1 = tile_w[kk * 16u + ty * 2u + 1u];
+            for (var j = 0u; j < 8u; j++) {
+                let v = vec4<f32>(tile_x[kk * 64u + tx * 8u + j]);
+                acc[2u * j] = fma(v, w0, acc[2u * j]);
+                acc[2u * j + 1u] = fma(v, w1, acc[2u * j + 1u]);
+            }
+        }
+        workgroupBarrier();
+    }
+    if (!in_range) {
+        return;
+    }
+    for (var j = 0u; j < 8u; j++) {
+        let pix = pix_base + tx * 8u + j;
+        if (pix >= pixels) {
+            break;
+        }
+        for (var c = 0u; c < 8u; c++) {
+            let co = co_base + ty * 8u + c;
+            if (co < p.cout) {
+                store(pix, co, acc[2u * j + c / 4u][c % 4u]);
+            }
+        }
+    }
+}

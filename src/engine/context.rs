@@ -1,0 +1,332 @@
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::kernels::{Kernel, Shader};
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+/// How to pick the adapter. `name` is a case-insensitive substring of the
+/// adapter name (the `--adapter` option); without it `WGPU_ADAPTER_NAME` is
+/// read, then wgpu's default choice (`WGPU_POWER_PREF`). `WGPU_BACKEND`
+/// limits the backends searched.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    pub adapter: Option<String>,
+    /// Fill every newly allocated output with NaN, so that a kernel that
+    /// leaves elements unwritten fails its test.
+    pub poison: bool,
+}
+
+/// What the adapter is, used to choose kernel variants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// A software rasteriser such as lavapipe: register tiling, no shared memory.
+    Cpu,
+    /// A real GPU.
+    Gpu,
+}
+
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub kind: AdapterChoice,
+    poison: bool,
+    modules: Mutex<HashMap<Shader, wgpu::ShaderModule>>,
+    pipelines: Mutex<HashMap<Kernel, wgpu::ComputePipeline>>,
+    errors: Arc<Mutex<Vec<String>>>,
+}
+
+/// A tensor resident on the device: an f32 storage buffer and its shape.
+#[derive(Clone, Debug)]
+pub struct GpuTensor {
+    pub buffer: wgpu::Buffer,
+    pub shape: Vec<usize>,
+}
+
+impl GpuTensor {
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn bytes(&self) -> u64 {
+        self.len() as u64 * 4
+    }
+}
+
+impl Gpu {
+    pub fn new(opts: &GpuOptions) -> Result<Gpu> {
+        pollster::block_on(Self::new_async(opts))
+    }
+
+    async fn new_async(opts: &GpuOptions) -> Result<Gpu> {
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let wanted = opts
+            .adapter
+            .clone()
+            .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok())
+            .map(|s| s.to_lowercase());
+        let adapter = match wanted {
+            Some(name) => {
+                let adapters = instance.enumerate_adapters(wgpu::Backends::all()).await;
+                let names: Vec<String> = adapters
+                    .iter()
+                    .map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend))
+                    .collect();
+                adapters
+                    .into_iter()
+                    .find(|a| a.get_info().name.to_lowercase().contains(&name))
+                    .ok_or_else(|| {
+                        Error::Gpu(format!(
+                            "no adapter whose name contains `{name}`; available: {}",
+                            if names.is_empty() {
+                                "none".to_string()
+                            } else {
+                                names.join(", ")
+                            }
+                        ))
+                    })?
+            }
+            None => instance
+                .request_adapter(&wgpu::RequestAdapterOptions {
+                    power_preference: wgpu::PowerPreference::from_env().unwrap_or_default(),
+                    compatible_surface: None,
+                    force_fallback_adapter: false,
+                    apply_limit_buckets: false,
+                })
+                .await
+                .map_err(|e| {
+                    Error::Gpu(format!(
+                        "no adapter found ({e}); on Linux without a GPU install Mesa lavapipe: \
+                         apt-get install mesa-vulkan-drivers libvulkan1"
+                    ))
+                })?,
+        };
+        let info = adapter.get_info();
+        // Ask for everything the adapter offers: large weights and activations
+        // need the biggest storage bindings it has.
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("dtp"),
+                required_features: wgpu::Features::empty(),
+                required_limits: limits.clone(),
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .map_err(|e| Error::Gpu(format!("cannot open device on `{}`: {e}", info.name)))?;
+        let errors = Arc::new(Mutex::new(Vec::new()));
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap().push(e.to_string());
+        }));
+        let kind = if info.device_type == wgpu::DeviceType::Cpu {
+            AdapterChoice::Cpu
+        } else {
+            AdapterChoice::Gpu
+        };
+        Ok(Gpu {
+            device,
+            queue,
+            info,
+            limits,
+            kind,
+            poison: opts.poison,
+            modules: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(HashMap::new()),
+            errors,
+        })
+    }
+
+    /// "name (backend, type)", for tables and logs.
+    pub fn adapter_name(&self) -> String {
+        format!(
+            "{} ({:?}, {:?})",
+            self.info.name, self.info.backend, self.info.device_type
+        )
+    }
+
+    /// Errors wgpu reported asynchronously since the last check.
+    pub fn check_errors(&self) -> Result<()> {
+        let mut errs = self.errors.lock().unwrap();
+        if errs.is_empty() {
+            return Ok(());
+        }
+        let msg = errs.join("; ");
+        errs.clear();
+        Err(Error::Gpu(msg))
+    }
+
+    pub(crate) fn pipeline(&self, kernel: Kernel) -> wgpu::ComputePipeline {
+        if let Some(p) = self.pipelines.lock().unwrap().get(&kernel) {
+            return p.clone();
+        }
+        let shader = kernel.shader();
+        let module = {
+            let mut modules = self.modules.lock().unwrap();
+            modules
+                .entry(shader)
+                .or_insert_with(|| {
+                    self.device
+                        .create_shader_module(wgpu::ShaderModuleDescriptor {
+                            label: Some(shader.file_name()),
+                            source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+                        })
+                })
+                .clone()
+        };
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(kernel.entry_point()),
+                layout: None,
+                module: &module,
+                entry_point: Some(kernel.entry_point()),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+        self.pipelines
+            .lock()
+            .unwrap()
+            .insert(kernel, pipeline.clone());
+        pipeline
+    }
+
+    fn check_size(&self, what: &str, shape: &[usize]) -> Result<u64> {
+        let bytes = shape.iter().product::<usize>().max(1) as u64 * 4;
+        let max =
+            (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size);
+        if bytes > max {
+            return Err(Error::Gpu(format!(
+                "{what} of shape {shape:?} needs {bytes} bytes, more than this adapter's largest storage binding ({max} bytes); use a smaller batch or size"
+            )));
+        }
+        Ok(bytes)
+    }
+
+    /// A new device tensor for a kernel to write (NaN-filled when poisoning).
+    pub fn alloc(&self, shape: &[usize]) -> Result<GpuTensor> {
+        let bytes = self.check_size("tensor", shape)?;
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST;
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: bytes,
+            usage,
+            mapped_at_creation: self.poison,
+        });
+        if self.poison {
+            let mut view = buffer
+                .slice(..)
+                .get_mapped_range_mut()
+                .map_err(|e| Error::Gpu(format!("mapping a new buffer: {e}")))?;
+            let nan: Vec<u8> = f32::NAN.to_le_bytes().repeat(bytes as usize / 4);
+            view.copy_from_slice(&nan);
+            drop(view);
+            buffer.unmap();
+        }
+        Ok(GpuTensor {
+            buffer,
+            shape: shape.to_vec(),
+        })
+    }
+
+    pub fn upload(&self, t: &Tensor) -> Result<GpuTensor> {
+        self.upload_slice(t.shape(), t.data())
+    }
+
+    pub fn upload_slice(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        let bytes = self.check_size("tensor", shape)?;
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: bytes,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: true,
+        });
+        {
+            let mut view = buffer
+                .slice(..)
+                .get_mapped_range_mut()
+                .map_err(|e| Error::Gpu(format!("mapping an upload buffer: {e}")))?;
+            if data.is_empty() {
+                view.copy_from_slice(&[0u8; 4]);
+            } else {
+                view.copy_from_slice(bytemuck::cast_slice(data));
+            }
+        }
+        buffer.unmap();
+        Ok(GpuTensor {
+            buffer,
+            shape: shape.to_vec(),
+        })
+    }
+
+    /// Copy to the host; waits for all submitted work.
+    pub fn download(&self, t: &GpuTensor) -> Result<Tensor> {
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        let staging = self.encode_readback(&mut encoder, t);
+        self.queue.submit([encoder.finish()]);
+        self.finish_readback(&staging, &t.shape)
+    }
+
+    pub(crate) fn encode_readback(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        t: &GpuTensor,
+    ) -> wgpu::Buffer {
+        let bytes = t.bytes().max(4);
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        encoder.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, bytes);
+        staging
+    }
+
+    pub(crate) fn finish_readback(
+        &self,
+        staging: &wgpu::Buffer,
+        shape: &[usize],
+    ) -> Result<Tensor> {
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("read-back callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("mapping the read-back buffer: {e}")))?;
+        self.check_errors()?;
+        let n: usize = shape.iter().product();
+        let data = {
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| Error::Gpu(format!("reading the read-back buffer: {e}")))?;
+            bytemuck::cast_slice::<u8, f32>(&view)[..n].to_vec()
+        };
+        staging.unmap();
+        Tensor::new(shape.to_vec(), data)
+    }
+
+    /// Start recording a pass of dispatches.
+    pub fn pass(&self) -> super::Pass<'_> {
+        super::Pass::new(self)
+    }
+}

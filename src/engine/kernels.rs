@@ -1,0 +1,99 @@
+//! Every WGSL source and entry point the engine knows. A pipeline is keyed by
+//! `Kernel`, so each compiles once per device, whatever the input sizes.
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Shader {
+    Conv2d,
+    BatchNorm,
+    Activation,
+    Binary,
+    Pool,
+    Linear,
+    Matmul,
+}
+
+impl Shader {
+    pub const ALL: [Shader; 7] = [
+        Shader::Conv2d,
+        Shader::BatchNorm,
+        Shader::Activation,
+        Shader::Binary,
+        Shader::Pool,
+        Shader::Linear,
+        Shader::Matmul,
+    ];
+
+    pub fn file_name(self) -> &'static str {
+        match self {
+            Shader::Conv2d => "conv2d.wgsl",
+            Shader::BatchNorm => "batch_norm.wgsl",
+            Shader::Activation => "activation.wgsl",
+            Shader::Binary => "binary.wgsl",
+            Shader::Pool => "pool.wgsl",
+            Shader::Linear => "linear.wgsl",
+            Shader::Matmul => "matmul.wgsl",
+        }
+    }
+
+    pub fn source(self) -> &'static str {
+        match self {
+            Shader::Conv2d => include_str!("../../shaders/conv2d.wgsl"),
+            Shader::BatchNorm => include_str!("../../shaders/batch_norm.wgsl"),
+            Shader::Activation => include_str!("../../shaders/activation.wgsl"),
+            Shader::Binary => include_str!("../../shaders/binary.wgsl"),
+            Shader::Pool => include_str!("../../shaders/pool.wgsl"),
+            Shader::Linear => include_str!("../../shaders/linear.wgsl"),
+            Shader::Matmul => include_str!("../../shaders/matmul.wgsl"),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    /// One invocation per output element; the reference GPU convolution.
+    Conv2dDirect,
+    /// 8 output channels x 8 output pixels per invocation, in registers.
+    Conv2dRegisterTiled,
+    /// Workgroup shared-memory tiles: what discrete GPUs want.
+    Conv2dWorkgroupTiled,
+    BatchNorm,
+    Relu,
+    LeakyRelu,
+    Add,
+    MaxPool2d,
+    GlobalAvgPool,
+    Linear,
+    MatmulRegisterTiled,
+}
+
+impl Kernel {
+    pub fn shader(self) -> Shader {
+        match self {
+            Kernel::Conv2dDirect | Kernel::Conv2dRegisterTiled | Kernel::Conv2dWorkgroupTiled => {
+                Shader::Conv2d
+            }
+            Kernel::BatchNorm => Shader::BatchNorm,
+            Kernel::Relu | Kernel::LeakyRelu => Shader::Activation,
+            Kernel::Add => Shader::Binary,
+            Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
+            Kernel::Linear => Shader::Linear,
+            Kernel::MatmulRegisterTiled => Shader::Matmul,
+        }
+    }
+
+    pub fn entry_point(self) -> &'static str {
+        match self {
+            Kernel::Conv2dDirect => "conv2d_direct",
+            Kernel::Conv2dRegisterTiled => "conv2d_register_tiled",
+            Kernel::Conv2dWorkgroupTiled => "conv2d_workgroup_tiled",
+            Kernel::BatchNorm => "batch_norm",
+            Kernel::Relu => "relu",
+            Kernel::LeakyRelu => "leaky_relu",
+            Kernel::Add => "add",
+            Kernel::MaxPool2d => "max_pool2d",
+            Kernel::GlobalAvgPool => "global_avg_pool",
+            Kernel::Linear => "linear",
+            Kernel::MatmulRegisterTiled => "matmul_register_tiled",
+        }
+    }
+}

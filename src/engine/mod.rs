@@ -1,0 +1,14 @@
+//! The GPU engine: device creation, device-resident tensors, a cache of
+//! compiled pipelines, and `Pass`, which records many dispatches into one
+//! command submission.
+
+mod context;
+mod kernels;
+mod pass;
+
+pub use context::{AdapterChoice, Gpu, GpuOptions, GpuTensor};
+pub use kernels::{Kernel, Shader};
+pub use pass::{grid_1d, Pass};
+
+/// Invocations per workgroup of every 1-D kernel; the WGSL files use the same.
+pub const WORKGROUP: u32 = 64;

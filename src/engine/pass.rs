@@ -1,0 +1,173 @@
+use bytemuck::Pod;
+
+use super::context::{Gpu, GpuTensor};
+use super::kernels::Kernel;
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+struct Step {
+    kernel: Kernel,
+    uniform_offset: u64,
+    uniform_size: u64,
+    buffers: Vec<wgpu::Buffer>,
+    groups: [u32; 3],
+}
+
+/// A recorded sequence of dispatches. All parameters go into one uniform
+/// buffer at aligned offsets; all dispatches go into one compute pass and one
+/// submission; read-backs requested with `finish` ride in the same submission.
+pub struct Pass<'g> {
+    gpu: &'g Gpu,
+    uniforms: Vec<u8>,
+    steps: Vec<Step>,
+}
+
+/// Workgroup counts for `n` invocations of a kernel with `wg` invocations per
+/// workgroup, folded into 2-D when one dimension would exceed the device
+/// limit. Kernels rebuild the linear index as
+/// `gid.x + gid.y * num_workgroups.x * wg`.
+pub fn grid_1d(gpu: &Gpu, n: usize, wg: u32) -> Result<[u32; 3]> {
+    let groups = n.div_ceil(wg as usize).max(1);
+    let max = gpu.limits.max_compute_workgroups_per_dimension as usize;
+    if groups <= max {
+        return Ok([groups as u32, 1, 1]);
+    }
+    let y = groups.div_ceil(max);
+    if y > max {
+        return Err(Error::Gpu(format!(
+            "{n} invocations exceed the adapter's dispatch limit ({max} workgroups per dimension)"
+        )));
+    }
+    Ok([groups.div_ceil(y) as u32, y as u32, 1])
+}
+
+impl<'g> Pass<'g> {
+    pub(crate) fn new(gpu: &'g Gpu) -> Self {
+        Pass {
+            gpu,
+            uniforms: Vec::new(),
+            steps: Vec::new(),
+        }
+    }
+
+    pub fn gpu(&self) -> &'g Gpu {
+        self.gpu
+    }
+
+    /// Number of dispatches recorded so far.
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// Record one dispatch. Binding 0 is `params`; bindings 1.. are `buffers`
+    /// in order, as each WGSL entry point declares them.
+    pub fn dispatch<P: Pod>(
+        &mut self,
+        kernel: Kernel,
+        params: &P,
+        buffers: &[&GpuTensor],
+        groups: [u32; 3],
+    ) {
+        let align = self.gpu.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
+        let offset = self.uniforms.len().div_ceil(align) * align;
+        self.uniforms.resize(offset, 0);
+        self.uniforms.extend_from_slice(bytemuck::bytes_of(params));
+        let size = std::mem::size_of::<P>() as u64;
+        // Uniform bindings must be a multiple of 16 bytes.
+        self.uniforms
+            .resize(offset + (size as usize).div_ceil(16) * 16, 0);
+        self.steps.push(Step {
+            kernel,
+            uniform_offset: offset as u64,
+            uniform_size: size.div_ceil(16) * 16,
+            buffers: buffers.iter().map(|t| t.buffer.clone()).collect(),
+            groups,
+        });
+    }
+
+    /// Submit the recorded work and read back `outputs` in the same submission.
+    pub fn finish(self, outputs: &[&GpuTensor]) -> Result<Vec<Tensor>> {
+        let gpu = self.gpu;
+        let mut encoder = self.encode();
+        let staging: Vec<_> = outputs
+            .iter()
+            .map(|t| gpu.encode_readback(&mut encoder, t))
+            .collect();
+        gpu.queue.submit([encoder.finish()]);
+        staging
+            .iter()
+            .zip(outputs)
+            .map(|(s, t)| gpu.finish_readback(s, &t.shape))
+            .collect()
+    }
+
+    /// Submit without reading anything back (the results stay on the device).
+    pub fn submit(self) -> Result<()> {
+        let gpu = self.gpu;
+        let encoder = self.encode();
+        gpu.queue.submit([encoder.finish()]);
+        gpu.check_errors()
+    }
+
+    fn encode(self) -> wgpu::CommandEncoder {
+        let gpu = self.gpu;
+        let mut encoder = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("dtp pass"),
+            });
+        if self.steps.is_empty() {
+            return encoder;
+        }
+        let uniform = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params"),
+            size: self.uniforms.len() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        gpu.queue.write_buffer(&uniform, 0, &self.uniforms);
+        let bind_groups: Vec<(wgpu::ComputePipeline, wgpu::BindGroup)> = self
+            .steps
+            .iter()
+            .map(|step| {
+                let pipeline = gpu.pipeline(step.kernel);
+                let mut entries = vec![wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &uniform,
+                        offset: step.uniform_offset,
+                        size: std::num::NonZeroU64::new(step.uniform_size),
+                    }),
+                }];
+                for (i, b) in step.buffers.iter().enumerate() {
+                    entries.push(wgpu::BindGroupEntry {
+                        binding: i as u32 + 1,
+                        resource: b.as_entire_binding(),
+                    });
+                }
+                let bg = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some(step.kernel.entry_point()),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &entries,
+                });
+                (pipeline, bg)
+            })
+            .collect();
+        {
+            let mut cpass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("dtp"),
+                timestamp_writes: None,
+            });
+            for (step, (pipeline, bg)) in self.steps.iter().zip(&bind_groups) {
+                cpass.set_pipeline(pipeline);
+                cpass.set_bind_group(0, bg, &[]);
+                cpass.dispatch_workgroups(step.groups[0], step.groups[1], step.groups[2]);
+            }
+        }
+        encoder
+    }
+}

@@ -1,0 +1,73 @@
+//! One error type for the library. Every variant names what the user has to
+//! look at: the file, the tensor, the op, and what was expected against found.
+
+use std::path::PathBuf;
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+
+    /// A weights or tensor file that cannot be used as it is.
+    #[error("{}: {msg}", path.display())]
+    File { path: PathBuf, msg: String },
+
+    /// A named tensor with the wrong shape, dtype or content.
+    #[error("{}: tensor `{tensor}`: {msg}", path.display())]
+    Tensor {
+        path: PathBuf,
+        tensor: String,
+        msg: String,
+    },
+
+    /// An op called with arguments that do not fit together.
+    #[error("{op}: {msg}")]
+    Op { op: &'static str, msg: String },
+
+    /// No adapter, a device that could not be created, a validation error.
+    #[error("gpu: {0}")]
+    Gpu(String),
+
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl Error {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::File {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+
+    pub fn tensor(
+        path: impl Into<PathBuf>,
+        tensor: impl Into<String>,
+        msg: impl Into<String>,
+    ) -> Self {
+        Error::Tensor {
+            path: path.into(),
+            tensor: tensor.into(),
+            msg: msg.into(),
+        }
+    }
+
+    pub fn op(op: &'static str, msg: impl Into<String>) -> Self {
+        Error::Op {
+            op,
+            msg: msg.into(),
+        }
+    }
+}

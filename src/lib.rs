@@ -1,0 +1,9 @@
+//! dtp: the Dynamic Trajectory Predictor on wgpu. See ARCHITECTURE.md.
+
+pub mod engine;
+pub mod error;
+pub mod ops;
+pub mod tensor;
+
+pub use error::{Error, Result};
+pub use tensor::Tensor;

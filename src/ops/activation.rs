@@ -1,0 +1,73 @@
+//! ReLU and LeakyReLU, as standalone kernels and as convolution epilogues.
+
+use super::dispatch_linear;
+use crate::engine::{GpuTensor, Kernel, Pass};
+use crate::error::Result;
+use crate::tensor::Tensor;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Activation {
+    None,
+    Relu,
+    LeakyRelu(f32),
+}
+
+impl Activation {
+    /// The code and slope the WGSL epilogues read.
+    pub(crate) fn code(self) -> (u32, f32) {
+        match self {
+            Activation::None => (0, 0.0),
+            Activation::Relu => (1, 0.0),
+            Activation::LeakyRelu(a) => (2, a),
+        }
+    }
+
+    pub fn apply(self, v: f32) -> f32 {
+        match self {
+            Activation::None => v,
+            Activation::Relu => v.max(0.0),
+            Activation::LeakyRelu(a) => {
+                if v >= 0.0 {
+                    v
+                } else {
+                    v * a
+                }
+            }
+        }
+    }
+}
+
+/// CPU reference.
+pub fn activation_ref(x: &Tensor, act: Activation) -> Tensor {
+    let mut y = x.clone();
+    y.data_mut().iter_mut().for_each(|v| *v = act.apply(*v));
+    y
+}
+
+/// Mirrors `ActivationParams` in shaders/activation.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ActivationParams {
+    pub len: u32,
+    pub alpha: f32,
+    pub _pad0: u32,
+    pub _pad1: u32,
+}
+
+/// Apply `act` to `x` into a new tensor. `Activation::None` is a copy.
+pub fn activation(pass: &mut Pass, x: &GpuTensor, act: Activation) -> Result<GpuTensor> {
+    let y = pass.gpu().alloc(&x.shape)?;
+    let (kernel, alpha) = match act {
+        Activation::None => (Kernel::LeakyRelu, 1.0),
+        Activation::Relu => (Kernel::Relu, 0.0),
+        Activation::LeakyRelu(a) => (Kernel::LeakyRelu, a),
+    };
+    let params = ActivationParams {
+        len: x.len() as u32,
+        alpha,
+        _pad0: 0,
+        _pad1: 0,
+    };
+    dispatch_linear(pass, kernel, &params, &[x, &y], x.len())?;
+    Ok(y)
+}

@@ -1,0 +1,81 @@
+//! Dense matmul, used to measure the attainable arithmetic rate of an adapter.
+
+use crate::engine::{grid_1d, GpuTensor, Kernel, Pass, WORKGROUP};
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+/// CPU reference: `C = A B` with A `[m, k]`, B `[k, n]`.
+pub fn matmul_ref(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (m, k, n) = match (a.shape(), b.shape()) {
+        ([m, k], [k2, n]) if k == k2 => (*m, *k, *n),
+        (x, y) => {
+            return Err(Error::op(
+                "matmul",
+                format!("shapes {x:?} and {y:?} do not multiply"),
+            ))
+        }
+    };
+    let mut c = Tensor::zeros(&[m, n]);
+    for i in 0..m {
+        let mut row = vec![0f64; n];
+        for kk in 0..k {
+            let av = a.data()[i * k + kk] as f64;
+            for (r, &bv) in row.iter_mut().zip(&b.data()[kk * n..(kk + 1) * n]) {
+                *r += av * bv as f64;
+            }
+        }
+        for (d, r) in c.data_mut()[i * n..(i + 1) * n].iter_mut().zip(row) {
+            *d = r as f32;
+        }
+    }
+    Ok(c)
+}
+
+/// Transpose `[m, k]` to `[k, m]`, the layout the GPU kernel wants for A.
+pub fn transpose(a: &Tensor) -> Result<Tensor> {
+    let [m, k]: [usize; 2] = a
+        .shape()
+        .try_into()
+        .map_err(|_| Error::op("transpose", format!("expected 2-D, got {:?}", a.shape())))?;
+    Ok(Tensor::from_fn(&[k, m], |i| a.data()[(i % m) * k + i / m]))
+}
+
+/// Mirrors `MatmulParams` in shaders/matmul.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct MatmulParams {
+    pub m: u32,
+    pub n: u32,
+    pub k: u32,
+    pub _pad: u32,
+}
+
+/// `C = A B` from `at` = A transposed (`[k, m]`) and `b` (`[k, n]`); m and n multiples of 4.
+pub fn matmul(pass: &mut Pass, at: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+    let (k, m, n) = match (at.shape.as_slice(), b.shape.as_slice()) {
+        ([k, m], [k2, n]) if k == k2 && m % 4 == 0 && n % 4 == 0 => (*k, *m, *n),
+        (x, y) => {
+            return Err(Error::op(
+                "matmul",
+                format!(
+                    "A^T {x:?} and B {y:?}: need [k, m] and [k, n] with m and n multiples of 4"
+                ),
+            ))
+        }
+    };
+    let c = pass.gpu().alloc(&[m, n])?;
+    let params = MatmulParams {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        _pad: 0,
+    };
+    let groups = grid_1d(pass.gpu(), m.div_ceil(8) * n.div_ceil(8), WORKGROUP)?;
+    pass.dispatch(Kernel::MatmulRegisterTiled, &params, &[at, b, &c], groups);
+    Ok(c)
+}
+
+/// Multiply-adds of an `m x k` by `k x n` product.
+pub fn macs(m: usize, k: usize, n: usize) -> u64 {
+    (m * k * n) as u64
+}

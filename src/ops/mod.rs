@@ -1,0 +1,35 @@
+//! Ops: each file holds the GPU launcher and, beside it, the plain-Rust CPU
+//! reference it is tested against.
+
+pub mod activation;
+pub mod add;
+pub mod batch_norm;
+pub mod conv2d;
+pub mod linear;
+pub mod matmul;
+pub mod pool;
+pub mod shape;
+
+pub use activation::Activation;
+pub use conv2d::{ConvAlgo, GpuConv2d};
+
+use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
+use crate::error::Result;
+
+/// Record a one-invocation-per-element kernel over `n` elements.
+pub(crate) fn dispatch_linear<P: bytemuck::Pod>(
+    pass: &mut Pass,
+    kernel: Kernel,
+    params: &P,
+    buffers: &[&GpuTensor],
+    n: usize,
+) -> Result<()> {
+    let groups = grid_1d(pass.gpu(), n, WORKGROUP)?;
+    pass.dispatch(kernel, params, buffers, groups);
+    Ok(())
+}
+
+/// A small buffer bound where a kernel's optional input is absent.
+pub(crate) fn placeholder(gpu: &Gpu) -> Result<GpuTensor> {
+    gpu.upload_slice(&[4], &[0.0; 4])
+}
