@@ -1,5 +1,6 @@
 //! dtp: the Dynamic Trajectory Predictor on wgpu. See ARCHITECTURE.md.
 
+pub mod cli;
 pub mod engine;
 pub mod error;
 pub mod ops;

@@ -1,0 +1,59 @@
+//! The `dtp` command line. Each subcommand lives in its own file with an
+//! `Args` struct and a `run` function.
+
+use clap::{Parser, Subcommand};
+
+use crate::engine::{Gpu, GpuOptions};
+use crate::error::Result;
+
+#[derive(Parser, Debug)]
+#[command(name = "dtp", version, about = "Dynamic Trajectory Predictor: pedestrian trajectory forecasting on wgpu")]
+pub struct Cli {
+    /// Adapter to use: a case-insensitive part of its name (see `dtp adapters`).
+    /// Without it WGPU_ADAPTER_NAME, WGPU_BACKEND and WGPU_POWER_PREF apply.
+    #[arg(long, global = true)]
+    pub adapter: Option<String>,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// List the adapters wgpu can see.
+    Adapters,
+    /// Run one model on a safetensors input tensor and write the output tensor.
+    Infer(infer::Args),
+    /// Measure latency and throughput on the chosen adapter.
+    Bench(bench::Args),
+}
+
+pub mod bench;
+pub mod infer;
+
+pub struct Global {
+    pub adapter: Option<String>,
+}
+
+impl Global {
+    pub fn gpu(&self) -> Result<Gpu> {
+        Gpu::new(&GpuOptions {
+            adapter: self.adapter.clone(),
+            poison: false,
+        })
+    }
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    let global = Global { adapter: cli.adapter };
+    match cli.command {
+        Command::Adapters => {
+            for line in crate::engine::list_adapters() {
+                println!("{line}");
+            }
+            Ok(())
+        }
+        Command::Infer(args) => infer::run(args, &global),
+        Command::Bench(args) => bench::run(args, &global),
+    }
+}
