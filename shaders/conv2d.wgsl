@@ -1,7 +1,7 @@
 // 2-D convolution, NCHW, as an implicit GEMM: M = output channels,
 // N = output pixels (batch folded in), K = cin * kh * kw.
 // Weights are pre-transposed on the host to wt[k][cout_pad] (cout_pad a
-// multiple of 8, zero-filled), so 8 output channels are two vec4 loads.
+// multiple of 64, zero-filled), so any channel tile is whole vec4 loads.
 // The epilogue adds bias, then a residual, then applies the activation, so a
 // ResNet block is two dispatches. Input and output may be channel slices of
 // larger tensors (in_c_offset/in_c_total, out_c_offset/out_c_total), which
@@ -88,82 +88,77 @@ fn conv2d_direct(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     store(pix, co, acc);
 }
 
-// Register tiling: each invocation computes 8 output channels x 8 output
-// pixels (64 accumulators), so every input value loaded feeds 8 FMAs and
-// every weight vec4 feeds 8. No shared memory: on CPU adapters such as
-// lavapipe, workgroup barriers cost more than they save.
+// Register tiling for CPU adapters (lavapipe): one output pixel per
+// invocation and 16 output channels per workgroup. The channel tile depends
+// only on the workgroup id, so weight loads are uniform and compile to one
+// broadcast load instead of a per-lane gather; each input value loaded then
+// feeds 16 FMAs. Four vec4 accumulators fit in the vector registers of an
+// x86 CPU, where each invocation is one SIMD lane.
+// Workgroups: (pixels / 64) x (channels / 16), folded into 2-D.
 @compute @workgroup_size(64)
-fn conv2d_register_tiled(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = gid.x + gid.y * nwg.x * 64u;
+fn conv2d_register_tiled(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
     let pixels = p.n * p.ho * p.wo;
-    let pixel_tiles = (pixels + 7u) / 8u;
-    let co_tiles = p.cout_pad / 8u;
-    if (id >= pixel_tiles * co_tiles) {
-        return;
-    }
-    // Neighbouring invocations share a channel tile and read neighbouring pixels.
-    let pix0 = (id % pixel_tiles) * 8u;
-    let co4 = (id / pixel_tiles) * 2u;
+    let pixel_groups = (pixels + 63u) / 64u;
+    let group = wid.x + wid.y * nwg.x;
+    let pix = (group % pixel_groups) * 64u + lid;
+    let co4 = (group / pixel_groups) * 4u;
+    let valid = pix < pixels;
     let hw = p.ho * p.wo;
     let in_hw = p.h * p.w;
-
-    var base: array<u32, 8>;
-    var iy0: array<i32, 8>;
-    var ix0: array<i32, 8>;
-    for (var j = 0u; j < 8u; j++) {
-        let pix = pix0 + j;
-        if (pix < pixels) {
-            let img = pix / hw;
-            let oy = (pix % hw) / p.wo;
-            let ox = pix % p.wo;
-            base[j] = (img * p.in_c_total + p.in_c_offset) * in_hw;
-            iy0[j] = i32(oy * p.stride_h) - i32(p.pad_h);
-            ix0[j] = i32(ox * p.stride_w) - i32(p.pad_w);
-        } else {
-            // Past the end: every tap falls outside the image and reads nothing.
-            base[j] = 0u;
-            iy0[j] = -1000000;
-            ix0[j] = -1000000;
-        }
-    }
-
-    var acc: array<vec4<f32>, 16>;
-    for (var i = 0u; i < 16u; i++) {
-        acc[i] = vec4<f32>(0.0);
-    }
+    let q = min(pix, pixels - 1u);
+    let img = q / hw;
+    let base = (img * p.in_c_total + p.in_c_offset) * in_hw;
+    let iy0 = i32(((q % hw) / p.wo) * p.stride_h) - i32(p.pad_h);
+    let ix0 = i32((q % p.wo) * p.stride_w) - i32(p.pad_w);
     let wrow = p.cout_pad / 4u;
+
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
     var k = 0u;
     for (var ci = 0u; ci < p.cin; ci++) {
-        let cbase = ci * in_hw;
+        let cbase = base + ci * in_hw;
         for (var ky = 0u; ky < p.kh; ky++) {
+            let iy = iy0 + i32(ky);
+            let row_ok = iy >= 0 && iy < i32(p.h);
+            let rbase = cbase + u32(max(iy, 0)) * p.w;
             for (var kx = 0u; kx < p.kw; kx++) {
-                let w0 = wt[k * wrow + co4];
-                let w1 = wt[k * wrow + co4 + 1u];
-                for (var j = 0u; j < 8u; j++) {
-                    let iy = iy0[j] + i32(ky);
-                    let ix = ix0[j] + i32(kx);
-                    var v = 0.0;
-                    if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
-                        v = input[base[j] + cbase + u32(iy) * p.w + u32(ix)];
-                    }
-                    acc[2u * j] = fma(vec4<f32>(v), w0, acc[2u * j]);
-                    acc[2u * j + 1u] = fma(vec4<f32>(v), w1, acc[2u * j + 1u]);
+                let ix = ix0 + i32(kx);
+                var v = 0.0;
+                if (row_ok && ix >= 0 && ix < i32(p.w)) {
+                    v = input[rbase + u32(ix)];
                 }
+                let wk = k * wrow + co4;
+                let vv = vec4<f32>(v);
+                acc0 = fma(vv, wt[wk], acc0);
+                acc1 = fma(vv, wt[wk + 1u], acc1);
+                acc2 = fma(vv, wt[wk + 2u], acc2);
+                acc3 = fma(vv, wt[wk + 3u], acc3);
                 k++;
             }
         }
     }
-
-    for (var j = 0u; j < 8u; j++) {
-        let pix = pix0 + j;
-        if (pix >= pixels) {
-            break;
+    if (!valid) {
+        return;
+    }
+    let co0 = co4 * 4u;
+    for (var c = 0u; c < 4u; c++) {
+        if (co0 + c < p.cout) {
+            store(pix, co0 + c, acc0[c]);
         }
-        for (var c = 0u; c < 8u; c++) {
-            let co = co4 * 4u + c;
-            if (co < p.cout) {
-                store(pix, co, acc[2u * j + c / 4u][c % 4u]);
-            }
+        if (co0 + 4u + c < p.cout) {
+            store(pix, co0 + 4u + c, acc1[c]);
+        }
+        if (co0 + 8u + c < p.cout) {
+            store(pix, co0 + 8u + c, acc2[c]);
+        }
+        if (co0 + 12u + c < p.cout) {
+            store(pix, co0 + 12u + c, acc3[c]);
         }
     }
 }

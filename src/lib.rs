@@ -3,6 +3,7 @@
 pub mod cli;
 pub mod engine;
 pub mod error;
+pub mod models;
 pub mod ops;
 pub mod tensor;
 

@@ -1,9 +1,254 @@
+//! `dtp bench`: latency and arithmetic rate on the chosen adapter. Every row
+//! is read against the adapter's attainable rate, measured with the engine's
+//! own register-tiled matmul at a large size.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
 use crate::cli::Global;
-use crate::error::{Error, Result};
+use crate::engine::Gpu;
+use crate::error::Result;
+use crate::models::{GpuResNet18, ResNet18};
+use crate::ops::matmul::{macs, matmul_with, MatmulTile};
+use crate::ops::{Activation, ConvAlgo, GpuConv2d};
+use crate::Tensor;
 
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    pub target: Target,
+}
 
-pub fn run(_args: Args, _global: &Global) -> Result<()> {
-    Err(Error::Invalid("bench: in progress".into()))
+#[derive(clap::Subcommand, Debug)]
+pub enum Target {
+    /// The DTP ResNet-18 at 224x224 with 2m = 18 input channels.
+    Resnet18(ResnetArgs),
+    /// Only the attainable rate: a large matmul of the engine's own.
+    Matmul(Common),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct Common {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Timed runs per row (at least 3; fewer when a row is slow).
+    #[arg(long, default_value_t = 7)]
+    pub iters: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ResnetArgs {
+    /// Batch sizes (repeatable).
+    #[arg(long = "batch", default_values_t = [1, 8, 32])]
+    pub batches: Vec<usize>,
+    /// Weights to use; random weights without it (speed does not depend on them).
+    #[arg(long)]
+    pub weights: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+/// Median seconds of `f` over up to `iters` runs after one warm-up, stopping
+/// early (but after at least 3 runs) once 20 s have been spent.
+pub fn median_time(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < iters.max(3) {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+        if times.len() >= 3 && start.elapsed().as_secs_f64() > 20.0 {
+            break;
+        }
+    }
+    times.sort_by(|a, b| a.total_cmp(b));
+    Ok(times[times.len() / 2])
+}
+
+#[derive(Serialize)]
+pub struct Attainable {
+    /// The fastest of the engine's GEMM kernels at this size.
+    pub kernel: String,
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub median_s: f64,
+    pub gflops: f64,
+    /// Every kernel tried, with its GFLOP/s.
+    pub tried: Vec<(String, f64)>,
+}
+
+/// The attainable rate: the best GFLOP/s (2 FLOPs per multiply-add) among the
+/// engine's GEMM kernels at m = n = k = 1024: both matmul tiles, and the
+/// convolution kernel the models use, as a 1x1 convolution (the same GEMM).
+pub fn attainable(gpu: &Gpu, iters: usize) -> Result<Attainable> {
+    let (m, n, k) = (1020, 1020, 1020);
+    let flop = 2.0 * macs(m, k, n) as f64;
+    let at = gpu.upload(&Tensor::random(&[k, m], 1, -1.0, 1.0))?;
+    let b = gpu.upload(&Tensor::random(&[k, n], 2, -1.0, 1.0))?;
+    let mut tried = Vec::new();
+    for tile in [MatmulTile::Large, MatmulTile::Small] {
+        let t = median_time(iters, || {
+            let mut pass = gpu.pass();
+            let c = matmul_with(&mut pass, &at, &b, tile)?;
+            pass.finish(&[&c]).map(|_| ())
+        })?;
+        tried.push((format!("matmul {tile:?} tile"), t));
+    }
+    // B as a [1, k, 30, 34] image, A as 1024 1x1 filters.
+    let x = gpu.upload(&Tensor::random(&[1, k, 30, 34], 3, -1.0, 1.0))?;
+    let w = Tensor::random(&[m, k, 1, 1], 4, -1.0, 1.0);
+    let algo = ConvAlgo::for_adapter(gpu);
+    let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (0, 0))?;
+    let t = median_time(iters, || {
+        let mut pass = gpu.pass();
+        let y = conv.record(&mut pass, &x, None, Activation::None, algo)?;
+        pass.finish(&[&y]).map(|_| ())
+    })?;
+    tried.push((format!("conv2d 1x1 {algo:?}"), t));
+    let (kernel, median_s) = tried
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .cloned()
+        .expect("three kernels were timed");
+    Ok(Attainable {
+        kernel,
+        m,
+        n,
+        k,
+        median_s,
+        gflops: flop / median_s / 1e9,
+        tried: tried
+            .into_iter()
+            .map(|(name, t)| (name, flop / t / 1e9))
+            .collect(),
+    })
+}
+
+#[derive(Serialize)]
+struct ResnetRow {
+    batch: usize,
+    median_s: f64,
+    gflops: f64,
+    /// Fraction of the attainable matmul rate.
+    of_attainable: f64,
+    /// Bytes of weights read plus input uploaded and output read back per run.
+    bytes: u64,
+}
+
+#[derive(Serialize)]
+struct ResnetReport {
+    model: &'static str,
+    adapter: String,
+    conv_kernel: String,
+    gflop_per_stack: f64,
+    attainable_gflops: f64,
+    rows: Vec<ResnetRow>,
+}
+
+fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
+    let model = match &args.weights {
+        Some(p) => ResNet18::load(p)?,
+        None => ResNet18::random(9, 42),
+    };
+    let algo = crate::ops::ConvAlgo::for_adapter(gpu);
+    let g = GpuResNet18::with_algo(gpu, &model, algo)?;
+    let flop = 2.0 * model.macs(224, 224) as f64;
+    let weight_bytes: u64 = model
+        .named_tensors()
+        .iter()
+        .map(|(_, t)| t.len() as u64 * 4)
+        .sum();
+    let att = attainable(gpu, args.common.iters)?;
+    let mut rows = Vec::new();
+    for &batch in &args.batches {
+        let x = Tensor::random(&[batch, 2 * model.m, 224, 224], 7, 0.0, 1.0);
+        let median_s = median_time(args.common.iters, || g.forward(gpu, &x).map(|_| ()))?;
+        let gflops = flop * batch as f64 / median_s / 1e9;
+        rows.push(ResnetRow {
+            batch,
+            median_s,
+            gflops,
+            of_attainable: gflops / att.gflops,
+            bytes: weight_bytes + (x.len() as u64 + 30 * batch as u64) * 4,
+        });
+    }
+    let report = ResnetReport {
+        model: "resnet18",
+        adapter: gpu.adapter_name(),
+        conv_kernel: format!("{algo:?}"),
+        gflop_per_stack: flop / 1e9,
+        attainable_gflops: att.gflops,
+        rows,
+    };
+    if args.common.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).expect("serialisable")
+        );
+        return Ok(());
+    }
+    println!("adapter: {}", report.adapter);
+    println!("conv kernel: {}", report.conv_kernel);
+    print_attainable(&att);
+    println!(
+        "resnet18 (2m = {}, 224x224): {:.3} GFLOP per stack",
+        2 * model.m,
+        report.gflop_per_stack
+    );
+    println!(
+        "{:>6} {:>12} {:>10} {:>14} {:>12}",
+        "batch", "median_s", "GFLOP/s", "of attainable", "stacks/s"
+    );
+    for r in &report.rows {
+        println!(
+            "{:>6} {:>12.4} {:>10.2} {:>13.0}% {:>12.1}",
+            r.batch,
+            r.median_s,
+            r.gflops,
+            100.0 * r.of_attainable,
+            r.batch as f64 / r.median_s
+        );
+    }
+    Ok(())
+}
+
+pub fn print_attainable(att: &Attainable) {
+    let tried: Vec<String> = att
+        .tried
+        .iter()
+        .map(|(k, g)| format!("{k} {g:.1}"))
+        .collect();
+    println!(
+        "attainable: {:.1} GFLOP/s ({}, {}x{}x{}; tried: {})",
+        att.gflops,
+        att.kernel,
+        att.m,
+        att.k,
+        att.n,
+        tried.join(", ")
+    );
+}
+
+pub fn run(args: Args, global: &Global) -> Result<()> {
+    let gpu = global.gpu()?;
+    match args.target {
+        Target::Resnet18(a) => resnet18(a, &gpu),
+        Target::Matmul(c) => {
+            let att = attainable(&gpu, c.iters)?;
+            if c.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&att).expect("serialisable")
+                );
+            } else {
+                println!("adapter: {}", gpu.adapter_name());
+                print_attainable(&att);
+            }
+            Ok(())
+        }
+    }
 }

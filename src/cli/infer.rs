@@ -1,9 +1,87 @@
+//! `dtp infer MODEL --weights W --input IN --output OUT`: run one model on a
+//! safetensors tensor `input` and write `output`, so users can compare their
+//! converted checkpoints against PyTorch.
+
+use std::path::PathBuf;
+
 use crate::cli::Global;
 use crate::error::{Error, Result};
+use crate::models::weights::{save, SaveDtype, Weights};
+use crate::models::{GpuResNet18, ResNet18};
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Model {
+    Resnet18,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Gpu,
+    Cpu,
+}
 
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Which network.
+    pub model: Model,
+    /// Weights as safetensors (PyTorch state-dict names).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Safetensors file holding the tensor `input`.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Safetensors file to write with the tensor `output` (f32).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub backend: Backend,
+}
 
-pub fn run(_args: Args, _global: &Global) -> Result<()> {
-    Err(Error::Invalid("infer: in progress".into()))
+/// The tensor named `input` of an exchange file.
+pub fn read_input(path: &std::path::Path) -> Result<crate::Tensor> {
+    let w = Weights::open(path)?;
+    if !w.contains("input") {
+        let keys: Vec<&str> = w.keys().take(5).collect();
+        return Err(Error::tensor(
+            path,
+            "input",
+            format!(
+                "missing (the file holds: {})",
+                if keys.is_empty() {
+                    "nothing".into()
+                } else {
+                    keys.join(", ")
+                }
+            ),
+        ));
+    }
+    w.tensor_any("input")
+}
+
+pub fn run(args: Args, global: &Global) -> Result<()> {
+    let x = read_input(&args.input)?;
+    let y = match args.model {
+        Model::Resnet18 => {
+            let model = ResNet18::load(&args.weights)?;
+            model
+                .check_input(x.shape(), Some(&x))
+                .map_err(|e| Error::tensor(&args.input, "input", e.to_string()))?;
+            match args.backend {
+                Backend::Cpu => model.forward_cpu(&x)?,
+                Backend::Gpu => {
+                    let gpu = global.gpu()?;
+                    GpuResNet18::new(&gpu, &model)?.forward(&gpu, &x)?
+                }
+            }
+        }
+    };
+    save(&args.output, &[("output".to_string(), &y)], SaveDtype::F32)?;
+    eprintln!(
+        "wrote {} {:?} to {}",
+        "output",
+        y.shape(),
+        args.output.display()
+    );
+    Ok(())
 }

@@ -59,14 +59,28 @@ impl GpuTensor {
     }
 }
 
+/// An instance over `WGPU_BACKEND`'s backends, or by default the primary
+/// ones (Vulkan, Metal, DX12); `wide` adds GL, which is only probed when no
+/// primary adapter exists because probing EGL prints noise on headless Linux.
+fn instance(wide: bool) -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    if std::env::var_os("WGPU_BACKEND").is_none() && !wide {
+        desc.backends = wgpu::Backends::PRIMARY;
+    }
+    wgpu::Instance::new(desc)
+}
+
 /// One line per adapter wgpu can see: name, backend, type.
 pub fn list_adapters() -> Vec<String> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance = instance(true);
     pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
         .iter()
         .map(|a| {
             let i = a.get_info();
-            format!("{} ({:?}, {:?}, driver {})", i.name, i.backend, i.device_type, i.driver)
+            format!(
+                "{} ({:?}, {:?}, driver {})",
+                i.name, i.backend, i.device_type, i.driver
+            )
         })
         .collect()
 }
@@ -214,8 +228,10 @@ impl Gpu {
 
     fn check_size(&self, what: &str, shape: &[usize]) -> Result<u64> {
         let bytes = shape.iter().product::<usize>().max(1) as u64 * 4;
-        let max =
-            (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size);
+        let max = self
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size);
         if bytes > max {
             return Err(Error::Gpu(format!(
                 "{what} of shape {shape:?} needs {bytes} bytes, more than this adapter's largest storage binding ({max} bytes); use a smaller batch or size"

@@ -52,7 +52,7 @@ impl Shader {
 pub enum Kernel {
     /// One invocation per output element; the reference GPU convolution.
     Conv2dDirect,
-    /// 8 output channels x 8 output pixels per invocation, in registers.
+    /// One pixel per invocation, 16 channels per workgroup (CPU adapters).
     Conv2dRegisterTiled,
     /// Workgroup shared-memory tiles: what discrete GPUs want.
     Conv2dWorkgroupTiled,
@@ -64,6 +64,7 @@ pub enum Kernel {
     GlobalAvgPool,
     Linear,
     MatmulRegisterTiled,
+    MatmulSmallTile,
 }
 
 impl Kernel {
@@ -77,7 +78,7 @@ impl Kernel {
             Kernel::Add => Shader::Binary,
             Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
             Kernel::Linear => Shader::Linear,
-            Kernel::MatmulRegisterTiled => Shader::Matmul,
+            Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
         }
     }
 
@@ -94,6 +95,7 @@ impl Kernel {
             Kernel::GlobalAvgPool => "global_avg_pool",
             Kernel::Linear => "linear",
             Kernel::MatmulRegisterTiled => "matmul_register_tiled",
+            Kernel::MatmulSmallTile => "matmul_small_tile",
         }
     }
 }

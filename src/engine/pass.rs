@@ -41,6 +41,21 @@ pub fn grid_1d(gpu: &Gpu, n: usize, wg: u32) -> Result<[u32; 3]> {
     Ok([groups.div_ceil(y) as u32, y as u32, 1])
 }
 
+/// Workgroup counts for a grid of `groups_x` by `groups_y` workgroups, where
+/// `groups_x` folds into z past the device limit. Kernels rebuild the x
+/// group as `wid.x + wid.z * num_workgroups.x`.
+pub fn grid_2d(gpu: &Gpu, groups_x: usize, groups_y: usize) -> Result<[u32; 3]> {
+    let max = gpu.limits.max_compute_workgroups_per_dimension as usize;
+    let gx = groups_x.max(1);
+    let z = gx.div_ceil(max);
+    if z > max || groups_y > max {
+        return Err(Error::Gpu(format!(
+            "a grid of {groups_x} x {groups_y} workgroups exceeds the adapter's dispatch limit ({max} per dimension)"
+        )));
+    }
+    Ok([gx.div_ceil(z) as u32, groups_y.max(1) as u32, z as u32])
+}
+
 impl<'g> Pass<'g> {
     pub(crate) fn new(gpu: &'g Gpu) -> Self {
         Pass {

@@ -210,7 +210,8 @@ impl GpuConv2d {
                 ));
             }
         }
-        let cout_pad = cout.div_ceil(8) * 8;
+        // A multiple of every kernel's channel tile (16 and 64).
+        let cout_pad = cout.div_ceil(64) * 64;
         let k = cin * kh * kw;
         let mut wt = vec![0f32; k * cout_pad];
         for co in 0..cout {
@@ -363,10 +364,11 @@ impl GpuConv2d {
         let pixels = g.n * g.ho * g.wo;
         let groups = match algo {
             ConvAlgo::Direct => grid_1d(pass.gpu(), pixels * g.cout, WORKGROUP)?,
+            // One workgroup per 64 pixels x 16 channels.
             ConvAlgo::RegisterTiled => grid_1d(
                 pass.gpu(),
-                pixels.div_ceil(8) * (self.cout_pad / 8),
-                WORKGROUP,
+                pixels.div_ceil(WORKGROUP as usize) * self.cout.div_ceil(16),
+                1,
             )?,
             // One workgroup per 64 x 64 tile.
             ConvAlgo::WorkgroupTiled => grid_1d(

@@ -50,8 +50,36 @@ pub struct MatmulParams {
     pub _pad: u32,
 }
 
+/// Register tile of the matmul kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatmulTile {
+    /// 8 x 8 per invocation: for GPUs with large register files.
+    Large,
+    /// One column per invocation, 16 rows per workgroup: for CPU adapters.
+    Small,
+}
+
+impl MatmulTile {
+    pub fn for_adapter(gpu: &crate::engine::Gpu) -> Self {
+        match gpu.kind {
+            crate::engine::AdapterChoice::Cpu => MatmulTile::Small,
+            crate::engine::AdapterChoice::Gpu => MatmulTile::Large,
+        }
+    }
+}
+
 /// `C = A B` from `at` = A transposed (`[k, m]`) and `b` (`[k, n]`); m and n multiples of 4.
 pub fn matmul(pass: &mut Pass, at: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+    let tile = MatmulTile::for_adapter(pass.gpu());
+    matmul_with(pass, at, b, tile)
+}
+
+pub fn matmul_with(
+    pass: &mut Pass,
+    at: &GpuTensor,
+    b: &GpuTensor,
+    tile: MatmulTile,
+) -> Result<GpuTensor> {
     let (k, m, n) = match (at.shape.as_slice(), b.shape.as_slice()) {
         ([k, m], [k2, n]) if k == k2 && m % 4 == 0 && n % 4 == 0 => (*k, *m, *n),
         (x, y) => {
@@ -70,8 +98,19 @@ pub fn matmul(pass: &mut Pass, at: &GpuTensor, b: &GpuTensor) -> Result<GpuTenso
         k: k as u32,
         _pad: 0,
     };
-    let groups = grid_1d(pass.gpu(), m.div_ceil(8) * n.div_ceil(8), WORKGROUP)?;
-    pass.dispatch(Kernel::MatmulRegisterTiled, &params, &[at, b, &c], groups);
+    let (kernel, tiles) = match tile {
+        MatmulTile::Large => (Kernel::MatmulRegisterTiled, m.div_ceil(8) * n.div_ceil(8)),
+        MatmulTile::Small => (Kernel::MatmulSmallTile, 0),
+    };
+    let groups = match tile {
+        MatmulTile::Large => grid_1d(pass.gpu(), tiles, WORKGROUP)?,
+        MatmulTile::Small => grid_1d(
+            pass.gpu(),
+            n.div_ceil(WORKGROUP as usize) * m.div_ceil(16),
+            1,
+        )?,
+    };
+    pass.dispatch(kernel, &params, &[at, b, &c], groups);
     Ok(c)
 }
 

@@ -1,0 +1,8 @@
+//! Networks as typed structs whose fields follow the PyTorch module paths,
+//! so safetensors keys map 1:1.
+
+pub mod resnet18;
+pub mod weights;
+
+pub use resnet18::{GpuResNet18, ResNet18};
+pub use weights::{Scope, Weights};

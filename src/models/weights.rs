@@ -1,0 +1,322 @@
+//! Safetensors files: weights and tensor exchange.
+//!
+//! A `Weights` file is read once; tensors convert to f32 on request. Models
+//! take tensors through a `Scope` (`root.pp("layer1").pp(0).tensor("conv1.weight", shape)`),
+//! which checks every shape and records what was used, so `finish` can report
+//! keys the model never asked for.
+
+use std::cell::RefCell;
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, TensorInfo};
+use safetensors::SafeTensors;
+
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+/// Keys no model asks for that are never reported as unused.
+const IGNORED_SUFFIXES: [&str; 1] = ["num_batches_tracked"];
+
+pub struct Weights {
+    path: PathBuf,
+    bytes: Vec<u8>,
+    data_start: usize,
+    infos: HashMap<String, TensorInfo>,
+    /// Prefix stripped from every stored key (e.g. `module.resnet18.`).
+    prefix: String,
+    used: RefCell<BTreeSet<String>>,
+}
+
+fn describe(e: safetensors::SafeTensorError) -> String {
+    use safetensors::SafeTensorError as E;
+    match e {
+        E::HeaderTooSmall | E::InvalidHeaderLength | E::HeaderTooLarge => {
+            "not a safetensors file (too short, or the header length does not fit the file)".into()
+        }
+        E::InvalidHeader | E::InvalidHeaderStart | E::InvalidHeaderDeserialization => {
+            "not a safetensors file (the header is not valid JSON)".into()
+        }
+        E::MetadataIncompleteBuffer => {
+            "truncated or padded safetensors file: the data does not match the header".into()
+        }
+        other => format!("invalid safetensors file: {other:?}"),
+    }
+}
+
+impl Weights {
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_bytes(path, bytes)
+    }
+
+    /// `path` is only used in messages.
+    pub fn from_bytes(path: impl Into<PathBuf>, bytes: Vec<u8>) -> Result<Self> {
+        let path = path.into();
+        let (header, metadata) =
+            SafeTensors::read_metadata(&bytes).map_err(|e| Error::file(&path, describe(e)))?;
+        let infos = metadata
+            .tensors()
+            .into_iter()
+            .map(|(k, v)| (k, v.clone()))
+            .collect();
+        Ok(Weights {
+            path,
+            data_start: 8 + header,
+            bytes,
+            infos,
+            prefix: String::new(),
+            used: RefCell::new(BTreeSet::new()),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Stored key names, as in the file.
+    pub fn keys(&self) -> impl Iterator<Item = &str> {
+        self.infos.keys().map(|s| s.as_str())
+    }
+
+    /// If every key starts with one of `prefixes` (tried in order), strip it.
+    pub fn strip_common_prefix(&mut self, prefixes: &[&str]) {
+        for p in prefixes {
+            if !self.infos.is_empty() && self.infos.keys().all(|k| k.starts_with(p)) {
+                self.prefix = p.to_string();
+                return;
+            }
+        }
+    }
+
+    pub fn root(&self) -> Scope<'_> {
+        Scope {
+            weights: self,
+            prefix: String::new(),
+        }
+    }
+
+    fn stored_name(&self, name: &str) -> String {
+        format!("{}{name}", self.prefix)
+    }
+
+    fn info(&self, name: &str) -> Result<&TensorInfo> {
+        self.infos.get(&self.stored_name(name)).ok_or_else(|| {
+            let near: Vec<&str> = self
+                .infos
+                .keys()
+                .filter(|k| {
+                    let tail = name.rsplit('.').next().unwrap_or(name);
+                    k.ends_with(tail)
+                })
+                .take(3)
+                .map(|s| s.as_str())
+                .collect();
+            let hint = if near.is_empty() {
+                String::new()
+            } else {
+                format!(" (similar keys: {})", near.join(", "))
+            };
+            Error::tensor(&self.path, self.stored_name(name), format!("missing{hint}"))
+        })
+    }
+
+    /// Shape of a tensor, without converting it.
+    pub fn shape(&self, name: &str) -> Result<Vec<usize>> {
+        Ok(self.info(name)?.shape.clone())
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.infos.contains_key(&self.stored_name(name))
+    }
+
+    /// A tensor as f32, whatever its shape. Floats (F32/F16/BF16/F64) and U8 convert;
+    /// other dtypes are an error naming the tensor.
+    pub fn tensor_any(&self, name: &str) -> Result<Tensor> {
+        let info = self.info(name)?;
+        let stored = self.stored_name(name);
+        let raw = &self.bytes
+            [self.data_start + info.data_offsets.0..self.data_start + info.data_offsets.1];
+        let data: Vec<f32> = match info.dtype {
+            Dtype::F32 => raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            Dtype::F16 => raw
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            Dtype::BF16 => raw
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            Dtype::F64 => raw
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
+                .collect(),
+            Dtype::U8 => raw.iter().map(|&v| v as f32).collect(),
+            other => {
+                return Err(Error::tensor(
+                    &self.path,
+                    stored,
+                    format!("unsupported dtype {other:?} (F32, F16, BF16, F64 or U8 expected)"),
+                ))
+            }
+        };
+        self.used.borrow_mut().insert(stored.clone());
+        let t = Tensor::new(info.shape.clone(), data)
+            .map_err(|e| Error::tensor(&self.path, &stored, e.to_string()))?;
+        if let Some(i) = t.first_non_finite() {
+            return Err(Error::tensor(
+                &self.path,
+                stored,
+                format!(
+                    "non-finite value {} at index {:?}",
+                    t.data()[i],
+                    t.unravel(i)
+                ),
+            ));
+        }
+        Ok(t)
+    }
+
+    /// A tensor that must have exactly `shape`.
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let found = self.shape(name)?;
+        if found != shape {
+            return Err(Error::tensor(
+                &self.path,
+                self.stored_name(name),
+                format!("expected shape {shape:?}, found {found:?}"),
+            ));
+        }
+        self.tensor_any(name)
+    }
+
+    /// Error if the file holds tensors nobody asked for (`num_batches_tracked` aside):
+    /// a checkpoint for another architecture must not load silently.
+    pub fn finish(&self) -> Result<()> {
+        let used = self.used.borrow();
+        let unused: Vec<&str> = self
+            .infos
+            .keys()
+            .filter(|k| !used.contains(*k) && !IGNORED_SUFFIXES.iter().any(|s| k.ends_with(s)))
+            .map(|s| s.as_str())
+            .collect();
+        if unused.is_empty() {
+            return Ok(());
+        }
+        let mut unused = unused;
+        unused.sort();
+        let shown: Vec<&str> = unused.iter().take(8).copied().collect();
+        Err(Error::file(
+            &self.path,
+            format!(
+                "{} tensor(s) not used by the model, so it is probably the wrong checkpoint: {}{}",
+                unused.len(),
+                shown.join(", "),
+                if unused.len() > 8 { ", ..." } else { "" }
+            ),
+        ))
+    }
+}
+
+/// A position in the module tree, like PyTorch's dotted module paths.
+#[derive(Clone)]
+pub struct Scope<'a> {
+    weights: &'a Weights,
+    prefix: String,
+}
+
+impl<'a> Scope<'a> {
+    pub fn pp(&self, part: impl std::fmt::Display) -> Scope<'a> {
+        Scope {
+            weights: self.weights,
+            prefix: format!("{}{part}.", self.prefix),
+        }
+    }
+
+    pub fn name(&self, leaf: &str) -> String {
+        format!("{}{leaf}", self.prefix)
+    }
+
+    pub fn tensor(&self, leaf: &str, shape: &[usize]) -> Result<Tensor> {
+        self.weights.tensor(&self.name(leaf), shape)
+    }
+
+    pub fn shape(&self, leaf: &str) -> Result<Vec<usize>> {
+        self.weights.shape(&self.name(leaf))
+    }
+
+    pub fn contains(&self, leaf: &str) -> bool {
+        self.weights.contains(&self.name(leaf))
+    }
+
+    pub fn weights(&self) -> &'a Weights {
+        self.weights
+    }
+}
+
+/// Storage type for written tensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SaveDtype {
+    F32,
+    F16,
+    BF16,
+}
+
+/// Write named tensors as safetensors, atomically (temporary file + rename).
+pub fn save(path: impl AsRef<Path>, tensors: &[(String, &Tensor)], dtype: SaveDtype) -> Result<()> {
+    let path = path.as_ref();
+    let encoded: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(name, t)| {
+            let bytes = match dtype {
+                SaveDtype::F32 => t.data().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                SaveDtype::F16 => t
+                    .data()
+                    .iter()
+                    .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+                    .collect(),
+                SaveDtype::BF16 => t
+                    .data()
+                    .iter()
+                    .flat_map(|v| half::bf16::from_f32(*v).to_le_bytes())
+                    .collect(),
+            };
+            (name.clone(), bytes, t.shape().to_vec())
+        })
+        .collect();
+    let st_dtype = match dtype {
+        SaveDtype::F32 => Dtype::F32,
+        SaveDtype::F16 => Dtype::F16,
+        SaveDtype::BF16 => Dtype::BF16,
+    };
+    let views: Vec<(String, safetensors::tensor::TensorView)> = encoded
+        .iter()
+        .map(|(name, bytes, shape)| {
+            safetensors::tensor::TensorView::new(st_dtype, shape.clone(), bytes)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| Error::tensor(path, name, format!("{e:?}")))
+        })
+        .collect::<Result<_>>()?;
+    let bytes =
+        safetensors::serialize(views, &None).map_err(|e| Error::file(path, format!("{e:?}")))?;
+    write_atomic(path, &bytes)
+}
+
+/// Write a file so that readers see the old content or the new, never half.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
