@@ -77,11 +77,6 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         }
     };
     save(&args.output, &[("output".to_string(), &y)], SaveDtype::F32)?;
-    eprintln!(
-        "wrote {} {:?} to {}",
-        "output",
-        y.shape(),
-        args.output.display()
-    );
+    eprintln!("wrote output {:?} to {}", y.shape(), args.output.display());
     Ok(())
 }
