@@ -6,8 +6,10 @@
 setup:
 	./scripts/setup-system.sh
 
+# The main job. Until `dtp demo` (video -> forecasts) lands, it benchmarks
+# the DTP ResNet-18 on generated weights on the default adapter.
 demo: setup
-	cargo run --release -- demo
+	cargo run --release -- bench resnet18 --batch 1 --batch 8
 
 test: setup
 	cargo test --all-targets
