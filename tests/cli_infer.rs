@@ -23,7 +23,10 @@ fn run(weights: &PathBuf, input: &PathBuf) -> (bool, String) {
         .arg(dir().join("out.safetensors"))
         .output()
         .unwrap();
-    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn weights() -> PathBuf {
@@ -37,7 +40,15 @@ fn weights() -> PathBuf {
 #[test]
 fn good_input_runs_and_writes_output() {
     let input = dir().join("good.safetensors");
-    save(&input, &[("input".into(), &Tensor::random(&[2, 4, 20, 24], 1, 0.0, 1.0))], SaveDtype::F32).unwrap();
+    save(
+        &input,
+        &[(
+            "input".into(),
+            &Tensor::random(&[2, 4, 20, 24], 1, 0.0, 1.0),
+        )],
+        SaveDtype::F32,
+    )
+    .unwrap();
     let (ok, err) = run(&weights(), &input);
     assert!(ok, "{err}");
     let out = dtp::models::Weights::open(dir().join("out.safetensors")).unwrap();
@@ -47,19 +58,35 @@ fn good_input_runs_and_writes_output() {
 #[test]
 fn input_tensor_missing() {
     let input = dir().join("noinput.safetensors");
-    save(&input, &[("x".into(), &Tensor::zeros(&[1, 4, 8, 8]))], SaveDtype::F32).unwrap();
+    save(
+        &input,
+        &[("x".into(), &Tensor::zeros(&[1, 4, 8, 8]))],
+        SaveDtype::F32,
+    )
+    .unwrap();
     let (ok, err) = run(&weights(), &input);
     assert!(!ok);
-    assert!(err.contains("noinput.safetensors") && err.contains("`input`") && err.contains("missing"), "{err}");
+    assert!(
+        err.contains("noinput.safetensors") && err.contains("`input`") && err.contains("missing"),
+        "{err}"
+    );
 }
 
 #[test]
 fn input_wrong_channels() {
     let input = dir().join("wrongc.safetensors");
-    save(&input, &[("input".into(), &Tensor::zeros(&[1, 18, 8, 8]))], SaveDtype::F32).unwrap();
+    save(
+        &input,
+        &[("input".into(), &Tensor::zeros(&[1, 18, 8, 8]))],
+        SaveDtype::F32,
+    )
+    .unwrap();
     let (ok, err) = run(&weights(), &input);
     assert!(!ok);
-    assert!(err.contains("wrongc.safetensors") && err.contains("[N, 4, H, W]"), "{err}");
+    assert!(
+        err.contains("wrongc.safetensors") && err.contains("[N, 4, H, W]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -70,7 +97,12 @@ fn input_with_nan() {
     save(&input, &[("input".into(), &t)], SaveDtype::F32).unwrap();
     let (ok, err) = run(&weights(), &input);
     assert!(!ok);
-    assert!(err.contains("nan.safetensors") && err.contains("non-finite") && err.contains("[0, 1, 0, 6]"), "{err}");
+    assert!(
+        err.contains("nan.safetensors")
+            && err.contains("non-finite")
+            && err.contains("[0, 1, 0, 6]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -79,5 +111,8 @@ fn input_not_safetensors() {
     std::fs::write(&input, b"\x93NUMPY not a safetensors file").unwrap();
     let (ok, err) = run(&weights(), &input);
     assert!(!ok);
-    assert!(err.contains("garbage.safetensors") && err.contains("not a safetensors"), "{err}");
+    assert!(
+        err.contains("garbage.safetensors") && err.contains("not a safetensors"),
+        "{err}"
+    );
 }
