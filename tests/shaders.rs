@@ -60,6 +60,7 @@ fn uniform_structs_match_rust() {
         (Shader::Pool, size_of::<pool::PoolParams>()),
         (Shader::Linear, size_of::<linear::LinearParams>()),
         (Shader::Matmul, size_of::<matmul::MatmulParams>()),
+        (Shader::Crop, size_of::<crop::CropParams>()),
     ];
     assert_eq!(
         expected.len(),

@@ -10,10 +10,11 @@ pub enum Shader {
     Pool,
     Linear,
     Matmul,
+    Crop,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 7] = [
+    pub const ALL: [Shader; 8] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -21,6 +22,7 @@ impl Shader {
         Shader::Pool,
         Shader::Linear,
         Shader::Matmul,
+        Shader::Crop,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -32,6 +34,7 @@ impl Shader {
             Shader::Pool => "pool.wgsl",
             Shader::Linear => "linear.wgsl",
             Shader::Matmul => "matmul.wgsl",
+            Shader::Crop => "crop.wgsl",
         }
     }
 
@@ -44,6 +47,7 @@ impl Shader {
             Shader::Pool => include_str!("../../shaders/pool.wgsl"),
             Shader::Linear => include_str!("../../shaders/linear.wgsl"),
             Shader::Matmul => include_str!("../../shaders/matmul.wgsl"),
+            Shader::Crop => include_str!("../../shaders/crop.wgsl"),
         }
     }
 }
@@ -65,6 +69,8 @@ pub enum Kernel {
     Linear,
     MatmulRegisterTiled,
     MatmulSmallTile,
+    CropFlow,
+    AssembleStacks,
 }
 
 impl Kernel {
@@ -79,6 +85,7 @@ impl Kernel {
             Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
             Kernel::Linear => Shader::Linear,
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
+            Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
         }
     }
 
@@ -96,6 +103,8 @@ impl Kernel {
             Kernel::Linear => "linear",
             Kernel::MatmulRegisterTiled => "matmul_register_tiled",
             Kernel::MatmulSmallTile => "matmul_small_tile",
+            Kernel::CropFlow => "crop_flow",
+            Kernel::AssembleStacks => "assemble_stacks",
         }
     }
 }

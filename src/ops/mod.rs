@@ -5,6 +5,7 @@ pub mod activation;
 pub mod add;
 pub mod batch_norm;
 pub mod conv2d;
+pub mod crop;
 pub mod linear;
 pub mod matmul;
 pub mod pool;
