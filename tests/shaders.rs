@@ -61,6 +61,7 @@ fn uniform_structs_match_rust() {
         (Shader::Linear, size_of::<linear::LinearParams>()),
         (Shader::Matmul, size_of::<matmul::MatmulParams>()),
         (Shader::Crop, size_of::<crop::CropParams>()),
+        (Shader::Head, size_of::<cv_head::HeadParams>()),
     ];
     assert_eq!(
         expected.len(),

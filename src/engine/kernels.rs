@@ -11,10 +11,11 @@ pub enum Shader {
     Linear,
     Matmul,
     Crop,
+    Head,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 8] = [
+    pub const ALL: [Shader; 9] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -23,6 +24,7 @@ impl Shader {
         Shader::Linear,
         Shader::Matmul,
         Shader::Crop,
+        Shader::Head,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -35,6 +37,7 @@ impl Shader {
             Shader::Linear => "linear.wgsl",
             Shader::Matmul => "matmul.wgsl",
             Shader::Crop => "crop.wgsl",
+            Shader::Head => "head.wgsl",
         }
     }
 
@@ -48,6 +51,7 @@ impl Shader {
             Shader::Linear => include_str!("../../shaders/linear.wgsl"),
             Shader::Matmul => include_str!("../../shaders/matmul.wgsl"),
             Shader::Crop => include_str!("../../shaders/crop.wgsl"),
+            Shader::Head => include_str!("../../shaders/head.wgsl"),
         }
     }
 }
@@ -71,6 +75,7 @@ pub enum Kernel {
     MatmulSmallTile,
     CropFlow,
     AssembleStacks,
+    CvHead,
 }
 
 impl Kernel {
@@ -86,6 +91,7 @@ impl Kernel {
             Kernel::Linear => Shader::Linear,
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
             Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
+            Kernel::CvHead => Shader::Head,
         }
     }
 
@@ -105,6 +111,7 @@ impl Kernel {
             Kernel::MatmulSmallTile => "matmul_small_tile",
             Kernel::CropFlow => "crop_flow",
             Kernel::AssembleStacks => "assemble_stacks",
+            Kernel::CvHead => "cv_head",
         }
     }
 }

@@ -6,6 +6,7 @@ pub mod add;
 pub mod batch_norm;
 pub mod conv2d;
 pub mod crop;
+pub mod cv_head;
 pub mod linear;
 pub mod matmul;
 pub mod pool;
