@@ -5,6 +5,7 @@ pub mod engine;
 pub mod error;
 pub mod models;
 pub mod ops;
+pub mod pipeline;
 pub mod tensor;
 
 pub use error::{Error, Result};

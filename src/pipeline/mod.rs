@@ -1,0 +1,5 @@
+//! Video to forecasts: the 15 fps time base, frames at 1280x720, flow once
+//! per frame, crops into the device ring, one batched ResNet-18 pass and the
+//! CV-corrected head.
+
+pub mod timebase;

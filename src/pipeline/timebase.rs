@@ -1,0 +1,84 @@
+//! The 15 fps time base (SPEC.md "Time base and image space").
+
+/// Steps per second of the forecasting time base.
+pub const STEP_FPS: f64 = 15.0;
+/// Working image size.
+pub const WORK_W: u32 = 1280;
+pub const WORK_H: u32 = 720;
+
+/// Which source frame becomes each 15 fps step. A 30 fps source keeps its
+/// even frames (frame f is step f/2); any other rate keeps, for step k, the
+/// source frame nearest to time k/15 s (ties to the earlier frame).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TimeBase {
+    pub source_fps: f64,
+}
+
+impl TimeBase {
+    pub fn new(source_fps: f64) -> Option<Self> {
+        (source_fps.is_finite() && source_fps > 0.0).then_some(TimeBase { source_fps })
+    }
+
+    fn is_30(&self) -> bool {
+        (self.source_fps - 30.0).abs() < 1e-6
+    }
+
+    /// Source frame (0-based) of step `k`.
+    pub fn frame_of_step(&self, k: u64) -> u64 {
+        if self.is_30() {
+            return 2 * k;
+        }
+        // Nearest frame to t = k / 15 s: round(t * fps), halves rounded down.
+        let exact = k as f64 * self.source_fps / STEP_FPS;
+        let lower = exact.floor();
+        if exact - lower > 0.5 + 1e-9 {
+            lower as u64 + 1
+        } else {
+            lower as u64
+        }
+    }
+
+    /// The steps whose chosen frame is `frame`: none when it is dropped,
+    /// several when the source is slower than 15 fps and the frame repeats.
+    pub fn steps_of_frame(&self, frame: u64) -> Vec<u64> {
+        let approx = (frame as f64 * STEP_FPS / self.source_fps).floor() as i64;
+        (approx - 2..=approx + 3)
+            .filter(|&k| k >= 0)
+            .map(|k| k as u64)
+            .filter(|&k| self.frame_of_step(k) == frame)
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thirty_fps_keeps_even_frames() {
+        let tb = TimeBase::new(30.0).unwrap();
+        assert_eq!(tb.frame_of_step(0), 0);
+        assert_eq!(tb.frame_of_step(7), 14);
+        assert_eq!(tb.steps_of_frame(14), [7]);
+        assert!(tb.steps_of_frame(15).is_empty());
+    }
+
+    #[test]
+    fn other_rates_take_the_nearest_frame() {
+        let tb = TimeBase::new(25.0).unwrap();
+        // t = k/15 s; frame = round(k * 25 / 15).
+        let frames: Vec<u64> = (0..7).map(|k| tb.frame_of_step(k)).collect();
+        assert_eq!(frames, [0, 2, 3, 5, 7, 8, 10]);
+        for (k, f) in frames.iter().enumerate() {
+            assert_eq!(tb.steps_of_frame(*f), [k as u64]);
+        }
+        assert!(tb.steps_of_frame(1).is_empty());
+        let tb = TimeBase::new(15.0).unwrap();
+        assert_eq!(tb.frame_of_step(9), 9);
+        let tb = TimeBase::new(10.0).unwrap();
+        // Slower than 15 fps: frames repeat; ties go to the earlier frame.
+        assert_eq!((0..4).map(|k| tb.frame_of_step(k)).collect::<Vec<_>>(), [0, 1, 1, 2]);
+        assert_eq!(tb.steps_of_frame(1), [1, 2]);
+        assert!(TimeBase::new(0.0).is_none() && TimeBase::new(f64::NAN).is_none());
+    }
+}
