@@ -17,6 +17,16 @@ pub enum Error {
     #[error("{}: {msg}", path.display())]
     File { path: PathBuf, msg: String },
 
+    /// A text or XML file with something unusable at a known place. `line`
+    /// and `column` are 1-based, as editors count.
+    #[error("{}:{line}:{column}: {msg}", path.display())]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        msg: String,
+    },
+
     /// A named tensor with the wrong shape, dtype or content.
     #[error("{}: tensor `{tensor}`: {msg}", path.display())]
     Tensor {
@@ -48,6 +58,20 @@ impl Error {
     pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
         Error::File {
             path: path.into(),
+            msg: msg.into(),
+        }
+    }
+
+    pub fn parse(
+        path: impl Into<PathBuf>,
+        line: usize,
+        column: usize,
+        msg: impl Into<String>,
+    ) -> Self {
+        Error::Parse {
+            path: path.into(),
+            line,
+            column,
             msg: msg.into(),
         }
     }

@@ -1,10 +1,12 @@
 //! dtp: the Dynamic Trajectory Predictor on wgpu. See ARCHITECTURE.md.
 
 pub mod cli;
+pub mod data;
 pub mod engine;
 pub mod error;
 pub mod ops;
 pub mod tensor;
+pub mod trajectory;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;

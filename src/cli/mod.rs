@@ -7,7 +7,11 @@ use crate::engine::{Gpu, GpuOptions};
 use crate::error::Result;
 
 #[derive(Parser, Debug)]
-#[command(name = "dtp", version, about = "Dynamic Trajectory Predictor: pedestrian trajectory forecasting on wgpu")]
+#[command(
+    name = "dtp",
+    version,
+    about = "Dynamic Trajectory Predictor: pedestrian trajectory forecasting on wgpu"
+)]
 pub struct Cli {
     /// Adapter to use: a case-insensitive part of its name (see `dtp adapters`).
     /// Without it WGPU_ADAPTER_NAME, WGPU_BACKEND and WGPU_POWER_PREF apply.
@@ -26,10 +30,17 @@ pub enum Command {
     Infer(infer::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
+    /// Evaluate the constant-velocity and constant-acceleration baselines on JAAD.
+    Baselines(baselines::Args),
+    /// Write the JAAD samples (past, future, CV forecast, target) as CSV.
+    Dataset(dataset::Args),
 }
 
+pub mod baselines;
 pub mod bench;
+pub mod dataset;
 pub mod infer;
+pub mod protocol;
 
 pub struct Global {
     pub adapter: Option<String>,
@@ -45,7 +56,9 @@ impl Global {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
-    let global = Global { adapter: cli.adapter };
+    let global = Global {
+        adapter: cli.adapter,
+    };
     match cli.command {
         Command::Adapters => {
             for line in crate::engine::list_adapters() {
@@ -55,5 +68,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Baselines(args) => baselines::run(args, &global),
+        Command::Dataset(args) => dataset::run(args, &global),
     }
 }

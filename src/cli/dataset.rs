@@ -1,0 +1,46 @@
+//! `dtp dataset`: the JAAD samples as CSV (columns in `data::csv`).
+
+use std::io::BufWriter;
+use std::path::PathBuf;
+
+use super::protocol::ProtocolArgs;
+use crate::cli::Global;
+use crate::data::csv::write_samples_csv;
+use crate::data::splits::Split;
+use crate::error::{Error, Result};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    pub protocol: ProtocolArgs,
+
+    /// Videos to export: train, val (needs --fold), test, all.
+    #[arg(long, value_enum, default_value = "all")]
+    pub split: Split,
+
+    /// CSV file to write; `-` writes to standard output.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+}
+
+pub fn run(args: Args, _global: &Global) -> Result<()> {
+    let loaded = args.protocol.load(args.split)?;
+    let names = loaded.videos.as_slice();
+    if args.out.as_os_str() == "-" {
+        let stdout = std::io::stdout().lock();
+        write_samples_csv(BufWriter::new(stdout), &loaded.samples, names, &loaded.cv)
+            .map_err(|e| Error::io("<stdout>", e))?;
+        return Ok(());
+    }
+    let file = std::fs::File::create(&args.out).map_err(|e| Error::io(&args.out, e))?;
+    write_samples_csv(BufWriter::new(file), &loaded.samples, names, &loaded.cv)
+        .map_err(|e| Error::io(&args.out, e))?;
+    eprintln!(
+        "{}: {} samples from {} videos ({} tracks)",
+        args.out.display(),
+        loaded.samples.len(),
+        loaded.videos.len(),
+        loaded.tracks
+    );
+    Ok(())
+}

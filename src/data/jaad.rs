@@ -1,0 +1,481 @@
+//! JAAD 2.0 annotations: CVAT "for video" XML, one file per video
+//! (SPEC.md "JAAD protocol"). Every error names the file, line and column
+//! and what was expected there.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use roxmltree::{Document, Node, ParsingOptions};
+
+use super::samples::{track_samples, SampleParams, Source};
+use crate::error::{Error, Result};
+use crate::trajectory::{BBox, Sample, Track, TrackBox};
+
+/// A JAAD track: the generic track plus JAAD's second id.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JaadTrack {
+    /// `id` is the box attribute `id` (`0_1_3b`); a track without one gets
+    /// `old_id`, else `track_<index>`.
+    pub track: Track,
+    /// The box attribute `old_id` (`pedestrian1`).
+    pub old_id: Option<String>,
+}
+
+/// One annotation file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JaadVideo {
+    pub path: PathBuf,
+    /// `<meta><task><name>`, else the file stem (`video_0001`).
+    pub name: String,
+    /// The trailing number of the name (`video_0001` -> 1); splits use it.
+    pub number: Option<u32>,
+    /// `<original_size>`: the size the boxes are in.
+    pub width: u32,
+    pub height: u32,
+    /// `<size>`: the number of frames; boxes have frame < this.
+    pub num_frames: u32,
+    /// `<video_attributes>` (`time_of_day`, `weather`, `location`).
+    pub attributes: BTreeMap<String, String>,
+    pub tracks: Vec<JaadTrack>,
+}
+
+impl JaadVideo {
+    /// Tracks with one of `labels`, with their index in `tracks`.
+    pub fn tracks_labelled<'a>(
+        &'a self,
+        labels: &'a [String],
+    ) -> impl Iterator<Item = (usize, &'a JaadTrack)> + 'a {
+        self.tracks
+            .iter()
+            .enumerate()
+            .filter(move |(_, t)| labels.iter().any(|l| *l == t.track.label))
+    }
+}
+
+/// Positions in one document, for errors.
+struct Ctx<'a, 'i> {
+    doc: &'a Document<'i>,
+    path: &'a Path,
+}
+
+impl Ctx<'_, '_> {
+    fn err(&self, pos: usize, msg: impl Into<String>) -> Error {
+        let p = self.doc.text_pos_at(pos);
+        Error::parse(self.path, p.row as usize, p.col as usize, msg)
+    }
+
+    fn err_node(&self, node: Node, msg: impl Into<String>) -> Error {
+        self.err(node.range().start, msg)
+    }
+
+    fn child<'a, 'i>(&self, node: Node<'a, 'i>, name: &str) -> Option<Node<'a, 'i>> {
+        node.children()
+            .find(|c| c.is_element() && c.tag_name().name() == name)
+    }
+
+    fn required_child<'a, 'i>(&self, node: Node<'a, 'i>, name: &str) -> Result<Node<'a, 'i>> {
+        self.child(node, name).ok_or_else(|| {
+            self.err_node(
+                node,
+                format!("<{}> has no <{name}> element", node.tag_name().name()),
+            )
+        })
+    }
+
+    /// The text of `<name>` under `node` as an integer.
+    fn child_u32(&self, node: Node, name: &str) -> Result<u32> {
+        let c = self.required_child(node, name)?;
+        let text = c.text().unwrap_or("").trim();
+        text.parse::<u32>().map_err(|_| {
+            self.err_node(
+                c,
+                format!("<{name}>: expected a non-negative integer, found {text:?}"),
+            )
+        })
+    }
+
+    fn attr<'a>(&self, node: Node<'a, '_>, name: &str) -> Result<(&'a str, usize)> {
+        match node.attribute_node(name) {
+            Some(a) => Ok((a.value(), a.range().start)),
+            None => Err(self.err_node(
+                node,
+                format!("<{}> has no `{name}` attribute", node.tag_name().name()),
+            )),
+        }
+    }
+
+    fn attr_f32(&self, node: Node, name: &str) -> Result<f32> {
+        let (v, pos) = self.attr(node, name)?;
+        match v.trim().parse::<f32>() {
+            Ok(x) if x.is_finite() => Ok(x),
+            _ => Err(self.err(
+                pos,
+                format!("attribute `{name}`: expected a finite number, found {v:?}"),
+            )),
+        }
+    }
+
+    fn attr_u32(&self, node: Node, name: &str) -> Result<u32> {
+        let (v, pos) = self.attr(node, name)?;
+        v.trim().parse::<u32>().map_err(|_| {
+            self.err(
+                pos,
+                format!("attribute `{name}`: expected a non-negative integer, found {v:?}"),
+            )
+        })
+    }
+
+    fn attr_flag(&self, node: Node, name: &str) -> Result<bool> {
+        let (v, pos) = self.attr(node, name)?;
+        match v.trim() {
+            "0" => Ok(false),
+            "1" => Ok(true),
+            _ => Err(self.err(
+                pos,
+                format!("attribute `{name}`: expected 0 or 1, found {v:?}"),
+            )),
+        }
+    }
+}
+
+/// The trailing decimal number of a name: `video_0001` -> 1.
+pub fn video_number(name: &str) -> Option<u32> {
+    let digits = name.len() - name.trim_end_matches(|c: char| c.is_ascii_digit()).len();
+    name[name.len() - digits..].parse().ok()
+}
+
+/// Parses one annotation file's text; `path` is only used in errors.
+pub fn parse_jaad(text: &str, path: &Path) -> Result<JaadVideo> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    if text.trim().is_empty() {
+        return Err(Error::parse(path, 1, 1, "empty file, expected JAAD XML"));
+    }
+    let opts = ParsingOptions {
+        allow_dtd: false,
+        ..ParsingOptions::default()
+    };
+    let doc = Document::parse_with_options(text, opts).map_err(|e| {
+        let p = e.pos();
+        Error::parse(
+            path,
+            p.row as usize,
+            p.col as usize,
+            format!("malformed XML: {e}"),
+        )
+    })?;
+    let cx = Ctx { doc: &doc, path };
+    let root = doc.root_element();
+    if root.tag_name().name() != "annotations" {
+        return Err(cx.err_node(
+            root,
+            format!(
+                "expected <annotations> as the root element, found <{}>",
+                root.tag_name().name()
+            ),
+        ));
+    }
+
+    let meta = cx.required_child(root, "meta")?;
+    // CVAT writes <task> for a task dump and <job> for a job dump.
+    let task = cx
+        .child(meta, "task")
+        .or_else(|| cx.child(meta, "job"))
+        .ok_or_else(|| cx.err_node(meta, "<meta> has no <task> element"))?;
+    let num_frames = cx.child_u32(task, "size")?;
+    let size = cx.required_child(task, "original_size")?;
+    let width = cx.child_u32(size, "width")?;
+    let height = cx.child_u32(size, "height")?;
+    if width == 0 || height == 0 {
+        return Err(cx.err_node(size, format!("original size {width}x{height} is empty")));
+    }
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = cx
+        .child(task, "name")
+        .and_then(|n| n.text())
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| stem.clone());
+    let number = video_number(&name).or_else(|| video_number(&stem));
+    let mut attributes = BTreeMap::new();
+    if let Some(va) = cx.child(task, "video_attributes") {
+        for a in va.children().filter(|c| c.is_element()) {
+            attributes.insert(
+                a.tag_name().name().to_string(),
+                a.text().unwrap_or("").trim().to_string(),
+            );
+        }
+    }
+
+    let mut tracks = Vec::new();
+    for (index, t) in root
+        .children()
+        .filter(|c| c.is_element() && c.tag_name().name() == "track")
+        .enumerate()
+    {
+        tracks.push(parse_track(&cx, t, index, num_frames)?);
+    }
+
+    Ok(JaadVideo {
+        path: path.to_path_buf(),
+        name,
+        number,
+        width,
+        height,
+        num_frames,
+        attributes,
+        tracks,
+    })
+}
+
+fn parse_track(cx: &Ctx, t: Node, index: usize, num_frames: u32) -> Result<JaadTrack> {
+    let (label, _) = cx.attr(t, "label")?;
+    let mut id: Option<&str> = None;
+    let mut old_id: Option<&str> = None;
+    let mut boxes: Vec<TrackBox> = Vec::new();
+    // Byte offsets of the boxes, to name the line of a duplicate frame.
+    let mut positions: Vec<usize> = Vec::new();
+    let mut sorted = true;
+    for b in t
+        .children()
+        .filter(|c| c.is_element() && c.tag_name().name() == "box")
+    {
+        let frame = cx.attr_u32(b, "frame")?;
+        if frame >= num_frames {
+            let (_, pos) = cx.attr(b, "frame")?;
+            return Err(cx.err(
+                pos,
+                format!(
+                    "frame {frame} is outside the video ({num_frames} frames, 0..={})",
+                    num_frames.saturating_sub(1)
+                ),
+            ));
+        }
+        let bbox = BBox::new(
+            cx.attr_f32(b, "xtl")?,
+            cx.attr_f32(b, "ytl")?,
+            cx.attr_f32(b, "xbr")?,
+            cx.attr_f32(b, "ybr")?,
+        );
+        if bbox.x2 < bbox.x1 || bbox.y2 < bbox.y1 {
+            return Err(cx.err_node(
+                b,
+                format!(
+                    "box at frame {frame} has xbr < xtl or ybr < ytl: {:?}",
+                    [bbox.x1, bbox.y1, bbox.x2, bbox.y2]
+                ),
+            ));
+        }
+        let occluded = cx.attr_flag(b, "occluded")?;
+        let outside = cx.attr_flag(b, "outside")?;
+        // The ids repeat on every box; the first one found names the track.
+        if id.is_none() || old_id.is_none() {
+            for a in b
+                .children()
+                .filter(|c| c.is_element() && c.tag_name().name() == "attribute")
+            {
+                let text = a.text().map(str::trim).filter(|s| !s.is_empty());
+                match a.attribute("name") {
+                    Some("id") if id.is_none() => id = text,
+                    Some("old_id") if old_id.is_none() => old_id = text,
+                    _ => {}
+                }
+            }
+        }
+        if boxes.last().is_some_and(|p| p.frame >= frame) {
+            sorted = false;
+        }
+        boxes.push(TrackBox {
+            frame,
+            bbox,
+            occluded,
+            outside,
+        });
+        positions.push(b.range().start);
+    }
+    if !sorted {
+        let mut order: Vec<usize> = (0..boxes.len()).collect();
+        order.sort_by_key(|&i| (boxes[i].frame, positions[i]));
+        if let Some(w) = order
+            .windows(2)
+            .find(|w| boxes[w[0]].frame == boxes[w[1]].frame)
+        {
+            return Err(cx.err(
+                positions[w[1]],
+                format!("a second box at frame {} in this track", boxes[w[1]].frame),
+            ));
+        }
+        boxes = order.iter().map(|&i| boxes[i]).collect();
+    }
+    let track_id = id
+        .or(old_id)
+        .map(str::to_string)
+        .unwrap_or_else(|| format!("track_{index}"));
+    Ok(JaadTrack {
+        track: Track {
+            id: track_id,
+            label: label.to_string(),
+            boxes,
+        },
+        old_id: old_id.map(str::to_string),
+    })
+}
+
+/// Reads and parses one annotation file.
+pub fn read_jaad_file(path: &Path) -> Result<JaadVideo> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| {
+        Error::file(
+            path,
+            format!(
+                "not UTF-8 text (invalid byte at offset {})",
+                e.valid_up_to()
+            ),
+        )
+    })?;
+    parse_jaad(text, path)
+}
+
+/// The videos of a directory (or a single file), sorted by file name, and
+/// what was skipped on the way.
+#[derive(Clone, Debug, Default)]
+pub struct JaadDir {
+    pub videos: Vec<JaadVideo>,
+    /// One line per skipped entry (not `.xml`, a directory), naming it.
+    pub warnings: Vec<String>,
+}
+
+/// Reads every `*.xml` of `dir` (or `dir` itself when it is a file), on all
+/// cores. Other entries are skipped with a warning (also logged); a
+/// directory without annotation files and any malformed file are errors.
+pub fn read_jaad_dir(dir: &Path) -> Result<JaadDir> {
+    let meta = std::fs::metadata(dir).map_err(|e| Error::io(dir, e))?;
+    if meta.is_file() {
+        return Ok(JaadDir {
+            videos: vec![read_jaad_file(dir)?],
+            warnings: Vec::new(),
+        });
+    }
+    let mut files = Vec::new();
+    let mut skipped = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let p = entry.map_err(|e| Error::io(dir, e))?.path();
+        if p.is_dir() {
+            skipped.push((p, "a directory"));
+        } else if p.extension().is_some_and(|x| x.eq_ignore_ascii_case("xml")) {
+            files.push(p);
+        } else {
+            skipped.push((p, "not an .xml file"));
+        }
+    }
+    files.sort();
+    skipped.sort();
+    let warnings: Vec<String> = skipped
+        .iter()
+        .map(|(p, why)| format!("{}: skipped, {why}", p.display()))
+        .collect();
+    for w in &warnings {
+        log::warn!("{w}");
+    }
+    if files.is_empty() {
+        return Err(Error::file(
+            dir,
+            "no JAAD annotation files (*.xml) in this directory",
+        ));
+    }
+    let videos = parse_files(&files)?;
+    Ok(JaadDir { videos, warnings })
+}
+
+/// Parses files on all cores; results in input order, the first error in
+/// that order wins.
+fn parse_files(files: &[PathBuf]) -> Result<Vec<JaadVideo>> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(files.len())
+        .max(1);
+    let next = AtomicUsize::new(0);
+    let mut results: Vec<Option<Result<JaadVideo>>> = (0..files.len()).map(|_| None).collect();
+    std::thread::scope(|s| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut mine = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(f) = files.get(i) else { break };
+                        mine.push((i, read_jaad_file(f)));
+                    }
+                    mine
+                })
+            })
+            .collect();
+        for w in workers {
+            let mine = w.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+            for (i, r) in mine {
+                results[i] = Some(r);
+            }
+        }
+    });
+    results
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(Error::Invalid("jaad: a file was not parsed".into()))))
+        .collect()
+}
+
+/// The JAAD protocol's parameters, defaults from the paper.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JaadParams {
+    /// Track labels used (`pedestrian`: the behaviour-annotated ones).
+    pub labels: Vec<String>,
+    /// JAAD 2.0 videos are 30 fps; the XML does not say.
+    pub fps: f64,
+    pub samples: SampleParams,
+}
+
+impl Default for JaadParams {
+    fn default() -> Self {
+        JaadParams {
+            labels: vec!["pedestrian".to_string()],
+            fps: 30.0,
+            samples: SampleParams::default(),
+        }
+    }
+}
+
+/// Samples of the videos' tracks with the protocol's labels; a sample's
+/// `video` indexes `videos` and its `track` the video's `tracks`.
+pub fn jaad_samples(videos: &[JaadVideo], params: &JaadParams) -> Result<Vec<Sample>> {
+    let mut out = Vec::new();
+    for (vi, v) in videos.iter().enumerate() {
+        let source = Source::new(params.fps, v.width, v.height);
+        params.samples.validate(&source)?;
+        for (ti, t) in v.tracks_labelled(&params.labels) {
+            track_samples(
+                &t.track,
+                &source,
+                &params.samples,
+                vi as u32,
+                ti as u32,
+                &mut out,
+            );
+        }
+    }
+    Ok(out)
+}
+
+impl super::csv::SampleNames for [JaadVideo] {
+    fn video_name(&self, sample: &Sample) -> &str {
+        self.get(sample.video as usize)
+            .map_or("", |v| v.name.as_str())
+    }
+
+    fn track_id(&self, sample: &Sample) -> &str {
+        self.get(sample.video as usize)
+            .and_then(|v| v.tracks.get(sample.track as usize))
+            .map_or("", |t| t.track.id.as_str())
+    }
+}
