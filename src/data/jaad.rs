@@ -145,6 +145,33 @@ pub fn video_number(name: &str) -> Option<u32> {
     name[name.len() - digits..].parse().ok()
 }
 
+/// A roxmltree error at its place; the errors that roxmltree puts at 1:1
+/// because they happen at the end (a truncated file) go to the end.
+fn xml_error(text: &str, path: &Path, e: roxmltree::Error) -> Error {
+    use roxmltree::Error as X;
+    match e {
+        X::UnexpectedEndOfStream | X::UnclosedRootNode | X::NoRootNode => {
+            let line = text.matches('\n').count() + 1;
+            let last = text.rsplit('\n').next().unwrap_or("");
+            Error::parse(
+                path,
+                line,
+                last.chars().count() + 1,
+                format!("malformed XML: the file ends early, is it truncated? ({e})"),
+            )
+        }
+        _ => {
+            let p = e.pos();
+            Error::parse(
+                path,
+                p.row as usize,
+                p.col as usize,
+                format!("malformed XML: {e}"),
+            )
+        }
+    }
+}
+
 /// Parses one annotation file's text; `path` is only used in errors.
 pub fn parse_jaad(text: &str, path: &Path) -> Result<JaadVideo> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
@@ -155,15 +182,7 @@ pub fn parse_jaad(text: &str, path: &Path) -> Result<JaadVideo> {
         allow_dtd: false,
         ..ParsingOptions::default()
     };
-    let doc = Document::parse_with_options(text, opts).map_err(|e| {
-        let p = e.pos();
-        Error::parse(
-            path,
-            p.row as usize,
-            p.col as usize,
-            format!("malformed XML: {e}"),
-        )
-    })?;
+    let doc = Document::parse_with_options(text, opts).map_err(|e| xml_error(text, path, e))?;
     let cx = Ctx { doc: &doc, path };
     let root = doc.root_element();
     if root.tag_name().name() != "annotations" {
