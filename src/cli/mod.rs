@@ -30,10 +30,17 @@ pub enum Command {
     Infer(infer::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
+    /// Evaluate the constant-velocity and constant-acceleration baselines on JAAD.
+    Baselines(baselines::Args),
+    /// Write the JAAD samples (past, future, CV forecast, target) as CSV.
+    Dataset(dataset::Args),
 }
 
+pub mod baselines;
 pub mod bench;
+pub mod dataset;
 pub mod infer;
+pub mod protocol;
 
 pub struct Global {
     pub adapter: Option<String>,
@@ -61,5 +68,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Baselines(args) => baselines::run(args, &global),
+        Command::Dataset(args) => dataset::run(args, &global),
     }
 }
