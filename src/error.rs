@@ -17,6 +17,15 @@ pub enum Error {
     #[error("{}: {msg}", path.display())]
     File { path: PathBuf, msg: String },
 
+    /// A text file (detections, tracks) with a line that cannot be used.
+    /// `line` is 1-based, as editors count.
+    #[error("{}:{line}: {msg}", path.display())]
+    Line {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
+
     /// A named tensor with the wrong shape, dtype or content.
     #[error("{}: tensor `{tensor}`: {msg}", path.display())]
     Tensor {
@@ -48,6 +57,14 @@ impl Error {
     pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
         Error::File {
             path: path.into(),
+            msg: msg.into(),
+        }
+    }
+
+    pub fn line(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
+        Error::Line {
+            path: path.into(),
+            line,
             msg: msg.into(),
         }
     }

@@ -26,10 +26,16 @@ pub enum Command {
     Infer(infer::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
+    /// Track MOTChallenge detections with DeepSORT and write the tracks.
+    Track(track::Args),
+    /// MOTA, IDF1 and ID switches of a track file against ground truth.
+    MotEval(moteval::Args),
 }
 
 pub mod bench;
 pub mod infer;
+pub mod moteval;
+pub mod track;
 
 pub struct Global {
     pub adapter: Option<String>,
@@ -55,5 +61,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Track(args) => track::run(args, &global),
+        Command::MotEval(args) => moteval::run(args, &global),
     }
 }

@@ -1,0 +1,89 @@
+//! `dtp track`: DeepSORT alone on a MOTChallenge detection file.
+
+use std::path::PathBuf;
+
+use crate::annotate::tracker::{track_mot, MotionCost, TrackerParams};
+use crate::cli::Global;
+use crate::data::mot::{read_mot, write_mot};
+use crate::error::{Error, Result};
+
+/// Track MOTChallenge detections with DeepSORT (motion and IoU; no appearance
+/// embeddings from a file) and write the confirmed tracks per frame, as the
+/// reference DeepSORT application does: a confirmed track matched in a frame
+/// or missed only in it, with its Kalman-filtered box. No post-filters.
+///
+/// Durations are given in frames at 30 fps (DeepSORT's reference rate) and
+/// scaled to the input by fps/30, rounded, at least 1: at --fps 30 they are
+/// used as given; at 15 fps, max age 30 becomes 15 frames (one second) and
+/// n-init 3 becomes 2.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Detections, MOTChallenge text (`frame,id,x,y,w,h,conf,-1,-1,-1`).
+    #[arg(long)]
+    pub detections: PathBuf,
+    /// Frame rate of the detected sequence.
+    #[arg(long)]
+    pub fps: f64,
+    /// Output tracks, MOTChallenge text (written atomically).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Frames (at 30 fps) a confirmed track survives unmatched; cascade depth.
+    #[arg(long, default_value_t = 30)]
+    pub max_age: u32,
+    /// Consecutive hits (at 30 fps) that confirm a new track.
+    #[arg(long, default_value_t = 3)]
+    pub n_init: u32,
+    /// IoU matching rejects pairs with 1 - IoU above this.
+    #[arg(long, default_value_t = 0.7)]
+    pub max_iou_distance: f64,
+    /// Detections with lower confidence are dropped before tracking
+    /// (the reference application's default).
+    #[arg(long, default_value_t = 0.8)]
+    pub min_confidence: f32,
+    /// Cascade cost between gated pairs: `gate` (squared Mahalanobis),
+    /// `iou`, or `constant` (ties broken by solver order, as DeepSORT
+    /// without appearance features).
+    #[arg(long, value_enum, default_value_t = MotionCost::Gate)]
+    pub motion_cost: MotionCost,
+}
+
+pub fn run(args: Args, _global: &Global) -> Result<()> {
+    if !(args.fps > 0.0 && args.fps.is_finite()) {
+        return Err(Error::Invalid(format!(
+            "track: --fps must be a positive number, found {}",
+            args.fps
+        )));
+    }
+    let base = TrackerParams {
+        max_iou_distance: args.max_iou_distance,
+        max_age: args.max_age,
+        n_init: args.n_init,
+        motion_cost: args.motion_cost,
+        ..TrackerParams::default()
+    };
+    let params = base.at_fps(args.fps);
+    let dets = read_mot(&args.detections)?;
+    let degenerate = dets.iter().filter(|r| r.w <= 0.0 || r.h <= 0.0).count();
+    if degenerate > 0 {
+        log::warn!(
+            "{}: {degenerate} boxes with zero width or height ignored",
+            args.detections.display()
+        );
+    }
+    let tracks = track_mot(&dets, &params, args.min_confidence)?;
+    write_mot(&args.output, &tracks)?;
+    let mut ids: Vec<i64> = tracks.iter().map(|r| r.id).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    eprintln!(
+        "{} detections -> {} boxes in {} tracks (max age {} frames, n_init {} at {} fps) -> {}",
+        dets.len(),
+        tracks.len(),
+        ids.len(),
+        params.max_age,
+        params.n_init,
+        args.fps,
+        args.output.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,3 @@
+//! Readers and writers for the files the pipeline exchanges.
+
+pub mod mot;
