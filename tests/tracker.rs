@@ -35,7 +35,7 @@ fn detect(gt: &[MotRecord], noise: f64, rng: &mut ChaCha8Rng) -> Vec<MotRecord> 
         .collect()
 }
 
-/// Predicted ids that cover ground-truth id `gt_id` (matched at IoU >= 0.5).
+/// Predicted ids that best cover ground-truth id `gt_id` (at IoU >= 0.5).
 fn ids_for(gt: &[MotRecord], pred: &[MotRecord], gt_id: i64) -> Vec<i64> {
     let mut ids: Vec<i64> = gt
         .iter()
@@ -43,7 +43,8 @@ fn ids_for(gt: &[MotRecord], pred: &[MotRecord], gt_id: i64) -> Vec<i64> {
         .filter_map(|g| {
             pred.iter()
                 .filter(|p| p.frame == g.frame)
-                .find(|p| iou(g, p) >= IOU_THRESHOLD)
+                .max_by(|a, b| iou(g, a).total_cmp(&iou(g, b)))
+                .filter(|p| iou(g, p) >= IOU_THRESHOLD)
                 .map(|p| p.id)
         })
         .collect();
