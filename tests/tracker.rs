@@ -104,7 +104,10 @@ fn crossing_pedestrians_keep_their_ids() {
     // DeepSORT's tie-breaking, for the record (not asserted: it depends on
     // the solver's visiting order).
     let pred = run(&dets, MotionCost::Constant);
-    report("crossing (constant, DeepSORT-like)", &evaluate(&gt, &pred, IOU_THRESHOLD));
+    report(
+        "crossing (constant, DeepSORT-like)",
+        &evaluate(&gt, &pred, IOU_THRESHOLD),
+    );
 }
 
 #[test]
@@ -128,7 +131,11 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
                     .filter(|g| g.frame == f)
                     .max_by(|a, b| iou(a, d).total_cmp(&iou(b, d)))
                     .unwrap();
-                let feature = if truth.id == 1 { vec![1.0, 0.1, 0.0] } else { vec![0.0, 0.1, 1.0] };
+                let feature = if truth.id == 1 {
+                    vec![1.0, 0.1, 0.0]
+                } else {
+                    vec![0.0, 0.1, 1.0]
+                };
                 Detection {
                     tlwh: [d.x as f64, d.y as f64, d.w as f64, d.h as f64],
                     confidence: 1.0,
@@ -159,7 +166,14 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
 fn pedestrian_missed_for_ten_frames_keeps_its_id() {
     let mut gt = Vec::new();
     for f in 1..=60u32 {
-        gt.push(rec(f, 7, 200.0 + 3.0 * f as f64, 400.0 + 0.5 * f as f64, 50.0, 120.0));
+        gt.push(rec(
+            f,
+            7,
+            200.0 + 3.0 * f as f64,
+            400.0 + 0.5 * f as f64,
+            50.0,
+            120.0,
+        ));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let dets: Vec<MotRecord> = detect(&gt, 1.0, &mut rng)
@@ -204,7 +218,14 @@ fn entering_pedestrian_gets_a_new_id() {
         gt.push(rec(f, 1, 200.0 + 2.0 * f as f64, 300.0, 40.0, 100.0));
         if f >= 30 {
             // Enters from the right edge at frame 30.
-            gt.push(rec(f, 2, 1260.0 - 5.0 * (f - 30) as f64, 320.0, 45.0, 110.0));
+            gt.push(rec(
+                f,
+                2,
+                1260.0 - 5.0 * (f - 30) as f64,
+                320.0,
+                45.0,
+                110.0,
+            ));
         }
     }
     let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -243,7 +264,14 @@ fn metrics_on_a_hand_counted_case() {
     for f in 1..=4u32 {
         gt.push(rec(f, 1, 100.0, 100.0, 20.0, 40.0));
         gt.push(rec(f, 2, 300.0, 100.0, 20.0, 40.0));
-        pred.push(rec(f, if f <= 2 { 10 } else { 11 }, 100.0, 100.0, 20.0, 40.0));
+        pred.push(rec(
+            f,
+            if f <= 2 { 10 } else { 11 },
+            100.0,
+            100.0,
+            20.0,
+            40.0,
+        ));
         if f != 3 {
             pred.push(rec(f, 20, 301.0, 100.0, 20.0, 40.0));
         }
@@ -251,7 +279,10 @@ fn metrics_on_a_hand_counted_case() {
     pred.push(rec(2, 30, 600.0, 100.0, 20.0, 40.0));
     let m = evaluate(&gt, &pred, IOU_THRESHOLD);
     assert_eq!((m.gt_boxes, m.pred_boxes), (8, 8));
-    assert_eq!((m.matches, m.misses, m.false_positives, m.id_switches), (7, 1, 1, 1));
+    assert_eq!(
+        (m.matches, m.misses, m.false_positives, m.id_switches),
+        (7, 1, 1, 1)
+    );
     assert!((m.mota() - (1.0 - 3.0 / 8.0)).abs() < 1e-12);
     // Identity: gt1<->10 (2 frames) or 11 (2), gt2<->20 (3): IDTP 5.
     assert_eq!(m.idtp, 5);
@@ -326,7 +357,10 @@ fn cli_reports_the_bad_line() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(stderr.contains("det.txt:2: field 5 (w) is not a number"), "{stderr}");
+    assert!(
+        stderr.contains("det.txt:2: field 5 (w) is not a number"),
+        "{stderr}"
+    );
     assert!(!dir.join("tracks.txt").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -360,7 +394,9 @@ fn parser_survives_garbage() {
     for _ in 0..20_000 {
         let bytes: Vec<u8> = if rng.gen_bool(0.5) {
             let n = rng.gen_range(0..64);
-            (0..n).map(|_| alphabet[rng.gen_range(0..alphabet.len())]).collect()
+            (0..n)
+                .map(|_| alphabet[rng.gen_range(0..alphabet.len())])
+                .collect()
         } else {
             let mut b = valid.repeat(rng.gen_range(1..4)).into_bytes();
             for _ in 0..rng.gen_range(1..4) {

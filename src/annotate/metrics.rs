@@ -201,7 +201,9 @@ pub fn evaluate(gt: &[MotRecord], pred: &[MotRecord], iou_threshold: f64) -> Mot
         let mut matched = 0u64;
         // 1. Keep last correspondences that still hold.
         for (i, gi) in g.iter().enumerate() {
-            let Some(prev) = last_match[gi.0] else { continue };
+            let Some(prev) = last_match[gi.0] else {
+                continue;
+            };
             if let Some(j) = (0..p.len()).find(|&j| !p_used[j] && p[j].0 == prev) {
                 if let Some(v) = iou(i, j) {
                     g_used[i] = true;

@@ -94,7 +94,10 @@ mod tests {
         // 7.5 fps: every frame stands for two steps.
         assert_eq!((0..100).map(|i| steps_at_frame(i, 7.5)).sum::<usize>(), 200);
         // 25 fps: 15 of every 25 frames.
-        assert_eq!((0..250).map(|i| steps_at_frame(i, 25.0)).sum::<usize>(), 150);
+        assert_eq!(
+            (0..250).map(|i| steps_at_frame(i, 25.0)).sum::<usize>(),
+            150
+        );
     }
 
     #[test]
@@ -110,7 +113,13 @@ mod tests {
         assert!(out.iter().all(|r| r.id == 1));
         assert_eq!(out.len(), 50);
         // At 1080 px, a 70 px box is 46.7 px at 720: dropped.
-        let out = postfilter(&[rec(1, 1, 70.0)], &PostFilter { min_steps: 1, ..PostFilter::paper(30.0, 1080.0) });
+        let out = postfilter(
+            &[rec(1, 1, 70.0)],
+            &PostFilter {
+                min_steps: 1,
+                ..PostFilter::paper(30.0, 1080.0)
+            },
+        );
         assert!(out.is_empty());
     }
 }

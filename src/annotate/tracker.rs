@@ -174,7 +174,13 @@ impl Track {
     fn cosine_distance(&self, feature: &[f32]) -> Option<f64> {
         self.gallery
             .iter()
-            .map(|g| 1.0 - g.iter().zip(feature).map(|(a, b)| (a * b) as f64).sum::<f64>())
+            .map(|g| {
+                1.0 - g
+                    .iter()
+                    .zip(feature)
+                    .map(|(a, b)| (a * b) as f64)
+                    .sum::<f64>()
+            })
             .reduce(f64::min)
     }
 }
@@ -236,7 +242,11 @@ impl Tracker {
     /// of positive width and height are ignored. Embeddings are normalised to
     /// unit length; they must all have the same length.
     pub fn step(&mut self, detections: &[Detection]) -> Result<()> {
-        let mut dets: Vec<Detection> = detections.iter().filter(|d| d.is_usable()).cloned().collect();
+        let mut dets: Vec<Detection> = detections
+            .iter()
+            .filter(|d| d.is_usable())
+            .cloned()
+            .collect();
         for d in dets.iter_mut() {
             if let Some(f) = d.feature.as_mut() {
                 match self.feature_dim {
@@ -428,7 +438,11 @@ fn min_cost_matching(
     for &r in rows {
         for &k in cols {
             let v = cost(r, k);
-            c.push(if v > max_cost || !v.is_finite() { clip } else { v });
+            c.push(if v > max_cost || !v.is_finite() {
+                clip
+            } else {
+                v
+            });
         }
     }
     let mut row_used = vec![false; rows.len()];

@@ -7,7 +7,11 @@ use crate::engine::{Gpu, GpuOptions};
 use crate::error::Result;
 
 #[derive(Parser, Debug)]
-#[command(name = "dtp", version, about = "Dynamic Trajectory Predictor: pedestrian trajectory forecasting on wgpu")]
+#[command(
+    name = "dtp",
+    version,
+    about = "Dynamic Trajectory Predictor: pedestrian trajectory forecasting on wgpu"
+)]
 pub struct Cli {
     /// Adapter to use: a case-insensitive part of its name (see `dtp adapters`).
     /// Without it WGPU_ADAPTER_NAME, WGPU_BACKEND and WGPU_POWER_PREF apply.
@@ -51,7 +55,9 @@ impl Global {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
-    let global = Global { adapter: cli.adapter };
+    let global = Global {
+        adapter: cli.adapter,
+    };
     match cli.command {
         Command::Adapters => {
             for line in crate::engine::list_adapters() {

@@ -47,8 +47,8 @@ pub fn read_mot(path: impl AsRef<Path>) -> Result<Vec<MotRecord>> {
 pub fn parse_mot_bytes(bytes: &[u8], origin: &Path) -> Result<Vec<MotRecord>> {
     let mut out = Vec::new();
     for (i, raw) in bytes.split(|&b| b == b'\n').enumerate() {
-        let line = std::str::from_utf8(raw)
-            .map_err(|_| Error::line(origin, i + 1, "not UTF-8 text"))?;
+        let line =
+            std::str::from_utf8(raw).map_err(|_| Error::line(origin, i + 1, "not UTF-8 text"))?;
         if let Some(r) = parse_line_numbered(line, origin, i + 1)? {
             out.push(r);
         }
@@ -88,14 +88,20 @@ pub fn parse_mot_line(line: &str) -> std::result::Result<MotRecord, String> {
             fields.len()
         ));
     }
-    const NAMES: [&str; 10] = ["frame", "id", "x", "y", "w", "h", "conf", "8th", "9th", "10th"];
+    const NAMES: [&str; 10] = [
+        "frame", "id", "x", "y", "w", "h", "conf", "8th", "9th", "10th",
+    ];
     let mut v = [0f64; 10];
     for (k, f) in fields.iter().enumerate() {
         let x: f64 = f
             .parse()
             .map_err(|_| format!("field {} ({}) is not a number: `{f}`", k + 1, NAMES[k]))?;
         if !x.is_finite() {
-            return Err(format!("field {} ({}) is not finite: `{f}`", k + 1, NAMES[k]));
+            return Err(format!(
+                "field {} ({}) is not finite: `{f}`",
+                k + 1,
+                NAMES[k]
+            ));
         }
         v[k] = x;
     }
@@ -114,7 +120,12 @@ pub fn parse_mot_line(line: &str) -> std::result::Result<MotRecord, String> {
     // Values that overflow f32 would turn into infinities downstream.
     for k in 2..7 {
         if v[k].abs() > f32::MAX as f64 {
-            return Err(format!("field {} ({}) is out of range: `{}`", k + 1, NAMES[k], fields[k]));
+            return Err(format!(
+                "field {} ({}) is out of range: `{}`",
+                k + 1,
+                NAMES[k],
+                fields[k]
+            ));
         }
     }
     if v[4] < 0.0 || v[5] < 0.0 {

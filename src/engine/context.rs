@@ -61,12 +61,16 @@ impl GpuTensor {
 
 /// One line per adapter wgpu can see: name, backend, type.
 pub fn list_adapters() -> Vec<String> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
         .iter()
         .map(|a| {
             let i = a.get_info();
-            format!("{} ({:?}, {:?}, driver {})", i.name, i.backend, i.device_type, i.driver)
+            format!(
+                "{} ({:?}, {:?}, driver {})",
+                i.name, i.backend, i.device_type, i.driver
+            )
         })
         .collect()
 }
