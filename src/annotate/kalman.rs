@@ -7,6 +7,9 @@
 //! the camera moves more pixels per frame), with DeepSORT's weights 1/20 for
 //! position and 1/160 for velocity; the aspect ratio gets fixed small noise.
 
+// Small fixed-size matrix code reads best with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 /// Squared-Mahalanobis gate: the chi-square 0.95 quantile by degrees of
 /// freedom (index = dof, 1..=9), as DeepSORT uses to reject unlikely matches.
 pub const CHI2INV95: [f64; 10] = [
@@ -139,7 +142,7 @@ pub fn cholesky4(a: &Mat4) -> Option<Mat4> {
                 s -= l[i][k] * l[j][k];
             }
             if i == j {
-                if !(s > 0.0) || !s.is_finite() {
+                if !(s.is_finite() && s > 0.0) {
                     return None;
                 }
                 l[i][i] = s.sqrt();

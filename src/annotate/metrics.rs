@@ -137,6 +137,9 @@ impl MotAccumulator {
     }
 }
 
+/// One frame's boxes of one side: (dense id index, `[x, y, w, h]`).
+type Boxes = Vec<(usize, [f64; 4])>;
+
 fn tlwh(r: &MotRecord) -> [f64; 4] {
     [r.x as f64, r.y as f64, r.w as f64, r.h as f64]
 }
@@ -147,7 +150,7 @@ pub fn evaluate(gt: &[MotRecord], pred: &[MotRecord], iou_threshold: f64) -> Mot
     // Dense indices for ids, in order of first appearance.
     let mut gt_index: HashMap<i64, usize> = HashMap::new();
     let mut pred_index: HashMap<i64, usize> = HashMap::new();
-    let mut frames: HashMap<u32, (Vec<(usize, [f64; 4])>, Vec<(usize, [f64; 4])>)> = HashMap::new();
+    let mut frames: HashMap<u32, (Boxes, Boxes)> = HashMap::new();
     for r in gt {
         let n = gt_index.len();
         let i = *gt_index.entry(r.id).or_insert(n);

@@ -40,7 +40,7 @@ impl PostFilter {
 /// How many 15 fps steps take 0-based source frame `i` of a sequence at `fps`
 /// as their nearest frame: 0 or 1 at 15 fps and above, possibly more below.
 pub fn steps_at_frame(i: u64, fps: f64) -> usize {
-    if !(fps > 0.0) || !fps.is_finite() {
+    if !(fps.is_finite() && fps > 0.0) {
         return 0;
     }
     let r = 15.0 / fps;

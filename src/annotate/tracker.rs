@@ -407,7 +407,7 @@ impl Tracker {
         let z = kalman::tlwh_to_xyah(d.tlwh);
         let gate = CHI2INV95[4];
         let m2 = kalman::gating_distance(&t.filter, &[z], false)[0];
-        if !(m2 <= gate) {
+        if m2.is_nan() || m2 > gate {
             return FORBIDDEN;
         }
         if let Some(c) = d.feature.as_deref().and_then(|f| t.cosine_distance(f)) {
