@@ -3,11 +3,14 @@
 //! ```text
 //! cargo run --example jaad_tracking -- [--videos 1-249] [--noise 0.05]
 //!     [--drop 0.1] [--seed 0] [--labels pedestrian,ped] [--per-video]
+//!     [--write DIR]
 //! ```
 //!
 //! Prints MOTA, IDF1 and ID switches summed over the videos for DeepSORT with
 //! our gate-distance cascade cost, the IoU cost, and the constant cost that
-//! reproduces DeepSORT without appearance features.
+//! reproduces DeepSORT without appearance features. `--write DIR` keeps each
+//! video's files for tools/jaad_deepsort_compare.py (the Python reference
+//! DeepSORT and py-motmetrics on the same detections).
 
 #[path = "../tests/jaad_common/mod.rs"]
 mod jaad_common;
@@ -24,9 +27,10 @@ fn main() {
     };
     let mut labels = "pedestrian,ped".to_string();
     let mut per_video = false;
+    let mut write: Option<std::path::PathBuf> = None;
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
-    let usage = "usage: jaad_tracking [--videos A-B] [--noise F] [--drop F] [--seed N] [--labels a,b] [--per-video]";
+    let usage = "usage: jaad_tracking [--videos A-B] [--noise F] [--drop F] [--seed N] [--labels a,b] [--per-video] [--write DIR]";
     while i < args.len() {
         if args[i] == "--per-video" {
             per_video = true;
@@ -43,6 +47,7 @@ fn main() {
             "--drop" => p.drop = value.parse().expect(usage),
             "--seed" => p.seed = value.parse().expect(usage),
             "--labels" => labels = value.clone(),
+            "--write" => write = Some(value.into()),
             _ => panic!("{usage}"),
         }
         i += 2;
@@ -50,7 +55,7 @@ fn main() {
     let labels: Vec<&str> = labels.split(',').collect();
     let costs = [MotionCost::Gate, MotionCost::Iou, MotionCost::Constant];
     let list: Vec<u32> = (videos.0..=videos.1).collect();
-    let ex = run(&list, &labels, &p, &costs);
+    let ex = run(&list, &labels, &p, &costs, write.as_deref());
     println!(
         "JAAD videos {}-{} ({} found in {}), labels {labels:?}, centre and size noise {} \
          (x box height / log-scale), {}% of boxes dropped, seed {}",

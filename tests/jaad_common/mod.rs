@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use dtp::annotate::metrics::MotAccumulator;
 use dtp::annotate::tracker::{track_mot, MotionCost, TrackerParams};
-use dtp::data::mot::MotRecord;
+use dtp::data::mot::{write_mot, MotRecord};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -123,7 +123,15 @@ pub struct Experiment {
 }
 
 /// Runs the experiment on `videos` (numbers, 1-based) that exist on disk.
-pub fn run(videos: &[u32], labels: &[&str], p: &Perturbation, costs: &[MotionCost]) -> Experiment {
+/// With `write`, each video's ground truth, detections and tracks go to
+/// `write/video_NNNN/{gt,det,<cost>}.txt` for tools/jaad_deepsort_compare.py.
+pub fn run(
+    videos: &[u32],
+    labels: &[&str],
+    p: &Perturbation,
+    costs: &[MotionCost],
+    write: Option<&Path>,
+) -> Experiment {
     let mut ex = Experiment {
         costs: costs.to_vec(),
         results: vec![MotAccumulator::default(); costs.len()],
@@ -137,6 +145,12 @@ pub fn run(videos: &[u32], labels: &[&str], p: &Perturbation, costs: &[MotionCos
         }
         let gt = read_ground_truth(&path, labels).unwrap();
         let dets = perturb(&gt, p, v as u64);
+        let dir = write.map(|w| w.join(format!("video_{v:04}")));
+        if let Some(d) = &dir {
+            std::fs::create_dir_all(d).unwrap();
+            write_mot(d.join("gt.txt"), &gt).unwrap();
+            write_mot(d.join("det.txt"), &dets).unwrap();
+        }
         let mut line = Vec::new();
         for (acc, &cost) in ex.results.iter_mut().zip(costs) {
             let params = TrackerParams {
@@ -145,6 +159,9 @@ pub fn run(videos: &[u32], labels: &[&str], p: &Perturbation, costs: &[MotionCos
             }
             .at_fps(JAAD_FPS);
             let pred = track_mot(&dets, &params, 0.0).unwrap();
+            if let Some(d) = &dir {
+                write_mot(d.join(format!("{cost:?}.txt").to_lowercase()), &pred).unwrap();
+            }
             line.push(acc.add_sequence(&gt, &pred));
         }
         ex.per_video.push((v, line));
