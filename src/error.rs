@@ -27,6 +27,15 @@ pub enum Error {
         msg: String,
     },
 
+    /// A text file (detections, tracks) with a line that cannot be used.
+    /// `line` is 1-based, as editors count.
+    #[error("{}:{line}: {msg}", path.display())]
+    Line {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
+
     /// A named tensor with the wrong shape, dtype or content.
     #[error("{}: tensor `{tensor}`: {msg}", path.display())]
     Tensor {
@@ -72,6 +81,14 @@ impl Error {
             path: path.into(),
             line,
             column,
+            msg: msg.into(),
+        }
+    }
+
+    pub fn line(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
+        Error::Line {
+            path: path.into(),
+            line,
             msg: msg.into(),
         }
     }

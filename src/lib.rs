@@ -1,5 +1,6 @@
 //! dtp: the Dynamic Trajectory Predictor on wgpu. See ARCHITECTURE.md.
 
+pub mod annotate;
 pub mod cli;
 pub mod data;
 pub mod engine;

@@ -34,6 +34,10 @@ pub enum Command {
     Baselines(baselines::Args),
     /// Write the JAAD samples (past, future, CV forecast, target) as CSV.
     Dataset(dataset::Args),
+    /// Track MOTChallenge detections with DeepSORT and write the tracks.
+    Track(track::Args),
+    /// MOTA, IDF1 and ID switches of a track file against ground truth.
+    MotEval(moteval::Args),
 }
 
 pub mod baselines;
@@ -41,6 +45,8 @@ pub mod bench;
 pub mod dataset;
 pub mod infer;
 pub mod protocol;
+pub mod moteval;
+pub mod track;
 
 pub struct Global {
     pub adapter: Option<String>,
@@ -70,5 +76,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(args) => bench::run(args, &global),
         Command::Baselines(args) => baselines::run(args, &global),
         Command::Dataset(args) => dataset::run(args, &global),
+        Command::Track(args) => track::run(args, &global),
+        Command::MotEval(args) => moteval::run(args, &global),
     }
 }

@@ -3,6 +3,6 @@
 
 pub mod csv;
 pub mod jaad;
-// pub mod mot; // MOTChallenge reader/writer: added by its author at merge.
+pub mod mot;
 pub mod samples;
 pub mod splits;
