@@ -44,8 +44,8 @@ pub mod baselines;
 pub mod bench;
 pub mod dataset;
 pub mod infer;
-pub mod protocol;
 pub mod moteval;
+pub mod protocol;
 pub mod track;
 
 pub struct Global {

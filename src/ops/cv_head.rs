@@ -16,7 +16,12 @@ pub struct HeadParams {
 
 /// `past` `[n, 10, 2]` and `corrections` `[n, 30]` to forecasts `[n, 15, 2]`;
 /// `cv_steps` is the K of the constant-velocity estimate (1..=9).
-pub fn cv_head(pass: &mut Pass, past: &GpuTensor, corrections: &GpuTensor, cv_steps: usize) -> Result<GpuTensor> {
+pub fn cv_head(
+    pass: &mut Pass,
+    past: &GpuTensor,
+    corrections: &GpuTensor,
+    cv_steps: usize,
+) -> Result<GpuTensor> {
     let n = match (past.shape.as_slice(), corrections.shape.as_slice()) {
         ([n, 10, 2], [n2, 30]) if n == n2 => *n,
         (a, b) => {
@@ -27,7 +32,10 @@ pub fn cv_head(pass: &mut Pass, past: &GpuTensor, corrections: &GpuTensor, cv_st
         }
     };
     if !(1..=9).contains(&cv_steps) {
-        return Err(Error::op("cv_head", format!("cv steps {cv_steps} outside 1..=9")));
+        return Err(Error::op(
+            "cv_head",
+            format!("cv steps {cv_steps} outside 1..=9"),
+        ));
     }
     let out = pass.gpu().alloc(&[n, 15, 2])?;
     let params = HeadParams {
@@ -35,6 +43,12 @@ pub fn cv_head(pass: &mut Pass, past: &GpuTensor, corrections: &GpuTensor, cv_st
         cv_steps: cv_steps as u32,
         _pad: [0; 2],
     };
-    dispatch_linear(pass, Kernel::CvHead, &params, &[past, corrections, &out], n * 15)?;
+    dispatch_linear(
+        pass,
+        Kernel::CvHead,
+        &params,
+        &[past, corrections, &out],
+        n * 15,
+    )?;
     Ok(out)
 }

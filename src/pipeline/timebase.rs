@@ -77,7 +77,10 @@ mod tests {
         assert_eq!(tb.frame_of_step(9), 9);
         let tb = TimeBase::new(10.0).unwrap();
         // Slower than 15 fps: frames repeat; ties go to the earlier frame.
-        assert_eq!((0..4).map(|k| tb.frame_of_step(k)).collect::<Vec<_>>(), [0, 1, 1, 2]);
+        assert_eq!(
+            (0..4).map(|k| tb.frame_of_step(k)).collect::<Vec<_>>(),
+            [0, 1, 1, 2]
+        );
         assert_eq!(tb.steps_of_frame(1), [1, 2]);
         assert!(TimeBase::new(0.0).is_none() && TimeBase::new(f64::NAN).is_none());
     }
