@@ -26,6 +26,7 @@ fn perturbed_jaad_ground_truth_is_recovered() {
         &["pedestrian", "ped"],
         &p,
         &costs,
+        None,
     );
     assert!(ex.videos > 0);
     for (cost, acc) in costs.iter().zip(&ex.results) {

@@ -40,15 +40,7 @@ impl PostFilter {
 /// How many 15 fps steps take 0-based source frame `i` of a sequence at `fps`
 /// as their nearest frame: 0 or 1 at 15 fps and above, possibly more below.
 pub fn steps_at_frame(i: u64, fps: f64) -> usize {
-    if !(fps.is_finite() && fps > 0.0) {
-        return 0;
-    }
-    let r = 15.0 / fps;
-    let lo = (((i as f64) - 0.5) * r).floor().max(0.0) as u64;
-    let hi = (((i as f64) + 0.5) * r).ceil() as u64;
-    (lo..=hi)
-        .filter(|&k| ((k as f64) * fps / 15.0).round() as u64 == i)
-        .count()
+    crate::pipeline::timebase::TimeBase::new(fps).map_or(0, |tb| tb.steps_of_frame(i).len())
 }
 
 /// Applies the height filter, then the length filter; records keep their order.
