@@ -91,8 +91,6 @@ impl Gpu {
     }
 
     async fn new_async(opts: &GpuOptions) -> Result<Gpu> {
-        let instance =
-            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let wanted = opts
             .adapter
             .clone()
@@ -100,7 +98,7 @@ impl Gpu {
             .map(|s| s.to_lowercase());
         let adapter = match wanted {
             Some(name) => {
-                let adapters = instance.enumerate_adapters(wgpu::Backends::all()).await;
+                let adapters = instance(true).enumerate_adapters(wgpu::Backends::all()).await;
                 let names: Vec<String> = adapters
                     .iter()
                     .map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend))
@@ -119,20 +117,24 @@ impl Gpu {
                         ))
                     })?
             }
-            None => instance
-                .request_adapter(&wgpu::RequestAdapterOptions {
+            None => {
+                let options = wgpu::RequestAdapterOptions {
                     power_preference: wgpu::PowerPreference::from_env().unwrap_or_default(),
                     compatible_surface: None,
                     force_fallback_adapter: false,
                     apply_limit_buckets: false,
-                })
-                .await
+                };
+                match instance(false).request_adapter(&options).await {
+                    Ok(a) => Ok(a),
+                    Err(_) => instance(true).request_adapter(&options).await,
+                }
                 .map_err(|e| {
                     Error::Gpu(format!(
                         "no adapter found ({e}); on Linux without a GPU install Mesa lavapipe: \
                          apt-get install mesa-vulkan-drivers libvulkan1"
                     ))
-                })?,
+                })?
+            }
         };
         let info = adapter.get_info();
         // Ask for everything the adapter offers: large weights and activations
