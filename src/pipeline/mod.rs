@@ -2,4 +2,7 @@
 //! per frame, crops into the device ring, one batched ResNet-18 pass and the
 //! CV-corrected head.
 
+pub mod forecaster;
 pub mod timebase;
+
+pub use forecaster::{Forecast, Forecaster, ForecasterConfig};
