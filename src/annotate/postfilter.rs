@@ -2,15 +2,16 @@
 //! they become training samples: boxes under 50 px high (at 1280x720) are
 //! dropped, then tracks with fewer than 25 steps at 15 fps.
 //!
-//! Steps follow the time base of `../shared/SPEC.md`: step k of a sequence at
-//! `fps` is the source frame nearest to time k/15 s (at 30 fps, the even
-//! 0-based frames). A track's length is the number of steps whose frame it has,
+//! Steps follow the time base of `../shared/SPEC.md` ([`TimeBase`]): step k of
+//! a sequence at `fps` is the source frame nearest to time k/15 s (at 30 fps,
+//! the even 0-based frames). A track's length is the number of steps whose frame it has,
 //! so a 30 fps track needs about 50 frames. The filtered tracks keep their
 //! boxes at the source rate; the sample builder subsamples them.
 
 use std::collections::HashMap;
 
 use crate::data::mot::MotRecord;
+use crate::pipeline::timebase::TimeBase;
 
 /// Post-filter parameters (the paper's by [`PostFilter::paper`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -38,9 +39,10 @@ impl PostFilter {
 }
 
 /// How many 15 fps steps take 0-based source frame `i` of a sequence at `fps`
-/// as their nearest frame: 0 or 1 at 15 fps and above, possibly more below.
+/// as their frame ([`TimeBase`]): 0 or 1 at 15 fps and above, possibly more
+/// below; 0 for a rate that is not a positive number.
 pub fn steps_at_frame(i: u64, fps: f64) -> usize {
-    crate::pipeline::timebase::TimeBase::new(fps).map_or(0, |tb| tb.steps_of_frame(i).len())
+    TimeBase::new(fps).map_or(0, |tb| tb.steps_of_frame(i).len())
 }
 
 /// Applies the height filter, then the length filter; records keep their order.
@@ -53,7 +55,8 @@ pub fn postfilter(tracks: &[MotRecord], p: &PostFilter) -> Vec<MotRecord> {
     let mut steps: HashMap<i64, usize> = HashMap::new();
     for r in &tall {
         // MOT frames are 1-based; the time base counts source frames from 0.
-        *steps.entry(r.id).or_default() += steps_at_frame(r.frame as u64 - 1, p.fps);
+        *steps.entry(r.id).or_default() +=
+            steps_at_frame(u64::from(r.frame).saturating_sub(1), p.fps);
     }
     tall.into_iter()
         .filter(|r| steps[&r.id] >= p.min_steps)
