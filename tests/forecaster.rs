@@ -22,7 +22,10 @@ const STEPS: u64 = 11;
 fn boxes(s: u64) -> Vec<(i64, BBox)> {
     let f = s as f32;
     let mut v = vec![
-        (1, BBox::new(5.0 + 1.5 * f, 10.0, 20.0 + 1.5 * f, 40.0 + 0.2 * f)),
+        (
+            1,
+            BBox::new(5.0 + 1.5 * f, 10.0, 20.0 + 1.5 * f, 40.0 + 0.2 * f),
+        ),
         (2, BBox::new(-6.0, 20.5, 9.3, 47.9 + f)),
     ];
     if s >= 1 {
@@ -41,15 +44,29 @@ fn gpu_pipeline_matches_cpu_reference() {
     let gpu = gpu();
     let s = seed(1);
     let model = ResNet18::random(9, s);
-    let flows: Vec<Tensor> = (0..=STEPS).map(|i| Tensor::random(&[2, H, W], s + 100 + i, -60.0, 60.0)).collect();
-    let mut fc = Forecaster::new(gpu, Some(&model), ForecasterConfig { initial_rows: 2, ..Default::default() }).unwrap();
+    let flows: Vec<Tensor> = (0..=STEPS)
+        .map(|i| Tensor::random(&[2, H, W], s + 100 + i, -60.0, 60.0))
+        .collect();
+    let mut fc = Forecaster::new(
+        gpu,
+        Some(&model),
+        ForecasterConfig {
+            initial_rows: 2,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let mut got = Vec::new();
     for step in 0..STEPS {
         let flow = (step > 0).then(|| gpu.upload(&flows[step as usize]).unwrap());
         got.extend(fc.step(step, flow.as_ref(), &boxes(step)).unwrap());
     }
     // Who gets DTP: 10 centroids and 9 consecutive crops.
-    let with_dtp: Vec<(i64, u64)> = got.iter().filter(|f| f.dtp.is_some()).map(|f| (f.id, f.step)).collect();
+    let with_dtp: Vec<(i64, u64)> = got
+        .iter()
+        .filter(|f| f.dtp.is_some())
+        .map(|f| (f.id, f.step))
+        .collect();
     let mut expect_ids = Vec::new();
     for t in 9..STEPS {
         for id in [1, 2, 4] {
@@ -67,7 +84,9 @@ fn gpu_pipeline_matches_cpu_reference() {
     expect_ids.sort();
     assert_eq!(sorted, expect_ids, "pedestrians with a full stack");
     // CV/CA for every pedestrian with 10 centroids, DTP or not.
-    assert!(got.iter().any(|f| f.id == 4 && f.dtp.is_none() && f.step >= 9));
+    assert!(got
+        .iter()
+        .any(|f| f.id == 4 && f.dtp.is_none() && f.step >= 9));
 
     // The CPU reference of every DTP forecast, in one batched forward pass.
     let mut stacks = Vec::new();
@@ -89,7 +108,12 @@ fn gpu_pipeline_matches_cpu_reference() {
         let f = got.iter().find(|f| f.id == id && f.step == t).unwrap();
         let past: [glam::Vec2; PAST] = std::array::from_fn(|i| {
             let k = t - 9 + i as u64;
-            boxes(k).into_iter().find(|(i, _)| *i == id).unwrap().1.centroid()
+            boxes(k)
+                .into_iter()
+                .find(|(i, _)| *i == id)
+                .unwrap()
+                .1
+                .centroid()
         });
         assert_eq!(f.past, past);
         let cv = constant_velocity(&past, &CvParams::default());
@@ -111,7 +135,10 @@ fn without_model_only_baselines() {
     let flow = gpu.upload(&Tensor::zeros(&[2, H, W])).unwrap();
     let mut n = 0;
     for step in 0..11 {
-        for f in fc.step(step, (step > 0).then_some(&flow), &boxes(step)).unwrap() {
+        for f in fc
+            .step(step, (step > 0).then_some(&flow), &boxes(step))
+            .unwrap()
+        {
             assert!(f.dtp.is_none());
             n += 1;
         }
@@ -124,7 +151,18 @@ fn bad_boxes_are_errors() {
     let gpu = gpu();
     let mut fc = Forecaster::new(gpu, None, ForecasterConfig::default()).unwrap();
     let nan = [(1, BBox::new(f32::NAN, 0.0, 1.0, 1.0))];
-    assert!(fc.step(0, None, &nan).unwrap_err().to_string().contains("non-finite"));
-    let twice = [(1, BBox::new(0.0, 0.0, 1.0, 1.0)), (1, BBox::new(0.0, 0.0, 2.0, 2.0))];
-    assert!(fc.step(1, None, &twice).unwrap_err().to_string().contains("two boxes"));
+    assert!(fc
+        .step(0, None, &nan)
+        .unwrap_err()
+        .to_string()
+        .contains("non-finite"));
+    let twice = [
+        (1, BBox::new(0.0, 0.0, 1.0, 1.0)),
+        (1, BBox::new(0.0, 0.0, 2.0, 2.0)),
+    ];
+    assert!(fc
+        .step(1, None, &twice)
+        .unwrap_err()
+        .to_string()
+        .contains("two boxes"));
 }

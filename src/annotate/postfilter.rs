@@ -49,7 +49,8 @@ pub fn steps_at_frame(i: u64, fps: f64) -> usize {
 pub fn postfilter(tracks: &[MotRecord], p: &PostFilter) -> Vec<MotRecord> {
     let tall: Vec<MotRecord> = tracks
         .iter()
-        .filter(|r| r.h as f64 * p.height_scale >= p.min_height)
+        // SPEC.md drops boxes whose height is <= 50 px, as the JAAD protocol does.
+        .filter(|r| r.h as f64 * p.height_scale > p.min_height)
         .copied()
         .collect();
     let mut steps: HashMap<i64, usize> = HashMap::new();

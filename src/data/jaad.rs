@@ -49,7 +49,7 @@ impl JaadVideo {
         self.tracks
             .iter()
             .enumerate()
-            .filter(move |(_, t)| labels.iter().any(|l| *l == t.track.label))
+            .filter(move |(_, t)| labels.contains(&t.track.label))
     }
 }
 

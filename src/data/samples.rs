@@ -127,7 +127,8 @@ pub fn resample_track(track: &Track, source: &Source, params: &SampleParams) -> 
         // where the difference of two rounded scaled coordinates might not be.
         let height = (b.bbox.y2 as f64 - b.bbox.y1 as f64) * params.target_height as f64
             / source.height as f64;
-        if !(height > params.min_height as f64) {
+        // NaN heights are dropped too.
+        if height.is_nan() || height <= params.min_height as f64 {
             continue;
         }
         let bbox = b.bbox.scaled(sx, sy);

@@ -80,7 +80,7 @@ impl Subset {
 
     /// Whether a video with this number (None: a name without one) is in.
     pub fn contains(&self, number: Option<u32>) -> bool {
-        let val = self.fold.map(|k| fold_validation(k).unwrap_or(1..=0));
+        let val = self.fold.and_then(|k| fold_validation(k).ok());
         match (self.split, number) {
             (Split::All, _) => true,
             (_, None) => false,

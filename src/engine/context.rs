@@ -98,7 +98,9 @@ impl Gpu {
             .map(|s| s.to_lowercase());
         let adapter = match wanted {
             Some(name) => {
-                let adapters = instance(true).enumerate_adapters(wgpu::Backends::all()).await;
+                let adapters = instance(true)
+                    .enumerate_adapters(wgpu::Backends::all())
+                    .await;
                 let names: Vec<String> = adapters
                     .iter()
                     .map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend))

@@ -17,7 +17,9 @@ use crate::error::{Error, Result};
 use crate::models::{GpuResNet18, ResNet18};
 use crate::ops::crop::{crop_region, CropJob, FlowRing, CROP};
 use crate::ops::cv_head::cv_head;
-use crate::trajectory::{constant_acceleration, constant_velocity, BBox, CaParams, CvParams, FUTURE, PAST};
+use crate::trajectory::{
+    constant_acceleration, constant_velocity, BBox, CaParams, CvParams, FUTURE, PAST,
+};
 
 /// One pedestrian's forecast at one step.
 #[derive(Clone, Debug, PartialEq)]
@@ -100,7 +102,13 @@ impl<'g> Forecaster<'g> {
         let old = self.ring.rows;
         let bigger = FlowRing::new(self.gpu, old * 2, self.m, CROP)?;
         let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
-        encoder.copy_buffer_to_buffer(&self.ring.ring.buffer, 0, &bigger.ring.buffer, 0, self.ring.ring.bytes());
+        encoder.copy_buffer_to_buffer(
+            &self.ring.ring.buffer,
+            0,
+            &bigger.ring.buffer,
+            0,
+            self.ring.ring.bytes(),
+        );
         self.gpu.queue.submit([encoder.finish()]);
         self.ring = bigger;
         self.free_rows.extend((old..old * 2).rev());
@@ -110,23 +118,41 @@ impl<'g> Forecaster<'g> {
     /// Advance to `step` with its flow `F[step]` (`[2, H, W]` on the device,
     /// `None` at the first frame) and the boxes visible at it (1280x720
     /// pixels). Returns the forecasts of every pedestrian with enough history.
-    pub fn step(&mut self, step: u64, flow: Option<&GpuTensor>, boxes: &[(i64, BBox)]) -> Result<Vec<Forecast>> {
+    pub fn step(
+        &mut self,
+        step: u64,
+        flow: Option<&GpuTensor>,
+        boxes: &[(i64, BBox)],
+    ) -> Result<Vec<Forecast>> {
         let (fh, fw) = match flow.map(|f| f.shape.as_slice()) {
             None => (0, 0),
             Some([2, h, w]) => (*h, *w),
-            Some(s) => return Err(Error::Invalid(format!("step {step}: flow must be [2, H, W], got {s:?}"))),
+            Some(s) => {
+                return Err(Error::Invalid(format!(
+                    "step {step}: flow must be [2, H, W], got {s:?}"
+                )))
+            }
         };
         let mut seen = std::collections::HashSet::new();
         for (id, b) in boxes {
             if !seen.insert(*id) {
-                return Err(Error::Invalid(format!("step {step}: pedestrian {id} has two boxes")));
+                return Err(Error::Invalid(format!(
+                    "step {step}: pedestrian {id} has two boxes"
+                )));
             }
             if ![b.x1, b.y1, b.x2, b.y2].iter().all(|v| v.is_finite()) {
-                return Err(Error::Invalid(format!("step {step}: pedestrian {id} has a non-finite box {b:?}")));
+                return Err(Error::Invalid(format!(
+                    "step {step}: pedestrian {id} has a non-finite box {b:?}"
+                )));
             }
         }
         // Pedestrians not seen now lose their history (a gap breaks a track).
-        let gone: Vec<i64> = self.peds.keys().filter(|id| !seen.contains(id)).copied().collect();
+        let gone: Vec<i64> = self
+            .peds
+            .keys()
+            .filter(|id| !seen.contains(id))
+            .copied()
+            .collect();
         for id in gone {
             let p = self.peds.remove(&id).expect("listed");
             self.free_rows.push(p.row);
@@ -162,7 +188,11 @@ impl<'g> Forecaster<'g> {
             let region = flow.and_then(|_| crop_region([b.x1, b.y1, b.x2, b.y2], fw, fh));
             match region {
                 Some(region) => {
-                    jobs.push(CropJob { row: p.row, slot, region });
+                    jobs.push(CropJob {
+                        row: p.row,
+                        slot,
+                        region,
+                    });
                     p.flows += 1;
                 }
                 // No flow, or a box wholly outside the image: no crop, and the
@@ -192,7 +222,10 @@ impl<'g> Forecaster<'g> {
         let mut dtp: Vec<Option<[Vec2; FUTURE]>> = vec![None; ready.len()];
         match (&self.model, with_stack.is_empty()) {
             (Some(model), false) => {
-                let stacks: Vec<(usize, usize)> = with_stack.iter().map(|&i| (self.peds[&ready[i].0].row, slot)).collect();
+                let stacks: Vec<(usize, usize)> = with_stack
+                    .iter()
+                    .map(|&i| (self.peds[&ready[i].0].row, slot))
+                    .collect();
                 let batch = self.ring.record_stacks(&mut pass, &stacks, self.m)?;
                 let corrections = model.record(&mut pass, &batch)?;
                 let past: Vec<f32> = with_stack
