@@ -1,8 +1,11 @@
 //! dtp: the Dynamic Trajectory Predictor on wgpu. See ARCHITECTURE.md.
 
 pub mod cli;
+pub mod data;
+pub mod detect;
 pub mod engine;
 pub mod error;
+pub mod flow;
 pub mod models;
 pub mod ops;
 pub mod tensor;

@@ -60,6 +60,8 @@ fn uniform_structs_match_rust() {
         (Shader::Pool, size_of::<pool::PoolParams>()),
         (Shader::Linear, size_of::<linear::LinearParams>()),
         (Shader::Matmul, size_of::<matmul::MatmulParams>()),
+        (Shader::Hog, size_of::<hog::HogParams>()),
+        (Shader::Farneback, size_of::<farneback::FbParams>()),
     ];
     assert_eq!(
         expected.len(),

@@ -30,9 +30,15 @@ pub enum Command {
     Infer(infer::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
+    /// Detect pedestrians in a video (built-in HOG detector), MOT output.
+    Detect(detect::Args),
+    /// Dense optical flow between two images (built-in Farneback method).
+    Flow(flow_farneback::Args),
 }
 
 pub mod bench;
+pub mod detect;
+pub mod flow_farneback;
 pub mod infer;
 
 pub struct Global {
@@ -61,5 +67,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Detect(args) => detect::run(args, &global),
+        Command::Flow(args) => flow_farneback::run(args, &global),
     }
 }

@@ -10,10 +10,12 @@ pub enum Shader {
     Pool,
     Linear,
     Matmul,
+    Hog,
+    Farneback,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 7] = [
+    pub const ALL: [Shader; 9] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -21,6 +23,8 @@ impl Shader {
         Shader::Pool,
         Shader::Linear,
         Shader::Matmul,
+        Shader::Hog,
+        Shader::Farneback,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -32,6 +36,8 @@ impl Shader {
             Shader::Pool => "pool.wgsl",
             Shader::Linear => "linear.wgsl",
             Shader::Matmul => "matmul.wgsl",
+            Shader::Hog => "hog.wgsl",
+            Shader::Farneback => "farneback.wgsl",
         }
     }
 
@@ -44,6 +50,8 @@ impl Shader {
             Shader::Pool => include_str!("../../shaders/pool.wgsl"),
             Shader::Linear => include_str!("../../shaders/linear.wgsl"),
             Shader::Matmul => include_str!("../../shaders/matmul.wgsl"),
+            Shader::Hog => include_str!("../../shaders/hog.wgsl"),
+            Shader::Farneback => include_str!("../../shaders/farneback.wgsl"),
         }
     }
 }
@@ -65,6 +73,18 @@ pub enum Kernel {
     Linear,
     MatmulRegisterTiled,
     MatmulSmallTile,
+    HogResize,
+    HogGradient,
+    HogBlocks,
+    HogScores,
+    FbBlurHorz,
+    FbBlurVert,
+    FbResize,
+    FbPolyVert,
+    FbPolyHorz,
+    FbUpdateMatrices,
+    FbBoxVert,
+    FbBoxHorzSolve,
 }
 
 impl Kernel {
@@ -79,6 +99,17 @@ impl Kernel {
             Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
             Kernel::Linear => Shader::Linear,
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
+            Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks | Kernel::HogScores => {
+                Shader::Hog
+            }
+            Kernel::FbBlurHorz
+            | Kernel::FbBlurVert
+            | Kernel::FbResize
+            | Kernel::FbPolyVert
+            | Kernel::FbPolyHorz
+            | Kernel::FbUpdateMatrices
+            | Kernel::FbBoxVert
+            | Kernel::FbBoxHorzSolve => Shader::Farneback,
         }
     }
 
@@ -96,6 +127,18 @@ impl Kernel {
             Kernel::Linear => "linear",
             Kernel::MatmulRegisterTiled => "matmul_register_tiled",
             Kernel::MatmulSmallTile => "matmul_small_tile",
+            Kernel::HogResize => "hog_resize",
+            Kernel::HogGradient => "hog_gradient",
+            Kernel::HogBlocks => "hog_blocks",
+            Kernel::HogScores => "hog_scores",
+            Kernel::FbBlurHorz => "fb_blur_horz",
+            Kernel::FbBlurVert => "fb_blur_vert",
+            Kernel::FbResize => "fb_resize",
+            Kernel::FbPolyVert => "fb_poly_vert",
+            Kernel::FbPolyHorz => "fb_poly_horz",
+            Kernel::FbUpdateMatrices => "fb_update_matrices",
+            Kernel::FbBoxVert => "fb_box_vert",
+            Kernel::FbBoxHorzSolve => "fb_box_horz_solve",
         }
     }
 }
