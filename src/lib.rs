@@ -1,6 +1,7 @@
 //! dtp: the Dynamic Trajectory Predictor on wgpu. See ARCHITECTURE.md.
 
 pub mod cli;
+pub mod data;
 pub mod engine;
 pub mod error;
 pub mod models;

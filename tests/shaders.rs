@@ -60,6 +60,14 @@ fn uniform_structs_match_rust() {
         (Shader::Pool, size_of::<pool::PoolParams>()),
         (Shader::Linear, size_of::<linear::LinearParams>()),
         (Shader::Matmul, size_of::<matmul::MatmulParams>()),
+        (Shader::Deconv2d, size_of::<deconv2d::Deconv2dParams>()),
+        (
+            Shader::Correlation,
+            size_of::<correlation::CorrelationParams>(),
+        ),
+        (Shader::Warp, size_of::<warp::WarpParams>()),
+        (Shader::Resample, size_of::<resample::ResampleParams>()),
+        (Shader::Normalize, size_of::<normalize::NormalizeParams>()),
     ];
     assert_eq!(
         expected.len(),

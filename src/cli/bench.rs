@@ -26,6 +26,48 @@ pub enum Target {
     Resnet18(ResnetArgs),
     /// Only the attainable rate: a large matmul of the engine's own.
     Matmul(Common),
+    /// FlowNet2-CSS on one frame pair per size.
+    #[command(name = "flownet2css")]
+    Flownet2css(FlowArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct FlowArgs {
+    /// Frame sizes as HEIGHTxWIDTH (repeatable); each runs at the nearest
+    /// multiples of 64.
+    #[arg(long = "size", default_values_t = [FrameSize { h: 384, w: 512 }])]
+    pub sizes: Vec<FrameSize>,
+    /// Weights to use; random weights without it (speed does not depend on them).
+    #[arg(long)]
+    pub weights: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+/// `HEIGHTxWIDTH`, e.g. `384x512`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameSize {
+    pub h: usize,
+    pub w: usize,
+}
+
+impl std::fmt::Display for FrameSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.h, self.w)
+    }
+}
+
+impl std::str::FromStr for FrameSize {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("`{s}` is not HEIGHTxWIDTH (e.g. 384x512)");
+        let (h, w) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+        let (h, w) = (h.trim().parse().map_err(|_| bad())?, w.trim().parse().map_err(|_| bad())?);
+        if h < crate::models::flownet2css::MIN_SIDE || w < crate::models::flownet2css::MIN_SIDE {
+            return Err(format!("`{s}`: both sides must be at least 64"));
+        }
+        Ok(FrameSize { h, w })
+    }
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -216,6 +258,97 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     Ok(())
 }
 
+#[derive(Serialize)]
+struct FlowRow {
+    /// HEIGHTxWIDTH of the frames.
+    size: String,
+    /// HEIGHTxWIDTH the network ran at.
+    run_size: String,
+    median_s: f64,
+    /// 2 FLOPs per multiply-add of the convolutions, deconvolutions and
+    /// the correlation.
+    gflop: f64,
+    gflops: f64,
+    /// The engine's peak device memory during a run, weights included.
+    peak_bytes: u64,
+}
+
+#[derive(Serialize)]
+struct FlowReport {
+    model: &'static str,
+    adapter: String,
+    conv_kernel: String,
+    parameters: usize,
+    weight_bytes: u64,
+    rows: Vec<FlowRow>,
+}
+
+fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
+    use crate::models::flownet2css::{macs, run_size, GpuFlowNet2Css};
+    let model = match &args.weights {
+        Some(p) => GpuFlowNet2Css::load(gpu, p)?,
+        None => GpuFlowNet2Css::random(gpu, 42)?,
+    };
+    let mut rows = Vec::new();
+    for size in &args.sizes {
+        let (h64, w64) = run_size(size.h, size.w);
+        let flop = 2.0 * macs(1, h64, w64)? as f64;
+        let x = Tensor::random(&[1, 3, 2, size.h, size.w], 9, 0.0, 255.0);
+        let mut peak = 0;
+        let median_s = median_time(args.common.iters, || {
+            let (_, mem) = model.forward_with_memory(gpu, &x)?;
+            peak = peak.max(mem.peak_bytes);
+            Ok(())
+        })?;
+        rows.push(FlowRow {
+            size: size.to_string(),
+            run_size: format!("{h64}x{w64}"),
+            median_s,
+            gflop: flop / 1e9,
+            gflops: flop / median_s / 1e9,
+            peak_bytes: peak,
+        });
+    }
+    let report = FlowReport {
+        model: "flownet2css",
+        adapter: gpu.adapter_name(),
+        conv_kernel: format!("{:?}", ConvAlgo::for_adapter(gpu)),
+        parameters: model.parameters(),
+        weight_bytes: model.weight_bytes(),
+        rows,
+    };
+    if args.common.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).expect("serialisable")
+        );
+        return Ok(());
+    }
+    println!("adapter: {}", report.adapter);
+    println!(
+        "flownet2css: {} parameters, {:.1} MiB of weights on the device, conv kernel {}",
+        report.parameters,
+        report.weight_bytes as f64 / (1 << 20) as f64,
+        report.conv_kernel
+    );
+    println!(
+        "{:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+        "size", "run at", "median_s", "GFLOP", "GFLOP/s", "peak MiB"
+    );
+    for r in &report.rows {
+        println!(
+            "{:>10} {:>10} {:>10.3} {:>10.1} {:>10.2} {:>12.1}",
+            r.size,
+            r.run_size,
+            r.median_s,
+            r.gflop,
+            r.gflops,
+            r.peak_bytes as f64 / (1 << 20) as f64
+        );
+    }
+    Ok(())
+}
+
 pub fn print_attainable(att: &Attainable) {
     let tried: Vec<String> = att
         .tried
@@ -237,6 +370,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     let gpu = global.gpu()?;
     match args.target {
         Target::Resnet18(a) => resnet18(a, &gpu),
+        Target::Flownet2css(a) => flownet2css(a, &gpu),
         Target::Matmul(c) => {
             let att = attainable(&gpu, c.iters)?;
             if c.json {

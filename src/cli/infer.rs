@@ -7,11 +7,15 @@ use std::path::PathBuf;
 use crate::cli::Global;
 use crate::error::{Error, Result};
 use crate::models::weights::{save, SaveDtype, Weights};
-use crate::models::{GpuResNet18, ResNet18};
+use crate::models::flownet2css::check_input;
+use crate::models::{FlowNet2Css, GpuFlowNet2Css, GpuResNet18, ResNet18};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Model {
     Resnet18,
+    /// FlowNet2-CSS: `[N, 3, 2, H, W]` RGB 0..255 -> `[N, 2, H, W]` flow.
+    #[value(name = "flownet2css")]
+    Flownet2css,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,6 +76,25 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 Backend::Gpu => {
                     let gpu = global.gpu()?;
                     GpuResNet18::new(&gpu, &model)?.forward(&gpu, &x)?
+                }
+            }
+        }
+        Model::Flownet2css => {
+            // Check the input before reading ~470 MB of weights.
+            check_input(x.shape(), Some(&x))
+                .map_err(|e| Error::tensor(&args.input, "input", e.to_string()))?;
+            match args.backend {
+                Backend::Cpu => FlowNet2Css::load(&args.weights)?.forward_cpu(&x)?,
+                Backend::Gpu => {
+                    let gpu = global.gpu()?;
+                    let model = GpuFlowNet2Css::load(&gpu, &args.weights)?;
+                    let (y, mem) = model.forward_with_memory(&gpu, &x)?;
+                    eprintln!(
+                        "peak device memory {:.1} MiB ({:.1} MiB of weights)",
+                        mem.peak_bytes as f64 / (1 << 20) as f64,
+                        model.weight_bytes() as f64 / (1 << 20) as f64
+                    );
+                    y
                 }
             }
         }

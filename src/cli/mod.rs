@@ -30,9 +30,12 @@ pub enum Command {
     Infer(infer::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
+    /// Optical flow between two images with FlowNet2-CSS, as a .flo file.
+    Flow(flow::Args),
 }
 
 pub mod bench;
+pub mod flow;
 pub mod infer;
 
 pub struct Global {
@@ -61,5 +64,6 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Flow(args) => flow::run(args, &global),
     }
 }

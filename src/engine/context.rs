@@ -1,4 +1,5 @@
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::kernels::{Kernel, Shader};
@@ -36,6 +37,37 @@ pub struct Gpu {
     modules: Mutex<HashMap<Shader, wgpu::ShaderModule>>,
     pipelines: Mutex<HashMap<Kernel, wgpu::ComputePipeline>>,
     errors: Arc<Mutex<Vec<String>>>,
+    memory: Arc<MemoryCounter>,
+}
+
+/// Bytes of device buffers alive now, and the most alive at once.
+#[derive(Default, Debug)]
+struct MemoryCounter {
+    live: AtomicU64,
+    peak: AtomicU64,
+}
+
+/// One tracked allocation: its bytes count as live until the last clone of
+/// the tensor (including those held by a recorded `Pass`) is dropped.
+#[derive(Debug)]
+struct Lease {
+    bytes: u64,
+    counter: Arc<MemoryCounter>,
+}
+
+impl Drop for Lease {
+    fn drop(&mut self) {
+        self.counter.live.fetch_sub(self.bytes, Ordering::Relaxed);
+    }
+}
+
+/// Device memory held by this engine's tensors and read-back buffers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MemoryStats {
+    pub live_bytes: u64,
+    /// The most bytes alive at once since the device was created or
+    /// `reset_peak` was called.
+    pub peak_bytes: u64,
 }
 
 /// A tensor resident on the device: an f32 storage buffer and its shape.
@@ -43,6 +75,7 @@ pub struct Gpu {
 pub struct GpuTensor {
     pub buffer: wgpu::Buffer,
     pub shape: Vec<usize>,
+    _lease: Arc<Lease>,
 }
 
 impl GpuTensor {
@@ -56,6 +89,20 @@ impl GpuTensor {
 
     pub fn bytes(&self) -> u64 {
         self.len() as u64 * 4
+    }
+
+    /// The same buffer under another shape with as many elements.
+    pub fn view(&self, shape: &[usize]) -> Result<GpuTensor> {
+        if shape.iter().product::<usize>() != self.len() {
+            return Err(Error::Invalid(format!(
+                "cannot view a device tensor of shape {:?} as {shape:?}",
+                self.shape
+            )));
+        }
+        Ok(GpuTensor {
+            shape: shape.to_vec(),
+            ..self.clone()
+        })
     }
 }
 
@@ -169,6 +216,7 @@ impl Gpu {
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             errors,
+            memory: Arc::new(MemoryCounter::default()),
         })
     }
 
@@ -178,6 +226,29 @@ impl Gpu {
             "{} ({:?}, {:?})",
             self.info.name, self.info.backend, self.info.device_type
         )
+    }
+
+    /// Live and peak bytes of the buffers this engine allocated.
+    pub fn memory(&self) -> MemoryStats {
+        MemoryStats {
+            live_bytes: self.memory.live.load(Ordering::Relaxed),
+            peak_bytes: self.memory.peak.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Start a new peak measurement from what is alive now.
+    pub fn reset_peak(&self) {
+        let live = self.memory.live.load(Ordering::Relaxed);
+        self.memory.peak.store(live, Ordering::Relaxed);
+    }
+
+    fn lease(&self, bytes: u64) -> Arc<Lease> {
+        let live = self.memory.live.fetch_add(bytes, Ordering::Relaxed) + bytes;
+        self.memory.peak.fetch_max(live, Ordering::Relaxed);
+        Arc::new(Lease {
+            bytes,
+            counter: self.memory.clone(),
+        })
     }
 
     /// Errors wgpu reported asynchronously since the last check.
@@ -265,6 +336,7 @@ impl Gpu {
         Ok(GpuTensor {
             buffer,
             shape: shape.to_vec(),
+            _lease: self.lease(bytes),
         })
     }
 
@@ -298,6 +370,7 @@ impl Gpu {
         Ok(GpuTensor {
             buffer,
             shape: shape.to_vec(),
+            _lease: self.lease(bytes),
         })
     }
 
@@ -309,11 +382,13 @@ impl Gpu {
         self.finish_readback(&staging, &t.shape)
     }
 
+    /// A read-back buffer holding a copy of `t` once the encoder runs; its
+    /// bytes count towards the peak like any tensor's.
     pub(crate) fn encode_readback(
         &self,
         encoder: &mut wgpu::CommandEncoder,
         t: &GpuTensor,
-    ) -> wgpu::Buffer {
+    ) -> GpuTensor {
         let bytes = t.bytes().max(4);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
@@ -322,14 +397,15 @@ impl Gpu {
             mapped_at_creation: false,
         });
         encoder.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, bytes);
-        staging
+        GpuTensor {
+            buffer: staging,
+            shape: t.shape.clone(),
+            _lease: self.lease(bytes),
+        }
     }
 
-    pub(crate) fn finish_readback(
-        &self,
-        staging: &wgpu::Buffer,
-        shape: &[usize],
-    ) -> Result<Tensor> {
+    pub(crate) fn finish_readback(&self, staging: &GpuTensor, shape: &[usize]) -> Result<Tensor> {
+        let staging = &staging.buffer;
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {

@@ -10,10 +10,15 @@ pub enum Shader {
     Pool,
     Linear,
     Matmul,
+    Deconv2d,
+    Correlation,
+    Warp,
+    Resample,
+    Normalize,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 7] = [
+    pub const ALL: [Shader; 12] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -21,6 +26,11 @@ impl Shader {
         Shader::Pool,
         Shader::Linear,
         Shader::Matmul,
+        Shader::Deconv2d,
+        Shader::Correlation,
+        Shader::Warp,
+        Shader::Resample,
+        Shader::Normalize,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -32,6 +42,11 @@ impl Shader {
             Shader::Pool => "pool.wgsl",
             Shader::Linear => "linear.wgsl",
             Shader::Matmul => "matmul.wgsl",
+            Shader::Deconv2d => "deconv2d.wgsl",
+            Shader::Correlation => "correlation.wgsl",
+            Shader::Warp => "warp.wgsl",
+            Shader::Resample => "resample.wgsl",
+            Shader::Normalize => "normalize.wgsl",
         }
     }
 
@@ -44,6 +59,11 @@ impl Shader {
             Shader::Pool => include_str!("../../shaders/pool.wgsl"),
             Shader::Linear => include_str!("../../shaders/linear.wgsl"),
             Shader::Matmul => include_str!("../../shaders/matmul.wgsl"),
+            Shader::Deconv2d => include_str!("../../shaders/deconv2d.wgsl"),
+            Shader::Correlation => include_str!("../../shaders/correlation.wgsl"),
+            Shader::Warp => include_str!("../../shaders/warp.wgsl"),
+            Shader::Resample => include_str!("../../shaders/resample.wgsl"),
+            Shader::Normalize => include_str!("../../shaders/normalize.wgsl"),
         }
     }
 }
@@ -65,6 +85,19 @@ pub enum Kernel {
     Linear,
     MatmulRegisterTiled,
     MatmulSmallTile,
+    /// ConvTranspose2d, one invocation per output element (the reference).
+    Deconv2dDirect,
+    /// ConvTranspose2d split by output phase, 16 channels per workgroup.
+    Deconv2dRegisterTiled,
+    Correlation,
+    Warp,
+    ChannelNorm,
+    /// Warp, scaled flow and difference norm: the FlowNetS input.
+    StageInput,
+    ResizeBilinear,
+    UpsampleNearest,
+    ChannelMean,
+    NormalizeFrames,
 }
 
 impl Kernel {
@@ -79,6 +112,11 @@ impl Kernel {
             Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
             Kernel::Linear => Shader::Linear,
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
+            Kernel::Deconv2dDirect | Kernel::Deconv2dRegisterTiled => Shader::Deconv2d,
+            Kernel::Correlation => Shader::Correlation,
+            Kernel::Warp | Kernel::ChannelNorm | Kernel::StageInput => Shader::Warp,
+            Kernel::ResizeBilinear | Kernel::UpsampleNearest => Shader::Resample,
+            Kernel::ChannelMean | Kernel::NormalizeFrames => Shader::Normalize,
         }
     }
 
@@ -96,6 +134,16 @@ impl Kernel {
             Kernel::Linear => "linear",
             Kernel::MatmulRegisterTiled => "matmul_register_tiled",
             Kernel::MatmulSmallTile => "matmul_small_tile",
+            Kernel::Deconv2dDirect => "deconv2d_direct",
+            Kernel::Deconv2dRegisterTiled => "deconv2d_register_tiled",
+            Kernel::Correlation => "correlation",
+            Kernel::Warp => "warp",
+            Kernel::ChannelNorm => "channel_norm",
+            Kernel::StageInput => "stage_input",
+            Kernel::ResizeBilinear => "resize_bilinear",
+            Kernel::UpsampleNearest => "upsample_nearest",
+            Kernel::ChannelMean => "channel_mean",
+            Kernel::NormalizeFrames => "normalize_frames",
         }
     }
 }

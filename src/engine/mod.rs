@@ -6,7 +6,7 @@ mod context;
 mod kernels;
 mod pass;
 
-pub use context::{list_adapters, AdapterChoice, Gpu, GpuOptions, GpuTensor};
+pub use context::{list_adapters, AdapterChoice, Gpu, GpuOptions, GpuTensor, MemoryStats};
 pub use kernels::{Kernel, Shader};
 pub use pass::{grid_1d, grid_2d, Pass};
 

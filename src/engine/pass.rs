@@ -9,7 +9,8 @@ struct Step {
     kernel: Kernel,
     uniform_offset: u64,
     uniform_size: u64,
-    buffers: Vec<wgpu::Buffer>,
+    /// Held as tensors so their memory counts until the pass is done.
+    buffers: Vec<GpuTensor>,
     groups: [u32; 3],
 }
 
@@ -99,7 +100,7 @@ impl<'g> Pass<'g> {
             kernel,
             uniform_offset: offset as u64,
             uniform_size: size.div_ceil(16) * 16,
-            buffers: buffers.iter().map(|t| t.buffer.clone()).collect(),
+            buffers: buffers.iter().map(|&t| t.clone()).collect(),
             groups,
         });
     }
@@ -161,7 +162,7 @@ impl<'g> Pass<'g> {
                 for (i, b) in step.buffers.iter().enumerate() {
                     entries.push(wgpu::BindGroupEntry {
                         binding: i as u32 + 1,
-                        resource: b.as_entire_binding(),
+                        resource: b.buffer.as_entire_binding(),
                     });
                 }
                 let bg = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {

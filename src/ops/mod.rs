@@ -4,14 +4,21 @@
 pub mod activation;
 pub mod add;
 pub mod batch_norm;
+pub mod concat;
 pub mod conv2d;
+pub mod correlation;
+pub mod deconv2d;
 pub mod linear;
 pub mod matmul;
+pub mod normalize;
 pub mod pool;
+pub mod resample;
 pub mod shape;
+pub mod warp;
 
 pub use activation::Activation;
-pub use conv2d::{ConvAlgo, GpuConv2d};
+pub use conv2d::{Channels, ConvAlgo, GpuConv2d};
+pub use deconv2d::{DeconvAlgo, GpuDeconv2d};
 
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
 use crate::error::Result;

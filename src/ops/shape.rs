@@ -95,3 +95,168 @@ pub fn dims4(op: &'static str, shape: &[usize]) -> Result<[usize; 4]> {
         )
     })
 }
+
+/// Output length of a transposed convolution along one axis (PyTorch's
+/// formula with dilation 1 and no output padding).
+pub fn deconv_out(
+    op: &'static str,
+    input: usize,
+    kernel: usize,
+    stride: usize,
+    pad: usize,
+) -> Result<usize> {
+    if stride == 0 || kernel == 0 || input == 0 {
+        return Err(Error::op(
+            op,
+            format!("input {input}, kernel {kernel} and stride {stride} must be positive"),
+        ));
+    }
+    let full = (input - 1) * stride + kernel;
+    if full <= 2 * pad {
+        return Err(Error::op(
+            op,
+            format!("padding {pad} leaves no output for input {input} and kernel {kernel}"),
+        ));
+    }
+    Ok(full - 2 * pad)
+}
+
+/// The geometry of one ConvTranspose2d; the weight is `[cin, cout, kh, kw]`
+/// as in PyTorch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Deconv2dGeom {
+    pub n: usize,
+    pub cin: usize,
+    pub h: usize,
+    pub w: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: (usize, usize),
+    pub pad: (usize, usize),
+    pub ho: usize,
+    pub wo: usize,
+}
+
+impl Deconv2dGeom {
+    pub fn new(
+        input: [usize; 4],
+        weight: [usize; 4],
+        stride: (usize, usize),
+        pad: (usize, usize),
+    ) -> Result<Self> {
+        let [n, cin, h, w] = input;
+        let [wcin, cout, kh, kw] = weight;
+        if cin != wcin {
+            return Err(Error::op(
+                "deconv2d",
+                format!("input has {cin} channels but the weight [cin, cout, kh, kw] expects {wcin}"),
+            ));
+        }
+        let ho = deconv_out("deconv2d", h, kh, stride.0, pad.0)?;
+        let wo = deconv_out("deconv2d", w, kw, stride.1, pad.1)?;
+        Ok(Deconv2dGeom {
+            n,
+            cin,
+            h,
+            w,
+            cout,
+            kh,
+            kw,
+            stride,
+            pad,
+            ho,
+            wo,
+        })
+    }
+
+    pub fn output_shape(&self) -> [usize; 4] {
+        [self.n, self.cout, self.ho, self.wo]
+    }
+
+    /// Multiply-adds that land inside the output (taps cropped by the
+    /// padding are not counted).
+    pub fn macs(&self) -> u64 {
+        let taps = |out: usize, k: usize, s: usize, p: usize, inp: usize| -> u64 {
+            let mut t = 0u64;
+            for o in 0..out {
+                for kk in 0..k {
+                    let v = o as isize + p as isize - kk as isize;
+                    if v >= 0 && v as usize % s == 0 && (v as usize / s) < inp {
+                        t += 1;
+                    }
+                }
+            }
+            t
+        };
+        let ty = taps(self.ho, self.kh, self.stride.0, self.pad.0, self.h);
+        let tx = taps(self.wo, self.kw, self.stride.1, self.pad.1, self.w);
+        (self.n * self.cin * self.cout) as u64 * ty * tx
+    }
+}
+
+/// The geometry of a FlowNet correlation with kernel 1, stride 1 on the
+/// first input and zero padding equal to the maximum displacement, so the
+/// output has the input's spatial size.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CorrelationGeom {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub max_disp: usize,
+    pub stride2: usize,
+    /// Displacements per axis: `2 * max_disp / stride2 + 1`.
+    pub grid: usize,
+}
+
+impl CorrelationGeom {
+    pub fn new(a: &[usize], b: &[usize], max_disp: usize, stride2: usize) -> Result<Self> {
+        let [n, c, h, w] = dims4("correlation", a)?;
+        if a != b {
+            return Err(Error::op(
+                "correlation",
+                format!("the two feature maps differ in shape: {a:?} and {b:?}"),
+            ));
+        }
+        if stride2 == 0 || max_disp % stride2 != 0 {
+            return Err(Error::op(
+                "correlation",
+                format!("max displacement {max_disp} must be a multiple of the stride {stride2}"),
+            ));
+        }
+        if c == 0 || h == 0 || w == 0 {
+            return Err(Error::op(
+                "correlation",
+                format!("empty feature map {a:?}"),
+            ));
+        }
+        Ok(CorrelationGeom {
+            n,
+            c,
+            h,
+            w,
+            max_disp,
+            stride2,
+            grid: 2 * (max_disp / stride2) + 1,
+        })
+    }
+
+    pub fn channels(&self) -> usize {
+        self.grid * self.grid
+    }
+
+    pub fn output_shape(&self) -> [usize; 4] {
+        [self.n, self.channels(), self.h, self.w]
+    }
+
+    pub fn macs(&self) -> u64 {
+        (self.n * self.channels() * self.h * self.w) as u64 * self.c as u64
+    }
+}
+
+/// The nearest multiple of 64 (at least 64; halves round up), the size
+/// FlowNet2 runs at.
+pub fn nearest_multiple_of_64(x: usize) -> usize {
+    (((x + 32) / 64).max(1)) * 64
+}

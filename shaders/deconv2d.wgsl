@@ -1,0 +1,169 @@
+// Transposed 2-D convolution (PyTorch ConvTranspose2d, dilation 1, no
+// output padding), NCHW, written as a gather: each output pixel sums the
+// input taps that land on it,
+//   out[co, oy, ox] = sum_{ci, ky, kx} x[ci, iy, ix] * w[ci, co, ky, kx]
+//   where oy + pad_h - ky = iy * stride_h (and the same along x).
+// Weights are pre-transposed on the host to wt[(ci * kh + ky) * kw + kx][cout_pad]
+// (cout_pad a multiple of 64, zero-filled). The epilogue adds the bias and
+// applies the activation; input and output may be channel slices of larger
+// tensors, so a deconvolution writes straight into a concatenation.
+
+struct Deconv2dParams {
+    n: u32, cin: u32, h: u32, w: u32,
+    cout: u32, ho: u32, wo: u32, kh: u32,
+    kw: u32, stride_h: u32, stride_w: u32, pad_h: u32,
+    pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
+    out_c_offset: u32, out_c_total: u32, has_bias: u32, activation: u32,
+    alpha: f32, qh: u32, qw: u32, _pad0: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Deconv2dParams;
+@group(0) @binding(1) var<storage, read> input: array<f32>;
+@group(0) @binding(2) var<storage, read> wt: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> output: array<f32>;
+
+const ACT_RELU: u32 = 1u;
+const ACT_LEAKY: u32 = 2u;
+
+fn weight(k: u32, co: u32) -> f32 {
+    let i = k * p.cout_pad + co;
+    return wt[i / 4u][i % 4u];
+}
+
+fn store(img: u32, co: u32, oy: u32, ox: u32, acc: f32) {
+    var v = acc;
+    if (p.has_bias != 0u) {
+        v += bias[co];
+    }
+    if (p.activation == ACT_RELU) {
+        v = max(v, 0.0);
+    } else if (p.activation == ACT_LEAKY) {
+        v = select(v * p.alpha, v, v >= 0.0);
+    }
+    output[((img * p.out_c_total + p.out_c_offset + co) * p.ho + oy) * p.wo + ox] = v;
+}
+
+// Reference kernel: one invocation per output element.
+@compute @workgroup_size(64)
+fn deconv2d_direct(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let hw = p.ho * p.wo;
+    if (id >= p.n * p.cout * hw) {
+        return;
+    }
+    let ox = id % p.wo;
+    let oy = (id / p.wo) % p.ho;
+    let co = (id / hw) % p.cout;
+    let img = id / (hw * p.cout);
+    var acc = 0.0;
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = (img * p.in_c_total + p.in_c_offset + ci) * p.h * p.w;
+        for (var ky = 0u; ky < p.kh; ky++) {
+            let ty = i32(oy + p.pad_h) - i32(ky);
+            if (ty < 0 || u32(ty) % p.stride_h != 0u || u32(ty) / p.stride_h >= p.h) {
+                continue;
+            }
+            let iy = u32(ty) / p.stride_h;
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let tx = i32(ox + p.pad_w) - i32(kx);
+                if (tx < 0 || u32(tx) % p.stride_w != 0u || u32(tx) / p.stride_w >= p.w) {
+                    continue;
+                }
+                let ix = u32(tx) / p.stride_w;
+                acc += input[cbase + iy * p.w + ix] * weight((ci * p.kh + ky) * p.kw + kx, co);
+            }
+        }
+    }
+    store(img, co, oy, ox, acc);
+}
+
+// Register tiling for CPU adapters, split by output phase. The output
+// pixels with (oy + pad_h) % stride_h == ry and (ox + pad_w) % stride_w == rx
+// all use the same taps ky = ry + j * stride_h, kx = rx + i * stride_w, at
+// input (qy - j, qx - i) where oy = qy * stride_h + ry - pad_h. A workgroup
+// holds one phase, 64 such pixels and 16 output channels, so the weight
+// loads are uniform (broadcasts) and each input value loaded feeds 16 FMAs,
+// as in conv2d_register_tiled.
+// Workgroups: phases x channel tiles x (n * qh * qw / 64), folded into 2-D.
+@compute @workgroup_size(64)
+fn deconv2d_register_tiled(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let qhw = p.qh * p.qw;
+    let pixels = p.n * qhw;
+    let pixel_groups = (pixels + 63u) / 64u;
+    let co_tiles = (p.cout + 15u) / 16u;
+    let phases = p.stride_h * p.stride_w;
+    let group = wid.x + wid.y * nwg.x;
+    if (group >= pixel_groups * co_tiles * phases) {
+        return;
+    }
+    let pix = (group % pixel_groups) * 64u + lid;
+    let co_tile = (group / pixel_groups) % co_tiles;
+    let phase = group / (pixel_groups * co_tiles);
+    let ry = phase / p.stride_w;
+    let rx = phase % p.stride_w;
+    let q = min(pix, pixels - 1u);
+    let img = q / qhw;
+    let qy = i32((q % qhw) / p.qw);
+    let qx = i32(q % p.qw);
+    let oy = qy * i32(p.stride_h) + i32(ry) - i32(p.pad_h);
+    let ox = qx * i32(p.stride_w) + i32(rx) - i32(p.pad_w);
+    let valid = pix < pixels && oy >= 0 && oy < i32(p.ho) && ox >= 0 && ox < i32(p.wo);
+    // Taps of this phase along each axis.
+    let ty = select(0u, (p.kh - ry + p.stride_h - 1u) / p.stride_h, ry < p.kh);
+    let tx = select(0u, (p.kw - rx + p.stride_w - 1u) / p.stride_w, rx < p.kw);
+    let in_hw = p.h * p.w;
+    let base = (img * p.in_c_total + p.in_c_offset) * in_hw;
+    let wrow = p.cout_pad / 4u;
+    let co4 = co_tile * 4u;
+
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = base + ci * in_hw;
+        for (var j = 0u; j < ty; j++) {
+            let iy = qy - i32(j);
+            let row_ok = iy >= 0 && iy < i32(p.h);
+            let rbase = cbase + u32(max(iy, 0)) * p.w;
+            let ky = ry + j * p.stride_h;
+            for (var i = 0u; i < tx; i++) {
+                let ix = qx - i32(i);
+                var v = 0.0;
+                if (row_ok && ix >= 0 && ix < i32(p.w)) {
+                    v = input[rbase + u32(ix)];
+                }
+                let kx = rx + i * p.stride_w;
+                let wk = ((ci * p.kh + ky) * p.kw + kx) * wrow + co4;
+                let vv = vec4<f32>(v);
+                acc0 = fma(vv, wt[wk], acc0);
+                acc1 = fma(vv, wt[wk + 1u], acc1);
+                acc2 = fma(vv, wt[wk + 2u], acc2);
+                acc3 = fma(vv, wt[wk + 3u], acc3);
+            }
+        }
+    }
+    if (!valid) {
+        return;
+    }
+    let co0 = co_tile * 16u;
+    for (var c = 0u; c < 4u; c++) {
+        if (co0 + c < p.cout) {
+            store(img, co0 + c, u32(oy), u32(ox), acc0[c]);
+        }
+        if (co0 + 4u + c < p.cout) {
+            store(img, co0 + 4u + c, u32(oy), u32(ox), acc1[c]);
+        }
+        if (co0 + 8u + c < p.cout) {
+            store(img, co0 + 8u + c, u32(oy), u32(ox), acc2[c]);
+        }
+        if (co0 + 12u + c < p.cout) {
+            store(img, co0 + 12u + c, u32(oy), u32(ox), acc3[c]);
+        }
+    }
+}

@@ -1,0 +1,131 @@
+//! `dtp flow --weights W A.png B.png -o out.flo [--viz out.png]`: the
+//! FlowNet2-CSS flow from image A to image B (any size: it runs at the
+//! nearest multiples of 64 and is resized back), as a Middlebury .flo file
+//! and optionally a colour-wheel visualisation.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::cli::infer::Backend;
+use crate::cli::Global;
+use crate::data::flo::{write_flo, write_flow_png};
+use crate::error::{Error, Result};
+use crate::models::flownet2css::{run_size, MIN_SIDE};
+use crate::models::{FlowNet2Css, GpuFlowNet2Css};
+use crate::tensor::Tensor;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// FlowNet2-CSS weights as safetensors (the public checkpoint's names).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// The first frame.
+    pub first: PathBuf,
+    /// The second frame, the same size as the first.
+    pub second: PathBuf,
+    /// Where to write the flow (.flo).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Also write a colour-coded PNG (hue = direction, saturation = magnitude).
+    #[arg(long)]
+    pub viz: Option<PathBuf>,
+    /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference (slow).
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub backend: Backend,
+}
+
+/// An image as RGB 0..255.
+pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .decode()
+        .map_err(|e| Error::file(path, format!("cannot read the image: {e}")))?;
+    Ok(img.to_rgb8())
+}
+
+/// Two frames as the network's `[1, 3, 2, H, W]` input; they must have one
+/// size, at least 64 pixels each side.
+pub fn frame_pair(a: &image::RgbImage, b: &image::RgbImage, names: [&Path; 2]) -> Result<Tensor> {
+    let (w, h) = a.dimensions();
+    if b.dimensions() != (w, h) {
+        return Err(Error::Invalid(format!(
+            "the frames differ in size: {} is {w}x{h}, {} is {}x{}",
+            names[0].display(),
+            names[1].display(),
+            b.width(),
+            b.height()
+        )));
+    }
+    for (img, name) in [a, b].iter().zip(names) {
+        if (img.width() as usize) < MIN_SIDE || (img.height() as usize) < MIN_SIDE {
+            return Err(Error::file(
+                name,
+                format!(
+                    "the image is {}x{}; FlowNet2-CSS needs at least {MIN_SIDE}x{MIN_SIDE}",
+                    img.width(),
+                    img.height()
+                ),
+            ));
+        }
+    }
+    let (w, h) = (w as usize, h as usize);
+    let hw = w * h;
+    let mut data = vec![0f32; 6 * hw];
+    for (f, img) in [a, b].iter().enumerate() {
+        for (i, px) in img.pixels().enumerate() {
+            for c in 0..3 {
+                data[(c * 2 + f) * hw + i] = px[c] as f32;
+            }
+        }
+    }
+    Tensor::new(vec![1, 3, 2, h, w], data)
+}
+
+pub fn run(args: Args, global: &Global) -> Result<()> {
+    // Everything about the images is checked before the weights are read.
+    let a = read_rgb(&args.first)?;
+    let b = read_rgb(&args.second)?;
+    let x = frame_pair(&a, &b, [&args.first, &args.second])?;
+    let (h, w) = (x.shape()[3], x.shape()[4]);
+    let (h64, w64) = run_size(h, w);
+    let start = Instant::now();
+    let flow = match args.backend {
+        Backend::Cpu => FlowNet2Css::load(&args.weights)?.forward_cpu(&x)?,
+        Backend::Gpu => {
+            let gpu = global.gpu()?;
+            let model = GpuFlowNet2Css::load(&gpu, &args.weights)?;
+            let loaded = start.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let (flow, mem) = model.forward_with_memory(&gpu, &x)?;
+            eprintln!(
+                "{} : loaded in {loaded:.1} s, ran in {:.2} s, peak device memory {:.1} MiB",
+                gpu.adapter_name(),
+                t.elapsed().as_secs_f64(),
+                mem.peak_bytes as f64 / (1 << 20) as f64
+            );
+            flow
+        }
+    };
+    let flow = flow.reshape(&[2, h, w])?;
+    write_flo(&args.output, &flow)?;
+    let (u, v) = flow.data().split_at(w * h);
+    let max = u
+        .iter()
+        .zip(v)
+        .map(|(a, b)| (a * a + b * b).sqrt())
+        .fold(0.0f32, f32::max);
+    let mean = |p: &[f32]| p.iter().map(|&x| x as f64).sum::<f64>() / p.len() as f64;
+    eprintln!(
+        "wrote {}: {w}x{h} flow (ran at {w64}x{h64}), mean ({:.3}, {:.3}) px, largest {max:.3} px",
+        args.output.display(),
+        mean(u),
+        mean(v)
+    );
+    if let Some(viz) = &args.viz {
+        write_flow_png(viz, &flow)?;
+        eprintln!("wrote {}", viz.display());
+    }
+    Ok(())
+}

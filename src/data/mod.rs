@@ -1,0 +1,3 @@
+//! Readers and writers of the project's file formats.
+
+pub mod flo;
