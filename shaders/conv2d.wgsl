@@ -267,3 +267,212 @@ fn conv2d_workgroup_tiled(
         }
     }
 }
+
+// Input value at column `ix` of the row starting at `rbase`, zero in the padding.
+fn tap(row_ok: bool, rbase: u32, ix: i32) -> f32 {
+    if (row_ok && ix >= 0 && ix < i32(p.w)) {
+        return input[rbase + u32(ix)];
+    }
+    return 0.0;
+}
+
+// Register blocking for CPU adapters: each invocation computes 8 output
+// channels of 8 consecutive pixels of one output row (an 8 x 8 block in 16
+// named vec4 accumulators, as matmul_register_tiled). Per K step it loads
+// 2 vec4 of weights and 8 input values for 64 FMAs; lavapipe runs this
+// several times faster than one pixel per invocation, whose loads cost more
+// than its 16 FMAs. Consecutive invocations take consecutive pixel blocks
+// of the same channel block, so a workgroup mostly shares its weights.
+// Invocations: (n * ho * ceil(wo / 8)) x ceil(cout / 8), 1-D folded.
+@compute @workgroup_size(64)
+fn conv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let xblocks = (p.wo + 7u) / 8u;
+    let pix_blocks = p.n * p.ho * xblocks;
+    let co_blocks = (p.cout + 7u) / 8u;
+    if (id >= pix_blocks * co_blocks) {
+        return;
+    }
+    let pb = id % pix_blocks;
+    let cb = id / pix_blocks;
+    let ox0 = (pb % xblocks) * 8u;
+    let oy = (pb / xblocks) % p.ho;
+    let img = pb / (xblocks * p.ho);
+    let in_hw = p.h * p.w;
+    let base = (img * p.in_c_total + p.in_c_offset) * in_hw;
+    let iy0 = i32(oy * p.stride_h) - i32(p.pad_h);
+    let ix0 = i32(ox0 * p.stride_w) - i32(p.pad_w);
+    let sw = i32(p.stride_w);
+    let wrow = p.cout_pad / 4u;
+    let co4 = cb * 2u;
+    var a0 = vec4<f32>(0.0);
+    var b0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var b1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var b2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    var b3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0);
+    var b4 = vec4<f32>(0.0);
+    var a5 = vec4<f32>(0.0);
+    var b5 = vec4<f32>(0.0);
+    var a6 = vec4<f32>(0.0);
+    var b6 = vec4<f32>(0.0);
+    var a7 = vec4<f32>(0.0);
+    var b7 = vec4<f32>(0.0);
+    var k = 0u;
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = base + ci * in_hw;
+        for (var ky = 0u; ky < p.kh; ky++) {
+            let iy = iy0 + i32(ky);
+            let row_ok = iy >= 0 && iy < i32(p.h);
+            let rbase = cbase + u32(max(iy, 0)) * p.w;
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let ix = ix0 + i32(kx);
+                let wlo = wt[k * wrow + co4];
+                let whi = wt[k * wrow + co4 + 1u];
+                let v0 = vec4<f32>(tap(row_ok, rbase, ix));
+                let v1 = vec4<f32>(tap(row_ok, rbase, ix + sw));
+                let v2 = vec4<f32>(tap(row_ok, rbase, ix + 2 * sw));
+                let v3 = vec4<f32>(tap(row_ok, rbase, ix + 3 * sw));
+                let v4 = vec4<f32>(tap(row_ok, rbase, ix + 4 * sw));
+                let v5 = vec4<f32>(tap(row_ok, rbase, ix + 5 * sw));
+                let v6 = vec4<f32>(tap(row_ok, rbase, ix + 6 * sw));
+                let v7 = vec4<f32>(tap(row_ok, rbase, ix + 7 * sw));
+                a0 = fma(v0, wlo, a0);
+                b0 = fma(v0, whi, b0);
+                a1 = fma(v1, wlo, a1);
+                b1 = fma(v1, whi, b1);
+                a2 = fma(v2, wlo, a2);
+                b2 = fma(v2, whi, b2);
+                a3 = fma(v3, wlo, a3);
+                b3 = fma(v3, whi, b3);
+                a4 = fma(v4, wlo, a4);
+                b4 = fma(v4, whi, b4);
+                a5 = fma(v5, wlo, a5);
+                b5 = fma(v5, whi, b5);
+                a6 = fma(v6, wlo, a6);
+                b6 = fma(v6, whi, b6);
+                a7 = fma(v7, wlo, a7);
+                b7 = fma(v7, whi, b7);
+                k++;
+            }
+        }
+    }
+    let row = (img * p.ho + oy) * p.wo;
+    let co0 = cb * 8u;
+    store_block(row, ox0, co0, a0, b0);
+    store_block(row, ox0 + 1u, co0, a1, b1);
+    store_block(row, ox0 + 2u, co0, a2, b2);
+    store_block(row, ox0 + 3u, co0, a3, b3);
+    store_block(row, ox0 + 4u, co0, a4, b4);
+    store_block(row, ox0 + 5u, co0, a5, b5);
+    store_block(row, ox0 + 6u, co0, a6, b6);
+    store_block(row, ox0 + 7u, co0, a7, b7);
+}
+
+// Channels co0..co0 + 8 of pixel `ox` of the output row starting at `row`.
+fn store_block(row: u32, ox: u32, co0: u32, lo: vec4<f32>, hi: vec4<f32>) {
+    if (ox >= p.wo) {
+        return;
+    }
+    for (var c = 0u; c < 4u; c++) {
+        if (co0 + c < p.cout) {
+            store(row + ox, co0 + c, lo[c]);
+        }
+        if (co0 + 4u + c < p.cout) {
+            store(row + ox, co0 + 4u + c, hi[c]);
+        }
+    }
+}
+
+// As conv2d_blocked, but 16 output channels of 4 consecutive pixels: for
+// maps narrower than 8 pixels (FlowNet's coarse levels), where 8-pixel
+// blocks would be mostly padding. Invocations: (n * ho * ceil(wo / 4)) x ceil(cout / 16).
+@compute @workgroup_size(64)
+fn conv2d_blocked_narrow(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let xblocks = (p.wo + 3u) / 4u;
+    let pix_blocks = p.n * p.ho * xblocks;
+    let co_blocks = (p.cout + 15u) / 16u;
+    if (id >= pix_blocks * co_blocks) {
+        return;
+    }
+    let pb = id % pix_blocks;
+    let cb = id / pix_blocks;
+    let ox0 = (pb % xblocks) * 4u;
+    let oy = (pb / xblocks) % p.ho;
+    let img = pb / (xblocks * p.ho);
+    let in_hw = p.h * p.w;
+    let base = (img * p.in_c_total + p.in_c_offset) * in_hw;
+    let iy0 = i32(oy * p.stride_h) - i32(p.pad_h);
+    let ix0 = i32(ox0 * p.stride_w) - i32(p.pad_w);
+    let sw = i32(p.stride_w);
+    let wrow = p.cout_pad / 4u;
+    let co4 = cb * 4u;
+    var a0 = vec4<f32>(0.0);
+    var b0 = vec4<f32>(0.0);
+    var c0 = vec4<f32>(0.0);
+    var d0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var b1 = vec4<f32>(0.0);
+    var c1 = vec4<f32>(0.0);
+    var d1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var b2 = vec4<f32>(0.0);
+    var c2 = vec4<f32>(0.0);
+    var d2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    var b3 = vec4<f32>(0.0);
+    var c3 = vec4<f32>(0.0);
+    var d3 = vec4<f32>(0.0);
+    var k = 0u;
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = base + ci * in_hw;
+        for (var ky = 0u; ky < p.kh; ky++) {
+            let iy = iy0 + i32(ky);
+            let row_ok = iy >= 0 && iy < i32(p.h);
+            let rbase = cbase + u32(max(iy, 0)) * p.w;
+            for (var kx = 0u; kx < p.kw; kx++) {
+                let ix = ix0 + i32(kx);
+                let wk = k * wrow + co4;
+                let w0 = wt[wk];
+                let w1 = wt[wk + 1u];
+                let w2 = wt[wk + 2u];
+                let w3 = wt[wk + 3u];
+                let v0 = vec4<f32>(tap(row_ok, rbase, ix));
+                let v1 = vec4<f32>(tap(row_ok, rbase, ix + sw));
+                let v2 = vec4<f32>(tap(row_ok, rbase, ix + 2 * sw));
+                let v3 = vec4<f32>(tap(row_ok, rbase, ix + 3 * sw));
+                a0 = fma(v0, w0, a0);
+                b0 = fma(v0, w1, b0);
+                c0 = fma(v0, w2, c0);
+                d0 = fma(v0, w3, d0);
+                a1 = fma(v1, w0, a1);
+                b1 = fma(v1, w1, b1);
+                c1 = fma(v1, w2, c1);
+                d1 = fma(v1, w3, d1);
+                a2 = fma(v2, w0, a2);
+                b2 = fma(v2, w1, b2);
+                c2 = fma(v2, w2, c2);
+                d2 = fma(v2, w3, d2);
+                a3 = fma(v3, w0, a3);
+                b3 = fma(v3, w1, b3);
+                c3 = fma(v3, w2, c3);
+                d3 = fma(v3, w3, d3);
+                k++;
+            }
+        }
+    }
+    let row = (img * p.ho + oy) * p.wo;
+    let co0 = cb * 16u;
+    store_block(row, ox0, co0, a0, b0);
+    store_block(row, ox0, co0 + 8u, c0, d0);
+    store_block(row, ox0 + 1u, co0, a1, b1);
+    store_block(row, ox0 + 1u, co0 + 8u, c1, d1);
+    store_block(row, ox0 + 2u, co0, a2, b2);
+    store_block(row, ox0 + 2u, co0 + 8u, c2, d2);
+    store_block(row, ox0 + 3u, co0, a3, b3);
+    store_block(row, ox0 + 3u, co0 + 8u, c3, d3);
+}

@@ -167,3 +167,125 @@ fn deconv2d_register_tiled(
         }
     }
 }
+
+// Input value at (iy, ix) of the channel plane starting at `cbase`, zero outside.
+fn tap(cbase: u32, iy: i32, ix: i32) -> f32 {
+    if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
+        return input[cbase + u32(iy) * p.w + u32(ix)];
+    }
+    return 0.0;
+}
+
+fn store4(img: u32, co0: u32, oy: i32, ox: i32, v: vec4<f32>) {
+    if (oy < 0 || oy >= i32(p.ho) || ox < 0 || ox >= i32(p.wo)) {
+        return;
+    }
+    for (var c = 0u; c < 4u; c++) {
+        if (co0 + c < p.cout) {
+            store(img, co0 + c, u32(oy), u32(ox), v[c]);
+        }
+    }
+}
+
+// Register blocking for CPU adapters, split by output phase as
+// deconv2d_register_tiled: each invocation computes 16 output channels of
+// 4 consecutive pixels of one phase row (16 named vec4 accumulators), so
+// each K step loads 4 vec4 of weights and 4 input values for 64 FMAs.
+// Invocations: phases x ceil(cout / 16) x (n * qh * ceil(qw / 4)), 1-D folded.
+@compute @workgroup_size(64)
+fn deconv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let xblocks = (p.qw + 3u) / 4u;
+    let pix_blocks = p.n * p.qh * xblocks;
+    let co_blocks = (p.cout + 15u) / 16u;
+    let phases = p.stride_h * p.stride_w;
+    if (id >= pix_blocks * co_blocks * phases) {
+        return;
+    }
+    let pb = id % pix_blocks;
+    let cb = (id / pix_blocks) % co_blocks;
+    let phase = id / (pix_blocks * co_blocks);
+    let ry = phase / p.stride_w;
+    let rx = phase % p.stride_w;
+    let qx0 = i32((pb % xblocks) * 4u);
+    let qy = i32((pb / xblocks) % p.qh);
+    let img = pb / (xblocks * p.qh);
+    let ty = select(0u, (p.kh - ry + p.stride_h - 1u) / p.stride_h, ry < p.kh);
+    let tx = select(0u, (p.kw - rx + p.stride_w - 1u) / p.stride_w, rx < p.kw);
+    let in_hw = p.h * p.w;
+    let base = (img * p.in_c_total + p.in_c_offset) * in_hw;
+    let wrow = p.cout_pad / 4u;
+    let co4 = cb * 4u;
+    var a0 = vec4<f32>(0.0);
+    var b0 = vec4<f32>(0.0);
+    var c0 = vec4<f32>(0.0);
+    var d0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var b1 = vec4<f32>(0.0);
+    var c1 = vec4<f32>(0.0);
+    var d1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var b2 = vec4<f32>(0.0);
+    var c2 = vec4<f32>(0.0);
+    var d2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    var b3 = vec4<f32>(0.0);
+    var c3 = vec4<f32>(0.0);
+    var d3 = vec4<f32>(0.0);
+    for (var ci = 0u; ci < p.cin; ci++) {
+        let cbase = base + ci * in_hw;
+        for (var j = 0u; j < ty; j++) {
+            let iy = qy - i32(j);
+            let ky = ry + j * p.stride_h;
+            for (var i = 0u; i < tx; i++) {
+                let ix = qx0 - i32(i);
+                let kx = rx + i * p.stride_w;
+                let wk = ((ci * p.kh + ky) * p.kw + kx) * wrow + co4;
+                let w0 = wt[wk];
+                let w1 = wt[wk + 1u];
+                let w2 = wt[wk + 2u];
+                let w3 = wt[wk + 3u];
+                let v0 = vec4<f32>(tap(cbase, iy, ix));
+                let v1 = vec4<f32>(tap(cbase, iy, ix + 1));
+                let v2 = vec4<f32>(tap(cbase, iy, ix + 2));
+                let v3 = vec4<f32>(tap(cbase, iy, ix + 3));
+                a0 = fma(v0, w0, a0);
+                b0 = fma(v0, w1, b0);
+                c0 = fma(v0, w2, c0);
+                d0 = fma(v0, w3, d0);
+                a1 = fma(v1, w0, a1);
+                b1 = fma(v1, w1, b1);
+                c1 = fma(v1, w2, c1);
+                d1 = fma(v1, w3, d1);
+                a2 = fma(v2, w0, a2);
+                b2 = fma(v2, w1, b2);
+                c2 = fma(v2, w2, c2);
+                d2 = fma(v2, w3, d2);
+                a3 = fma(v3, w0, a3);
+                b3 = fma(v3, w1, b3);
+                c3 = fma(v3, w2, c3);
+                d3 = fma(v3, w3, d3);
+            }
+        }
+    }
+    let oy = qy * i32(p.stride_h) + i32(ry) - i32(p.pad_h);
+    let sx = i32(p.stride_w);
+    let ox0 = qx0 * sx + i32(rx) - i32(p.pad_w);
+    let co0 = cb * 16u;
+    store4(img, co0, oy, ox0, a0);
+    store4(img, co0 + 4u, oy, ox0, b0);
+    store4(img, co0 + 8u, oy, ox0, c0);
+    store4(img, co0 + 12u, oy, ox0, d0);
+    store4(img, co0, oy, ox0 + sx, a1);
+    store4(img, co0 + 4u, oy, ox0 + sx, b1);
+    store4(img, co0 + 8u, oy, ox0 + sx, c1);
+    store4(img, co0 + 12u, oy, ox0 + sx, d1);
+    store4(img, co0, oy, ox0 + 2 * sx, a2);
+    store4(img, co0 + 4u, oy, ox0 + 2 * sx, b2);
+    store4(img, co0 + 8u, oy, ox0 + 2 * sx, c2);
+    store4(img, co0 + 12u, oy, ox0 + 2 * sx, d2);
+    store4(img, co0, oy, ox0 + 3 * sx, a3);
+    store4(img, co0 + 4u, oy, ox0 + 3 * sx, b3);
+    store4(img, co0 + 8u, oy, ox0 + 3 * sx, c3);
+    store4(img, co0 + 12u, oy, ox0 + 3 * sx, d3);
+}

@@ -47,12 +47,9 @@ fn check_gpu_vs_cpu(n: usize, h: usize, w: usize, salt: u64) {
     let (got, mem) = gpu_model().forward_with_memory(gpu(), &x).unwrap();
     assert_eq!(got.shape(), [n, 2, h, w]);
     assert!(mem.peak_bytes > gpu_model().weight_bytes());
-    assert_close(
-        &format!("flownet2css {n}x{h}x{w}"),
-        got.data(),
-        expect.data(),
-        1e-3,
-    );
+    let what = format!("flownet2css batch {n} {h}x{w}");
+    eprintln!("{what}: {}", dtp::tensor::compare(got.data(), expect.data()));
+    assert_close(&what, got.data(), expect.data(), 1e-3);
 }
 
 #[test]

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{assert_close, gpu, seed};
+use common::{gpu, seed};
 use dtp::ops::activation::activation_ref;
 use dtp::ops::concat::{concat_channels_ref, slice_channels_ref};
 use dtp::ops::conv2d::conv2d_ref;
@@ -20,6 +20,12 @@ use dtp::ops::{Activation, Channels, ConvAlgo, DeconvAlgo, GpuConv2d, GpuDeconv2
 use dtp::Tensor;
 
 const TOL: f64 = 1e-4;
+
+/// `common::assert_close`, printing the error so `--nocapture` lists them.
+fn assert_close(what: &str, actual: &[f32], reference: &[f32], tol: f64) {
+    eprintln!("{what}: {}", dtp::tensor::compare(actual, reference));
+    common::assert_close(what, actual, reference, tol);
+}
 
 /// Channels `offset..offset + count` of a downloaded tensor, and a check
 /// that every other channel still holds the NaN poison.
@@ -111,6 +117,11 @@ fn deconv2d_register_tiled_matches_reference() {
     run_deconv(DeconvAlgo::RegisterTiled, 210);
 }
 
+#[test]
+fn deconv2d_blocked_matches_reference() {
+    run_deconv(DeconvAlgo::Blocked, 215);
+}
+
 /// ConvTranspose2d(stride s, pad p) = Conv2d over the input dilated by s
 /// with (k - 1 - p) zero padding and the kernel flipped and transposed.
 #[test]
@@ -155,7 +166,7 @@ fn deconv2d_writes_channel_slices() {
         Activation::LeakyRelu(0.1),
     );
     let gx = gpu.upload(&x).unwrap();
-    for algo in [DeconvAlgo::Direct, DeconvAlgo::RegisterTiled] {
+    for algo in [DeconvAlgo::Direct, DeconvAlgo::RegisterTiled, DeconvAlgo::Blocked] {
         let out = gpu.alloc(&[2, 10, 6, 8]).unwrap();
         let mut pass = gpu.pass();
         d.record_into(
@@ -211,12 +222,13 @@ fn concatenation_by_slices_matches_cat() {
         gpu.upload(&flow).unwrap(),
     );
     let mut pass = gpu.pass();
-    let algo = ConvAlgo::for_adapter(gpu);
+    let algo = ConvAlgo::for_layer(gpu, 5);
     conv.record_into(&mut pass, Channels::all(&gf), Channels::range(&out, 0, 5), None, leaky, algo)
         .unwrap();
-    dec.record_into(&mut pass, Channels::all(&gc), Channels::range(&out, 5, 4), leaky, DeconvAlgo::RegisterTiled)
+    let dalgo = DeconvAlgo::for_adapter(gpu);
+    dec.record_into(&mut pass, Channels::all(&gc), Channels::range(&out, 5, 4), leaky, dalgo)
         .unwrap();
-    up.record_into(&mut pass, Channels::all(&gfl), Channels::range(&out, 9, 2), Activation::None, DeconvAlgo::RegisterTiled)
+    up.record_into(&mut pass, Channels::all(&gfl), Channels::range(&out, 9, 2), Activation::None, dalgo)
         .unwrap();
     let got = pass.finish(&[&out]).unwrap().remove(0);
     assert_close("concatenation by slices", got.data(), expect.data(), TOL);

@@ -93,6 +93,16 @@ fn conv2d_workgroup_tiled_matches_reference() {
 }
 
 #[test]
+fn conv2d_blocked_matches_reference() {
+    run_conv(ConvAlgo::Blocked, 33);
+}
+
+#[test]
+fn conv2d_blocked_narrow_matches_reference() {
+    run_conv(ConvAlgo::BlockedNarrow, 36);
+}
+
+#[test]
 fn conv2d_epilogue_residual_and_activations() {
     let gpu = gpu();
     let s = seed(40);
@@ -109,6 +119,8 @@ fn conv2d_epilogue_residual_and_activations() {
             ConvAlgo::Direct,
             ConvAlgo::RegisterTiled,
             ConvAlgo::WorkgroupTiled,
+            ConvAlgo::Blocked,
+            ConvAlgo::BlockedNarrow,
         ] {
             let mut pass = gpu.pass();
             let y = conv.record(&mut pass, &gx, Some(&gr), act, algo).unwrap();
@@ -141,6 +153,8 @@ fn conv2d_reads_and_writes_channel_slices() {
         ConvAlgo::Direct,
         ConvAlgo::RegisterTiled,
         ConvAlgo::WorkgroupTiled,
+        ConvAlgo::Blocked,
+        ConvAlgo::BlockedNarrow,
     ] {
         let out = gpu.alloc(&[2, 12, 7, 6]).unwrap();
         let mut pass = gpu.pass();

@@ -40,6 +40,9 @@ pub struct FlowArgs {
     /// Weights to use; random weights without it (speed does not depend on them).
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
+    /// Also time every layer on its own (one submission each) at each size.
+    #[arg(long)]
+    pub profile: bool,
     #[command(flatten)]
     pub common: Common,
 }
@@ -300,6 +303,9 @@ fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
             peak = peak.max(mem.peak_bytes);
             Ok(())
         })?;
+        if args.profile {
+            print_profile(&model, gpu, &x, flop)?;
+        }
         rows.push(FlowRow {
             size: size.to_string(),
             run_size: format!("{h64}x{w64}"),
@@ -312,7 +318,12 @@ fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
     let report = FlowReport {
         model: "flownet2css",
         adapter: gpu.adapter_name(),
-        conv_kernel: format!("{:?}", ConvAlgo::for_adapter(gpu)),
+        conv_kernel: format!(
+            "{:?} ({:?} where cout <= 8), deconv {:?}",
+            ConvAlgo::for_layer(gpu, 64),
+            ConvAlgo::for_layer(gpu, 2),
+            crate::ops::DeconvAlgo::for_adapter(gpu)
+        ),
         parameters: model.parameters(),
         weight_bytes: model.weight_bytes(),
         rows,
@@ -345,6 +356,37 @@ fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
             r.gflops,
             r.peak_bytes as f64 / (1 << 20) as f64
         );
+    }
+    Ok(())
+}
+
+/// Per-layer wall times of one run, slowest first, to stderr.
+fn print_profile(
+    model: &crate::models::GpuFlowNet2Css,
+    gpu: &Gpu,
+    x: &Tensor,
+    flop: f64,
+) -> Result<()> {
+    let (_, times) = model.forward_profiled(gpu, x)?;
+    let mut by_label: Vec<(String, f64, usize)> = Vec::new();
+    for t in times {
+        match by_label.iter_mut().find(|(l, _, _)| *l == t.label) {
+            Some(e) => {
+                e.1 += t.seconds;
+                e.2 += 1;
+            }
+            None => by_label.push((t.label, t.seconds, 1)),
+        }
+    }
+    let total: f64 = by_label.iter().map(|e| e.1).sum();
+    by_label.sort_by(|a, b| b.1.total_cmp(&a.1));
+    eprintln!(
+        "profile of {:?} ({total:.3} s dispatch by dispatch, {:.2} GFLOP/s):",
+        x.shape(),
+        flop / total / 1e9
+    );
+    for (label, s, n) in by_label {
+        eprintln!("  {label:<28} {s:>9.4} s {:>5.1}% ({n} dispatches)", 100.0 * s / total);
     }
     Ok(())
 }

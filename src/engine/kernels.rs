@@ -76,6 +76,10 @@ pub enum Kernel {
     Conv2dRegisterTiled,
     /// Workgroup shared-memory tiles: what discrete GPUs want.
     Conv2dWorkgroupTiled,
+    /// 8 channels x 8 pixels per invocation (CPU adapters).
+    Conv2dBlocked,
+    /// 16 channels x 4 pixels per invocation (CPU adapters, narrow maps).
+    Conv2dBlockedNarrow,
     BatchNorm,
     Relu,
     LeakyRelu,
@@ -89,6 +93,8 @@ pub enum Kernel {
     Deconv2dDirect,
     /// ConvTranspose2d split by output phase, 16 channels per workgroup.
     Deconv2dRegisterTiled,
+    /// ConvTranspose2d split by phase, 16 channels x 4 pixels per invocation.
+    Deconv2dBlocked,
     Correlation,
     Warp,
     ChannelNorm,
@@ -103,16 +109,20 @@ pub enum Kernel {
 impl Kernel {
     pub fn shader(self) -> Shader {
         match self {
-            Kernel::Conv2dDirect | Kernel::Conv2dRegisterTiled | Kernel::Conv2dWorkgroupTiled => {
-                Shader::Conv2d
-            }
+            Kernel::Conv2dDirect
+            | Kernel::Conv2dRegisterTiled
+            | Kernel::Conv2dWorkgroupTiled
+            | Kernel::Conv2dBlocked
+            | Kernel::Conv2dBlockedNarrow => Shader::Conv2d,
             Kernel::BatchNorm => Shader::BatchNorm,
             Kernel::Relu | Kernel::LeakyRelu => Shader::Activation,
             Kernel::Add => Shader::Binary,
             Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
             Kernel::Linear => Shader::Linear,
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
-            Kernel::Deconv2dDirect | Kernel::Deconv2dRegisterTiled => Shader::Deconv2d,
+            Kernel::Deconv2dDirect | Kernel::Deconv2dRegisterTiled | Kernel::Deconv2dBlocked => {
+                Shader::Deconv2d
+            }
             Kernel::Correlation => Shader::Correlation,
             Kernel::Warp | Kernel::ChannelNorm | Kernel::StageInput => Shader::Warp,
             Kernel::ResizeBilinear | Kernel::UpsampleNearest => Shader::Resample,
@@ -125,6 +135,8 @@ impl Kernel {
             Kernel::Conv2dDirect => "conv2d_direct",
             Kernel::Conv2dRegisterTiled => "conv2d_register_tiled",
             Kernel::Conv2dWorkgroupTiled => "conv2d_workgroup_tiled",
+            Kernel::Conv2dBlocked => "conv2d_blocked",
+            Kernel::Conv2dBlockedNarrow => "conv2d_blocked_narrow",
             Kernel::BatchNorm => "batch_norm",
             Kernel::Relu => "relu",
             Kernel::LeakyRelu => "leaky_relu",
@@ -136,6 +148,7 @@ impl Kernel {
             Kernel::MatmulSmallTile => "matmul_small_tile",
             Kernel::Deconv2dDirect => "deconv2d_direct",
             Kernel::Deconv2dRegisterTiled => "deconv2d_register_tiled",
+            Kernel::Deconv2dBlocked => "deconv2d_blocked",
             Kernel::Correlation => "correlation",
             Kernel::Warp => "warp",
             Kernel::ChannelNorm => "channel_norm",

@@ -8,7 +8,7 @@ mod pass;
 
 pub use context::{list_adapters, AdapterChoice, Gpu, GpuOptions, GpuTensor, MemoryStats};
 pub use kernels::{Kernel, Shader};
-pub use pass::{grid_1d, grid_2d, Pass};
+pub use pass::{grid_1d, grid_2d, Pass, StepTime};
 
 /// Invocations per workgroup of every 1-D kernel; the WGSL files use the same.
 pub const WORKGROUP: u32 = 64;

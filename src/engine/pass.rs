@@ -7,6 +7,8 @@ use crate::tensor::Tensor;
 
 struct Step {
     kernel: Kernel,
+    /// What the dispatch belongs to (a layer name), for profiles.
+    label: Option<std::sync::Arc<str>>,
     uniform_offset: u64,
     uniform_size: u64,
     /// Held as tensors so their memory counts until the pass is done.
@@ -21,6 +23,16 @@ pub struct Pass<'g> {
     gpu: &'g Gpu,
     uniforms: Vec<u8>,
     steps: Vec<Step>,
+    label: Option<std::sync::Arc<str>>,
+}
+
+/// Wall time of the dispatches recorded under one label, from
+/// `finish_profiled`.
+#[derive(Clone, Debug)]
+pub struct StepTime {
+    pub label: String,
+    pub kernel: Kernel,
+    pub seconds: f64,
 }
 
 /// Workgroup counts for `n` invocations of a kernel with `wg` invocations per
@@ -63,11 +75,17 @@ impl<'g> Pass<'g> {
             gpu,
             uniforms: Vec::new(),
             steps: Vec::new(),
+            label: None,
         }
     }
 
     pub fn gpu(&self) -> &'g Gpu {
         self.gpu
+    }
+
+    /// Label the dispatches recorded from now on (for `finish_profiled`).
+    pub fn set_label(&mut self, label: &str) {
+        self.label = Some(label.into());
     }
 
     /// Number of dispatches recorded so far.
@@ -98,6 +116,7 @@ impl<'g> Pass<'g> {
             .resize(offset + (size as usize).div_ceil(16) * 16, 0);
         self.steps.push(Step {
             kernel,
+            label: self.label.clone(),
             uniform_offset: offset as u64,
             uniform_size: size.div_ceil(16) * 16,
             buffers: buffers.iter().map(|&t| t.clone()).collect(),
@@ -121,6 +140,47 @@ impl<'g> Pass<'g> {
             .collect()
     }
 
+    /// Like `finish`, but each dispatch is its own submission, waited for,
+    /// so the wall time of every step can be measured (slower overall: use
+    /// it to find hot spots, not for latency).
+    pub fn finish_profiled(self, outputs: &[&GpuTensor]) -> Result<(Vec<Tensor>, Vec<StepTime>)> {
+        let gpu = self.gpu;
+        let (uniform, prepared) = self.prepare();
+        let mut times = Vec::new();
+        for (step, (pipeline, bg)) in self.steps.iter().zip(&prepared) {
+            let mut encoder = gpu.device.create_command_encoder(&Default::default());
+            {
+                let mut cpass = encoder.begin_compute_pass(&Default::default());
+                cpass.set_pipeline(pipeline);
+                cpass.set_bind_group(0, bg, &[]);
+                cpass.dispatch_workgroups(step.groups[0], step.groups[1], step.groups[2]);
+            }
+            let t = std::time::Instant::now();
+            gpu.queue.submit([encoder.finish()]);
+            gpu.device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
+            times.push(StepTime {
+                label: step.label.as_deref().unwrap_or("").to_string(),
+                kernel: step.kernel,
+                seconds: t.elapsed().as_secs_f64(),
+            });
+        }
+        drop(uniform);
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        let staging: Vec<_> = outputs
+            .iter()
+            .map(|t| gpu.encode_readback(&mut encoder, t))
+            .collect();
+        gpu.queue.submit([encoder.finish()]);
+        let out = staging
+            .iter()
+            .zip(outputs)
+            .map(|(s, t)| gpu.finish_readback(s, &t.shape))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((out, times))
+    }
+
     /// Submit without reading anything back (the results stay on the device).
     pub fn submit(self) -> Result<()> {
         let gpu = self.gpu;
@@ -129,15 +189,11 @@ impl<'g> Pass<'g> {
         gpu.check_errors()
     }
 
-    fn encode(self) -> wgpu::CommandEncoder {
+    /// The uniform buffer, and each step's pipeline and bind group.
+    fn prepare(&self) -> (Option<wgpu::Buffer>, Vec<(wgpu::ComputePipeline, wgpu::BindGroup)>) {
         let gpu = self.gpu;
-        let mut encoder = gpu
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("dtp pass"),
-            });
         if self.steps.is_empty() {
-            return encoder;
+            return (None, Vec::new());
         }
         let uniform = gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params"),
@@ -146,7 +202,7 @@ impl<'g> Pass<'g> {
             mapped_at_creation: false,
         });
         gpu.queue.write_buffer(&uniform, 0, &self.uniforms);
-        let bind_groups: Vec<(wgpu::ComputePipeline, wgpu::BindGroup)> = self
+        let bind_groups = self
             .steps
             .iter()
             .map(|step| {
@@ -173,6 +229,20 @@ impl<'g> Pass<'g> {
                 (pipeline, bg)
             })
             .collect();
+        (Some(uniform), bind_groups)
+    }
+
+    fn encode(self) -> wgpu::CommandEncoder {
+        let gpu = self.gpu;
+        let mut encoder = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("dtp pass"),
+            });
+        let (_uniform, bind_groups) = self.prepare();
+        if self.steps.is_empty() {
+            return encoder;
+        }
         {
             let mut cpass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("dtp"),

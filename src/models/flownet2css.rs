@@ -14,7 +14,7 @@ use std::path::Path;
 use std::sync::Mutex;
 
 use super::weights::{save, SaveDtype, Weights};
-use crate::engine::{Gpu, GpuTensor, MemoryStats, Pass};
+use crate::engine::{Gpu, GpuTensor, MemoryStats, Pass, StepTime};
 use crate::error::{Error, Result};
 use crate::ops::activation::activation_ref;
 use crate::ops::concat::{concat_channels_ref, slice_channels_ref};
@@ -661,13 +661,16 @@ impl FlowNet2Css<Layer> {
     }
 }
 
+/// The layer on the device with the kernel chosen for it.
 enum GpuOp {
-    Conv(GpuConv2d),
-    Deconv(GpuDeconv2d),
+    Conv(GpuConv2d, ConvAlgo),
+    Deconv(GpuDeconv2d, DeconvAlgo),
 }
 
 /// A layer on the device.
 pub struct GpuLayer {
+    /// The module path, which also labels its dispatches in profiles.
+    pub name: String,
     pub spec: LayerSpec,
     op: GpuOp,
 }
@@ -679,27 +682,51 @@ impl AsSpec for GpuLayer {
 }
 
 impl GpuLayer {
-    pub fn new(gpu: &Gpu, spec: LayerSpec, weight: &Tensor, bias: Option<&Tensor>) -> Result<Self> {
+    pub fn new(
+        gpu: &Gpu,
+        name: &str,
+        spec: LayerSpec,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+    ) -> Result<Self> {
         let (s, p) = (spec.stride(), spec.pad());
         let op = match spec.kind {
-            LayerKind::Conv { .. } => GpuOp::Conv(GpuConv2d::new(gpu, weight, bias, (s, s), (p, p))?),
-            LayerKind::Deconv => GpuOp::Deconv(GpuDeconv2d::new(gpu, weight, bias, (s, s), (p, p))?),
+            LayerKind::Conv { .. } => GpuOp::Conv(
+                GpuConv2d::new(gpu, weight, bias, (s, s), (p, p))?,
+                ConvAlgo::for_layer(gpu, spec.cout),
+            ),
+            LayerKind::Deconv => GpuOp::Deconv(
+                GpuDeconv2d::new(gpu, weight, bias, (s, s), (p, p))?,
+                DeconvAlgo::for_adapter(gpu),
+            ),
         };
-        Ok(GpuLayer { spec, op })
+        Ok(GpuLayer {
+            name: name.to_string(),
+            spec,
+            op,
+        })
     }
 
     fn record(&self, pass: &mut Pass, x: Channels, out: Channels, algos: Algos) -> Result<()> {
+        pass.set_label(&self.name);
         match &self.op {
-            GpuOp::Conv(c) => c.record_into(pass, x, out, None, self.spec.act, algos.conv),
-            GpuOp::Deconv(d) => d.record_into(pass, x, out, self.spec.act, algos.deconv),
+            GpuOp::Conv(c, own) => {
+                let algo = algos.conv.unwrap_or(*own);
+                c.record_into(pass, x, out, None, self.spec.act, algo)
+            }
+            GpuOp::Deconv(d, own) => {
+                let algo = algos.deconv.unwrap_or(*own);
+                d.record_into(pass, x, out, self.spec.act, algo)
+            }
         }
     }
 }
 
-#[derive(Clone, Copy, Debug)]
+/// Kernels forced on every layer (`None`: each layer's own choice).
+#[derive(Clone, Copy, Debug, Default)]
 struct Algos {
-    conv: ConvAlgo,
-    deconv: DeconvAlgo,
+    conv: Option<ConvAlgo>,
+    deconv: Option<DeconvAlgo>,
 }
 
 /// Every activation buffer of one forward pass at one run size, allocated
@@ -799,7 +826,7 @@ impl GpuFlowNet2Css {
         let before = gpu.memory().live_bytes;
         let net = FlowNet2Css::build(&mut |name, spec| {
             let l = Layer::load(&w, name, spec)?;
-            GpuLayer::new(gpu, spec, &l.weight, l.bias.as_ref())
+            GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
         })?;
         w.finish()?;
         Ok(Self::with_net(gpu, net, before))
@@ -810,10 +837,10 @@ impl GpuFlowNet2Css {
     pub fn random(gpu: &Gpu, seed: u64) -> Result<Self> {
         let before = gpu.memory().live_bytes;
         let mut i = 0u64;
-        let net = FlowNet2Css::build(&mut |_, spec| {
+        let net = FlowNet2Css::build(&mut |name, spec| {
             i += 1;
             let l = Layer::random(spec, seed.wrapping_mul(1000).wrapping_add(i));
-            GpuLayer::new(gpu, spec, &l.weight, l.bias.as_ref())
+            GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
         })?;
         Ok(Self::with_net(gpu, net, before))
     }
@@ -826,29 +853,23 @@ impl GpuFlowNet2Css {
             let l = by_name
                 .get(name)
                 .ok_or_else(|| Error::Invalid(format!("host model has no layer {name}")))?;
-            GpuLayer::new(gpu, spec, &l.weight, l.bias.as_ref())
+            GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
         })?;
         Ok(Self::with_net(gpu, net, before))
     }
 
     fn with_net(gpu: &Gpu, net: FlowNet2Css<GpuLayer>, before: u64) -> Self {
-        let deconv = match std::env::var("DTP_DECONV_KERNEL").as_deref() {
-            Ok("direct") => DeconvAlgo::Direct,
-            _ => DeconvAlgo::RegisterTiled,
-        };
         GpuFlowNet2Css {
             net,
-            algos: Algos {
-                conv: ConvAlgo::for_adapter(gpu),
-                deconv,
-            },
+            algos: Algos::default(),
             workspace: Mutex::new(None),
             weight_bytes: gpu.memory().live_bytes.saturating_sub(before),
         }
     }
 
-    /// Use these kernels instead of the adapter's defaults.
-    pub fn set_algos(&mut self, conv: ConvAlgo, deconv: DeconvAlgo) {
+    /// Run every layer with these kernels instead of each layer's default
+    /// (`ConvAlgo::for_layer`, `DeconvAlgo::for_adapter`); `None` restores it.
+    pub fn set_algos(&mut self, conv: Option<ConvAlgo>, deconv: Option<DeconvAlgo>) {
         self.algos = Algos { conv, deconv };
     }
 
@@ -885,10 +906,30 @@ impl GpuFlowNet2Css {
         self.forward_with_memory(gpu, input).map(|r| r.0)
     }
 
+    /// Run with every dispatch submitted and timed on its own, for finding
+    /// hot spots: the wall time of each, labelled by layer.
+    pub fn forward_profiled(&self, gpu: &Gpu, input: &Tensor) -> Result<(Tensor, Vec<StepTime>)> {
+        let [n, h, w] = check_input(input.shape(), Some(input))?;
+        let (h64, w64) = run_size(h, w);
+        let mut guard = self.workspace.lock().unwrap_or_else(|e| e.into_inner());
+        if guard.as_ref().map(|ws| ws.key) != Some((n, h64, w64)) {
+            *guard = None;
+            *guard = Some(Workspace::new(gpu, n, h64, w64, (h64, w64) != (h, w))?);
+        }
+        let ws = guard.as_ref().expect("just created");
+        let frames = gpu.upload(input)?;
+        let out = gpu.alloc(&[n, 2, h, w])?;
+        let mut pass = gpu.pass();
+        self.record(&mut pass, ws, &frames, &out)?;
+        let (mut y, times) = pass.finish_profiled(&[&out])?;
+        Ok((y.remove(0), times))
+    }
+
     fn record(&self, pass: &mut Pass, ws: &Workspace, frames: &GpuTensor, out: &GpuTensor) -> Result<()> {
         let (n, h64, w64) = ws.key;
         let (h, w) = (frames.shape[3], frames.shape[4]);
         let resized = (h64, w64) != (h, w);
+        pass.set_label("resize frames");
         let src = if resized {
             // [N, 3, 2, H, W] is [N, 6, H, W] with channel c * 2 + f.
             let planes = frames.view(&[n, 6, h, w])?;
@@ -903,6 +944,7 @@ impl GpuFlowNet2Css {
         } else {
             frames
         };
+        pass.set_label("normalize");
         channel_means_into(pass, src, &ws.means)?;
         normalize_into(pass, src, &ws.means, Channels::all(&ws.x), RGB_MAX)?;
         normalize_into(pass, src, &ws.means, Channels::range(&ws.stage, 0, 6), RGB_MAX)?;
@@ -918,16 +960,19 @@ impl GpuFlowNet2Css {
             return self.record_upsample(pass, ws, Filter::Nearest, Channels::all(out));
         }
         self.record_upsample(pass, ws, Filter::Nearest, Channels::all(&ws.flow))?;
+        pass.set_label("resize flow");
         let scale = FlowScale(w as f32 / w64 as f32, h as f32 / h64 as f32);
         resize_into(pass, Channels::all(&ws.flow), Channels::all(out), Filter::Bilinear, scale)
     }
 
     fn record_upsample(&self, pass: &mut Pass, ws: &Workspace, filter: Filter, out: Channels) -> Result<()> {
+        pass.set_label("upsample flow");
         let scale = FlowScale(DIV_FLOW, DIV_FLOW);
         resize_into(pass, Channels::all(&ws.flow2), out, filter, scale)
     }
 
     fn record_stage_input(&self, pass: &mut Pass, ws: &Workspace) -> Result<()> {
+        pass.set_label("warp + norm");
         stage_input_into(
             pass,
             Channels::all(&ws.x),
@@ -948,6 +993,7 @@ impl GpuFlowNet2Css {
         c.conv1.record(pass, Channels::range(&ws.x, 3, 3), all(&ws.c1b), a)?;
         c.conv2.record(pass, all(&ws.c1b), all(&ws.c2b), a)?;
         c.conv3.record(pass, all(&ws.c2b), all(&ws.c3b), a)?;
+        pass.set_label("flownetc.corr");
         correlation_into(
             pass,
             &ws.c3,

@@ -94,6 +94,10 @@ pub enum ConvAlgo {
     Direct,
     RegisterTiled,
     WorkgroupTiled,
+    /// 8 channels x 8 pixels per invocation.
+    Blocked,
+    /// 16 channels x 4 pixels per invocation.
+    BlockedNarrow,
 }
 
 impl ConvAlgo {
@@ -104,10 +108,27 @@ impl ConvAlgo {
             Ok("direct") => return ConvAlgo::Direct,
             Ok("register") => return ConvAlgo::RegisterTiled,
             Ok("workgroup") => return ConvAlgo::WorkgroupTiled,
+            Ok("blocked") => return ConvAlgo::Blocked,
+            Ok("narrow") => return ConvAlgo::BlockedNarrow,
             _ => {}
         }
         match gpu.kind {
             AdapterChoice::Cpu => ConvAlgo::RegisterTiled,
+            AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
+        }
+    }
+
+    /// The kernel for one convolution with `cout` output channels: on CPU
+    /// adapters the register-blocked kernels (8 channels when there are few,
+    /// as in FlowNet's flow predictions, else 16), on GPUs workgroup tiling;
+    /// `DTP_CONV_KERNEL` overrides as for `for_adapter`.
+    pub fn for_layer(gpu: &Gpu, cout: usize) -> ConvAlgo {
+        if std::env::var("DTP_CONV_KERNEL").is_ok() {
+            return Self::for_adapter(gpu);
+        }
+        match gpu.kind {
+            AdapterChoice::Cpu if cout <= 8 => ConvAlgo::Blocked,
+            AdapterChoice::Cpu => ConvAlgo::BlockedNarrow,
             AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
         }
     }
@@ -117,6 +138,8 @@ impl ConvAlgo {
             ConvAlgo::Direct => Kernel::Conv2dDirect,
             ConvAlgo::RegisterTiled => Kernel::Conv2dRegisterTiled,
             ConvAlgo::WorkgroupTiled => Kernel::Conv2dWorkgroupTiled,
+            ConvAlgo::Blocked => Kernel::Conv2dBlocked,
+            ConvAlgo::BlockedNarrow => Kernel::Conv2dBlockedNarrow,
         }
     }
 }
@@ -369,6 +392,16 @@ impl GpuConv2d {
                 pass.gpu(),
                 pixels.div_ceil(WORKGROUP as usize) * self.cout.div_ceil(16),
                 1,
+            )?,
+            ConvAlgo::Blocked => grid_1d(
+                pass.gpu(),
+                g.n * g.ho * g.wo.div_ceil(8) * self.cout.div_ceil(8),
+                WORKGROUP,
+            )?,
+            ConvAlgo::BlockedNarrow => grid_1d(
+                pass.gpu(),
+                g.n * g.ho * g.wo.div_ceil(4) * self.cout.div_ceil(16),
+                WORKGROUP,
             )?,
             // One workgroup per 64 x 64 tile.
             ConvAlgo::WorkgroupTiled => grid_1d(

@@ -4,7 +4,7 @@
 use super::conv2d::{for_each_plane, Channels};
 use super::shape::{dims4, Deconv2dGeom};
 use super::{placeholder, Activation};
-use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
+use crate::engine::{grid_1d, AdapterChoice, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -71,8 +71,12 @@ pub fn deconv2d_ref(
 /// Which GPU deconvolution kernel to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DeconvAlgo {
+    /// One invocation per output element: the reference.
     Direct,
+    /// One pixel per invocation, 16 channels per workgroup (uniform weights).
     RegisterTiled,
+    /// 16 channels x 4 pixels per invocation: fastest on CPU adapters.
+    Blocked,
 }
 
 impl DeconvAlgo {
@@ -80,6 +84,22 @@ impl DeconvAlgo {
         match self {
             DeconvAlgo::Direct => Kernel::Deconv2dDirect,
             DeconvAlgo::RegisterTiled => Kernel::Deconv2dRegisterTiled,
+            DeconvAlgo::Blocked => Kernel::Deconv2dBlocked,
+        }
+    }
+
+    /// Blocked on CPU adapters, register-tiled on GPUs;
+    /// `DTP_DECONV_KERNEL=direct|register|blocked` overrides.
+    pub fn for_adapter(gpu: &Gpu) -> DeconvAlgo {
+        match std::env::var("DTP_DECONV_KERNEL").as_deref() {
+            Ok("direct") => return DeconvAlgo::Direct,
+            Ok("register") => return DeconvAlgo::RegisterTiled,
+            Ok("blocked") => return DeconvAlgo::Blocked,
+            _ => {}
+        }
+        match gpu.kind {
+            AdapterChoice::Cpu => DeconvAlgo::Blocked,
+            AdapterChoice::Gpu => DeconvAlgo::RegisterTiled,
         }
     }
 }
@@ -277,6 +297,11 @@ impl GpuDeconv2d {
                     * g.stride.0
                     * g.stride.1,
                 1,
+            )?,
+            DeconvAlgo::Blocked => grid_1d(
+                pass.gpu(),
+                g.n * qh * qw.div_ceil(4) * g.cout.div_ceil(16) * g.stride.0 * g.stride.1,
+                WORKGROUP,
             )?,
         };
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
