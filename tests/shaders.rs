@@ -64,6 +64,14 @@ fn uniform_structs_match_rust() {
         (Shader::Head, size_of::<cv_head::HeadParams>()),
         (Shader::Hog, size_of::<hog::HogParams>()),
         (Shader::Farneback, size_of::<farneback::FbParams>()),
+        (Shader::Deconv2d, size_of::<deconv2d::Deconv2dParams>()),
+        (
+            Shader::Correlation,
+            size_of::<correlation::CorrelationParams>(),
+        ),
+        (Shader::Warp, size_of::<warp::WarpParams>()),
+        (Shader::Resample, size_of::<resample::ResampleParams>()),
+        (Shader::Normalize, size_of::<normalize::NormalizeParams>()),
     ];
     assert_eq!(
         expected.len(),

@@ -40,14 +40,15 @@ pub enum Command {
     MotEval(moteval::Args),
     /// Detect pedestrians in a video (built-in HOG detector), MOT output.
     Detect(detect::Args),
-    /// Dense optical flow between two images (built-in Farneback method).
-    Flow(flow_farneback::Args),
+    /// Optical flow between two images, as a .flo file (FlowNet2-CSS or Farneback).
+    Flow(flow::Args),
 }
 
 pub mod baselines;
 pub mod bench;
 pub mod dataset;
 pub mod detect;
+pub mod flow;
 pub mod flow_farneback;
 pub mod infer;
 pub mod moteval;
@@ -85,6 +86,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Track(args) => track::run(args, &global),
         Command::MotEval(args) => moteval::run(args, &global),
         Command::Detect(args) => detect::run(args, &global),
-        Command::Flow(args) => flow_farneback::run(args, &global),
+        Command::Flow(args) => flow::run(args, &global),
     }
 }

@@ -2,6 +2,7 @@
 //! tracks into forecasting samples.
 
 pub mod csv;
+pub mod flo;
 pub mod jaad;
 pub mod mot;
 pub mod samples;

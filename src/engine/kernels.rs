@@ -14,10 +14,15 @@ pub enum Shader {
     Head,
     Hog,
     Farneback,
+    Deconv2d,
+    Correlation,
+    Warp,
+    Resample,
+    Normalize,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 11] = [
+    pub const ALL: [Shader; 16] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -29,6 +34,11 @@ impl Shader {
         Shader::Head,
         Shader::Hog,
         Shader::Farneback,
+        Shader::Deconv2d,
+        Shader::Correlation,
+        Shader::Warp,
+        Shader::Resample,
+        Shader::Normalize,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -44,6 +54,11 @@ impl Shader {
             Shader::Head => "head.wgsl",
             Shader::Hog => "hog.wgsl",
             Shader::Farneback => "farneback.wgsl",
+            Shader::Deconv2d => "deconv2d.wgsl",
+            Shader::Correlation => "correlation.wgsl",
+            Shader::Warp => "warp.wgsl",
+            Shader::Resample => "resample.wgsl",
+            Shader::Normalize => "normalize.wgsl",
         }
     }
 
@@ -60,6 +75,11 @@ impl Shader {
             Shader::Head => include_str!("../../shaders/head.wgsl"),
             Shader::Hog => include_str!("../../shaders/hog.wgsl"),
             Shader::Farneback => include_str!("../../shaders/farneback.wgsl"),
+            Shader::Deconv2d => include_str!("../../shaders/deconv2d.wgsl"),
+            Shader::Correlation => include_str!("../../shaders/correlation.wgsl"),
+            Shader::Warp => include_str!("../../shaders/warp.wgsl"),
+            Shader::Resample => include_str!("../../shaders/resample.wgsl"),
+            Shader::Normalize => include_str!("../../shaders/normalize.wgsl"),
         }
     }
 }
@@ -72,6 +92,10 @@ pub enum Kernel {
     Conv2dRegisterTiled,
     /// Workgroup shared-memory tiles: what discrete GPUs want.
     Conv2dWorkgroupTiled,
+    /// 8 channels x 8 pixels per invocation (CPU adapters).
+    Conv2dBlocked,
+    /// 16 channels x 4 pixels per invocation (CPU adapters, narrow maps).
+    Conv2dBlockedNarrow,
     BatchNorm,
     Relu,
     LeakyRelu,
@@ -96,14 +120,31 @@ pub enum Kernel {
     FbUpdateMatrices,
     FbBoxVert,
     FbBoxHorzSolve,
+    /// ConvTranspose2d, one invocation per output element (the reference).
+    Deconv2dDirect,
+    /// ConvTranspose2d split by output phase, 16 channels per workgroup.
+    Deconv2dRegisterTiled,
+    /// ConvTranspose2d split by phase, 16 channels x 4 pixels per invocation.
+    Deconv2dBlocked,
+    Correlation,
+    Warp,
+    ChannelNorm,
+    /// Warp, scaled flow and difference norm: the FlowNetS input.
+    StageInput,
+    ResizeBilinear,
+    UpsampleNearest,
+    ChannelMean,
+    NormalizeFrames,
 }
 
 impl Kernel {
     pub fn shader(self) -> Shader {
         match self {
-            Kernel::Conv2dDirect | Kernel::Conv2dRegisterTiled | Kernel::Conv2dWorkgroupTiled => {
-                Shader::Conv2d
-            }
+            Kernel::Conv2dDirect
+            | Kernel::Conv2dRegisterTiled
+            | Kernel::Conv2dWorkgroupTiled
+            | Kernel::Conv2dBlocked
+            | Kernel::Conv2dBlockedNarrow => Shader::Conv2d,
             Kernel::BatchNorm => Shader::BatchNorm,
             Kernel::Relu | Kernel::LeakyRelu => Shader::Activation,
             Kernel::Add => Shader::Binary,
@@ -123,6 +164,13 @@ impl Kernel {
             | Kernel::FbUpdateMatrices
             | Kernel::FbBoxVert
             | Kernel::FbBoxHorzSolve => Shader::Farneback,
+            Kernel::Deconv2dDirect | Kernel::Deconv2dRegisterTiled | Kernel::Deconv2dBlocked => {
+                Shader::Deconv2d
+            }
+            Kernel::Correlation => Shader::Correlation,
+            Kernel::Warp | Kernel::ChannelNorm | Kernel::StageInput => Shader::Warp,
+            Kernel::ResizeBilinear | Kernel::UpsampleNearest => Shader::Resample,
+            Kernel::ChannelMean | Kernel::NormalizeFrames => Shader::Normalize,
         }
     }
 
@@ -131,6 +179,8 @@ impl Kernel {
             Kernel::Conv2dDirect => "conv2d_direct",
             Kernel::Conv2dRegisterTiled => "conv2d_register_tiled",
             Kernel::Conv2dWorkgroupTiled => "conv2d_workgroup_tiled",
+            Kernel::Conv2dBlocked => "conv2d_blocked",
+            Kernel::Conv2dBlockedNarrow => "conv2d_blocked_narrow",
             Kernel::BatchNorm => "batch_norm",
             Kernel::Relu => "relu",
             Kernel::LeakyRelu => "leaky_relu",
@@ -155,6 +205,17 @@ impl Kernel {
             Kernel::FbUpdateMatrices => "fb_update_matrices",
             Kernel::FbBoxVert => "fb_box_vert",
             Kernel::FbBoxHorzSolve => "fb_box_horz_solve",
+            Kernel::Deconv2dDirect => "deconv2d_direct",
+            Kernel::Deconv2dRegisterTiled => "deconv2d_register_tiled",
+            Kernel::Deconv2dBlocked => "deconv2d_blocked",
+            Kernel::Correlation => "correlation",
+            Kernel::Warp => "warp",
+            Kernel::ChannelNorm => "channel_norm",
+            Kernel::StageInput => "stage_input",
+            Kernel::ResizeBilinear => "resize_bilinear",
+            Kernel::UpsampleNearest => "upsample_nearest",
+            Kernel::ChannelMean => "channel_mean",
+            Kernel::NormalizeFrames => "normalize_frames",
         }
     }
 }
