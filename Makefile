@@ -6,10 +6,9 @@
 setup:
 	./scripts/setup-system.sh
 
-# The main job. Until `dtp demo` (video -> forecasts) lands, it benchmarks
-# the DTP ResNet-18 on generated weights on the default adapter.
+# The main job on the embedded clip: forecasts.csv and rendered frames in demo_out/.
 demo: setup
-	cargo run --release -- bench resnet18 --batch 1 --batch 8
+	cargo run --release -- demo
 
 test: setup
 	cargo test --all-targets

@@ -30,6 +30,10 @@ pub enum Command {
     Infer(infer::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
+    /// Forecast every tracked pedestrian of a video (DTP, CV, CA) as CSV.
+    Forecast(forecast::Args),
+    /// The main job on the embedded clip, offline (see README).
+    Demo(demo::Args),
     /// Evaluate the constant-velocity and constant-acceleration baselines on JAAD.
     Baselines(baselines::Args),
     /// Write the JAAD samples (past, future, CV forecast, target) as CSV.
@@ -47,9 +51,11 @@ pub enum Command {
 pub mod baselines;
 pub mod bench;
 pub mod dataset;
+pub mod demo;
 pub mod detect;
 pub mod flow;
 pub mod flow_farneback;
+pub mod forecast;
 pub mod infer;
 pub mod moteval;
 pub mod protocol;
@@ -81,6 +87,8 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Forecast(args) => forecast::run_cli(args, &global),
+        Command::Demo(args) => demo::run_cli(args, &global),
         Command::Baselines(args) => baselines::run(args, &global),
         Command::Dataset(args) => dataset::run(args, &global),
         Command::Track(args) => track::run(args, &global),

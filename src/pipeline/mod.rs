@@ -3,6 +3,8 @@
 //! CV-corrected head.
 
 pub mod forecaster;
+pub mod render;
+pub mod run;
 pub mod timebase;
 
 pub use forecaster::{Forecast, Forecaster, ForecasterConfig};
