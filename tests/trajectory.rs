@@ -351,6 +351,11 @@ fn gaps_split_tracks() {
     assert_eq!(count(&small(75.0)), 0);
     assert_eq!(count(&small(76.0)), 7);
 
+    // Boxes out of order give the same samples.
+    let mut t = dense_track(0..=60, walking_box);
+    t.boxes.reverse();
+    assert_eq!(count(&t), 7);
+
     // Exactly 25 steps: one sample; 24: none.
     assert_eq!(count(&dense_track(0..=48, walking_box)), 1);
     assert_eq!(count(&dense_track(0..=47, walking_box)), 0);

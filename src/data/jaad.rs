@@ -90,7 +90,10 @@ impl Ctx<'_, '_> {
         text.parse::<u32>().map_err(|_| {
             self.err_node(
                 c,
-                format!("<{name}>: expected a non-negative integer, found {text:?}"),
+                format!(
+                    "<{name}>: expected a non-negative integer, found {:?}",
+                    short(text)
+                ),
             )
         })
     }
@@ -111,7 +114,10 @@ impl Ctx<'_, '_> {
             Ok(x) if x.is_finite() => Ok(x),
             _ => Err(self.err(
                 pos,
-                format!("attribute `{name}`: expected a finite number, found {v:?}"),
+                format!(
+                    "attribute `{name}`: expected a finite number, found {:?}",
+                    short(v)
+                ),
             )),
         }
     }
@@ -121,7 +127,10 @@ impl Ctx<'_, '_> {
         v.trim().parse::<u32>().map_err(|_| {
             self.err(
                 pos,
-                format!("attribute `{name}`: expected a non-negative integer, found {v:?}"),
+                format!(
+                    "attribute `{name}`: expected a non-negative integer, found {:?}",
+                    short(v)
+                ),
             )
         })
     }
@@ -133,9 +142,18 @@ impl Ctx<'_, '_> {
             "1" => Ok(true),
             _ => Err(self.err(
                 pos,
-                format!("attribute `{name}`: expected 0 or 1, found {v:?}"),
+                format!("attribute `{name}`: expected 0 or 1, found {:?}", short(v)),
             )),
         }
+    }
+}
+
+/// A value quoted in an error, cut so a runaway attribute stays readable.
+fn short(v: &str) -> String {
+    const MAX: usize = 40;
+    match v.char_indices().nth(MAX) {
+        Some((i, _)) => format!("{}...", &v[..i]),
+        None => v.to_string(),
     }
 }
 

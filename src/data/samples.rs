@@ -142,9 +142,6 @@ pub fn resample_track(track: &Track, source: &Source, params: &SampleParams) -> 
                 continue;
             }
             let Ok(step) = u32::try_from(k) else { continue };
-            if out.last().is_some_and(|s| s.step >= step) {
-                continue;
-            }
             out.push(Step {
                 step,
                 frame: b.frame,
@@ -152,11 +149,15 @@ pub fn resample_track(track: &Track, source: &Source, params: &SampleParams) -> 
             });
         }
     }
+    // Boxes come sorted by frame from the readers; a hand-made track might
+    // not, and two boxes at one frame keep the first.
+    out.sort_by_key(|s| s.step);
+    out.dedup_by_key(|s| s.step);
     out
 }
 
-/// Samples of one resampled track: one at every step t whose steps
-/// t-9..=t+15 are all present.
+/// Samples of one resampled track (steps sorted, as `resample_track` gives
+/// them): one at every step t whose steps t-9..=t+15 are all present.
 pub fn samples_from_steps(steps: &[Step], video: u32, track: u32, out: &mut Vec<Sample>) {
     let mut start = 0;
     while start < steps.len() {
