@@ -121,15 +121,19 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
         .fold
         .map(|k| format!(", fold {k}"))
         .unwrap_or_default();
+    let plural = |n: usize, what: &str| format!("{n} {what}{}", if n == 1 { "" } else { "s" });
     println!(
-        "JAAD {}{fold}: {} ({} videos, {} tracks labelled {}); CV K={}, CA velocity {:?}",
+        "JAAD {}{fold} ({}): {}, {} labelled {}; CV K={}, CA velocity {}",
         report.split,
         loaded.subset.describe(),
-        report.videos,
-        report.tracks,
+        plural(report.videos, "video"),
+        plural(report.tracks, "track"),
         args.protocol.labels.join(","),
         cv.steps(),
-        args.ca_velocity,
+        match args.ca_velocity {
+            CaVelocityArg::Last => "last",
+            CaVelocityArg::Mean => "mean",
+        },
     );
     println!(
         "{:<8}{:>9}{:>11}{:>9}{:>9}{:>9}",

@@ -36,7 +36,7 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
     write_samples_csv(BufWriter::new(file), &loaded.samples, names, &loaded.cv)
         .map_err(|e| Error::io(&args.out, e))?;
     eprintln!(
-        "{}: {} samples from {} videos ({} tracks)",
+        "{}: {} samples, {} video(s), {} track(s)",
         args.out.display(),
         loaded.samples.len(),
         loaded.videos.len(),
