@@ -1,8 +1,10 @@
 //! CV, CA, the CV-correction head, the metrics and the sample builder
 //! against hand-computed values.
 
+use dtp::data::mot::{read_mot, write_mot, MotRecord};
 use dtp::data::samples::{
-    build_samples, frame_of_step, resample_track, tracks_from_observations, SampleParams, Source,
+    build_samples, frame_of_step, resample_track, tracks_from_mot, tracks_from_observations,
+    SampleParams, Source,
 };
 use dtp::trajectory::head::CvHead;
 use dtp::trajectory::metrics::evaluate;
@@ -439,4 +441,49 @@ fn observations_become_tracks() {
     assert_eq!(samples.len(), 7);
     // Step 9 is 0-based frame 18, MOT frame 19: x = 38 + 20 = 58.
     assert_eq!(samples[0].current(), Vec2::new(58.0, 160.0));
+}
+
+#[test]
+fn mot_files_feed_the_same_builder() {
+    // A tracker's output at 25 fps, 1920x1080: one walker over 2.4 s
+    // (frames 1..=60), one detection line (id -1) that is not a track.
+    let mut records: Vec<MotRecord> = (1..=60)
+        .map(|f| MotRecord {
+            frame: f,
+            id: 3,
+            x: 900.0 + 3.0 * f as f32,
+            y: 400.0,
+            w: 60.0,
+            h: 150.0,
+            conf: 1.0,
+        })
+        .collect();
+    records.push(MotRecord {
+        frame: 5,
+        id: -1,
+        x: 0.0,
+        y: 0.0,
+        w: 10.0,
+        h: 10.0,
+        conf: 0.4,
+    });
+    let path = std::env::temp_dir().join(format!("dtp-traj-{}-tracks.txt", std::process::id()));
+    write_mot(&path, &records).unwrap();
+    let back = read_mot(&path).unwrap();
+    let _ = std::fs::remove_file(&path);
+    let tracks = tracks_from_mot(&back, "pedestrian").unwrap();
+    assert_eq!(tracks.len(), 1);
+    assert_eq!(tracks[0].id, "3");
+    let src = Source::new(25.0, 1920, 1080);
+    let samples = build_samples(&tracks, &src, &SampleParams::default(), 0).unwrap();
+    // 0-based frames 0..=59 cover steps 0..=35 (frame round(5k/3) <= 59):
+    // 36 steps, 12 samples.
+    assert_eq!(samples.len(), 12);
+    // Step 9 is 0-based frame 15, MOT frame 16: x1 = 948 -> 632, centroid
+    // 632 + 20 at 1280 px; y (400 + 550) / 2 * 2/3.
+    let c = samples[0].current();
+    assert!(
+        (c.x - 652.0).abs() < 1e-3 && (c.y - 316.666_66).abs() < 1e-3,
+        "{c}"
+    );
 }

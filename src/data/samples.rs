@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use super::mot::MotRecord;
 use crate::error::{Error, Result};
 use crate::trajectory::{BBox, Sample, Track, TrackBox, PAST, WINDOW};
 
@@ -261,4 +262,18 @@ pub fn tracks_from_observations(
         });
     }
     Ok(tracks)
+}
+
+/// Tracks from the records of a MOTChallenge track file (`data::mot`):
+/// 1-based frames, boxes from top-left corner and size. Records with a
+/// negative id are detections, which belong to no track, and are left out.
+pub fn tracks_from_mot(records: &[MotRecord], label: &str) -> Result<Vec<Track>> {
+    tracks_from_observations(
+        records
+            .iter()
+            .filter(|r| r.id >= 0)
+            .map(|r| (r.frame, r.id, BBox::from_xywh(r.x, r.y, r.w, r.h))),
+        1,
+        label,
+    )
 }
