@@ -52,6 +52,15 @@ pub enum Error {
     #[error("gpu: {0}")]
     Gpu(String),
 
+    /// A video that cannot be opened or decoded; `frame` is the 0-based index
+    /// of the frame being decoded when the failure happened.
+    #[error("{}{}: {msg}", path.display(), frame.map(|f| format!(" (frame {f})")).unwrap_or_default())]
+    Video {
+        path: PathBuf,
+        frame: Option<usize>,
+        msg: String,
+    },
+
     #[error("{0}")]
     Invalid(String),
 }
@@ -101,6 +110,14 @@ impl Error {
         Error::Tensor {
             path: path.into(),
             tensor: tensor.into(),
+            msg: msg.into(),
+        }
+    }
+
+    pub fn video(path: impl Into<PathBuf>, frame: Option<usize>, msg: impl Into<String>) -> Self {
+        Error::Video {
+            path: path.into(),
+            frame,
             msg: msg.into(),
         }
     }

@@ -3,8 +3,10 @@
 pub mod annotate;
 pub mod cli;
 pub mod data;
+pub mod detect;
 pub mod engine;
 pub mod error;
+pub mod flow;
 pub mod models;
 pub mod ops;
 pub mod pipeline;

@@ -62,6 +62,8 @@ fn uniform_structs_match_rust() {
         (Shader::Matmul, size_of::<matmul::MatmulParams>()),
         (Shader::Crop, size_of::<crop::CropParams>()),
         (Shader::Head, size_of::<cv_head::HeadParams>()),
+        (Shader::Hog, size_of::<hog::HogParams>()),
+        (Shader::Farneback, size_of::<farneback::FbParams>()),
     ];
     assert_eq!(
         expected.len(),

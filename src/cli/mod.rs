@@ -38,11 +38,17 @@ pub enum Command {
     Track(track::Args),
     /// MOTA, IDF1 and ID switches of a track file against ground truth.
     MotEval(moteval::Args),
+    /// Detect pedestrians in a video (built-in HOG detector), MOT output.
+    Detect(detect::Args),
+    /// Dense optical flow between two images (built-in Farneback method).
+    Flow(flow_farneback::Args),
 }
 
 pub mod baselines;
 pub mod bench;
 pub mod dataset;
+pub mod detect;
+pub mod flow_farneback;
 pub mod infer;
 pub mod moteval;
 pub mod protocol;
@@ -78,5 +84,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Dataset(args) => dataset::run(args, &global),
         Command::Track(args) => track::run(args, &global),
         Command::MotEval(args) => moteval::run(args, &global),
+        Command::Detect(args) => detect::run(args, &global),
+        Command::Flow(args) => flow_farneback::run(args, &global),
     }
 }

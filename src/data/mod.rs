@@ -6,3 +6,4 @@ pub mod jaad;
 pub mod mot;
 pub mod samples;
 pub mod splits;
+pub mod video;

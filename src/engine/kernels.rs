@@ -12,10 +12,12 @@ pub enum Shader {
     Matmul,
     Crop,
     Head,
+    Hog,
+    Farneback,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 9] = [
+    pub const ALL: [Shader; 11] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -25,6 +27,8 @@ impl Shader {
         Shader::Matmul,
         Shader::Crop,
         Shader::Head,
+        Shader::Hog,
+        Shader::Farneback,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -38,6 +42,8 @@ impl Shader {
             Shader::Matmul => "matmul.wgsl",
             Shader::Crop => "crop.wgsl",
             Shader::Head => "head.wgsl",
+            Shader::Hog => "hog.wgsl",
+            Shader::Farneback => "farneback.wgsl",
         }
     }
 
@@ -52,6 +58,8 @@ impl Shader {
             Shader::Matmul => include_str!("../../shaders/matmul.wgsl"),
             Shader::Crop => include_str!("../../shaders/crop.wgsl"),
             Shader::Head => include_str!("../../shaders/head.wgsl"),
+            Shader::Hog => include_str!("../../shaders/hog.wgsl"),
+            Shader::Farneback => include_str!("../../shaders/farneback.wgsl"),
         }
     }
 }
@@ -76,6 +84,18 @@ pub enum Kernel {
     CropFlow,
     AssembleStacks,
     CvHead,
+    HogResize,
+    HogGradient,
+    HogBlocks,
+    HogScores,
+    FbBlurHorz,
+    FbBlurVert,
+    FbResize,
+    FbPolyVert,
+    FbPolyHorz,
+    FbUpdateMatrices,
+    FbBoxVert,
+    FbBoxHorzSolve,
 }
 
 impl Kernel {
@@ -92,6 +112,17 @@ impl Kernel {
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
             Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
             Kernel::CvHead => Shader::Head,
+            Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks | Kernel::HogScores => {
+                Shader::Hog
+            }
+            Kernel::FbBlurHorz
+            | Kernel::FbBlurVert
+            | Kernel::FbResize
+            | Kernel::FbPolyVert
+            | Kernel::FbPolyHorz
+            | Kernel::FbUpdateMatrices
+            | Kernel::FbBoxVert
+            | Kernel::FbBoxHorzSolve => Shader::Farneback,
         }
     }
 
@@ -112,6 +143,18 @@ impl Kernel {
             Kernel::CropFlow => "crop_flow",
             Kernel::AssembleStacks => "assemble_stacks",
             Kernel::CvHead => "cv_head",
+            Kernel::HogResize => "hog_resize",
+            Kernel::HogGradient => "hog_gradient",
+            Kernel::HogBlocks => "hog_blocks",
+            Kernel::HogScores => "hog_scores",
+            Kernel::FbBlurHorz => "fb_blur_horz",
+            Kernel::FbBlurVert => "fb_blur_vert",
+            Kernel::FbResize => "fb_resize",
+            Kernel::FbPolyVert => "fb_poly_vert",
+            Kernel::FbPolyHorz => "fb_poly_horz",
+            Kernel::FbUpdateMatrices => "fb_update_matrices",
+            Kernel::FbBoxVert => "fb_box_vert",
+            Kernel::FbBoxHorzSolve => "fb_box_horz_solve",
         }
     }
 }

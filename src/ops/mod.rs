@@ -7,6 +7,8 @@ pub mod batch_norm;
 pub mod conv2d;
 pub mod crop;
 pub mod cv_head;
+pub mod farneback;
+pub mod hog;
 pub mod linear;
 pub mod matmul;
 pub mod pool;
@@ -17,6 +19,23 @@ pub use conv2d::{ConvAlgo, GpuConv2d};
 
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
 use crate::error::Result;
+
+/// Where a whole algorithm (HOG detection, Farneback flow) runs: the WGSL
+/// kernels on a device, or their plain-Rust references.
+#[derive(Clone, Copy)]
+pub enum Backend<'g> {
+    Gpu(&'g Gpu),
+    Cpu,
+}
+
+impl std::fmt::Debug for Backend<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Backend::Gpu(g) => write!(f, "Gpu({})", g.adapter_name()),
+            Backend::Cpu => write!(f, "Cpu"),
+        }
+    }
+}
 
 /// Record a one-invocation-per-element kernel over `n` elements.
 pub(crate) fn dispatch_linear<P: bytemuck::Pod>(

@@ -1,0 +1,168 @@
+//! `dtp detect --video V [--frames N] -o det.txt [--render DIR]`: pedestrian
+//! detection on a video, written as MOTChallenge detections
+//! (`frame,-1,x,y,w,h,score,-1,-1,-1`, frames 1-based).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use image::{Rgb, RgbImage};
+
+use crate::cli::Global;
+use crate::data::video::VideoReader;
+use crate::detect::{Detection, HogDetector, HogParams};
+use crate::error::{Error, Result};
+use crate::ops::Backend;
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Detector {
+    /// HOG + linear SVM (OpenCV's default people detector), no weights needed.
+    #[value(alias = "hog")]
+    Builtin,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendArg {
+    Gpu,
+    Cpu,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Input video (anything FFmpeg decodes).
+    #[arg(long)]
+    pub video: PathBuf,
+    /// Only the first N frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Output detections, MOTChallenge format.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Also write each frame with its boxes drawn, as DIR/000001.png, ...
+    #[arg(long)]
+    pub render: Option<PathBuf>,
+    /// Which detector.
+    #[arg(long, value_enum, default_value = "builtin")]
+    pub detector: Detector,
+    /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub backend: BackendArg,
+    /// SVM score a window needs to count as a hit.
+    #[arg(long, default_value_t = 0.0)]
+    pub hit_threshold: f64,
+    /// Pyramid scale step.
+    #[arg(long, default_value_t = 1.05)]
+    pub scale: f64,
+    /// Keep groups of more than this many overlapping windows.
+    #[arg(long, default_value_t = 2)]
+    pub group_threshold: usize,
+}
+
+/// One MOTChallenge detection line (the integrator will move this to
+/// `data::mot`).
+fn mot_line(frame: usize, d: &Detection) -> String {
+    format!(
+        "{frame},-1,{},{},{},{},{:.4},-1,-1,-1",
+        d.x, d.y, d.w, d.h, d.score
+    )
+}
+
+/// Draw 2-pixel green boxes.
+pub fn draw_detections(img: &mut RgbImage, dets: &[Detection]) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let green = Rgb([0u8, 255, 0]);
+    let mut put = |x: i64, y: i64| {
+        if x >= 0 && y >= 0 && x < w && y < h {
+            img.put_pixel(x as u32, y as u32, green);
+        }
+    };
+    for d in dets {
+        let (x1, y1) = (d.x.round() as i64, d.y.round() as i64);
+        let (x2, y2) = ((d.x + d.w).round() as i64 - 1, (d.y + d.h).round() as i64 - 1);
+        for t in 0..2 {
+            for x in x1..=x2 {
+                put(x, y1 + t);
+                put(x, y2 - t);
+            }
+            for y in y1..=y2 {
+                put(x1 + t, y);
+                put(x2 - t, y);
+            }
+        }
+    }
+}
+
+pub fn run(args: Args, global: &Global) -> Result<()> {
+    if args.frames == Some(0) {
+        return Err(Error::Invalid("--frames must be at least 1".into()));
+    }
+    let params = HogParams {
+        hit_threshold: args.hit_threshold,
+        scale: args.scale,
+        group_threshold: args.group_threshold,
+        ..HogParams::default()
+    };
+    let gpu = match args.backend {
+        BackendArg::Gpu => Some(global.gpu()?),
+        BackendArg::Cpu => None,
+    };
+    let backend = gpu.as_ref().map_or(Backend::Cpu, Backend::Gpu);
+    let Detector::Builtin = args.detector;
+    let detector = HogDetector::new(backend, params)?;
+    if let Some(dir) = &args.render {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    let mut video = VideoReader::open(&args.video)?;
+    let limit = args.frames.unwrap_or(usize::MAX);
+    let mut lines = Vec::new();
+    let mut times = Vec::new();
+    let mut count = 0usize;
+    while times.len() < limit {
+        let Some(frame) = video.next_frame()? else {
+            break;
+        };
+        let t = Instant::now();
+        let dets = detector.detect(&frame.image).map_err(|e| {
+            Error::video(&args.video, Some(frame.index), format!("detection failed: {e}"))
+        })?;
+        times.push(t.elapsed().as_secs_f64());
+        count += dets.len();
+        lines.extend(dets.iter().map(|d| mot_line(frame.index + 1, d)));
+        if let Some(dir) = &args.render {
+            let mut img = frame.image;
+            draw_detections(&mut img, &dets);
+            let path = dir.join(format!("{:06}.png", frame.index + 1));
+            img.save(&path)
+                .map_err(|e| Error::file(&path, format!("cannot write image: {e}")))?;
+        }
+    }
+    if times.is_empty() {
+        return Err(Error::video(&args.video, None, "the video has no frames"));
+    }
+    write_lines(&args.output, &lines)?;
+    let mean = times.iter().sum::<f64>() / times.len() as f64;
+    // The first frame also compiles pipelines and allocates; report the rest
+    // separately when there are any.
+    let steady = if times.len() > 1 {
+        times[1..].iter().sum::<f64>() / (times.len() - 1) as f64
+    } else {
+        mean
+    };
+    eprintln!(
+        "{} frames, {count} detections, {:.1} ms/frame ({:.1} ms/frame after the first) on {}; wrote {}",
+        times.len(),
+        mean * 1e3,
+        steady * 1e3,
+        gpu.as_ref().map_or("the CPU reference".to_string(), |g| g.adapter_name()),
+        args.output.display()
+    );
+    Ok(())
+}
+
+fn write_lines(path: &Path, lines: &[String]) -> Result<()> {
+    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+    for l in lines {
+        writeln!(f, "{l}").map_err(|e| Error::io(path, e))?;
+    }
+    Ok(())
+}

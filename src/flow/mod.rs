@@ -1,0 +1,91 @@
+//! Dense optical flow. `farneback` is the built-in, weights-free method
+//! (OpenCV's calcOpticalFlowFarneback in WGSL); FlowNet2-CSS (weights) is the
+//! learned one. `FlowBackend` is the `--flow` choice the commands share.
+
+pub mod farneback;
+pub mod flo_io;
+pub mod viz;
+
+use std::path::PathBuf;
+use std::str::FromStr;
+
+use crate::error::{Error, Result};
+
+pub use farneback::{farneback, gray_from_rgb, Farneback, FarnebackParams};
+
+/// A dense flow field: per pixel (u, v), row-major, interleaved.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FlowField {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl FlowField {
+    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<FlowField> {
+        if data.len() != width * height * 2 {
+            return Err(Error::Invalid(format!(
+                "a {width}x{height} flow field needs {} values, got {}",
+                width * height * 2,
+                data.len()
+            )));
+        }
+        Ok(FlowField {
+            width,
+            height,
+            data,
+        })
+    }
+
+    pub fn zeros(width: usize, height: usize) -> FlowField {
+        FlowField {
+            width,
+            height,
+            data: vec![0.0; width * height * 2],
+        }
+    }
+
+    /// (u, v) at pixel (x, y).
+    pub fn at(&self, x: usize, y: usize) -> (f32, f32) {
+        let i = (y * self.width + x) * 2;
+        (self.data[i], self.data[i + 1])
+    }
+}
+
+/// Which flow method a command uses: `farneback` (built in, no weights) or
+/// `flownet2css:W.safetensors` (the learned network and its weights).
+#[derive(Clone, Debug, PartialEq)]
+pub enum FlowBackend {
+    Farneback,
+    FlowNet2Css { weights: PathBuf },
+}
+
+impl FromStr for FlowBackend {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s.split_once(':') {
+            None if s.eq_ignore_ascii_case("farneback") => Ok(FlowBackend::Farneback),
+            Some((m, w)) if m.eq_ignore_ascii_case("flownet2css") && !w.is_empty() => {
+                Ok(FlowBackend::FlowNet2Css {
+                    weights: PathBuf::from(w),
+                })
+            }
+            Some((m, _)) if m.eq_ignore_ascii_case("flownet2css") => Err(Error::Invalid(
+                "flownet2css needs its weights: --flow flownet2css:W.safetensors".into(),
+            )),
+            _ => Err(Error::Invalid(format!(
+                "unknown flow method `{s}`: expected farneback or flownet2css:W.safetensors"
+            ))),
+        }
+    }
+}
+
+impl std::fmt::Display for FlowBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FlowBackend::Farneback => write!(f, "farneback"),
+            FlowBackend::FlowNet2Css { weights } => write!(f, "flownet2css:{}", weights.display()),
+        }
+    }
+}

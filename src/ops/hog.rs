@@ -1,0 +1,565 @@
+//! HOG kernels (Dalal-Triggs as computed by OpenCV's `HOGDescriptor`, see
+//! `../shared/data/hog/README.md`): the bit-exact pyramid resize, gradients,
+//! block histograms with L2-Hys normalisation, and linear-SVM window scores.
+//! Each GPU launcher sits beside its CPU reference; both do the same float
+//! operations in the same order as OpenCV where the order matters.
+//!
+//! Images are `[H, W, 3]` f32 tensors holding 0..255 in RGB order. OpenCV
+//! works in BGR, which only matters for its channel tie-break, handled here.
+
+use image::RgbImage;
+
+use super::dispatch_linear;
+use crate::engine::{GpuTensor, Kernel, Pass};
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+pub const NBINS: usize = 9;
+pub const CELL: usize = 8;
+pub const BLOCK: usize = 16;
+pub const BLOCK_STRIDE: usize = 8;
+pub const BLOCK_HIST: usize = 4 * NBINS;
+pub const WIN_W: usize = 64;
+pub const WIN_H: usize = 128;
+/// Blocks per window along x and y.
+pub const WIN_BLOCKS_X: usize = (WIN_W - BLOCK) / BLOCK_STRIDE + 1;
+pub const WIN_BLOCKS_Y: usize = (WIN_H - BLOCK) / BLOCK_STRIDE + 1;
+pub const DESCRIPTOR_LEN: usize = WIN_BLOCKS_X * WIN_BLOCKS_Y * BLOCK_HIST;
+
+// Offsets into the constant table shared by the gradient and block kernels.
+const LUT: usize = 0;
+const GAUSS: usize = 256;
+const ATAN: usize = 512;
+pub const TABLE_LEN: usize = ATAN + 8;
+
+/// OpenCV's polynomial atan constants (degrees), rounded to f32 as OpenCV does.
+fn atan_consts() -> [f32; 4] {
+    let k = (180.0 / std::f64::consts::PI) as f32;
+    [
+        0.999_787_841_279_480_7_f32 * k,
+        -0.325_808_397_464_097_5_f32 * k,
+        0.155_578_651_846_328_1_f32 * k,
+        -0.044_326_555_547_921_28_f32 * k,
+    ]
+}
+
+/// The constants both backends read: sqrt gamma table, the block's Gaussian
+/// weights (sigma 4, centre 8), the atan polynomial, degree-to-radian and
+/// radian-to-bin scales, and the atan epsilon. Computed here in f32 exactly as
+/// OpenCV computes them, so the GPU does not depend on its own `exp`/`sqrt`.
+pub fn tables() -> Vec<f32> {
+    let mut t = vec![0f32; TABLE_LEN];
+    for (i, v) in t[LUT..LUT + 256].iter_mut().enumerate() {
+        *v = (i as f32).sqrt();
+    }
+    let sigma = 4.0f32;
+    let scale = 1.0f32 / (sigma * sigma * 2.0);
+    for i in 0..BLOCK {
+        for j in 0..BLOCK {
+            let di = (i as f32 - 8.0) * (i as f32 - 8.0);
+            let dj = (j as f32 - 8.0) * (j as f32 - 8.0);
+            t[GAUSS + i * BLOCK + j] = (-(di + dj) * scale).exp();
+        }
+    }
+    let p = atan_consts();
+    t[ATAN..ATAN + 4].copy_from_slice(&p);
+    t[ATAN + 4] = (std::f64::consts::PI / 180.0) as f32;
+    t[ATAN + 5] = (NBINS as f64 / std::f64::consts::PI) as f32;
+    t[ATAN + 6] = f64::EPSILON as f32;
+    t
+}
+
+/// `cv::cartToPolar`'s angle in radians: the vectorised polynomial atan2.
+fn fast_atan(y: f32, x: f32, t: &[f32]) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let c = ax.min(ay) / (ax.max(ay) + t[ATAN + 6]);
+    let cc = c * c;
+    let mut a = cc
+        .mul_add(t[ATAN + 3], t[ATAN + 2])
+        .mul_add(cc, t[ATAN + 1])
+        .mul_add(cc, t[ATAN])
+        * c;
+    if ax < ay {
+        a = 90.0 - a;
+    }
+    if x < 0.0 {
+        a = 180.0 - a;
+    }
+    if y < 0.0 {
+        a = 360.0 - a;
+    }
+    a * t[ATAN + 4]
+}
+
+/// An RGB image as the `[H, W, 3]` f32 tensor the kernels read.
+pub fn image_tensor(img: &RgbImage) -> Tensor {
+    let (w, h) = img.dimensions();
+    Tensor::new(
+        vec![h as usize, w as usize, 3],
+        img.as_raw().iter().map(|&v| v as f32).collect(),
+    )
+    .expect("w*h*3 values")
+}
+
+fn dims3(op: &'static str, shape: &[usize], c: usize) -> Result<(usize, usize)> {
+    match shape {
+        [h, w, cc] if *cc == c => Ok((*h, *w)),
+        _ => Err(Error::op(
+            op,
+            format!("expected an [H, W, {c}] tensor, got {shape:?}"),
+        )),
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Resize (cv::resize with INTER_LINEAR_EXACT on 8-bit images)
+
+/// Per destination index along one axis: the two source indices and the
+/// 8-bit weight `w` of the second (the first gets 256 - w). OpenCV computes
+/// the position in IEEE doubles as `(d + 0.5) / (dst/src) - 0.5`, rounds the
+/// fraction to 1/256 half-to-even, and clamps to the edge pixels.
+pub fn linear_exact_coeffs(src: usize, dst: usize) -> Vec<[u32; 3]> {
+    let scale = 1.0 / (dst as f64 / src as f64);
+    (0..dst)
+        .map(|d| {
+            let f = scale * (d as f64 + 0.5) - 0.5;
+            let i = f.floor();
+            let ii = i as i64;
+            if ii < 0 || src < 2 {
+                [0, 0, 0]
+            } else if ii >= src as i64 - 1 {
+                [src as u32 - 1, src as u32 - 1, 0]
+            } else {
+                let w = ((f - i) * 256.0).round_ties_even() as u32;
+                [ii as u32, ii as u32 + 1, w]
+            }
+        })
+        .collect()
+}
+
+/// The coefficient table the GPU resize reads: x entries then y entries,
+/// three f32 each (exact small integers).
+pub fn resize_table(src_w: usize, src_h: usize, dst_w: usize, dst_h: usize) -> Vec<f32> {
+    linear_exact_coeffs(src_w, dst_w)
+        .into_iter()
+        .chain(linear_exact_coeffs(src_h, dst_h))
+        .flat_map(|c| c.map(|v| v as f32))
+        .collect()
+}
+
+fn check_resize(sw: usize, sh: usize, dw: usize, dh: usize) -> Result<()> {
+    if sw == 0 || sh == 0 || dw == 0 || dh == 0 {
+        return Err(Error::op(
+            "hog_resize",
+            format!("cannot resize {sw}x{sh} to {dw}x{dh}"),
+        ));
+    }
+    Ok(())
+}
+
+/// CPU reference: OpenCV's bit-exact bilinear resize of an 8-bit RGB image
+/// (horizontal pass first, then vertical, `(v + 2^15) >> 16`).
+pub fn resize_linear_exact_ref(img: &RgbImage, dw: usize, dh: usize) -> Result<RgbImage> {
+    let (sw, sh) = (img.width() as usize, img.height() as usize);
+    check_resize(sw, sh, dw, dh)?;
+    let cx = linear_exact_coeffs(sw, dw);
+    let cy = linear_exact_coeffs(sh, dh);
+    let src = img.as_raw();
+    let hrow = |y: usize, x: usize, c: usize| -> u32 {
+        let [x0, x1, w] = cx[x];
+        src[(y * sw + x0 as usize) * 3 + c] as u32 * (256 - w)
+            + src[(y * sw + x1 as usize) * 3 + c] as u32 * w
+    };
+    let mut out = vec![0u8; dw * dh * 3];
+    for (y, &[y0, y1, wy]) in cy.iter().enumerate() {
+        for x in 0..dw {
+            for c in 0..3 {
+                let v = hrow(y0 as usize, x, c) * (256 - wy) + hrow(y1 as usize, x, c) * wy;
+                out[(y * dw + x) * 3 + c] = ((v + (1 << 15)) >> 16) as u8;
+            }
+        }
+    }
+    Ok(RgbImage::from_raw(dw as u32, dh as u32, out).expect("sized above"))
+}
+
+/// Mirrors `HogParams` in shaders/hog.wgsl; one struct for all HOG kernels.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct HogParams {
+    pub src_w: u32,
+    pub src_h: u32,
+    pub w: u32,
+    pub h: u32,
+    pub nbx: u32,
+    pub nby: u32,
+    pub nwx: u32,
+    pub nwy: u32,
+    pub out_offset: u32,
+    pub _pad: [u32; 3],
+}
+
+/// GPU resize of `src` ([H, W, 3]) to `dw` x `dh`; `table` is `resize_table`.
+pub fn resize_linear_exact(
+    pass: &mut Pass,
+    src: &GpuTensor,
+    table: &GpuTensor,
+    dw: usize,
+    dh: usize,
+) -> Result<GpuTensor> {
+    let (sh, sw) = dims3("hog_resize", &src.shape, 3)?;
+    check_resize(sw, sh, dw, dh)?;
+    if table.len() != (dw + dh) * 3 {
+        return Err(Error::op(
+            "hog_resize",
+            format!(
+                "coefficient table has {} values, {dw}x{dh} needs {}",
+                table.len(),
+                (dw + dh) * 3
+            ),
+        ));
+    }
+    let out = pass.gpu().alloc(&[dh, dw, 3])?;
+    resize_into(pass, src, table, &out)?;
+    Ok(out)
+}
+
+/// Like `resize_linear_exact`, into an existing `[dh, dw, 3]` tensor.
+pub fn resize_into(
+    pass: &mut Pass,
+    src: &GpuTensor,
+    table: &GpuTensor,
+    out: &GpuTensor,
+) -> Result<()> {
+    let (sh, sw) = dims3("hog_resize", &src.shape, 3)?;
+    let (dh, dw) = dims3("hog_resize", &out.shape, 3)?;
+    let params = HogParams {
+        src_w: sw as u32,
+        src_h: sh as u32,
+        w: dw as u32,
+        h: dh as u32,
+        ..Default::default()
+    };
+    dispatch_linear(pass, Kernel::HogResize, &params, &[out, src, table], dw * dh)
+}
+
+// ---------------------------------------------------------------------------
+// Gradient
+
+fn reflect101(i: isize, n: usize) -> usize {
+    if n == 1 {
+        return 0;
+    }
+    let n = n as isize;
+    let mut i = i;
+    while i < 0 || i >= n {
+        i = if i < 0 { -i } else { 2 * n - 2 - i };
+    }
+    i as usize
+}
+
+/// CPU reference of `HOGDescriptor::computeGradient` with gamma correction
+/// and no padding: per pixel `[mag*(1-frac), mag*frac, bin0]` in an
+/// `[H, W, 3]` tensor (the second bin is `bin0 + 1` modulo 9).
+pub fn gradient_ref(img: &RgbImage) -> Result<Tensor> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w < 2 || h < 2 {
+        return Err(Error::op(
+            "hog_gradient",
+            format!("image of {w}x{h} is too small for central differences"),
+        ));
+    }
+    let t = tables();
+    let src = img.as_raw();
+    let px = |x: usize, y: usize, c: usize| t[LUT + src[(y * w + x) * 3 + c] as usize];
+    // OpenCV's SIMD loop covers x < 4*floor(w/4); the scalar tail breaks ties
+    // the other way (see README step 2).
+    let simd_end = w / 4 * 4;
+    let mut out = vec![0f32; w * h * 3];
+    for y in 0..h {
+        let (ym, yp) = (reflect101(y as isize - 1, h), reflect101(y as isize + 1, h));
+        for x in 0..w {
+            let (xm, xp) = (reflect101(x as isize - 1, w), reflect101(x as isize + 1, w));
+            // Channels in OpenCV's BGR order: rgb index 2, 1, 0.
+            let d = |c: usize| {
+                let dx = px(xp, y, c) - px(xm, y, c);
+                let dy = px(x, yp, c) - px(x, ym, c);
+                (dx, dy, dx * dx + dy * dy)
+            };
+            let (b, g, r) = (d(2), d(1), d(0));
+            let (dx, dy) = if x < simd_end {
+                let gr = if r.2 > g.2 { r } else { g };
+                let best = if r.2.max(g.2) > b.2 { gr } else { b };
+                (best.0, best.1)
+            } else {
+                let mut best = r;
+                if best.2 < g.2 {
+                    best = g;
+                }
+                if best.2 < b.2 {
+                    best = b;
+                }
+                (best.0, best.1)
+            };
+            let mag = dx.mul_add(dx, dy * dy).sqrt();
+            let a = fast_atan(dy, dx, &t) * t[ATAN + 5] - 0.5;
+            let hidx = a.floor();
+            let frac = a - hidx;
+            let mut bin = hidx as i32;
+            if bin < 0 {
+                bin += NBINS as i32;
+            } else if bin >= NBINS as i32 {
+                bin -= NBINS as i32;
+            }
+            let o = (y * w + x) * 3;
+            out[o] = mag * (1.0 - frac);
+            out[o + 1] = mag * frac;
+            out[o + 2] = bin as f32;
+        }
+    }
+    Tensor::new(vec![h, w, 3], out)
+}
+
+/// GPU gradient of an `[H, W, 3]` image tensor; `tables` holds `tables()`.
+pub fn gradient(pass: &mut Pass, img: &GpuTensor, tables: &GpuTensor) -> Result<GpuTensor> {
+    let (h, w) = dims3("hog_gradient", &img.shape, 3)?;
+    let out = pass.gpu().alloc(&[h, w, 3])?;
+    gradient_into(pass, img, tables, &out)?;
+    Ok(out)
+}
+
+pub fn gradient_into(
+    pass: &mut Pass,
+    img: &GpuTensor,
+    tables: &GpuTensor,
+    out: &GpuTensor,
+) -> Result<()> {
+    let (h, w) = dims3("hog_gradient", &img.shape, 3)?;
+    if w < 2 || h < 2 {
+        return Err(Error::op(
+            "hog_gradient",
+            format!("image of {w}x{h} is too small for central differences"),
+        ));
+    }
+    let params = HogParams {
+        w: w as u32,
+        h: h as u32,
+        ..Default::default()
+    };
+    dispatch_linear(pass, Kernel::HogGradient, &params, &[out, img, tables], w * h)
+}
+
+// ---------------------------------------------------------------------------
+// Blocks
+
+/// Blocks (16x16 at stride 8) that fit in a `w` x `h` image: (columns, rows).
+pub fn block_grid(w: usize, h: usize) -> Result<(usize, usize)> {
+    if w < BLOCK || h < BLOCK {
+        return Err(Error::op(
+            "hog_blocks",
+            format!("image of {w}x{h} is smaller than one {BLOCK}x{BLOCK} block"),
+        ));
+    }
+    Ok(((w - BLOCK) / BLOCK_STRIDE + 1, (h - BLOCK) / BLOCK_STRIDE + 1))
+}
+
+/// The cells pixel `j` of a block votes into along one axis, with weights
+/// (cell coordinate `(j+0.5)/8 - 0.5`, votes outside the block dropped).
+fn cell_votes(j: usize) -> [(usize, f32); 2] {
+    let c = (j as f32 + 0.5) / CELL as f32 - 0.5;
+    let c0 = c.floor();
+    let f = c - c0;
+    match c0 as i32 {
+        -1 => [(0, f), (0, 0.0)],
+        0 => [(0, 1.0 - f), (1, f)],
+        _ => [(1, 1.0 - f), (1, 0.0)],
+    }
+}
+
+fn normalize_l2hys(hist: &mut [f32]) {
+    let sum: f32 = hist.iter().map(|v| v * v).sum();
+    let scale = 1.0 / (sum.sqrt() + hist.len() as f32 * 0.1);
+    let mut sum2 = 0f32;
+    for v in hist.iter_mut() {
+        *v = (*v * scale).min(0.2);
+        sum2 += *v * *v;
+    }
+    let scale = 1.0 / (sum2.sqrt() + 1e-3);
+    for v in hist.iter_mut() {
+        *v *= scale;
+    }
+}
+
+/// CPU reference: the L2-Hys-normalised 36-bin histogram of every block,
+/// `[rows, cols, 36]`; inside a block the cells go top-left, bottom-left,
+/// top-right, bottom-right.
+pub fn blocks_ref(grad: &Tensor) -> Result<Tensor> {
+    let (h, w) = dims3("hog_blocks", grad.shape(), 3)?;
+    let (nbx, nby) = block_grid(w, h)?;
+    let t = tables();
+    let g = grad.data();
+    let mut out = vec![0f32; nbx * nby * BLOCK_HIST];
+    for by in 0..nby {
+        for bx in 0..nbx {
+            let hist = &mut out[(by * nbx + bx) * BLOCK_HIST..][..BLOCK_HIST];
+            for i in 0..BLOCK {
+                let vy = cell_votes(i);
+                for j in 0..BLOCK {
+                    let vx = cell_votes(j);
+                    let o = ((by * BLOCK_STRIDE + i) * w + bx * BLOCK_STRIDE + j) * 3;
+                    let (a0, a1, b0) = (g[o], g[o + 1], g[o + 2] as usize);
+                    let b1 = if b0 + 1 == NBINS { 0 } else { b0 + 1 };
+                    let gw = t[GAUSS + i * BLOCK + j];
+                    for &(cx, wx) in &vx {
+                        for &(cy, wy) in &vy {
+                            if wx == 0.0 || wy == 0.0 {
+                                continue;
+                            }
+                            let wgt = gw * (wx * wy);
+                            let k = (cx * 2 + cy) * NBINS;
+                            hist[k + b0] += a0 * wgt;
+                            hist[k + b1] += a1 * wgt;
+                        }
+                    }
+                }
+            }
+            normalize_l2hys(hist);
+        }
+    }
+    Tensor::new(vec![nby, nbx, BLOCK_HIST], out)
+}
+
+pub fn blocks(pass: &mut Pass, grad: &GpuTensor, tables: &GpuTensor) -> Result<GpuTensor> {
+    let (h, w) = dims3("hog_blocks", &grad.shape, 3)?;
+    let (nbx, nby) = block_grid(w, h)?;
+    let out = pass.gpu().alloc(&[nby, nbx, BLOCK_HIST])?;
+    blocks_into(pass, grad, tables, &out)?;
+    Ok(out)
+}
+
+pub fn blocks_into(
+    pass: &mut Pass,
+    grad: &GpuTensor,
+    tables: &GpuTensor,
+    out: &GpuTensor,
+) -> Result<()> {
+    let (h, w) = dims3("hog_blocks", &grad.shape, 3)?;
+    let (nbx, nby) = block_grid(w, h)?;
+    let params = HogParams {
+        w: w as u32,
+        h: h as u32,
+        nbx: nbx as u32,
+        nby: nby as u32,
+        ..Default::default()
+    };
+    dispatch_linear(pass, Kernel::HogBlocks, &params, &[out, grad, tables], nbx * nby)
+}
+
+// ---------------------------------------------------------------------------
+// Windows
+
+/// Windows (64x128 at stride 8) over a block grid: (columns, rows); zero when
+/// the image is smaller than a window.
+pub fn window_grid(nbx: usize, nby: usize) -> (usize, usize) {
+    (
+        (nbx + 1).saturating_sub(WIN_BLOCKS_X),
+        (nby + 1).saturating_sub(WIN_BLOCKS_Y),
+    )
+}
+
+/// The descriptor of the window whose top-left block is (`bx`, `by`): blocks
+/// by column first, then row, each with its 36 values (OpenCV's order).
+pub fn window_descriptor(hist: &Tensor, bx: usize, by: usize) -> Result<Vec<f32>> {
+    let (nby, nbx) = dims3("hog_descriptor", hist.shape(), BLOCK_HIST)?;
+    if bx + WIN_BLOCKS_X > nbx || by + WIN_BLOCKS_Y > nby {
+        return Err(Error::op(
+            "hog_descriptor",
+            format!("window at block ({bx}, {by}) does not fit a {nbx}x{nby} block grid"),
+        ));
+    }
+    let mut d = Vec::with_capacity(DESCRIPTOR_LEN);
+    for i in 0..WIN_BLOCKS_X {
+        for j in 0..WIN_BLOCKS_Y {
+            let o = ((by + j) * nbx + bx + i) * BLOCK_HIST;
+            d.extend_from_slice(&hist.data()[o..o + BLOCK_HIST]);
+        }
+    }
+    Ok(d)
+}
+
+fn check_svm(svm: &[f32]) -> Result<()> {
+    if svm.len() != DESCRIPTOR_LEN + 1 {
+        return Err(Error::op(
+            "hog_scores",
+            format!(
+                "SVM has {} coefficients, expected {} weights and a bias",
+                svm.len(),
+                DESCRIPTOR_LEN
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// CPU reference: `dot(w, descriptor) + bias` for every window, row-major
+/// (x fastest), accumulated in f64 as OpenCV does.
+pub fn scores_ref(hist: &Tensor, svm: &[f32]) -> Result<Vec<f64>> {
+    check_svm(svm)?;
+    let (nby, nbx) = dims3("hog_scores", hist.shape(), BLOCK_HIST)?;
+    let (nwx, nwy) = window_grid(nbx, nby);
+    let h = hist.data();
+    let mut out = Vec::with_capacity(nwx * nwy);
+    for wy in 0..nwy {
+        for wx in 0..nwx {
+            let mut s = svm[DESCRIPTOR_LEN] as f64;
+            for i in 0..WIN_BLOCKS_X {
+                for j in 0..WIN_BLOCKS_Y {
+                    let o = ((wy + j) * nbx + wx + i) * BLOCK_HIST;
+                    let wo = (i * WIN_BLOCKS_Y + j) * BLOCK_HIST;
+                    s += (0..BLOCK_HIST)
+                        .map(|k| h[o + k] as f64 * svm[wo + k] as f64)
+                        .sum::<f64>();
+                }
+            }
+            out.push(s);
+        }
+    }
+    Ok(out)
+}
+
+/// GPU window scores of one block grid, written to `out[offset..offset+n]`.
+pub fn scores_into(
+    pass: &mut Pass,
+    hist: &GpuTensor,
+    svm: &GpuTensor,
+    out: &GpuTensor,
+    offset: usize,
+) -> Result<usize> {
+    let (nby, nbx) = dims3("hog_scores", &hist.shape, BLOCK_HIST)?;
+    if svm.len() != DESCRIPTOR_LEN + 1 {
+        return Err(Error::op(
+            "hog_scores",
+            format!("SVM tensor has {} values, expected {}", svm.len(), DESCRIPTOR_LEN + 1),
+        ));
+    }
+    let (nwx, nwy) = window_grid(nbx, nby);
+    let n = nwx * nwy;
+    if offset + n > out.len() {
+        return Err(Error::op(
+            "hog_scores",
+            format!("{n} scores at offset {offset} overflow a buffer of {}", out.len()),
+        ));
+    }
+    if n == 0 {
+        return Ok(0);
+    }
+    let params = HogParams {
+        nbx: nbx as u32,
+        nby: nby as u32,
+        nwx: nwx as u32,
+        nwy: nwy as u32,
+        out_offset: offset as u32,
+        ..Default::default()
+    };
+    dispatch_linear(pass, Kernel::HogScores, &params, &[out, hist, svm], n)?;
+    Ok(n)
+}
