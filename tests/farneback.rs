@@ -193,10 +193,18 @@ fn farneback_backends_agree_and_find_a_translation() {
         (u - dx as f64).abs() < 0.2 && (v - dy as f64).abs() < 0.2,
         "mean flow ({u:.3}, {v:.3}), true ({dx}, {dy})"
     );
-    // Identical frames: no motion.
+    // Identical frames: no motion, except near the last row and column,
+    // where OpenCV's update treats the second frame as zero; each of the 3
+    // iterations spreads that by the 7-pixel window radius.
     let still = farneback(Backend::Gpu(gpu), &a, &a, &p).unwrap();
-    let m = still.data.iter().map(|v| v.abs()).fold(0.0, f32::max);
-    assert!(m < 1e-3, "flow between identical frames up to {m}");
+    let mut m = 0f32;
+    for y in 0..48 - 22 {
+        for x in 0..64 - 22 {
+            let (u, v) = still.at(x, y);
+            m = m.max(u.abs()).max(v.abs());
+        }
+    }
+    assert!(m < 1e-4, "flow between identical frames up to {m}");
 }
 
 #[test]
@@ -244,7 +252,8 @@ fn flo_files_round_trip_and_reject_garbage() {
     let bytes = std::fs::read(&p).unwrap();
     std::fs::write(&p, &bytes[..30]).unwrap();
     assert!(read_flo(&p).unwrap_err().to_string().contains("bytes"));
-    std::fs::write(&p, b"PIEH____________").unwrap();
+    // "PIEH" is the magic itself; anything else is not a .flo.
+    std::fs::write(&p, b"XIEH____________").unwrap();
     assert!(read_flo(&p).unwrap_err().to_string().contains("magic"));
     assert!(read_flo(&dir.join("missing.flo")).is_err());
     assert!(FlowField::new(3, 2, vec![0.0; 5]).is_err());
@@ -300,8 +309,8 @@ fn flow_errors(ours: &FlowField, cv: &FlowField) -> (f64, f64, f64, usize) {
     ((num / den).sqrt(), epe / n, epe_big / n_big.max(1) as f64, n_big)
 }
 
-fn check_pair(a: usize, b: usize, backends: &[Backend]) {
-    let Some((dir, flo)) = reference(a, b) else { return };
+fn check_pair(a: usize, b: usize, backends: &[Backend]) -> Vec<FlowField> {
+    let Some((dir, flo)) = reference(a, b) else { return Vec::new() };
     let frame = |i: usize| image::open(dir.join(format!("frames/{i:06}.png"))).unwrap().to_rgb8();
     let (ga, gb) = (gray_from_rgb(&frame(a)), gray_from_rgb(&frame(b)));
     // Our grey conversion is OpenCV's.
@@ -309,23 +318,31 @@ fn check_pair(a: usize, b: usize, backends: &[Backend]) {
     assert!(ga == cv_gray, "grey conversion differs from cv2.cvtColor");
     let cv = read_flo(&flo).unwrap();
     let zero = flow_errors(&FlowField::zeros(cv.width, cv.height), &cv);
+    let mut flows = Vec::new();
     for &backend in backends {
         let ours = farneback(backend, &ga, &gb, &FarnebackParams::default()).unwrap();
         let (rel, epe, epe_big, n_big) = flow_errors(&ours, &cv);
         eprintln!(
-            "pair {a}-{b} {backend:?}: rel L2 {rel:.4}, mean endpoint difference {epe:.4} px, \
-             {epe_big:.4} px over the {n_big} pixels where OpenCV's flow exceeds 1 px \
+            "pair {a}-{b} {backend:?}: rel L2 {rel:.2e}, mean endpoint difference {epe:.2e} px, \
+             {epe_big:.2e} px over the {n_big} pixels where OpenCV's flow exceeds 1 px \
              (a zero field: rel L2 {:.3}, {:.3} px, {:.3} px)",
             zero.0, zero.1, zero.2
         );
         assert!(rel < 0.05, "pair {a}-{b} {backend:?}: rel L2 {rel}");
         assert!(epe_big < 0.1 * zero.2, "pair {a}-{b}: endpoint difference {epe_big} on moving pixels");
+        flows.push(ours);
     }
+    flows
 }
 
 #[test]
 fn flow_matches_opencv_on_frames_1_2() {
-    check_pair(1, 2, &[Backend::Gpu(gpu()), Backend::Cpu]);
+    let f = check_pair(1, 2, &[Backend::Gpu(gpu()), Backend::Cpu]);
+    if let [g, c] = &f[..] {
+        let cmp = dtp::tensor::compare(&g.data, &c.data);
+        eprintln!("pair 1-2 GPU vs CPU reference at 768x576: {cmp}");
+        assert_close("farneback 768x576 GPU vs CPU", &g.data, &c.data, 1e-4);
+    }
 }
 
 #[test]

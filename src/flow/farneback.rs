@@ -115,13 +115,14 @@ pub fn flow_levels(width: usize, height: usize, p: &FarnebackParams) -> Vec<Flow
         .collect()
 }
 
-/// `cv::cvtColor(BGR2GRAY)` on 8-bit pixels: `(1868 B + 9617 G + 4899 R +
-/// 2^13) >> 14`, so both sides of a comparison see the same grey levels.
+/// `cv::cvtColor(BGR2GRAY)` on 8-bit pixels, OpenCV 4's 15-bit fixed point:
+/// `(3735 B + 19235 G + 9798 R + 2^14) >> 15`, so both sides of a comparison
+/// see the same grey levels (the weights sum to 2^15: grey stays grey).
 pub fn gray_from_rgb(img: &RgbImage) -> GrayImage {
     let data = img
         .as_raw()
         .chunks_exact(3)
-        .map(|p| ((p[0] as u32 * 4899 + p[1] as u32 * 9617 + p[2] as u32 * 1868 + (1 << 13)) >> 14) as u8)
+        .map(|p| ((p[0] as u32 * 9798 + p[1] as u32 * 19235 + p[2] as u32 * 3735 + (1 << 14)) >> 15) as u8)
         .collect();
     GrayImage::from_raw(img.width(), img.height(), data).expect("w*h values")
 }
