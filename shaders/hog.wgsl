@@ -1,33 +1,37 @@
 // HOG as OpenCV's HOGDescriptor computes it (see src/ops/hog.rs and
 // ../shared/data/hog/README.md): bit-exact pyramid resize, gradients, block
-// histograms with L2-Hys, linear-SVM window scores. Images are [H, W, 3] f32
-// holding 0..255 in RGB order.
+// histograms with L2-Hys (window scores are in hog_scores.wgsl).
+//
+// Every per-pixel value is one vec4 (an image pixel is (r, g, b, 0), a
+// gradient (mag*(1-frac), mag*frac, bin0, 0)) and a block histogram is 9
+// vec4s, one per bin, holding its 4 cells: on CPU adapters such as lavapipe
+// each per-invocation load is a gather, so one load per pixel instead of
+// three or four matters, and the histogram accumulates in registers.
 
 struct HogParams {
     src_w: u32, src_h: u32, w: u32, h: u32,
-    nbx: u32, nby: u32, nwx: u32, nwy: u32,
-    out_offset: u32, _pad0: u32, _pad1: u32, _pad2: u32,
+    nbx: u32, nby: u32, _pad0: u32, _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: HogParams;
-@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
-@group(0) @binding(2) var<storage, read> src: array<f32>;
-// Resize: coefficient table. Gradient and blocks: constant tables. Scores: SVM.
+@group(0) @binding(1) var<storage, read_write> dst: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> src: array<vec4<f32>>;
+// Resize: coefficient table. Gradient and blocks: constant tables.
 @group(0) @binding(3) var<storage, read> aux: array<f32>;
 
 // Offsets into the constant table (src/ops/hog.rs `tables`).
-const LUT: u32 = 0u;
-const GAUSS: u32 = 256u;
-const ATAN: u32 = 512u;
+const GAUSS: u32 = 0u;
+const ATAN: u32 = 256u;
 const NBINS: u32 = 9u;
-const BLOCK_HIST: u32 = 36u;
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * 64u;
 }
 
 // cv::resize INTER_LINEAR_EXACT on 8-bit values, in integers: horizontal
-// pass, vertical pass, (v + 2^15) >> 16. One invocation per output pixel.
+// pass, vertical pass, (v + 2^15) >> 16. aux holds i0 * 512 + w per output
+// column, then per row; the second tap is i0 + 1 clamped (its weight is 0
+// wherever the clamp matters).
 @compute @workgroup_size(64)
 fn hog_resize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
@@ -36,21 +40,19 @@ fn hog_resize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     }
     let x = i % p.w;
     let y = i / p.w;
-    let x0 = u32(aux[x * 3u]);
-    let x1 = u32(aux[x * 3u + 1u]);
-    let wx = u32(aux[x * 3u + 2u]);
-    let cy = (p.w + y) * 3u;
-    let y0 = u32(aux[cy]);
-    let y1 = u32(aux[cy + 1u]);
-    let wy = u32(aux[cy + 2u]);
-    for (var c = 0u; c < 3u; c++) {
-        let h0 = u32(src[(y0 * p.src_w + x0) * 3u + c]) * (256u - wx)
-            + u32(src[(y0 * p.src_w + x1) * 3u + c]) * wx;
-        let h1 = u32(src[(y1 * p.src_w + x0) * 3u + c]) * (256u - wx)
-            + u32(src[(y1 * p.src_w + x1) * 3u + c]) * wx;
-        let v = h0 * (256u - wy) + h1 * wy;
-        dst[i * 3u + c] = f32((v + 32768u) >> 16u);
-    }
+    let cx = u32(aux[x]);
+    let cy = u32(aux[p.w + y]);
+    let x0 = cx >> 9u;
+    let x1 = min(x0 + 1u, p.src_w - 1u);
+    let wx = vec4<u32>(cx & 511u);
+    let y0 = cy >> 9u;
+    let y1 = min(y0 + 1u, p.src_h - 1u);
+    let wy = vec4<u32>(cy & 511u);
+    let full = vec4<u32>(256u);
+    let h0 = vec4<u32>(src[y0 * p.src_w + x0]) * (full - wx) + vec4<u32>(src[y0 * p.src_w + x1]) * wx;
+    let h1 = vec4<u32>(src[y1 * p.src_w + x0]) * (full - wx) + vec4<u32>(src[y1 * p.src_w + x1]) * wx;
+    let v = h0 * (full - wy) + h1 * wy;
+    dst[i] = vec4<f32>((v + vec4<u32>(32768u)) >> vec4<u32>(16u));
 }
 
 fn reflect101(i: i32, n: u32) -> u32 {
@@ -65,10 +67,6 @@ fn reflect101(i: i32, n: u32) -> u32 {
         j = 2 * i32(n) - 2 - j;
     }
     return u32(j);
-}
-
-fn gamma(x: u32, y: u32, c: u32) -> f32 {
-    return aux[LUT + u32(src[(y * p.w + x) * 3u + c])];
 }
 
 // cv::cartToPolar's vectorised polynomial atan2, in radians.
@@ -90,8 +88,8 @@ fn fast_atan(y: f32, x: f32) -> f32 {
     return a * aux[ATAN + 4u];
 }
 
-// Per pixel: the gradient of the channel with the largest magnitude, split
-// into two orientation bins: [mag*(1-frac), mag*frac, bin0].
+// Per pixel: the gradient of the channel with the largest magnitude (of the
+// sqrt-gamma image), split into two orientation bins.
 @compute @workgroup_size(64)
 fn hog_gradient(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
@@ -104,33 +102,38 @@ fn hog_gradient(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let xp = reflect101(i32(x) + 1, p.w);
     let ym = reflect101(i32(y) - 1, p.h);
     let yp = reflect101(i32(y) + 1, p.h);
-    // (dx, dy, dx^2 + dy^2) per channel; B, G, R are rgb indices 2, 1, 0.
-    var d: array<vec3<f32>, 3>;
-    for (var c = 0u; c < 3u; c++) {
-        let dx = gamma(xp, y, c) - gamma(xm, y, c);
-        let dy = gamma(x, yp, c) - gamma(x, ym, c);
-        d[c] = vec3<f32>(dx, dy, dx * dx + dy * dy);
-    }
-    let r = d[0];
-    let g = d[1];
-    let b = d[2];
-    var best: vec3<f32>;
+    // sqrt of 0..255 is correctly rounded here and in Rust, as OpenCV's table.
+    let dx = sqrt(src[y * p.w + xp]) - sqrt(src[y * p.w + xm]);
+    let dy = sqrt(src[yp * p.w + x]) - sqrt(src[ym * p.w + x]);
+    let m = dx * dx + dy * dy;
+    // Channels: r, g, b = 0, 1, 2; OpenCV's order is B, G, R.
+    var bx: f32;
+    var by: f32;
     if (x < p.w / 4u * 4u) {
         // OpenCV's SIMD loop: ties go to the lowest BGR index.
-        let gr = select(g, r, r.z > g.z);
-        best = select(b, gr, max(r.z, g.z) > b.z);
+        let r_wins = m.x > m.y;
+        let gx = select(dx.y, dx.x, r_wins);
+        let gy = select(dy.y, dy.x, r_wins);
+        let b_loses = max(m.x, m.y) > m.z;
+        bx = select(dx.z, gx, b_loses);
+        by = select(dy.z, gy, b_loses);
     } else {
         // Its scalar tail: ties go to the highest.
-        best = r;
-        if (best.z < g.z) {
-            best = g;
+        bx = dx.x;
+        by = dy.x;
+        var bm = m.x;
+        if (bm < m.y) {
+            bx = dx.y;
+            by = dy.y;
+            bm = m.y;
         }
-        if (best.z < b.z) {
-            best = b;
+        if (bm < m.z) {
+            bx = dx.z;
+            by = dy.z;
         }
     }
-    let mag = sqrt(fma(best.x, best.x, best.y * best.y));
-    let a = fast_atan(best.y, best.x) * aux[ATAN + 5u] - 0.5;
+    let mag = sqrt(fma(bx, bx, by * by));
+    let a = fast_atan(by, bx) * aux[ATAN + 5u] - 0.5;
     let hidx = floor(a);
     let frac = a - hidx;
     var bin = i32(hidx);
@@ -139,13 +142,14 @@ fn hog_gradient(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     } else if (bin >= i32(NBINS)) {
         bin -= i32(NBINS);
     }
-    dst[i * 3u] = mag * (1.0 - frac);
-    dst[i * 3u + 1u] = mag * frac;
-    dst[i * 3u + 2u] = f32(bin);
+    dst[i] = vec4<f32>(mag * (1.0 - frac), mag * frac, f32(bin), 0.0);
 }
 
 // One block: Gaussian-weighted votes with bilinear cell weights (cell
 // coordinate (j+0.5)/8 - 0.5, votes outside the block dropped), then L2-Hys.
+// h[k] holds bin k of the 4 cells (top-left, bottom-left, top-right,
+// bottom-right); a pixel adds to every bin through selects rather than an
+// indexed store, which CPU adapters scatter lane by lane.
 @compute @workgroup_size(64)
 fn hog_blocks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let b = index(gid, nwg);
@@ -154,88 +158,54 @@ fn hog_blocks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     }
     let bx = b % p.nbx;
     let by = b / p.nbx;
-    var hist: array<f32, 36>;
-    for (var k = 0u; k < BLOCK_HIST; k++) {
-        hist[k] = 0.0;
+    var h: array<vec4<f32>, 9>;
+    for (var k = 0u; k < NBINS; k++) {
+        h[k] = vec4<f32>(0.0);
     }
     for (var i = 0u; i < 16u; i++) {
+        // Weights of cell rows 0 and 1 for this pixel row.
         let cy = (f32(i) + 0.5) / 8.0 - 0.5;
-        let cy0 = floor(cy);
-        let fy = cy - cy0;
+        let fy = cy - floor(cy);
+        var wy = vec2<f32>(1.0 - fy, fy);
+        if (i < 4u) {
+            wy = vec2<f32>(fy, 0.0);
+        } else if (i >= 12u) {
+            wy = vec2<f32>(0.0, 1.0 - fy);
+        }
         for (var j = 0u; j < 16u; j++) {
             let cx = (f32(j) + 0.5) / 8.0 - 0.5;
-            let cx0 = floor(cx);
-            let fx = cx - cx0;
-            let o = ((by * 8u + i) * p.w + bx * 8u + j) * 3u;
-            let a0 = src[o];
-            let a1 = src[o + 1u];
-            let b0 = u32(src[o + 2u]);
-            let b1 = select(b0 + 1u, 0u, b0 + 1u == NBINS);
+            let fx = cx - floor(cx);
+            var wx = vec2<f32>(1.0 - fx, fx);
+            if (j < 4u) {
+                wx = vec2<f32>(fx, 0.0);
+            } else if (j >= 12u) {
+                wx = vec2<f32>(0.0, 1.0 - fx);
+            }
+            let g = src[(by * 8u + i) * p.w + bx * 8u + j];
             let gw = aux[GAUSS + i * 16u + j];
-            for (var dxc = 0; dxc < 2; dxc++) {
-                let cell_x = i32(cx0) + dxc;
-                if (cell_x < 0 || cell_x > 1) {
-                    continue;
-                }
-                let wx = select(fx, 1.0 - fx, dxc == 0);
-                for (var dyc = 0; dyc < 2; dyc++) {
-                    let cell_y = i32(cy0) + dyc;
-                    if (cell_y < 0 || cell_y > 1) {
-                        continue;
-                    }
-                    let wy = select(fy, 1.0 - fy, dyc == 0);
-                    let w = gw * (wx * wy);
-                    let k = u32(cell_x * 2 + cell_y) * NBINS;
-                    hist[k + b0] += a0 * w;
-                    hist[k + b1] += a1 * w;
-                }
+            // Cell order: (x0, y0), (x0, y1), (x1, y0), (x1, y1).
+            let w = gw * vec4<f32>(wx.x * wy.x, wx.x * wy.y, wx.y * wy.x, wx.y * wy.y);
+            let b0 = u32(g.z);
+            let b1 = select(b0 + 1u, 0u, b0 + 1u == NBINS);
+            for (var k = 0u; k < NBINS; k++) {
+                let a = select(0.0, g.x, k == b0) + select(0.0, g.y, k == b1);
+                h[k] += a * w;
             }
         }
     }
-    var sum = 0.0;
-    for (var k = 0u; k < BLOCK_HIST; k++) {
-        sum += hist[k] * hist[k];
+    var sq = vec4<f32>(0.0);
+    for (var k = 0u; k < NBINS; k++) {
+        sq += h[k] * h[k];
     }
-    var scale = 1.0 / (sqrt(sum) + f32(BLOCK_HIST) * 0.1);
-    var sum2 = 0.0;
-    for (var k = 0u; k < BLOCK_HIST; k++) {
-        let v = min(hist[k] * scale, 0.2);
-        hist[k] = v;
-        sum2 += v * v;
+    var scale = 1.0 / (sqrt((sq.x + sq.y) + (sq.z + sq.w)) + f32(4u * NBINS) * 0.1);
+    sq = vec4<f32>(0.0);
+    for (var k = 0u; k < NBINS; k++) {
+        let v = min(h[k] * scale, vec4<f32>(0.2));
+        h[k] = v;
+        sq += v * v;
     }
-    scale = 1.0 / (sqrt(sum2) + 1e-3);
-    for (var k = 0u; k < BLOCK_HIST; k++) {
-        dst[b * BLOCK_HIST + k] = hist[k] * scale;
+    scale = 1.0 / (sqrt((sq.x + sq.y) + (sq.z + sq.w)) + 1e-3);
+    for (var k = 0u; k < NBINS; k++) {
+        dst[b * NBINS + k] = h[k] * scale;
     }
-}
-
-// One window: bias + sum over its 7x15 blocks (column-major) of the block
-// histogram dotted with its 36 SVM weights. Partial sums per block keep the
-// f32 rounding close to OpenCV's per-block float sums added in double.
-@compute @workgroup_size(64)
-fn hog_scores(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let win = index(gid, nwg);
-    if (win >= p.nwx * p.nwy) {
-        return;
-    }
-    let wx = win % p.nwx;
-    let wy = win / p.nwx;
-    var s = aux[3780u];
-    // Kahan compensation across blocks stands in for OpenCV's double.
-    var comp = 0.0;
-    for (var i = 0u; i < 7u; i++) {
-        for (var j = 0u; j < 15u; j++) {
-            let o = ((wy + j) * p.nbx + wx + i) * BLOCK_HIST;
-            let wo = (i * 15u + j) * BLOCK_HIST;
-            var part = 0.0;
-            for (var k = 0u; k < BLOCK_HIST; k++) {
-                part += src[o + k] * aux[wo + k];
-            }
-            let y = part - comp;
-            let t = s + y;
-            comp = (t - s) - y;
-            s = t;
-        }
-    }
-    dst[p.out_offset + win] = s;
 }

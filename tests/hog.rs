@@ -37,8 +37,8 @@ fn random_image(w: u32, h: u32, seed: u64) -> RgbImage {
 /// alone jumps where two backends round an angle to either side of a bin edge).
 fn votes(grad: &Tensor) -> Vec<f32> {
     let g = grad.data();
-    let mut v = vec![0f32; g.len() / 3 * 9];
-    for (p, px) in g.chunks_exact(3).enumerate() {
+    let mut v = vec![0f32; g.len() / 4 * 9];
+    for (p, px) in g.chunks_exact(4).enumerate() {
         let b0 = px[2] as usize;
         assert!(b0 < 9, "bin {b0} out of range at pixel {p}");
         v[p * 9 + b0] += px[0];
@@ -55,7 +55,7 @@ fn resize_matches_reference_bit_exactly() {
     // Downscales like the pyramid's, an odd ratio, and an upscale (edges clamp).
     for (dw, dh) in [(67, 124), (37, 101), (64, 128), (90, 151), (70, 130)] {
         let table = gpu
-            .upload_slice(&[(dw + dh) * 3], &k::resize_table(70, 130, dw, dh))
+            .upload_slice(&[dw + dh], &k::resize_table(70, 130, dw, dh))
             .unwrap();
         let mut pass = gpu.pass();
         let out = k::resize_linear_exact(&mut pass, &src, &table, dw, dh).unwrap();
@@ -114,7 +114,7 @@ fn gradient_picks_the_strongest_channel_and_reflects_edges() {
     // neighbour is x = 1, so dx = 0 there and the gradient vanishes.
     let img = RgbImage::from_fn(8, 4, |x, _| image::Rgb([50, 50, (x * 30) as u8]));
     let g = k::gradient_ref(&img).unwrap();
-    let at = |x: usize, y: usize| &g.data()[(y * 8 + x) * 3..][..3];
+    let at = |x: usize, y: usize| &g.data()[(y * 8 + x) * 4..][..4];
     assert_eq!(at(0, 1)[0] + at(0, 1)[1], 0.0);
     let mid = at(3, 1);
     let expect = ((120f32).sqrt() - (60f32).sqrt()).abs();
@@ -154,7 +154,8 @@ fn scores_match_reference() {
     let svm = Tensor::random(&[3781], s + 1, -0.1, 0.1);
     let expect = k::scores_ref(&hist, svm.data()).unwrap();
     assert_eq!(expect.len(), 14 * 5);
-    let (gh, gs) = (gpu.upload(&hist).unwrap(), gpu.upload(&svm).unwrap());
+    let table = k::svm_table(svm.data()).unwrap();
+    let (gh, gs) = (gpu.upload(&hist).unwrap(), gpu.upload_slice(&[table.len()], &table).unwrap());
     let out = gpu.alloc(&[expect.len() + 3]).unwrap();
     let mut pass = gpu.pass();
     let n = k::scores_into(&mut pass, &gh, &gs, &out, 3).unwrap();

@@ -63,6 +63,7 @@ fn uniform_structs_match_rust() {
         (Shader::Crop, size_of::<crop::CropParams>()),
         (Shader::Head, size_of::<cv_head::HeadParams>()),
         (Shader::Hog, size_of::<hog::HogParams>()),
+        (Shader::HogScores, size_of::<hog::HogScoreParams>()),
         (Shader::Farneback, size_of::<farneback::FbParams>()),
     ];
     assert_eq!(

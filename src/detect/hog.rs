@@ -182,7 +182,7 @@ impl<'g> HogDetector<'g> {
         let device = match backend {
             Backend::Gpu(gpu) => Some((
                 gpu.upload_slice(&[k::TABLE_LEN], &k::tables())?,
-                gpu.upload_slice(&[DESCRIPTOR_LEN + 1], &svm)?,
+                gpu.upload_slice(&[k::SVM_TABLE_LEN], &k::svm_table(&svm)?)?,
             )),
             Backend::Cpu => None,
         };
@@ -293,7 +293,7 @@ impl<'g> HogDetector<'g> {
             *guard = Some(Self::plan(gpu, w, h, levels)?);
         }
         let plan = guard.as_ref().expect("set above");
-        let pixels: Vec<f32> = frame.as_raw().iter().map(|&v| v as f32).collect();
+        let pixels = k::image_values(frame);
         gpu.queue
             .write_buffer(&plan.frame.buffer, 0, bytemuck::cast_slice(&pixels));
         let mut pass = gpu.pass();
@@ -326,7 +326,7 @@ impl<'g> HogDetector<'g> {
     }
 
     fn plan(gpu: &Gpu, w: usize, h: usize, levels: Vec<Level>) -> Result<Plan> {
-        let frame = gpu.alloc(&[h, w, 3])?;
+        let frame = gpu.alloc(&[h, w, k::PIXEL])?;
         let mut offset = 0;
         let mut out = Vec::with_capacity(levels.len());
         for level in levels {
@@ -335,8 +335,8 @@ impl<'g> HogDetector<'g> {
                 None
             } else {
                 Some((
-                    gpu.upload_slice(&[(lw + lh) * 3], &k::resize_table(w, h, lw, lh))?,
-                    gpu.alloc(&[lh, lw, 3])?,
+                    gpu.upload_slice(&[lw + lh], &k::resize_table(w, h, lw, lh))?,
+                    gpu.alloc(&[lh, lw, k::PIXEL])?,
                 ))
             };
             let (nbx, nby) = k::block_grid(lw, lh)?;
@@ -344,7 +344,7 @@ impl<'g> HogDetector<'g> {
             out.push(PlanLevel {
                 level,
                 resize,
-                grad: gpu.alloc(&[lh, lw, 3])?,
+                grad: gpu.alloc(&[lh, lw, k::PIXEL])?,
                 hist: gpu.alloc(&[nby, nbx, k::BLOCK_HIST])?,
                 offset,
                 cols,

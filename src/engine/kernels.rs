@@ -13,11 +13,12 @@ pub enum Shader {
     Crop,
     Head,
     Hog,
+    HogScores,
     Farneback,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 11] = [
+    pub const ALL: [Shader; 12] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -28,6 +29,7 @@ impl Shader {
         Shader::Crop,
         Shader::Head,
         Shader::Hog,
+        Shader::HogScores,
         Shader::Farneback,
     ];
 
@@ -43,6 +45,7 @@ impl Shader {
             Shader::Crop => "crop.wgsl",
             Shader::Head => "head.wgsl",
             Shader::Hog => "hog.wgsl",
+            Shader::HogScores => "hog_scores.wgsl",
             Shader::Farneback => "farneback.wgsl",
         }
     }
@@ -59,6 +62,7 @@ impl Shader {
             Shader::Crop => include_str!("../../shaders/crop.wgsl"),
             Shader::Head => include_str!("../../shaders/head.wgsl"),
             Shader::Hog => include_str!("../../shaders/hog.wgsl"),
+            Shader::HogScores => include_str!("../../shaders/hog_scores.wgsl"),
             Shader::Farneback => include_str!("../../shaders/farneback.wgsl"),
         }
     }
@@ -112,9 +116,8 @@ impl Kernel {
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
             Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
             Kernel::CvHead => Shader::Head,
-            Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks | Kernel::HogScores => {
-                Shader::Hog
-            }
+            Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks => Shader::Hog,
+            Kernel::HogScores => Shader::HogScores,
             Kernel::FbBlurHorz
             | Kernel::FbBlurVert
             | Kernel::FbResize

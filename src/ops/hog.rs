@@ -4,8 +4,13 @@
 //! Each GPU launcher sits beside its CPU reference; both do the same float
 //! operations in the same order as OpenCV where the order matters.
 //!
-//! Images are `[H, W, 3]` f32 tensors holding 0..255 in RGB order. OpenCV
-//! works in BGR, which only matters for its channel tie-break, handled here.
+//! Per-pixel tensors have 4 channels so the GPU reads a pixel in one vec4
+//! load: images `[H, W, 4]` holding (r, g, b, 0) as 0..255 f32, gradients
+//! `[H, W, 4]` holding (mag*(1-frac), mag*frac, bin0, 0). OpenCV works in BGR,
+//! which only matters for its channel tie-break, handled here. Block
+//! histograms are `[rows, cols, 36]` with the 36 values bin-major, the 4 cells
+//! inner (`9 x 4`); `window_descriptor` puts them in OpenCV's order (cells
+//! outer) and `svm_table` permutes the SVM to match the GPU layout.
 
 use image::RgbImage;
 
@@ -27,10 +32,11 @@ pub const WIN_BLOCKS_Y: usize = (WIN_H - BLOCK) / BLOCK_STRIDE + 1;
 pub const DESCRIPTOR_LEN: usize = WIN_BLOCKS_X * WIN_BLOCKS_Y * BLOCK_HIST;
 
 // Offsets into the constant table shared by the gradient and block kernels.
-const LUT: usize = 0;
-const GAUSS: usize = 256;
-const ATAN: usize = 512;
+const GAUSS: usize = 0;
+const ATAN: usize = 256;
 pub const TABLE_LEN: usize = ATAN + 8;
+/// Channels of every per-pixel tensor.
+pub const PIXEL: usize = 4;
 
 /// OpenCV's polynomial atan constants (degrees), rounded to f32 as OpenCV does.
 fn atan_consts() -> [f32; 4] {
@@ -43,15 +49,14 @@ fn atan_consts() -> [f32; 4] {
     ]
 }
 
-/// The constants both backends read: sqrt gamma table, the block's Gaussian
-/// weights (sigma 4, centre 8), the atan polynomial, degree-to-radian and
-/// radian-to-bin scales, and the atan epsilon. Computed here in f32 exactly as
-/// OpenCV computes them, so the GPU does not depend on its own `exp`/`sqrt`.
+/// The constants both backends read: the block's Gaussian weights (sigma 4,
+/// centre 8), the atan polynomial, degree-to-radian and radian-to-bin
+/// scales, and the atan epsilon. Computed here in f32 exactly as OpenCV
+/// computes them, so the GPU does not depend on its own `exp`. (The sqrt
+/// gamma of 0..255 is computed in place: f32 sqrt is correctly rounded on
+/// the CPU, and within an ulp on GPUs, far inside the descriptor tolerance.)
 pub fn tables() -> Vec<f32> {
     let mut t = vec![0f32; TABLE_LEN];
-    for (i, v) in t[LUT..LUT + 256].iter_mut().enumerate() {
-        *v = (i as f32).sqrt();
-    }
     let sigma = 4.0f32;
     let scale = 1.0f32 / (sigma * sigma * 2.0);
     for i in 0..BLOCK {
@@ -91,14 +96,18 @@ fn fast_atan(y: f32, x: f32, t: &[f32]) -> f32 {
     a * t[ATAN + 4]
 }
 
-/// An RGB image as the `[H, W, 3]` f32 tensor the kernels read.
+/// An RGB image as the `[H, W, 4]` f32 tensor the kernels read.
 pub fn image_tensor(img: &RgbImage) -> Tensor {
     let (w, h) = img.dimensions();
-    Tensor::new(
-        vec![h as usize, w as usize, 3],
-        img.as_raw().iter().map(|&v| v as f32).collect(),
-    )
-    .expect("w*h*3 values")
+    Tensor::new(vec![h as usize, w as usize, PIXEL], image_values(img)).expect("w*h*4 values")
+}
+
+/// The values of `image_tensor`: (r, g, b, 0) per pixel.
+pub fn image_values(img: &RgbImage) -> Vec<f32> {
+    img.as_raw()
+        .chunks_exact(3)
+        .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0])
+        .collect()
 }
 
 fn dims3(op: &'static str, shape: &[usize], c: usize) -> Result<(usize, usize)> {
@@ -138,12 +147,14 @@ pub fn linear_exact_coeffs(src: usize, dst: usize) -> Vec<[u32; 3]> {
 }
 
 /// The coefficient table the GPU resize reads: x entries then y entries,
-/// three f32 each (exact small integers).
+/// `i0 * 512 + w` each (exact in f32). The kernel takes the second tap as
+/// `min(i0 + 1, src - 1)`, which is `linear_exact_coeffs`'s wherever its
+/// weight is not 0.
 pub fn resize_table(src_w: usize, src_h: usize, dst_w: usize, dst_h: usize) -> Vec<f32> {
     linear_exact_coeffs(src_w, dst_w)
         .into_iter()
         .chain(linear_exact_coeffs(src_h, dst_h))
-        .flat_map(|c| c.map(|v| v as f32))
+        .map(|[i0, _, w]| (i0 * 512 + w) as f32)
         .collect()
 }
 
@@ -182,7 +193,7 @@ pub fn resize_linear_exact_ref(img: &RgbImage, dw: usize, dh: usize) -> Result<R
     Ok(RgbImage::from_raw(dw as u32, dh as u32, out).expect("sized above"))
 }
 
-/// Mirrors `HogParams` in shaders/hog.wgsl; one struct for all HOG kernels.
+/// Mirrors `HogParams` in shaders/hog.wgsl; one struct for its kernels.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct HogParams {
@@ -192,13 +203,10 @@ pub struct HogParams {
     pub h: u32,
     pub nbx: u32,
     pub nby: u32,
-    pub nwx: u32,
-    pub nwy: u32,
-    pub out_offset: u32,
-    pub _pad: [u32; 3],
+    pub _pad: [u32; 2],
 }
 
-/// GPU resize of `src` ([H, W, 3]) to `dw` x `dh`; `table` is `resize_table`.
+/// GPU resize of `src` ([H, W, 4]) to `dw` x `dh`; `table` is `resize_table`.
 pub fn resize_linear_exact(
     pass: &mut Pass,
     src: &GpuTensor,
@@ -206,32 +214,33 @@ pub fn resize_linear_exact(
     dw: usize,
     dh: usize,
 ) -> Result<GpuTensor> {
-    let (sh, sw) = dims3("hog_resize", &src.shape, 3)?;
+    let (sh, sw) = dims3("hog_resize", &src.shape, PIXEL)?;
     check_resize(sw, sh, dw, dh)?;
-    if table.len() != (dw + dh) * 3 {
-        return Err(Error::op(
-            "hog_resize",
-            format!(
-                "coefficient table has {} values, {dw}x{dh} needs {}",
-                table.len(),
-                (dw + dh) * 3
-            ),
-        ));
-    }
-    let out = pass.gpu().alloc(&[dh, dw, 3])?;
+    let out = pass.gpu().alloc(&[dh, dw, PIXEL])?;
     resize_into(pass, src, table, &out)?;
     Ok(out)
 }
 
-/// Like `resize_linear_exact`, into an existing `[dh, dw, 3]` tensor.
+/// Like `resize_linear_exact`, into an existing `[dh, dw, 4]` tensor.
 pub fn resize_into(
     pass: &mut Pass,
     src: &GpuTensor,
     table: &GpuTensor,
     out: &GpuTensor,
 ) -> Result<()> {
-    let (sh, sw) = dims3("hog_resize", &src.shape, 3)?;
-    let (dh, dw) = dims3("hog_resize", &out.shape, 3)?;
+    let (sh, sw) = dims3("hog_resize", &src.shape, PIXEL)?;
+    let (dh, dw) = dims3("hog_resize", &out.shape, PIXEL)?;
+    check_resize(sw, sh, dw, dh)?;
+    if table.len() != dw + dh {
+        return Err(Error::op(
+            "hog_resize",
+            format!(
+                "coefficient table has {} values, {dw}x{dh} needs {}",
+                table.len(),
+                dw + dh
+            ),
+        ));
+    }
     let params = HogParams {
         src_w: sw as u32,
         src_h: sh as u32,
@@ -258,8 +267,8 @@ fn reflect101(i: isize, n: usize) -> usize {
 }
 
 /// CPU reference of `HOGDescriptor::computeGradient` with gamma correction
-/// and no padding: per pixel `[mag*(1-frac), mag*frac, bin0]` in an
-/// `[H, W, 3]` tensor (the second bin is `bin0 + 1` modulo 9).
+/// and no padding: per pixel `[mag*(1-frac), mag*frac, bin0, 0]` in an
+/// `[H, W, 4]` tensor (the second bin is `bin0 + 1` modulo 9).
 pub fn gradient_ref(img: &RgbImage) -> Result<Tensor> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     if w < 2 || h < 2 {
@@ -270,11 +279,11 @@ pub fn gradient_ref(img: &RgbImage) -> Result<Tensor> {
     }
     let t = tables();
     let src = img.as_raw();
-    let px = |x: usize, y: usize, c: usize| t[LUT + src[(y * w + x) * 3 + c] as usize];
+    let px = |x: usize, y: usize, c: usize| (src[(y * w + x) * 3 + c] as f32).sqrt();
     // OpenCV's SIMD loop covers x < 4*floor(w/4); the scalar tail breaks ties
     // the other way (see README step 2).
     let simd_end = w / 4 * 4;
-    let mut out = vec![0f32; w * h * 3];
+    let mut out = vec![0f32; w * h * PIXEL];
     for y in 0..h {
         let (ym, yp) = (reflect101(y as isize - 1, h), reflect101(y as isize + 1, h));
         for x in 0..w {
@@ -310,19 +319,19 @@ pub fn gradient_ref(img: &RgbImage) -> Result<Tensor> {
             } else if bin >= NBINS as i32 {
                 bin -= NBINS as i32;
             }
-            let o = (y * w + x) * 3;
+            let o = (y * w + x) * PIXEL;
             out[o] = mag * (1.0 - frac);
             out[o + 1] = mag * frac;
             out[o + 2] = bin as f32;
         }
     }
-    Tensor::new(vec![h, w, 3], out)
+    Tensor::new(vec![h, w, PIXEL], out)
 }
 
-/// GPU gradient of an `[H, W, 3]` image tensor; `tables` holds `tables()`.
+/// GPU gradient of an `[H, W, 4]` image tensor; `tables` holds `tables()`.
 pub fn gradient(pass: &mut Pass, img: &GpuTensor, tables: &GpuTensor) -> Result<GpuTensor> {
-    let (h, w) = dims3("hog_gradient", &img.shape, 3)?;
-    let out = pass.gpu().alloc(&[h, w, 3])?;
+    let (h, w) = dims3("hog_gradient", &img.shape, PIXEL)?;
+    let out = pass.gpu().alloc(&[h, w, PIXEL])?;
     gradient_into(pass, img, tables, &out)?;
     Ok(out)
 }
@@ -333,7 +342,13 @@ pub fn gradient_into(
     tables: &GpuTensor,
     out: &GpuTensor,
 ) -> Result<()> {
-    let (h, w) = dims3("hog_gradient", &img.shape, 3)?;
+    let (h, w) = dims3("hog_gradient", &img.shape, PIXEL)?;
+    if out.shape != img.shape {
+        return Err(Error::op(
+            "hog_gradient",
+            format!("output {:?} for an image {:?}", out.shape, img.shape),
+        ));
+    }
     if w < 2 || h < 2 {
         return Err(Error::op(
             "hog_gradient",
@@ -390,10 +405,10 @@ fn normalize_l2hys(hist: &mut [f32]) {
 }
 
 /// CPU reference: the L2-Hys-normalised 36-bin histogram of every block,
-/// `[rows, cols, 36]`; inside a block the cells go top-left, bottom-left,
-/// top-right, bottom-right.
+/// `[rows, cols, 36]`, bin-major with the cells (top-left, bottom-left,
+/// top-right, bottom-right) inner.
 pub fn blocks_ref(grad: &Tensor) -> Result<Tensor> {
-    let (h, w) = dims3("hog_blocks", grad.shape(), 3)?;
+    let (h, w) = dims3("hog_blocks", grad.shape(), PIXEL)?;
     let (nbx, nby) = block_grid(w, h)?;
     let t = tables();
     let g = grad.data();
@@ -405,7 +420,7 @@ pub fn blocks_ref(grad: &Tensor) -> Result<Tensor> {
                 let vy = cell_votes(i);
                 for j in 0..BLOCK {
                     let vx = cell_votes(j);
-                    let o = ((by * BLOCK_STRIDE + i) * w + bx * BLOCK_STRIDE + j) * 3;
+                    let o = ((by * BLOCK_STRIDE + i) * w + bx * BLOCK_STRIDE + j) * PIXEL;
                     let (a0, a1, b0) = (g[o], g[o + 1], g[o + 2] as usize);
                     let b1 = if b0 + 1 == NBINS { 0 } else { b0 + 1 };
                     let gw = t[GAUSS + i * BLOCK + j];
@@ -415,9 +430,9 @@ pub fn blocks_ref(grad: &Tensor) -> Result<Tensor> {
                                 continue;
                             }
                             let wgt = gw * (wx * wy);
-                            let k = (cx * 2 + cy) * NBINS;
-                            hist[k + b0] += a0 * wgt;
-                            hist[k + b1] += a1 * wgt;
+                            let cell = cx * 2 + cy;
+                            hist[b0 * 4 + cell] += a0 * wgt;
+                            hist[b1 * 4 + cell] += a1 * wgt;
                         }
                     }
                 }
@@ -429,7 +444,7 @@ pub fn blocks_ref(grad: &Tensor) -> Result<Tensor> {
 }
 
 pub fn blocks(pass: &mut Pass, grad: &GpuTensor, tables: &GpuTensor) -> Result<GpuTensor> {
-    let (h, w) = dims3("hog_blocks", &grad.shape, 3)?;
+    let (h, w) = dims3("hog_blocks", &grad.shape, PIXEL)?;
     let (nbx, nby) = block_grid(w, h)?;
     let out = pass.gpu().alloc(&[nby, nbx, BLOCK_HIST])?;
     blocks_into(pass, grad, tables, &out)?;
@@ -442,8 +457,14 @@ pub fn blocks_into(
     tables: &GpuTensor,
     out: &GpuTensor,
 ) -> Result<()> {
-    let (h, w) = dims3("hog_blocks", &grad.shape, 3)?;
+    let (h, w) = dims3("hog_blocks", &grad.shape, PIXEL)?;
     let (nbx, nby) = block_grid(w, h)?;
+    if out.shape != [nby, nbx, BLOCK_HIST] {
+        return Err(Error::op(
+            "hog_blocks",
+            format!("output {:?}, expected [{nby}, {nbx}, {BLOCK_HIST}]", out.shape),
+        ));
+    }
     let params = HogParams {
         w: w as u32,
         h: h as u32,
@@ -480,7 +501,9 @@ pub fn window_descriptor(hist: &Tensor, bx: usize, by: usize) -> Result<Vec<f32>
     for i in 0..WIN_BLOCKS_X {
         for j in 0..WIN_BLOCKS_Y {
             let o = ((by + j) * nbx + bx + i) * BLOCK_HIST;
-            d.extend_from_slice(&hist.data()[o..o + BLOCK_HIST]);
+            let b = &hist.data()[o..o + BLOCK_HIST];
+            // Bin-major (9 x 4) to OpenCV's cell-major (4 x 9).
+            d.extend((0..BLOCK_HIST).map(|e| b[(e % NBINS) * 4 + e / NBINS]));
         }
     }
     Ok(d)
@@ -501,9 +524,9 @@ fn check_svm(svm: &[f32]) -> Result<()> {
 }
 
 /// CPU reference: `dot(w, descriptor) + bias` for every window, row-major
-/// (x fastest), accumulated in f64 as OpenCV does.
+/// (x fastest), accumulated in f64 as OpenCV does; `svm` in OpenCV's order.
 pub fn scores_ref(hist: &Tensor, svm: &[f32]) -> Result<Vec<f64>> {
-    check_svm(svm)?;
+    let svm = &svm_table(svm)?;
     let (nby, nbx) = dims3("hog_scores", hist.shape(), BLOCK_HIST)?;
     let (nwx, nwy) = window_grid(nbx, nby);
     let h = hist.data();
@@ -526,7 +549,40 @@ pub fn scores_ref(hist: &Tensor, svm: &[f32]) -> Result<Vec<f64>> {
     Ok(out)
 }
 
-/// GPU window scores of one block grid, written to `out[offset..offset+n]`.
+/// Mirrors `HogScoreParams` in shaders/hog_scores.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct HogScoreParams {
+    pub nbx: u32,
+    pub nby: u32,
+    pub nwx: u32,
+    pub nwy: u32,
+    pub out_offset: u32,
+    pub _pad: [u32; 3],
+}
+
+/// Values in the SVM tensor the score kernel reads: the 3781 coefficients
+/// padded to whole vec4s.
+pub const SVM_TABLE_LEN: usize = (DESCRIPTOR_LEN + 1).div_ceil(4) * 4;
+
+/// The SVM in the block-histogram layout (bin-major per block), then the
+/// bias, zero-padded to `SVM_TABLE_LEN`: what the score kernel reads.
+pub fn svm_table(svm: &[f32]) -> Result<Vec<f32>> {
+    check_svm(svm)?;
+    let mut t = vec![0f32; SVM_TABLE_LEN];
+    for (blk, w) in svm[..DESCRIPTOR_LEN].chunks_exact(BLOCK_HIST).enumerate() {
+        for cell in 0..4 {
+            for bin in 0..NBINS {
+                t[blk * BLOCK_HIST + bin * 4 + cell] = w[cell * NBINS + bin];
+            }
+        }
+    }
+    t[DESCRIPTOR_LEN] = svm[DESCRIPTOR_LEN];
+    Ok(t)
+}
+
+/// GPU window scores of one block grid, written to `out[offset..offset+n]`;
+/// `svm` holds `svm_table`.
 pub fn scores_into(
     pass: &mut Pass,
     hist: &GpuTensor,
@@ -535,10 +591,10 @@ pub fn scores_into(
     offset: usize,
 ) -> Result<usize> {
     let (nby, nbx) = dims3("hog_scores", &hist.shape, BLOCK_HIST)?;
-    if svm.len() != DESCRIPTOR_LEN + 1 {
+    if svm.len() != SVM_TABLE_LEN {
         return Err(Error::op(
             "hog_scores",
-            format!("SVM tensor has {} values, expected {}", svm.len(), DESCRIPTOR_LEN + 1),
+            format!("SVM tensor has {} values, expected {SVM_TABLE_LEN}", svm.len()),
         ));
     }
     let (nwx, nwy) = window_grid(nbx, nby);
@@ -552,13 +608,13 @@ pub fn scores_into(
     if n == 0 {
         return Ok(0);
     }
-    let params = HogParams {
+    let params = HogScoreParams {
         nbx: nbx as u32,
         nby: nby as u32,
         nwx: nwx as u32,
         nwy: nwy as u32,
         out_offset: offset as u32,
-        ..Default::default()
+        _pad: [0; 3],
     };
     dispatch_linear(pass, Kernel::HogScores, &params, &[out, hist, svm], n)?;
     Ok(n)
