@@ -2,13 +2,13 @@
 //! detection on a video, written as MOTChallenge detections
 //! (`frame,-1,x,y,w,h,score,-1,-1,-1`, frames 1-based).
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use image::{Rgb, RgbImage};
 
 use crate::cli::Global;
+use crate::data::mot::{write_mot, MotRecord};
 use crate::data::video::VideoReader;
 use crate::detect::{Detection, HogDetector, HogParams};
 use crate::error::{Error, Result};
@@ -58,15 +58,6 @@ pub struct Args {
     pub group_threshold: usize,
 }
 
-/// One MOTChallenge detection line (the integrator will move this to
-/// `data::mot`).
-fn mot_line(frame: usize, d: &Detection) -> String {
-    format!(
-        "{frame},-1,{},{},{},{},{:.4},-1,-1,-1",
-        d.x, d.y, d.w, d.h, d.score
-    )
-}
-
 /// Draw 2-pixel green boxes.
 pub fn draw_detections(img: &mut RgbImage, dets: &[Detection]) {
     let (w, h) = (img.width() as i64, img.height() as i64);
@@ -114,7 +105,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     }
     let mut video = VideoReader::open(&args.video)?;
     let limit = args.frames.unwrap_or(usize::MAX);
-    let mut lines = Vec::new();
+    let mut records = Vec::new();
     let mut times = Vec::new();
     let mut count = 0usize;
     while times.len() < limit {
@@ -127,7 +118,15 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         })?;
         times.push(t.elapsed().as_secs_f64());
         count += dets.len();
-        lines.extend(dets.iter().map(|d| mot_line(frame.index + 1, d)));
+        records.extend(dets.iter().map(|d| MotRecord {
+            frame: frame.index as u32 + 1,
+            id: -1,
+            x: d.x,
+            y: d.y,
+            w: d.w,
+            h: d.h,
+            conf: d.score,
+        }));
         if let Some(dir) = &args.render {
             let mut img = frame.image;
             draw_detections(&mut img, &dets);
@@ -139,7 +138,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     if times.is_empty() {
         return Err(Error::video(&args.video, None, "the video has no frames"));
     }
-    write_lines(&args.output, &lines)?;
+    write_mot(&args.output, &records)?;
     let mean = times.iter().sum::<f64>() / times.len() as f64;
     // The first frame also compiles pipelines and allocates; report the rest
     // separately when there are any.
@@ -156,13 +155,5 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         gpu.as_ref().map_or("the CPU reference".to_string(), |g| g.adapter_name()),
         args.output.display()
     );
-    Ok(())
-}
-
-fn write_lines(path: &Path, lines: &[String]) -> Result<()> {
-    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    for l in lines {
-        writeln!(f, "{l}").map_err(|e| Error::io(path, e))?;
-    }
     Ok(())
 }
