@@ -75,7 +75,7 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
     let bt = gpu.upload_slice(&[table.len()], &table).unwrap();
     struct L {
         taps: dtp::engine::GpuTensor,
-        down: Option<(dtp::engine::GpuTensor, dtp::engine::GpuTensor)>,
+        down: Option<(dtp::engine::GpuTensor, dtp::engine::GpuTensor, dtp::engine::GpuTensor)>,
         rows: dtp::engine::GpuTensor,
         r: dtp::engine::GpuTensor,
         m: dtp::engine::GpuTensor,
@@ -91,14 +91,15 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
                 down: (lw != w).then(|| {
                     (
                         gpu.upload_slice(&[(lw + lh) * 3], &fb::resize_table(w, h, lw, lh)).unwrap(),
+                        gpu.alloc(&[h, lw, 2]).unwrap(),
                         gpu.alloc(&[lh, lw]).unwrap(),
                     )
                 }),
                 rows: gpu.alloc(&[lh, lw, 3]).unwrap(),
                 r: gpu.alloc(&[lh, lw, 5]).unwrap(),
-                m: gpu.alloc(&[lh, lw, 5]).unwrap(),
-                vsum: gpu.alloc(&[lh, lw, 5]).unwrap(),
-                flow: gpu.upload_slice(&[lh, lw, 2], &vec![0.0; lw * lh * 2]).unwrap(),
+                m: gpu.alloc(&[lh, lw, fb::M_CH]).unwrap(),
+                vsum: gpu.alloc(&[lh, lw, fb::M_CH]).unwrap(),
+                flow: fb::alloc_flow(gpu, lw, lh).unwrap(),
             }
         })
         .collect();
@@ -109,15 +110,16 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
             let t = Instant::now();
             let mut pass = gpu.pass();
             for l in &ls {
-                let img = l.down.as_ref().map_or(&blurred, |d| &d.1);
+                let img = l.down.as_ref().map_or(&blurred, |d| &d.2);
                 for _ in 0..2 {
                     match stage {
-                        0 => fb::blur_into(&mut pass, &frame, &l.taps, &tmp, &blurred).unwrap(),
-                        1 => {
-                            if let Some((t, small)) = &l.down {
-                                fb::resize_into(&mut pass, &blurred, t, small, 1.0).unwrap();
+                        0 => match &l.down {
+                            Some((t, scratch, small)) => {
+                                fb::blur_resize_into(&mut pass, &frame, &l.taps, t, scratch, small).unwrap()
                             }
-                        }
+                            None => fb::blur_into(&mut pass, &frame, &l.taps, &tmp, &blurred).unwrap(),
+                        },
+                        1 => {}
                         2 => fb::poly_exp_into(&mut pass, img, &bt, p.poly_n, &l.rows, &l.r).unwrap(),
                         _ => {}
                     }
@@ -136,8 +138,8 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
         println!(
-            "Farneback round {round}: blur {:.0} ms, resize {:.0} ms, poly {:.0} ms, matrices+solve {:.0} ms",
-            times[0], times[1], times[2], times[3]
+            "Farneback round {round}: blur+resize {:.0} ms, poly {:.0} ms, matrices+solve {:.0} ms",
+            times[0], times[2], times[3]
         );
     }
 }

@@ -1,12 +1,12 @@
 // Farneback dense optical flow as OpenCV's calcOpticalFlowFarneback computes
 // it (CPU path, box-filter window): Gaussian pre-blur, bilinear pyramid,
-// polynomial expansion, matrix update, box-filtered solve. See
-// src/ops/farneback.rs for the CPU reference of each kernel.
+// polynomial expansion, matrix update (the box filter and solve are in
+// farneback_box.wgsl). See src/ops/farneback.rs for the CPU references.
 
 struct FbParams {
     src_w: u32, src_h: u32, w: u32, h: u32,
-    radius: u32, channels: u32, block: u32, _pad0: u32,
-    mul: f32, _pad1: u32, _pad2: u32, _pad3: u32,
+    radius: u32, channels: u32, _pad0: u32, _pad1: u32,
+    mul: f32, _pad2: u32, _pad3: u32, _pad4: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: FbParams;
@@ -70,6 +70,58 @@ fn fb_blur_vert(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
         s += a[reflect101(y + k, p.h) * p.w + x] * b[u32(k + r)];
     }
     dst[i] = s;
+}
+
+// Pre-blur and resize in one, for a level below the original size: only the
+// blurred pixels the bilinear resize reads are computed (the same sums in the
+// same order as blur then resize). Row pass: a = [src_h, src_w] image, b =
+// taps, c = the resize table; out [src_h, w, 2], the row-blurred values at the
+// two source columns of each output column.
+@compute @workgroup_size(64)
+fn fb_blur_horz_cols(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(gid, nwg);
+    if (i >= p.w * p.src_h) {
+        return;
+    }
+    let dx = i % p.w;
+    let row = (i / p.w) * p.src_w;
+    let r = i32(p.radius);
+    for (var j = 0u; j < 2u; j++) {
+        let x = i32(c[dx * 3u + j]);
+        var s = 0.0;
+        for (var k = -r; k <= r; k++) {
+            s += a[row + reflect101(x + k, p.src_w)] * b[u32(k + r)];
+        }
+        dst[i * 2u + j] = s;
+    }
+}
+
+// Column pass of the above and the bilinear weights: a = its output.
+@compute @workgroup_size(64)
+fn fb_blur_vert_resize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(gid, nwg);
+    if (i >= p.w * p.h) {
+        return;
+    }
+    let dx = i % p.w;
+    let dy = i / p.w;
+    let fx = c[dx * 3u + 2u];
+    let cy = (p.w + dy) * 3u;
+    let fy = c[cy + 2u];
+    let r = i32(p.radius);
+    var v: array<f32, 4>;
+    for (var q = 0u; q < 4u; q++) {
+        let y = i32(c[cy + q / 2u]);
+        let j = q % 2u;
+        var s = 0.0;
+        for (var k = -r; k <= r; k++) {
+            s += a[(reflect101(y + k, p.src_h) * p.w + dx) * 2u + j] * b[u32(k + r)];
+        }
+        v[q] = s;
+    }
+    let h0 = v[0] * (1.0 - fx) + v[1] * fx;
+    let h1 = v[2] * (1.0 - fx) + v[3] * fx;
+    dst[i] = h0 * (1.0 - fy) + h1 * fy;
 }
 
 // Bilinear resize of [src_h, src_w, channels] to [h, w, channels], times mul.
@@ -174,8 +226,8 @@ fn border_weight(k: u32) -> f32 {
     return select(0.4472, 0.14, k < 2u);
 }
 
-// Per pixel: the normal-equation terms [G11, G12, G22, h1, h2] for the
-// current flow, from R0 (a), R1 (b) sampled bilinearly at the displaced
+// Per pixel: the normal-equation terms [G11, G12, G22, h1, h2, 0, 0, 0] for
+// the current flow, from R0 (a), R1 (b) sampled bilinearly at the displaced
 // position, and the flow (c).
 @compute @workgroup_size(64)
 fn fb_update_matrices(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -246,77 +298,14 @@ fn fb_update_matrices(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
         r5 *= scale;
         r6 *= scale;
     }
-    let o = i * 5u;
+    // Eight channels per pixel (three zero) so the box filter reads vec4s.
+    let o = i * 8u;
     dst[o] = r4 * r4 + r6 * r6;
     dst[o + 1u] = (r4 + r5) * r6;
     dst[o + 2u] = r5 * r5 + r6 * r6;
     dst[o + 3u] = r4 * r2 + r6 * r3;
     dst[o + 4u] = r6 * r2 + r5 * r3;
-}
-
-// Box filter, vertical part: sums of 2r+1 rows of the five channels, rows
-// clamped to the edge.
-@compute @workgroup_size(64)
-fn fb_box_vert(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
-    if (i >= p.w * p.h) {
-        return;
-    }
-    let x = i % p.w;
-    let y = i32(i / p.w);
-    let r = i32(p.radius);
-    var s: array<f32, 5>;
-    for (var ch = 0u; ch < 5u; ch++) {
-        s[ch] = 0.0;
-    }
-    for (var k = -r; k <= r; k++) {
-        let o = (u32(clamp(y + k, 0, i32(p.h) - 1)) * p.w + x) * 5u;
-        for (var ch = 0u; ch < 5u; ch++) {
-            s[ch] += a[o + ch];
-        }
-    }
-    for (var ch = 0u; ch < 5u; ch++) {
-        dst[i * 5u + ch] = s[ch];
-    }
-}
-
-// Box filter, horizontal part, then the 2x2 solve of blur(G) d = blur(h)
-// with OpenCV's 1e-3 regularisation of the determinant; writes the flow.
-@compute @workgroup_size(64)
-fn fb_box_horz_solve(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
-    if (i >= p.w * p.h) {
-        return;
-    }
-    let x = i32(i % p.w);
-    let row = i - u32(x);
-    let r = i32(p.radius);
-    var s: array<f32, 5>;
-    for (var ch = 0u; ch < 5u; ch++) {
-        s[ch] = 0.0;
-    }
-    for (var k = -r; k <= r; k++) {
-        let o = (row + u32(clamp(x + k, 0, i32(p.w) - 1))) * 5u;
-        for (var ch = 0u; ch < 5u; ch++) {
-            s[ch] += a[o + ch];
-        }
-    }
-    let scale = 1.0 / f32(p.block * p.block);
-    let g11 = s[0] * scale;
-    let g12 = s[1] * scale;
-    let g22 = s[2] * scale;
-    let h1 = s[3] * scale;
-    let h2 = s[4] * scale;
-    let idet = 1.0 / (diff_of_products(g11, g22, g12, g12) + 1e-3);
-    dst[i * 2u] = diff_of_products(g11, h2, g12, h1) * idet;
-    dst[i * 2u + 1u] = diff_of_products(g22, h1, g12, h2) * idet;
-}
-
-// a*b - c*d with one rounding (Kahan's fma trick): the determinant of a
-// nearly singular G cancels, and OpenCV computes it in double.
-fn diff_of_products(a: f32, b: f32, c: f32, d: f32) -> f32 {
-    let w = c * d;
-    let e = fma(-c, d, w);
-    let f = fma(a, b, -w);
-    return f + e;
+    dst[o + 5u] = 0.0;
+    dst[o + 6u] = 0.0;
+    dst[o + 7u] = 0.0;
 }

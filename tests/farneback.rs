@@ -67,6 +67,24 @@ fn blur_matches_reference() {
 }
 
 #[test]
+fn fused_blur_and_resize_matches_blur_then_resize() {
+    let gpu = gpu();
+    // 70x53 to 18x13 and 35x27: odd ratios, and reflection at both edges.
+    let img = tensor(&texture(70, 53, seed(6), 0.0, 0.0));
+    for (dw, dh, taps) in [(18, 13, k::gaussian_kernel(19, 3.5)), (35, 27, k::gaussian_kernel(3, 0.5))] {
+        let expect = k::resize_ref(&k::blur_ref(&img, &taps).unwrap(), dw, dh, 1.0).unwrap();
+        let table = gpu.upload_slice(&[(dw + dh) * 3], &k::resize_table(70, 53, dw, dh)).unwrap();
+        let t = gpu.upload_slice(&[taps.len()], &taps).unwrap();
+        let x = gpu.upload(&img).unwrap();
+        let (tmp, out) = (gpu.alloc(&[53, dw, 2]).unwrap(), gpu.alloc(&[dh, dw]).unwrap());
+        let mut pass = gpu.pass();
+        k::blur_resize_into(&mut pass, &x, &t, &table, &tmp, &out).unwrap();
+        let got = pass.finish(&[&out]).unwrap().remove(0);
+        assert_close(&format!("blur + resize to {dw}x{dh}"), got.data(), expect.data(), 1e-6);
+    }
+}
+
+#[test]
 fn gaussian_kernels_follow_opencv() {
     assert_eq!(k::gaussian_kernel(3, 0.0), vec![0.25, 0.5, 0.25]);
     for (n, s) in [(19, 3.5), (9, 1.5), (3, 0.5)] {
@@ -140,14 +158,16 @@ fn update_steps_match_reference() {
     let gpu = gpu();
     let s = seed(4);
     let basis = k::PolyBasis::new(5, 1.1).unwrap();
-    let a = tensor(&texture(64, 48, s, 0.0, 0.0));
-    let b = tensor(&texture(64, 48, s, 1.3, -0.6));
+    // 63x47: an odd pixel count, so the flow's last vec4 is half padding.
+    let (w, h) = (63usize, 47usize);
+    let a = tensor(&texture(w as u32, h as u32, s, 0.0, 0.0));
+    let b = tensor(&texture(w as u32, h as u32, s, 1.3, -0.6));
     let (r0, r1) = (k::poly_exp_ref(&a, &basis).unwrap(), k::poly_exp_ref(&b, &basis).unwrap());
     // Displacements that push some samples outside the image.
-    let flow = Tensor::random(&[48, 64, 2], s + 1, -4.0, 4.0);
+    let flow = Tensor::random(&[h, w, 2], s + 1, -4.0, 4.0);
     let m = k::update_matrices_ref(&r0, &r1, &flow).unwrap();
     let (g0, g1, gf) = (gpu.upload(&r0).unwrap(), gpu.upload(&r1).unwrap(), gpu.upload(&flow).unwrap());
-    let gm = gpu.alloc(&[48, 64, 5]).unwrap();
+    let gm = gpu.alloc(&[h, w, k::M_CH]).unwrap();
     let mut pass = gpu.pass();
     k::update_matrices_into(&mut pass, &g0, &g1, &gf, &gm).unwrap();
     let got = pass.finish(&[&gm]).unwrap().remove(0);
@@ -155,7 +175,7 @@ fn update_steps_match_reference() {
     for block in [15, 10] {
         let expect = k::update_flow_ref(&m, block).unwrap();
         let gm = gpu.upload(&m).unwrap();
-        let (vsum, out) = (gpu.alloc(&[48, 64, 5]).unwrap(), gpu.alloc(&[48, 64, 2]).unwrap());
+        let (vsum, out) = (gpu.alloc(&[h, w, k::M_CH]).unwrap(), k::alloc_flow(gpu, w, h).unwrap());
         let mut pass = gpu.pass();
         k::update_flow_into(&mut pass, &gm, block, &vsum, &out).unwrap();
         let got = pass.finish(&[&out]).unwrap().remove(0);

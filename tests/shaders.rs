@@ -65,6 +65,7 @@ fn uniform_structs_match_rust() {
         (Shader::Hog, size_of::<hog::HogParams>()),
         (Shader::HogScores, size_of::<hog::HogScoreParams>()),
         (Shader::Farneback, size_of::<farneback::FbParams>()),
+        (Shader::FarnebackBox, size_of::<farneback::FbBoxParams>()),
     ];
     assert_eq!(
         expected.len(),

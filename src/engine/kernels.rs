@@ -15,10 +15,11 @@ pub enum Shader {
     Hog,
     HogScores,
     Farneback,
+    FarnebackBox,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 12] = [
+    pub const ALL: [Shader; 13] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -31,6 +32,7 @@ impl Shader {
         Shader::Hog,
         Shader::HogScores,
         Shader::Farneback,
+        Shader::FarnebackBox,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -47,6 +49,7 @@ impl Shader {
             Shader::Hog => "hog.wgsl",
             Shader::HogScores => "hog_scores.wgsl",
             Shader::Farneback => "farneback.wgsl",
+            Shader::FarnebackBox => "farneback_box.wgsl",
         }
     }
 
@@ -64,6 +67,7 @@ impl Shader {
             Shader::Hog => include_str!("../../shaders/hog.wgsl"),
             Shader::HogScores => include_str!("../../shaders/hog_scores.wgsl"),
             Shader::Farneback => include_str!("../../shaders/farneback.wgsl"),
+            Shader::FarnebackBox => include_str!("../../shaders/farneback_box.wgsl"),
         }
     }
 }
@@ -94,6 +98,8 @@ pub enum Kernel {
     HogScores,
     FbBlurHorz,
     FbBlurVert,
+    FbBlurHorzCols,
+    FbBlurVertResize,
     FbResize,
     FbPolyVert,
     FbPolyHorz,
@@ -120,12 +126,13 @@ impl Kernel {
             Kernel::HogScores => Shader::HogScores,
             Kernel::FbBlurHorz
             | Kernel::FbBlurVert
+            | Kernel::FbBlurHorzCols
+            | Kernel::FbBlurVertResize
             | Kernel::FbResize
             | Kernel::FbPolyVert
             | Kernel::FbPolyHorz
-            | Kernel::FbUpdateMatrices
-            | Kernel::FbBoxVert
-            | Kernel::FbBoxHorzSolve => Shader::Farneback,
+            | Kernel::FbUpdateMatrices => Shader::Farneback,
+            Kernel::FbBoxVert | Kernel::FbBoxHorzSolve => Shader::FarnebackBox,
         }
     }
 
@@ -152,6 +159,8 @@ impl Kernel {
             Kernel::HogScores => "hog_scores",
             Kernel::FbBlurHorz => "fb_blur_horz",
             Kernel::FbBlurVert => "fb_blur_vert",
+            Kernel::FbBlurHorzCols => "fb_blur_horz_cols",
+            Kernel::FbBlurVertResize => "fb_blur_vert_resize",
             Kernel::FbResize => "fb_resize",
             Kernel::FbPolyVert => "fb_poly_vert",
             Kernel::FbPolyHorz => "fb_poly_horz",

@@ -149,8 +149,9 @@ struct Plan {
 
 struct PlanLevel {
     taps: GpuTensor,
-    /// Full resolution to this level, when they differ.
-    down: Option<(GpuTensor, GpuTensor)>,
+    /// Full resolution to this level, when they differ: the resize table,
+    /// the row-pass scratch, the level image.
+    down: Option<(GpuTensor, GpuTensor, GpuTensor)>,
     /// The coarser level's flow to this level's size.
     up: Option<GpuTensor>,
     rows: GpuTensor,
@@ -262,6 +263,7 @@ impl<'g> Farneback<'g> {
             } else {
                 Some((
                     gpu.upload_slice(&[(lw + lh) * 3], &k::resize_table(w, h, lw, lh))?,
+                    gpu.alloc(&[h, lw, 2])?,
                     gpu.alloc(&[lh, lw])?,
                 ))
             };
@@ -275,9 +277,9 @@ impl<'g> Farneback<'g> {
                 up,
                 rows: gpu.alloc(&[lh, lw, 3])?,
                 r: [gpu.alloc(&[lh, lw, 5])?, gpu.alloc(&[lh, lw, 5])?],
-                m: gpu.alloc(&[lh, lw, 5])?,
-                vsum: gpu.alloc(&[lh, lw, 5])?,
-                flow: gpu.alloc(&[lh, lw, 2])?,
+                m: gpu.alloc(&[lh, lw, k::M_CH])?,
+                vsum: gpu.alloc(&[lh, lw, k::M_CH])?,
+                flow: k::alloc_flow(gpu, lw, lh)?,
                 zeros: if prev_size.is_none() {
                     vec![0.0; lw * lh * 2]
                 } else {
@@ -325,13 +327,15 @@ impl<'g> Farneback<'g> {
                 k::resize_into(&mut pass, &plan.levels[i - 1].flow, table, &l.flow, up_mul)?;
             }
             for (frame, r) in plan.frames.iter().zip(&l.r) {
-                k::blur_into(&mut pass, frame, &l.taps, &plan.tmp, &plan.blurred)?;
                 let img = match &l.down {
-                    Some((table, small)) => {
-                        k::resize_into(&mut pass, &plan.blurred, table, small, 1.0)?;
+                    Some((table, tmp, small)) => {
+                        k::blur_resize_into(&mut pass, frame, &l.taps, table, tmp, small)?;
                         small
                     }
-                    None => &plan.blurred,
+                    None => {
+                        k::blur_into(&mut pass, frame, &l.taps, &plan.tmp, &plan.blurred)?;
+                        &plan.blurred
+                    }
                 };
                 k::poly_exp_into(&mut pass, img, &plan.basis, self.basis.n, &l.rows, r)?;
             }
@@ -345,6 +349,7 @@ impl<'g> Farneback<'g> {
         }
         let last = plan.levels.last().expect("at least the original level");
         let flow = pass.finish(&[&last.flow])?.remove(0);
+        debug_assert_eq!(flow.len(), w * h * 2);
         FlowField::new(w, h, flow.into_data())
     }
 }

@@ -5,7 +5,8 @@
 //! which accumulates in f64 where OpenCV does.
 //!
 //! Layouts: images `[H, W]`, flow `[H, W, 2]` (u, v), polynomial
-//! coefficients and matrices `[H, W, 5]`, all f32.
+//! coefficients `[H, W, 5]`, matrices `[H, W, 8]` (five values, three zeros,
+//! so the box filter reads two vec4s per pixel), all f32.
 
 use super::dispatch_linear;
 use crate::engine::{GpuTensor, Kernel, Pass};
@@ -22,8 +23,7 @@ pub struct FbParams {
     pub h: u32,
     pub radius: u32,
     pub channels: u32,
-    pub block: u32,
-    pub _pad0: u32,
+    pub _pad0: [u32; 2],
     pub mul: f32,
     pub _pad1: [u32; 3],
 }
@@ -40,6 +40,29 @@ fn hw(op: &'static str, shape: &[usize], c: usize) -> Result<(usize, usize)> {
             ),
         )),
     }
+}
+
+/// Mirrors `FbBoxParams` in shaders/farneback_box.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FbBoxParams {
+    pub w: u32,
+    pub h: u32,
+    pub radius: u32,
+    pub block: u32,
+}
+
+/// Channels of a matrix tensor.
+pub const M_CH: usize = 8;
+
+/// A flow tensor `[h, w, 2]` for `update_flow_into`, whose kernel writes
+/// pixel pairs as vec4s: the buffer is padded to a whole vec4.
+pub fn alloc_flow(gpu: &crate::engine::Gpu, w: usize, h: usize) -> Result<GpuTensor> {
+    let t = gpu.alloc(&[(w * h).div_ceil(2) * 4])?;
+    Ok(GpuTensor {
+        buffer: t.buffer,
+        shape: vec![h, w, 2],
+    })
 }
 
 fn reflect101(i: isize, n: usize) -> usize {
@@ -150,6 +173,44 @@ pub fn blur_into(
     };
     dispatch_linear(pass, Kernel::FbBlurHorz, &params, &[tmp, img, taps], w * h)?;
     dispatch_linear(pass, Kernel::FbBlurVert, &params, &[out, tmp, taps], w * h)
+}
+
+/// GPU Gaussian blur and bilinear resize in one (what `blur_into` then
+/// `resize_into` give, to the bit), computing only the blurred pixels the
+/// resize reads: for the coarse levels, a small fraction of the frame.
+/// `table` is `resize_table` for the two sizes, `tmp` is `[H, w, 2]`, `out`
+/// is `[h, w]`.
+pub fn blur_resize_into(
+    pass: &mut Pass,
+    img: &GpuTensor,
+    taps: &GpuTensor,
+    table: &GpuTensor,
+    tmp: &GpuTensor,
+    out: &GpuTensor,
+) -> Result<()> {
+    let (sh, sw) = hw("fb_blur_resize", &img.shape, 1)?;
+    let (dh, dw) = hw("fb_blur_resize", &out.shape, 1)?;
+    let radius = check_kernel("fb_blur_resize", taps.len())? as u32;
+    if table.len() != (dw + dh) * 3 || tmp.shape != [sh, dw, 2] {
+        return Err(Error::op(
+            "fb_blur_resize",
+            format!(
+                "table of {} values and scratch {:?} for {sw}x{sh} to {dw}x{dh}",
+                table.len(),
+                tmp.shape
+            ),
+        ));
+    }
+    let params = FbParams {
+        src_w: sw as u32,
+        src_h: sh as u32,
+        w: dw as u32,
+        h: dh as u32,
+        radius,
+        ..Default::default()
+    };
+    dispatch_linear(pass, Kernel::FbBlurHorzCols, &params, &[tmp, img, taps, table], dw * sh)?;
+    dispatch_linear(pass, Kernel::FbBlurVertResize, &params, &[out, tmp, taps, table], dw * dh)
 }
 
 // ---------------------------------------------------------------------------
@@ -443,7 +504,7 @@ pub fn poly_exp_into(
 const BORDER: [f32; 5] = [0.14, 0.14, 0.4472, 0.4472, 0.4472];
 
 /// CPU reference of FarnebackUpdateMatrices: per pixel
-/// `[G11, G12, G22, h1, h2]` for the displacement `flow`.
+/// `[G11, G12, G22, h1, h2, 0, 0, 0]` for the displacement `flow`.
 pub fn update_matrices_ref(r0: &Tensor, r1: &Tensor, flow: &Tensor) -> Result<Tensor> {
     let (h, w) = hw("fb_update_matrices", r0.shape(), 5)?;
     if r1.shape() != r0.shape() || flow.shape() != [h, w, 2] {
@@ -458,7 +519,7 @@ pub fn update_matrices_ref(r0: &Tensor, r1: &Tensor, flow: &Tensor) -> Result<Te
         ));
     }
     let (a, b, f) = (r0.data(), r1.data(), flow.data());
-    let mut out = vec![0f32; w * h * 5];
+    let mut out = vec![0f32; w * h * M_CH];
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
@@ -511,7 +572,7 @@ pub fn update_matrices_ref(r0: &Tensor, r1: &Tensor, flow: &Tensor) -> Result<Te
                 r5 *= scale;
                 r6 *= scale;
             }
-            let o = i * 5;
+            let o = i * M_CH;
             out[o] = r4 * r4 + r6 * r6;
             out[o + 1] = (r4 + r5) * r6;
             out[o + 2] = r5 * r5 + r6 * r6;
@@ -519,7 +580,7 @@ pub fn update_matrices_ref(r0: &Tensor, r1: &Tensor, flow: &Tensor) -> Result<Te
             out[o + 4] = r6 * r2 + r5 * r3;
         }
     }
-    Tensor::new(vec![h, w, 5], out)
+    Tensor::new(vec![h, w, M_CH], out)
 }
 
 pub fn update_matrices_into(
@@ -530,7 +591,7 @@ pub fn update_matrices_into(
     out: &GpuTensor,
 ) -> Result<()> {
     let (h, w) = hw("fb_update_matrices", &r0.shape, 5)?;
-    if r1.shape != r0.shape || flow.shape != [h, w, 2] || out.shape != r0.shape {
+    if r1.shape != r0.shape || flow.shape != [h, w, 2] || out.shape != [h, w, M_CH] {
         return Err(Error::op(
             "fb_update_matrices",
             format!(
@@ -551,11 +612,11 @@ pub fn update_matrices_into(
 // Box filter and solve
 
 /// CPU reference of FarnebackUpdateFlow_Blur's flow estimate: the five
-/// matrix channels summed over a `(2*(block/2)+1)`-square window with edge
+/// matrix channels (of `M_CH`) summed over a `(2*(block/2)+1)`-square window with edge
 /// pixels replicated, divided by `block^2`, then the regularised 2x2 solve.
 /// In f64, as OpenCV's running sums.
 pub fn update_flow_ref(m: &Tensor, block: usize) -> Result<Tensor> {
-    let (h, w) = hw("fb_update_flow", m.shape(), 5)?;
+    let (h, w) = hw("fb_update_flow", m.shape(), M_CH)?;
     if block == 0 {
         return Err(Error::op("fb_update_flow", "winsize must be positive"));
     }
@@ -565,7 +626,7 @@ pub fn update_flow_ref(m: &Tensor, block: usize) -> Result<Tensor> {
     for y in 0..h {
         for x in 0..w {
             for k in -r..=r {
-                let o = (clampi(y as isize + k, h) * w + x) * 5;
+                let o = (clampi(y as isize + k, h) * w + x) * M_CH;
                 for c in 0..5 {
                     vsum[(y * w + x) * 5 + c] += d[o + c] as f64;
                 }
@@ -592,7 +653,8 @@ pub fn update_flow_ref(m: &Tensor, block: usize) -> Result<Tensor> {
     Tensor::new(vec![h, w, 2], out)
 }
 
-/// GPU flow estimate from `m`, through the caller's `[H, W, 5]` scratch.
+/// GPU flow estimate from `m`, through the caller's `[H, W, 8]` scratch,
+/// into `flow` (from `alloc_flow`, or any `[H, W, 2]` buffer of whole vec4s).
 pub fn update_flow_into(
     pass: &mut Pass,
     m: &GpuTensor,
@@ -600,7 +662,7 @@ pub fn update_flow_into(
     vsum: &GpuTensor,
     flow: &GpuTensor,
 ) -> Result<()> {
-    let (h, w) = hw("fb_update_flow", &m.shape, 5)?;
+    let (h, w) = hw("fb_update_flow", &m.shape, M_CH)?;
     if block == 0 {
         return Err(Error::op("fb_update_flow", "winsize must be positive"));
     }
@@ -613,12 +675,17 @@ pub fn update_flow_into(
             ),
         ));
     }
-    let params = FbParams {
+    if flow.buffer.size() < ((w * h).div_ceil(2) * 16) as u64 {
+        return Err(Error::op(
+            "fb_update_flow",
+            format!("the flow buffer of a {w}x{h} field needs a whole last vec4 (use alloc_flow)"),
+        ));
+    }
+    let params = FbBoxParams {
         w: w as u32,
         h: h as u32,
         radius: (block / 2) as u32,
         block: block as u32,
-        ..Default::default()
     };
     dispatch_linear(pass, Kernel::FbBoxVert, &params, &[vsum, m], w * h)?;
     dispatch_linear(pass, Kernel::FbBoxHorzSolve, &params, &[flow, vsum], w * h)
