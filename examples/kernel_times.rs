@@ -25,6 +25,7 @@ fn main() {
     let mut imgs = Vec::new();
     let mut grads = Vec::new();
     let mut hists = Vec::new();
+    let mut dots = Vec::new();
     let mut total = 0;
     for l in &levels {
         let t = gpu.upload_slice(&[l.width + l.height], &k::resize_table(w, h, l.width, l.height)).unwrap();
@@ -32,6 +33,7 @@ fn main() {
         grads.push(gpu.alloc(&[l.height, l.width, 4]).unwrap());
         let (nbx, nby) = k::block_grid(l.width, l.height).unwrap();
         hists.push(gpu.alloc(&[nby, nbx, 36]).unwrap());
+        dots.push(gpu.alloc(&k::dots_shape(nbx, nby)).unwrap());
         let (c, r) = k::window_grid(nbx, nby);
         total += c * r;
     }
@@ -47,7 +49,7 @@ fn main() {
                     0 => k::resize_into(&mut pass, &frame, &imgs[i].0, &imgs[i].1).unwrap(),
                     1 => k::gradient_into(&mut pass, &imgs[i].1, &tables, &grads[i]).unwrap(),
                     2 => k::blocks_into(&mut pass, &grads[i], &tables, &hists[i]).unwrap(),
-                    _ => off += k::scores_into(&mut pass, &hists[i], &svm, &scores, off).unwrap(),
+                    _ => off += k::scores_into(&mut pass, &hists[i], &svm, &dots[i], &scores, off).unwrap(),
                 }
             }
             pass.finish(&[&scores]).unwrap();

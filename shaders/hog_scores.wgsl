@@ -1,7 +1,9 @@
-// Linear-SVM scores of HOG windows (see src/ops/hog.rs). Its own file because
-// it reads the block histograms and the SVM as vec4s: on CPU adapters such
-// as lavapipe each per-invocation load is a gather, so four values per load
-// quarter the cost of the frame's largest kernel.
+// Linear-SVM scores of HOG windows (see src/ops/hog.rs), in two steps that
+// keep per-invocation loads (gathers on CPU adapters such as lavapipe) few:
+// first each block's histogram is dotted with all 105 block-weights of the
+// SVM, the weights being the same for every invocation; then each window
+// adds the 105 dots of its blocks. The sum is the same as the direct one,
+// grouped by block as OpenCV groups it.
 
 struct HogScoreParams {
     nbx: u32, nby: u32, nwx: u32, nwy: u32,
@@ -9,33 +11,55 @@ struct HogScoreParams {
 }
 
 @group(0) @binding(0) var<uniform> p: HogScoreParams;
+// Block dots [105, blocks], or the scores.
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
-// [nby, nbx, 36] block histograms: 9 vec4 per block.
-@group(0) @binding(2) var<storage, read> hist: array<vec4<f32>>;
-// 3780 weights by block (column-major), the bias, 3 zeros: 946 vec4.
+// Block histograms [blocks, 36] (bin-major), or the block dots.
+@group(0) @binding(2) var<storage, read> src: array<f32>;
+// SVM weights by block (column-major), each 9 vec4s like a histogram, then
+// the bias: 946 vec4.
 @group(0) @binding(3) var<storage, read> svm: array<vec4<f32>>;
 
-// One window: bias + sum over its 7x15 blocks of the block histogram dotted
-// with its 36 SVM weights, a partial sum per block (OpenCV adds per-block
-// float sums in double).
+const WIN_BLOCKS: u32 = 105u;
+
+fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}
+
+@compute @workgroup_size(64)
+fn hog_block_dots(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let b = index(gid, nwg);
+    let n = p.nbx * p.nby;
+    if (b >= n) {
+        return;
+    }
+    var h: array<vec4<f32>, 9>;
+    for (var q = 0u; q < 9u; q++) {
+        let o = b * 36u + q * 4u;
+        h[q] = vec4<f32>(src[o], src[o + 1u], src[o + 2u], src[o + 3u]);
+    }
+    for (var k = 0u; k < WIN_BLOCKS; k++) {
+        var part = vec4<f32>(0.0);
+        for (var q = 0u; q < 9u; q++) {
+            part = fma(h[q], svm[k * 9u + q], part);
+        }
+        dst[k * n + b] = (part.x + part.y) + (part.z + part.w);
+    }
+}
+
+// One window: bias + the dots of its 7x15 blocks with their weights.
 @compute @workgroup_size(64)
 fn hog_scores(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let win = gid.x + gid.y * nwg.x * 64u;
+    let win = index(gid, nwg);
     if (win >= p.nwx * p.nwy) {
         return;
     }
     let wx = win % p.nwx;
     let wy = win / p.nwx;
+    let n = p.nbx * p.nby;
     var s = svm[945].x;
     for (var i = 0u; i < 7u; i++) {
         for (var j = 0u; j < 15u; j++) {
-            let o = ((wy + j) * p.nbx + wx + i) * 9u;
-            let wo = (i * 15u + j) * 9u;
-            var part = vec4<f32>(0.0);
-            for (var k = 0u; k < 9u; k++) {
-                part = fma(hist[o + k], svm[wo + k], part);
-            }
-            s += (part.x + part.y) + (part.z + part.w);
+            s += src[(i * 15u + j) * n + (wy + j) * p.nbx + wx + i];
         }
     }
     dst[p.out_offset + win] = s;

@@ -157,8 +157,9 @@ fn scores_match_reference() {
     let table = k::svm_table(svm.data()).unwrap();
     let (gh, gs) = (gpu.upload(&hist).unwrap(), gpu.upload_slice(&[table.len()], &table).unwrap());
     let out = gpu.alloc(&[expect.len() + 3]).unwrap();
+    let dots = gpu.alloc(&k::dots_shape(20, 19)).unwrap();
     let mut pass = gpu.pass();
-    let n = k::scores_into(&mut pass, &gh, &gs, &out, 3).unwrap();
+    let n = k::scores_into(&mut pass, &gh, &gs, &dots, &out, 3).unwrap();
     let got = pass.finish(&[&out]).unwrap().remove(0);
     assert_eq!(n, expect.len());
     let expect32: Vec<f32> = expect.iter().map(|&v| v as f32).collect();

@@ -137,6 +137,7 @@ struct PlanLevel {
     resize: Option<(GpuTensor, GpuTensor)>,
     grad: GpuTensor,
     hist: GpuTensor,
+    dots: GpuTensor,
     offset: usize,
     cols: usize,
     rows: usize,
@@ -307,7 +308,7 @@ impl<'g> HogDetector<'g> {
             };
             k::gradient_into(&mut pass, img, tables, &l.grad)?;
             k::blocks_into(&mut pass, &l.grad, tables, &l.hist)?;
-            k::scores_into(&mut pass, &l.hist, svm, &plan.scores, l.offset)?;
+            k::scores_into(&mut pass, &l.hist, svm, &l.dots, &plan.scores, l.offset)?;
         }
         let scores = pass.finish(&[&plan.scores])?.remove(0);
         Ok(plan
@@ -346,6 +347,7 @@ impl<'g> HogDetector<'g> {
                 resize,
                 grad: gpu.alloc(&[lh, lw, k::PIXEL])?,
                 hist: gpu.alloc(&[nby, nbx, k::BLOCK_HIST])?,
+                dots: gpu.alloc(&k::dots_shape(nbx, nby))?,
                 offset,
                 cols,
                 rows,

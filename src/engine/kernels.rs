@@ -95,6 +95,7 @@ pub enum Kernel {
     HogResize,
     HogGradient,
     HogBlocks,
+    HogBlockDots,
     HogScores,
     FbBlurHorz,
     FbBlurVert,
@@ -123,7 +124,7 @@ impl Kernel {
             Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
             Kernel::CvHead => Shader::Head,
             Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks => Shader::Hog,
-            Kernel::HogScores => Shader::HogScores,
+            Kernel::HogBlockDots | Kernel::HogScores => Shader::HogScores,
             Kernel::FbBlurHorz
             | Kernel::FbBlurVert
             | Kernel::FbBlurHorzCols
@@ -156,6 +157,7 @@ impl Kernel {
             Kernel::HogResize => "hog_resize",
             Kernel::HogGradient => "hog_gradient",
             Kernel::HogBlocks => "hog_blocks",
+            Kernel::HogBlockDots => "hog_block_dots",
             Kernel::HogScores => "hog_scores",
             Kernel::FbBlurHorz => "fb_blur_horz",
             Kernel::FbBlurVert => "fb_blur_vert",

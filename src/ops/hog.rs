@@ -581,16 +581,33 @@ pub fn svm_table(svm: &[f32]) -> Result<Vec<f32>> {
     Ok(t)
 }
 
+/// The scratch `scores_into` needs for a block grid: each block dotted with
+/// each of the window's 105 block-weights.
+pub fn dots_shape(nbx: usize, nby: usize) -> [usize; 2] {
+    [WIN_BLOCKS_X * WIN_BLOCKS_Y, nbx * nby]
+}
+
 /// GPU window scores of one block grid, written to `out[offset..offset+n]`;
-/// `svm` holds `svm_table`.
+/// `svm` holds `svm_table`, `dots` has `dots_shape`. Returns n.
 pub fn scores_into(
     pass: &mut Pass,
     hist: &GpuTensor,
     svm: &GpuTensor,
+    dots: &GpuTensor,
     out: &GpuTensor,
     offset: usize,
 ) -> Result<usize> {
     let (nby, nbx) = dims3("hog_scores", &hist.shape, BLOCK_HIST)?;
+    if dots.shape != dots_shape(nbx, nby) {
+        return Err(Error::op(
+            "hog_scores",
+            format!(
+                "block-dot scratch {:?}, expected {:?}",
+                dots.shape,
+                dots_shape(nbx, nby)
+            ),
+        ));
+    }
     if svm.len() != SVM_TABLE_LEN {
         return Err(Error::op(
             "hog_scores",
@@ -616,6 +633,7 @@ pub fn scores_into(
         out_offset: offset as u32,
         _pad: [0; 3],
     };
-    dispatch_linear(pass, Kernel::HogScores, &params, &[out, hist, svm], n)?;
+    dispatch_linear(pass, Kernel::HogBlockDots, &params, &[dots, hist, svm], nbx * nby)?;
+    dispatch_linear(pass, Kernel::HogScores, &params, &[out, dots, svm], n)?;
     Ok(n)
 }
