@@ -13,6 +13,15 @@ use dtp::detect::HogParams;
 use dtp::engine::{Gpu, GpuOptions};
 use dtp::ops::hog as k;
 
+/// CPU time of this process (all threads, so lavapipe's workers too) in ms:
+/// steadier than wall time on a shared machine.
+fn cpu_ms() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+    let ticks: f64 = fields.get(11..13).map_or(0.0, |f| f.iter().filter_map(|v| v.parse::<f64>().ok()).sum());
+    ticks * 10.0
+}
+
 fn main() {
     let gpu = Gpu::new(&GpuOptions::default()).unwrap();
     let path = std::env::args().nth(1).unwrap_or("tools/out/opencv/frames/000001.png".into());
@@ -41,7 +50,7 @@ fn main() {
     for round in 0..3 {
         let mut times = Vec::new();
         for stage in 0..4 {
-            let t = Instant::now();
+            let (t, c) = (Instant::now(), cpu_ms());
             let mut pass = gpu.pass();
             let mut off = 0;
             for (i, _) in levels.iter().enumerate() {
@@ -53,11 +62,11 @@ fn main() {
                 }
             }
             pass.finish(&[&scores]).unwrap();
-            times.push(t.elapsed().as_secs_f64() * 1e3);
+            times.push((t.elapsed().as_secs_f64() * 1e3, cpu_ms() - c));
         }
         println!(
-            "HOG round {round}: resize {:.0} ms, gradient {:.0} ms, blocks {:.0} ms, scores {:.0} ms",
-            times[0], times[1], times[2], times[3]
+            "HOG round {round} (wall/CPU ms): resize {:.0}/{:.0}, gradient {:.0}/{:.0}, blocks {:.0}/{:.0}, scores {:.0}/{:.0}",
+            times[0].0, times[0].1, times[1].0, times[1].1, times[2].0, times[2].1, times[3].0, times[3].1
         );
     }
     farneback_times(&gpu, &img);
@@ -109,7 +118,7 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
         let mut times = Vec::new();
         // Both frames' work, as in one flow computation.
         for stage in 0..4 {
-            let t = Instant::now();
+            let (t, c) = (Instant::now(), cpu_ms());
             let mut pass = gpu.pass();
             for l in &ls {
                 let img = l.down.as_ref().map_or(&blurred, |d| &d.2);
@@ -137,11 +146,11 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
                 }
             }
             pass.finish(&[&ls.last().unwrap().flow]).unwrap();
-            times.push(t.elapsed().as_secs_f64() * 1e3);
+            times.push((t.elapsed().as_secs_f64() * 1e3, cpu_ms() - c));
         }
         println!(
-            "Farneback round {round}: blur+resize {:.0} ms, poly {:.0} ms, matrices+solve {:.0} ms",
-            times[0], times[2], times[3]
+            "Farneback round {round} (wall/CPU ms): blur+resize {:.0}/{:.0}, poly {:.0}/{:.0}, matrices+solve {:.0}/{:.0}",
+            times[0].0, times[0].1, times[2].0, times[2].1, times[3].0, times[3].1
         );
     }
 }

@@ -687,6 +687,7 @@ pub fn update_flow_into(
         radius: (block / 2) as u32,
         block: block as u32,
     };
-    dispatch_linear(pass, Kernel::FbBoxVert, &params, &[vsum, m], w * h)?;
-    dispatch_linear(pass, Kernel::FbBoxHorzSolve, &params, &[flow, vsum], w * h)
+    // The vertical pass runs one invocation per column and 8 rows (RUN).
+    dispatch_linear(pass, Kernel::FbBoxVert, &params, &[vsum, m], w * h.div_ceil(8))?;
+    dispatch_linear(pass, Kernel::FbBoxHorzSolve, &params, &[flow, vsum], w.div_ceil(8) * h)
 }
