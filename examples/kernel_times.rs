@@ -17,18 +17,32 @@ use dtp::ops::hog as k;
 /// steadier than wall time on a shared machine.
 fn cpu_ms() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
-    let ticks: f64 = fields.get(11..13).map_or(0.0, |f| f.iter().filter_map(|v| v.parse::<f64>().ok()).sum());
+    let fields: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let ticks: f64 = fields.get(11..13).map_or(0.0, |f| {
+        f.iter().filter_map(|v| v.parse::<f64>().ok()).sum()
+    });
     ticks * 10.0
 }
 
 fn main() {
     let gpu = Gpu::new(&GpuOptions::default()).unwrap();
-    let path = std::env::args().nth(1).unwrap_or("tools/out/opencv/frames/000001.png".into());
+    let path = std::env::args()
+        .nth(1)
+        .unwrap_or("tools/out/opencv/frames/000001.png".into());
     let img = image::open(&path).unwrap().to_rgb8();
     let (w, h) = (img.width() as usize, img.height() as usize);
     let tables = gpu.upload_slice(&[k::TABLE_LEN], &k::tables()).unwrap();
-    let svm = gpu.upload_slice(&[k::SVM_TABLE_LEN], &k::svm_table(&vec![0.01; 3781]).unwrap()).unwrap();
+    let svm = gpu
+        .upload_slice(
+            &[k::SVM_TABLE_LEN],
+            &k::svm_table(&vec![0.01; 3781]).unwrap(),
+        )
+        .unwrap();
     let frame = gpu.upload(&k::image_tensor(&img)).unwrap();
     let levels = pyramid(w, h, &HogParams::default());
     let mut imgs = Vec::new();
@@ -37,7 +51,12 @@ fn main() {
     let mut dots = Vec::new();
     let mut total = 0;
     for l in &levels {
-        let t = gpu.upload_slice(&[l.width + l.height], &k::resize_table(w, h, l.width, l.height)).unwrap();
+        let t = gpu
+            .upload_slice(
+                &[l.width + l.height],
+                &k::resize_table(w, h, l.width, l.height),
+            )
+            .unwrap();
         imgs.push((t, gpu.alloc(&[l.height, l.width, 4]).unwrap()));
         grads.push(gpu.alloc(&[l.height, l.width, 4]).unwrap());
         let (nbx, nby) = k::block_grid(l.width, l.height).unwrap();
@@ -58,7 +77,10 @@ fn main() {
                     0 => k::resize_into(&mut pass, &frame, &imgs[i].0, &imgs[i].1).unwrap(),
                     1 => k::gradient_into(&mut pass, &imgs[i].1, &tables, &grads[i]).unwrap(),
                     2 => k::blocks_into(&mut pass, &grads[i], &tables, &hists[i]).unwrap(),
-                    _ => off += k::scores_into(&mut pass, &hists[i], &svm, &dots[i], &scores, off).unwrap(),
+                    _ => {
+                        off += k::scores_into(&mut pass, &hists[i], &svm, &dots[i], &scores, off)
+                            .unwrap()
+                    }
                 }
             }
             pass.finish(&[&scores]).unwrap();
@@ -78,7 +100,10 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
     let levels = flow_levels(w, h, &p);
     let gray = gray_from_rgb(img);
     let frame = gpu
-        .upload_slice(&[h, w], &gray.as_raw().iter().map(|&v| v as f32).collect::<Vec<_>>())
+        .upload_slice(
+            &[h, w],
+            &gray.as_raw().iter().map(|&v| v as f32).collect::<Vec<_>>(),
+        )
         .unwrap();
     let (tmp, blurred) = (gpu.alloc(&[h, w]).unwrap(), gpu.alloc(&[h, w]).unwrap());
     let basis = fb::PolyBasis::new(p.poly_n, p.poly_sigma).unwrap();
@@ -86,7 +111,11 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
     let bt = gpu.upload_slice(&[table.len()], &table).unwrap();
     struct L {
         taps: dtp::engine::GpuTensor,
-        down: Option<(dtp::engine::GpuTensor, dtp::engine::GpuTensor, dtp::engine::GpuTensor)>,
+        down: Option<(
+            dtp::engine::GpuTensor,
+            dtp::engine::GpuTensor,
+            dtp::engine::GpuTensor,
+        )>,
         rows: dtp::engine::GpuTensor,
         r: dtp::engine::GpuTensor,
         m: dtp::engine::GpuTensor,
@@ -101,7 +130,8 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
                 taps: gpu.upload_slice(&[l.taps.len()], &l.taps).unwrap(),
                 down: (lw != w).then(|| {
                     (
-                        gpu.upload_slice(&[(lw + lh) * 3], &fb::resize_table(w, h, lw, lh)).unwrap(),
+                        gpu.upload_slice(&[(lw + lh) * 3], &fb::resize_table(w, h, lw, lh))
+                            .unwrap(),
                         gpu.alloc(&[h, lw, 2]).unwrap(),
                         gpu.alloc(&[lh, lw]).unwrap(),
                     )
@@ -126,12 +156,17 @@ fn farneback_times(gpu: &Gpu, img: &image::RgbImage) {
                     match stage {
                         0 => match &l.down {
                             Some((t, scratch, small)) => {
-                                fb::blur_resize_into(&mut pass, &frame, &l.taps, t, scratch, small).unwrap()
+                                fb::blur_resize_into(&mut pass, &frame, &l.taps, t, scratch, small)
+                                    .unwrap()
                             }
-                            None => fb::blur_into(&mut pass, &frame, &l.taps, &tmp, &blurred).unwrap(),
+                            None => {
+                                fb::blur_into(&mut pass, &frame, &l.taps, &tmp, &blurred).unwrap()
+                            }
                         },
                         1 => {}
-                        2 => fb::poly_exp_into(&mut pass, img, &bt, p.poly_n, &l.rows, &l.r).unwrap(),
+                        2 => {
+                            fb::poly_exp_into(&mut pass, img, &bt, p.poly_n, &l.rows, &l.r).unwrap()
+                        }
                         _ => {}
                     }
                 }

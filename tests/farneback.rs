@@ -55,14 +55,26 @@ fn blur_matches_reference() {
     let gpu = gpu();
     let img = tensor(&texture(64, 48, seed(1), 0.0, 0.0));
     // Radius 9 (the coarsest level's 19 taps) and the fixed 3-tap kernel.
-    for taps in [k::gaussian_kernel(19, 3.5), k::gaussian_kernel(3, 0.0), k::gaussian_kernel(9, 1.5)] {
+    for taps in [
+        k::gaussian_kernel(19, 3.5),
+        k::gaussian_kernel(3, 0.0),
+        k::gaussian_kernel(9, 1.5),
+    ] {
         let expect = k::blur_ref(&img, &taps).unwrap();
-        let (x, t) = (gpu.upload(&img).unwrap(), gpu.upload_slice(&[taps.len()], &taps).unwrap());
+        let (x, t) = (
+            gpu.upload(&img).unwrap(),
+            gpu.upload_slice(&[taps.len()], &taps).unwrap(),
+        );
         let (tmp, out) = (gpu.alloc(&[48, 64]).unwrap(), gpu.alloc(&[48, 64]).unwrap());
         let mut pass = gpu.pass();
         k::blur_into(&mut pass, &x, &t, &tmp, &out).unwrap();
         let got = pass.finish(&[&out]).unwrap().remove(0);
-        assert_close(&format!("blur {} taps", taps.len()), got.data(), expect.data(), 1e-6);
+        assert_close(
+            &format!("blur {} taps", taps.len()),
+            got.data(),
+            expect.data(),
+            1e-6,
+        );
     }
 }
 
@@ -71,16 +83,29 @@ fn fused_blur_and_resize_matches_blur_then_resize() {
     let gpu = gpu();
     // 70x53 to 18x13 and 35x27: odd ratios, and reflection at both edges.
     let img = tensor(&texture(70, 53, seed(6), 0.0, 0.0));
-    for (dw, dh, taps) in [(18, 13, k::gaussian_kernel(19, 3.5)), (35, 27, k::gaussian_kernel(3, 0.5))] {
+    for (dw, dh, taps) in [
+        (18, 13, k::gaussian_kernel(19, 3.5)),
+        (35, 27, k::gaussian_kernel(3, 0.5)),
+    ] {
         let expect = k::resize_ref(&k::blur_ref(&img, &taps).unwrap(), dw, dh, 1.0).unwrap();
-        let table = gpu.upload_slice(&[(dw + dh) * 3], &k::resize_table(70, 53, dw, dh)).unwrap();
+        let table = gpu
+            .upload_slice(&[(dw + dh) * 3], &k::resize_table(70, 53, dw, dh))
+            .unwrap();
         let t = gpu.upload_slice(&[taps.len()], &taps).unwrap();
         let x = gpu.upload(&img).unwrap();
-        let (tmp, out) = (gpu.alloc(&[53, dw, 2]).unwrap(), gpu.alloc(&[dh, dw]).unwrap());
+        let (tmp, out) = (
+            gpu.alloc(&[53, dw, 2]).unwrap(),
+            gpu.alloc(&[dh, dw]).unwrap(),
+        );
         let mut pass = gpu.pass();
         k::blur_resize_into(&mut pass, &x, &t, &table, &tmp, &out).unwrap();
         let got = pass.finish(&[&out]).unwrap().remove(0);
-        assert_close(&format!("blur + resize to {dw}x{dh}"), got.data(), expect.data(), 1e-6);
+        assert_close(
+            &format!("blur + resize to {dw}x{dh}"),
+            got.data(),
+            expect.data(),
+            1e-6,
+        );
     }
 }
 
@@ -91,7 +116,10 @@ fn gaussian_kernels_follow_opencv() {
         let g = k::gaussian_kernel(n, s);
         let sum: f32 = g.iter().sum();
         assert!((sum - 1.0).abs() < 1e-6, "{n} taps sum to {sum}");
-        assert!((g[0] / g[n / 2] - (-((n / 2) as f64).powi(2) / (2.0 * s * s)).exp() as f32).abs() < 1e-6);
+        assert!(
+            (g[0] / g[n / 2] - (-((n / 2) as f64).powi(2) / (2.0 * s * s)).exp() as f32).abs()
+                < 1e-6
+        );
     }
 }
 
@@ -102,19 +130,33 @@ fn resize_matches_reference() {
     let img = Tensor::random(&[48, 64], s, 0.0, 255.0);
     let flow = Tensor::random(&[12, 16, 2], s + 1, -3.0, 3.0);
     // Downscale by 2 and 8 (the pyramid), upscale a flow by 4 times 2.
-    for (src, dw, dh, mul) in [(&img, 32, 24, 1.0), (&img, 8, 6, 1.0), (&flow, 64, 48, 2.0), (&img, 37, 29, 1.0)] {
+    for (src, dw, dh, mul) in [
+        (&img, 32, 24, 1.0),
+        (&img, 8, 6, 1.0),
+        (&flow, 64, 48, 2.0),
+        (&img, 37, 29, 1.0),
+    ] {
         let c = if src.shape().len() == 3 { 2 } else { 1 };
         let expect = k::resize_ref(src, dw, dh, mul).unwrap();
         let (sh, sw) = (src.shape()[0], src.shape()[1]);
         let table = gpu
             .upload_slice(&[(dw + dh) * 3], &k::resize_table(sw, sh, dw, dh))
             .unwrap();
-        let shape = if c == 1 { vec![dh, dw] } else { vec![dh, dw, c] };
+        let shape = if c == 1 {
+            vec![dh, dw]
+        } else {
+            vec![dh, dw, c]
+        };
         let (x, out) = (gpu.upload(src).unwrap(), gpu.alloc(&shape).unwrap());
         let mut pass = gpu.pass();
         k::resize_into(&mut pass, &x, &table, &out, mul).unwrap();
         let got = pass.finish(&[&out]).unwrap().remove(0);
-        assert_close(&format!("resize to {dw}x{dh}"), got.data(), expect.data(), 1e-6);
+        assert_close(
+            &format!("resize to {dw}x{dh}"),
+            got.data(),
+            expect.data(),
+            1e-6,
+        );
     }
     // An exact 2x downscale averages 2x2 blocks; an upscale clamps at the edges.
     let small = k::resize_ref(&img, 32, 24, 1.0).unwrap();
@@ -134,7 +176,10 @@ fn poly_exp_matches_reference_and_fits_quadratics() {
     let table = basis.table();
     let t = gpu.upload_slice(&[table.len()], &table).unwrap();
     let x = gpu.upload(&img).unwrap();
-    let (rows, out) = (gpu.alloc(&[48, 64, 3]).unwrap(), gpu.alloc(&[48, 64, 5]).unwrap());
+    let (rows, out) = (
+        gpu.alloc(&[48, 64, 3]).unwrap(),
+        gpu.alloc(&[48, 64, 5]).unwrap(),
+    );
     let mut pass = gpu.pass();
     k::poly_exp_into(&mut pass, &x, &t, 5, &rows, &out).unwrap();
     let got = pass.finish(&[&out]).unwrap().remove(0);
@@ -162,11 +207,18 @@ fn update_steps_match_reference() {
     let (w, h) = (63usize, 47usize);
     let a = tensor(&texture(w as u32, h as u32, s, 0.0, 0.0));
     let b = tensor(&texture(w as u32, h as u32, s, 1.3, -0.6));
-    let (r0, r1) = (k::poly_exp_ref(&a, &basis).unwrap(), k::poly_exp_ref(&b, &basis).unwrap());
+    let (r0, r1) = (
+        k::poly_exp_ref(&a, &basis).unwrap(),
+        k::poly_exp_ref(&b, &basis).unwrap(),
+    );
     // Displacements that push some samples outside the image.
     let flow = Tensor::random(&[h, w, 2], s + 1, -4.0, 4.0);
     let m = k::update_matrices_ref(&r0, &r1, &flow).unwrap();
-    let (g0, g1, gf) = (gpu.upload(&r0).unwrap(), gpu.upload(&r1).unwrap(), gpu.upload(&flow).unwrap());
+    let (g0, g1, gf) = (
+        gpu.upload(&r0).unwrap(),
+        gpu.upload(&r1).unwrap(),
+        gpu.upload(&flow).unwrap(),
+    );
     let gm = gpu.alloc(&[h, w, k::M_CH]).unwrap();
     let mut pass = gpu.pass();
     k::update_matrices_into(&mut pass, &g0, &g1, &gf, &gm).unwrap();
@@ -175,11 +227,19 @@ fn update_steps_match_reference() {
     for block in [15, 10] {
         let expect = k::update_flow_ref(&m, block).unwrap();
         let gm = gpu.upload(&m).unwrap();
-        let (vsum, out) = (gpu.alloc(&[h, w, k::M_CH]).unwrap(), k::alloc_flow(gpu, w, h).unwrap());
+        let (vsum, out) = (
+            gpu.alloc(&[h, w, k::M_CH]).unwrap(),
+            k::alloc_flow(gpu, w, h).unwrap(),
+        );
         let mut pass = gpu.pass();
         k::update_flow_into(&mut pass, &gm, block, &vsum, &out).unwrap();
         let got = pass.finish(&[&out]).unwrap().remove(0);
-        assert_close(&format!("update flow, window {block}"), got.data(), expect.data(), 1e-5);
+        assert_close(
+            &format!("update flow, window {block}"),
+            got.data(),
+            expect.data(),
+            1e-5,
+        );
     }
 }
 
@@ -230,8 +290,14 @@ fn farneback_backends_agree_and_find_a_translation() {
 #[test]
 fn levels_follow_opencv() {
     let l = flow_levels(768, 576, &FarnebackParams::default());
-    let sizes: Vec<_> = l.iter().map(|l| (l.width, l.height, l.taps.len())).collect();
-    assert_eq!(sizes, [(96, 72, 19), (192, 144, 9), (384, 288, 3), (768, 576, 3)]);
+    let sizes: Vec<_> = l
+        .iter()
+        .map(|l| (l.width, l.height, l.taps.len()))
+        .collect();
+    assert_eq!(
+        sizes,
+        [(96, 72, 19), (192, 144, 9), (384, 288, 3), (768, 576, 3)]
+    );
     assert_eq!(l[3].taps, [0.25, 0.5, 0.25]);
     // A 64x48 pair stops where a level would be under 32 pixels.
     let small: Vec<_> = flow_levels(64, 48, &FarnebackParams::default())
@@ -248,13 +314,31 @@ fn bad_parameters_and_inputs_are_errors() {
     let b = texture(41, 40, 1, 0.0, 0.0);
     assert!(farneback(Backend::Cpu, &a, &b, &FarnebackParams::default()).is_err());
     for p in [
-        FarnebackParams { pyr_scale: 1.0, ..Default::default() },
-        FarnebackParams { winsize: 0, ..Default::default() },
-        FarnebackParams { iterations: 0, ..Default::default() },
-        FarnebackParams { poly_n: 0, ..Default::default() },
-        FarnebackParams { poly_sigma: f64::NAN, ..Default::default() },
+        FarnebackParams {
+            pyr_scale: 1.0,
+            ..Default::default()
+        },
+        FarnebackParams {
+            winsize: 0,
+            ..Default::default()
+        },
+        FarnebackParams {
+            iterations: 0,
+            ..Default::default()
+        },
+        FarnebackParams {
+            poly_n: 0,
+            ..Default::default()
+        },
+        FarnebackParams {
+            poly_sigma: f64::NAN,
+            ..Default::default()
+        },
     ] {
-        assert!(farneback(Backend::Cpu, &a, &a, &p).is_err(), "{p:?} accepted");
+        assert!(
+            farneback(Backend::Cpu, &a, &a, &p).is_err(),
+            "{p:?} accepted"
+        );
     }
     let tiny = GrayImage::new(1, 5);
     assert!(farneback(Backend::Cpu, &tiny, &tiny, &FarnebackParams::default()).is_err());
@@ -264,7 +348,14 @@ fn bad_parameters_and_inputs_are_errors() {
 fn flo_files_round_trip_and_reject_garbage() {
     let dir = std::env::temp_dir().join(format!("dtp-flo-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let f = FlowField::new(3, 2, vec![0.5, -1.0, 2.0, 3.0, -4.5, 0.0, 1e-3, 7.0, 8.0, -9.0, 0.25, 11.0]).unwrap();
+    let f = FlowField::new(
+        3,
+        2,
+        vec![
+            0.5, -1.0, 2.0, 3.0, -4.5, 0.0, 1e-3, 7.0, 8.0, -9.0, 0.25, 11.0,
+        ],
+    )
+    .unwrap();
     let p = dir.join("a.flo");
     write_flo(&p, &f).unwrap();
     assert_eq!(std::fs::metadata(&p).unwrap().len(), 12 + 12 * 4);
@@ -282,10 +373,17 @@ fn flo_files_round_trip_and_reject_garbage() {
 
 #[test]
 fn flow_backend_choice_parses() {
-    assert_eq!("farneback".parse::<FlowBackend>().unwrap(), FlowBackend::Farneback);
     assert_eq!(
-        "flownet2css:w/css.safetensors".parse::<FlowBackend>().unwrap(),
-        FlowBackend::FlowNet2Css { weights: "w/css.safetensors".into() }
+        "farneback".parse::<FlowBackend>().unwrap(),
+        FlowBackend::Farneback
+    );
+    assert_eq!(
+        "flownet2css:w/css.safetensors"
+            .parse::<FlowBackend>()
+            .unwrap(),
+        FlowBackend::FlowNet2Css {
+            weights: "w/css.safetensors".into()
+        }
     );
     assert!("flownet2css:".parse::<FlowBackend>().is_err());
     assert!("flownet2css".parse::<FlowBackend>().is_err());
@@ -326,15 +424,28 @@ fn flow_errors(ours: &FlowField, cv: &FlowField) -> (f64, f64, f64, usize) {
         }
     }
     let n = (ours.width * ours.height) as f64;
-    ((num / den).sqrt(), epe / n, epe_big / n_big.max(1) as f64, n_big)
+    (
+        (num / den).sqrt(),
+        epe / n,
+        epe_big / n_big.max(1) as f64,
+        n_big,
+    )
 }
 
 fn check_pair(a: usize, b: usize, backends: &[Backend]) -> Vec<FlowField> {
-    let Some((dir, flo)) = reference(a, b) else { return Vec::new() };
-    let frame = |i: usize| image::open(dir.join(format!("frames/{i:06}.png"))).unwrap().to_rgb8();
+    let Some((dir, flo)) = reference(a, b) else {
+        return Vec::new();
+    };
+    let frame = |i: usize| {
+        image::open(dir.join(format!("frames/{i:06}.png")))
+            .unwrap()
+            .to_rgb8()
+    };
     let (ga, gb) = (gray_from_rgb(&frame(a)), gray_from_rgb(&frame(b)));
     // Our grey conversion is OpenCV's.
-    let cv_gray = image::open(dir.join(format!("gray_{a:06}.png"))).unwrap().to_luma8();
+    let cv_gray = image::open(dir.join(format!("gray_{a:06}.png")))
+        .unwrap()
+        .to_luma8();
     assert!(ga == cv_gray, "grey conversion differs from cv2.cvtColor");
     let cv = read_flo(&flo).unwrap();
     let zero = flow_errors(&FlowField::zeros(cv.width, cv.height), &cv);
@@ -349,7 +460,10 @@ fn check_pair(a: usize, b: usize, backends: &[Backend]) -> Vec<FlowField> {
             zero.0, zero.1, zero.2
         );
         assert!(rel < 0.05, "pair {a}-{b} {backend:?}: rel L2 {rel}");
-        assert!(epe_big < 0.1 * zero.2, "pair {a}-{b}: endpoint difference {epe_big} on moving pixels");
+        assert!(
+            epe_big < 0.1 * zero.2,
+            "pair {a}-{b}: endpoint difference {epe_big} on moving pixels"
+        );
         flows.push(ours);
     }
     flows

@@ -26,7 +26,11 @@ fn random_image(w: u32, h: u32, seed: u64) -> RgbImage {
         let base = 128.0 + 90.0 * ((x as f32 * fx).sin() * (y as f32 * fy).cos());
         let mut px = [0u8; 3];
         for (c, v) in px.iter_mut().enumerate() {
-            let noise: f32 = if rng.gen_bool(0.2) { 0.0 } else { rng.gen_range(-30.0..30.0) };
+            let noise: f32 = if rng.gen_bool(0.2) {
+                0.0
+            } else {
+                rng.gen_range(-30.0..30.0)
+            };
             *v = (base + noise + c as f32 * 7.0).clamp(0.0, 255.0) as u8;
         }
         image::Rgb(px)
@@ -62,8 +66,15 @@ fn resize_matches_reference_bit_exactly() {
         let got = pass.finish(&[&out]).unwrap().remove(0);
         let expect = k::image_tensor(&k::resize_linear_exact_ref(&img, dw, dh).unwrap());
         assert_eq!(got.shape(), expect.shape());
-        let bad = got.data().iter().zip(expect.data()).position(|(a, b)| a != b);
-        assert!(bad.is_none(), "resize to {dw}x{dh}: first difference at {bad:?}");
+        let bad = got
+            .data()
+            .iter()
+            .zip(expect.data())
+            .position(|(a, b)| a != b);
+        assert!(
+            bad.is_none(),
+            "resize to {dw}x{dh}: first difference at {bad:?}"
+        );
     }
 }
 
@@ -155,7 +166,10 @@ fn scores_match_reference() {
     let expect = k::scores_ref(&hist, svm.data()).unwrap();
     assert_eq!(expect.len(), 14 * 5);
     let table = k::svm_table(svm.data()).unwrap();
-    let (gh, gs) = (gpu.upload(&hist).unwrap(), gpu.upload_slice(&[table.len()], &table).unwrap());
+    let (gh, gs) = (
+        gpu.upload(&hist).unwrap(),
+        gpu.upload_slice(&[table.len()], &table).unwrap(),
+    );
     let out = gpu.alloc(&[expect.len() + 3]).unwrap();
     let dots = gpu.alloc(&k::dots_shape(20, 19)).unwrap();
     let mut pass = gpu.pass();
@@ -166,7 +180,11 @@ fn scores_match_reference() {
     assert_close("hog scores", &got.data()[3..], &expect32, 1e-5);
     // The descriptor order: score = bias + dot(svm, descriptor).
     let d = k::window_descriptor(&hist, 2, 1).unwrap();
-    let dot: f64 = d.iter().zip(svm.data()).map(|(a, b)| *a as f64 * *b as f64).sum();
+    let dot: f64 = d
+        .iter()
+        .zip(svm.data())
+        .map(|(a, b)| *a as f64 * *b as f64)
+        .sum();
     assert!((dot + svm.data()[3780] as f64 - expect[14 + 2]).abs() < 1e-9);
 }
 
@@ -177,7 +195,10 @@ fn detector_backends_agree() {
     let params = HogParams::default();
     let cpu = HogDetector::new(Backend::Cpu, params.clone()).unwrap();
     let dev = HogDetector::new(Backend::Gpu(gpu), params).unwrap();
-    let (a, b) = (cpu.level_scores(&img).unwrap(), dev.level_scores(&img).unwrap());
+    let (a, b) = (
+        cpu.level_scores(&img).unwrap(),
+        dev.level_scores(&img).unwrap(),
+    );
     assert_eq!(a.len(), 10, "150x200 has 10 levels");
     assert_eq!(a.len(), b.len());
     for (la, lb) in a.iter().zip(&b) {
@@ -188,12 +209,19 @@ fn detector_backends_agree() {
             .zip(&lb.scores)
             .map(|(x, y)| (x - y).abs())
             .fold(0.0, f64::max);
-        assert!(worst < 1e-4, "level {:?}: scores differ by {worst}", la.level);
+        assert!(
+            worst < 1e-4,
+            "level {:?}: scores differ by {worst}",
+            la.level
+        );
     }
     // The same detector twice (cached plan) and a second frame size.
     assert_eq!(dev.level_scores(&img).unwrap()[0].scores, b[0].scores);
     let other = random_image(130, 140, seed(7));
-    assert_eq!(dev.level_scores(&other).unwrap().len(), pyramid(130, 140, dev.params()).len());
+    assert_eq!(
+        dev.level_scores(&other).unwrap().len(),
+        pyramid(130, 140, dev.params()).len()
+    );
 }
 
 #[test]
@@ -240,7 +268,11 @@ fn grouping_averages_clusters_and_drops_weak_ones() {
     assert_eq!(g.len(), 1, "{g:?}");
     // Threshold 0 keeps raw hits; clipping drops empty boxes.
     assert_eq!(group_rectangles(&rects, &scores, 0, 0.2).len(), rects.len());
-    let clipped = clip_to_image(vec![(r(-10, -5, 30, 20), 1.0), (r(500, 0, 10, 10), 1.0)], 400, 300);
+    let clipped = clip_to_image(
+        vec![(r(-10, -5, 30, 20), 1.0), (r(500, 0, 10, 10), 1.0)],
+        400,
+        300,
+    );
     assert_eq!(clipped, vec![(r(0, 0, 20, 15), 1.0)]);
 }
 
@@ -248,15 +280,26 @@ fn grouping_averages_clusters_and_drops_weak_ones() {
 fn svm_loading_checks_shape_and_finiteness() {
     let det = HogDetector::new(Backend::Cpu, HogParams::default()).unwrap();
     assert_eq!(det.svm().len(), 3781);
-    assert!((det.svm()[3780] + 6.6657915).abs() < 1e-6, "bias {}", det.svm()[3780]);
+    assert!(
+        (det.svm()[3780] + 6.6657915).abs() < 1e-6,
+        "bias {}",
+        det.svm()[3780]
+    );
     let p = std::path::Path::new("x.safetensors");
     assert!(load_svm(b"not a file", p).is_err());
     let dir = std::env::temp_dir().join(format!("dtp-hog-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let f = dir.join("short.safetensors");
     let t = Tensor::zeros(&[10]);
-    dtp::models::weights::save(&f, &[("svm".to_string(), &t)], dtp::models::weights::SaveDtype::F32).unwrap();
-    let err = load_svm(&std::fs::read(&f).unwrap(), &f).unwrap_err().to_string();
+    dtp::models::weights::save(
+        &f,
+        &[("svm".to_string(), &t)],
+        dtp::models::weights::SaveDtype::F32,
+    )
+    .unwrap();
+    let err = load_svm(&std::fs::read(&f).unwrap(), &f)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("svm") && err.contains("3781"), "{err}");
     assert!(HogDetector::with_svm(Backend::Cpu, HogParams::default(), vec![0.0; 5]).is_err());
     let bad = HogParams {
@@ -284,11 +327,17 @@ fn reference_dir() -> Option<PathBuf> {
 }
 
 fn frame(dir: &std::path::Path, i: usize) -> RgbImage {
-    image::open(dir.join(format!("frames/{i:06}.png"))).unwrap().to_rgb8()
+    image::open(dir.join(format!("frames/{i:06}.png")))
+        .unwrap()
+        .to_rgb8()
 }
 
 fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-    let num: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
     let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
     (num / den.max(1e-30)).sqrt()
 }
@@ -307,7 +356,10 @@ fn check_descriptors(det: &HogDetector, img: &RgbImage, w: &Weights, level: &str
         let e = rel_l2(d, &want.data()[i * 3780..(i + 1) * 3780]);
         worst = worst.max(e);
     }
-    eprintln!("{level}: {} windows, worst descriptor rel L2 {worst:.2e}", locs.len());
+    eprintln!(
+        "{level}: {} windows, worst descriptor rel L2 {worst:.2e}",
+        locs.len()
+    );
     assert!(worst < 1e-3, "{level}: descriptor rel L2 {worst}");
 }
 
@@ -344,7 +396,10 @@ fn descriptors_and_scores_match_opencv() {
             .map(|(a, b)| (a - *b as f64).abs())
             .fold(0.0, f64::max);
         eprintln!("{backend:?}: level-0 scores, worst difference {worst:.2e}");
-        assert!(worst < 1e-3, "{backend:?}: level-0 score differs by {worst}");
+        assert!(
+            worst < 1e-3,
+            "{backend:?}: level-0 score differs by {worst}"
+        );
         let hits = w.tensor_any("hits_l0").unwrap();
         let ours: Vec<(f32, f32)> = ls
             .scores
@@ -364,7 +419,10 @@ fn descriptors_and_scores_match_opencv() {
         }
         for h in &ours {
             let i = (h.1 as usize / 8) * ls.cols + h.0 as usize / 8;
-            assert!(theirs.contains(h) || ls.scores[i].abs() < 1e-3, "extra hit {h:?}");
+            assert!(
+                theirs.contains(h) || ls.scores[i].abs() < 1e-3,
+                "extra hit {h:?}"
+            );
         }
     }
 }

@@ -17,7 +17,11 @@ fn temp_dir(name: &str) -> PathBuf {
 
 /// Run the ffmpeg CLI; false (with a note) when it is not installed.
 fn ffmpeg(args: &[&str]) -> bool {
-    match Command::new("ffmpeg").args(["-v", "error", "-y"]).args(args).status() {
+    match Command::new("ffmpeg")
+        .args(["-v", "error", "-y"])
+        .args(args)
+        .status()
+    {
         Ok(s) => {
             assert!(s.success(), "ffmpeg {args:?} failed");
             true
@@ -40,7 +44,10 @@ fn missing_and_non_video_files_are_clear_errors() {
     }
     let junk = dir.join("junk.avi");
     std::fs::write(&junk, vec![0x5Au8; 4096]).unwrap();
-    let e = VideoReader::open(&junk).err().expect("opened junk as a video").to_string();
+    let e = VideoReader::open(&junk)
+        .err()
+        .expect("opened junk as a video")
+        .to_string();
     assert!(e.contains("junk.avi"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -49,7 +56,17 @@ fn missing_and_non_video_files_are_clear_errors() {
 fn decodes_frames_with_indices_and_timestamps() {
     let dir = temp_dir("ok");
     let v = dir.join("t.avi");
-    if !ffmpeg(&["-f", "lavfi", "-i", "testsrc=size=64x48:rate=10", "-frames:v", "7", "-c:v", "mpeg4", v.to_str().unwrap()]) {
+    if !ffmpeg(&[
+        "-f",
+        "lavfi",
+        "-i",
+        "testsrc=size=64x48:rate=10",
+        "-frames:v",
+        "7",
+        "-c:v",
+        "mpeg4",
+        v.to_str().unwrap(),
+    ]) {
         return;
     }
     let mut r = VideoReader::open(&v).unwrap();
@@ -69,8 +86,17 @@ fn decodes_frames_with_indices_and_timestamps() {
 
     // Audio only: no video stream.
     let a = dir.join("a.wav");
-    assert!(ffmpeg(&["-f", "lavfi", "-i", "sine=duration=0.2", a.to_str().unwrap()]));
-    let e = VideoReader::open(&a).err().expect("opened audio as video").to_string();
+    assert!(ffmpeg(&[
+        "-f",
+        "lavfi",
+        "-i",
+        "sine=duration=0.2",
+        a.to_str().unwrap()
+    ]));
+    let e = VideoReader::open(&a)
+        .err()
+        .expect("opened audio as video")
+        .to_string();
     assert!(e.contains("no video stream"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -88,7 +114,17 @@ fn a_corrupt_packet_is_an_error_naming_its_frame() {
     let dir = temp_dir("corrupt");
     let v = dir.join("png.avi");
     // PNG frames: a damaged one cannot be concealed, the decoder must refuse it.
-    if !ffmpeg(&["-f", "lavfi", "-i", "testsrc=size=64x48:rate=10", "-frames:v", "5", "-c:v", "png", v.to_str().unwrap()]) {
+    if !ffmpeg(&[
+        "-f",
+        "lavfi",
+        "-i",
+        "testsrc=size=64x48:rate=10",
+        "-frames:v",
+        "5",
+        "-c:v",
+        "png",
+        v.to_str().unwrap(),
+    ]) {
         return;
     }
     let mut bytes = std::fs::read(&v).unwrap();
@@ -133,7 +169,9 @@ fn same_pixels_as_the_ffmpeg_command_line() {
     assert_eq!((r.info().width, r.info().height), (768, 576));
     for i in 1..=3 {
         let f = r.next_frame().unwrap().unwrap();
-        let png = image::open(frames.join(format!("{i:06}.png"))).unwrap().to_rgb8();
+        let png = image::open(frames.join(format!("{i:06}.png")))
+            .unwrap()
+            .to_rgb8();
         let diff = f
             .image
             .as_raw()

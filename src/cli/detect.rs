@@ -69,7 +69,10 @@ pub fn draw_detections(img: &mut RgbImage, dets: &[Detection]) {
     };
     for d in dets {
         let (x1, y1) = (d.x.round() as i64, d.y.round() as i64);
-        let (x2, y2) = ((d.x + d.w).round() as i64 - 1, (d.y + d.h).round() as i64 - 1);
+        let (x2, y2) = (
+            (d.x + d.w).round() as i64 - 1,
+            (d.y + d.h).round() as i64 - 1,
+        );
         for t in 0..2 {
             for x in x1..=x2 {
                 put(x, y1 + t);
@@ -114,7 +117,11 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         };
         let t = Instant::now();
         let dets = detector.detect(&frame.image).map_err(|e| {
-            Error::video(&args.video, Some(frame.index), format!("detection failed: {e}"))
+            Error::video(
+                &args.video,
+                Some(frame.index),
+                format!("detection failed: {e}"),
+            )
         })?;
         times.push(t.elapsed().as_secs_f64());
         count += dets.len();

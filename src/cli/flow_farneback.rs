@@ -162,7 +162,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         "{}x{} flow in {timing} on {} (mean magnitude {mean_mag:.3} px); wrote {}",
         flow.width,
         flow.height,
-        gpu.as_ref().map_or("the CPU reference".to_string(), |g| g.adapter_name()),
+        gpu.as_ref()
+            .map_or("the CPU reference".to_string(), |g| g.adapter_name()),
         args.output.display()
     );
     Ok(())

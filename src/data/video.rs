@@ -11,10 +11,10 @@
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use ffmpeg_next as ffmpeg;
 use ffmpeg::format::Pixel;
 use ffmpeg::media::Type;
 use ffmpeg::software::scaling;
+use ffmpeg_next as ffmpeg;
 use image::RgbImage;
 
 use crate::error::{Error, Result};
@@ -81,7 +81,11 @@ impl VideoReader {
         // so the error says what happened.
         std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?;
         let input = ffmpeg::format::input(&path).map_err(|e| {
-            Error::video(&path, None, format!("cannot open as a video container: {e}"))
+            Error::video(
+                &path,
+                None,
+                format!("cannot open as a video container: {e}"),
+            )
         })?;
         let stream = input
             .streams()
@@ -201,25 +205,22 @@ impl VideoReader {
             return Err(self.error("the decoder returned an empty frame".into()));
         }
         // Rebuild the converter when the stream changes size or format mid-way.
-        let stale = !matches!(&self.scaler, Some((_, f, sw, sh)) if *f == fmt && *sw == w && *sh == h);
+        let stale =
+            !matches!(&self.scaler, Some((_, f, sw, sh)) if *f == fmt && *sw == w && *sh == h);
         if stale {
-            let ctx = scaling::Context::get(
-                fmt,
-                w,
-                h,
-                Pixel::RGB24,
-                w,
-                h,
-                scaling::Flags::BICUBIC,
-            )
-            .map_err(|e| self.error(format!("no RGB conversion from {fmt:?}: {e}")))?;
+            let ctx = scaling::Context::get(fmt, w, h, Pixel::RGB24, w, h, scaling::Flags::BICUBIC)
+                .map_err(|e| self.error(format!("no RGB conversion from {fmt:?}: {e}")))?;
             self.scaler = Some((ctx, fmt, w, h));
         }
         let mut rgb = ffmpeg::frame::Video::empty();
         let (scaler, ..) = self.scaler.as_mut().expect("set above");
-        scaler
-            .run(decoded, &mut rgb)
-            .map_err(|e| Error::video(&self.path, Some(self.next_index), format!("converting to RGB: {e}")))?;
+        scaler.run(decoded, &mut rgb).map_err(|e| {
+            Error::video(
+                &self.path,
+                Some(self.next_index),
+                format!("converting to RGB: {e}"),
+            )
+        })?;
         // Rows are padded to the stride; copy them out tightly.
         let stride = rgb.stride(0);
         let row = w as usize * 3;

@@ -117,7 +117,11 @@ pub fn load_svm(bytes: &[u8], origin: &Path) -> Result<Vec<f32>> {
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect();
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        return Err(Error::tensor(origin, "svm", format!("value {i} is not finite")));
+        return Err(Error::tensor(
+            origin,
+            "svm",
+            format!("value {i} is not finite"),
+        ));
     }
     Ok(v)
 }
@@ -155,7 +159,10 @@ pub struct HogDetector<'g> {
 impl<'g> HogDetector<'g> {
     /// The detector with OpenCV's default people SVM (embedded in the binary).
     pub fn new(backend: Backend<'g>, params: HogParams) -> Result<Self> {
-        let svm = load_svm(DEFAULT_SVM, Path::new("models/hog_people_default.safetensors"))?;
+        let svm = load_svm(
+            DEFAULT_SVM,
+            Path::new("models/hog_people_default.safetensors"),
+        )?;
         Self::with_svm(backend, params, svm)
     }
 
@@ -168,13 +175,13 @@ impl<'g> HogDetector<'g> {
                 DESCRIPTOR_LEN
             )));
         }
-        if !(params.scale > 1.0) || !params.scale.is_finite() {
+        if !params.scale.is_finite() || params.scale <= 1.0 {
             return Err(Error::Invalid(format!(
                 "HOG pyramid scale must be above 1, got {}",
                 params.scale
             )));
         }
-        if !params.hit_threshold.is_finite() || !(params.group_eps >= 0.0) {
+        if !params.hit_threshold.is_finite() || params.group_eps.is_nan() || params.group_eps < 0.0 {
             return Err(Error::Invalid(format!(
                 "HOG hit threshold {} and group eps {} must be finite and non-negative eps",
                 params.hit_threshold, params.group_eps
@@ -288,7 +295,10 @@ impl<'g> HogDetector<'g> {
             return Ok(Vec::new());
         }
         let (w, h) = (frame.width() as usize, frame.height() as usize);
-        let (tables, svm) = self.device.as_ref().expect("GPU backend has device buffers");
+        let (tables, svm) = self
+            .device
+            .as_ref()
+            .expect("GPU backend has device buffers");
         let mut guard = self.plan.lock().unwrap_or_else(|e| e.into_inner());
         if !matches!(&*guard, Some(p) if p.width == w && p.height == h) {
             *guard = Some(Self::plan(gpu, w, h, levels)?);
@@ -370,7 +380,10 @@ impl<'g> HogDetector<'g> {
         match self.backend {
             Backend::Cpu => k::blocks_ref(&k::gradient_ref(image)?),
             Backend::Gpu(gpu) => {
-                let (tables, _) = self.device.as_ref().expect("GPU backend has device buffers");
+                let (tables, _) = self
+                    .device
+                    .as_ref()
+                    .expect("GPU backend has device buffers");
                 let img = gpu.upload(&k::image_tensor(image))?;
                 let mut pass = gpu.pass();
                 let grad = k::gradient(&mut pass, &img, tables)?;
@@ -382,7 +395,11 @@ impl<'g> HogDetector<'g> {
 
     /// Descriptors (3780 values each) of the windows with top-left corners
     /// `locations` (multiples of 8) on `image` as it is.
-    pub fn descriptors(&self, image: &RgbImage, locations: &[(usize, usize)]) -> Result<Vec<Vec<f32>>> {
+    pub fn descriptors(
+        &self,
+        image: &RgbImage,
+        locations: &[(usize, usize)],
+    ) -> Result<Vec<Vec<f32>>> {
         let hist = self.block_histograms(image)?;
         locations
             .iter()

@@ -55,7 +55,10 @@ pub(crate) fn cv_round(v: f64) -> i32 {
 fn similar(a: &Rect, b: &Rect, eps: f64) -> bool {
     let delta = eps * (a.w.min(b.w) + a.h.min(b.h)) as f64 * 0.5;
     let close = |d: i32| (d.abs() as f64) <= delta;
-    close(a.x - b.x) && close(a.y - b.y) && close(a.x + a.w - b.x - b.w) && close(a.y + a.h - b.y - b.h)
+    close(a.x - b.x)
+        && close(a.y - b.y)
+        && close(a.x + a.w - b.x - b.w)
+        && close(a.y + a.h - b.y - b.h)
 }
 
 fn find(parent: &mut [usize], mut i: usize) -> usize {

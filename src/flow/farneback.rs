@@ -56,7 +56,10 @@ impl FarnebackParams {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Invalid(format!("farneback: {m}")));
         if !(self.pyr_scale > 0.0 && self.pyr_scale < 1.0) {
-            return bad(format!("pyr_scale must be in (0, 1), got {}", self.pyr_scale));
+            return bad(format!(
+                "pyr_scale must be in (0, 1), got {}",
+                self.pyr_scale
+            ));
         }
         if self.winsize == 0 || self.winsize > 255 {
             return bad(format!("winsize must be 1..=255, got {}", self.winsize));
@@ -68,7 +71,10 @@ impl FarnebackParams {
             return bad(format!("poly_n must be 1..=15, got {}", self.poly_n));
         }
         if !(self.poly_sigma >= 0.0 && self.poly_sigma.is_finite()) {
-            return bad(format!("poly_sigma must be non-negative, got {}", self.poly_sigma));
+            return bad(format!(
+                "poly_sigma must be non-negative, got {}",
+                self.poly_sigma
+            ));
         }
         if self.levels > 32 {
             return bad(format!("levels must be at most 32, got {}", self.levels));
@@ -122,7 +128,10 @@ pub fn gray_from_rgb(img: &RgbImage) -> GrayImage {
     let data = img
         .as_raw()
         .chunks_exact(3)
-        .map(|p| ((p[0] as u32 * 9798 + p[1] as u32 * 19235 + p[2] as u32 * 3735 + (1 << 14)) >> 15) as u8)
+        .map(|p| {
+            ((p[0] as u32 * 9798 + p[1] as u32 * 19235 + p[2] as u32 * 3735 + (1 << 14)) >> 15)
+                as u8
+        })
         .collect();
     GrayImage::from_raw(img.width(), img.height(), data).expect("w*h values")
 }
@@ -227,7 +236,9 @@ impl<'g> Farneback<'g> {
         for lv in levels {
             let flow = match &prev {
                 None => Tensor::zeros(&[lv.height, lv.width, 2]),
-                Some(f) => k::resize_ref(f, lv.width, lv.height, (1.0 / self.params.pyr_scale) as f32)?,
+                Some(f) => {
+                    k::resize_ref(f, lv.width, lv.height, (1.0 / self.params.pyr_scale) as f32)?
+                }
             };
             let mut r = Vec::with_capacity(2);
             for f in &frames {
@@ -268,7 +279,9 @@ impl<'g> Farneback<'g> {
                 ))
             };
             let up = match prev_size {
-                Some((pw, ph)) => Some(gpu.upload_slice(&[(lw + lh) * 3], &k::resize_table(pw, ph, lw, lh))?),
+                Some((pw, ph)) => {
+                    Some(gpu.upload_slice(&[(lw + lh) * 3], &k::resize_table(pw, ph, lw, lh))?)
+                }
                 None => None,
             };
             out.push(PlanLevel {
@@ -315,7 +328,8 @@ impl<'g> Farneback<'g> {
         let plan = guard.as_ref().expect("set above");
         for (t, img) in plan.frames.iter().zip([a, b]) {
             let v: Vec<f32> = img.as_raw().iter().map(|&p| p as f32).collect();
-            gpu.queue.write_buffer(&t.buffer, 0, bytemuck::cast_slice(&v));
+            gpu.queue
+                .write_buffer(&t.buffer, 0, bytemuck::cast_slice(&v));
         }
         let top = &plan.levels[0];
         gpu.queue

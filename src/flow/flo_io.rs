@@ -25,12 +25,18 @@ pub fn write_flo(path: &Path, flow: &FlowField) -> Result<()> {
 pub fn read_flo(path: &Path) -> Result<FlowField> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     if bytes.len() < 12 {
-        return Err(Error::file(path, format!("{} bytes is too short for a .flo header", bytes.len())));
+        return Err(Error::file(
+            path,
+            format!("{} bytes is too short for a .flo header", bytes.len()),
+        ));
     }
     let word = |i: usize| [bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]];
     let magic = f32::from_le_bytes(word(0));
     if magic != MAGIC {
-        return Err(Error::file(path, format!("bad .flo magic {magic} (expected {MAGIC})")));
+        return Err(Error::file(
+            path,
+            format!("bad .flo magic {magic} (expected {MAGIC})"),
+        ));
     }
     let (w, h) = (i32::from_le_bytes(word(4)), i32::from_le_bytes(word(8)));
     if w <= 0 || h <= 0 || (w as u64) * (h as u64) > 1 << 28 {
@@ -40,9 +46,15 @@ pub fn read_flo(path: &Path) -> Result<FlowField> {
     if bytes.len() != 12 + n * 4 {
         return Err(Error::file(
             path,
-            format!("a {w}x{h} .flo needs {} bytes, the file has {}", 12 + n * 4, bytes.len()),
+            format!(
+                "a {w}x{h} .flo needs {} bytes, the file has {}",
+                12 + n * 4,
+                bytes.len()
+            ),
         ));
     }
-    let data = (0..n).map(|i| f32::from_le_bytes(word(12 + i * 4))).collect();
+    let data = (0..n)
+        .map(|i| f32::from_le_bytes(word(12 + i * 4)))
+        .collect();
     FlowField::new(w as usize, h as usize, data)
 }

@@ -52,14 +52,14 @@ pub fn flow_to_rgb(flow: &FlowField, max_magnitude: Option<f32>) -> RgbImage {
         let k0 = (fk.floor() as usize).min(n - 1);
         let k1 = (k0 + 1) % n;
         let f = fk - k0 as f32;
-        for c in 0..3 {
+        for (c, out) in px.0.iter_mut().enumerate() {
             let col = (1.0 - f) * wheel[k0][c] + f * wheel[k1][c];
             let col = if rad <= 1.0 {
                 1.0 - rad * (1.0 - col)
             } else {
                 col * 0.75
             };
-            px.0[c] = (255.0 * col).clamp(0.0, 255.0) as u8;
+            *out = (255.0 * col).clamp(0.0, 255.0) as u8;
         }
     }
     img

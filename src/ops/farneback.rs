@@ -36,7 +36,11 @@ fn hw(op: &'static str, shape: &[usize], c: usize) -> Result<(usize, usize)> {
             op,
             format!(
                 "expected an [H, W{}] tensor, got {shape:?}",
-                if c > 1 { format!(", {c}") } else { String::new() }
+                if c > 1 {
+                    format!(", {c}")
+                } else {
+                    String::new()
+                }
             ),
         )),
     }
@@ -91,7 +95,9 @@ pub fn gaussian_kernel(n: usize, sigma: f64) -> Vec<f32> {
         &[1.0],
         &[0.25, 0.5, 0.25],
         &[0.0625, 0.25, 0.375, 0.25, 0.0625],
-        &[0.03125, 0.109375, 0.21875, 0.28125, 0.21875, 0.109375, 0.03125],
+        &[
+            0.03125, 0.109375, 0.21875, 0.28125, 0.21875, 0.109375, 0.03125,
+        ],
     ];
     if n % 2 == 1 && n <= 7 && sigma <= 0.0 {
         return SMALL[n / 2].to_vec();
@@ -117,7 +123,7 @@ pub fn gaussian_kernel(n: usize, sigma: f64) -> Vec<f32> {
 }
 
 fn check_kernel(op: &'static str, taps: usize) -> Result<usize> {
-    if taps % 2 == 0 {
+    if taps.is_multiple_of(2) {
         return Err(Error::op(op, format!("kernel of {taps} taps must be odd")));
     }
     Ok(taps / 2)
@@ -134,7 +140,8 @@ pub fn blur_ref(img: &Tensor, taps: &[f32]) -> Result<Tensor> {
         for x in 0..w {
             let s: f64 = (-r..=r)
                 .map(|k| {
-                    src[y * w + reflect101(x as isize + k, w)] as f64 * taps[(k + r) as usize] as f64
+                    src[y * w + reflect101(x as isize + k, w)] as f64
+                        * taps[(k + r) as usize] as f64
                 })
                 .sum();
             tmp[y * w + x] = s as f32;
@@ -145,7 +152,8 @@ pub fn blur_ref(img: &Tensor, taps: &[f32]) -> Result<Tensor> {
         for x in 0..w {
             let s: f64 = (-r..=r)
                 .map(|k| {
-                    tmp[reflect101(y as isize + k, h) * w + x] as f64 * taps[(k + r) as usize] as f64
+                    tmp[reflect101(y as isize + k, h) * w + x] as f64
+                        * taps[(k + r) as usize] as f64
                 })
                 .sum();
             out[y * w + x] = s as f32;
@@ -209,8 +217,20 @@ pub fn blur_resize_into(
         radius,
         ..Default::default()
     };
-    dispatch_linear(pass, Kernel::FbBlurHorzCols, &params, &[tmp, img, taps, table], dw * sh)?;
-    dispatch_linear(pass, Kernel::FbBlurVertResize, &params, &[out, tmp, taps, table], dw * dh)
+    dispatch_linear(
+        pass,
+        Kernel::FbBlurHorzCols,
+        &params,
+        &[tmp, img, taps, table],
+        dw * sh,
+    )?;
+    dispatch_linear(
+        pass,
+        Kernel::FbBlurVertResize,
+        &params,
+        &[out, tmp, taps, table],
+        dw * dh,
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -305,7 +325,11 @@ pub fn resize_into(
     if table.len() != (dw + dh) * 3 {
         return Err(Error::op(
             "fb_resize",
-            format!("table has {} values, {dw}x{dh} needs {}", table.len(), (dw + dh) * 3),
+            format!(
+                "table has {} values, {dw}x{dh} needs {}",
+                table.len(),
+                (dw + dh) * 3
+            ),
         ));
     }
     let params = FbParams {
@@ -412,7 +436,8 @@ fn invert3(m: [[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
     if det.abs() < 1e-300 || !det.is_finite() {
         return None;
     }
-    let c = |r0: usize, r1: usize, c0: usize, c1: usize| m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0];
+    let c =
+        |r0: usize, r1: usize, c0: usize, c1: usize| m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0];
     let adj = [
         [c(1, 2, 1, 2), -c(0, 2, 1, 2), c(0, 1, 1, 2)],
         [-c(1, 2, 0, 2), c(0, 2, 0, 2), -c(0, 1, 0, 2)],
@@ -485,7 +510,11 @@ pub fn poly_exp_into(
     if table.len() != 3 * (n + 1) + 4 {
         return Err(Error::op(
             "fb_poly",
-            format!("basis table has {} values, poly_n {n} needs {}", table.len(), 3 * (n + 1) + 4),
+            format!(
+                "basis table has {} values, poly_n {n} needs {}",
+                table.len(),
+                3 * (n + 1) + 4
+            ),
         ));
     }
     let params = FbParams {
@@ -494,8 +523,20 @@ pub fn poly_exp_into(
         radius: n as u32,
         ..Default::default()
     };
-    dispatch_linear(pass, Kernel::FbPolyVert, &params, &[rows, img, table], w * h)?;
-    dispatch_linear(pass, Kernel::FbPolyHorz, &params, &[out, rows, table], w * h)
+    dispatch_linear(
+        pass,
+        Kernel::FbPolyVert,
+        &params,
+        &[rows, img, table],
+        w * h,
+    )?;
+    dispatch_linear(
+        pass,
+        Kernel::FbPolyHorz,
+        &params,
+        &[out, rows, table],
+        w * h,
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -535,7 +576,12 @@ pub fn update_matrices_ref(r0: &Tensor, r1: &Tensor, flow: &Tensor) -> Result<Te
                 let (a10, a11) = ((1.0 - fx) * fy, fx * fy);
                 let q = (y1 as usize * w + x1 as usize) * 5;
                 let s = w * 5;
-                let v = |k: usize| a00 * b[q + k] + a01 * b[q + 5 + k] + a10 * b[q + s + k] + a11 * b[q + s + 5 + k];
+                let v = |k: usize| {
+                    a00 * b[q + k]
+                        + a01 * b[q + 5 + k]
+                        + a10 * b[q + s + k]
+                        + a11 * b[q + s + 5 + k]
+                };
                 r2 = v(0);
                 r3 = v(1);
                 r4 = (r0[2] + v(2)) * 0.5;
@@ -605,7 +651,13 @@ pub fn update_matrices_into(
         h: h as u32,
         ..Default::default()
     };
-    dispatch_linear(pass, Kernel::FbUpdateMatrices, &params, &[out, r0, r1, flow], w * h)
+    dispatch_linear(
+        pass,
+        Kernel::FbUpdateMatrices,
+        &params,
+        &[out, r0, r1, flow],
+        w * h,
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -688,6 +740,18 @@ pub fn update_flow_into(
         block: block as u32,
     };
     // The vertical pass runs one invocation per column and 8 rows (RUN).
-    dispatch_linear(pass, Kernel::FbBoxVert, &params, &[vsum, m], w * h.div_ceil(8))?;
-    dispatch_linear(pass, Kernel::FbBoxHorzSolve, &params, &[flow, vsum], w.div_ceil(8) * h)
+    dispatch_linear(
+        pass,
+        Kernel::FbBoxVert,
+        &params,
+        &[vsum, m],
+        w * h.div_ceil(8),
+    )?;
+    dispatch_linear(
+        pass,
+        Kernel::FbBoxHorzSolve,
+        &params,
+        &[flow, vsum],
+        w.div_ceil(8) * h,
+    )
 }

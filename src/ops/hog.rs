@@ -38,14 +38,16 @@ pub const TABLE_LEN: usize = ATAN + 8;
 /// Channels of every per-pixel tensor.
 pub const PIXEL: usize = 4;
 
-/// OpenCV's polynomial atan constants (degrees), rounded to f32 as OpenCV does.
+/// OpenCV's polynomial atan constants (degrees) as OpenCV computes them:
+/// `0.9997878412794807f * (float)(180/CV_PI)` and so on. The literals are
+/// the shortest ones for the same f32 values.
 fn atan_consts() -> [f32; 4] {
     let k = (180.0 / std::f64::consts::PI) as f32;
     [
-        0.999_787_841_279_480_7_f32 * k,
-        -0.325_808_397_464_097_5_f32 * k,
-        0.155_578_651_846_328_1_f32 * k,
-        -0.044_326_555_547_921_28_f32 * k,
+        0.999_787_87_f32 * k,
+        -0.325_808_4_f32 * k,
+        0.155_578_66_f32 * k,
+        -0.044_326_555_f32 * k,
     ]
 }
 
@@ -248,7 +250,13 @@ pub fn resize_into(
         h: dh as u32,
         ..Default::default()
     };
-    dispatch_linear(pass, Kernel::HogResize, &params, &[out, src, table], dw * dh)
+    dispatch_linear(
+        pass,
+        Kernel::HogResize,
+        &params,
+        &[out, src, table],
+        dw * dh,
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -360,7 +368,13 @@ pub fn gradient_into(
         h: h as u32,
         ..Default::default()
     };
-    dispatch_linear(pass, Kernel::HogGradient, &params, &[out, img, tables], w * h)
+    dispatch_linear(
+        pass,
+        Kernel::HogGradient,
+        &params,
+        &[out, img, tables],
+        w * h,
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -374,7 +388,10 @@ pub fn block_grid(w: usize, h: usize) -> Result<(usize, usize)> {
             format!("image of {w}x{h} is smaller than one {BLOCK}x{BLOCK} block"),
         ));
     }
-    Ok(((w - BLOCK) / BLOCK_STRIDE + 1, (h - BLOCK) / BLOCK_STRIDE + 1))
+    Ok((
+        (w - BLOCK) / BLOCK_STRIDE + 1,
+        (h - BLOCK) / BLOCK_STRIDE + 1,
+    ))
 }
 
 /// The cells pixel `j` of a block votes into along one axis, with weights
@@ -462,7 +479,10 @@ pub fn blocks_into(
     if out.shape != [nby, nbx, BLOCK_HIST] {
         return Err(Error::op(
             "hog_blocks",
-            format!("output {:?}, expected [{nby}, {nbx}, {BLOCK_HIST}]", out.shape),
+            format!(
+                "output {:?}, expected [{nby}, {nbx}, {BLOCK_HIST}]",
+                out.shape
+            ),
         ));
     }
     let params = HogParams {
@@ -472,7 +492,13 @@ pub fn blocks_into(
         nby: nby as u32,
         ..Default::default()
     };
-    dispatch_linear(pass, Kernel::HogBlocks, &params, &[out, grad, tables], nbx * nby)
+    dispatch_linear(
+        pass,
+        Kernel::HogBlocks,
+        &params,
+        &[out, grad, tables],
+        nbx * nby,
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -611,7 +637,10 @@ pub fn scores_into(
     if svm.len() != SVM_TABLE_LEN {
         return Err(Error::op(
             "hog_scores",
-            format!("SVM tensor has {} values, expected {SVM_TABLE_LEN}", svm.len()),
+            format!(
+                "SVM tensor has {} values, expected {SVM_TABLE_LEN}",
+                svm.len()
+            ),
         ));
     }
     let (nwx, nwy) = window_grid(nbx, nby);
@@ -619,7 +648,10 @@ pub fn scores_into(
     if offset + n > out.len() {
         return Err(Error::op(
             "hog_scores",
-            format!("{n} scores at offset {offset} overflow a buffer of {}", out.len()),
+            format!(
+                "{n} scores at offset {offset} overflow a buffer of {}",
+                out.len()
+            ),
         ));
     }
     if n == 0 {
@@ -633,7 +665,13 @@ pub fn scores_into(
         out_offset: offset as u32,
         _pad: [0; 3],
     };
-    dispatch_linear(pass, Kernel::HogBlockDots, &params, &[dots, hist, svm], nbx * nby)?;
+    dispatch_linear(
+        pass,
+        Kernel::HogBlockDots,
+        &params,
+        &[dots, hist, svm],
+        nbx * nby,
+    )?;
     dispatch_linear(pass, Kernel::HogScores, &params, &[out, dots, svm], n)?;
     Ok(n)
 }
