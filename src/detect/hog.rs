@@ -181,7 +181,8 @@ impl<'g> HogDetector<'g> {
                 params.scale
             )));
         }
-        if !params.hit_threshold.is_finite() || params.group_eps.is_nan() || params.group_eps < 0.0 {
+        if !params.hit_threshold.is_finite() || params.group_eps.is_nan() || params.group_eps < 0.0
+        {
             return Err(Error::Invalid(format!(
                 "HOG hit threshold {} and group eps {} must be finite and non-negative eps",
                 params.hit_threshold, params.group_eps
