@@ -141,6 +141,7 @@ struct PlanLevel {
     resize: Option<(GpuTensor, GpuTensor)>,
     grad: GpuTensor,
     hist: GpuTensor,
+    dots: GpuTensor,
     offset: usize,
     cols: usize,
     rows: usize,
@@ -174,13 +175,14 @@ impl<'g> HogDetector<'g> {
                 DESCRIPTOR_LEN
             )));
         }
-        if !(params.scale > 1.0) || !params.scale.is_finite() {
+        if !params.scale.is_finite() || params.scale <= 1.0 {
             return Err(Error::Invalid(format!(
                 "HOG pyramid scale must be above 1, got {}",
                 params.scale
             )));
         }
-        if !params.hit_threshold.is_finite() || !(params.group_eps >= 0.0) {
+        if !params.hit_threshold.is_finite() || params.group_eps.is_nan() || params.group_eps < 0.0
+        {
             return Err(Error::Invalid(format!(
                 "HOG hit threshold {} and group eps {} must be finite and non-negative eps",
                 params.hit_threshold, params.group_eps
@@ -189,7 +191,7 @@ impl<'g> HogDetector<'g> {
         let device = match backend {
             Backend::Gpu(gpu) => Some((
                 gpu.upload_slice(&[k::TABLE_LEN], &k::tables())?,
-                gpu.upload_slice(&[DESCRIPTOR_LEN + 1], &svm)?,
+                gpu.upload_slice(&[k::SVM_TABLE_LEN], &k::svm_table(&svm)?)?,
             )),
             Backend::Cpu => None,
         };
@@ -303,7 +305,7 @@ impl<'g> HogDetector<'g> {
             *guard = Some(Self::plan(gpu, w, h, levels)?);
         }
         let plan = guard.as_ref().expect("set above");
-        let pixels: Vec<f32> = frame.as_raw().iter().map(|&v| v as f32).collect();
+        let pixels = k::image_values(frame);
         gpu.queue
             .write_buffer(&plan.frame.buffer, 0, bytemuck::cast_slice(&pixels));
         let mut pass = gpu.pass();
@@ -317,7 +319,7 @@ impl<'g> HogDetector<'g> {
             };
             k::gradient_into(&mut pass, img, tables, &l.grad)?;
             k::blocks_into(&mut pass, &l.grad, tables, &l.hist)?;
-            k::scores_into(&mut pass, &l.hist, svm, &plan.scores, l.offset)?;
+            k::scores_into(&mut pass, &l.hist, svm, &l.dots, &plan.scores, l.offset)?;
         }
         let scores = pass.finish(&[&plan.scores])?.remove(0);
         Ok(plan
@@ -336,7 +338,7 @@ impl<'g> HogDetector<'g> {
     }
 
     fn plan(gpu: &Gpu, w: usize, h: usize, levels: Vec<Level>) -> Result<Plan> {
-        let frame = gpu.alloc(&[h, w, 3])?;
+        let frame = gpu.alloc(&[h, w, k::PIXEL])?;
         let mut offset = 0;
         let mut out = Vec::with_capacity(levels.len());
         for level in levels {
@@ -345,8 +347,8 @@ impl<'g> HogDetector<'g> {
                 None
             } else {
                 Some((
-                    gpu.upload_slice(&[(lw + lh) * 3], &k::resize_table(w, h, lw, lh))?,
-                    gpu.alloc(&[lh, lw, 3])?,
+                    gpu.upload_slice(&[lw + lh], &k::resize_table(w, h, lw, lh))?,
+                    gpu.alloc(&[lh, lw, k::PIXEL])?,
                 ))
             };
             let (nbx, nby) = k::block_grid(lw, lh)?;
@@ -354,8 +356,9 @@ impl<'g> HogDetector<'g> {
             out.push(PlanLevel {
                 level,
                 resize,
-                grad: gpu.alloc(&[lh, lw, 3])?,
+                grad: gpu.alloc(&[lh, lw, k::PIXEL])?,
                 hist: gpu.alloc(&[nby, nbx, k::BLOCK_HIST])?,
+                dots: gpu.alloc(&k::dots_shape(nbx, nby))?,
                 offset,
                 cols,
                 rows,

@@ -104,6 +104,21 @@ impl GpuTensor {
             ..self.clone()
         })
     }
+
+    /// The leading elements of the buffer under a smaller shape: for kernels
+    /// that write whole vec4s into a buffer padded past the tensor's end.
+    pub fn leading_view(&self, shape: &[usize]) -> Result<GpuTensor> {
+        if shape.iter().product::<usize>() > self.len() {
+            return Err(Error::Invalid(format!(
+                "a device tensor of shape {:?} has fewer elements than {shape:?}",
+                self.shape
+            )));
+        }
+        Ok(GpuTensor {
+            shape: shape.to_vec(),
+            ..self.clone()
+        })
+    }
 }
 
 /// An instance over `WGPU_BACKEND`'s backends, or by default the primary

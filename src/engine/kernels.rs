@@ -13,7 +13,9 @@ pub enum Shader {
     Crop,
     Head,
     Hog,
+    HogScores,
     Farneback,
+    FarnebackBox,
     Deconv2d,
     Correlation,
     Warp,
@@ -22,7 +24,7 @@ pub enum Shader {
 }
 
 impl Shader {
-    pub const ALL: [Shader; 16] = [
+    pub const ALL: [Shader; 18] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -33,7 +35,9 @@ impl Shader {
         Shader::Crop,
         Shader::Head,
         Shader::Hog,
+        Shader::HogScores,
         Shader::Farneback,
+        Shader::FarnebackBox,
         Shader::Deconv2d,
         Shader::Correlation,
         Shader::Warp,
@@ -53,7 +57,9 @@ impl Shader {
             Shader::Crop => "crop.wgsl",
             Shader::Head => "head.wgsl",
             Shader::Hog => "hog.wgsl",
+            Shader::HogScores => "hog_scores.wgsl",
             Shader::Farneback => "farneback.wgsl",
+            Shader::FarnebackBox => "farneback_box.wgsl",
             Shader::Deconv2d => "deconv2d.wgsl",
             Shader::Correlation => "correlation.wgsl",
             Shader::Warp => "warp.wgsl",
@@ -74,7 +80,9 @@ impl Shader {
             Shader::Crop => include_str!("../../shaders/crop.wgsl"),
             Shader::Head => include_str!("../../shaders/head.wgsl"),
             Shader::Hog => include_str!("../../shaders/hog.wgsl"),
+            Shader::HogScores => include_str!("../../shaders/hog_scores.wgsl"),
             Shader::Farneback => include_str!("../../shaders/farneback.wgsl"),
+            Shader::FarnebackBox => include_str!("../../shaders/farneback_box.wgsl"),
             Shader::Deconv2d => include_str!("../../shaders/deconv2d.wgsl"),
             Shader::Correlation => include_str!("../../shaders/correlation.wgsl"),
             Shader::Warp => include_str!("../../shaders/warp.wgsl"),
@@ -111,9 +119,12 @@ pub enum Kernel {
     HogResize,
     HogGradient,
     HogBlocks,
+    HogBlockDots,
     HogScores,
     FbBlurHorz,
     FbBlurVert,
+    FbBlurHorzCols,
+    FbBlurVertResize,
     FbResize,
     FbPolyVert,
     FbPolyHorz,
@@ -153,17 +164,17 @@ impl Kernel {
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
             Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
             Kernel::CvHead => Shader::Head,
-            Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks | Kernel::HogScores => {
-                Shader::Hog
-            }
+            Kernel::HogResize | Kernel::HogGradient | Kernel::HogBlocks => Shader::Hog,
+            Kernel::HogBlockDots | Kernel::HogScores => Shader::HogScores,
             Kernel::FbBlurHorz
             | Kernel::FbBlurVert
+            | Kernel::FbBlurHorzCols
+            | Kernel::FbBlurVertResize
             | Kernel::FbResize
             | Kernel::FbPolyVert
             | Kernel::FbPolyHorz
-            | Kernel::FbUpdateMatrices
-            | Kernel::FbBoxVert
-            | Kernel::FbBoxHorzSolve => Shader::Farneback,
+            | Kernel::FbUpdateMatrices => Shader::Farneback,
+            Kernel::FbBoxVert | Kernel::FbBoxHorzSolve => Shader::FarnebackBox,
             Kernel::Deconv2dDirect | Kernel::Deconv2dRegisterTiled | Kernel::Deconv2dBlocked => {
                 Shader::Deconv2d
             }
@@ -196,9 +207,12 @@ impl Kernel {
             Kernel::HogResize => "hog_resize",
             Kernel::HogGradient => "hog_gradient",
             Kernel::HogBlocks => "hog_blocks",
+            Kernel::HogBlockDots => "hog_block_dots",
             Kernel::HogScores => "hog_scores",
             Kernel::FbBlurHorz => "fb_blur_horz",
             Kernel::FbBlurVert => "fb_blur_vert",
+            Kernel::FbBlurHorzCols => "fb_blur_horz_cols",
+            Kernel::FbBlurVertResize => "fb_blur_vert_resize",
             Kernel::FbResize => "fb_resize",
             Kernel::FbPolyVert => "fb_poly_vert",
             Kernel::FbPolyHorz => "fb_poly_horz",
