@@ -64,7 +64,7 @@ pub fn channel_means(pass: &mut Pass, frames: &GpuTensor, n: usize) -> Result<Gp
 /// `channel_means` into an existing `[N * 3]` tensor.
 pub fn channel_means_into(pass: &mut Pass, frames: &GpuTensor, means: &GpuTensor) -> Result<()> {
     let (len, n) = (frames.len(), means.len() / 3);
-    if n == 0 || means.len() % 3 != 0 || len % (6 * n) != 0 {
+    if n == 0 || !means.len().is_multiple_of(3) || !len.is_multiple_of(6 * n) {
         return Err(Error::op(
             "normalize",
             format!(

@@ -184,7 +184,7 @@ impl Deconv2dGeom {
             for o in 0..out {
                 for kk in 0..k {
                     let v = o as isize + p as isize - kk as isize;
-                    if v >= 0 && v as usize % s == 0 && (v as usize / s) < inp {
+                    if v >= 0 && (v as usize).is_multiple_of(s) && (v as usize / s) < inp {
                         t += 1;
                     }
                 }
@@ -221,7 +221,7 @@ impl CorrelationGeom {
                 format!("the two feature maps differ in shape: {a:?} and {b:?}"),
             ));
         }
-        if stride2 == 0 || max_disp % stride2 != 0 {
+        if stride2 == 0 || !max_disp.is_multiple_of(stride2) {
             return Err(Error::op(
                 "correlation",
                 format!("max displacement {max_disp} must be a multiple of the stride {stride2}"),

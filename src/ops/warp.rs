@@ -267,7 +267,7 @@ pub fn stage_input_into(
         &[("frames", &frames), ("flow", &flow), ("output", &out)],
     )?;
     let c = frames.count / 2;
-    if frames.count % 2 != 0 || flow.count != 2 || out.count != c + 3 {
+    if !frames.count.is_multiple_of(2) || flow.count != 2 || out.count != c + 3 {
         return Err(Error::op(
             "stage_input",
             format!(
