@@ -1,11 +1,14 @@
-//! `dtp infer flownet2css` against the plain-PyTorch FlowNet2-CSS of
+//! `dtp infer flownet2css` (and the library) against the plain-PyTorch FlowNet2-CSS of
 //! tools/flownet2css_reference.py with the same random weights. Runs when
 //! the fixtures exist (`python3 tools/flownet2css_reference.py` writes them
 //! to tools/out/flownet2css/); otherwise prints how to make them.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use dtp::models::weights::Weights;
+use dtp::models::GpuFlowNet2Css;
 use dtp::tensor::compare;
 
 fn fixtures() -> PathBuf {
@@ -32,7 +35,11 @@ fn infer_matches_pytorch() {
         .map(|e| e.unwrap().path())
         .filter(|p| p.join("expected.safetensors").exists())
         .collect();
-    cases.sort();
+    // 128x192 (through `dtp infer`) first, then 192x256, then the resized 120x200.
+    cases.sort_by_key(|p| {
+        let n = p.file_name().unwrap().to_string_lossy().into_owned();
+        (n != "128x192", n != "192x256", n)
+    });
     assert!(
         !cases.is_empty(),
         "{} has weights but no cases",
@@ -40,28 +47,39 @@ fn infer_matches_pytorch() {
     );
     let out_dir = std::env::temp_dir().join(format!("dtp-flownet-pt-{}", std::process::id()));
     std::fs::create_dir_all(&out_dir).unwrap();
-    for case in cases {
+    // The first case through the command line; the others in process, so
+    // the 466 MB of weights are read twice, not once per case.
+    let mut model = None;
+    for (i, case) in cases.iter().enumerate() {
         let name = case.file_name().unwrap().to_string_lossy().into_owned();
-        let out = out_dir.join(format!("{name}.safetensors"));
-        let run = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
-            .args(["infer", "flownet2css", "--weights"])
-            .arg(&weights)
-            .arg("--input")
-            .arg(case.join("input.safetensors"))
-            .arg("--output")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(
-            run.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&run.stderr)
-        );
-        let got = tensor(&out, "output");
+        let input = case.join("input.safetensors");
+        let got = if i == 0 {
+            let out = out_dir.join(format!("{name}.safetensors"));
+            let run = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+                .args(["infer", "flownet2css", "--weights"])
+                .arg(&weights)
+                .arg("--input")
+                .arg(&input)
+                .arg("--output")
+                .arg(&out)
+                .output()
+                .unwrap();
+            assert!(
+                run.status.success(),
+                "{name}: {}",
+                String::from_utf8_lossy(&run.stderr)
+            );
+            tensor(&out, "output")
+        } else {
+            let gpu = common::gpu();
+            let m = model.get_or_insert_with(|| GpuFlowNet2Css::load(gpu, &weights).unwrap());
+            m.forward(gpu, &tensor(&input, "input")).unwrap()
+        };
         let expect = tensor(&case.join("expected.safetensors"), "output");
         assert_eq!(got.shape(), expect.shape(), "{name}");
         let c = compare(got.data(), expect.data());
-        eprintln!("{name}: dtp infer (gpu) vs PyTorch: {c}");
+        let how = if i == 0 { "dtp infer" } else { "library" };
+        eprintln!("{name}: {how} (gpu) vs PyTorch: {c}");
         assert!(c.rel_l2 < 1e-3, "{name}: {c}");
     }
 }
