@@ -81,7 +81,7 @@ pub fn resize_bilinear(img: &RgbImage, w: u32, h: u32) -> RgbImage {
 /// Flow between consecutive working frames, as `[2, H, W]` on the host.
 pub enum FlowEngine<'g> {
     Farneback(Farneback<'g>),
-    FlowNet2Css(GpuFlowNet2Css, &'g Gpu),
+    FlowNet2Css(Box<GpuFlowNet2Css>, &'g Gpu),
 }
 
 impl<'g> FlowEngine<'g> {
@@ -92,7 +92,7 @@ impl<'g> FlowEngine<'g> {
                 FarnebackParams::default(),
             )?),
             FlowBackend::FlowNet2Css { weights } => {
-                FlowEngine::FlowNet2Css(GpuFlowNet2Css::load(gpu, weights)?, gpu)
+                FlowEngine::FlowNet2Css(Box::new(GpuFlowNet2Css::load(gpu, weights)?), gpu)
             }
         })
     }
