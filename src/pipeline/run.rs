@@ -80,17 +80,17 @@ pub fn resize_bilinear(img: &RgbImage, w: u32, h: u32) -> RgbImage {
 
 /// Flow between consecutive working frames, as `[2, H, W]` on the host.
 pub enum FlowEngine<'g> {
-    Farneback(Farneback<'g>),
+    Farneback(Box<Farneback<'g>>),
     FlowNet2Css(Box<GpuFlowNet2Css>, &'g Gpu),
 }
 
 impl<'g> FlowEngine<'g> {
     pub fn new(gpu: &'g Gpu, backend: &FlowBackend) -> Result<Self> {
         Ok(match backend {
-            FlowBackend::Farneback => FlowEngine::Farneback(Farneback::new(
+            FlowBackend::Farneback => FlowEngine::Farneback(Box::new(Farneback::new(
                 Backend::Gpu(gpu),
                 FarnebackParams::default(),
-            )?),
+            )?)),
             FlowBackend::FlowNet2Css { weights } => {
                 FlowEngine::FlowNet2Css(Box::new(GpuFlowNet2Css::load(gpu, weights)?), gpu)
             }
