@@ -158,10 +158,17 @@ fn hog_blocks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     }
     let bx = b % p.nbx;
     let by = b / p.nbx;
-    var h: array<vec4<f32>, 9>;
-    for (var k = 0u; k < NBINS; k++) {
-        h[k] = vec4<f32>(0.0);
-    }
+    // Nine named accumulators, not an array: CPU adapters keep an indexed
+    // array in memory.
+    var h0 = vec4<f32>(0.0);
+    var h1 = vec4<f32>(0.0);
+    var h2 = vec4<f32>(0.0);
+    var h3 = vec4<f32>(0.0);
+    var h4 = vec4<f32>(0.0);
+    var h5 = vec4<f32>(0.0);
+    var h6 = vec4<f32>(0.0);
+    var h7 = vec4<f32>(0.0);
+    var h8 = vec4<f32>(0.0);
     for (var i = 0u; i < 16u; i++) {
         // Weights of cell rows 0 and 1 for this pixel row.
         let cy = (f32(i) + 0.5) / 8.0 - 0.5;
@@ -187,25 +194,44 @@ fn hog_blocks(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
             let w = gw * vec4<f32>(wx.x * wy.x, wx.x * wy.y, wx.y * wy.x, wx.y * wy.y);
             let b0 = u32(g.z);
             let b1 = select(b0 + 1u, 0u, b0 + 1u == NBINS);
-            for (var k = 0u; k < NBINS; k++) {
-                let a = select(0.0, g.x, k == b0) + select(0.0, g.y, k == b1);
-                h[k] += a * w;
-            }
+            h0 += vote(g, b0, b1, 0u) * w;
+            h1 += vote(g, b0, b1, 1u) * w;
+            h2 += vote(g, b0, b1, 2u) * w;
+            h3 += vote(g, b0, b1, 3u) * w;
+            h4 += vote(g, b0, b1, 4u) * w;
+            h5 += vote(g, b0, b1, 5u) * w;
+            h6 += vote(g, b0, b1, 6u) * w;
+            h7 += vote(g, b0, b1, 7u) * w;
+            h8 += vote(g, b0, b1, 8u) * w;
         }
     }
-    var sq = vec4<f32>(0.0);
-    for (var k = 0u; k < NBINS; k++) {
-        sq += h[k] * h[k];
-    }
+    var sq = h0 * h0 + h1 * h1 + h2 * h2 + h3 * h3 + h4 * h4 + h5 * h5 + h6 * h6 + h7 * h7 + h8 * h8;
     var scale = 1.0 / (sqrt((sq.x + sq.y) + (sq.z + sq.w)) + f32(4u * NBINS) * 0.1);
-    sq = vec4<f32>(0.0);
-    for (var k = 0u; k < NBINS; k++) {
-        let v = min(h[k] * scale, vec4<f32>(0.2));
-        h[k] = v;
-        sq += v * v;
-    }
+    let clip = vec4<f32>(0.2);
+    h0 = min(h0 * scale, clip);
+    h1 = min(h1 * scale, clip);
+    h2 = min(h2 * scale, clip);
+    h3 = min(h3 * scale, clip);
+    h4 = min(h4 * scale, clip);
+    h5 = min(h5 * scale, clip);
+    h6 = min(h6 * scale, clip);
+    h7 = min(h7 * scale, clip);
+    h8 = min(h8 * scale, clip);
+    sq = h0 * h0 + h1 * h1 + h2 * h2 + h3 * h3 + h4 * h4 + h5 * h5 + h6 * h6 + h7 * h7 + h8 * h8;
     scale = 1.0 / (sqrt((sq.x + sq.y) + (sq.z + sq.w)) + 1e-3);
-    for (var k = 0u; k < NBINS; k++) {
-        dst[b * NBINS + k] = h[k] * scale;
-    }
+    let o = b * NBINS;
+    dst[o] = h0 * scale;
+    dst[o + 1u] = h1 * scale;
+    dst[o + 2u] = h2 * scale;
+    dst[o + 3u] = h3 * scale;
+    dst[o + 4u] = h4 * scale;
+    dst[o + 5u] = h5 * scale;
+    dst[o + 6u] = h6 * scale;
+    dst[o + 7u] = h7 * scale;
+    dst[o + 8u] = h8 * scale;
+}
+
+// The magnitude share pixel gradient `g` gives bin `k`.
+fn vote(g: vec4<f32>, b0: u32, b1: u32, k: u32) -> f32 {
+    return select(0.0, g.x, k == b0) + select(0.0, g.y, k == b1);
 }

@@ -32,16 +32,29 @@ fn hog_block_dots(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     if (b >= n) {
         return;
     }
-    var h: array<vec4<f32>, 9>;
-    for (var q = 0u; q < 9u; q++) {
-        let o = b * 36u + q * 4u;
-        h[q] = vec4<f32>(src[o], src[o + 1u], src[o + 2u], src[o + 3u]);
-    }
+    // Nine named vectors, not an array: CPU adapters keep an indexed array
+    // in memory and gather from it lane by lane.
+    let o = b * 36u;
+    let h0 = vec4<f32>(src[o], src[o + 1u], src[o + 2u], src[o + 3u]);
+    let h1 = vec4<f32>(src[o + 4u], src[o + 5u], src[o + 6u], src[o + 7u]);
+    let h2 = vec4<f32>(src[o + 8u], src[o + 9u], src[o + 10u], src[o + 11u]);
+    let h3 = vec4<f32>(src[o + 12u], src[o + 13u], src[o + 14u], src[o + 15u]);
+    let h4 = vec4<f32>(src[o + 16u], src[o + 17u], src[o + 18u], src[o + 19u]);
+    let h5 = vec4<f32>(src[o + 20u], src[o + 21u], src[o + 22u], src[o + 23u]);
+    let h6 = vec4<f32>(src[o + 24u], src[o + 25u], src[o + 26u], src[o + 27u]);
+    let h7 = vec4<f32>(src[o + 28u], src[o + 29u], src[o + 30u], src[o + 31u]);
+    let h8 = vec4<f32>(src[o + 32u], src[o + 33u], src[o + 34u], src[o + 35u]);
     for (var k = 0u; k < WIN_BLOCKS; k++) {
-        var part = vec4<f32>(0.0);
-        for (var q = 0u; q < 9u; q++) {
-            part = fma(h[q], svm[k * 9u + q], part);
-        }
+        let q = k * 9u;
+        var part = h0 * svm[q];
+        part = fma(h1, svm[q + 1u], part);
+        part = fma(h2, svm[q + 2u], part);
+        part = fma(h3, svm[q + 3u], part);
+        part = fma(h4, svm[q + 4u], part);
+        part = fma(h5, svm[q + 5u], part);
+        part = fma(h6, svm[q + 6u], part);
+        part = fma(h7, svm[q + 7u], part);
+        part = fma(h8, svm[q + 8u], part);
         dst[k * n + b] = (part.x + part.y) + (part.z + part.w);
     }
 }
