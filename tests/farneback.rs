@@ -8,8 +8,8 @@ mod common;
 use std::path::PathBuf;
 
 use common::{assert_close, gpu, seed};
+use dtp::data::flo::{read_flo, write_flo};
 use dtp::flow::farneback::flow_levels;
-use dtp::flow::flo_io::{read_flo, write_flo};
 use dtp::flow::{farneback, gray_from_rgb, FarnebackParams, FlowBackend, FlowField};
 use dtp::ops::farneback as k;
 use dtp::ops::Backend;
@@ -345,7 +345,8 @@ fn bad_parameters_and_inputs_are_errors() {
 }
 
 #[test]
-fn flo_files_round_trip_and_reject_garbage() {
+fn flow_fields_go_through_flo_files() {
+    // Interleaved (u, v) per pixel here, planar [2, H, W] in data::flo.
     let dir = std::env::temp_dir().join(format!("dtp-flo-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let f = FlowField::new(
@@ -356,17 +357,16 @@ fn flo_files_round_trip_and_reject_garbage() {
         ],
     )
     .unwrap();
+    let planar = f.to_planar();
+    assert_eq!(planar.shape(), &[2, 2, 3]);
+    assert_eq!(&planar.data()[..3], &[0.5, 2.0, -4.5]);
     let p = dir.join("a.flo");
-    write_flo(&p, &f).unwrap();
-    assert_eq!(std::fs::metadata(&p).unwrap().len(), 12 + 12 * 4);
-    assert_eq!(read_flo(&p).unwrap(), f);
+    write_flo(&p, &planar).unwrap();
+    // The file interleaves u and v again: pixel 1 is (2, 3).
     let bytes = std::fs::read(&p).unwrap();
-    std::fs::write(&p, &bytes[..30]).unwrap();
-    assert!(read_flo(&p).unwrap_err().to_string().contains("bytes"));
-    // "PIEH" is the magic itself; anything else is not a .flo.
-    std::fs::write(&p, b"XIEH____________").unwrap();
-    assert!(read_flo(&p).unwrap_err().to_string().contains("magic"));
-    assert!(read_flo(&dir.join("missing.flo")).is_err());
+    assert_eq!(f32::from_le_bytes(bytes[20..24].try_into().unwrap()), 2.0);
+    assert_eq!(FlowField::from_planar(&read_flo(&p).unwrap()).unwrap(), f);
+    assert!(FlowField::from_planar(&Tensor::zeros(&[3, 2, 2])).is_err());
     assert!(FlowField::new(3, 2, vec![0.0; 5]).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -447,7 +447,7 @@ fn check_pair(a: usize, b: usize, backends: &[Backend]) -> Vec<FlowField> {
         .unwrap()
         .to_luma8();
     assert!(ga == cv_gray, "grey conversion differs from cv2.cvtColor");
-    let cv = read_flo(&flo).unwrap();
+    let cv = FlowField::from_planar(&read_flo(&flo).unwrap()).unwrap();
     let zero = flow_errors(&FlowField::zeros(cv.width, cv.height), &cv);
     let mut flows = Vec::new();
     for &backend in backends {

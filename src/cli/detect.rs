@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use image::{Rgb, RgbImage};
 
+use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
 use crate::data::mot::{write_mot, MotRecord};
 use crate::data::video::VideoReader;
@@ -19,12 +20,6 @@ pub enum Detector {
     /// HOG + linear SVM (OpenCV's default people detector), no weights needed.
     #[value(alias = "hog")]
     Builtin,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BackendArg {
-    Gpu,
-    Cpu,
 }
 
 #[derive(clap::Args, Debug)]

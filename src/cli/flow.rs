@@ -38,6 +38,10 @@ pub struct Args {
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference (slow).
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: Backend,
+    /// Farneback: compute the flow this many times and report the timings
+    /// (the first run also compiles the GPU pipelines).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,19 +115,23 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 let backend = gpu
                     .as_ref()
                     .map_or(crate::ops::Backend::Cpu, crate::ops::Backend::Gpu);
-                let (_, times) = crate::cli::flow_farneback::run_farneback(
+                let (flow, times) = crate::cli::flow_farneback::run_farneback(
                     backend,
                     &args.first,
                     &args.second,
                     &args.output,
                     args.viz.as_deref(),
                     &args.farneback.params(),
-                    1,
+                    args.repeat,
                 )?;
                 eprintln!(
-                    "wrote {} (Farneback, {:.3} s)",
+                    "wrote {} (Farneback, {}x{} in {} on {})",
                     args.output.display(),
-                    times[0]
+                    flow.width,
+                    flow.height,
+                    crate::cli::flow_farneback::timing_summary(&times),
+                    gpu.as_ref()
+                        .map_or("the CPU reference".to_string(), |g| g.adapter_name())
                 );
                 return Ok(());
             }

@@ -1,15 +1,15 @@
 //! Dense optical flow. `farneback` is the built-in, weights-free method
-//! (OpenCV's calcOpticalFlowFarneback in WGSL); FlowNet2-CSS (weights) is the
-//! learned one. `FlowBackend` is the `--flow` choice the commands share.
+//! (OpenCV's calcOpticalFlowFarneback in WGSL); FlowNet2-CSS (weights,
+//! models/flownet2css.rs) is the learned one. `FlowBackend` is the `--flow`
+//! choice the commands share. Files: `data::flo`.
 
 pub mod farneback;
-pub mod flo_io;
-pub mod viz;
 
 use std::path::PathBuf;
 use std::str::FromStr;
 
 use crate::error::{Error, Result};
+use crate::tensor::Tensor;
 
 pub use farneback::{farneback, gray_from_rgb, Farneback, FarnebackParams};
 
@@ -49,6 +49,29 @@ impl FlowField {
     pub fn at(&self, x: usize, y: usize) -> (f32, f32) {
         let i = (y * self.width + x) * 2;
         (self.data[i], self.data[i + 1])
+    }
+
+    /// As the `[2, H, W]` tensor (u plane, then v) of `data::flo`.
+    pub fn to_planar(&self) -> Tensor {
+        let n = self.width * self.height;
+        let mut d = vec![0f32; 2 * n];
+        for (i, uv) in self.data.chunks_exact(2).enumerate() {
+            d[i] = uv[0];
+            d[n + i] = uv[1];
+        }
+        Tensor::new(vec![2, self.height, self.width], d).expect("2*H*W values")
+    }
+
+    /// From a `[2, H, W]` tensor (what `data::flo::read_flo` returns).
+    pub fn from_planar(t: &Tensor) -> Result<FlowField> {
+        let [2, h, w] = *t.shape() else {
+            return Err(Error::Invalid(format!(
+                "a planar flow must be [2, H, W], got {:?}",
+                t.shape()
+            )));
+        };
+        let (u, v) = t.data().split_at(h * w);
+        FlowField::new(w, h, u.iter().zip(v).flat_map(|(a, b)| [*a, *b]).collect())
     }
 }
 

@@ -80,6 +80,8 @@ pub fn resize_bilinear(img: &RgbImage, w: u32, h: u32) -> RgbImage {
 
 /// Flow between consecutive working frames, as `[2, H, W]` on the host.
 pub enum FlowEngine<'g> {
+    // Both boxed: the network is some 26 KB of layer structs, Farneback's
+    // buffer plan half a KB.
     Farneback(Box<Farneback<'g>>),
     FlowNet2Css(Box<GpuFlowNet2Css>, &'g Gpu),
 }
@@ -100,16 +102,9 @@ impl<'g> FlowEngine<'g> {
     pub fn flow(&self, a: &RgbImage, b: &RgbImage) -> Result<Tensor> {
         let (w, h) = (a.width() as usize, a.height() as usize);
         match self {
-            FlowEngine::Farneback(fb) => {
-                let f = fb.compute(&gray_from_rgb(a), &gray_from_rgb(b))?;
-                // Interleaved (u, v) to planes.
-                let mut planes = vec![0f32; 2 * w * h];
-                for i in 0..w * h {
-                    planes[i] = f.data[2 * i];
-                    planes[w * h + i] = f.data[2 * i + 1];
-                }
-                Tensor::new(vec![2, h, w], planes)
-            }
+            FlowEngine::Farneback(fb) => Ok(fb
+                .compute(&gray_from_rgb(a), &gray_from_rgb(b))?
+                .to_planar()),
             FlowEngine::FlowNet2Css(net, gpu) => {
                 let x = crate::cli::flow::frame_pair(
                     a,
