@@ -387,21 +387,27 @@ fn store_block(row: u32, ox: u32, co0: u32, lo: vec4<f32>, hi: vec4<f32>) {
     }
 }
 
-// As conv2d_blocked, but 16 output channels of 4 consecutive pixels: for
-// maps narrower than 8 pixels (FlowNet's coarse levels), where 8-pixel
-// blocks would be mostly padding. Invocations: (n * ho * ceil(wo / 4)) x ceil(cout / 16).
+// The main CPU-adapter kernel: 32 output channels x 8 consecutive pixels of
+// one output row per invocation, in 64 named vec4 accumulators (written out:
+// lavapipe spills dynamically indexed private arrays, and the accumulators
+// that spill anyway become plain vector loads and stores). Each K step loads
+// 8 vec4 of weights and 8 input values for 256 FMAs. On lavapipe every
+// storage load is a per-lane gather, even a uniform one, so FMAs per loaded
+// value is what counts: 1 for conv2d_register_tiled, 4 for conv2d_blocked,
+// 6.4 here (measured 15-17 GFLOP/s against 10 and 1-1.5 on 2 cores).
+// Invocations: (n * ho * ceil(wo / 8)) x ceil(cout / 32), 1-D folded.
 @compute @workgroup_size(64)
-fn conv2d_blocked_narrow(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn conv2d_blocked_deep(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = gid.x + gid.y * nwg.x * 64u;
-    let xblocks = (p.wo + 3u) / 4u;
+    let xblocks = (p.wo + 7u) / 8u;
     let pix_blocks = p.n * p.ho * xblocks;
-    let co_blocks = (p.cout + 15u) / 16u;
+    let co_blocks = (p.cout + 31u) / 32u;
     if (id >= pix_blocks * co_blocks) {
         return;
     }
     let pb = id % pix_blocks;
     let cb = id / pix_blocks;
-    let ox0 = (pb % xblocks) * 4u;
+    let ox0 = (pb % xblocks) * 8u;
     let oy = (pb / xblocks) % p.ho;
     let img = pb / (xblocks * p.ho);
     let in_hw = p.h * p.w;
@@ -410,23 +416,71 @@ fn conv2d_blocked_narrow(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
     let ix0 = i32(ox0 * p.stride_w) - i32(p.pad_w);
     let sw = i32(p.stride_w);
     let wrow = p.cout_pad / 4u;
-    let co4 = cb * 4u;
-    var a0 = vec4<f32>(0.0);
-    var b0 = vec4<f32>(0.0);
-    var c0 = vec4<f32>(0.0);
-    var d0 = vec4<f32>(0.0);
-    var a1 = vec4<f32>(0.0);
-    var b1 = vec4<f32>(0.0);
-    var c1 = vec4<f32>(0.0);
-    var d1 = vec4<f32>(0.0);
-    var a2 = vec4<f32>(0.0);
-    var b2 = vec4<f32>(0.0);
-    var c2 = vec4<f32>(0.0);
-    var d2 = vec4<f32>(0.0);
-    var a3 = vec4<f32>(0.0);
-    var b3 = vec4<f32>(0.0);
-    var c3 = vec4<f32>(0.0);
-    var d3 = vec4<f32>(0.0);
+    let co4 = cb * 8u;
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_0_2 = vec4<f32>(0.0);
+    var acc_0_3 = vec4<f32>(0.0);
+    var acc_0_4 = vec4<f32>(0.0);
+    var acc_0_5 = vec4<f32>(0.0);
+    var acc_0_6 = vec4<f32>(0.0);
+    var acc_0_7 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_1_2 = vec4<f32>(0.0);
+    var acc_1_3 = vec4<f32>(0.0);
+    var acc_1_4 = vec4<f32>(0.0);
+    var acc_1_5 = vec4<f32>(0.0);
+    var acc_1_6 = vec4<f32>(0.0);
+    var acc_1_7 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_2_2 = vec4<f32>(0.0);
+    var acc_2_3 = vec4<f32>(0.0);
+    var acc_2_4 = vec4<f32>(0.0);
+    var acc_2_5 = vec4<f32>(0.0);
+    var acc_2_6 = vec4<f32>(0.0);
+    var acc_2_7 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_3_2 = vec4<f32>(0.0);
+    var acc_3_3 = vec4<f32>(0.0);
+    var acc_3_4 = vec4<f32>(0.0);
+    var acc_3_5 = vec4<f32>(0.0);
+    var acc_3_6 = vec4<f32>(0.0);
+    var acc_3_7 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_4_2 = vec4<f32>(0.0);
+    var acc_4_3 = vec4<f32>(0.0);
+    var acc_4_4 = vec4<f32>(0.0);
+    var acc_4_5 = vec4<f32>(0.0);
+    var acc_4_6 = vec4<f32>(0.0);
+    var acc_4_7 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_5_2 = vec4<f32>(0.0);
+    var acc_5_3 = vec4<f32>(0.0);
+    var acc_5_4 = vec4<f32>(0.0);
+    var acc_5_5 = vec4<f32>(0.0);
+    var acc_5_6 = vec4<f32>(0.0);
+    var acc_5_7 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_6_2 = vec4<f32>(0.0);
+    var acc_6_3 = vec4<f32>(0.0);
+    var acc_6_4 = vec4<f32>(0.0);
+    var acc_6_5 = vec4<f32>(0.0);
+    var acc_6_6 = vec4<f32>(0.0);
+    var acc_6_7 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_7_2 = vec4<f32>(0.0);
+    var acc_7_3 = vec4<f32>(0.0);
+    var acc_7_4 = vec4<f32>(0.0);
+    var acc_7_5 = vec4<f32>(0.0);
+    var acc_7_6 = vec4<f32>(0.0);
+    var acc_7_7 = vec4<f32>(0.0);
     var k = 0u;
     for (var ci = 0u; ci < p.cin; ci++) {
         let cbase = base + ci * in_hw;
@@ -437,42 +491,122 @@ fn conv2d_blocked_narrow(@builtin(global_invocation_id) gid: vec3<u32>, @builtin
             for (var kx = 0u; kx < p.kw; kx++) {
                 let ix = ix0 + i32(kx);
                 let wk = k * wrow + co4;
-                let w0 = wt[wk];
+                let w0 = wt[wk + 0u];
                 let w1 = wt[wk + 1u];
                 let w2 = wt[wk + 2u];
                 let w3 = wt[wk + 3u];
-                let v0 = vec4<f32>(tap(row_ok, rbase, ix));
-                let v1 = vec4<f32>(tap(row_ok, rbase, ix + sw));
+                let w4 = wt[wk + 4u];
+                let w5 = wt[wk + 5u];
+                let w6 = wt[wk + 6u];
+                let w7 = wt[wk + 7u];
+                let v0 = vec4<f32>(tap(row_ok, rbase, ix + 0 * sw));
+                let v1 = vec4<f32>(tap(row_ok, rbase, ix + 1 * sw));
                 let v2 = vec4<f32>(tap(row_ok, rbase, ix + 2 * sw));
                 let v3 = vec4<f32>(tap(row_ok, rbase, ix + 3 * sw));
-                a0 = fma(v0, w0, a0);
-                b0 = fma(v0, w1, b0);
-                c0 = fma(v0, w2, c0);
-                d0 = fma(v0, w3, d0);
-                a1 = fma(v1, w0, a1);
-                b1 = fma(v1, w1, b1);
-                c1 = fma(v1, w2, c1);
-                d1 = fma(v1, w3, d1);
-                a2 = fma(v2, w0, a2);
-                b2 = fma(v2, w1, b2);
-                c2 = fma(v2, w2, c2);
-                d2 = fma(v2, w3, d2);
-                a3 = fma(v3, w0, a3);
-                b3 = fma(v3, w1, b3);
-                c3 = fma(v3, w2, c3);
-                d3 = fma(v3, w3, d3);
+                let v4 = vec4<f32>(tap(row_ok, rbase, ix + 4 * sw));
+                let v5 = vec4<f32>(tap(row_ok, rbase, ix + 5 * sw));
+                let v6 = vec4<f32>(tap(row_ok, rbase, ix + 6 * sw));
+                let v7 = vec4<f32>(tap(row_ok, rbase, ix + 7 * sw));
+                acc_0_0 = fma(v0, w0, acc_0_0);
+                acc_0_1 = fma(v0, w1, acc_0_1);
+                acc_0_2 = fma(v0, w2, acc_0_2);
+                acc_0_3 = fma(v0, w3, acc_0_3);
+                acc_0_4 = fma(v0, w4, acc_0_4);
+                acc_0_5 = fma(v0, w5, acc_0_5);
+                acc_0_6 = fma(v0, w6, acc_0_6);
+                acc_0_7 = fma(v0, w7, acc_0_7);
+                acc_1_0 = fma(v1, w0, acc_1_0);
+                acc_1_1 = fma(v1, w1, acc_1_1);
+                acc_1_2 = fma(v1, w2, acc_1_2);
+                acc_1_3 = fma(v1, w3, acc_1_3);
+                acc_1_4 = fma(v1, w4, acc_1_4);
+                acc_1_5 = fma(v1, w5, acc_1_5);
+                acc_1_6 = fma(v1, w6, acc_1_6);
+                acc_1_7 = fma(v1, w7, acc_1_7);
+                acc_2_0 = fma(v2, w0, acc_2_0);
+                acc_2_1 = fma(v2, w1, acc_2_1);
+                acc_2_2 = fma(v2, w2, acc_2_2);
+                acc_2_3 = fma(v2, w3, acc_2_3);
+                acc_2_4 = fma(v2, w4, acc_2_4);
+                acc_2_5 = fma(v2, w5, acc_2_5);
+                acc_2_6 = fma(v2, w6, acc_2_6);
+                acc_2_7 = fma(v2, w7, acc_2_7);
+                acc_3_0 = fma(v3, w0, acc_3_0);
+                acc_3_1 = fma(v3, w1, acc_3_1);
+                acc_3_2 = fma(v3, w2, acc_3_2);
+                acc_3_3 = fma(v3, w3, acc_3_3);
+                acc_3_4 = fma(v3, w4, acc_3_4);
+                acc_3_5 = fma(v3, w5, acc_3_5);
+                acc_3_6 = fma(v3, w6, acc_3_6);
+                acc_3_7 = fma(v3, w7, acc_3_7);
+                acc_4_0 = fma(v4, w0, acc_4_0);
+                acc_4_1 = fma(v4, w1, acc_4_1);
+                acc_4_2 = fma(v4, w2, acc_4_2);
+                acc_4_3 = fma(v4, w3, acc_4_3);
+                acc_4_4 = fma(v4, w4, acc_4_4);
+                acc_4_5 = fma(v4, w5, acc_4_5);
+                acc_4_6 = fma(v4, w6, acc_4_6);
+                acc_4_7 = fma(v4, w7, acc_4_7);
+                acc_5_0 = fma(v5, w0, acc_5_0);
+                acc_5_1 = fma(v5, w1, acc_5_1);
+                acc_5_2 = fma(v5, w2, acc_5_2);
+                acc_5_3 = fma(v5, w3, acc_5_3);
+                acc_5_4 = fma(v5, w4, acc_5_4);
+                acc_5_5 = fma(v5, w5, acc_5_5);
+                acc_5_6 = fma(v5, w6, acc_5_6);
+                acc_5_7 = fma(v5, w7, acc_5_7);
+                acc_6_0 = fma(v6, w0, acc_6_0);
+                acc_6_1 = fma(v6, w1, acc_6_1);
+                acc_6_2 = fma(v6, w2, acc_6_2);
+                acc_6_3 = fma(v6, w3, acc_6_3);
+                acc_6_4 = fma(v6, w4, acc_6_4);
+                acc_6_5 = fma(v6, w5, acc_6_5);
+                acc_6_6 = fma(v6, w6, acc_6_6);
+                acc_6_7 = fma(v6, w7, acc_6_7);
+                acc_7_0 = fma(v7, w0, acc_7_0);
+                acc_7_1 = fma(v7, w1, acc_7_1);
+                acc_7_2 = fma(v7, w2, acc_7_2);
+                acc_7_3 = fma(v7, w3, acc_7_3);
+                acc_7_4 = fma(v7, w4, acc_7_4);
+                acc_7_5 = fma(v7, w5, acc_7_5);
+                acc_7_6 = fma(v7, w6, acc_7_6);
+                acc_7_7 = fma(v7, w7, acc_7_7);
                 k++;
             }
         }
     }
     let row = (img * p.ho + oy) * p.wo;
-    let co0 = cb * 16u;
-    store_block(row, ox0, co0, a0, b0);
-    store_block(row, ox0, co0 + 8u, c0, d0);
-    store_block(row, ox0 + 1u, co0, a1, b1);
-    store_block(row, ox0 + 1u, co0 + 8u, c1, d1);
-    store_block(row, ox0 + 2u, co0, a2, b2);
-    store_block(row, ox0 + 2u, co0 + 8u, c2, d2);
-    store_block(row, ox0 + 3u, co0, a3, b3);
-    store_block(row, ox0 + 3u, co0 + 8u, c3, d3);
+    let co0 = cb * 32u;
+    store_block(row, ox0 + 0u, co0 + 0u, acc_0_0, acc_0_1);
+    store_block(row, ox0 + 0u, co0 + 8u, acc_0_2, acc_0_3);
+    store_block(row, ox0 + 0u, co0 + 16u, acc_0_4, acc_0_5);
+    store_block(row, ox0 + 0u, co0 + 24u, acc_0_6, acc_0_7);
+    store_block(row, ox0 + 1u, co0 + 0u, acc_1_0, acc_1_1);
+    store_block(row, ox0 + 1u, co0 + 8u, acc_1_2, acc_1_3);
+    store_block(row, ox0 + 1u, co0 + 16u, acc_1_4, acc_1_5);
+    store_block(row, ox0 + 1u, co0 + 24u, acc_1_6, acc_1_7);
+    store_block(row, ox0 + 2u, co0 + 0u, acc_2_0, acc_2_1);
+    store_block(row, ox0 + 2u, co0 + 8u, acc_2_2, acc_2_3);
+    store_block(row, ox0 + 2u, co0 + 16u, acc_2_4, acc_2_5);
+    store_block(row, ox0 + 2u, co0 + 24u, acc_2_6, acc_2_7);
+    store_block(row, ox0 + 3u, co0 + 0u, acc_3_0, acc_3_1);
+    store_block(row, ox0 + 3u, co0 + 8u, acc_3_2, acc_3_3);
+    store_block(row, ox0 + 3u, co0 + 16u, acc_3_4, acc_3_5);
+    store_block(row, ox0 + 3u, co0 + 24u, acc_3_6, acc_3_7);
+    store_block(row, ox0 + 4u, co0 + 0u, acc_4_0, acc_4_1);
+    store_block(row, ox0 + 4u, co0 + 8u, acc_4_2, acc_4_3);
+    store_block(row, ox0 + 4u, co0 + 16u, acc_4_4, acc_4_5);
+    store_block(row, ox0 + 4u, co0 + 24u, acc_4_6, acc_4_7);
+    store_block(row, ox0 + 5u, co0 + 0u, acc_5_0, acc_5_1);
+    store_block(row, ox0 + 5u, co0 + 8u, acc_5_2, acc_5_3);
+    store_block(row, ox0 + 5u, co0 + 16u, acc_5_4, acc_5_5);
+    store_block(row, ox0 + 5u, co0 + 24u, acc_5_6, acc_5_7);
+    store_block(row, ox0 + 6u, co0 + 0u, acc_6_0, acc_6_1);
+    store_block(row, ox0 + 6u, co0 + 8u, acc_6_2, acc_6_3);
+    store_block(row, ox0 + 6u, co0 + 16u, acc_6_4, acc_6_5);
+    store_block(row, ox0 + 6u, co0 + 24u, acc_6_6, acc_6_7);
+    store_block(row, ox0 + 7u, co0 + 0u, acc_7_0, acc_7_1);
+    store_block(row, ox0 + 7u, co0 + 8u, acc_7_2, acc_7_3);
+    store_block(row, ox0 + 7u, co0 + 16u, acc_7_4, acc_7_5);
+    store_block(row, ox0 + 7u, co0 + 24u, acc_7_6, acc_7_7);
 }

@@ -168,10 +168,10 @@ fn deconv2d_register_tiled(
     }
 }
 
-// Input value at (iy, ix) of the channel plane starting at `cbase`, zero outside.
-fn tap(cbase: u32, iy: i32, ix: i32) -> f32 {
-    if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
-        return input[cbase + u32(iy) * p.w + u32(ix)];
+// Input value at column `ix` of the row starting at `rbase`, zero outside.
+fn tap_row(row_ok: bool, rbase: u32, ix: i32) -> f32 {
+    if (row_ok && ix >= 0 && ix < i32(p.w)) {
+        return input[rbase + u32(ix)];
     }
     return 0.0;
 }
@@ -188,16 +188,17 @@ fn store4(img: u32, co0: u32, oy: i32, ox: i32, v: vec4<f32>) {
 }
 
 // Register blocking for CPU adapters, split by output phase as
-// deconv2d_register_tiled: each invocation computes 16 output channels of
-// 4 consecutive pixels of one phase row (16 named vec4 accumulators), so
-// each K step loads 4 vec4 of weights and 4 input values for 64 FMAs.
-// Invocations: phases x ceil(cout / 16) x (n * qh * ceil(qw / 4)), 1-D folded.
+// deconv2d_register_tiled: each invocation computes 32 output channels of 8
+// consecutive pixels of one phase row (64 named vec4 accumulators, as
+// conv2d_blocked_deep), so each K step loads 8 vec4 of weights and 8 input
+// values for 256 FMAs.
+// Invocations: phases x ceil(cout / 32) x (n * qh * ceil(qw / 8)), 1-D folded.
 @compute @workgroup_size(64)
 fn deconv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = gid.x + gid.y * nwg.x * 64u;
-    let xblocks = (p.qw + 3u) / 4u;
+    let xblocks = (p.qw + 7u) / 8u;
     let pix_blocks = p.n * p.qh * xblocks;
-    let co_blocks = (p.cout + 15u) / 16u;
+    let co_blocks = (p.cout + 31u) / 32u;
     let phases = p.stride_h * p.stride_w;
     if (id >= pix_blocks * co_blocks * phases) {
         return;
@@ -207,7 +208,7 @@ fn deconv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     let phase = id / (pix_blocks * co_blocks);
     let ry = phase / p.stride_w;
     let rx = phase % p.stride_w;
-    let qx0 = i32((pb % xblocks) * 4u);
+    let qx0 = i32((pb % xblocks) * 8u);
     let qy = i32((pb / xblocks) % p.qh);
     let img = pb / (xblocks * p.qh);
     let ty = select(0u, (p.kh - ry + p.stride_h - 1u) / p.stride_h, ry < p.kh);
@@ -215,77 +216,231 @@ fn deconv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     let in_hw = p.h * p.w;
     let base = (img * p.in_c_total + p.in_c_offset) * in_hw;
     let wrow = p.cout_pad / 4u;
-    let co4 = cb * 4u;
-    var a0 = vec4<f32>(0.0);
-    var b0 = vec4<f32>(0.0);
-    var c0 = vec4<f32>(0.0);
-    var d0 = vec4<f32>(0.0);
-    var a1 = vec4<f32>(0.0);
-    var b1 = vec4<f32>(0.0);
-    var c1 = vec4<f32>(0.0);
-    var d1 = vec4<f32>(0.0);
-    var a2 = vec4<f32>(0.0);
-    var b2 = vec4<f32>(0.0);
-    var c2 = vec4<f32>(0.0);
-    var d2 = vec4<f32>(0.0);
-    var a3 = vec4<f32>(0.0);
-    var b3 = vec4<f32>(0.0);
-    var c3 = vec4<f32>(0.0);
-    var d3 = vec4<f32>(0.0);
+    let co4 = cb * 8u;
+    var acc_0_0 = vec4<f32>(0.0);
+    var acc_0_1 = vec4<f32>(0.0);
+    var acc_0_2 = vec4<f32>(0.0);
+    var acc_0_3 = vec4<f32>(0.0);
+    var acc_0_4 = vec4<f32>(0.0);
+    var acc_0_5 = vec4<f32>(0.0);
+    var acc_0_6 = vec4<f32>(0.0);
+    var acc_0_7 = vec4<f32>(0.0);
+    var acc_1_0 = vec4<f32>(0.0);
+    var acc_1_1 = vec4<f32>(0.0);
+    var acc_1_2 = vec4<f32>(0.0);
+    var acc_1_3 = vec4<f32>(0.0);
+    var acc_1_4 = vec4<f32>(0.0);
+    var acc_1_5 = vec4<f32>(0.0);
+    var acc_1_6 = vec4<f32>(0.0);
+    var acc_1_7 = vec4<f32>(0.0);
+    var acc_2_0 = vec4<f32>(0.0);
+    var acc_2_1 = vec4<f32>(0.0);
+    var acc_2_2 = vec4<f32>(0.0);
+    var acc_2_3 = vec4<f32>(0.0);
+    var acc_2_4 = vec4<f32>(0.0);
+    var acc_2_5 = vec4<f32>(0.0);
+    var acc_2_6 = vec4<f32>(0.0);
+    var acc_2_7 = vec4<f32>(0.0);
+    var acc_3_0 = vec4<f32>(0.0);
+    var acc_3_1 = vec4<f32>(0.0);
+    var acc_3_2 = vec4<f32>(0.0);
+    var acc_3_3 = vec4<f32>(0.0);
+    var acc_3_4 = vec4<f32>(0.0);
+    var acc_3_5 = vec4<f32>(0.0);
+    var acc_3_6 = vec4<f32>(0.0);
+    var acc_3_7 = vec4<f32>(0.0);
+    var acc_4_0 = vec4<f32>(0.0);
+    var acc_4_1 = vec4<f32>(0.0);
+    var acc_4_2 = vec4<f32>(0.0);
+    var acc_4_3 = vec4<f32>(0.0);
+    var acc_4_4 = vec4<f32>(0.0);
+    var acc_4_5 = vec4<f32>(0.0);
+    var acc_4_6 = vec4<f32>(0.0);
+    var acc_4_7 = vec4<f32>(0.0);
+    var acc_5_0 = vec4<f32>(0.0);
+    var acc_5_1 = vec4<f32>(0.0);
+    var acc_5_2 = vec4<f32>(0.0);
+    var acc_5_3 = vec4<f32>(0.0);
+    var acc_5_4 = vec4<f32>(0.0);
+    var acc_5_5 = vec4<f32>(0.0);
+    var acc_5_6 = vec4<f32>(0.0);
+    var acc_5_7 = vec4<f32>(0.0);
+    var acc_6_0 = vec4<f32>(0.0);
+    var acc_6_1 = vec4<f32>(0.0);
+    var acc_6_2 = vec4<f32>(0.0);
+    var acc_6_3 = vec4<f32>(0.0);
+    var acc_6_4 = vec4<f32>(0.0);
+    var acc_6_5 = vec4<f32>(0.0);
+    var acc_6_6 = vec4<f32>(0.0);
+    var acc_6_7 = vec4<f32>(0.0);
+    var acc_7_0 = vec4<f32>(0.0);
+    var acc_7_1 = vec4<f32>(0.0);
+    var acc_7_2 = vec4<f32>(0.0);
+    var acc_7_3 = vec4<f32>(0.0);
+    var acc_7_4 = vec4<f32>(0.0);
+    var acc_7_5 = vec4<f32>(0.0);
+    var acc_7_6 = vec4<f32>(0.0);
+    var acc_7_7 = vec4<f32>(0.0);
     for (var ci = 0u; ci < p.cin; ci++) {
         let cbase = base + ci * in_hw;
         for (var j = 0u; j < ty; j++) {
             let iy = qy - i32(j);
             let ky = ry + j * p.stride_h;
+            let row_ok = iy >= 0 && iy < i32(p.h);
+            let rbase = cbase + u32(max(iy, 0)) * p.w;
             for (var i = 0u; i < tx; i++) {
                 let ix = qx0 - i32(i);
                 let kx = rx + i * p.stride_w;
                 let wk = ((ci * p.kh + ky) * p.kw + kx) * wrow + co4;
-                let w0 = wt[wk];
+                let w0 = wt[wk + 0u];
                 let w1 = wt[wk + 1u];
                 let w2 = wt[wk + 2u];
                 let w3 = wt[wk + 3u];
-                let v0 = vec4<f32>(tap(cbase, iy, ix));
-                let v1 = vec4<f32>(tap(cbase, iy, ix + 1));
-                let v2 = vec4<f32>(tap(cbase, iy, ix + 2));
-                let v3 = vec4<f32>(tap(cbase, iy, ix + 3));
-                a0 = fma(v0, w0, a0);
-                b0 = fma(v0, w1, b0);
-                c0 = fma(v0, w2, c0);
-                d0 = fma(v0, w3, d0);
-                a1 = fma(v1, w0, a1);
-                b1 = fma(v1, w1, b1);
-                c1 = fma(v1, w2, c1);
-                d1 = fma(v1, w3, d1);
-                a2 = fma(v2, w0, a2);
-                b2 = fma(v2, w1, b2);
-                c2 = fma(v2, w2, c2);
-                d2 = fma(v2, w3, d2);
-                a3 = fma(v3, w0, a3);
-                b3 = fma(v3, w1, b3);
-                c3 = fma(v3, w2, c3);
-                d3 = fma(v3, w3, d3);
+                let w4 = wt[wk + 4u];
+                let w5 = wt[wk + 5u];
+                let w6 = wt[wk + 6u];
+                let w7 = wt[wk + 7u];
+                let v0 = vec4<f32>(tap_row(row_ok, rbase, ix + 0));
+                let v1 = vec4<f32>(tap_row(row_ok, rbase, ix + 1));
+                let v2 = vec4<f32>(tap_row(row_ok, rbase, ix + 2));
+                let v3 = vec4<f32>(tap_row(row_ok, rbase, ix + 3));
+                let v4 = vec4<f32>(tap_row(row_ok, rbase, ix + 4));
+                let v5 = vec4<f32>(tap_row(row_ok, rbase, ix + 5));
+                let v6 = vec4<f32>(tap_row(row_ok, rbase, ix + 6));
+                let v7 = vec4<f32>(tap_row(row_ok, rbase, ix + 7));
+                acc_0_0 = fma(v0, w0, acc_0_0);
+                acc_0_1 = fma(v0, w1, acc_0_1);
+                acc_0_2 = fma(v0, w2, acc_0_2);
+                acc_0_3 = fma(v0, w3, acc_0_3);
+                acc_0_4 = fma(v0, w4, acc_0_4);
+                acc_0_5 = fma(v0, w5, acc_0_5);
+                acc_0_6 = fma(v0, w6, acc_0_6);
+                acc_0_7 = fma(v0, w7, acc_0_7);
+                acc_1_0 = fma(v1, w0, acc_1_0);
+                acc_1_1 = fma(v1, w1, acc_1_1);
+                acc_1_2 = fma(v1, w2, acc_1_2);
+                acc_1_3 = fma(v1, w3, acc_1_3);
+                acc_1_4 = fma(v1, w4, acc_1_4);
+                acc_1_5 = fma(v1, w5, acc_1_5);
+                acc_1_6 = fma(v1, w6, acc_1_6);
+                acc_1_7 = fma(v1, w7, acc_1_7);
+                acc_2_0 = fma(v2, w0, acc_2_0);
+                acc_2_1 = fma(v2, w1, acc_2_1);
+                acc_2_2 = fma(v2, w2, acc_2_2);
+                acc_2_3 = fma(v2, w3, acc_2_3);
+                acc_2_4 = fma(v2, w4, acc_2_4);
+                acc_2_5 = fma(v2, w5, acc_2_5);
+                acc_2_6 = fma(v2, w6, acc_2_6);
+                acc_2_7 = fma(v2, w7, acc_2_7);
+                acc_3_0 = fma(v3, w0, acc_3_0);
+                acc_3_1 = fma(v3, w1, acc_3_1);
+                acc_3_2 = fma(v3, w2, acc_3_2);
+                acc_3_3 = fma(v3, w3, acc_3_3);
+                acc_3_4 = fma(v3, w4, acc_3_4);
+                acc_3_5 = fma(v3, w5, acc_3_5);
+                acc_3_6 = fma(v3, w6, acc_3_6);
+                acc_3_7 = fma(v3, w7, acc_3_7);
+                acc_4_0 = fma(v4, w0, acc_4_0);
+                acc_4_1 = fma(v4, w1, acc_4_1);
+                acc_4_2 = fma(v4, w2, acc_4_2);
+                acc_4_3 = fma(v4, w3, acc_4_3);
+                acc_4_4 = fma(v4, w4, acc_4_4);
+                acc_4_5 = fma(v4, w5, acc_4_5);
+                acc_4_6 = fma(v4, w6, acc_4_6);
+                acc_4_7 = fma(v4, w7, acc_4_7);
+                acc_5_0 = fma(v5, w0, acc_5_0);
+                acc_5_1 = fma(v5, w1, acc_5_1);
+                acc_5_2 = fma(v5, w2, acc_5_2);
+                acc_5_3 = fma(v5, w3, acc_5_3);
+                acc_5_4 = fma(v5, w4, acc_5_4);
+                acc_5_5 = fma(v5, w5, acc_5_5);
+                acc_5_6 = fma(v5, w6, acc_5_6);
+                acc_5_7 = fma(v5, w7, acc_5_7);
+                acc_6_0 = fma(v6, w0, acc_6_0);
+                acc_6_1 = fma(v6, w1, acc_6_1);
+                acc_6_2 = fma(v6, w2, acc_6_2);
+                acc_6_3 = fma(v6, w3, acc_6_3);
+                acc_6_4 = fma(v6, w4, acc_6_4);
+                acc_6_5 = fma(v6, w5, acc_6_5);
+                acc_6_6 = fma(v6, w6, acc_6_6);
+                acc_6_7 = fma(v6, w7, acc_6_7);
+                acc_7_0 = fma(v7, w0, acc_7_0);
+                acc_7_1 = fma(v7, w1, acc_7_1);
+                acc_7_2 = fma(v7, w2, acc_7_2);
+                acc_7_3 = fma(v7, w3, acc_7_3);
+                acc_7_4 = fma(v7, w4, acc_7_4);
+                acc_7_5 = fma(v7, w5, acc_7_5);
+                acc_7_6 = fma(v7, w6, acc_7_6);
+                acc_7_7 = fma(v7, w7, acc_7_7);
             }
         }
     }
     let oy = qy * i32(p.stride_h) + i32(ry) - i32(p.pad_h);
     let sx = i32(p.stride_w);
     let ox0 = qx0 * sx + i32(rx) - i32(p.pad_w);
-    let co0 = cb * 16u;
-    store4(img, co0, oy, ox0, a0);
-    store4(img, co0 + 4u, oy, ox0, b0);
-    store4(img, co0 + 8u, oy, ox0, c0);
-    store4(img, co0 + 12u, oy, ox0, d0);
-    store4(img, co0, oy, ox0 + sx, a1);
-    store4(img, co0 + 4u, oy, ox0 + sx, b1);
-    store4(img, co0 + 8u, oy, ox0 + sx, c1);
-    store4(img, co0 + 12u, oy, ox0 + sx, d1);
-    store4(img, co0, oy, ox0 + 2 * sx, a2);
-    store4(img, co0 + 4u, oy, ox0 + 2 * sx, b2);
-    store4(img, co0 + 8u, oy, ox0 + 2 * sx, c2);
-    store4(img, co0 + 12u, oy, ox0 + 2 * sx, d2);
-    store4(img, co0, oy, ox0 + 3 * sx, a3);
-    store4(img, co0 + 4u, oy, ox0 + 3 * sx, b3);
-    store4(img, co0 + 8u, oy, ox0 + 3 * sx, c3);
-    store4(img, co0 + 12u, oy, ox0 + 3 * sx, d3);
+    let co0 = cb * 32u;
+    store4(img, co0 + 0u, oy, ox0 + 0 * sx, acc_0_0);
+    store4(img, co0 + 4u, oy, ox0 + 0 * sx, acc_0_1);
+    store4(img, co0 + 8u, oy, ox0 + 0 * sx, acc_0_2);
+    store4(img, co0 + 12u, oy, ox0 + 0 * sx, acc_0_3);
+    store4(img, co0 + 16u, oy, ox0 + 0 * sx, acc_0_4);
+    store4(img, co0 + 20u, oy, ox0 + 0 * sx, acc_0_5);
+    store4(img, co0 + 24u, oy, ox0 + 0 * sx, acc_0_6);
+    store4(img, co0 + 28u, oy, ox0 + 0 * sx, acc_0_7);
+    store4(img, co0 + 0u, oy, ox0 + 1 * sx, acc_1_0);
+    store4(img, co0 + 4u, oy, ox0 + 1 * sx, acc_1_1);
+    store4(img, co0 + 8u, oy, ox0 + 1 * sx, acc_1_2);
+    store4(img, co0 + 12u, oy, ox0 + 1 * sx, acc_1_3);
+    store4(img, co0 + 16u, oy, ox0 + 1 * sx, acc_1_4);
+    store4(img, co0 + 20u, oy, ox0 + 1 * sx, acc_1_5);
+    store4(img, co0 + 24u, oy, ox0 + 1 * sx, acc_1_6);
+    store4(img, co0 + 28u, oy, ox0 + 1 * sx, acc_1_7);
+    store4(img, co0 + 0u, oy, ox0 + 2 * sx, acc_2_0);
+    store4(img, co0 + 4u, oy, ox0 + 2 * sx, acc_2_1);
+    store4(img, co0 + 8u, oy, ox0 + 2 * sx, acc_2_2);
+    store4(img, co0 + 12u, oy, ox0 + 2 * sx, acc_2_3);
+    store4(img, co0 + 16u, oy, ox0 + 2 * sx, acc_2_4);
+    store4(img, co0 + 20u, oy, ox0 + 2 * sx, acc_2_5);
+    store4(img, co0 + 24u, oy, ox0 + 2 * sx, acc_2_6);
+    store4(img, co0 + 28u, oy, ox0 + 2 * sx, acc_2_7);
+    store4(img, co0 + 0u, oy, ox0 + 3 * sx, acc_3_0);
+    store4(img, co0 + 4u, oy, ox0 + 3 * sx, acc_3_1);
+    store4(img, co0 + 8u, oy, ox0 + 3 * sx, acc_3_2);
+    store4(img, co0 + 12u, oy, ox0 + 3 * sx, acc_3_3);
+    store4(img, co0 + 16u, oy, ox0 + 3 * sx, acc_3_4);
+    store4(img, co0 + 20u, oy, ox0 + 3 * sx, acc_3_5);
+    store4(img, co0 + 24u, oy, ox0 + 3 * sx, acc_3_6);
+    store4(img, co0 + 28u, oy, ox0 + 3 * sx, acc_3_7);
+    store4(img, co0 + 0u, oy, ox0 + 4 * sx, acc_4_0);
+    store4(img, co0 + 4u, oy, ox0 + 4 * sx, acc_4_1);
+    store4(img, co0 + 8u, oy, ox0 + 4 * sx, acc_4_2);
+    store4(img, co0 + 12u, oy, ox0 + 4 * sx, acc_4_3);
+    store4(img, co0 + 16u, oy, ox0 + 4 * sx, acc_4_4);
+    store4(img, co0 + 20u, oy, ox0 + 4 * sx, acc_4_5);
+    store4(img, co0 + 24u, oy, ox0 + 4 * sx, acc_4_6);
+    store4(img, co0 + 28u, oy, ox0 + 4 * sx, acc_4_7);
+    store4(img, co0 + 0u, oy, ox0 + 5 * sx, acc_5_0);
+    store4(img, co0 + 4u, oy, ox0 + 5 * sx, acc_5_1);
+    store4(img, co0 + 8u, oy, ox0 + 5 * sx, acc_5_2);
+    store4(img, co0 + 12u, oy, ox0 + 5 * sx, acc_5_3);
+    store4(img, co0 + 16u, oy, ox0 + 5 * sx, acc_5_4);
+    store4(img, co0 + 20u, oy, ox0 + 5 * sx, acc_5_5);
+    store4(img, co0 + 24u, oy, ox0 + 5 * sx, acc_5_6);
+    store4(img, co0 + 28u, oy, ox0 + 5 * sx, acc_5_7);
+    store4(img, co0 + 0u, oy, ox0 + 6 * sx, acc_6_0);
+    store4(img, co0 + 4u, oy, ox0 + 6 * sx, acc_6_1);
+    store4(img, co0 + 8u, oy, ox0 + 6 * sx, acc_6_2);
+    store4(img, co0 + 12u, oy, ox0 + 6 * sx, acc_6_3);
+    store4(img, co0 + 16u, oy, ox0 + 6 * sx, acc_6_4);
+    store4(img, co0 + 20u, oy, ox0 + 6 * sx, acc_6_5);
+    store4(img, co0 + 24u, oy, ox0 + 6 * sx, acc_6_6);
+    store4(img, co0 + 28u, oy, ox0 + 6 * sx, acc_6_7);
+    store4(img, co0 + 0u, oy, ox0 + 7 * sx, acc_7_0);
+    store4(img, co0 + 4u, oy, ox0 + 7 * sx, acc_7_1);
+    store4(img, co0 + 8u, oy, ox0 + 7 * sx, acc_7_2);
+    store4(img, co0 + 12u, oy, ox0 + 7 * sx, acc_7_3);
+    store4(img, co0 + 16u, oy, ox0 + 7 * sx, acc_7_4);
+    store4(img, co0 + 20u, oy, ox0 + 7 * sx, acc_7_5);
+    store4(img, co0 + 24u, oy, ox0 + 7 * sx, acc_7_6);
+    store4(img, co0 + 28u, oy, ox0 + 7 * sx, acc_7_7);
 }

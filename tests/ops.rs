@@ -98,8 +98,8 @@ fn conv2d_blocked_matches_reference() {
 }
 
 #[test]
-fn conv2d_blocked_narrow_matches_reference() {
-    run_conv(ConvAlgo::BlockedNarrow, 36);
+fn conv2d_blocked_deep_matches_reference() {
+    run_conv(ConvAlgo::BlockedDeep, 36);
 }
 
 #[test]
@@ -120,7 +120,7 @@ fn conv2d_epilogue_residual_and_activations() {
             ConvAlgo::RegisterTiled,
             ConvAlgo::WorkgroupTiled,
             ConvAlgo::Blocked,
-            ConvAlgo::BlockedNarrow,
+            ConvAlgo::BlockedDeep,
         ] {
             let mut pass = gpu.pass();
             let y = conv.record(&mut pass, &gx, Some(&gr), act, algo).unwrap();
@@ -154,7 +154,7 @@ fn conv2d_reads_and_writes_channel_slices() {
         ConvAlgo::RegisterTiled,
         ConvAlgo::WorkgroupTiled,
         ConvAlgo::Blocked,
-        ConvAlgo::BlockedNarrow,
+        ConvAlgo::BlockedDeep,
     ] {
         let out = gpu.alloc(&[2, 12, 7, 6]).unwrap();
         let mut pass = gpu.pass();

@@ -92,10 +92,10 @@ pub enum Kernel {
     Conv2dRegisterTiled,
     /// Workgroup shared-memory tiles: what discrete GPUs want.
     Conv2dWorkgroupTiled,
-    /// 8 channels x 8 pixels per invocation (CPU adapters).
+    /// 8 channels x 8 pixels per invocation (CPU adapters, few channels).
     Conv2dBlocked,
-    /// 16 channels x 4 pixels per invocation (CPU adapters, narrow maps).
-    Conv2dBlockedNarrow,
+    /// 32 channels x 8 pixels per invocation (CPU adapters).
+    Conv2dBlockedDeep,
     BatchNorm,
     Relu,
     LeakyRelu,
@@ -124,7 +124,7 @@ pub enum Kernel {
     Deconv2dDirect,
     /// ConvTranspose2d split by output phase, 16 channels per workgroup.
     Deconv2dRegisterTiled,
-    /// ConvTranspose2d split by phase, 16 channels x 4 pixels per invocation.
+    /// ConvTranspose2d split by phase, 32 channels x 8 pixels per invocation.
     Deconv2dBlocked,
     Correlation,
     Warp,
@@ -144,7 +144,7 @@ impl Kernel {
             | Kernel::Conv2dRegisterTiled
             | Kernel::Conv2dWorkgroupTiled
             | Kernel::Conv2dBlocked
-            | Kernel::Conv2dBlockedNarrow => Shader::Conv2d,
+            | Kernel::Conv2dBlockedDeep => Shader::Conv2d,
             Kernel::BatchNorm => Shader::BatchNorm,
             Kernel::Relu | Kernel::LeakyRelu => Shader::Activation,
             Kernel::Add => Shader::Binary,
@@ -180,7 +180,7 @@ impl Kernel {
             Kernel::Conv2dRegisterTiled => "conv2d_register_tiled",
             Kernel::Conv2dWorkgroupTiled => "conv2d_workgroup_tiled",
             Kernel::Conv2dBlocked => "conv2d_blocked",
-            Kernel::Conv2dBlockedNarrow => "conv2d_blocked_narrow",
+            Kernel::Conv2dBlockedDeep => "conv2d_blocked_deep",
             Kernel::BatchNorm => "batch_norm",
             Kernel::Relu => "relu",
             Kernel::LeakyRelu => "leaky_relu",

@@ -94,10 +94,10 @@ pub enum ConvAlgo {
     Direct,
     RegisterTiled,
     WorkgroupTiled,
-    /// 8 channels x 8 pixels per invocation.
+    /// 8 channels x 8 pixels per invocation (CPU adapters, few channels).
     Blocked,
-    /// 16 channels x 4 pixels per invocation.
-    BlockedNarrow,
+    /// 32 channels x 8 pixels per invocation (CPU adapters).
+    BlockedDeep,
 }
 
 impl ConvAlgo {
@@ -109,7 +109,7 @@ impl ConvAlgo {
             Ok("register") => return ConvAlgo::RegisterTiled,
             Ok("workgroup") => return ConvAlgo::WorkgroupTiled,
             Ok("blocked") => return ConvAlgo::Blocked,
-            Ok("narrow") => return ConvAlgo::BlockedNarrow,
+            Ok("deep") => return ConvAlgo::BlockedDeep,
             _ => {}
         }
         match gpu.kind {
@@ -119,16 +119,17 @@ impl ConvAlgo {
     }
 
     /// The kernel for one convolution with `cout` output channels: on CPU
-    /// adapters the register-blocked kernels (8 channels when there are few,
-    /// as in FlowNet's flow predictions, else 16), on GPUs workgroup tiling;
-    /// `DTP_CONV_KERNEL` overrides as for `for_adapter`.
+    /// adapters the register-blocked kernels (8 channels per invocation when
+    /// there are fewer than 32, as in FlowNet's flow predictions, else 32),
+    /// on GPUs workgroup tiling; `DTP_CONV_KERNEL` overrides as for
+    /// `for_adapter`.
     pub fn for_layer(gpu: &Gpu, cout: usize) -> ConvAlgo {
         if std::env::var("DTP_CONV_KERNEL").is_ok() {
             return Self::for_adapter(gpu);
         }
         match gpu.kind {
-            AdapterChoice::Cpu if cout <= 8 => ConvAlgo::Blocked,
-            AdapterChoice::Cpu => ConvAlgo::BlockedNarrow,
+            AdapterChoice::Cpu if cout < 32 => ConvAlgo::Blocked,
+            AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
             AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
         }
     }
@@ -139,7 +140,7 @@ impl ConvAlgo {
             ConvAlgo::RegisterTiled => Kernel::Conv2dRegisterTiled,
             ConvAlgo::WorkgroupTiled => Kernel::Conv2dWorkgroupTiled,
             ConvAlgo::Blocked => Kernel::Conv2dBlocked,
-            ConvAlgo::BlockedNarrow => Kernel::Conv2dBlockedNarrow,
+            ConvAlgo::BlockedDeep => Kernel::Conv2dBlockedDeep,
         }
     }
 }
@@ -398,9 +399,9 @@ impl GpuConv2d {
                 g.n * g.ho * g.wo.div_ceil(8) * self.cout.div_ceil(8),
                 WORKGROUP,
             )?,
-            ConvAlgo::BlockedNarrow => grid_1d(
+            ConvAlgo::BlockedDeep => grid_1d(
                 pass.gpu(),
-                g.n * g.ho * g.wo.div_ceil(4) * self.cout.div_ceil(16),
+                g.n * g.ho * g.wo.div_ceil(8) * self.cout.div_ceil(32),
                 WORKGROUP,
             )?,
             // One workgroup per 64 x 64 tile.

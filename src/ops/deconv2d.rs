@@ -75,7 +75,7 @@ pub enum DeconvAlgo {
     Direct,
     /// One pixel per invocation, 16 channels per workgroup (uniform weights).
     RegisterTiled,
-    /// 16 channels x 4 pixels per invocation: fastest on CPU adapters.
+    /// 32 channels x 8 pixels per invocation: fastest on CPU adapters.
     Blocked,
 }
 
@@ -298,7 +298,7 @@ impl GpuDeconv2d {
             )?,
             DeconvAlgo::Blocked => grid_1d(
                 pass.gpu(),
-                g.n * qh * qw.div_ceil(4) * g.cout.div_ceil(16) * g.stride.0 * g.stride.1,
+                g.n * qh * qw.div_ceil(8) * g.cout.div_ceil(32) * g.stride.0 * g.stride.1,
                 WORKGROUP,
             )?,
         };
