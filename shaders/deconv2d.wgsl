@@ -78,10 +78,16 @@ fn deconv2d_direct(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
     store(img, co, oy, ox, acc);
 }
 
+// The first q of phase r with a non-negative output q * stride + r - pad.
+fn first_q(pad: u32, r: u32, stride: u32) -> u32 {
+    return select(0u, (pad - r + stride - 1u) / stride, pad > r);
+}
+
 // Register tiling for CPU adapters, split by output phase. The output
 // pixels with (oy + pad_h) % stride_h == ry and (ox + pad_w) % stride_w == rx
 // all use the same taps ky = ry + j * stride_h, kx = rx + i * stride_w, at
-// input (qy - j, qx - i) where oy = qy * stride_h + ry - pad_h. A workgroup
+// input (qy - j, qx - i) where oy = qy * stride_h + ry - pad_h. Each phase
+// has at most qh = ceil(ho / stride_h) rows from first_q on (qw likewise). A workgroup
 // holds one phase, 64 such pixels and 16 output channels, so the weight
 // loads are uniform (broadcasts) and each input value loaded feeds 16 FMAs,
 // as in conv2d_register_tiled.
@@ -108,8 +114,8 @@ fn deconv2d_register_tiled(
     let rx = phase % p.stride_w;
     let q = min(pix, pixels - 1u);
     let img = q / qhw;
-    let qy = i32((q % qhw) / p.qw);
-    let qx = i32(q % p.qw);
+    let qy = i32(first_q(p.pad_h, ry, p.stride_h) + (q % qhw) / p.qw);
+    let qx = i32(first_q(p.pad_w, rx, p.stride_w) + q % p.qw);
     let oy = qy * i32(p.stride_h) + i32(ry) - i32(p.pad_h);
     let ox = qx * i32(p.stride_w) + i32(rx) - i32(p.pad_w);
     let valid = pix < pixels && oy >= 0 && oy < i32(p.ho) && ox >= 0 && ox < i32(p.wo);
@@ -208,8 +214,8 @@ fn deconv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     let phase = id / (pix_blocks * co_blocks);
     let ry = phase / p.stride_w;
     let rx = phase % p.stride_w;
-    let qx0 = i32((pb % xblocks) * 8u);
-    let qy = i32((pb / xblocks) % p.qh);
+    let qx0 = i32(first_q(p.pad_w, rx, p.stride_w) + (pb % xblocks) * 8u);
+    let qy = i32(first_q(p.pad_h, ry, p.stride_h) + (pb / xblocks) % p.qh);
     let img = pb / (xblocks * p.qh);
     let ty = select(0u, (p.kh - ry + p.stride_h - 1u) / p.stride_h, ry < p.kh);
     let tx = select(0u, (p.kw - rx + p.stride_w - 1u) / p.stride_w, rx < p.kw);

@@ -74,6 +74,9 @@ fn deconv_cases() -> Vec<DeconvCase> {
         c([1, 4, 7, 5], 17, (3, 2), (2, 3), (1, 0), true),
         c([2, 3, 4, 4], 5, (2, 2), (3, 3), (0, 0), true),
         c([1, 6, 5, 6], 4, (3, 3), (1, 1), (1, 1), false),
+        // Padding above the phase (first_q > 0 for several phases).
+        c([1, 3, 5, 6], 6, (5, 5), (2, 2), (2, 2), true),
+        c([2, 2, 4, 7], 3, (4, 5), (3, 3), (2, 3), false),
     ]
 }
 
@@ -239,7 +242,7 @@ fn concatenation_by_slices_matches_cat() {
         gpu.upload(&flow).unwrap(),
     );
     let mut pass = gpu.pass();
-    let algo = ConvAlgo::for_layer(gpu, 5);
+    let algo = ConvAlgo::for_layer(gpu, 5, 4);
     conv.record_into(
         &mut pass,
         Channels::all(&gf),

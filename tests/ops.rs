@@ -103,6 +103,11 @@ fn conv2d_blocked_deep_matches_reference() {
 }
 
 #[test]
+fn conv2d_blocked_wide_matches_reference() {
+    run_conv(ConvAlgo::BlockedWide, 39);
+}
+
+#[test]
 fn conv2d_epilogue_residual_and_activations() {
     let gpu = gpu();
     let s = seed(40);
@@ -121,6 +126,7 @@ fn conv2d_epilogue_residual_and_activations() {
             ConvAlgo::WorkgroupTiled,
             ConvAlgo::Blocked,
             ConvAlgo::BlockedDeep,
+            ConvAlgo::BlockedWide,
         ] {
             let mut pass = gpu.pass();
             let y = conv.record(&mut pass, &gx, Some(&gr), act, algo).unwrap();
@@ -155,6 +161,7 @@ fn conv2d_reads_and_writes_channel_slices() {
         ConvAlgo::WorkgroupTiled,
         ConvAlgo::Blocked,
         ConvAlgo::BlockedDeep,
+        ConvAlgo::BlockedWide,
     ] {
         let out = gpu.alloc(&[2, 12, 7, 6]).unwrap();
         let mut pass = gpu.pass();

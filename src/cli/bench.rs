@@ -322,9 +322,10 @@ fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
         model: "flownet2css",
         adapter: gpu.adapter_name(),
         conv_kernel: format!(
-            "{:?} ({:?} where cout <= 8), deconv {:?}",
-            ConvAlgo::for_layer(gpu, 64),
-            ConvAlgo::for_layer(gpu, 2),
+            "{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32; deconv {:?}",
+            ConvAlgo::for_layer(gpu, 64, 64),
+            ConvAlgo::for_layer(gpu, 64, 8),
+            ConvAlgo::for_layer(gpu, 2, 64),
             crate::ops::DeconvAlgo::for_adapter(gpu)
         ),
         parameters: model.parameters(),

@@ -96,6 +96,8 @@ pub enum Kernel {
     Conv2dBlocked,
     /// 32 channels x 8 pixels per invocation (CPU adapters).
     Conv2dBlockedDeep,
+    /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
+    Conv2dBlockedWide,
     BatchNorm,
     Relu,
     LeakyRelu,
@@ -144,7 +146,8 @@ impl Kernel {
             | Kernel::Conv2dRegisterTiled
             | Kernel::Conv2dWorkgroupTiled
             | Kernel::Conv2dBlocked
-            | Kernel::Conv2dBlockedDeep => Shader::Conv2d,
+            | Kernel::Conv2dBlockedDeep
+            | Kernel::Conv2dBlockedWide => Shader::Conv2d,
             Kernel::BatchNorm => Shader::BatchNorm,
             Kernel::Relu | Kernel::LeakyRelu => Shader::Activation,
             Kernel::Add => Shader::Binary,
@@ -181,6 +184,7 @@ impl Kernel {
             Kernel::Conv2dWorkgroupTiled => "conv2d_workgroup_tiled",
             Kernel::Conv2dBlocked => "conv2d_blocked",
             Kernel::Conv2dBlockedDeep => "conv2d_blocked_deep",
+            Kernel::Conv2dBlockedWide => "conv2d_blocked_wide",
             Kernel::BatchNorm => "batch_norm",
             Kernel::Relu => "relu",
             Kernel::LeakyRelu => "leaky_relu",

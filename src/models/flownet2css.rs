@@ -691,9 +691,10 @@ impl FlowNet2Css<Layer> {
     }
 }
 
-/// The layer on the device with the kernel chosen for it.
+/// The layer on the device (with the deconvolution kernel chosen for it;
+/// a convolution's depends on its output width, so it is chosen per run).
 enum GpuOp {
-    Conv(GpuConv2d, ConvAlgo),
+    Conv(GpuConv2d),
     Deconv(GpuDeconv2d, DeconvAlgo),
 }
 
@@ -721,10 +722,9 @@ impl GpuLayer {
     ) -> Result<Self> {
         let (s, p) = (spec.stride(), spec.pad());
         let op = match spec.kind {
-            LayerKind::Conv { .. } => GpuOp::Conv(
-                GpuConv2d::new(gpu, weight, bias, (s, s), (p, p))?,
-                ConvAlgo::for_layer(gpu, spec.cout),
-            ),
+            LayerKind::Conv { .. } => {
+                GpuOp::Conv(GpuConv2d::new(gpu, weight, bias, (s, s), (p, p))?)
+            }
             LayerKind::Deconv => GpuOp::Deconv(
                 GpuDeconv2d::new(gpu, weight, bias, (s, s), (p, p))?,
                 DeconvAlgo::for_adapter(gpu),
@@ -740,8 +740,11 @@ impl GpuLayer {
     fn record(&self, pass: &mut Pass, x: Channels, out: Channels, algos: Algos) -> Result<()> {
         pass.set_label(&self.name);
         match &self.op {
-            GpuOp::Conv(c, own) => {
-                let algo = algos.conv.unwrap_or(*own);
+            GpuOp::Conv(c) => {
+                let wo = c.geom(&x.tensor.shape)?.wo;
+                let algo = algos
+                    .conv
+                    .unwrap_or_else(|| ConvAlgo::for_layer(pass.gpu(), self.spec.cout, wo));
                 c.record_into(pass, x, out, None, self.spec.act, algo)
             }
             GpuOp::Deconv(d, own) => {

@@ -98,6 +98,8 @@ pub enum ConvAlgo {
     Blocked,
     /// 32 channels x 8 pixels per invocation (CPU adapters).
     BlockedDeep,
+    /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
+    BlockedWide,
 }
 
 impl ConvAlgo {
@@ -110,6 +112,7 @@ impl ConvAlgo {
             Ok("workgroup") => return ConvAlgo::WorkgroupTiled,
             Ok("blocked") => return ConvAlgo::Blocked,
             Ok("deep") => return ConvAlgo::BlockedDeep,
+            Ok("wide") => return ConvAlgo::BlockedWide,
             _ => {}
         }
         match gpu.kind {
@@ -118,17 +121,19 @@ impl ConvAlgo {
         }
     }
 
-    /// The kernel for one convolution with `cout` output channels: on CPU
-    /// adapters the register-blocked kernels (8 channels per invocation when
-    /// there are fewer than 32, as in FlowNet's flow predictions, else 32),
+    /// The kernel for a convolution with `cout` output channels and output
+    /// rows `wo` wide: on CPU adapters the register-blocked kernels (8
+    /// channels per invocation when there are fewer than 32, as in FlowNet's
+    /// flow predictions, else 32; 16 pixels on rows of at least 32, else 8),
     /// on GPUs workgroup tiling; `DTP_CONV_KERNEL` overrides as for
     /// `for_adapter`.
-    pub fn for_layer(gpu: &Gpu, cout: usize) -> ConvAlgo {
+    pub fn for_layer(gpu: &Gpu, cout: usize, wo: usize) -> ConvAlgo {
         if std::env::var("DTP_CONV_KERNEL").is_ok() {
             return Self::for_adapter(gpu);
         }
         match gpu.kind {
             AdapterChoice::Cpu if cout < 32 => ConvAlgo::Blocked,
+            AdapterChoice::Cpu if wo >= 32 => ConvAlgo::BlockedWide,
             AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
             AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
         }
@@ -141,6 +146,7 @@ impl ConvAlgo {
             ConvAlgo::WorkgroupTiled => Kernel::Conv2dWorkgroupTiled,
             ConvAlgo::Blocked => Kernel::Conv2dBlocked,
             ConvAlgo::BlockedDeep => Kernel::Conv2dBlockedDeep,
+            ConvAlgo::BlockedWide => Kernel::Conv2dBlockedWide,
         }
     }
 }
@@ -402,6 +408,11 @@ impl GpuConv2d {
             ConvAlgo::BlockedDeep => grid_1d(
                 pass.gpu(),
                 g.n * g.ho * g.wo.div_ceil(8) * self.cout.div_ceil(32),
+                WORKGROUP,
+            )?,
+            ConvAlgo::BlockedWide => grid_1d(
+                pass.gpu(),
+                g.n * g.ho * g.wo.div_ceil(16) * self.cout.div_ceil(32),
                 WORKGROUP,
             )?,
             // One workgroup per 64 x 64 tile.

@@ -258,8 +258,9 @@ impl GpuDeconv2d {
             ));
         }
         let (activation, alpha) = act.code();
-        let qh = (g.ho + g.pad.0 - 1) / g.stride.0 + 1;
-        let qw = (g.wo + g.pad.1 - 1) / g.stride.1 + 1;
+        // Rows and columns of one output phase (see first_q in the shader).
+        let qh = g.ho.div_ceil(g.stride.0);
+        let qw = g.wo.div_ceil(g.stride.1);
         let params = Deconv2dParams {
             n: g.n as u32,
             cin: g.cin as u32,
