@@ -1,13 +1,18 @@
 //! Machine annotation: tracking detections into pedestrian tracks (DeepSORT),
 //! the post-filters that turn tracks into training material, and the MOT
-//! metrics that judge a tracker against ground truth. All CPU.
+//! metrics that judge a tracker against ground truth. All CPU. `job` runs one
+//! video through detection, tracking, post-filters and the sample builder;
+//! `batch` the list form with shards, resume and merge.
 
 pub mod assignment;
+pub mod batch;
+pub mod job;
 pub mod kalman;
 pub mod metrics;
 pub mod postfilter;
 pub mod tracker;
 
+pub use job::{annotate_video, AnnotateParams, Annotation};
 pub use metrics::{evaluate, MotAccumulator, MotMetrics};
 pub use tracker::{track_mot, Detection, MotionCost, Tracker, TrackerParams};
 

@@ -44,10 +44,13 @@ pub enum Command {
     MotEval(moteval::Args),
     /// Detect pedestrians in a video (built-in HOG detector), MOT output.
     Detect(detect::Args),
+    /// Machine annotation: detect, track, post-filter, samples; batch, shards, merge.
+    Annotate(annotate::Args),
     /// Optical flow between two images, as a .flo file (FlowNet2-CSS or Farneback).
     Flow(flow::Args),
 }
 
+pub mod annotate;
 pub mod baselines;
 pub mod bench;
 pub mod dataset;
@@ -95,5 +98,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::MotEval(args) => moteval::run(args, &global),
         Command::Detect(args) => detect::run(args, &global),
         Command::Flow(args) => flow::run(args, &global),
+        Command::Annotate(args) => annotate::run(args, &global),
     }
 }

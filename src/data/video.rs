@@ -143,16 +143,40 @@ impl VideoReader {
 
     /// The next frame, or `None` after the last one.
     pub fn next_frame(&mut self) -> Result<Option<VideoFrame>> {
-        if self.finished {
+        let mut decoded = ffmpeg::frame::Video::empty();
+        if !self.decode(&mut decoded)? {
             return Ok(None);
         }
+        self.convert(&decoded).map(Some)
+    }
+
+    /// Decodes the next frame without converting it to RGB (for frames the
+    /// caller drops); false after the last one.
+    pub fn skip_frame(&mut self) -> Result<bool> {
         let mut decoded = ffmpeg::frame::Video::empty();
+        if !self.decode(&mut decoded)? {
+            return Ok(false);
+        }
+        self.next_index += 1;
+        Ok(true)
+    }
+
+    /// 0-based index of the frame the next call returns or skips.
+    pub fn position(&self) -> usize {
+        self.next_index
+    }
+
+    /// Reads packets until the decoder gives a frame; false at the end.
+    fn decode(&mut self, decoded: &mut ffmpeg::frame::Video) -> Result<bool> {
+        if self.finished {
+            return Ok(false);
+        }
         loop {
-            match self.decoder.receive_frame(&mut decoded) {
-                Ok(()) => return self.convert(&decoded).map(Some),
+            match self.decoder.receive_frame(decoded) {
+                Ok(()) => return Ok(true),
                 Err(ffmpeg::Error::Eof) => {
                     self.finished = true;
-                    return Ok(None);
+                    return Ok(false);
                 }
                 Err(ffmpeg::Error::Other { errno }) if errno == ffmpeg::util::error::EAGAIN => {}
                 Err(e) => return Err(self.error(format!("decoding: {e}"))),
@@ -160,7 +184,7 @@ impl VideoReader {
             if self.eof_sent {
                 // The decoder asked for more input after being drained.
                 self.finished = true;
-                return Ok(None);
+                return Ok(false);
             }
             self.feed()?;
         }

@@ -1,9 +1,86 @@
-//! Pedestrian detectors. `hog` is the built-in, weights-free default (OpenCV's
-//! HOG people detector, SVM shipped in models/).
+//! Pedestrian detectors behind one interface ([`Detector`]): `hog` is the
+//! built-in, weights-free default (OpenCV's HOG people detector, SVM shipped
+//! in models/); `file` replays a MOTChallenge detection file, so any external
+//! detector can feed the tracker; YOLOv3 runs on the engine.
 
+pub mod file;
 pub mod hog;
 
+use std::path::{Path, PathBuf};
+
+pub use file::FileDetector;
 pub use hog::{HogDetector, HogParams};
+
+use crate::error::{Error, Result};
+use crate::ops::Backend;
+
+/// Something that finds pedestrians in frames, called once per frame in
+/// order. Frames the caller decodes but does not detect on (dropped by the
+/// 15 fps time base) are announced with [`Detector::skip_frame`], so that a
+/// detector reading per-frame records stays in step with the video.
+pub trait Detector {
+    fn detect(&mut self, frame: &image::RgbImage) -> Result<Vec<Detection>>;
+
+    /// The caller passed over one frame without detecting on it.
+    fn skip_frame(&mut self) {}
+}
+
+impl Detector for HogDetector<'_> {
+    fn detect(&mut self, frame: &image::RgbImage) -> Result<Vec<Detection>> {
+        HogDetector::detect(self, frame)
+    }
+}
+
+/// Which detector, as given to `--detector`: `builtin` (or `hog`),
+/// `file:det.txt`, `yolov3:W.safetensors`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum DetectorSpec {
+    Builtin,
+    File(PathBuf),
+    YoloV3(PathBuf),
+}
+
+impl std::str::FromStr for DetectorSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let path = |kind: &str, p: &str| {
+            if p.is_empty() {
+                Err(format!("`{kind}:` needs a path after the colon"))
+            } else {
+                Ok(PathBuf::from(p))
+            }
+        };
+        match s.split_once(':') {
+            None if s == "builtin" || s == "hog" => Ok(DetectorSpec::Builtin),
+            Some(("file", p)) => path("file", p).map(DetectorSpec::File),
+            Some(("yolov3", p)) => path("yolov3", p).map(DetectorSpec::YoloV3),
+            _ => Err(format!(
+                "unknown detector `{s}`: expected `builtin`, `file:det.txt` or `yolov3:W.safetensors`"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for DetectorSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DetectorSpec::Builtin => write!(f, "builtin"),
+            DetectorSpec::File(p) => write!(f, "file:{}", p.display()),
+            DetectorSpec::YoloV3(p) => write!(f, "yolov3:{}", p.display()),
+        }
+    }
+}
+
+/// The YOLOv3 detector on `backend` with weights from `weights`
+/// (safetensors). The single place YOLOv3 is plugged into `dtp annotate`.
+pub fn yolov3_detector<'g>(weights: &Path, backend: Backend<'g>) -> Result<Box<dyn Detector + 'g>> {
+    let _ = backend;
+    Err(Error::Invalid(format!(
+        "--detector yolov3:{}: YOLOv3 is not available in this build; use `builtin` or `file:det.txt`",
+        weights.display()
+    )))
+}
 
 /// One detected box: top-left corner and size in pixels, and the detector's
 /// confidence (for HOG the SVM score of the strongest window in the group).

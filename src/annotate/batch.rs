@@ -1,0 +1,535 @@
+//! The batch form of `dtp annotate`: a list of videos, split deterministically
+//! over machines, one set of output files per video, resume, and the merge
+//! that gives the result of one machine.
+//!
+//! **List.** One video path a line; blank lines and lines starting with `#`
+//! are skipped; relative paths are relative to the list file's directory.
+//! Outputs are named by the file stem (`a/b/clip01.mp4` -> `clip01`), so two
+//! entries with one stem are an error naming both lines.
+//!
+//! **Shards.** `--shard i/N` (0 <= i < N) takes the entries whose 0-based
+//! position among the list's videos is i modulo N: round-robin, so long and
+//! short videos spread evenly, and the split depends only on the list. Each
+//! video is annotated on its own (track ids start at 1 per video; nothing is
+//! numbered across videos), so where a video runs never changes its files.
+//!
+//! **Per-video files** in the output directory, each written atomically
+//! (temporary file, then rename): `<stem>.txt` (MOT tracks),
+//! `<stem>.samples.csv` (training samples), and last `<stem>.summary.json`
+//! ([`VideoSummary`]), whose presence marks the video finished. A video that
+//! cannot be annotated gets `<stem>.failed.json` ([`VideoFailure`]) instead.
+//!
+//! **Resume.** A video is skipped when its summary is there, names the same
+//! video, and was made with the same settings, and its tracks and samples are
+//! there too; anything else (nothing yet, a half-written video whose summary
+//! is missing, a failure) is done again. Temporary files never count.
+//!
+//! **Combined files** (`summary.json` and `samples.csv`) are written by
+//! [`combine`] from the per-video files of the whole list, in list order:
+//! at the end of an unsharded run, or by `dtp annotate merge` from the shards'
+//! directories, so the two give byte-identical directories.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::job::{samples_csv, AnnotateParams, Annotation};
+use crate::data::mot::format_mot;
+use crate::error::{Error, Result};
+use crate::models::weights::write_atomic;
+
+/// One video of the list.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VideoEntry {
+    /// 1-based line in the list file.
+    pub line: usize,
+    /// The path as written in the list (stored in the outputs).
+    pub listed: String,
+    /// The path to open.
+    pub path: PathBuf,
+    /// File stem: the outputs' names.
+    pub stem: String,
+}
+
+/// Reads a list of videos (see the module notes).
+pub fn read_video_list(list: &Path) -> Result<Vec<VideoEntry>> {
+    let text = std::fs::read_to_string(list).map_err(|e| Error::io(list, e))?;
+    let base = list.parent().unwrap_or(Path::new(""));
+    let mut out: Vec<VideoEntry> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let listed = line.trim();
+        if listed.is_empty() || listed.starts_with('#') {
+            continue;
+        }
+        let path = base.join(listed);
+        let stem = Path::new(listed)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .filter(|s| !s.is_empty())
+            .ok_or_else(|| Error::line(list, i + 1, format!("`{listed}` has no file name")))?
+            .to_string();
+        if let Some(other) = out.iter().find(|e| e.stem == stem) {
+            return Err(Error::line(
+                list,
+                i + 1,
+                format!(
+                    "`{listed}` has the file stem `{stem}` of line {}; outputs are named by \
+                     stem, so stems must be unique",
+                    other.line
+                ),
+            ));
+        }
+        out.push(VideoEntry {
+            line: i + 1,
+            listed: listed.to_string(),
+            path,
+            stem,
+        });
+    }
+    if out.is_empty() {
+        return Err(Error::file(list, "the list names no videos"));
+    }
+    Ok(out)
+}
+
+/// `--shard i/N`: the i-th (0-based) of N machines.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    pub const ALL: Shard = Shard { index: 0, count: 1 };
+
+    /// Whether the list's `position`-th video (0-based) is in this shard.
+    pub fn contains(&self, position: usize) -> bool {
+        position % self.count == self.index
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("shard `{s}`: expected i/N with 0 <= i < N, e.g. 0/4");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse::<usize>().map_err(|_| bad())?,
+            n.trim().parse::<usize>().map_err(|_| bad())?,
+        );
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+/// The settings a video's files were made with; resume and merge refuse to
+/// mix files made with different ones.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
+    pub detector: String,
+    pub min_confidence: Option<f32>,
+    pub fps: Option<f64>,
+    pub max_age: u32,
+    pub n_init: u32,
+    pub max_iou_distance: f64,
+    pub motion_cost: String,
+    pub min_height: f64,
+    pub min_steps: usize,
+}
+
+impl Settings {
+    pub fn new(detector: &str, p: &AnnotateParams) -> Self {
+        Settings {
+            detector: detector.to_string(),
+            min_confidence: p.min_confidence,
+            fps: p.fps,
+            max_age: p.tracker.max_age,
+            n_init: p.tracker.n_init,
+            max_iou_distance: p.tracker.max_iou_distance,
+            motion_cost: format!("{:?}", p.tracker.motion_cost).to_lowercase(),
+            min_height: p.min_height,
+            min_steps: p.min_steps,
+        }
+    }
+}
+
+/// `<stem>.summary.json`: what one video gave.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VideoSummary {
+    pub video: String,
+    pub settings: Settings,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    pub frames: u64,
+    pub tracked_frames: u64,
+    pub detections: u64,
+    pub tracks: u64,
+    pub tracks_kept: u64,
+    pub boxes_kept: u64,
+    pub samples: u64,
+}
+
+/// `<stem>.failed.json`: why a video could not be annotated.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VideoFailure {
+    pub video: String,
+    pub settings: Settings,
+    pub error: String,
+}
+
+/// The files of one video in an output directory.
+pub struct VideoFiles {
+    pub tracks: PathBuf,
+    pub samples: PathBuf,
+    pub summary: PathBuf,
+    pub failed: PathBuf,
+}
+
+impl VideoFiles {
+    pub fn new(dir: &Path, stem: &str) -> Self {
+        VideoFiles {
+            tracks: dir.join(format!("{stem}.txt")),
+            samples: dir.join(format!("{stem}.samples.csv")),
+            summary: dir.join(format!("{stem}.summary.json")),
+            failed: dir.join(format!("{stem}.failed.json")),
+        }
+    }
+}
+
+/// Where a video stands in an output directory.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Status {
+    Done(VideoSummary),
+    Failed(VideoFailure),
+    Missing,
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
+    let bytes = std::fs::read(path).ok()?;
+    serde_json::from_slice(&bytes).ok()
+}
+
+/// The video's status in `dir`. With `settings`, finished files made with
+/// other settings, or belonging to another video of the same stem, are an
+/// error (the directory belongs to another job).
+pub fn status(dir: &Path, entry: &VideoEntry, settings: Option<&Settings>) -> Result<Status> {
+    let files = VideoFiles::new(dir, &entry.stem);
+    let check = |video: &str, made: &Settings, path: &Path| -> Result<()> {
+        if video != entry.listed {
+            return Err(Error::file(
+                path,
+                format!(
+                    "made for video `{video}`, not `{}` (line {}); use another --out-dir",
+                    entry.listed, entry.line
+                ),
+            ));
+        }
+        match settings {
+            Some(s) if s != made => Err(Error::file(
+                path,
+                format!(
+                    "made with other settings ({}) than this run ({}); use another --out-dir",
+                    serde_json::to_string(made).unwrap_or_default(),
+                    serde_json::to_string(s).unwrap_or_default()
+                ),
+            )),
+            _ => Ok(()),
+        }
+    };
+    if let Some(s) = read_json::<VideoSummary>(&files.summary) {
+        check(&s.video, &s.settings, &files.summary)?;
+        if files.tracks.is_file() && files.samples.is_file() {
+            return Ok(Status::Done(s));
+        }
+    }
+    if let Some(f) = read_json::<VideoFailure>(&files.failed) {
+        check(&f.video, &f.settings, &files.failed)?;
+        return Ok(Status::Failed(f));
+    }
+    Ok(Status::Missing)
+}
+
+fn to_json<T: Serialize>(value: &T) -> Vec<u8> {
+    let mut v = serde_json::to_vec_pretty(value).expect("plain data serialises");
+    v.push(b'\n');
+    v
+}
+
+fn remove_if_there(path: &Path) -> Result<()> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(path, e)),
+        _ => Ok(()),
+    }
+}
+
+/// Writes a finished video's files, the summary last.
+pub fn write_video(
+    dir: &Path,
+    entry: &VideoEntry,
+    settings: &Settings,
+    a: &Annotation,
+) -> Result<VideoSummary> {
+    let files = VideoFiles::new(dir, &entry.stem);
+    write_atomic(&files.tracks, format_mot(&a.records).as_bytes())?;
+    write_atomic(&files.samples, &samples_csv(&entry.stem, a))?;
+    let summary = VideoSummary {
+        video: entry.listed.clone(),
+        settings: settings.clone(),
+        width: a.width,
+        height: a.height,
+        fps: a.fps,
+        frames: a.frames,
+        tracked_frames: a.tracked_frames,
+        detections: a.detections,
+        tracks: a.tracks,
+        tracks_kept: a.tracks_kept,
+        boxes_kept: a.records.len() as u64,
+        samples: a.samples.len() as u64,
+    };
+    write_atomic(&files.summary, &to_json(&summary))?;
+    remove_if_there(&files.failed)?;
+    Ok(summary)
+}
+
+/// Records that a video could not be annotated.
+pub fn write_failure(
+    dir: &Path,
+    entry: &VideoEntry,
+    settings: &Settings,
+    error: &Error,
+) -> Result<VideoFailure> {
+    let files = VideoFiles::new(dir, &entry.stem);
+    let failure = VideoFailure {
+        video: entry.listed.clone(),
+        settings: settings.clone(),
+        error: error.to_string(),
+    };
+    write_atomic(&files.failed, &to_json(&failure))?;
+    Ok(failure)
+}
+
+/// Totals over videos.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Totals {
+    pub frames: u64,
+    pub tracked_frames: u64,
+    pub detections: u64,
+    pub tracks: u64,
+    pub tracks_kept: u64,
+    pub boxes_kept: u64,
+    pub samples: u64,
+}
+
+impl Totals {
+    pub fn add(&mut self, s: &VideoSummary) {
+        self.frames += s.frames;
+        self.tracked_frames += s.tracked_frames;
+        self.detections += s.detections;
+        self.tracks += s.tracks;
+        self.tracks_kept += s.tracks_kept;
+        self.boxes_kept += s.boxes_kept;
+        self.samples += s.samples;
+    }
+}
+
+/// One failed video in `summary.json`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FailedVideo {
+    pub video: String,
+    pub error: String,
+}
+
+/// `summary.json`: the whole list.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BatchSummary {
+    pub videos: usize,
+    pub done: usize,
+    pub failed: Vec<FailedVideo>,
+    pub settings: Option<Settings>,
+    #[serde(flatten)]
+    pub totals: Totals,
+}
+
+/// Writes `summary.json` and `samples.csv` (the header, then every finished
+/// video's sample rows in list order) into `dir` from the per-video files
+/// there. Every video of the list must be finished or failed, all with one
+/// set of settings.
+pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
+    let mut summary = BatchSummary {
+        videos: entries.len(),
+        done: 0,
+        failed: Vec::new(),
+        settings: None,
+        totals: Totals::default(),
+    };
+    let mut csv: Vec<u8> = Vec::new();
+    let mut missing = Vec::new();
+    for e in entries {
+        let st = status(dir, e, summary.settings.as_ref())?;
+        let made = match &st {
+            Status::Done(s) => &s.settings,
+            Status::Failed(f) => &f.settings,
+            Status::Missing => {
+                missing.push(e.listed.as_str());
+                continue;
+            }
+        };
+        summary.settings.get_or_insert_with(|| made.clone());
+        match st {
+            Status::Done(s) => {
+                let path = VideoFiles::new(dir, &e.stem).samples;
+                let bytes = std::fs::read(&path).map_err(|err| Error::io(&path, err))?;
+                let split = bytes.iter().position(|&b| b == b'\n').map_or(bytes.len(), |p| p + 1);
+                let (header, rows) = bytes.split_at(split);
+                if csv.is_empty() {
+                    csv.extend_from_slice(header);
+                }
+                csv.extend_from_slice(rows);
+                summary.done += 1;
+                summary.totals.add(&s);
+            }
+            Status::Failed(f) => summary.failed.push(FailedVideo {
+                video: f.video,
+                error: f.error,
+            }),
+            Status::Missing => unreachable!("skipped above"),
+        }
+    }
+    if !missing.is_empty() {
+        let shown: Vec<&str> = missing.iter().take(10).copied().collect();
+        return Err(Error::file(
+            dir,
+            format!(
+                "{} of {} videos not annotated yet: {}{}",
+                missing.len(),
+                entries.len(),
+                shown.join(", "),
+                if missing.len() > shown.len() { ", ..." } else { "" }
+            ),
+        ));
+    }
+    if csv.is_empty() {
+        csv = format!("{}\n", crate::data::csv::csv_header()).into_bytes();
+    }
+    write_atomic(&dir.join("samples.csv"), &csv)?;
+    write_atomic(&dir.join("summary.json"), &to_json(&summary))?;
+    Ok(summary)
+}
+
+/// `dtp annotate merge`: gathers each video's files from the shards'
+/// directories into `out` (a finished video wins over a failed one; the
+/// same video finished in two directories must have identical files), then
+/// [`combine`]s them.
+pub fn merge(inputs: &[PathBuf], out: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let out_abs = out.canonicalize().map_err(|e| Error::io(out, e))?;
+    for d in inputs {
+        if d.canonicalize().map_err(|e| Error::io(d, e))? == out_abs {
+            return Err(Error::file(
+                out,
+                "the merge output must not be one of the --out-dir inputs",
+            ));
+        }
+    }
+    for e in entries {
+        let mut done: Option<&Path> = None;
+        let mut failed: Option<&Path> = None;
+        for d in inputs {
+            match status(d, e, None)? {
+                Status::Done(_) => match done {
+                    None => done = Some(d),
+                    Some(first) => same_files(first, d, &e.stem)?,
+                },
+                Status::Failed(_) => {
+                    failed.get_or_insert(d);
+                }
+                Status::Missing => {}
+            }
+        }
+        let to = VideoFiles::new(out, &e.stem);
+        if let Some(d) = done {
+            let from = VideoFiles::new(d, &e.stem);
+            copy(&from.tracks, &to.tracks)?;
+            copy(&from.samples, &to.samples)?;
+            copy(&from.summary, &to.summary)?;
+            remove_if_there(&to.failed)?;
+        } else if let Some(d) = failed {
+            remove_if_there(&to.summary)?;
+            copy(&VideoFiles::new(d, &e.stem).failed, &to.failed)?;
+        }
+    }
+    combine(out, entries)
+}
+
+fn copy(from: &Path, to: &Path) -> Result<()> {
+    let bytes = std::fs::read(from).map_err(|e| Error::io(from, e))?;
+    write_atomic(to, &bytes)
+}
+
+fn same_files(a: &Path, b: &Path, stem: &str) -> Result<()> {
+    let (fa, fb) = (VideoFiles::new(a, stem), VideoFiles::new(b, stem));
+    for (x, y) in [
+        (&fa.tracks, &fb.tracks),
+        (&fa.samples, &fb.samples),
+        (&fa.summary, &fb.summary),
+    ] {
+        let bx = std::fs::read(x).map_err(|e| Error::io(x, e))?;
+        let by = std::fs::read(y).map_err(|e| Error::io(y, e))?;
+        if bx != by {
+            return Err(Error::file(
+                y,
+                format!("differs from {}: the same video annotated twice differently", x.display()),
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_round_robin() {
+        let s: Shard = "1/3".parse().unwrap();
+        let picked: Vec<usize> = (0..8).filter(|&i| s.contains(i)).collect();
+        assert_eq!(picked, [1, 4, 7]);
+        // Every position in exactly one shard.
+        for i in 0..20 {
+            let n = (0..3)
+                .filter(|&k| Shard { index: k, count: 3 }.contains(i))
+                .count();
+            assert_eq!(n, 1);
+        }
+        for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn list_resolves_paths_and_rejects_duplicate_stems() {
+        let dir = std::env::temp_dir().join(format!("dtp-list-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let list = dir.join("list.txt");
+        std::fs::write(&list, "# videos\n\na/one.mp4\n/abs/two.avi\n").unwrap();
+        let v = read_video_list(&list).unwrap();
+        assert_eq!(v.len(), 2);
+        assert_eq!((v[0].line, v[0].stem.as_str()), (3, "one"));
+        assert_eq!(v[0].path, dir.join("a/one.mp4"));
+        assert_eq!(v[1].path, PathBuf::from("/abs/two.avi"));
+        std::fs::write(&list, "a/one.mp4\nb/one.avi\n").unwrap();
+        let e = read_video_list(&list).unwrap_err().to_string();
+        assert!(e.contains("list.txt:2") && e.contains("line 1"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

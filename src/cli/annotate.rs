@@ -1,0 +1,505 @@
+//! `dtp annotate`: machine annotation of unlabelled video (detect, DeepSORT,
+//! the paper's post-filters, training samples).
+//!
+//! - `dtp annotate --video V [--detector D] -o tracks.txt [--samples S.csv]`
+//! - `dtp annotate --videos list.txt --out-dir DIR [--shard i/N]`
+//! - `dtp annotate merge --videos list.txt --out-dir D1 --out-dir D2 ... -o DIR`
+//!
+//! The chain and its time base are described in `annotate::job`, the batch
+//! files, shards, resume and merge in `annotate::batch`. In the batch form a
+//! video that cannot be annotated is reported, recorded as
+//! `<stem>.failed.json`, and the batch goes on; the exit status is nonzero
+//! at the end when any video of the run failed (a rerun tries them again).
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::annotate::batch::{
+    combine, merge, read_video_list, status, write_failure, write_video, BatchSummary, Settings,
+    Shard, Status, Totals, VideoEntry,
+};
+use crate::annotate::job::{annotate_video, samples_csv, AnnotateParams, Annotation};
+use crate::annotate::tracker::{MotionCost, TrackerParams};
+use crate::cli::infer::Backend as BackendArg;
+use crate::cli::Global;
+use crate::data::mot::write_mot;
+use crate::detect::{yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector, HogParams};
+use crate::engine::Gpu;
+use crate::error::{Error, Result};
+use crate::models::weights::write_atomic;
+use crate::ops::Backend;
+
+#[derive(clap::Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: Option<Sub>,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Sub {
+    /// Gather the shards' output directories into one, as one machine
+    /// would have written it (byte-identical files).
+    Merge(MergeArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// One input video (anything FFmpeg decodes).
+    #[arg(long, conflicts_with = "videos")]
+    pub video: Option<PathBuf>,
+    /// Output tracks of --video, MOTChallenge text (post-filtered).
+    #[arg(short, long, requires = "video")]
+    pub output: Option<PathBuf>,
+    /// Also write the training samples of --video as CSV (`dtp dataset` columns).
+    #[arg(long, requires = "video")]
+    pub samples: Option<PathBuf>,
+    /// A list of videos, one path a line (relative to the list's directory).
+    #[arg(long)]
+    pub videos: Option<PathBuf>,
+    /// Output directory of the batch form.
+    #[arg(long, requires = "videos")]
+    pub out_dir: Option<PathBuf>,
+    /// Only the list's videos at positions i, i+N, i+2N, ... (0-based).
+    #[arg(long, requires = "videos")]
+    pub shard: Option<Shard>,
+    /// `builtin` (HOG), `file:det.txt` (MOTChallenge detections; in the batch
+    /// form a directory holding `<stem>.txt` per video), `yolov3:W.safetensors`.
+    #[arg(long, default_value = "builtin")]
+    pub detector: DetectorSpec,
+    /// Where the built-in and YOLOv3 detectors run.
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub backend: BackendArg,
+    /// Drop detections scoring below this before tracking (default: keep all).
+    #[arg(long)]
+    pub min_confidence: Option<f32>,
+    /// Frame rate to use instead of the container's.
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Frames (at 30 fps) a confirmed track survives unmatched.
+    #[arg(long, default_value_t = 30)]
+    pub max_age: u32,
+    /// Consecutive hits (at 30 fps) that confirm a new track.
+    #[arg(long, default_value_t = 3)]
+    pub n_init: u32,
+    /// IoU matching rejects pairs with 1 - IoU above this.
+    #[arg(long, default_value_t = 0.7)]
+    pub max_iou_distance: f64,
+    /// Cascade cost between gated pairs (see `dtp track`).
+    #[arg(long, value_enum, default_value_t = MotionCost::Gate)]
+    pub motion_cost: MotionCost,
+    /// Post-filter: boxes at most this high at 1280x720 are dropped.
+    #[arg(long, default_value_t = 50.0)]
+    pub min_height: f64,
+    /// Post-filter: tracks with fewer 15 fps steps are dropped.
+    #[arg(long, default_value_t = 25)]
+    pub min_steps: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct MergeArgs {
+    /// The list the shards ran on.
+    #[arg(long)]
+    pub videos: PathBuf,
+    /// A shard's output directory (repeat for each).
+    #[arg(long = "out-dir", required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// The merged directory.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+impl RunArgs {
+    fn params(&self) -> Result<AnnotateParams> {
+        let bad = |m: String| Err(Error::Invalid(format!("annotate: {m}")));
+        if let Some(f) = self.fps {
+            if !(f.is_finite() && f > 0.0) {
+                return bad(format!("--fps must be a positive number, found {f}"));
+            }
+        }
+        if self.min_confidence.is_some_and(f32::is_nan) {
+            return bad("--min-confidence is NaN".into());
+        }
+        if !self.min_height.is_finite() {
+            return bad(format!(
+                "--min-height must be finite, found {}",
+                self.min_height
+            ));
+        }
+        Ok(AnnotateParams {
+            tracker: TrackerParams {
+                max_age: self.max_age,
+                n_init: self.n_init,
+                max_iou_distance: self.max_iou_distance,
+                motion_cost: self.motion_cost,
+                ..TrackerParams::default()
+            },
+            min_confidence: self.min_confidence,
+            fps: self.fps,
+            min_height: self.min_height,
+            min_steps: self.min_steps,
+        })
+    }
+}
+
+pub fn run(args: Args, global: &Global) -> Result<()> {
+    match args.command {
+        Some(Sub::Merge(m)) => run_merge(m),
+        None => {
+            let a = args.run;
+            match (&a.video, &a.videos) {
+                (Some(v), None) => single(&a, v, global),
+                (None, Some(list)) => batch(&a, list, global),
+                _ => Err(Error::Invalid(
+                    "annotate: give --video V -o tracks.txt, or --videos LIST --out-dir DIR".into(),
+                )),
+            }
+        }
+    }
+}
+
+/// Where detections come from: one detector shared by all videos (HOG,
+/// YOLOv3), or MOTChallenge files opened per video.
+enum Source<'g> {
+    Shared(Box<dyn Detector + 'g>),
+    /// The file (`--video`) or the directory of `<stem>.txt` files (`--videos`).
+    Files(PathBuf),
+}
+
+impl<'g> Source<'g> {
+    fn new(spec: &DetectorSpec, gpu: Option<&'g Gpu>) -> Result<Self> {
+        let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
+        Ok(match spec {
+            DetectorSpec::Builtin => {
+                Source::Shared(Box::new(HogDetector::new(backend, HogParams::default())?))
+            }
+            DetectorSpec::YoloV3(w) => Source::Shared(yolov3_detector(w, backend)?),
+            DetectorSpec::File(p) => Source::Files(p.clone()),
+        })
+    }
+
+    /// Annotates one video; `stem` picks its file in a directory of detections.
+    fn annotate(
+        &mut self,
+        video: &Path,
+        stem: Option<&str>,
+        params: &AnnotateParams,
+        progress: &mut dyn FnMut(u64, Option<u64>),
+    ) -> Result<Annotation> {
+        match self {
+            Source::Shared(d) => annotate_video(video, d.as_mut(), params, progress),
+            Source::Files(p) => {
+                let path = match stem {
+                    Some(s) => p.join(format!("{s}.txt")),
+                    None => p.clone(),
+                };
+                let mut det = FileDetector::open(&path)?;
+                let last = det.last_frame().unwrap_or(0) as u64;
+                let a = annotate_video(video, &mut det, params, progress)?;
+                if last > a.frames {
+                    log::warn!(
+                        "{}: detections up to frame {last}, but {} has {} frames",
+                        path.display(),
+                        video.display(),
+                        a.frames
+                    );
+                }
+                Ok(a)
+            }
+        }
+    }
+}
+
+fn make_gpu(a: &RunArgs, global: &Global) -> Result<Option<Gpu>> {
+    let needs = !matches!(a.detector, DetectorSpec::File(_)) && a.backend == BackendArg::Gpu;
+    needs.then(|| global.gpu()).transpose()
+}
+
+fn single(a: &RunArgs, video: &Path, global: &Global) -> Result<()> {
+    let output = a
+        .output
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("annotate --video needs -o tracks.txt".into()))?;
+    let params = a.params()?;
+    let gpu = make_gpu(a, global)?;
+    let mut source = Source::new(&a.detector, gpu.as_ref())?;
+    let mut progress = Progress::new(1);
+    progress.start(&video.display().to_string());
+    let start = Instant::now();
+    let ann = source.annotate(video, None, &params, &mut |f, t| progress.frame(f, t))?;
+    progress.clear();
+    write_mot(output, &ann.records)?;
+    if let Some(s) = &a.samples {
+        let name = video
+            .file_stem()
+            .map_or("video".into(), |s| s.to_string_lossy());
+        write_atomic(s, &samples_csv(&name, &ann))?;
+    }
+    eprintln!(
+        "{}: {} frames ({} tracked at {} fps), {} detections, {} tracks, {} kept ({} boxes), {} samples; {:.1} s -> {}",
+        video.display(),
+        ann.frames,
+        ann.tracked_frames,
+        ann.fps.min(15.0),
+        ann.detections,
+        ann.tracks,
+        ann.tracks_kept,
+        ann.records.len(),
+        ann.samples.len(),
+        start.elapsed().as_secs_f64(),
+        output.display()
+    );
+    Ok(())
+}
+
+fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
+    let out_dir = a
+        .out_dir
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("annotate --videos needs --out-dir DIR".into()))?;
+    let params = a.params()?;
+    let entries = read_video_list(list)?;
+    let shard = a.shard.unwrap_or(Shard::ALL);
+    if let DetectorSpec::File(p) = &a.detector {
+        if !p.is_dir() {
+            return Err(Error::file(
+                p,
+                "with --videos, `file:` names a directory holding <stem>.txt per video",
+            ));
+        }
+    }
+    std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
+    let settings = Settings::new(&a.detector.to_string(), &params);
+    let mine: Vec<&VideoEntry> = entries
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| shard.contains(*i))
+        .map(|(_, e)| e)
+        .collect();
+    let mut totals = Totals::default();
+    let mut todo = Vec::new();
+    for e in &mine {
+        match status(out_dir, e, Some(&settings))? {
+            Status::Done(s) => totals.add(&s),
+            _ => todo.push(*e),
+        }
+    }
+    let already = mine.len() - todo.len();
+    eprintln!(
+        "annotate: shard {shard} of {}: {} videos, {already} already done, {} to do",
+        list.display(),
+        mine.len(),
+        todo.len()
+    );
+    let gpu = if todo.is_empty() {
+        None
+    } else {
+        make_gpu(a, global)?
+    };
+    let mut source = if todo.is_empty() {
+        None
+    } else {
+        Some(Source::new(&a.detector, gpu.as_ref())?)
+    };
+    let start = Instant::now();
+    let mut progress = Progress::new(todo.len());
+    let mut failed: Vec<&VideoEntry> = Vec::new();
+    let mut frames_now = 0u64;
+    for e in &todo {
+        progress.start(&e.stem);
+        let source = source.as_mut().expect("made when there is work");
+        let result = source.annotate(&e.path, Some(&e.stem), &params, &mut |f, t| {
+            progress.frame(f, t)
+        });
+        match result {
+            Ok(ann) => {
+                let s = write_video(out_dir, e, &settings, &ann)?;
+                frames_now += s.frames;
+                totals.add(&s);
+                progress.done(&format!(
+                    "{}: {} frames, {} tracks kept, {} samples",
+                    e.stem, s.frames, s.tracks_kept, s.samples
+                ));
+            }
+            Err(err) => {
+                write_failure(out_dir, e, &settings, &err)?;
+                failed.push(e);
+                progress.done(&format!("{}: FAILED: {err}", e.listed));
+            }
+        }
+    }
+    let combined = if shard.count == 1 {
+        Some(combine(out_dir, &entries)?)
+    } else {
+        None
+    };
+    let secs = start.elapsed().as_secs_f64();
+    eprintln!(
+        "annotate: {} videos ({} annotated now, {already} already done, {} failed): {} frames ({} tracked), \
+         {} detections, {} tracks, {} kept ({} boxes), {} samples; {secs:.1} s, {:.1} frames/s{}",
+        mine.len(),
+        todo.len() - failed.len(),
+        failed.len(),
+        totals.frames,
+        totals.tracked_frames,
+        totals.detections,
+        totals.tracks,
+        totals.tracks_kept,
+        totals.boxes_kept,
+        totals.samples,
+        frames_now as f64 / secs.max(1e-9),
+        match combined {
+            Some(_) => format!("; wrote {}", out_dir.join("summary.json").display()),
+            None => String::new(),
+        }
+    );
+    failures(&failed.iter().map(|e| e.listed.as_str()).collect::<Vec<_>>(), out_dir)
+}
+
+fn failures(failed: &[&str], dir: &Path) -> Result<()> {
+    if failed.is_empty() {
+        return Ok(());
+    }
+    let shown: Vec<&str> = failed.iter().take(10).copied().collect();
+    Err(Error::Invalid(format!(
+        "annotate: {} video(s) failed (see {}/<stem>.failed.json): {}{}",
+        failed.len(),
+        dir.display(),
+        shown.join(", "),
+        if failed.len() > shown.len() {
+            ", ..."
+        } else {
+            ""
+        }
+    )))
+}
+
+fn run_merge(m: MergeArgs) -> Result<()> {
+    let entries = read_video_list(&m.videos)?;
+    let s: BatchSummary = merge(&m.inputs, &m.output, &entries)?;
+    eprintln!(
+        "merge: {} videos ({} done, {} failed): {} frames, {} detections, {} tracks kept, {} samples -> {}",
+        s.videos,
+        s.done,
+        s.failed.len(),
+        s.totals.frames,
+        s.totals.detections,
+        s.totals.tracks_kept,
+        s.totals.samples,
+        m.output.display()
+    );
+    let failed: Vec<&str> = s.failed.iter().map(|f| f.video.as_str()).collect();
+    failures(&failed, &m.output)
+}
+
+/// The progress bar on stderr: videos done of total, frames per second, ETA.
+/// Redrawn in place on a terminal; otherwise one line per finished video.
+struct Progress {
+    total: usize,
+    done: usize,
+    start: Instant,
+    frames: u64,
+    tty: bool,
+    last_draw: Option<Instant>,
+    current: String,
+    current_frames: u64,
+    current_total: Option<u64>,
+}
+
+impl Progress {
+    fn new(total: usize) -> Self {
+        Progress {
+            total,
+            done: 0,
+            start: Instant::now(),
+            frames: 0,
+            tty: std::io::stderr().is_terminal(),
+            last_draw: None,
+            current: String::new(),
+            current_frames: 0,
+            current_total: None,
+        }
+    }
+
+    fn start(&mut self, name: &str) {
+        self.current = name.to_string();
+        self.current_frames = 0;
+        self.current_total = None;
+    }
+
+    fn frame(&mut self, frames: u64, total: Option<u64>) {
+        self.frames += frames - self.current_frames;
+        self.current_frames = frames;
+        self.current_total = total;
+        if self.tty && self.last_draw.is_none_or(|t| t.elapsed().as_secs_f64() > 0.25) {
+            self.draw();
+        }
+    }
+
+    fn status(&self) -> String {
+        let secs = self.start.elapsed().as_secs_f64();
+        let fps = self.frames as f64 / secs.max(1e-9);
+        let part = match self.current_total {
+            Some(t) if t > 0 && self.done < self.total => {
+                (self.current_frames as f64 / t as f64).min(1.0)
+            }
+            _ => 0.0,
+        };
+        let fraction = (self.done as f64 + part) / self.total.max(1) as f64;
+        let eta = if fraction > 0.0 {
+            clock(secs / fraction - secs)
+        } else {
+            "?".into()
+        };
+        format!(
+            "[{}/{} videos] {} frames, {fps:.1} frames/s, ETA {eta}",
+            self.done, self.total, self.frames
+        )
+    }
+
+    fn draw(&mut self) {
+        self.last_draw = Some(Instant::now());
+        let frames = match self.current_total {
+            Some(t) => format!("{}/{t}", self.current_frames),
+            None => self.current_frames.to_string(),
+        };
+        let mut err = std::io::stderr().lock();
+        let _ = write!(
+            err,
+            "\r\x1b[K{} | {} frame {frames}",
+            self.status(),
+            self.current
+        );
+        let _ = err.flush();
+    }
+
+    fn clear(&self) {
+        if self.tty {
+            eprint!("\r\x1b[K");
+        }
+    }
+
+    /// One video finished (or failed): its line, then the bar.
+    fn done(&mut self, line: &str) {
+        self.done += 1;
+        self.clear();
+        eprintln!("{line}");
+        if self.tty {
+            self.draw();
+            if self.done == self.total {
+                eprintln!();
+            }
+        } else {
+            eprintln!("{}", self.status());
+        }
+    }
+}
+
+/// Seconds as h:mm:ss.
+fn clock(secs: f64) -> String {
+    let s = secs.max(0.0).round() as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
