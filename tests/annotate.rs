@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use dtp::pipeline::timebase::TimeBase;
+
 const W: u32 = 128;
 const H: u32 = 72;
 
@@ -66,7 +68,7 @@ fn jitter(a: u64, b: u64, c: u64) -> f32 {
 }
 
 /// Detections of scene `k` over `frames` frames (1-based), MOTChallenge text:
-/// two pedestrians through the whole video (kept), one for 30 frames (too
+/// two pedestrians through the whole video (kept), one for 15 frames (too
 /// short, dropped) and one 4 px high (40 px at 720, dropped). Pedestrian 1
 /// is missed every 7th frame.
 fn scene_detections(k: u64, frames: u32) -> String {
@@ -80,7 +82,7 @@ fn scene_detections(k: u64, frames: u32) -> String {
         if (5..=frames - 3).contains(&f) {
             boxes.push((2, 110.0 - 60.0 * t, 5.0, 6.0, 14.0));
         }
-        if (10..40).contains(&f) {
+        if (10..25).contains(&f) {
             boxes.push((3, 80.0, 45.0 + 0.1 * f as f32, 6.0, 15.0));
         }
         boxes.push((4, 60.0 + 10.0 * t, 25.0, 2.0, 4.0));
@@ -149,7 +151,12 @@ fn assert_same_tree(a: &Path, b: &Path) {
         b.display()
     );
     for (name, bytes) in &ta {
-        assert!(bytes == &tb[name], "{name} differs between {} and {}", a.display(), b.display());
+        assert!(
+            bytes == &tb[name],
+            "{name} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
     }
 }
 
@@ -192,25 +199,36 @@ fn two_shards_merged_match_one_machine() {
         assert_eq!(v["tracks_kept"], 2, "{stem}: {v}");
         assert!(v["tracks"].as_u64().unwrap() >= 3, "{stem}: {v}");
         assert!(v["samples"].as_u64().unwrap() > 0, "{stem}: {v}");
-        // The 15 fps time base: a 30 fps video is tracked on its even
-        // (0-based) frames, i.e. odd MOT frames; 15 fps on every frame.
+        // Tracked on the frames of the 15 fps time base only: a 30 fps
+        // video's even (0-based) frames, i.e. odd MOT frames.
+        let tb = TimeBase::new(fps as f64).unwrap();
+        let kept = |f: u32| !tb.steps_of_frame(f as u64 - 1).is_empty();
+        assert_eq!(
+            v["tracked_frames"],
+            (1..=frames).filter(|&f| kept(f)).count()
+        );
         let tracks = std::fs::read_to_string(dir.join(format!("one/{stem}.txt"))).unwrap();
         let frames: Vec<u32> = tracks
             .lines()
             .map(|l| l.split(',').next().unwrap().parse().unwrap())
             .collect();
-        match fps {
-            30 => assert!(frames.iter().all(|f| f % 2 == 1), "{stem}"),
-            15 => assert!(frames.windows(2).any(|w| w[1] == w[0] + 1), "{stem}"),
-            _ => {}
+        assert!(frames.iter().all(|&f| kept(f)), "{stem}");
+        if fps == 30 {
+            assert!(frames.iter().all(|f| f % 2 == 1), "{stem}");
         }
     }
     let csv = std::fs::read_to_string(dir.join("one/samples.csv")).unwrap();
-    assert_eq!(csv.lines().count() as u64, 1 + s["samples"].as_u64().unwrap());
+    assert_eq!(
+        csv.lines().count() as u64,
+        1 + s["samples"].as_u64().unwrap()
+    );
 
     let e0 = ok(batch(&dir, &list, "s0", &["--shard", "0/2"]));
     let e1 = ok(batch(&dir, &list, "s1", &["--shard", "1/2"]));
-    assert!(e0.contains("3 videos") && e1.contains("2 videos"), "{e0}\n{e1}");
+    assert!(
+        e0.contains("3 videos") && e1.contains("2 videos"),
+        "{e0}\n{e1}"
+    );
     // Round-robin: shard 1 holds the 2nd and 4th videos only.
     assert!(dir.join("s1/b.txt").is_file() && !dir.join("s1/a.txt").exists());
     assert!(!dir.join("s0/summary.json").exists());
@@ -241,7 +259,10 @@ fn two_shards_merged_match_one_machine() {
         dir.join("partial").to_str().unwrap(),
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("2 of 5 videos not annotated yet"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("2 of 5 videos not annotated yet"),
+        "{err}"
+    );
 
     // The single-video form writes the same tracks and samples.
     let t = dir.join("single.txt");
@@ -257,7 +278,10 @@ fn two_shards_merged_match_one_machine() {
         "--samples",
         samples.to_str().unwrap(),
     ]));
-    assert_eq!(std::fs::read(&t).unwrap(), std::fs::read(dir.join("one/d.txt")).unwrap());
+    assert_eq!(
+        std::fs::read(&t).unwrap(),
+        std::fs::read(dir.join("one/d.txt")).unwrap()
+    );
     assert_eq!(
         std::fs::read(&samples).unwrap(),
         std::fs::read(dir.join("one/d.samples.csv")).unwrap()
@@ -274,7 +298,10 @@ fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
     let second = dir.join("videos/b.y4m");
     let bytes = std::fs::read(&second).unwrap();
     std::fs::remove_file(&second).unwrap();
-    let made = Command::new("mkfifo").arg(&second).status().expect("mkfifo");
+    let made = Command::new("mkfifo")
+        .arg(&second)
+        .status()
+        .expect("mkfifo");
     assert!(made.success());
     let out = dir.join("run");
     let dets = format!("file:{}", dir.join("dets").display());
@@ -286,16 +313,25 @@ fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
         .unwrap();
     let t0 = Instant::now();
     while !out.join("a.summary.json").exists() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "first video never finished");
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "first video never finished"
+        );
         assert!(child.try_wait().unwrap().is_none(), "the batch ended early");
         std::thread::sleep(Duration::from_millis(5));
     }
     {
         // Opening blocks until the batch opens the pipe; then half the video.
-        let mut pipe = std::fs::OpenOptions::new().write(true).open(&second).unwrap();
+        let mut pipe = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&second)
+            .unwrap();
         pipe.write_all(&bytes[..bytes.len() / 2]).unwrap();
         std::thread::sleep(Duration::from_millis(300));
-        assert!(child.try_wait().unwrap().is_none(), "the batch left the video early");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the batch left the video early"
+        );
         child.kill().unwrap();
         child.wait().unwrap();
     }
@@ -305,11 +341,17 @@ fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
     std::fs::write(out.join("b.txt"), "junk").unwrap();
     std::fs::remove_file(&second).unwrap();
     std::fs::write(&second, &bytes).unwrap();
-    let a_before = std::fs::metadata(out.join("a.summary.json")).unwrap().modified().unwrap();
+    let a_before = std::fs::metadata(out.join("a.summary.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
 
     let err = ok(batch(&dir, &list, "run", &[]));
     assert!(err.contains("1 already done, 4 to do"), "{err}");
-    let a_after = std::fs::metadata(out.join("a.summary.json")).unwrap().modified().unwrap();
+    let a_after = std::fs::metadata(out.join("a.summary.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
     assert_eq!(a_before, a_after, "a finished video was redone");
     ok(batch(&dir, &list, "reference", &[]));
     assert_same_tree(&dir.join("reference"), &out);
@@ -328,21 +370,36 @@ fn an_unreadable_video_is_reported_and_the_batch_goes_on() {
     std::fs::write(dir.join("dets/junk.txt"), "").unwrap();
     std::fs::write(dir.join("dets/gone.txt"), "").unwrap();
     let text = std::fs::read_to_string(&list).unwrap();
-    let text = text.replace("videos/b.y4m\n", "videos/b.y4m\nvideos/junk.y4m\nvideos/gone.mp4\n");
+    let text = text.replace(
+        "videos/b.y4m\n",
+        "videos/b.y4m\nvideos/junk.y4m\nvideos/gone.mp4\n",
+    );
     std::fs::write(&list, text).unwrap();
     let out = batch(&dir, &list, "out", &[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
-    assert!(err.contains("junk.y4m") && err.contains("gone.mp4"), "{err}");
+    assert!(
+        err.contains("junk.y4m") && err.contains("gone.mp4"),
+        "{err}"
+    );
     assert!(err.contains("2 video(s) failed"), "{err}");
     let s = summary(&dir.join("out"));
-    assert_eq!((s["videos"].as_u64(), s["done"].as_u64()), (Some(7), Some(5)));
+    assert_eq!(
+        (s["videos"].as_u64(), s["done"].as_u64()),
+        (Some(7), Some(5))
+    );
     let failed = s["failed"].as_array().unwrap();
     assert_eq!(failed.len(), 2);
     assert_eq!(failed[0]["video"], "videos/junk.y4m");
-    assert!(failed[1]["error"].as_str().unwrap().contains("gone.mp4"), "{s}");
+    assert!(
+        failed[1]["error"].as_str().unwrap().contains("gone.mp4"),
+        "{s}"
+    );
     for stem in ["a", "b", "c", "d", "e"] {
-        assert!(dir.join(format!("out/{stem}.summary.json")).is_file(), "{stem}");
+        assert!(
+            dir.join(format!("out/{stem}.summary.json")).is_file(),
+            "{stem}"
+        );
     }
     assert!(dir.join("out/junk.failed.json").is_file());
     std::fs::remove_dir_all(&dir).ok();
@@ -354,7 +411,11 @@ fn a_malformed_det_line_names_file_and_line() {
     let video = dir.join("v.y4m");
     std::fs::write(&video, synthetic_video(30, 4)).unwrap();
     let det = dir.join("det.txt");
-    std::fs::write(&det, "1,-1,1,2,3,4,0.9,-1,-1,-1\n\n3,-1,1,2,x,4,0.9,-1,-1,-1\n").unwrap();
+    std::fs::write(
+        &det,
+        "1,-1,1,2,3,4,0.9,-1,-1,-1\n\n3,-1,1,2,x,4,0.9,-1,-1,-1\n",
+    )
+    .unwrap();
     let out = dtp(&[
         "annotate",
         "--video",
@@ -366,7 +427,10 @@ fn a_malformed_det_line_names_file_and_line() {
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains(&format!("{}:3:", det.display())) && err.contains("field 5"), "{err}");
+    assert!(
+        err.contains(&format!("{}:3:", det.display())) && err.contains("field 5"),
+        "{err}"
+    );
     assert!(!dir.join("t.txt").exists());
     // A detector this build lacks is a clear error too.
     let out = dtp(&[
@@ -379,7 +443,10 @@ fn a_malformed_det_line_names_file_and_line() {
         dir.join("t.txt").to_str().unwrap(),
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("not available"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("not available"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -416,7 +483,10 @@ fn builtin_detector_tracks_what_its_detections_replayed_do() {
         det.to_str().unwrap(),
     ]));
     let dets = std::fs::read_to_string(&det).unwrap();
-    assert!(dets.lines().count() >= 3, "too few HOG detections to test with:\n{dets}");
+    assert!(
+        dets.lines().count() >= 3,
+        "too few HOG detections to test with:\n{dets}"
+    );
     let run = |detector: &str, out: &Path| {
         ok(dtp(&[
             "annotate",

@@ -389,7 +389,10 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
             Status::Done(s) => {
                 let path = VideoFiles::new(dir, &e.stem).samples;
                 let bytes = std::fs::read(&path).map_err(|err| Error::io(&path, err))?;
-                let split = bytes.iter().position(|&b| b == b'\n').map_or(bytes.len(), |p| p + 1);
+                let split = bytes
+                    .iter()
+                    .position(|&b| b == b'\n')
+                    .map_or(bytes.len(), |p| p + 1);
                 let (header, rows) = bytes.split_at(split);
                 if csv.is_empty() {
                     csv.extend_from_slice(header);
@@ -414,7 +417,11 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
                 missing.len(),
                 entries.len(),
                 shown.join(", "),
-                if missing.len() > shown.len() { ", ..." } else { "" }
+                if missing.len() > shown.len() {
+                    ", ..."
+                } else {
+                    ""
+                }
             ),
         ));
     }
@@ -488,7 +495,10 @@ fn same_files(a: &Path, b: &Path, stem: &str) -> Result<()> {
         if bx != by {
             return Err(Error::file(
                 y,
-                format!("differs from {}: the same video annotated twice differently", x.display()),
+                format!(
+                    "differs from {}: the same video annotated twice differently",
+                    x.display()
+                ),
             ));
         }
     }

@@ -107,9 +107,9 @@ pub fn annotate_video(
             let Some(frame) = reader.next_frame()? else {
                 break;
             };
-            let dets = detector.detect(&frame.image).map_err(|e| {
-                Error::video(path, Some(index), format!("detection failed: {e}"))
-            })?;
+            let dets = detector
+                .detect(&frame.image)
+                .map_err(|e| Error::video(path, Some(index), format!("detection failed: {e}")))?;
             let dets: Vec<TrackDetection> = dets
                 .iter()
                 .filter(|d| params.min_confidence.is_none_or(|m| d.score >= m))

@@ -24,7 +24,9 @@ use crate::annotate::tracker::{MotionCost, TrackerParams};
 use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
 use crate::data::mot::write_mot;
-use crate::detect::{yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector, HogParams};
+use crate::detect::{
+    yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector, HogParams,
+};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::models::weights::write_atomic;
@@ -52,19 +54,19 @@ pub struct RunArgs {
     #[arg(long, conflicts_with = "videos")]
     pub video: Option<PathBuf>,
     /// Output tracks of --video, MOTChallenge text (post-filtered).
-    #[arg(short, long, requires = "video")]
+    #[arg(short, long)]
     pub output: Option<PathBuf>,
     /// Also write the training samples of --video as CSV (`dtp dataset` columns).
-    #[arg(long, requires = "video")]
+    #[arg(long)]
     pub samples: Option<PathBuf>,
     /// A list of videos, one path a line (relative to the list's directory).
     #[arg(long)]
     pub videos: Option<PathBuf>,
     /// Output directory of the batch form.
-    #[arg(long, requires = "videos")]
+    #[arg(long)]
     pub out_dir: Option<PathBuf>,
     /// Only the list's videos at positions i, i+N, i+2N, ... (0-based).
-    #[arg(long, requires = "videos")]
+    #[arg(long)]
     pub shard: Option<Shard>,
     /// `builtin` (HOG), `file:det.txt` (MOTChallenge detections; in the batch
     /// form a directory holding `<stem>.txt` per video), `yolov3:W.safetensors`.
@@ -150,7 +152,14 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         Some(Sub::Merge(m)) => run_merge(m),
         None => {
             let a = args.run;
+            let bad = |m: &str| Err(Error::Invalid(format!("annotate: {m}")));
             match (&a.video, &a.videos) {
+                (Some(_), None) if a.out_dir.is_some() || a.shard.is_some() => {
+                    bad("--out-dir and --shard go with --videos")
+                }
+                (None, Some(_)) if a.output.is_some() || a.samples.is_some() => {
+                    bad("-o and --samples go with --video; --videos writes into --out-dir")
+                }
                 (Some(v), None) => single(&a, v, global),
                 (None, Some(list)) => batch(&a, list, global),
                 _ => Err(Error::Invalid(
@@ -356,7 +365,10 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
             None => String::new(),
         }
     );
-    failures(&failed.iter().map(|e| e.listed.as_str()).collect::<Vec<_>>(), out_dir)
+    failures(
+        &failed.iter().map(|e| e.listed.as_str()).collect::<Vec<_>>(),
+        out_dir,
+    )
 }
 
 fn failures(failed: &[&str], dir: &Path) -> Result<()> {
@@ -434,7 +446,11 @@ impl Progress {
         self.frames += frames - self.current_frames;
         self.current_frames = frames;
         self.current_total = total;
-        if self.tty && self.last_draw.is_none_or(|t| t.elapsed().as_secs_f64() > 0.25) {
+        if self.tty
+            && self
+                .last_draw
+                .is_none_or(|t| t.elapsed().as_secs_f64() > 0.25)
+        {
             self.draw();
         }
     }
@@ -462,17 +478,13 @@ impl Progress {
 
     fn draw(&mut self) {
         self.last_draw = Some(Instant::now());
-        let frames = match self.current_total {
-            Some(t) => format!("{}/{t}", self.current_frames),
-            None => self.current_frames.to_string(),
+        let current = match (self.current.is_empty(), self.current_total) {
+            (true, _) => String::new(),
+            (false, Some(t)) => format!(" | {} frame {}/{t}", self.current, self.current_frames),
+            (false, None) => format!(" | {} frame {}", self.current, self.current_frames),
         };
         let mut err = std::io::stderr().lock();
-        let _ = write!(
-            err,
-            "\r\x1b[K{} | {} frame {frames}",
-            self.status(),
-            self.current
-        );
+        let _ = write!(err, "\r\x1b[K{}{current}", self.status());
         let _ = err.flush();
     }
 
@@ -485,6 +497,7 @@ impl Progress {
     /// One video finished (or failed): its line, then the bar.
     fn done(&mut self, line: &str) {
         self.done += 1;
+        self.current.clear();
         self.clear();
         eprintln!("{line}");
         if self.tty {
