@@ -510,3 +510,29 @@ fn builtin_detector_tracks_what_its_detections_replayed_do() {
     assert_eq!(tracks, std::fs::read_to_string(&b).unwrap());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn skipping_frames_keeps_the_reader_in_step() {
+    use dtp::data::video::VideoReader;
+    let dir = temp_dir("skip");
+    let video = dir.join("v.y4m");
+    std::fs::write(&video, synthetic_video(30, 7)).unwrap();
+    let all: Vec<_> = VideoReader::open(&video)
+        .unwrap()
+        .map(|f| f.unwrap().image)
+        .collect();
+    assert_eq!(all.len(), 7);
+    let mut r = VideoReader::open(&video).unwrap();
+    for i in 0..7 {
+        assert_eq!(r.position(), i);
+        if i % 3 == 1 {
+            assert!(r.skip_frame().unwrap());
+        } else {
+            let f = r.next_frame().unwrap().unwrap();
+            assert_eq!(f.index, i);
+            assert!(f.image == all[i], "frame {i} differs after skips");
+        }
+    }
+    assert!(!r.skip_frame().unwrap() && r.next_frame().unwrap().is_none());
+    std::fs::remove_dir_all(&dir).ok();
+}
