@@ -523,14 +523,14 @@ fn skipping_frames_keeps_the_reader_in_step() {
         .collect();
     assert_eq!(all.len(), 7);
     let mut r = VideoReader::open(&video).unwrap();
-    for i in 0..7 {
+    for (i, image) in all.iter().enumerate() {
         assert_eq!(r.position(), i);
         if i % 3 == 1 {
             assert!(r.skip_frame().unwrap());
         } else {
             let f = r.next_frame().unwrap().unwrap();
             assert_eq!(f.index, i);
-            assert!(f.image == all[i], "frame {i} differs after skips");
+            assert!(&f.image == image, "frame {i} differs after skips");
         }
     }
     assert!(!r.skip_frame().unwrap() && r.next_frame().unwrap().is_none());
