@@ -89,17 +89,7 @@ impl SampleParams {
     }
 }
 
-/// The source frame kept for step k: an integer rate ratio keeps every r-th
-/// frame (30 -> 15 fps: frame 2k); another rate keeps the frame nearest to
-/// time k / target_fps.
-pub fn frame_of_step(step: u64, source_fps: f64, target_fps: f64) -> u64 {
-    let ratio = source_fps / target_fps;
-    if ratio >= 1.0 && ratio.fract() == 0.0 {
-        step.saturating_mul(ratio as u64)
-    } else {
-        (step as f64 * ratio).round() as u64
-    }
-}
+pub use crate::pipeline::timebase::frame_of_step;
 
 /// One kept box of a track: step at 15 fps, its source frame, the box in
 /// 1280x720 pixels.

@@ -9,6 +9,21 @@ pub const WORK_H: u32 = 720;
 /// Which source frame becomes each 15 fps step. A 30 fps source keeps its
 /// even frames (frame f is step f/2); any other rate keeps, for step k, the
 /// source frame nearest to time k/15 s (ties to the earlier frame).
+/// The source frame (0-based) kept for step `k` of a `target_fps` time base:
+/// the frame nearest to time k / target_fps, halves rounded down (to the
+/// earlier frame). An integer rate ratio keeps every r-th frame exactly (30 ->
+/// 15 fps: frame 2k). The one rule for the tracker, the sample builder and the
+/// forecaster, so they all see the same frames.
+pub fn frame_of_step(k: u64, source_fps: f64, target_fps: f64) -> u64 {
+    let exact = k as f64 * source_fps / target_fps;
+    let lower = exact.floor();
+    if exact - lower > 0.5 + 1e-9 {
+        lower as u64 + 1
+    } else {
+        lower as u64
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TimeBase {
     pub source_fps: f64,
@@ -19,23 +34,9 @@ impl TimeBase {
         (source_fps.is_finite() && source_fps > 0.0).then_some(TimeBase { source_fps })
     }
 
-    fn is_30(&self) -> bool {
-        (self.source_fps - 30.0).abs() < 1e-6
-    }
-
     /// Source frame (0-based) of step `k`.
     pub fn frame_of_step(&self, k: u64) -> u64 {
-        if self.is_30() {
-            return 2 * k;
-        }
-        // Nearest frame to t = k / 15 s: round(t * fps), halves rounded down.
-        let exact = k as f64 * self.source_fps / STEP_FPS;
-        let lower = exact.floor();
-        if exact - lower > 0.5 + 1e-9 {
-            lower as u64 + 1
-        } else {
-            lower as u64
-        }
+        frame_of_step(k, self.source_fps, STEP_FPS)
     }
 
     /// The steps whose chosen frame is `frame`: none when it is dropped,
@@ -83,5 +84,13 @@ mod tests {
         );
         assert_eq!(tb.steps_of_frame(1), [1, 2]);
         assert!(TimeBase::new(0.0).is_none() && TimeBase::new(f64::NAN).is_none());
+    }
+
+    #[test]
+    fn ties_go_to_the_earlier_frame() {
+        // 22.5 fps: every odd step falls half-way between two frames.
+        let tb = TimeBase::new(22.5).unwrap();
+        let frames: Vec<u64> = (0..5).map(|k| tb.frame_of_step(k)).collect();
+        assert_eq!(frames, [0, 1, 3, 4, 6]);
     }
 }
