@@ -11,6 +11,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::weights::write_atomic;
 use crate::pipeline::run::{forecasts_csv, run, RunOptions};
+use crate::pipeline::source::OnCorrupt;
 
 const CLIP: &[u8] = include_bytes!("../../assets/demo/vtest_clip.mp4");
 const TRACKS: &[u8] = include_bytes!("../../assets/demo/tracks.txt");
@@ -55,6 +56,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             dtp_weights: args.dtp_weights.clone(),
             max_frames: Some(args.frames),
             render: Some(frames_dir.clone()),
+            fps: None,
+            on_corrupt: OnCorrupt::Stop,
         },
     )?;
     let csv = out.join("forecasts.csv");

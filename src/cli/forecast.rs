@@ -8,12 +8,21 @@ use crate::error::Result;
 use crate::flow::FlowBackend;
 use crate::models::weights::write_atomic;
 use crate::pipeline::run::{forecasts_csv, run, RunOptions};
+use crate::pipeline::source::OnCorrupt;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The video (any container and codec FFmpeg reads).
+    /// The video (any container and codec FFmpeg reads), or a folder of
+    /// numbered PNG/JPEG images (needs --fps).
     #[arg(long)]
     pub video: PathBuf,
+    /// Frame rate of a folder of images; for a video it overrides the container's.
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// A frame that cannot be decoded: `stop` with an error naming it, or
+    /// `skip` it with a warning (CV and CA go on; flow histories restart).
+    #[arg(long, value_enum, default_value = "stop")]
+    pub on_corrupt: OnCorrupt,
     /// Pedestrian tracks: MOTChallenge text (frame 1-based) or JAAD XML.
     #[arg(long)]
     pub tracks: PathBuf,
@@ -26,7 +35,9 @@ pub struct Args {
     /// The forecasts CSV (header in README).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Draw each step's forecasts on its frame, as PNGs in this folder.
+    /// Draw each step's forecasts on its frame: a video at 15 fps when the
+    /// name ends in .mp4, .mkv, .avi or .mov (H.264, or MPEG-4 without
+    /// libx264), else PNGs in this folder.
     #[arg(long)]
     pub render: Option<PathBuf>,
     /// Stop after this many source frames.
@@ -48,19 +59,26 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             dtp_weights: args.dtp_weights,
             max_frames: args.frames,
             render: args.render.clone(),
+            fps: args.fps,
+            on_corrupt: args.on_corrupt,
         },
     )?;
     write_atomic(&args.output, forecasts_csv(&summary.forecasts).as_bytes())?;
     eprintln!(
-        "{} steps, {} forecasts ({} with DTP) in {:.1} s; wrote {}{}",
+        "{} steps, {} forecasts ({} with DTP) in {:.1} s{}; wrote {}{}",
         summary.steps,
         summary.forecasts.len(),
         summary.forecasts.iter().filter(|f| f.dtp.is_some()).count(),
         summary.seconds,
+        match summary.warnings.len() {
+            0 => String::new(),
+            n => format!(", {n} warnings"),
+        },
         args.output.display(),
-        args.render
-            .map(|d| format!(" and frames in {}", d.display()))
-            .unwrap_or_default()
+        match (&args.render, summary.rendered) {
+            (Some(r), Some(n)) => format!(" and {n} rendered frames to {}", r.display()),
+            _ => String::new(),
+        }
     );
     Ok(())
 }

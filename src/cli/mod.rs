@@ -34,6 +34,8 @@ pub enum Command {
     Forecast(forecast::Args),
     /// The main job on the embedded clip, offline (see README).
     Demo(demo::Args),
+    /// Run the pipeline over JAAD videos and score CV, CA and DTP against the annotations.
+    Eval(eval::Args),
     /// Evaluate the constant-velocity and constant-acceleration baselines on JAAD.
     Baselines(baselines::Args),
     /// Write the JAAD samples (past, future, CV forecast, target) as CSV.
@@ -56,6 +58,7 @@ pub mod bench;
 pub mod dataset;
 pub mod demo;
 pub mod detect;
+pub mod eval;
 pub mod flow;
 pub mod flow_farneback;
 pub mod forecast;
@@ -92,6 +95,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(args) => bench::run(args, &global),
         Command::Forecast(args) => forecast::run_cli(args, &global),
         Command::Demo(args) => demo::run_cli(args, &global),
+        Command::Eval(args) => eval::run(args, &global),
         Command::Baselines(args) => baselines::run(args, &global),
         Command::Dataset(args) => dataset::run(args, &global),
         Command::Track(args) => track::run(args, &global),

@@ -3,8 +3,10 @@
 
 pub mod csv;
 pub mod flo;
+pub mod image_folder;
 pub mod jaad;
 pub mod mot;
 pub mod samples;
 pub mod splits;
 pub mod video;
+pub mod video_writer;

@@ -5,9 +5,10 @@
 //! The colour conversion uses swscale with bicubic flags, the flags the
 //! `ffmpeg` command line uses by default, so `ffmpeg -i V frame%06d.png` and
 //! this reader give the same pixels (tests/video.rs checks that when the
-//! reference frames exist). Frame rate conversion and resizing are left to
-//! the caller.
+//! reference frames exist). Frame rate conversion and resizing are the
+//! caller's (`pipeline::source`, the decode thread).
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
@@ -43,6 +44,38 @@ pub struct VideoInfo {
     pub codec: String,
 }
 
+/// What `VideoReader::next_decoded` gives.
+#[derive(Debug)]
+pub enum Decoded {
+    Frame(VideoFrame),
+    /// A frame that could not be decoded; the reader can go on.
+    Corrupt {
+        index: usize,
+        error: Error,
+    },
+}
+
+/// A frame in the reader's queue: converted to RGB only when asked for.
+enum Slot {
+    Frame {
+        index: usize,
+        timestamp: Option<f64>,
+        frame: ffmpeg::frame::Video,
+    },
+    Lost {
+        index: usize,
+        error: Error,
+    },
+}
+
+impl Slot {
+    fn index(&self) -> usize {
+        match self {
+            Slot::Frame { index, .. } | Slot::Lost { index, .. } => *index,
+        }
+    }
+}
+
 /// A pull decoder: `next_frame` reads packets until the decoder gives a frame.
 pub struct VideoReader {
     path: PathBuf,
@@ -55,9 +88,15 @@ pub struct VideoReader {
     next_index: usize,
     eof_sent: bool,
     finished: bool,
+    /// What went wrong since the last frame came out.
+    pending_error: Option<String>,
+    /// Timestamp of the last frame out, for counting frames lost after an error.
+    last_timestamp: Option<f64>,
+    /// Decoded (not yet converted) or lost frames not yet handed out.
+    queue: VecDeque<Slot>,
 }
 
-fn init() {
+pub(crate) fn init() {
     static INIT: Once = Once::new();
     INIT.call_once(|| {
         // Only fails when FFmpeg's network layer cannot start, which reading
@@ -130,6 +169,9 @@ impl VideoReader {
             next_index: 0,
             eof_sent: false,
             finished: false,
+            pending_error: None,
+            last_timestamp: None,
+            queue: VecDeque::new(),
         })
     }
 
@@ -141,57 +183,148 @@ impl VideoReader {
         &self.path
     }
 
-    /// The next frame, or `None` after the last one.
+    /// The next frame, or `None` after the last one. A corrupt packet is an
+    /// error naming its frame.
     pub fn next_frame(&mut self) -> Result<Option<VideoFrame>> {
-        let mut decoded = ffmpeg::frame::Video::empty();
-        if !self.decode(&mut decoded)? {
-            return Ok(None);
+        match self.next_decoded()? {
+            Some(Decoded::Frame(f)) => Ok(Some(f)),
+            Some(Decoded::Corrupt { error, .. }) => Err(error),
+            None => Ok(None),
         }
-        self.convert(&decoded).map(Some)
     }
 
-    /// Decodes the next frame without converting it to RGB (for frames the
-    /// caller drops); false after the last one.
+    /// The next frame, or the index and error of a corrupt one (reading can
+    /// go on after it), or `None` after the last one. Other errors end the
+    /// video.
+    ///
+    /// Frames keep the indices they have in the stream when some are lost:
+    /// after a packet the decoder rejects (with frame threads the error may
+    /// come a packet late, and the packets in flight may be lost with it),
+    /// the next frame's timestamp says how many frames are missing, and each
+    /// comes out as `Decoded::Corrupt` with its index. Without timestamps a
+    /// rejected packet counts as one lost frame. An error that loses no frame
+    /// (the decoder concealed it) is not reported.
+    pub fn next_decoded(&mut self) -> Result<Option<Decoded>> {
+        Ok(match self.next_slot()? {
+            Some(Slot::Frame {
+                index,
+                timestamp,
+                frame,
+            }) => Some(Decoded::Frame(VideoFrame {
+                index,
+                timestamp,
+                image: self.convert(&frame, index)?,
+            })),
+            Some(Slot::Lost { index, error }) => Some(Decoded::Corrupt { index, error }),
+            None => None,
+        })
+    }
+
+    /// Pass over the next frame without converting it to RGB (for frames
+    /// the caller drops; a lost frame passes too); false after the last one.
     pub fn skip_frame(&mut self) -> Result<bool> {
-        let mut decoded = ffmpeg::frame::Video::empty();
-        if !self.decode(&mut decoded)? {
-            return Ok(false);
-        }
-        self.next_index += 1;
-        Ok(true)
+        Ok(self.next_slot()?.is_some())
     }
 
     /// 0-based index of the frame the next call returns or skips.
     pub fn position(&self) -> usize {
-        self.next_index
+        self.queue.front().map_or(self.next_index, Slot::index)
     }
 
-    /// Reads packets until the decoder gives a frame; false at the end.
-    fn decode(&mut self, decoded: &mut ffmpeg::frame::Video) -> Result<bool> {
-        if self.finished {
-            return Ok(false);
-        }
+    fn next_slot(&mut self) -> Result<Option<Slot>> {
         loop {
-            match self.decoder.receive_frame(decoded) {
-                Ok(()) => return Ok(true),
+            if let Some(slot) = self.queue.pop_front() {
+                return Ok(Some(slot));
+            }
+            if self.finished {
+                return Ok(None);
+            }
+            self.pump()?;
+        }
+    }
+
+    /// Decode until a frame comes out or the stream ends.
+    fn pump(&mut self) -> Result<()> {
+        let mut decoded = ffmpeg::frame::Video::empty();
+        loop {
+            match self.decoder.receive_frame(&mut decoded) {
+                Ok(()) => {
+                    self.place(decoded);
+                    return Ok(());
+                }
                 Err(ffmpeg::Error::Eof) => {
-                    self.finished = true;
-                    return Ok(false);
+                    self.end();
+                    return Ok(());
                 }
                 Err(ffmpeg::Error::Other { errno }) if errno == ffmpeg::util::error::EAGAIN => {}
-                Err(e) => return Err(self.error(format!("decoding: {e}"))),
+                Err(e) => {
+                    self.pending_error.get_or_insert(format!("decoding: {e}"));
+                }
             }
             if self.eof_sent {
                 // The decoder asked for more input after being drained.
-                self.finished = true;
-                return Ok(false);
+                self.end();
+                return Ok(());
             }
-            self.feed()?;
+            if let Some(msg) = self.feed()? {
+                self.pending_error.get_or_insert(msg);
+            }
         }
     }
 
+    /// The stream is over; an error after the last frame lost one more.
+    fn end(&mut self) {
+        self.finished = true;
+        if let Some(msg) = self.pending_error.take() {
+            self.lose(1, msg);
+        }
+    }
+
+    fn lose(&mut self, n: usize, msg: String) {
+        for _ in 0..n {
+            let index = self.next_index;
+            self.next_index += 1;
+            self.queue.push_back(Slot::Lost {
+                index,
+                error: Error::video(&self.path, Some(index), msg.clone()),
+            });
+        }
+    }
+
+    /// Queue a decoded frame, after the frames lost before it.
+    fn place(&mut self, frame: ffmpeg::frame::Video) {
+        let timestamp = frame
+            .timestamp()
+            .filter(|_| self.time_base > 0.0)
+            .map(|t| t as f64 * self.time_base);
+        if let Some(msg) = self.pending_error.take() {
+            let lost = match (timestamp, self.info.frame_rate) {
+                (Some(t), Some(fps)) => {
+                    let gap = (t - self.last_timestamp.unwrap_or(0.0)) * fps;
+                    let expected = if self.last_timestamp.is_some() {
+                        1.0
+                    } else {
+                        0.0
+                    };
+                    (gap.round() - expected).max(0.0) as usize
+                }
+                _ => 1,
+            };
+            self.lose(lost, msg);
+        }
+        self.last_timestamp = timestamp;
+        let index = self.next_index;
+        self.next_index += 1;
+        self.queue.push_back(Slot::Frame {
+            index,
+            timestamp,
+            frame,
+        });
+    }
+
     /// Send the next packet of our stream to the decoder, or end of stream.
-    fn feed(&mut self) -> Result<()> {
+    /// Returns what is wrong with a packet the decoder rejects.
+    fn feed(&mut self) -> Result<Option<String>> {
         let mut packet = ffmpeg::Packet::empty();
         loop {
             match packet.read(&mut self.input) {
@@ -199,19 +332,20 @@ impl VideoReader {
                     if packet.stream() != self.stream_index {
                         continue;
                     }
-                    return self.decoder.send_packet(&packet).map_err(|e| {
-                        self.error(format!(
+                    return Ok(self.decoder.send_packet(&packet).err().map(|e| {
+                        format!(
                             "corrupt packet at byte {} (pts {:?}): {e}",
                             packet.position(),
                             packet.pts()
-                        ))
-                    });
+                        )
+                    }));
                 }
                 Err(ffmpeg::Error::Eof) => {
                     self.eof_sent = true;
                     return self
                         .decoder
                         .send_eof()
+                        .map(|()| None)
                         .map_err(|e| self.error(format!("flushing the decoder: {e}")));
                 }
                 Err(e) => return Err(self.error(format!("reading the container: {e}"))),
@@ -223,28 +357,26 @@ impl VideoReader {
         Error::video(&self.path, Some(self.next_index), msg)
     }
 
-    fn convert(&mut self, decoded: &ffmpeg::frame::Video) -> Result<VideoFrame> {
+    fn convert(&mut self, decoded: &ffmpeg::frame::Video, index: usize) -> Result<RgbImage> {
+        let path = self.path.clone();
+        let err = |msg: String| Error::video(&path, Some(index), msg);
         let (fmt, w, h) = (decoded.format(), decoded.width(), decoded.height());
         if w == 0 || h == 0 {
-            return Err(self.error("the decoder returned an empty frame".into()));
+            return Err(err("the decoder returned an empty frame".into()));
         }
         // Rebuild the converter when the stream changes size or format mid-way.
         let stale =
             !matches!(&self.scaler, Some((_, f, sw, sh)) if *f == fmt && *sw == w && *sh == h);
         if stale {
             let ctx = scaling::Context::get(fmt, w, h, Pixel::RGB24, w, h, scaling::Flags::BICUBIC)
-                .map_err(|e| self.error(format!("no RGB conversion from {fmt:?}: {e}")))?;
+                .map_err(|e| err(format!("no RGB conversion from {fmt:?}: {e}")))?;
             self.scaler = Some((ctx, fmt, w, h));
         }
         let mut rgb = ffmpeg::frame::Video::empty();
         let (scaler, ..) = self.scaler.as_mut().expect("set above");
-        scaler.run(decoded, &mut rgb).map_err(|e| {
-            Error::video(
-                &self.path,
-                Some(self.next_index),
-                format!("converting to RGB: {e}"),
-            )
-        })?;
+        scaler
+            .run(decoded, &mut rgb)
+            .map_err(|e| err(format!("converting to RGB: {e}")))?;
         // Rows are padded to the stride; copy them out tightly.
         let stride = rgb.stride(0);
         let row = w as usize * 3;
@@ -253,18 +385,7 @@ impl VideoReader {
         for y in 0..h as usize {
             pixels.extend_from_slice(&data[y * stride..y * stride + row]);
         }
-        let image = RgbImage::from_raw(w, h, pixels).expect("buffer sized to w*h*3");
-        let timestamp = decoded
-            .timestamp()
-            .filter(|_| self.time_base > 0.0)
-            .map(|t| t as f64 * self.time_base);
-        let index = self.next_index;
-        self.next_index += 1;
-        Ok(VideoFrame {
-            index,
-            timestamp,
-            image,
-        })
+        Ok(RgbImage::from_raw(w, h, pixels).expect("buffer sized to w*h*3"))
     }
 }
 

@@ -5,6 +5,7 @@
 pub mod forecaster;
 pub mod render;
 pub mod run;
+pub mod source;
 pub mod timebase;
 
 pub use forecaster::{Forecast, Forecaster, ForecasterConfig};

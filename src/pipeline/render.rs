@@ -1,10 +1,18 @@
 //! Drawing forecasts on frames: the box, the past track, and the DTP, CV and
-//! CA forecasts in distinct colours, with a legend.
+//! CA forecasts in distinct colours, with a legend; and the render thread
+//! that writes the drawn frames as PNGs or a video.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::thread::JoinHandle;
 
 use glam::Vec2;
 use image::{Rgb, RgbImage};
 
+use super::timebase::{WORK_H, WORK_W};
 use super::Forecast;
+use crate::data::video_writer::VideoWriter;
+use crate::error::{Error, Result};
 
 pub const BOX: Rgb<u8> = Rgb([255, 255, 255]);
 pub const PAST: Rgb<u8> = Rgb([255, 220, 0]);
@@ -118,4 +126,126 @@ pub fn draw(img: &mut RgbImage, forecasts: &[Forecast], scale: Vec2) {
         }
         text(img, 6 + 8 * k, y, name, *c, k);
     }
+}
+
+/// Where `--render` goes: a video file (by its extension) or a folder of PNGs.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RenderTarget {
+    /// `step_NNNNN.png` per step.
+    Pngs(PathBuf),
+    /// One frame per step at 15 fps (H.264, or MPEG-4 without libx264).
+    Video(PathBuf),
+}
+
+/// Extensions `--render` takes as a video file rather than a folder.
+pub const VIDEO_EXTENSIONS: [&str; 4] = ["mp4", "mkv", "avi", "mov"];
+
+impl RenderTarget {
+    pub fn from_path(path: &Path) -> Self {
+        let video = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| VIDEO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()));
+        if video {
+            RenderTarget::Video(path.to_path_buf())
+        } else {
+            RenderTarget::Pngs(path.to_path_buf())
+        }
+    }
+}
+
+/// One step to draw: its source frame (`None`: the frame before it again,
+/// for a repeated or lost frame) and its forecasts.
+type RenderJob = (u64, Option<RgbImage>, Vec<Forecast>);
+
+/// Drawing and writing on a thread of its own, behind a bounded channel,
+/// so PNG and H.264 encoding overlap the next steps.
+pub struct RenderSink {
+    tx: Option<SyncSender<RenderJob>>,
+    handle: Option<JoinHandle<Result<usize>>>,
+}
+
+impl RenderSink {
+    /// `size` is the source frame size: a step before any decoded frame is
+    /// drawn on black of that size.
+    pub fn spawn(target: RenderTarget, size: (u32, u32)) -> Result<Self> {
+        if let RenderTarget::Pngs(dir) = &target {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        let (tx, rx) = sync_channel::<RenderJob>(4);
+        let handle = std::thread::Builder::new()
+            .name("dtp-render".into())
+            .spawn(move || render_thread(target, size, rx))
+            .map_err(|e| Error::Invalid(format!("cannot start the render thread: {e}")))?;
+        Ok(RenderSink {
+            tx: Some(tx),
+            handle: Some(handle),
+        })
+    }
+
+    pub fn send(
+        &mut self,
+        step: u64,
+        frame: Option<RgbImage>,
+        forecasts: &[Forecast],
+    ) -> Result<()> {
+        let tx = self.tx.as_ref().expect("not finished");
+        if tx.send((step, frame, forecasts.to_vec())).is_err() {
+            // The thread stopped on an error: that error.
+            self.join()?;
+            return Err(Error::Invalid("the render thread stopped".into()));
+        }
+        Ok(())
+    }
+
+    /// Wait for every frame to be written; returns how many were.
+    pub fn finish(mut self) -> Result<usize> {
+        self.join()
+    }
+
+    fn join(&mut self) -> Result<usize> {
+        self.tx = None;
+        match self.handle.take().map(|h| h.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(Error::Invalid("the render thread panicked".into())),
+            None => Err(Error::Invalid("the render thread has stopped".into())),
+        }
+    }
+}
+
+fn render_thread(target: RenderTarget, size: (u32, u32), rx: Receiver<RenderJob>) -> Result<usize> {
+    enum Out {
+        Pngs(PathBuf),
+        Video(VideoWriter),
+    }
+    let mut out = match target {
+        RenderTarget::Video(path) => Out::Video(VideoWriter::create(path, size.0, size.1, 15)?),
+        RenderTarget::Pngs(dir) => Out::Pngs(dir),
+    };
+    let mut last = RgbImage::new(size.0, size.1);
+    let mut written = 0;
+    for (step, frame, forecasts) in rx {
+        if let Some(f) = frame {
+            last = f;
+        }
+        let mut img = last.clone();
+        let scale = Vec2::new(
+            img.width() as f32 / WORK_W as f32,
+            img.height() as f32 / WORK_H as f32,
+        );
+        draw(&mut img, &forecasts, scale);
+        match &mut out {
+            Out::Video(w) => w.write(&img)?,
+            Out::Pngs(dir) => {
+                let p = dir.join(format!("step_{step:05}.png"));
+                img.save(&p)
+                    .map_err(|e| Error::file(&p, format!("cannot write: {e}")))?;
+            }
+        }
+        written += 1;
+    }
+    if let Out::Video(w) = out {
+        w.finish()?;
+    }
+    Ok(written)
 }

@@ -5,14 +5,17 @@ use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
-use super::timebase::{TimeBase, WORK_H, WORK_W};
+use super::render::{RenderSink, RenderTarget};
+use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
+use super::timebase::{WORK_H, WORK_W};
 use super::{Forecast, Forecaster, ForecasterConfig};
-use crate::data::video::VideoReader;
+use crate::data::jaad::JaadVideo;
 use crate::engine::Gpu;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
 use crate::models::flownet2css::GpuFlowNet2Css;
 use crate::models::ResNet18;
+use crate::ops::crop::crop_region;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 use crate::trajectory::BBox;
@@ -23,27 +26,38 @@ pub type FrameBoxes = BTreeMap<u64, Vec<(i64, BBox)>>;
 /// Tracks from a MOTChallenge file (frames 1-based) or a JAAD XML file.
 /// Returns the boxes and, for JAAD, the size they are in.
 pub fn read_tracks(path: &Path) -> Result<(FrameBoxes, Option<(u32, u32)>)> {
-    let mut out = FrameBoxes::new();
     if path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("xml"))
     {
         let video = crate::data::jaad::read_jaad_file(path)?;
-        for (i, t) in video.tracks.iter().enumerate() {
-            for b in t.track.boxes.iter().filter(|b| !b.outside) {
-                out.entry(b.frame as u64)
-                    .or_default()
-                    .push((i as i64 + 1, b.bbox));
-            }
-        }
-        return Ok((out, Some((video.width, video.height))));
+        return Ok((jaad_boxes(&video, None), Some((video.width, video.height))));
     }
+    let mut out = FrameBoxes::new();
     for r in crate::data::mot::read_mot(path)? {
         out.entry(r.frame as u64 - 1)
             .or_default()
             .push((r.id, BBox::from_xywh(r.x, r.y, r.w, r.h)));
     }
     Ok((out, None))
+}
+
+/// The boxes of a JAAD video's tracks (all, or those with one of `labels`),
+/// `outside` ones dropped; pedestrian ids are 1 + the track's index in the
+/// file, so a sample's `track` is id - 1.
+pub fn jaad_boxes(video: &JaadVideo, labels: Option<&[String]>) -> FrameBoxes {
+    let mut out = FrameBoxes::new();
+    for (i, t) in video.tracks.iter().enumerate() {
+        if labels.is_some_and(|l| !l.contains(&t.track.label)) {
+            continue;
+        }
+        for b in t.track.boxes.iter().filter(|b| !b.outside) {
+            out.entry(b.frame as u64)
+                .or_default()
+                .push((i as i64 + 1, b.bbox));
+        }
+    }
+    out
 }
 
 /// Bilinear resize with half-pixel centres (no antialiasing), as SPEC.md
@@ -118,103 +132,190 @@ impl<'g> FlowEngine<'g> {
 }
 
 pub struct RunOptions {
+    /// A video file or a folder of numbered images.
     pub video: PathBuf,
     pub tracks: PathBuf,
     pub flow: FlowBackend,
     pub dtp_weights: Option<PathBuf>,
     /// Stop after this many source frames.
     pub max_frames: Option<u64>,
-    /// Draw each step's forecasts on its frame and save them here as PNGs.
+    /// Draw each step's forecasts on its frame: a video file (`.mp4`,
+    /// `.mkv`, `.avi`, `.mov`) or a folder of PNGs.
     pub render: Option<PathBuf>,
+    /// Frame rate of a folder of images; for a video it overrides the container's.
+    pub fps: Option<f64>,
+    pub on_corrupt: OnCorrupt,
+}
+
+impl RunOptions {
+    /// Farneback flow, no DTP weights, every frame, no rendering, stop on corrupt frames.
+    pub fn new(video: impl Into<PathBuf>, tracks: impl Into<PathBuf>) -> Self {
+        RunOptions {
+            video: video.into(),
+            tracks: tracks.into(),
+            flow: FlowBackend::Farneback,
+            dtp_weights: None,
+            max_frames: None,
+            render: None,
+            fps: None,
+            on_corrupt: OnCorrupt::Stop,
+        }
+    }
 }
 
 pub struct RunSummary {
     pub steps: u64,
     pub forecasts: Vec<Forecast>,
     pub seconds: f64,
+    /// What was skipped, as printed on stderr.
+    pub warnings: Vec<String>,
+    /// Frames written by `--render`.
+    pub rendered: Option<usize>,
+}
+
+fn warn(warnings: &mut Vec<String>, msg: String) {
+    eprintln!("\nwarning: {msg}");
+    warnings.push(msg);
 }
 
 pub fn run(gpu: &Gpu, opts: &RunOptions) -> Result<RunSummary> {
-    let start = std::time::Instant::now();
+    // The weights first: a wrong file fails before any decoding.
     let model = opts.dtp_weights.as_ref().map(ResNet18::load).transpose()?;
     let (tracks, track_size) = read_tracks(&opts.tracks)?;
-    let mut reader = VideoReader::open(&opts.video)?;
-    let info = reader.info().clone();
-    let fps = info
-        .frame_rate
-        .ok_or_else(|| Error::file(&opts.video, "the video has no frame rate"))?;
-    let tb = TimeBase::new(fps)
-        .ok_or_else(|| Error::file(&opts.video, format!("unusable frame rate {fps}")))?;
+    run_with_tracks(gpu, opts, model.as_ref(), &tracks, track_size)
+}
+
+/// `run` with the tracks (and the size their boxes are in, when not the
+/// video's) and the model already loaded; `opts.tracks` only names them.
+pub fn run_with_tracks(
+    gpu: &Gpu,
+    opts: &RunOptions,
+    model: Option<&ResNet18>,
+    tracks: &FrameBoxes,
+    track_size: Option<(u32, u32)>,
+) -> Result<RunSummary> {
+    let start = std::time::Instant::now();
+    let mut warnings = Vec::new();
+    let mut decoder = Decoder::spawn(SourceOptions {
+        path: opts.video.clone(),
+        fps: opts.fps,
+        on_corrupt: opts.on_corrupt,
+        max_frames: opts.max_frames,
+        // Flow feeds only DTP: without a model no flow, so no working frames.
+        work_frames: model.is_some(),
+        source_frames: opts.render.is_some(),
+        capacity: 4,
+    })?;
+    let info = decoder.info().video.clone();
     let (bw, bh) = track_size.unwrap_or((info.width, info.height));
     let (sx, sy) = (WORK_W as f64 / bw as f64, WORK_H as f64 / bh as f64);
-    if let Some(&last) = tracks.keys().next_back() {
-        if let Some(n) = info.frames {
-            if last >= n {
-                eprintln!(
-                    "warning: {} has boxes up to frame {} but the video has {n} frames; the rest are ignored",
-                    opts.tracks.display(),
-                    last + 1
-                );
-            }
-        }
-    }
-    let flow_engine = FlowEngine::new(gpu, &opts.flow)?;
-    let mut fc = Forecaster::new(gpu, model.as_ref(), ForecasterConfig::default())?;
-    if let Some(dir) = &opts.render {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
+    let flow_engine = model
+        .is_some()
+        .then(|| FlowEngine::new(gpu, &opts.flow))
+        .transpose()?;
+    let mut fc = Forecaster::new(gpu, model, ForecasterConfig::default())?;
+    let mut render = opts
+        .render
+        .as_ref()
+        .map(|p| RenderSink::spawn(RenderTarget::from_path(p), (info.width, info.height)))
+        .transpose()?;
+    // The previous step's working frame; `None` after a lost frame.
     let mut prev: Option<RgbImage> = None;
-    let mut prev_frame: Option<u64> = None;
+    // Source frames read, from the decoder's end event.
+    let mut frames = 0u64;
+    let mut outside: Vec<(i64, u64)> = Vec::new();
     let mut all = Vec::new();
     let mut steps = 0u64;
-    while let Some(frame) = reader.next_frame()? {
-        let f = frame.index as u64;
-        if opts.max_frames.is_some_and(|m| f >= m) {
-            break;
-        }
-        for step in tb.steps_of_frame(f) {
-            let work = resize_bilinear(&frame.image, WORK_W, WORK_H);
-            let flow = match &prev {
-                // A source slower than 15 fps repeats frames: the flow between
-                // a frame and itself is zero, no need to compute it.
-                Some(_) if prev_frame == Some(f) => {
-                    Some(gpu.upload(&Tensor::zeros(&[2, WORK_H as usize, WORK_W as usize]))?)
-                }
-                Some(p) => Some(gpu.upload(&flow_engine.flow(p, &work)?)?),
-                None => None,
-            };
-            prev_frame = Some(f);
-            let boxes: Vec<(i64, BBox)> = tracks
-                .get(&f)
-                .map(|v| v.iter().map(|(id, b)| (*id, b.scaled(sx, sy))).collect())
-                .unwrap_or_default();
-            let out = fc.step(step, flow.as_ref(), &boxes)?;
-            if let Some(dir) = &opts.render {
-                let mut img = frame.image.clone();
-                let scale = glam::Vec2::new(
-                    img.width() as f32 / WORK_W as f32,
-                    img.height() as f32 / WORK_H as f32,
-                );
-                super::render::draw(&mut img, &out, scale);
-                let p = dir.join(format!("step_{step:05}.png"));
-                img.save(&p)
-                    .map_err(|e| Error::file(&p, format!("cannot write: {e}")))?;
+    while let Some(event) = decoder.next_event()? {
+        let sf = match event {
+            Event::Warning(w) => {
+                warn(&mut warnings, w);
+                continue;
             }
-            all.extend(out);
-            prev = Some(work);
-            steps += 1;
-            eprint!(
-                "\rstep {steps} (frame {}), {:.2} steps/s   ",
-                f + 1,
-                steps as f64 / start.elapsed().as_secs_f64()
+            Event::End { frames: n } => {
+                frames = n;
+                continue;
+            }
+            Event::Step(sf) => sf,
+        };
+        let f = sf.frame;
+        let (flow, source) = match sf.picture {
+            Picture::New { work, source } => {
+                let flow = match (&flow_engine, &prev, &work) {
+                    (Some(engine), Some(p), Some(w)) => Some(gpu.upload(&engine.flow(p, w)?)?),
+                    _ => None,
+                };
+                prev = work;
+                (flow, source)
+            }
+            // A source slower than 15 fps repeats frames: the flow between a
+            // frame and itself is zero, no need to compute it.
+            Picture::Repeat => match (&flow_engine, &prev) {
+                (Some(_), Some(_)) => (
+                    Some(gpu.upload(&Tensor::zeros(&[2, WORK_H as usize, WORK_W as usize]))?),
+                    None,
+                ),
+                _ => (None, None),
+            },
+            Picture::Lost => {
+                prev = None;
+                (None, None)
+            }
+        };
+        let boxes: Vec<(i64, BBox)> = tracks
+            .get(&f)
+            .map(|v| v.iter().map(|(id, b)| (*id, b.scaled(sx, sy))).collect())
+            .unwrap_or_default();
+        for (id, b) in &boxes {
+            if crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize).is_none() {
+                outside.push((*id, f));
+            }
+        }
+        let out = fc.step(sf.step, flow.as_ref(), &boxes)?;
+        if let Some(r) = &mut render {
+            r.send(sf.step, source, &out)?;
+        }
+        all.extend(out);
+        steps += 1;
+        eprint!(
+            "\rstep {steps} (frame {}), {:.2} steps/s   ",
+            f + 1,
+            steps as f64 / start.elapsed().as_secs_f64()
+        );
+    }
+    eprintln!();
+    if let Some(&(id, f)) = outside.first() {
+        warn(
+            &mut warnings,
+            format!(
+                "{}: {} boxes lie wholly outside the image (the first: pedestrian {id} at frame {f}); \
+                 they count for CV and CA but have no flow crop, so DTP restarts 9 steps after each",
+                opts.tracks.display(),
+                outside.len()
+            ),
+        );
+    }
+    // Boxes after the video's end (not after --frames, which stops on purpose).
+    if opts.max_frames.is_none_or(|m| frames < m) {
+        let beyond: Vec<u64> = tracks.range(frames..).map(|(&f, _)| f).collect();
+        if let (Some(first), Some(last)) = (beyond.first(), beyond.last()) {
+            warn(
+                &mut warnings,
+                format!(
+                    "{} has boxes at frames {first}..={last} (0-based) but {} ends after {frames} frames; those boxes are ignored",
+                    opts.tracks.display(),
+                    opts.video.display()
+                ),
             );
         }
     }
-    eprintln!();
+    let rendered = render.map(RenderSink::finish).transpose()?;
     Ok(RunSummary {
         steps,
         forecasts: all,
         seconds: start.elapsed().as_secs_f64(),
+        warnings,
+        rendered,
     })
 }
 
