@@ -491,3 +491,33 @@ fn weights_of_another_model_name_the_tensor() {
     assert!(e.contains("junk.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_writer_falls_back_to_mpeg4_and_checks_its_input() {
+    let dir = temp_dir("writer");
+    let v = dir.join("m.avi");
+    write_clip(&v, 5, 33, 21, 15, "mpeg4");
+    let mut r = VideoReader::open(&v).unwrap();
+    assert_eq!(r.info().codec, "mpeg4");
+    assert_eq!((r.info().width, r.info().height), (34, 22));
+    assert_eq!(r.by_ref().count(), 5);
+
+    let bad = dir.join("x.mp4");
+    let e = VideoWriter::create_with(&bad, 8, 8, 15, "no-such-encoder")
+        .err()
+        .expect("an unknown encoder")
+        .to_string();
+    assert!(e.contains("x.mp4") && e.contains("no-such-encoder"), "{e}");
+    let mut w = VideoWriter::create(&bad, 8, 8, 15).unwrap();
+    w.write(&frame(0, 8, 8)).unwrap();
+    let e = w.write(&frame(0, 9, 8)).unwrap_err().to_string();
+    assert!(e.contains("(frame 1)") && e.contains("9x8"), "{e}");
+    // Dropped unfinished: neither the file nor its temporary is left.
+    drop(w);
+    let left: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, [std::ffi::OsString::from("m.avi")]);
+    std::fs::remove_dir_all(&dir).ok();
+}
