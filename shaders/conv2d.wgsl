@@ -3,9 +3,11 @@
 // Weights are pre-transposed on the host to wt[k][cout_pad] (cout_pad a
 // multiple of 64, zero-filled), so any channel tile is whole vec4 loads.
 // The epilogue adds bias, then a residual, then applies the activation, so a
-// ResNet block is two dispatches. Input and output may be channel slices of
-// larger tensors (in_c_offset/in_c_total, out_c_offset/out_c_total), which
-// is how concatenations are written without copies.
+// ResNet block is two dispatches; has_residual 2 adds the residual after the
+// activation instead (Darknet's shortcut after a leaky convolution). Input,
+// output and residual may be channel slices of larger tensors
+// (in_c_offset/in_c_total, out_c_offset/out_c_total, res_c_offset/
+// res_c_total), which is how concatenations are written without copies.
 
 struct Conv2dParams {
     n: u32, cin: u32, h: u32, w: u32,
@@ -13,7 +15,7 @@ struct Conv2dParams {
     kw: u32, stride_h: u32, stride_w: u32, pad_h: u32,
     pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
-    activation: u32, alpha: f32, _pad0: u32, _pad1: u32,
+    activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Conv2dParams;
@@ -26,6 +28,8 @@ struct Conv2dParams {
 const ACT_NONE: u32 = 0u;
 const ACT_RELU: u32 = 1u;
 const ACT_LEAKY: u32 = 2u;
+const RES_BEFORE_ACT: u32 = 1u;
+const RES_AFTER_ACT: u32 = 2u;
 
 fn weight(k: u32, co: u32) -> f32 {
     let i = k * p.cout_pad + co;
@@ -42,13 +46,17 @@ fn store(pix: u32, co: u32, acc: f32) {
     if (p.has_bias != 0u) {
         v += bias[co];
     }
-    if (p.has_residual != 0u) {
-        v += residual[(img * p.cout + co) * hw + r];
+    let res = (img * p.res_c_total + p.res_c_offset + co) * hw + r;
+    if (p.has_residual == RES_BEFORE_ACT) {
+        v += residual[res];
     }
     if (p.activation == ACT_RELU) {
         v = max(v, 0.0);
     } else if (p.activation == ACT_LEAKY) {
         v = select(v * p.alpha, v, v >= 0.0);
+    }
+    if (p.has_residual == RES_AFTER_ACT) {
+        v += residual[res];
     }
     output[(img * p.out_c_total + p.out_c_offset + co) * hw + r] = v;
 }

@@ -7,7 +7,8 @@ use common::{assert_close, gpu, seed};
 use dtp::ops::activation::{activation, activation_ref};
 use dtp::ops::add::{add, add_ref};
 use dtp::ops::batch_norm::{batch_norm_ref, BatchNorm, GpuBatchNorm};
-use dtp::ops::conv2d::{conv2d_ref, Channels};
+use dtp::ops::concat::slice_channels_ref;
+use dtp::ops::conv2d::{conv2d_ref, Channels, Residual};
 use dtp::ops::linear::{linear_ref, GpuLinear};
 use dtp::ops::matmul::{matmul, matmul_ref, transpose};
 use dtp::ops::pool::{global_avg_pool, global_avg_pool_ref, max_pool2d, max_pool2d_ref};
@@ -140,6 +141,68 @@ fn conv2d_epilogue_residual_and_activations() {
         }
     }
 }
+
+#[test]
+fn conv2d_residual_after_activation_from_a_channel_slice() {
+    // Darknet's shortcut: leaky(conv(x) + b) + r, r read from channels 4..15
+    // of a 17-channel tensor, the result written to channels 1..12 of 13.
+    let gpu = gpu();
+    let s = seed(45);
+    let x = Tensor::random(&[2, 6, 9, 10], s, -1.0, 1.0);
+    let w = Tensor::random(&[11, 6, 3, 3], s + 1, -0.5, 0.5);
+    let b = Tensor::random(&[11], s + 2, -1.0, 1.0);
+    let big = Tensor::random(&[2, 17, 9, 10], s + 3, -1.0, 1.0);
+    let r = slice_channels_ref(&big, 4, 11).unwrap();
+    let conv = GpuConv2d::new(gpu, &w, Some(&b), (1, 1), (1, 1)).unwrap();
+    let (gx, gbig) = (gpu.upload(&x).unwrap(), gpu.upload(&big).unwrap());
+    let act = Activation::LeakyRelu(0.1);
+    let base = conv2d_ref(&x, &w, Some(&b), (1, 1), (1, 1)).unwrap();
+    let expect = add_ref(&activation_ref(&base, act), &r).unwrap();
+    for algo in ALL_ALGOS {
+        let out = gpu.alloc(&[2, 13, 9, 10]).unwrap();
+        let mut pass = gpu.pass();
+        conv.record_into(
+            &mut pass,
+            Channels::all(&gx),
+            Channels::range(&out, 1, 11),
+            Some(Residual::AfterActivation(Channels::range(&gbig, 4, 11))),
+            act,
+            algo,
+        )
+        .unwrap();
+        let got = pass.finish(&[&out]).unwrap().remove(0);
+        let got = slice_channels_ref(&got, 1, 11).unwrap();
+        assert_close(
+            &format!("conv2d {algo:?} + leaky + residual slice"),
+            got.data(),
+            expect.data(),
+            TOL,
+        );
+    }
+    // The residual may not alias the output.
+    let out = gpu.alloc(&[2, 22, 9, 10]).unwrap();
+    let mut pass = gpu.pass();
+    let err = conv
+        .record_into(
+            &mut pass,
+            Channels::all(&gx),
+            Channels::range(&out, 0, 11),
+            Some(Residual::AfterActivation(Channels::range(&out, 11, 11))),
+            act,
+            ConvAlgo::Direct,
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("residual"), "{err}");
+}
+
+const ALL_ALGOS: [ConvAlgo; 6] = [
+    ConvAlgo::Direct,
+    ConvAlgo::RegisterTiled,
+    ConvAlgo::WorkgroupTiled,
+    ConvAlgo::Blocked,
+    ConvAlgo::BlockedDeep,
+    ConvAlgo::BlockedWide,
+];
 
 #[test]
 fn conv2d_reads_and_writes_channel_slices() {

@@ -74,6 +74,7 @@ fn uniform_structs_match_rust() {
         (Shader::Warp, size_of::<warp::WarpParams>()),
         (Shader::Resample, size_of::<resample::ResampleParams>()),
         (Shader::Normalize, size_of::<normalize::NormalizeParams>()),
+        (Shader::Yolo, size_of::<yolo::YoloParams>()),
     ];
     assert_eq!(
         expected.len(),

@@ -21,10 +21,11 @@ pub enum Shader {
     Warp,
     Resample,
     Normalize,
+    Yolo,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 18] = [
+    pub const ALL: [Shader; 19] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -43,6 +44,7 @@ impl Shader {
         Shader::Warp,
         Shader::Resample,
         Shader::Normalize,
+        Shader::Yolo,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -65,6 +67,7 @@ impl Shader {
             Shader::Warp => "warp.wgsl",
             Shader::Resample => "resample.wgsl",
             Shader::Normalize => "normalize.wgsl",
+            Shader::Yolo => "yolo.wgsl",
         }
     }
 
@@ -88,6 +91,7 @@ impl Shader {
             Shader::Warp => include_str!("../../shaders/warp.wgsl"),
             Shader::Resample => include_str!("../../shaders/resample.wgsl"),
             Shader::Normalize => include_str!("../../shaders/normalize.wgsl"),
+            Shader::Yolo => include_str!("../../shaders/yolo.wgsl"),
         }
     }
 }
@@ -148,6 +152,8 @@ pub enum Kernel {
     UpsampleNearest,
     ChannelMean,
     NormalizeFrames,
+    /// Sigmoid offsets, anchor-scaled sizes and probabilities of a YOLO head.
+    YoloDecode,
 }
 
 impl Kernel {
@@ -185,6 +191,7 @@ impl Kernel {
             Kernel::Warp | Kernel::ChannelNorm | Kernel::StageInput => Shader::Warp,
             Kernel::ResizeBilinear | Kernel::UpsampleNearest => Shader::Resample,
             Kernel::ChannelMean | Kernel::NormalizeFrames => Shader::Normalize,
+            Kernel::YoloDecode => Shader::Yolo,
         }
     }
 
@@ -234,6 +241,7 @@ impl Kernel {
             Kernel::UpsampleNearest => "upsample_nearest",
             Kernel::ChannelMean => "channel_mean",
             Kernel::NormalizeFrames => "normalize_frames",
+            Kernel::YoloDecode => "yolo_decode",
         }
     }
 }

@@ -177,8 +177,8 @@ pub struct Conv2dParams {
     pub has_residual: u32,
     pub activation: u32,
     pub alpha: f32,
-    pub _pad0: u32,
-    pub _pad1: u32,
+    pub res_c_offset: u32,
+    pub res_c_total: u32,
 }
 
 /// A channel range of an NCHW device tensor: lets a convolution read part of
@@ -204,6 +204,31 @@ impl<'a> Channels<'a> {
             tensor,
             offset,
             count,
+        }
+    }
+}
+
+/// A tensor (channel range) of the output's shape added in the epilogue.
+#[derive(Clone, Copy, Debug)]
+pub enum Residual<'a> {
+    /// Added before the activation, as in a ResNet block.
+    BeforeActivation(Channels<'a>),
+    /// Added after it: Darknet's `[shortcut]` after a leaky convolution.
+    AfterActivation(Channels<'a>),
+}
+
+impl<'a> Residual<'a> {
+    fn channels(&self) -> Channels<'a> {
+        match *self {
+            Residual::BeforeActivation(c) | Residual::AfterActivation(c) => c,
+        }
+    }
+
+    /// The `has_residual` code of the WGSL epilogue.
+    fn code(&self) -> u32 {
+        match self {
+            Residual::BeforeActivation(_) => 1,
+            Residual::AfterActivation(_) => 2,
         }
     }
 }
@@ -298,7 +323,7 @@ impl GpuConv2d {
             pass,
             Channels::all(x),
             Channels::all(&out),
-            residual,
+            residual.map(|r| Residual::BeforeActivation(Channels::all(r))),
             act,
             algo,
         )?;
@@ -311,7 +336,7 @@ impl GpuConv2d {
         pass: &mut Pass,
         x: Channels,
         out: Channels,
-        residual: Option<&GpuTensor>,
+        residual: Option<Residual>,
         act: Activation,
         algo: ConvAlgo,
     ) -> Result<()> {
@@ -352,15 +377,28 @@ impl GpuConv2d {
                 ),
             ));
         }
-        if let Some(r) = residual {
-            if r.shape != g.output_shape() {
+        let res = residual.map(|r| r.channels());
+        if let Some(r) = res {
+            let rs = dims4("conv2d", &r.tensor.shape)?;
+            if r.count != self.cout
+                || r.offset + r.count > rs[1]
+                || [rs[0], rs[2], rs[3]] != [g.n, g.ho, g.wo]
+            {
                 return Err(Error::op(
                     "conv2d",
                     format!(
-                        "residual shape {:?}, expected {:?}",
-                        r.shape,
+                        "residual channels {}..{} of shape {:?} do not fit a result of shape {:?}",
+                        r.offset,
+                        r.offset + r.count,
+                        rs,
                         g.output_shape()
                     ),
+                ));
+            }
+            if r.tensor.buffer == out.tensor.buffer {
+                return Err(Error::op(
+                    "conv2d",
+                    "the residual must be a different tensor from the output",
                 ));
             }
         }
@@ -385,11 +423,11 @@ impl GpuConv2d {
             out_c_offset: out.offset as u32,
             out_c_total: os[1] as u32,
             has_bias: self.bias.is_some() as u32,
-            has_residual: residual.is_some() as u32,
+            has_residual: residual.map_or(0, |r| r.code()),
             activation,
             alpha,
-            _pad0: 0,
-            _pad1: 0,
+            res_c_offset: res.map_or(0, |r| r.offset as u32),
+            res_c_total: res.map_or(0, |r| r.tensor.shape[1] as u32),
         };
         let pixels = g.n * g.ho * g.wo;
         let groups = match algo {
@@ -423,7 +461,7 @@ impl GpuConv2d {
             )?,
         };
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
-        let residual = residual.unwrap_or(&self.placeholder);
+        let residual = res.map_or(&self.placeholder, |r| r.tensor);
         pass.dispatch(
             algo.kernel(),
             &params,

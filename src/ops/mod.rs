@@ -19,9 +19,10 @@ pub mod pool;
 pub mod resample;
 pub mod shape;
 pub mod warp;
+pub mod yolo;
 
 pub use activation::Activation;
-pub use conv2d::{Channels, ConvAlgo, GpuConv2d};
+pub use conv2d::{Channels, ConvAlgo, GpuConv2d, Residual};
 pub use deconv2d::{DeconvAlgo, GpuDeconv2d};
 
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
