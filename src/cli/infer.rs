@@ -8,7 +8,7 @@ use crate::cli::Global;
 use crate::error::{Error, Result};
 use crate::models::flownet2css::check_input;
 use crate::models::weights::{save, SaveDtype, Weights};
-use crate::models::{FlowNet2Css, GpuFlowNet2Css, GpuResNet18, ResNet18};
+use crate::models::{FlowNet2Css, GpuFlowNet2Css, GpuResNet18, GpuYoloV3, ResNet18, YoloV3};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Model {
@@ -16,6 +16,10 @@ pub enum Model {
     /// FlowNet2-CSS: `[N, 3, 2, H, W]` RGB 0..255 -> `[N, 2, H, W]` flow.
     #[value(name = "flownet2css")]
     Flownet2css,
+    /// YOLOv3: `[N, 3, H, W]` RGB 0..1 (H, W multiples of 32) -> raw heads
+    /// `head0` (stride 32), `head1` (16), `head2` (8).
+    #[value(name = "yolov3")]
+    Yolov3,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -34,9 +38,13 @@ pub struct Args {
     /// Safetensors file holding the tensor `input`.
     #[arg(long)]
     pub input: PathBuf,
-    /// Safetensors file to write with the tensor `output` (f32).
+    /// Safetensors file to write with the tensor `output` (f32; YOLOv3:
+    /// `head0`, `head1`, `head2`).
     #[arg(long)]
     pub output: PathBuf,
+    /// Darknet cfg of a YOLO network; the embedded yolov3.cfg without it.
+    #[arg(long)]
+    pub cfg: Option<PathBuf>,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: Backend,
@@ -65,6 +73,9 @@ pub fn read_input(path: &std::path::Path) -> Result<crate::Tensor> {
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
     let x = read_input(&args.input)?;
+    if args.model == Model::Yolov3 {
+        return yolov3(&args, x, global);
+    }
     let y = match args.model {
         Model::Resnet18 => {
             let model = ResNet18::load(&args.weights)?;
@@ -98,8 +109,35 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 }
             }
         }
+        Model::Yolov3 => unreachable!("handled above"),
     };
     save(&args.output, &[("output".to_string(), &y)], SaveDtype::F32)?;
     eprintln!("wrote output {:?} to {}", y.shape(), args.output.display());
+    Ok(())
+}
+
+fn yolov3(args: &Args, x: crate::Tensor, global: &Global) -> Result<()> {
+    let cfg = crate::cli::convert::load_cfg(args.cfg.as_ref())?;
+    crate::models::yolov3::check_input(&cfg, x.shape(), Some(&x))
+        .map_err(|e| Error::tensor(&args.input, "input", e.to_string()))?;
+    let model = YoloV3::load(cfg, &args.weights)?;
+    let heads = match args.backend {
+        Backend::Cpu => model.forward_cpu(&x)?,
+        Backend::Gpu => {
+            let gpu = global.gpu()?;
+            GpuYoloV3::new(&gpu, &model)?.forward(&gpu, &x)?
+        }
+    };
+    let named: Vec<(String, &crate::Tensor)> = heads
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (format!("head{i}"), t))
+        .collect();
+    save(&args.output, &named, SaveDtype::F32)?;
+    let shapes: Vec<String> = named
+        .iter()
+        .map(|(n, t)| format!("{n} {:?}", t.shape()))
+        .collect();
+    eprintln!("wrote {} to {}", shapes.join(", "), args.output.display());
     Ok(())
 }

@@ -28,6 +28,8 @@ pub enum Command {
     Adapters,
     /// Run one model on a safetensors input tensor and write the output tensor.
     Infer(infer::Args),
+    /// Convert weights from another framework's format to safetensors.
+    Convert(convert::Args),
     /// Measure latency and throughput on the chosen adapter.
     Bench(bench::Args),
     /// Forecast every tracked pedestrian of a video (DTP, CV, CA) as CSV.
@@ -55,6 +57,7 @@ pub enum Command {
 pub mod annotate;
 pub mod baselines;
 pub mod bench;
+pub mod convert;
 pub mod dataset;
 pub mod demo;
 pub mod detect;
@@ -93,6 +96,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer(args) => infer::run(args, &global),
         Command::Bench(args) => bench::run(args, &global),
+        Command::Convert(args) => convert::run(args, &global),
         Command::Forecast(args) => forecast::run_cli(args, &global),
         Command::Demo(args) => demo::run_cli(args, &global),
         Command::Eval(args) => eval::run(args, &global),

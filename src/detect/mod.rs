@@ -5,11 +5,13 @@
 
 pub mod file;
 pub mod hog;
+pub mod yolo;
 
 use std::path::{Path, PathBuf};
 
 pub use file::FileDetector;
 pub use hog::{HogDetector, HogParams};
+pub use yolo::{YoloParams, YoloV3Detector};
 
 use crate::error::{Error, Result};
 use crate::ops::Backend;
@@ -74,12 +76,22 @@ impl std::fmt::Display for DetectorSpec {
 
 /// The YOLOv3 detector on `backend` with weights from `weights`
 /// (safetensors). The single place YOLOv3 is plugged into `dtp annotate`.
+/// The network input is 416 x 416 (letterboxed).
 pub fn yolov3_detector<'g>(weights: &Path, backend: Backend<'g>) -> Result<Box<dyn Detector + 'g>> {
-    let _ = backend;
-    Err(Error::Invalid(format!(
-        "--detector yolov3:{}: YOLOv3 is not available in this build; use `builtin` or `file:det.txt`",
-        weights.display()
-    )))
+    match backend {
+        Backend::Gpu(gpu) => Ok(Box::new(YoloV3Detector::new(gpu, weights, 416)?)),
+        Backend::Cpu => Err(Error::Invalid(format!(
+            "--detector yolov3:{}: YOLOv3 runs on the GPU backend only (its CPU reference \
+             takes minutes per frame)",
+            weights.display()
+        ))),
+    }
+}
+
+impl Detector for YoloV3Detector<'_> {
+    fn detect(&mut self, frame: &image::RgbImage) -> Result<Vec<Detection>> {
+        YoloV3Detector::detect(self, frame)
+    }
 }
 
 /// One detected box: top-left corner and size in pixels, and the detector's

@@ -401,10 +401,12 @@ impl GpuYoloV3 {
             let src = |slots: &[Option<Slot>], j: Option<usize>| -> Slot {
                 match j {
                     None => input_slot.clone(),
-                    Some(j) => slots[j].clone().expect("inputs run first"),
+                    Some(j) => slots[j].clone().unwrap_or_else(|| panic!("layer {i} input {j}")),
                 }
             };
-            let prev = src(&slots, i.checked_sub(1));
+            // Shortcuts and routes read nothing here (a fused convolution's own
+            // output has no slot), so only the others look up their input.
+            let prev = |slots: &[Option<Slot>]| src(slots, i.checked_sub(1));
             match &l.kind {
                 LayerKind::Conv { .. } => {
                     let conv = self.convs[i].as_ref().expect("built in new");
@@ -428,7 +430,7 @@ impl GpuYoloV3 {
                     let ch = |s: &Slot| Channels::range(&tensors[s.tensor], s.offset, s.count);
                     conv.record_into(
                         pass,
-                        ch(&prev),
+                        ch(&prev(&slots)),
                         ch(&out),
                         residual.as_ref().map(|r| Residual::AfterActivation(ch(r))),
                         act,
@@ -445,7 +447,7 @@ impl GpuYoloV3 {
                     if slots[i].is_none() {
                         slots[i] = Some(alloc_slot(&mut tensors, i)?);
                     }
-                    let out = slots[i].clone().expect("set above");
+                    let (prev, out) = (prev(&slots), slots[i].clone().expect("set above"));
                     let [_, oh, ow] = shapes[i];
                     pass.set_label(&format!("upsample {i} to {oh}x{ow}"));
                     resize_into(
@@ -457,6 +459,7 @@ impl GpuYoloV3 {
                     )?;
                 }
                 LayerKind::Yolo(_) => {
+                    let prev = prev(&slots);
                     let t = &tensors[prev.tensor];
                     if prev.offset != 0 || prev.count != t.shape[1] {
                         return Err(unsupported(i, "a head must be a whole tensor"));
