@@ -154,15 +154,35 @@ fn corrupt_cfg_names_the_line() {
         ("[upsample]", "[maxpool]", 66, "[maxpool] is not supported"),
         ("layers = -3", "layers = -30", 56, "not an earlier layer"),
         ("stride=2\npad=1", "stride=2\npad=1\ngroups=2", 20, "groups"),
-        ("activation=leaky\n\n[shortcut]", "activation=mish\n\n[shortcut]", 36, "mish"),
-        ("classes=4\nnum=3\n\n[route]", "classes=5\nnum=3\n\n[route]", 49, "input channels"),
-        ("[route]\nlayers = -1, 0", "[route]\nlayers = -1, 0\noops", 71, "neither"),
+        (
+            "activation=leaky\n\n[shortcut]",
+            "activation=mish\n\n[shortcut]",
+            36,
+            "mish",
+        ),
+        (
+            "classes=4\nnum=3\n\n[route]",
+            "classes=5\nnum=3\n\n[route]",
+            49,
+            "input channels",
+        ),
+        (
+            "[route]\nlayers = -1, 0",
+            "[route]\nlayers = -1, 0\noops",
+            71,
+            "neither",
+        ),
     ];
     for (from, to, line, what) in cases {
         assert!(TINY_CFG.contains(from), "{from}");
         let text = TINY_CFG.replacen(from, to, 1);
-        let err = Cfg::parse(Path::new("bad.cfg"), &text).unwrap_err().to_string();
-        assert!(err.starts_with(&format!("bad.cfg:{line}:")) && err.contains(what), "{to}: {err}");
+        let err = Cfg::parse(Path::new("bad.cfg"), &text)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with(&format!("bad.cfg:{line}:")) && err.contains(what),
+            "{to}: {err}"
+        );
     }
     // A route of differently sized maps is found when the sizes are known.
     let text = TINY_CFG.replacen("layers = -1, 0", "layers = -1, 1", 1);
@@ -171,7 +191,10 @@ fn corrupt_cfg_names_the_line() {
         .shapes(32, 32)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("bad.cfg:69:") && err.contains("differently sized"), "{err}");
+    assert!(
+        err.contains("bad.cfg:69:") && err.contains("differently sized"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -196,7 +219,10 @@ fn weights_of_the_wrong_length_say_how_many_floats() {
         );
     }
     // The right length reads; an old (v0.1, int32 `seen`) header is 16 bytes.
-    let mut bytes: Vec<u8> = [0i32, 1, 0, 7].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let mut bytes: Vec<u8> = [0i32, 1, 0, 7]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
     bytes.extend((0..n).flat_map(|i| ((i % 7) as f32 * 0.1 + 0.5).to_le_bytes()));
     std::fs::write(&path, &bytes).unwrap();
     let convs = read_weights(&path, &cfg).unwrap();
@@ -226,7 +252,10 @@ fn safetensors_missing_unused_and_misshapen_tensors_are_named() {
     with_extra.push(("module_list.99.conv_99.weight".into(), &extra));
     dtp::models::weights::save(&path, &with_extra, dtp::models::weights::SaveDtype::F32).unwrap();
     let err = YoloV3::load(tiny(), &path).unwrap_err().to_string();
-    assert!(err.contains("not used") && err.contains("module_list.99"), "{err}");
+    assert!(
+        err.contains("not used") && err.contains("module_list.99"),
+        "{err}"
+    );
     let without: Vec<_> = named
         .iter()
         .filter(|(n, _)| n != "module_list.11.conv_11.bias")
@@ -234,7 +263,10 @@ fn safetensors_missing_unused_and_misshapen_tensors_are_named() {
         .collect();
     dtp::models::weights::save(&path, &without, dtp::models::weights::SaveDtype::F32).unwrap();
     let err = YoloV3::load(tiny(), &path).unwrap_err().to_string();
-    assert!(err.contains("module_list.11.conv_11.bias") && err.contains("missing"), "{err}");
+    assert!(
+        err.contains("module_list.11.conv_11.bias") && err.contains("missing"),
+        "{err}"
+    );
     let wrong = Tensor::zeros(&[17]);
     let misshapen: Vec<_> = named
         .iter()
@@ -259,14 +291,22 @@ fn yolo_decode_matches_reference() {
         anchors: vec![(10.0, 13.0), (62.0, 45.0), (373.0, 326.0)],
         classes: 4,
     };
-    for (i, (n, h, w, net_h, net_w)) in [(2, 5, 7, 80, 112), (1, 1, 1, 32, 32)].into_iter().enumerate() {
+    for (i, (n, h, w, net_h, net_w)) in [(2, 5, 7, 80, 112), (1, 1, 1, 32, 32)]
+        .into_iter()
+        .enumerate()
+    {
         let x = Tensor::random(&[n, head.channels(), h, w], seed(700 + i as u64), -4.0, 4.0);
         let expect = yolo_decode_ref(&x, &head, net_h, net_w).unwrap();
         let gx = gpu.upload(&x).unwrap();
         let mut pass = gpu.pass();
         let y = yolo_decode(&mut pass, &gx, &head, net_h, net_w).unwrap();
         let got = pass.finish(&[&y]).unwrap().remove(0);
-        assert_close(&format!("yolo_decode {:?}", x.shape()), got.data(), expect.data(), 1e-4);
+        assert_close(
+            &format!("yolo_decode {:?}", x.shape()),
+            got.data(),
+            expect.data(),
+            1e-4,
+        );
     }
     let bad = gpu.upload(&Tensor::zeros(&[1, 26, 2, 2])).unwrap();
     let err = yolo_decode(&mut gpu.pass(), &bad, &head, 64, 64).unwrap_err();
@@ -297,7 +337,10 @@ fn nearest_x2_upsampling_into_a_route_slice() {
     let got = pass.finish(&[&out]).unwrap().remove(0);
     let slice = dtp::ops::concat::slice_channels_ref(&got, 1, 5).unwrap();
     assert_close("upsample x2 slice", slice.data(), expect.data(), 1e-6);
-    assert!(got.data()[..84].iter().all(|v| v.is_nan()), "wrote channel 0");
+    assert!(
+        got.data()[..84].iter().all(|v| v.is_nan()),
+        "wrote channel 0"
+    );
 }
 
 fn gpu_vs_cpu(cfg: Cfg, shape: [usize; 4], salt: u64) {
@@ -306,7 +349,10 @@ fn gpu_vs_cpu(cfg: Cfg, shape: [usize; 4], salt: u64) {
     let model = YoloV3::random(cfg, s);
     let x = Tensor::random(&shape, s + 1, 0.0, 1.0);
     let expect = model.forward_cpu(&x).unwrap();
-    let got = GpuYoloV3::new(gpu, &model).unwrap().forward(gpu, &x).unwrap();
+    let got = GpuYoloV3::new(gpu, &model)
+        .unwrap()
+        .forward(gpu, &x)
+        .unwrap();
     assert_eq!(got.len(), expect.len());
     for (i, (g, e)) in got.iter().zip(&expect).enumerate() {
         assert_eq!(g.shape(), e.shape());
@@ -327,10 +373,14 @@ fn yolov3_on_the_device_matches_the_reference() {
 #[test]
 fn input_must_be_multiples_of_32() {
     let model = YoloV3::random(tiny(), 1);
-    let err = model.forward_cpu(&Tensor::zeros(&[1, 3, 40, 64])).unwrap_err();
+    let err = model
+        .forward_cpu(&Tensor::zeros(&[1, 3, 40, 64]))
+        .unwrap_err();
     assert!(err.to_string().contains("multiples of 32"), "{err}");
     let g = GpuYoloV3::new(gpu(), &model).unwrap();
-    let err = g.forward(gpu(), &Tensor::zeros(&[1, 4, 32, 32])).unwrap_err();
+    let err = g
+        .forward(gpu(), &Tensor::zeros(&[1, 4, 32, 32]))
+        .unwrap_err();
     assert!(err.to_string().contains("[N, 3, H, W]"), "{err}");
 }
 
@@ -360,7 +410,10 @@ fn decode_of_a_known_cell_and_anchor() {
     assert_eq!(c.len(), 1);
     let (b, score) = c[0];
     assert!((score - 0.72).abs() < 1e-5);
-    assert!(b.iter().zip([48.0, 24.0, 20.0, 20.0]).all(|(a, e)| (a - e).abs() < 1e-4));
+    assert!(b
+        .iter()
+        .zip([48.0, 24.0, 20.0, 20.0])
+        .all(|(a, e)| (a - e).abs() < 1e-4));
     // At threshold 0.75 the 0.72 box goes; objectness alone does not count.
     assert!(candidates(&d, &head, 0, 0, 0.75).unwrap().is_empty());
     // Through a letterbox of a 128 x 64 frame into 64 x 64 (scale 0.5, 16 px bars).
@@ -371,7 +424,10 @@ fn decode_of_a_known_cell_and_anchor() {
     let want = [76.0, 28.0, 40.0, 40.0]; // (48 - 10) * 2, (24 - 10 - 16) * 2 clipped at 0
     let got = dets[0];
     assert!((got.x - want[0]).abs() < 1e-3 && got.y == 0.0, "{got:?}");
-    assert!((got.w - want[2]).abs() < 1e-3 && (got.h - 36.0).abs() < 1e-3, "{got:?}");
+    assert!(
+        (got.w - want[2]).abs() < 1e-3 && (got.h - 36.0).abs() < 1e-3,
+        "{got:?}"
+    );
 }
 
 fn det(x: f32, y: f32, w: f32, h: f32, score: f32) -> Detection {
@@ -400,7 +456,12 @@ fn nms_suppresses_overlaps_above_045_and_keeps_the_rest() {
 
 #[test]
 fn letterbox_maps_boxes_both_ways() {
-    for (fw, fh, net) in [(1280, 720, 416), (720, 1280, 608), (640, 640, 416), (1241, 376, 416)] {
+    for (fw, fh, net) in [
+        (1280, 720, 416),
+        (720, 1280, 608),
+        (640, 640, 416),
+        (1241, 376, 416),
+    ] {
         let lb = Letterbox::new(fw, fh, net).unwrap();
         assert!(lb.new_w == net || lb.new_h == net);
         assert!(lb.dx * 2 + lb.new_w <= net && lb.dy * 2 + lb.new_h <= net);
@@ -408,7 +469,10 @@ fn letterbox_maps_boxes_both_ways() {
             let n = lb.to_net(b);
             let back = lb.to_frame(n[0], n[1], n[2], n[3]);
             for (x, y) in back.iter().zip(b) {
-                assert!((x - y).abs() < 1e-3 * fw.max(fh) as f32, "{fw}x{fh}: {back:?} vs {b:?}");
+                assert!(
+                    (x - y).abs() < 1e-3 * fw.max(fh) as f32,
+                    "{fw}x{fh}: {back:?} vs {b:?}"
+                );
             }
         }
     }

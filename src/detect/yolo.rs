@@ -201,10 +201,7 @@ pub fn candidates(
         for i in 0..hw {
             let score = obj[i] * prob[i];
             if obj[i] > threshold && score > threshold {
-                out.push((
-                    [plane(0)[i], plane(1)[i], plane(2)[i], plane(3)[i]],
-                    score,
-                ));
+                out.push(([plane(0)[i], plane(1)[i], plane(2)[i], plane(3)[i]], score));
             }
         }
     }
@@ -286,7 +283,12 @@ impl<'g> YoloV3Detector<'g> {
                 "YOLOv3 input size {s} must be a positive multiple of 32 (416 or 608)"
             )));
         }
-        let heads: Vec<YoloHead> = model.cfg.heads().into_iter().map(|(_, h)| h.clone()).collect();
+        let heads: Vec<YoloHead> = model
+            .cfg
+            .heads()
+            .into_iter()
+            .map(|(_, h)| h.clone())
+            .collect();
         if let Some(h) = heads.iter().find(|h| params.class >= h.classes) {
             return Err(Error::Invalid(format!(
                 "class {} is not one of the {} classes of the network",

@@ -105,7 +105,11 @@ fn sections(path: &Path, text: &str) -> Result<Vec<Section>> {
         }
         if let Some(rest) = s.strip_prefix('[') {
             let name = rest.strip_suffix(']').ok_or_else(|| {
-                Error::line(path, line, format!("`{raw}`: a section header needs a closing `]`"))
+                Error::line(
+                    path,
+                    line,
+                    format!("`{raw}`: a section header needs a closing `]`"),
+                )
             })?;
             out.push(Section {
                 name: name.to_string(),
@@ -115,10 +119,18 @@ fn sections(path: &Path, text: &str) -> Result<Vec<Section>> {
             continue;
         }
         let (k, v) = s.split_once('=').ok_or_else(|| {
-            Error::line(path, line, format!("`{raw}` is neither `[section]` nor `key=value`"))
+            Error::line(
+                path,
+                line,
+                format!("`{raw}` is neither `[section]` nor `key=value`"),
+            )
         })?;
         let sec = out.last_mut().ok_or_else(|| {
-            Error::line(path, line, format!("`{raw}` comes before the first section"))
+            Error::line(
+                path,
+                line,
+                format!("`{raw}` comes before the first section"),
+            )
         })?;
         sec.options.push((k.to_string(), v.to_string(), line));
     }
@@ -212,9 +224,8 @@ impl Cfg {
             let int = |key: &str, default: Option<i64>| -> Result<i64> {
                 match sec.get(key) {
                     Some((v, l)) => parse_num(path, key, v, l),
-                    None => default.ok_or_else(|| {
-                        err(sec.line, format!("[{}] needs `{key}=`", sec.name))
-                    }),
+                    None => default
+                        .ok_or_else(|| err(sec.line, format!("[{}] needs `{key}=`", sec.name))),
                 }
             };
             // A layer reference: negative is relative to this layer.
@@ -223,7 +234,9 @@ impl Cfg {
                 if abs < 0 || abs >= index as i64 {
                     return Err(err(
                         line,
-                        format!("layer {v} (absolute {abs}) is not an earlier layer of layer {index}"),
+                        format!(
+                            "layer {v} (absolute {abs}) is not an earlier layer of layer {index}"
+                        ),
                     ));
                 }
                 let target = &layers[abs as usize];
@@ -260,7 +273,9 @@ impl Cfg {
                             let l = sec.get("activation").map_or(sec.line, |(_, l)| l);
                             return Err(err(
                                 l,
-                                format!("activation `{other}` is not supported (leaky, linear, relu)"),
+                                format!(
+                                    "activation `{other}` is not supported (leaky, linear, relu)"
+                                ),
                             ));
                         }
                     };
@@ -537,7 +552,10 @@ pub fn read_weights(path: &Path, cfg: &Cfg) -> Result<Vec<(usize, ConvWeights)>>
     let header = header_len(&bytes).ok_or_else(|| {
         Error::file(
             path,
-            format!("{} bytes: too short for a Darknet weights header", bytes.len()),
+            format!(
+                "{} bytes: too short for a Darknet weights header",
+                bytes.len()
+            ),
         )
     })?;
     let expected = cfg.weight_floats();

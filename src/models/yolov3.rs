@@ -174,8 +174,13 @@ impl YoloV3 {
                 LayerKind::Conv { .. } => {
                     let c = self.convs[i].as_ref().expect("every conv has weights");
                     let (stride, pad, act) = conv_spec(&l.kind);
-                    let mut y =
-                        conv2d_ref(prev, &c.weight, c.bias.as_ref(), (stride, stride), (pad, pad))?;
+                    let mut y = conv2d_ref(
+                        prev,
+                        &c.weight,
+                        c.bias.as_ref(),
+                        (stride, stride),
+                        (pad, pad),
+                    )?;
                     if let Some(bn) = &c.bn {
                         y = batch_norm_ref(&y, bn)?;
                     }
@@ -188,7 +193,13 @@ impl YoloV3 {
                 }
                 LayerKind::Upsample { stride } => {
                     let [_, _, h, w] = <[usize; 4]>::try_from(prev.shape()).expect("4-D");
-                    resize_ref(prev, h * stride, w * stride, Filter::Nearest, FlowScale::NONE)?
+                    resize_ref(
+                        prev,
+                        h * stride,
+                        w * stride,
+                        Filter::Nearest,
+                        FlowScale::NONE,
+                    )?
                 }
                 LayerKind::Yolo(_) => {
                     heads.push(prev.clone());
@@ -212,12 +223,10 @@ pub fn check_input(cfg: &Cfg, shape: &[usize], data: Option<&Tensor>) -> Result<
                 && *w > 0
                 && h % STRIDE == 0
                 && w % STRIDE == 0 => {}
-        _ => {
-            return Err(Error::Invalid(format!(
-                "YOLOv3 input must be [N, {}, H, W] with H and W multiples of {STRIDE}, got {shape:?}",
-                cfg.channels
-            )))
-        }
+        _ => return Err(Error::Invalid(format!(
+            "YOLOv3 input must be [N, {}, H, W] with H and W multiples of {STRIDE}, got {shape:?}",
+            cfg.channels
+        ))),
     }
     if let Some(t) = data {
         if let Some(i) = t.first_non_finite() {
@@ -401,7 +410,9 @@ impl GpuYoloV3 {
             let src = |slots: &[Option<Slot>], j: Option<usize>| -> Slot {
                 match j {
                     None => input_slot.clone(),
-                    Some(j) => slots[j].clone().unwrap_or_else(|| panic!("layer {i} input {j}")),
+                    Some(j) => slots[j]
+                        .clone()
+                        .unwrap_or_else(|| panic!("layer {i} input {j}")),
                 }
             };
             // Shortcuts and routes read nothing here (a fused convolution's own

@@ -57,7 +57,12 @@ fn sigmoid(t: f64) -> f64 {
 }
 
 /// CPU reference (f64 arithmetic).
-pub fn yolo_decode_ref(head: &Tensor, spec: &YoloHead, net_h: usize, net_w: usize) -> Result<Tensor> {
+pub fn yolo_decode_ref(
+    head: &Tensor,
+    spec: &YoloHead,
+    net_h: usize,
+    net_w: usize,
+) -> Result<Tensor> {
     let [n, c, h, w] = spec.geometry(head.shape(), net_h, net_w)?;
     let per = 5 + spec.classes;
     let (sx, sy) = (net_w as f64 / w as f64, net_h as f64 / h as f64);
