@@ -278,7 +278,7 @@ impl<'g> YoloV3Detector<'g> {
 
     pub fn from_model(gpu: &'g Gpu, model: &YoloV3, params: YoloParams) -> Result<Self> {
         let s = params.input_size;
-        if s == 0 || s % crate::models::yolov3::STRIDE != 0 {
+        if s == 0 || !s.is_multiple_of(crate::models::yolov3::STRIDE) {
             return Err(Error::Invalid(format!(
                 "YOLOv3 input size {s} must be a positive multiple of 32 (416 or 608)"
             )));

@@ -344,7 +344,7 @@ impl Cfg {
                     };
                     let anchors = list("anchors")?;
                     let aline = sec.get("anchors").map_or(sec.line, |a| a.1);
-                    if anchors.is_empty() || anchors.len() % 2 != 0 {
+                    if anchors.is_empty() || !anchors.len().is_multiple_of(2) {
                         return Err(err(
                             aline,
                             "`anchors=` needs width,height pairs".to_string(),

@@ -221,8 +221,8 @@ pub fn check_input(cfg: &Cfg, shape: &[usize], data: Option<&Tensor>) -> Result<
                 && *c == cfg.channels
                 && *h > 0
                 && *w > 0
-                && h % STRIDE == 0
-                && w % STRIDE == 0 => {}
+                && h.is_multiple_of(STRIDE)
+                && w.is_multiple_of(STRIDE) => {}
         _ => return Err(Error::Invalid(format!(
             "YOLOv3 input must be [N, {}, H, W] with H and W multiples of {STRIDE}, got {shape:?}",
             cfg.channels
