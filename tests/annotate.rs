@@ -432,7 +432,7 @@ fn a_malformed_det_line_names_file_and_line() {
         "{err}"
     );
     assert!(!dir.join("t.txt").exists());
-    // A detector this build lacks is a clear error too.
+    // YOLOv3 weights that are not there are named.
     let out = dtp(&[
         "annotate",
         "--video",
@@ -444,7 +444,7 @@ fn a_malformed_det_line_names_file_and_line() {
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("not available"),
+        !out.status.success() && err.contains("w.safetensors"),
         "{err}"
     );
     std::fs::remove_dir_all(&dir).ok();

@@ -517,3 +517,56 @@ fn letterbox_pads_with_grey_and_keeps_corners() {
         assert!((at(0, 3, c) - want).abs() < 1e-5, "column {c}");
     }
 }
+
+/// The detector's device path (letterbox, network, decoding, NMS) gives the
+/// boxes of the same steps on the CPU references. The heads' objectness and
+/// person biases are raised so that many boxes pass and NMS has work.
+#[test]
+fn detector_matches_the_cpu_pipeline() {
+    use dtp::detect::YoloV3Detector;
+    let s = seed(740);
+    let mut model = YoloV3::random(tiny(), s);
+    for (i, _) in model.cfg.heads() {
+        let b = model.convs[i - 1].as_mut().unwrap().bias.as_mut().unwrap();
+        for a in 0..2 {
+            b.data_mut()[a * 9 + 4] = 3.0;
+            b.data_mut()[a * 9 + 5] = 3.0;
+        }
+    }
+    let params = YoloParams {
+        input_size: 64,
+        ..YoloParams::default()
+    };
+    let px = Tensor::random(&[100 * 60 * 3], s + 1, 0.0, 255.0);
+    let frame =
+        image::RgbImage::from_raw(100, 60, px.data().iter().map(|v| *v as u8).collect()).unwrap();
+    let mut det = YoloV3Detector::from_model(gpu(), &model, params.clone()).unwrap();
+    let got = det.detect(&frame).unwrap();
+    let lb = Letterbox::new(100, 60, 64).unwrap();
+    let raw = model.forward_cpu(&lb.apply(&frame).unwrap()).unwrap();
+    let heads: Vec<YoloHead> = model
+        .cfg
+        .heads()
+        .iter()
+        .map(|(_, h)| (*h).clone())
+        .collect();
+    let decoded: Vec<Tensor> = raw
+        .iter()
+        .zip(&heads)
+        .map(|(r, h)| yolo_decode_ref(r, h, 64, 64).unwrap())
+        .collect();
+    let want = postprocess(&decoded, &heads, &lb, &params).unwrap();
+    assert!(want.len() > 1, "only {} boxes", want.len());
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        let close = [
+            g.x - w.x,
+            g.y - w.y,
+            g.w - w.w,
+            g.h - w.h,
+            100.0 * (g.score - w.score),
+        ];
+        assert!(close.iter().all(|d| d.abs() < 1e-3), "{g:?} vs {w:?}");
+        assert!(g.x >= 0.0 && g.y >= 0.0 && g.x + g.w <= 100.0 && g.y + g.h <= 60.0);
+    }
+}

@@ -223,10 +223,12 @@ pub fn check_input(cfg: &Cfg, shape: &[usize], data: Option<&Tensor>) -> Result<
                 && *w > 0
                 && h.is_multiple_of(STRIDE)
                 && w.is_multiple_of(STRIDE) => {}
-        _ => return Err(Error::Invalid(format!(
+        _ => {
+            return Err(Error::Invalid(format!(
             "YOLOv3 input must be [N, {}, H, W] with H and W multiples of {STRIDE}, got {shape:?}",
             cfg.channels
-        ))),
+        )))
+        }
     }
     if let Some(t) = data {
         if let Some(i) = t.first_non_finite() {
