@@ -9,6 +9,6 @@ cd "$(dirname "$0")/.."
 dtp=${1:-target/release/dtp}
 size=${2:-416}
 echo "== dtp, ${size}x${size} from 1280x720"
-"$dtp" bench annotate --input-size "$size" --iters 3 --frames 4 --json
+"$dtp" bench annotate --input-size "$size" --frames 2 --json
 echo "== PyTorch CPU, ${size}x${size}"
 python3 tools/yolov3_reference.py --bench "$size" --threads 2 --iters 3

@@ -47,10 +47,14 @@ pub struct AnnotateArgs {
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
     /// Frames detected and tracked (a sequence, after one warm-up frame).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 2)]
     pub frames: usize,
-    #[command(flatten)]
-    pub common: Common,
+    /// Also time every layer of the network on its own (one submission each).
+    #[arg(long)]
+    pub profile: bool,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -329,7 +333,7 @@ fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
             Ok(())
         })?;
         if args.profile {
-            print_profile(&model, gpu, &x, flop)?;
+            print_profile(model.forward_profiled(gpu, &x)?.1, x.shape(), flop);
         }
         rows.push(FlowRow {
             size: size.to_string(),
@@ -387,13 +391,7 @@ fn flownet2css(args: FlowArgs, gpu: &Gpu) -> Result<()> {
 }
 
 /// Per-layer wall times of one run, slowest first, to stderr.
-fn print_profile(
-    model: &crate::models::GpuFlowNet2Css,
-    gpu: &Gpu,
-    x: &Tensor,
-    flop: f64,
-) -> Result<()> {
-    let (_, times) = model.forward_profiled(gpu, x)?;
+fn print_profile(times: Vec<crate::engine::StepTime>, shape: &[usize], flop: f64) {
     let mut by_label: Vec<(String, f64, usize)> = Vec::new();
     for t in times {
         match by_label.iter_mut().find(|(l, _, _)| *l == t.label) {
@@ -407,8 +405,7 @@ fn print_profile(
     let total: f64 = by_label.iter().map(|e| e.1).sum();
     by_label.sort_by(|a, b| b.1.total_cmp(&a.1));
     eprintln!(
-        "profile of {:?} ({total:.3} s dispatch by dispatch, {:.2} GFLOP/s):",
-        x.shape(),
+        "profile of {shape:?} ({total:.3} s dispatch by dispatch, {:.2} GFLOP/s):",
         flop / total / 1e9
     );
     for (label, s, n) in by_label {
@@ -417,7 +414,6 @@ fn print_profile(
             100.0 * s / total
         );
     }
-    Ok(())
 }
 
 pub fn print_attainable(att: &Attainable) {
@@ -466,11 +462,10 @@ struct AnnotateReport {
     input_size: u32,
     /// 2 FLOPs per multiply-add of the convolutions (Darknet's count).
     gflop_per_frame: f64,
-    /// The network alone (upload, all layers, raw heads read back), median.
-    network_s: f64,
-    network_gflops: f64,
     /// Letterbox, network, decoding, thresholds and NMS, per frame (median).
     detect_s: f64,
+    /// The network's FLOPs over all of detection's time.
+    detect_gflops: f64,
     /// DeepSORT (motion and IoU) per frame (median).
     track_s: f64,
     detections_per_frame: f64,
@@ -498,13 +493,8 @@ fn annotate(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
     };
     let mut det = YoloV3Detector::new(gpu, &weights, args.input_size)?;
     let flop = 2.0 * det.macs()? as f64;
-    let s = args.input_size as usize;
-    // The network alone, for its arithmetic rate.
-    let model = GpuYoloV3::new(gpu, &YoloV3::load(Cfg::yolov3(), &weights)?)?;
-    let x = Tensor::random(&[1, 3, s, s], 5, 0.0, 1.0);
-    let network_s = median_time(args.common.iters, || model.forward(gpu, &x).map(|_| ()))?;
-    drop(model);
-    // A sequence of frames: detection then tracking, timed separately.
+    // A sequence of frames: detection then tracking, timed separately; one
+    // more frame first compiles the pipelines.
     let frames: Vec<image::RgbImage> = (0..args.frames.max(1) + 1)
         .map(|i| {
             let t = Tensor::random(&[args.size.h * args.size.w * 3], 100 + i as u64, 0.0, 255.0);
@@ -537,25 +527,30 @@ fn annotate(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         v[v.len() / 2]
     };
     let (detect_s, track_s) = (median(detect_t.clone()), median(track_t.clone()));
+    if args.profile {
+        let s = args.input_size as usize;
+        let model = GpuYoloV3::new(gpu, &YoloV3::load(Cfg::yolov3(), &weights)?)?;
+        let x = Tensor::random(&[1, 3, s, s], 5, 0.0, 1.0);
+        print_profile(model.forward_profiled(gpu, &x)?.1, x.shape(), flop);
+    }
     let report = AnnotateReport {
         adapter: gpu.adapter_name(),
         frame: format!("{}x{}", args.size.w, args.size.h),
         input_size: args.input_size,
         gflop_per_frame: flop / 1e9,
-        network_s,
-        network_gflops: flop / network_s / 1e9,
         detect_s,
+        detect_gflops: flop / detect_s / 1e9,
         track_s,
         detections_per_frame: count as f64 / detect_t.len() as f64,
         fps: 1.0 / (detect_s + track_s),
+        // Every YOLOv3 convolution has 32 or more output channels.
         conv_kernels: format!(
-            "{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32",
+            "{:?} on rows of 32+ pixels, {:?} on narrower ones",
             ConvAlgo::for_layer(gpu, 64, 64),
             ConvAlgo::for_layer(gpu, 64, 8),
-            ConvAlgo::for_layer(gpu, 2, 64)
         ),
     };
-    if args.common.json {
+    if args.json {
         println!(
             "{}",
             serde_json::to_string_pretty(&report).expect("serialisable")
@@ -568,14 +563,13 @@ fn annotate(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         report.input_size, report.frame, report.gflop_per_frame, report.conv_kernels
     );
     println!(
-        "{:>12} {:>10} {:>10} {:>10} {:>12} {:>8}",
-        "network_s", "GFLOP/s", "detect_s", "track_s", "dets/frame", "fps"
+        "{:>10} {:>10} {:>10} {:>12} {:>8}",
+        "detect_s", "GFLOP/s", "track_s", "dets/frame", "fps"
     );
     println!(
-        "{:>12.3} {:>10.2} {:>10.3} {:>10.5} {:>12.1} {:>8.3}",
-        report.network_s,
-        report.network_gflops,
+        "{:>10.3} {:>10.2} {:>10.5} {:>12.1} {:>8.3}",
         report.detect_s,
+        report.detect_gflops,
         report.track_s,
         report.detections_per_frame,
         report.fps
