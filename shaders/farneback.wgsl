@@ -309,3 +309,16 @@ fn fb_update_matrices(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
     dst[o + 6u] = 0.0;
     dst[o + 7u] = 0.0;
 }
+
+// Interleaved [h, w, 2] flow (a) to planar [2, h, w] (dst), u plane first:
+// the layout the pedestrian crops read, so the flow stays on the device.
+@compute @workgroup_size(64)
+fn fb_planar(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(gid, nwg);
+    let n = p.w * p.h;
+    if (i >= n) {
+        return;
+    }
+    dst[i] = a[2u * i];
+    dst[n + i] = a[2u * i + 1u];
+}

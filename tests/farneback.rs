@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use common::{assert_close, gpu, seed};
 use dtp::data::flo::{read_flo, write_flo};
 use dtp::flow::farneback::flow_levels;
-use dtp::flow::{farneback, gray_from_rgb, FarnebackParams, FlowBackend, FlowField};
+use dtp::flow::{farneback, gray_from_rgb, Farneback, FarnebackParams, FlowBackend, FlowField};
 use dtp::ops::farneback as k;
 use dtp::ops::Backend;
 use dtp::Tensor;
@@ -285,6 +285,51 @@ fn farneback_backends_agree_and_find_a_translation() {
         }
     }
     assert!(m < 1e-4, "flow between identical frames up to {m}");
+}
+
+/// The flow the pipeline keeps on the device (planar, never read back) is
+/// the read-back flow rearranged: the same values, exactly. Also the layout
+/// kernel alone against `FlowField::to_planar` on a poisoned output.
+#[test]
+fn device_resident_flow_equals_the_read_back_one() {
+    let gpu = gpu();
+    let s = seed(11);
+    // Odd sizes: not multiples of the workgroup or of a vec4 pixel pair.
+    let a = texture(67, 45, s, 0.0, 0.0);
+    let b = texture(67, 45, s, 1.3, 0.7);
+    let fb = Farneback::new(Backend::Gpu(gpu), FarnebackParams::default()).unwrap();
+    let read_back = fb.compute(&a, &b).unwrap().to_planar();
+    // Twice: the second pair reuses the plan, and must not touch the first result.
+    let first = fb.compute_on_device(&a, &b).unwrap();
+    let second = fb.compute_on_device(&b, &a).unwrap();
+    assert_eq!(first.shape, [2, 45, 67]);
+    let first = gpu.download(&first).unwrap();
+    assert_eq!(
+        first.data(),
+        read_back.data(),
+        "device-resident flow differs"
+    );
+    let reverse = fb.compute(&b, &a).unwrap().to_planar();
+    assert_eq!(gpu.download(&second).unwrap().data(), reverse.data());
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s);
+    let field = FlowField::new(
+        13,
+        7,
+        (0..13 * 7 * 2).map(|_| rng.gen_range(-9.0..9.0)).collect(),
+    )
+    .unwrap();
+    let src = gpu.upload_slice(&[7, 13, 2], &field.data).unwrap();
+    let out = gpu.alloc(&[2, 7, 13]).unwrap();
+    let mut pass = gpu.pass();
+    k::planar_into(&mut pass, &src, &out).unwrap();
+    let got = pass.finish(&[&out]).unwrap().remove(0);
+    assert_eq!(got.data(), field.to_planar().data(), "planar layout");
+    let wrong = gpu.alloc(&[2, 13, 7]).unwrap();
+    assert!(k::planar_into(&mut gpu.pass(), &src, &wrong).is_err());
+    let cpu = Farneback::new(Backend::Cpu, FarnebackParams::default()).unwrap();
+    let e = cpu.compute_on_device(&a, &b).unwrap_err().to_string();
+    assert!(e.contains("GPU"), "{e}");
 }
 
 #[test]

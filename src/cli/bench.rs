@@ -29,6 +29,9 @@ pub enum Target {
     /// FlowNet2-CSS on one frame pair per size.
     #[command(name = "flownet2css")]
     Flownet2css(FlowArgs),
+    /// The main job at 1280x720: per-stage latency and end-to-end frames
+    /// per second for some pedestrian counts (see src/cli/bench_pipeline.rs).
+    Pipeline(super::bench_pipeline::PipelineArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -420,6 +423,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     match args.target {
         Target::Resnet18(a) => resnet18(a, &gpu),
         Target::Flownet2css(a) => flownet2css(a, &gpu),
+        Target::Pipeline(a) => super::bench_pipeline::run(a, &gpu),
         Target::Matmul(c) => {
             let att = attainable(&gpu, c.iters)?;
             if c.json {

@@ -55,6 +55,7 @@ pub enum Command {
 pub mod annotate;
 pub mod baselines;
 pub mod bench;
+pub mod bench_pipeline;
 pub mod dataset;
 pub mod demo;
 pub mod detect;

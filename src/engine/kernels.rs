@@ -133,6 +133,7 @@ pub enum Kernel {
     FbUpdateMatrices,
     FbBoxVert,
     FbBoxHorzSolve,
+    FbPlanar,
     /// ConvTranspose2d, one invocation per output element (the reference).
     Deconv2dDirect,
     /// ConvTranspose2d split by output phase, 16 channels per workgroup.
@@ -176,7 +177,8 @@ impl Kernel {
             | Kernel::FbResize
             | Kernel::FbPolyVert
             | Kernel::FbPolyHorz
-            | Kernel::FbUpdateMatrices => Shader::Farneback,
+            | Kernel::FbUpdateMatrices
+            | Kernel::FbPlanar => Shader::Farneback,
             Kernel::FbBoxVert | Kernel::FbBoxHorzSolve => Shader::FarnebackBox,
             Kernel::Deconv2dDirect | Kernel::Deconv2dRegisterTiled | Kernel::Deconv2dBlocked => {
                 Shader::Deconv2d
@@ -223,6 +225,7 @@ impl Kernel {
             Kernel::FbUpdateMatrices => "fb_update_matrices",
             Kernel::FbBoxVert => "fb_box_vert",
             Kernel::FbBoxHorzSolve => "fb_box_horz_solve",
+            Kernel::FbPlanar => "fb_planar",
             Kernel::Deconv2dDirect => "deconv2d_direct",
             Kernel::Deconv2dRegisterTiled => "deconv2d_register_tiled",
             Kernel::Deconv2dBlocked => "deconv2d_blocked",

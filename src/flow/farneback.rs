@@ -7,14 +7,15 @@
 //! top) is refined by `iterations` rounds of box-window averaging of the
 //! normal equations and a 2x2 solve per pixel.
 //!
-//! On the GPU a whole pair is one submission with one read-back.
+//! On the GPU a whole pair is one submission with one read-back, or none
+//! when the flow stays on the device for the crops (`compute_on_device`).
 
 use std::sync::Mutex;
 
 use image::{GrayImage, RgbImage};
 
 use super::FlowField;
-use crate::engine::{Gpu, GpuTensor};
+use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
 use crate::ops::farneback as k;
 use crate::ops::Backend;
@@ -180,6 +181,26 @@ pub struct Farneback<'g> {
     plan: Mutex<Option<Plan>>,
 }
 
+/// The size of a frame pair, or why it cannot be used.
+fn check_pair(a: &GrayImage, b: &GrayImage) -> Result<(usize, usize)> {
+    if a.dimensions() != b.dimensions() {
+        return Err(Error::Invalid(format!(
+            "farneback: frames differ in size ({}x{} and {}x{})",
+            a.width(),
+            a.height(),
+            b.width(),
+            b.height()
+        )));
+    }
+    let (w, h) = (a.width() as usize, a.height() as usize);
+    if w < 2 || h < 2 {
+        return Err(Error::Invalid(format!(
+            "farneback: a {w}x{h} frame is too small"
+        )));
+    }
+    Ok((w, h))
+}
+
 /// Flow from `a` to `b` (OpenCV's `calcOpticalFlowFarneback(a, b)`).
 pub fn farneback(
     backend: Backend,
@@ -207,26 +228,36 @@ impl<'g> Farneback<'g> {
     }
 
     pub fn compute(&self, a: &GrayImage, b: &GrayImage) -> Result<FlowField> {
-        if a.dimensions() != b.dimensions() {
-            return Err(Error::Invalid(format!(
-                "farneback: frames differ in size ({}x{} and {}x{})",
-                a.width(),
-                a.height(),
-                b.width(),
-                b.height()
-            )));
-        }
-        let (w, h) = (a.width() as usize, a.height() as usize);
-        if w < 2 || h < 2 {
-            return Err(Error::Invalid(format!(
-                "farneback: a {w}x{h} frame is too small"
-            )));
-        }
+        let (w, h) = check_pair(a, b)?;
         let levels = flow_levels(w, h, &self.params);
         match self.backend {
             Backend::Cpu => self.compute_cpu(a, b, &levels),
-            Backend::Gpu(gpu) => self.compute_gpu(gpu, a, b, levels),
+            Backend::Gpu(gpu) => self.record_gpu(gpu, a, b, &levels, |pass, flow| {
+                let flow = pass.finish(&[flow])?.remove(0);
+                FlowField::new(w, h, flow.into_data())
+            }),
         }
+    }
+
+    /// The flow from `a` to `b` left on the device as planar `[2, H, W]` (u
+    /// plane, then v), what `pipeline::Forecaster::step` crops from: the
+    /// work is submitted, not waited for, and nothing is read back. The same
+    /// values as `compute(a, b).to_planar()`. GPU backend only.
+    pub fn compute_on_device(&self, a: &GrayImage, b: &GrayImage) -> Result<GpuTensor> {
+        let (w, h) = check_pair(a, b)?;
+        let Backend::Gpu(gpu) = self.backend else {
+            return Err(Error::Invalid(
+                "farneback: flow on the device needs the GPU backend".into(),
+            ));
+        };
+        let levels = flow_levels(w, h, &self.params);
+        self.record_gpu(gpu, a, b, &levels, |mut pass, flow| {
+            // A new buffer per pair: the plan's own is overwritten by the next.
+            let out = gpu.alloc(&[2, h, w])?;
+            k::planar_into(&mut pass, flow, &out)?;
+            pass.submit()?;
+            Ok(out)
+        })
     }
 
     fn compute_cpu(&self, a: &GrayImage, b: &GrayImage, levels: &[FlowLevel]) -> Result<FlowField> {
@@ -313,17 +344,20 @@ impl<'g> Farneback<'g> {
         })
     }
 
-    fn compute_gpu(
+    /// Record the whole pyramid for `a` to `b` into one pass and hand it,
+    /// with the finest level's `[H, W, 2]` flow, to `finish`.
+    fn record_gpu<T>(
         &self,
         gpu: &Gpu,
         a: &GrayImage,
         b: &GrayImage,
-        levels: Vec<FlowLevel>,
-    ) -> Result<FlowField> {
+        levels: &[FlowLevel],
+        finish: impl FnOnce(Pass, &GpuTensor) -> Result<T>,
+    ) -> Result<T> {
         let (w, h) = (a.width() as usize, a.height() as usize);
         let mut guard = self.plan.lock().unwrap_or_else(|e| e.into_inner());
         if !matches!(&*guard, Some(p) if p.width == w && p.height == h) {
-            *guard = Some(self.plan(gpu, w, h, &levels)?);
+            *guard = Some(self.plan(gpu, w, h, levels)?);
         }
         let plan = guard.as_ref().expect("set above");
         for (t, img) in plan.frames.iter().zip([a, b]) {
@@ -362,8 +396,6 @@ impl<'g> Farneback<'g> {
             }
         }
         let last = plan.levels.last().expect("at least the original level");
-        let flow = pass.finish(&[&last.flow])?.remove(0);
-        debug_assert_eq!(flow.len(), w * h * 2);
-        FlowField::new(w, h, flow.into_data())
+        finish(pass, &last.flow)
     }
 }

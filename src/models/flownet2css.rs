@@ -917,6 +917,31 @@ impl GpuFlowNet2Css {
     /// Run on `[N, 3, 2, H, W]` RGB 0..255 and return `[N, 2, H, W]` flow in
     /// pixels, with the device's peak memory during the run.
     pub fn forward_with_memory(&self, gpu: &Gpu, input: &Tensor) -> Result<(Tensor, MemoryStats)> {
+        let y = self.run(gpu, input, true, |pass, out| {
+            Ok(pass.finish(&[out])?.remove(0))
+        })?;
+        Ok((y, gpu.memory()))
+    }
+
+    /// Run on `[N, 3, 2, H, W]` and leave the `[N, 2, H, W]` flow on the
+    /// device: submitted, not waited for, nothing read back (the pipeline
+    /// crops from it). Does not reset the engine's peak memory.
+    pub fn forward_on_device(&self, gpu: &Gpu, input: &Tensor) -> Result<GpuTensor> {
+        self.run(gpu, input, false, |pass, out| {
+            pass.submit()?;
+            Ok(out.clone())
+        })
+    }
+
+    /// Check the input, make the workspace for its size, record the network
+    /// and hand the pass and the output tensor to `finish`.
+    fn run<T>(
+        &self,
+        gpu: &Gpu,
+        input: &Tensor,
+        reset_peak: bool,
+        finish: impl FnOnce(Pass, &GpuTensor) -> Result<T>,
+    ) -> Result<T> {
         let [n, h, w] = check_input(input.shape(), Some(input))?;
         let (h64, w64) = run_size(h, w);
         let mut guard = self.workspace.lock().unwrap_or_else(|e| e.into_inner());
@@ -926,13 +951,14 @@ impl GpuFlowNet2Css {
             *guard = Some(Workspace::new(gpu, n, h64, w64, (h64, w64) != (h, w))?);
         }
         let ws = guard.as_ref().expect("just created");
-        gpu.reset_peak();
+        if reset_peak {
+            gpu.reset_peak();
+        }
         let frames = gpu.upload(input)?;
         let out = gpu.alloc(&[n, 2, h, w])?;
         let mut pass = gpu.pass();
         self.record(&mut pass, ws, &frames, &out)?;
-        let y = pass.finish(&[&out])?.remove(0);
-        Ok((y, gpu.memory()))
+        finish(pass, &out)
     }
 
     pub fn forward(&self, gpu: &Gpu, input: &Tensor) -> Result<Tensor> {
@@ -942,20 +968,10 @@ impl GpuFlowNet2Css {
     /// Run with every dispatch submitted and timed on its own, for finding
     /// hot spots: the wall time of each, labelled by layer.
     pub fn forward_profiled(&self, gpu: &Gpu, input: &Tensor) -> Result<(Tensor, Vec<StepTime>)> {
-        let [n, h, w] = check_input(input.shape(), Some(input))?;
-        let (h64, w64) = run_size(h, w);
-        let mut guard = self.workspace.lock().unwrap_or_else(|e| e.into_inner());
-        if guard.as_ref().map(|ws| ws.key) != Some((n, h64, w64)) {
-            *guard = None;
-            *guard = Some(Workspace::new(gpu, n, h64, w64, (h64, w64) != (h, w))?);
-        }
-        let ws = guard.as_ref().expect("just created");
-        let frames = gpu.upload(input)?;
-        let out = gpu.alloc(&[n, 2, h, w])?;
-        let mut pass = gpu.pass();
-        self.record(&mut pass, ws, &frames, &out)?;
-        let (mut y, times) = pass.finish_profiled(&[&out])?;
-        Ok((y.remove(0), times))
+        self.run(gpu, input, false, |pass, out| {
+            let (mut y, times) = pass.finish_profiled(&[out])?;
+            Ok((y.remove(0), times))
+        })
     }
 
     fn record(

@@ -752,3 +752,28 @@ pub fn update_flow_into(
         w.div_ceil(8) * h,
     )
 }
+
+// ---------------------------------------------------------------------------
+// Layout for the crops
+
+/// GPU copy of an interleaved `[H, W, 2]` flow into planar `out` `[2, H, W]`
+/// (u plane, then v), the layout `ops::crop` reads; the CPU reference is
+/// `FlowField::to_planar`.
+pub fn planar_into(pass: &mut Pass, flow: &GpuTensor, out: &GpuTensor) -> Result<()> {
+    let (h, w) = hw("fb_planar", &flow.shape, 2)?;
+    if out.shape != [2, h, w] {
+        return Err(Error::op(
+            "fb_planar",
+            format!(
+                "a {:?} flow goes into [2, {h}, {w}], got {:?}",
+                flow.shape, out.shape
+            ),
+        ));
+    }
+    let params = FbParams {
+        w: w as u32,
+        h: h as u32,
+        ..Default::default()
+    };
+    dispatch_linear(pass, Kernel::FbPlanar, &params, &[out, flow], w * h)
+}

@@ -10,7 +10,7 @@ use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use super::timebase::{WORK_H, WORK_W};
 use super::{Forecast, Forecaster, ForecasterConfig};
 use crate::data::jaad::JaadVideo;
-use crate::engine::Gpu;
+use crate::engine::{Gpu, GpuTensor};
 use crate::error::Result;
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
 use crate::models::flownet2css::GpuFlowNet2Css;
@@ -92,7 +92,8 @@ pub fn resize_bilinear(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     out
 }
 
-/// Flow between consecutive working frames, as `[2, H, W]` on the host.
+/// Flow between consecutive working frames, left on the device as `[2, H, W]`
+/// for `Forecaster::step`: submitted, never read back.
 pub enum FlowEngine<'g> {
     // Both boxed: the network is some 26 KB of layer structs, Farneback's
     // buffer plan half a KB.
@@ -113,19 +114,17 @@ impl<'g> FlowEngine<'g> {
         })
     }
 
-    pub fn flow(&self, a: &RgbImage, b: &RgbImage) -> Result<Tensor> {
+    pub fn flow(&self, a: &RgbImage, b: &RgbImage) -> Result<GpuTensor> {
         let (w, h) = (a.width() as usize, a.height() as usize);
         match self {
-            FlowEngine::Farneback(fb) => Ok(fb
-                .compute(&gray_from_rgb(a), &gray_from_rgb(b))?
-                .to_planar()),
+            FlowEngine::Farneback(fb) => fb.compute_on_device(&gray_from_rgb(a), &gray_from_rgb(b)),
             FlowEngine::FlowNet2Css(net, gpu) => {
                 let x = crate::cli::flow::frame_pair(
                     a,
                     b,
                     [Path::new("frame t-1"), Path::new("frame t")],
                 )?;
-                net.forward(gpu, &x)?.reshape(&[2, h, w])
+                net.forward_on_device(gpu, &x)?.view(&[2, h, w])
             }
         }
     }
@@ -242,7 +241,7 @@ pub fn run_with_tracks(
         let (flow, source) = match sf.picture {
             Picture::New { work, source } => {
                 let flow = match (&flow_engine, &prev, &work) {
-                    (Some(engine), Some(p), Some(w)) => Some(gpu.upload(&engine.flow(p, w)?)?),
+                    (Some(engine), Some(p), Some(w)) => Some(engine.flow(p, w)?),
                     _ => None,
                 };
                 prev = work;
