@@ -3,8 +3,9 @@
 # default adapter beside the plain-PyTorch pipeline on the CPU (2 threads),
 # count by count in one run, so both see the same machine load.
 # Usage: tools/bench_pipeline.sh [DTP] [FLOW] [COUNT...]
-# (DTP defaults to target/release/dtp, FLOW to flownet2css, counts to 1 5 20;
-# PyTorch runs FlowNet2-CSS only, so with farneback it is skipped).
+# (DTP defaults to target/release/dtp, FLOW to flownet2css, counts to 1 5 20).
+# The PyTorch side always runs FlowNet2-CSS (no Farneback there): with
+# farneback compare its stages after the flow, not the frame rate.
 # FlowNet2-CSS at 1280x704 takes minutes per pair on lavapipe: one timed
 # frame per measurement (ITERS, default 1).
 set -euo pipefail
@@ -18,7 +19,5 @@ iters=${ITERS:-1}
 for n in "${counts[@]}"; do
     echo "== $n pedestrians"
     "$dtp" bench pipeline --flow "$flow" --pedestrians "$n" --iters "$iters" --json
-    if [ "$flow" = flownet2css ]; then
-        python3 tools/pipeline_reference.py --pedestrians "$n" --threads 2 --iters "$iters" --json
-    fi
+    python3 tools/pipeline_reference.py --pedestrians "$n" --threads 2 --iters "$iters" --json
 done

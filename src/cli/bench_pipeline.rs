@@ -19,12 +19,14 @@
 //!   the only wait), every pedestrian with a full 9-flow history so the
 //!   ResNet-18 runs at batch = pedestrians. Peak device memory is the
 //!   engine's over this part, weights and workspaces included.
-//! - Warm-up: the flow method runs once at a small size (120x200) first,
-//!   which compiles its pipelines, instead of once more at full size
-//!   (FlowNet2-CSS takes minutes per 1280x720 pair on lavapipe); the other
-//!   stages get one untimed run each. Flow and end-to-end runs stop early
-//!   (after at least one) once 30 s have been spent on them, the others
-//!   after at least 3.
+//! - Warm-up, only to compile pipelines, never a full-size run: the flow
+//!   method once at 120x200 (FlowNet2-CSS takes minutes per 1280x720 pair
+//!   on lavapipe, an untimed full-size run would double that), the
+//!   ResNet-18 and head once on one 32x32 stack. The first end-to-end frame
+//!   is the first step with full histories, so no ResNet-18 run at full
+//!   batch goes untimed either. Each measurement makes `--iters` runs,
+//!   fewer (at least one) once 30 s have been spent on it; the medians are
+//!   reported. Buffers of a new size are allocated inside the first run.
 
 use std::path::Path;
 use std::time::Instant;
@@ -47,6 +49,7 @@ use crate::pipeline::run::{resize_bilinear, FlowEngine};
 use crate::pipeline::timebase::{WORK_H, WORK_W};
 use crate::pipeline::{Forecaster, ForecasterConfig};
 use crate::trajectory::{BBox, CvParams, PAST};
+use crate::Tensor;
 
 #[derive(clap::Args, Debug)]
 pub struct PipelineArgs {
@@ -150,6 +153,7 @@ fn write_clip(path: &Path, frames: &[RgbImage], fps: i32) -> Result<String> {
     use ffmpeg::format::Pixel;
     let fail = |what: &str, e: ffmpeg::Error| Error::file(path, format!("{what}: {e}"));
     ffmpeg::init().map_err(|e| fail("initialising FFmpeg", e))?;
+    ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Error);
     let (w, h) = frames[0].dimensions();
     let mut octx = ffmpeg::format::output(&path).map_err(|e| fail("cannot create", e))?;
     let codec = ffmpeg::encoder::find(ffmpeg::codec::Id::H264)
@@ -172,6 +176,7 @@ fn write_clip(path: &Path, frames: &[RgbImage], fps: i32) -> Result<String> {
     enc.set_format(Pixel::YUV420P);
     enc.set_time_base(tb);
     enc.set_frame_rate(Some(ffmpeg::Rational(fps, 1)));
+    enc.set_max_b_frames(0);
     if global_header {
         enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
     }
@@ -198,6 +203,9 @@ fn write_clip(path: &Path, frames: &[RgbImage], fps: i32) -> Result<String> {
      -> Result<()> {
         let mut packet = ffmpeg::Packet::empty();
         while enc.receive_packet(&mut packet).is_ok() {
+            // One frame long: without a duration MP4 muxers leave the last
+            // frame outside the stream's edit list, and readers drop it.
+            packet.set_duration(1);
             packet.set_stream(0);
             packet.rescale_ts(tb, ost_tb);
             packet
@@ -321,7 +329,7 @@ fn stages(
     let cv_steps = CvParams::default().steps();
     let mut times: [Vec<f64>; 4] = Default::default();
     let mut slot = 0;
-    timed(1, 3, iters, SLOW_BUDGET_S, || {
+    timed(0, 1, iters, SLOW_BUDGET_S, || {
         let mut t = Instant::now();
         let mut lap = |times: &mut [Vec<f64>; 4], i: usize| {
             times[i].push(t.elapsed().as_secs_f64());
@@ -349,8 +357,7 @@ fn stages(
         lap(&mut times, 3);
         Ok(())
     })?;
-    // The warm-up run is the first of each list.
-    let [c, r, h, b] = times.map(|mut v| median(v.split_off(1)));
+    let [c, r, h, b] = times.map(median);
     Ok(StageTimes {
         crop_stack: c,
         resnet18: r,
@@ -379,8 +386,9 @@ fn end_to_end(
         },
     )?;
     gpu.reset_peak();
-    // Steps 0..=M: every pedestrian gets 10 centroids and 9 flows.
-    for step in 0..=M as u64 {
+    // Steps 0..M: 9 centroids and 8 flows each, so the first timed step is
+    // the first with full histories (no untimed ResNet-18 run here).
+    for step in 0..M as u64 {
         let flow = (step > 0).then_some(warm_flow);
         fc.step(step, flow, &synthetic_boxes(n, step))?;
     }
@@ -389,7 +397,7 @@ fn end_to_end(
         .next_frame()?
         .ok_or_else(|| Error::file(clip, "the synthetic clip is empty"))?;
     let mut prev = resize_bilinear(&first.image, WORK_W, WORK_H);
-    let mut step = M as u64 + 1;
+    let mut step = M as u64;
     let times = timed(0, 1, iters, SLOW_BUDGET_S, || {
         let frame = reader
             .next_frame()?
@@ -437,6 +445,16 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
         ),
     };
     let model = ResNet18::random(M, 42);
+    // Compile the ResNet-18 and head pipelines on one small stack.
+    {
+        let net = GpuResNet18::new(gpu, &model)?;
+        let x = gpu.upload(&Tensor::random(&[1, 2 * M, 32, 32], 1, 0.0, 1.0))?;
+        let mut pass = gpu.pass();
+        let c = net.record(&mut pass, &x)?;
+        let past = gpu.upload_slice(&[1, PAST, 2], &[0.0; 2 * PAST])?;
+        let out = cv_head(&mut pass, &past, &c, CvParams::default().steps())?;
+        pass.finish(&[&out])?;
+    }
 
     // The clip: enough frames for every end-to-end run of every count.
     let frames = iters + 2;
@@ -490,10 +508,10 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
 
     let mut rows = Vec::new();
     for &n in &args.pedestrians {
-        eprintln!("bench pipeline: {n} pedestrians, stage by stage");
-        let st = stages(gpu, &model, &flow, n, iters)?;
         eprintln!("bench pipeline: {n} pedestrians, end to end");
         let (e2e, peak) = end_to_end(gpu, &engine, &model, &clip, &flow, n, iters)?;
+        eprintln!("bench pipeline: {n} pedestrians, stage by stage");
+        let st = stages(gpu, &model, &flow, n, iters)?;
         let stages_s = decode_s + flow_s + st.crop_stack + st.resnet18 + st.head + st.readback;
         let end_to_end_runs = e2e.len();
         let end_to_end_s = median(e2e);
