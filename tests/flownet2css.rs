@@ -53,6 +53,11 @@ fn check_gpu_vs_cpu(n: usize, h: usize, w: usize, salt: u64) {
         dtp::tensor::compare(got.data(), expect.data())
     );
     assert_close(&what, got.data(), expect.data(), 1e-3);
+    // What the pipeline crops from: the same flow, left on the device.
+    let on_device = gpu_model().forward_on_device(gpu(), &x).unwrap();
+    assert_eq!(on_device.shape, [n, 2, h, w]);
+    let on_device = gpu().download(&on_device).unwrap();
+    assert_eq!(on_device.data(), got.data(), "{what}: device-resident flow");
 }
 
 #[test]
