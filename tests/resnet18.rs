@@ -9,13 +9,17 @@ use dtp::models::{GpuResNet18, ResNet18};
 use dtp::ops::ConvAlgo;
 use dtp::Tensor;
 
-fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: ConvAlgo, salt: u64) {
+/// `algo` `None`: the default, each layer's kernel by `ConvAlgo::for_layer`.
+fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: Option<ConvAlgo>, salt: u64) {
     let s = seed(salt);
     let model = ResNet18::random(9, s);
     let x = Tensor::random(&[batch, 18, h, w], s + 7, 0.0, 1.0);
     let expect = model.forward_cpu(&x).unwrap();
     assert_eq!(expect.shape(), [batch, 30]);
-    let g = GpuResNet18::with_algo(gpu(), &model, algo).unwrap();
+    let g = match algo {
+        Some(a) => GpuResNet18::with_algo(gpu(), &model, a).unwrap(),
+        None => GpuResNet18::new(gpu(), &model).unwrap(),
+    };
     let got = g.forward(gpu(), &x).unwrap();
     assert_close(
         &format!("resnet18 {algo:?} batch {batch} {h}x{w}"),
@@ -27,12 +31,12 @@ fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: ConvAlgo, salt: u64)
 
 #[test]
 fn gpu_matches_cpu_batch1_224() {
-    check_gpu_vs_cpu(1, 224, 224, ConvAlgo::for_adapter(gpu()), 1);
+    check_gpu_vs_cpu(1, 224, 224, None, 1);
 }
 
 #[test]
 fn gpu_matches_cpu_batch3_224() {
-    check_gpu_vs_cpu(3, 224, 224, ConvAlgo::for_adapter(gpu()), 2);
+    check_gpu_vs_cpu(3, 224, 224, None, 2);
 }
 
 #[test]
@@ -45,9 +49,10 @@ fn gpu_matches_cpu_odd_sizes_every_kernel() {
     .into_iter()
     .enumerate()
     {
-        check_gpu_vs_cpu(1, 100, 60, algo, 10 + i as u64);
+        check_gpu_vs_cpu(1, 100, 60, Some(algo), 10 + i as u64);
     }
-    check_gpu_vs_cpu(3, 100, 60, ConvAlgo::for_adapter(gpu()), 20);
+    // The default: the register-blocked kernels on CPU adapters.
+    check_gpu_vs_cpu(3, 100, 60, None, 20);
 }
 
 fn tmp(name: &str) -> std::path::PathBuf {

@@ -205,8 +205,7 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
         Some(p) => ResNet18::load(p)?,
         None => ResNet18::random(9, 42),
     };
-    let algo = crate::ops::ConvAlgo::for_adapter(gpu);
-    let g = GpuResNet18::with_algo(gpu, &model, algo)?;
+    let g = GpuResNet18::new(gpu, &model)?;
     let flop = 2.0 * model.macs(224, 224) as f64;
     let weight_bytes: u64 = model
         .named_tensors()
@@ -230,7 +229,11 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let report = ResnetReport {
         model: "resnet18",
         adapter: gpu.adapter_name(),
-        conv_kernel: format!("{algo:?}"),
+        conv_kernel: format!(
+            "per layer: {:?} on rows of 32+, {:?} on narrower ones",
+            ConvAlgo::for_layer(gpu, 64, 64),
+            ConvAlgo::for_layer(gpu, 64, 8)
+        ),
         gflop_per_stack: flop / 1e9,
         attainable_gflops: att.gflops,
         rows,

@@ -343,15 +343,24 @@ pub struct GpuResNet18 {
     conv1: GpuConv2d,
     blocks: Vec<GpuBlock>,
     fc: GpuLinear,
-    algo: ConvAlgo,
+    /// `None`: each convolution's kernel by `ConvAlgo::for_layer`, from its
+    /// output channels and row width, as FlowNet2-CSS chooses (on CPU
+    /// adapters the register-blocked kernels, several times faster here
+    /// than the one-pixel `RegisterTiled` of `for_adapter`).
+    algo: Option<ConvAlgo>,
 }
 
 impl GpuResNet18 {
     pub fn new(gpu: &Gpu, model: &ResNet18) -> Result<Self> {
-        Self::with_algo(gpu, model, ConvAlgo::for_adapter(gpu))
+        Self::build(gpu, model, None)
     }
 
+    /// Every convolution with the kernel `algo`.
     pub fn with_algo(gpu: &Gpu, model: &ResNet18, algo: ConvAlgo) -> Result<Self> {
+        Self::build(gpu, model, Some(algo))
+    }
+
+    fn build(gpu: &Gpu, model: &ResNet18, algo: Option<ConvAlgo>) -> Result<Self> {
         let folded = |c: &Conv, bn: &BatchNorm| -> Result<GpuConv2d> {
             let (w, b) = bn.fold_into(&c.weight, c.bias.as_ref())?;
             GpuConv2d::new(gpu, &w, Some(&b), (c.stride, c.stride), (c.pad, c.pad))
@@ -391,18 +400,32 @@ impl GpuResNet18 {
                 )))
             }
         }
-        let a = self.algo;
-        let mut h = self.conv1.record(pass, x, None, Activation::Relu, a)?;
+        let gpu = pass.gpu();
+        let a = |c: &GpuConv2d, x: &GpuTensor| -> Result<ConvAlgo> {
+            Ok(match self.algo {
+                Some(a) => a,
+                None => ConvAlgo::for_layer(gpu, c.cout, c.geom(&x.shape)?.wo),
+            })
+        };
+        let mut h = self
+            .conv1
+            .record(pass, x, None, Activation::Relu, a(&self.conv1, x)?)?;
         h = max_pool2d(pass, &h, 3, 2, 1)?;
         for b in &self.blocks {
             let identity = match &b.downsample {
-                Some(d) => d.record(pass, &h, None, Activation::None, a)?,
+                Some(d) => d.record(pass, &h, None, Activation::None, a(d, &h)?)?,
                 None => h.clone(),
             };
-            let y = b.conv1.record(pass, &h, None, Activation::Relu, a)?;
-            h = b
-                .conv2
-                .record(pass, &y, Some(&identity), Activation::Relu, a)?;
+            let y = b
+                .conv1
+                .record(pass, &h, None, Activation::Relu, a(&b.conv1, &h)?)?;
+            h = b.conv2.record(
+                pass,
+                &y,
+                Some(&identity),
+                Activation::Relu,
+                a(&b.conv2, &y)?,
+            )?;
         }
         let pooled = global_avg_pool(pass, &h)?;
         self.fc.record(pass, &pooled)
