@@ -2,9 +2,9 @@
 //! by stage and end to end, for a few pedestrian counts, with random weights
 //! (speed does not depend on them).
 //!
-//! - Input: a synthetic clip (a moving texture) encoded here with FFmpeg
-//!   (H.264 when the linked FFmpeg has an encoder for it, else MPEG-4 Part
-//!   2) to a temporary MP4, so the decode stage is a real decode of a
+//! - Input: a synthetic clip (a moving texture) encoded with
+//!   `data::video_writer::VideoWriter` (H.264, or MPEG-4 Part 2 without
+//!   libx264) to a temporary MP4, so the decode stage is a real decode of a
 //!   1280x720 stream through `data::video::VideoReader`.
 //! - Stages, each its own submission waited for (so they are serialised:
 //!   the device does not overlap one stage with the next, and each pays one
@@ -14,9 +14,10 @@
 //!   stacks), ResNet-18 (batch = pedestrians), head (the past centroids up,
 //!   the CV-corrected head), read-back (the forecasts to the host). The
 //!   stages use the ops `pipeline::Forecaster::step` records.
-//! - End to end: decode, `FlowEngine::flow` and `Forecaster::step` itself,
-//!   frame after frame with no waits between stages (the step's read-back is
-//!   the only wait), every pedestrian with a full 9-flow history so the
+//! - End to end: the pipeline's decode thread (`pipeline::source`, which
+//!   decodes ahead while the device works), `FlowEngine::flow` and
+//!   `Forecaster::step` itself, frame after frame with no waits between
+//!   stages (the step's read-back is the only wait), every pedestrian with a full 9-flow history so the
 //!   ResNet-18 runs at batch = pedestrians. Peak device memory is the
 //!   engine's over this part, weights and workspaces included.
 //! - Warm-up, only to compile pipelines, never a full-size run: the flow
@@ -31,12 +32,12 @@
 use std::path::Path;
 use std::time::Instant;
 
-use ffmpeg_next as ffmpeg;
 use image::RgbImage;
 use serde::Serialize;
 
 use super::bench::Common;
 use crate::data::video::VideoReader;
+use crate::data::video_writer::VideoWriter;
 use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
 use crate::flow::{Farneback, FarnebackParams};
@@ -46,6 +47,7 @@ use crate::ops::crop::{crop_region, CropJob, FlowRing, CROP};
 use crate::ops::cv_head::cv_head;
 use crate::ops::Backend;
 use crate::pipeline::run::{resize_bilinear, FlowEngine};
+use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions, StepFrame};
 use crate::pipeline::timebase::{WORK_H, WORK_W};
 use crate::pipeline::{Forecaster, ForecasterConfig};
 use crate::trajectory::{BBox, CvParams, PAST};
@@ -146,96 +148,6 @@ pub fn synthetic_frame(w: u32, h: u32, i: u32) -> RgbImage {
             (120.0 + 90.0 * c[k] * r[k] + noise).clamp(0.0, 255.0) as u8
         }))
     })
-}
-
-/// Encode `frames` to `path` at `fps`; returns the encoder's name.
-fn write_clip(path: &Path, frames: &[RgbImage], fps: i32) -> Result<String> {
-    use ffmpeg::format::Pixel;
-    let fail = |what: &str, e: ffmpeg::Error| Error::file(path, format!("{what}: {e}"));
-    ffmpeg::init().map_err(|e| fail("initialising FFmpeg", e))?;
-    ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Error);
-    let (w, h) = frames[0].dimensions();
-    let mut octx = ffmpeg::format::output(&path).map_err(|e| fail("cannot create", e))?;
-    let codec = ffmpeg::encoder::find(ffmpeg::codec::Id::H264)
-        .or_else(|| ffmpeg::encoder::find(ffmpeg::codec::Id::MPEG4))
-        .ok_or_else(|| Error::file(path, "the linked FFmpeg has no H.264 or MPEG-4 encoder"))?;
-    let global_header = octx
-        .format()
-        .flags()
-        .contains(ffmpeg::format::Flags::GLOBAL_HEADER);
-    let tb = ffmpeg::Rational(1, fps);
-    let mut ost = octx
-        .add_stream(codec)
-        .map_err(|e| fail("adding a stream", e))?;
-    let mut enc = ffmpeg::codec::context::Context::new_with_codec(codec)
-        .encoder()
-        .video()
-        .map_err(|e| fail("making an encoder", e))?;
-    enc.set_width(w);
-    enc.set_height(h);
-    enc.set_format(Pixel::YUV420P);
-    enc.set_time_base(tb);
-    enc.set_frame_rate(Some(ffmpeg::Rational(fps, 1)));
-    enc.set_max_b_frames(0);
-    if global_header {
-        enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
-    }
-    let mut enc = enc
-        .open_as(codec)
-        .map_err(|e| fail("opening the encoder", e))?;
-    ost.set_parameters(&enc);
-    ost.set_time_base(tb);
-    octx.write_header()
-        .map_err(|e| fail("writing the header", e))?;
-    let ost_tb = octx.stream(0).expect("added above").time_base();
-    let mut scaler = ffmpeg::software::scaling::Context::get(
-        Pixel::RGB24,
-        w,
-        h,
-        Pixel::YUV420P,
-        w,
-        h,
-        ffmpeg::software::scaling::Flags::BILINEAR,
-    )
-    .map_err(|e| fail("making a colour converter", e))?;
-    let drain = |enc: &mut ffmpeg::encoder::Video,
-                 octx: &mut ffmpeg::format::context::Output|
-     -> Result<()> {
-        let mut packet = ffmpeg::Packet::empty();
-        while enc.receive_packet(&mut packet).is_ok() {
-            // One frame long: without a duration MP4 muxers leave the last
-            // frame outside the stream's edit list, and readers drop it.
-            packet.set_duration(1);
-            packet.set_stream(0);
-            packet.rescale_ts(tb, ost_tb);
-            packet
-                .write_interleaved(octx)
-                .map_err(|e| fail("writing a packet", e))?;
-        }
-        Ok(())
-    };
-    let row = 3 * w as usize;
-    for (i, img) in frames.iter().enumerate() {
-        let mut rgb = ffmpeg::frame::Video::new(Pixel::RGB24, w, h);
-        let stride = rgb.stride(0);
-        for (y, src) in img.as_raw().chunks_exact(row).enumerate() {
-            rgb.data_mut(0)[y * stride..y * stride + row].copy_from_slice(src);
-        }
-        let mut yuv = ffmpeg::frame::Video::empty();
-        scaler
-            .run(&rgb, &mut yuv)
-            .map_err(|e| fail("converting a frame", e))?;
-        yuv.set_pts(Some(i as i64));
-        enc.send_frame(&yuv)
-            .map_err(|e| fail("encoding a frame", e))?;
-        drain(&mut enc, &mut octx)?;
-    }
-    enc.send_eof()
-        .map_err(|e| fail("flushing the encoder", e))?;
-    drain(&mut enc, &mut octx)?;
-    octx.write_trailer()
-        .map_err(|e| fail("writing the trailer", e))?;
-    Ok(codec.name().to_string())
 }
 
 /// `n` pedestrian-shaped boxes (0.4 wide per 1 high) on a grid over the
@@ -392,17 +304,27 @@ fn end_to_end(
         let flow = (step > 0).then_some(warm_flow);
         fc.step(step, flow, &synthetic_boxes(n, step))?;
     }
-    let mut reader = VideoReader::open(clip)?;
-    let first = reader
-        .next_frame()?
-        .ok_or_else(|| Error::file(clip, "the synthetic clip is empty"))?;
-    let mut prev = resize_bilinear(&first.image, WORK_W, WORK_H);
+    // The pipeline's decode thread: 15 fps (every frame of this clip is a
+    // step), resized to 1280x720, decoding ahead while the device works.
+    let mut decoder = Decoder::spawn(SourceOptions::new(clip))?;
+    let mut next_work = || -> Result<RgbImage> {
+        while let Some(event) = decoder.next_event()? {
+            if let Event::Step(StepFrame {
+                picture: Picture::New {
+                    work: Some(work), ..
+                },
+                ..
+            }) = event
+            {
+                return Ok(work);
+            }
+        }
+        Err(Error::file(clip, "the synthetic clip ended early"))
+    };
+    let mut prev = next_work()?;
     let mut step = M as u64;
     let times = timed(0, 1, iters, SLOW_BUDGET_S, || {
-        let frame = reader
-            .next_frame()?
-            .ok_or_else(|| Error::file(clip, "the synthetic clip ended early"))?;
-        let work = resize_bilinear(&frame.image, WORK_W, WORK_H);
+        let work = next_work()?;
         let flow = engine.flow(&prev, &work)?;
         let out = fc.step(step, Some(&flow), &synthetic_boxes(n, step))?;
         let dtp = out.iter().filter(|f| f.dtp.is_some()).count();
@@ -462,11 +384,12 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     let clip = dir.join("clip.mp4");
     eprintln!("bench pipeline: encoding a {w}x{h} clip of {frames} frames");
-    let images: Vec<RgbImage> = (0..frames as u32)
-        .map(|i| synthetic_frame(w, h, i))
-        .collect();
-    let codec = write_clip(&clip, &images, 30)?;
-    drop(images);
+    let mut writer = VideoWriter::create(&clip, w, h, 15)?;
+    for i in 0..frames as u32 {
+        writer.write(&synthetic_frame(w, h, i))?;
+    }
+    let codec = writer.encoder().to_string();
+    writer.finish()?;
 
     // Decode: every frame of the clip, each timed with its resize.
     let mut reader = VideoReader::open(&clip)?;
