@@ -32,6 +32,9 @@ pub enum Target {
     /// Machine annotation: YOLOv3 person detection on letterboxed frames
     /// plus DeepSORT tracking, frames per second.
     Annotate(AnnotateArgs),
+    /// The main job at 1280x720: per-stage latency and end-to-end frames
+    /// per second for some pedestrian counts (see src/cli/bench_pipeline.rs).
+    Pipeline(super::bench_pipeline::PipelineArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -228,8 +231,7 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
         Some(p) => ResNet18::load(p)?,
         None => ResNet18::random(9, 42),
     };
-    let algo = crate::ops::ConvAlgo::for_adapter(gpu);
-    let g = GpuResNet18::with_algo(gpu, &model, algo)?;
+    let g = GpuResNet18::new(gpu, &model)?;
     let flop = 2.0 * model.macs(224, 224) as f64;
     let weight_bytes: u64 = model
         .named_tensors()
@@ -253,7 +255,11 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let report = ResnetReport {
         model: "resnet18",
         adapter: gpu.adapter_name(),
-        conv_kernel: format!("{algo:?}"),
+        conv_kernel: format!(
+            "per layer: {:?} on rows of 32+, {:?} on narrower ones",
+            ConvAlgo::for_layer(gpu, 64, 64),
+            ConvAlgo::for_layer(gpu, 64, 8)
+        ),
         gflop_per_stack: flop / 1e9,
         attainable_gflops: att.gflops,
         rows,
@@ -439,6 +445,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         Target::Resnet18(a) => resnet18(a, &gpu),
         Target::Flownet2css(a) => flownet2css(a, &gpu),
         Target::Annotate(a) => annotate(a, &gpu),
+        Target::Pipeline(a) => super::bench_pipeline::run(a, &gpu),
         Target::Matmul(c) => {
             let att = attainable(&gpu, c.iters)?;
             if c.json {

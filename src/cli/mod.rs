@@ -57,6 +57,7 @@ pub enum Command {
 pub mod annotate;
 pub mod baselines;
 pub mod bench;
+pub mod bench_pipeline;
 pub mod convert;
 pub mod dataset;
 pub mod demo;
