@@ -40,8 +40,9 @@ pub enum CaVelocityArg {
     Mean,
 }
 
+/// One method's line of the metrics table (shared with `dtp eval`).
 #[derive(Serialize)]
-struct Row {
+pub(crate) struct Row {
     method: &'static str,
     samples: u64,
     mse: f64,
@@ -52,6 +53,35 @@ struct Row {
     mse_per_step: Option<[f64; FUTURE]>,
     #[serde(skip_serializing_if = "Option::is_none")]
     de_per_step: Option<[f64; FUTURE]>,
+}
+
+impl Row {
+    pub(crate) fn new(method: &'static str, m: &Metrics, per_step: bool) -> Row {
+        Row {
+            method,
+            samples: m.samples,
+            mse: m.mse,
+            de5: m.de5(),
+            de10: m.de10(),
+            de15: m.de15(),
+            mse_per_step: per_step.then_some(m.mse_per_step),
+            de_per_step: per_step.then_some(m.de_per_step),
+        }
+    }
+}
+
+/// The table `dtp baselines` and `dtp eval` print: samples, MSE, DE@5/10/15.
+pub(crate) fn print_table(rows: &[Row]) {
+    println!(
+        "{:<8}{:>9}{:>11}{:>9}{:>9}{:>9}",
+        "method", "samples", "MSE", "DE@5", "DE@10", "DE@15"
+    );
+    for r in rows {
+        println!(
+            "{:<8}{:>9}{:>11.1}{:>9.2}{:>9.2}{:>9.2}",
+            r.method, r.samples, r.mse, r.de5, r.de10, r.de15
+        );
+    }
 }
 
 #[derive(Serialize)]
@@ -93,16 +123,7 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
     ];
     let rows: Vec<Row> = methods
         .into_iter()
-        .map(|(method, m)| Row {
-            method,
-            samples: m.samples,
-            mse: m.mse,
-            de5: m.de5(),
-            de10: m.de10(),
-            de15: m.de15(),
-            mse_per_step: args.per_step.then_some(m.mse_per_step),
-            de_per_step: args.per_step.then_some(m.de_per_step),
-        })
+        .map(|(method, m)| Row::new(method, &m, args.per_step))
         .collect();
     let report = Report {
         split: args.split.name(),
@@ -135,16 +156,7 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
             CaVelocityArg::Mean => "mean",
         },
     );
-    println!(
-        "{:<8}{:>9}{:>11}{:>9}{:>9}{:>9}",
-        "method", "samples", "MSE", "DE@5", "DE@10", "DE@15"
-    );
-    for r in &report.rows {
-        println!(
-            "{:<8}{:>9}{:>11.1}{:>9.2}{:>9.2}{:>9.2}",
-            r.method, r.samples, r.mse, r.de5, r.de10, r.de15
-        );
-    }
+    print_table(&report.rows);
     if args.per_step {
         for r in &report.rows {
             println!("\n{} per step", r.method);

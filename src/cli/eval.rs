@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use super::baselines::{print_table, Row};
 use super::protocol::ProtocolArgs;
 use crate::cli::Global;
 use crate::data::splits::Split;
@@ -51,16 +52,6 @@ pub struct Args {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-}
-
-#[derive(Serialize)]
-struct Row {
-    method: &'static str,
-    samples: u64,
-    mse: f64,
-    de5: f64,
-    de10: f64,
-    de15: f64,
 }
 
 #[derive(Serialize)]
@@ -168,17 +159,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         .iter()
         .zip(&acc)
         .filter(|(name, _)| **name != "DTP" || model.is_some())
-        .map(|(&method, a)| {
-            let m = a.finish();
-            Row {
-                method,
-                samples: m.samples,
-                mse: m.mse,
-                de5: m.de5(),
-                de10: m.de10(),
-                de15: m.de15(),
-            }
-        })
+        .map(|(&method, a)| Row::new(method, &a.finish(), false))
         .collect();
     let report = Report {
         split: args.split.name(),
@@ -209,15 +190,6 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             "no DTP weights"
         }
     );
-    println!(
-        "{:<8}{:>9}{:>11}{:>9}{:>9}{:>9}",
-        "method", "samples", "MSE", "DE@5", "DE@10", "DE@15"
-    );
-    for r in &report.rows {
-        println!(
-            "{:<8}{:>9}{:>11.1}{:>9.2}{:>9.2}{:>9.2}",
-            r.method, r.samples, r.mse, r.de5, r.de10, r.de15
-        );
-    }
+    print_table(&report.rows);
     Ok(())
 }
