@@ -170,13 +170,9 @@ pub struct VideoSummary {
     pub width: u32,
     pub height: u32,
     pub fps: f64,
-    pub frames: u64,
-    pub tracked_frames: u64,
-    pub detections: u64,
-    pub tracks: u64,
-    pub tracks_kept: u64,
-    pub boxes_kept: u64,
-    pub samples: u64,
+    /// The counts, written inline (as fields of the summary itself).
+    #[serde(flatten)]
+    pub counts: Totals,
 }
 
 /// `<stem>.failed.json`: why a video could not be annotated.
@@ -288,13 +284,15 @@ pub fn write_video(
         width: a.width,
         height: a.height,
         fps: a.fps,
-        frames: a.frames,
-        tracked_frames: a.tracked_frames,
-        detections: a.detections,
-        tracks: a.tracks,
-        tracks_kept: a.tracks_kept,
-        boxes_kept: a.records.len() as u64,
-        samples: a.samples.len() as u64,
+        counts: Totals {
+            frames: a.frames,
+            tracked_frames: a.tracked_frames,
+            detections: a.detections,
+            tracks: a.tracks,
+            tracks_kept: a.tracks_kept,
+            boxes_kept: a.records.len() as u64,
+            samples: a.samples.len() as u64,
+        },
     };
     write_atomic(&files.summary, &to_json(&summary))?;
     remove_if_there(&files.failed)?;
@@ -318,8 +316,8 @@ pub fn write_failure(
     Ok(failure)
 }
 
-/// Totals over videos.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+/// The counts of one video, or their totals over videos.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Totals {
     pub frames: u64,
     pub tracked_frames: u64,
@@ -331,7 +329,7 @@ pub struct Totals {
 }
 
 impl Totals {
-    pub fn add(&mut self, s: &VideoSummary) {
+    pub fn add(&mut self, s: &Totals) {
         self.frames += s.frames;
         self.tracked_frames += s.tracked_frames;
         self.detections += s.detections;
@@ -399,7 +397,7 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
                 }
                 csv.extend_from_slice(rows);
                 summary.done += 1;
-                summary.totals.add(&s);
+                summary.totals.add(&s.counts);
             }
             Status::Failed(f) => summary.failed.push(FailedVideo {
                 video: f.video,

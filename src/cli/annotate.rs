@@ -292,7 +292,7 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
     let mut todo = Vec::new();
     for e in &mine {
         match status(out_dir, e, Some(&settings))? {
-            Status::Done(s) => totals.add(&s),
+            Status::Done(s) => totals.add(&s.counts),
             _ => todo.push(*e),
         }
     }
@@ -326,11 +326,11 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
         match result {
             Ok(ann) => {
                 let s = write_video(out_dir, e, &settings, &ann)?;
-                frames_now += s.frames;
-                totals.add(&s);
+                frames_now += s.counts.frames;
+                totals.add(&s.counts);
                 progress.done(&format!(
                     "{}: {} frames, {} tracks kept, {} samples",
-                    e.stem, s.frames, s.tracks_kept, s.samples
+                    e.stem, s.counts.frames, s.counts.tracks_kept, s.counts.samples
                 ));
             }
             Err(err) => {
