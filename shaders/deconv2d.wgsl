@@ -1,12 +1,14 @@
-// Transposed 2-D convolution (PyTorch ConvTranspose2d, dilation 1, no
-// output padding), NCHW, written as a gather: each output pixel sums the
-// input taps that land on it,
+// Transposed 2-D convolution (PyTorch ConvTranspose2d, dilation 1), NCHW,
+// written as a gather: each output pixel sums the input taps that land on it,
 //   out[co, oy, ox] = sum_{ci, ky, kx} x[ci, iy, ix] * w[ci, co, ky, kx]
 //   where oy + pad_h - ky = iy * stride_h (and the same along x).
 // Weights are pre-transposed on the host to wt[(ci * kh + ky) * kw + kx][cout_pad]
 // (cout_pad a multiple of 64, zero-filled). The epilogue adds the bias and
 // applies the activation; input and output may be channel slices of larger
 // tensors, so a deconvolution writes straight into a concatenation.
+// Output padding needs nothing of its own: ho and wo include it, every
+// kernel bound-checks the input rows and columns it reads, and the phase
+// kernels cover ceil(ho / stride) rows per phase.
 
 struct Deconv2dParams {
     n: u32, cin: u32, h: u32, w: u32,

@@ -11,6 +11,7 @@ pub mod models;
 pub mod ops;
 pub mod pipeline;
 pub mod tensor;
+pub mod train;
 pub mod trajectory;
 
 pub use error::{Error, Result};

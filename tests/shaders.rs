@@ -75,6 +75,13 @@ fn uniform_structs_match_rust() {
         (Shader::Resample, size_of::<resample::ResampleParams>()),
         (Shader::Normalize, size_of::<normalize::NormalizeParams>()),
         (Shader::Yolo, size_of::<yolo::YoloParams>()),
+        (Shader::Conv2dGrad, size_of::<conv2d::ConvGradParams>()),
+        (
+            Shader::BatchNormTrain,
+            size_of::<batch_norm::BatchNormTrainParams>(),
+        ),
+        (Shader::Loss, size_of::<loss::LossParams>()),
+        (Shader::Adam, size_of::<adam::AdamParams>()),
     ];
     assert_eq!(
         expected.len(),

@@ -70,6 +70,7 @@ pub mod infer;
 pub mod moteval;
 pub mod protocol;
 pub mod track;
+pub mod train_step;
 
 pub struct Global {
     pub adapter: Option<String>,

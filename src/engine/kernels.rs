@@ -22,10 +22,14 @@ pub enum Shader {
     Resample,
     Normalize,
     Yolo,
+    Conv2dGrad,
+    BatchNormTrain,
+    Loss,
+    Adam,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 19] = [
+    pub const ALL: [Shader; 23] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -45,6 +49,10 @@ impl Shader {
         Shader::Resample,
         Shader::Normalize,
         Shader::Yolo,
+        Shader::Conv2dGrad,
+        Shader::BatchNormTrain,
+        Shader::Loss,
+        Shader::Adam,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -68,6 +76,10 @@ impl Shader {
             Shader::Resample => "resample.wgsl",
             Shader::Normalize => "normalize.wgsl",
             Shader::Yolo => "yolo.wgsl",
+            Shader::Conv2dGrad => "conv2d_grad.wgsl",
+            Shader::BatchNormTrain => "batch_norm_train.wgsl",
+            Shader::Loss => "loss.wgsl",
+            Shader::Adam => "adam.wgsl",
         }
     }
 
@@ -92,6 +104,10 @@ impl Shader {
             Shader::Resample => include_str!("../../shaders/resample.wgsl"),
             Shader::Normalize => include_str!("../../shaders/normalize.wgsl"),
             Shader::Yolo => include_str!("../../shaders/yolo.wgsl"),
+            Shader::Conv2dGrad => include_str!("../../shaders/conv2d_grad.wgsl"),
+            Shader::BatchNormTrain => include_str!("../../shaders/batch_norm_train.wgsl"),
+            Shader::Loss => include_str!("../../shaders/loss.wgsl"),
+            Shader::Adam => include_str!("../../shaders/adam.wgsl"),
         }
     }
 }
@@ -110,13 +126,39 @@ pub enum Kernel {
     Conv2dBlockedDeep,
     /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
     Conv2dBlockedWide,
+    /// Transpose and zero-pad a master conv weight into a packed layout.
+    TransposePad,
+    /// Weight gradient as a split-K GEMM, 8 channels x 8 taps per invocation.
+    Conv2dWeightGrad,
+    /// Adds the split-K partial weight gradients in split order.
+    ConvGradSumSplits,
     BatchNorm,
+    /// One workgroup per channel, fixed-order tree reduction (means, bias grads).
+    BnChannelSum,
+    BnVariance,
+    BnDgamma,
+    BnTrainDx,
+    /// Running mean or variance, in place.
+    BnRunningUpdate,
     Relu,
     LeakyRelu,
+    /// dx = dy where the ReLU output is positive.
+    ReluBackward,
     Add,
     MaxPool2d,
     GlobalAvgPool,
+    /// Gather form: each input element sums the dy of the windows it wins.
+    MaxPool2dBackward,
+    GlobalAvgPoolBackward,
     Linear,
+    LinearBackwardInput,
+    LinearBackwardWeight,
+    LinearBackwardBias,
+    /// One workgroup reduces the squared errors in a fixed order.
+    MseLoss,
+    MseLossGrad,
+    /// One Adam step, in place on the parameter and both moments.
+    Adam,
     MatmulRegisterTiled,
     MatmulSmallTile,
     CropFlow,
@@ -167,10 +209,26 @@ impl Kernel {
             | Kernel::Conv2dBlockedDeep
             | Kernel::Conv2dBlockedWide => Shader::Conv2d,
             Kernel::BatchNorm => Shader::BatchNorm,
-            Kernel::Relu | Kernel::LeakyRelu => Shader::Activation,
+            Kernel::TransposePad | Kernel::Conv2dWeightGrad | Kernel::ConvGradSumSplits => {
+                Shader::Conv2dGrad
+            }
+            Kernel::BnChannelSum
+            | Kernel::BnVariance
+            | Kernel::BnDgamma
+            | Kernel::BnTrainDx
+            | Kernel::BnRunningUpdate => Shader::BatchNormTrain,
+            Kernel::Relu | Kernel::LeakyRelu | Kernel::ReluBackward => Shader::Activation,
             Kernel::Add => Shader::Binary,
-            Kernel::MaxPool2d | Kernel::GlobalAvgPool => Shader::Pool,
-            Kernel::Linear => Shader::Linear,
+            Kernel::MaxPool2d
+            | Kernel::GlobalAvgPool
+            | Kernel::MaxPool2dBackward
+            | Kernel::GlobalAvgPoolBackward => Shader::Pool,
+            Kernel::Linear
+            | Kernel::LinearBackwardInput
+            | Kernel::LinearBackwardWeight
+            | Kernel::LinearBackwardBias => Shader::Linear,
+            Kernel::MseLoss | Kernel::MseLossGrad => Shader::Loss,
+            Kernel::Adam => Shader::Adam,
             Kernel::MatmulRegisterTiled | Kernel::MatmulSmallTile => Shader::Matmul,
             Kernel::CropFlow | Kernel::AssembleStacks => Shader::Crop,
             Kernel::CvHead => Shader::Head,
@@ -206,12 +264,29 @@ impl Kernel {
             Kernel::Conv2dBlockedDeep => "conv2d_blocked_deep",
             Kernel::Conv2dBlockedWide => "conv2d_blocked_wide",
             Kernel::BatchNorm => "batch_norm",
+            Kernel::TransposePad => "transpose_pad",
+            Kernel::Conv2dWeightGrad => "conv2d_weight_grad",
+            Kernel::ConvGradSumSplits => "conv_grad_sum_splits",
+            Kernel::BnChannelSum => "bn_channel_sum",
+            Kernel::BnVariance => "bn_variance",
+            Kernel::BnDgamma => "bn_dgamma",
+            Kernel::BnTrainDx => "bn_train_dx",
+            Kernel::BnRunningUpdate => "bn_running_update",
             Kernel::Relu => "relu",
             Kernel::LeakyRelu => "leaky_relu",
+            Kernel::ReluBackward => "relu_backward",
             Kernel::Add => "add",
             Kernel::MaxPool2d => "max_pool2d",
             Kernel::GlobalAvgPool => "global_avg_pool",
+            Kernel::MaxPool2dBackward => "max_pool2d_backward",
+            Kernel::GlobalAvgPoolBackward => "global_avg_pool_backward",
             Kernel::Linear => "linear",
+            Kernel::LinearBackwardInput => "linear_backward_input",
+            Kernel::LinearBackwardWeight => "linear_backward_weight",
+            Kernel::LinearBackwardBias => "linear_backward_bias",
+            Kernel::MseLoss => "mse_loss",
+            Kernel::MseLossGrad => "mse_loss_grad",
+            Kernel::Adam => "adam",
             Kernel::MatmulRegisterTiled => "matmul_register_tiled",
             Kernel::MatmulSmallTile => "matmul_small_tile",
             Kernel::CropFlow => "crop_flow",

@@ -90,6 +90,11 @@ impl Weights {
         }
     }
 
+    /// The prefix `strip_common_prefix` removed ("" if none).
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
     pub fn root(&self) -> Scope<'_> {
         Scope {
             weights: self,

@@ -2,7 +2,7 @@
 
 use super::dispatch_linear;
 use crate::engine::{GpuTensor, Kernel, Pass};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -44,6 +44,28 @@ pub fn activation_ref(x: &Tensor, act: Activation) -> Tensor {
     y
 }
 
+fn check_same_shape(op: &'static str, y: &[usize], dy: &[usize]) -> Result<()> {
+    if y != dy {
+        return Err(Error::op(
+            op,
+            format!("dy shape {dy:?} differs from the ReLU output shape {y:?}"),
+        ));
+    }
+    Ok(())
+}
+
+/// dx = dy where y > 0, else 0 (y is the ReLU output; PyTorch's threshold_backward).
+pub fn relu_backward_ref(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    check_same_shape("relu_backward", y.shape(), dy.shape())?;
+    let data = y
+        .data()
+        .iter()
+        .zip(dy.data())
+        .map(|(&y, &g)| if y > 0.0 { g } else { 0.0 })
+        .collect();
+    Tensor::new(y.shape().to_vec(), data)
+}
+
 /// Mirrors `ActivationParams` in shaders/activation.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -68,6 +90,19 @@ pub fn activation(pass: &mut Pass, x: &GpuTensor, act: Activation) -> Result<Gpu
         _pad0: 0,
         _pad1: 0,
     };
-    dispatch_linear(pass, kernel, &params, &[x, &y], x.len())?;
+    dispatch_linear(pass, kernel, &params, &[&y, x], x.len())?;
     Ok(y)
+}
+
+pub fn relu_backward(pass: &mut Pass, y: &GpuTensor, dy: &GpuTensor) -> Result<GpuTensor> {
+    check_same_shape("relu_backward", &y.shape, &dy.shape)?;
+    let dx = pass.gpu().alloc(&y.shape)?;
+    let params = ActivationParams {
+        len: y.len() as u32,
+        alpha: 0.0,
+        _pad0: 0,
+        _pad1: 0,
+    };
+    dispatch_linear(pass, Kernel::ReluBackward, &params, &[&dx, y, dy], y.len())?;
+    Ok(dx)
 }

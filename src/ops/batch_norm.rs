@@ -1,8 +1,9 @@
 //! Batch norm in inference form, and its folding into a convolution.
 
+use super::conv2d::channel_layout;
 use super::dispatch_linear;
 use super::shape::dims4;
-use crate::engine::{Gpu, GpuTensor, Kernel, Pass};
+use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -78,6 +79,199 @@ pub fn batch_norm_ref(x: &Tensor, bn: &BatchNorm) -> Result<Tensor> {
     Ok(y)
 }
 
+/// Per-channel statistics of one training batch; `var` is biased (divides
+/// by the count, as the normalisation uses it).
+#[derive(Clone, Debug)]
+pub struct BnBatchStats<T> {
+    pub mean: T,
+    pub var: T,
+}
+
+/// An error naming `op` unless `t` has shape `[channels]`.
+fn expect_per_channel(op: &'static str, what: &str, t: &[usize], channels: usize) -> Result<()> {
+    if t != [channels] {
+        return Err(Error::op(
+            op,
+            format!("{what} has shape {t:?}, expected [{channels}]"),
+        ));
+    }
+    Ok(())
+}
+
+/// Values of channel `ch` of an NCHW tensor with `hw` values per plane, in
+/// image order.
+fn channel_values(
+    data: &[f32],
+    n: usize,
+    c: usize,
+    hw: usize,
+    ch: usize,
+) -> impl Iterator<Item = f32> + '_ {
+    (0..n).flat_map(move |img| data[(img * c + ch) * hw..][..hw].iter().copied())
+}
+
+/// CPU reference of training-mode batch norm: normalise with the batch's own
+/// mean and (biased) variance, then the affine transform. The variance is a
+/// second pass over the squared deviations (f64 throughout).
+pub fn batch_norm_train_ref(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f32,
+) -> Result<(Tensor, BnBatchStats<Tensor>)> {
+    const OP: &str = "batch_norm_train";
+    let [n, c, h, w] = dims4(OP, x.shape())?;
+    expect_per_channel(OP, "gamma", gamma.shape(), c)?;
+    expect_per_channel(OP, "beta", beta.shape(), c)?;
+    let (hw, count) = (h * w, n * h * w);
+    if count == 0 {
+        return Err(Error::op(
+            OP,
+            format!("input {:?} has no values per channel", x.shape()),
+        ));
+    }
+    let mut y = x.clone();
+    let mut mean = Tensor::zeros(&[c]);
+    let mut var = Tensor::zeros(&[c]);
+    for ch in 0..c {
+        let m = channel_values(x.data(), n, c, hw, ch)
+            .map(|v| v as f64)
+            .sum::<f64>()
+            / count as f64;
+        let v = channel_values(x.data(), n, c, hw, ch)
+            .map(|v| (v as f64 - m).powi(2))
+            .sum::<f64>()
+            / count as f64;
+        let inv = 1.0 / (v + eps as f64).sqrt();
+        let (g, b) = (gamma.data()[ch] as f64, beta.data()[ch] as f64);
+        for img in 0..n {
+            for y in &mut y.data_mut()[(img * c + ch) * hw..][..hw] {
+                *y = ((*y as f64 - m) * inv * g + b) as f32;
+            }
+        }
+        mean.data_mut()[ch] = m as f32;
+        var.data_mut()[ch] = v as f32;
+    }
+    Ok((y, BnBatchStats { mean, var }))
+}
+
+/// PyTorch's running-statistics update after a training batch of `count`
+/// values per channel: `rm = (1 - momentum) rm + momentum mean`,
+/// `rv = (1 - momentum) rv + momentum var count / (count - 1)` (the running
+/// variance is unbiased).
+pub fn update_running_stats_ref(
+    running_mean: &mut Tensor,
+    running_var: &mut Tensor,
+    stats: &BnBatchStats<Tensor>,
+    count: usize,
+    momentum: f64,
+) -> Result<()> {
+    const OP: &str = "update_running_stats";
+    let c = running_mean.len();
+    expect_per_channel(OP, "running mean", running_mean.shape(), c)?;
+    expect_per_channel(OP, "running variance", running_var.shape(), c)?;
+    expect_per_channel(OP, "batch mean", stats.mean.shape(), c)?;
+    expect_per_channel(OP, "batch variance", stats.var.shape(), c)?;
+    let unbias = unbias_factor(OP, count)?;
+    let blend = |r: &mut f32, v: f32, scale: f64| {
+        *r = ((1.0 - momentum) * *r as f64 + momentum * v as f64 * scale) as f32;
+    };
+    for (r, &m) in running_mean.data_mut().iter_mut().zip(stats.mean.data()) {
+        blend(r, m, 1.0);
+    }
+    for (r, &v) in running_var.data_mut().iter_mut().zip(stats.var.data()) {
+        blend(r, v, unbias);
+    }
+    Ok(())
+}
+
+/// `count / (count - 1)`: turns a biased variance of `count` values into
+/// the unbiased one; a single value has no unbiased variance.
+fn unbias_factor(op: &'static str, count: usize) -> Result<f64> {
+    if count < 2 {
+        return Err(Error::op(
+            op,
+            format!("{count} values per channel: the unbiased variance needs at least 2"),
+        ));
+    }
+    Ok(count as f64 / (count - 1) as f64)
+}
+
+/// CPU reference of the training-mode norm's gradients `(dx, dgamma, dbeta)`:
+/// `dbeta = sum dy`, `dgamma = sum dy xhat`,
+/// `dx = gamma invstd / M (M dy - dbeta - xhat dgamma)` with M values per
+/// channel (the batch statistics depend on x too, hence the two sums).
+pub fn batch_norm_train_backward_ref(
+    x: &Tensor,
+    dy: &Tensor,
+    gamma: &Tensor,
+    stats: &BnBatchStats<Tensor>,
+    eps: f32,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    const OP: &str = "batch_norm_train_backward";
+    let [n, c, h, w] = dims4(OP, x.shape())?;
+    if dy.shape() != x.shape() {
+        return Err(Error::op(
+            OP,
+            format!(
+                "gradient shape {:?} differs from the input's {:?}",
+                dy.shape(),
+                x.shape()
+            ),
+        ));
+    }
+    expect_per_channel(OP, "gamma", gamma.shape(), c)?;
+    expect_per_channel(OP, "batch mean", stats.mean.shape(), c)?;
+    expect_per_channel(OP, "batch variance", stats.var.shape(), c)?;
+    let (hw, count) = (h * w, (n * h * w) as f64);
+    let mut dx = Tensor::zeros(x.shape());
+    let mut dgamma = Tensor::zeros(&[c]);
+    let mut dbeta = Tensor::zeros(&[c]);
+    for ch in 0..c {
+        let m = stats.mean.data()[ch] as f64;
+        let inv = 1.0 / (stats.var.data()[ch] as f64 + eps as f64).sqrt();
+        let pairs =
+            || channel_values(x.data(), n, c, hw, ch).zip(channel_values(dy.data(), n, c, hw, ch));
+        let db: f64 = pairs().map(|(_, g)| g as f64).sum();
+        let dg: f64 = pairs().map(|(v, g)| g as f64 * (v as f64 - m) * inv).sum();
+        let scale = gamma.data()[ch] as f64 * inv / count;
+        for img in 0..n {
+            let at = (img * c + ch) * hw;
+            let (xs, gs) = (&x.data()[at..][..hw], &dy.data()[at..][..hw]);
+            for ((d, &v), &g) in dx.data_mut()[at..][..hw].iter_mut().zip(xs).zip(gs) {
+                let xhat = (v as f64 - m) * inv;
+                *d = (scale * (count * g as f64 - db - xhat * dg)) as f32;
+            }
+        }
+        dgamma.data_mut()[ch] = dg as f32;
+        dbeta.data_mut()[ch] = db as f32;
+    }
+    Ok((dx, dgamma, dbeta))
+}
+
+/// CPU reference of the frozen norm's input gradient (running statistics,
+/// affine not trained, so the norm is a per-channel scaling plus a shift):
+/// `dx = dy gamma / sqrt(running_var + eps)`.
+pub fn batch_norm_frozen_backward_ref(
+    dy: &Tensor,
+    gamma: &Tensor,
+    running_var: &Tensor,
+    eps: f32,
+) -> Result<Tensor> {
+    const OP: &str = "batch_norm_frozen_backward";
+    let [_, c, h, w] = dims4(OP, dy.shape())?;
+    expect_per_channel(OP, "gamma", gamma.shape(), c)?;
+    expect_per_channel(OP, "running variance", running_var.shape(), c)?;
+    let hw = h * w;
+    let mut dx = dy.clone();
+    for (i, d) in dx.data_mut().iter_mut().enumerate() {
+        let ch = (i / hw) % c;
+        let s = gamma.data()[ch] as f64 / (running_var.data()[ch] as f64 + eps as f64).sqrt();
+        *d = (*d as f64 * s) as f32;
+    }
+    Ok(dx)
+}
+
 /// Mirrors `BatchNormParams` in shaders/batch_norm.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -109,27 +303,218 @@ impl GpuBatchNorm {
     }
 
     pub fn record(&self, pass: &mut Pass, x: &GpuTensor) -> Result<GpuTensor> {
-        let [_, c, h, w] = dims4("batch_norm", &x.shape)?;
-        if c != self.mean.len() {
-            return Err(Error::op(
-                "batch_norm",
-                format!("input has {c} channels, the norm {}", self.mean.len()),
-            ));
-        }
-        let y = pass.gpu().alloc(&x.shape)?;
-        let params = BatchNormParams {
-            len: x.len() as u32,
-            channels: c as u32,
-            hw: (h * w) as u32,
-            eps: self.eps,
-        };
-        dispatch_linear(
+        batch_norm_apply(
             pass,
-            Kernel::BatchNorm,
-            &params,
-            &[x, &self.mean, &self.var, &self.gamma, &self.beta, &y],
-            x.len(),
-        )?;
-        Ok(y)
+            x,
+            &self.mean,
+            &self.var,
+            &self.gamma,
+            &self.beta,
+            self.eps,
+        )
     }
+}
+
+/// `y = (x - mean) / sqrt(var + eps) * gamma + beta` with per-channel
+/// statistics and affine parameters on the device (running statistics at
+/// inference, the batch's own in training).
+pub fn batch_norm_apply(
+    pass: &mut Pass,
+    x: &GpuTensor,
+    mean: &GpuTensor,
+    var: &GpuTensor,
+    gamma: &GpuTensor,
+    beta: &GpuTensor,
+    eps: f32,
+) -> Result<GpuTensor> {
+    const OP: &str = "batch_norm";
+    let [_, c, h, w] = dims4(OP, &x.shape)?;
+    expect_per_channel(OP, "mean", &mean.shape, c)?;
+    expect_per_channel(OP, "variance", &var.shape, c)?;
+    expect_per_channel(OP, "gamma", &gamma.shape, c)?;
+    expect_per_channel(OP, "beta", &beta.shape, c)?;
+    let y = pass.gpu().alloc(&x.shape)?;
+    let params = BatchNormParams {
+        len: x.len() as u32,
+        channels: c as u32,
+        hw: (h * w) as u32,
+        eps,
+    };
+    dispatch_linear(
+        pass,
+        Kernel::BatchNorm,
+        &params,
+        &[x, mean, var, gamma, beta, &y],
+        x.len(),
+    )?;
+    Ok(y)
+}
+
+/// Mirrors `BatchNormTrainParams` in shaders/batch_norm_train.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BatchNormTrainParams {
+    pub n: u32,
+    pub channels: u32,
+    pub hw: u32,
+    pub eps: f32,
+    pub scale: f32,
+    pub momentum: f32,
+    pub _pad0: u32,
+    pub _pad1: u32,
+}
+
+impl BatchNormTrainParams {
+    fn new(n: usize, channels: usize, hw: usize, eps: f32, scale: f64) -> Self {
+        BatchNormTrainParams {
+            n: n as u32,
+            channels: channels as u32,
+            hw: hw as u32,
+            eps,
+            scale: scale as f32,
+            ..Default::default()
+        }
+    }
+}
+
+/// Record a per-channel reduction (one workgroup per channel) into a new
+/// `[channels]` tensor; `buffers` are the kernel's inputs after the output.
+fn record_channel_reduction(
+    pass: &mut Pass,
+    kernel: Kernel,
+    params: &BatchNormTrainParams,
+    buffers: &[&GpuTensor],
+) -> Result<GpuTensor> {
+    let out = pass.gpu().alloc(&[params.channels as usize])?;
+    let mut all = vec![&out];
+    all.extend_from_slice(buffers);
+    let groups = grid_1d(pass.gpu(), params.channels as usize, 1)?;
+    pass.dispatch(kernel, params, &all, groups);
+    Ok(out)
+}
+
+/// The sum over every axis but 1 of an `[N, C, H, W]` or `[N, C]` device
+/// tensor, in a fixed order (the bias gradients of `conv2d::channel_sum`).
+pub(crate) fn record_channel_sum(pass: &mut Pass, t: &GpuTensor) -> Result<GpuTensor> {
+    let (n, c, hw) = channel_layout("channel_sum", &t.shape)?;
+    let params = BatchNormTrainParams::new(n, c, hw, 0.0, 1.0);
+    record_channel_reduction(pass, Kernel::BnChannelSum, &params, &[t])
+}
+
+/// `(n, c, hw)` of an NCHW tensor with at least one value per channel.
+fn train_layout(op: &'static str, x: &GpuTensor) -> Result<(usize, usize, usize)> {
+    let [n, c, h, w] = dims4(op, &x.shape)?;
+    if n * h * w == 0 {
+        return Err(Error::op(
+            op,
+            format!("input {:?} has no values per channel", x.shape),
+        ));
+    }
+    Ok((n, c, h * w))
+}
+
+/// The batch's per-channel mean and biased variance: two passes (the mean,
+/// then the mean squared deviation from it), each one workgroup per channel
+/// with a fixed reduction order.
+pub fn batch_norm_stats(pass: &mut Pass, x: &GpuTensor) -> Result<BnBatchStats<GpuTensor>> {
+    const OP: &str = "batch_norm_stats";
+    let (n, c, hw) = train_layout(OP, x)?;
+    let per_count = 1.0 / (n * hw) as f64;
+    let params = BatchNormTrainParams::new(n, c, hw, 0.0, per_count);
+    let mean = record_channel_reduction(pass, Kernel::BnChannelSum, &params, &[x])?;
+    let var = record_channel_reduction(pass, Kernel::BnVariance, &params, &[x, &mean])?;
+    Ok(BnBatchStats { mean, var })
+}
+
+/// In place on the device: PyTorch's running-statistics update, as
+/// `update_running_stats_ref`.
+pub fn update_running_stats(
+    pass: &mut Pass,
+    running_mean: &GpuTensor,
+    running_var: &GpuTensor,
+    stats: &BnBatchStats<GpuTensor>,
+    count: usize,
+    momentum: f64,
+) -> Result<()> {
+    const OP: &str = "update_running_stats";
+    let c = running_mean.len();
+    expect_per_channel(OP, "running mean", &running_mean.shape, c)?;
+    expect_per_channel(OP, "running variance", &running_var.shape, c)?;
+    expect_per_channel(OP, "batch mean", &stats.mean.shape, c)?;
+    expect_per_channel(OP, "batch variance", &stats.var.shape, c)?;
+    let unbias = unbias_factor(OP, count)?;
+    for (running, batch, scale) in [
+        (running_mean, &stats.mean, 1.0),
+        (running_var, &stats.var, unbias),
+    ] {
+        let params = BatchNormTrainParams {
+            momentum: momentum as f32,
+            ..BatchNormTrainParams::new(1, c, 1, 0.0, scale)
+        };
+        dispatch_linear(pass, Kernel::BnRunningUpdate, &params, &[running, batch], c)?;
+    }
+    Ok(())
+}
+
+/// `(dx, dgamma, dbeta)` of the training-mode norm on the device, as
+/// `batch_norm_train_backward_ref`: the two sums per channel (fixed order),
+/// then dx element-wise.
+pub fn batch_norm_train_backward(
+    pass: &mut Pass,
+    x: &GpuTensor,
+    dy: &GpuTensor,
+    gamma: &GpuTensor,
+    stats: &BnBatchStats<GpuTensor>,
+    eps: f32,
+) -> Result<(GpuTensor, GpuTensor, GpuTensor)> {
+    const OP: &str = "batch_norm_train_backward";
+    let (n, c, hw) = train_layout(OP, x)?;
+    if dy.shape != x.shape {
+        return Err(Error::op(
+            OP,
+            format!(
+                "gradient shape {:?} differs from the input's {:?}",
+                dy.shape, x.shape
+            ),
+        ));
+    }
+    expect_per_channel(OP, "gamma", &gamma.shape, c)?;
+    expect_per_channel(OP, "batch mean", &stats.mean.shape, c)?;
+    expect_per_channel(OP, "batch variance", &stats.var.shape, c)?;
+    let sum = BatchNormTrainParams::new(n, c, hw, eps, 1.0);
+    let dbeta = record_channel_reduction(pass, Kernel::BnChannelSum, &sum, &[dy])?;
+    let dgamma = record_channel_reduction(
+        pass,
+        Kernel::BnDgamma,
+        &sum,
+        &[x, &stats.mean, &stats.var, dy],
+    )?;
+    let dx = pass.gpu().alloc(&x.shape)?;
+    let params = BatchNormTrainParams::new(n, c, hw, eps, 1.0 / (n * hw) as f64);
+    dispatch_linear(
+        pass,
+        Kernel::BnTrainDx,
+        &params,
+        &[&dx, x, &stats.mean, &stats.var, dy, gamma, &dgamma, &dbeta],
+        x.len(),
+    )?;
+    Ok((dx, dgamma, dbeta))
+}
+
+/// The frozen norm's input gradient `dy gamma / sqrt(running_var + eps)`:
+/// the norm is that per-channel scaling plus a shift, so this is the
+/// inference kernel applied to dy with mean and beta zero.
+pub fn batch_norm_frozen_backward(
+    pass: &mut Pass,
+    dy: &GpuTensor,
+    gamma: &GpuTensor,
+    running_var: &GpuTensor,
+    eps: f32,
+) -> Result<GpuTensor> {
+    const OP: &str = "batch_norm_frozen_backward";
+    let [_, c, _, _] = dims4(OP, &dy.shape)?;
+    expect_per_channel(OP, "gamma", &gamma.shape, c)?;
+    expect_per_channel(OP, "running variance", &running_var.shape, c)?;
+    let zeros = pass.gpu().upload(&Tensor::zeros(&[c]))?;
+    batch_norm_apply(pass, dy, &zeros, running_var, gamma, &zeros, eps)
 }

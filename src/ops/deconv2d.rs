@@ -1,7 +1,8 @@
 //! Transposed 2-D convolution (PyTorch `ConvTranspose2d`, weight layout
-//! `[cin, cout, kh, kw]`, dilation 1, no output padding).
+//! `[cin, cout, kh, kw]`, dilation 1; the GPU kernels take an output
+//! padding, which is how a convolution's input gradient gets its size).
 
-use super::conv2d::{for_each_plane, Channels};
+use super::conv2d::{for_each_plane, packed_channels, Channels};
 use super::shape::{dims4, Deconv2dGeom};
 use super::{placeholder, Activation};
 use crate::engine::{grid_1d, AdapterChoice, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
@@ -136,7 +137,9 @@ pub struct Deconv2dParams {
 }
 
 /// A transposed convolution whose weights live on the device, transposed
-/// to `[cin*kh*kw][cout_pad]` once at load time.
+/// to `[cin*kh*kw][cout_pad]` once at load time (or packed there on the
+/// device by `TrainConv2d`). Clones share the device buffers.
+#[derive(Clone)]
 pub struct GpuDeconv2d {
     wt: GpuTensor,
     bias: Option<GpuTensor>,
@@ -148,6 +151,8 @@ pub struct GpuDeconv2d {
     cout_pad: usize,
     pub stride: (usize, usize),
     pub pad: (usize, usize),
+    /// Extra output rows and columns (see `with_output_padding`).
+    pub output_padding: (usize, usize),
 }
 
 impl GpuDeconv2d {
@@ -167,7 +172,7 @@ impl GpuDeconv2d {
                 ));
             }
         }
-        let cout_pad = cout.div_ceil(64) * 64;
+        let cout_pad = packed_channels(cout);
         let taps = kh * kw;
         let mut wt = vec![0f32; cin * taps * cout_pad];
         let wd = weight.data();
@@ -189,16 +194,85 @@ impl GpuDeconv2d {
             cout_pad,
             stride,
             pad,
+            output_padding: (0, 0),
+        })
+    }
+
+    /// Over a packed weight already on the device: `wt` is
+    /// `[cin * kh * kw, packed_channels(cout)]`, row `(ci * kh + ky) * kw + kx`
+    /// holding the `cout` weights of that input channel and tap, zero padded;
+    /// `weight_shape` is the PyTorch `[cin, cout, kh, kw]` it was packed from.
+    pub fn from_device(
+        gpu: &Gpu,
+        wt: GpuTensor,
+        bias: Option<GpuTensor>,
+        weight_shape: [usize; 4],
+        stride: (usize, usize),
+        pad: (usize, usize),
+    ) -> Result<Self> {
+        let [cin, cout, kh, kw] = weight_shape;
+        let cout_pad = packed_channels(cout);
+        if wt.shape != [cin * kh * kw, cout_pad] {
+            return Err(Error::op(
+                "deconv2d",
+                format!(
+                    "packed weight of shape {:?}, expected [{}, {cout_pad}] for a {weight_shape:?} weight",
+                    wt.shape,
+                    cin * kh * kw
+                ),
+            ));
+        }
+        if let Some(b) = &bias {
+            if b.shape != [cout] {
+                return Err(Error::op(
+                    "deconv2d",
+                    format!("bias shape {:?}, expected [{cout}]", b.shape),
+                ));
+            }
+        }
+        Ok(GpuDeconv2d {
+            wt,
+            bias,
+            placeholder: placeholder(gpu)?,
+            cin,
+            cout,
+            kh,
+            kw,
+            cout_pad,
+            stride,
+            pad,
+            output_padding: (0, 0),
+        })
+    }
+
+    /// The same deconvolution with `output_padding` extra rows and columns
+    /// (each below its stride, as in PyTorch): the output grows from
+    /// `(h - 1) * stride + k - 2 * pad` to any of the `stride` sizes a
+    /// convolution with these parameters maps back to `h`.
+    pub fn with_output_padding(self, output_padding: (usize, usize)) -> Result<Self> {
+        if output_padding.0 >= self.stride.0 || output_padding.1 >= self.stride.1 {
+            return Err(Error::op(
+                "deconv2d",
+                format!(
+                    "output padding {output_padding:?} must be smaller than the stride {:?}",
+                    self.stride
+                ),
+            ));
+        }
+        Ok(GpuDeconv2d {
+            output_padding,
+            ..self
         })
     }
 
     pub fn geom(&self, input: &[usize]) -> Result<Deconv2dGeom> {
         let [n, _, h, w] = dims4("deconv2d", input)?;
-        Deconv2dGeom::new(
+        Deconv2dGeom::with_output_padding(
             [n, self.cin, h, w],
             [self.cin, self.cout, self.kh, self.kw],
             self.stride,
             self.pad,
+            self.output_padding,
         )
     }
 

@@ -5,11 +5,11 @@ use crate::engine::{Gpu, GpuTensor, Kernel, Pass};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
-fn check(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
+fn check(op: &'static str, x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
     match (x, w) {
         ([n, k], [o, wk]) if k == wk => Ok((*n, *k, *o)),
         _ => Err(Error::op(
-            "linear",
+            op,
             format!("input {x:?} does not fit weight {w:?} ([out, in])"),
         )),
     }
@@ -17,7 +17,7 @@ fn check(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
 
 /// CPU reference with f64 accumulation: `[N, in] -> [N, out]`.
 pub fn linear_ref(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (n, k, o) = check(x.shape(), weight.shape())?;
+    let (n, k, o) = check("linear", x.shape(), weight.shape())?;
     let mut y = Tensor::zeros(&[n, o]);
     for r in 0..n {
         for j in 0..o {
@@ -31,6 +31,52 @@ pub fn linear_ref(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<
     Ok(y)
 }
 
+/// The gradients of one fully connected layer.
+pub struct LinearGrads<T> {
+    pub dx: T,
+    pub dw: T,
+    pub db: T,
+}
+
+/// `(n, in, out)` when dy is the layer's output shape `[N, out]`.
+fn check_grad(x: &[usize], w: &[usize], dy: &[usize]) -> Result<(usize, usize, usize)> {
+    let (n, k, o) = check("linear_backward", x, w)?;
+    if dy != [n, o] {
+        return Err(Error::op(
+            "linear_backward",
+            format!("dy shape {dy:?} is not the output shape [{n}, {o}] of input {x:?} and weight {w:?}"),
+        ));
+    }
+    Ok((n, k, o))
+}
+
+/// x [N, in], weight [out, in] (PyTorch layout), dy [N, out]:
+/// dx = dy W [N, in], dw = dy^T x [out, in], db = sum_n dy [out].
+pub fn linear_backward_ref(
+    x: &Tensor,
+    weight: &Tensor,
+    dy: &Tensor,
+) -> Result<LinearGrads<Tensor>> {
+    let (n, k, o) = check_grad(x.shape(), weight.shape(), dy.shape())?;
+    let (x, w, g) = (x.data(), weight.data(), dy.data());
+    let dx = Tensor::from_fn(&[n, k], |at| {
+        let (r, i) = (at / k, at % k);
+        (0..o)
+            .map(|j| g[r * o + j] as f64 * w[j * k + i] as f64)
+            .sum::<f64>() as f32
+    });
+    let dw = Tensor::from_fn(&[o, k], |at| {
+        let (j, i) = (at / k, at % k);
+        (0..n)
+            .map(|r| g[r * o + j] as f64 * x[r * k + i] as f64)
+            .sum::<f64>() as f32
+    });
+    let db = Tensor::from_fn(&[o], |j| {
+        (0..n).map(|r| g[r * o + j] as f64).sum::<f64>() as f32
+    });
+    Ok(LinearGrads { dx, dw, db })
+}
+
 /// Mirrors `LinearParams` in shaders/linear.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -41,10 +87,10 @@ pub struct LinearParams {
     pub has_bias: u32,
 }
 
+/// A layer whose weight and bias stay on the device.
 pub struct GpuLinear {
     weight: GpuTensor,
     bias: Option<GpuTensor>,
-    placeholder: GpuTensor,
 }
 
 impl GpuLinear {
@@ -58,27 +104,75 @@ impl GpuLinear {
         Ok(GpuLinear {
             weight: gpu.upload(weight)?,
             bias: bias.map(|b| gpu.upload(b)).transpose()?,
-            placeholder: placeholder(gpu)?,
         })
     }
 
     pub fn record(&self, pass: &mut Pass, x: &GpuTensor) -> Result<GpuTensor> {
-        let (n, k, o) = check(&x.shape, &self.weight.shape)?;
-        let y = pass.gpu().alloc(&[n, o])?;
-        let params = LinearParams {
-            n: n as u32,
-            in_features: k as u32,
-            out_features: o as u32,
-            has_bias: self.bias.is_some() as u32,
-        };
-        let b = self.bias.as_ref().unwrap_or(&self.placeholder);
-        dispatch_linear(
-            pass,
-            Kernel::Linear,
-            &params,
-            &[x, &self.weight, b, &y],
-            n * o,
-        )?;
-        Ok(y)
+        linear(pass, x, &self.weight, self.bias.as_ref())
     }
+}
+
+/// Forward with device weights (training updates them in place every step).
+pub fn linear(
+    pass: &mut Pass,
+    x: &GpuTensor,
+    weight: &GpuTensor,
+    bias: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
+    let (n, k, o) = check("linear", &x.shape, &weight.shape)?;
+    if let Some(b) = bias.filter(|b| b.shape != [o]) {
+        return Err(Error::op(
+            "linear",
+            format!(
+                "bias shape {:?} does not fit weight {:?}",
+                b.shape, weight.shape
+            ),
+        ));
+    }
+    let y = pass.gpu().alloc(&[n, o])?;
+    let params = LinearParams {
+        n: n as u32,
+        in_features: k as u32,
+        out_features: o as u32,
+        has_bias: bias.is_some() as u32,
+    };
+    // The kernel binds a bias either way; it reads it only when has_bias is set.
+    let absent;
+    let b = match bias {
+        Some(b) => b,
+        None => {
+            absent = placeholder(pass.gpu())?;
+            &absent
+        }
+    };
+    dispatch_linear(pass, Kernel::Linear, &params, &[&y, x, weight, b], n * o)?;
+    Ok(y)
+}
+
+pub fn linear_backward(
+    pass: &mut Pass,
+    x: &GpuTensor,
+    weight: &GpuTensor,
+    dy: &GpuTensor,
+) -> Result<LinearGrads<GpuTensor>> {
+    let (n, k, o) = check_grad(&x.shape, &weight.shape, &dy.shape)?;
+    let gpu = pass.gpu();
+    let grads = LinearGrads {
+        dx: gpu.alloc(&[n, k])?,
+        dw: gpu.alloc(&[o, k])?,
+        db: gpu.alloc(&[o])?,
+    };
+    let params = LinearParams {
+        n: n as u32,
+        in_features: k as u32,
+        out_features: o as u32,
+        has_bias: 0,
+    };
+    let kernel = Kernel::LinearBackwardInput;
+    dispatch_linear(pass, kernel, &params, &[&grads.dx, dy, weight], n * k)?;
+    let kernel = Kernel::LinearBackwardWeight;
+    dispatch_linear(pass, kernel, &params, &[&grads.dw, dy, x], o * k)?;
+    let kernel = Kernel::LinearBackwardBias;
+    dispatch_linear(pass, kernel, &params, &[&grads.db, dy], o)?;
+    Ok(grads)
 }

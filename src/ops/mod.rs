@@ -2,6 +2,7 @@
 //! reference it is tested against.
 
 pub mod activation;
+pub mod adam;
 pub mod add;
 pub mod batch_norm;
 pub mod concat;
@@ -13,6 +14,7 @@ pub mod deconv2d;
 pub mod farneback;
 pub mod hog;
 pub mod linear;
+pub mod loss;
 pub mod matmul;
 pub mod normalize;
 pub mod pool;

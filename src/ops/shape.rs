@@ -80,6 +80,30 @@ impl Conv2dGeom {
         [self.n, self.cout, self.ho, self.wo]
     }
 
+    /// An error naming `op` unless `shape` is this convolution's output
+    /// shape (what an output gradient must have).
+    pub fn expect_output(&self, op: &'static str, shape: &[usize]) -> Result<()> {
+        if shape != self.output_shape() {
+            return Err(Error::op(
+                op,
+                format!(
+                    "output gradient of shape {shape:?}, but a [{}, {}, {}, {}] input and a \
+                     {}x{} kernel with stride {:?} and padding {:?} give {:?}",
+                    self.n,
+                    self.cin,
+                    self.h,
+                    self.w,
+                    self.kh,
+                    self.kw,
+                    self.stride,
+                    self.pad,
+                    self.output_shape()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// Multiply-adds of the whole convolution.
     pub fn macs(&self) -> u64 {
         (self.n * self.cout * self.ho * self.wo) as u64 * (self.cin * self.kh * self.kw) as u64
@@ -97,13 +121,16 @@ pub fn dims4(op: &'static str, shape: &[usize]) -> Result<[usize; 4]> {
 }
 
 /// Output length of a transposed convolution along one axis (PyTorch's
-/// formula with dilation 1 and no output padding).
+/// formula with dilation 1): `(input - 1) * stride + kernel - 2 * pad +
+/// output_padding`, where the output padding (less than the stride) picks
+/// one of the `stride` input sizes a convolution maps to `input`.
 pub fn deconv_out(
     op: &'static str,
     input: usize,
     kernel: usize,
     stride: usize,
     pad: usize,
+    output_padding: usize,
 ) -> Result<usize> {
     if stride == 0 || kernel == 0 || input == 0 {
         return Err(Error::op(
@@ -111,7 +138,13 @@ pub fn deconv_out(
             format!("input {input}, kernel {kernel} and stride {stride} must be positive"),
         ));
     }
-    let full = (input - 1) * stride + kernel;
+    if output_padding >= stride {
+        return Err(Error::op(
+            op,
+            format!("output padding {output_padding} must be smaller than the stride {stride}"),
+        ));
+    }
+    let full = (input - 1) * stride + kernel + output_padding;
     if full <= 2 * pad {
         return Err(Error::op(
             op,
@@ -134,6 +167,8 @@ pub struct Deconv2dGeom {
     pub kw: usize,
     pub stride: (usize, usize),
     pub pad: (usize, usize),
+    /// Extra output rows and columns at the bottom and right.
+    pub output_padding: (usize, usize),
     pub ho: usize,
     pub wo: usize,
 }
@@ -145,6 +180,16 @@ impl Deconv2dGeom {
         stride: (usize, usize),
         pad: (usize, usize),
     ) -> Result<Self> {
+        Self::with_output_padding(input, weight, stride, pad, (0, 0))
+    }
+
+    pub fn with_output_padding(
+        input: [usize; 4],
+        weight: [usize; 4],
+        stride: (usize, usize),
+        pad: (usize, usize),
+        output_padding: (usize, usize),
+    ) -> Result<Self> {
         let [n, cin, h, w] = input;
         let [wcin, cout, kh, kw] = weight;
         if cin != wcin {
@@ -155,8 +200,8 @@ impl Deconv2dGeom {
                 ),
             ));
         }
-        let ho = deconv_out("deconv2d", h, kh, stride.0, pad.0)?;
-        let wo = deconv_out("deconv2d", w, kw, stride.1, pad.1)?;
+        let ho = deconv_out("deconv2d", h, kh, stride.0, pad.0, output_padding.0)?;
+        let wo = deconv_out("deconv2d", w, kw, stride.1, pad.1, output_padding.1)?;
         Ok(Deconv2dGeom {
             n,
             cin,
@@ -167,6 +212,7 @@ impl Deconv2dGeom {
             kw,
             stride,
             pad,
+            output_padding,
             ho,
             wo,
         })

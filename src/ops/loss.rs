@@ -1,0 +1,69 @@
+//! Mean squared error, PyTorch's `MSELoss(reduction="mean")`.
+
+use super::dispatch_linear;
+use crate::engine::{GpuTensor, Kernel, Pass};
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+fn check(pred: &[usize], target: &[usize]) -> Result<usize> {
+    if pred != target {
+        return Err(Error::op(
+            "mse_loss",
+            format!("target shape {target:?} differs from pred shape {pred:?}"),
+        ));
+    }
+    let numel: usize = pred.iter().product();
+    if numel == 0 {
+        return Err(Error::op(
+            "mse_loss",
+            format!("pred shape {pred:?} has no elements to average"),
+        ));
+    }
+    Ok(numel)
+}
+
+/// PyTorch MSELoss(reduction="mean"): loss = mean over all elements of (p - t)^2,
+/// returned in f64; grad = 2 (p - t) / numel, shaped like pred.
+pub fn mse_loss_ref(pred: &Tensor, target: &Tensor) -> Result<(f64, Tensor)> {
+    let numel = check(pred.shape(), target.shape())? as f64;
+    let diffs = pred
+        .data()
+        .iter()
+        .zip(target.data())
+        .map(|(&p, &t)| p as f64 - t as f64);
+    let loss = diffs.clone().map(|d| d * d).sum::<f64>() / numel;
+    let grad = diffs.map(|d| (2.0 * d / numel) as f32).collect();
+    Ok((loss, Tensor::new(pred.shape().to_vec(), grad)?))
+}
+
+/// Mirrors `LossParams` in shaders/loss.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct LossParams {
+    pub len: u32,
+    pub _pad: [u32; 3],
+}
+
+/// loss as a [1] device tensor (one workgroup reduces, fixed order) and the gradient.
+pub fn mse_loss(
+    pass: &mut Pass,
+    pred: &GpuTensor,
+    target: &GpuTensor,
+) -> Result<(GpuTensor, GpuTensor)> {
+    let numel = check(&pred.shape, &target.shape)?;
+    let loss = pass.gpu().alloc(&[1])?;
+    let grad = pass.gpu().alloc(&pred.shape)?;
+    let params = LossParams {
+        len: numel as u32,
+        _pad: [0; 3],
+    };
+    pass.dispatch(Kernel::MseLoss, &params, &[&loss, pred, target], [1, 1, 1]);
+    dispatch_linear(
+        pass,
+        Kernel::MseLossGrad,
+        &params,
+        &[&grad, pred, target],
+        numel,
+    )?;
+    Ok((loss, grad))
+}

@@ -1,0 +1,381 @@
+//! The flow-crop cache: each pedestrian-step's crop (SPEC.md "Flow input",
+//! `[2, size, size]`, already clipped and scaled to 0..1) computed once and
+//! kept on disk, so an epoch reads crops instead of computing flow.
+//!
+//! One file per crop, `DIR/<video>/<track>/<step>-<size>.crop` (names
+//! percent-encoded where they hold characters unsafe in a file name):
+//!
+//! ```text
+//! b"DTPCROP1"          magic
+//! u32 size             crop side
+//! f32 x1, y1, x2, y2   the box the crop was taken from (1280x720 pixels)
+//! u32 n, n bytes       the flow method (`farneback`, `flownet2css:W`)
+//! 2*size*size f32      u plane then v plane, row-major
+//! ```
+//!
+//! All little-endian; f32 keeps the crops exactly as computed. A file whose
+//! box or flow method differs from what is asked counts as missing and is
+//! rewritten. Files are written atomically (temporary file, fsync, rename);
+//! a failed write (a full disk) removes its temporary file and is an error
+//! naming the crop's file.
+
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+
+use super::data::TrainSample;
+use crate::engine::Gpu;
+use crate::error::{Error, Result};
+use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
+use crate::models::FlowNet2Css;
+use crate::ops::crop::{crop_flow_ref, crop_region, CropJob, FlowRing, CLIP};
+use crate::ops::Backend;
+use crate::pipeline::run::FlowEngine;
+use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
+use crate::pipeline::timebase::{WORK_H, WORK_W};
+use crate::tensor::Tensor;
+use crate::trajectory::BBox;
+
+const MAGIC: &[u8; 8] = b"DTPCROP1";
+
+/// Bytes of one cached crop of side `size` taken with flow method `flow`.
+pub fn crop_file_bytes(size: usize, flow: &str) -> usize {
+    MAGIC.len() + 4 + 16 + 4 + flow.len() + 2 * size * size * 4
+}
+
+/// What identifies a crop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CropKey<'a> {
+    pub video: &'a str,
+    pub track: &'a str,
+    pub step: u64,
+    pub size: usize,
+    pub bbox: BBox,
+}
+
+/// A name as one safe path component: ASCII letters, digits, `-` and `_`
+/// stay, everything else (`.` included, so no `..`) becomes `%XX`.
+fn component(name: &str) -> String {
+    let mut out = String::new();
+    for b in name.bytes() {
+        if b.is_ascii_alphanumeric() || b == b'-' || b == b'_' {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    if out.is_empty() {
+        out.push('%');
+    }
+    out
+}
+
+pub struct CropCache {
+    dir: PathBuf,
+    flow: String,
+}
+
+impl CropCache {
+    /// The cache in `dir` (created) for crops of flow method `flow`.
+    pub fn open(dir: &Path, flow: &str) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        Ok(CropCache {
+            dir: dir.to_path_buf(),
+            flow: flow.to_string(),
+        })
+    }
+
+    pub fn path(&self, key: &CropKey) -> PathBuf {
+        self.dir
+            .join(component(key.video))
+            .join(component(key.track))
+            .join(format!("{}-{}.crop", key.step, key.size))
+    }
+
+    fn encode(&self, key: &CropKey, crop: &Tensor) -> Vec<u8> {
+        let mut bytes = Vec::with_capacity(crop_file_bytes(key.size, &self.flow));
+        bytes.extend_from_slice(MAGIC);
+        bytes.extend_from_slice(&(key.size as u32).to_le_bytes());
+        for v in [key.bbox.x1, key.bbox.y1, key.bbox.x2, key.bbox.y2] {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        bytes.extend_from_slice(&(self.flow.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(self.flow.as_bytes());
+        for v in crop.data() {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        bytes
+    }
+
+    /// The cached crop, or `None` when there is none for this key (or it was
+    /// taken from another box or with another flow method).
+    pub fn get(&self, key: &CropKey) -> Result<Option<Tensor>> {
+        let path = self.path(key);
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        let expected = self.encode(key, &Tensor::zeros(&[0]));
+        if bytes.len() != crop_file_bytes(key.size, &self.flow) || !bytes.starts_with(&expected) {
+            return Ok(None);
+        }
+        let data = bytes[expected.len()..]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Tensor::new(vec![2, key.size, key.size], data).map(Some)
+    }
+
+    /// Whether a crop for `key` is stored: its header is read, not its data.
+    pub fn contains(&self, key: &CropKey) -> Result<bool> {
+        let path = self.path(key);
+        let mut file = match std::fs::File::open(&path) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        let expected = self.encode(key, &Tensor::zeros(&[0]));
+        let mut header = vec![0u8; expected.len()];
+        let len = file.metadata().map_err(|e| Error::io(&path, e))?.len();
+        Ok(len == crop_file_bytes(key.size, &self.flow) as u64
+            && file.read_exact(&mut header).is_ok()
+            && header == expected)
+    }
+
+    /// Store `crop` (`[2, size, size]`) under `key`.
+    pub fn put(&self, key: &CropKey, crop: &Tensor) -> Result<()> {
+        if crop.shape() != [2, key.size, key.size] {
+            return Err(Error::op(
+                "crop_cache",
+                format!(
+                    "crop of shape {:?} stored as size {}",
+                    crop.shape(),
+                    key.size
+                ),
+            ));
+        }
+        let path = self.path(key);
+        let dir = path.parent().expect("cache files live in a folder");
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        write_file_atomic(&path, &self.encode(key, crop))
+    }
+}
+
+/// Writes `bytes` so that `path` holds the old content or all of the new:
+/// a temporary file beside it, written and fsynced, then renamed. On any
+/// failure the temporary file is removed and the error names `path`.
+pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = dir.join(format!(".{name}.tmp{}-{n}", std::process::id()));
+    let written = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(Error::file(
+            path,
+            format!("cannot write ({e}); nothing was left under this name"),
+        ));
+    }
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(path, e)
+    })
+}
+
+/// A crop the cache lacks: which sample (file and line) needs it, for messages.
+struct Missing<'a> {
+    key: CropKey<'a>,
+    samples: &'a Path,
+    line: usize,
+}
+
+/// Flow between consecutive working frames, on the device or the CPU.
+enum Flow<'g> {
+    Device(FlowEngine<'g>, &'g Gpu),
+    Farneback(Farneback<'static>),
+    FlowNet2Css(Box<FlowNet2Css>),
+}
+
+impl Flow<'_> {
+    /// `F = flow(a, b)` as `[2, H, W]` and the crops of `jobs` from it
+    /// (through the forecaster's crop kernel on the device).
+    fn crops(&self, a: &RgbImage, b: &RgbImage, jobs: &[([usize; 4], usize)]) -> Result<Vec<Tensor>> {
+        let (w, h) = (a.width() as usize, a.height() as usize);
+        let host = match self {
+            Flow::Device(engine, gpu) => {
+                let flow = engine.flow(a, b)?;
+                let mut out = Vec::with_capacity(jobs.len());
+                // One ring per crop: jobs of a step are few and sizes differ.
+                for &(region, size) in jobs {
+                    let ring = FlowRing::new(gpu, 1, 1, size)?;
+                    let mut pass = gpu.pass();
+                    ring.record_crops(&mut pass, &flow, &[CropJob { row: 0, slot: 0, region }])?;
+                    let crop = pass.finish(&[&ring.ring])?.remove(0);
+                    out.push(crop.reshape(&[2, size, size])?);
+                }
+                return Ok(out);
+            }
+            Flow::Farneback(fb) => fb.compute(&gray_from_rgb(a), &gray_from_rgb(b))?.to_planar(),
+            Flow::FlowNet2Css(net) => {
+                let x = crate::cli::flow::frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
+                net.forward_cpu(&x)?.reshape(&[2, h, w])?
+            }
+        };
+        jobs.iter()
+            .map(|&(region, size)| crop_flow_ref(&host, region, size, CLIP))
+            .collect()
+    }
+}
+
+/// What filling the cache did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FillReport {
+    /// Crops the run needs, and those that were computed now.
+    pub needed: usize,
+    pub computed: usize,
+    /// Flow fields computed (one per step that lacked a crop).
+    pub flows: usize,
+}
+
+/// Makes sure the cache holds every crop `sets` need: each set is samples
+/// (from the file named) and the crop size they use. Missing crops are
+/// computed video by video, decoding on the pipeline's 15 fps time base at
+/// 1280x720 and computing the flow only at steps that lack a crop.
+pub fn fill_cache(
+    cache: &CropCache,
+    sets: &[(&Path, &[TrainSample], usize)],
+    m: usize,
+    videos: &BTreeMap<String, PathBuf>,
+    flow: &FlowBackend,
+    gpu: Option<&Gpu>,
+) -> Result<FillReport> {
+    let mut report = FillReport::default();
+    // video -> step -> crops; a BTreeMap so videos and steps go in order.
+    let mut missing: BTreeMap<&str, BTreeMap<u64, Vec<Missing>>> = BTreeMap::new();
+    let mut seen = std::collections::HashSet::new();
+    for &(path, samples, size) in sets {
+        for s in samples {
+            for (step, bbox) in s.crop_steps(m) {
+                let key = CropKey {
+                    video: &s.video,
+                    track: &s.track,
+                    step,
+                    size,
+                    bbox,
+                };
+                if !seen.insert(cache.path(&key)) {
+                    continue;
+                }
+                report.needed += 1;
+                if !cache.contains(&key)? {
+                    missing.entry(&s.video).or_default().entry(step).or_default().push(Missing {
+                        key,
+                        samples: path,
+                        line: s.line,
+                    });
+                }
+            }
+        }
+    }
+    if missing.is_empty() {
+        return Ok(report);
+    }
+    let total_steps: usize = missing.values().map(|v| v.len()).sum();
+    let flow = match (gpu, flow) {
+        (Some(gpu), f) => Flow::Device(FlowEngine::new(gpu, f)?, gpu),
+        (None, FlowBackend::Farneback) => {
+            Flow::Farneback(Farneback::new(Backend::Cpu, FarnebackParams::default())?)
+        }
+        (None, FlowBackend::FlowNet2Css { weights }) => {
+            Flow::FlowNet2Css(Box::new(FlowNet2Css::load(weights)?))
+        }
+    };
+    let start = std::time::Instant::now();
+    for (video, mut steps) in missing {
+        let path = &videos[video];
+        let last = *steps.keys().next_back().expect("not empty");
+        let mut decoder = Decoder::spawn(SourceOptions::new(path))?;
+        // The previous step's working frame; `None` after a lost frame.
+        let mut prev: Option<RgbImage> = None;
+        while let Some(event) = decoder.next_event()? {
+            let Event::Step(sf) = event else { continue };
+            let needs = steps.remove(&sf.step);
+            let work = match sf.picture {
+                Picture::New { work, .. } => work,
+                // The same frame again: zero flow, crops of zeros (0.5 after scaling).
+                Picture::Repeat => prev.clone(),
+                Picture::Lost => None,
+            };
+            if let Some(needs) = needs {
+                let (Some(a), Some(b)) = (&prev, &work) else {
+                    let n = &needs[0];
+                    return Err(Error::line(
+                        n.samples,
+                        n.line,
+                        format!(
+                            "{}: no flow into step {} (the first or a corrupt frame), \
+                             which the sample's stack needs",
+                            path.display(),
+                            sf.step
+                        ),
+                    ));
+                };
+                let jobs: Vec<([usize; 4], usize)> = needs
+                    .iter()
+                    .map(|n| {
+                        let b = n.key.bbox;
+                        let region = crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize)
+                            .expect("boxes were checked when the samples were read");
+                        (region, n.key.size)
+                    })
+                    .collect();
+                let crops = flow.crops(a, b, &jobs)?;
+                for (n, crop) in needs.iter().zip(&crops) {
+                    cache.put(&n.key, crop)?;
+                }
+                report.flows += 1;
+                report.computed += needs.len();
+                let elapsed = start.elapsed().as_secs_f64();
+                eprint!(
+                    "\rflow crops: {} ({} of {} flows, {:.2} flows/s)   ",
+                    video,
+                    report.flows,
+                    total_steps,
+                    report.flows as f64 / elapsed.max(1e-9)
+                );
+            }
+            if sf.step >= last {
+                break;
+            }
+            prev = work;
+        }
+        if let Some(n) = steps.values().next().and_then(|v| v.first()) {
+            return Err(Error::line(
+                n.samples,
+                n.line,
+                format!(
+                    "{} ends before step {}, which the sample's stack needs",
+                    path.display(),
+                    n.key.step
+                ),
+            ));
+        }
+    }
+    eprintln!();
+    Ok(report)
+}

@@ -1,0 +1,278 @@
+//! Training samples: the CSV that `dtp annotate --samples` and `dtp dataset`
+//! write (`data::csv`, 154 columns), checked cell by cell, and the videos
+//! they come from, found by name as `dtp eval` finds them.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use crate::data::csv::csv_header;
+use crate::error::{Error, Result};
+use crate::ops::crop::crop_region;
+use crate::pipeline::render::VIDEO_EXTENSIONS;
+use crate::pipeline::timebase::{WORK_H, WORK_W};
+use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE, PAST};
+
+/// Most flows per stack: the CSV holds the boxes of t-9..=t, and the flow
+/// of the oldest box would need the frame before it.
+pub const MAX_FLOWS: usize = PAST - 1;
+
+/// One row of a samples CSV, as training uses it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainSample {
+    /// 1-based line in the CSV, for messages.
+    pub line: usize,
+    pub video: String,
+    pub track: String,
+    /// The current step t at 15 fps.
+    pub step: u64,
+    /// Boxes at steps t-9..=t in 1280x720 pixels.
+    pub boxes: [BBox; PAST],
+    /// `E = L - Lcv`, ordered `[x_1..x_15, y_1..y_15]` like the model's output.
+    pub target: [f32; CORRECTION_DIM],
+}
+
+impl TrainSample {
+    /// Step and box of each of the `m` flow crops of the stack, oldest first
+    /// (`t-m+1..=t`).
+    pub fn crop_steps(&self, m: usize) -> impl Iterator<Item = (u64, BBox)> + '_ {
+        (PAST - m..PAST).map(move |i| (self.step + i as u64 + 1 - PAST as u64, self.boxes[i]))
+    }
+}
+
+/// Splits one CSV line into fields (RFC 4180 quoting, no line breaks inside
+/// quotes), each with the 1-based character column where it starts.
+fn split_fields(line: &str) -> std::result::Result<Vec<(String, usize)>, (usize, String)> {
+    let chars: Vec<char> = line.chars().collect();
+    let mut out = Vec::new();
+    let mut i = 0;
+    loop {
+        let start = i + 1;
+        let mut field = String::new();
+        if chars.get(i) == Some(&'"') {
+            i += 1;
+            loop {
+                match chars.get(i) {
+                    None => return Err((start, "unterminated quoted field".into())),
+                    Some('"') if chars.get(i + 1) == Some(&'"') => {
+                        field.push('"');
+                        i += 2;
+                    }
+                    Some('"') => {
+                        i += 1;
+                        break;
+                    }
+                    Some(&c) => {
+                        field.push(c);
+                        i += 1;
+                    }
+                }
+            }
+            if !matches!(chars.get(i), None | Some(',')) {
+                return Err((i + 1, "text after a closing quote".into()));
+            }
+        } else {
+            while let Some(&c) = chars.get(i).filter(|&&c| c != ',') {
+                field.push(c);
+                i += 1;
+            }
+        }
+        out.push((field, start));
+        if i >= chars.len() {
+            return Ok(out);
+        }
+        i += 1; // the comma
+    }
+}
+
+/// Reads and checks a samples CSV: every column of `data::csv::csv_header`
+/// present (any order, extra columns ignored), every numeric cell a finite
+/// number (step an integer), and every box that gets a flow crop at least
+/// partly inside the 1280x720 image. Errors name the file, line and column.
+pub fn read_samples(path: &Path, m: usize) -> Result<Vec<TrainSample>> {
+    if !(1..=MAX_FLOWS).contains(&m) {
+        return Err(Error::Invalid(format!(
+            "--m {m}: the samples hold boxes for 1..={MAX_FLOWS} flows per stack"
+        )));
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut lines = text.lines().enumerate();
+    let Some((_, header)) = lines.next() else {
+        return Err(Error::file(path, "empty file: expected the samples header"));
+    };
+    let fields = split_fields(header).map_err(|(c, msg)| Error::parse(path, 1, c, msg))?;
+    let index: HashMap<&str, usize> = fields
+        .iter()
+        .enumerate()
+        .map(|(i, (name, _))| (name.trim(), i))
+        .collect();
+    let expected = csv_header();
+    let mut columns = Vec::new();
+    for name in expected.split(',') {
+        let Some(&i) = index.get(name) else {
+            return Err(Error::parse(
+                path,
+                1,
+                header.chars().count() + 1,
+                format!(
+                    "missing column `{name}` (the header must hold the {} columns of \
+                     `dtp dataset` / `dtp annotate --samples`)",
+                    expected.split(',').count()
+                ),
+            ));
+        };
+        columns.push((name, i));
+    }
+    let col = |name: &str| columns.iter().find(|(n, _)| *n == name).expect("listed").1;
+    let (video_col, track_col, step_col) = (col("video"), col("track_id"), col("step"));
+    let target_cols: Vec<usize> = ["x", "y"]
+        .iter()
+        .flat_map(|a| (1..=FUTURE).map(move |k| format!("e_{a}_{k}")))
+        .map(|n| col(&n))
+        .collect();
+    let box_cols: Vec<[usize; 4]> = (0..PAST)
+        .map(|i| ["x1", "y1", "x2", "y2"].map(|c| col(&format!("box_{i}_{c}"))))
+        .collect();
+
+    let mut out = Vec::new();
+    for (n, line) in lines {
+        let line_no = n + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let cells = split_fields(line).map_err(|(c, msg)| Error::parse(path, line_no, c, msg))?;
+        if cells.len() != fields.len() {
+            return Err(Error::line(
+                path,
+                line_no,
+                format!("{} fields, the header has {}", cells.len(), fields.len()),
+            ));
+        }
+        // Every numeric column must parse, used by training or not: a NaN
+        // anywhere means the row was not written by the sample builder.
+        let mut numbers = vec![0f32; cells.len()];
+        for &(name, i) in &columns {
+            if name == "video" || name == "track_id" || name == "step" || name == "frame" {
+                continue;
+            }
+            let (text, c) = &cells[i];
+            numbers[i] = text
+                .trim()
+                .parse::<f32>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| {
+                    Error::parse(
+                        path,
+                        line_no,
+                        *c,
+                        format!("column `{name}`: `{text}` is not a finite number"),
+                    )
+                })?;
+        }
+        let integer = |i: usize, name: &str| {
+            let (text, c) = &cells[i];
+            text.trim().parse::<u64>().map_err(|_| {
+                Error::parse(
+                    path,
+                    line_no,
+                    *c,
+                    format!("column `{name}`: `{text}` is not a step number"),
+                )
+            })
+        };
+        let step = integer(step_col, "step")?;
+        integer(col("frame"), "frame")?;
+        if step < PAST as u64 - 1 {
+            return Err(Error::parse(
+                path,
+                line_no,
+                cells[step_col].1,
+                format!("column `step`: step {step} has no 10 past steps"),
+            ));
+        }
+        let boxes: [BBox; PAST] = std::array::from_fn(|i| {
+            let [a, b, c, d] = box_cols[i].map(|j| numbers[j]);
+            BBox::new(a, b, c, d)
+        });
+        for (i, b) in boxes.iter().enumerate().skip(PAST - m) {
+            if crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize).is_none() {
+                return Err(Error::parse(
+                    path,
+                    line_no,
+                    cells[box_cols[i][0]].1,
+                    format!(
+                        "box_{i} ({}, {}, {}, {}) lies outside the {WORK_W}x{WORK_H} image: \
+                         no flow crop can be taken",
+                        b.x1, b.y1, b.x2, b.y2
+                    ),
+                ));
+            }
+        }
+        let video = cells[video_col].0.clone();
+        if video.is_empty() {
+            return Err(Error::parse(
+                path,
+                line_no,
+                cells[video_col].1,
+                "column `video` is empty",
+            ));
+        }
+        out.push(TrainSample {
+            line: line_no,
+            video,
+            track: cells[track_col].0.clone(),
+            step,
+            boxes,
+            target: std::array::from_fn(|k| numbers[target_cols[k]]),
+        });
+    }
+    if out.is_empty() {
+        return Err(Error::file(path, "no samples after the header"));
+    }
+    Ok(out)
+}
+
+/// `DIR/NAME.mp4` or another video extension, as `dtp eval` looks for
+/// videos; `dtp annotate` writes a video's file stem as its name.
+pub fn find_video(dir: &Path, name: &str) -> Option<PathBuf> {
+    VIDEO_EXTENSIONS
+        .iter()
+        .map(|e| dir.join(format!("{name}.{e}")))
+        .find(|p| p.is_file())
+}
+
+/// The video of every sample's name; a missing one is an error naming the
+/// first sample (file and line) that needs it.
+pub fn find_videos(
+    samples: &[TrainSample],
+    samples_path: &Path,
+    dir: &Path,
+) -> Result<BTreeMap<String, PathBuf>> {
+    if !dir.is_dir() {
+        return Err(Error::file(dir, "not a directory of videos (--videos)"));
+    }
+    let mut out = BTreeMap::new();
+    for s in samples {
+        if out.contains_key(&s.video) {
+            continue;
+        }
+        let path = find_video(dir, &s.video).ok_or_else(|| {
+            Error::line(
+                samples_path,
+                s.line,
+                format!(
+                    "video `{}` not found in {} (looked for {})",
+                    s.video,
+                    dir.display(),
+                    VIDEO_EXTENSIONS
+                        .iter()
+                        .map(|e| format!("{}.{e}", s.video))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            )
+        })?;
+        out.insert(s.video.clone(), path);
+    }
+    Ok(out)
+}

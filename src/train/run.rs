@@ -1,0 +1,731 @@
+//! `dtp train`'s loop: batches shuffled with the seed, one `Trainer::step`
+//! per batch, validation every epoch (DTP beside CV), the lr schedule, the
+//! best epoch, checkpoints (also mid-epoch), resume, progress, the JSON log
+//! and the loss curve. docs/training.md describes the files.
+//!
+//! Every random choice is a pure function of (seed, epoch, index): the
+//! order of an epoch's samples of (seed, epoch), a sample's crop window of
+//! (seed, epoch, sample index). A checkpoint therefore only needs the epoch
+//! and the position inside it to continue exactly where it stopped, and a
+//! resumed run ends bit-identical to an uninterrupted one.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::cache::{fill_cache, write_file_atomic, CropCache, CropKey, FillReport};
+use super::data::{find_videos, read_samples, TrainSample};
+use super::init::{init_model, InitSpec};
+use super::plot::write_loss_curve;
+use super::{AdamState, BnMode, StepConfig, Trainer};
+use crate::engine::Gpu;
+use crate::error::{Error, Result};
+use crate::flow::FlowBackend;
+use crate::models::weights::Weights;
+use crate::models::ResNet18;
+use crate::ops::adam::AdamConfig;
+use crate::ops::Backend;
+use crate::tensor::Tensor;
+use crate::trajectory::{unflatten, MetricsAccumulator, CORRECTION_DIM};
+
+/// The training crops: the paper's random window, or the forecaster's crops.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Augment {
+    /// Crops at --crop-size, then a random --input-size window (the same for
+    /// all flows of a stack).
+    RandomCrop,
+    /// Crops at --input-size, exactly what `dtp forecast` feeds.
+    None,
+}
+
+pub struct TrainOptions {
+    pub samples: PathBuf,
+    pub videos: PathBuf,
+    pub val_samples: Option<PathBuf>,
+    pub flow: FlowBackend,
+    pub init: InitSpec,
+    pub bn: BnMode,
+    pub output: PathBuf,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// 1-based epoch from which lr is divided by 10; `None`: the plateau rule.
+    pub lr_drop_epoch: Option<usize>,
+    /// Epochs without a better validation MSE before the plateau rule drops lr.
+    pub patience: usize,
+    pub weight_decay: f64,
+    pub seed: u64,
+    pub augment: Augment,
+    pub crop_size: usize,
+    pub input_size: usize,
+    /// Default OUTDIR/cache.
+    pub cache: Option<PathBuf>,
+    pub resume: bool,
+    pub m: usize,
+    /// Also write the checkpoint every this many batches inside an epoch.
+    pub checkpoint_every: Option<usize>,
+    /// Stop after this many batches of this process, as if killed (tests).
+    pub stop_after_batches: Option<usize>,
+}
+
+/// Validation metrics of one epoch, DTP and CV on the same samples, in
+/// 1280x720 pixels (MSE: mean squared Euclidean error over k = 1..=15).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Validation {
+    pub samples: u64,
+    pub mse: f64,
+    pub de5: f64,
+    pub de10: f64,
+    pub de15: f64,
+    pub cv_mse: f64,
+    pub cv_de5: f64,
+    pub cv_de10: f64,
+    pub cv_de15: f64,
+}
+
+/// One line of log.jsonl.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// 1-based.
+    pub epoch: usize,
+    /// Mean of the batches' losses (MSE over the 30 outputs).
+    pub train_loss: f64,
+    /// The same in the validation's unit (squared Euclidean: 2 x loss).
+    pub train_mse: f64,
+    pub val: Option<Validation>,
+    pub lr: f64,
+    pub seconds: f64,
+}
+
+/// f64 fields of the run state go into the checkpoint as Rust's shortest
+/// round-trip text, so a resumed run gets the very same numbers back.
+mod exact_f64 {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&v.to_string())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// The settings a resumed run must share with the run it continues.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Settings {
+    seed: u64,
+    bn: String,
+    m: usize,
+    input_size: usize,
+    crop_size: usize,
+    augment: Augment,
+    batch: usize,
+    #[serde(with = "exact_f64")]
+    base_lr: f64,
+    lr_drop_epoch: Option<usize>,
+    patience: usize,
+    #[serde(with = "exact_f64")]
+    weight_decay: f64,
+    flow: String,
+    samples: usize,
+    val_samples: usize,
+}
+
+/// Where the run is, written into every checkpoint's metadata.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct RunState {
+    /// 0-based epoch the position refers to (all epochs before it are done).
+    epoch: usize,
+    /// Batches of `epoch` done.
+    position: usize,
+    adam_step: u64,
+    #[serde(with = "exact_f64")]
+    lr: f64,
+    /// Sum of the losses of `epoch`'s batches so far.
+    #[serde(with = "exact_f64")]
+    loss_sum: f64,
+    /// Seconds spent in `epoch` so far.
+    #[serde(with = "exact_f64")]
+    seconds: f64,
+    /// 1-based epoch of best.safetensors (0: none yet) and its score.
+    best_epoch: usize,
+    #[serde(with = "exact_f64")]
+    best_score: f64,
+    /// Plateau rule: epochs since the best validation MSE, and whether lr dropped.
+    stale: usize,
+    dropped: bool,
+    history: Vec<EpochRecord>,
+}
+
+const FORMAT: &str = "dtp-train-checkpoint-1";
+/// What the RNG state is: nothing to store beyond seed, epoch and position.
+const RNG: &str = "chacha8 seeded by (seed, epoch) for the order, (seed, epoch, sample) for crops";
+
+fn bn_name(bn: BnMode) -> &'static str {
+    match bn {
+        BnMode::Partial => "partial",
+        BnMode::Train => "train",
+        BnMode::Frozen => "frozen",
+    }
+}
+
+/// SplitMix64's finaliser: well-spread seeds from (seed, epoch, index).
+fn mix(seed: u64, epoch: u64, index: u64) -> u64 {
+    let mut z = seed
+        ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ index.wrapping_mul(0xC2B2_AE3D_27D4_EB4F).rotate_left(31);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The order of epoch `epoch`'s samples.
+pub fn epoch_order(seed: u64, epoch: usize, n: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, u64::MAX)));
+    order
+}
+
+/// Top-left corner of sample `index`'s window in epoch `epoch`.
+pub fn crop_window(seed: u64, epoch: usize, index: usize, slack: usize) -> (usize, usize) {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, index as u64));
+    (rng.gen_range(0..=slack), rng.gen_range(0..=slack))
+}
+
+/// Safetensors with `metadata`, written atomically (fsync + rename).
+fn save_tensors(
+    path: &Path,
+    tensors: &[(String, &Tensor)],
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(name, t)| {
+            safetensors::tensor::TensorView::new(
+                safetensors::Dtype::F32,
+                t.shape().to_vec(),
+                bytemuck::cast_slice(t.data()),
+            )
+            .map(|v| (name.clone(), v))
+            .map_err(|e| Error::tensor(path, name, format!("{e:?}")))
+        })
+        .collect::<Result<_>>()?;
+    let bytes = safetensors::serialize(views, &Some(metadata))
+        .map_err(|e| Error::file(path, format!("{e:?}")))?;
+    write_file_atomic(path, &bytes)
+}
+
+/// The safetensors metadata of a file (empty when it has none).
+pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<HashMap<String, String>> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::file(path, format!("not a safetensors file: {e:?}")))?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
+
+/// Metadata of a plain weights file: what `dtp forecast` needs to feed it.
+fn weights_metadata(settings: &Settings, epoch: usize) -> HashMap<String, String> {
+    HashMap::from([
+        ("input_size".to_string(), settings.input_size.to_string()),
+        ("m".to_string(), settings.m.to_string()),
+        ("epoch".to_string(), epoch.to_string()),
+        ("bn".to_string(), settings.bn.clone()),
+    ])
+}
+
+/// Structs as metadata: one key per field, its value as JSON text.
+fn to_metadata(value: &impl Serialize, out: &mut HashMap<String, String>) {
+    if let serde_json::Value::Object(map) = serde_json::to_value(value).expect("plain data") {
+        for (k, v) in map {
+            out.insert(k, v.to_string());
+        }
+    }
+}
+
+fn from_metadata<T: for<'de> Deserialize<'de>>(
+    path: &Path,
+    meta: &HashMap<String, String>,
+) -> Result<T> {
+    let mut map = serde_json::Map::new();
+    for (k, v) in meta {
+        if let Ok(v) = serde_json::from_str(v) {
+            map.insert(k.clone(), v);
+        }
+    }
+    serde_json::from_value(serde_json::Value::Object(map))
+        .map_err(|e| Error::file(path, format!("checkpoint metadata: {e}")))
+}
+
+fn write_checkpoint(
+    path: &Path,
+    trainer: &Trainer,
+    settings: &Settings,
+    state: &RunState,
+) -> Result<()> {
+    let model = trainer.model()?;
+    let adam = trainer.adam_state()?;
+    let mut tensors: Vec<(String, &Tensor)> = model.named_tensors();
+    let moments: Vec<(String, &Tensor)> = adam
+        .m
+        .iter()
+        .map(|(n, t)| (format!("adam.m.{n}"), t))
+        .chain(adam.v.iter().map(|(n, t)| (format!("adam.v.{n}"), t)))
+        .collect();
+    tensors.extend(moments);
+    let mut meta = HashMap::from([
+        ("format".to_string(), FORMAT.to_string()),
+        ("rng".to_string(), RNG.to_string()),
+    ]);
+    to_metadata(settings, &mut meta);
+    to_metadata(state, &mut meta);
+    save_tensors(path, &tensors, meta)
+}
+
+/// A checkpoint: the model, Adam's state, the settings and where it was.
+fn read_checkpoint(path: &Path) -> Result<(ResNet18, AdamState, Settings, RunState)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let meta = read_metadata(path, &bytes)?;
+    if meta.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(Error::file(
+            path,
+            format!("not a `dtp train` checkpoint (metadata format {FORMAT} missing)"),
+        ));
+    }
+    let settings: Settings = from_metadata(path, &meta)?;
+    let state: RunState = from_metadata(path, &meta)?;
+    let w = Weights::from_bytes(path, bytes)?;
+    let model = ResNet18::from_weights(&w)?;
+    let mut m = Vec::new();
+    let mut v = Vec::new();
+    let mut names: Vec<&str> = w.keys().collect();
+    names.sort_unstable();
+    for name in names {
+        if let Some(n) = name.strip_prefix("adam.m.") {
+            m.push((n.to_string(), w.tensor_any(name)?));
+        } else if let Some(n) = name.strip_prefix("adam.v.") {
+            v.push((n.to_string(), w.tensor_any(name)?));
+        }
+    }
+    w.finish()?;
+    // The trainer wants them in its own order; it checks names and shapes.
+    let order: HashMap<String, usize> = model
+        .named_tensors()
+        .into_iter()
+        .enumerate()
+        .map(|(i, (n, _))| (n, i))
+        .collect();
+    let rank = |n: &String| order.get(n).copied().unwrap_or(usize::MAX);
+    m.sort_by_key(|(n, _)| rank(n));
+    v.sort_by_key(|(n, _)| rank(n));
+    let adam = AdamState {
+        step: state.adam_step,
+        m,
+        v,
+    };
+    Ok((model, adam, settings, state))
+}
+
+/// What a run did.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub cache: FillReport,
+    pub history: Vec<EpochRecord>,
+    /// 1-based epoch of best.safetensors (0: none).
+    pub best_epoch: usize,
+    /// Batches this process trained.
+    pub batches: usize,
+}
+
+/// The stacks of `samples` as one `[N, 2m, size, size]` input: each crop
+/// from the cache at `stored` size, cut to `size` at each sample's window.
+fn assemble(
+    cache: &CropCache,
+    samples: &[&TrainSample],
+    windows: &[(usize, usize)],
+    m: usize,
+    stored: usize,
+    size: usize,
+) -> Result<Tensor> {
+    let mut data = Vec::with_capacity(samples.len() * 2 * m * size * size);
+    for (s, &(ox, oy)) in samples.iter().zip(windows) {
+        for (step, bbox) in s.crop_steps(m) {
+            let key = CropKey {
+                video: &s.video,
+                track: &s.track,
+                step,
+                size: stored,
+                bbox,
+            };
+            let crop = cache.get(&key)?.ok_or_else(|| {
+                Error::file(
+                    cache.path(&key),
+                    "the crop vanished from the cache during the run",
+                )
+            })?;
+            for c in 0..2 {
+                for y in oy..oy + size {
+                    let row = (c * stored + y) * stored + ox;
+                    data.extend_from_slice(&crop.data()[row..row + size]);
+                }
+            }
+        }
+    }
+    Tensor::new(vec![samples.len(), 2 * m, size, size], data)
+}
+
+fn targets(samples: &[&TrainSample]) -> Result<Tensor> {
+    let data = samples.iter().flat_map(|s| s.target).collect();
+    Tensor::new(vec![samples.len(), CORRECTION_DIM], data)
+}
+
+/// MSE and DE@5/10/15 of DTP and CV on the validation set. DTP's forecast
+/// error is `C - E`, CV's is `E` (the target is L - Lcv).
+fn validate(
+    trainer: &mut Trainer,
+    cache: &CropCache,
+    samples: &[TrainSample],
+    m: usize,
+    size: usize,
+    batch: usize,
+) -> Result<Validation> {
+    let mut dtp = MetricsAccumulator::new();
+    let mut cv = MetricsAccumulator::new();
+    let zero = unflatten(&[0.0; CORRECTION_DIM]);
+    for chunk in samples.chunks(batch) {
+        let refs: Vec<&TrainSample> = chunk.iter().collect();
+        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], m, size, size)?;
+        let out = trainer.predict(&input)?;
+        for (i, s) in chunk.iter().enumerate() {
+            let c: [f32; CORRECTION_DIM] = out.data()[i * CORRECTION_DIM..(i + 1) * CORRECTION_DIM]
+                .try_into()
+                .expect("[N, 30]");
+            let truth = unflatten(&s.target);
+            dtp.add(&unflatten(&c), &truth);
+            cv.add(&zero, &truth);
+        }
+    }
+    let (d, c) = (dtp.finish(), cv.finish());
+    Ok(Validation {
+        samples: d.samples,
+        mse: d.mse,
+        de5: d.de5(),
+        de10: d.de10(),
+        de15: d.de15(),
+        cv_mse: c.mse,
+        cv_de5: c.de5(),
+        cv_de10: c.de10(),
+        cv_de15: c.de15(),
+    })
+}
+
+fn check_options(o: &TrainOptions) -> Result<()> {
+    let bad = |m: String| Err(Error::Invalid(format!("train: {m}")));
+    if o.batch == 0 {
+        return bad("--batch 0: a batch needs at least one sample".into());
+    }
+    if o.epochs == 0 {
+        return bad("--epochs 0: nothing to train".into());
+    }
+    if o.input_size == 0 {
+        return bad("--input-size 0".into());
+    }
+    if o.augment == Augment::RandomCrop && o.crop_size < o.input_size {
+        return bad(format!(
+            "--crop-size {} is smaller than --input-size {}: the random window must fit in the crop",
+            o.crop_size, o.input_size
+        ));
+    }
+    if !(o.lr.is_finite() && o.lr > 0.0) {
+        return bad(format!("--lr {} must be a positive number", o.lr));
+    }
+    if !(o.weight_decay.is_finite() && o.weight_decay >= 0.0) {
+        return bad(format!(
+            "--weight-decay {} must be a number >= 0",
+            o.weight_decay
+        ));
+    }
+    if o.lr_drop_epoch == Some(0) {
+        return bad("--lr-drop-epoch counts from 1".into());
+    }
+    if o.checkpoint_every == Some(0) {
+        return bad("--checkpoint-every 0: give a number of batches".into());
+    }
+    Ok(())
+}
+
+/// Progress on stderr: one line, rewritten in place.
+fn progress(epoch: usize, epochs: usize, done: usize, total: usize, rate: f64) {
+    const BAR: usize = 24;
+    let filled = (done * BAR).checked_div(total).unwrap_or(BAR);
+    let eta = if rate > 0.0 {
+        let s = ((total - done) as f64 / rate).round() as u64;
+        format!("{}:{:02}", s / 60, s % 60)
+    } else {
+        "?".into()
+    };
+    eprint!(
+        "\repoch {epoch}/{epochs} [{}{}] {done}/{total} samples, {rate:.2} samples/s, ETA {eta}   ",
+        "#".repeat(filled),
+        ".".repeat(BAR - filled)
+    );
+}
+
+fn write_log(path: &Path, history: &[EpochRecord]) -> Result<()> {
+    let mut text = String::new();
+    for r in history {
+        text.push_str(&serde_json::to_string(r).expect("plain data"));
+        text.push('\n');
+    }
+    write_file_atomic(path, text.as_bytes())
+}
+
+/// Runs `dtp train`; `gpu` `None` trains (and computes flow) on the CPU references.
+pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
+    check_options(o)?;
+    // Everything that can be wrong with the input is found before any file
+    // is written or any flow computed.
+    let samples = read_samples(&o.samples, o.m)?;
+    let val = o
+        .val_samples
+        .as_ref()
+        .map(|p| read_samples(p, o.m))
+        .transpose()?
+        .unwrap_or_default();
+    let mut videos = find_videos(&samples, &o.samples, &o.videos)?;
+    if let Some(p) = &o.val_samples {
+        videos.extend(find_videos(&val, p, &o.videos)?);
+    }
+    let settings = Settings {
+        seed: o.seed,
+        bn: bn_name(o.bn).into(),
+        m: o.m,
+        input_size: o.input_size,
+        crop_size: o.crop_size,
+        augment: o.augment,
+        batch: o.batch,
+        base_lr: o.lr,
+        lr_drop_epoch: o.lr_drop_epoch,
+        patience: o.patience,
+        weight_decay: o.weight_decay,
+        flow: o.flow.to_string(),
+        samples: samples.len(),
+        val_samples: val.len(),
+    };
+    let checkpoint = o.output.join("checkpoint.safetensors");
+    let config = StepConfig {
+        bn: o.bn,
+        adam: AdamConfig {
+            lr: o.lr,
+            weight_decay: o.weight_decay,
+            ..AdamConfig::default()
+        },
+        momentum: 0.1,
+    };
+    let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
+    let (mut trainer, mut state) = if o.resume {
+        if !checkpoint.is_file() {
+            return Err(Error::file(
+                &checkpoint,
+                "--resume: no checkpoint to continue from",
+            ));
+        }
+        let (model, adam, saved, state) = read_checkpoint(&checkpoint)?;
+        if saved != settings {
+            return Err(Error::file(
+                &checkpoint,
+                format!(
+                    "--resume: the checkpoint's run had other settings, so it cannot continue \
+                     bit for bit: saved {saved:?}, now {settings:?}"
+                ),
+            ));
+        }
+        (Trainer::with_state(backend, &model, adam, config)?, state)
+    } else {
+        if checkpoint.exists() {
+            return Err(Error::file(
+                &checkpoint,
+                "a run is here already: --resume to continue it, or another -o",
+            ));
+        }
+        let model = init_model(&o.init, o.m, o.seed)?;
+        let state = RunState {
+            epoch: 0,
+            position: 0,
+            adam_step: 0,
+            lr: o.lr,
+            loss_sum: 0.0,
+            seconds: 0.0,
+            best_epoch: 0,
+            best_score: f64::INFINITY,
+            stale: 0,
+            dropped: false,
+            history: Vec::new(),
+        };
+        (Trainer::new(backend, &model, config)?, state)
+    };
+
+    std::fs::create_dir_all(&o.output).map_err(|e| Error::io(&o.output, e))?;
+    let cache_dir = o.cache.clone().unwrap_or_else(|| o.output.join("cache"));
+    let cache = CropCache::open(&cache_dir, &settings.flow)?;
+    let stored = match o.augment {
+        Augment::RandomCrop => o.crop_size,
+        Augment::None => o.input_size,
+    };
+    let mut sets: Vec<(&Path, &[TrainSample], usize)> = vec![(&o.samples, &samples, stored)];
+    if let Some(p) = &o.val_samples {
+        sets.push((p, &val, o.input_size));
+    }
+    let report = fill_cache(&cache, &sets, o.m, &videos, &o.flow, gpu)?;
+    eprintln!(
+        "cache {}: {} crops needed, {} computed from {} flows",
+        cache_dir.display(),
+        report.needed,
+        report.computed,
+        report.flows
+    );
+
+    let batches_per_epoch = samples.len().div_ceil(o.batch);
+    let mut batches = 0;
+    while state.epoch < o.epochs {
+        let epoch = state.epoch;
+        let lr = match o.lr_drop_epoch {
+            Some(n) if epoch + 1 >= n => o.lr / 10.0,
+            Some(_) => o.lr,
+            None => state.lr,
+        };
+        state.lr = lr;
+        trainer.set_lr(lr);
+        let order = epoch_order(o.seed, epoch, samples.len());
+        let start = Instant::now();
+        let seconds_before = state.seconds;
+        // Samples trained in this epoch by this process, for the rate.
+        let mut trained_now = 0;
+        for b in state.position..batches_per_epoch {
+            let picked: Vec<usize> = order[b * o.batch..((b + 1) * o.batch).min(samples.len())].to_vec();
+            let refs: Vec<&TrainSample> = picked.iter().map(|&i| &samples[i]).collect();
+            let windows: Vec<(usize, usize)> = picked
+                .iter()
+                .map(|&i| crop_window(o.seed, epoch, i, stored - o.input_size))
+                .collect();
+            let input = assemble(&cache, &refs, &windows, o.m, stored, o.input_size)?;
+            let loss = trainer.step(&input, &targets(&refs)?)?;
+            if !loss.is_finite() {
+                return Err(Error::Invalid(format!(
+                    "train: epoch {}, batch {}: the loss is {loss}; try a lower --lr",
+                    epoch + 1,
+                    b + 1
+                )));
+            }
+            state.loss_sum += loss;
+            state.position = b + 1;
+            state.adam_step += 1;
+            batches += 1;
+            trained_now += refs.len();
+            let done = (state.position * o.batch).min(samples.len());
+            let elapsed = start.elapsed().as_secs_f64();
+            let rate = trained_now as f64 / elapsed.max(1e-9);
+            progress(epoch + 1, o.epochs, done, samples.len(), rate);
+            let mid_epoch = state.position < batches_per_epoch;
+            if mid_epoch && o.checkpoint_every.is_some_and(|k| state.position % k == 0) {
+                state.seconds = seconds_before + elapsed;
+                write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
+            }
+            if o.stop_after_batches == Some(batches) {
+                eprintln!("\nstopped after {batches} batches (--stop-after-batches)");
+                return Ok(TrainSummary {
+                    cache: report,
+                    history: state.history,
+                    best_epoch: state.best_epoch,
+                    batches,
+                });
+            }
+        }
+        eprintln!();
+
+        let validation = (!val.is_empty())
+            .then(|| validate(&mut trainer, &cache, &val, o.m, o.input_size, o.batch))
+            .transpose()?;
+        let train_loss = state.loss_sum / batches_per_epoch as f64;
+        // The best epoch by validation MSE, or by train loss without validation.
+        let score = validation.as_ref().map_or(train_loss, |v| v.mse);
+        if score < state.best_score {
+            state.best_score = score;
+            state.best_epoch = epoch + 1;
+            state.stale = 0;
+            let model = trainer.model()?;
+            save_tensors(
+                &o.output.join("best.safetensors"),
+                &model.named_tensors(),
+                weights_metadata(&settings, epoch + 1),
+            )?;
+        } else {
+            state.stale += 1;
+        }
+        // The plateau rule: validation MSE saturated for `patience` epochs.
+        if o.lr_drop_epoch.is_none() && validation.is_some() && !state.dropped && state.stale >= o.patience {
+            state.dropped = true;
+            state.lr = o.lr / 10.0;
+            eprintln!(
+                "validation MSE has not improved for {} epochs: lr {} -> {}",
+                state.stale, lr, state.lr
+            );
+        }
+        let record = EpochRecord {
+            epoch: epoch + 1,
+            train_loss,
+            train_mse: 2.0 * train_loss,
+            val: validation,
+            lr,
+            seconds: seconds_before + start.elapsed().as_secs_f64(),
+        };
+        eprintln!(
+            "epoch {}: train MSE {:.3}{}",
+            epoch + 1,
+            record.train_mse,
+            record.val.as_ref().map_or(String::new(), |v| format!(
+                ", validation MSE {:.3} DE@5/10/15 {:.2}/{:.2}/{:.2} (CV {:.3}, {:.2}/{:.2}/{:.2})",
+                v.mse, v.de5, v.de10, v.de15, v.cv_mse, v.cv_de5, v.cv_de10, v.cv_de15
+            ))
+        );
+        state.history.push(record);
+        state.epoch += 1;
+        state.position = 0;
+        state.loss_sum = 0.0;
+        state.seconds = 0.0;
+        write_log(&o.output.join("log.jsonl"), &state.history)?;
+        let train_curve: Vec<f64> = state.history.iter().map(|r| r.train_mse).collect();
+        let val_curve: Vec<f64> = state
+            .history
+            .iter()
+            .map(|r| r.val.as_ref().map_or(f64::NAN, |v| v.mse))
+            .collect();
+        let cv = state.history.iter().rev().find_map(|r| r.val.as_ref().map(|v| v.cv_mse));
+        write_loss_curve(&o.output.join("loss.png"), &train_curve, &val_curve, cv)?;
+        write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
+    }
+    Ok(TrainSummary {
+        cache: report,
+        history: state.history,
+        best_epoch: state.best_epoch,
+        batches,
+    })
+}
+
+/// The crop side a DTP weights file was trained for (`input_size` in its
+/// metadata), 224 when it does not say.
+pub fn weights_input_size(path: &Path) -> Result<usize> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    match read_metadata(path, &bytes)?.get("input_size") {
+        None => Ok(crate::ops::crop::CROP),
+        Some(s) => s.parse().ok().filter(|&n| n > 0).ok_or_else(|| {
+            Error::file(path, format!("metadata input_size `{s}` is not a positive number"))
+        }),
+    }
+}

@@ -1,0 +1,364 @@
+//! One training step of the DTP ResNet-18 (forward in training mode, MSE
+//! loss, backward, Adam), on the device or on the CPU references, behind one
+//! type: `Trainer`. `dtp train step` and `dtp train` both use it.
+
+use super::cpu::CpuOps;
+use super::graph::{Graph, TrainOps};
+use super::gpu::GpuOps;
+use crate::error::{Error, Result};
+use crate::models::resnet18::OUTPUTS;
+use crate::models::ResNet18;
+use crate::ops::adam::AdamConfig;
+use crate::ops::Backend;
+use crate::tensor::Tensor;
+
+/// Which batch norms train. TSN partial BN (`Partial`) is the paper's
+/// choice and the default: with small, strongly correlated batches of one
+/// pedestrian's flow, batch statistics deep in the network are noisy, and
+/// the ImageNet statistics of the deeper layers are kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BnMode {
+    /// bn1 trains on batch statistics and updates its running statistics;
+    /// every other BN uses its running statistics, affine frozen.
+    Partial,
+    /// Every BN trains (PyTorch `model.train()`).
+    Train,
+    /// Every BN uses its running statistics, affine frozen.
+    Frozen,
+}
+
+impl BnMode {
+    pub fn parse(s: &str) -> Result<BnMode> {
+        match s {
+            "partial" => Ok(BnMode::Partial),
+            "train" => Ok(BnMode::Train),
+            "frozen" => Ok(BnMode::Frozen),
+            other => Err(Error::Invalid(format!(
+                "unknown batch-norm mode `{other}`; expected partial, train or frozen"
+            ))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BnMode::Partial => "partial",
+            BnMode::Train => "train",
+            BnMode::Frozen => "frozen",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct StepConfig {
+    pub bn: BnMode,
+    pub adam: AdamConfig,
+    /// Running-statistics momentum (PyTorch's 0.1).
+    pub momentum: f64,
+}
+
+impl Default for StepConfig {
+    fn default() -> Self {
+        StepConfig {
+            bn: BnMode::Partial,
+            adam: AdamConfig::default(),
+            momentum: 0.1,
+        }
+    }
+}
+
+/// Adam's state: the step count and the moments of every trained tensor,
+/// under the model's tensor names.
+#[derive(Clone, Debug)]
+pub struct AdamState {
+    pub step: u64,
+    pub m: Vec<(String, Tensor)>,
+    pub v: Vec<(String, Tensor)>,
+}
+
+enum Engine<'g> {
+    Cpu(CpuOps),
+    Gpu(GpuOps<'g>),
+}
+
+pub struct Trainer<'g> {
+    graph: Graph,
+    /// Geometry and layer structure the slots are put back into.
+    template: ResNet18,
+    engine: Engine<'g>,
+    config: StepConfig,
+    /// Adam steps taken so far.
+    step: u64,
+}
+
+impl<'g> Trainer<'g> {
+    /// A trainer starting from `model` with fresh Adam moments.
+    pub fn new(backend: Backend<'g>, model: &ResNet18, config: StepConfig) -> Result<Self> {
+        let (graph, values) = Graph::new(model, config.bn);
+        let engine = match backend {
+            Backend::Cpu => {
+                let zeros = |i: usize| graph.trained[i].then(|| Tensor::zeros(values[i].shape()));
+                Engine::Cpu(CpuOps {
+                    m: (0..values.len()).map(zeros).collect(),
+                    v: (0..values.len()).map(zeros).collect(),
+                    slots: values,
+                    adam: config.adam,
+                })
+            }
+            Backend::Gpu(gpu) => Engine::Gpu(GpuOps::new(gpu, &graph, &values, config.adam)?),
+        };
+        Ok(Trainer {
+            graph,
+            template: model.clone(),
+            engine,
+            config,
+            step: 0,
+        })
+    }
+
+    /// Continue with saved Adam state: every trained tensor's moments must be
+    /// there, under its name and with its shape.
+    pub fn with_state(
+        backend: Backend<'g>,
+        model: &ResNet18,
+        state: AdamState,
+        config: StepConfig,
+    ) -> Result<Self> {
+        let mut t = Self::new(backend, model, config)?;
+        t.step = state.step;
+        for (which, moments) in [("m", &state.m), ("v", &state.v)] {
+            let extra: Vec<&str> = moments
+                .iter()
+                .map(|(n, _)| n.as_str())
+                .filter(|n| !t.trained_names().iter().any(|k| k == n))
+                .collect();
+            if !extra.is_empty() {
+                return Err(Error::Invalid(format!(
+                    "Adam state has moments `adam.{which}.{}` for tensors this batch-norm mode ({}) does not train",
+                    extra.join("`, `"),
+                    t.config.bn.name()
+                )));
+            }
+            for slot in 0..t.graph.names.len() {
+                if !t.graph.trained[slot] {
+                    continue;
+                }
+                let name = &t.graph.names[slot];
+                let value = moments
+                    .iter()
+                    .find(|(n, _)| n == name)
+                    .map(|(_, v)| v)
+                    .ok_or_else(|| {
+                        Error::Invalid(format!("Adam state lacks `adam.{which}.{name}`"))
+                    })?;
+                let want = t.slot_shape(slot);
+                if value.shape() != want.as_slice() {
+                    return Err(Error::Invalid(format!(
+                        "Adam state `adam.{which}.{name}` has shape {:?}, the tensor {want:?}",
+                        value.shape()
+                    )));
+                }
+                t.set_moment(which == "m", slot, value)?;
+            }
+        }
+        Ok(t)
+    }
+
+    fn slot_shape(&self, slot: usize) -> Vec<usize> {
+        match &self.engine {
+            Engine::Cpu(c) => c.slots[slot].shape().to_vec(),
+            Engine::Gpu(g) => g.slots[slot].shape.clone(),
+        }
+    }
+
+    fn set_moment(&mut self, first: bool, slot: usize, value: &Tensor) -> Result<()> {
+        match &mut self.engine {
+            Engine::Cpu(c) => {
+                let dst = if first { &mut c.m } else { &mut c.v };
+                dst[slot] = Some(value.clone());
+            }
+            Engine::Gpu(g) => {
+                let t = g.gpu().upload(value)?;
+                let dst = if first { &mut g.m } else { &mut g.v };
+                dst[slot] = Some(t);
+            }
+        }
+        Ok(())
+    }
+
+    fn check_batch(&self, input: &Tensor, target: Option<&Tensor>) -> Result<()> {
+        let m = self.graph.m;
+        let n = match input.shape() {
+            [n, c, h, w] if *n > 0 && *c == 2 * m && *h > 0 && *w > 0 => *n,
+            s => {
+                return Err(Error::Invalid(format!(
+                    "training input must be [N, {}, H, W] (stacks of {m} flows), got {s:?}",
+                    2 * m
+                )))
+            }
+        };
+        if let Some(i) = input.first_non_finite() {
+            return Err(Error::Invalid(format!(
+                "training input has a non-finite value at {:?}",
+                input.unravel(i)
+            )));
+        }
+        if let Some(t) = target {
+            if t.shape() != [n, OUTPUTS] {
+                return Err(Error::Invalid(format!(
+                    "training target must be [{n}, {OUTPUTS}] for {n} inputs, got {:?}",
+                    t.shape()
+                )));
+            }
+            if let Some(i) = t.first_non_finite() {
+                return Err(Error::Invalid(format!(
+                    "training target has a non-finite value at {:?}",
+                    t.unravel(i)
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// One Adam step on `input` `[N, 2m, H, W]` and `target` `[N, 30]`;
+    /// returns the MSE loss before the update.
+    pub fn step(&mut self, input: &Tensor, target: &Tensor) -> Result<f64> {
+        self.check_batch(input, Some(target))?;
+        let step = self.step + 1;
+        let momentum = self.config.momentum;
+        let loss = match &mut self.engine {
+            Engine::Cpu(ops) => {
+                self.graph
+                    .train_step(ops, input, target, step, momentum)?
+                    .data()[0]
+            }
+            Engine::Gpu(ops) => {
+                let (x, t) = (ops.gpu().upload(input)?, ops.gpu().upload(target)?);
+                ops.begin()?;
+                let loss = self.graph.train_step(ops, &x, &t, step, momentum)?;
+                ops.finish(&[&loss])?[0].data()[0]
+            }
+        };
+        if !loss.is_finite() {
+            return Err(Error::Invalid(format!(
+                "the loss became {loss} at step {step}; lower the learning rate"
+            )));
+        }
+        self.step = step;
+        Ok(loss as f64)
+    }
+
+    /// The loss and the gradient of every trained tensor at the current
+    /// weights, without updating them (running statistics of training-mode
+    /// norms do update, as in any training forward).
+    pub fn loss_and_gradients(
+        &mut self,
+        input: &Tensor,
+        target: &Tensor,
+    ) -> Result<(f64, Vec<(String, Tensor)>)> {
+        self.check_batch(input, Some(target))?;
+        let momentum = self.config.momentum;
+        let graph = &self.graph;
+        let (loss, grads) = match &mut self.engine {
+            Engine::Cpu(ops) => {
+                let (y, saved) = graph.forward_train(ops, input, momentum)?;
+                let (loss, dy) = ops.mse(&y, target)?;
+                (loss, graph.backward(ops, saved, &dy)?)
+            }
+            Engine::Gpu(ops) => {
+                let (x, t) = (ops.gpu().upload(input)?, ops.gpu().upload(target)?);
+                ops.begin()?;
+                let (y, saved) = graph.forward_train(ops, &x, momentum)?;
+                let (loss, dy) = ops.mse(&y, &t)?;
+                let grads = graph.backward(ops, saved, &dy)?;
+                let mut outs: Vec<&crate::engine::GpuTensor> = vec![&loss];
+                outs.extend(grads.iter().map(|(_, g)| g));
+                let mut host = ops.finish(&outs)?.into_iter();
+                let loss = host.next().expect("the loss");
+                let grads = grads.iter().map(|(s, _)| *s).zip(host).collect();
+                (loss, grads)
+            }
+        };
+        let named = grads
+            .into_iter()
+            .map(|(slot, g)| (graph.names[slot].clone(), g))
+            .collect();
+        Ok((loss.data()[0] as f64, named))
+    }
+
+    /// Adam steps taken so far.
+    pub fn steps(&self) -> u64 {
+        self.step
+    }
+
+    pub fn set_lr(&mut self, lr: f64) {
+        self.config.adam.lr = lr;
+        match &mut self.engine {
+            Engine::Cpu(c) => c.adam.lr = lr,
+            Engine::Gpu(g) => g.adam.lr = lr,
+        }
+    }
+
+    pub fn config(&self) -> &StepConfig {
+        &self.config
+    }
+
+    /// Eval-mode forward (running statistics everywhere): `[N, 30]`.
+    pub fn predict(&mut self, input: &Tensor) -> Result<Tensor> {
+        self.check_batch(input, None)?;
+        match &mut self.engine {
+            Engine::Cpu(ops) => self.graph.forward_eval(ops, input),
+            Engine::Gpu(ops) => {
+                let x = ops.gpu().upload(input)?;
+                ops.begin()?;
+                let y = self.graph.forward_eval(ops, &x)?;
+                Ok(ops.finish(&[&y])?.remove(0))
+            }
+        }
+    }
+
+    fn slot_values(&self) -> Result<Vec<Tensor>> {
+        match &self.engine {
+            Engine::Cpu(c) => Ok(c.slots.clone()),
+            Engine::Gpu(g) => g.slots.iter().map(|t| g.gpu().download(t)).collect(),
+        }
+    }
+
+    /// The current weights and running statistics.
+    pub fn model(&self) -> Result<ResNet18> {
+        Ok(self.graph.to_model(&self.template, self.slot_values()?))
+    }
+
+    pub fn adam_state(&self) -> Result<AdamState> {
+        let mut state = AdamState {
+            step: self.step,
+            m: Vec::new(),
+            v: Vec::new(),
+        };
+        for slot in 0..self.graph.names.len() {
+            let (m, v) = match &self.engine {
+                Engine::Cpu(c) => (c.m[slot].clone(), c.v[slot].clone()),
+                Engine::Gpu(g) => (
+                    g.m[slot].as_ref().map(|t| g.gpu().download(t)).transpose()?,
+                    g.v[slot].as_ref().map(|t| g.gpu().download(t)).transpose()?,
+                ),
+            };
+            let name = &self.graph.names[slot];
+            if let (Some(m), Some(v)) = (m, v) {
+                state.m.push((name.clone(), m));
+                state.v.push((name.clone(), v));
+            }
+        }
+        Ok(state)
+    }
+
+    /// Names of the tensors this BN mode trains, in state-dict order.
+    pub fn trained_names(&self) -> Vec<String> {
+        self.graph
+            .names
+            .iter()
+            .zip(&self.graph.trained)
+            .filter(|(_, &t)| t)
+            .map(|(n, _)| n.clone())
+            .collect()
+    }
+}
