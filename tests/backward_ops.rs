@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{assert_close, gpu, seed};
+use common::{gpu, seed};
 use dtp::ops::activation::{activation_ref, relu_backward, relu_backward_ref};
 use dtp::ops::adam::{adam, adam_ref, AdamConfig};
 use dtp::ops::linear::{linear, linear_backward, linear_backward_ref, linear_ref, GpuLinear};
@@ -14,11 +14,20 @@ use dtp::ops::pool::{
     max_pool2d_backward, max_pool2d_backward_ref, max_pool2d_ref,
 };
 use dtp::ops::Activation;
+use dtp::tensor::compare;
 use dtp::Tensor;
 
 const TOL: f64 = 1e-4;
 /// Central differences of f32 forward references are good to about this.
 const FD_TOL: f64 = 1e-3;
+
+/// `common::assert_close`, printing the error it measured (`--nocapture`).
+fn assert_close(what: &str, actual: &[f32], reference: &[f32], tol: f64) {
+    assert_eq!(actual.len(), reference.len(), "{what}: length differs");
+    let c = compare(actual, reference);
+    eprintln!("{what}: {c}");
+    assert!(c.rel_l2 < tol, "{what}: {c} (tolerance {tol:.1e})");
+}
 
 /// `x` with every value rounded to a multiple of `q`, after a ReLU: many
 /// exact zeros and repeated values, so pooling windows hold ties.

@@ -52,6 +52,8 @@ pub enum Command {
     Annotate(annotate::Args),
     /// Optical flow between two images, as a .flo file (FlowNet2-CSS or Farneback).
     Flow(flow::Args),
+    /// Train the DTP ResNet-18 on samples and their videos; `train step` for parity checks.
+    Train(train::Args),
 }
 
 pub mod annotate;
@@ -70,6 +72,7 @@ pub mod infer;
 pub mod moteval;
 pub mod protocol;
 pub mod track;
+pub mod train;
 pub mod train_step;
 
 pub struct Global {
@@ -109,5 +112,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Detect(args) => detect::run(args, &global),
         Command::Flow(args) => flow::run(args, &global),
         Command::Annotate(args) => annotate::run(args, &global),
+        Command::Train(args) => train::run(args, &global),
     }
 }

@@ -14,7 +14,7 @@ use crate::train::run::{train, Augment, TrainOptions};
 use crate::train::BnMode;
 
 #[derive(clap::Args, Debug)]
-#[command(args_conflicts_with_subcommands = true)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct Args {
     #[command(subcommand)]
     pub command: Option<Sub>,

@@ -236,6 +236,40 @@ impl ResNet18 {
         out
     }
 
+    /// Visit every tensor under its torchvision name, mutably, in the order
+    /// of `named_tensors` (training init and gradient checks).
+    pub fn for_each_tensor_mut(&mut self, mut f: impl FnMut(&str, &mut Tensor)) {
+        fn conv(f: &mut dyn FnMut(&str, &mut Tensor), p: &str, c: &mut Conv) {
+            f(&format!("{p}.weight"), &mut c.weight);
+            if let Some(b) = &mut c.bias {
+                f(&format!("{p}.bias"), b);
+            }
+        }
+        fn bn(f: &mut dyn FnMut(&str, &mut Tensor), p: &str, b: &mut BatchNorm) {
+            f(&format!("{p}.weight"), &mut b.gamma);
+            f(&format!("{p}.bias"), &mut b.beta);
+            f(&format!("{p}.running_mean"), &mut b.mean);
+            f(&format!("{p}.running_var"), &mut b.var);
+        }
+        conv(&mut f, "conv1", &mut self.conv1);
+        bn(&mut f, "bn1", &mut self.bn1);
+        for (li, layer) in self.layers.iter_mut().enumerate() {
+            for (bi, b) in layer.iter_mut().enumerate() {
+                let p = format!("layer{}.{bi}", li + 1);
+                conv(&mut f, &format!("{p}.conv1"), &mut b.conv1);
+                bn(&mut f, &format!("{p}.bn1"), &mut b.bn1);
+                conv(&mut f, &format!("{p}.conv2"), &mut b.conv2);
+                bn(&mut f, &format!("{p}.bn2"), &mut b.bn2);
+                if let Some((c, n)) = &mut b.downsample {
+                    conv(&mut f, &format!("{p}.downsample.0"), c);
+                    bn(&mut f, &format!("{p}.downsample.1"), n);
+                }
+            }
+        }
+        f("fc.weight", &mut self.fc_weight);
+        f("fc.bias", &mut self.fc_bias);
+    }
+
     /// Save as safetensors, each name prefixed with `prefix` (e.g. "module.resnet18.").
     pub fn save(&self, path: impl AsRef<Path>, prefix: &str, dtype: SaveDtype) -> Result<()> {
         let named: Vec<(String, &Tensor)> = self

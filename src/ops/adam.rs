@@ -38,8 +38,8 @@ fn check(param: &[usize], grad: &[usize], m: &[usize], v: &[usize]) -> Result<()
     Ok(())
 }
 
-/// The step's f32 constants, computed in f64 on the host as PyTorch does
-/// with Python floats: `(lr / bc1, sqrt(bc2))`.
+/// `(lr / bc1, sqrt(bc2))` for this step, in f64 as PyTorch computes them
+/// from Python floats; the kernel gets them rounded to f32 once.
 fn bias_corrections(step: u64, cfg: &AdamConfig) -> Result<(f64, f64)> {
     if step == 0 {
         return Err(Error::op(

@@ -87,12 +87,17 @@ pub struct BnBatchStats<T> {
     pub var: T,
 }
 
-/// An error naming `op` unless `t` has shape `[channels]`.
-fn expect_per_channel(op: &'static str, what: &str, t: &[usize], channels: usize) -> Result<()> {
-    if t != [channels] {
+/// An error naming `op` unless `shape` is `[channels]`.
+fn expect_per_channel(
+    op: &'static str,
+    what: &str,
+    shape: &[usize],
+    channels: usize,
+) -> Result<()> {
+    if shape != [channels] {
         return Err(Error::op(
             op,
-            format!("{what} has shape {t:?}, expected [{channels}]"),
+            format!("{what} has shape {shape:?}, expected [{channels}]"),
         ));
     }
     Ok(())

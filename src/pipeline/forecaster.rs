@@ -9,6 +9,8 @@
 //! with only the final coordinates read back.
 
 use std::collections::{HashMap, VecDeque};
+use std::io::Read;
+use std::path::Path;
 
 use glam::Vec2;
 
@@ -41,6 +43,9 @@ pub struct ForecasterConfig {
     pub ca: CaParams,
     /// Ring rows allocated at start; the ring grows when more pedestrians are visible.
     pub initial_rows: usize,
+    /// Side the crops are resized to: the size the model was trained at
+    /// (`load_dtp`), 224 by default.
+    pub input_size: usize,
 }
 
 impl Default for ForecasterConfig {
@@ -49,6 +54,7 @@ impl Default for ForecasterConfig {
             cv: CvParams::default(),
             ca: CaParams::default(),
             initial_rows: 8,
+            input_size: CROP,
         }
     }
 }
@@ -59,6 +65,28 @@ struct Pedestrian {
     centroids: VecDeque<Vec2>,
     /// Consecutive steps (ending now) whose flow crop is in the ring.
     flows: usize,
+}
+
+/// DTP weights and the crop side they were trained at: `input_size` in the
+/// file's safetensors metadata (what `dtp train` writes), else 224.
+pub fn load_dtp(path: &Path) -> Result<(ResNet18, usize)> {
+    let model = ResNet18::load(path)?;
+    let mut header = [0u8; 8];
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    file.read_exact(&mut header).map_err(|e| Error::io(path, e))?;
+    // The header is checked by `ResNet18::load` above; only its JSON is read here.
+    let len = u64::from_le_bytes(header) as usize;
+    let mut json = vec![0u8; len];
+    file.read_exact(&mut json).map_err(|e| Error::io(path, e))?;
+    let meta: serde_json::Value = serde_json::from_slice(&json)
+        .map_err(|e| Error::file(path, format!("safetensors header: {e}")))?;
+    let size = match meta["__metadata__"]["input_size"].as_str() {
+        None => CROP,
+        Some(s) => s.parse().ok().filter(|&n: &usize| n > 0).ok_or_else(|| {
+            Error::file(path, format!("metadata input_size `{s}` is not a positive number"))
+        })?,
+    };
+    Ok((model, size))
 }
 
 pub struct Forecaster<'g> {
@@ -82,7 +110,7 @@ impl<'g> Forecaster<'g> {
             model,
             m,
             config,
-            ring: FlowRing::new(gpu, rows, m, CROP)?,
+            ring: FlowRing::new(gpu, rows, m, config.input_size)?,
             free_rows: (0..rows).rev().collect(),
             peds: HashMap::new(),
         })
@@ -100,7 +128,7 @@ impl<'g> Forecaster<'g> {
     /// Double the ring, keeping every row's crops.
     fn grow(&mut self) -> Result<()> {
         let old = self.ring.rows;
-        let bigger = FlowRing::new(self.gpu, old * 2, self.m, CROP)?;
+        let bigger = FlowRing::new(self.gpu, old * 2, self.m, self.config.input_size)?;
         let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
         encoder.copy_buffer_to_buffer(
             &self.ring.ring.buffer,

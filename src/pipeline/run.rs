@@ -8,6 +8,7 @@ use image::RgbImage;
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use super::timebase::{WORK_H, WORK_W};
+use super::forecaster::load_dtp;
 use super::{Forecast, Forecaster, ForecasterConfig};
 use crate::data::jaad::JaadVideo;
 use crate::engine::{Gpu, GpuTensor};
@@ -15,7 +16,7 @@ use crate::error::Result;
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
 use crate::models::flownet2css::GpuFlowNet2Css;
 use crate::models::ResNet18;
-use crate::ops::crop::crop_region;
+use crate::ops::crop::{crop_region, CROP};
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 use crate::trajectory::BBox;
@@ -179,17 +180,19 @@ fn warn(warnings: &mut Vec<String>, msg: String) {
 
 pub fn run(gpu: &Gpu, opts: &RunOptions) -> Result<RunSummary> {
     // The weights first: a wrong file fails before any decoding.
-    let model = opts.dtp_weights.as_ref().map(ResNet18::load).transpose()?;
+    let model = opts.dtp_weights.as_deref().map(load_dtp).transpose()?;
     let (tracks, track_size) = read_tracks(&opts.tracks)?;
-    run_with_tracks(gpu, opts, model.as_ref(), &tracks, track_size)
+    let model = model.as_ref().map(|(m, size)| (m, *size));
+    run_with_tracks(gpu, opts, model, &tracks, track_size)
 }
 
 /// `run` with the tracks (and the size their boxes are in, when not the
-/// video's) and the model already loaded; `opts.tracks` only names them.
+/// video's) and the model (with its input size, see `load_dtp`) already
+/// loaded; `opts.tracks` only names them.
 pub fn run_with_tracks(
     gpu: &Gpu,
     opts: &RunOptions,
-    model: Option<&ResNet18>,
+    model: Option<(&ResNet18, usize)>,
     tracks: &FrameBoxes,
     track_size: Option<(u32, u32)>,
 ) -> Result<RunSummary> {
@@ -212,7 +215,11 @@ pub fn run_with_tracks(
         .is_some()
         .then(|| FlowEngine::new(gpu, &opts.flow))
         .transpose()?;
-    let mut fc = Forecaster::new(gpu, model, ForecasterConfig::default())?;
+    let config = ForecasterConfig {
+        input_size: model.map_or(CROP, |(_, size)| size),
+        ..ForecasterConfig::default()
+    };
+    let mut fc = Forecaster::new(gpu, model.map(|(m, _)| m), config)?;
     let mut render = opts
         .render
         .as_ref()

@@ -205,34 +205,53 @@ struct Missing<'a> {
 }
 
 /// Flow between consecutive working frames, on the device or the CPU.
-enum Flow<'g> {
+enum FlowSource<'g> {
     Device(FlowEngine<'g>, &'g Gpu),
-    Farneback(Farneback<'static>),
+    Farneback(Box<Farneback<'static>>),
     FlowNet2Css(Box<FlowNet2Css>),
 }
 
-impl Flow<'_> {
+impl FlowSource<'_> {
     /// `F = flow(a, b)` as `[2, H, W]` and the crops of `jobs` from it
     /// (through the forecaster's crop kernel on the device).
-    fn crops(&self, a: &RgbImage, b: &RgbImage, jobs: &[([usize; 4], usize)]) -> Result<Vec<Tensor>> {
+    fn crops(
+        &self,
+        a: &RgbImage,
+        b: &RgbImage,
+        jobs: &[([usize; 4], usize)],
+    ) -> Result<Vec<Tensor>> {
         let (w, h) = (a.width() as usize, a.height() as usize);
         let host = match self {
-            Flow::Device(engine, gpu) => {
+            FlowSource::Device(engine, gpu) => {
                 let flow = engine.flow(a, b)?;
                 let mut out = Vec::with_capacity(jobs.len());
                 // One ring per crop: jobs of a step are few and sizes differ.
                 for &(region, size) in jobs {
                     let ring = FlowRing::new(gpu, 1, 1, size)?;
                     let mut pass = gpu.pass();
-                    ring.record_crops(&mut pass, &flow, &[CropJob { row: 0, slot: 0, region }])?;
+                    ring.record_crops(
+                        &mut pass,
+                        &flow,
+                        &[CropJob {
+                            row: 0,
+                            slot: 0,
+                            region,
+                        }],
+                    )?;
                     let crop = pass.finish(&[&ring.ring])?.remove(0);
                     out.push(crop.reshape(&[2, size, size])?);
                 }
                 return Ok(out);
             }
-            Flow::Farneback(fb) => fb.compute(&gray_from_rgb(a), &gray_from_rgb(b))?.to_planar(),
-            Flow::FlowNet2Css(net) => {
-                let x = crate::cli::flow::frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
+            FlowSource::Farneback(fb) => fb
+                .compute(&gray_from_rgb(a), &gray_from_rgb(b))?
+                .to_planar(),
+            FlowSource::FlowNet2Css(net) => {
+                let x = crate::cli::flow::frame_pair(
+                    a,
+                    b,
+                    [Path::new("frame t-1"), Path::new("frame t")],
+                )?;
                 net.forward_cpu(&x)?.reshape(&[2, h, w])?
             }
         };
@@ -283,11 +302,16 @@ pub fn fill_cache(
                 }
                 report.needed += 1;
                 if !cache.contains(&key)? {
-                    missing.entry(&s.video).or_default().entry(step).or_default().push(Missing {
-                        key,
-                        samples: path,
-                        line: s.line,
-                    });
+                    missing
+                        .entry(&s.video)
+                        .or_default()
+                        .entry(step)
+                        .or_default()
+                        .push(Missing {
+                            key,
+                            samples: path,
+                            line: s.line,
+                        });
                 }
             }
         }
@@ -297,12 +321,13 @@ pub fn fill_cache(
     }
     let total_steps: usize = missing.values().map(|v| v.len()).sum();
     let flow = match (gpu, flow) {
-        (Some(gpu), f) => Flow::Device(FlowEngine::new(gpu, f)?, gpu),
-        (None, FlowBackend::Farneback) => {
-            Flow::Farneback(Farneback::new(Backend::Cpu, FarnebackParams::default())?)
-        }
+        (Some(gpu), f) => FlowSource::Device(FlowEngine::new(gpu, f)?, gpu),
+        (None, FlowBackend::Farneback) => FlowSource::Farneback(Box::new(Farneback::new(
+            Backend::Cpu,
+            FarnebackParams::default(),
+        )?)),
         (None, FlowBackend::FlowNet2Css { weights }) => {
-            Flow::FlowNet2Css(Box::new(FlowNet2Css::load(weights)?))
+            FlowSource::FlowNet2Css(Box::new(FlowNet2Css::load(weights)?))
         }
     };
     let start = std::time::Instant::now();
@@ -339,8 +364,9 @@ pub fn fill_cache(
                     .iter()
                     .map(|n| {
                         let b = n.key.bbox;
-                        let region = crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize)
-                            .expect("boxes were checked when the samples were read");
+                        let region =
+                            crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize)
+                                .expect("boxes were checked when the samples were read");
                         (region, n.key.size)
                     })
                     .collect();

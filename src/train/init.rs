@@ -89,13 +89,9 @@ fn from_named(source: &Path, named: &[(String, Tensor)]) -> Result<ResNet18> {
         .iter()
         .map(|(name, t)| {
             let bytes: &[u8] = bytemuck::cast_slice(t.data());
-            safetensors::tensor::TensorView::new(
-                safetensors::Dtype::F32,
-                t.shape().to_vec(),
-                bytes,
-            )
-            .map(|v| (name.clone(), v))
-            .map_err(|e| Error::tensor(source, name, format!("{e:?}")))
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, t.shape().to_vec(), bytes)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| Error::tensor(source, name, format!("{e:?}")))
         })
         .collect::<Result<_>>()?;
     let bytes =
@@ -119,7 +115,9 @@ fn random_tensors(m: usize, rng: &mut ChaCha8Rng) -> Vec<(String, Tensor)> {
                 ("conv1.bias", _) => default_uniform(&shape, 2 * m * 49, rng),
                 ("fc.weight" | "fc.bias", _) => default_uniform(&shape, 512, rng),
                 // kaiming_normal_(mode="fan_out"): std = sqrt(2 / (cout * kh * kw)).
-                (_, [cout, _, kh, kw]) => normal(&shape, (2.0 / (cout * kh * kw) as f64).sqrt(), rng),
+                (_, [cout, _, kh, kw]) => {
+                    normal(&shape, (2.0 / (cout * kh * kw) as f64).sqrt(), rng)
+                }
                 (n, _) if n.ends_with("running_var") || n.ends_with(".weight") => {
                     Tensor::from_fn(&shape, |_| 1.0)
                 }

@@ -1,5 +1,5 @@
 //! The loss curve (OUTDIR/loss.png): train MSE (blue) and validation MSE
-//! (orange) per epoch, CV's validation MSE as a grey horizontal line. No
+//! (orange) per epoch, CV's validation MSE as a grey dashed horizontal line. No
 //! text: the numbers are in log.jsonl; the axes start at epoch 1 and 0.
 
 use std::path::Path;
@@ -51,9 +51,6 @@ pub fn draw_loss_curve(train: &[f64], val: &[f64], cv: Option<f64>) -> RgbImage 
     let y = |v: f64| y_lo + (y_hi - y_lo) * (v / top).clamp(0.0, 1.0);
     line(&mut img, (x_lo, y_lo), (x_hi, y_lo), AXES);
     line(&mut img, (x_lo, y_lo), (x_lo, y_hi), AXES);
-    if let Some(cv) = cv.filter(|v| v.is_finite()) {
-        line(&mut img, (x_lo, y(cv)), (x_hi, y(cv)), CV);
-    }
     for (series, colour) in [(train, TRAIN), (val, VAL)] {
         let points: Vec<(f64, f64)> = series
             .iter()
@@ -67,8 +64,21 @@ pub fn draw_loss_curve(train: &[f64], val: &[f64], cv: Option<f64>) -> RgbImage 
         // A small square on every epoch, so a one-epoch run shows too.
         for &(px, py) in &points {
             for d in -2..=2 {
-                line(&mut img, (px - 2.0, py + d as f64), (px + 2.0, py + d as f64), colour);
+                line(
+                    &mut img,
+                    (px - 2.0, py + d as f64),
+                    (px + 2.0, py + d as f64),
+                    colour,
+                );
             }
+        }
+    }
+    // Dashed and drawn last, so it shows where a curve runs along it.
+    if let Some(cv) = cv.filter(|v| v.is_finite()) {
+        let mut x0 = x_lo;
+        while x0 < x_hi {
+            line(&mut img, (x0, y(cv)), ((x0 + 8.0).min(x_hi), y(cv)), CV);
+            x0 += 16.0;
         }
     }
     img

@@ -190,7 +190,11 @@ fn mix(seed: u64, epoch: u64, index: u64) -> u64 {
 /// The order of epoch `epoch`'s samples.
 pub fn epoch_order(seed: u64, epoch: usize, n: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..n).collect();
-    order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, u64::MAX)));
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
+        seed,
+        epoch as u64,
+        u64::MAX,
+    )));
     order
 }
 
@@ -608,7 +612,8 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         // Samples trained in this epoch by this process, for the rate.
         let mut trained_now = 0;
         for b in state.position..batches_per_epoch {
-            let picked: Vec<usize> = order[b * o.batch..((b + 1) * o.batch).min(samples.len())].to_vec();
+            let picked: Vec<usize> =
+                order[b * o.batch..((b + 1) * o.batch).min(samples.len())].to_vec();
             let refs: Vec<&TrainSample> = picked.iter().map(|&i| &samples[i]).collect();
             let windows: Vec<(usize, usize)> = picked
                 .iter()
@@ -669,7 +674,11 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
             state.stale += 1;
         }
         // The plateau rule: validation MSE saturated for `patience` epochs.
-        if o.lr_drop_epoch.is_none() && validation.is_some() && !state.dropped && state.stale >= o.patience {
+        if o.lr_drop_epoch.is_none()
+            && validation.is_some()
+            && !state.dropped
+            && state.stale >= o.patience
+        {
             state.dropped = true;
             state.lr = o.lr / 10.0;
             eprintln!(
@@ -706,7 +715,11 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
             .iter()
             .map(|r| r.val.as_ref().map_or(f64::NAN, |v| v.mse))
             .collect();
-        let cv = state.history.iter().rev().find_map(|r| r.val.as_ref().map(|v| v.cv_mse));
+        let cv = state
+            .history
+            .iter()
+            .rev()
+            .find_map(|r| r.val.as_ref().map(|v| v.cv_mse));
         write_loss_curve(&o.output.join("loss.png"), &train_curve, &val_curve, cv)?;
         write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
     }
@@ -716,16 +729,4 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         best_epoch: state.best_epoch,
         batches,
     })
-}
-
-/// The crop side a DTP weights file was trained for (`input_size` in its
-/// metadata), 224 when it does not say.
-pub fn weights_input_size(path: &Path) -> Result<usize> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    match read_metadata(path, &bytes)?.get("input_size") {
-        None => Ok(crate::ops::crop::CROP),
-        Some(s) => s.parse().ok().filter(|&n| n > 0).ok_or_else(|| {
-            Error::file(path, format!("metadata input_size `{s}` is not a positive number"))
-        }),
-    }
 }

@@ -247,6 +247,28 @@ impl<'g> Trainer<'g> {
         Ok(loss as f64)
     }
 
+    /// The training-mode loss at the current weights, without a backward
+    /// pass or an update (running statistics of training-mode norms update).
+    pub fn loss(&mut self, input: &Tensor, target: &Tensor) -> Result<f64> {
+        self.check_batch(input, Some(target))?;
+        let momentum = self.config.momentum;
+        let graph = &self.graph;
+        let loss = match &mut self.engine {
+            Engine::Cpu(ops) => {
+                let (y, _) = graph.forward_train(ops, input, momentum)?;
+                ops.mse(&y, target)?.0
+            }
+            Engine::Gpu(ops) => {
+                let (x, t) = (ops.gpu().upload(input)?, ops.gpu().upload(target)?);
+                ops.begin()?;
+                let (y, _) = graph.forward_train(ops, &x, momentum)?;
+                let (loss, _) = ops.mse(&y, &t)?;
+                ops.finish(&[&loss])?.remove(0)
+            }
+        };
+        Ok(loss.data()[0] as f64)
+    }
+
     /// The loss and the gradient of every trained tensor at the current
     /// weights, without updating them (running statistics of training-mode
     /// norms do update, as in any training forward).

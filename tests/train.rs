@@ -1,0 +1,294 @@
+//! The training step: finite differences through the whole network, the
+//! device step against the CPU references in every batch-norm mode,
+//! overfitting a few samples, resuming from saved Adam state, bad input.
+
+mod common;
+
+use common::{assert_close, gpu, seed};
+use dtp::models::ResNet18;
+use dtp::ops::adam::AdamConfig;
+use dtp::ops::Backend;
+use dtp::train::{BnMode, StepConfig, Trainer};
+use dtp::Tensor;
+
+fn config(bn: BnMode, lr: f64, weight_decay: f64) -> StepConfig {
+    StepConfig {
+        bn,
+        adam: AdamConfig {
+            lr,
+            weight_decay,
+            ..AdamConfig::default()
+        },
+        momentum: 0.1,
+    }
+}
+
+fn batch(n: usize, m: usize, h: usize, w: usize, s: u64) -> (Tensor, Tensor) {
+    (
+        Tensor::random(&[n, 2 * m, h, w], s, 0.0, 1.0),
+        Tensor::random(&[n, 30], s + 1, -2.0, 2.0),
+    )
+}
+
+fn norm(v: &[f32]) -> f64 {
+    v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Directional derivatives of the CPU loss along `d = g/|g| + r/|r|` (r
+/// random) for a selection of tensors, against central differences.
+#[test]
+fn whole_network_gradient_matches_finite_differences() {
+    let s = seed(1);
+    let model = ResNet18::random(1, s);
+    let (x, t) = batch(3, 1, 40, 36, s + 10);
+    let names = [
+        "conv1.weight",
+        "conv1.bias",
+        "bn1.weight",
+        "bn1.bias",
+        "layer1.0.conv1.weight",
+        "layer1.1.bn2.weight",
+        "layer2.0.downsample.0.weight",
+        "layer2.0.downsample.1.bias",
+        "layer3.1.conv2.weight",
+        "layer4.0.conv1.weight",
+        "fc.weight",
+        "fc.bias",
+    ];
+    for bn in [BnMode::Train, BnMode::Partial] {
+        let mut trainer = Trainer::new(Backend::Cpu, &model, config(bn, 0.0, 0.0)).unwrap();
+        let (_, grads) = trainer.loss_and_gradients(&x, &t).unwrap();
+        for name in names {
+            let Some((_, g)) = grads.iter().find(|(n, _)| n == name) else {
+                // A frozen affine has no gradient in partial mode.
+                assert!(
+                    bn == BnMode::Partial && !name.starts_with("bn1."),
+                    "{name} has no gradient under {bn:?}"
+                );
+                continue;
+            };
+            let r = Tensor::random(g.shape(), s + 99, -1.0, 1.0);
+            let (gn, rn) = (norm(g.data()), norm(r.data()));
+            let d: Vec<f32> = g
+                .data()
+                .iter()
+                .zip(r.data())
+                .map(|(a, b)| (*a as f64 / gn + *b as f64 / rn) as f32)
+                .collect();
+            let analytic: f64 = g
+                .data()
+                .iter()
+                .zip(&d)
+                .map(|(a, b)| *a as f64 * *b as f64)
+                .sum();
+            let mut theta = 0.0;
+            let mut probe = model.clone();
+            probe.for_each_tensor_mut(|n, v| {
+                if n == name {
+                    theta = norm(v.data());
+                }
+            });
+            let h = 1e-4 * theta.max(1.0) / norm(&d);
+            let loss_at = |sign: f64| {
+                let mut p = model.clone();
+                p.for_each_tensor_mut(|n, v| {
+                    if n == name {
+                        for (a, b) in v.data_mut().iter_mut().zip(&d) {
+                            *a = (*a as f64 + sign * h * *b as f64) as f32;
+                        }
+                    }
+                });
+                Trainer::new(Backend::Cpu, &p, config(bn, 0.0, 0.0))
+                    .unwrap()
+                    .loss(&x, &t)
+                    .unwrap()
+            };
+            let numeric = (loss_at(1.0) - loss_at(-1.0)) / (2.0 * h);
+            // 1% plus an absolute allowance for the f32 loss's rounding
+            // (about 1e-6 over 2h); conv1.bias before a training-mode norm
+            // has a zero gradient, which only the allowance can judge.
+            let err = (numeric - analytic).abs();
+            eprintln!("{bn:?} {name}: analytic {analytic:.6e}, numeric {numeric:.6e}, error {err:.2e}");
+            assert!(
+                err < 1e-2 * analytic.abs() + 5e-3,
+                "{bn:?} {name}: analytic {analytic}, numeric {numeric}"
+            );
+        }
+    }
+}
+
+/// The device step against the CPU references in every batch-norm mode:
+/// the gradients at the start tensor by tensor (< 1e-4), then after two
+/// Adam steps the losses (< 1e-4), the weight changes and moments over all
+/// trained tensors (< 5e-3: Adam divides by the gradient's size, so f32
+/// rounding of near-zero gradient elements shows in their updates) and the
+/// running statistics (< 1e-4).
+#[test]
+fn device_step_matches_cpu_references() {
+    let s = seed(2);
+    let model = ResNet18::random(2, s);
+    let (x, t) = batch(4, 2, 45, 41, s + 10);
+    let flat = |v: &[(String, Tensor)]| -> Vec<f32> {
+        v.iter().flat_map(|(_, t)| t.data().to_vec()).collect()
+    };
+    for bn in [BnMode::Partial, BnMode::Train, BnMode::Frozen] {
+        let cfg = config(bn, 1e-4, 1e-2);
+        let mut cpu = Trainer::new(Backend::Cpu, &model, cfg.clone()).unwrap();
+        let mut dev = Trainer::new(Backend::Gpu(gpu()), &model, cfg.clone()).unwrap();
+        let (_, gc) = cpu.loss_and_gradients(&x, &t).unwrap();
+        let (_, gg) = dev.loss_and_gradients(&x, &t).unwrap();
+        assert_eq!(gc.len(), gg.len());
+        let all = norm(&flat(&gc));
+        for ((name, a), (_, b)) in gg.iter().zip(&gc) {
+            let diff: Vec<f32> = a.data().iter().zip(b.data()).map(|(p, q)| p - q).collect();
+            // conv1.bias before a training-mode norm has a zero gradient: judge it
+            // against a floor from the whole gradient instead of its own norm.
+            let rel = norm(&diff) / norm(b.data()).max(1e-2 * all / (gc.len() as f64).sqrt());
+            assert!(rel < 1e-4, "{bn:?}: gradient of `{name}`: relative error {rel:.2e}");
+        }
+        let mut cpu = Trainer::new(Backend::Cpu, &model, cfg.clone()).unwrap();
+        let mut dev = Trainer::new(Backend::Gpu(gpu()), &model, cfg).unwrap();
+        for k in 0..2 {
+            let (lc, lg) = (cpu.step(&x, &t).unwrap(), dev.step(&x, &t).unwrap());
+            eprintln!("{bn:?} step {}: loss cpu {lc}, device {lg}", k + 1);
+            assert!(((lc - lg) / lc).abs() < 1e-4, "{bn:?}: loss {lg} vs {lc}");
+        }
+        let (mc, mg) = (cpu.model().unwrap(), dev.model().unwrap());
+        let trained = cpu.trained_names();
+        let change = |m: &ResNet18| -> Vec<f32> {
+            let start = model.named_tensors();
+            m.named_tensors()
+                .iter()
+                .zip(&start)
+                .filter(|((n, _), _)| trained.contains(n))
+                .flat_map(|((_, a), (_, b))| {
+                    a.data().iter().zip(b.data()).map(|(p, q)| p - q).collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        assert_close(&format!("{bn:?} weight change"), &change(&mg), &change(&mc), 5e-3);
+        for ((name, a), (_, b)) in mg.named_tensors().iter().zip(mc.named_tensors()) {
+            if name.contains("running") {
+                assert_close(&format!("{bn:?} {name}"), a.data(), b.data(), 1e-4);
+            }
+        }
+        let (sc, sg) = (cpu.adam_state().unwrap(), dev.adam_state().unwrap());
+        assert_eq!((sc.step, sg.step), (2, 2));
+        let names: Vec<&String> = sc.m.iter().map(|(n, _)| n).collect();
+        assert_eq!(names, sg.m.iter().map(|(n, _)| n).collect::<Vec<_>>());
+        assert_close(&format!("{bn:?} adam m"), &flat(&sg.m), &flat(&sc.m), 5e-3);
+        assert_close(&format!("{bn:?} adam v"), &flat(&sg.v), &flat(&sc.v), 5e-3);
+    }
+}
+
+#[test]
+fn trained_tensors_follow_the_batch_norm_mode() {
+    let model = ResNet18::random(1, 3);
+    let names = |bn| {
+        Trainer::new(Backend::Cpu, &model, config(bn, 1e-5, 0.0))
+            .unwrap()
+            .trained_names()
+    };
+    let (partial, train, frozen) = (
+        names(BnMode::Partial),
+        names(BnMode::Train),
+        names(BnMode::Frozen),
+    );
+    // 21 convolutions (conv1 with its bias), fc; 20 norms of two affine tensors each.
+    assert_eq!(frozen.len(), 20 + 1 + 2);
+    assert_eq!(partial.len(), frozen.len() + 2);
+    assert_eq!(train.len(), frozen.len() + 40);
+    assert!(partial.contains(&"bn1.weight".to_string()));
+    assert!(!partial.contains(&"layer1.0.bn1.weight".to_string()));
+    assert!(!frozen.iter().any(|n| n.contains("bn") || n.contains("downsample.1")));
+    assert!(train.iter().all(|n| !n.contains("running")));
+}
+
+/// Eight samples, fitted to under 1% of the starting loss on the device.
+#[test]
+fn overfits_eight_samples() {
+    let s = seed(4);
+    let model = ResNet18::random(9, s);
+    let (x, t) = batch(8, 9, 32, 32, s + 10);
+    let mut trainer =
+        Trainer::new(Backend::Gpu(gpu()), &model, config(BnMode::Partial, 1e-3, 0.0)).unwrap();
+    let first = trainer.step(&x, &t).unwrap();
+    let mut last = first;
+    for k in 1..150 {
+        last = trainer.step(&x, &t).unwrap();
+        if k % 10 == 0 {
+            eprintln!("step {k}: loss {last:.4e} ({:.2}% of the first)", 100.0 * last / first);
+        }
+        if last < 0.01 * first {
+            break;
+        }
+    }
+    assert!(last < 0.01 * first, "loss {last} after 150 steps, started at {first}");
+    // The eval-mode forecast of a training sample is close too.
+    let y = trainer.predict(&x).unwrap();
+    let mse = y
+        .data()
+        .iter()
+        .zip(t.data())
+        .map(|(a, b)| ((a - b) as f64).powi(2))
+        .sum::<f64>()
+        / y.len() as f64;
+    eprintln!("eval-mode MSE {mse:.4e}, first training loss {first:.4e}");
+    assert!(mse < 0.1 * first);
+}
+
+/// Saved weights and Adam state continue a run exactly: one step, save,
+/// restore, another step equals two steps in a row (bit for bit).
+#[test]
+fn saved_state_resumes_bit_identically() {
+    let s = seed(5);
+    let model = ResNet18::random(1, s);
+    let (x, t) = batch(2, 1, 33, 35, s + 10);
+    for backend in [Backend::Cpu, Backend::Gpu(gpu())] {
+        let cfg = config(BnMode::Partial, 1e-3, 1e-2);
+        let mut straight = Trainer::new(backend, &model, cfg.clone()).unwrap();
+        straight.step(&x, &t).unwrap();
+        let l2 = straight.step(&x, &t).unwrap();
+        let mut first = Trainer::new(backend, &model, cfg.clone()).unwrap();
+        first.step(&x, &t).unwrap();
+        let (saved, state) = (first.model().unwrap(), first.adam_state().unwrap());
+        let mut resumed = Trainer::with_state(backend, &saved, state, cfg).unwrap();
+        assert_eq!(resumed.steps(), 1);
+        assert_eq!(resumed.step(&x, &t).unwrap(), l2, "{backend:?}: loss of step 2");
+        let (a, b) = (straight.model().unwrap(), resumed.model().unwrap());
+        for ((name, u), (_, v)) in a.named_tensors().iter().zip(b.named_tensors()) {
+            assert!(u.data() == v.data(), "{backend:?}: `{name}` differs after resuming");
+        }
+        let (sa, sb) = (straight.adam_state().unwrap(), resumed.adam_state().unwrap());
+        for ((name, u), (_, v)) in sa.v.iter().zip(&sb.v) {
+            assert!(u.data() == v.data(), "{backend:?}: adam.v `{name}` differs");
+        }
+    }
+}
+
+#[test]
+fn bad_batches_and_state_are_errors() {
+    let model = ResNet18::random(2, 6);
+    let mut tr = Trainer::new(Backend::Cpu, &model, config(BnMode::Train, 1e-5, 0.0)).unwrap();
+    let (x, t) = batch(2, 2, 33, 33, 7);
+    let err = |r: dtp::Result<f64>| r.unwrap_err().to_string();
+    let wrong_c = Tensor::zeros(&[2, 3, 33, 33]);
+    assert!(err(tr.step(&wrong_c, &t)).contains("[N, 4, H, W]"));
+    let wrong_t = Tensor::zeros(&[2, 29]);
+    assert!(err(tr.step(&x, &wrong_t)).contains("[2, 30]"));
+    let mut nan = x.clone();
+    nan.data_mut()[5] = f32::NAN;
+    assert!(err(tr.step(&nan, &t)).contains("non-finite"));
+    // Batch statistics need more than one value per channel (layer4 is 2x2 here, N = 1 ... 1x1).
+    let (x1, t1) = batch(1, 2, 17, 17, 8);
+    assert!(tr.step(&x1, &t1).is_err());
+    // Adam state of another mode: moments for tensors this mode does not train.
+    let mut full = Trainer::new(Backend::Cpu, &model, config(BnMode::Train, 1e-5, 0.0)).unwrap();
+    full.step(&x, &t).unwrap();
+    let state = full.adam_state().unwrap();
+    let e = Trainer::with_state(Backend::Cpu, &model, state, config(BnMode::Frozen, 1e-5, 0.0))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("does not train"), "{e}");
+}

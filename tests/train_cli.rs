@@ -1,0 +1,495 @@
+//! `dtp train` end to end on the demo clip (tracks from `dtp annotate` with
+//! the clip's detections file, Farneback flow, tiny inputs: --m 2
+//! --input-size 32 --crop-size 40, 4 training and 2 validation samples):
+//! the run writes its checkpoint, best weights, log and curve; a second run
+//! on the same cache computes no flow; a run stopped mid-epoch and resumed
+//! ends bit-identical to the uninterrupted one; bad input is an error that
+//! names what is wrong and leaves no file behind, a full disk included.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use dtp::models::Weights;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dtp-train-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn dtp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dtp"))
+        .args(args)
+        .output()
+        .expect("run dtp")
+}
+
+fn ok(out: Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "dtp failed: {err}");
+    err
+}
+
+struct Fixture {
+    dir: PathBuf,
+    videos: PathBuf,
+    train: PathBuf,
+    val: PathBuf,
+    cache: PathBuf,
+    /// The uninterrupted run and what it printed.
+    run: PathBuf,
+    stderr: String,
+}
+
+const SEED: &str = "7";
+
+/// The training arguments shared by every run here.
+fn train_args<'a>(f: &'a Fixture, out: &'a Path, cache: &'a Path) -> Vec<String> {
+    [
+        "train",
+        "--samples",
+        f.train.to_str().unwrap(),
+        "--val-samples",
+        f.val.to_str().unwrap(),
+        "--videos",
+        f.videos.to_str().unwrap(),
+        "--init",
+        "random",
+        "--m",
+        "2",
+        "--input-size",
+        "32",
+        "--crop-size",
+        "40",
+        "--batch",
+        "2",
+        "--epochs",
+        "2",
+        "--seed",
+        SEED,
+        "--backend",
+        "cpu",
+        "--cache",
+        cache.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn run_train(args: &[String], extra: &[&str]) -> Output {
+    let mut all: Vec<&str> = args.iter().map(String::as_str).collect();
+    all.extend(extra);
+    dtp(&all)
+}
+
+/// Samples of the clip, split 4 / 2, and one complete run (which fills the cache).
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = temp_dir("fixture");
+        let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+        let videos = dir.join("videos");
+        std::fs::create_dir_all(&videos).unwrap();
+        std::fs::copy(assets.join("vtest_clip.mp4"), videos.join("vtest_clip.mp4")).unwrap();
+        let all = dir.join("all.csv");
+        ok(dtp(&[
+            "annotate",
+            "--video",
+            videos.join("vtest_clip.mp4").to_str().unwrap(),
+            "--detector",
+            &format!("file:{}", assets.join("detections.txt").display()),
+            "-o",
+            dir.join("tracks.txt").to_str().unwrap(),
+            "--samples",
+            all.to_str().unwrap(),
+        ]));
+        let text = std::fs::read_to_string(&all).unwrap();
+        let mut lines = text.lines();
+        let header = lines.next().unwrap();
+        // The longest track's first six consecutive samples.
+        let mut by_track: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+        for l in lines {
+            by_track
+                .entry(l.split(',').nth(1).unwrap())
+                .or_default()
+                .push(l);
+        }
+        let rows = by_track.values().max_by_key(|v| v.len()).unwrap();
+        assert!(rows.len() >= 6, "too few samples in {text}");
+        let write = |name: &str, rows: &[&str]| {
+            let p = dir.join(name);
+            std::fs::write(&p, format!("{header}\n{}\n", rows.join("\n"))).unwrap();
+            p
+        };
+        let (train, val) = (
+            write("train.csv", &rows[..4]),
+            write("val.csv", &rows[4..6]),
+        );
+        let mut f = Fixture {
+            cache: dir.join("cache"),
+            run: dir.join("run"),
+            dir,
+            videos,
+            train,
+            val,
+            stderr: String::new(),
+        };
+        f.stderr = ok(run_train(&train_args(&f, &f.run, &f.cache), &[]));
+        f
+    })
+}
+
+/// Every tensor of a safetensors file, as bits.
+fn tensors(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<u32>)> {
+    let w = Weights::open(path).unwrap();
+    let keys: Vec<String> = w.keys().map(String::from).collect();
+    keys.into_iter()
+        .map(|k| {
+            let t = w.tensor_any(&k).unwrap();
+            let bits = t.data().iter().map(|v| v.to_bits()).collect();
+            (k, (t.shape().to_vec(), bits))
+        })
+        .collect()
+}
+
+fn metadata(path: &Path) -> std::collections::HashMap<String, String> {
+    let bytes = std::fs::read(path).unwrap();
+    dtp::train::run::read_metadata(path, &bytes).unwrap()
+}
+
+#[test]
+fn a_run_writes_checkpoint_best_log_and_curve() {
+    let f = fixture();
+    assert!(
+        f.stderr.contains("computed from") && !f.stderr.contains("computed from 0 flows"),
+        "{}",
+        f.stderr
+    );
+    let ckpt = f.run.join("checkpoint.safetensors");
+    let t = tensors(&ckpt);
+    assert_eq!(t["conv1.weight"].0, [64, 4, 7, 7]);
+    assert_eq!(t["adam.m.conv1.weight"].0, [64, 4, 7, 7]);
+    assert!(t.contains_key("adam.v.fc.bias"));
+    let meta = metadata(&ckpt);
+    for (k, v) in [
+        ("epoch", "2"),
+        ("position", "0"),
+        ("adam_step", "4"),
+        ("seed", SEED),
+        ("m", "2"),
+        ("input_size", "32"),
+        ("bn", "\"partial\""),
+    ] {
+        assert_eq!(
+            meta.get(k).map(String::as_str),
+            Some(v),
+            "metadata {k}: {meta:?}"
+        );
+    }
+    assert!(meta.contains_key("lr") && meta.contains_key("rng"));
+
+    // best.safetensors is plain weights for `dtp forecast`, with its input size.
+    let best = f.run.join("best.safetensors");
+    let (model, size) = dtp::pipeline::forecaster::load_dtp(&best).unwrap();
+    assert_eq!((model.m, size), (2, 32));
+
+    let log = std::fs::read_to_string(f.run.join("log.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    for (i, l) in lines.iter().enumerate() {
+        assert_eq!(l["epoch"], i + 1);
+        assert!(l["train_loss"].as_f64().unwrap() > 0.0);
+        let v = &l["val"];
+        assert_eq!(v["samples"], 2);
+        for k in ["mse", "de5", "de10", "de15", "cv_mse", "cv_de15"] {
+            assert!(v[k].as_f64().unwrap() > 0.0, "{k} in {l}");
+        }
+        assert!(l["lr"].as_f64().unwrap() == 1e-5 && l["seconds"].as_f64().is_some());
+    }
+    // CV's error does not depend on the model.
+    assert_eq!(lines[0]["val"]["cv_mse"], lines[1]["val"]["cv_mse"]);
+
+    let png = image::open(f.run.join("loss.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (640, 400));
+}
+
+#[test]
+fn stopped_mid_epoch_and_resumed_is_bit_identical() {
+    let f = fixture();
+    let out = f.dir.join("resumed");
+    let _ = std::fs::remove_dir_all(&out);
+    let args = train_args(f, &out, &f.cache);
+    // Epoch 2's first batch of two: mid-epoch.
+    let err = ok(run_train(
+        &args,
+        &["--checkpoint-every", "1", "--stop-after-batches", "3"],
+    ));
+    // The cache was filled by the first run: no flow now.
+    assert!(err.contains("0 computed from 0 flows"), "{err}");
+    let meta = metadata(&out.join("checkpoint.safetensors"));
+    assert_eq!(
+        (meta["epoch"].as_str(), meta["position"].as_str()),
+        ("1", "1")
+    );
+    // Without --resume the run does not overwrite it.
+    let again = run_train(&args, &[]);
+    let msg = String::from_utf8_lossy(&again.stderr);
+    assert!(!again.status.success() && msg.contains("--resume"), "{msg}");
+    ok(run_train(&args, &["--resume"]));
+    for name in ["checkpoint.safetensors", "best.safetensors"] {
+        let (a, b) = (tensors(&f.run.join(name)), tensors(&out.join(name)));
+        assert_eq!(a.len(), b.len(), "{name}");
+        for (k, v) in &a {
+            assert!(b[k] == *v, "{name}: tensor {k} differs after the resume");
+        }
+    }
+    let losses = |p: &Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(p.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v["train_loss"].clone()
+            })
+            .collect()
+    };
+    assert_eq!(losses(&f.run), losses(&out));
+    // A resume with other settings would not be the same run.
+    let mut other = args.clone();
+    let i = other.iter().position(|a| a == "--seed").unwrap();
+    other[i + 1] = "8".into();
+    let res = run_train(&other, &["--resume"]);
+    let msg = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        !res.status.success() && msg.contains("other settings"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn bad_input_is_named_and_leaves_no_file() {
+    let f = fixture();
+    let dir = temp_dir("bad");
+    let text = std::fs::read_to_string(&f.train).unwrap();
+    let (header, rows) = text.split_once('\n').unwrap();
+    let edit = |name: &str, header: &str, rows: &str| {
+        let p = dir.join(name);
+        std::fs::write(&p, format!("{header}\n{rows}")).unwrap();
+        p
+    };
+    // Row `row` (0-based, so line row + 2) with column `col` set to `value`.
+    let set = |row: usize, col: &str, value: &str| {
+        let i = header.split(',').position(|c| c == col).unwrap();
+        let mut lines: Vec<String> = rows.lines().map(String::from).collect();
+        let mut cells: Vec<String> = lines[row].split(',').map(String::from).collect();
+        cells[i] = value.into();
+        lines[row] = cells.join(",");
+        lines.join("\n")
+    };
+    let nan = edit("nan.csv", header, &set(1, "e_x_5", "NaN"));
+    let missing_col = edit("col.csv", &header.replace(",e_y_7", ""), rows);
+    let outside = {
+        let moved = set(1, "box_8_x1", "2000");
+        edit("outside.csv", header, &moved)
+    };
+    let no_video = edit(
+        "novideo.csv",
+        header,
+        &rows.replace("vtest_clip,", "elsewhere,"),
+    );
+    let other_model = dir.join("other.safetensors");
+    let t = dtp::tensor::Tensor::zeros(&[3, 3]);
+    dtp::models::weights::save(
+        &other_model,
+        &[("yolo.0.weight".into(), &t)],
+        dtp::models::weights::SaveDtype::F32,
+    )
+    .unwrap();
+    let wrong_conv1 = f.run.join("best.safetensors"); // m = 2, not the ImageNet RGB conv1
+
+    let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
+        (
+            vec!["--samples".into(), nan.display().to_string()],
+            vec!["nan.csv:3:", "NaN"],
+        ),
+        (
+            vec!["--samples".into(), missing_col.display().to_string()],
+            vec!["col.csv:1:", "`e_y_7`"],
+        ),
+        (
+            vec!["--samples".into(), outside.display().to_string()],
+            vec!["outside.csv:3:", "box_8", "outside"],
+        ),
+        (
+            vec!["--samples".into(), no_video.display().to_string()],
+            vec!["novideo.csv:2:", "`elsewhere`"],
+        ),
+        (vec!["--batch".into(), "0".into()], vec!["--batch 0"]),
+        (
+            vec!["--init".into(), other_model.display().to_string()],
+            vec!["other.safetensors", "conv1.weight"],
+        ),
+        (
+            vec![
+                "--init".into(),
+                format!("imagenet:{}", wrong_conv1.display()),
+            ],
+            vec!["best.safetensors", "conv1.weight", "[64, 4, 7, 7]"],
+        ),
+    ];
+    for (i, (change, wanted)) in cases.iter().enumerate() {
+        let out = dir.join(format!("out{i}"));
+        let cache = dir.join(format!("cache{i}"));
+        let mut args = train_args(f, &out, &cache);
+        let at = args.iter().position(|a| *a == change[0]).unwrap();
+        args[at + 1] = change[1].clone();
+        let res = run_train(&args, &[]);
+        let msg = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success(), "case {i} succeeded: {msg}");
+        for w in wanted {
+            assert!(msg.contains(w), "case {i}: `{w}` not in: {msg}");
+        }
+        assert!(
+            !out.exists() && !cache.exists(),
+            "case {i} left files: {msg}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Every file under `dir`.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(files_under(&p));
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_full_disk_for_the_cache_is_an_error_and_leaves_no_crop() {
+    // A file-size limit smaller than one crop (2 x 40 x 40 f32 = 12.8 kB)
+    // makes the first crop's write fail part-way, as a full disk does; with
+    // SIGXFSZ ignored the write returns an error instead of killing dtp.
+    let f = fixture();
+    let dir = temp_dir("full");
+    let (out, cache) = (dir.join("out"), dir.join("cache"));
+    let args = train_args(f, &out, &cache);
+    let quoted: Vec<String> = args.iter().map(|a| format!("'{a}'")).collect();
+    let script = format!(
+        "trap '' XFSZ; ulimit -f 16; exec '{}' {}",
+        env!("CARGO_BIN_EXE_dtp"),
+        quoted.join(" ")
+    );
+    let res = Command::new("sh").arg("-c").arg(&script).output().unwrap();
+    let msg = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success(), "{msg}");
+    assert!(
+        msg.contains(".crop") && msg.contains("cannot write"),
+        "{msg}"
+    );
+    let left = files_under(&cache);
+    assert!(left.is_empty(), "files left in the cache: {left:?}");
+    assert!(!out.join("checkpoint.safetensors").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn forecast_feeds_best_weights_crops_of_their_input_size() {
+    use dtp::train::cache::{CropCache, CropKey};
+    // `dtp forecast` with best.safetensors (input size 32) on the clip: its
+    // DTP forecast of a validation sample is Lcv + C, C the network on the
+    // cached 32x32 crops that validation scored (flow on the device there,
+    // on the CPU here, hence the tolerance).
+    let f = fixture();
+    let dir = temp_dir("forecast");
+    let val = dtp::train::data::read_samples(&f.val, 2).unwrap();
+    let s = &val[0];
+    let csv = dir.join("forecast.csv");
+    // The clip runs at 10 fps: step t is frame floor(t * 10 / 15 + 1/2).
+    let frames = (s.step * 10).div_ceil(15) + 1;
+    ok(dtp(&[
+        "forecast",
+        "--video",
+        f.videos.join("vtest_clip.mp4").to_str().unwrap(),
+        "--tracks",
+        f.dir.join("tracks.txt").to_str().unwrap(),
+        "--dtp-weights",
+        f.run.join("best.safetensors").to_str().unwrap(),
+        "--frames",
+        &frames.to_string(),
+        "-o",
+        csv.to_str().unwrap(),
+    ]));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let row: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|c| c.parse().unwrap_or(f64::NAN))
+                .collect::<Vec<f64>>()
+        })
+        .find(|r| r[0] == s.step as f64 && r[1].to_string() == s.track)
+        .unwrap_or_else(|| {
+            panic!(
+                "no forecast of track {} at step {}:\n{text}",
+                s.track, s.step
+            )
+        });
+    let cache = CropCache::open(&f.cache, "farneback").unwrap();
+    let mut stack = Vec::new();
+    for (step, bbox) in s.crop_steps(2) {
+        let key = CropKey {
+            video: &s.video,
+            track: &s.track,
+            step,
+            size: 32,
+            bbox,
+        };
+        stack.extend_from_slice(cache.get(&key).unwrap().unwrap().data());
+    }
+    let x = dtp::tensor::Tensor::new(vec![1, 4, 32, 32], stack).unwrap();
+    let (model, _) = dtp::pipeline::forecaster::load_dtp(&f.run.join("best.safetensors")).unwrap();
+    let c = model.forward_cpu(&x).unwrap();
+    // Lcv from the samples CSV: the cv_ columns.
+    let all = std::fs::read_to_string(&f.val).unwrap();
+    let header: Vec<&str> = all.lines().next().unwrap().split(',').collect();
+    let cells: Vec<&str> = all.lines().nth(s.line - 1).unwrap().split(',').collect();
+    let cell = |name: &str| -> f64 {
+        cells[header.iter().position(|h| *h == name).unwrap()]
+            .parse()
+            .unwrap()
+    };
+    let mut worst = 0f64;
+    for k in 1..=15 {
+        let want_x = cell(&format!("cv_x_{k}")) + c.data()[k - 1] as f64;
+        let want_y = cell(&format!("cv_y_{k}")) + c.data()[14 + k] as f64;
+        let (got_x, got_y) = (row[4 + 2 * (k - 1)], row[5 + 2 * (k - 1)]);
+        worst = worst
+            .max((got_x - want_x).abs())
+            .max((got_y - want_y).abs());
+    }
+    eprintln!(
+        "worst |forecast - (Lcv + C)| = {worst:.4} px, |C| up to {:.3}",
+        c.data().iter().fold(0f32, |a, v| a.max(v.abs()))
+    );
+    // Crops at 224 instead of 32 move these forecasts by 0.2-0.4 px.
+    assert!(worst < 0.01, "worst difference {worst} px");
+    std::fs::remove_dir_all(&dir).ok();
+}
