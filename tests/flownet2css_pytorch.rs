@@ -24,10 +24,10 @@ fn infer_matches_pytorch() {
     let dir = fixtures();
     let weights = dir.join("weights.safetensors");
     if !weights.exists() {
-        eprintln!(
-            "skipped: no PyTorch fixtures in {} (run `python3 tools/flownet2css_reference.py`)",
+        common::missing_fixture(&format!(
+            "no PyTorch fixtures in {} (run `python3 tools/flownet2css_reference.py`)",
             dir.display()
-        );
+        ));
         return;
     }
     let mut cases: Vec<PathBuf> = std::fs::read_dir(&dir)

@@ -1,6 +1,8 @@
 //! `dtp infer resnet18` against torchvision, using the tensors written by
 //! `python3 tools/resnet18_reference.py` (skipped with a note when absent).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -12,10 +14,10 @@ fn reference_dir() -> Option<PathBuf> {
     if dir.join("expected.safetensors").exists() {
         Some(dir)
     } else {
-        eprintln!(
-            "skipped: no PyTorch reference in {}; run `python3 tools/resnet18_reference.py`",
+        common::missing_fixture(&format!(
+            "no PyTorch reference in {}; run `python3 tools/resnet18_reference.py`",
             dir.display()
-        );
+        ));
         None
     }
 }

@@ -493,3 +493,114 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
     assert!(worst < 0.01, "worst difference {worst} px");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn on_the_device_it_matches_the_cpu_and_resumes_bit_identically() {
+    let f = fixture();
+    let gpu_args = |out: &Path| {
+        let mut a = train_args(f, out, &f.cache);
+        let i = a.iter().position(|x| x == "--backend").unwrap();
+        a[i + 1] = "gpu".into();
+        a
+    };
+    let (whole, resumed) = (f.dir.join("gpu-whole"), f.dir.join("gpu-resumed"));
+    for d in [&whole, &resumed] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    ok(run_train(&gpu_args(&whole), &[]));
+    ok(run_train(
+        &gpu_args(&resumed),
+        &["--checkpoint-every", "1", "--stop-after-batches", "1"],
+    ));
+    ok(run_train(&gpu_args(&resumed), &["--resume"]));
+    let (a, b) = (
+        tensors(&whole.join("checkpoint.safetensors")),
+        tensors(&resumed.join("checkpoint.safetensors")),
+    );
+    for (k, v) in &a {
+        assert!(
+            b[k] == *v,
+            "tensor {k} differs after the resume on the device"
+        );
+    }
+    // The same run on the CPU references: losses and validation agree.
+    let numbers = |p: &Path| -> Vec<f64> {
+        std::fs::read_to_string(p.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .flat_map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                [
+                    v["train_loss"].as_f64().unwrap(),
+                    v["val"]["mse"].as_f64().unwrap(),
+                ]
+            })
+            .collect()
+    };
+    for (g, c) in numbers(&whole).iter().zip(numbers(&f.run)) {
+        assert!((g - c).abs() <= 1e-4 * c.abs(), "device {g} vs CPU {c}");
+    }
+}
+
+#[test]
+fn killed_for_real_and_resumed_is_bit_identical() {
+    // SIGKILL as soon as the first mid-epoch checkpoint is on disk, wherever
+    // the run then is (in a batch, in a checkpoint write): the checkpoint
+    // left behind resumes to the uninterrupted run's tensors.
+    let f = fixture();
+    let out = f.dir.join("killed");
+    let _ = std::fs::remove_dir_all(&out);
+    let args = train_args(f, &out, &f.cache);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dtp"))
+        .args(&args)
+        .args(["--checkpoint-every", "1"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let ckpt = out.join("checkpoint.safetensors");
+    let start = std::time::Instant::now();
+    while !ckpt.exists() && start.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(ckpt.exists(), "no checkpoint within two minutes");
+    ok(run_train(&args, &["--resume"]));
+    let (a, b) = (
+        tensors(&f.run.join("checkpoint.safetensors")),
+        tensors(&ckpt),
+    );
+    for (k, v) in &a {
+        assert!(b[k] == *v, "tensor {k} differs after the kill and resume");
+    }
+}
+
+#[test]
+fn lr_drops_at_the_epoch_asked_and_no_augment_trains_on_forecaster_crops() {
+    let f = fixture();
+    let out = f.dir.join("drop");
+    let _ = std::fs::remove_dir_all(&out);
+    let args = train_args(f, &out, &f.cache);
+    let err = ok(run_train(
+        &args,
+        &["--lr-drop-epoch", "2", "--augment", "none"],
+    ));
+    // Training now needs 32x32 crops of the training samples: computed, the
+    // validation's (also 32x32) reused.
+    assert!(!err.contains("computed from 0 flows"), "{err}");
+    let lrs: Vec<f64> = std::fs::read_to_string(out.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["lr"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(lrs[0], 1e-5);
+    assert!((lrs[1] - 1e-6).abs() < 1e-15, "{lrs:?}");
+    let meta = metadata(&out.join("checkpoint.safetensors"));
+    assert_eq!(meta["augment"], "\"none\"");
+    let lr: f64 = meta["lr"].trim_matches('"').parse().unwrap();
+    assert_eq!(lr, lrs[1]);
+}

@@ -15,7 +15,7 @@ use dtp::tensor::Tensor;
 use dtp::train::cache::{write_file_atomic, CropCache, CropKey};
 use dtp::train::data::{find_videos, read_samples};
 use dtp::train::init::{init_model, InitSpec};
-use dtp::train::run::{crop_window, epoch_order};
+use dtp::train::run::{crop_window, epoch_order, Plateau};
 use dtp::trajectory::BBox;
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -391,4 +391,22 @@ fn random_choices_are_pure_functions_of_seed_epoch_index() {
     // Both ends of the range are drawn.
     assert!(windows.iter().any(|w| w.0 == 0) && windows.iter().any(|w| w.0 == 32));
     assert_eq!(crop_window(s, 2, 5, 0), (0, 0));
+}
+
+#[test]
+fn the_plateau_rule_drops_lr_once_after_patience_epochs_without_a_better_score() {
+    let mut p = Plateau::default();
+    let scores = [5.0, 4.0, 4.5, 4.2, 4.0, 3.9, 4.1, 4.1, 4.1, 4.1];
+    let (mut best, mut drops) = (Vec::new(), Vec::new());
+    for (e, &s) in scores.iter().enumerate() {
+        if p.observe(s) {
+            best.push(e);
+        }
+        if p.drop_now(3) {
+            drops.push(e);
+        }
+    }
+    // An equal score is no improvement: epochs 2, 3 and 4 are stale.
+    assert_eq!(best, [0, 1, 5]);
+    assert_eq!(drops, [4]);
 }

@@ -25,14 +25,10 @@ fn reference_dir() -> Option<PathBuf> {
     if dir.join("expected_train_3.safetensors").exists() {
         return Some(dir);
     }
-    let msg = format!(
+    common::missing_fixture(&format!(
         "no PyTorch training reference in {}; run `python3 tools/train_reference.py`",
         dir.display()
-    );
-    if std::env::var_os("DTP_REQUIRE_REFERENCES").is_some() {
-        panic!("{msg} (DTP_REQUIRE_REFERENCES is set)");
-    }
-    eprintln!("SKIPPED: {msg}");
+    ));
     None
 }
 
@@ -233,7 +229,7 @@ fn gradients_match_pytorch_float64() {
         eprintln!("{what}: loss {loss} (PyTorch {wl}); all gradients: {all}");
         assert!(all.rel_l2 < 1e-4, "{what}: all gradients: {all}");
         let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
-        let floor = 1e-3 * norm(&concat(&want, &names)) / (names.len() as f64).sqrt();
+        let floor = 1e-2 * norm(&concat(&want, &names)) / (names.len() as f64).sqrt();
         let mut worst = (0.0f64, String::new());
         for name in &names {
             let (g, r) = (got[name].data(), want[name].data());

@@ -3,6 +3,8 @@
 //! (skipped with a note when absent): random weights in a Darknet .weights
 //! file, the input and the raw heads.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -14,10 +16,10 @@ fn reference_dir() -> Option<PathBuf> {
     if dir.join("expected.safetensors").exists() {
         Some(dir)
     } else {
-        eprintln!(
-            "skipped: no PyTorch reference in {}; run `python3 tools/yolov3_reference.py`",
+        common::missing_fixture(&format!(
+            "no PyTorch reference in {}; run `python3 tools/yolov3_reference.py`",
             dir.display()
-        );
+        ));
         None
     }
 }

@@ -24,10 +24,15 @@ frozen (requires_grad False, so Adam does not see it).
 
     pip install torch torchvision safetensors
     python3 tools/train_reference.py [--batch 4] [--size 56x40] [--m 2]
+
+With --bench B [B ...], it instead times float32 training steps (the same
+step: partial BN, MSE, backward, Adam) at --bench-size with m = 9 on the CPU
+with 2 threads and prints JSON, to read beside `dtp bench train`.
 """
 import argparse
 import json
 import os
+import time
 
 import torch
 import torchvision
@@ -95,16 +100,51 @@ def run(init_state, x, target, m, mode, steps, lr, wd):
     return out, grads
 
 
+def bench(batches, size, iters):
+    torch.set_num_threads(2)
+    h, w = size
+    net = dtp_resnet18(9, 0)
+    set_bn_mode(net, "partial")
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-5,
+                           weight_decay=1e-2)
+    loss_fn = torch.nn.MSELoss()
+    rows = []
+    for batch in batches:
+        x = torch.rand(batch, 18, h, w)
+        target = torch.rand(batch, 30) * 10 - 5
+        times = []
+        for k in range(iters + 1):
+            t = time.perf_counter()
+            opt.zero_grad()
+            loss_fn(net(x), target).backward()
+            opt.step()
+            if k > 0:  # the first step warms up
+                times.append(time.perf_counter() - t)
+        times.sort()
+        med = times[len(times) // 2]
+        rows.append({"batch": batch, "median_s": med, "samples_per_s": batch / med})
+    print(json.dumps({"model": "dtp resnet18 training step", "backend": "pytorch-cpu", "threads": 2,
+                      "bn": "partial", "size": [h, w], "m": 9, "torch": torch.__version__,
+                      "rows": rows}))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "train"))
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--size", default="56x40", help="HxW of the flow stack")
     ap.add_argument("--m", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--lr", type=float, default=1e-5)
     ap.add_argument("--weight-decay", type=float, default=1e-2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bench", type=int, nargs="+", metavar="BATCH",
+                    help="time training steps at these batch sizes instead")
+    ap.add_argument("--bench-size", default="224x224")
+    ap.add_argument("--iters", type=int, default=3)
     args = ap.parse_args()
+    if args.bench:
+        bench(args.bench, [int(v) for v in args.bench_size.split("x")], args.iters)
+        return
     h, w = (int(v) for v in args.size.split("x"))
     os.makedirs(args.out, exist_ok=True)
 

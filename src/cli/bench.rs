@@ -35,6 +35,9 @@ pub enum Target {
     /// The main job at 1280x720: per-stage latency and end-to-end frames
     /// per second for some pedestrian counts (see src/cli/bench_pipeline.rs).
     Pipeline(super::bench_pipeline::PipelineArgs),
+    /// Training steps of the DTP ResNet-18 (forward, backward, Adam): samples
+    /// per second (see src/cli/bench_train.rs).
+    Train(super::bench_train::TrainArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -446,6 +449,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         Target::Flownet2css(a) => flownet2css(a, &gpu),
         Target::Annotate(a) => annotate(a, &gpu),
         Target::Pipeline(a) => super::bench_pipeline::run(a, &gpu),
+        Target::Train(a) => super::bench_train::run(a, &gpu),
         Target::Matmul(c) => {
             let att = attainable(&gpu, c.iters)?;
             if c.json {

@@ -60,6 +60,7 @@ pub mod annotate;
 pub mod baselines;
 pub mod bench;
 pub mod bench_pipeline;
+pub mod bench_train;
 pub mod convert;
 pub mod dataset;
 pub mod demo;

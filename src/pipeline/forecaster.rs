@@ -73,7 +73,8 @@ pub fn load_dtp(path: &Path) -> Result<(ResNet18, usize)> {
     let model = ResNet18::load(path)?;
     let mut header = [0u8; 8];
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    file.read_exact(&mut header).map_err(|e| Error::io(path, e))?;
+    file.read_exact(&mut header)
+        .map_err(|e| Error::io(path, e))?;
     // The header is checked by `ResNet18::load` above; only its JSON is read here.
     let len = u64::from_le_bytes(header) as usize;
     let mut json = vec![0u8; len];
@@ -83,7 +84,10 @@ pub fn load_dtp(path: &Path) -> Result<(ResNet18, usize)> {
     let size = match meta["__metadata__"]["input_size"].as_str() {
         None => CROP,
         Some(s) => s.parse().ok().filter(|&n: &usize| n > 0).ok_or_else(|| {
-            Error::file(path, format!("metadata input_size `{s}` is not a positive number"))
+            Error::file(
+                path,
+                format!("metadata input_size `{s}` is not a positive number"),
+            )
         })?,
     };
     Ok((model, size))

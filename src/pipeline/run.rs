@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
+use super::forecaster::load_dtp;
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use super::timebase::{WORK_H, WORK_W};
-use super::forecaster::load_dtp;
 use super::{Forecast, Forecaster, ForecasterConfig};
 use crate::data::jaad::JaadVideo;
 use crate::engine::{Gpu, GpuTensor};

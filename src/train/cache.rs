@@ -267,7 +267,8 @@ pub struct FillReport {
     /// Crops the run needs, and those that were computed now.
     pub needed: usize,
     pub computed: usize,
-    /// Flow fields computed (one per step that lacked a crop).
+    /// Flow fields computed: one per step that lacked a crop, except steps
+    /// that repeat the frame before (zero flow).
     pub flows: usize,
 }
 
@@ -331,6 +332,7 @@ pub fn fill_cache(
         }
     };
     let start = std::time::Instant::now();
+    let mut done_steps = 0;
     for (video, mut steps) in missing {
         let path = &videos[video];
         let last = *steps.keys().next_back().expect("not empty");
@@ -339,56 +341,65 @@ pub fn fill_cache(
         let mut prev: Option<RgbImage> = None;
         while let Some(event) = decoder.next_event()? {
             let Event::Step(sf) = event else { continue };
-            let needs = steps.remove(&sf.step);
-            let work = match sf.picture {
-                Picture::New { work, .. } => work,
-                // The same frame again: zero flow, crops of zeros (0.5 after scaling).
-                Picture::Repeat => prev.clone(),
-                Picture::Lost => None,
-            };
-            if let Some(needs) = needs {
-                let (Some(a), Some(b)) = (&prev, &work) else {
-                    let n = &needs[0];
-                    return Err(Error::line(
-                        n.samples,
-                        n.line,
-                        format!(
-                            "{}: no flow into step {} (the first or a corrupt frame), \
-                             which the sample's stack needs",
-                            path.display(),
-                            sf.step
-                        ),
-                    ));
-                };
-                let jobs: Vec<([usize; 4], usize)> = needs
-                    .iter()
-                    .map(|n| {
-                        let b = n.key.bbox;
-                        let region =
-                            crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize)
+            if let Some(needs) = steps.remove(&sf.step) {
+                let crops = match (&sf.picture, &prev) {
+                    (Picture::New { work: Some(b), .. }, Some(a)) => {
+                        let jobs: Vec<([usize; 4], usize)> = needs
+                            .iter()
+                            .map(|n| {
+                                let b = n.key.bbox;
+                                let region = crop_region(
+                                    [b.x1, b.y1, b.x2, b.y2],
+                                    WORK_W as usize,
+                                    WORK_H as usize,
+                                )
                                 .expect("boxes were checked when the samples were read");
-                        (region, n.key.size)
-                    })
-                    .collect();
-                let crops = flow.crops(a, b, &jobs)?;
+                                (region, n.key.size)
+                            })
+                            .collect();
+                        report.flows += 1;
+                        flow.crops(a, b, &jobs)?
+                    }
+                    // The same frame again: zero flow, as in the pipeline,
+                    // so every crop value is (0 + CLIP) / (2 CLIP).
+                    (Picture::Repeat, Some(_)) => needs
+                        .iter()
+                        .map(|n| Tensor::from_fn(&[2, n.key.size, n.key.size], |_| 0.5))
+                        .collect(),
+                    _ => {
+                        let n = &needs[0];
+                        return Err(Error::line(
+                            n.samples,
+                            n.line,
+                            format!(
+                                "{}: no flow into step {} (the first or a corrupt frame), \
+                                 which the sample's stack needs",
+                                path.display(),
+                                sf.step
+                            ),
+                        ));
+                    }
+                };
                 for (n, crop) in needs.iter().zip(&crops) {
                     cache.put(&n.key, crop)?;
                 }
-                report.flows += 1;
                 report.computed += needs.len();
-                let elapsed = start.elapsed().as_secs_f64();
+                done_steps += 1;
                 eprint!(
-                    "\rflow crops: {} ({} of {} flows, {:.2} flows/s)   ",
-                    video,
+                    "\rflow crops: {video}, step {} of {total_steps} ({} flows, {:.2} steps/s)   ",
+                    done_steps,
                     report.flows,
-                    total_steps,
-                    report.flows as f64 / elapsed.max(1e-9)
+                    done_steps as f64 / start.elapsed().as_secs_f64().max(1e-9)
                 );
             }
             if sf.step >= last {
                 break;
             }
-            prev = work;
+            match sf.picture {
+                Picture::New { work, .. } => prev = work,
+                Picture::Repeat => {}
+                Picture::Lost => prev = None,
+            }
         }
         if let Some(n) = steps.values().next().and_then(|v| v.first()) {
             return Err(Error::line(

@@ -146,6 +146,7 @@ struct RunState {
     epoch: usize,
     /// Batches of `epoch` done.
     position: usize,
+    /// Adam's step count (taken from the trainer when written).
     adam_step: u64,
     #[serde(with = "exact_f64")]
     lr: f64,
@@ -155,14 +156,52 @@ struct RunState {
     /// Seconds spent in `epoch` so far.
     #[serde(with = "exact_f64")]
     seconds: f64,
-    /// 1-based epoch of best.safetensors (0: none yet) and its score.
+    /// 1-based epoch of best.safetensors (0: none yet).
     best_epoch: usize,
-    #[serde(with = "exact_f64")]
-    best_score: f64,
-    /// Plateau rule: epochs since the best validation MSE, and whether lr dropped.
-    stale: usize,
-    dropped: bool,
+    plateau: Plateau,
     history: Vec<EpochRecord>,
+}
+
+/// The best score so far and the plateau rule: lr drops once, after
+/// `patience` epochs in a row without a better score.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Plateau {
+    #[serde(with = "exact_f64")]
+    pub best: f64,
+    /// Epochs since the best.
+    pub stale: usize,
+    pub dropped: bool,
+}
+
+impl Default for Plateau {
+    fn default() -> Self {
+        Plateau {
+            best: f64::INFINITY,
+            stale: 0,
+            dropped: false,
+        }
+    }
+}
+
+impl Plateau {
+    /// Records an epoch's score; true when it is the best so far.
+    pub fn observe(&mut self, score: f64) -> bool {
+        if score < self.best {
+            self.best = score;
+            self.stale = 0;
+            true
+        } else {
+            self.stale += 1;
+            false
+        }
+    }
+
+    /// Whether lr drops now (true once at most).
+    pub fn drop_now(&mut self, patience: usize) -> bool {
+        let drop = !self.dropped && self.stale >= patience;
+        self.dropped |= drop;
+        drop
+    }
 }
 
 const FORMAT: &str = "dtp-train-checkpoint-1";
@@ -288,7 +327,11 @@ fn write_checkpoint(
         ("rng".to_string(), RNG.to_string()),
     ]);
     to_metadata(settings, &mut meta);
-    to_metadata(state, &mut meta);
+    let state = RunState {
+        adam_step: adam.step,
+        ..state.clone()
+    };
+    to_metadata(&state, &mut meta);
     save_tensors(path, &tensors, meta)
 }
 
@@ -567,9 +610,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
             loss_sum: 0.0,
             seconds: 0.0,
             best_epoch: 0,
-            best_score: f64::INFINITY,
-            stale: 0,
-            dropped: false,
+            plateau: Plateau::default(),
             history: Vec::new(),
         };
         (Trainer::new(backend, &model, config)?, state)
@@ -630,7 +671,6 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
             }
             state.loss_sum += loss;
             state.position = b + 1;
-            state.adam_step += 1;
             batches += 1;
             trained_now += refs.len();
             let done = (state.position * o.batch).min(samples.len());
@@ -660,30 +700,21 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         let train_loss = state.loss_sum / batches_per_epoch as f64;
         // The best epoch by validation MSE, or by train loss without validation.
         let score = validation.as_ref().map_or(train_loss, |v| v.mse);
-        if score < state.best_score {
-            state.best_score = score;
+        if state.plateau.observe(score) {
             state.best_epoch = epoch + 1;
-            state.stale = 0;
             let model = trainer.model()?;
             save_tensors(
                 &o.output.join("best.safetensors"),
                 &model.named_tensors(),
                 weights_metadata(&settings, epoch + 1),
             )?;
-        } else {
-            state.stale += 1;
         }
         // The plateau rule: validation MSE saturated for `patience` epochs.
-        if o.lr_drop_epoch.is_none()
-            && validation.is_some()
-            && !state.dropped
-            && state.stale >= o.patience
-        {
-            state.dropped = true;
+        if o.lr_drop_epoch.is_none() && validation.is_some() && state.plateau.drop_now(o.patience) {
             state.lr = o.lr / 10.0;
             eprintln!(
                 "validation MSE has not improved for {} epochs: lr {} -> {}",
-                state.stale, lr, state.lr
+                state.plateau.stale, lr, state.lr
             );
         }
         let record = EpochRecord {

@@ -40,3 +40,12 @@ pub fn assert_close(what: &str, actual: &[f32], reference: &[f32], tol: f64) {
     let c = compare(actual, reference);
     assert!(c.rel_l2 < tol, "{what}: {c} (tolerance {tol:.1e})");
 }
+
+/// A reference fixture is missing: a visible skip, or a failure where
+/// `DTP_REQUIRE_REFERENCES` is set (CI makes every fixture first).
+pub fn missing_fixture(msg: &str) {
+    if std::env::var_os("DTP_REQUIRE_REFERENCES").is_some() {
+        panic!("{msg} (DTP_REQUIRE_REFERENCES is set, so this is a failure)");
+    }
+    eprintln!("SKIPPED: {msg}");
+}

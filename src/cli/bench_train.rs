@@ -1,0 +1,156 @@
+//! `dtp bench train`: training steps per second of the DTP ResNet-18 (the
+//! step `dtp train` runs: forward in training mode, MSE, backward, Adam),
+//! read against the adapter's attainable matmul rate measured in the same
+//! run. `tools/bench_train.sh` puts PyTorch's CPU step beside it.
+
+use serde::Serialize;
+
+use super::bench::{attainable, median_time, FrameSize};
+use crate::engine::Gpu;
+use crate::error::Result;
+use crate::models::ResNet18;
+use crate::ops::adam::AdamConfig;
+use crate::ops::shape::Conv2dGeom;
+use crate::ops::Backend;
+use crate::tensor::Tensor;
+use crate::train::{BnMode, StepConfig, Trainer};
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Batch sizes (repeatable).
+    #[arg(long = "batch", default_values_t = [8])]
+    pub batches: Vec<usize>,
+    /// Input size HEIGHTxWIDTH of the flow stacks.
+    #[arg(long, default_value = "224x224")]
+    pub size: FrameSize,
+    /// Flows per stack (2m input channels).
+    #[arg(long, default_value_t = 9)]
+    pub m: usize,
+    /// partial, train or frozen.
+    #[arg(long, default_value = "partial")]
+    pub bn: String,
+    /// Timed steps per row (at least 3; fewer when a row is slow).
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct Row {
+    batch: usize,
+    median_s: f64,
+    samples_per_s: f64,
+    gflops: f64,
+    of_attainable: f64,
+}
+
+#[derive(Serialize)]
+struct Report {
+    adapter: String,
+    bn: &'static str,
+    size: [usize; 2],
+    m: usize,
+    /// FLOPs of one sample's step: 2 x multiply-adds of the forward pass,
+    /// of every input gradient but conv1's (the network input needs none)
+    /// and of every weight gradient; pools, norms and Adam are not counted.
+    gflop_per_sample: f64,
+    /// Bytes of the step's parameter state: weights, gradients and Adam's
+    /// two moments, each read or written at least once per step.
+    state_bytes: u64,
+    attainable_gflops: f64,
+    rows: Vec<Row>,
+}
+
+/// Multiply-adds of one sample's training step at `h x w`.
+pub fn step_macs(model: &ResNet18, h: usize, w: usize) -> u64 {
+    let forward = model.macs(h, w);
+    let ws = model.conv1.weight.shape();
+    let conv1 = Conv2dGeom::new(
+        [1, 2 * model.m, h, w],
+        [ws[0], ws[1], ws[2], ws[3]],
+        (2, 2),
+        (3, 3),
+    )
+    .map(|g| g.macs())
+    .unwrap_or(0);
+    3 * forward - conv1
+}
+
+pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
+    let bn = BnMode::parse(&args.bn)?;
+    let model = ResNet18::random(args.m, 42);
+    let flop = 2.0 * step_macs(&model, args.size.h, args.size.w) as f64;
+    let params: u64 = model
+        .named_tensors()
+        .iter()
+        .map(|(_, t)| t.len() as u64 * 4)
+        .sum();
+    let att = attainable(gpu, 3)?;
+    let mut rows = Vec::new();
+    for &batch in &args.batches {
+        let config = StepConfig {
+            bn,
+            adam: AdamConfig::default(),
+            momentum: 0.1,
+        };
+        let mut trainer = Trainer::new(Backend::Gpu(gpu), &model, config)?;
+        let x = Tensor::random(&[batch, 2 * args.m, args.size.h, args.size.w], 7, 0.0, 1.0);
+        let t = Tensor::random(&[batch, 30], 8, -5.0, 5.0);
+        let median_s = median_time(args.iters, || trainer.step(&x, &t).map(|_| ()))?;
+        let gflops = flop * batch as f64 / median_s / 1e9;
+        rows.push(Row {
+            batch,
+            median_s,
+            samples_per_s: batch as f64 / median_s,
+            gflops,
+            of_attainable: gflops / att.gflops,
+        });
+    }
+    let report = Report {
+        adapter: gpu.adapter_name(),
+        bn: bn.name(),
+        size: [args.size.h, args.size.w],
+        m: args.m,
+        gflop_per_sample: flop / 1e9,
+        state_bytes: 4 * params,
+        attainable_gflops: att.gflops,
+        rows,
+    };
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).expect("serialisable")
+        );
+        return Ok(());
+    }
+    println!("adapter: {}", report.adapter);
+    println!(
+        "attainable: {:.2} GFLOP/s ({} at {}^3)",
+        att.gflops, att.kernel, att.m
+    );
+    println!(
+        "training step, bn {}, 2m = {}, {}: {:.3} GFLOP per sample, {:.1} MiB of weights, gradients and moments",
+        report.bn,
+        2 * args.m,
+        args.size,
+        report.gflop_per_sample,
+        report.state_bytes as f64 / (1 << 20) as f64
+    );
+    println!(
+        "{:>6} {:>12} {:>10} {:>10} {:>14}",
+        "batch", "median_s", "samples/s", "GFLOP/s", "of attainable"
+    );
+    for r in &report.rows {
+        println!(
+            "{:>6} {:>12.3} {:>10.3} {:>10.2} {:>13.0}%",
+            r.batch,
+            r.median_s,
+            r.samples_per_s,
+            r.gflops,
+            100.0 * r.of_attainable
+        );
+    }
+    Ok(())
+}
