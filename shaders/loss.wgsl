@@ -2,9 +2,10 @@
 
 struct LossParams {
     len: u32,
+    // Elements the mean is over (len, or the whole batch's of which pred is a slice).
+    count: u32,
     _pad0: u32,
     _pad1: u32,
-    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: LossParams;
@@ -35,16 +36,16 @@ fn mse_loss(@builtin(local_invocation_index) lid: u32) {
         workgroupBarrier();
     }
     if (lid == 0u) {
-        dst[0] = partial[0] / f32(p.len);
+        dst[0] = partial[0] / f32(p.count);
     }
 }
 
-// grad = 2 (pred - targets) / numel.
+// grad = 2 (pred - targets) / count.
 @compute @workgroup_size(64)
 fn mse_loss_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
     if (i >= p.len) {
         return;
     }
-    dst[i] = 2.0 * (pred[i] - targets[i]) / f32(p.len);
+    dst[i] = 2.0 * (pred[i] - targets[i]) / f32(p.count);
 }

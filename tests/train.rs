@@ -181,6 +181,45 @@ fn device_step_matches_cpu_references() {
     }
 }
 
+/// A batch held on the device in slices (here 2 + 2 + 1 samples, as a
+/// batch too large for one storage binding is) is still one batch: batch
+/// statistics, gradients and the loss equal the CPU references'.
+#[test]
+fn sliced_batch_matches_cpu_references() {
+    let s = seed(7);
+    let model = ResNet18::random(2, s);
+    let (x, t) = batch(5, 2, 35, 31, s + 10);
+    for bn in [BnMode::Train, BnMode::Partial] {
+        let cfg = config(bn, 1e-4, 1e-2);
+        let mut cpu = Trainer::new(Backend::Cpu, &model, cfg.clone()).unwrap();
+        let mut dev = Trainer::new(Backend::Gpu(gpu()), &model, cfg).unwrap();
+        dev.set_max_slice(2);
+        let (lc, gc) = cpu.loss_and_gradients(&x, &t).unwrap();
+        let (lg, gg) = dev.loss_and_gradients(&x, &t).unwrap();
+        assert!(((lc - lg) / lc).abs() < 1e-5, "{bn:?}: loss {lg} vs {lc}");
+        let flat = |v: &[(String, Tensor)]| -> Vec<f32> {
+            v.iter().flat_map(|(_, t)| t.data().to_vec()).collect()
+        };
+        let all = norm(&flat(&gc));
+        for ((name, a), (_, b)) in gg.iter().zip(&gc) {
+            let diff: Vec<f32> = a.data().iter().zip(b.data()).map(|(p, q)| p - q).collect();
+            let rel = norm(&diff) / norm(b.data()).max(1e-2 * all / (gc.len() as f64).sqrt());
+            assert!(rel < 1e-4, "{bn:?}: gradient of `{name}`: relative error {rel:.2e}");
+        }
+        // Running statistics saw the whole batch once, and eval-mode outputs
+        // come back in the batch's order.
+        let (mc, mg) = (cpu.model().unwrap(), dev.model().unwrap());
+        for ((name, a), (_, b)) in mg.named_tensors().iter().zip(mc.named_tensors()) {
+            if name.contains("running") {
+                assert_close(&format!("{bn:?} {name}"), a.data(), b.data(), 1e-4);
+            }
+        }
+        let (yc, yg) = (cpu.predict(&x).unwrap(), dev.predict(&x).unwrap());
+        assert_eq!(yg.shape(), [5, 30]);
+        assert_close(&format!("{bn:?} eval forward"), yg.data(), yc.data(), 1e-4);
+    }
+}
+
 #[test]
 fn trained_tensors_follow_the_batch_norm_mode() {
     let model = ResNet18::random(1, 3);

@@ -422,12 +422,68 @@ fn train_layout(op: &'static str, x: &GpuTensor) -> Result<(usize, usize, usize)
 /// then the mean squared deviation from it), each one workgroup per channel
 /// with a fixed reduction order.
 pub fn batch_norm_stats(pass: &mut Pass, x: &GpuTensor) -> Result<BnBatchStats<GpuTensor>> {
+    batch_norm_stats_slices(pass, std::slice::from_ref(x))
+}
+
+/// `(n, c, hw)` of each slice of a batch split along N (same C, H, W), and
+/// the batch's total N.
+fn slices_layout(op: &'static str, xs: &[GpuTensor]) -> Result<(Vec<usize>, usize, usize)> {
+    let first = xs
+        .first()
+        .ok_or_else(|| Error::op(op, "no slices of a batch were given"))?;
+    let (_, c, hw) = train_layout(op, first)?;
+    let mut rows = Vec::with_capacity(xs.len());
+    for x in xs {
+        let (n, ci, hwi) = train_layout(op, x)?;
+        if (ci, hwi) != (c, hw) || x.shape[2..] != first.shape[2..] {
+            return Err(Error::op(
+                op,
+                format!(
+                    "slices of one batch must agree but in N: {:?} and {:?}",
+                    first.shape, x.shape
+                ),
+            ));
+        }
+        rows.push(n);
+    }
+    Ok((rows, c, hw))
+}
+
+/// The per-channel sums of `slices` (one reduction each, then added in
+/// slice order): a batch too large for one buffer, reduced in a fixed order.
+fn sum_over_slices(
+    pass: &mut Pass,
+    kernel: Kernel,
+    params: impl Fn(usize) -> BatchNormTrainParams,
+    inputs: &[Vec<&GpuTensor>],
+) -> Result<GpuTensor> {
+    let mut total: Option<GpuTensor> = None;
+    for (i, bufs) in inputs.iter().enumerate() {
+        let part = record_channel_reduction(pass, kernel, &params(i), bufs)?;
+        total = Some(match total {
+            None => part,
+            Some(t) => super::add::add(pass, &t, &part)?,
+        });
+    }
+    total.ok_or_else(|| Error::op("batch_norm", "no slices of a batch were given"))
+}
+
+/// `batch_norm_stats` of a batch held as slices along N (each small enough
+/// for one storage binding): the mean of the whole batch, then the mean
+/// squared deviation from it, each a per-slice reduction scaled by the
+/// batch's count and summed in slice order.
+pub fn batch_norm_stats_slices(
+    pass: &mut Pass,
+    xs: &[GpuTensor],
+) -> Result<BnBatchStats<GpuTensor>> {
     const OP: &str = "batch_norm_stats";
-    let (n, c, hw) = train_layout(OP, x)?;
-    let per_count = 1.0 / (n * hw) as f64;
-    let params = BatchNormTrainParams::new(n, c, hw, 0.0, per_count);
-    let mean = record_channel_reduction(pass, Kernel::BnChannelSum, &params, &[x])?;
-    let var = record_channel_reduction(pass, Kernel::BnVariance, &params, &[x, &mean])?;
+    let (rows, c, hw) = slices_layout(OP, xs)?;
+    let per_count = 1.0 / (rows.iter().sum::<usize>() * hw) as f64;
+    let params = |i: usize| BatchNormTrainParams::new(rows[i], c, hw, 0.0, per_count);
+    let inputs: Vec<Vec<&GpuTensor>> = xs.iter().map(|x| vec![x]).collect();
+    let mean = sum_over_slices(pass, Kernel::BnChannelSum, params, &inputs)?;
+    let inputs: Vec<Vec<&GpuTensor>> = xs.iter().map(|x| vec![x, &mean]).collect();
+    let var = sum_over_slices(pass, Kernel::BnVariance, params, &inputs)?;
     Ok(BnBatchStats { mean, var })
 }
 
@@ -472,38 +528,67 @@ pub fn batch_norm_train_backward(
     stats: &BnBatchStats<GpuTensor>,
     eps: f32,
 ) -> Result<(GpuTensor, GpuTensor, GpuTensor)> {
+    let (mut dx, dgamma, dbeta) = batch_norm_train_backward_slices(
+        pass,
+        std::slice::from_ref(x),
+        std::slice::from_ref(dy),
+        gamma,
+        stats,
+        eps,
+    )?;
+    Ok((dx.remove(0), dgamma, dbeta))
+}
+
+/// `batch_norm_train_backward` of a batch held as slices along N: dgamma
+/// and dbeta summed over the slices in order, then each slice's dx from
+/// those totals and the batch's count.
+pub fn batch_norm_train_backward_slices(
+    pass: &mut Pass,
+    xs: &[GpuTensor],
+    dys: &[GpuTensor],
+    gamma: &GpuTensor,
+    stats: &BnBatchStats<GpuTensor>,
+    eps: f32,
+) -> Result<(Vec<GpuTensor>, GpuTensor, GpuTensor)> {
     const OP: &str = "batch_norm_train_backward";
-    let (n, c, hw) = train_layout(OP, x)?;
-    if dy.shape != x.shape {
+    let (rows, c, hw) = slices_layout(OP, xs)?;
+    if dys.len() != xs.len() || xs.iter().zip(dys).any(|(x, dy)| dy.shape != x.shape) {
         return Err(Error::op(
             OP,
             format!(
-                "gradient shape {:?} differs from the input's {:?}",
-                dy.shape, x.shape
+                "gradient slices {:?} differ from the input's {:?}",
+                dys.iter().map(|d| &d.shape).collect::<Vec<_>>(),
+                xs.iter().map(|x| &x.shape).collect::<Vec<_>>()
             ),
         ));
     }
     expect_per_channel(OP, "gamma", &gamma.shape, c)?;
     expect_per_channel(OP, "batch mean", &stats.mean.shape, c)?;
     expect_per_channel(OP, "batch variance", &stats.var.shape, c)?;
-    let sum = BatchNormTrainParams::new(n, c, hw, eps, 1.0);
-    let dbeta = record_channel_reduction(pass, Kernel::BnChannelSum, &sum, &[dy])?;
-    let dgamma = record_channel_reduction(
-        pass,
-        Kernel::BnDgamma,
-        &sum,
-        &[x, &stats.mean, &stats.var, dy],
-    )?;
-    let dx = pass.gpu().alloc(&x.shape)?;
-    let params = BatchNormTrainParams::new(n, c, hw, eps, 1.0 / (n * hw) as f64);
-    dispatch_linear(
-        pass,
-        Kernel::BnTrainDx,
-        &params,
-        &[&dx, x, &stats.mean, &stats.var, dy, gamma, &dgamma, &dbeta],
-        x.len(),
-    )?;
-    Ok((dx, dgamma, dbeta))
+    let sum = |i: usize| BatchNormTrainParams::new(rows[i], c, hw, eps, 1.0);
+    let inputs: Vec<Vec<&GpuTensor>> = dys.iter().map(|dy| vec![dy]).collect();
+    let dbeta = sum_over_slices(pass, Kernel::BnChannelSum, sum, &inputs)?;
+    let inputs: Vec<Vec<&GpuTensor>> = xs
+        .iter()
+        .zip(dys)
+        .map(|(x, dy)| vec![x, &stats.mean, &stats.var, dy])
+        .collect();
+    let dgamma = sum_over_slices(pass, Kernel::BnDgamma, sum, &inputs)?;
+    let per_count = 1.0 / (rows.iter().sum::<usize>() * hw) as f64;
+    let mut dxs = Vec::with_capacity(xs.len());
+    for (i, (x, dy)) in xs.iter().zip(dys).enumerate() {
+        let dx = pass.gpu().alloc(&x.shape)?;
+        let params = BatchNormTrainParams::new(rows[i], c, hw, eps, per_count);
+        dispatch_linear(
+            pass,
+            Kernel::BnTrainDx,
+            &params,
+            &[&dx, x, &stats.mean, &stats.var, dy, gamma, &dgamma, &dbeta],
+            x.len(),
+        )?;
+        dxs.push(dx);
+    }
+    Ok((dxs, dgamma, dbeta))
 }
 
 /// The frozen norm's input gradient `dy gamma / sqrt(running_var + eps)`:

@@ -41,7 +41,10 @@ pub fn mse_loss_ref(pred: &Tensor, target: &Tensor) -> Result<(f64, Tensor)> {
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct LossParams {
     pub len: u32,
-    pub _pad: [u32; 3],
+    /// Elements the mean is over: `len`, or more when `pred` is one slice
+    /// of a batch (`mse_loss_slice`).
+    pub count: u32,
+    pub _pad: [u32; 2],
 }
 
 /// loss as a [1] device tensor (one workgroup reduces, fixed order) and the gradient.
@@ -51,11 +54,31 @@ pub fn mse_loss(
     target: &GpuTensor,
 ) -> Result<(GpuTensor, GpuTensor)> {
     let numel = check(&pred.shape, &target.shape)?;
+    mse_loss_slice(pass, pred, target, numel)
+}
+
+/// The share of one slice of a batch of `count` elements: the slice's
+/// squared errors over `count`, and `2 (p - t) / count`; the slices' losses
+/// add up to the batch's.
+pub fn mse_loss_slice(
+    pass: &mut Pass,
+    pred: &GpuTensor,
+    target: &GpuTensor,
+    count: usize,
+) -> Result<(GpuTensor, GpuTensor)> {
+    let numel = check(&pred.shape, &target.shape)?;
+    if count < numel {
+        return Err(Error::op(
+            "mse_loss",
+            format!("a slice of {numel} elements cannot belong to a batch of {count}"),
+        ));
+    }
     let loss = pass.gpu().alloc(&[1])?;
     let grad = pass.gpu().alloc(&pred.shape)?;
     let params = LossParams {
         len: numel as u32,
-        _pad: [0; 3],
+        count: count as u32,
+        _pad: [0; 2],
     };
     pass.dispatch(Kernel::MseLoss, &params, &[&loss, pred, target], [1, 1, 1]);
     dispatch_linear(

@@ -1,6 +1,14 @@
 //! The training graph on the device: every op of a step (forward, loss,
 //! backward, Adam) is recorded into one `Pass`, one submission, and only the
 //! loss is read back.
+//!
+//! A batch's activations are held as slices along N (`Slices`), each small
+//! enough for one storage binding: lavapipe and many mobile GPUs bind at most
+//! 128 MiB, less than one conv1 output of a batch of 64 at 224x224. Ops run
+//! slice by slice; what sums over the batch (batch statistics, weight and
+//! bias gradients, the loss) is reduced per slice and added in slice order,
+//! so the result is the whole batch's, not gradient accumulation. Parameter
+//! gradients are one-slice values.
 
 use super::graph::{BnLayer, ConvGrads, ConvLayer, Graph, TrainOps};
 use crate::engine::{Gpu, GpuTensor, Pass};
@@ -9,12 +17,12 @@ use crate::ops::activation::{activation, relu_backward};
 use crate::ops::adam::{adam, AdamConfig};
 use crate::ops::add::add;
 use crate::ops::batch_norm::{
-    batch_norm_apply, batch_norm_frozen_backward, batch_norm_stats, batch_norm_train_backward,
-    update_running_stats, BnBatchStats,
+    batch_norm_apply, batch_norm_frozen_backward, batch_norm_stats_slices,
+    batch_norm_train_backward_slices, update_running_stats, BnBatchStats,
 };
 use crate::ops::conv2d::{ConvAlgo, TrainConv2d};
 use crate::ops::linear::{linear, linear_backward};
-use crate::ops::loss::mse_loss;
+use crate::ops::loss::mse_loss_slice;
 use crate::ops::pool::{global_avg_pool, global_avg_pool_backward, max_pool2d, max_pool2d_backward};
 use crate::ops::shape::window_out;
 use crate::ops::Activation;
@@ -85,6 +93,51 @@ impl<'g> GpuOps<'g> {
         self.gpu
     }
 
+    /// Samples per slice of a batch of `input`'s shape: as many as fit the
+    /// largest storage binding in the biggest activation (the input or
+    /// conv1's output), at most `max` when given.
+    fn slice_rows(&self, shape: &[usize], max: Option<usize>) -> usize {
+        let (c, h, w) = (shape[1], shape[2], shape[3]);
+        let (h1, w1) = ((h + 1) / 2, (w + 1) / 2);
+        let per_sample = 4 * (c * h * w).max(64 * h1 * w1) as u64;
+        let limit = self
+            .gpu
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.gpu.limits.max_buffer_size);
+        let fit = (limit / per_sample.max(1)).max(1) as usize;
+        max.map_or(fit, |m| m.min(fit))
+    }
+
+    /// `t` split along N into slices of `rows` samples, uploaded.
+    fn upload_rows(&self, t: &Tensor, rows: usize) -> Result<Slices> {
+        let per: usize = t.shape()[1..].iter().product();
+        t.data()
+            .chunks(rows * per)
+            .map(|part| {
+                let mut shape = t.shape().to_vec();
+                shape[0] = part.len() / per;
+                self.gpu.upload_slice(&shape, part)
+            })
+            .collect()
+    }
+
+    /// An input batch as device slices.
+    pub fn upload_slices(&self, input: &Tensor, max: Option<usize>) -> Result<Slices> {
+        self.upload_rows(input, self.slice_rows(input.shape(), max))
+    }
+
+    /// An input batch and its targets, sliced alike.
+    pub fn upload_batch(
+        &self,
+        input: &Tensor,
+        target: &Tensor,
+        max: Option<usize>,
+    ) -> Result<(Slices, Slices)> {
+        let rows = self.slice_rows(input.shape(), max);
+        Ok((self.upload_rows(input, rows)?, self.upload_rows(target, rows)?))
+    }
+
     /// Start recording: the convolutions' packed weights from their masters first.
     pub fn begin(&mut self) -> Result<()> {
         let mut pass = self.gpu.pass();
@@ -107,47 +160,111 @@ impl<'g> GpuOps<'g> {
     fn pass(&mut self) -> &mut Pass<'g> {
         self.pass.as_mut().expect("begin() before recording")
     }
+
+    /// `f` on every slice of `xs`.
+    fn map(
+        &mut self,
+        xs: &Slices,
+        mut f: impl FnMut(&mut Pass<'g>, &GpuTensor) -> Result<GpuTensor>,
+    ) -> Result<Slices> {
+        let pass = self.pass();
+        xs.iter().map(|x| f(pass, x)).collect()
+    }
+
+    /// `f` on every pair of slices of `xs` and `ys` (split alike).
+    fn map2(
+        &mut self,
+        xs: &Slices,
+        ys: &Slices,
+        mut f: impl FnMut(&mut Pass<'g>, &GpuTensor, &GpuTensor) -> Result<GpuTensor>,
+    ) -> Result<Slices> {
+        if xs.len() != ys.len() {
+            return Err(Error::Invalid(format!(
+                "a batch in {} slices met one in {}",
+                xs.len(),
+                ys.len()
+            )));
+        }
+        let pass = self.pass();
+        xs.iter().zip(ys).map(|(x, y)| f(pass, x, y)).collect()
+    }
+
+    /// The sum of per-slice parts, added in slice order.
+    fn sum(&mut self, parts: Slices) -> Result<GpuTensor> {
+        let mut it = parts.into_iter();
+        let mut total = it
+            .next()
+            .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
+        for p in it {
+            total = add(self.pass(), &total, &p)?;
+        }
+        Ok(total)
+    }
 }
 
-impl TrainOps for GpuOps<'_> {
-    type T = GpuTensor;
+/// A batch as slices along N (a parameter's value or gradient: one slice).
+pub type Slices = Vec<GpuTensor>;
 
-    fn conv(&mut self, c: &ConvLayer, x: &GpuTensor) -> Result<GpuTensor> {
-        let ws = &self.slots[c.weight].shape;
-        let wo = window_out("conv2d", x.shape[3], ws[3], c.stride, c.pad)?;
+impl TrainOps for GpuOps<'_> {
+    type T = Slices;
+
+    fn conv(&mut self, c: &ConvLayer, x: &Slices) -> Result<Slices> {
+        let ws = self.slots[c.weight].shape.clone();
+        let first = x.first().ok_or_else(|| Error::Invalid("an empty batch".into()))?;
+        let wo = window_out("conv2d", first.shape[3], ws[3], c.stride, c.pad)?;
         let algo = ConvAlgo::for_layer(self.gpu, ws[0], wo);
+        let conv = &self.convs[c.index];
         let pass = self.pass.as_mut().expect("begin() before recording");
-        self.convs[c.index].record_forward(pass, x, algo)
+        x.iter().map(|x| conv.record_forward(pass, x, algo)).collect()
     }
 
     fn conv_backward(
         &mut self,
         c: &ConvLayer,
-        x: &GpuTensor,
-        dy: &GpuTensor,
+        x: &Slices,
+        dy: &Slices,
         input_grad: bool,
-    ) -> Result<ConvGrads<GpuTensor>> {
+    ) -> Result<ConvGrads<Slices>> {
         let conv = &self.convs[c.index];
         let pass = self.pass.as_mut().expect("begin() before recording");
         let dx = if input_grad {
-            Some(conv.record_backward_input(pass, dy, &x.shape)?)
+            let dx = x
+                .iter()
+                .zip(dy)
+                .map(|(x, dy)| conv.record_backward_input(pass, dy, &x.shape))
+                .collect::<Result<Slices>>()?;
+            Some(dx)
         } else {
             None
         };
-        let dw = conv.record_backward_weight(pass, x, dy)?;
+        let dw = x
+            .iter()
+            .zip(dy)
+            .map(|(x, dy)| conv.record_backward_weight(pass, x, dy))
+            .collect::<Result<Slices>>()?;
         let db = match c.bias {
-            Some(_) => Some(crate::ops::conv2d::channel_sum(pass, dy)?),
+            Some(_) => {
+                let parts = dy
+                    .iter()
+                    .map(|dy| crate::ops::conv2d::channel_sum(pass, dy))
+                    .collect::<Result<Slices>>()?;
+                Some(vec![self.sum(parts)?])
+            }
             None => None,
         };
-        Ok(ConvGrads { dx, dw, db })
+        Ok(ConvGrads {
+            dx,
+            dw: vec![self.sum(dw)?],
+            db,
+        })
     }
 
     fn bn_train(
         &mut self,
         bn: &BnLayer,
-        x: &GpuTensor,
+        x: &Slices,
         momentum: f64,
-    ) -> Result<(GpuTensor, BnBatchStats<GpuTensor>)> {
+    ) -> Result<(Slices, BnBatchStats<Slices>)> {
         let (mean, var, gamma, beta) = (
             self.slots[bn.mean].clone(),
             self.slots[bn.var].clone(),
@@ -155,98 +272,126 @@ impl TrainOps for GpuOps<'_> {
             self.slots[bn.beta].clone(),
         );
         let pass = self.pass();
-        let stats = batch_norm_stats(pass, x)?;
-        let count = x.len() / x.shape[1];
+        let stats = batch_norm_stats_slices(pass, x)?;
+        let count = x.iter().map(|t| t.len()).sum::<usize>() / x[0].shape[1];
         update_running_stats(pass, &mean, &var, &stats, count, momentum)?;
-        let y = batch_norm_apply(pass, x, &stats.mean, &stats.var, &gamma, &beta, bn.eps)?;
-        Ok((y, stats))
+        let y = x
+            .iter()
+            .map(|x| batch_norm_apply(pass, x, &stats.mean, &stats.var, &gamma, &beta, bn.eps))
+            .collect::<Result<Slices>>()?;
+        Ok((
+            y,
+            BnBatchStats {
+                mean: vec![stats.mean],
+                var: vec![stats.var],
+            },
+        ))
     }
 
-    fn bn_eval(&mut self, bn: &BnLayer, x: &GpuTensor) -> Result<GpuTensor> {
+    fn bn_eval(&mut self, bn: &BnLayer, x: &Slices) -> Result<Slices> {
         let (mean, var, gamma, beta) = (
             self.slots[bn.mean].clone(),
             self.slots[bn.var].clone(),
             self.slots[bn.gamma].clone(),
             self.slots[bn.beta].clone(),
         );
-        batch_norm_apply(self.pass(), x, &mean, &var, &gamma, &beta, bn.eps)
+        self.map(x, |p, x| batch_norm_apply(p, x, &mean, &var, &gamma, &beta, bn.eps))
     }
 
     fn bn_train_backward(
         &mut self,
         bn: &BnLayer,
-        x: &GpuTensor,
-        dy: &GpuTensor,
-        stats: &BnBatchStats<GpuTensor>,
-    ) -> Result<(GpuTensor, GpuTensor, GpuTensor)> {
+        x: &Slices,
+        dy: &Slices,
+        stats: &BnBatchStats<Slices>,
+    ) -> Result<(Slices, Slices, Slices)> {
         let gamma = self.slots[bn.gamma].clone();
-        batch_norm_train_backward(self.pass(), x, dy, &gamma, stats, bn.eps)
+        let stats = BnBatchStats {
+            mean: stats.mean[0].clone(),
+            var: stats.var[0].clone(),
+        };
+        let (dx, dgamma, dbeta) =
+            batch_norm_train_backward_slices(self.pass(), x, dy, &gamma, &stats, bn.eps)?;
+        Ok((dx, vec![dgamma], vec![dbeta]))
     }
 
-    fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &GpuTensor) -> Result<GpuTensor> {
+    fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &Slices) -> Result<Slices> {
         let (gamma, var) = (self.slots[bn.gamma].clone(), self.slots[bn.var].clone());
-        batch_norm_frozen_backward(self.pass(), dy, &gamma, &var, bn.eps)
+        self.map(dy, |p, dy| batch_norm_frozen_backward(p, dy, &gamma, &var, bn.eps))
     }
 
-    fn relu(&mut self, x: &GpuTensor) -> Result<GpuTensor> {
-        activation(self.pass(), x, Activation::Relu)
+    fn relu(&mut self, x: &Slices) -> Result<Slices> {
+        self.map(x, |p, x| activation(p, x, Activation::Relu))
     }
 
-    fn relu_backward(&mut self, y: &GpuTensor, dy: &GpuTensor) -> Result<GpuTensor> {
-        relu_backward(self.pass(), y, dy)
+    fn relu_backward(&mut self, y: &Slices, dy: &Slices) -> Result<Slices> {
+        self.map2(y, dy, relu_backward)
     }
 
-    fn max_pool(&mut self, x: &GpuTensor) -> Result<GpuTensor> {
-        max_pool2d(self.pass(), x, 3, 2, 1)
+    fn max_pool(&mut self, x: &Slices) -> Result<Slices> {
+        self.map(x, |p, x| max_pool2d(p, x, 3, 2, 1))
     }
 
-    fn max_pool_backward(&mut self, x: &GpuTensor, dy: &GpuTensor) -> Result<GpuTensor> {
-        max_pool2d_backward(self.pass(), x, dy, 3, 2, 1)
+    fn max_pool_backward(&mut self, x: &Slices, dy: &Slices) -> Result<Slices> {
+        self.map2(x, dy, |p, x, dy| max_pool2d_backward(p, x, dy, 3, 2, 1))
     }
 
-    fn avg_pool(&mut self, x: &GpuTensor) -> Result<GpuTensor> {
-        global_avg_pool(self.pass(), x)
+    fn avg_pool(&mut self, x: &Slices) -> Result<Slices> {
+        self.map(x, global_avg_pool)
     }
 
-    fn avg_pool_backward(&mut self, dy: &GpuTensor, h: usize, w: usize) -> Result<GpuTensor> {
-        global_avg_pool_backward(self.pass(), dy, h, w)
+    fn avg_pool_backward(&mut self, dy: &Slices, h: usize, w: usize) -> Result<Slices> {
+        self.map(dy, |p, dy| global_avg_pool_backward(p, dy, h, w))
     }
 
-    fn add(&mut self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
-        add(self.pass(), a, b)
+    fn add(&mut self, a: &Slices, b: &Slices) -> Result<Slices> {
+        self.map2(a, b, add)
     }
 
-    fn linear(&mut self, weight: usize, bias: usize, x: &GpuTensor) -> Result<GpuTensor> {
+    fn linear(&mut self, weight: usize, bias: usize, x: &Slices) -> Result<Slices> {
         let (w, b) = (self.slots[weight].clone(), self.slots[bias].clone());
-        linear(self.pass(), x, &w, Some(&b))
+        self.map(x, |p, x| linear(p, x, &w, Some(&b)))
     }
 
     fn linear_backward(
         &mut self,
         weight: usize,
-        x: &GpuTensor,
-        dy: &GpuTensor,
-    ) -> Result<(GpuTensor, GpuTensor, GpuTensor)> {
+        x: &Slices,
+        dy: &Slices,
+    ) -> Result<(Slices, Slices, Slices)> {
         let w = self.slots[weight].clone();
-        let g = linear_backward(self.pass(), x, &w, dy)?;
-        Ok((g.dx, g.dw, g.db))
+        let (mut dx, mut dw, mut db) = (Vec::new(), Vec::new(), Vec::new());
+        for (x, dy) in x.iter().zip(dy) {
+            let g = linear_backward(self.pass(), x, &w, dy)?;
+            dx.push(g.dx);
+            dw.push(g.dw);
+            db.push(g.db);
+        }
+        Ok((dx, vec![self.sum(dw)?], vec![self.sum(db)?]))
     }
 
-    fn mse(&mut self, pred: &GpuTensor, target: &GpuTensor) -> Result<(GpuTensor, GpuTensor)> {
-        mse_loss(self.pass(), pred, target)
+    fn mse(&mut self, pred: &Slices, target: &Slices) -> Result<(Slices, Slices)> {
+        let count: usize = pred.iter().map(|t| t.len()).sum();
+        let (mut losses, mut grads) = (Vec::new(), Vec::new());
+        for (p, t) in pred.iter().zip(target) {
+            let (l, g) = mse_loss_slice(self.pass(), p, t, count)?;
+            losses.push(l);
+            grads.push(g);
+        }
+        Ok((vec![self.sum(losses)?], grads))
     }
 
-    fn adam(&mut self, slot: usize, grad: &GpuTensor, step: u64) -> Result<()> {
+    fn adam(&mut self, slot: usize, grad: &Slices, step: u64) -> Result<()> {
         let (Some(m), Some(v)) = (self.m[slot].clone(), self.v[slot].clone()) else {
             return Err(Error::Invalid(format!(
                 "slot {slot} has no Adam state: it is not trained"
             )));
         };
         let (param, cfg) = (self.slots[slot].clone(), self.adam);
-        adam(self.pass(), &param, grad, &m, &v, step, &cfg)
+        adam(self.pass(), &param, &grad[0], &m, &v, step, &cfg)
     }
 
-    fn hw(&self, t: &GpuTensor) -> (usize, usize) {
-        (t.shape[2], t.shape[3])
+    fn hw(&self, t: &Slices) -> (usize, usize) {
+        (t[0].shape[2], t[0].shape[3])
     }
 }

@@ -524,13 +524,86 @@ fn progress(epoch: usize, epochs: usize, done: usize, total: usize, rate: f64) {
     );
 }
 
-fn write_log(path: &Path, history: &[EpochRecord]) -> Result<()> {
+/// OUTDIR/log.jsonl and OUTDIR/loss.png from the epochs so far, rewritten
+/// whole, so they always match the checkpoint written after them.
+fn write_log(output: &Path, history: &[EpochRecord]) -> Result<()> {
     let mut text = String::new();
     for r in history {
         text.push_str(&serde_json::to_string(r).expect("plain data"));
         text.push('\n');
     }
-    write_file_atomic(path, text.as_bytes())
+    write_file_atomic(&output.join("log.jsonl"), text.as_bytes())?;
+    let train: Vec<f64> = history.iter().map(|r| r.train_mse).collect();
+    let val: Vec<f64> = history
+        .iter()
+        .map(|r| r.val.as_ref().map_or(f64::NAN, |v| v.mse))
+        .collect();
+    let cv = history
+        .iter()
+        .rev()
+        .find_map(|r| r.val.as_ref().map(|v| v.cv_mse));
+    write_loss_curve(&output.join("loss.png"), &train, &val, cv)
+}
+
+/// The trainer and state of the run in OUTDIR: from its checkpoint with
+/// `--resume` (same settings only), else fresh from `--init`.
+fn open_run<'g>(
+    o: &TrainOptions,
+    settings: &Settings,
+    checkpoint: &Path,
+    backend: Backend<'g>,
+    config: StepConfig,
+) -> Result<(Trainer<'g>, RunState)> {
+    if o.resume {
+        if !checkpoint.is_file() {
+            return Err(Error::file(
+                checkpoint,
+                "--resume: no checkpoint to continue from",
+            ));
+        }
+        let (model, adam, saved, state) = read_checkpoint(checkpoint)?;
+        if saved != *settings {
+            let (was, now) = (
+                serde_json::to_value(&saved).expect("plain data"),
+                serde_json::to_value(settings).expect("plain data"),
+            );
+            let differ: Vec<String> = was
+                .as_object()
+                .expect("a struct")
+                .iter()
+                .filter(|(k, v)| now[k.as_str()] != **v)
+                .map(|(k, v)| format!("{k} {v} in the checkpoint, {} now", now[k.as_str()]))
+                .collect();
+            return Err(Error::file(
+                checkpoint,
+                format!(
+                    "--resume: the checkpoint's run had other settings, so it cannot continue \
+                     bit for bit: {}",
+                    differ.join("; ")
+                ),
+            ));
+        }
+        return Ok((Trainer::with_state(backend, &model, adam, config)?, state));
+    }
+    if checkpoint.exists() {
+        return Err(Error::file(
+            checkpoint,
+            "a run is here already: --resume to continue it, or another -o",
+        ));
+    }
+    let model = init_model(&o.init, o.m, o.seed)?;
+    let state = RunState {
+        epoch: 0,
+        position: 0,
+        adam_step: 0,
+        lr: o.lr,
+        loss_sum: 0.0,
+        seconds: 0.0,
+        best_epoch: 0,
+        plateau: Plateau::default(),
+        history: Vec::new(),
+    };
+    Ok((Trainer::new(backend, &model, config)?, state))
 }
 
 /// Runs `dtp train`; `gpu` `None` trains (and computes flow) on the CPU references.
@@ -576,45 +649,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         momentum: 0.1,
     };
     let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
-    let (mut trainer, mut state) = if o.resume {
-        if !checkpoint.is_file() {
-            return Err(Error::file(
-                &checkpoint,
-                "--resume: no checkpoint to continue from",
-            ));
-        }
-        let (model, adam, saved, state) = read_checkpoint(&checkpoint)?;
-        if saved != settings {
-            return Err(Error::file(
-                &checkpoint,
-                format!(
-                    "--resume: the checkpoint's run had other settings, so it cannot continue \
-                     bit for bit: saved {saved:?}, now {settings:?}"
-                ),
-            ));
-        }
-        (Trainer::with_state(backend, &model, adam, config)?, state)
-    } else {
-        if checkpoint.exists() {
-            return Err(Error::file(
-                &checkpoint,
-                "a run is here already: --resume to continue it, or another -o",
-            ));
-        }
-        let model = init_model(&o.init, o.m, o.seed)?;
-        let state = RunState {
-            epoch: 0,
-            position: 0,
-            adam_step: 0,
-            lr: o.lr,
-            loss_sum: 0.0,
-            seconds: 0.0,
-            best_epoch: 0,
-            plateau: Plateau::default(),
-            history: Vec::new(),
-        };
-        (Trainer::new(backend, &model, config)?, state)
-    };
+    let (mut trainer, mut state) = open_run(o, &settings, &checkpoint, backend, config)?;
 
     std::fs::create_dir_all(&o.output).map_err(|e| Error::io(&o.output, e))?;
     let cache_dir = o.cache.clone().unwrap_or_else(|| o.output.join("cache"));
@@ -739,19 +774,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         state.position = 0;
         state.loss_sum = 0.0;
         state.seconds = 0.0;
-        write_log(&o.output.join("log.jsonl"), &state.history)?;
-        let train_curve: Vec<f64> = state.history.iter().map(|r| r.train_mse).collect();
-        let val_curve: Vec<f64> = state
-            .history
-            .iter()
-            .map(|r| r.val.as_ref().map_or(f64::NAN, |v| v.mse))
-            .collect();
-        let cv = state
-            .history
-            .iter()
-            .rev()
-            .find_map(|r| r.val.as_ref().map(|v| v.cv_mse));
-        write_loss_curve(&o.output.join("loss.png"), &train_curve, &val_curve, cv)?;
+        write_log(&o.output, &state.history)?;
         write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
     }
     Ok(TrainSummary {

@@ -88,6 +88,9 @@ pub struct Trainer<'g> {
     config: StepConfig,
     /// Adam steps taken so far.
     step: u64,
+    /// Most samples per device slice; `None`: as many as the adapter's
+    /// largest storage binding holds.
+    max_slice: Option<usize>,
 }
 
 impl<'g> Trainer<'g> {
@@ -112,6 +115,7 @@ impl<'g> Trainer<'g> {
             engine,
             config,
             step: 0,
+            max_slice: None,
         })
     }
 
@@ -232,10 +236,10 @@ impl<'g> Trainer<'g> {
                     .data()[0]
             }
             Engine::Gpu(ops) => {
-                let (x, t) = (ops.gpu().upload(input)?, ops.gpu().upload(target)?);
+                let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
                 ops.begin()?;
                 let loss = self.graph.train_step(ops, &x, &t, step, momentum)?;
-                ops.finish(&[&loss])?[0].data()[0]
+                ops.finish(&[&loss[0]])?[0].data()[0]
             }
         };
         if !loss.is_finite() {
@@ -259,11 +263,11 @@ impl<'g> Trainer<'g> {
                 ops.mse(&y, target)?.0
             }
             Engine::Gpu(ops) => {
-                let (x, t) = (ops.gpu().upload(input)?, ops.gpu().upload(target)?);
+                let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
                 ops.begin()?;
                 let (y, _) = graph.forward_train(ops, &x, momentum)?;
                 let (loss, _) = ops.mse(&y, &t)?;
-                ops.finish(&[&loss])?.remove(0)
+                ops.finish(&[&loss[0]])?.remove(0)
             }
         };
         Ok(loss.data()[0] as f64)
@@ -287,13 +291,13 @@ impl<'g> Trainer<'g> {
                 (loss, graph.backward(ops, saved, &dy)?)
             }
             Engine::Gpu(ops) => {
-                let (x, t) = (ops.gpu().upload(input)?, ops.gpu().upload(target)?);
+                let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
                 ops.begin()?;
                 let (y, saved) = graph.forward_train(ops, &x, momentum)?;
                 let (loss, dy) = ops.mse(&y, &t)?;
                 let grads = graph.backward(ops, saved, &dy)?;
-                let mut outs: Vec<&crate::engine::GpuTensor> = vec![&loss];
-                outs.extend(grads.iter().map(|(_, g)| g));
+                let mut outs: Vec<&crate::engine::GpuTensor> = vec![&loss[0]];
+                outs.extend(grads.iter().map(|(_, g)| &g[0]));
                 let mut host = ops.finish(&outs)?.into_iter();
                 let loss = host.next().expect("the loss");
                 let grads = grads.iter().map(|(s, _)| *s).zip(host).collect();
@@ -305,6 +309,13 @@ impl<'g> Trainer<'g> {
             .map(|(slot, g)| (graph.names[slot].clone(), g))
             .collect();
         Ok((loss.data()[0] as f64, named))
+    }
+
+    /// Hold at most `rows` samples per device slice (the default is what
+    /// the adapter's largest storage binding holds). The result is the same
+    /// batch's step whatever the slicing; tests use small slices to show it.
+    pub fn set_max_slice(&mut self, rows: usize) {
+        self.max_slice = Some(rows.max(1));
     }
 
     /// Adam steps taken so far.
@@ -330,10 +341,12 @@ impl<'g> Trainer<'g> {
         match &mut self.engine {
             Engine::Cpu(ops) => self.graph.forward_eval(ops, input),
             Engine::Gpu(ops) => {
-                let x = ops.gpu().upload(input)?;
+                let x = ops.upload_slices(input, self.max_slice)?;
                 ops.begin()?;
                 let y = self.graph.forward_eval(ops, &x)?;
-                Ok(ops.finish(&[&y])?.remove(0))
+                let parts = ops.finish(&y.iter().collect::<Vec<_>>())?;
+                let data = parts.into_iter().flat_map(|t| t.into_data()).collect();
+                Tensor::new(vec![input.shape()[0], OUTPUTS], data)
             }
         }
     }
