@@ -108,7 +108,9 @@ fn whole_network_gradient_matches_finite_differences() {
             // (about 1e-6 over 2h); conv1.bias before a training-mode norm
             // has a zero gradient, which only the allowance can judge.
             let err = (numeric - analytic).abs();
-            eprintln!("{bn:?} {name}: analytic {analytic:.6e}, numeric {numeric:.6e}, error {err:.2e}");
+            eprintln!(
+                "{bn:?} {name}: analytic {analytic:.6e}, numeric {numeric:.6e}, error {err:.2e}"
+            );
             assert!(
                 err < 1e-2 * analytic.abs() + 5e-3,
                 "{bn:?} {name}: analytic {analytic}, numeric {numeric}"
@@ -144,7 +146,10 @@ fn device_step_matches_cpu_references() {
             // conv1.bias before a training-mode norm has a zero gradient: judge it
             // against a floor from the whole gradient instead of its own norm.
             let rel = norm(&diff) / norm(b.data()).max(1e-2 * all / (gc.len() as f64).sqrt());
-            assert!(rel < 1e-4, "{bn:?}: gradient of `{name}`: relative error {rel:.2e}");
+            assert!(
+                rel < 1e-4,
+                "{bn:?}: gradient of `{name}`: relative error {rel:.2e}"
+            );
         }
         let mut cpu = Trainer::new(Backend::Cpu, &model, cfg.clone()).unwrap();
         let mut dev = Trainer::new(Backend::Gpu(gpu()), &model, cfg).unwrap();
@@ -162,11 +167,20 @@ fn device_step_matches_cpu_references() {
                 .zip(&start)
                 .filter(|((n, _), _)| trained.contains(n))
                 .flat_map(|((_, a), (_, b))| {
-                    a.data().iter().zip(b.data()).map(|(p, q)| p - q).collect::<Vec<_>>()
+                    a.data()
+                        .iter()
+                        .zip(b.data())
+                        .map(|(p, q)| p - q)
+                        .collect::<Vec<_>>()
                 })
                 .collect()
         };
-        assert_close(&format!("{bn:?} weight change"), &change(&mg), &change(&mc), 5e-3);
+        assert_close(
+            &format!("{bn:?} weight change"),
+            &change(&mg),
+            &change(&mc),
+            5e-3,
+        );
         for ((name, a), (_, b)) in mg.named_tensors().iter().zip(mc.named_tensors()) {
             if name.contains("running") {
                 assert_close(&format!("{bn:?} {name}"), a.data(), b.data(), 1e-4);
@@ -204,7 +218,10 @@ fn sliced_batch_matches_cpu_references() {
         for ((name, a), (_, b)) in gg.iter().zip(&gc) {
             let diff: Vec<f32> = a.data().iter().zip(b.data()).map(|(p, q)| p - q).collect();
             let rel = norm(&diff) / norm(b.data()).max(1e-2 * all / (gc.len() as f64).sqrt());
-            assert!(rel < 1e-4, "{bn:?}: gradient of `{name}`: relative error {rel:.2e}");
+            assert!(
+                rel < 1e-4,
+                "{bn:?}: gradient of `{name}`: relative error {rel:.2e}"
+            );
         }
         // Running statistics saw the whole batch once, and eval-mode outputs
         // come back in the batch's order.
@@ -239,7 +256,9 @@ fn trained_tensors_follow_the_batch_norm_mode() {
     assert_eq!(train.len(), frozen.len() + 40);
     assert!(partial.contains(&"bn1.weight".to_string()));
     assert!(!partial.contains(&"layer1.0.bn1.weight".to_string()));
-    assert!(!frozen.iter().any(|n| n.contains("bn") || n.contains("downsample.1")));
+    assert!(!frozen
+        .iter()
+        .any(|n| n.contains("bn") || n.contains("downsample.1")));
     assert!(train.iter().all(|n| !n.contains("running")));
 }
 
@@ -249,20 +268,30 @@ fn overfits_eight_samples() {
     let s = seed(4);
     let model = ResNet18::random(9, s);
     let (x, t) = batch(8, 9, 32, 32, s + 10);
-    let mut trainer =
-        Trainer::new(Backend::Gpu(gpu()), &model, config(BnMode::Partial, 1e-3, 0.0)).unwrap();
+    let mut trainer = Trainer::new(
+        Backend::Gpu(gpu()),
+        &model,
+        config(BnMode::Partial, 1e-3, 0.0),
+    )
+    .unwrap();
     let first = trainer.step(&x, &t).unwrap();
     let mut last = first;
     for k in 1..150 {
         last = trainer.step(&x, &t).unwrap();
         if k % 10 == 0 {
-            eprintln!("step {k}: loss {last:.4e} ({:.2}% of the first)", 100.0 * last / first);
+            eprintln!(
+                "step {k}: loss {last:.4e} ({:.2}% of the first)",
+                100.0 * last / first
+            );
         }
         if last < 0.01 * first {
             break;
         }
     }
-    assert!(last < 0.01 * first, "loss {last} after 150 steps, started at {first}");
+    assert!(
+        last < 0.01 * first,
+        "loss {last} after 150 steps, started at {first}"
+    );
     // The eval-mode forecast of a training sample is close too.
     let y = trainer.predict(&x).unwrap();
     let mse = y
@@ -293,12 +322,22 @@ fn saved_state_resumes_bit_identically() {
         let (saved, state) = (first.model().unwrap(), first.adam_state().unwrap());
         let mut resumed = Trainer::with_state(backend, &saved, state, cfg).unwrap();
         assert_eq!(resumed.steps(), 1);
-        assert_eq!(resumed.step(&x, &t).unwrap(), l2, "{backend:?}: loss of step 2");
+        assert_eq!(
+            resumed.step(&x, &t).unwrap(),
+            l2,
+            "{backend:?}: loss of step 2"
+        );
         let (a, b) = (straight.model().unwrap(), resumed.model().unwrap());
         for ((name, u), (_, v)) in a.named_tensors().iter().zip(b.named_tensors()) {
-            assert!(u.data() == v.data(), "{backend:?}: `{name}` differs after resuming");
+            assert!(
+                u.data() == v.data(),
+                "{backend:?}: `{name}` differs after resuming"
+            );
         }
-        let (sa, sb) = (straight.adam_state().unwrap(), resumed.adam_state().unwrap());
+        let (sa, sb) = (
+            straight.adam_state().unwrap(),
+            resumed.adam_state().unwrap(),
+        );
         for ((name, u), (_, v)) in sa.v.iter().zip(&sb.v) {
             assert!(u.data() == v.data(), "{backend:?}: adam.v `{name}` differs");
         }
@@ -325,9 +364,14 @@ fn bad_batches_and_state_are_errors() {
     let mut full = Trainer::new(Backend::Cpu, &model, config(BnMode::Train, 1e-5, 0.0)).unwrap();
     full.step(&x, &t).unwrap();
     let state = full.adam_state().unwrap();
-    let e = Trainer::with_state(Backend::Cpu, &model, state, config(BnMode::Frozen, 1e-5, 0.0))
-        .err()
-        .unwrap()
-        .to_string();
+    let e = Trainer::with_state(
+        Backend::Cpu,
+        &model,
+        state,
+        config(BnMode::Frozen, 1e-5, 0.0),
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("does not train"), "{e}");
 }

@@ -87,10 +87,31 @@ fn run_train(args: &[String], extra: &[&str]) -> Output {
     dtp(&all)
 }
 
+/// The fixture outlives the tests (nothing runs after the last one), so
+/// each run removes those of earlier runs whose process has ended (Linux,
+/// where /proc tells).
+fn remove_stale_fixtures() {
+    let prefix = "dtp-train-cli-fixture-";
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name.strip_prefix(prefix) else {
+            continue;
+        };
+        let ended = Path::new("/proc").is_dir() && !Path::new("/proc").join(pid).exists();
+        if ended {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
 /// Samples of the clip, split 4 / 2, and one complete run (which fills the cache).
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
+        remove_stale_fixtures();
         let dir = temp_dir("fixture");
         let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
         let videos = dir.join("videos");
@@ -272,6 +293,7 @@ fn stopped_mid_epoch_and_resumed_is_bit_identical() {
         !res.status.success() && msg.contains("other settings"),
         "{msg}"
     );
+    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -540,6 +562,9 @@ fn on_the_device_it_matches_the_cpu_and_resumes_bit_identically() {
     for (g, c) in numbers(&whole).iter().zip(numbers(&f.run)) {
         assert!((g - c).abs() <= 1e-4 * c.abs(), "device {g} vs CPU {c}");
     }
+    for d in [&whole, &resumed] {
+        std::fs::remove_dir_all(d).ok();
+    }
 }
 
 #[test]
@@ -573,6 +598,7 @@ fn killed_for_real_and_resumed_is_bit_identical() {
     for (k, v) in &a {
         assert!(b[k] == *v, "tensor {k} differs after the kill and resume");
     }
+    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -603,4 +629,5 @@ fn lr_drops_at_the_epoch_asked_and_no_augment_trains_on_forecaster_crops() {
     assert_eq!(meta["augment"], "\"none\"");
     let lr: f64 = meta["lr"].trim_matches('"').parse().unwrap();
     assert_eq!(lr, lrs[1]);
+    std::fs::remove_dir_all(&out).ok();
 }

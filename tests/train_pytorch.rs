@@ -153,7 +153,10 @@ fn check(dir: &Path, backend: &str, bn: &str, steps: usize) {
     assert!(c.rel_l2 < 5e-3, "{what}: weight change: {c}");
 
     let mut worst = (0.0f64, String::new());
-    for (name, w) in want.iter().filter(|(k, _)| !k.starts_with("adam.") && *k != "loss") {
+    for (name, w) in want
+        .iter()
+        .filter(|(k, _)| !k.starts_with("adam.") && *k != "loss")
+    {
         let c = compare(got[name].data(), w.data());
         assert!(c.rel_l2 < 1e-4, "{what}: `{name}`: {c}");
         if c.rel_l2 > worst.0 {

@@ -23,7 +23,9 @@ use crate::ops::batch_norm::{
 use crate::ops::conv2d::{ConvAlgo, TrainConv2d};
 use crate::ops::linear::{linear, linear_backward};
 use crate::ops::loss::mse_loss_slice;
-use crate::ops::pool::{global_avg_pool, global_avg_pool_backward, max_pool2d, max_pool2d_backward};
+use crate::ops::pool::{
+    global_avg_pool, global_avg_pool_backward, max_pool2d, max_pool2d_backward,
+};
 use crate::ops::shape::window_out;
 use crate::ops::Activation;
 use crate::tensor::Tensor;
@@ -98,7 +100,7 @@ impl<'g> GpuOps<'g> {
     /// conv1's output), at most `max` when given.
     fn slice_rows(&self, shape: &[usize], max: Option<usize>) -> usize {
         let (c, h, w) = (shape[1], shape[2], shape[3]);
-        let (h1, w1) = ((h + 1) / 2, (w + 1) / 2);
+        let (h1, w1) = (h.div_ceil(2), w.div_ceil(2));
         let per_sample = 4 * (c * h * w).max(64 * h1 * w1) as u64;
         let limit = self
             .gpu
@@ -135,7 +137,10 @@ impl<'g> GpuOps<'g> {
         max: Option<usize>,
     ) -> Result<(Slices, Slices)> {
         let rows = self.slice_rows(input.shape(), max);
-        Ok((self.upload_rows(input, rows)?, self.upload_rows(target, rows)?))
+        Ok((
+            self.upload_rows(input, rows)?,
+            self.upload_rows(target, rows)?,
+        ))
     }
 
     /// Start recording: the convolutions' packed weights from their masters first.
@@ -210,12 +215,16 @@ impl TrainOps for GpuOps<'_> {
 
     fn conv(&mut self, c: &ConvLayer, x: &Slices) -> Result<Slices> {
         let ws = self.slots[c.weight].shape.clone();
-        let first = x.first().ok_or_else(|| Error::Invalid("an empty batch".into()))?;
+        let first = x
+            .first()
+            .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
         let wo = window_out("conv2d", first.shape[3], ws[3], c.stride, c.pad)?;
         let algo = ConvAlgo::for_layer(self.gpu, ws[0], wo);
         let conv = &self.convs[c.index];
         let pass = self.pass.as_mut().expect("begin() before recording");
-        x.iter().map(|x| conv.record_forward(pass, x, algo)).collect()
+        x.iter()
+            .map(|x| conv.record_forward(pass, x, algo))
+            .collect()
     }
 
     fn conv_backward(
@@ -295,7 +304,9 @@ impl TrainOps for GpuOps<'_> {
             self.slots[bn.gamma].clone(),
             self.slots[bn.beta].clone(),
         );
-        self.map(x, |p, x| batch_norm_apply(p, x, &mean, &var, &gamma, &beta, bn.eps))
+        self.map(x, |p, x| {
+            batch_norm_apply(p, x, &mean, &var, &gamma, &beta, bn.eps)
+        })
     }
 
     fn bn_train_backward(
@@ -317,7 +328,9 @@ impl TrainOps for GpuOps<'_> {
 
     fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &Slices) -> Result<Slices> {
         let (gamma, var) = (self.slots[bn.gamma].clone(), self.slots[bn.var].clone());
-        self.map(dy, |p, dy| batch_norm_frozen_backward(p, dy, &gamma, &var, bn.eps))
+        self.map(dy, |p, dy| {
+            batch_norm_frozen_backward(p, dy, &gamma, &var, bn.eps)
+        })
     }
 
     fn relu(&mut self, x: &Slices) -> Result<Slices> {

@@ -272,13 +272,16 @@ pub trait TrainOps {
     fn hw(&self, t: &Self::T) -> (usize, usize);
 }
 
+/// A norm's output, and its batch statistics when it trains.
+type NormOut<T> = (T, Option<BnBatchStats<T>>);
+
 /// A norm's forward in the graph's mode; the batch statistics when training.
 fn bn_forward<O: TrainOps>(
     ops: &mut O,
     bn: &BnLayer,
     x: &O::T,
     momentum: f64,
-) -> Result<(O::T, Option<BnBatchStats<O::T>>)> {
+) -> Result<NormOut<O::T>> {
     if bn.train {
         let (y, s) = ops.bn_train(bn, x, momentum)?;
         Ok((y, Some(s)))

@@ -1,11 +1,11 @@
 //! Training DTP: the ResNet-18 training step (forward with saved
 //! activations, backward, Adam) on the device or the CPU references.
 
+pub mod cache;
 mod cpu;
+pub mod data;
 mod gpu;
 mod graph;
-pub mod cache;
-pub mod data;
 pub mod init;
 pub mod plot;
 pub mod run;

@@ -3,8 +3,8 @@
 //! type: `Trainer`. `dtp train step` and `dtp train` both use it.
 
 use super::cpu::CpuOps;
-use super::graph::{Graph, TrainOps};
 use super::gpu::GpuOps;
+use super::graph::{Graph, TrainOps};
 use crate::error::{Error, Result};
 use crate::models::resnet18::OUTPUTS;
 use crate::models::ResNet18;
@@ -230,11 +230,10 @@ impl<'g> Trainer<'g> {
         let step = self.step + 1;
         let momentum = self.config.momentum;
         let loss = match &mut self.engine {
-            Engine::Cpu(ops) => {
-                self.graph
-                    .train_step(ops, input, target, step, momentum)?
-                    .data()[0]
-            }
+            Engine::Cpu(ops) => self
+                .graph
+                .train_step(ops, input, target, step, momentum)?
+                .data()[0],
             Engine::Gpu(ops) => {
                 let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
                 ops.begin()?;
@@ -373,8 +372,14 @@ impl<'g> Trainer<'g> {
             let (m, v) = match &self.engine {
                 Engine::Cpu(c) => (c.m[slot].clone(), c.v[slot].clone()),
                 Engine::Gpu(g) => (
-                    g.m[slot].as_ref().map(|t| g.gpu().download(t)).transpose()?,
-                    g.v[slot].as_ref().map(|t| g.gpu().download(t)).transpose()?,
+                    g.m[slot]
+                        .as_ref()
+                        .map(|t| g.gpu().download(t))
+                        .transpose()?,
+                    g.v[slot]
+                        .as_ref()
+                        .map(|t| g.gpu().download(t))
+                        .transpose()?,
                 ),
             };
             let name = &self.graph.names[slot];
