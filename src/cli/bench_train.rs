@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use super::bench::{attainable, median_time, FrameSize};
+use super::bench::{attainable, FrameSize};
 use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::ResNet18;
@@ -29,7 +29,8 @@ pub struct TrainArgs {
     /// partial, train or frozen.
     #[arg(long, default_value = "partial")]
     pub bn: String,
-    /// Timed steps per row (at least 3; fewer when a row is slow).
+    /// Timed steps per row, after one untimed warm-up step (a step of 64
+    /// stacks at 224x224 takes minutes on lavapipe: 1 is enough there).
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
     /// Print JSON instead of a table.
@@ -98,7 +99,15 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         let mut trainer = Trainer::new(Backend::Gpu(gpu), &model, config)?;
         let x = Tensor::random(&[batch, 2 * args.m, args.size.h, args.size.w], 7, 0.0, 1.0);
         let t = Tensor::random(&[batch, 30], 8, -5.0, 5.0);
-        let median_s = median_time(args.iters, || trainer.step(&x, &t).map(|_| ()))?;
+        trainer.step(&x, &t)?;
+        let mut times = Vec::new();
+        for _ in 0..args.iters.max(1) {
+            let start = std::time::Instant::now();
+            trainer.step(&x, &t)?;
+            times.push(start.elapsed().as_secs_f64());
+        }
+        times.sort_by(|a, b| a.total_cmp(b));
+        let median_s = times[times.len() / 2];
         let gflops = flop * batch as f64 / median_s / 1e9;
         rows.push(Row {
             batch,
