@@ -11,9 +11,10 @@ use dtp::ops::batch_norm::{
     batch_norm_stats, batch_norm_train_backward, batch_norm_train_backward_ref,
     batch_norm_train_ref, update_running_stats, update_running_stats_ref, BatchNorm, BnBatchStats,
 };
-use dtp::ops::conv2d::{
+use dtp::ops::conv2d::conv2d_ref;
+use dtp::ops::conv2d_grad::{
     channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
-    conv2d_ref, TrainConv2d,
+    TrainConv2d,
 };
 use dtp::ops::{ConvAlgo, DeconvAlgo, GpuDeconv2d};
 use dtp::Tensor;

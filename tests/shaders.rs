@@ -75,7 +75,7 @@ fn uniform_structs_match_rust() {
         (Shader::Resample, size_of::<resample::ResampleParams>()),
         (Shader::Normalize, size_of::<normalize::NormalizeParams>()),
         (Shader::Yolo, size_of::<yolo::YoloParams>()),
-        (Shader::Conv2dGrad, size_of::<conv2d::ConvGradParams>()),
+        (Shader::Conv2dGrad, size_of::<conv2d_grad::ConvGradParams>()),
         (
             Shader::BatchNormTrain,
             size_of::<batch_norm::BatchNormTrainParams>(),

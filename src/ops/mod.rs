@@ -7,6 +7,7 @@ pub mod add;
 pub mod batch_norm;
 pub mod concat;
 pub mod conv2d;
+pub mod conv2d_grad;
 pub mod correlation;
 pub mod crop;
 pub mod cv_head;

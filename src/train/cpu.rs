@@ -10,8 +10,9 @@ use crate::ops::batch_norm::{
     batch_norm_frozen_backward_ref, batch_norm_ref, batch_norm_train_backward_ref,
     batch_norm_train_ref, update_running_stats_ref, BatchNorm, BnBatchStats,
 };
-use crate::ops::conv2d::{
-    channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref, conv2d_ref,
+use crate::ops::conv2d::conv2d_ref;
+use crate::ops::conv2d_grad::{
+    channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
 };
 use crate::ops::linear::{linear_backward_ref, linear_ref};
 use crate::ops::loss::mse_loss_ref;

@@ -20,7 +20,8 @@ use crate::ops::batch_norm::{
     batch_norm_apply, batch_norm_frozen_backward, batch_norm_stats_slices,
     batch_norm_train_backward_slices, update_running_stats, BnBatchStats,
 };
-use crate::ops::conv2d::{ConvAlgo, TrainConv2d};
+use crate::ops::conv2d::ConvAlgo;
+use crate::ops::conv2d_grad::{channel_sum, TrainConv2d};
 use crate::ops::linear::{linear, linear_backward};
 use crate::ops::loss::mse_loss_slice;
 use crate::ops::pool::{
@@ -255,7 +256,7 @@ impl TrainOps for GpuOps<'_> {
             Some(_) => {
                 let parts = dy
                     .iter()
-                    .map(|dy| crate::ops::conv2d::channel_sum(pass, dy))
+                    .map(|dy| channel_sum(pass, dy))
                     .collect::<Result<Slices>>()?;
                 Some(vec![self.sum(parts)?])
             }
