@@ -631,3 +631,99 @@ fn lr_drops_at_the_epoch_asked_and_no_augment_trains_on_forecaster_crops() {
     assert_eq!(lr, lrs[1]);
     std::fs::remove_dir_all(&out).ok();
 }
+
+/// Whatever lies under a final name in `out` is whole: it loads.
+fn assert_outputs_whole(out: &Path) {
+    for name in ["checkpoint.safetensors", "best.safetensors"] {
+        let p = out.join(name);
+        if p.exists() {
+            assert!(!tensors(&p).is_empty(), "{} holds no tensors", p.display());
+            assert!(
+                metadata(&p).contains_key("m"),
+                "{} lacks its metadata",
+                p.display()
+            );
+        }
+    }
+    let log = out.join("log.jsonl");
+    if log.exists() {
+        for line in std::fs::read_to_string(&log).unwrap().lines() {
+            serde_json::from_str::<serde_json::Value>(line)
+                .unwrap_or_else(|e| panic!("{}: `{line}`: {e}", log.display()));
+        }
+    }
+    let png = out.join("loss.png");
+    if png.exists() {
+        image::open(&png).unwrap_or_else(|e| panic!("{}: {e}", png.display()));
+    }
+}
+
+#[test]
+fn ctrl_c_during_a_checkpoint_write_leaves_every_file_whole() {
+    // SIGINT (what Ctrl-C sends) the moment a checkpoint's temporary file
+    // appears, three times over: each final name holds the old file or the
+    // new, never part of one, and the run then resumes to its end.
+    let f = fixture();
+    let out = f.dir.join("interrupted");
+    let _ = std::fs::remove_dir_all(&out);
+    let args = train_args(f, &out, &f.cache);
+    let mut during_write = 0;
+    for _ in 0..3 {
+        let resume: &[&str] = if out.join("checkpoint.safetensors").exists() {
+            &["--resume"]
+        } else {
+            &[]
+        };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dtp"))
+            .args(&args)
+            .args(["--checkpoint-every", "1"])
+            .args(resume)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let start = std::time::Instant::now();
+        let writing = || {
+            std::fs::read_dir(&out).is_ok_and(|d| {
+                d.flatten().any(|e| {
+                    e.file_name()
+                        .to_string_lossy()
+                        .starts_with(".checkpoint.safetensors.tmp")
+                })
+            })
+        };
+        let mut hit = false;
+        while start.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none() {
+            if writing() {
+                hit = true;
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        let pid = child.id().to_string();
+        Command::new("kill").args(["-INT", &pid]).status().unwrap();
+        let status = child.wait().unwrap();
+        if hit && !status.success() {
+            during_write += 1;
+        }
+        assert_outputs_whole(&out);
+        // The interrupted write's temporary file is not under a final name;
+        // clear it so the next round sees only its own.
+        for e in std::fs::read_dir(&out).unwrap().flatten() {
+            if e.file_name().to_string_lossy().starts_with(".checkpoint") {
+                std::fs::remove_file(e.path()).unwrap();
+            }
+        }
+    }
+    assert!(
+        during_write > 0,
+        "no SIGINT landed while a checkpoint was being written"
+    );
+    let resume: &[&str] = if out.join("checkpoint.safetensors").exists() {
+        &["--resume"]
+    } else {
+        &[]
+    };
+    ok(run_train(&args, resume));
+    assert_outputs_whole(&out);
+    std::fs::remove_dir_all(&out).ok();
+}

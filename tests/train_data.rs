@@ -12,7 +12,8 @@ use std::path::{Path, PathBuf};
 use dtp::data::csv::csv_header;
 use dtp::models::ResNet18;
 use dtp::tensor::Tensor;
-use dtp::train::cache::{write_file_atomic, CropCache, CropKey};
+use dtp::models::weights::write_atomic;
+use dtp::train::cache::{CropCache, CropKey};
 use dtp::train::data::{find_videos, read_samples};
 use dtp::train::init::{init_model, InitSpec};
 use dtp::train::run::{crop_window, epoch_order, Plateau};
@@ -205,7 +206,7 @@ fn a_failed_write_leaves_no_file() {
     let blocker = dir.join("not-a-dir");
     std::fs::write(&blocker, b"x").unwrap();
     let target = blocker.join("x.crop");
-    let err = write_file_atomic(&target, b"data").unwrap_err().to_string();
+    let err = write_atomic(&target, b"data").unwrap_err().to_string();
     assert!(err.contains("x.crop"), "{err}");
     assert!(!target.exists());
     let files: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();

@@ -20,7 +20,7 @@
 //! naming the crop's file.
 
 use std::collections::BTreeMap;
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
@@ -29,6 +29,7 @@ use super::data::TrainSample;
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
+use crate::models::weights::write_atomic;
 use crate::models::FlowNet2Css;
 use crate::ops::crop::{crop_flow_ref, crop_region, CropJob, FlowRing, CLIP};
 use crate::ops::Backend;
@@ -160,41 +161,8 @@ impl CropCache {
         let path = self.path(key);
         let dir = path.parent().expect("cache files live in a folder");
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        write_file_atomic(&path, &self.encode(key, crop))
+        write_atomic(&path, &self.encode(key, crop))
     }
-}
-
-/// Writes `bytes` so that `path` holds the old content or all of the new:
-/// a temporary file beside it, written and fsynced, then renamed. On any
-/// failure the temporary file is removed and the error names `path`.
-pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = dir.join(format!(".{name}.tmp{}-{n}", std::process::id()));
-    let written = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()
-    })();
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::file(
-            path,
-            format!("cannot write ({e}); nothing was left under this name"),
-        ));
-    }
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
 }
 
 /// A crop the cache lacks: which sample (file and line) needs it, for messages.

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
-use super::cache::write_file_atomic;
+use crate::models::weights::write_atomic;
 use crate::error::{Error, Result};
 
 const WIDTH: u32 = 640;
@@ -90,5 +90,5 @@ pub fn write_loss_curve(path: &Path, train: &[f64], val: &[f64], cv: Option<f64>
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .map_err(|e| Error::file(path, format!("cannot encode the PNG: {e}")))?;
-    write_file_atomic(path, &png)
+    write_atomic(path, &png)
 }

@@ -18,7 +18,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::cache::{fill_cache, write_file_atomic, CropCache, CropKey, FillReport};
+use super::cache::{fill_cache, CropCache, CropKey, FillReport};
 use super::data::{find_videos, read_samples, TrainSample};
 use super::init::{init_model, InitSpec};
 use super::plot::write_loss_curve;
@@ -26,7 +26,7 @@ use super::{AdamState, BnMode, StepConfig, Trainer};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::models::weights::Weights;
+use crate::models::weights::{write_atomic, Weights};
 use crate::models::ResNet18;
 use crate::ops::adam::AdamConfig;
 use crate::ops::Backend;
@@ -263,7 +263,7 @@ fn save_tensors(
         .collect::<Result<_>>()?;
     let bytes = safetensors::serialize(views, &Some(metadata))
         .map_err(|e| Error::file(path, format!("{e:?}")))?;
-    write_file_atomic(path, &bytes)
+    write_atomic(path, &bytes)
 }
 
 /// The safetensors metadata of a file (empty when it has none).
@@ -532,7 +532,7 @@ fn write_log(output: &Path, history: &[EpochRecord]) -> Result<()> {
         text.push_str(&serde_json::to_string(r).expect("plain data"));
         text.push('\n');
     }
-    write_file_atomic(&output.join("log.jsonl"), text.as_bytes())?;
+    write_atomic(&output.join("log.jsonl"), text.as_bytes())?;
     let train: Vec<f64> = history.iter().map(|r| r.train_mse).collect();
     let val: Vec<f64> = history
         .iter()
