@@ -10,9 +10,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use dtp::data::csv::csv_header;
+use dtp::models::weights::write_atomic;
 use dtp::models::ResNet18;
 use dtp::tensor::Tensor;
-use dtp::models::weights::write_atomic;
 use dtp::train::cache::{CropCache, CropKey};
 use dtp::train::data::{find_videos, read_samples};
 use dtp::train::init::{init_model, InitSpec};
