@@ -239,6 +239,35 @@ pub fn packed_channels(c: usize) -> usize {
     c.div_ceil(64) * 64
 }
 
+/// That `wt` is a packed weight of `rows` rows of `packed_channels(cout)`
+/// (from a `weight_shape` weight) and `bias`, if any, has `cout` values.
+pub(crate) fn check_packed(
+    op: &'static str,
+    wt: &GpuTensor,
+    bias: Option<&GpuTensor>,
+    rows: usize,
+    cout: usize,
+    weight_shape: [usize; 4],
+) -> Result<()> {
+    let cols = packed_channels(cout);
+    if wt.shape != [rows, cols] {
+        return Err(Error::op(
+            op,
+            format!(
+                "packed weight of shape {:?}, expected [{rows}, {cols}] for a {weight_shape:?} weight",
+                wt.shape
+            ),
+        ));
+    }
+    match bias {
+        Some(b) if b.shape != [cout] => Err(Error::op(
+            op,
+            format!("bias shape {:?}, expected [{cout}]", b.shape),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// A convolution whose weights live on the device, transposed to
 /// `[cin*kh*kw][cout_pad]` once at load time (or packed there on the device
 /// by `TrainConv2d`).
@@ -307,24 +336,14 @@ impl GpuConv2d {
     ) -> Result<Self> {
         let [cout, cin, kh, kw] = weight_shape;
         let cout_pad = packed_channels(cout);
-        if wt.shape != [cin * kh * kw, cout_pad] {
-            return Err(Error::op(
-                "conv2d",
-                format!(
-                    "packed weight of shape {:?}, expected [{}, {cout_pad}] for a {weight_shape:?} weight",
-                    wt.shape,
-                    cin * kh * kw
-                ),
-            ));
-        }
-        if let Some(b) = &bias {
-            if b.shape != [cout] {
-                return Err(Error::op(
-                    "conv2d",
-                    format!("bias shape {:?}, expected [{cout}]", b.shape),
-                ));
-            }
-        }
+        check_packed(
+            "conv2d",
+            &wt,
+            bias.as_ref(),
+            cin * kh * kw,
+            cout,
+            weight_shape,
+        )?;
         Ok(GpuConv2d {
             wt,
             bias,

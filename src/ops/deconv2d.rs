@@ -2,7 +2,7 @@
 //! `[cin, cout, kh, kw]`, dilation 1; the GPU kernels take an output
 //! padding, which is how a convolution's input gradient gets its size).
 
-use super::conv2d::{for_each_plane, packed_channels, Channels};
+use super::conv2d::{check_packed, for_each_plane, packed_channels, Channels};
 use super::shape::{dims4, Deconv2dGeom};
 use super::{placeholder, Activation};
 use crate::engine::{grid_1d, AdapterChoice, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
@@ -212,24 +212,14 @@ impl GpuDeconv2d {
     ) -> Result<Self> {
         let [cin, cout, kh, kw] = weight_shape;
         let cout_pad = packed_channels(cout);
-        if wt.shape != [cin * kh * kw, cout_pad] {
-            return Err(Error::op(
-                "deconv2d",
-                format!(
-                    "packed weight of shape {:?}, expected [{}, {cout_pad}] for a {weight_shape:?} weight",
-                    wt.shape,
-                    cin * kh * kw
-                ),
-            ));
-        }
-        if let Some(b) = &bias {
-            if b.shape != [cout] {
-                return Err(Error::op(
-                    "deconv2d",
-                    format!("bias shape {:?}, expected [{cout}]", b.shape),
-                ));
-            }
-        }
+        check_packed(
+            "deconv2d",
+            &wt,
+            bias.as_ref(),
+            cin * kh * kw,
+            cout,
+            weight_shape,
+        )?;
         Ok(GpuDeconv2d {
             wt,
             bias,
