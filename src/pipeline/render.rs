@@ -50,9 +50,28 @@ fn polyline(img: &mut RgbImage, pts: &[Vec2], c: Rgb<u8>, thick: i64) {
     }
 }
 
-/// 3x5 glyphs for the legend's letters.
+/// 3x5 glyphs for the legends' letters and the loss plot's numbers.
 fn glyph(ch: char) -> [u8; 5] {
     match ch {
+        '0' => [0b111, 0b101, 0b101, 0b101, 0b111],
+        '1' => [0b010, 0b110, 0b010, 0b010, 0b111],
+        '2' => [0b110, 0b001, 0b010, 0b100, 0b111],
+        '3' => [0b110, 0b001, 0b010, 0b001, 0b110],
+        '4' => [0b101, 0b101, 0b111, 0b001, 0b001],
+        '5' => [0b111, 0b100, 0b110, 0b001, 0b110],
+        '6' => [0b011, 0b100, 0b111, 0b101, 0b111],
+        '7' => [0b111, 0b001, 0b010, 0b010, 0b010],
+        '8' => [0b111, 0b101, 0b111, 0b101, 0b111],
+        '9' => [0b111, 0b101, 0b111, 0b001, 0b110],
+        '.' => [0b000, 0b000, 0b000, 0b000, 0b010],
+        'E' => [0b111, 0b100, 0b110, 0b100, 0b111],
+        'H' => [0b101, 0b101, 0b111, 0b101, 0b101],
+        'I' => [0b111, 0b010, 0b010, 0b010, 0b111],
+        'L' => [0b100, 0b100, 0b100, 0b100, 0b111],
+        'M' => [0b101, 0b111, 0b111, 0b101, 0b101],
+        'N' => [0b101, 0b111, 0b111, 0b111, 0b101],
+        'O' => [0b010, 0b101, 0b101, 0b101, 0b010],
+        'R' => [0b110, 0b101, 0b110, 0b101, 0b101],
         'D' => [0b110, 0b101, 0b101, 0b101, 0b110],
         'T' => [0b111, 0b010, 0b010, 0b010, 0b010],
         'P' => [0b110, 0b101, 0b110, 0b100, 0b100],
@@ -64,7 +83,8 @@ fn glyph(ch: char) -> [u8; 5] {
     }
 }
 
-fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, c: Rgb<u8>, scale: i64) {
+/// `s` in 3x5 glyphs, `scale` pixels a dot, its top left at (x, y).
+pub(crate) fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, c: Rgb<u8>, scale: i64) {
     for (i, ch) in s.chars().enumerate() {
         let g = glyph(ch);
         for (row, bits) in g.iter().enumerate() {

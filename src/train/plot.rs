@@ -1,6 +1,7 @@
 //! The loss curve (OUTDIR/loss.png): train MSE (blue) and validation MSE
-//! (orange) per epoch, CV's validation MSE as a grey dashed horizontal line. No
-//! text: the numbers are in log.jsonl; the axes start at epoch 1 and 0.
+//! (orange) per epoch, CV's validation MSE as a grey dashed horizontal line,
+//! with a legend, the MSE at the top of the axis and the last epoch; the axes
+//! start at epoch 1 and 0, and the numbers themselves are in log.jsonl.
 
 use std::path::Path;
 
@@ -11,7 +12,7 @@ use crate::models::weights::write_atomic;
 
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 400;
-const MARGIN: u32 = 30;
+const MARGIN: u32 = 40;
 const TRAIN: Rgb<u8> = Rgb([31, 119, 180]);
 const VAL: Rgb<u8> = Rgb([255, 127, 14]);
 const CV: Rgb<u8> = Rgb([150, 150, 150]);
@@ -72,6 +73,26 @@ pub fn draw_loss_curve(train: &[f64], val: &[f64], cv: Option<f64>) -> RgbImage 
                 );
             }
         }
+    }
+    let label = |img: &mut RgbImage, x: f64, y: f64, s: &str, c: Rgb<u8>| {
+        crate::pipeline::render::text(img, x as i64, y as i64, s, c, 2)
+    };
+    label(&mut img, 4.0, y_hi - 5.0, &format!("{top:.0}"), AXES);
+    label(&mut img, 4.0, y_lo - 5.0, "0", AXES);
+    label(&mut img, x_lo, y_lo + 8.0, "EPOCH 1", AXES);
+    let last = format!("{epochs}");
+    label(
+        &mut img,
+        x_hi - 8.0 * last.len() as f64,
+        y_lo + 8.0,
+        &last,
+        AXES,
+    );
+    label(&mut img, x_lo + 8.0, 4.0, "MSE", AXES);
+    let mut lx = x_hi - 150.0;
+    for (name, colour) in [("TRAIN", TRAIN), ("VAL", VAL), ("CV", CV)] {
+        label(&mut img, lx, 4.0, name, colour);
+        lx += 8.0 * (name.len() + 2) as f64;
     }
     // Dashed and drawn last, so it shows where a curve runs along it.
     if let Some(cv) = cv.filter(|v| v.is_finite()) {
