@@ -306,9 +306,10 @@ fn overfits_eight_samples() {
     let mut last = first;
     for k in 1..150 {
         last = trainer.step(&x, &t).unwrap();
-        if k % 10 == 0 {
+        if k % 10 == 0 || last < 0.01 * first {
             eprintln!(
-                "step {k}: loss {last:.4e} ({:.2}% of the first)",
+                "step {}: loss {last:.4e} ({:.2}% of the first)",
+                k + 1,
                 100.0 * last / first
             );
         }

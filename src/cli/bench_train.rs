@@ -26,9 +26,9 @@ pub struct TrainArgs {
     /// Flows per stack (2m input channels).
     #[arg(long, default_value_t = 9)]
     pub m: usize,
-    /// partial, train or frozen.
-    #[arg(long, default_value = "partial")]
-    pub bn: String,
+    /// Which batch norms train.
+    #[arg(long, value_enum, default_value = "partial")]
+    pub bn: super::train::BnArg,
     /// Timed steps per row, after one untimed warm-up step (a step of 64
     /// stacks at 224x224 takes minutes on lavapipe: 1 is enough there).
     #[arg(long, default_value_t = 3)]
@@ -80,7 +80,7 @@ pub fn step_macs(model: &ResNet18, h: usize, w: usize) -> u64 {
 }
 
 pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
-    let bn = BnMode::parse(&args.bn)?;
+    let bn = BnMode::from(args.bn);
     let model = ResNet18::random(args.m, 42);
     let flop = 2.0 * step_macs(&model, args.size.h, args.size.w) as f64;
     let params: u64 = model

@@ -31,9 +31,9 @@ pub struct StepArgs {
     /// L2 penalty added to the gradient (PyTorch Adam's weight_decay).
     #[arg(long, default_value_t = 0.0)]
     pub weight_decay: f64,
-    /// partial (TSN partial BN, the paper's), train (every BN) or frozen.
-    #[arg(long, default_value = "partial")]
-    pub bn: String,
+    /// Which batch norms train.
+    #[arg(long, value_enum, default_value = "partial")]
+    pub bn: super::train::BnArg,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust references.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: Backend,
@@ -58,7 +58,7 @@ pub fn run(args: &StepArgs, global: &Global) -> Result<()> {
     if args.steps == 0 {
         return Err(Error::Invalid("--steps must be at least 1".into()));
     }
-    let bn = BnMode::parse(&args.bn)?;
+    let bn = BnMode::from(args.bn);
     let mut weights = Weights::open(&args.weights)?;
     weights.strip_common_prefix(&PREFIXES);
     let model = ResNet18::from_weights(&weights)?;

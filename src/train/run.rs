@@ -208,14 +208,6 @@ const FORMAT: &str = "dtp-train-checkpoint-1";
 /// What the RNG state is: nothing to store beyond seed, epoch and position.
 const RNG: &str = "chacha8 seeded by (seed, epoch) for the order, (seed, epoch, sample) for crops";
 
-fn bn_name(bn: BnMode) -> &'static str {
-    match bn {
-        BnMode::Partial => "partial",
-        BnMode::Train => "train",
-        BnMode::Frozen => "frozen",
-    }
-}
-
 /// SplitMix64's finaliser: well-spread seeds from (seed, epoch, index).
 fn mix(seed: u64, epoch: u64, index: u64) -> u64 {
     let mut z = seed
@@ -624,7 +616,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     }
     let settings = Settings {
         seed: o.seed,
-        bn: bn_name(o.bn).into(),
+        bn: o.bn.name().into(),
         m: o.m,
         input_size: o.input_size,
         crop_size: o.crop_size,

@@ -28,17 +28,6 @@ pub enum BnMode {
 }
 
 impl BnMode {
-    pub fn parse(s: &str) -> Result<BnMode> {
-        match s {
-            "partial" => Ok(BnMode::Partial),
-            "train" => Ok(BnMode::Train),
-            "frozen" => Ok(BnMode::Frozen),
-            other => Err(Error::Invalid(format!(
-                "unknown batch-norm mode `{other}`; expected partial, train or frozen"
-            ))),
-        }
-    }
-
     pub fn name(self) -> &'static str {
         match self {
             BnMode::Partial => "partial",
