@@ -558,15 +558,26 @@ fn detector_matches_the_cpu_pipeline() {
     let want = postprocess(&decoded, &heads, &lb, &params).unwrap();
     assert!(want.len() > 1, "only {} boxes", want.len());
     assert_eq!(got.len(), want.len());
-    for (g, w) in got.iter().zip(&want) {
-        let close = [
-            g.x - w.x,
-            g.y - w.y,
-            g.w - w.w,
-            g.h - w.h,
-            100.0 * (g.score - w.score),
-        ];
-        assert!(close.iter().all(|d| d.abs() < 1e-3), "{g:?} vs {w:?}");
+    // Matched as sets: two boxes whose scores agree to f32 rounding may sort
+    // either way round on the two paths.
+    let mut unused: Vec<&_> = want.iter().collect();
+    for g in &got {
+        let close = |w: &&Detection| {
+            [
+                g.x - w.x,
+                g.y - w.y,
+                g.w - w.w,
+                g.h - w.h,
+                100.0 * (g.score - w.score),
+            ]
+            .iter()
+            .all(|d| d.abs() < 1e-3)
+        };
+        let i = unused
+            .iter()
+            .position(close)
+            .unwrap_or_else(|| panic!("{g:?} has no match among {unused:?}"));
+        unused.remove(i);
         assert!(g.x >= 0.0 && g.y >= 0.0 && g.x + g.w <= 100.0 && g.y + g.h <= 60.0);
     }
 }
