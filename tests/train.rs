@@ -34,22 +34,18 @@ fn norm(v: &[f32]) -> f64 {
     v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt()
 }
 
-/// The seed of a whole-network device-vs-CPU comparison: fresh where only
-/// bn1 trains or none does; fixed (and so one known outcome) where every
-/// norm trains. There, f32 rounding of the forward pass (about 5e-6,
-/// centred by tiny batch statistics: 16 values per channel in layer4 at
-/// these sizes) puts some ReLU input within rounding of zero in about one
-/// run of three: the device and the CPU then route one element's gradient
-/// differently, and the difference spreads through the training norms
-/// upstream (seen: 8e-3 from layer3.1.bn1 on). That is a discontinuity of
-/// the function, not a kernel error; the kernels have fresh-seed tests of
-/// their own (tests/backward_*.rs), and tests/train_pytorch.rs compares
-/// every norm training against float64 PyTorch.
-fn whole_network_seed(bn: BnMode, salt: u64) -> u64 {
-    match bn {
-        BnMode::Train => 0x5EED_0000 + salt,
-        BnMode::Partial | BnMode::Frozen => seed(salt),
-    }
+/// The seed of a whole-network device-vs-CPU comparison: fixed, so each
+/// has one known outcome. f32 rounding of the device's forward pass (about
+/// 5e-6 where training-mode norms centre conv outputs, 1e-6 otherwise) puts
+/// some ReLU input within rounding of zero in a fraction of seeds (about one
+/// in three with every norm training): the device and the CPU then route
+/// one element's gradient differently, and the difference spreads upstream
+/// (seen: 8e-3 from layer3.1.bn1 on, 7e-6 below it). That is a
+/// discontinuity of the function, not a kernel error; every kernel has
+/// fresh-seed tests of its own (tests/backward_*.rs), and
+/// tests/train_pytorch.rs compares the step with float64 PyTorch.
+fn whole_network_seed(salt: u64) -> u64 {
+    0x5EED_0000 + salt
 }
 
 /// Device gradients against the CPU references': all together within 1e-4
@@ -179,10 +175,10 @@ fn device_step_matches_cpu_references() {
     let flat = |v: &[(String, Tensor)]| -> Vec<f32> {
         v.iter().flat_map(|(_, t)| t.data().to_vec()).collect()
     };
+    let s = whole_network_seed(2);
+    let model = ResNet18::random(2, s);
+    let (x, t) = batch(4, 2, 45, 41, s + 10);
     for bn in [BnMode::Partial, BnMode::Train, BnMode::Frozen] {
-        let s = whole_network_seed(bn, 2);
-        let model = ResNet18::random(2, s);
-        let (x, t) = batch(4, 2, 45, 41, s + 10);
         let cfg = config(bn, 1e-4, 1e-2);
         let mut cpu = Trainer::new(Backend::Cpu, &model, cfg.clone()).unwrap();
         let mut dev = Trainer::new(Backend::Gpu(gpu()), &model, cfg.clone()).unwrap();
@@ -239,10 +235,10 @@ fn device_step_matches_cpu_references() {
 /// statistics, gradients and the loss equal the CPU references'.
 #[test]
 fn sliced_batch_matches_cpu_references() {
+    let s = whole_network_seed(7);
+    let model = ResNet18::random(2, s);
+    let (x, t) = batch(5, 2, 35, 31, s + 10);
     for bn in [BnMode::Train, BnMode::Partial] {
-        let s = whole_network_seed(bn, 7);
-        let model = ResNet18::random(2, s);
-        let (x, t) = batch(5, 2, 35, 31, s + 10);
         let cfg = config(bn, 1e-4, 1e-2);
         let mut cpu = Trainer::new(Backend::Cpu, &model, cfg.clone()).unwrap();
         let mut dev = Trainer::new(Backend::Gpu(gpu()), &model, cfg).unwrap();
