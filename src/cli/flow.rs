@@ -10,9 +10,8 @@ use crate::cli::infer::Backend;
 use crate::cli::Global;
 use crate::data::flo::{write_flo, write_flow_png};
 use crate::error::{Error, Result};
-use crate::models::flownet2css::{run_size, MIN_SIDE};
+use crate::models::flownet2css::run_size;
 use crate::models::{FlowNet2Css, GpuFlowNet2Css};
-use crate::tensor::Tensor;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -61,44 +60,6 @@ pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
     Ok(img.to_rgb8())
 }
 
-/// Two frames as the network's `[1, 3, 2, H, W]` input; they must have one
-/// size, at least 64 pixels each side.
-pub fn frame_pair(a: &image::RgbImage, b: &image::RgbImage, names: [&Path; 2]) -> Result<Tensor> {
-    let (w, h) = a.dimensions();
-    if b.dimensions() != (w, h) {
-        return Err(Error::Invalid(format!(
-            "the frames differ in size: {} is {w}x{h}, {} is {}x{}",
-            names[0].display(),
-            names[1].display(),
-            b.width(),
-            b.height()
-        )));
-    }
-    for (img, name) in [a, b].iter().zip(names) {
-        if (img.width() as usize) < MIN_SIDE || (img.height() as usize) < MIN_SIDE {
-            return Err(Error::file(
-                name,
-                format!(
-                    "the image is {}x{}; FlowNet2-CSS needs at least {MIN_SIDE}x{MIN_SIDE}",
-                    img.width(),
-                    img.height()
-                ),
-            ));
-        }
-    }
-    let (w, h) = (w as usize, h as usize);
-    let hw = w * h;
-    let mut data = vec![0f32; 6 * hw];
-    for (f, img) in [a, b].iter().enumerate() {
-        for (i, px) in img.pixels().enumerate() {
-            for c in 0..3 {
-                data[(c * 2 + f) * hw + i] = px[c] as f32;
-            }
-        }
-    }
-    Tensor::new(vec![1, 3, 2, h, w], data)
-}
-
 pub fn run(args: Args, global: &Global) -> Result<()> {
     let method = args.method.unwrap_or(if args.weights.is_some() {
         FlowMethod::Flownet2css
@@ -144,7 +105,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     // Everything about the images is checked before the weights are read.
     let a = read_rgb(&args.first)?;
     let b = read_rgb(&args.second)?;
-    let x = frame_pair(&a, &b, [&args.first, &args.second])?;
+    let x = crate::flow::frame_pair(&a, &b, [&args.first, &args.second])?;
     let (h, w) = (x.shape()[3], x.shape()[4]);
     let (h64, w64) = run_size(h, w);
     let start = Instant::now();

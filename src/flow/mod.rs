@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::str::FromStr;
 
 use crate::error::{Error, Result};
+use crate::models::flownet2css::MIN_SIDE;
 use crate::tensor::Tensor;
 
 pub use farneback::{farneback, gray_from_rgb, Farneback, FarnebackParams};
@@ -111,4 +112,46 @@ impl std::fmt::Display for FlowBackend {
             FlowBackend::FlowNet2Css { weights } => write!(f, "flownet2css:{}", weights.display()),
         }
     }
+}
+
+/// Two frames as the network's `[1, 3, 2, H, W]` input; they must have one
+/// size, at least 64 pixels each side.
+pub fn frame_pair(
+    a: &image::RgbImage,
+    b: &image::RgbImage,
+    names: [&std::path::Path; 2],
+) -> Result<Tensor> {
+    let (w, h) = a.dimensions();
+    if b.dimensions() != (w, h) {
+        return Err(Error::Invalid(format!(
+            "the frames differ in size: {} is {w}x{h}, {} is {}x{}",
+            names[0].display(),
+            names[1].display(),
+            b.width(),
+            b.height()
+        )));
+    }
+    for (img, name) in [a, b].iter().zip(names) {
+        if (img.width() as usize) < MIN_SIDE || (img.height() as usize) < MIN_SIDE {
+            return Err(Error::file(
+                name,
+                format!(
+                    "the image is {}x{}; FlowNet2-CSS needs at least {MIN_SIDE}x{MIN_SIDE}",
+                    img.width(),
+                    img.height()
+                ),
+            ));
+        }
+    }
+    let (w, h) = (w as usize, h as usize);
+    let hw = w * h;
+    let mut data = vec![0f32; 6 * hw];
+    for (f, img) in [a, b].iter().enumerate() {
+        for (i, px) in img.pixels().enumerate() {
+            for c in 0..3 {
+                data[(c * 2 + f) * hw + i] = px[c] as f32;
+            }
+        }
+    }
+    Tensor::new(vec![1, 3, 2, h, w], data)
 }

@@ -120,11 +120,8 @@ impl<'g> FlowEngine<'g> {
         match self {
             FlowEngine::Farneback(fb) => fb.compute_on_device(&gray_from_rgb(a), &gray_from_rgb(b)),
             FlowEngine::FlowNet2Css(net, gpu) => {
-                let x = crate::cli::flow::frame_pair(
-                    a,
-                    b,
-                    [Path::new("frame t-1"), Path::new("frame t")],
-                )?;
+                let x =
+                    crate::flow::frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
                 net.forward_on_device(gpu, &x)?.view(&[2, h, w])
             }
         }

@@ -215,11 +215,8 @@ impl FlowSource<'_> {
                 .compute(&gray_from_rgb(a), &gray_from_rgb(b))?
                 .to_planar(),
             FlowSource::FlowNet2Css(net) => {
-                let x = crate::cli::flow::frame_pair(
-                    a,
-                    b,
-                    [Path::new("frame t-1"), Path::new("frame t")],
-                )?;
+                let x =
+                    crate::flow::frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
                 net.forward_cpu(&x)?.reshape(&[2, h, w])?
             }
         };
