@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use super::bench::{attainable, FrameSize};
+use super::bench::{attainable, print_attainable, FrameSize};
 use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::ResNet18;
@@ -135,10 +135,7 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         return Ok(());
     }
     println!("adapter: {}", report.adapter);
-    println!(
-        "attainable: {:.2} GFLOP/s ({} at {}^3)",
-        att.gflops, att.kernel, att.m
-    );
+    print_attainable(&att);
     println!(
         "training step, bn {}, 2m = {}, {}: {:.3} GFLOP per sample, {:.1} MiB of weights, gradients and moments",
         report.bn,

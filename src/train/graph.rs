@@ -173,36 +173,9 @@ impl Graph {
     /// The model with the slot values `values` (same order as `new` gave).
     pub fn to_model(&self, template: &ResNet18, values: Vec<Tensor>) -> ResNet18 {
         let mut model = template.clone();
+        // Slots were laid out in named_tensors order, which this visits too.
         let mut it = values.into_iter();
-        let mut next = || it.next().expect("one value per slot");
-        fn conv(c: &mut Conv, next: &mut dyn FnMut() -> Tensor) {
-            c.weight = next();
-            if c.bias.is_some() {
-                c.bias = Some(next());
-            }
-        }
-        fn bn(b: &mut BatchNorm, next: &mut dyn FnMut() -> Tensor) {
-            b.gamma = next();
-            b.beta = next();
-            b.mean = next();
-            b.var = next();
-        }
-        conv(&mut model.conv1, &mut next);
-        bn(&mut model.bn1, &mut next);
-        for layer in &mut model.layers {
-            for b in layer {
-                conv(&mut b.conv1, &mut next);
-                bn(&mut b.bn1, &mut next);
-                conv(&mut b.conv2, &mut next);
-                bn(&mut b.bn2, &mut next);
-                if let Some((c, n)) = &mut b.downsample {
-                    conv(c, &mut next);
-                    bn(n, &mut next);
-                }
-            }
-        }
-        model.fc_weight = next();
-        model.fc_bias = next();
+        model.for_each_tensor_mut(|_, t| *t = it.next().expect("one value per slot"));
         model
     }
 }
