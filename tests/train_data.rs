@@ -16,7 +16,8 @@ use dtp::tensor::Tensor;
 use dtp::train::cache::{CropCache, CropKey};
 use dtp::train::data::{find_videos, read_samples};
 use dtp::train::init::{init_model, InitSpec};
-use dtp::train::run::{crop_window, epoch_order, Plateau};
+use dtp::train::checkpoint::Plateau;
+use dtp::train::run::{crop_window, epoch_order};
 use dtp::trajectory::BBox;
 
 fn temp_dir(name: &str) -> PathBuf {

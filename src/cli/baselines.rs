@@ -43,7 +43,7 @@ pub enum CaVelocityArg {
 /// One method's line of the metrics table (shared with `dtp eval`).
 #[derive(Serialize)]
 pub(crate) struct Row {
-    method: &'static str,
+    method: String,
     samples: u64,
     mse: f64,
     de5: f64,
@@ -58,7 +58,7 @@ pub(crate) struct Row {
 impl Row {
     pub(crate) fn new(method: &'static str, m: &Metrics, per_step: bool) -> Row {
         Row {
-            method,
+            method: method.to_string(),
             samples: m.samples,
             mse: m.mse,
             de5: m.de5(),
@@ -66,6 +66,21 @@ impl Row {
             de15: m.de15(),
             mse_per_step: per_step.then_some(m.mse_per_step),
             de_per_step: per_step.then_some(m.de_per_step),
+        }
+    }
+}
+
+impl From<&crate::train::score::Score> for Row {
+    fn from(s: &crate::train::score::Score) -> Row {
+        Row {
+            method: s.method.clone(),
+            samples: s.samples,
+            mse: s.mse,
+            de5: s.de5,
+            de10: s.de10,
+            de15: s.de15,
+            mse_per_step: None,
+            de_per_step: None,
         }
     }
 }

@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 
+use super::baselines::{print_table, Row};
 use super::infer::Backend as BackendArg;
 use super::train_step::StepArgs;
 use super::Global;
@@ -62,6 +63,15 @@ pub struct RunArgs {
     /// Validation samples (same format), scored every epoch beside CV.
     #[arg(long)]
     pub val_samples: Option<PathBuf>,
+    /// Hold out whole tracks of --samples, about this fraction of the
+    /// samples, for validation (the paper's 80/20 split of machine-annotated
+    /// data: `--val-fraction 0.2`); instead of --val-samples.
+    #[arg(long, conflicts_with = "val_samples")]
+    pub val_fraction: Option<f64>,
+    /// Test samples: best.safetensors is scored on them after the last
+    /// epoch, beside CV and CA (OUTDIR/test.json).
+    #[arg(long)]
+    pub test_samples: Option<PathBuf>,
     /// `farneback` (built in) or `flownet2css:W.safetensors`.
     #[arg(long, default_value = "farneback")]
     pub flow: FlowBackend,
@@ -132,6 +142,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         samples: a.samples.expect("required"),
         videos: a.videos.expect("required"),
         val_samples: a.val_samples,
+        val_fraction: a.val_fraction,
+        test_samples: a.test_samples,
         flow: a.flow,
         init: a.init.expect("required"),
         bn: a.bn.into(),
@@ -163,5 +175,14 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         summary.best_epoch,
         opts.output.join("best.safetensors").display()
     );
+    if let Some(test) = &summary.test {
+        println!(
+            "test samples {}: {}",
+            test.samples_file,
+            opts.output.join("test.json").display()
+        );
+        let rows: Vec<Row> = test.rows.iter().map(Row::from).collect();
+        print_table(&rows);
+    }
     Ok(())
 }

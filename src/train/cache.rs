@@ -165,6 +165,43 @@ impl CropCache {
     }
 }
 
+/// The stacks of `samples` as one `[N, 2m, size, size]` input: each crop
+/// from the cache at `stored` size, cut to `size` at each sample's window.
+pub fn assemble(
+    cache: &CropCache,
+    samples: &[&TrainSample],
+    windows: &[(usize, usize)],
+    m: usize,
+    stored: usize,
+    size: usize,
+) -> Result<Tensor> {
+    let mut data = Vec::with_capacity(samples.len() * 2 * m * size * size);
+    for (s, &(ox, oy)) in samples.iter().zip(windows) {
+        for (step, bbox) in s.crop_steps(m) {
+            let key = CropKey {
+                video: &s.video,
+                track: &s.track,
+                step,
+                size: stored,
+                bbox,
+            };
+            let crop = cache.get(&key)?.ok_or_else(|| {
+                Error::file(
+                    cache.path(&key),
+                    "the crop vanished from the cache during the run",
+                )
+            })?;
+            for c in 0..2 {
+                for y in oy..oy + size {
+                    let row = (c * stored + y) * stored + ox;
+                    data.extend_from_slice(&crop.data()[row..row + size]);
+                }
+            }
+        }
+    }
+    Tensor::new(vec![samples.len(), 2 * m, size, size], data)
+}
+
 /// A crop the cache lacks: which sample (file and line) needs it, for messages.
 struct Missing<'a> {
     key: CropKey<'a>,

@@ -5,6 +5,8 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
+use glam::Vec2;
+
 use crate::data::csv::csv_header;
 use crate::error::{Error, Result};
 use crate::ops::crop::crop_region;
@@ -29,6 +31,9 @@ pub struct TrainSample {
     pub boxes: [BBox; PAST],
     /// `E = L - Lcv`, ordered `[x_1..x_15, y_1..y_15]` like the model's output.
     pub target: [f32; CORRECTION_DIM],
+    /// Centroids `L[t-9..=t]` and `L[t+1..=t+15]`.
+    pub past: [Vec2; PAST],
+    pub future: [Vec2; FUTURE],
 }
 
 impl TrainSample {
@@ -129,6 +134,13 @@ pub fn read_samples(path: &Path, m: usize) -> Result<Vec<TrainSample>> {
         .flat_map(|a| (1..=FUTURE).map(move |k| format!("e_{a}_{k}")))
         .map(|n| col(&n))
         .collect();
+    let point_cols = |prefix: &str, range: std::ops::Range<usize>| -> Vec<[usize; 2]> {
+        range
+            .map(|i| ["x", "y"].map(|a| col(&format!("{prefix}_{a}_{i}"))))
+            .collect()
+    };
+    let past_cols = point_cols("past", 0..PAST);
+    let future_cols = point_cols("future", 1..FUTURE + 1);
     let box_cols: Vec<[usize; 4]> = (0..PAST)
         .map(|i| ["x1", "y1", "x2", "y2"].map(|c| col(&format!("box_{i}_{c}"))))
         .collect();
@@ -224,6 +236,10 @@ pub fn read_samples(path: &Path, m: usize) -> Result<Vec<TrainSample>> {
             step,
             boxes,
             target: std::array::from_fn(|k| numbers[target_cols[k]]),
+            past: std::array::from_fn(|i| Vec2::new(numbers[past_cols[i][0]], numbers[past_cols[i][1]])),
+            future: std::array::from_fn(|i| {
+                Vec2::new(numbers[future_cols[i][0]], numbers[future_cols[i][1]])
+            }),
         });
     }
     if out.is_empty() {
@@ -275,4 +291,63 @@ pub fn find_videos(
         out.insert(s.video.clone(), path);
     }
     Ok(out)
+}
+
+/// Splits machine-annotated samples into training and validation by track,
+/// never by sample: neighbouring samples of one track share 24 of their 25
+/// steps, so a split by sample would validate on the training data. Tracks
+/// (video and track id) are taken in an order shuffled by `seed` until the
+/// validation set holds at least `fraction` of the samples; at least one
+/// track stays on each side. Both sides keep the file's order.
+pub fn split_by_track(
+    samples: Vec<TrainSample>,
+    fraction: f64,
+    seed: u64,
+    path: &Path,
+) -> Result<(Vec<TrainSample>, Vec<TrainSample>)> {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    if !(fraction > 0.0 && fraction < 1.0) {
+        return Err(Error::Invalid(format!(
+            "--val-fraction {fraction}: expected a number between 0 and 1 (0.2 keeps 20% for validation)"
+        )));
+    }
+    let mut tracks: Vec<(&str, &str)> = Vec::new();
+    let mut count: HashMap<(&str, &str), usize> = HashMap::new();
+    for s in &samples {
+        let key = (s.video.as_str(), s.track.as_str());
+        let n = count.entry(key).or_insert(0);
+        if *n == 0 {
+            tracks.push(key);
+        }
+        *n += 1;
+    }
+    if tracks.len() < 2 {
+        return Err(Error::file(
+            path,
+            format!(
+                "--val-fraction: all {} samples come from one track; a split by track needs two",
+                samples.len()
+            ),
+        ));
+    }
+    tracks.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    let want = (fraction * samples.len() as f64).ceil() as usize;
+    let mut val_tracks = std::collections::HashSet::new();
+    let mut held = 0;
+    for key in &tracks[..tracks.len() - 1] {
+        if held >= want {
+            break;
+        }
+        val_tracks.insert(*key);
+        held += count[key];
+    }
+    let val_tracks: std::collections::HashSet<(String, String)> = val_tracks
+        .into_iter()
+        .map(|(v, t)| (v.to_string(), t.to_string()))
+        .collect();
+    let (val, train): (Vec<_>, Vec<_>) = samples
+        .into_iter()
+        .partition(|s| val_tracks.contains(&(s.video.clone(), s.track.clone())));
+    Ok((train, val))
 }

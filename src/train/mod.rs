@@ -2,6 +2,7 @@
 //! activations, backward, Adam) on the device or the CPU references.
 
 pub mod cache;
+pub mod checkpoint;
 mod cpu;
 pub mod data;
 mod gpu;
@@ -9,6 +10,7 @@ mod graph;
 pub mod init;
 pub mod plot;
 pub mod run;
+pub mod score;
 pub mod step;
 
 pub use step::{AdamState, BnMode, StepConfig, Trainer};

@@ -9,7 +9,6 @@
 //! and the position inside it to continue exactly where it stopped, and a
 //! resumed run ends bit-identical to an uninterrupted one.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -18,15 +17,19 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::cache::{fill_cache, CropCache, CropKey, FillReport};
-use super::data::{find_videos, read_samples, TrainSample};
+use super::checkpoint::{
+    read_checkpoint, save_tensors, weights_metadata, write_checkpoint, Plateau, RunState, Settings,
+};
+use super::cache::{assemble, fill_cache, CropCache, FillReport};
+use super::data::{find_videos, read_samples, split_by_track, TrainSample};
 use super::init::{init_model, InitSpec};
 use super::plot::write_loss_curve;
-use super::{AdamState, BnMode, StepConfig, Trainer};
+use super::score::{score, TestReport};
+use super::{BnMode, StepConfig, Trainer};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::models::weights::{write_atomic, Weights};
+use crate::models::weights::write_atomic;
 use crate::models::ResNet18;
 use crate::ops::adam::AdamConfig;
 use crate::ops::Backend;
@@ -48,6 +51,11 @@ pub struct TrainOptions {
     pub samples: PathBuf,
     pub videos: PathBuf,
     pub val_samples: Option<PathBuf>,
+    /// Hold out whole tracks of `samples` holding this fraction of them for
+    /// validation (instead of `val_samples`).
+    pub val_fraction: Option<f64>,
+    /// Scored with best.safetensors after the last epoch (OUTDIR/test.json).
+    pub test_samples: Option<PathBuf>,
     pub flow: FlowBackend,
     pub init: InitSpec,
     pub bn: BnMode,
@@ -103,111 +111,6 @@ pub struct EpochRecord {
     pub seconds: f64,
 }
 
-/// f64 fields of the run state go into the checkpoint as Rust's shortest
-/// round-trip text, so a resumed run gets the very same numbers back.
-mod exact_f64 {
-    use serde::{Deserialize, Deserializer, Serializer};
-
-    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(&v.to_string())
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-        let s = String::deserialize(d)?;
-        s.parse().map_err(serde::de::Error::custom)
-    }
-}
-
-/// The settings a resumed run must share with the run it continues.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-struct Settings {
-    seed: u64,
-    bn: String,
-    m: usize,
-    input_size: usize,
-    crop_size: usize,
-    augment: Augment,
-    batch: usize,
-    #[serde(with = "exact_f64")]
-    base_lr: f64,
-    lr_drop_epoch: Option<usize>,
-    patience: usize,
-    #[serde(with = "exact_f64")]
-    weight_decay: f64,
-    flow: String,
-    samples: usize,
-    val_samples: usize,
-}
-
-/// Where the run is, written into every checkpoint's metadata.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct RunState {
-    /// 0-based epoch the position refers to (all epochs before it are done).
-    epoch: usize,
-    /// Batches of `epoch` done.
-    position: usize,
-    /// Adam's step count (taken from the trainer when written).
-    adam_step: u64,
-    #[serde(with = "exact_f64")]
-    lr: f64,
-    /// Sum of the losses of `epoch`'s batches so far.
-    #[serde(with = "exact_f64")]
-    loss_sum: f64,
-    /// Seconds spent in `epoch` so far.
-    #[serde(with = "exact_f64")]
-    seconds: f64,
-    /// 1-based epoch of best.safetensors (0: none yet).
-    best_epoch: usize,
-    plateau: Plateau,
-    history: Vec<EpochRecord>,
-}
-
-/// The best score so far and the plateau rule: lr drops once, after
-/// `patience` epochs in a row without a better score.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Plateau {
-    #[serde(with = "exact_f64")]
-    pub best: f64,
-    /// Epochs since the best.
-    pub stale: usize,
-    pub dropped: bool,
-}
-
-impl Default for Plateau {
-    fn default() -> Self {
-        Plateau {
-            best: f64::INFINITY,
-            stale: 0,
-            dropped: false,
-        }
-    }
-}
-
-impl Plateau {
-    /// Records an epoch's score; true when it is the best so far.
-    pub fn observe(&mut self, score: f64) -> bool {
-        if score < self.best {
-            self.best = score;
-            self.stale = 0;
-            true
-        } else {
-            self.stale += 1;
-            false
-        }
-    }
-
-    /// Whether lr drops now (true once at most).
-    pub fn drop_now(&mut self, patience: usize) -> bool {
-        let drop = !self.dropped && self.stale >= patience;
-        self.dropped |= drop;
-        drop
-    }
-}
-
-const FORMAT: &str = "dtp-train-checkpoint-1";
-/// What the RNG state is: nothing to store beyond seed, epoch and position.
-const RNG: &str = "chacha8 seeded by (seed, epoch) for the order, (seed, epoch, sample) for crops";
-
 /// SplitMix64's finaliser: well-spread seeds from (seed, epoch, index).
 fn mix(seed: u64, epoch: u64, index: u64) -> u64 {
     let mut z = seed
@@ -235,142 +138,6 @@ pub fn crop_window(seed: u64, epoch: usize, index: usize, slack: usize) -> (usiz
     (rng.gen_range(0..=slack), rng.gen_range(0..=slack))
 }
 
-/// Safetensors with `metadata`, written atomically (fsync + rename).
-fn save_tensors(
-    path: &Path,
-    tensors: &[(String, &Tensor)],
-    metadata: HashMap<String, String>,
-) -> Result<()> {
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(name, t)| {
-            safetensors::tensor::TensorView::new(
-                safetensors::Dtype::F32,
-                t.shape().to_vec(),
-                bytemuck::cast_slice(t.data()),
-            )
-            .map(|v| (name.clone(), v))
-            .map_err(|e| Error::tensor(path, name, format!("{e:?}")))
-        })
-        .collect::<Result<_>>()?;
-    let bytes = safetensors::serialize(views, &Some(metadata))
-        .map_err(|e| Error::file(path, format!("{e:?}")))?;
-    write_atomic(path, &bytes)
-}
-
-/// The safetensors metadata of a file (empty when it has none).
-pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<HashMap<String, String>> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-        .map_err(|e| Error::file(path, format!("not a safetensors file: {e:?}")))?;
-    Ok(meta.metadata().clone().unwrap_or_default())
-}
-
-/// Metadata of a plain weights file: what `dtp forecast` needs to feed it.
-fn weights_metadata(settings: &Settings, epoch: usize) -> HashMap<String, String> {
-    HashMap::from([
-        ("input_size".to_string(), settings.input_size.to_string()),
-        ("m".to_string(), settings.m.to_string()),
-        ("epoch".to_string(), epoch.to_string()),
-        ("bn".to_string(), settings.bn.clone()),
-    ])
-}
-
-/// Structs as metadata: one key per field, its value as JSON text.
-fn to_metadata(value: &impl Serialize, out: &mut HashMap<String, String>) {
-    if let serde_json::Value::Object(map) = serde_json::to_value(value).expect("plain data") {
-        for (k, v) in map {
-            out.insert(k, v.to_string());
-        }
-    }
-}
-
-fn from_metadata<T: for<'de> Deserialize<'de>>(
-    path: &Path,
-    meta: &HashMap<String, String>,
-) -> Result<T> {
-    let mut map = serde_json::Map::new();
-    for (k, v) in meta {
-        if let Ok(v) = serde_json::from_str(v) {
-            map.insert(k.clone(), v);
-        }
-    }
-    serde_json::from_value(serde_json::Value::Object(map))
-        .map_err(|e| Error::file(path, format!("checkpoint metadata: {e}")))
-}
-
-fn write_checkpoint(
-    path: &Path,
-    trainer: &Trainer,
-    settings: &Settings,
-    state: &RunState,
-) -> Result<()> {
-    let model = trainer.model()?;
-    let adam = trainer.adam_state()?;
-    let mut tensors: Vec<(String, &Tensor)> = model.named_tensors();
-    let moments: Vec<(String, &Tensor)> = adam
-        .m
-        .iter()
-        .map(|(n, t)| (format!("adam.m.{n}"), t))
-        .chain(adam.v.iter().map(|(n, t)| (format!("adam.v.{n}"), t)))
-        .collect();
-    tensors.extend(moments);
-    let mut meta = HashMap::from([
-        ("format".to_string(), FORMAT.to_string()),
-        ("rng".to_string(), RNG.to_string()),
-    ]);
-    to_metadata(settings, &mut meta);
-    let state = RunState {
-        adam_step: adam.step,
-        ..state.clone()
-    };
-    to_metadata(&state, &mut meta);
-    save_tensors(path, &tensors, meta)
-}
-
-/// A checkpoint: the model, Adam's state, the settings and where it was.
-fn read_checkpoint(path: &Path) -> Result<(ResNet18, AdamState, Settings, RunState)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let meta = read_metadata(path, &bytes)?;
-    if meta.get("format").map(String::as_str) != Some(FORMAT) {
-        return Err(Error::file(
-            path,
-            format!("not a `dtp train` checkpoint (metadata format {FORMAT} missing)"),
-        ));
-    }
-    let settings: Settings = from_metadata(path, &meta)?;
-    let state: RunState = from_metadata(path, &meta)?;
-    let w = Weights::from_bytes(path, bytes)?;
-    let model = ResNet18::from_weights(&w)?;
-    let mut m = Vec::new();
-    let mut v = Vec::new();
-    let mut names: Vec<&str> = w.keys().collect();
-    names.sort_unstable();
-    for name in names {
-        if let Some(n) = name.strip_prefix("adam.m.") {
-            m.push((n.to_string(), w.tensor_any(name)?));
-        } else if let Some(n) = name.strip_prefix("adam.v.") {
-            v.push((n.to_string(), w.tensor_any(name)?));
-        }
-    }
-    w.finish()?;
-    // The trainer wants them in its own order; it checks names and shapes.
-    let order: HashMap<String, usize> = model
-        .named_tensors()
-        .into_iter()
-        .enumerate()
-        .map(|(i, (n, _))| (n, i))
-        .collect();
-    let rank = |n: &String| order.get(n).copied().unwrap_or(usize::MAX);
-    m.sort_by_key(|(n, _)| rank(n));
-    v.sort_by_key(|(n, _)| rank(n));
-    let adam = AdamState {
-        step: state.adam_step,
-        m,
-        v,
-    };
-    Ok((model, adam, settings, state))
-}
-
 /// What a run did.
 #[derive(Clone, Debug)]
 pub struct TrainSummary {
@@ -380,43 +147,8 @@ pub struct TrainSummary {
     pub best_epoch: usize,
     /// Batches this process trained.
     pub batches: usize,
-}
-
-/// The stacks of `samples` as one `[N, 2m, size, size]` input: each crop
-/// from the cache at `stored` size, cut to `size` at each sample's window.
-fn assemble(
-    cache: &CropCache,
-    samples: &[&TrainSample],
-    windows: &[(usize, usize)],
-    m: usize,
-    stored: usize,
-    size: usize,
-) -> Result<Tensor> {
-    let mut data = Vec::with_capacity(samples.len() * 2 * m * size * size);
-    for (s, &(ox, oy)) in samples.iter().zip(windows) {
-        for (step, bbox) in s.crop_steps(m) {
-            let key = CropKey {
-                video: &s.video,
-                track: &s.track,
-                step,
-                size: stored,
-                bbox,
-            };
-            let crop = cache.get(&key)?.ok_or_else(|| {
-                Error::file(
-                    cache.path(&key),
-                    "the crop vanished from the cache during the run",
-                )
-            })?;
-            for c in 0..2 {
-                for y in oy..oy + size {
-                    let row = (c * stored + y) * stored + ox;
-                    data.extend_from_slice(&crop.data()[row..row + size]);
-                }
-            }
-        }
-    }
-    Tensor::new(vec![samples.len(), 2 * m, size, size], data)
+    /// best.safetensors on `--test-samples`.
+    pub test: Option<TestReport>,
 }
 
 fn targets(samples: &[&TrainSample]) -> Result<Tensor> {
@@ -603,16 +335,34 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     check_options(o)?;
     // Everything that can be wrong with the input is found before any file
     // is written or any flow computed.
-    let samples = read_samples(&o.samples, o.m)?;
-    let val = o
+    let mut samples = read_samples(&o.samples, o.m)?;
+    let mut val = o
         .val_samples
         .as_ref()
         .map(|p| read_samples(p, o.m))
         .transpose()?
         .unwrap_or_default();
+    if let Some(f) = o.val_fraction {
+        if o.val_samples.is_some() {
+            return Err(Error::Invalid(
+                "train: --val-fraction takes validation tracks out of --samples; \
+                 give it or --val-samples, not both"
+                    .into(),
+            ));
+        }
+        (samples, val) = split_by_track(samples, f, o.seed, &o.samples)?;
+    }
+    let test = o
+        .test_samples
+        .as_ref()
+        .map(|p| read_samples(p, o.m))
+        .transpose()?
+        .unwrap_or_default();
     let mut videos = find_videos(&samples, &o.samples, &o.videos)?;
-    if let Some(p) = &o.val_samples {
-        videos.extend(find_videos(&val, p, &o.videos)?);
+    let val_path = o.val_samples.as_deref().unwrap_or(&o.samples);
+    videos.extend(find_videos(&val, val_path, &o.videos)?);
+    if let Some(p) = &o.test_samples {
+        videos.extend(find_videos(&test, p, &o.videos)?);
     }
     let settings = Settings {
         seed: o.seed,
@@ -629,6 +379,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         flow: o.flow.to_string(),
         samples: samples.len(),
         val_samples: val.len(),
+        val_fraction: o.val_fraction,
     };
     let checkpoint = o.output.join("checkpoint.safetensors");
     let config = StepConfig {
@@ -651,8 +402,14 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         Augment::None => o.input_size,
     };
     let mut sets: Vec<(&Path, &[TrainSample], usize)> = vec![(&o.samples, &samples, stored)];
-    if let Some(p) = &o.val_samples {
-        sets.push((p, &val, o.input_size));
+    if !val.is_empty() {
+        sets.push((val_path, &val, o.input_size));
+    }
+    if let Some(p) = &o.test_samples {
+        sets.push((p, &test, o.input_size));
+    }
+    if o.val_fraction.is_some() {
+        write_validation_tracks(&o.output.join("validation_tracks.csv"), &val)?;
     }
     let report = fill_cache(&cache, &sets, o.m, &videos, &o.flow, gpu)?;
     eprintln!(
@@ -716,6 +473,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
                     history: state.history,
                     best_epoch: state.best_epoch,
                     batches,
+                    test: None,
                 });
             }
         }
@@ -769,10 +527,35 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         write_log(&o.output, &state.history)?;
         write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
     }
+    let test_report = match &o.test_samples {
+        Some(p) => {
+            let best = o.output.join("best.safetensors");
+            let model = ResNet18::load(&best)?;
+            let metrics = score(&model, gpu, &cache, &test, o.input_size)?;
+            let report = TestReport::new(&best, p, &metrics);
+            report.write(&o.output.join("test.json"))?;
+            Some(report)
+        }
+        None => None,
+    };
     Ok(TrainSummary {
         cache: report,
         history: state.history,
         best_epoch: state.best_epoch,
         batches,
+        test: test_report,
     })
+}
+
+/// OUTDIR/validation_tracks.csv: the tracks `--val-fraction` held out.
+fn write_validation_tracks(path: &Path, val: &[TrainSample]) -> Result<()> {
+    let mut text = String::from("video,track_id,samples\n");
+    let mut counts: std::collections::BTreeMap<(&str, &str), usize> = Default::default();
+    for s in val {
+        *counts.entry((&s.video, &s.track)).or_default() += 1;
+    }
+    for ((video, track), n) in counts {
+        text.push_str(&format!("{video},{track},{n}\n"));
+    }
+    write_atomic(path, text.as_bytes())
 }

@@ -1,0 +1,162 @@
+//! A DTP weights file scored on samples beside CV and CA on the same
+//! samples: the network runs in inference form (batch norm folded), as
+//! `dtp forecast` runs it, on crops from the training cache at the input
+//! size. `dtp train --test-samples` writes the result as OUTDIR/test.json,
+//! which `dtp train summary` reads.
+
+use std::path::Path;
+
+use crate::flow::FlowBackend;
+use crate::models::weights::write_atomic;
+
+use serde::{Deserialize, Serialize};
+
+use super::cache::{assemble, fill_cache, CropCache};
+use super::data::{find_videos, read_samples};
+use super::data::TrainSample;
+use crate::engine::Gpu;
+use crate::error::{Error, Result};
+use crate::models::{GpuResNet18, ResNet18};
+use crate::trajectory::{
+    apply_correction, constant_acceleration, constant_velocity, CaParams, CaVelocity, CvParams, Metrics,
+    MetricsAccumulator, CORRECTION_DIM,
+};
+
+/// One method's errors in 1280x720 pixels.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    pub method: String,
+    pub samples: u64,
+    pub mse: f64,
+    pub de5: f64,
+    pub de10: f64,
+    pub de15: f64,
+}
+
+impl Score {
+    pub fn new(method: &str, m: &Metrics) -> Score {
+        Score {
+            method: method.to_string(),
+            samples: m.samples,
+            mse: m.mse,
+            de5: m.de5(),
+            de10: m.de10(),
+            de15: m.de15(),
+        }
+    }
+}
+
+/// What OUTDIR/test.json holds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TestReport {
+    /// The weights scored and the samples file.
+    pub weights: String,
+    pub samples_file: String,
+    /// DTP, CV and CA, in that order.
+    pub rows: Vec<Score>,
+}
+
+impl TestReport {
+    pub fn read(path: &Path) -> Result<TestReport> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        serde_json::from_str(&text)
+            .map_err(|e| Error::file(path, format!("not a `dtp train` test report: {e}")))
+    }
+
+    pub fn row(&self, method: &str) -> Option<&Score> {
+        self.rows.iter().find(|r| r.method == method)
+    }
+}
+
+/// Samples per forward: the input stays within 64 MiB, far below the
+/// 128 MiB storage binding every adapter offers.
+fn chunk(m: usize, size: usize) -> usize {
+    ((64 << 20) / (2 * m * size * size * 4)).max(1)
+}
+
+/// DTP, CV (K = 5) and CA metrics of `model` on `samples` (every crop of
+/// theirs in `cache` at `size`). `gpu` `None` runs the CPU reference.
+pub fn score(
+    model: &ResNet18,
+    gpu: Option<&Gpu>,
+    cache: &CropCache,
+    samples: &[TrainSample],
+    size: usize,
+) -> Result<[Metrics; 3]> {
+    let m = model.m;
+    let device = gpu.map(|g| GpuResNet18::new(g, model).map(|n| (g, n))).transpose()?;
+    let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
+    // CA as SPEC.md writes it and the paper reports it (the mean velocity).
+    let cv_params = CvParams::default();
+    let ca_params = CaParams {
+        velocity: CaVelocity::Mean,
+    };
+    for part in samples.chunks(chunk(m, size)) {
+        let refs: Vec<&TrainSample> = part.iter().collect();
+        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], m, size, size)?;
+        let out = match &device {
+            Some((g, net)) => net.forward(g, &input)?,
+            None => model.forward_cpu(&input)?,
+        };
+        for (i, s) in part.iter().enumerate() {
+            let c: [f32; CORRECTION_DIM] = out.data()[i * CORRECTION_DIM..(i + 1) * CORRECTION_DIM]
+                .try_into()
+                .expect("[N, 30]");
+            let cv = constant_velocity(&s.past, &cv_params);
+            acc[0].add(&apply_correction(&cv, &c), &s.future);
+            acc[1].add(&cv, &s.future);
+            acc[2].add(&constant_acceleration(&s.past, &ca_params), &s.future);
+        }
+    }
+    Ok(acc.map(|a| a.finish()))
+}
+
+/// Where `score_file` finds what it needs.
+pub struct ScoreOptions<'a> {
+    pub weights: &'a Path,
+    pub samples: &'a Path,
+    pub videos: &'a Path,
+    pub flow: &'a FlowBackend,
+    pub cache: &'a Path,
+    /// The crops' side: the weights' `input_size`.
+    pub size: usize,
+}
+
+/// Scores the weights file on a samples CSV, computing missing crops into
+/// the cache first.
+pub fn score_file(o: &ScoreOptions, gpu: Option<&Gpu>) -> Result<TestReport> {
+    let model = ResNet18::load(o.weights)?;
+    let samples = read_samples(o.samples, model.m)?;
+    let videos = find_videos(&samples, o.samples, o.videos)?;
+    let cache = CropCache::open(o.cache, &o.flow.to_string())?;
+    fill_cache(
+        &cache,
+        &[(o.samples, &samples, o.size)],
+        model.m,
+        &videos,
+        o.flow,
+        gpu,
+    )?;
+    let metrics = score(&model, gpu, &cache, &samples, o.size)?;
+    Ok(TestReport::new(o.weights, o.samples, &metrics))
+}
+
+impl TestReport {
+    pub fn new(weights: &Path, samples: &Path, metrics: &[Metrics; 3]) -> TestReport {
+        TestReport {
+            weights: weights.display().to_string(),
+            samples_file: samples.display().to_string(),
+            rows: ["DTP", "CV", "CA"]
+                .iter()
+                .zip(metrics)
+                .map(|(name, m)| Score::new(name, m))
+                .collect(),
+        }
+    }
+
+    /// Written atomically as pretty JSON.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).expect("plain data");
+        write_atomic(path, format!("{text}\n").as_bytes())
+    }
+}
