@@ -232,7 +232,7 @@ struct ResnetReport {
 fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let model = match &args.weights {
         Some(p) => ResNet18::load(p)?,
-        None => ResNet18::random(9, 42),
+        None => ResNet18::random(18, 42),
     };
     let g = GpuResNet18::new(gpu, &model)?;
     let flop = 2.0 * model.macs(224, 224) as f64;
@@ -244,7 +244,7 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let att = attainable(gpu, args.common.iters)?;
     let mut rows = Vec::new();
     for &batch in &args.batches {
-        let x = Tensor::random(&[batch, 2 * model.m, 224, 224], 7, 0.0, 1.0);
+        let x = Tensor::random(&[batch, model.in_channels, 224, 224], 7, 0.0, 1.0);
         let median_s = median_time(args.common.iters, || g.forward(gpu, &x).map(|_| ()))?;
         let gflops = flop * batch as f64 / median_s / 1e9;
         rows.push(ResnetRow {
@@ -279,7 +279,7 @@ fn resnet18(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     print_attainable(&att);
     println!(
         "resnet18 (2m = {}, 224x224): {:.3} GFLOP per stack",
-        2 * model.m,
+        model.in_channels,
         report.gflop_per_stack
     );
     println!(

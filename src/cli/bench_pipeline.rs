@@ -42,7 +42,7 @@ use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
 use crate::flow::{Farneback, FarnebackParams};
 use crate::models::flownet2css::{run_size, GpuFlowNet2Css};
-use crate::models::{GpuResNet18, ResNet18};
+use crate::models::{DtpInput, DtpModel, DtpTarget, GpuResNet18, ResNet18};
 use crate::ops::crop::{crop_region, CropJob, FlowRing, CROP};
 use crate::ops::cv_head::cv_head;
 use crate::ops::Backend;
@@ -289,9 +289,15 @@ fn end_to_end(
     n: usize,
     iters: usize,
 ) -> Result<(Vec<f64>, u64)> {
+    let dtp = DtpModel {
+        net: model.clone(),
+        input: DtpInput::Flow(M),
+        target: DtpTarget::Correction,
+        input_size: CROP,
+    };
     let mut fc = Forecaster::new(
         gpu,
-        Some(model),
+        Some(&dtp),
         ForecasterConfig {
             initial_rows: n,
             ..Default::default()
@@ -366,7 +372,7 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
             format!("{w}x{h}"),
         ),
     };
-    let model = ResNet18::random(M, 42);
+    let model = ResNet18::random(2 * M, 42);
     // Compile the ResNet-18 and head pipelines on one small stack.
     {
         let net = GpuResNet18::new(gpu, &model)?;

@@ -69,7 +69,7 @@ pub fn step_macs(model: &ResNet18, h: usize, w: usize) -> u64 {
     let forward = model.macs(h, w);
     let ws = model.conv1.weight.shape();
     let conv1 = Conv2dGeom::new(
-        [1, 2 * model.m, h, w],
+        [1, model.in_channels, h, w],
         [ws[0], ws[1], ws[2], ws[3]],
         (2, 2),
         (3, 3),
@@ -81,7 +81,7 @@ pub fn step_macs(model: &ResNet18, h: usize, w: usize) -> u64 {
 
 pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
     let bn = BnMode::from(args.bn);
-    let model = ResNet18::random(args.m, 42);
+    let model = ResNet18::random(2 * args.m, 42);
     let flop = 2.0 * step_macs(&model, args.size.h, args.size.w) as f64;
     let params: u64 = model
         .named_tensors()

@@ -17,7 +17,7 @@ use crate::cli::Global;
 use crate::data::splits::Split;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::pipeline::forecaster::load_dtp;
+use crate::models::DtpModel;
 use crate::pipeline::render::VIDEO_EXTENSIONS;
 use crate::pipeline::run::{jaad_boxes, run_with_tracks, RunOptions};
 use crate::pipeline::source::OnCorrupt;
@@ -88,7 +88,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         keep_occluded: false,
     };
     let loaded = protocol.load(args.split)?;
-    let model = args.dtp_weights.as_deref().map(load_dtp).transpose()?;
+    let model = args.dtp_weights.as_deref().map(DtpModel::load).transpose()?;
     if model.is_none() {
         eprintln!("no --dtp-weights: evaluating CV and CA only");
     }
@@ -111,7 +111,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         let summary = run_with_tracks(
             &gpu,
             &opts,
-            model.as_ref().map(|(m, size)| (m, *size)),
+            model.as_ref(),
             &boxes,
             Some((video.width, video.height)),
         )?;

@@ -10,6 +10,7 @@ use super::train_step::StepArgs;
 use super::Global;
 use crate::error::Result;
 use crate::flow::FlowBackend;
+use crate::models::{DtpInput, DtpTarget};
 use crate::train::init::InitSpec;
 use crate::train::run::{train, Augment, TrainOptions};
 use crate::train::BnMode;
@@ -118,9 +119,16 @@ pub struct RunArgs {
     /// Continue the run in OUTDIR from its checkpoint.safetensors.
     #[arg(long)]
     pub resume: bool,
-    /// Flows per stack (the input has 2m channels).
-    #[arg(long, default_value_t = 9)]
-    pub m: usize,
+    /// What the network sees: `flowM`, a stack of the M flows of steps
+    /// t-M+1..=t (flow9, flow5, flow1: the paper's), or `rgb`, the RGB crop
+    /// at t (ImageNet-normalised). Stored in the weights' metadata.
+    #[arg(long, default_value = "flow9")]
+    pub input: DtpInput,
+    /// What the 30 outputs are: `correction`, the CV correction C (the
+    /// paper's DTP), or `displacement`, ΔL = L[t+k] - L[t]. Stored in the
+    /// weights' metadata.
+    #[arg(long, value_enum, default_value = "correction")]
+    pub target: DtpTarget,
     /// Also write the checkpoint every this many batches inside an epoch.
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -160,7 +168,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         input_size: a.input_size,
         cache: a.cache,
         resume: a.resume,
-        m: a.m,
+        input: a.input,
+        target: a.target,
         checkpoint_every: a.checkpoint_every,
         stop_after_batches: a.stop_after_batches,
     };

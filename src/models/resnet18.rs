@@ -38,8 +38,8 @@ pub struct BasicBlock {
 
 #[derive(Clone, Debug)]
 pub struct ResNet18 {
-    /// Flows per stack; the input has 2m channels.
-    pub m: usize,
+    /// Input channels: 2m for a stack of m flows, 3 for an RGB crop.
+    pub in_channels: usize,
     pub conv1: Conv,
     pub bn1: BatchNorm,
     /// layer1..layer4, two blocks each.
@@ -86,19 +86,19 @@ impl ResNet18 {
     pub fn from_weights(w: &Weights) -> Result<Self> {
         let root = w.root();
         let c1 = root.shape("conv1.weight")?;
-        let m = match c1.as_slice() {
-            [64, c, 7, 7] if c % 2 == 0 && *c > 0 => c / 2,
+        let in_channels = match c1.as_slice() {
+            [64, c, 7, 7] if *c > 0 => *c,
             _ => {
                 return Err(Error::tensor(
                     w.path(),
                     "conv1.weight",
                     format!(
-                    "expected shape [64, 2m, 7, 7] (an even number of flow channels), found {c1:?}"
+                    "expected shape [64, C, 7, 7] (C = 2m flow channels, or 3 for RGB), found {c1:?}"
                 ),
                 ))
             }
         };
-        let conv1 = load_conv(&root.pp("conv1"), [64, 2 * m, 7, 7], 2, 3, true)?;
+        let conv1 = load_conv(&root.pp("conv1"), [64, in_channels, 7, 7], 2, 3, true)?;
         let bn1 = load_bn(&root.pp("bn1"), 64)?;
         let mut layers = Vec::new();
         let mut cin = 64;
@@ -130,7 +130,7 @@ impl ResNet18 {
             cin = c;
         }
         Ok(ResNet18 {
-            m,
+            in_channels,
             conv1,
             bn1,
             layers,
@@ -141,7 +141,7 @@ impl ResNet18 {
 
     /// Random weights and batch-norm statistics (variance-preserving
     /// uniform init), for tests and benchmarks.
-    pub fn random(m: usize, seed: u64) -> Self {
+    pub fn random(in_channels: usize, seed: u64) -> Self {
         let mut s = seed;
         let mut next = || {
             s = s.wrapping_add(1);
@@ -168,7 +168,7 @@ impl ResNet18 {
                 eps: BN_EPS,
             }
         };
-        let conv1 = conv([64, 2 * m, 7, 7], 2, 3, true);
+        let conv1 = conv([64, in_channels, 7, 7], 2, 3, true);
         let bn1 = bn(64);
         let mut layers = Vec::new();
         let mut cin = 64;
@@ -192,7 +192,7 @@ impl ResNet18 {
         }
         let b = (1.0f32 / 512.0).sqrt();
         ResNet18 {
-            m,
+            in_channels,
             conv1,
             bn1,
             layers,
@@ -283,12 +283,11 @@ impl ResNet18 {
     /// The input must be `[N, 2m, H, W]` and finite.
     pub fn check_input(&self, shape: &[usize], data: Option<&Tensor>) -> Result<()> {
         match shape {
-            [n, c, h, w] if *n > 0 && *c == 2 * self.m && *h > 0 && *w > 0 => {}
+            [n, c, h, w] if *n > 0 && *c == self.in_channels && *h > 0 && *w > 0 => {}
             _ => {
                 return Err(Error::Invalid(format!(
-                    "ResNet-18 input must be [N, {}, H, W] (a stack of {} flows), got {shape:?}",
-                    2 * self.m,
-                    self.m
+                    "ResNet-18 input must be [N, {}, H, W] (the model's input channels), got {shape:?}",
+                    self.in_channels
                 )))
             }
         }
@@ -337,7 +336,7 @@ impl ResNet18 {
     pub fn macs(&self, h: usize, w: usize) -> u64 {
         use crate::ops::shape::Conv2dGeom;
         let mut total = 0u64;
-        let mut shape = [1, 2 * self.m, h, w];
+        let mut shape = [1, self.in_channels, h, w];
         let mut add = |shape: [usize; 4], c: &Conv| -> [usize; 4] {
             let ws = c.weight.shape();
             let g = Conv2dGeom::new(
@@ -373,7 +372,7 @@ struct GpuBlock {
 
 /// The ResNet-18 on the device, batch norms folded into the convolutions.
 pub struct GpuResNet18 {
-    pub m: usize,
+    pub in_channels: usize,
     conv1: GpuConv2d,
     blocks: Vec<GpuBlock>,
     fc: GpuLinear,
@@ -414,7 +413,7 @@ impl GpuResNet18 {
             }
         }
         Ok(GpuResNet18 {
-            m: model.m,
+            in_channels: model.in_channels,
             conv1: folded(&model.conv1, &model.bn1)?,
             blocks,
             fc: GpuLinear::new(gpu, &model.fc_weight, Some(&model.fc_bias))?,
@@ -426,11 +425,11 @@ impl GpuResNet18 {
     /// result `[N, 30]` stays on the device.
     pub fn record(&self, pass: &mut Pass, x: &GpuTensor) -> Result<GpuTensor> {
         match x.shape.as_slice() {
-            [n, c, h, w] if *n > 0 && *c == 2 * self.m && *h > 0 && *w > 0 => {}
+            [n, c, h, w] if *n > 0 && *c == self.in_channels && *h > 0 && *w > 0 => {}
             s => {
                 return Err(Error::Invalid(format!(
                     "ResNet-18 input must be [N, {}, H, W], got {s:?}",
-                    2 * self.m
+                    self.in_channels
                 )))
             }
         }

@@ -75,6 +75,52 @@ pub fn crop_flow_ref(flow: &Tensor, region: [usize; 4], size: usize, clip: f32) 
     Ok(out)
 }
 
+/// The RGB crop of `region` from `frame`, resized like the flow crops
+/// (bilinear, half-pixel centres, no antialiasing), scaled to 0..1 and
+/// normalised per channel, `(v / 255 - mean[c]) / std[c]`: `[3, size, size]`.
+/// The RGB input variant's only crop per step, so it is made on the CPU,
+/// for training and inference alike.
+pub fn crop_rgb(
+    frame: &image::RgbImage,
+    region: [usize; 4],
+    size: usize,
+    mean: [f32; 3],
+    std: [f32; 3],
+) -> Result<Tensor> {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let [xa, ya, xb, yb] = region;
+    if xb <= xa || yb <= ya || xb > w || yb > h || size == 0 {
+        return Err(Error::op(
+            "crop_rgb",
+            format!("region {region:?} is empty or outside {w}x{h} (crop size {size})"),
+        ));
+    }
+    let (in_w, in_h) = (xb - xa, yb - ya);
+    let px = frame.as_raw();
+    let mut out = Tensor::zeros(&[3, size, size]);
+    for oy in 0..size {
+        let sy = source(oy, in_h, size);
+        let y0 = (sy.floor() as usize).min(in_h - 1);
+        let y1 = (y0 + 1).min(in_h - 1);
+        let ly = sy - y0 as f64;
+        for ox in 0..size {
+            let sx = source(ox, in_w, size);
+            let x0 = (sx.floor() as usize).min(in_w - 1);
+            let x1 = (x0 + 1).min(in_w - 1);
+            let lx = sx - x0 as f64;
+            for c in 0..3 {
+                let at = |y: usize, x: usize| px[((ya + y) * w + xa + x) * 3 + c] as f64;
+                let top = at(y0, x0) * (1.0 - lx) + at(y0, x1) * lx;
+                let bottom = at(y1, x0) * (1.0 - lx) + at(y1, x1) * lx;
+                let v = (top * (1.0 - ly) + bottom * ly) / 255.0;
+                out.data_mut()[(c * size + oy) * size + ox] =
+                    ((v - mean[c] as f64) / std[c] as f64) as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// CPU reference of a stack: crops oldest first, `[2m, size, size]`.
 pub fn stack_ref(crops: &[Tensor]) -> Result<Tensor> {
     let mut data = Vec::new();

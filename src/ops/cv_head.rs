@@ -11,7 +11,9 @@ use crate::error::{Error, Result};
 pub struct HeadParams {
     pub n: u32,
     pub cv_steps: u32,
-    pub _pad: [u32; 2],
+    /// 1: the outputs correct the CV forecast; 0: they are displacements from L[t].
+    pub add_cv: u32,
+    pub _pad: u32,
 }
 
 /// `past` `[n, 10, 2]` and `corrections` `[n, 30]` to forecasts `[n, 15, 2]`;
@@ -21,6 +23,26 @@ pub fn cv_head(
     past: &GpuTensor,
     corrections: &GpuTensor,
     cv_steps: usize,
+) -> Result<GpuTensor> {
+    head(pass, past, corrections, cv_steps, true)
+}
+
+/// `past` `[n, 10, 2]` and displacements `[n, 30]` to forecasts `[n, 15, 2]`:
+/// `Lhat[t+k] = L[t] + D_k` (the displacement target of `dtp train`).
+pub fn displacement_head(
+    pass: &mut Pass,
+    past: &GpuTensor,
+    displacements: &GpuTensor,
+) -> Result<GpuTensor> {
+    head(pass, past, displacements, 1, false)
+}
+
+fn head(
+    pass: &mut Pass,
+    past: &GpuTensor,
+    corrections: &GpuTensor,
+    cv_steps: usize,
+    add_cv: bool,
 ) -> Result<GpuTensor> {
     let n = match (past.shape.as_slice(), corrections.shape.as_slice()) {
         ([n, 10, 2], [n2, 30]) if n == n2 => *n,
@@ -41,7 +63,8 @@ pub fn cv_head(
     let params = HeadParams {
         n: n as u32,
         cv_steps: cv_steps as u32,
-        _pad: [0; 2],
+        add_cv: add_cv as u32,
+        _pad: 0,
     };
     dispatch_linear(
         pass,

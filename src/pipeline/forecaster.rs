@@ -3,22 +3,25 @@
 //! Each step brings the frame's flow `F[s]` (already on the device, computed
 //! once per frame, not per pedestrian) and the boxes visible at `s`. Every
 //! visible pedestrian's crop goes into its row of the flow ring; pedestrians
-//! with 10 consecutive centroids get CV and CA forecasts, and those with 9
+//! with 10 consecutive centroids get CV and CA forecasts, and those with m
 //! consecutive flow crops as well get DTP: one batched ResNet-18 pass and
-//! the CV-corrected head, recorded into the same submission as the crops,
-//! with only the final coordinates read back.
+//! the head, recorded into the same submission as the crops, with only the
+//! final coordinates read back. A model of the RGB input variant gets the
+//! step's frame instead (`step_frame`): its one crop per pedestrian is cut
+//! on the CPU and uploaded. The head follows the model's target: the CV
+//! correction or the displacement from L[t].
 
 use std::collections::{HashMap, VecDeque};
-use std::io::Read;
-use std::path::Path;
 
 use glam::Vec2;
+use image::RgbImage;
 
 use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
-use crate::models::{GpuResNet18, ResNet18};
-use crate::ops::crop::{crop_region, CropJob, FlowRing, CROP};
-use crate::ops::cv_head::cv_head;
+use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::models::{DtpInput, DtpModel, DtpTarget, GpuResNet18};
+use crate::ops::crop::{crop_region, crop_rgb, CropJob, FlowRing, CROP};
+use crate::ops::cv_head::{cv_head, displacement_head};
 use crate::trajectory::{
     constant_acceleration, constant_velocity, BBox, CaParams, CvParams, FUTURE, PAST,
 };
@@ -33,7 +36,7 @@ pub struct Forecast {
     pub past: [Vec2; PAST],
     pub cv: [Vec2; FUTURE],
     pub ca: [Vec2; FUTURE],
-    /// With a model and 9 consecutive flows.
+    /// With a model and its m consecutive flows (or, RGB, a crop now).
     pub dtp: Option<[Vec2; FUTURE]>,
 }
 
@@ -44,7 +47,7 @@ pub struct ForecasterConfig {
     /// Ring rows allocated at start; the ring grows when more pedestrians are visible.
     pub initial_rows: usize,
     /// Side the crops are resized to: the size the model was trained at
-    /// (`load_dtp`), 224 by default.
+    /// (`DtpModel::input_size`), 224 by default.
     pub input_size: usize,
 }
 
@@ -63,39 +66,24 @@ struct Pedestrian {
     row: usize,
     last_step: u64,
     centroids: VecDeque<Vec2>,
-    /// Consecutive steps (ending now) whose flow crop is in the ring.
+    /// Consecutive steps (ending now) with a crop (in the ring, for flow).
     flows: usize,
+    /// This step's crop region (RGB input).
+    region: Option<[usize; 4]>,
 }
 
-/// DTP weights and the crop side they were trained at: `input_size` in the
-/// file's safetensors metadata (what `dtp train` writes), else 224.
-pub fn load_dtp(path: &Path) -> Result<(ResNet18, usize)> {
-    let model = ResNet18::load(path)?;
-    let mut header = [0u8; 8];
-    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    file.read_exact(&mut header)
-        .map_err(|e| Error::io(path, e))?;
-    // The header is checked by `ResNet18::load` above; only its JSON is read here.
-    let len = u64::from_le_bytes(header) as usize;
-    let mut json = vec![0u8; len];
-    file.read_exact(&mut json).map_err(|e| Error::io(path, e))?;
-    let meta: serde_json::Value = serde_json::from_slice(&json)
-        .map_err(|e| Error::file(path, format!("safetensors header: {e}")))?;
-    let size = match meta["__metadata__"]["input_size"].as_str() {
-        None => CROP,
-        Some(s) => s.parse().ok().filter(|&n: &usize| n > 0).ok_or_else(|| {
-            Error::file(
-                path,
-                format!("metadata input_size `{s}` is not a positive number"),
-            )
-        })?,
-    };
-    Ok((model, size))
+/// What a step brings for the crops.
+#[derive(Clone, Copy)]
+enum Source<'a> {
+    Flow(Option<&'a GpuTensor>),
+    Frame(Option<&'a RgbImage>),
 }
 
 pub struct Forecaster<'g> {
     gpu: &'g Gpu,
     model: Option<GpuResNet18>,
+    input: DtpInput,
+    target: DtpTarget,
     m: usize,
     config: ForecasterConfig,
     ring: FlowRing,
@@ -105,13 +93,17 @@ pub struct Forecaster<'g> {
 
 impl<'g> Forecaster<'g> {
     /// Without a model only CV and CA are forecast.
-    pub fn new(gpu: &'g Gpu, model: Option<&ResNet18>, config: ForecasterConfig) -> Result<Self> {
-        let m = model.map_or(9, |m| m.m);
-        let model = model.map(|m| GpuResNet18::new(gpu, m)).transpose()?;
+    pub fn new(gpu: &'g Gpu, model: Option<&DtpModel>, config: ForecasterConfig) -> Result<Self> {
+        let input = model.map_or(DtpInput::Flow(9), |m| m.input);
+        let target = model.map_or(DtpTarget::Correction, |m| m.target);
+        let m = input.steps();
+        let net = model.map(|m| GpuResNet18::new(gpu, &m.net)).transpose()?;
         let rows = config.initial_rows.max(1);
         Ok(Forecaster {
             gpu,
-            model,
+            model: net,
+            input,
+            target,
             m,
             config,
             ring: FlowRing::new(gpu, rows, m, config.input_size)?,
@@ -124,9 +116,13 @@ impl<'g> Forecaster<'g> {
         self.model.is_some()
     }
 
-    /// Flows per stack.
+    /// Consecutive crops the model needs (m flows, or 1 RGB crop).
     pub fn m(&self) -> usize {
         self.m
+    }
+
+    pub fn input(&self) -> DtpInput {
+        self.input
     }
 
     /// Double the ring, keeping every row's crops.
@@ -156,14 +152,53 @@ impl<'g> Forecaster<'g> {
         flow: Option<&GpuTensor>,
         boxes: &[(i64, BBox)],
     ) -> Result<Vec<Forecast>> {
-        let (fh, fw) = match flow.map(|f| f.shape.as_slice()) {
-            None => (0, 0),
-            Some([2, h, w]) => (*h, *w),
-            Some(s) => {
+        if self.model.is_some() && self.input == DtpInput::Rgb {
+            return Err(Error::Invalid(format!(
+                "step {step}: the model takes RGB crops: give frames (step_frame), not flow"
+            )));
+        }
+        self.advance(step, Source::Flow(flow), boxes)
+    }
+
+    /// `step` for a model of the RGB input: the step's working frame
+    /// (1280x720; `None` when it was lost) instead of the flow.
+    pub fn step_frame(
+        &mut self,
+        step: u64,
+        frame: Option<&RgbImage>,
+        boxes: &[(i64, BBox)],
+    ) -> Result<Vec<Forecast>> {
+        if self.input != DtpInput::Rgb {
+            return Err(Error::Invalid(format!(
+                "step {step}: the model takes flow stacks: give the flow (step), not frames"
+            )));
+        }
+        self.advance(step, Source::Frame(frame), boxes)
+    }
+
+    fn advance(
+        &mut self,
+        step: u64,
+        source: Source,
+        boxes: &[(i64, BBox)],
+    ) -> Result<Vec<Forecast>> {
+        let flow = match source {
+            Source::Flow(f) => f,
+            Source::Frame(_) => None,
+        };
+        let (fh, fw) = match (source, flow.map(|f| f.shape.as_slice())) {
+            (Source::Frame(Some(img)), _) => (img.height() as usize, img.width() as usize),
+            (_, None) => (0, 0),
+            (_, Some([2, h, w])) => (*h, *w),
+            (_, Some(s)) => {
                 return Err(Error::Invalid(format!(
                     "step {step}: flow must be [2, H, W], got {s:?}"
                 )))
             }
+        };
+        let has_source = match source {
+            Source::Flow(f) => f.is_some(),
+            Source::Frame(f) => f.is_some(),
         };
         let mut seen = std::collections::HashSet::new();
         for (id, b) in boxes {
@@ -204,6 +239,7 @@ impl<'g> Forecaster<'g> {
                         last_step: step,
                         centroids: VecDeque::new(),
                         flows: 0,
+                        region: None,
                     },
                 );
             }
@@ -217,7 +253,10 @@ impl<'g> Forecaster<'g> {
             if p.centroids.len() > PAST {
                 p.centroids.pop_front();
             }
-            let region = flow.and_then(|_| crop_region([b.x1, b.y1, b.x2, b.y2], fw, fh));
+            let region = has_source
+                .then(|| crop_region([b.x1, b.y1, b.x2, b.y2], fw, fh))
+                .flatten();
+            p.region = region;
             match region {
                 Some(region) => {
                     jobs.push(CropJob {
@@ -251,6 +290,7 @@ impl<'g> Forecaster<'g> {
         if let Some(f) = flow {
             self.ring.record_crops(&mut pass, f, &jobs)?;
         }
+        let size = self.config.input_size;
         let mut dtp: Vec<Option<[Vec2; FUTURE]>> = vec![None; ready.len()];
         match (&self.model, with_stack.is_empty()) {
             (Some(model), false) => {
@@ -258,14 +298,31 @@ impl<'g> Forecaster<'g> {
                     .iter()
                     .map(|&i| (self.peds[&ready[i].0].row, slot))
                     .collect();
-                let batch = self.ring.record_stacks(&mut pass, &stacks, self.m)?;
-                let corrections = model.record(&mut pass, &batch)?;
+                let batch = match source {
+                    Source::Flow(_) => self.ring.record_stacks(&mut pass, &stacks, self.m)?,
+                    Source::Frame(frame) => {
+                        let frame = frame.expect("crops were taken, so there is a frame");
+                        let mut data = Vec::with_capacity(with_stack.len() * 3 * size * size);
+                        for &i in &with_stack {
+                            let region = self.peds[&ready[i].0].region.expect("has a crop");
+                            let crop = crop_rgb(frame, region, size, IMAGENET_MEAN, IMAGENET_STD)?;
+                            data.extend_from_slice(crop.data());
+                        }
+                        self.gpu.upload_slice(&[with_stack.len(), 3, size, size], &data)?
+                    }
+                };
+                let outputs = model.record(&mut pass, &batch)?;
                 let past: Vec<f32> = with_stack
                     .iter()
                     .flat_map(|&i| ready[i].2.iter().flat_map(|v| [v.x, v.y]))
                     .collect();
                 let past = self.gpu.upload_slice(&[with_stack.len(), PAST, 2], &past)?;
-                let out = cv_head(&mut pass, &past, &corrections, self.config.cv.steps())?;
+                let out = match self.target {
+                    DtpTarget::Correction => {
+                        cv_head(&mut pass, &past, &outputs, self.config.cv.steps())?
+                    }
+                    DtpTarget::Displacement => displacement_head(&mut pass, &past, &outputs)?,
+                };
                 let points = pass.finish(&[&out])?.remove(0);
                 for (j, &i) in with_stack.iter().enumerate() {
                     let d = &points.data()[j * 2 * FUTURE..(j + 1) * 2 * FUTURE];

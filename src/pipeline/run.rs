@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 
-use super::forecaster::load_dtp;
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use super::timebase::{WORK_H, WORK_W};
@@ -15,7 +14,7 @@ use crate::engine::{Gpu, GpuTensor};
 use crate::error::Result;
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
 use crate::models::flownet2css::GpuFlowNet2Css;
-use crate::models::ResNet18;
+use crate::models::{DtpInput, DtpModel};
 use crate::ops::crop::{crop_region, CROP};
 use crate::ops::Backend;
 use crate::tensor::Tensor;
@@ -177,19 +176,18 @@ fn warn(warnings: &mut Vec<String>, msg: String) {
 
 pub fn run(gpu: &Gpu, opts: &RunOptions) -> Result<RunSummary> {
     // The weights first: a wrong file fails before any decoding.
-    let model = opts.dtp_weights.as_deref().map(load_dtp).transpose()?;
+    let model = opts.dtp_weights.as_deref().map(DtpModel::load).transpose()?;
     let (tracks, track_size) = read_tracks(&opts.tracks)?;
-    let model = model.as_ref().map(|(m, size)| (m, *size));
-    run_with_tracks(gpu, opts, model, &tracks, track_size)
+    run_with_tracks(gpu, opts, model.as_ref(), &tracks, track_size)
 }
 
 /// `run` with the tracks (and the size their boxes are in, when not the
-/// video's) and the model (with its input size, see `load_dtp`) already
-/// loaded; `opts.tracks` only names them.
+/// video's) and the model (`DtpModel::load`) already loaded; `opts.tracks`
+/// only names them.
 pub fn run_with_tracks(
     gpu: &Gpu,
     opts: &RunOptions,
-    model: Option<(&ResNet18, usize)>,
+    model: Option<&DtpModel>,
     tracks: &FrameBoxes,
     track_size: Option<(u32, u32)>,
 ) -> Result<RunSummary> {
@@ -200,7 +198,7 @@ pub fn run_with_tracks(
         fps: opts.fps,
         on_corrupt: opts.on_corrupt,
         max_frames: opts.max_frames,
-        // Flow feeds only DTP: without a model no flow, so no working frames.
+        // Working frames feed only DTP (flow, or RGB crops).
         work_frames: model.is_some(),
         source_frames: opts.render.is_some(),
         capacity: 4,
@@ -208,15 +206,15 @@ pub fn run_with_tracks(
     let info = decoder.info().video.clone();
     let (bw, bh) = track_size.unwrap_or((info.width, info.height));
     let (sx, sy) = (WORK_W as f64 / bw as f64, WORK_H as f64 / bh as f64);
-    let flow_engine = model
-        .is_some()
+    let rgb = model.is_some_and(|m| m.input == DtpInput::Rgb);
+    let flow_engine = (model.is_some() && !rgb)
         .then(|| FlowEngine::new(gpu, &opts.flow))
         .transpose()?;
     let config = ForecasterConfig {
-        input_size: model.map_or(CROP, |(_, size)| size),
+        input_size: model.map_or(CROP, |m| m.input_size),
         ..ForecasterConfig::default()
     };
-    let mut fc = Forecaster::new(gpu, model.map(|(m, _)| m), config)?;
+    let mut fc = Forecaster::new(gpu, model, config)?;
     let mut render = opts
         .render
         .as_ref()
@@ -274,7 +272,13 @@ pub fn run_with_tracks(
                 outside.push((*id, f));
             }
         }
-        let out = fc.step(sf.step, flow.as_ref(), &boxes)?;
+        let out = if rgb {
+            // `prev` is now this step's frame: the new one, the repeated
+            // one, or none after a lost frame.
+            fc.step_frame(sf.step, prev.as_ref(), &boxes)?
+        } else {
+            fc.step(sf.step, flow.as_ref(), &boxes)?
+        };
         if let Some(r) = &mut render {
             r.send(sf.step, source, &out)?;
         }

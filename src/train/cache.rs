@@ -1,16 +1,19 @@
-//! The flow-crop cache: each pedestrian-step's crop (SPEC.md "Flow input",
-//! `[2, size, size]`, already clipped and scaled to 0..1) computed once and
-//! kept on disk, so an epoch reads crops instead of computing flow.
+//! The crop cache: each pedestrian-step's crop computed once and kept on
+//! disk, so an epoch reads crops instead of computing flow. A flow crop
+//! (SPEC.md "Flow input") is `[2, size, size]`, already clipped and scaled
+//! to 0..1; an RGB crop (the RGB input variant) `[3, size, size]`,
+//! ImageNet-normalised (`ops::crop::crop_rgb`).
 //!
-//! One file per crop, `DIR/<video>/<track>/<step>-<size>.crop` (names
-//! percent-encoded where they hold characters unsafe in a file name):
+//! One file per crop, `DIR/<video>/<track>/<step>-<size>.crop` for flow and
+//! `.rgb` for RGB (names percent-encoded where they hold characters unsafe
+//! in a file name):
 //!
 //! ```text
 //! b"DTPCROP1"          magic
 //! u32 size             crop side
 //! f32 x1, y1, x2, y2   the box the crop was taken from (1280x720 pixels)
-//! u32 n, n bytes       the flow method (`farneback`, `flownet2css:W`)
-//! 2*size*size f32      u plane then v plane, row-major
+//! u32 n, n bytes       the flow method (`farneback`, `flownet2css:W`) or `rgb`
+//! C*size*size f32      the planes (u then v; or R, G, B), row-major
 //! ```
 //!
 //! All little-endian; f32 keeps the crops exactly as computed. A file whose
@@ -31,7 +34,9 @@ use crate::error::{Error, Result};
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
 use crate::models::weights::write_atomic;
 use crate::models::FlowNet2Css;
-use crate::ops::crop::{crop_flow_ref, crop_region, CropJob, FlowRing, CLIP};
+use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::models::DtpInput;
+use crate::ops::crop::{crop_flow_ref, crop_region, crop_rgb, CropJob, FlowRing, CLIP};
 use crate::ops::Backend;
 use crate::pipeline::run::FlowEngine;
 use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
@@ -41,9 +46,10 @@ use crate::trajectory::BBox;
 
 const MAGIC: &[u8; 8] = b"DTPCROP1";
 
-/// Bytes of one cached crop of side `size` taken with flow method `flow`.
-pub fn crop_file_bytes(size: usize, flow: &str) -> usize {
-    MAGIC.len() + 4 + 16 + 4 + flow.len() + 2 * size * size * 4
+/// Bytes of one cached crop of `channels` planes of side `size` taken with
+/// `method` (the flow method, or `rgb`).
+pub fn crop_file_bytes(size: usize, method: &str, channels: usize) -> usize {
+    MAGIC.len() + 4 + 16 + 4 + method.len() + channels * size * size * 4
 }
 
 /// What identifies a crop.
@@ -75,35 +81,49 @@ fn component(name: &str) -> String {
 
 pub struct CropCache {
     dir: PathBuf,
-    flow: String,
+    /// The flow method, or `rgb`.
+    method: String,
+    /// 2 (u, v) or 3 (R, G, B).
+    channels: usize,
 }
 
 impl CropCache {
-    /// The cache in `dir` (created) for crops of flow method `flow`.
-    pub fn open(dir: &Path, flow: &str) -> Result<Self> {
+    /// The cache in `dir` (created) for the crops `input` needs: flow crops
+    /// of method `flow`, or RGB crops.
+    pub fn open(dir: &Path, input: DtpInput, flow: &FlowBackend) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let (method, channels) = match input {
+            DtpInput::Flow(_) => (flow.to_string(), 2),
+            DtpInput::Rgb => ("rgb".to_string(), 3),
+        };
         Ok(CropCache {
             dir: dir.to_path_buf(),
-            flow: flow.to_string(),
+            method,
+            channels,
         })
     }
 
     pub fn path(&self, key: &CropKey) -> PathBuf {
+        let ext = if self.channels == 3 { "rgb" } else { "crop" };
         self.dir
             .join(component(key.video))
             .join(component(key.track))
-            .join(format!("{}-{}.crop", key.step, key.size))
+            .join(format!("{}-{}.{ext}", key.step, key.size))
+    }
+
+    fn file_bytes(&self, size: usize) -> usize {
+        crop_file_bytes(size, &self.method, self.channels)
     }
 
     fn encode(&self, key: &CropKey, crop: &Tensor) -> Vec<u8> {
-        let mut bytes = Vec::with_capacity(crop_file_bytes(key.size, &self.flow));
+        let mut bytes = Vec::with_capacity(self.file_bytes(key.size));
         bytes.extend_from_slice(MAGIC);
         bytes.extend_from_slice(&(key.size as u32).to_le_bytes());
         for v in [key.bbox.x1, key.bbox.y1, key.bbox.x2, key.bbox.y2] {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
-        bytes.extend_from_slice(&(self.flow.len() as u32).to_le_bytes());
-        bytes.extend_from_slice(self.flow.as_bytes());
+        bytes.extend_from_slice(&(self.method.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(self.method.as_bytes());
         for v in crop.data() {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
@@ -120,14 +140,14 @@ impl CropCache {
             Err(e) => return Err(Error::io(&path, e)),
         };
         let expected = self.encode(key, &Tensor::zeros(&[0]));
-        if bytes.len() != crop_file_bytes(key.size, &self.flow) || !bytes.starts_with(&expected) {
+        if bytes.len() != self.file_bytes(key.size) || !bytes.starts_with(&expected) {
             return Ok(None);
         }
         let data = bytes[expected.len()..]
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        Tensor::new(vec![2, key.size, key.size], data).map(Some)
+        Tensor::new(vec![self.channels, key.size, key.size], data).map(Some)
     }
 
     /// Whether a crop for `key` is stored: its header is read, not its data.
@@ -141,14 +161,14 @@ impl CropCache {
         let expected = self.encode(key, &Tensor::zeros(&[0]));
         let mut header = vec![0u8; expected.len()];
         let len = file.metadata().map_err(|e| Error::io(&path, e))?.len();
-        Ok(len == crop_file_bytes(key.size, &self.flow) as u64
+        Ok(len == self.file_bytes(key.size) as u64
             && file.read_exact(&mut header).is_ok()
             && header == expected)
     }
 
-    /// Store `crop` (`[2, size, size]`) under `key`.
+    /// Store `crop` (`[C, size, size]`) under `key`.
     pub fn put(&self, key: &CropKey, crop: &Tensor) -> Result<()> {
-        if crop.shape() != [2, key.size, key.size] {
+        if crop.shape() != [self.channels, key.size, key.size] {
             return Err(Error::op(
                 "crop_cache",
                 format!(
@@ -165,19 +185,21 @@ impl CropCache {
     }
 }
 
-/// The stacks of `samples` as one `[N, 2m, size, size]` input: each crop
-/// from the cache at `stored` size, cut to `size` at each sample's window.
+/// The inputs of `samples` as one `[N, channels, size, size]` batch: each
+/// crop from the cache at `stored` size, cut to `size` at each sample's
+/// window; a flow stack's crops oldest first.
 pub fn assemble(
     cache: &CropCache,
     samples: &[&TrainSample],
     windows: &[(usize, usize)],
-    m: usize,
+    input: DtpInput,
     stored: usize,
     size: usize,
 ) -> Result<Tensor> {
-    let mut data = Vec::with_capacity(samples.len() * 2 * m * size * size);
+    let channels = input.channels();
+    let mut data = Vec::with_capacity(samples.len() * channels * size * size);
     for (s, &(ox, oy)) in samples.iter().zip(windows) {
-        for (step, bbox) in s.crop_steps(m) {
+        for (step, bbox) in s.crop_steps(input.steps()) {
             let key = CropKey {
                 video: &s.video,
                 track: &s.track,
@@ -191,7 +213,7 @@ pub fn assemble(
                     "the crop vanished from the cache during the run",
                 )
             })?;
-            for c in 0..2 {
+            for c in 0..cache.channels {
                 for y in oy..oy + size {
                     let row = (c * stored + y) * stored + ox;
                     data.extend_from_slice(&crop.data()[row..row + size]);
@@ -199,7 +221,7 @@ pub fn assemble(
             }
         }
     }
-    Tensor::new(vec![samples.len(), 2 * m, size, size], data)
+    Tensor::new(vec![samples.len(), channels, size, size], data)
 }
 
 /// A crop the cache lacks: which sample (file and line) needs it, for messages.
@@ -281,7 +303,7 @@ pub struct FillReport {
 pub fn fill_cache(
     cache: &CropCache,
     sets: &[(&Path, &[TrainSample], usize)],
-    m: usize,
+    input: DtpInput,
     videos: &BTreeMap<String, PathBuf>,
     flow: &FlowBackend,
     gpu: Option<&Gpu>,
@@ -292,7 +314,7 @@ pub fn fill_cache(
     let mut seen = std::collections::HashSet::new();
     for &(path, samples, size) in sets {
         for s in samples {
-            for (step, bbox) in s.crop_steps(m) {
+            for (step, bbox) in s.crop_steps(input.steps()) {
                 let key = CropKey {
                     video: &s.video,
                     track: &s.track,
@@ -323,15 +345,21 @@ pub fn fill_cache(
         return Ok(report);
     }
     let total_steps: usize = missing.values().map(|v| v.len()).sum();
-    let flow = match (gpu, flow) {
-        (Some(gpu), f) => FlowSource::Device(FlowEngine::new(gpu, f)?, gpu),
-        (None, FlowBackend::Farneback) => FlowSource::Farneback(Box::new(Farneback::new(
-            Backend::Cpu,
-            FarnebackParams::default(),
-        )?)),
-        (None, FlowBackend::FlowNet2Css { weights }) => {
-            FlowSource::FlowNet2Css(Box::new(FlowNet2Css::load(weights)?))
-        }
+    // RGB crops need no flow.
+    let flow = match (input, gpu, flow) {
+        (DtpInput::Rgb, ..) => None,
+        (_, Some(gpu), f) => Some(FlowSource::Device(FlowEngine::new(gpu, f)?, gpu)),
+        (_, None, FlowBackend::Farneback) => Some(FlowSource::Farneback(Box::new(
+            Farneback::new(Backend::Cpu, FarnebackParams::default())?,
+        ))),
+        (_, None, FlowBackend::FlowNet2Css { weights }) => Some(FlowSource::FlowNet2Css(
+            Box::new(FlowNet2Css::load(weights)?),
+        )),
+    };
+    let region_of = |n: &Missing| -> [usize; 4] {
+        let b = n.key.bbox;
+        crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize)
+            .expect("boxes were checked when the samples were read")
     };
     let start = std::time::Instant::now();
     let mut done_steps = 0;
@@ -344,27 +372,39 @@ pub fn fill_cache(
         while let Some(event) = decoder.next_event()? {
             let Event::Step(sf) = event else { continue };
             if let Some(needs) = steps.remove(&sf.step) {
-                let crops = match (&sf.picture, &prev) {
-                    (Picture::New { work: Some(b), .. }, Some(a)) => {
-                        let jobs: Vec<([usize; 4], usize)> = needs
-                            .iter()
-                            .map(|n| {
-                                let b = n.key.bbox;
-                                let region = crop_region(
-                                    [b.x1, b.y1, b.x2, b.y2],
-                                    WORK_W as usize,
-                                    WORK_H as usize,
-                                )
-                                .expect("boxes were checked when the samples were read");
-                                (region, n.key.size)
-                            })
-                            .collect();
+                let current = match &sf.picture {
+                    Picture::New { work: Some(b), .. } => Some(b),
+                    Picture::Repeat => prev.as_ref(),
+                    _ => None,
+                };
+                let crops = match (&flow, &sf.picture, &prev, current) {
+                    (None, _, _, Some(frame)) => needs
+                        .iter()
+                        .map(|n| {
+                            crop_rgb(frame, region_of(n), n.key.size, IMAGENET_MEAN, IMAGENET_STD)
+                        })
+                        .collect::<Result<Vec<_>>>()?,
+                    (None, ..) => {
+                        let n = &needs[0];
+                        return Err(Error::line(
+                            n.samples,
+                            n.line,
+                            format!(
+                                "{}: no frame at step {} (a corrupt frame), which the sample needs",
+                                path.display(),
+                                sf.step
+                            ),
+                        ));
+                    }
+                    (Some(flow), Picture::New { work: Some(b), .. }, Some(a), _) => {
+                        let jobs: Vec<([usize; 4], usize)> =
+                            needs.iter().map(|n| (region_of(n), n.key.size)).collect();
                         report.flows += 1;
                         flow.crops(a, b, &jobs)?
                     }
                     // The same frame again: zero flow, as in the pipeline,
                     // so every crop value is (0 + CLIP) / (2 CLIP).
-                    (Picture::Repeat, Some(_)) => needs
+                    (Some(_), Picture::Repeat, Some(_), _) => needs
                         .iter()
                         .map(|n| Tensor::from_fn(&[2, n.key.size, n.key.size], |_| 0.5))
                         .collect(),

@@ -13,7 +13,7 @@ use super::run::{Augment, EpochRecord};
 use super::{AdamState, Trainer};
 use crate::error::{Error, Result};
 use crate::models::weights::{write_atomic, Weights};
-use crate::models::ResNet18;
+use crate::models::{DtpInput, DtpTarget, ResNet18};
 use crate::tensor::Tensor;
 
 /// f64 fields of the run state go into the checkpoint as Rust's shortest
@@ -36,7 +36,8 @@ mod exact_f64 {
 pub(super) struct Settings {
     pub(super) seed: u64,
     pub(super) bn: String,
-    pub(super) m: usize,
+    pub(super) input: DtpInput,
+    pub(super) target: DtpTarget,
     pub(super) input_size: usize,
     pub(super) crop_size: usize,
     pub(super) augment: Augment,
@@ -157,7 +158,8 @@ pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<HashMap<String, String
 pub(super) fn weights_metadata(settings: &Settings, epoch: usize) -> HashMap<String, String> {
     HashMap::from([
         ("input_size".to_string(), settings.input_size.to_string()),
-        ("m".to_string(), settings.m.to_string()),
+        ("input".to_string(), settings.input.to_string()),
+        ("target".to_string(), settings.target.name().to_string()),
         ("epoch".to_string(), epoch.to_string()),
         ("bn".to_string(), settings.bn.clone()),
     ])

@@ -8,15 +8,16 @@ use std::path::{Path, PathBuf};
 use glam::Vec2;
 
 use crate::data::csv::csv_header;
+use crate::models::dtp::{DtpInput, DtpTarget, MAX_FLOWS};
 use crate::error::{Error, Result};
 use crate::ops::crop::crop_region;
 use crate::pipeline::render::VIDEO_EXTENSIONS;
 use crate::pipeline::timebase::{WORK_H, WORK_W};
 use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE, PAST};
 
-/// Most flows per stack: the CSV holds the boxes of t-9..=t, and the flow
-/// of the oldest box would need the frame before it.
-pub const MAX_FLOWS: usize = PAST - 1;
+// The CSV holds the boxes of t-9..=t, and the flow of the oldest box would
+// need the frame before it.
+const _: () = assert!(MAX_FLOWS == PAST - 1);
 
 /// One row of a samples CSV, as training uses it.
 #[derive(Clone, Debug, PartialEq)]
@@ -37,8 +38,27 @@ pub struct TrainSample {
 }
 
 impl TrainSample {
-    /// Step and box of each of the `m` flow crops of the stack, oldest first
-    /// (`t-m+1..=t`).
+    /// What the network learns to output: `E = L - Lcv` (the CSV's `e_*`
+    /// columns) or `ΔL = L[t+k] - L[t]`, both `[x_1..x_15, y_1..y_15]`.
+    pub fn target_of(&self, target: DtpTarget) -> [f32; CORRECTION_DIM] {
+        match target {
+            DtpTarget::Correction => self.target,
+            DtpTarget::Displacement => {
+                let last = self.past[PAST - 1];
+                std::array::from_fn(|i| {
+                    let d = self.future[i % FUTURE] - last;
+                    if i < FUTURE {
+                        d.x
+                    } else {
+                        d.y
+                    }
+                })
+            }
+        }
+    }
+
+    /// Step and box of each of the last `m` crops (a stack of m flows, or
+    /// the one RGB crop at t), oldest first (`t-m+1..=t`).
     pub fn crop_steps(&self, m: usize) -> impl Iterator<Item = (u64, BBox)> + '_ {
         (PAST - m..PAST).map(move |i| (self.step + i as u64 + 1 - PAST as u64, self.boxes[i]))
     }
@@ -93,10 +113,11 @@ fn split_fields(line: &str) -> std::result::Result<Vec<(String, usize)>, (usize,
 /// present (any order, extra columns ignored), every numeric cell a finite
 /// number (step an integer), and every box that gets a flow crop at least
 /// partly inside the 1280x720 image. Errors name the file, line and column.
-pub fn read_samples(path: &Path, m: usize) -> Result<Vec<TrainSample>> {
+pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
+    let m = input.steps();
     if !(1..=MAX_FLOWS).contains(&m) {
         return Err(Error::Invalid(format!(
-            "--m {m}: the samples hold boxes for 1..={MAX_FLOWS} flows per stack"
+            "--input {input}: the samples hold boxes for 1..={MAX_FLOWS} flows per stack"
         )));
     }
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;

@@ -48,7 +48,7 @@ pub struct Block {
 /// The network: layers over parameter slots.
 #[derive(Clone, Debug)]
 pub struct Graph {
-    pub m: usize,
+    pub in_channels: usize,
     pub conv1: ConvLayer,
     pub bn1: BnLayer,
     pub blocks: Vec<Block>,
@@ -144,7 +144,7 @@ impl Graph {
         let values = s.values.iter().map(|&t| t.clone()).collect();
         (
             Graph {
-                m: model.m,
+                in_channels: model.in_channels,
                 conv1,
                 bn1,
                 blocks,

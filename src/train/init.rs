@@ -2,7 +2,8 @@
 //!
 //! - `imagenet:R.safetensors`: TSN cross-modality init from torchvision's
 //!   ImageNet ResNet-18 state dict. conv1's 2m input channels each get the
-//!   mean over RGB of the ImageNet filters; conv1.bias and fc (Linear(512,
+//!   mean over RGB of the ImageNet filters (an RGB input keeps them as they
+//!   are); conv1.bias and fc (Linear(512,
 //!   30)) get PyTorch's default init; everything else is copied and the
 //!   ImageNet fc (`[1000, 512]`) is dropped.
 //! - `random`: torchvision's init: conv weights
@@ -22,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::models::weights::Weights;
-use crate::models::ResNet18;
+use crate::models::{DtpInput, ResNet18};
 use crate::tensor::Tensor;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -102,17 +103,18 @@ fn from_named(source: &Path, named: &[(String, Tensor)]) -> Result<ResNet18> {
     Ok(model)
 }
 
-/// The tensors of `--init random` for `m` flows, in state-dict order.
-fn random_tensors(m: usize, rng: &mut ChaCha8Rng) -> Vec<(String, Tensor)> {
+/// The tensors of `--init random` for `channels` input channels, in
+/// state-dict order.
+fn random_tensors(channels: usize, rng: &mut ChaCha8Rng) -> Vec<(String, Tensor)> {
     // Names and shapes from a template model; the values are replaced.
-    let template = ResNet18::random(m, 0);
+    let template = ResNet18::random(channels, 0);
     template
         .named_tensors()
         .into_iter()
         .map(|(name, t)| {
             let shape = t.shape().to_vec();
             let value = match (name.as_str(), shape.as_slice()) {
-                ("conv1.bias", _) => default_uniform(&shape, 2 * m * 49, rng),
+                ("conv1.bias", _) => default_uniform(&shape, channels * 49, rng),
                 ("fc.weight" | "fc.bias", _) => default_uniform(&shape, 512, rng),
                 // kaiming_normal_(mode="fan_out"): std = sqrt(2 / (cout * kh * kw)).
                 (_, [cout, _, kh, kw]) => {
@@ -128,31 +130,36 @@ fn random_tensors(m: usize, rng: &mut ChaCha8Rng) -> Vec<(String, Tensor)> {
         .collect()
 }
 
-/// The model `spec` gives for `m` flows per stack.
-pub fn init_model(spec: &InitSpec, m: usize, seed: u64) -> Result<ResNet18> {
+/// The model `spec` gives for `input`: `--init W` (pre-training, then
+/// fine-tuning) must be a model of the same input.
+pub fn init_model(spec: &InitSpec, input: DtpInput, seed: u64) -> Result<ResNet18> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let channels = input.channels();
     match spec {
-        InitSpec::Random => from_named(Path::new("--init random"), &random_tensors(m, &mut rng)),
+        InitSpec::Random => from_named(
+            Path::new("--init random"),
+            &random_tensors(channels, &mut rng),
+        ),
         InitSpec::Weights(path) => {
             let model = ResNet18::load(path)?;
-            if model.m != m {
+            if model.in_channels != channels {
                 return Err(Error::tensor(
                     path,
                     "conv1.weight",
                     format!(
-                        "a model for {} flows per stack ({} channels), the run uses --m {m}",
-                        model.m,
-                        2 * model.m
+                        "a model of {} input channels, the run's --input {input} has {channels}",
+                        model.in_channels
                     ),
                 ));
             }
             Ok(model)
         }
-        InitSpec::ImageNet(path) => imagenet(path, m, &mut rng),
+        InitSpec::ImageNet(path) => imagenet(path, channels, &mut rng),
     }
 }
 
-fn imagenet(path: &Path, m: usize, rng: &mut ChaCha8Rng) -> Result<ResNet18> {
+/// TSN's cross-modality init for flows; an RGB input keeps the filters.
+fn imagenet(path: &Path, channels: usize, rng: &mut ChaCha8Rng) -> Result<ResNet18> {
     let w = Weights::open(path)?;
     let rgb = w.shape("conv1.weight")?;
     if rgb != [64, 3, 7, 7] {
@@ -167,17 +174,20 @@ fn imagenet(path: &Path, m: usize, rng: &mut ChaCha8Rng) -> Result<ResNet18> {
     }
     let rgb = w.tensor_any("conv1.weight")?;
     // The mean over the three colour filters, the same for every flow channel.
-    let mut conv1 = Tensor::zeros(&[64, 2 * m, 7, 7]);
+    let mut conv1 = Tensor::zeros(&[64, channels, 7, 7]);
     for o in 0..64 {
         for k in 0..49 {
             let mean = (0..3)
                 .map(|c| rgb.data()[(o * 3 + c) * 49 + k] as f64)
                 .sum::<f64>()
                 / 3.0;
-            for c in 0..2 * m {
-                conv1.data_mut()[(o * 2 * m + c) * 49 + k] = mean as f32;
+            for c in 0..channels {
+                conv1.data_mut()[(o * channels + c) * 49 + k] = mean as f32;
             }
         }
+    }
+    if channels == 3 {
+        conv1 = rgb.clone();
     }
     // ImageNet's classifier does not fit the 30 outputs: read (so the
     // unused-key check passes) and dropped.
@@ -187,14 +197,14 @@ fn imagenet(path: &Path, m: usize, rng: &mut ChaCha8Rng) -> Result<ResNet18> {
         }
     }
     let mut named = Vec::new();
-    for (name, shape) in ResNet18::random(m, 0)
+    for (name, shape) in ResNet18::random(channels, 0)
         .named_tensors()
         .into_iter()
         .map(|(n, t)| (n, t.shape().to_vec()))
     {
         let value = match name.as_str() {
             "conv1.weight" => conv1.clone(),
-            "conv1.bias" => default_uniform(&shape, 2 * m * 49, rng),
+            "conv1.bias" => default_uniform(&shape, channels * 49, rng),
             "fc.weight" | "fc.bias" => default_uniform(&shape, 512, rng),
             _ => w.tensor(&name, &shape)?,
         };

@@ -30,7 +30,7 @@ use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::weights::write_atomic;
-use crate::models::ResNet18;
+use crate::models::{DtpInput, DtpModel, DtpTarget, ResNet18};
 use crate::ops::adam::AdamConfig;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
@@ -75,7 +75,9 @@ pub struct TrainOptions {
     /// Default OUTDIR/cache.
     pub cache: Option<PathBuf>,
     pub resume: bool,
-    pub m: usize,
+    /// What the network sees (`flow9`, `flow5`, `flow1`, `rgb`) and what it outputs.
+    pub input: DtpInput,
+    pub target: DtpTarget,
     /// Also write the checkpoint every this many batches inside an epoch.
     pub checkpoint_every: Option<usize>,
     /// Stop after this many batches of this process, as if killed (tests).
@@ -151,35 +153,35 @@ pub struct TrainSummary {
     pub test: Option<TestReport>,
 }
 
-fn targets(samples: &[&TrainSample]) -> Result<Tensor> {
-    let data = samples.iter().flat_map(|s| s.target).collect();
+fn targets(samples: &[&TrainSample], target: DtpTarget) -> Result<Tensor> {
+    let data = samples.iter().flat_map(|s| s.target_of(target)).collect();
     Tensor::new(vec![samples.len(), CORRECTION_DIM], data)
 }
 
-/// MSE and DE@5/10/15 of DTP and CV on the validation set. DTP's forecast
-/// error is `C - E`, CV's is `E` (the target is L - Lcv).
+/// MSE and DE@5/10/15 of DTP and CV on the validation set, in error
+/// space: DTP's forecast error is the output minus the target (`C - E`, or
+/// `ΔL^ - ΔL`), CV's is `E = L - Lcv`.
 fn validate(
     trainer: &mut Trainer,
     cache: &CropCache,
     samples: &[TrainSample],
-    m: usize,
-    size: usize,
+    o: &TrainOptions,
     batch: usize,
 ) -> Result<Validation> {
+    let size = o.input_size;
     let mut dtp = MetricsAccumulator::new();
     let mut cv = MetricsAccumulator::new();
     let zero = unflatten(&[0.0; CORRECTION_DIM]);
     for chunk in samples.chunks(batch) {
         let refs: Vec<&TrainSample> = chunk.iter().collect();
-        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], m, size, size)?;
+        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], o.input, size, size)?;
         let out = trainer.predict(&input)?;
         for (i, s) in chunk.iter().enumerate() {
             let c: [f32; CORRECTION_DIM] = out.data()[i * CORRECTION_DIM..(i + 1) * CORRECTION_DIM]
                 .try_into()
                 .expect("[N, 30]");
-            let truth = unflatten(&s.target);
-            dtp.add(&unflatten(&c), &truth);
-            cv.add(&zero, &truth);
+            dtp.add(&unflatten(&c), &unflatten(&s.target_of(o.target)));
+            cv.add(&zero, &unflatten(&s.target));
         }
     }
     let (d, c) = (dtp.finish(), cv.finish());
@@ -315,7 +317,7 @@ fn open_run<'g>(
             "a run is here already: --resume to continue it, or another -o",
         ));
     }
-    let model = init_model(&o.init, o.m, o.seed)?;
+    let model = init_model(&o.init, o.input, o.seed)?;
     let state = RunState {
         epoch: 0,
         position: 0,
@@ -335,11 +337,11 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     check_options(o)?;
     // Everything that can be wrong with the input is found before any file
     // is written or any flow computed.
-    let mut samples = read_samples(&o.samples, o.m)?;
+    let mut samples = read_samples(&o.samples, o.input)?;
     let mut val = o
         .val_samples
         .as_ref()
-        .map(|p| read_samples(p, o.m))
+        .map(|p| read_samples(p, o.input))
         .transpose()?
         .unwrap_or_default();
     if let Some(f) = o.val_fraction {
@@ -355,7 +357,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     let test = o
         .test_samples
         .as_ref()
-        .map(|p| read_samples(p, o.m))
+        .map(|p| read_samples(p, o.input))
         .transpose()?
         .unwrap_or_default();
     let mut videos = find_videos(&samples, &o.samples, &o.videos)?;
@@ -367,7 +369,8 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     let settings = Settings {
         seed: o.seed,
         bn: o.bn.name().into(),
-        m: o.m,
+        input: o.input,
+        target: o.target,
         input_size: o.input_size,
         crop_size: o.crop_size,
         augment: o.augment,
@@ -396,7 +399,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
 
     std::fs::create_dir_all(&o.output).map_err(|e| Error::io(&o.output, e))?;
     let cache_dir = o.cache.clone().unwrap_or_else(|| o.output.join("cache"));
-    let cache = CropCache::open(&cache_dir, &settings.flow)?;
+    let cache = CropCache::open(&cache_dir, o.input, &o.flow)?;
     let stored = match o.augment {
         Augment::RandomCrop => o.crop_size,
         Augment::None => o.input_size,
@@ -411,7 +414,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     if o.val_fraction.is_some() {
         write_validation_tracks(&o.output.join("validation_tracks.csv"), &val)?;
     }
-    let report = fill_cache(&cache, &sets, o.m, &videos, &o.flow, gpu)?;
+    let report = fill_cache(&cache, &sets, o.input, &videos, &o.flow, gpu)?;
     eprintln!(
         "cache {}: {} crops needed, {} computed from {} flows",
         cache_dir.display(),
@@ -444,8 +447,8 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
                 .iter()
                 .map(|&i| crop_window(o.seed, epoch, i, stored - o.input_size))
                 .collect();
-            let input = assemble(&cache, &refs, &windows, o.m, stored, o.input_size)?;
-            let loss = trainer.step(&input, &targets(&refs)?)?;
+            let input = assemble(&cache, &refs, &windows, o.input, stored, o.input_size)?;
+            let loss = trainer.step(&input, &targets(&refs, o.target)?)?;
             if !loss.is_finite() {
                 return Err(Error::Invalid(format!(
                     "train: epoch {}, batch {}: the loss is {loss}; try a lower --lr",
@@ -480,7 +483,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         eprintln!();
 
         let validation = (!val.is_empty())
-            .then(|| validate(&mut trainer, &cache, &val, o.m, o.input_size, o.batch))
+            .then(|| validate(&mut trainer, &cache, &val, o, o.batch))
             .transpose()?;
         let train_loss = state.loss_sum / batches_per_epoch as f64;
         // The best epoch by validation MSE, or by train loss without validation.
@@ -530,8 +533,13 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     let test_report = match &o.test_samples {
         Some(p) => {
             let best = o.output.join("best.safetensors");
-            let model = ResNet18::load(&best)?;
-            let metrics = score(&model, gpu, &cache, &test, o.input_size)?;
+            let model = DtpModel {
+                net: ResNet18::load(&best)?,
+                input: o.input,
+                target: o.target,
+                input_size: o.input_size,
+            };
+            let metrics = score(&model, gpu, &cache, &test)?;
             let report = TestReport::new(&best, p, &metrics);
             report.write(&o.output.join("test.json"))?;
             Some(report)

@@ -16,10 +16,12 @@ use super::data::{find_videos, read_samples};
 use super::data::TrainSample;
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
-use crate::models::{GpuResNet18, ResNet18};
+use glam::Vec2;
+
+use crate::models::{DtpModel, DtpTarget, GpuResNet18};
 use crate::trajectory::{
     apply_correction, constant_acceleration, constant_velocity, CaParams, CaVelocity, CvParams, Metrics,
-    MetricsAccumulator, CORRECTION_DIM,
+    MetricsAccumulator, CORRECTION_DIM, FUTURE, PAST,
 };
 
 /// One method's errors in 1280x720 pixels.
@@ -70,40 +72,53 @@ impl TestReport {
 
 /// Samples per forward: the input stays within 64 MiB, far below the
 /// 128 MiB storage binding every adapter offers.
-fn chunk(m: usize, size: usize) -> usize {
-    ((64 << 20) / (2 * m * size * size * 4)).max(1)
+fn chunk(channels: usize, size: usize) -> usize {
+    ((64 << 20) / (channels * size * size * 4)).max(1)
+}
+
+/// The forecast from the network's 30 outputs, as its target reads them.
+pub fn forecast(target: DtpTarget, past: &[Vec2; PAST], out: &[f32; CORRECTION_DIM]) -> [Vec2; FUTURE] {
+    match target {
+        DtpTarget::Correction => apply_correction(&constant_velocity(past, &CvParams::default()), out),
+        DtpTarget::Displacement => {
+            let last = past[PAST - 1];
+            std::array::from_fn(|k| last + Vec2::new(out[k], out[FUTURE + k]))
+        }
+    }
 }
 
 /// DTP, CV (K = 5) and CA metrics of `model` on `samples` (every crop of
-/// theirs in `cache` at `size`). `gpu` `None` runs the CPU reference.
+/// theirs in `cache` at the model's input size). `gpu` `None` runs the CPU
+/// reference.
 pub fn score(
-    model: &ResNet18,
+    model: &DtpModel,
     gpu: Option<&Gpu>,
     cache: &CropCache,
     samples: &[TrainSample],
-    size: usize,
 ) -> Result<[Metrics; 3]> {
-    let m = model.m;
-    let device = gpu.map(|g| GpuResNet18::new(g, model).map(|n| (g, n))).transpose()?;
+    let size = model.input_size;
+    let device = gpu
+        .map(|g| GpuResNet18::new(g, &model.net).map(|n| (g, n)))
+        .transpose()?;
     let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
     // CA as SPEC.md writes it and the paper reports it (the mean velocity).
     let cv_params = CvParams::default();
     let ca_params = CaParams {
         velocity: CaVelocity::Mean,
     };
-    for part in samples.chunks(chunk(m, size)) {
+    for part in samples.chunks(chunk(model.input.channels(), size)) {
         let refs: Vec<&TrainSample> = part.iter().collect();
-        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], m, size, size)?;
+        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], model.input, size, size)?;
         let out = match &device {
             Some((g, net)) => net.forward(g, &input)?,
-            None => model.forward_cpu(&input)?,
+            None => model.net.forward_cpu(&input)?,
         };
         for (i, s) in part.iter().enumerate() {
             let c: [f32; CORRECTION_DIM] = out.data()[i * CORRECTION_DIM..(i + 1) * CORRECTION_DIM]
                 .try_into()
                 .expect("[N, 30]");
             let cv = constant_velocity(&s.past, &cv_params);
-            acc[0].add(&apply_correction(&cv, &c), &s.future);
+            acc[0].add(&forecast(model.target, &s.past, &c), &s.future);
             acc[1].add(&cv, &s.future);
             acc[2].add(&constant_acceleration(&s.past, &ca_params), &s.future);
         }
@@ -118,26 +133,24 @@ pub struct ScoreOptions<'a> {
     pub videos: &'a Path,
     pub flow: &'a FlowBackend,
     pub cache: &'a Path,
-    /// The crops' side: the weights' `input_size`.
-    pub size: usize,
 }
 
 /// Scores the weights file on a samples CSV, computing missing crops into
 /// the cache first.
 pub fn score_file(o: &ScoreOptions, gpu: Option<&Gpu>) -> Result<TestReport> {
-    let model = ResNet18::load(o.weights)?;
-    let samples = read_samples(o.samples, model.m)?;
+    let model = DtpModel::load(o.weights)?;
+    let samples = read_samples(o.samples, model.input)?;
     let videos = find_videos(&samples, o.samples, o.videos)?;
-    let cache = CropCache::open(o.cache, &o.flow.to_string())?;
+    let cache = CropCache::open(o.cache, model.input, o.flow)?;
     fill_cache(
         &cache,
-        &[(o.samples, &samples, o.size)],
-        model.m,
+        &[(o.samples, &samples, model.input_size)],
+        model.input,
         &videos,
         o.flow,
         gpu,
     )?;
-    let metrics = score(&model, gpu, &cache, &samples, o.size)?;
+    let metrics = score(&model, gpu, &cache, &samples)?;
     Ok(TestReport::new(o.weights, o.samples, &metrics))
 }
 

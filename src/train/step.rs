@@ -179,13 +179,12 @@ impl<'g> Trainer<'g> {
     }
 
     fn check_batch(&self, input: &Tensor, target: Option<&Tensor>) -> Result<()> {
-        let m = self.graph.m;
+        let channels = self.graph.in_channels;
         let n = match input.shape() {
-            [n, c, h, w] if *n > 0 && *c == 2 * m && *h > 0 && *w > 0 => *n,
+            [n, c, h, w] if *n > 0 && *c == channels && *h > 0 && *w > 0 => *n,
             s => {
                 return Err(Error::Invalid(format!(
-                    "training input must be [N, {}, H, W] (stacks of {m} flows), got {s:?}",
-                    2 * m
+                    "training input must be [N, {channels}, H, W] (the model's input channels), got {s:?}"
                 )))
             }
         };

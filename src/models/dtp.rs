@@ -1,0 +1,234 @@
+//! The DTP model as a weights file describes it: the ResNet-18, what it
+//! sees (a stack of m flows, or one RGB crop: the paper's input variants),
+//! what it outputs (the CV correction C, or the raw displacement
+//! ΔL = L[t+k] - L[t]) and the crop side it was trained at. `dtp train`
+//! writes these as safetensors metadata; `dtp forecast` and `dtp eval`
+//! follow them.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::path::Path;
+use std::str::FromStr;
+
+use crate::error::{Error, Result};
+use crate::models::ResNet18;
+use crate::ops::crop::CROP;
+
+/// Most flows per stack: the samples hold 10 past boxes, and the oldest
+/// flow needs the frame before its box.
+pub const MAX_FLOWS: usize = 9;
+
+/// torchvision's ImageNet normalisation of an RGB crop in 0..1.
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// What the network sees of a pedestrian at step t.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(into = "String", try_from = "String")]
+pub enum DtpInput {
+    /// The flows of steps t-m+1..=t: 2m channels (SPEC.md "Flow input").
+    Flow(usize),
+    /// The RGB crop at t, 0..1 then ImageNet-normalised: 3 channels.
+    Rgb,
+}
+
+impl DtpInput {
+    pub fn channels(self) -> usize {
+        match self {
+            DtpInput::Flow(m) => 2 * m,
+            DtpInput::Rgb => 3,
+        }
+    }
+
+    /// Consecutive steps ending at t whose crops the input needs.
+    pub fn steps(self) -> usize {
+        match self {
+            DtpInput::Flow(m) => m,
+            DtpInput::Rgb => 1,
+        }
+    }
+
+    /// What a weights file without `input` metadata holds, from conv1's
+    /// input channels: 3 is RGB, an even count is a stack of flows.
+    pub fn from_channels(c: usize) -> Option<DtpInput> {
+        match c {
+            3 => Some(DtpInput::Rgb),
+            c if c % 2 == 0 && (1..=MAX_FLOWS).contains(&(c / 2)) => Some(DtpInput::Flow(c / 2)),
+            _ => None,
+        }
+    }
+}
+
+impl fmt::Display for DtpInput {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        match self {
+            DtpInput::Flow(m) => write!(f, "flow{m}"),
+            DtpInput::Rgb => f.write_str("rgb"),
+        }
+    }
+}
+
+impl FromStr for DtpInput {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("`{s}`: expected flow1 .. flow{MAX_FLOWS} (a stack of m flows) or rgb");
+        if s == "rgb" {
+            return Ok(DtpInput::Rgb);
+        }
+        let m: usize = s.strip_prefix("flow").ok_or_else(bad)?.parse().map_err(|_| bad())?;
+        if !(1..=MAX_FLOWS).contains(&m) {
+            return Err(bad());
+        }
+        Ok(DtpInput::Flow(m))
+    }
+}
+
+impl From<DtpInput> for String {
+    fn from(i: DtpInput) -> String {
+        i.to_string()
+    }
+}
+
+impl TryFrom<String> for DtpInput {
+    type Error = String;
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        s.parse()
+    }
+}
+
+/// What the 30 outputs mean, ordered `[x_1..x_15, y_1..y_15]`.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum DtpTarget {
+    /// The correction C: `Lhat[t+k] = Lcv[t+k] + C_k` (the paper's).
+    Correction,
+    /// The displacement ΔL: `Lhat[t+k] = L[t] + ΔL_k`.
+    Displacement,
+}
+
+impl DtpTarget {
+    pub fn name(self) -> &'static str {
+        match self {
+            DtpTarget::Correction => "correction",
+            DtpTarget::Displacement => "displacement",
+        }
+    }
+}
+
+impl FromStr for DtpTarget {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "correction" => Ok(DtpTarget::Correction),
+            "displacement" => Ok(DtpTarget::Displacement),
+            _ => Err(format!("`{s}`: expected correction or displacement")),
+        }
+    }
+}
+
+/// A DTP weights file: the network and how to feed and read it.
+#[derive(Clone, Debug)]
+pub struct DtpModel {
+    pub net: ResNet18,
+    pub input: DtpInput,
+    pub target: DtpTarget,
+    /// The crop side the network was trained at.
+    pub input_size: usize,
+}
+
+impl DtpModel {
+    /// The metadata keys `dtp train` writes: `input` (`flow9`, `rgb`, ...),
+    /// `target` (`correction`, `displacement`) and `input_size`. A file
+    /// without them (a checkpoint of the public code) is read as the paper's
+    /// model: flows (m from conv1), correction, 224.
+    pub fn load(path: &Path) -> Result<DtpModel> {
+        let net = ResNet18::load(path)?;
+        let meta = read_metadata(path)?;
+        let key = |k: &str| meta.get(k).map(String::as_str);
+        let bad = |k: &str, msg: String| Error::file(path, format!("metadata `{k}`: {msg}"));
+        let input = match key("input") {
+            Some(s) => s.parse().map_err(|e| bad("input", e))?,
+            None => DtpInput::from_channels(net.in_channels).ok_or_else(|| {
+                Error::tensor(
+                    path,
+                    "conv1.weight",
+                    format!(
+                        "{} input channels: neither 3 (RGB) nor 2m flows with m in 1..={MAX_FLOWS}",
+                        net.in_channels
+                    ),
+                )
+            })?,
+        };
+        if input.channels() != net.in_channels {
+            return Err(Error::tensor(
+                path,
+                "conv1.weight",
+                format!(
+                    "{} input channels, but the metadata says input `{input}` ({} channels)",
+                    net.in_channels,
+                    input.channels()
+                ),
+            ));
+        }
+        let target = match key("target") {
+            Some(s) => s.parse().map_err(|e| bad("target", e))?,
+            None => DtpTarget::Correction,
+        };
+        let input_size = match key("input_size") {
+            None => CROP,
+            Some(s) => s
+                .parse()
+                .ok()
+                .filter(|&n: &usize| n > 0)
+                .ok_or_else(|| bad("input_size", format!("`{s}` is not a positive number")))?,
+        };
+        Ok(DtpModel {
+            net,
+            input,
+            target,
+            input_size,
+        })
+    }
+
+    /// The metadata that describes this model (see `load`).
+    pub fn metadata(&self) -> HashMap<String, String> {
+        HashMap::from([
+            ("input".to_string(), self.input.to_string()),
+            ("target".to_string(), self.target.name().to_string()),
+            ("input_size".to_string(), self.input_size.to_string()),
+        ])
+    }
+}
+
+/// The `__metadata__` map of a safetensors file (empty when it has none);
+/// only the header is read.
+pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(|e| Error::io(path, e))?;
+    let len = u64::from_le_bytes(len);
+    let size = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    if len > size.saturating_sub(8) {
+        return Err(Error::file(
+            path,
+            format!("safetensors header of {len} bytes in a file of {size}"),
+        ));
+    }
+    let mut json = vec![0u8; len as usize];
+    file.read_exact(&mut json).map_err(|e| Error::io(path, e))?;
+    let meta: serde_json::Value = serde_json::from_slice(&json)
+        .map_err(|e| Error::file(path, format!("safetensors header: {e}")))?;
+    let mut out = HashMap::new();
+    if let Some(map) = meta.get("__metadata__").and_then(|m| m.as_object()) {
+        for (k, v) in map {
+            if let Some(s) = v.as_str() {
+                out.insert(k.clone(), s.to_string());
+            }
+        }
+    }
+    Ok(out)
+}
