@@ -1,14 +1,22 @@
-//! `dtp train`: train the DTP ResNet-18 on samples CSVs and their videos
-//! (docs/training.md), and `dtp train step`, K steps on one batch for the
+//! `dtp train`: train the DTP ResNet-18 on samples CSVs and their videos, or
+//! on a JAAD fold (docs/training.md); `dtp train score`, a weights file on
+//! samples beside CV and CA; `dtp train summary`, the folds' test mean with
+//! its 95% interval; and `dtp train step`, K steps on one batch for the
 //! parity checks against PyTorch.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use super::baselines::{print_table, Row};
+use super::protocol::ProtocolArgs;
 use super::infer::Backend as BackendArg;
 use super::train_step::StepArgs;
 use super::Global;
-use crate::error::Result;
+use crate::data::csv::write_samples_csv;
+use crate::data::splits::Split;
+use crate::error::{Error, Result};
+use crate::models::weights::write_atomic;
+use crate::train::score::{score_file, ScoreOptions, TestReport};
+use crate::train::summary::{summarize, t_975, Interval};
 use crate::flow::FlowBackend;
 use crate::models::{DtpInput, DtpTarget};
 use crate::train::init::InitSpec;
@@ -29,6 +37,44 @@ pub enum Sub {
     /// K full-batch training steps on one batch (input, target) from a
     /// safetensors file; writes the weights, Adam's moments and the losses.
     Step(StepArgs),
+    /// Score DTP weights on a samples CSV beside CV and CA on the same samples.
+    Score(ScoreArgs),
+    /// The test mean and 95% confidence interval over runs (the paper's
+    /// 5 folds): reads each run directory's test.json.
+    Summary(SummaryArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ScoreArgs {
+    #[arg(long)]
+    pub weights: PathBuf,
+    #[arg(long)]
+    pub samples: PathBuf,
+    /// Directory of the videos, named as the samples' `video` column.
+    #[arg(long)]
+    pub videos: PathBuf,
+    /// `farneback` (built in) or `flownet2css:W.safetensors`: the flow the
+    /// model was trained with.
+    #[arg(long, default_value = "farneback")]
+    pub flow: FlowBackend,
+    /// Crop cache directory (share it with the training run's).
+    #[arg(long)]
+    pub cache: PathBuf,
+    /// Write the report (test.json's format) here too.
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub backend: BackendArg,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SummaryArgs {
+    /// Run directories (each with test.json) or test.json files.
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Which batch norms train.
@@ -55,8 +101,20 @@ impl From<BnArg> for BnMode {
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
     /// Training samples: the CSV of `dtp annotate --samples` or `dtp dataset`.
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present = "jaad_annotations")]
     pub samples: Option<PathBuf>,
+    /// JAAD 2.0 annotations (directory): with --fold K the run trains on the
+    /// fold's training videos, validates on its validation videos and is
+    /// scored on the test videos 250-346 (SPEC.md), the samples written as
+    /// OUTDIR/{train,val,test}.csv.
+    #[arg(long, requires = "fold", conflicts_with_all = ["samples", "val_samples", "val_fraction", "test_samples"])]
+    pub jaad_annotations: Option<PathBuf>,
+    /// The JAAD fold, 1..=5 (with --jaad-annotations).
+    #[arg(long, requires = "jaad_annotations")]
+    pub fold: Option<u8>,
+    /// JAAD track labels (with --jaad-annotations), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "pedestrian")]
+    pub labels: Vec<String>,
     /// Directory of the videos, named as the samples' `video` column
     /// (`NAME.mp4`, `.mkv`, `.avi` or `.mov`).
     #[arg(long, required = true)]
@@ -140,22 +198,144 @@ pub struct RunArgs {
     pub stop_after_batches: Option<usize>,
 }
 
+/// The samples of a JAAD fold as OUTDIR/{train,val,test}.csv (what `dtp
+/// dataset` writes), for `dtp train --jaad-annotations DIR --fold K`.
+fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[PathBuf; 3]> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let protocol = ProtocolArgs {
+        jaad: jaad.to_path_buf(),
+        fold: Some(fold),
+        labels: labels.to_vec(),
+        cv_steps: crate::trajectory::CvParams::DEFAULT_STEPS,
+        fps: 30.0,
+        min_height: 50.0,
+        keep_occluded: false,
+    };
+    let mut paths = Vec::new();
+    for (split, name) in [(Split::Train, "train"), (Split::Val, "val"), (Split::Test, "test")] {
+        let loaded = if split == Split::Test {
+            ProtocolArgs {
+                fold: None,
+                ..protocol.clone()
+            }
+            .load(split)?
+        } else {
+            protocol.load(split)?
+        };
+        let path = out.join(format!("{name}.csv"));
+        if loaded.samples.is_empty() {
+            return Err(Error::file(
+                jaad,
+                format!(
+                    "fold {fold}: the {name} videos ({}) have no samples",
+                    loaded.subset.describe()
+                ),
+            ));
+        }
+        let mut bytes = Vec::new();
+        write_samples_csv(&mut bytes, &loaded.samples, loaded.videos.as_slice(), &loaded.cv)
+            .map_err(|e| Error::io(&path, e))?;
+        write_atomic(&path, &bytes)?;
+        eprintln!(
+            "{}: {} samples from {} videos",
+            path.display(),
+            loaded.samples.len(),
+            loaded.videos.len()
+        );
+        paths.push(path);
+    }
+    Ok(paths.try_into().expect("three splits"))
+}
+
+fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
+    let gpu = match a.backend {
+        BackendArg::Gpu => Some(global.gpu()?),
+        BackendArg::Cpu => None,
+    };
+    let report = score_file(
+        &ScoreOptions {
+            weights: &a.weights,
+            samples: &a.samples,
+            videos: &a.videos,
+            flow: &a.flow,
+            cache: &a.cache,
+        },
+        gpu.as_ref(),
+    )?;
+    if let Some(out) = &a.output {
+        report.write(out)?;
+    }
+    println!("{} on {}", report.weights, report.samples_file);
+    print_table(&report.rows.iter().map(Row::from).collect::<Vec<_>>());
+    Ok(())
+}
+
+fn summary(a: &SummaryArgs) -> Result<()> {
+    let mut reports = Vec::new();
+    let mut names = Vec::new();
+    for r in &a.runs {
+        let path = if r.is_dir() { r.join("test.json") } else { r.clone() };
+        reports.push(TestReport::read(&path)?);
+        names.push(path.display().to_string());
+    }
+    let rows = summarize(&reports, &names)?;
+    if a.json {
+        let text = serde_json::to_string_pretty(&rows).expect("plain data");
+        println!("{text}");
+        return Ok(());
+    }
+    let n = reports.len();
+    println!(
+        "{n} runs: test mean ± 95% confidence interval (Student's t, {} dof: t = {:.3})",
+        n - 1,
+        t_975(n - 1)
+    );
+    println!(
+        "{:<8}{:>18}{:>16}{:>16}{:>16}",
+        "method", "MSE", "DE@5", "DE@10", "DE@15"
+    );
+    for r in &rows {
+        let f = |i: &Interval, p: usize| format!("{:.p$} ± {:.p$}", i.mean, i.ci95);
+        println!(
+            "{:<8}{:>18}{:>16}{:>16}{:>16}",
+            r.method,
+            f(&r.mse, 1),
+            f(&r.de5, 2),
+            f(&r.de10, 2),
+            f(&r.de15, 2)
+        );
+    }
+    Ok(())
+}
+
 pub fn run(args: Args, global: &Global) -> Result<()> {
-    if let Some(Sub::Step(step)) = &args.command {
-        return super::train_step::run(step, global);
+    match &args.command {
+        Some(Sub::Step(step)) => return super::train_step::run(step, global),
+        Some(Sub::Score(a)) => return score(a, global),
+        Some(Sub::Summary(a)) => return summary(a),
+        None => {}
     }
     let a = args.run;
+    let output = a.output.expect("required");
+    let (samples, val_samples, test_samples) = match (&a.jaad_annotations, a.fold) {
+        (Some(jaad), Some(k)) => {
+            let [train, val, test] = write_fold(jaad, k, &a.labels, &output)?;
+            (train, Some(val), Some(test))
+        }
+        // clap: --samples is required without --jaad-annotations.
+        _ => (a.samples.expect("required"), a.val_samples, a.test_samples),
+    };
     // clap's `required` makes these present when there is no subcommand.
     let opts = TrainOptions {
-        samples: a.samples.expect("required"),
+        samples,
         videos: a.videos.expect("required"),
-        val_samples: a.val_samples,
+        val_samples,
         val_fraction: a.val_fraction,
-        test_samples: a.test_samples,
+        test_samples,
         flow: a.flow,
         init: a.init.expect("required"),
         bn: a.bn.into(),
-        output: a.output.expect("required"),
+        output,
         epochs: a.epochs,
         batch: a.batch,
         lr: a.lr,

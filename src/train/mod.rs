@@ -11,6 +11,7 @@ pub mod init;
 pub mod plot;
 pub mod run;
 pub mod score;
+pub mod summary;
 pub mod step;
 
 pub use step::{AdamState, BnMode, StepConfig, Trainer};
