@@ -7,13 +7,13 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dtp::cli::bench_pipeline::synthetic_boxes;
 use dtp::engine::{Gpu, GpuOptions};
-use dtp::models::ResNet18;
+use dtp::models::{DtpModel, ResNet18};
 use dtp::pipeline::{Forecaster, ForecasterConfig};
 use dtp::Tensor;
 
 fn bench(c: &mut Criterion) {
     let gpu = Gpu::new(&GpuOptions::default()).expect("an adapter");
-    let model = ResNet18::random(9, 1);
+    let model = ResNet18::random(18, 1);
     let flow = gpu
         .upload(&Tensor::random(&[2, 720, 1280], 2, -60.0, 60.0))
         .unwrap();
@@ -24,7 +24,8 @@ fn bench(c: &mut Criterion) {
             initial_rows: n,
             ..Default::default()
         };
-        let mut fc = Forecaster::new(&gpu, Some(&model), config).unwrap();
+        let dtp = DtpModel::paper(model.clone()).unwrap();
+        let mut fc = Forecaster::new(&gpu, Some(&dtp), config).unwrap();
         // Ten steps give every pedestrian 10 centroids and 9 flows.
         for step in 0..10 {
             fc.step(step, (step > 0).then_some(&flow), &synthetic_boxes(n, step))

@@ -9,7 +9,7 @@ use dtp::Tensor;
 
 fn bench(c: &mut Criterion) {
     let gpu = Gpu::new(&GpuOptions::default()).expect("an adapter");
-    let model = ResNet18::random(9, 1);
+    let model = ResNet18::random(18, 1);
     let net = GpuResNet18::new(&gpu, &model).unwrap();
     let mut group = c.benchmark_group(format!("resnet18 on {}", gpu.info.name));
     group.sample_size(10);

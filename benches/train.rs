@@ -12,7 +12,7 @@ use dtp::Tensor;
 
 fn bench(c: &mut Criterion) {
     let gpu = Gpu::new(&GpuOptions::default()).expect("an adapter");
-    let model = ResNet18::random(9, 1);
+    let model = ResNet18::random(18, 1);
     let mut group = c.benchmark_group(format!("train step on {}", gpu.info.name));
     group.sample_size(10);
     for (batch, side) in [(4usize, 64usize), (2, 112)] {

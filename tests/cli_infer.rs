@@ -32,7 +32,7 @@ fn run(weights: &PathBuf, input: &PathBuf) -> (bool, String) {
 fn weights() -> PathBuf {
     let p = dir().join("w.safetensors");
     if !p.exists() {
-        ResNet18::random(2, 1).save(&p, "", SaveDtype::F16).unwrap();
+        ResNet18::random(4, 1).save(&p, "", SaveDtype::F16).unwrap();
     }
     p
 }

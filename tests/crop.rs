@@ -114,3 +114,49 @@ fn bad_jobs_rejected() {
     assert!(ring.record_crops(&mut pass, &flow, &[bad_row]).is_err());
     assert!(ring.record_stacks(&mut pass, &[(0, 0)], 4).is_err());
 }
+
+/// The RGB crop: at its own size it is the pixels normalised; halved, each
+/// output is the mean of a 2x2 block (half-pixel centres fall between the
+/// four); an empty or outside region is an error naming the op.
+#[test]
+fn rgb_crop_normalises_and_resizes_like_pytorch() {
+    use dtp::ops::crop::crop_rgb;
+    let s = seed(40);
+    let (w, h) = (13u32, 9u32);
+    let raw: Vec<u8> = Tensor::random(&[(w * h * 3) as usize], s, 0.0, 255.0)
+        .data()
+        .iter()
+        .map(|v| *v as u8)
+        .collect();
+    let img = image::RgbImage::from_raw(w, h, raw).unwrap();
+    let (mean, std) = ([0.4, 0.5, 0.6], [0.2, 0.25, 0.3]);
+    let px = |x: usize, y: usize, c: usize| img.get_pixel(x as u32, y as u32)[c] as f64 / 255.0;
+    let same = crop_rgb(&img, [3, 1, 9, 7], 6, mean, std).unwrap();
+    assert_eq!(same.shape(), [3, 6, 6]);
+    let half = crop_rgb(&img, [2, 0, 10, 8], 4, mean, std).unwrap();
+    for c in 0..3 {
+        for y in 0..6 {
+            for x in 0..6 {
+                let want = (px(3 + x, 1 + y, c) - mean[c] as f64) / std[c] as f64;
+                let got = same.data()[(c * 6 + y) * 6 + x] as f64;
+                assert!((got - want).abs() < 1e-5, "same size {c},{y},{x}: {got} vs {want}");
+            }
+        }
+        for y in 0..4 {
+            for x in 0..4 {
+                let m = (0..2)
+                    .flat_map(|dy| (0..2).map(move |dx| (dx, dy)))
+                    .map(|(dx, dy)| px(2 + 2 * x + dx, 2 * y + dy, c))
+                    .sum::<f64>()
+                    / 4.0;
+                let want = (m - mean[c] as f64) / std[c] as f64;
+                let got = half.data()[(c * 4 + y) * 4 + x] as f64;
+                assert!((got - want).abs() < 1e-5, "halved {c},{y},{x}: {got} vs {want}");
+            }
+        }
+    }
+    for region in [[4, 2, 4, 6], [0, 0, 14, 9]] {
+        let err = crop_rgb(&img, region, 4, mean, std).unwrap_err().to_string();
+        assert!(err.contains("crop_rgb"), "{err}");
+    }
+}

@@ -2,6 +2,8 @@
 //! and a hand-written JAAD XML for it. Without DTP weights it gives CV and
 //! CA rows, which must equal `dtp baselines`'s on the same annotations.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -9,51 +11,11 @@ use dtp::data::video_writer::VideoWriter;
 use image::{Rgb, RgbImage};
 
 fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-eval-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::temp_dir("eval", name)
 }
 
-/// A box per frame: `(frame, xtl, ytl, xbr, ybr, occluded)`.
-type Boxes = Vec<(u32, f32, f32, f32, f32, bool)>;
-
-fn jaad_xml(name: &str, frames: u32, w: u32, h: u32, tracks: &[(&str, &str, Boxes)]) -> String {
-    let mut s = format!(
-        "<annotations><version>1.1</version><meta><task><id>1</id><name>{name}</name>\
-         <size>{frames}</size><mode>interpolation</mode><labels><label><name>pedestrian</name>\
-         </label></labels><original_size><width>{w}</width><height>{h}</height></original_size>\
-         </task></meta>\n"
-    );
-    for (label, id, boxes) in tracks {
-        s += &format!("<track label=\"{label}\">\n");
-        for &(f, x1, y1, x2, y2, occ) in boxes {
-            s += &format!(
-                "<box frame=\"{f}\" keyframe=\"1\" occluded=\"{}\" outside=\"0\" xbr=\"{x2}\" \
-                 xtl=\"{x1}\" ybr=\"{y2}\" ytl=\"{y1}\"><attribute name=\"id\">{id}</attribute>\
-                 </box>\n",
-                occ as u8
-            );
-        }
-        s += "</track>\n";
-    }
-    s + "</annotations>\n"
-}
-
-fn dtp(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_dtp"))
-        .args(args)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "dtp {args:?} failed: {stderr}");
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "dtp {args:?}: not JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
-}
+type Boxes = common::JaadBoxes;
+use common::{dtp_json as dtp, jaad_xml};
 
 fn rows(v: &serde_json::Value) -> Vec<(String, u64, f64, f64)> {
     v["rows"]

@@ -5,12 +5,14 @@
 mod common;
 
 use common::{gpu, seed};
-use dtp::models::ResNet18;
-use dtp::ops::crop::{crop_flow_ref, crop_region, stack_ref, CLIP, CROP};
+use dtp::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
+use dtp::models::{DtpInput, DtpModel, DtpTarget, ResNet18};
+use dtp::ops::crop::{crop_flow_ref, crop_region, crop_rgb, stack_ref, CLIP, CROP};
 use dtp::pipeline::{Forecaster, ForecasterConfig};
 use dtp::tensor::compare;
 use dtp::trajectory::{apply_correction, constant_velocity, BBox, CvParams, PAST};
 use dtp::Tensor;
+use image::RgbImage;
 
 const W: usize = 64;
 const H: usize = 48;
@@ -39,17 +41,95 @@ fn boxes(s: u64) -> Vec<(i64, BBox)> {
     v
 }
 
+/// A model of the RGB input variant with the displacement target: its crop
+/// at t only (cut on the CPU, `crop_rgb`), and `Lhat = L[t] + D`.
+#[test]
+fn rgb_displacement_model_matches_cpu_reference() {
+    let gpu = gpu();
+    let s = seed(2);
+    let size = 40;
+    let net = ResNet18::random(3, s);
+    let frames: Vec<RgbImage> = (0..STEPS)
+        .map(|i| {
+            let t = Tensor::random(&[H * W * 3], s + 200 + i, 0.0, 255.0);
+            RgbImage::from_raw(W as u32, H as u32, t.data().iter().map(|v| *v as u8).collect())
+                .unwrap()
+        })
+        .collect();
+    let model = DtpModel {
+        net: net.clone(),
+        input: DtpInput::Rgb,
+        target: DtpTarget::Displacement,
+        input_size: size,
+    };
+    let mut fc = Forecaster::new(
+        gpu,
+        Some(&model),
+        ForecasterConfig {
+            initial_rows: 2,
+            input_size: size,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    // Flow is refused: this model sees frames.
+    assert!(fc.step(0, None, &boxes(0)).is_err());
+    let mut got = Vec::new();
+    for step in 0..STEPS {
+        // Frame 3 is lost: no crop there, but the RGB input needs only t.
+        let frame = (step != 3).then(|| &frames[step as usize]);
+        got.extend(fc.step_frame(step, frame, &boxes(step)).unwrap());
+    }
+    // Every pedestrian with 10 centroids and a crop now, 4 too (its box is
+    // back inside the image after step 5).
+    let mut with_dtp: Vec<(i64, u64)> = got
+        .iter()
+        .filter(|f| f.dtp.is_some())
+        .map(|f| (f.id, f.step))
+        .collect();
+    with_dtp.sort();
+    let mut expect: Vec<(i64, u64)> = (9..STEPS)
+        .flat_map(|t| [1, 2, 4].map(|id| (id, t)))
+        .chain((10..STEPS).map(|t| (3, t)))
+        .collect();
+    expect.sort();
+    assert_eq!(with_dtp, expect);
+    let mut crops = Vec::new();
+    for &(id, t) in &with_dtp {
+        let b = boxes(t).into_iter().find(|(i, _)| *i == id).unwrap().1;
+        let region = crop_region([b.x1, b.y1, b.x2, b.y2], W, H).unwrap();
+        let crop = crop_rgb(&frames[t as usize], region, size, IMAGENET_MEAN, IMAGENET_STD);
+        crops.extend_from_slice(crop.unwrap().data());
+    }
+    let batch = Tensor::new(vec![with_dtp.len(), 3, size, size], crops).unwrap();
+    let out = net.forward_cpu(&batch).unwrap();
+    let (mut have, mut want) = (Vec::new(), Vec::new());
+    for (j, &(id, t)) in with_dtp.iter().enumerate() {
+        let f = got.iter().find(|f| f.id == id && f.step == t).unwrap();
+        let now = f.past[PAST - 1];
+        let d = &out.data()[j * 30..(j + 1) * 30];
+        for k in 0..15 {
+            want.extend([now.x + d[k], now.y + d[15 + k]]);
+        }
+        have.extend(f.dtp.unwrap().iter().flat_map(|p| [p.x, p.y]));
+    }
+    let c = compare(&have, &want);
+    eprintln!("{} RGB displacement forecasts: {c}", with_dtp.len());
+    assert!(c.rel_l2 < 1e-5, "{c}");
+}
+
 #[test]
 fn gpu_pipeline_matches_cpu_reference() {
     let gpu = gpu();
     let s = seed(1);
-    let model = ResNet18::random(9, s);
+    let model = ResNet18::random(18, s);
     let flows: Vec<Tensor> = (0..=STEPS)
         .map(|i| Tensor::random(&[2, H, W], s + 100 + i, -60.0, 60.0))
         .collect();
+    let dtp = DtpModel::paper(model.clone()).unwrap();
     let mut fc = Forecaster::new(
         gpu,
-        Some(&model),
+        Some(&dtp),
         ForecasterConfig {
             initial_rows: 2,
             ..Default::default()

@@ -12,7 +12,7 @@ use dtp::Tensor;
 /// `algo` `None`: the default, each layer's kernel by `ConvAlgo::for_layer`.
 fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: Option<ConvAlgo>, salt: u64) {
     let s = seed(salt);
-    let model = ResNet18::random(9, s);
+    let model = ResNet18::random(18, s);
     let x = Tensor::random(&[batch, 18, h, w], s + 7, 0.0, 1.0);
     let expect = model.forward_cpu(&x).unwrap();
     assert_eq!(expect.shape(), [batch, 30]);
@@ -63,7 +63,7 @@ fn tmp(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn loads_every_prefix_and_dtype() {
-    let model = ResNet18::random(9, seed(30));
+    let model = ResNet18::random(18, seed(30));
     let x = Tensor::random(&[1, 18, 40, 36], seed(31), 0.0, 1.0);
     let expect = model.forward_cpu(&x).unwrap();
     for prefix in ["", "module.resnet18.", "resnet18."] {
@@ -71,7 +71,7 @@ fn loads_every_prefix_and_dtype() {
             let path = tmp(&format!("w{prefix}{dtype:?}.safetensors"));
             model.save(&path, prefix, dtype).unwrap();
             let loaded = ResNet18::load(&path).unwrap();
-            assert_eq!(loaded.m, 9);
+            assert_eq!(loaded.in_channels, 18);
             let got = loaded.forward_cpu(&x).unwrap();
             let tol = if dtype == SaveDtype::F32 { 1e-6 } else { 0.05 };
             assert_close(
@@ -85,16 +85,16 @@ fn loads_every_prefix_and_dtype() {
 }
 
 #[test]
-fn reads_m_from_conv1() {
+fn reads_input_channels_from_conv1() {
     let path = tmp("m4.safetensors");
-    ResNet18::random(4, 1)
+    ResNet18::random(8, 1)
         .save(&path, "", SaveDtype::F32)
         .unwrap();
-    assert_eq!(ResNet18::load(&path).unwrap().m, 4);
+    assert_eq!(ResNet18::load(&path).unwrap().in_channels, 8);
 }
 
 fn saved_with(edit: impl FnOnce(&mut Vec<(String, Tensor)>)) -> std::path::PathBuf {
-    let model = ResNet18::random(9, 5);
+    let model = ResNet18::random(18, 5);
     let mut named: Vec<(String, Tensor)> = model
         .named_tensors()
         .into_iter()
@@ -204,7 +204,7 @@ fn unsupported_dtype_is_named() {
 #[test]
 fn truncated_and_foreign_files_rejected() {
     let good = tmp("good.safetensors");
-    ResNet18::random(9, 3)
+    ResNet18::random(18, 3)
         .save(&good, "", SaveDtype::F32)
         .unwrap();
     let bytes = std::fs::read(&good).unwrap();
@@ -236,7 +236,7 @@ fn truncated_and_foreign_files_rejected() {
 
 #[test]
 fn bad_inputs_rejected() {
-    let model = ResNet18::random(9, 4);
+    let model = ResNet18::random(18, 4);
     let e = model
         .forward_cpu(&Tensor::zeros(&[1, 3, 32, 32]))
         .unwrap_err()

@@ -81,7 +81,7 @@ fn check_gradients(what: &str, got: &[(String, Tensor)], want: &[(String, Tensor
 #[test]
 fn whole_network_gradient_matches_finite_differences() {
     let s = seed(1);
-    let model = ResNet18::random(1, s);
+    let model = ResNet18::random(2, s);
     let (x, t) = batch(3, 1, 40, 36, s + 10);
     let names = [
         "conv1.weight",
@@ -176,7 +176,7 @@ fn device_step_matches_cpu_references() {
         v.iter().flat_map(|(_, t)| t.data().to_vec()).collect()
     };
     let s = whole_network_seed(2);
-    let model = ResNet18::random(2, s);
+    let model = ResNet18::random(4, s);
     let (x, t) = batch(4, 2, 45, 41, s + 10);
     for bn in [BnMode::Partial, BnMode::Train, BnMode::Frozen] {
         let cfg = config(bn, 1e-4, 1e-2);
@@ -236,7 +236,7 @@ fn device_step_matches_cpu_references() {
 #[test]
 fn sliced_batch_matches_cpu_references() {
     let s = whole_network_seed(7);
-    let model = ResNet18::random(2, s);
+    let model = ResNet18::random(4, s);
     let (x, t) = batch(5, 2, 35, 31, s + 10);
     for bn in [BnMode::Train, BnMode::Partial] {
         let cfg = config(bn, 1e-4, 1e-2);
@@ -263,7 +263,7 @@ fn sliced_batch_matches_cpu_references() {
 
 #[test]
 fn trained_tensors_follow_the_batch_norm_mode() {
-    let model = ResNet18::random(1, 3);
+    let model = ResNet18::random(2, 3);
     let names = |bn| {
         Trainer::new(Backend::Cpu, &model, config(bn, 1e-5, 0.0))
             .unwrap()
@@ -290,7 +290,7 @@ fn trained_tensors_follow_the_batch_norm_mode() {
 #[test]
 fn overfits_eight_samples() {
     let s = seed(4);
-    let model = ResNet18::random(9, s);
+    let model = ResNet18::random(18, s);
     let (x, t) = batch(8, 9, 32, 32, s + 10);
     let mut trainer = Trainer::new(
         Backend::Gpu(gpu()),
@@ -335,7 +335,7 @@ fn overfits_eight_samples() {
 #[test]
 fn saved_state_resumes_bit_identically() {
     let s = seed(5);
-    let model = ResNet18::random(1, s);
+    let model = ResNet18::random(2, s);
     let (x, t) = batch(2, 1, 33, 35, s + 10);
     for backend in [Backend::Cpu, Backend::Gpu(gpu())] {
         let cfg = config(BnMode::Partial, 1e-3, 1e-2);
@@ -371,7 +371,7 @@ fn saved_state_resumes_bit_identically() {
 
 #[test]
 fn bad_batches_and_state_are_errors() {
-    let model = ResNet18::random(2, 6);
+    let model = ResNet18::random(4, 6);
     let mut tr = Trainer::new(Backend::Cpu, &model, config(BnMode::Train, 1e-5, 0.0)).unwrap();
     let (x, t) = batch(2, 2, 33, 33, 7);
     let err = |r: dtp::Result<f64>| r.unwrap_err().to_string();

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-use dtp::models::Weights;
+use dtp::models::{DtpInput, Weights};
 
 fn temp_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dtp-train-cli-{name}-{}", std::process::id()));
@@ -58,8 +58,8 @@ fn train_args<'a>(f: &'a Fixture, out: &'a Path, cache: &'a Path) -> Vec<String>
         f.videos.to_str().unwrap(),
         "--init",
         "random",
-        "--m",
-        "2",
+        "--input",
+        "flow2",
         "--input-size",
         "32",
         "--crop-size",
@@ -202,7 +202,8 @@ fn a_run_writes_checkpoint_best_log_and_curve() {
         ("position", "0"),
         ("adam_step", "4"),
         ("seed", SEED),
-        ("m", "2"),
+        ("input", "\"flow2\""),
+        ("target", "\"correction\""),
         ("input_size", "32"),
         ("bn", "\"partial\""),
     ] {
@@ -216,8 +217,11 @@ fn a_run_writes_checkpoint_best_log_and_curve() {
 
     // best.safetensors is plain weights for `dtp forecast`, with its input size.
     let best = f.run.join("best.safetensors");
-    let (model, size) = dtp::pipeline::forecaster::load_dtp(&best).unwrap();
-    assert_eq!((model.m, size), (2, 32));
+    let model = dtp::models::DtpModel::load(&best).unwrap();
+    assert_eq!(
+        (model.net.in_channels, model.input_size, model.input, model.target),
+        (4, 32, DtpInput::Flow(2), dtp::models::DtpTarget::Correction)
+    );
 
     let log = std::fs::read_to_string(f.run.join("log.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = log
@@ -440,7 +444,7 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
     // on the CPU here, hence the tolerance).
     let f = fixture();
     let dir = temp_dir("forecast");
-    let val = dtp::train::data::read_samples(&f.val, 2).unwrap();
+    let val = dtp::train::data::read_samples(&f.val, DtpInput::Flow(2)).unwrap();
     let s = &val[0];
     let csv = dir.join("forecast.csv");
     // The clip runs at 10 fps: step t is frame floor(t * 10 / 15 + 1/2).
@@ -474,7 +478,8 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
                 s.track, s.step
             )
         });
-    let cache = CropCache::open(&f.cache, "farneback").unwrap();
+    let cache =
+        CropCache::open(&f.cache, DtpInput::Flow(2), &dtp::flow::FlowBackend::Farneback).unwrap();
     let mut stack = Vec::new();
     for (step, bbox) in s.crop_steps(2) {
         let key = CropKey {
@@ -487,8 +492,8 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
         stack.extend_from_slice(cache.get(&key).unwrap().unwrap().data());
     }
     let x = dtp::tensor::Tensor::new(vec![1, 4, 32, 32], stack).unwrap();
-    let (model, _) = dtp::pipeline::forecaster::load_dtp(&f.run.join("best.safetensors")).unwrap();
-    let c = model.forward_cpu(&x).unwrap();
+    let model = dtp::models::DtpModel::load(&f.run.join("best.safetensors")).unwrap();
+    let c = model.net.forward_cpu(&x).unwrap();
     // Lcv from the samples CSV: the cv_ columns.
     let all = std::fs::read_to_string(&f.val).unwrap();
     let header: Vec<&str> = all.lines().next().unwrap().split(',').collect();
@@ -639,7 +644,7 @@ fn assert_outputs_whole(out: &Path) {
         if p.exists() {
             assert!(!tensors(&p).is_empty(), "{} holds no tensors", p.display());
             assert!(
-                metadata(&p).contains_key("m"),
+                metadata(&p).contains_key("input"),
                 "{} lacks its metadata",
                 p.display()
             );

@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 
 use dtp::data::csv::csv_header;
 use dtp::models::weights::write_atomic;
-use dtp::models::ResNet18;
+use dtp::flow::FlowBackend;
+use dtp::models::{DtpInput, ResNet18};
 use dtp::tensor::Tensor;
 use dtp::train::cache::{CropCache, CropKey};
 use dtp::train::data::{find_videos, read_samples};
@@ -70,7 +71,7 @@ fn samples_read_back_with_targets_and_boxes() {
     let dir = temp_dir("read");
     let s = common::seed(1) % 1000;
     let p = write_csv(&dir, &[row("\"a,b\"", 20, s), row("clip", 9, s + 1)]);
-    let samples = read_samples(&p, 9).unwrap();
+    let samples = read_samples(&p, DtpInput::Flow(9)).unwrap();
     assert_eq!(samples.len(), 2);
     let header = csv_header();
     let names: Vec<&str> = header.split(',').collect();
@@ -99,7 +100,7 @@ fn bad_cells_are_named_by_line_and_column() {
     let dropped = header.replace(",e_x_3", "");
     let p = dir.join("missing.csv");
     std::fs::write(&p, format!("{dropped}\n")).unwrap();
-    let err = read_samples(&p, 9).unwrap_err().to_string();
+    let err = read_samples(&p, DtpInput::Flow(9)).unwrap_err().to_string();
     assert!(
         err.contains("missing.csv:1:") && err.contains("`e_x_3`"),
         "{err}"
@@ -112,7 +113,7 @@ fn bad_cells_are_named_by_line_and_column() {
         cells[i] = bad.into();
         let line = cells.join(",");
         let p = write_csv(&dir, &[good.clone(), line.clone()]);
-        let err = read_samples(&p, 9).unwrap_err().to_string();
+        let err = read_samples(&p, DtpInput::Flow(9)).unwrap_err().to_string();
         let at = format!("samples.csv:3:{}:", column_of(&line, col));
         assert!(
             err.contains(&at) && err.contains(col) && err.contains(bad),
@@ -127,16 +128,16 @@ fn bad_cells_are_named_by_line_and_column() {
     cells[i + 2] = "1400".into();
     let line = cells.join(",");
     let p = write_csv(&dir, std::slice::from_ref(&line));
-    let err = read_samples(&p, 9).unwrap_err().to_string();
+    let err = read_samples(&p, DtpInput::Flow(9)).unwrap_err().to_string();
     let at = format!("samples.csv:2:{}:", column_of(&line, "box_5_x1"));
     assert!(err.contains(&at) && err.contains("outside"), "{err}");
     // box_0 gets no crop, so it may lie anywhere; with --m 3 box_5 neither.
-    assert_eq!(read_samples(&p, 3).unwrap().len(), 1);
+    assert_eq!(read_samples(&p, DtpInput::Flow(3)).unwrap().len(), 1);
 
     // A row with a field too few.
     let short = good.rsplit_once(',').unwrap().0.to_string();
     let p = write_csv(&dir, &[short]);
-    let err = read_samples(&p, 9).unwrap_err().to_string();
+    let err = read_samples(&p, DtpInput::Flow(9)).unwrap_err().to_string();
     assert!(
         err.contains("samples.csv:2:") && err.contains("fields"),
         "{err}"
@@ -148,7 +149,7 @@ fn bad_cells_are_named_by_line_and_column() {
 fn videos_are_found_by_name_or_the_sample_is_named() {
     let dir = temp_dir("videos");
     let p = write_csv(&dir, &[row("here", 20, 0), row("gone", 21, 0)]);
-    let samples = read_samples(&p, 9).unwrap();
+    let samples = read_samples(&p, DtpInput::Flow(9)).unwrap();
     std::fs::write(dir.join("here.mkv"), b"").unwrap();
     let err = find_videos(&samples, &p, &dir).unwrap_err().to_string();
     assert!(
@@ -166,7 +167,7 @@ fn videos_are_found_by_name_or_the_sample_is_named() {
 fn cache_round_trips_and_misses_other_boxes_and_flows() {
     let dir = temp_dir("cache");
     let s = common::seed(2);
-    let cache = CropCache::open(&dir, "farneback").unwrap();
+    let cache = CropCache::open(&dir, DtpInput::Flow(9), &FlowBackend::Farneback).unwrap();
     let key = CropKey {
         video: "../v 1",
         track: "0_1_3b",
@@ -187,7 +188,14 @@ fn cache_round_trips_and_misses_other_boxes_and_flows() {
     };
     assert!(cache.get(&moved).unwrap().is_none());
     assert!(!cache.contains(&moved).unwrap());
-    let other_flow = CropCache::open(&dir, "flownet2css:w.safetensors").unwrap();
+    let other_flow = CropCache::open(
+        &dir,
+        DtpInput::Flow(9),
+        &FlowBackend::FlowNet2Css {
+            weights: "w.safetensors".into(),
+        },
+    )
+    .unwrap();
     assert!(other_flow.get(&key).unwrap().is_none());
     let wrong = Tensor::zeros(&[2, 8, 8]);
     assert!(cache
@@ -218,7 +226,7 @@ fn a_failed_write_leaves_no_file() {
 #[test]
 fn random_init_follows_torchvision() {
     let s = common::seed(3);
-    let m = 2;
+    let m = DtpInput::Flow(2);
     let model = init_model(&InitSpec::Random, m, s).unwrap();
     let again = init_model(&InitSpec::Random, m, s).unwrap();
     let named: HashMap<String, &Tensor> = model.named_tensors().into_iter().collect();
@@ -248,7 +256,7 @@ fn random_init_follows_torchvision() {
         );
     }
     let max = |t: &Tensor| t.data().iter().fold(0f32, |a, v| a.max(v.abs())) as f64;
-    let b = 1.0 / ((2 * m * 49) as f64).sqrt();
+    let b = 1.0 / ((m.channels() * 49) as f64).sqrt();
     assert!(max(named["conv1.bias"]) <= b && max(named["conv1.bias"]) > b / 2.0);
     let b = 1.0 / 512f64.sqrt();
     assert!(max(named["fc.weight"]) <= b && max(named["fc.weight"]) > 0.9 * b);
@@ -269,7 +277,7 @@ fn random_init_follows_torchvision() {
 /// A torchvision ImageNet ResNet-18 state dict: RGB conv1 without bias,
 /// the 1000-class fc, num_batches_tracked.
 fn imagenet_file(dir: &Path, seed: u64) -> (PathBuf, ResNet18) {
-    let donor = ResNet18::random(1, seed);
+    let donor = ResNet18::random(2, seed);
     let rgb = Tensor::random(&[64, 3, 7, 7], seed ^ 1, -0.2, 0.2);
     let fc = Tensor::random(&[1000, 512], seed ^ 2, -0.1, 0.1);
     let fcb = Tensor::random(&[1000], seed ^ 3, -0.1, 0.1);
@@ -296,8 +304,9 @@ fn imagenet_init_is_tsn_cross_modality() {
     let s = common::seed(4);
     let (path, donor) = imagenet_file(&dir, s);
     let m = 3;
-    let model = init_model(&InitSpec::ImageNet(path.clone()), m, s).unwrap();
-    assert_eq!(model.m, m);
+    let input = DtpInput::Flow(m);
+    let model = init_model(&InitSpec::ImageNet(path.clone()), input, s).unwrap();
+    assert_eq!(model.in_channels, 2 * m);
     let rgb = donor.conv1.weight.data();
     let w = model.conv1.weight.data();
     for o in [0, 17, 63] {
@@ -330,7 +339,7 @@ fn imagenet_init_is_tsn_cross_modality() {
     model
         .save(&dtp_file, "", dtp::models::weights::SaveDtype::F32)
         .unwrap();
-    let err = init_model(&InitSpec::ImageNet(dtp_file.clone()), m, s)
+    let err = init_model(&InitSpec::ImageNet(dtp_file.clone()), input, s)
         .unwrap_err()
         .to_string();
     assert!(
@@ -339,7 +348,7 @@ fn imagenet_init_is_tsn_cross_modality() {
             && err.contains("[64, 6, 7, 7]"),
         "{err}"
     );
-    let err = init_model(&InitSpec::Weights(path.clone()), m, s)
+    let err = init_model(&InitSpec::Weights(path.clone()), input, s)
         .unwrap_err()
         .to_string();
     assert!(
@@ -347,14 +356,22 @@ fn imagenet_init_is_tsn_cross_modality() {
         "{err}"
     );
     // A DTP file of another m.
-    let err = init_model(&InitSpec::Weights(dtp_file.clone()), 9, s)
+    let err = init_model(&InitSpec::Weights(dtp_file.clone()), DtpInput::Flow(9), s)
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("conv1.weight") && err.contains("--m 9"),
+        err.contains("conv1.weight") && err.contains("--input flow9"),
         "{err}"
     );
-    assert_eq!(init_model(&InitSpec::Weights(dtp_file), m, s).unwrap().m, m);
+    assert_eq!(
+        init_model(&InitSpec::Weights(dtp_file), input, s)
+            .unwrap()
+            .in_channels,
+        2 * m
+    );
+    // An RGB input keeps the ImageNet filters as they are.
+    let rgb = init_model(&InitSpec::ImageNet(path.clone()), DtpInput::Rgb, s).unwrap();
+    assert_eq!(rgb.conv1.weight, donor.conv1.weight);
 
     // Another model's file altogether.
     let other = dir.join("flownet.safetensors");
@@ -369,7 +386,7 @@ fn imagenet_init_is_tsn_cross_modality() {
         InitSpec::ImageNet(other.clone()),
         InitSpec::Weights(other.clone()),
     ] {
-        let err = init_model(&spec, m, s).unwrap_err().to_string();
+        let err = init_model(&spec, input, s).unwrap_err().to_string();
         assert!(
             err.contains("flownet.safetensors") && err.contains("conv1.weight"),
             "{err}"

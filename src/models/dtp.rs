@@ -11,6 +11,7 @@ use std::path::Path;
 use std::str::FromStr;
 
 use crate::error::{Error, Result};
+use crate::models::weights::{save_with_metadata, SaveDtype};
 use crate::models::ResNet18;
 use crate::ops::crop::CROP;
 
@@ -140,6 +141,23 @@ pub struct DtpModel {
 }
 
 impl DtpModel {
+    /// The paper's model around `net`: a stack of flows (m from conv1), the
+    /// correction target, 224x224 crops.
+    pub fn paper(net: ResNet18) -> Result<DtpModel> {
+        match DtpInput::from_channels(net.in_channels) {
+            Some(input @ DtpInput::Flow(_)) => Ok(DtpModel {
+                net,
+                input,
+                target: DtpTarget::Correction,
+                input_size: CROP,
+            }),
+            _ => Err(Error::Invalid(format!(
+                "a ResNet-18 of {} input channels is not a stack of 1..={MAX_FLOWS} flows",
+                net.in_channels
+            ))),
+        }
+    }
+
     /// The metadata keys `dtp train` writes: `input` (`flow9`, `rgb`, ...),
     /// `target` (`correction`, `displacement`) and `input_size`. A file
     /// without them (a checkpoint of the public code) is read as the paper's
@@ -191,6 +209,20 @@ impl DtpModel {
             target,
             input_size,
         })
+    }
+
+    /// The network's tensors with this model's metadata (and `extra`).
+    pub fn save(
+        &self,
+        path: &Path,
+        dtype: SaveDtype,
+        extra: &[(&str, String)],
+    ) -> Result<()> {
+        let mut meta = self.metadata();
+        for (k, v) in extra {
+            meta.insert(k.to_string(), v.clone());
+        }
+        save_with_metadata(path, &self.net.named_tensors(), dtype, Some(meta))
     }
 
     /// The metadata that describes this model (see `load`).

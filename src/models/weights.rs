@@ -273,6 +273,16 @@ pub enum SaveDtype {
 
 /// Write named tensors as safetensors, atomically (temporary file + rename).
 pub fn save(path: impl AsRef<Path>, tensors: &[(String, &Tensor)], dtype: SaveDtype) -> Result<()> {
+    save_with_metadata(path, tensors, dtype, None)
+}
+
+/// `save` with safetensors `__metadata__` (string keys and values).
+pub fn save_with_metadata(
+    path: impl AsRef<Path>,
+    tensors: &[(String, &Tensor)],
+    dtype: SaveDtype,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> Result<()> {
     let path = path.as_ref();
     let encoded: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
@@ -307,7 +317,7 @@ pub fn save(path: impl AsRef<Path>, tensors: &[(String, &Tensor)], dtype: SaveDt
         })
         .collect::<Result<_>>()?;
     let bytes =
-        safetensors::serialize(views, &None).map_err(|e| Error::file(path, format!("{e:?}")))?;
+        safetensors::serialize(views, &metadata).map_err(|e| Error::file(path, format!("{e:?}")))?;
     write_atomic(path, &bytes)
 }
 

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::run::{Augment, EpochRecord};
 use super::{AdamState, Trainer};
 use crate::error::{Error, Result};
-use crate::models::weights::{write_atomic, Weights};
+use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::{DtpInput, DtpTarget, ResNet18};
 use crate::tensor::Tensor;
 
@@ -130,21 +130,7 @@ pub(super) fn save_tensors(
     tensors: &[(String, &Tensor)],
     metadata: HashMap<String, String>,
 ) -> Result<()> {
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(name, t)| {
-            safetensors::tensor::TensorView::new(
-                safetensors::Dtype::F32,
-                t.shape().to_vec(),
-                bytemuck::cast_slice(t.data()),
-            )
-            .map(|v| (name.clone(), v))
-            .map_err(|e| Error::tensor(path, name, format!("{e:?}")))
-        })
-        .collect::<Result<_>>()?;
-    let bytes = safetensors::serialize(views, &Some(metadata))
-        .map_err(|e| Error::file(path, format!("{e:?}")))?;
-    write_atomic(path, &bytes)
+    save_with_metadata(path, tensors, SaveDtype::F32, Some(metadata))
 }
 
 /// The safetensors metadata of a file (empty when it has none).

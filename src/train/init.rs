@@ -141,18 +141,19 @@ pub fn init_model(spec: &InitSpec, input: DtpInput, seed: u64) -> Result<ResNet1
             &random_tensors(channels, &mut rng),
         ),
         InitSpec::Weights(path) => {
-            let model = ResNet18::load(path)?;
-            if model.in_channels != channels {
+            // conv1 first: the clearest message for a model of another input.
+            let found = Weights::open(path)?.shape("conv1.weight")?;
+            if found.get(1) != Some(&channels) {
                 return Err(Error::tensor(
                     path,
                     "conv1.weight",
                     format!(
-                        "a model of {} input channels, the run's --input {input} has {channels}",
-                        model.in_channels
+                        "shape {found:?}: a model of another input; the run's --input \
+                         {input} has {channels} channels"
                     ),
                 ));
             }
-            Ok(model)
+            ResNet18::load(path)
         }
         InitSpec::ImageNet(path) => imagenet(path, channels, &mut rng),
     }

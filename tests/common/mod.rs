@@ -49,3 +49,66 @@ pub fn missing_fixture(msg: &str) {
     }
     eprintln!("SKIPPED: {msg}");
 }
+
+/// A fresh empty directory for one test: `dtp-<binary>-<name>-<pid>` in
+/// the system's temporary directory.
+pub fn temp_dir(binary: &str, name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("dtp-{binary}-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// `dtp ARGS`: its output, whatever the status.
+pub fn dtp_output(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// `dtp ARGS --json`-style: must succeed; its stdout as JSON.
+pub fn dtp_json(args: &[&str]) -> serde_json::Value {
+    let out = dtp_output(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "dtp {args:?} failed: {stderr}");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "dtp {args:?}: not JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+/// A box per frame: `(frame, xtl, ytl, xbr, ybr, occluded)`.
+pub type JaadBoxes = Vec<(u32, f32, f32, f32, f32, bool)>;
+
+/// A JAAD 2.0 (CVAT) annotation file of `frames` frames at `w x h` with
+/// `(label, id, boxes)` tracks.
+pub fn jaad_xml(
+    name: &str,
+    frames: u32,
+    w: u32,
+    h: u32,
+    tracks: &[(&str, &str, JaadBoxes)],
+) -> String {
+    let mut s = format!(
+        "<annotations><version>1.1</version><meta><task><id>1</id><name>{name}</name>\
+         <size>{frames}</size><mode>interpolation</mode><labels><label><name>pedestrian</name>\
+         </label></labels><original_size><width>{w}</width><height>{h}</height></original_size>\
+         </task></meta>\n"
+    );
+    for (label, id, boxes) in tracks {
+        s += &format!("<track label=\"{label}\">\n");
+        for &(f, x1, y1, x2, y2, occ) in boxes {
+            s += &format!(
+                "<box frame=\"{f}\" keyframe=\"1\" occluded=\"{}\" outside=\"0\" xbr=\"{x2}\" \
+                 xtl=\"{x1}\" ybr=\"{y2}\" ytl=\"{y1}\"><attribute name=\"id\">{id}</attribute>\
+                 </box>\n",
+                occ as u8
+            );
+        }
+        s += "</track>\n";
+    }
+    s + "</annotations>\n"
+}
