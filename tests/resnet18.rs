@@ -150,15 +150,22 @@ fn wrong_shape_is_named_with_both_shapes() {
 
 #[test]
 fn odd_conv1_channels_rejected() {
-    let p = saved_with(|v| {
-        for (n, t) in v.iter_mut() {
-            if n == "conv1.weight" {
-                *t = Tensor::zeros(&[64, 3, 7, 7]);
+    // Any channel count is a ResNet-18; as a DTP model only 3 (RGB) or 2m flows.
+    let conv1 = |shape: &'static [usize]| {
+        saved_with(move |v| {
+            for (n, t) in v.iter_mut() {
+                if n == "conv1.weight" {
+                    *t = Tensor::zeros(shape);
+                }
             }
-        }
-    });
-    let e = load_err(&p);
-    assert!(e.contains("conv1.weight") && e.contains("2m"), "{e}");
+        })
+    };
+    let p = conv1(&[64, 5, 7, 7]);
+    assert_eq!(ResNet18::load(&p).unwrap().in_channels, 5);
+    let e = dtp::models::DtpModel::load(&p).unwrap_err().to_string();
+    assert!(e.contains("conv1.weight") && e.contains("2m flows"), "{e}");
+    let e = load_err(&conv1(&[64, 3, 7]));
+    assert!(e.contains("conv1.weight") && e.contains("[64, C, 7, 7]"), "{e}");
 }
 
 #[test]
