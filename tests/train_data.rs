@@ -429,3 +429,60 @@ fn the_plateau_rule_drops_lr_once_after_patience_epochs_without_a_better_score()
     assert_eq!(best, [0, 1, 5]);
     assert_eq!(drops, [4]);
 }
+
+#[test]
+fn val_fraction_splits_by_track_and_targets_follow_the_variant() {
+    use dtp::models::DtpTarget;
+    use dtp::train::data::split_by_track;
+    let dir = temp_dir("split");
+    let s = common::seed(5);
+    // 10 tracks of 1..=10 samples, interleaved in the file.
+    let mut rows = Vec::new();
+    for k in 0..10u64 {
+        for t in 0..10u64 {
+            if k < t + 1 {
+                let r = row("clip", 20 + k, s % 1000);
+                rows.push(r.replacen(",7,", &format!(",{t},"), 1));
+            }
+        }
+    }
+    let p = write_csv(&dir, &rows);
+    let all = read_samples(&p, DtpInput::Flow(9)).unwrap();
+    assert_eq!(all.len(), 55);
+    for fraction in [0.2, 0.5, 0.01, 0.8] {
+        let (train, val) = split_by_track(all.clone(), fraction, s, &p).unwrap();
+        assert_eq!(train.len() + val.len(), 55);
+        assert!(val.len() as f64 >= fraction * 55.0, "{fraction}: {} held out", val.len());
+        assert!(!train.is_empty() && !val.is_empty());
+        let tracks = |v: &[dtp::train::data::TrainSample]| -> std::collections::BTreeSet<String> {
+            v.iter().map(|s| s.track.clone()).collect()
+        };
+        assert!(tracks(&train).is_disjoint(&tracks(&val)), "a track on both sides");
+        // The file's order on each side, and the same split for the same seed.
+        assert!(train.windows(2).all(|w| w[0].line < w[1].line));
+        let (_, again) = split_by_track(all.clone(), fraction, s, &p).unwrap();
+        assert_eq!(val, again);
+    }
+    for bad in [0.0, 1.0, f64::NAN, -0.5] {
+        let err = split_by_track(all.clone(), bad, s, &p).unwrap_err().to_string();
+        assert!(err.contains("--val-fraction"), "{err}");
+    }
+    let one = read_samples(&write_csv(&dir, &rows[..3]), DtpInput::Flow(9)).unwrap();
+    let one: Vec<_> = one.into_iter().filter(|x| x.track == "9").collect();
+    if !one.is_empty() {
+        let err = split_by_track(one, 0.2, s, &p).unwrap_err().to_string();
+        assert!(err.contains("one track"), "{err}");
+    }
+
+    // The displacement target is L[t+k] - L[t]; the correction the e_ columns.
+    let x = &all[0];
+    let names: Vec<String> = csv_header().split(',').map(String::from).collect();
+    let value = |n: &str| names.iter().position(|c| c == n).unwrap() as f32 * 0.5 + (s % 1000) as f32;
+    let d = x.target_of(DtpTarget::Displacement);
+    for k in 1..=15 {
+        assert_eq!(d[k - 1], value(&format!("future_x_{k}")) - value("past_x_9"));
+        assert_eq!(d[14 + k], value(&format!("future_y_{k}")) - value("past_y_9"));
+    }
+    assert_eq!(x.target_of(DtpTarget::Correction), x.target);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -414,3 +414,27 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
     assert!(err.contains("bad.safetensors") && err.contains("target"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn protocol_options_that_exclude_each_other_are_refused() {
+    let base = ["train", "--videos", "v", "--init", "random", "-o", "o"];
+    for (extra, needle) in [
+        (
+            &["--samples", "a.csv", "--val-samples", "b.csv", "--val-fraction", "0.2"][..],
+            "--val-fraction",
+        ),
+        (&["--fold", "1"][..], "--jaad-annotations"),
+        (&["--jaad-annotations", "j"][..], "--fold"),
+        (
+            &["--jaad-annotations", "j", "--fold", "2", "--samples", "a.csv"][..],
+            "--samples",
+        ),
+        (&["--samples", "a.csv", "--input", "flow10"][..], "flow10"),
+        (&["--samples", "a.csv", "--target", "speed"][..], "speed"),
+    ] {
+        let args: Vec<&str> = base.iter().chain(extra).copied().collect();
+        let o = dtp_output(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle), "{args:?}: {err}");
+    }
+}
