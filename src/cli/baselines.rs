@@ -6,6 +6,7 @@ use super::protocol::ProtocolArgs;
 use crate::cli::Global;
 use crate::data::splits::Split;
 use crate::error::Result;
+use crate::train::score::Score;
 use crate::trajectory::predictors::{constant_acceleration, constant_velocity};
 use crate::trajectory::{CaParams, CaVelocity, Metrics, MetricsAccumulator, Sample, FUTURE};
 
@@ -58,20 +59,15 @@ pub(crate) struct Row {
 impl Row {
     pub(crate) fn new(method: &'static str, m: &Metrics, per_step: bool) -> Row {
         Row {
-            method: method.to_string(),
-            samples: m.samples,
-            mse: m.mse,
-            de5: m.de5(),
-            de10: m.de10(),
-            de15: m.de15(),
             mse_per_step: per_step.then_some(m.mse_per_step),
             de_per_step: per_step.then_some(m.de_per_step),
+            ..Row::from(&Score::new(method, m))
         }
     }
 }
 
-impl From<&crate::train::score::Score> for Row {
-    fn from(s: &crate::train::score::Score) -> Row {
+impl From<&Score> for Row {
+    fn from(s: &Score) -> Row {
         Row {
             method: s.method.clone(),
             samples: s.samples,

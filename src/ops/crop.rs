@@ -24,10 +24,13 @@ pub fn crop_region(b: [f32; 4], w: usize, h: usize) -> Option<[usize; 4]> {
     (xb > xa && yb > ya).then_some([xa, ya, xb, yb])
 }
 
-/// Source coordinate of output `dst` for PyTorch's bilinear resize with
-/// `align_corners=False`: half-pixel centres, clamped at 0.
-fn source(dst: usize, in_len: usize, out_len: usize) -> f64 {
-    ((dst as f64 + 0.5) * (in_len as f64 / out_len as f64) - 0.5).max(0.0)
+/// The two source indices and the weight of the second for output `dst`
+/// of PyTorch's bilinear resize with `align_corners=False`: half-pixel
+/// centres, the coordinate clamped at 0, the indices at the last sample.
+fn taps(dst: usize, in_len: usize, out_len: usize) -> (usize, usize, f64) {
+    let s = ((dst as f64 + 0.5) * (in_len as f64 / out_len as f64) - 0.5).max(0.0);
+    let i0 = (s.floor() as usize).min(in_len - 1);
+    (i0, (i0 + 1).min(in_len - 1), s - i0 as f64)
 }
 
 /// CPU reference: the crop of `region` from `flow` (`[2, H, W]`), resized to
@@ -53,15 +56,9 @@ pub fn crop_flow_ref(flow: &Tensor, region: [usize; 4], size: usize, clip: f32) 
     let mut out = Tensor::zeros(&[2, size, size]);
     for c in 0..2 {
         for oy in 0..size {
-            let sy = source(oy, in_h, size);
-            let y0 = (sy.floor() as usize).min(in_h - 1);
-            let y1 = (y0 + 1).min(in_h - 1);
-            let ly = sy - y0 as f64;
+            let (y0, y1, ly) = taps(oy, in_h, size);
             for ox in 0..size {
-                let sx = source(ox, in_w, size);
-                let x0 = (sx.floor() as usize).min(in_w - 1);
-                let x1 = (x0 + 1).min(in_w - 1);
-                let lx = sx - x0 as f64;
+                let (x0, x1, lx) = taps(ox, in_w, size);
                 let at = |y: usize, x: usize| flow.data()[(c * h + ya + y) * w + xa + x] as f64;
                 let top = at(y0, x0) * (1.0 - lx) + at(y0, x1) * lx;
                 let bottom = at(y1, x0) * (1.0 - lx) + at(y1, x1) * lx;
@@ -99,15 +96,9 @@ pub fn crop_rgb(
     let px = frame.as_raw();
     let mut out = Tensor::zeros(&[3, size, size]);
     for oy in 0..size {
-        let sy = source(oy, in_h, size);
-        let y0 = (sy.floor() as usize).min(in_h - 1);
-        let y1 = (y0 + 1).min(in_h - 1);
-        let ly = sy - y0 as f64;
+        let (y0, y1, ly) = taps(oy, in_h, size);
         for ox in 0..size {
-            let sx = source(ox, in_w, size);
-            let x0 = (sx.floor() as usize).min(in_w - 1);
-            let x1 = (x0 + 1).min(in_w - 1);
-            let lx = sx - x0 as f64;
+            let (x0, x1, lx) = taps(ox, in_w, size);
             for c in 0..3 {
                 let at = |y: usize, x: usize| px[((ya + y) * w + xa + x) * 3 + c] as f64;
                 let top = at(y0, x0) * (1.0 - lx) + at(y0, x1) * lx;
