@@ -1,7 +1,10 @@
 # The two set-up commands of the README: `make demo` runs the main job,
 # `make test` runs the test suite. Both install missing system packages first.
+# `make test-references` runs the comparisons with PyTorch, OpenCV and JAAD.
 
-.PHONY: setup demo test lint
+.PHONY: setup demo test lint test-references
+
+SHELL := /bin/bash
 
 setup:
 	./scripts/setup-system.sh
@@ -16,3 +19,76 @@ test: setup
 lint: setup
 	cargo fmt --check
 	cargo clippy --all-targets -- -D warnings
+
+# ---------------------------------------------------------------------------
+# Reference tests: a virtualenv with the generators' packages (from PyPI),
+# every fixture written by tools/*_reference.py, a check that each file the
+# tests read is there, then those tests with DTP_REQUIRE_REFERENCES=1, so a
+# missing fixture fails instead of skipping. `make test` builds with the test
+# profile, which this reuses; locally `make test-references CARGO_TEST="cargo
+# test --release"` reuses a release build instead.
+CARGO_TEST ?= cargo test
+VENV := .venv-references
+PY := $(VENV)/bin/python
+VTEST := /usr/share/doc/opencv-doc/examples/data/vtest.avi
+JAAD := ../shared/data/jaad/annotations
+
+RESNET18 := $(addprefix tools/out/resnet18/,input.safetensors expected.safetensors \
+	expected_f16.safetensors weights.safetensors weights_f16.safetensors \
+	weights_module_prefix.safetensors weights_module_prefix_f16.safetensors)
+YOLOV3 := $(addprefix tools/out/yolov3/,yolov3.weights state.safetensors \
+	input.safetensors expected.safetensors)
+TRAIN := $(addprefix tools/out/train/,init.safetensors batch.safetensors meta.json \
+	$(foreach bn,partial train,expected_$(bn)_1.safetensors expected_$(bn)_3.safetensors))
+FLOWNET := tools/out/flownet2css/weights.safetensors $(foreach s,128x192 192x256 120x200,\
+	tools/out/flownet2css/$(s)/input.safetensors tools/out/flownet2css/$(s)/expected.safetensors)
+OPENCV := $(addprefix tools/out/opencv/,hog_frame1.safetensors hog_det.txt \
+	$(foreach f,000001 000002 000003 000050 000051,frames/$(f).png) \
+	gray_000001.png gray_000050.png \
+	farneback_000001_000002.flo farneback_000050_000051.flo)
+REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(VTEST)
+
+# BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
+REFERENCE_TESTS := resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch \
+	farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
+# The JAAD annotations cannot be made: they come with the workplace's
+# ../shared/data, outside the repository. Where that folder is absent their
+# tests are skipped with a line saying so; every generated fixture is required.
+JAAD_TESTS := jaad:real_training_annotations jaad_tracking
+
+$(VENV)/installed:
+	./scripts/setup-system.sh python3-venv
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check \
+		torch torchvision safetensors numpy "opencv-python-headless<5"
+	touch $@
+
+$(VTEST):
+	./scripts/setup-system.sh opencv-doc
+
+# One generator per group; make reruns it when its script changes.
+$(RESNET18) &: tools/resnet18_reference.py $(VENV)/installed
+	$(PY) $<
+$(YOLOV3) &: tools/yolov3_reference.py models/yolov3.cfg $(VENV)/installed
+	$(PY) $<
+$(TRAIN) &: tools/train_reference.py $(VENV)/installed
+	$(PY) $<
+$(FLOWNET) &: tools/flownet2css_reference.py $(VENV)/installed
+	$(PY) $<
+$(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
+	$(PY) $<
+
+test-references: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV)
+	@for f in $(REFERENCE_FIXTURES); do \
+		[ -e "$$f" ] || { echo "missing reference fixture: $$f" >&2; exit 1; }; \
+	done
+	@set -eo pipefail; log=target/test-references.log; mkdir -p target; \
+	tests="$(REFERENCE_TESTS)"; \
+	if [ -d $(JAAD) ]; then tests="$$tests $(JAAD_TESTS)"; \
+	else echo "SKIPPED: no JAAD annotations at $(JAAD): $(JAAD_TESTS) did not run"; fi; \
+	for t in $$tests; do \
+		bin=$${t%%:*}; filter=$${t#$$bin}; filter=$${filter#:}; \
+		echo "== reference tests: $$bin $$filter"; \
+		DTP_REQUIRE_REFERENCES=1 $(CARGO_TEST) --test $$bin -- $$filter 2>&1 | tee $$log; \
+		grep -q '^running [1-9]' $$log || { echo "$$t: no test ran" >&2; exit 1; }; \
+	done

@@ -5,9 +5,9 @@
 //! benches; `dtp bench pipeline` times the whole frame.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use dtp::cli::bench_pipeline::synthetic_boxes;
 use dtp::engine::{Gpu, GpuOptions};
 use dtp::models::{DtpModel, ResNet18};
+use dtp::pipeline::synthetic::synthetic_boxes;
 use dtp::pipeline::{Forecaster, ForecasterConfig};
 use dtp::Tensor;
 

@@ -3,9 +3,10 @@
 # Vulkan loader + Mesa lavapipe (software Vulkan, so everything runs without a
 # GPU), FFmpeg development libraries, and libclang/pkg-config for ffmpeg-next;
 # the ffmpeg command-line tool makes the tests' corrupt and odd video fixtures.
+# Packages named as arguments are added (`make test-references`: opencv-doc).
 set -euo pipefail
 pkgs=(mesa-vulkan-drivers libvulkan1 libavcodec-dev libavformat-dev libavutil-dev
-      libswscale-dev libavfilter-dev libavdevice-dev libclang-dev pkg-config ffmpeg)
+      libswscale-dev libavfilter-dev libavdevice-dev libclang-dev pkg-config ffmpeg "$@")
 missing=()
 for p in "${pkgs[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -6,23 +6,18 @@
 //! named; and the built-in HOG detector on a small crop of the demo clip
 //! tracks exactly what its `dtp detect` detections replayed from a file do.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use dtp::pipeline::timebase::TimeBase;
+use dtp::data::timebase::TimeBase;
 
 const W: u32 = 128;
 const H: u32 = 72;
-
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-annotate-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn dtp(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_dtp"))
@@ -182,7 +177,7 @@ fn batch(dir: &Path, list: &Path, out: &str, extra: &[&str]) -> Output {
 
 #[test]
 fn two_shards_merged_match_one_machine() {
-    let dir = temp_dir("shards");
+    let dir = common::temp_dir("annotate", "shards");
     let list = make_inputs(&dir);
     let err = ok(batch(&dir, &list, "one", &[]));
     assert!(err.contains("5 videos"), "{err}");
@@ -291,7 +286,7 @@ fn two_shards_merged_match_one_machine() {
 
 #[test]
 fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
-    let dir = temp_dir("resume");
+    let dir = common::temp_dir("annotate", "resume");
     let list = make_inputs(&dir);
     // The second video becomes a named pipe the test feeds by hand, so the
     // kill lands while the batch is inside it, whatever the machine's speed.
@@ -364,7 +359,7 @@ fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
 
 #[test]
 fn an_unreadable_video_is_reported_and_the_batch_goes_on() {
-    let dir = temp_dir("unreadable");
+    let dir = common::temp_dir("annotate", "unreadable");
     let list = make_inputs(&dir);
     std::fs::write(dir.join("videos/junk.y4m"), vec![0x5Au8; 5000]).unwrap();
     std::fs::write(dir.join("dets/junk.txt"), "").unwrap();
@@ -407,7 +402,7 @@ fn an_unreadable_video_is_reported_and_the_batch_goes_on() {
 
 #[test]
 fn a_malformed_det_line_names_file_and_line() {
-    let dir = temp_dir("malformed");
+    let dir = common::temp_dir("annotate", "malformed");
     let video = dir.join("v.y4m");
     std::fs::write(&video, synthetic_video(30, 4)).unwrap();
     let det = dir.join("det.txt");
@@ -454,7 +449,7 @@ fn a_malformed_det_line_names_file_and_line() {
 fn builtin_detector_tracks_what_its_detections_replayed_do() {
     // Six frames of the demo clip (768x576, 10 fps), cropped to 256x256
     // around pedestrians, as a raw video.
-    let dir = temp_dir("hog");
+    let dir = common::temp_dir("annotate", "hog");
     let clip = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo/vtest_clip.mp4");
     let mut reader = dtp::data::video::VideoReader::open(&clip).unwrap();
     let (cw, ch, x0, y0) = (256u32, 256u32, 180u32, 120u32);
@@ -514,7 +509,7 @@ fn builtin_detector_tracks_what_its_detections_replayed_do() {
 #[test]
 fn skipping_frames_keeps_the_reader_in_step() {
     use dtp::data::video::VideoReader;
-    let dir = temp_dir("skip");
+    let dir = common::temp_dir("annotate", "skip");
     let video = dir.join("v.y4m");
     std::fs::write(&video, synthetic_video(30, 7)).unwrap();
     let all: Vec<_> = VideoReader::open(&video)

@@ -139,7 +139,10 @@ fn rgb_crop_normalises_and_resizes_like_pytorch() {
             for x in 0..6 {
                 let want = (px(3 + x, 1 + y, c) - mean[c] as f64) / std[c] as f64;
                 let got = same.data()[(c * 6 + y) * 6 + x] as f64;
-                assert!((got - want).abs() < 1e-5, "same size {c},{y},{x}: {got} vs {want}");
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "same size {c},{y},{x}: {got} vs {want}"
+                );
             }
         }
         for y in 0..4 {
@@ -151,12 +154,17 @@ fn rgb_crop_normalises_and_resizes_like_pytorch() {
                     / 4.0;
                 let want = (m - mean[c] as f64) / std[c] as f64;
                 let got = half.data()[(c * 4 + y) * 4 + x] as f64;
-                assert!((got - want).abs() < 1e-5, "halved {c},{y},{x}: {got} vs {want}");
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "halved {c},{y},{x}: {got} vs {want}"
+                );
             }
         }
     }
     for region in [[4, 2, 4, 6], [0, 0, 14, 9]] {
-        let err = crop_rgb(&img, region, 4, mean, std).unwrap_err().to_string();
+        let err = crop_rgb(&img, region, 4, mean, std)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("crop_rgb"), "{err}");
     }
 }

@@ -4,15 +4,11 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use dtp::data::video_writer::VideoWriter;
 use image::{Rgb, RgbImage};
-
-fn temp_dir(name: &str) -> PathBuf {
-    common::temp_dir("eval", name)
-}
 
 type Boxes = common::JaadBoxes;
 use common::{dtp_json as dtp, jaad_xml};
@@ -39,7 +35,7 @@ fn s(p: &Path) -> &str {
 
 #[test]
 fn eval_matches_baselines_on_a_synthetic_jaad_video() {
-    let dir = temp_dir("jaad");
+    let dir = common::temp_dir("eval", "jaad");
     let (ann, vids) = (dir.join("annotations"), dir.join("videos"));
     std::fs::create_dir_all(&ann).unwrap();
     std::fs::create_dir_all(&vids).unwrap();

@@ -392,8 +392,7 @@ fn bad_parameters_and_inputs_are_errors() {
 #[test]
 fn flow_fields_go_through_flo_files() {
     // Interleaved (u, v) per pixel here, planar [2, H, W] in data::flo.
-    let dir = std::env::temp_dir().join(format!("dtp-flo-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("farneback", "flo");
     let f = FlowField::new(
         3,
         2,
@@ -445,10 +444,10 @@ fn reference(a: usize, b: usize) -> Option<(PathBuf, PathBuf)> {
     if flo.exists() && d.join(format!("gray_{a:06}.png")).exists() {
         Some((d, flo))
     } else {
-        eprintln!(
-            "skipped: no OpenCV Farneback reference in {} (run tools/opencv_reference.py)",
+        common::missing_fixture(&format!(
+            "no OpenCV Farneback reference in {} (run tools/opencv_reference.py)",
             d.display()
-        );
+        ));
         None
     }
 }

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use common::{assert_close, gpu, seed};
-use dtp::cli::flow::read_rgb;
 use dtp::data::flo::{read_flo, write_flo, write_flow_png};
+use dtp::data::image_folder::read_rgb;
 use dtp::flow::frame_pair;
 use dtp::models::flownet2css::{architecture, macs, run_size, GpuFlowNet2Css};
 use dtp::models::weights::{save, SaveDtype, Weights};

@@ -45,8 +45,7 @@ fn infer_matches_pytorch() {
         "{} has weights but no cases",
         dir.display()
     );
-    let out_dir = std::env::temp_dir().join(format!("dtp-flownet-pt-{}", std::process::id()));
-    std::fs::create_dir_all(&out_dir).unwrap();
+    let out_dir = common::temp_dir("flownet2css-pytorch", "out");
     // The first case through the command line; the others in process, so
     // the 466 MB of weights are read twice, not once per case.
     let mut model = None;

@@ -16,7 +16,7 @@ use dtp::ops::warp::{
     channel_norm, channel_norm_into, channel_norm_ref, stage_input_into, stage_input_ref, warp,
     warp_into, warp_ref,
 };
-use dtp::ops::{Activation, Channels, ConvAlgo, DeconvAlgo, GpuConv2d, GpuDeconv2d};
+use dtp::ops::{Activation, Channels, DeconvAlgo, GpuConv2d, GpuDeconv2d};
 use dtp::Tensor;
 
 const TOL: f64 = 1e-4;
@@ -242,7 +242,7 @@ fn concatenation_by_slices_matches_cat() {
         gpu.upload(&flow).unwrap(),
     );
     let mut pass = gpu.pass();
-    let algo = ConvAlgo::for_layer(gpu, 5, 4);
+    let algo = gpu.kernels.conv(5, 4);
     conv.record_into(
         &mut pass,
         Channels::all(&gf),
@@ -252,7 +252,7 @@ fn concatenation_by_slices_matches_cat() {
         algo,
     )
     .unwrap();
-    let dalgo = DeconvAlgo::for_adapter(gpu);
+    let dalgo = gpu.kernels.deconv();
     dec.record_into(
         &mut pass,
         Channels::all(&gc),

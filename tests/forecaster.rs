@@ -52,8 +52,12 @@ fn rgb_displacement_model_matches_cpu_reference() {
     let frames: Vec<RgbImage> = (0..STEPS)
         .map(|i| {
             let t = Tensor::random(&[H * W * 3], s + 200 + i, 0.0, 255.0);
-            RgbImage::from_raw(W as u32, H as u32, t.data().iter().map(|v| *v as u8).collect())
-                .unwrap()
+            RgbImage::from_raw(
+                W as u32,
+                H as u32,
+                t.data().iter().map(|v| *v as u8).collect(),
+            )
+            .unwrap()
         })
         .collect();
     let model = DtpModel {
@@ -98,7 +102,13 @@ fn rgb_displacement_model_matches_cpu_reference() {
     for &(id, t) in &with_dtp {
         let b = boxes(t).into_iter().find(|(i, _)| *i == id).unwrap().1;
         let region = crop_region([b.x1, b.y1, b.x2, b.y2], W, H).unwrap();
-        let crop = crop_rgb(&frames[t as usize], region, size, IMAGENET_MEAN, IMAGENET_STD);
+        let crop = crop_rgb(
+            &frames[t as usize],
+            region,
+            size,
+            IMAGENET_MEAN,
+            IMAGENET_STD,
+        );
         crops.extend_from_slice(crop.unwrap().data());
     }
     let batch = Tensor::new(vec![with_dtp.len(), 3, size, size], crops).unwrap();

@@ -287,8 +287,7 @@ fn svm_loading_checks_shape_and_finiteness() {
     );
     let p = std::path::Path::new("x.safetensors");
     assert!(load_svm(b"not a file", p).is_err());
-    let dir = std::env::temp_dir().join(format!("dtp-hog-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("hog", "svm");
     let f = dir.join("short.safetensors");
     let t = Tensor::zeros(&[10]);
     dtp::models::weights::save(
@@ -318,10 +317,10 @@ fn reference_dir() -> Option<PathBuf> {
     if d.join("hog_frame1.safetensors").exists() && d.join("frames/000003.png").exists() {
         Some(d)
     } else {
-        eprintln!(
-            "skipped: no OpenCV reference in {} (run tools/opencv_reference.py)",
+        common::missing_fixture(&format!(
+            "no OpenCV reference in {} (run tools/opencv_reference.py)",
             d.display()
-        );
+        ));
         None
     }
 }

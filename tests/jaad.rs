@@ -2,6 +2,8 @@
 //! case, a bounded random-mutation loop, and the real training annotations
 //! in ../shared/data/jaad/annotations when they are there.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use dtp::data::csv::{csv_header, write_samples_csv};
@@ -10,14 +12,6 @@ use dtp::data::splits::{fold_validation, Split, Subset};
 use dtp::trajectory::{constant_acceleration, constant_velocity, CaParams, CvParams};
 use dtp::trajectory::{MetricsAccumulator, Sample};
 use dtp::Error;
-
-/// A fresh empty directory under the system temp dir.
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-jaad-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 struct BoxSpec {
     frame: u32,
@@ -276,7 +270,7 @@ fn directories() {
     assert!(err.contains("dtp-jaad-does-not-exist-here"), "{err}");
 
     // Empty.
-    let d = temp_dir("empty");
+    let d = common::temp_dir("jaad", "empty");
     let err = read_jaad_dir(&d).unwrap_err().to_string();
     assert!(err.contains("no JAAD annotation files"), "{err}");
     assert!(err.contains(&*d.to_string_lossy()), "{err}");
@@ -538,10 +532,7 @@ fn real_annotations() -> Option<PathBuf> {
     if d.is_dir() {
         Some(d)
     } else {
-        eprintln!(
-            "note: {} is absent, skipping the real-data test",
-            d.display()
-        );
+        common::missing_fixture(&format!("no JAAD annotations at {}", d.display()));
         None
     }
 }

@@ -1,6 +1,7 @@
 //! Tracking perturbed JAAD ground truth recovers the tracks (a few training
 //! videos; `cargo run --example jaad_tracking` runs all 249).
 
+mod common;
 mod jaad_common;
 
 use dtp::annotate::tracker::MotionCost;
@@ -9,10 +10,10 @@ use jaad_common::{annotations_dir, run, Perturbation};
 #[test]
 fn perturbed_jaad_ground_truth_is_recovered() {
     if !annotations_dir().exists() {
-        eprintln!(
-            "skipped: no JAAD annotations at {}",
+        common::missing_fixture(&format!(
+            "no JAAD annotations at {}",
             annotations_dir().display()
-        );
+        ));
         return;
     }
     let p = Perturbation {

@@ -20,13 +20,6 @@ use dtp::pipeline::source::OnCorrupt;
 use dtp::{Error, Tensor};
 use image::{Rgb, RgbImage};
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-pipe-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// Frame `i` of the synthetic clip: a gradient and a bright square moving right.
 fn frame(i: usize, w: u32, h: u32) -> RgbImage {
     RgbImage::from_fn(w, h, |x, y| {
@@ -77,7 +70,7 @@ fn run_err(o: &RunOptions) -> Error {
 
 #[test]
 fn renders_an_mp4_that_decodes_back() {
-    let dir = temp_dir("render");
+    let dir = common::temp_dir("pipeline", "render");
     // A folder of odd-sized images: the yuv420p output is padded to even.
     let (w, h) = (81, 45);
     let clip = dir.join("frames");
@@ -136,7 +129,7 @@ fn renders_an_mp4_that_decodes_back() {
 
 #[test]
 fn no_video_stream_and_non_videos_are_clear_errors() {
-    let dir = temp_dir("nostream");
+    let dir = common::temp_dir("pipeline", "nostream");
     let tracks = dir.join("t.txt");
     write_mot(&tracks, &[(1, 1, 3, 5.0, 8.0)]);
     // Audio only: a WAV file of silence.
@@ -191,7 +184,7 @@ fn no_video_stream_and_non_videos_are_clear_errors() {
 
 #[test]
 fn truncated_videos() {
-    let dir = temp_dir("trunc");
+    let dir = common::temp_dir("pipeline", "trunc");
     let tracks = dir.join("t.txt");
     write_mot(&tracks, &[(1, 1, 20, 5.0, 8.0)]);
     // MP4 keeps its index at the end: half a file cannot be opened.
@@ -260,7 +253,7 @@ fn corrupt_png_avi(dir: &Path, frames: usize, bad: usize) -> PathBuf {
 
 #[test]
 fn corrupt_frames_stop_or_are_skipped() {
-    let dir = temp_dir("corrupt");
+    let dir = common::temp_dir("pipeline", "corrupt");
     let v = corrupt_png_avi(&dir, 12, 3);
     // Every index comes out once, in order; frame 3 is lost (and with frame
     // threads the one after it may be lost too); every decoded frame is the
@@ -312,7 +305,7 @@ fn corrupt_frames_stop_or_are_skipped() {
 
 #[test]
 fn folders_of_numbered_images() {
-    let dir = temp_dir("folder");
+    let dir = common::temp_dir("pipeline", "folder");
     let imgs = dir.join("img1");
     std::fs::create_dir_all(&imgs).unwrap();
     for i in 0..12 {
@@ -381,7 +374,7 @@ fn folders_of_numbered_images() {
 
 #[test]
 fn tracks_beyond_the_video_outside_the_image_and_short() {
-    let dir = temp_dir("tracks");
+    let dir = common::temp_dir("pipeline", "tracks");
     let clip = dir.join("clip.mp4");
     write_clip(&clip, 12, 64, 48, 15, "libx264");
     let tracks = dir.join("t.txt");
@@ -440,7 +433,7 @@ fn tracks_beyond_the_video_outside_the_image_and_short() {
 
 #[test]
 fn weights_of_another_model_name_the_tensor() {
-    let dir = temp_dir("weights");
+    let dir = common::temp_dir("pipeline", "weights");
     let clip = dir.join("clip.mp4");
     write_clip(&clip, 2, 64, 48, 15, "libx264");
     let tracks = dir.join("t.txt");
@@ -463,11 +456,11 @@ fn weights_of_another_model_name_the_tensor() {
         e.contains("flownet.safetensors") && e.contains("conv1.weight"),
         "{e}"
     );
-    // The right first tensor name with an odd channel count.
+    // The right first tensor name with an odd channel count (3 is RGB).
     let odd = dir.join("odd.safetensors");
     save(
         &odd,
-        &[("conv1.weight".into(), &Tensor::zeros(&[64, 3, 7, 7]))],
+        &[("conv1.weight".into(), &Tensor::zeros(&[64, 5, 7, 7]))],
         SaveDtype::F32,
     )
     .unwrap();
@@ -477,7 +470,7 @@ fn weights_of_another_model_name_the_tensor() {
     })
     .to_string();
     assert!(
-        e.contains("tensor `conv1.weight`") && e.contains("[64, 3, 7, 7]"),
+        e.contains("tensor `conv1.weight`") && e.contains("[64, 5, 7, 7]"),
         "{e}"
     );
     // Not safetensors at all.
@@ -494,7 +487,7 @@ fn weights_of_another_model_name_the_tensor() {
 
 #[test]
 fn the_writer_falls_back_to_mpeg4_and_checks_its_input() {
-    let dir = temp_dir("writer");
+    let dir = common::temp_dir("pipeline", "writer");
     let v = dir.join("m.avi");
     write_clip(&v, 5, 33, 21, 15, "mpeg4");
     let mut r = VideoReader::open(&v).unwrap();

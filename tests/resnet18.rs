@@ -4,22 +4,26 @@
 mod common;
 
 use common::{assert_close, gpu, seed};
+use dtp::engine::KernelPolicy;
 use dtp::models::weights::{save, SaveDtype, Weights};
 use dtp::models::{GpuResNet18, ResNet18};
 use dtp::ops::ConvAlgo;
 use dtp::Tensor;
 
-/// `algo` `None`: the default, each layer's kernel by `ConvAlgo::for_layer`.
+/// `algo` `None`: the default, each layer's kernel by `Gpu::kernels`.
 fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: Option<ConvAlgo>, salt: u64) {
     let s = seed(salt);
     let model = ResNet18::random(18, s);
     let x = Tensor::random(&[batch, 18, h, w], s + 7, 0.0, 1.0);
     let expect = model.forward_cpu(&x).unwrap();
     assert_eq!(expect.shape(), [batch, 30]);
-    let g = match algo {
-        Some(a) => GpuResNet18::with_algo(gpu(), &model, a).unwrap(),
-        None => GpuResNet18::new(gpu(), &model).unwrap(),
-    };
+    let mut g = GpuResNet18::new(gpu(), &model).unwrap();
+    if algo.is_some() {
+        g.set_kernels(KernelPolicy {
+            conv: algo,
+            ..gpu().kernels
+        });
+    }
     let got = g.forward(gpu(), &x).unwrap();
     assert_close(
         &format!("resnet18 {algo:?} batch {batch} {h}x{w}"),
@@ -150,7 +154,7 @@ fn wrong_shape_is_named_with_both_shapes() {
 
 #[test]
 fn odd_conv1_channels_rejected() {
-    // Any channel count is a ResNet-18; as a DTP model only 3 (RGB) or 2m flows.
+    // 3 (RGB) or 2m flows with m in 1..=9; anything else names conv1.
     let conv1 = |shape: &'static [usize]| {
         saved_with(move |v| {
             for (n, t) in v.iter_mut() {
@@ -161,11 +165,19 @@ fn odd_conv1_channels_rejected() {
         })
     };
     let p = conv1(&[64, 5, 7, 7]);
-    assert_eq!(ResNet18::load(&p).unwrap().in_channels, 5);
-    let e = dtp::models::DtpModel::load(&p).unwrap_err().to_string();
-    assert!(e.contains("conv1.weight") && e.contains("2m flows"), "{e}");
+    let e = load_err(&p);
+    assert!(
+        e.contains("conv1.weight") && e.contains("2m flow channels"),
+        "{e}"
+    );
+    let p = conv1(&[64, 20, 7, 7]);
+    let e = load_err(&p);
+    assert!(e.contains("conv1.weight") && e.contains("1..=9"), "{e}");
     let e = load_err(&conv1(&[64, 3, 7]));
-    assert!(e.contains("conv1.weight") && e.contains("[64, C, 7, 7]"), "{e}");
+    assert!(
+        e.contains("conv1.weight") && e.contains("[64, C, 7, 7]"),
+        "{e}"
+    );
 }
 
 #[test]

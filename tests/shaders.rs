@@ -1,7 +1,11 @@
 //! Every WGSL file parses and validates with naga, and every uniform struct
-//! has the size of the Rust struct that fills it.
+//! has the size of the Rust struct that fills it, and its members the names,
+//! byte offsets and scalar types of the Rust fields (padding left out).
 
 use dtp::engine::Shader;
+
+#[path = "../tools/unrolled_wgsl.rs"]
+mod unrolled_wgsl;
 
 fn module(shader: Shader) -> naga::Module {
     let module = naga::front::wgsl::parse_str(shader.source()).unwrap_or_else(|e| {
@@ -45,70 +49,421 @@ fn every_shader_file_is_known() {
     }
 }
 
+/// The generated regions of the conv and deconv shaders are what
+/// tools/unrolled_wgsl.rs writes; `DTP_REGENERATE_WGSL=1` rewrites them.
+#[test]
+fn generated_wgsl_is_up_to_date() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    for file in ["conv2d.wgsl", "deconv2d.wgsl"] {
+        let path = dir.join(file);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let fresh = unrolled_wgsl::regenerate(file, &text);
+        if std::env::var_os("DTP_REGENERATE_WGSL").is_some() {
+            std::fs::write(&path, fresh).unwrap();
+        } else {
+            assert!(
+                fresh == text,
+                "shaders/{file} is not what tools/unrolled_wgsl.rs writes; regenerate with \
+                 DTP_REGENERATE_WGSL=1 cargo test --release --test shaders generated"
+            );
+        }
+    }
+}
+
+/// A Rust params struct as the test sees it: its size, and the name, byte
+/// offset and scalar type of each field that is not padding.
+struct RustLayout {
+    size: usize,
+    fields: Vec<(&'static str, usize, &'static str)>,
+}
+
+/// The scalar a field is made of: `u32` for `u32`, `f32` for `[f32; 16]`.
+fn scalar_of<S, T>(_: fn(&S) -> &T) -> &'static str {
+    let name = std::any::type_name::<T>();
+    name.trim_start_matches('[').split(';').next().unwrap()
+}
+
+/// `layout!(Type { a, b })`: the `RustLayout` of `Type` with fields `a`, `b`.
+macro_rules! layout {
+    ($t:ty { $($f:ident),* $(,)? }) => {
+        RustLayout {
+            size: std::mem::size_of::<$t>(),
+            fields: vec![$((
+                stringify!($f),
+                std::mem::offset_of!($t, $f),
+                scalar_of(|p: &$t| &p.$f),
+            )),*],
+        }
+    };
+}
+
+/// The scalar a WGSL type is made of (through vectors, matrices and arrays).
+fn wgsl_scalar(types: &naga::UniqueArena<naga::Type>, ty: naga::Handle<naga::Type>) -> String {
+    let s = types[ty]
+        .inner
+        .scalar_for_conversions(types)
+        .expect("a params member of scalars");
+    let kind = match s.kind {
+        naga::ScalarKind::Uint => "u",
+        naga::ScalarKind::Sint => "i",
+        naga::ScalarKind::Float => "f",
+        k => panic!("{k:?} in a params struct"),
+    };
+    format!("{kind}{}", 8 * s.width)
+}
+
+/// The uniform struct of `shader`: its size and its members that are not
+/// padding (names starting with `_`), as (name, offset, scalar).
+fn wgsl_layout(shader: Shader) -> (usize, Vec<(String, usize, String)>) {
+    let m = module(shader);
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(m.to_ctx()).unwrap();
+    let uniforms: Vec<_> = m
+        .global_variables
+        .iter()
+        .filter(|(_, v)| v.space == naga::AddressSpace::Uniform)
+        .collect();
+    assert_eq!(
+        uniforms.len(),
+        1,
+        "{}: one uniform struct expected",
+        shader.file_name()
+    );
+    let ty = uniforms[0].1.ty;
+    let naga::TypeInner::Struct { members, .. } = &m.types[ty].inner else {
+        panic!("{}: the uniform is not a struct", shader.file_name());
+    };
+    let named = members
+        .iter()
+        .filter_map(|mem| {
+            let name = mem.name.clone().unwrap();
+            (!name.starts_with('_'))
+                .then(|| (name, mem.offset as usize, wgsl_scalar(&m.types, mem.ty)))
+        })
+        .collect();
+    (layouter[ty].size as usize, named)
+}
+
 #[test]
 fn uniform_structs_match_rust() {
     use dtp::ops::*;
-    use std::mem::size_of;
     let expected = [
-        (Shader::Conv2d, size_of::<conv2d::Conv2dParams>()),
-        (Shader::BatchNorm, size_of::<batch_norm::BatchNormParams>()),
+        (
+            Shader::Conv2d,
+            layout!(conv2d::ConvParams {
+                n,
+                cin,
+                h,
+                w,
+                cout,
+                ho,
+                wo,
+                kh,
+                kw,
+                stride_h,
+                stride_w,
+                pad_h,
+                pad_w,
+                cout_pad,
+                in_c_offset,
+                in_c_total,
+                out_c_offset,
+                out_c_total,
+                has_bias,
+                has_residual,
+                activation,
+                alpha,
+                res_c_offset,
+                res_c_total,
+                qh,
+                qw
+            }),
+        ),
+        (
+            Shader::BatchNorm,
+            layout!(batch_norm::BatchNormParams {
+                len,
+                channels,
+                hw,
+                eps
+            }),
+        ),
         (
             Shader::Activation,
-            size_of::<activation::ActivationParams>(),
+            layout!(activation::ActivationParams { len, alpha }),
         ),
-        (Shader::Binary, size_of::<add::BinaryParams>()),
-        (Shader::Pool, size_of::<pool::PoolParams>()),
-        (Shader::Linear, size_of::<linear::LinearParams>()),
-        (Shader::Matmul, size_of::<matmul::MatmulParams>()),
-        (Shader::Crop, size_of::<crop::CropParams>()),
-        (Shader::Head, size_of::<cv_head::HeadParams>()),
-        (Shader::Hog, size_of::<hog::HogParams>()),
-        (Shader::HogScores, size_of::<hog::HogScoreParams>()),
-        (Shader::Farneback, size_of::<farneback::FbParams>()),
-        (Shader::FarnebackBox, size_of::<farneback::FbBoxParams>()),
-        (Shader::Deconv2d, size_of::<deconv2d::Deconv2dParams>()),
+        (Shader::Binary, layout!(add::BinaryParams { len })),
+        (
+            Shader::Pool,
+            layout!(pool::PoolParams {
+                n,
+                c,
+                h,
+                w,
+                ho,
+                wo,
+                kernel,
+                stride,
+                pad
+            }),
+        ),
+        (
+            Shader::Linear,
+            layout!(linear::LinearParams {
+                n,
+                in_features,
+                out_features,
+                has_bias
+            }),
+        ),
+        (Shader::Matmul, layout!(matmul::MatmulParams { m, n, k })),
+        (
+            Shader::Crop,
+            layout!(crop::CropParams {
+                flow_h,
+                flow_w,
+                jobs,
+                size,
+                slots,
+                clip,
+                m
+            }),
+        ),
+        (
+            Shader::Head,
+            layout!(cv_head::HeadParams {
+                n,
+                cv_steps,
+                add_cv
+            }),
+        ),
+        (
+            Shader::Hog,
+            layout!(hog::HogParams {
+                src_w,
+                src_h,
+                w,
+                h,
+                nbx,
+                nby
+            }),
+        ),
+        (
+            Shader::HogScores,
+            layout!(hog::HogScoreParams {
+                nbx,
+                nby,
+                nwx,
+                nwy,
+                out_offset
+            }),
+        ),
+        (
+            Shader::Farneback,
+            layout!(farneback::FbParams {
+                src_w,
+                src_h,
+                w,
+                h,
+                radius,
+                channels,
+                mul
+            }),
+        ),
+        (
+            Shader::FarnebackBox,
+            layout!(farneback::FbBoxParams {
+                w,
+                h,
+                radius,
+                block
+            }),
+        ),
+        (
+            Shader::Deconv2d,
+            layout!(conv2d::ConvParams {
+                n,
+                cin,
+                h,
+                w,
+                cout,
+                ho,
+                wo,
+                kh,
+                kw,
+                stride_h,
+                stride_w,
+                pad_h,
+                pad_w,
+                cout_pad,
+                in_c_offset,
+                in_c_total,
+                out_c_offset,
+                out_c_total,
+                has_bias,
+                has_residual,
+                activation,
+                alpha,
+                res_c_offset,
+                res_c_total,
+                qh,
+                qw
+            }),
+        ),
         (
             Shader::Correlation,
-            size_of::<correlation::CorrelationParams>(),
+            layout!(correlation::CorrelationParams {
+                n,
+                c,
+                h,
+                w,
+                grid,
+                stride2,
+                radius,
+                out_c_offset,
+                out_c_total,
+                activation,
+                alpha
+            }),
         ),
-        (Shader::Warp, size_of::<warp::WarpParams>()),
-        (Shader::Resample, size_of::<resample::ResampleParams>()),
-        (Shader::Normalize, size_of::<normalize::NormalizeParams>()),
-        (Shader::Yolo, size_of::<yolo::YoloParams>()),
-        (Shader::Conv2dGrad, size_of::<conv2d_grad::ConvGradParams>()),
+        (
+            Shader::Warp,
+            layout!(warp::WarpParams {
+                n,
+                c,
+                h,
+                w,
+                src_c_offset,
+                src_c_total,
+                aux_c_offset,
+                aux_c_total,
+                out_c_offset,
+                out_c_total,
+                flow_scale,
+                has_aux,
+                flow_div
+            }),
+        ),
+        (
+            Shader::Resample,
+            layout!(resample::ResampleParams {
+                n,
+                c,
+                h,
+                w,
+                ho,
+                wo,
+                in_c_offset,
+                in_c_total,
+                out_c_offset,
+                out_c_total,
+                scale_y,
+                scale_x,
+                u_scale,
+                v_scale
+            }),
+        ),
+        (
+            Shader::Normalize,
+            layout!(normalize::NormalizeParams {
+                n,
+                h,
+                w,
+                out_c_offset,
+                out_c_total,
+                rgb_max
+            }),
+        ),
+        (
+            Shader::Yolo,
+            layout!(yolo::YoloParams {
+                n,
+                anchors,
+                classes,
+                h,
+                w,
+                stride_x,
+                stride_y,
+                anchor_wh
+            }),
+        ),
+        (
+            Shader::Conv2dGrad,
+            layout!(conv2d_grad::ConvGradParams {
+                n,
+                cin,
+                h,
+                w,
+                cout,
+                ho,
+                wo,
+                kh,
+                kw,
+                stride_h,
+                stride_w,
+                pad_h,
+                pad_w,
+                k,
+                splits,
+                pixels_per_split,
+                batches,
+                rows,
+                cols,
+                rows_pad
+            }),
+        ),
         (
             Shader::BatchNormTrain,
-            size_of::<batch_norm::BatchNormTrainParams>(),
+            layout!(batch_norm::BatchNormTrainParams {
+                n,
+                channels,
+                hw,
+                eps,
+                scale,
+                momentum
+            }),
         ),
-        (Shader::Loss, size_of::<loss::LossParams>()),
-        (Shader::Adam, size_of::<adam::AdamParams>()),
+        (Shader::Loss, layout!(loss::LossParams { len, count })),
+        (
+            Shader::Adam,
+            layout!(adam::AdamParams {
+                len,
+                beta1,
+                beta2,
+                one_minus_beta1,
+                one_minus_beta2,
+                weight_decay,
+                eps,
+                step_size,
+                bc2_sqrt
+            }),
+        ),
     ];
     assert_eq!(
         expected.len(),
         Shader::ALL.len(),
         "a shader is missing from this test"
     );
-    for (shader, rust_size) in expected {
-        let m = module(shader);
-        let mut layouter = naga::proc::Layouter::default();
-        layouter.update(m.to_ctx()).unwrap();
-        let uniforms: Vec<_> = m
-            .global_variables
-            .iter()
-            .filter(|(_, v)| v.space == naga::AddressSpace::Uniform)
-            .collect();
+    for (shader, rust) in expected {
+        let file = shader.file_name();
+        let (wgsl_size, wgsl) = wgsl_layout(shader);
         assert_eq!(
-            uniforms.len(),
-            1,
-            "{}: one uniform struct expected",
-            shader.file_name()
+            wgsl_size, rust.size,
+            "{file}: WGSL params struct is {wgsl_size} bytes, Rust {}",
+            rust.size
         );
-        let wgsl_size = layouter[uniforms[0].1.ty].size as usize;
+        let rust: Vec<_> = rust
+            .fields
+            .iter()
+            .map(|&(name, offset, ty)| (name.to_string(), offset, ty.to_string()))
+            .collect();
+        // The first member that differs, so a swap names both fields.
+        if let Some((w, r)) = wgsl.iter().zip(&rust).find(|(w, r)| w != r) {
+            panic!("{file}: WGSL has {w:?} where Rust has {r:?} (name, byte offset, scalar)");
+        }
         assert_eq!(
-            wgsl_size,
-            rust_size,
-            "{}: WGSL params struct is {wgsl_size} bytes, Rust {rust_size}",
-            shader.file_name()
+            wgsl, rust,
+            "{file}: WGSL members and Rust fields (name, byte offset, scalar)"
         );
     }
 }

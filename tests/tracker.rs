@@ -1,6 +1,8 @@
 //! DeepSORT on synthetic scenes, judged by the MOT metrics, and the MOT file
 //! reader on bad input.
 
+mod common;
+
 use std::path::Path;
 
 use dtp::annotate::metrics::{evaluate, IOU_THRESHOLD};
@@ -331,8 +333,7 @@ fn malformed_lines_are_named_by_file_and_line() {
 
 #[test]
 fn read_names_the_file() {
-    let dir = std::env::temp_dir().join(format!("dtp-mot-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("tracker", "read");
     let path = dir.join("det.txt");
     std::fs::write(&path, "1,-1,1,2,3,4,1,-1,-1,-1\r\n2,-1,1,2,3\r\n").unwrap();
     let e = read_mot(&path).unwrap_err().to_string();
@@ -344,8 +345,7 @@ fn read_names_the_file() {
 
 #[test]
 fn cli_reports_the_bad_line() {
-    let dir = std::env::temp_dir().join(format!("dtp-track-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("tracker", "cli");
     let det = dir.join("det.txt");
     std::fs::write(&det, "1,-1,1,2,3,4,1,-1,-1,-1\n2,-1,1,2,x,4,1,-1,-1,-1\n").unwrap();
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
@@ -368,8 +368,7 @@ fn cli_reports_the_bad_line() {
 #[test]
 fn write_then_read_gives_the_records_back() {
     let (gt, _) = crossing_scene();
-    let dir = std::env::temp_dir().join(format!("dtp-mot-rt-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("tracker", "round-trip");
     let path = dir.join("tracks.txt");
     write_mot(&path, &gt).unwrap();
     assert_eq!(read_mot(&path).unwrap(), gt);

@@ -219,7 +219,12 @@ fn a_run_writes_checkpoint_best_log_and_curve() {
     let best = f.run.join("best.safetensors");
     let model = dtp::models::DtpModel::load(&best).unwrap();
     assert_eq!(
-        (model.net.in_channels, model.input_size, model.input, model.target),
+        (
+            model.net.in_channels,
+            model.input_size,
+            model.input,
+            model.target
+        ),
         (4, 32, DtpInput::Flow(2), dtp::models::DtpTarget::Correction)
     );
 
@@ -478,8 +483,12 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
                 s.track, s.step
             )
         });
-    let cache =
-        CropCache::open(&f.cache, DtpInput::Flow(2), &dtp::flow::FlowBackend::Farneback).unwrap();
+    let cache = CropCache::open(
+        &f.cache,
+        DtpInput::Flow(2),
+        &dtp::flow::FlowBackend::Farneback,
+    )
+    .unwrap();
     let mut stack = Vec::new();
     for (step, bbox) in s.crop_steps(2) {
         let key = CropKey {

@@ -38,7 +38,11 @@ fn jaad_set(dir: &Path) -> (PathBuf, PathBuf) {
         let mut v = VideoWriter::create(vids.join(format!("{name}.mp4")), W, H, 30).unwrap();
         for f in 0..FRAMES {
             v.write(&RgbImage::from_fn(W, H, |x, y| {
-                Rgb([(x * 3 + f * 2) as u8, (y * 5 + i as u32 * 40) as u8, (x ^ y) as u8])
+                Rgb([
+                    (x * 3 + f * 2) as u8,
+                    (y * 5 + i as u32 * 40) as u8,
+                    (x ^ y) as u8,
+                ])
             }))
             .unwrap();
         }
@@ -55,8 +59,16 @@ fn jaad_set(dir: &Path) -> (PathBuf, PathBuf) {
         };
         let k = i as f32;
         let tracks = [
-            ("pedestrian", format!("0_{n}_1"), walk(8.0, 20.0, 0.3 + 0.05 * k, 0.004)),
-            ("pedestrian", format!("0_{n}_2"), walk(90.0, 30.0, -0.4, 0.002 * k)),
+            (
+                "pedestrian",
+                format!("0_{n}_1"),
+                walk(8.0, 20.0, 0.3 + 0.05 * k, 0.004),
+            ),
+            (
+                "pedestrian",
+                format!("0_{n}_2"),
+                walk(90.0, 30.0, -0.4, 0.002 * k),
+            ),
         ];
         let tracks: Vec<(&str, &str, JaadBoxes)> = tracks
             .iter()
@@ -143,7 +155,10 @@ fn five_folds_then_summary_match_a_direct_computation() {
         // The fold's videos (SPEC.md): validation 200-249, 151-200, 101-150,
         // 51-100, 1-50 for folds 1..=5; the rest of 1-249 trains; 250-346 tests.
         let val_video = format!("video_{:04}", VIDEOS[5 - k as usize]);
-        assert_eq!(videos_of(&out.join("val.csv")), BTreeSet::from([val_video.clone()]));
+        assert_eq!(
+            videos_of(&out.join("val.csv")),
+            BTreeSet::from([val_video.clone()])
+        );
         let train = videos_of(&out.join("train.csv"));
         assert_eq!(train.len(), 4, "fold {k}: {train:?}");
         assert!(!train.contains(&val_video) && !train.contains("video_0300"));
@@ -158,7 +173,9 @@ fn five_folds_then_summary_match_a_direct_computation() {
     // them on the test split (CA with the mean velocity, SPEC.md's).
     let reports: Vec<serde_json::Value> = runs
         .iter()
-        .map(|r| serde_json::from_str(&std::fs::read_to_string(r.join("test.json")).unwrap()).unwrap())
+        .map(|r| {
+            serde_json::from_str(&std::fs::read_to_string(r.join("test.json")).unwrap()).unwrap()
+        })
         .collect();
     let base = dtp_json(&[
         "baselines",
@@ -202,23 +219,44 @@ fn five_folds_then_summary_match_a_direct_computation() {
             .unwrap();
         assert_eq!(got["runs"], 5);
         for key in ["mse", "de5", "de10", "de15"] {
-            let v: Vec<f64> = reports.iter().map(|r| row(r, method)[key].as_f64().unwrap()).collect();
+            let v: Vec<f64> = reports
+                .iter()
+                .map(|r| row(r, method)[key].as_f64().unwrap())
+                .collect();
             let mean = v.iter().sum::<f64>() / 5.0;
             let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 4.0).sqrt();
             let ci = 2.776 * sd / 5f64.sqrt();
-            close(&format!("{method} {key} mean"), got[key]["mean"].as_f64().unwrap(), mean, 1e-12);
-            close(&format!("{method} {key} ci"), got[key]["ci95"].as_f64().unwrap(), ci, 1e-12);
+            close(
+                &format!("{method} {key} mean"),
+                got[key]["mean"].as_f64().unwrap(),
+                mean,
+                1e-12,
+            );
+            close(
+                &format!("{method} {key} ci"),
+                got[key]["ci95"].as_f64().unwrap(),
+                ci,
+                1e-12,
+            );
         }
     }
     // Five different models: DTP's interval is not empty.
-    let dtp_row = summary.as_array().unwrap().iter().find(|m| m["method"] == "DTP").unwrap();
+    let dtp_row = summary
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["method"] == "DTP")
+        .unwrap();
     assert!(dtp_row["mse"]["ci95"].as_f64().unwrap() > 0.0, "{dtp_row}");
 
     // The table form prints the same figures.
     let table_args: Vec<&str> = args[..args.len() - 1].to_vec();
     let o = dtp_output(&table_args);
     let text = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && text.contains("t = 2.776") && text.contains("DTP"), "{text}");
+    assert!(
+        o.status.success() && text.contains("t = 2.776") && text.contains("DTP"),
+        "{text}"
+    );
 
     // One run has no interval; a missing report names its file.
     let o = dtp_output(&["train", "summary", s(&runs[0])]);
@@ -249,8 +287,16 @@ fn expected(csv: &Path) -> Expected {
         future: vec![],
     };
     for l in lines {
-        let c: Vec<f64> = l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect();
-        let pt = |p: &str, k: usize| [c[col[&*format!("{p}_x_{k}")]], c[col[&*format!("{p}_y_{k}")]]];
+        let c: Vec<f64> = l
+            .split(',')
+            .map(|v| v.parse().unwrap_or(f64::NAN))
+            .collect();
+        let pt = |p: &str, k: usize| {
+            [
+                c[col[&*format!("{p}_x_{k}")]],
+                c[col[&*format!("{p}_y_{k}")]],
+            ]
+        };
         e.last.push(pt("past", 9));
         e.cv.push((1..=15).map(|k| pt("cv", k)).collect());
         e.future.push((1..=15).map(|k| pt("future", k)).collect());
@@ -268,7 +314,12 @@ fn metrics(pred: &[Vec<[f64; 2]>], truth: &[Vec<[f64; 2]>]) -> (f64, f64) {
         .map(|(p, t)| p.iter().zip(t).map(|(a, b)| sq(*a, *b)).sum::<f64>() / 15.0)
         .sum::<f64>()
         / n;
-    let de15 = pred.iter().zip(truth).map(|(p, t)| sq(p[14], t[14]).sqrt()).sum::<f64>() / n;
+    let de15 = pred
+        .iter()
+        .zip(truth)
+        .map(|(p, t)| sq(p[14], t[14]).sqrt())
+        .sum::<f64>()
+        / n;
     (mse, de15)
 }
 
@@ -278,7 +329,15 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
     let (ann, vids) = jaad_set(&dir);
     let seed = common::seed(11);
     let test_csv = dir.join("test.csv");
-    let o = dtp_output(&["dataset", "--jaad", s(&ann), "--split", "test", "--out", s(&test_csv)]);
+    let o = dtp_output(&[
+        "dataset",
+        "--jaad",
+        s(&ann),
+        "--split",
+        "test",
+        "--out",
+        s(&test_csv),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let e = expected(&test_csv);
     // fc = 0 and a random bias: the network outputs the bias whatever it
@@ -304,7 +363,10 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
         let weights = dir.join(format!("{input}-{}.safetensors", target.name()));
         model.save(&weights, SaveDtype::F32, &[]).unwrap();
         let loaded = DtpModel::load(&weights).unwrap();
-        assert_eq!((loaded.input, loaded.target, loaded.input_size), (input, target, 32));
+        assert_eq!(
+            (loaded.input, loaded.target, loaded.input_size),
+            (input, target, 32)
+        );
 
         let want: Vec<Vec<[f64; 2]>> = (0..e.last.len())
             .map(|i| {
@@ -331,11 +393,28 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
             s(&weights),
             "--json",
         ]);
-        assert_eq!(eval["samples"], eval["forecast"], "{what}: every sample forecast");
+        assert_eq!(
+            eval["samples"], eval["forecast"],
+            "{what}: every sample forecast"
+        );
         let d = row(&eval, "DTP");
-        assert_eq!(d["samples"].as_u64().unwrap() as usize, e.last.len(), "{what}");
-        close(&format!("{what} eval MSE"), d["mse"].as_f64().unwrap(), mse, 1e-4);
-        close(&format!("{what} eval DE@15"), d["de15"].as_f64().unwrap(), de15, 1e-4);
+        assert_eq!(
+            d["samples"].as_u64().unwrap() as usize,
+            e.last.len(),
+            "{what}"
+        );
+        close(
+            &format!("{what} eval MSE"),
+            d["mse"].as_f64().unwrap(),
+            mse,
+            1e-4,
+        );
+        close(
+            &format!("{what} eval DE@15"),
+            d["de15"].as_f64().unwrap(),
+            de15,
+            1e-4,
+        );
 
         let score_out = dir.join(format!("{input}-{}.json", target.name()));
         let o = dtp_output(&[
@@ -352,10 +431,19 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
             "-o",
             s(&score_out),
         ]);
-        assert!(o.status.success(), "{what}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "{what}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         let report: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&score_out).unwrap()).unwrap();
-        close(&format!("{what} score MSE"), row(&report, "DTP")["mse"].as_f64().unwrap(), mse, 1e-4);
+        close(
+            &format!("{what} score MSE"),
+            row(&report, "DTP")["mse"].as_f64().unwrap(),
+            mse,
+            1e-4,
+        );
 
         // `dtp forecast` with the JAAD XML as tracks: the DTP columns of a
         // row follow the target too (CV columns are Lcv, L[t] is x, y).
@@ -371,27 +459,42 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
             "-o",
             s(&csv),
         ]);
-        assert!(o.status.success(), "{what}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "{what}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         let text = std::fs::read_to_string(&csv).unwrap();
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
         let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
         let mut with_dtp = 0;
         for l in lines {
-            let c: Vec<f64> = l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect();
+            let c: Vec<f64> = l
+                .split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect();
             if c[col("dtp_x1")].is_nan() {
                 continue;
             }
             with_dtp += 1;
             for k in 1..=15 {
                 let base = match target {
-                    DtpTarget::Correction => [c[col(&format!("cv_x{k}"))], c[col(&format!("cv_y{k}"))]],
+                    DtpTarget::Correction => {
+                        [c[col(&format!("cv_x{k}"))], c[col(&format!("cv_y{k}"))]]
+                    }
                     DtpTarget::Displacement => [c[col("x")], c[col("y")]],
                 };
-                for (axis, v) in ["x", "y"].iter().zip([base[0] + b(k - 1)[0], base[1] + b(k - 1)[1]]) {
+                for (axis, v) in ["x", "y"]
+                    .iter()
+                    .zip([base[0] + b(k - 1)[0], base[1] + b(k - 1)[1]])
+                {
                     let got = c[col(&format!("dtp_{axis}{k}"))];
                     // The CSV rounds to 3 decimals.
-                    assert!((got - v).abs() < 5e-3, "{what}: dtp_{axis}{k} {got} vs {v} in {l}");
+                    assert!(
+                        (got - v).abs() < 5e-3,
+                        "{what}: dtp_{axis}{k} {got} vs {v} in {l}"
+                    );
                 }
             }
         }
@@ -406,12 +509,22 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
         target: DtpTarget::Correction,
         input_size: 32,
     };
-    model.save(&bad, SaveDtype::F32, &[("input", "rgb".into())]).unwrap();
+    model
+        .save(&bad, SaveDtype::F32, &[("input", "rgb".into())])
+        .unwrap();
     let err = DtpModel::load(&bad).unwrap_err().to_string();
-    assert!(err.contains("bad.safetensors") && err.contains("conv1.weight") && err.contains("rgb"), "{err}");
-    model.save(&bad, SaveDtype::F32, &[("target", "speed".into())]).unwrap();
+    assert!(
+        err.contains("bad.safetensors") && err.contains("conv1.weight") && err.contains("rgb"),
+        "{err}"
+    );
+    model
+        .save(&bad, SaveDtype::F32, &[("target", "speed".into())])
+        .unwrap();
     let err = DtpModel::load(&bad).unwrap_err().to_string();
-    assert!(err.contains("bad.safetensors") && err.contains("target"), "{err}");
+    assert!(
+        err.contains("bad.safetensors") && err.contains("target"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -420,13 +533,27 @@ fn protocol_options_that_exclude_each_other_are_refused() {
     let base = ["train", "--videos", "v", "--init", "random", "-o", "o"];
     for (extra, needle) in [
         (
-            &["--samples", "a.csv", "--val-samples", "b.csv", "--val-fraction", "0.2"][..],
+            &[
+                "--samples",
+                "a.csv",
+                "--val-samples",
+                "b.csv",
+                "--val-fraction",
+                "0.2",
+            ][..],
             "--val-fraction",
         ),
         (&["--fold", "1"][..], "--jaad-annotations"),
         (&["--jaad-annotations", "j"][..], "--fold"),
         (
-            &["--jaad-annotations", "j", "--fold", "2", "--samples", "a.csv"][..],
+            &[
+                "--jaad-annotations",
+                "j",
+                "--fold",
+                "2",
+                "--samples",
+                "a.csv",
+            ][..],
             "--samples",
         ),
         (&["--samples", "a.csv", "--input", "flow10"][..], "flow10"),
@@ -435,6 +562,9 @@ fn protocol_options_that_exclude_each_other_are_refused() {
         let args: Vec<&str> = base.iter().chain(extra).copied().collect();
         let o = dtp_output(&args);
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && err.contains(needle), "{args:?}: {err}");
+        assert!(
+            !o.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
     }
 }

@@ -3,17 +3,13 @@
 //! the errors for missing, non-video and corrupt files, and, when
 //! `tools/opencv_reference.py` has run, the same pixels as `ffmpeg -i V %06d.png`.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::Command;
 
 use dtp::data::video::VideoReader;
 use dtp::Error;
-
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-video-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// Run the ffmpeg CLI; false (with a note) when it is not installed.
 fn ffmpeg(args: &[&str]) -> bool {
@@ -35,7 +31,7 @@ fn ffmpeg(args: &[&str]) -> bool {
 
 #[test]
 fn missing_and_non_video_files_are_clear_errors() {
-    let dir = temp_dir("bad");
+    let dir = common::temp_dir("video", "bad");
     let missing = dir.join("nope.avi");
     match VideoReader::open(&missing) {
         Err(Error::Io { path, .. }) => assert_eq!(path, missing),
@@ -54,7 +50,7 @@ fn missing_and_non_video_files_are_clear_errors() {
 
 #[test]
 fn decodes_frames_with_indices_and_timestamps() {
-    let dir = temp_dir("ok");
+    let dir = common::temp_dir("video", "ok");
     let v = dir.join("t.avi");
     if !ffmpeg(&[
         "-f",
@@ -111,7 +107,7 @@ fn png_starts(bytes: &[u8]) -> Vec<usize> {
 
 #[test]
 fn a_corrupt_packet_is_an_error_naming_its_frame() {
-    let dir = temp_dir("corrupt");
+    let dir = common::temp_dir("video", "corrupt");
     let v = dir.join("png.avi");
     // PNG frames: a damaged one cannot be concealed, the decoder must refuse it.
     if !ffmpeg(&[
@@ -162,7 +158,9 @@ fn same_pixels_as_the_ffmpeg_command_line() {
     let frames = root.join("tools/out/opencv/frames");
     let video = Path::new("/usr/share/doc/opencv-doc/examples/data/vtest.avi");
     if !video.exists() || !frames.join("000003.png").exists() {
-        eprintln!("skipped: needs vtest.avi (opencv-doc) and tools/opencv_reference.py's frames");
+        common::missing_fixture(
+            "needs vtest.avi (opencv-doc) and tools/opencv_reference.py's frames",
+        );
         return;
     }
     let mut r = VideoReader::open(video).unwrap();

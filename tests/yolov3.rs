@@ -11,7 +11,7 @@ use dtp::detect::yolo::{candidates, nms, postprocess, Letterbox, YoloParams};
 use dtp::detect::Detection;
 use dtp::models::darknet::{read_weights, Cfg, LayerKind};
 use dtp::models::{GpuYoloV3, YoloV3};
-use dtp::ops::conv2d::Channels;
+use dtp::ops::channels::Channels;
 use dtp::ops::resample::{resize_into, resize_ref, Filter, FlowScale};
 use dtp::ops::yolo::{yolo_decode, yolo_decode_ref, YoloHead};
 use dtp::Tensor;

@@ -35,8 +35,7 @@ fn dtp(args: &[&std::ffi::OsStr]) {
 #[test]
 fn converted_darknet_weights_match_pytorch_heads() {
     let Some(dir) = reference_dir() else { return };
-    let tmp = std::env::temp_dir().join(format!("dtp-yolo-pt-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = common::temp_dir("yolov3-pytorch", "out");
     let converted = tmp.join("yolov3.safetensors");
     dtp(&[
         "convert".as_ref(),

@@ -75,7 +75,9 @@ def warp(img, flow):
     fraction."""
     n, c, h, w = img.shape
     ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=img.dtype), torch.arange(w, dtype=img.dtype), indexing="ij"
+        torch.arange(h, dtype=img.dtype, device=img.device),
+        torch.arange(w, dtype=img.dtype, device=img.device),
+        indexing="ij",
     )
     xf = xs + flow[:, 0]
     yf = ys + flow[:, 1]
@@ -227,7 +229,7 @@ class FlowNet2CSS(nn.Module):
         flow = up(self.flownets_2(stage_input(flow)), "nearest")
         if (h64, w64) != (h, w):
             flow = F.interpolate(flow, size=(h, w), mode="bilinear", align_corners=False)
-            flow = flow * torch.tensor([w / w64, h / h64]).reshape(1, 2, 1, 1)
+            flow = flow * torch.tensor([w / w64, h / h64], device=flow.device).reshape(1, 2, 1, 1)
         return flow
 
 

@@ -34,9 +34,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::job::{samples_csv, AnnotateParams, Annotation};
+use crate::data::atomic::write_atomic;
 use crate::data::mot::format_mot;
 use crate::error::{Error, Result};
-use crate::models::weights::write_atomic;
 
 /// One video of the list.
 #[derive(Clone, Debug, PartialEq)]

@@ -20,10 +20,10 @@ use super::tracker::{Detection as TrackDetection, Tracker, TrackerParams};
 use crate::data::csv::{write_samples_csv, SampleNames};
 use crate::data::mot::MotRecord;
 use crate::data::samples::{build_samples, tracks_from_mot, SampleParams, Source};
+use crate::data::timebase::{TimeBase, STEP_FPS};
 use crate::data::video::VideoReader;
 use crate::detect::Detector;
 use crate::error::{Error, Result};
-use crate::pipeline::timebase::{TimeBase, STEP_FPS};
 use crate::trajectory::{CvParams, Sample, Track};
 
 /// Settings of the annotation chain (the paper's by default).

@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 
 use crate::data::mot::MotRecord;
-use crate::pipeline::timebase::TimeBase;
+use crate::data::timebase::TimeBase;
 
 /// Post-filter parameters (the paper's by [`PostFilter::paper`]).
 #[derive(Clone, Debug, PartialEq)]

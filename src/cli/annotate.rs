@@ -23,13 +23,13 @@ use crate::annotate::job::{annotate_video, samples_csv, AnnotateParams, Annotati
 use crate::annotate::tracker::{MotionCost, TrackerParams};
 use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
+use crate::data::atomic::write_atomic;
 use crate::data::mot::write_mot;
 use crate::detect::{
     yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector, HogParams,
 };
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
-use crate::models::weights::write_atomic;
 use crate::ops::Backend;
 
 #[derive(clap::Args, Debug)]

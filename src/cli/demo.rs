@@ -1,20 +1,25 @@
 //! `dtp demo`: the main job on an embedded default that runs offline. The
-//! clip is the first 4 s of OpenCV's `vtest.avi` (pedestrians in a hall,
-//! 768x576, 10 fps); its tracks were made by the project's own annotator
-//! (`dtp detect` with the built-in HOG detector, then `dtp track`); flow is
-//! the built-in Farneback method. Without DTP weights it forecasts CV and CA.
+//! clip is 4 s of OpenCV's `vtest.avi` (pedestrians in a hall, 768x576,
+//! 10 fps, frames 720-759: inside the last 30% of the video, which the
+//! shipped model never saw); its tracks were made by the project's own
+//! annotator (`dtp detect` with the built-in HOG detector, then `dtp
+//! track`); flow is the built-in Farneback method. The DTP model is the one
+//! shipped in models/dtp_vtest.safetensors, trained by `dtp train` on the
+//! first 70% of the video (models/README.md).
 
 use std::path::PathBuf;
 
 use crate::cli::Global;
+use crate::data::atomic::write_atomic;
+use crate::data::forecasts::forecasts_csv;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::models::weights::write_atomic;
-use crate::pipeline::run::{forecasts_csv, run, RunOptions};
+use crate::pipeline::run::{run, RunOptions};
 use crate::pipeline::source::OnCorrupt;
 
-const CLIP: &[u8] = include_bytes!("../../assets/demo/vtest_clip.mp4");
-const TRACKS: &[u8] = include_bytes!("../../assets/demo/tracks.txt");
+const CLIP: &[u8] = include_bytes!("../../assets/demo/vtest_heldout.mp4");
+const TRACKS: &[u8] = include_bytes!("../../assets/demo/heldout_tracks.txt");
+const DTP: &[u8] = include_bytes!("../../models/dtp_vtest.safetensors");
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -24,26 +29,38 @@ pub struct Args {
     /// Source frames to process (the clip has 40).
     #[arg(long, default_value_t = 20)]
     pub frames: u64,
-    /// DTP ResNet-18 weights, if you have them.
-    #[arg(long)]
+    /// DTP weights to use instead of the shipped vtest model.
+    #[arg(long, conflicts_with = "no_dtp")]
     pub dtp_weights: Option<PathBuf>,
+    /// CV and CA only, no DTP.
+    #[arg(long)]
+    pub no_dtp: bool,
 }
 
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     let out = &args.output;
     let frames_dir = out.join("frames");
     std::fs::create_dir_all(&frames_dir).map_err(|e| Error::io(&frames_dir, e))?;
-    let clip = out.join("vtest_clip.mp4");
+    let clip = out.join("vtest_heldout.mp4");
     let tracks = out.join("tracks.txt");
     write_atomic(&clip, CLIP)?;
     write_atomic(&tracks, TRACKS)?;
+    let dtp_weights = match (&args.dtp_weights, args.no_dtp) {
+        (_, true) => None,
+        (Some(w), false) => Some(w.clone()),
+        (None, false) => {
+            let shipped = out.join("dtp_vtest.safetensors");
+            write_atomic(&shipped, DTP)?;
+            Some(shipped)
+        }
+    };
     eprintln!(
-        "demo: {} frames of vtest.avi, HOG + DeepSORT tracks, Farneback flow{}",
+        "demo: {} frames of vtest.avi (held out from training), HOG + DeepSORT tracks, \
+         Farneback flow, {}",
         args.frames,
-        if args.dtp_weights.is_some() {
-            ", DTP"
-        } else {
-            "; no DTP weights, so CV and CA only"
+        match &dtp_weights {
+            Some(w) => format!("DTP {} (red), CV (green), CA (blue)", w.display()),
+            None => "CV and CA only".to_string(),
         }
     );
     let gpu = global.gpu()?;
@@ -53,7 +70,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             video: clip,
             tracks,
             flow: FlowBackend::Farneback,
-            dtp_weights: args.dtp_weights.clone(),
+            dtp_weights,
             max_frames: Some(args.frames),
             render: Some(frames_dir.clone()),
             fps: None,

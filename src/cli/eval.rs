@@ -15,11 +15,12 @@ use super::baselines::{print_table, Row};
 use super::protocol::ProtocolArgs;
 use crate::cli::Global;
 use crate::data::splits::Split;
+use crate::data::tracks::jaad_boxes;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::DtpModel;
 use crate::pipeline::render::VIDEO_EXTENSIONS;
-use crate::pipeline::run::{jaad_boxes, run_with_tracks, RunOptions};
+use crate::pipeline::run::{run_with_tracks, RunOptions};
 use crate::pipeline::source::OnCorrupt;
 use crate::trajectory::{CvParams, MetricsAccumulator};
 
@@ -88,7 +89,11 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         keep_occluded: false,
     };
     let loaded = protocol.load(args.split)?;
-    let model = args.dtp_weights.as_deref().map(DtpModel::load).transpose()?;
+    let model = args
+        .dtp_weights
+        .as_deref()
+        .map(DtpModel::load)
+        .transpose()?;
     if model.is_none() {
         eprintln!("no --dtp-weights: evaluating CV and CA only");
     }

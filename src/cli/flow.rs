@@ -3,12 +3,13 @@
 //! nearest multiples of 64 and is resized back), as a Middlebury .flo file
 //! and optionally a colour-wheel visualisation.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use crate::cli::infer::Backend;
 use crate::cli::Global;
 use crate::data::flo::{write_flo, write_flow_png};
+use crate::data::image_folder::read_rgb;
 use crate::error::{Error, Result};
 use crate::models::flownet2css::run_size;
 use crate::models::{FlowNet2Css, GpuFlowNet2Css};
@@ -47,17 +48,6 @@ pub struct Args {
 pub enum FlowMethod {
     Flownet2css,
     Farneback,
-}
-
-/// An image as RGB 0..255.
-pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::file(path, format!("cannot read the image: {e}")))?;
-    Ok(img.to_rgb8())
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {

@@ -4,10 +4,11 @@
 use std::path::PathBuf;
 
 use crate::cli::Global;
+use crate::data::atomic::write_atomic;
+use crate::data::forecasts::forecasts_csv;
 use crate::error::Result;
 use crate::flow::FlowBackend;
-use crate::models::weights::write_atomic;
-use crate::pipeline::run::{forecasts_csv, run, RunOptions};
+use crate::pipeline::run::{run, RunOptions};
 use crate::pipeline::source::OnCorrupt;
 
 #[derive(clap::Args, Debug)]

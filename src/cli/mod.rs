@@ -53,14 +53,12 @@ pub enum Command {
     /// Optical flow between two images, as a .flo file (FlowNet2-CSS or Farneback).
     Flow(flow::Args),
     /// Train the DTP ResNet-18 on samples and their videos; `train step` for parity checks.
-    Train(train::Args),
+    Train(Box<train::Args>),
 }
 
 pub mod annotate;
 pub mod baselines;
 pub mod bench;
-pub mod bench_pipeline;
-pub mod bench_train;
 pub mod convert;
 pub mod dataset;
 pub mod demo;
@@ -113,6 +111,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Detect(args) => detect::run(args, &global),
         Command::Flow(args) => flow::run(args, &global),
         Command::Annotate(args) => annotate::run(args, &global),
-        Command::Train(args) => train::run(args, &global),
+        Command::Train(args) => train::run(*args, &global),
     }
 }

@@ -7,21 +7,23 @@
 use std::path::{Path, PathBuf};
 
 use super::baselines::{print_table, Row};
-use super::protocol::ProtocolArgs;
 use super::infer::Backend as BackendArg;
+use super::protocol::ProtocolArgs;
+// `pub`: `dtp bench train` takes the same `--bn` through `train::BnArg`.
+pub use super::train_step::BnArg;
 use super::train_step::StepArgs;
 use super::Global;
+use crate::data::atomic::write_atomic;
 use crate::data::csv::write_samples_csv;
 use crate::data::splits::Split;
 use crate::error::{Error, Result};
-use crate::models::weights::write_atomic;
-use crate::train::score::{score_file, ScoreOptions, TestReport};
-use crate::train::summary::{summarize, t_975, Interval};
 use crate::flow::FlowBackend;
 use crate::models::{DtpInput, DtpTarget};
+use crate::train::checkpoint::Augment;
 use crate::train::init::InitSpec;
-use crate::train::run::{train, Augment, TrainOptions};
-use crate::train::BnMode;
+use crate::train::run::{train, TrainOptions};
+use crate::train::score::{score_file, ScoreOptions, TestReport};
+use crate::train::summary::{summarize, t_975, Interval};
 
 #[derive(clap::Args, Debug)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -75,27 +77,6 @@ pub struct SummaryArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-}
-
-/// Which batch norms train.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum BnArg {
-    /// TSN partial BN (the paper): bn1 trains, every other BN is frozen.
-    Partial,
-    /// Every BN trains (the public code's `model.train()`).
-    Train,
-    /// No BN trains.
-    Frozen,
-}
-
-impl From<BnArg> for BnMode {
-    fn from(b: BnArg) -> Self {
-        match b {
-            BnArg::Partial => BnMode::Partial,
-            BnArg::Train => BnMode::Train,
-            BnArg::Frozen => BnMode::Frozen,
-        }
-    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -187,6 +168,11 @@ pub struct RunArgs {
     /// weights' metadata.
     #[arg(long, value_enum, default_value = "correction")]
     pub target: DtpTarget,
+    /// Start fc at zero instead of PyTorch's default init, so the untrained
+    /// model forecasts exactly CV (with --target correction): a safe start
+    /// for small data or a randomly initialised backbone.
+    #[arg(long)]
+    pub zero_fc: bool,
     /// Also write the checkpoint every this many batches inside an epoch.
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -212,7 +198,11 @@ fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[P
         keep_occluded: false,
     };
     let mut paths = Vec::new();
-    for (split, name) in [(Split::Train, "train"), (Split::Val, "val"), (Split::Test, "test")] {
+    for (split, name) in [
+        (Split::Train, "train"),
+        (Split::Val, "val"),
+        (Split::Test, "test"),
+    ] {
         let loaded = if split == Split::Test {
             ProtocolArgs {
                 fold: None,
@@ -233,8 +223,13 @@ fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[P
             ));
         }
         let mut bytes = Vec::new();
-        write_samples_csv(&mut bytes, &loaded.samples, loaded.videos.as_slice(), &loaded.cv)
-            .map_err(|e| Error::io(&path, e))?;
+        write_samples_csv(
+            &mut bytes,
+            &loaded.samples,
+            loaded.videos.as_slice(),
+            &loaded.cv,
+        )
+        .map_err(|e| Error::io(&path, e))?;
         write_atomic(&path, &bytes)?;
         eprintln!(
             "{}: {} samples from {} videos",
@@ -274,7 +269,11 @@ fn summary(a: &SummaryArgs) -> Result<()> {
     let mut reports = Vec::new();
     let mut names = Vec::new();
     for r in &a.runs {
-        let path = if r.is_dir() { r.join("test.json") } else { r.clone() };
+        let path = if r.is_dir() {
+            r.join("test.json")
+        } else {
+            r.clone()
+        };
         reports.push(TestReport::read(&path)?);
         names.push(path.display().to_string());
     }
@@ -350,6 +349,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         resume: a.resume,
         input: a.input,
         target: a.target,
+        zero_fc: a.zero_fc,
         checkpoint_every: a.checkpoint_every,
         stop_after_batches: a.stop_after_batches,
     };

@@ -14,6 +14,27 @@ use crate::ops::adam::AdamConfig;
 use crate::tensor::Tensor;
 use crate::train::{BnMode, StepConfig, Trainer};
 
+/// Which batch norms train.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BnArg {
+    /// TSN partial BN (the paper): bn1 trains, every other BN is frozen.
+    Partial,
+    /// Every BN trains (the public code's `model.train()`).
+    Train,
+    /// No BN trains.
+    Frozen,
+}
+
+impl From<BnArg> for BnMode {
+    fn from(b: BnArg) -> Self {
+        match b {
+            BnArg::Partial => BnMode::Partial,
+            BnArg::Train => BnMode::Train,
+            BnArg::Frozen => BnMode::Frozen,
+        }
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct StepArgs {
     /// Initial weights: a DTP ResNet-18 (torchvision names, the public
@@ -33,7 +54,7 @@ pub struct StepArgs {
     pub weight_decay: f64,
     /// Which batch norms train.
     #[arg(long, value_enum, default_value = "partial")]
-    pub bn: super::train::BnArg,
+    pub bn: BnArg,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust references.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: Backend,

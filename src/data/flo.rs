@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
+use crate::data::atomic::write_atomic;
 use crate::error::{Error, Result};
-use crate::models::weights::write_atomic;
 use crate::tensor::Tensor;
 
 /// The float every `.flo` file starts with (the bytes spell "PIEH").

@@ -145,6 +145,17 @@ impl ImageFolder {
     }
 }
 
+/// An image as RGB 0..255.
+pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .decode()
+        .map_err(|e| Error::file(path, format!("cannot read the image: {e}")))?;
+    Ok(img.to_rgb8())
+}
+
 #[cfg(test)]
 mod tests {
     use super::number;

@@ -1,12 +1,16 @@
 //! Readers and writers of annotation data, and the sample builder that turns
 //! tracks into forecasting samples.
 
+pub mod atomic;
 pub mod csv;
 pub mod flo;
+pub mod forecasts;
 pub mod image_folder;
 pub mod jaad;
 pub mod mot;
 pub mod samples;
 pub mod splits;
+pub mod timebase;
+pub mod tracks;
 pub mod video;
 pub mod video_writer;

@@ -89,7 +89,7 @@ impl SampleParams {
     }
 }
 
-pub use crate::pipeline::timebase::frame_of_step;
+pub use crate::data::timebase::frame_of_step;
 
 /// One kept box of a track: step at 15 fps, its source frame, the box in
 /// 1280x720 pixels.

@@ -3,6 +3,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::kernels::{Kernel, Shader};
+use super::policy::{AdapterChoice, KernelPolicy};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -18,21 +19,15 @@ pub struct GpuOptions {
     pub poison: bool,
 }
 
-/// What the adapter is, used to choose kernel variants.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum AdapterChoice {
-    /// A software rasteriser such as lavapipe: register tiling, no shared memory.
-    Cpu,
-    /// A real GPU.
-    Gpu,
-}
-
 pub struct Gpu {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     pub kind: AdapterChoice,
+    /// The convolution kernels to run, with `DTP_CONV_KERNEL` and
+    /// `DTP_DECONV_KERNEL` as read when the `Gpu` was made.
+    pub kernels: KernelPolicy,
     poison: bool,
     modules: Mutex<HashMap<Shader, wgpu::ShaderModule>>,
     pipelines: Mutex<HashMap<Kernel, wgpu::ComputePipeline>>,
@@ -231,6 +226,7 @@ impl Gpu {
             info,
             limits,
             kind,
+            kernels: KernelPolicy::from_env(kind)?,
             poison: opts.poison,
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
@@ -446,10 +442,5 @@ impl Gpu {
         };
         staging.unmap();
         Tensor::new(shape.to_vec(), data)
-    }
-
-    /// Start recording a pass of dispatches.
-    pub fn pass(&self) -> super::Pass<'_> {
-        super::Pass::new(self)
     }
 }

@@ -5,10 +5,12 @@
 mod context;
 mod kernels;
 mod pass;
+mod policy;
 
-pub use context::{list_adapters, AdapterChoice, Gpu, GpuOptions, GpuTensor, MemoryStats};
+pub use context::{list_adapters, Gpu, GpuOptions, GpuTensor, MemoryStats};
 pub use kernels::{Kernel, Shader};
 pub use pass::{grid_1d, grid_2d, Pass, StepTime};
+pub use policy::{AdapterChoice, ConvAlgo, DeconvAlgo, KernelPolicy};
 
 /// Invocations per workgroup of every 1-D kernel; the WGSL files use the same.
 pub const WORKGROUP: u32 = 64;

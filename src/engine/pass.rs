@@ -69,6 +69,13 @@ pub fn grid_2d(gpu: &Gpu, groups_x: usize, groups_y: usize) -> Result<[u32; 3]> 
     Ok([gx.div_ceil(z) as u32, groups_y.max(1) as u32, z as u32])
 }
 
+impl Gpu {
+    /// Start recording a pass of dispatches.
+    pub fn pass(&self) -> Pass<'_> {
+        Pass::new(self)
+    }
+}
+
 impl<'g> Pass<'g> {
     pub(crate) fn new(gpu: &'g Gpu) -> Self {
         Pass {

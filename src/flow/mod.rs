@@ -5,11 +5,15 @@
 
 pub mod farneback;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
+use image::RgbImage;
+
+use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
-use crate::models::flownet2css::MIN_SIDE;
+use crate::models::flownet2css::{GpuFlowNet2Css, MIN_SIDE};
+use crate::ops::Backend;
 use crate::tensor::Tensor;
 
 pub use farneback::{farneback, gray_from_rgb, Farneback, FarnebackParams};
@@ -110,6 +114,40 @@ impl std::fmt::Display for FlowBackend {
         match self {
             FlowBackend::Farneback => write!(f, "farneback"),
             FlowBackend::FlowNet2Css { weights } => write!(f, "flownet2css:{}", weights.display()),
+        }
+    }
+}
+
+/// Flow between consecutive working frames, left on the device as `[2, H, W]`
+/// for `Forecaster::step`: submitted, never read back.
+pub enum FlowEngine<'g> {
+    // Both boxed: the network is some 26 KB of layer structs, Farneback's
+    // buffer plan half a KB.
+    Farneback(Box<Farneback<'g>>),
+    FlowNet2Css(Box<GpuFlowNet2Css>, &'g Gpu),
+}
+
+impl<'g> FlowEngine<'g> {
+    pub fn new(gpu: &'g Gpu, backend: &FlowBackend) -> Result<Self> {
+        Ok(match backend {
+            FlowBackend::Farneback => FlowEngine::Farneback(Box::new(Farneback::new(
+                Backend::Gpu(gpu),
+                FarnebackParams::default(),
+            )?)),
+            FlowBackend::FlowNet2Css { weights } => {
+                FlowEngine::FlowNet2Css(Box::new(GpuFlowNet2Css::load(gpu, weights)?), gpu)
+            }
+        })
+    }
+
+    pub fn flow(&self, a: &RgbImage, b: &RgbImage) -> Result<GpuTensor> {
+        let (w, h) = (a.width() as usize, a.height() as usize);
+        match self {
+            FlowEngine::Farneback(fb) => fb.compute_on_device(&gray_from_rgb(a), &gray_from_rgb(b)),
+            FlowEngine::FlowNet2Css(net, gpu) => {
+                let x = frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
+                net.forward_on_device(gpu, &x)?.view(&[2, h, w])
+            }
         }
     }
 }

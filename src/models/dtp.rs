@@ -15,9 +15,8 @@ use crate::models::weights::{save_with_metadata, SaveDtype};
 use crate::models::ResNet18;
 use crate::ops::crop::CROP;
 
-/// Most flows per stack: the samples hold 10 past boxes, and the oldest
-/// flow needs the frame before its box.
-pub const MAX_FLOWS: usize = 9;
+use crate::models::resnet18::dtp_input_channels;
+pub use crate::models::resnet18::MAX_FLOWS;
 
 /// torchvision's ImageNet normalisation of an RGB crop in 0..1.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -54,7 +53,7 @@ impl DtpInput {
     pub fn from_channels(c: usize) -> Option<DtpInput> {
         match c {
             3 => Some(DtpInput::Rgb),
-            c if c % 2 == 0 && (1..=MAX_FLOWS).contains(&(c / 2)) => Some(DtpInput::Flow(c / 2)),
+            c if dtp_input_channels(c) => Some(DtpInput::Flow(c / 2)),
             _ => None,
         }
     }
@@ -73,11 +72,16 @@ impl FromStr for DtpInput {
     type Err = String;
 
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        let bad = || format!("`{s}`: expected flow1 .. flow{MAX_FLOWS} (a stack of m flows) or rgb");
+        let bad =
+            || format!("`{s}`: expected flow1 .. flow{MAX_FLOWS} (a stack of m flows) or rgb");
         if s == "rgb" {
             return Ok(DtpInput::Rgb);
         }
-        let m: usize = s.strip_prefix("flow").ok_or_else(bad)?.parse().map_err(|_| bad())?;
+        let m: usize = s
+            .strip_prefix("flow")
+            .ok_or_else(bad)?
+            .parse()
+            .map_err(|_| bad())?;
         if !(1..=MAX_FLOWS).contains(&m) {
             return Err(bad());
         }
@@ -212,12 +216,7 @@ impl DtpModel {
     }
 
     /// The network's tensors with this model's metadata (and `extra`).
-    pub fn save(
-        &self,
-        path: &Path,
-        dtype: SaveDtype,
-        extra: &[(&str, String)],
-    ) -> Result<()> {
+    pub fn save(&self, path: &Path, dtype: SaveDtype, extra: &[(&str, String)]) -> Result<()> {
         let mut meta = self.metadata();
         for (k, v) in extra {
             meta.insert(k.to_string(), v.clone());

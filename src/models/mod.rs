@@ -13,3 +13,32 @@ pub use flownet2css::{FlowNet2Css, GpuFlowNet2Css};
 pub use resnet18::{GpuResNet18, ResNet18};
 pub use weights::{Scope, Weights};
 pub use yolov3::{GpuYoloV3, YoloV3};
+
+use crate::error::{Error, Result};
+use crate::ops::batch_norm::BatchNorm;
+use crate::tensor::Tensor;
+
+/// A batch norm's four tensors of `c` channels under torchvision's names
+/// (`weight`, `bias`, `running_mean`, `running_var`) in scope `s`.
+pub fn load_batch_norm(s: &Scope, c: usize, eps: f32) -> Result<BatchNorm> {
+    Ok(BatchNorm {
+        gamma: s.tensor("weight", &[c])?,
+        beta: s.tensor("bias", &[c])?,
+        mean: s.tensor("running_mean", &[c])?,
+        var: s.tensor("running_var", &[c])?,
+        eps,
+    })
+}
+
+/// A model's input must be finite: the first NaN or infinity is an error
+/// naming `model` and the element.
+pub fn check_finite(model: &str, t: &Tensor) -> Result<()> {
+    match t.first_non_finite() {
+        None => Ok(()),
+        Some(i) => Err(Error::Invalid(format!(
+            "{model} input has a non-finite value {} at index {:?}",
+            t.data()[i],
+            t.unravel(i)
+        ))),
+    }
+}

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use super::weights::{save, SaveDtype, Scope, Weights};
-use crate::engine::{Gpu, GpuTensor, Pass};
+use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass};
 use crate::error::{Error, Result};
 use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
 use crate::ops::conv2d::conv2d_ref;
@@ -36,6 +36,15 @@ pub struct BasicBlock {
     pub downsample: Option<(Conv, BatchNorm)>,
 }
 
+/// Most flows per stack: samples hold 10 past boxes, and the oldest flow
+/// needs the frame before its box.
+pub const MAX_FLOWS: usize = 9;
+
+/// conv1 input channels of a DTP model: 3 (an RGB crop) or 2m (m flows).
+pub fn dtp_input_channels(c: usize) -> bool {
+    c == 3 || (c.is_multiple_of(2) && (1..=MAX_FLOWS).contains(&(c / 2)))
+}
+
 #[derive(Clone, Debug)]
 pub struct ResNet18 {
     /// Input channels: 2m for a stack of m flows, 3 for an RGB crop.
@@ -50,27 +59,147 @@ pub struct ResNet18 {
 
 const WIDTHS: [usize; 4] = [64, 128, 256, 512];
 
-fn load_bn(s: &Scope, c: usize) -> Result<BatchNorm> {
-    Ok(BatchNorm {
-        gamma: s.tensor("weight", &[c])?,
-        beta: s.tensor("bias", &[c])?,
-        mean: s.tensor("running_mean", &[c])?,
-        var: s.tensor("running_var", &[c])?,
-        eps: BN_EPS,
-    })
+/// Where `ResNet18::build` takes each module's tensors from, by module path.
+trait Init {
+    /// `[cout, cin, k, k]` weights and, with `bias`, `[cout]` biases.
+    fn conv(
+        &mut self,
+        path: &str,
+        shape: [usize; 4],
+        bias: bool,
+    ) -> Result<(Tensor, Option<Tensor>)>;
+    fn bn(&mut self, path: &str, c: usize) -> Result<BatchNorm>;
+    /// `fc`'s `[OUTPUTS, 512]` weight and `[OUTPUTS]` bias.
+    fn fc(&mut self) -> Result<(Tensor, Tensor)>;
 }
 
-fn load_conv(s: &Scope, shape: [usize; 4], stride: usize, pad: usize, bias: bool) -> Result<Conv> {
-    Ok(Conv {
-        weight: s.tensor("weight", &shape)?,
-        bias: if bias {
+/// A checkpoint with torchvision names.
+struct Checkpoint<'a>(Scope<'a>);
+
+impl Init for Checkpoint<'_> {
+    fn conv(
+        &mut self,
+        path: &str,
+        shape: [usize; 4],
+        bias: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        // The weight first, so its errors (e.g. a dtype) are the ones reported.
+        let s = self.0.pp(path);
+        let weight = s.tensor("weight", &shape)?;
+        let bias = if bias {
             Some(s.tensor("bias", &[shape[0]])?)
         } else {
             None
-        },
-        stride,
-        pad,
-    })
+        };
+        Ok((weight, bias))
+    }
+
+    fn bn(&mut self, path: &str, c: usize) -> Result<BatchNorm> {
+        super::load_batch_norm(&self.0.pp(path), c, BN_EPS)
+    }
+
+    fn fc(&mut self) -> Result<(Tensor, Tensor)> {
+        let s = self.0.pp("fc");
+        Ok((
+            s.tensor("weight", &[OUTPUTS, 512])?,
+            s.tensor("bias", &[OUTPUTS])?,
+        ))
+    }
+}
+
+/// Variance-preserving uniform weights and random batch-norm statistics,
+/// each tensor with its own seed in build order.
+struct Random {
+    seed: u64,
+    conv_seed: u64,
+    bn_seed: u64,
+}
+
+impl Init for Random {
+    fn conv(&mut self, _: &str, shape: [usize; 4], bias: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let mut next = || {
+            self.conv_seed = self.conv_seed.wrapping_add(1);
+            self.conv_seed
+        };
+        let b = (3.0 / (shape[1] * shape[2] * shape[3]) as f32).sqrt();
+        let weight = Tensor::random(&shape, next(), -b, b);
+        Ok((
+            weight,
+            bias.then(|| Tensor::random(&[shape[0]], next(), -0.1, 0.1)),
+        ))
+    }
+
+    fn bn(&mut self, _: &str, c: usize) -> Result<BatchNorm> {
+        self.bn_seed += 4;
+        let s = self.bn_seed;
+        Ok(BatchNorm {
+            mean: Tensor::random(&[c], s, -0.1, 0.1),
+            var: Tensor::random(&[c], s + 1, 0.5, 1.5),
+            gamma: Tensor::random(&[c], s + 2, 0.5, 1.5),
+            beta: Tensor::random(&[c], s + 3, -0.1, 0.1),
+            eps: BN_EPS,
+        })
+    }
+
+    fn fc(&mut self) -> Result<(Tensor, Tensor)> {
+        let b = (1.0f32 / 512.0).sqrt();
+        Ok((
+            Tensor::random(&[OUTPUTS, 512], self.seed ^ 0xFC, -b, b),
+            Tensor::random(&[OUTPUTS], self.seed ^ 0xFCB, -0.1, 0.1),
+        ))
+    }
+}
+
+/// Every tensor of a `&ResNet18` (or, with `mut`, a `&mut ResNet18`) under
+/// its torchvision name, in state-dict order: the one walk of the module
+/// tree behind `named_tensors` and `for_each_tensor_mut`.
+macro_rules! state_dict {
+    ($model:expr $(, $m:tt)?) => {{
+        let model = $model;
+        let mut modules = vec![
+            ("conv1".to_string(), Module::Conv(& $($m)? model.conv1)),
+            ("bn1".to_string(), Module::Bn(& $($m)? model.bn1)),
+        ];
+        for (li, layer) in (1..).zip(& $($m)? model.layers) {
+            for (bi, b) in (0..).zip(layer) {
+                let p = format!("layer{li}.{bi}");
+                modules.push((format!("{p}.conv1"), Module::Conv(& $($m)? b.conv1)));
+                modules.push((format!("{p}.bn1"), Module::Bn(& $($m)? b.bn1)));
+                modules.push((format!("{p}.conv2"), Module::Conv(& $($m)? b.conv2)));
+                modules.push((format!("{p}.bn2"), Module::Bn(& $($m)? b.bn2)));
+                if let Some((c, n)) = & $($m)? b.downsample {
+                    modules.push((format!("{p}.downsample.0"), Module::Conv(c)));
+                    modules.push((format!("{p}.downsample.1"), Module::Bn(n)));
+                }
+            }
+        }
+        let mut out = Vec::new();
+        for (p, module) in modules {
+            match module {
+                Module::Conv(c) => {
+                    out.push((format!("{p}.weight"), & $($m)? c.weight));
+                    if let Some(b) = & $($m)? c.bias {
+                        out.push((format!("{p}.bias"), b));
+                    }
+                }
+                Module::Bn(n) => {
+                    out.push((format!("{p}.weight"), & $($m)? n.gamma));
+                    out.push((format!("{p}.bias"), & $($m)? n.beta));
+                    out.push((format!("{p}.running_mean"), & $($m)? n.mean));
+                    out.push((format!("{p}.running_var"), & $($m)? n.var));
+                }
+            }
+        }
+        out.push(("fc.weight".to_string(), & $($m)? model.fc_weight));
+        out.push(("fc.bias".to_string(), & $($m)? model.fc_bias));
+        out
+    }};
+}
+
+/// A module of `state_dict!`, borrowed shared or mutably.
+enum Module<C, B> {
+    Conv(C),
+    Bn(B),
 }
 
 impl ResNet18 {
@@ -87,187 +216,105 @@ impl ResNet18 {
         let root = w.root();
         let c1 = root.shape("conv1.weight")?;
         let in_channels = match c1.as_slice() {
-            [64, c, 7, 7] if *c > 0 => *c,
+            [64, c, 7, 7] if dtp_input_channels(*c) => *c,
             _ => {
                 return Err(Error::tensor(
                     w.path(),
                     "conv1.weight",
                     format!(
-                    "expected shape [64, C, 7, 7] (C = 2m flow channels, or 3 for RGB), found {c1:?}"
-                ),
+                        "expected shape [64, C, 7, 7] with C = 3 (RGB) or 2m flow channels, \
+                         m in 1..={MAX_FLOWS}; found {c1:?}"
+                    ),
                 ))
             }
         };
-        let conv1 = load_conv(&root.pp("conv1"), [64, in_channels, 7, 7], 2, 3, true)?;
-        let bn1 = load_bn(&root.pp("bn1"), 64)?;
-        let mut layers = Vec::new();
-        let mut cin = 64;
-        for (li, &c) in WIDTHS.iter().enumerate() {
-            let layer = root.pp(format!("layer{}", li + 1));
-            let mut blocks = Vec::new();
-            for bi in 0..2 {
-                let b = layer.pp(bi);
-                let stride = if bi == 0 && li > 0 { 2 } else { 1 };
-                let bcin = if bi == 0 { cin } else { c };
-                let downsample = if bi == 0 && (stride != 1 || cin != c) {
-                    let d = b.pp("downsample");
-                    Some((
-                        load_conv(&d.pp(0), [c, bcin, 1, 1], stride, 0, false)?,
-                        load_bn(&d.pp(1), c)?,
-                    ))
-                } else {
-                    None
-                };
-                blocks.push(BasicBlock {
-                    conv1: load_conv(&b.pp("conv1"), [c, bcin, 3, 3], stride, 1, false)?,
-                    bn1: load_bn(&b.pp("bn1"), c)?,
-                    conv2: load_conv(&b.pp("conv2"), [c, c, 3, 3], 1, 1, false)?,
-                    bn2: load_bn(&b.pp("bn2"), c)?,
-                    downsample,
-                });
-            }
-            layers.push(blocks);
-            cin = c;
-        }
-        Ok(ResNet18 {
-            in_channels,
-            conv1,
-            bn1,
-            layers,
-            fc_weight: root.tensor("fc.weight", &[OUTPUTS, 512])?,
-            fc_bias: root.tensor("fc.bias", &[OUTPUTS])?,
-        })
+        Self::build(in_channels, &mut Checkpoint(root))
     }
 
     /// Random weights and batch-norm statistics (variance-preserving
     /// uniform init), for tests and benchmarks.
     pub fn random(in_channels: usize, seed: u64) -> Self {
-        let mut s = seed;
-        let mut next = || {
-            s = s.wrapping_add(1);
-            s
+        let mut init = Random {
+            seed,
+            conv_seed: seed,
+            bn_seed: seed ^ 0xB0B,
         };
-        let mut conv = |shape: [usize; 4], stride, pad, bias: bool| {
-            let fan_in = (shape[1] * shape[2] * shape[3]) as f32;
-            let b = (3.0 / fan_in).sqrt();
-            Conv {
-                weight: Tensor::random(&shape, next(), -b, b),
-                bias: bias.then(|| Tensor::random(&[shape[0]], next(), -0.1, 0.1)),
+        Self::build(in_channels, &mut init).expect("random weights cannot fail")
+    }
+
+    /// The architecture, written once: torchvision's ResNet-18 (a
+    /// downsample where a block changes stride or width), with
+    /// `in_channels` into a conv1 with bias and `OUTPUTS` out of fc.
+    fn build(in_channels: usize, init: &mut dyn Init) -> Result<Self> {
+        let conv = |init: &mut dyn Init, path: &str, shape, stride, pad, bias| -> Result<Conv> {
+            let (weight, bias) = init.conv(path, shape, bias)?;
+            Ok(Conv {
+                weight,
+                bias,
                 stride,
                 pad,
-            }
+            })
         };
-        let mut s2 = seed ^ 0xB0B;
-        let mut bn = |c: usize| {
-            s2 += 4;
-            BatchNorm {
-                mean: Tensor::random(&[c], s2, -0.1, 0.1),
-                var: Tensor::random(&[c], s2 + 1, 0.5, 1.5),
-                gamma: Tensor::random(&[c], s2 + 2, 0.5, 1.5),
-                beta: Tensor::random(&[c], s2 + 3, -0.1, 0.1),
-                eps: BN_EPS,
-            }
-        };
-        let conv1 = conv([64, in_channels, 7, 7], 2, 3, true);
-        let bn1 = bn(64);
+        let conv1 = conv(init, "conv1", [64, in_channels, 7, 7], 2, 3, true)?;
+        let bn1 = init.bn("bn1", 64)?;
         let mut layers = Vec::new();
         let mut cin = 64;
         for (li, &c) in WIDTHS.iter().enumerate() {
             let mut blocks = Vec::new();
             for bi in 0..2 {
+                let p = format!("layer{}.{bi}", li + 1);
                 let stride = if bi == 0 && li > 0 { 2 } else { 1 };
                 let bcin = if bi == 0 { cin } else { c };
-                let downsample =
-                    (bi == 0 && li > 0).then(|| (conv([c, bcin, 1, 1], stride, 0, false), bn(c)));
+                // Made before the block's own convolutions: random seeds follow this order.
+                let downsample = if stride != 1 || bcin != c {
+                    let d = format!("{p}.downsample");
+                    Some((
+                        conv(init, &format!("{d}.0"), [c, bcin, 1, 1], stride, 0, false)?,
+                        init.bn(&format!("{d}.1"), c)?,
+                    ))
+                } else {
+                    None
+                };
                 blocks.push(BasicBlock {
-                    conv1: conv([c, bcin, 3, 3], stride, 1, false),
-                    bn1: bn(c),
-                    conv2: conv([c, c, 3, 3], 1, 1, false),
-                    bn2: bn(c),
+                    conv1: conv(
+                        init,
+                        &format!("{p}.conv1"),
+                        [c, bcin, 3, 3],
+                        stride,
+                        1,
+                        false,
+                    )?,
+                    bn1: init.bn(&format!("{p}.bn1"), c)?,
+                    conv2: conv(init, &format!("{p}.conv2"), [c, c, 3, 3], 1, 1, false)?,
+                    bn2: init.bn(&format!("{p}.bn2"), c)?,
                     downsample,
                 });
             }
             layers.push(blocks);
             cin = c;
         }
-        let b = (1.0f32 / 512.0).sqrt();
-        ResNet18 {
+        let (fc_weight, fc_bias) = init.fc()?;
+        Ok(ResNet18 {
             in_channels,
             conv1,
             bn1,
             layers,
-            fc_weight: Tensor::random(&[OUTPUTS, 512], seed ^ 0xFC, -b, b),
-            fc_bias: Tensor::random(&[OUTPUTS], seed ^ 0xFCB, -0.1, 0.1),
-        }
+            fc_weight,
+            fc_bias,
+        })
     }
 
     /// Every tensor under its torchvision name.
     pub fn named_tensors(&self) -> Vec<(String, &Tensor)> {
-        let mut out: Vec<(String, &Tensor)> = Vec::new();
-        fn conv<'a>(out: &mut Vec<(String, &'a Tensor)>, p: &str, c: &'a Conv) {
-            out.push((format!("{p}.weight"), &c.weight));
-            if let Some(b) = &c.bias {
-                out.push((format!("{p}.bias"), b));
-            }
-        }
-        fn bn<'a>(out: &mut Vec<(String, &'a Tensor)>, p: &str, b: &'a BatchNorm) {
-            out.push((format!("{p}.weight"), &b.gamma));
-            out.push((format!("{p}.bias"), &b.beta));
-            out.push((format!("{p}.running_mean"), &b.mean));
-            out.push((format!("{p}.running_var"), &b.var));
-        }
-        conv(&mut out, "conv1", &self.conv1);
-        bn(&mut out, "bn1", &self.bn1);
-        for (li, layer) in self.layers.iter().enumerate() {
-            for (bi, b) in layer.iter().enumerate() {
-                let p = format!("layer{}.{bi}", li + 1);
-                conv(&mut out, &format!("{p}.conv1"), &b.conv1);
-                bn(&mut out, &format!("{p}.bn1"), &b.bn1);
-                conv(&mut out, &format!("{p}.conv2"), &b.conv2);
-                bn(&mut out, &format!("{p}.bn2"), &b.bn2);
-                if let Some((c, n)) = &b.downsample {
-                    conv(&mut out, &format!("{p}.downsample.0"), c);
-                    bn(&mut out, &format!("{p}.downsample.1"), n);
-                }
-            }
-        }
-        out.push(("fc.weight".into(), &self.fc_weight));
-        out.push(("fc.bias".into(), &self.fc_bias));
-        out
+        state_dict!(self)
     }
 
     /// Visit every tensor under its torchvision name, mutably, in the order
     /// of `named_tensors` (training init and gradient checks).
     pub fn for_each_tensor_mut(&mut self, mut f: impl FnMut(&str, &mut Tensor)) {
-        fn conv(f: &mut dyn FnMut(&str, &mut Tensor), p: &str, c: &mut Conv) {
-            f(&format!("{p}.weight"), &mut c.weight);
-            if let Some(b) = &mut c.bias {
-                f(&format!("{p}.bias"), b);
-            }
+        for (name, t) in state_dict!(self, mut) {
+            f(&name, t);
         }
-        fn bn(f: &mut dyn FnMut(&str, &mut Tensor), p: &str, b: &mut BatchNorm) {
-            f(&format!("{p}.weight"), &mut b.gamma);
-            f(&format!("{p}.bias"), &mut b.beta);
-            f(&format!("{p}.running_mean"), &mut b.mean);
-            f(&format!("{p}.running_var"), &mut b.var);
-        }
-        conv(&mut f, "conv1", &mut self.conv1);
-        bn(&mut f, "bn1", &mut self.bn1);
-        for (li, layer) in self.layers.iter_mut().enumerate() {
-            for (bi, b) in layer.iter_mut().enumerate() {
-                let p = format!("layer{}.{bi}", li + 1);
-                conv(&mut f, &format!("{p}.conv1"), &mut b.conv1);
-                bn(&mut f, &format!("{p}.bn1"), &mut b.bn1);
-                conv(&mut f, &format!("{p}.conv2"), &mut b.conv2);
-                bn(&mut f, &format!("{p}.bn2"), &mut b.bn2);
-                if let Some((c, n)) = &mut b.downsample {
-                    conv(&mut f, &format!("{p}.downsample.0"), c);
-                    bn(&mut f, &format!("{p}.downsample.1"), n);
-                }
-            }
-        }
-        f("fc.weight", &mut self.fc_weight);
-        f("fc.bias", &mut self.fc_bias);
     }
 
     /// Save as safetensors, each name prefixed with `prefix` (e.g. "module.resnet18.").
@@ -286,20 +333,15 @@ impl ResNet18 {
             [n, c, h, w] if *n > 0 && *c == self.in_channels && *h > 0 && *w > 0 => {}
             _ => {
                 return Err(Error::Invalid(format!(
-                    "ResNet-18 input must be [N, {}, H, W] (the model's input channels), got {shape:?}",
-                    self.in_channels
-                )))
+                "ResNet-18 input must be [N, {}, H, W] (the model's input channels), got {shape:?}",
+                self.in_channels
+            )))
             }
         }
-        if let Some(i) = data.and_then(|t| t.first_non_finite()) {
-            let t = data.unwrap();
-            return Err(Error::Invalid(format!(
-                "ResNet-18 input has a non-finite value {} at index {:?}",
-                t.data()[i],
-                t.unravel(i)
-            )));
+        match data {
+            Some(t) => super::check_finite("ResNet-18", t),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     /// CPU reference forward pass: batch norm kept separate (not folded).
@@ -334,12 +376,12 @@ impl ResNet18 {
 
     /// Multiply-adds of one forward pass at `h x w` per stack.
     pub fn macs(&self, h: usize, w: usize) -> u64 {
-        use crate::ops::shape::Conv2dGeom;
+        use crate::ops::shape::ConvGeom;
         let mut total = 0u64;
         let mut shape = [1, self.in_channels, h, w];
         let mut add = |shape: [usize; 4], c: &Conv| -> [usize; 4] {
             let ws = c.weight.shape();
-            let g = Conv2dGeom::new(
+            let g = ConvGeom::new(
                 shape,
                 [ws[0], ws[1], ws[2], ws[3]],
                 (c.stride, c.stride),
@@ -376,24 +418,11 @@ pub struct GpuResNet18 {
     conv1: GpuConv2d,
     blocks: Vec<GpuBlock>,
     fc: GpuLinear,
-    /// `None`: each convolution's kernel by `ConvAlgo::for_layer`, from its
-    /// output channels and row width, as FlowNet2-CSS chooses (on CPU
-    /// adapters the register-blocked kernels, several times faster here
-    /// than the one-pixel `RegisterTiled` of `for_adapter`).
-    algo: Option<ConvAlgo>,
+    kernels: KernelPolicy,
 }
 
 impl GpuResNet18 {
     pub fn new(gpu: &Gpu, model: &ResNet18) -> Result<Self> {
-        Self::build(gpu, model, None)
-    }
-
-    /// Every convolution with the kernel `algo`.
-    pub fn with_algo(gpu: &Gpu, model: &ResNet18, algo: ConvAlgo) -> Result<Self> {
-        Self::build(gpu, model, Some(algo))
-    }
-
-    fn build(gpu: &Gpu, model: &ResNet18, algo: Option<ConvAlgo>) -> Result<Self> {
         let folded = |c: &Conv, bn: &BatchNorm| -> Result<GpuConv2d> {
             let (w, b) = bn.fold_into(&c.weight, c.bias.as_ref())?;
             GpuConv2d::new(gpu, &w, Some(&b), (c.stride, c.stride), (c.pad, c.pad))
@@ -417,8 +446,13 @@ impl GpuResNet18 {
             conv1: folded(&model.conv1, &model.bn1)?,
             blocks,
             fc: GpuLinear::new(gpu, &model.fc_weight, Some(&model.fc_bias))?,
-            algo,
+            kernels: gpu.kernels,
         })
+    }
+
+    /// Choose the kernels by `kernels` instead of `Gpu::kernels`.
+    pub fn set_kernels(&mut self, kernels: KernelPolicy) {
+        self.kernels = kernels;
     }
 
     /// Record the forward pass of `x` (`[N, 2m, H, W]`) into `pass`; the
@@ -433,12 +467,8 @@ impl GpuResNet18 {
                 )))
             }
         }
-        let gpu = pass.gpu();
         let a = |c: &GpuConv2d, x: &GpuTensor| -> Result<ConvAlgo> {
-            Ok(match self.algo {
-                Some(a) => a,
-                None => ConvAlgo::for_layer(gpu, c.cout, c.geom(&x.shape)?.wo),
-            })
+            Ok(self.kernels.conv(c.cout, c.geom(&x.shape)?.wo))
         };
         let mut h = self
             .conv1
@@ -466,13 +496,7 @@ impl GpuResNet18 {
 
     /// Upload, run in one submission, read back.
     pub fn forward(&self, gpu: &Gpu, x: &Tensor) -> Result<Tensor> {
-        if let Some(i) = x.first_non_finite() {
-            return Err(Error::Invalid(format!(
-                "ResNet-18 input has a non-finite value {} at index {:?}",
-                x.data()[i],
-                x.unravel(i)
-            )));
-        }
+        super::check_finite("ResNet-18", x)?;
         let gx = gpu.upload(x)?;
         let mut pass = gpu.pass();
         let y = self.record(&mut pass, &gx)?;

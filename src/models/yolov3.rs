@@ -14,7 +14,7 @@ use std::path::Path;
 
 use super::darknet::{bn_name, conv_name, Cfg, ConvWeights, LayerKind, BN_EPS};
 use super::weights::{save, SaveDtype, Weights};
-use crate::engine::{Gpu, GpuTensor, Pass};
+use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass};
 use crate::error::{Error, Result};
 use crate::ops::activation::activation_ref;
 use crate::ops::add::add_ref;
@@ -22,7 +22,7 @@ use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
 use crate::ops::concat::concat_channels_ref;
 use crate::ops::conv2d::conv2d_ref;
 use crate::ops::resample::{resize_into, resize_ref, Filter, FlowScale};
-use crate::ops::{Activation, Channels, ConvAlgo, GpuConv2d, Residual};
+use crate::ops::{Activation, Channels, GpuConv2d, Residual};
 use crate::tensor::Tensor;
 
 /// Input sides must be multiples of this (the coarsest stride).
@@ -66,16 +66,7 @@ impl YoloV3 {
             let f = shape[0];
             let (bias, bn) = if has_bn {
                 let b = root.pp(bn_name(i));
-                (
-                    None,
-                    Some(BatchNorm {
-                        gamma: b.tensor("weight", &[f])?,
-                        beta: b.tensor("bias", &[f])?,
-                        mean: b.tensor("running_mean", &[f])?,
-                        var: b.tensor("running_var", &[f])?,
-                        eps: BN_EPS,
-                    }),
-                )
+                (None, Some(super::load_batch_norm(&b, f, BN_EPS)?))
             } else {
                 (Some(c.tensor("bias", &[f])?), None)
             };
@@ -230,16 +221,10 @@ pub fn check_input(cfg: &Cfg, shape: &[usize], data: Option<&Tensor>) -> Result<
         )))
         }
     }
-    if let Some(t) = data {
-        if let Some(i) = t.first_non_finite() {
-            return Err(Error::Invalid(format!(
-                "YOLOv3 input has a non-finite value {} at index {:?}",
-                t.data()[i],
-                t.unravel(i)
-            )));
-        }
+    match data {
+        Some(t) => super::check_finite("YOLOv3", t),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// Where a layer's output lives on the device: a channel range of a tensor.
@@ -258,6 +243,7 @@ pub struct GpuYoloV3 {
     /// compute the shortcut's output directly.
     fused: Vec<bool>,
     weight_bytes: u64,
+    kernels: KernelPolicy,
 }
 
 impl GpuYoloV3 {
@@ -321,7 +307,13 @@ impl GpuYoloV3 {
             convs,
             fused,
             weight_bytes,
+            kernels: gpu.kernels,
         })
+    }
+
+    /// Choose the kernels by `kernels` instead of `Gpu::kernels`.
+    pub fn set_kernels(&mut self, kernels: KernelPolicy) {
+        self.kernels = kernels;
     }
 
     /// Bytes of weights and biases on the device (before channel padding).
@@ -438,7 +430,7 @@ impl GpuYoloV3 {
                     }
                     let out = slots[target].clone().expect("set above");
                     let [_, _, wo] = shapes[i];
-                    let algo = ConvAlgo::for_layer(gpu, conv.cout, wo);
+                    let algo = self.kernels.conv(conv.cout, wo);
                     pass.set_label(&format!("conv {i} {}x{}", conv.kh, conv.kw));
                     let ch = |s: &Slot| Channels::range(&tensors[s.tensor], s.offset, s.count);
                     conv.record_into(

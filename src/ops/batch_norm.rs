@@ -1,6 +1,6 @@
 //! Batch norm in inference form, and its folding into a convolution.
 
-use super::conv2d_grad::channel_layout;
+use super::channels::channel_layout;
 use super::dispatch_linear;
 use super::shape::dims4;
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass};

@@ -1,6 +1,6 @@
 //! Channel concatenation and slicing on the host. On the device no copy
 //! kernel exists: producers write straight into channel ranges of a shared
-//! tensor (`conv2d::Channels`), which the tests check against these.
+//! tensor (`channels::Channels`), which the tests check against these.
 
 use super::shape::dims4;
 use crate::error::{Error, Result};

@@ -1,10 +1,13 @@
 //! 2-D convolution (NCHW, PyTorch weight layout `[cout, cin, kh, kw]`).
 
-use super::shape::{dims4, Conv2dGeom};
+use super::channels::{for_each_plane, Channels};
+use super::shape::{check_bias, dims4, ConvGeom};
 use super::{placeholder, Activation};
-use crate::engine::{grid_1d, AdapterChoice, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
+use crate::engine::{grid_1d, Gpu, GpuTensor, Pass, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
+
+pub use crate::engine::ConvAlgo;
 
 /// CPU reference: direct convolution with f64 accumulation.
 pub fn conv2d_ref(
@@ -14,20 +17,13 @@ pub fn conv2d_ref(
     stride: (usize, usize),
     pad: (usize, usize),
 ) -> Result<Tensor> {
-    let g = Conv2dGeom::new(
+    let g = ConvGeom::new(
         dims4("conv2d", x.shape())?,
         dims4("conv2d", weight.shape())?,
         stride,
         pad,
     )?;
-    if let Some(b) = bias {
-        if b.shape() != [g.cout] {
-            return Err(Error::op(
-                "conv2d",
-                format!("bias shape {:?}, expected [{}]", b.shape(), g.cout),
-            ));
-        }
-    }
+    check_bias("conv2d", bias.map(|b| b.shape()), g.cout)?;
     let mut out = Tensor::zeros(&g.output_shape());
     let plane = g.ho * g.wo;
     let (xd, wd) = (x.data(), weight.data());
@@ -66,95 +62,11 @@ pub fn conv2d_ref(
     Ok(out)
 }
 
-/// Run `f(plane_index, plane)` over the planes of `data`, on all cores.
-pub(crate) fn for_each_plane(data: &mut [f32], plane: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    if plane == 0 {
-        return;
-    }
-    let planes = data.len() / plane;
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(planes.max(1));
-    let per = planes.div_ceil(threads);
-    std::thread::scope(|s| {
-        for (t, chunk) in data.chunks_mut(per * plane).enumerate() {
-            let f = &f;
-            s.spawn(move || {
-                for (i, p) in chunk.chunks_mut(plane).enumerate() {
-                    f(t * per + i, p);
-                }
-            });
-        }
-    });
-}
-
-/// Which GPU convolution kernel to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ConvAlgo {
-    Direct,
-    RegisterTiled,
-    WorkgroupTiled,
-    /// 8 channels x 8 pixels per invocation (CPU adapters, few channels).
-    Blocked,
-    /// 32 channels x 8 pixels per invocation (CPU adapters).
-    BlockedDeep,
-    /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
-    BlockedWide,
-}
-
-impl ConvAlgo {
-    /// Register tiling on CPU adapters, shared-memory tiling on real GPUs;
-    /// `DTP_CONV_KERNEL=direct|register|workgroup` overrides (for benchmarks).
-    pub fn for_adapter(gpu: &Gpu) -> ConvAlgo {
-        match std::env::var("DTP_CONV_KERNEL").as_deref() {
-            Ok("direct") => return ConvAlgo::Direct,
-            Ok("register") => return ConvAlgo::RegisterTiled,
-            Ok("workgroup") => return ConvAlgo::WorkgroupTiled,
-            Ok("blocked") => return ConvAlgo::Blocked,
-            Ok("deep") => return ConvAlgo::BlockedDeep,
-            Ok("wide") => return ConvAlgo::BlockedWide,
-            _ => {}
-        }
-        match gpu.kind {
-            AdapterChoice::Cpu => ConvAlgo::RegisterTiled,
-            AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
-        }
-    }
-
-    /// The kernel for a convolution with `cout` output channels and output
-    /// rows `wo` wide: on CPU adapters the register-blocked kernels (8
-    /// channels per invocation when there are fewer than 32, as in FlowNet's
-    /// flow predictions, else 32; 16 pixels on rows of at least 32, else 8),
-    /// on GPUs workgroup tiling; `DTP_CONV_KERNEL` overrides as for
-    /// `for_adapter`.
-    pub fn for_layer(gpu: &Gpu, cout: usize, wo: usize) -> ConvAlgo {
-        if std::env::var("DTP_CONV_KERNEL").is_ok() {
-            return Self::for_adapter(gpu);
-        }
-        match gpu.kind {
-            AdapterChoice::Cpu if cout < 32 => ConvAlgo::Blocked,
-            AdapterChoice::Cpu if wo >= 32 => ConvAlgo::BlockedWide,
-            AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
-            AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
-        }
-    }
-
-    pub fn kernel(self) -> Kernel {
-        match self {
-            ConvAlgo::Direct => Kernel::Conv2dDirect,
-            ConvAlgo::RegisterTiled => Kernel::Conv2dRegisterTiled,
-            ConvAlgo::WorkgroupTiled => Kernel::Conv2dWorkgroupTiled,
-            ConvAlgo::Blocked => Kernel::Conv2dBlocked,
-            ConvAlgo::BlockedDeep => Kernel::Conv2dBlockedDeep,
-            ConvAlgo::BlockedWide => Kernel::Conv2dBlockedWide,
-        }
-    }
-}
-
-/// Mirrors `Conv2dParams` in shaders/conv2d.wgsl.
+/// The uniform parameters of every kernel in conv2d.wgsl and deconv2d.wgsl
+/// (`ConvParams` there).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct Conv2dParams {
+pub struct ConvParams {
     pub n: u32,
     pub cin: u32,
     pub h: u32,
@@ -179,33 +91,102 @@ pub struct Conv2dParams {
     pub alpha: f32,
     pub res_c_offset: u32,
     pub res_c_total: u32,
+    /// Rows and columns of one output phase of a transposed convolution
+    /// (see deconv2d.wgsl).
+    pub qh: u32,
+    pub qw: u32,
+    pub _pad0: u32,
+    pub _pad1: u32,
 }
 
-/// A channel range of an NCHW device tensor: lets a convolution read part of
-/// a concatenation or write into one without copies.
-#[derive(Clone, Copy, Debug)]
-pub struct Channels<'a> {
-    pub tensor: &'a GpuTensor,
-    pub offset: usize,
-    pub count: usize,
+impl ConvParams {
+    /// The parameters of `g` reading `x` and writing `out` (plus `residual`
+    /// in the epilogue), after checking that each slice fits `g`; the packed
+    /// weight rows are `cout_pad` long.
+    pub(crate) fn new(
+        g: &ConvGeom,
+        cout_pad: usize,
+        x: Channels,
+        out: Channels,
+        residual: Option<Residual>,
+        has_bias: bool,
+        act: Activation,
+    ) -> Result<Self> {
+        let op = g.op();
+        check_slice(op, "input", &x, g.cin, None)?;
+        check_slice(op, "output", &out, g.cout, Some([g.n, g.ho, g.wo]))?;
+        let res = residual.map(|r| r.channels());
+        if let Some(r) = res {
+            check_slice(op, "residual", &r, g.cout, Some([g.n, g.ho, g.wo]))?;
+            if r.tensor.buffer == out.tensor.buffer {
+                return Err(Error::op(
+                    op,
+                    "the residual must be a different tensor from the output",
+                ));
+            }
+        }
+        let (activation, alpha) = act.code();
+        Ok(ConvParams {
+            n: g.n as u32,
+            cin: g.cin as u32,
+            h: g.h as u32,
+            w: g.w as u32,
+            cout: g.cout as u32,
+            ho: g.ho as u32,
+            wo: g.wo as u32,
+            kh: g.kh as u32,
+            kw: g.kw as u32,
+            stride_h: g.stride.0 as u32,
+            stride_w: g.stride.1 as u32,
+            pad_h: g.pad.0 as u32,
+            pad_w: g.pad.1 as u32,
+            cout_pad: cout_pad as u32,
+            in_c_offset: x.offset as u32,
+            in_c_total: x.tensor.shape[1] as u32,
+            out_c_offset: out.offset as u32,
+            out_c_total: out.tensor.shape[1] as u32,
+            has_bias: has_bias as u32,
+            has_residual: residual.map_or(0, |r| r.code()),
+            activation,
+            alpha,
+            res_c_offset: res.map_or(0, |r| r.offset as u32),
+            res_c_total: res.map_or(0, |r| r.tensor.shape[1] as u32),
+            qh: g.ho.div_ceil(g.stride.0) as u32,
+            qw: g.wo.div_ceil(g.stride.1) as u32,
+            _pad0: 0,
+            _pad1: 0,
+        })
+    }
 }
 
-impl<'a> Channels<'a> {
-    pub fn all(tensor: &'a GpuTensor) -> Self {
-        Channels {
-            tensor,
-            offset: 0,
-            count: tensor.shape.get(1).copied().unwrap_or(0),
-        }
+/// That `c` is `count` channels inside its 4-D tensor and, with `nhw`,
+/// that the tensor has that batch and spatial size.
+pub(crate) fn check_slice(
+    op: &'static str,
+    what: &str,
+    c: &Channels,
+    count: usize,
+    nhw: Option<[usize; 3]>,
+) -> Result<()> {
+    let [n, total, h, w] = dims4(op, &c.tensor.shape)?;
+    let end = c.offset + c.count;
+    if c.count == count && end <= total && nhw.is_none_or(|e| e == [n, h, w]) {
+        return Ok(());
     }
-
-    pub fn range(tensor: &'a GpuTensor, offset: usize, count: usize) -> Self {
-        Channels {
-            tensor,
-            offset,
-            count,
-        }
-    }
+    let msg = match nhw {
+        Some([n, h, w]) => format!(
+            "{what} channels {}..{end} of shape {:?} cannot hold a result of shape {:?}",
+            c.offset,
+            c.tensor.shape,
+            [n, count, h, w]
+        ),
+        None => format!(
+            "{what} has {} channels ({}..{end} of a {total}-channel tensor) but the weight \
+             expects {count}",
+            c.count, c.offset
+        ),
+    };
+    Err(Error::op(op, msg))
 }
 
 /// A tensor (channel range) of the output's shape added in the epilogue.
@@ -259,13 +240,7 @@ pub(crate) fn check_packed(
             ),
         ));
     }
-    match bias {
-        Some(b) if b.shape != [cout] => Err(Error::op(
-            op,
-            format!("bias shape {:?}, expected [{cout}]", b.shape),
-        )),
-        _ => Ok(()),
-    }
+    check_bias(op, bias.map(|b| b.shape.as_slice()), cout)
 }
 
 /// A convolution whose weights live on the device, transposed to
@@ -293,14 +268,7 @@ impl GpuConv2d {
         pad: (usize, usize),
     ) -> Result<Self> {
         let [cout, cin, kh, kw] = dims4("conv2d", weight.shape())?;
-        if let Some(b) = bias {
-            if b.shape() != [cout] {
-                return Err(Error::op(
-                    "conv2d",
-                    format!("bias shape {:?}, expected [{cout}]", b.shape()),
-                ));
-            }
-        }
+        check_bias("conv2d", bias.map(|b| b.shape()), cout)?;
         let cout_pad = packed_channels(cout);
         let k = cin * kh * kw;
         let mut wt = vec![0f32; k * cout_pad];
@@ -309,18 +277,14 @@ impl GpuConv2d {
                 wt[kk * cout_pad + co] = weight.data()[co * k + kk];
             }
         }
-        Ok(GpuConv2d {
-            wt: gpu.upload_slice(&[k, cout_pad], &wt)?,
-            bias: bias.map(|b| gpu.upload(b)).transpose()?,
-            placeholder: placeholder(gpu)?,
-            cout,
-            cin,
-            kh,
-            kw,
-            cout_pad,
+        Self::from_device(
+            gpu,
+            gpu.upload_slice(&[k, cout_pad], &wt)?,
+            bias.map(|b| gpu.upload(b)).transpose()?,
+            [cout, cin, kh, kw],
             stride,
             pad,
-        })
+        )
     }
 
     /// Over a packed weight already on the device: `wt` is
@@ -358,9 +322,9 @@ impl GpuConv2d {
         })
     }
 
-    pub fn geom(&self, input: &[usize]) -> Result<Conv2dGeom> {
+    pub fn geom(&self, input: &[usize]) -> Result<ConvGeom> {
         let [n, _, h, w] = dims4("conv2d", input)?;
-        Conv2dGeom::new(
+        ConvGeom::new(
             [n, self.cin, h, w],
             [self.cout, self.cin, self.kh, self.kw],
             self.stride,
@@ -379,15 +343,6 @@ impl GpuConv2d {
         algo: ConvAlgo,
     ) -> Result<GpuTensor> {
         let g = self.geom(&x.shape)?;
-        if x.shape[1] != self.cin {
-            return Err(Error::op(
-                "conv2d",
-                format!(
-                    "input has {} channels but the weight expects {}",
-                    x.shape[1], self.cin
-                ),
-            ));
-        }
         let out = pass.gpu().alloc(&g.output_shape())?;
         self.record_into(
             pass,
@@ -410,95 +365,16 @@ impl GpuConv2d {
         act: Activation,
         algo: ConvAlgo,
     ) -> Result<()> {
-        let xs = dims4("conv2d", &x.tensor.shape)?;
-        let os = dims4("conv2d", &out.tensor.shape)?;
-        if x.count != self.cin || x.offset + x.count > xs[1] {
-            return Err(Error::op(
-                "conv2d",
-                format!(
-                    "input channels {}..{} of a {}-channel tensor, weight expects {}",
-                    x.offset,
-                    x.offset + x.count,
-                    xs[1],
-                    self.cin
-                ),
-            ));
-        }
-        let g = Conv2dGeom::new(
-            [xs[0], self.cin, xs[2], xs[3]],
-            [self.cout, self.cin, self.kh, self.kw],
-            self.stride,
-            self.pad,
+        let g = self.geom(&x.tensor.shape)?;
+        let params = ConvParams::new(
+            &g,
+            self.cout_pad,
+            x,
+            out,
+            residual,
+            self.bias.is_some(),
+            act,
         )?;
-        if out.count != self.cout
-            || out.offset + out.count > os[1]
-            || os[0] != g.n
-            || os[2] != g.ho
-            || os[3] != g.wo
-        {
-            return Err(Error::op(
-                "conv2d",
-                format!(
-                    "output channels {}..{} of shape {:?} cannot hold a result of shape {:?}",
-                    out.offset,
-                    out.offset + out.count,
-                    os,
-                    g.output_shape()
-                ),
-            ));
-        }
-        let res = residual.map(|r| r.channels());
-        if let Some(r) = res {
-            let rs = dims4("conv2d", &r.tensor.shape)?;
-            if r.count != self.cout
-                || r.offset + r.count > rs[1]
-                || [rs[0], rs[2], rs[3]] != [g.n, g.ho, g.wo]
-            {
-                return Err(Error::op(
-                    "conv2d",
-                    format!(
-                        "residual channels {}..{} of shape {:?} do not fit a result of shape {:?}",
-                        r.offset,
-                        r.offset + r.count,
-                        rs,
-                        g.output_shape()
-                    ),
-                ));
-            }
-            if r.tensor.buffer == out.tensor.buffer {
-                return Err(Error::op(
-                    "conv2d",
-                    "the residual must be a different tensor from the output",
-                ));
-            }
-        }
-        let (activation, alpha) = act.code();
-        let params = Conv2dParams {
-            n: g.n as u32,
-            cin: g.cin as u32,
-            h: g.h as u32,
-            w: g.w as u32,
-            cout: g.cout as u32,
-            ho: g.ho as u32,
-            wo: g.wo as u32,
-            kh: g.kh as u32,
-            kw: g.kw as u32,
-            stride_h: g.stride.0 as u32,
-            stride_w: g.stride.1 as u32,
-            pad_h: g.pad.0 as u32,
-            pad_w: g.pad.1 as u32,
-            cout_pad: self.cout_pad as u32,
-            in_c_offset: x.offset as u32,
-            in_c_total: xs[1] as u32,
-            out_c_offset: out.offset as u32,
-            out_c_total: os[1] as u32,
-            has_bias: self.bias.is_some() as u32,
-            has_residual: residual.map_or(0, |r| r.code()),
-            activation,
-            alpha,
-            res_c_offset: res.map_or(0, |r| r.offset as u32),
-            res_c_total: res.map_or(0, |r| r.tensor.shape[1] as u32),
-        };
         let pixels = g.n * g.ho * g.wo;
         let groups = match algo {
             ConvAlgo::Direct => grid_1d(pass.gpu(), pixels * g.cout, WORKGROUP)?,
@@ -531,7 +407,7 @@ impl GpuConv2d {
             )?,
         };
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
-        let residual = res.map_or(&self.placeholder, |r| r.tensor);
+        let residual = residual.map_or(&self.placeholder, |r| r.channels().tensor);
         pass.dispatch(
             algo.kernel(),
             &params,

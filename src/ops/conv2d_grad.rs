@@ -5,12 +5,13 @@
 //! its input gradient (shaders/deconv2d.wgsl); the weight-gradient GEMM and
 //! the packing are in shaders/conv2d_grad.wgsl.
 
-use super::conv2d::{for_each_plane, packed_channels, ConvAlgo, GpuConv2d};
+use super::channels::{channel_layout, for_each_plane};
+use super::conv2d::{packed_channels, ConvAlgo, GpuConv2d};
 use super::deconv2d::{DeconvAlgo, GpuDeconv2d};
-use super::shape::{dims4, Conv2dGeom};
+use super::shape::{dims4, ConvGeom};
 use super::{dispatch_linear, Activation};
 use crate::engine::{Gpu, GpuTensor, Kernel, Pass};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::tensor::Tensor;
 
 /// CPU reference of the input gradient: dx `[n, cin, h, w]` of a convolution
@@ -26,7 +27,7 @@ pub fn conv2d_backward_input_ref(
     const OP: &str = "conv2d_backward_input";
     let [n, _, _, _] = dims4(OP, dy.shape())?;
     let ws = dims4(OP, weight.shape())?;
-    let g = Conv2dGeom::new([n, ws[1], input_hw.0, input_hw.1], ws, stride, pad)?;
+    let g = ConvGeom::new([n, ws[1], input_hw.0, input_hw.1], ws, stride, pad)?;
     g.expect_output(OP, dy.shape())?;
     let mut dx = Tensor::zeros(&[g.n, g.cin, g.h, g.w]);
     let (dyd, wd) = (dy.data(), weight.data());
@@ -76,7 +77,7 @@ pub fn conv2d_backward_weight_ref(
     const OP: &str = "conv2d_backward_weight";
     let xs = dims4(OP, x.shape())?;
     let [_, cout, _, _] = dims4(OP, dy.shape())?;
-    let g = Conv2dGeom::new(xs, [cout, xs[1], kernel.0, kernel.1], stride, pad)?;
+    let g = ConvGeom::new(xs, [cout, xs[1], kernel.0, kernel.1], stride, pad)?;
     g.expect_output(OP, dy.shape())?;
     let mut dw = Tensor::zeros(&[g.cout, g.cin, g.kh, g.kw]);
     let (xd, dyd) = (x.data(), dy.data());
@@ -132,19 +133,6 @@ pub fn channel_sum_ref(t: &Tensor) -> Result<Tensor> {
     Ok(out)
 }
 
-/// (images, channels, values per channel and image) of an `[N, C, H, W]` or
-/// `[N, C]` tensor.
-pub(crate) fn channel_layout(op: &'static str, shape: &[usize]) -> Result<(usize, usize, usize)> {
-    match *shape {
-        [n, c] => Ok((n, c, 1)),
-        [n, c, h, w] => Ok((n, c, h * w)),
-        _ => Err(Error::op(
-            op,
-            format!("expected an [N, C, H, W] or [N, C] tensor, got shape {shape:?}"),
-        )),
-    }
-}
-
 /// The sum over every axis but 1 of an `[N, C, H, W]` or `[N, C]` device
 /// tensor (a bias gradient), in a fixed order.
 pub fn channel_sum(pass: &mut Pass, t: &GpuTensor) -> Result<GpuTensor> {
@@ -180,7 +168,7 @@ pub struct ConvGradParams {
 }
 
 impl ConvGradParams {
-    fn geometry(g: &Conv2dGeom) -> Self {
+    fn geometry(g: &ConvGeom) -> Self {
         ConvGradParams {
             n: g.n as u32,
             cin: g.cin as u32,
@@ -309,7 +297,7 @@ impl TrainConv2d {
     }
 
     /// Convolution plus bias, no activation, with the forward's kernels
-    /// (`algo` as `ConvAlgo::for_layer` picks it).
+    /// (`algo` as `KernelPolicy::conv` picks it).
     pub fn record_forward(
         &self,
         pass: &mut Pass,
@@ -320,14 +308,14 @@ impl TrainConv2d {
     }
 
     /// dx for an input of `input_shape`, through the deconv kernels
-    /// `DeconvAlgo::for_adapter` picks.
+    /// `KernelPolicy::deconv` picks.
     pub fn record_backward_input(
         &self,
         pass: &mut Pass,
         dy: &GpuTensor,
         input_shape: &[usize],
     ) -> Result<GpuTensor> {
-        let algo = DeconvAlgo::for_adapter(pass.gpu());
+        let algo = pass.gpu().kernels.deconv();
         self.record_backward_input_with(pass, dy, input_shape, algo)
     }
 
@@ -344,7 +332,7 @@ impl TrainConv2d {
         const OP: &str = "conv2d_backward_input";
         let c = &self.conv;
         let [n, _, h, w] = dims4(OP, input_shape)?;
-        let g = Conv2dGeom::new(
+        let g = ConvGeom::new(
             [n, input_shape[1], h, w],
             [c.cout, c.cin, c.kh, c.kw],
             c.stride,
@@ -375,7 +363,7 @@ impl TrainConv2d {
         const OP: &str = "conv2d_backward_weight";
         let c = &self.conv;
         let xs = dims4(OP, &x.shape)?;
-        let g = Conv2dGeom::new(xs, [c.cout, c.cin, c.kh, c.kw], c.stride, c.pad)?;
+        let g = ConvGeom::new(xs, [c.cout, c.cin, c.kh, c.kw], c.stride, c.pad)?;
         g.expect_output(OP, &dy.shape)?;
         let k = g.cin * g.kh * g.kw;
         let blocks = g.cout.div_ceil(8) * k.div_ceil(8);

@@ -4,11 +4,12 @@
 //! `stride2`), the channel-mean of `a[c, y, x] * b[c, y + dy, x + dx]`, zero
 //! outside `b`.
 
-use super::conv2d::Channels;
+use super::channels::Channels;
+use super::conv2d::check_slice;
 use super::shape::CorrelationGeom;
 use super::Activation;
 use crate::engine::{grid_1d, GpuTensor, Kernel, Pass};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::tensor::Tensor;
 
 /// Displacements per dx group in the shader (`DX_GROUP`).
@@ -21,7 +22,7 @@ pub fn correlation_ref(a: &Tensor, b: &Tensor, max_disp: usize, stride2: usize) 
     let r = (max_disp / stride2) as isize;
     let mut out = Tensor::zeros(&g.output_shape());
     let (ad, bd) = (a.data(), b.data());
-    super::conv2d::for_each_plane(out.data_mut(), hw, |idx, dst| {
+    super::channels::for_each_plane(out.data_mut(), hw, |idx, dst| {
         let (img, d) = (idx / g.channels(), idx % g.channels());
         let dy = (d / g.grid) as isize - r;
         let dx = (d % g.grid) as isize - r;
@@ -75,24 +76,13 @@ pub fn correlation_into(
     act: Activation,
 ) -> Result<()> {
     let g = CorrelationGeom::new(&a.shape, &b.shape, max_disp, stride2)?;
-    let os = &out.tensor.shape;
-    if os.len() != 4
-        || os[0] != g.n
-        || os[2] != g.h
-        || os[3] != g.w
-        || out.count != g.channels()
-        || out.offset + out.count > os[1]
-    {
-        return Err(Error::op(
-            "correlation",
-            format!(
-                "output channels {}..{} of shape {os:?} cannot hold a result of shape {:?}",
-                out.offset,
-                out.offset + out.count,
-                g.output_shape()
-            ),
-        ));
-    }
+    check_slice(
+        "correlation",
+        "output",
+        &out,
+        g.channels(),
+        Some([g.n, g.h, g.w]),
+    )?;
     let (activation, alpha) = act.code();
     let params = CorrelationParams {
         n: g.n as u32,
@@ -103,7 +93,7 @@ pub fn correlation_into(
         stride2: stride2 as u32,
         radius: (max_disp / stride2) as u32,
         out_c_offset: out.offset as u32,
-        out_c_total: os[1] as u32,
+        out_c_total: out.tensor.shape[1] as u32,
         activation,
         alpha,
         _pad0: 0,

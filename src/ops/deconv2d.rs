@@ -2,12 +2,15 @@
 //! `[cin, cout, kh, kw]`, dilation 1; the GPU kernels take an output
 //! padding, which is how a convolution's input gradient gets its size).
 
-use super::conv2d::{check_packed, for_each_plane, packed_channels, Channels};
-use super::shape::{dims4, Deconv2dGeom};
+use super::channels::{for_each_plane, Channels};
+use super::conv2d::{check_packed, packed_channels, ConvParams};
+use super::shape::{check_bias, dims4, ConvGeom};
 use super::{placeholder, Activation};
-use crate::engine::{grid_1d, AdapterChoice, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
+use crate::engine::{grid_1d, Gpu, GpuTensor, Pass, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
+
+pub use crate::engine::DeconvAlgo;
 
 /// CPU reference, written as a scatter (each input pixel adds its kernel
 /// footprint to the output) so it shares no indexing with the GPU gather;
@@ -19,20 +22,14 @@ pub fn deconv2d_ref(
     stride: (usize, usize),
     pad: (usize, usize),
 ) -> Result<Tensor> {
-    let g = Deconv2dGeom::new(
+    let g = ConvGeom::transposed(
         dims4("deconv2d", x.shape())?,
         dims4("deconv2d", weight.shape())?,
         stride,
         pad,
+        (0, 0),
     )?;
-    if let Some(b) = bias {
-        if b.shape() != [g.cout] {
-            return Err(Error::op(
-                "deconv2d",
-                format!("bias shape {:?}, expected [{}]", b.shape(), g.cout),
-            ));
-        }
-    }
+    check_bias("deconv2d", bias.map(|b| b.shape()), g.cout)?;
     let mut out = Tensor::zeros(&g.output_shape());
     let plane = g.ho * g.wo;
     let (xd, wd) = (x.data(), weight.data());
@@ -69,73 +66,6 @@ pub fn deconv2d_ref(
     Ok(out)
 }
 
-/// Which GPU deconvolution kernel to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum DeconvAlgo {
-    /// One invocation per output element: the reference.
-    Direct,
-    /// One pixel per invocation, 16 channels per workgroup (uniform weights).
-    RegisterTiled,
-    /// 32 channels x 8 pixels per invocation: fastest on CPU adapters.
-    Blocked,
-}
-
-impl DeconvAlgo {
-    pub fn kernel(self) -> Kernel {
-        match self {
-            DeconvAlgo::Direct => Kernel::Deconv2dDirect,
-            DeconvAlgo::RegisterTiled => Kernel::Deconv2dRegisterTiled,
-            DeconvAlgo::Blocked => Kernel::Deconv2dBlocked,
-        }
-    }
-
-    /// Blocked on CPU adapters, register-tiled on GPUs;
-    /// `DTP_DECONV_KERNEL=direct|register|blocked` overrides.
-    pub fn for_adapter(gpu: &Gpu) -> DeconvAlgo {
-        match std::env::var("DTP_DECONV_KERNEL").as_deref() {
-            Ok("direct") => return DeconvAlgo::Direct,
-            Ok("register") => return DeconvAlgo::RegisterTiled,
-            Ok("blocked") => return DeconvAlgo::Blocked,
-            _ => {}
-        }
-        match gpu.kind {
-            AdapterChoice::Cpu => DeconvAlgo::Blocked,
-            AdapterChoice::Gpu => DeconvAlgo::RegisterTiled,
-        }
-    }
-}
-
-/// Mirrors `Deconv2dParams` in shaders/deconv2d.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct Deconv2dParams {
-    pub n: u32,
-    pub cin: u32,
-    pub h: u32,
-    pub w: u32,
-    pub cout: u32,
-    pub ho: u32,
-    pub wo: u32,
-    pub kh: u32,
-    pub kw: u32,
-    pub stride_h: u32,
-    pub stride_w: u32,
-    pub pad_h: u32,
-    pub pad_w: u32,
-    pub cout_pad: u32,
-    pub in_c_offset: u32,
-    pub in_c_total: u32,
-    pub out_c_offset: u32,
-    pub out_c_total: u32,
-    pub has_bias: u32,
-    pub activation: u32,
-    pub alpha: f32,
-    /// Rows and columns of one output phase (see the shader).
-    pub qh: u32,
-    pub qw: u32,
-    pub _pad0: u32,
-}
-
 /// A transposed convolution whose weights live on the device, transposed
 /// to `[cin*kh*kw][cout_pad]` once at load time (or packed there on the
 /// device by `TrainConv2d`). Clones share the device buffers.
@@ -164,14 +94,7 @@ impl GpuDeconv2d {
         pad: (usize, usize),
     ) -> Result<Self> {
         let [cin, cout, kh, kw] = dims4("deconv2d", weight.shape())?;
-        if let Some(b) = bias {
-            if b.shape() != [cout] {
-                return Err(Error::op(
-                    "deconv2d",
-                    format!("bias shape {:?}, expected [{cout}]", b.shape()),
-                ));
-            }
-        }
+        check_bias("deconv2d", bias.map(|b| b.shape()), cout)?;
         let cout_pad = packed_channels(cout);
         let taps = kh * kw;
         let mut wt = vec![0f32; cin * taps * cout_pad];
@@ -183,19 +106,14 @@ impl GpuDeconv2d {
                 }
             }
         }
-        Ok(GpuDeconv2d {
-            wt: gpu.upload_slice(&[cin * taps, cout_pad], &wt)?,
-            bias: bias.map(|b| gpu.upload(b)).transpose()?,
-            placeholder: placeholder(gpu)?,
-            cin,
-            cout,
-            kh,
-            kw,
-            cout_pad,
+        Self::from_device(
+            gpu,
+            gpu.upload_slice(&[cin * taps, cout_pad], &wt)?,
+            bias.map(|b| gpu.upload(b)).transpose()?,
+            [cin, cout, kh, kw],
             stride,
             pad,
-            output_padding: (0, 0),
-        })
+        )
     }
 
     /// Over a packed weight already on the device: `wt` is
@@ -255,9 +173,9 @@ impl GpuDeconv2d {
         })
     }
 
-    pub fn geom(&self, input: &[usize]) -> Result<Deconv2dGeom> {
+    pub fn geom(&self, input: &[usize]) -> Result<ConvGeom> {
         let [n, _, h, w] = dims4("deconv2d", input)?;
-        Deconv2dGeom::with_output_padding(
+        ConvGeom::transposed(
             [n, self.cin, h, w],
             [self.cin, self.cout, self.kh, self.kw],
             self.stride,
@@ -289,68 +207,9 @@ impl GpuDeconv2d {
         act: Activation,
         algo: DeconvAlgo,
     ) -> Result<()> {
-        let xs = dims4("deconv2d", &x.tensor.shape)?;
-        let os = dims4("deconv2d", &out.tensor.shape)?;
-        if x.count != self.cin || x.offset + x.count > xs[1] {
-            return Err(Error::op(
-                "deconv2d",
-                format!(
-                    "input channels {}..{} of a {}-channel tensor, weight expects {}",
-                    x.offset,
-                    x.offset + x.count,
-                    xs[1],
-                    self.cin
-                ),
-            ));
-        }
-        let g = self.geom(&xs)?;
-        if out.count != self.cout
-            || out.offset + out.count > os[1]
-            || os[0] != g.n
-            || os[2] != g.ho
-            || os[3] != g.wo
-        {
-            return Err(Error::op(
-                "deconv2d",
-                format!(
-                    "output channels {}..{} of shape {:?} cannot hold a result of shape {:?}",
-                    out.offset,
-                    out.offset + out.count,
-                    os,
-                    g.output_shape()
-                ),
-            ));
-        }
-        let (activation, alpha) = act.code();
-        // Rows and columns of one output phase (see first_q in the shader).
-        let qh = g.ho.div_ceil(g.stride.0);
-        let qw = g.wo.div_ceil(g.stride.1);
-        let params = Deconv2dParams {
-            n: g.n as u32,
-            cin: g.cin as u32,
-            h: g.h as u32,
-            w: g.w as u32,
-            cout: g.cout as u32,
-            ho: g.ho as u32,
-            wo: g.wo as u32,
-            kh: g.kh as u32,
-            kw: g.kw as u32,
-            stride_h: g.stride.0 as u32,
-            stride_w: g.stride.1 as u32,
-            pad_h: g.pad.0 as u32,
-            pad_w: g.pad.1 as u32,
-            cout_pad: self.cout_pad as u32,
-            in_c_offset: x.offset as u32,
-            in_c_total: xs[1] as u32,
-            out_c_offset: out.offset as u32,
-            out_c_total: os[1] as u32,
-            has_bias: self.bias.is_some() as u32,
-            activation,
-            alpha,
-            qh: qh as u32,
-            qw: qw as u32,
-            _pad0: 0,
-        };
+        let g = self.geom(&x.tensor.shape)?;
+        let params = ConvParams::new(&g, self.cout_pad, x, out, None, self.bias.is_some(), act)?;
+        let (qh, qw) = (params.qh as usize, params.qw as usize);
         let groups = match algo {
             DeconvAlgo::Direct => grid_1d(pass.gpu(), g.n * g.cout * g.ho * g.wo, WORKGROUP)?,
             DeconvAlgo::RegisterTiled => grid_1d(

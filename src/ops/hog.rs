@@ -14,6 +14,7 @@
 
 use image::RgbImage;
 
+use super::border::reflect101;
 use super::dispatch_linear;
 use crate::engine::{GpuTensor, Kernel, Pass};
 use crate::error::{Error, Result};
@@ -261,18 +262,6 @@ pub fn resize_into(
 
 // ---------------------------------------------------------------------------
 // Gradient
-
-fn reflect101(i: isize, n: usize) -> usize {
-    if n == 1 {
-        return 0;
-    }
-    let n = n as isize;
-    let mut i = i;
-    while i < 0 || i >= n {
-        i = if i < 0 { -i } else { 2 * n - 2 - i };
-    }
-    i as usize
-}
 
 /// CPU reference of `HOGDescriptor::computeGradient` with gamma correction
 /// and no padding: per pixel `[mag*(1-frac), mag*frac, bin0, 0]` in an

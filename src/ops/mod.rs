@@ -5,6 +5,8 @@ pub mod activation;
 pub mod adam;
 pub mod add;
 pub mod batch_norm;
+pub(crate) mod border;
+pub mod channels;
 pub mod concat;
 pub mod conv2d;
 pub mod conv2d_grad;
@@ -25,7 +27,8 @@ pub mod warp;
 pub mod yolo;
 
 pub use activation::Activation;
-pub use conv2d::{Channels, ConvAlgo, GpuConv2d, Residual};
+pub use channels::Channels;
+pub use conv2d::{ConvAlgo, GpuConv2d, Residual};
 pub use deconv2d::{DeconvAlgo, GpuDeconv2d};
 
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};

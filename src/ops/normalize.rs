@@ -1,7 +1,7 @@
 //! FlowNet2's input normalisation: subtract the per-channel mean over both
 //! frames and all pixels (per sample), divide by `rgb_max` (255).
 
-use super::conv2d::Channels;
+use super::channels::Channels;
 use super::dispatch_linear;
 use crate::engine::{grid_1d, GpuTensor, Kernel, Pass};
 use crate::error::{Error, Result};

@@ -3,7 +3,7 @@
 //! (`mode="nearest"`), to any output size. Channel 0 of the result is
 //! multiplied by `u_scale` and channel 1 by `v_scale`, for flows.
 
-use super::conv2d::Channels;
+use super::channels::Channels;
 use super::dispatch_linear;
 use super::shape::dims4;
 use crate::engine::{GpuTensor, Kernel, Pass};

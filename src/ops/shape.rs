@@ -28,9 +28,12 @@ pub fn window_out(
     Ok((padded - kernel) / stride + 1)
 }
 
-/// The geometry of one 2-D convolution.
+/// The geometry of one 2-D convolution or, with `transposed`, of one
+/// ConvTranspose2d. The weight is `[cout, cin, kh, kw]` for a convolution
+/// and `[cin, cout, kh, kw]` for a transposed one, as in PyTorch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Conv2dGeom {
+pub struct ConvGeom {
+    pub transposed: bool,
     pub n: usize,
     pub cin: usize,
     pub h: usize,
@@ -40,11 +43,15 @@ pub struct Conv2dGeom {
     pub kw: usize,
     pub stride: (usize, usize),
     pub pad: (usize, usize),
+    /// Extra output rows and columns at the bottom and right (transposed
+    /// only; zero for a convolution).
+    pub output_padding: (usize, usize),
     pub ho: usize,
     pub wo: usize,
 }
 
-impl Conv2dGeom {
+impl ConvGeom {
+    /// A convolution.
     pub fn new(
         input: [usize; 4],
         weight: [usize; 4],
@@ -59,9 +66,8 @@ impl Conv2dGeom {
                 format!("input has {cin} channels but the weight expects {wcin}"),
             ));
         }
-        let ho = window_out("conv2d", h, kh, stride.0, pad.0)?;
-        let wo = window_out("conv2d", w, kw, stride.1, pad.1)?;
-        Ok(Conv2dGeom {
+        Ok(ConvGeom {
+            transposed: false,
             n,
             cin,
             h,
@@ -71,9 +77,54 @@ impl Conv2dGeom {
             kw,
             stride,
             pad,
-            ho,
-            wo,
+            output_padding: (0, 0),
+            ho: window_out("conv2d", h, kh, stride.0, pad.0)?,
+            wo: window_out("conv2d", w, kw, stride.1, pad.1)?,
         })
+    }
+
+    /// A transposed convolution with `output_padding` extra rows and columns.
+    pub fn transposed(
+        input: [usize; 4],
+        weight: [usize; 4],
+        stride: (usize, usize),
+        pad: (usize, usize),
+        output_padding: (usize, usize),
+    ) -> Result<Self> {
+        let [n, cin, h, w] = input;
+        let [wcin, cout, kh, kw] = weight;
+        if cin != wcin {
+            return Err(Error::op(
+                "deconv2d",
+                format!(
+                    "input has {cin} channels but the weight [cin, cout, kh, kw] expects {wcin}"
+                ),
+            ));
+        }
+        Ok(ConvGeom {
+            transposed: true,
+            n,
+            cin,
+            h,
+            w,
+            cout,
+            kh,
+            kw,
+            stride,
+            pad,
+            output_padding,
+            ho: deconv_out("deconv2d", h, kh, stride.0, pad.0, output_padding.0)?,
+            wo: deconv_out("deconv2d", w, kw, stride.1, pad.1, output_padding.1)?,
+        })
+    }
+
+    /// The op's name in errors.
+    pub fn op(&self) -> &'static str {
+        if self.transposed {
+            "deconv2d"
+        } else {
+            "conv2d"
+        }
     }
 
     pub fn output_shape(&self) -> [usize; 4] {
@@ -104,9 +155,40 @@ impl Conv2dGeom {
         Ok(())
     }
 
-    /// Multiply-adds of the whole convolution.
+    /// Multiply-adds of the whole convolution; for a transposed one those
+    /// that land inside the output (taps cropped by the padding are not
+    /// counted).
     pub fn macs(&self) -> u64 {
-        (self.n * self.cout * self.ho * self.wo) as u64 * (self.cin * self.kh * self.kw) as u64
+        if !self.transposed {
+            return (self.n * self.cout * self.ho * self.wo) as u64
+                * (self.cin * self.kh * self.kw) as u64;
+        }
+        let taps = |out: usize, k: usize, s: usize, p: usize, inp: usize| -> u64 {
+            let mut t = 0u64;
+            for o in 0..out {
+                for kk in 0..k {
+                    let v = o as isize + p as isize - kk as isize;
+                    if v >= 0 && (v as usize).is_multiple_of(s) && (v as usize / s) < inp {
+                        t += 1;
+                    }
+                }
+            }
+            t
+        };
+        let ty = taps(self.ho, self.kh, self.stride.0, self.pad.0, self.h);
+        let tx = taps(self.wo, self.kw, self.stride.1, self.pad.1, self.w);
+        (self.n * self.cin * self.cout) as u64 * ty * tx
+    }
+}
+
+/// That `bias`, if given, has the shape `[cout]`.
+pub fn check_bias(op: &'static str, bias: Option<&[usize]>, cout: usize) -> Result<()> {
+    match bias {
+        Some(shape) if shape != [cout] => Err(Error::op(
+            op,
+            format!("bias shape {shape:?}, expected [{cout}]"),
+        )),
+        _ => Ok(()),
     }
 }
 
@@ -152,95 +234,6 @@ pub fn deconv_out(
         ));
     }
     Ok(full - 2 * pad)
-}
-
-/// The geometry of one ConvTranspose2d; the weight is `[cin, cout, kh, kw]`
-/// as in PyTorch.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Deconv2dGeom {
-    pub n: usize,
-    pub cin: usize,
-    pub h: usize,
-    pub w: usize,
-    pub cout: usize,
-    pub kh: usize,
-    pub kw: usize,
-    pub stride: (usize, usize),
-    pub pad: (usize, usize),
-    /// Extra output rows and columns at the bottom and right.
-    pub output_padding: (usize, usize),
-    pub ho: usize,
-    pub wo: usize,
-}
-
-impl Deconv2dGeom {
-    pub fn new(
-        input: [usize; 4],
-        weight: [usize; 4],
-        stride: (usize, usize),
-        pad: (usize, usize),
-    ) -> Result<Self> {
-        Self::with_output_padding(input, weight, stride, pad, (0, 0))
-    }
-
-    pub fn with_output_padding(
-        input: [usize; 4],
-        weight: [usize; 4],
-        stride: (usize, usize),
-        pad: (usize, usize),
-        output_padding: (usize, usize),
-    ) -> Result<Self> {
-        let [n, cin, h, w] = input;
-        let [wcin, cout, kh, kw] = weight;
-        if cin != wcin {
-            return Err(Error::op(
-                "deconv2d",
-                format!(
-                    "input has {cin} channels but the weight [cin, cout, kh, kw] expects {wcin}"
-                ),
-            ));
-        }
-        let ho = deconv_out("deconv2d", h, kh, stride.0, pad.0, output_padding.0)?;
-        let wo = deconv_out("deconv2d", w, kw, stride.1, pad.1, output_padding.1)?;
-        Ok(Deconv2dGeom {
-            n,
-            cin,
-            h,
-            w,
-            cout,
-            kh,
-            kw,
-            stride,
-            pad,
-            output_padding,
-            ho,
-            wo,
-        })
-    }
-
-    pub fn output_shape(&self) -> [usize; 4] {
-        [self.n, self.cout, self.ho, self.wo]
-    }
-
-    /// Multiply-adds that land inside the output (taps cropped by the
-    /// padding are not counted).
-    pub fn macs(&self) -> u64 {
-        let taps = |out: usize, k: usize, s: usize, p: usize, inp: usize| -> u64 {
-            let mut t = 0u64;
-            for o in 0..out {
-                for kk in 0..k {
-                    let v = o as isize + p as isize - kk as isize;
-                    if v >= 0 && (v as usize).is_multiple_of(s) && (v as usize / s) < inp {
-                        t += 1;
-                    }
-                }
-            }
-            t
-        };
-        let ty = taps(self.ho, self.kh, self.stride.0, self.pad.0, self.h);
-        let tx = taps(self.wo, self.kw, self.stride.1, self.pad.1, self.w);
-        (self.n * self.cin * self.cout) as u64 * ty * tx
-    }
 }
 
 /// The geometry of a FlowNet correlation with kernel 1, stride 1 on the

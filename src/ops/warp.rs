@@ -1,7 +1,7 @@
 //! Backward warping by a flow field (the public port's `Resample2d` with
 //! kernel 1) and the per-pixel L2 norm over channels (`ChannelNorm`).
 
-use super::conv2d::Channels;
+use super::channels::Channels;
 use super::dispatch_linear;
 use super::shape::dims4;
 use crate::engine::{GpuTensor, Kernel, Pass};

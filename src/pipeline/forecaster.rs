@@ -16,29 +16,16 @@ use std::collections::{HashMap, VecDeque};
 use glam::Vec2;
 use image::RgbImage;
 
-use crate::engine::{Gpu, GpuTensor};
+use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::{DtpInput, DtpModel, DtpTarget, GpuResNet18};
 use crate::ops::crop::{crop_region, crop_rgb, CropJob, FlowRing, CROP};
 use crate::ops::cv_head::{cv_head, displacement_head};
+use crate::tensor::Tensor;
 use crate::trajectory::{
-    constant_acceleration, constant_velocity, BBox, CaParams, CvParams, FUTURE, PAST,
+    constant_acceleration, constant_velocity, BBox, CaParams, CvParams, Forecast, FUTURE, PAST,
 };
-
-/// One pedestrian's forecast at one step.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Forecast {
-    pub id: i64,
-    pub step: u64,
-    pub bbox: BBox,
-    /// `L[t-9..=t]`.
-    pub past: [Vec2; PAST],
-    pub cv: [Vec2; FUTURE],
-    pub ca: [Vec2; FUTURE],
-    /// With a model and its m consecutive flows (or, RGB, a crop now).
-    pub dtp: Option<[Vec2; FUTURE]>,
-}
 
 #[derive(Clone, Copy, Debug)]
 pub struct ForecasterConfig {
@@ -89,6 +76,37 @@ pub struct Forecaster<'g> {
     ring: FlowRing,
     free_rows: Vec<usize>,
     peds: HashMap<i64, Pedestrian>,
+    /// Time the stages of each step (`set_profile`).
+    profile: bool,
+    last_profile: Vec<(&'static str, f64)>,
+}
+
+/// The stages of a step with DTP, as `last_profile` names them.
+pub const STAGES: [&str; 4] = ["crop/stack", "resnet18", "head", "read-back"];
+
+/// Finish a step's pass: at once, or with `profile` each dispatch as its own
+/// submission, waited for, and the seconds of each of `STAGES` (what `finish`
+/// spends besides the dispatches is the read-back).
+fn finish(
+    pass: Pass,
+    out: &GpuTensor,
+    profile: bool,
+) -> Result<(Tensor, Vec<(&'static str, f64)>)> {
+    if !profile {
+        return Ok((pass.finish(&[out])?.remove(0), Vec::new()));
+    }
+    let start = std::time::Instant::now();
+    let (mut y, steps) = pass.finish_profiled(&[out])?;
+    let total = start.elapsed().as_secs_f64();
+    let mut stages: Vec<(&'static str, f64)> = STAGES.iter().map(|&s| (s, 0.0)).collect();
+    for step in &steps {
+        if let Some(s) = stages.iter_mut().find(|(s, _)| *s == step.label) {
+            s.1 += step.seconds;
+        }
+    }
+    let dispatches: f64 = steps.iter().map(|s| s.seconds).sum();
+    stages[3].1 = total - dispatches;
+    Ok((y.remove(0), stages))
 }
 
 impl<'g> Forecaster<'g> {
@@ -109,6 +127,8 @@ impl<'g> Forecaster<'g> {
             ring: FlowRing::new(gpu, rows, m, config.input_size)?,
             free_rows: (0..rows).rev().collect(),
             peds: HashMap::new(),
+            profile: false,
+            last_profile: Vec::new(),
         })
     }
 
@@ -123,6 +143,19 @@ impl<'g> Forecaster<'g> {
 
     pub fn input(&self) -> DtpInput {
         self.input
+    }
+
+    /// Time every later step stage by stage (`last_profile`): each dispatch
+    /// becomes its own submission, waited for, so steps get slower. For
+    /// `dtp bench pipeline`, which times this code rather than a copy.
+    pub fn set_profile(&mut self, on: bool) {
+        self.profile = on;
+    }
+
+    /// The seconds of each of `STAGES` in the last step, when profiled and
+    /// it ran the model; empty otherwise.
+    pub fn last_profile(&self) -> &[(&'static str, f64)] {
+        &self.last_profile
     }
 
     /// Double the ring, keeping every row's crops.
@@ -287,6 +320,8 @@ impl<'g> Forecaster<'g> {
         }
 
         let mut pass = self.gpu.pass();
+        pass.set_label(STAGES[0]);
+        self.last_profile.clear();
         if let Some(f) = flow {
             self.ring.record_crops(&mut pass, f, &jobs)?;
         }
@@ -308,10 +343,13 @@ impl<'g> Forecaster<'g> {
                             let crop = crop_rgb(frame, region, size, IMAGENET_MEAN, IMAGENET_STD)?;
                             data.extend_from_slice(crop.data());
                         }
-                        self.gpu.upload_slice(&[with_stack.len(), 3, size, size], &data)?
+                        self.gpu
+                            .upload_slice(&[with_stack.len(), 3, size, size], &data)?
                     }
                 };
+                pass.set_label(STAGES[1]);
                 let outputs = model.record(&mut pass, &batch)?;
+                pass.set_label(STAGES[2]);
                 let past: Vec<f32> = with_stack
                     .iter()
                     .flat_map(|&i| ready[i].2.iter().flat_map(|v| [v.x, v.y]))
@@ -323,7 +361,8 @@ impl<'g> Forecaster<'g> {
                     }
                     DtpTarget::Displacement => displacement_head(&mut pass, &past, &outputs)?,
                 };
-                let points = pass.finish(&[&out])?.remove(0);
+                let (points, profile) = finish(pass, &out, self.profile)?;
+                self.last_profile = profile;
                 for (j, &i) in with_stack.iter().enumerate() {
                     let d = &points.data()[j * 2 * FUTURE..(j + 1) * 2 * FUTURE];
                     dtp[i] = Some(std::array::from_fn(|k| Vec2::new(d[2 * k], d[2 * k + 1])));

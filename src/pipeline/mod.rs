@@ -1,4 +1,4 @@
-//! Video to forecasts: the 15 fps time base, frames at 1280x720, flow once
+//! Video to forecasts: frames at the 15 fps time base and 1280x720, flow once
 //! per frame, crops into the device ring, one batched ResNet-18 pass and the
 //! CV-corrected head.
 
@@ -6,6 +6,6 @@ pub mod forecaster;
 pub mod render;
 pub mod run;
 pub mod source;
-pub mod timebase;
+pub mod synthetic;
 
-pub use forecaster::{Forecast, Forecaster, ForecasterConfig};
+pub use forecaster::{Forecaster, ForecasterConfig};

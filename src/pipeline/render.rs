@@ -9,10 +9,10 @@ use std::thread::JoinHandle;
 use glam::Vec2;
 use image::{Rgb, RgbImage};
 
-use super::timebase::{WORK_H, WORK_W};
-use super::Forecast;
+use crate::data::timebase::{WORK_H, WORK_W};
 use crate::data::video_writer::VideoWriter;
 use crate::error::{Error, Result};
+use crate::trajectory::Forecast;
 
 pub const BOX: Rgb<u8> = Rgb([255, 255, 255]);
 pub const PAST: Rgb<u8> = Rgb([255, 220, 0]);

@@ -1,131 +1,21 @@
 //! The main job: a video and its pedestrian tracks to per-step forecasts.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use image::RgbImage;
 
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
-use super::timebase::{WORK_H, WORK_W};
-use super::{Forecast, Forecaster, ForecasterConfig};
-use crate::data::jaad::JaadVideo;
-use crate::engine::{Gpu, GpuTensor};
+use super::{Forecaster, ForecasterConfig};
+use crate::data::timebase::{WORK_H, WORK_W};
+use crate::data::tracks::{read_tracks, FrameBoxes};
+use crate::engine::Gpu;
 use crate::error::Result;
-use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
-use crate::models::flownet2css::GpuFlowNet2Css;
+use crate::flow::{FlowBackend, FlowEngine};
 use crate::models::{DtpInput, DtpModel};
 use crate::ops::crop::{crop_region, CROP};
-use crate::ops::Backend;
 use crate::tensor::Tensor;
-use crate::trajectory::BBox;
-
-/// Boxes per source frame (0-based), in source pixels.
-pub type FrameBoxes = BTreeMap<u64, Vec<(i64, BBox)>>;
-
-/// Tracks from a MOTChallenge file (frames 1-based) or a JAAD XML file.
-/// Returns the boxes and, for JAAD, the size they are in.
-pub fn read_tracks(path: &Path) -> Result<(FrameBoxes, Option<(u32, u32)>)> {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("xml"))
-    {
-        let video = crate::data::jaad::read_jaad_file(path)?;
-        return Ok((jaad_boxes(&video, None), Some((video.width, video.height))));
-    }
-    let mut out = FrameBoxes::new();
-    for r in crate::data::mot::read_mot(path)? {
-        out.entry(r.frame as u64 - 1)
-            .or_default()
-            .push((r.id, BBox::from_xywh(r.x, r.y, r.w, r.h)));
-    }
-    Ok((out, None))
-}
-
-/// The boxes of a JAAD video's tracks (all, or those with one of `labels`),
-/// `outside` ones dropped; pedestrian ids are 1 + the track's index in the
-/// file, so a sample's `track` is id - 1.
-pub fn jaad_boxes(video: &JaadVideo, labels: Option<&[String]>) -> FrameBoxes {
-    let mut out = FrameBoxes::new();
-    for (i, t) in video.tracks.iter().enumerate() {
-        if labels.is_some_and(|l| !l.contains(&t.track.label)) {
-            continue;
-        }
-        for b in t.track.boxes.iter().filter(|b| !b.outside) {
-            out.entry(b.frame as u64)
-                .or_default()
-                .push((i as i64 + 1, b.bbox));
-        }
-    }
-    out
-}
-
-/// Bilinear resize with half-pixel centres (no antialiasing), as SPEC.md
-/// resizes frames to 1280x720.
-pub fn resize_bilinear(img: &RgbImage, w: u32, h: u32) -> RgbImage {
-    if img.dimensions() == (w, h) {
-        return img.clone();
-    }
-    let (sw, sh) = (img.width() as f32, img.height() as f32);
-    let (fx, fy) = (sw / w as f32, sh / h as f32);
-    let mut out = RgbImage::new(w, h);
-    for y in 0..h {
-        let sy = ((y as f32 + 0.5) * fy - 0.5).max(0.0);
-        let y0 = (sy.floor() as u32).min(img.height() - 1);
-        let y1 = (y0 + 1).min(img.height() - 1);
-        let ly = sy - y0 as f32;
-        for x in 0..w {
-            let sx = ((x as f32 + 0.5) * fx - 0.5).max(0.0);
-            let x0 = (sx.floor() as u32).min(img.width() - 1);
-            let x1 = (x0 + 1).min(img.width() - 1);
-            let lx = sx - x0 as f32;
-            let mut px = [0u8; 3];
-            for (c, v) in px.iter_mut().enumerate() {
-                let p = |x: u32, y: u32| img.get_pixel(x, y)[c] as f32;
-                let top = p(x0, y0) * (1.0 - lx) + p(x1, y0) * lx;
-                let bottom = p(x0, y1) * (1.0 - lx) + p(x1, y1) * lx;
-                *v = (top * (1.0 - ly) + bottom * ly).round().clamp(0.0, 255.0) as u8;
-            }
-            out.put_pixel(x, y, image::Rgb(px));
-        }
-    }
-    out
-}
-
-/// Flow between consecutive working frames, left on the device as `[2, H, W]`
-/// for `Forecaster::step`: submitted, never read back.
-pub enum FlowEngine<'g> {
-    // Both boxed: the network is some 26 KB of layer structs, Farneback's
-    // buffer plan half a KB.
-    Farneback(Box<Farneback<'g>>),
-    FlowNet2Css(Box<GpuFlowNet2Css>, &'g Gpu),
-}
-
-impl<'g> FlowEngine<'g> {
-    pub fn new(gpu: &'g Gpu, backend: &FlowBackend) -> Result<Self> {
-        Ok(match backend {
-            FlowBackend::Farneback => FlowEngine::Farneback(Box::new(Farneback::new(
-                Backend::Gpu(gpu),
-                FarnebackParams::default(),
-            )?)),
-            FlowBackend::FlowNet2Css { weights } => {
-                FlowEngine::FlowNet2Css(Box::new(GpuFlowNet2Css::load(gpu, weights)?), gpu)
-            }
-        })
-    }
-
-    pub fn flow(&self, a: &RgbImage, b: &RgbImage) -> Result<GpuTensor> {
-        let (w, h) = (a.width() as usize, a.height() as usize);
-        match self {
-            FlowEngine::Farneback(fb) => fb.compute_on_device(&gray_from_rgb(a), &gray_from_rgb(b)),
-            FlowEngine::FlowNet2Css(net, gpu) => {
-                let x =
-                    crate::flow::frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
-                net.forward_on_device(gpu, &x)?.view(&[2, h, w])
-            }
-        }
-    }
-}
+use crate::trajectory::{BBox, Forecast};
 
 pub struct RunOptions {
     /// A video file or a folder of numbered images.
@@ -176,7 +66,11 @@ fn warn(warnings: &mut Vec<String>, msg: String) {
 
 pub fn run(gpu: &Gpu, opts: &RunOptions) -> Result<RunSummary> {
     // The weights first: a wrong file fails before any decoding.
-    let model = opts.dtp_weights.as_deref().map(DtpModel::load).transpose()?;
+    let model = opts
+        .dtp_weights
+        .as_deref()
+        .map(DtpModel::load)
+        .transpose()?;
     let (tracks, track_size) = read_tracks(&opts.tracks)?;
     run_with_tracks(gpu, opts, model.as_ref(), &tracks, track_size)
 }
@@ -324,31 +218,4 @@ pub fn run_with_tracks(
         warnings,
         rendered,
     })
-}
-
-/// The forecasts CSV: one row per pedestrian per step.
-pub fn forecasts_csv(forecasts: &[Forecast]) -> String {
-    let mut s = String::from("step,id,x,y");
-    for m in ["dtp", "cv", "ca"] {
-        for k in 1..=15 {
-            s.push_str(&format!(",{m}_x{k},{m}_y{k}"));
-        }
-    }
-    s.push('\n');
-    for f in forecasts {
-        let now = f.past[f.past.len() - 1];
-        s.push_str(&format!("{},{},{:.3},{:.3}", f.step, f.id, now.x, now.y));
-        match &f.dtp {
-            Some(p) => p
-                .iter()
-                .for_each(|q| s.push_str(&format!(",{:.3},{:.3}", q.x, q.y))),
-            None => (0..15).for_each(|_| s.push_str(",,")),
-        }
-        for pts in [&f.cv, &f.ca] {
-            pts.iter()
-                .for_each(|q| s.push_str(&format!(",{:.3},{:.3}", q.x, q.y)));
-        }
-        s.push('\n');
-    }
-    s
 }

@@ -17,9 +17,8 @@ use std::thread::JoinHandle;
 
 use image::RgbImage;
 
-use super::run::resize_bilinear;
-use super::timebase::{TimeBase, WORK_H, WORK_W};
 use crate::data::image_folder::ImageFolder;
+use crate::data::timebase::{TimeBase, WORK_H, WORK_W};
 use crate::data::video::{Decoded, VideoInfo, VideoReader};
 use crate::error::{Error, Result};
 
@@ -298,4 +297,36 @@ fn decode(
         ))));
     }
     send(Ok(Event::End { frames: seen }));
+}
+
+/// Bilinear resize with half-pixel centres (no antialiasing), as SPEC.md
+/// resizes frames to 1280x720.
+pub fn resize_bilinear(img: &RgbImage, w: u32, h: u32) -> RgbImage {
+    if img.dimensions() == (w, h) {
+        return img.clone();
+    }
+    let (sw, sh) = (img.width() as f32, img.height() as f32);
+    let (fx, fy) = (sw / w as f32, sh / h as f32);
+    let mut out = RgbImage::new(w, h);
+    for y in 0..h {
+        let sy = ((y as f32 + 0.5) * fy - 0.5).max(0.0);
+        let y0 = (sy.floor() as u32).min(img.height() - 1);
+        let y1 = (y0 + 1).min(img.height() - 1);
+        let ly = sy - y0 as f32;
+        for x in 0..w {
+            let sx = ((x as f32 + 0.5) * fx - 0.5).max(0.0);
+            let x0 = (sx.floor() as u32).min(img.width() - 1);
+            let x1 = (x0 + 1).min(img.width() - 1);
+            let lx = sx - x0 as f32;
+            let mut px = [0u8; 3];
+            for (c, v) in px.iter_mut().enumerate() {
+                let p = |x: u32, y: u32| img.get_pixel(x, y)[c] as f32;
+                let top = p(x0, y0) * (1.0 - lx) + p(x1, y0) * lx;
+                let bottom = p(x0, y1) * (1.0 - lx) + p(x1, y1) * lx;
+                *v = (top * (1.0 - ly) + bottom * ly).round().clamp(0.0, 255.0) as u8;
+            }
+            out.put_pixel(x, y, image::Rgb(px));
+        }
+    }
+    out
 }

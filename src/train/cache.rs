@@ -29,18 +29,17 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::data::TrainSample;
+use crate::data::atomic::write_atomic;
+use crate::data::timebase::{WORK_H, WORK_W};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
-use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend};
-use crate::models::weights::write_atomic;
-use crate::models::FlowNet2Css;
+use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend, FlowEngine};
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::DtpInput;
+use crate::models::FlowNet2Css;
 use crate::ops::crop::{crop_flow_ref, crop_region, crop_rgb, CropJob, FlowRing, CLIP};
 use crate::ops::Backend;
-use crate::pipeline::run::FlowEngine;
 use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
-use crate::pipeline::timebase::{WORK_H, WORK_W};
 use crate::tensor::Tensor;
 use crate::trajectory::BBox;
 
@@ -349,12 +348,13 @@ pub fn fill_cache(
     let flow = match (input, gpu, flow) {
         (DtpInput::Rgb, ..) => None,
         (_, Some(gpu), f) => Some(FlowSource::Device(FlowEngine::new(gpu, f)?, gpu)),
-        (_, None, FlowBackend::Farneback) => Some(FlowSource::Farneback(Box::new(
-            Farneback::new(Backend::Cpu, FarnebackParams::default())?,
+        (_, None, FlowBackend::Farneback) => Some(FlowSource::Farneback(Box::new(Farneback::new(
+            Backend::Cpu,
+            FarnebackParams::default(),
+        )?))),
+        (_, None, FlowBackend::FlowNet2Css { weights }) => Some(FlowSource::FlowNet2Css(Box::new(
+            FlowNet2Css::load(weights)?,
         ))),
-        (_, None, FlowBackend::FlowNet2Css { weights }) => Some(FlowSource::FlowNet2Css(
-            Box::new(FlowNet2Css::load(weights)?),
-        )),
     };
     let region_of = |n: &Missing| -> [usize; 4] {
         let b = n.key.bbox;

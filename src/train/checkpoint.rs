@@ -9,12 +9,51 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::run::{Augment, EpochRecord};
 use super::{AdamState, Trainer};
 use crate::error::{Error, Result};
 use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::{DtpInput, DtpTarget, ResNet18};
 use crate::tensor::Tensor;
+
+/// The training crops: the paper's random window, or the forecaster's crops.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Augment {
+    /// Crops at --crop-size, then a random --input-size window (the same for
+    /// all flows of a stack).
+    RandomCrop,
+    /// Crops at --input-size, exactly what `dtp forecast` feeds.
+    None,
+}
+
+/// Validation metrics of one epoch, DTP and CV on the same samples, in
+/// 1280x720 pixels (MSE: mean squared Euclidean error over k = 1..=15).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Validation {
+    pub samples: u64,
+    pub mse: f64,
+    pub de5: f64,
+    pub de10: f64,
+    pub de15: f64,
+    pub cv_mse: f64,
+    pub cv_de5: f64,
+    pub cv_de10: f64,
+    pub cv_de15: f64,
+}
+
+/// One line of log.jsonl.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// 1-based.
+    pub epoch: usize,
+    /// Mean of the batches' losses (MSE over the 30 outputs).
+    pub train_loss: f64,
+    /// The same in the validation's unit (squared Euclidean: 2 x loss).
+    pub train_mse: f64,
+    pub val: Option<Validation>,
+    pub lr: f64,
+    pub seconds: f64,
+}
 
 /// f64 fields of the run state go into the checkpoint as Rust's shortest
 /// round-trip text, so a resumed run gets the very same numbers back.
@@ -38,6 +77,8 @@ pub(super) struct Settings {
     pub(super) bn: String,
     pub(super) input: DtpInput,
     pub(super) target: DtpTarget,
+    #[serde(default)]
+    pub(super) zero_fc: bool,
     pub(super) input_size: usize,
     pub(super) crop_size: usize,
     pub(super) augment: Augment,
@@ -246,4 +287,3 @@ pub(super) fn read_checkpoint(path: &Path) -> Result<(ResNet18, AdamState, Setti
     };
     Ok((model, adam, settings, state))
 }
-

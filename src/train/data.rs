@@ -8,11 +8,11 @@ use std::path::{Path, PathBuf};
 use glam::Vec2;
 
 use crate::data::csv::csv_header;
-use crate::models::dtp::{DtpInput, DtpTarget, MAX_FLOWS};
+use crate::data::timebase::{WORK_H, WORK_W};
 use crate::error::{Error, Result};
+use crate::models::dtp::{DtpInput, DtpTarget, MAX_FLOWS};
 use crate::ops::crop::crop_region;
 use crate::pipeline::render::VIDEO_EXTENSIONS;
-use crate::pipeline::timebase::{WORK_H, WORK_W};
 use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE, PAST};
 
 // The CSV holds the boxes of t-9..=t, and the flow of the oldest box would
@@ -257,7 +257,9 @@ pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
             step,
             boxes,
             target: std::array::from_fn(|k| numbers[target_cols[k]]),
-            past: std::array::from_fn(|i| Vec2::new(numbers[past_cols[i][0]], numbers[past_cols[i][1]])),
+            past: std::array::from_fn(|i| {
+                Vec2::new(numbers[past_cols[i][0]], numbers[past_cols[i][1]])
+            }),
             future: std::array::from_fn(|i| {
                 Vec2::new(numbers[future_cols[i][0]], numbers[future_cols[i][1]])
             }),
@@ -317,9 +319,9 @@ pub fn find_videos(
 /// Splits machine-annotated samples into training and validation by track,
 /// never by sample: neighbouring samples of one track share 24 of their 25
 /// steps, so a split by sample would validate on the training data. Tracks
-/// (video and track id) are taken in an order shuffled by `seed` until the
-/// validation set holds at least `fraction` of the samples; at least one
-/// track stays on each side. Both sides keep the file's order.
+/// (video and track id) are taken in an order shuffled by `seed` whenever
+/// one brings the validation set closer to `fraction` of the samples; at
+/// least one track stays on each side. Both sides keep the file's order.
 pub fn split_by_track(
     samples: Vec<TrainSample>,
     fraction: f64,
@@ -353,15 +355,18 @@ pub fn split_by_track(
         ));
     }
     tracks.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
-    let want = (fraction * samples.len() as f64).ceil() as usize;
+    // In the shuffled order, a track goes to validation when it brings the
+    // held-out count closer to the target; the first always goes, the last
+    // stays (one track on each side).
+    let want = fraction * samples.len() as f64;
     let mut val_tracks = std::collections::HashSet::new();
-    let mut held = 0;
-    for key in &tracks[..tracks.len() - 1] {
-        if held >= want {
-            break;
+    let mut held = 0usize;
+    for (i, key) in tracks[..tracks.len() - 1].iter().enumerate() {
+        let with = held + count[key];
+        if i == 0 || (with as f64 - want).abs() < (held as f64 - want).abs() {
+            val_tracks.insert(*key);
+            held = with;
         }
-        val_tracks.insert(*key);
-        held += count[key];
     }
     let val_tracks: std::collections::HashSet<(String, String)> = val_tracks
         .into_iter()

@@ -20,7 +20,6 @@ use crate::ops::batch_norm::{
     batch_norm_apply, batch_norm_frozen_backward, batch_norm_stats_slices,
     batch_norm_train_backward_slices, update_running_stats, BnBatchStats,
 };
-use crate::ops::conv2d::ConvAlgo;
 use crate::ops::conv2d_grad::{channel_sum, TrainConv2d};
 use crate::ops::linear::{linear, linear_backward};
 use crate::ops::loss::mse_loss_slice;
@@ -220,7 +219,7 @@ impl TrainOps for GpuOps<'_> {
             .first()
             .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
         let wo = window_out("conv2d", first.shape[3], ws[3], c.stride, c.pad)?;
-        let algo = ConvAlgo::for_layer(self.gpu, ws[0], wo);
+        let algo = self.gpu.kernels.conv(ws[0], wo);
         let conv = &self.convs[c.index];
         let pass = self.pass.as_mut().expect("begin() before recording");
         x.iter()

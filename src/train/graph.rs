@@ -6,11 +6,35 @@
 //! backend owns the slots (and Adam's moments), so each can keep them where
 //! its kernels want them.
 
-use super::step::BnMode;
 use crate::error::Result;
 use crate::models::resnet18::{Conv, ResNet18};
 use crate::ops::batch_norm::{BatchNorm, BnBatchStats};
 use crate::tensor::Tensor;
+
+/// Which batch norms train. TSN partial BN (`Partial`) is the paper's
+/// choice and the default: with small, strongly correlated batches of one
+/// pedestrian's flow, batch statistics deep in the network are noisy, and
+/// the ImageNet statistics of the deeper layers are kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BnMode {
+    /// bn1 trains on batch statistics and updates its running statistics;
+    /// every other BN uses its running statistics, affine frozen.
+    Partial,
+    /// Every BN trains (PyTorch `model.train()`).
+    Train,
+    /// Every BN uses its running statistics, affine frozen.
+    Frozen,
+}
+
+impl BnMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            BnMode::Partial => "partial",
+            BnMode::Train => "train",
+            BnMode::Frozen => "frozen",
+        }
+    }
+}
 
 /// A convolution's slots and geometry.
 #[derive(Clone, Debug)]

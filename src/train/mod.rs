@@ -11,7 +11,8 @@ pub mod init;
 pub mod plot;
 pub mod run;
 pub mod score;
-pub mod summary;
 pub mod step;
+pub mod summary;
 
-pub use step::{AdamState, BnMode, StepConfig, Trainer};
+pub use graph::BnMode;
+pub use step::{AdamState, StepConfig, Trainer};

@@ -7,8 +7,8 @@ use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
+use crate::data::atomic::write_atomic;
 use crate::error::{Error, Result};
-use crate::models::weights::write_atomic;
 
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 400;

@@ -15,37 +15,26 @@ use std::time::Instant;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{
-    read_checkpoint, save_tensors, weights_metadata, write_checkpoint, Plateau, RunState, Settings,
-};
 use super::cache::{assemble, fill_cache, CropCache, FillReport};
+use super::checkpoint::{
+    read_checkpoint, save_tensors, weights_metadata, write_checkpoint, Augment, EpochRecord,
+    Plateau, RunState, Settings, Validation,
+};
 use super::data::{find_videos, read_samples, split_by_track, TrainSample};
 use super::init::{init_model, InitSpec};
 use super::plot::write_loss_curve;
 use super::score::{score, TestReport};
 use super::{BnMode, StepConfig, Trainer};
+use crate::data::atomic::write_atomic;
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::models::weights::write_atomic;
 use crate::models::{DtpInput, DtpModel, DtpTarget, ResNet18};
 use crate::ops::adam::AdamConfig;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 use crate::trajectory::{unflatten, MetricsAccumulator, CORRECTION_DIM};
-
-/// The training crops: the paper's random window, or the forecaster's crops.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Augment {
-    /// Crops at --crop-size, then a random --input-size window (the same for
-    /// all flows of a stack).
-    RandomCrop,
-    /// Crops at --input-size, exactly what `dtp forecast` feeds.
-    None,
-}
 
 pub struct TrainOptions {
     pub samples: PathBuf,
@@ -78,39 +67,13 @@ pub struct TrainOptions {
     /// What the network sees (`flow9`, `flow5`, `flow1`, `rgb`) and what it outputs.
     pub input: DtpInput,
     pub target: DtpTarget,
+    /// fc starts at zero: the untrained model outputs 0, i.e. forecasts CV
+    /// (correction target) or L[t] (displacement).
+    pub zero_fc: bool,
     /// Also write the checkpoint every this many batches inside an epoch.
     pub checkpoint_every: Option<usize>,
     /// Stop after this many batches of this process, as if killed (tests).
     pub stop_after_batches: Option<usize>,
-}
-
-/// Validation metrics of one epoch, DTP and CV on the same samples, in
-/// 1280x720 pixels (MSE: mean squared Euclidean error over k = 1..=15).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Validation {
-    pub samples: u64,
-    pub mse: f64,
-    pub de5: f64,
-    pub de10: f64,
-    pub de15: f64,
-    pub cv_mse: f64,
-    pub cv_de5: f64,
-    pub cv_de10: f64,
-    pub cv_de15: f64,
-}
-
-/// One line of log.jsonl.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EpochRecord {
-    /// 1-based.
-    pub epoch: usize,
-    /// Mean of the batches' losses (MSE over the 30 outputs).
-    pub train_loss: f64,
-    /// The same in the validation's unit (squared Euclidean: 2 x loss).
-    pub train_mse: f64,
-    pub val: Option<Validation>,
-    pub lr: f64,
-    pub seconds: f64,
 }
 
 /// SplitMix64's finaliser: well-spread seeds from (seed, epoch, index).
@@ -317,7 +280,11 @@ fn open_run<'g>(
             "a run is here already: --resume to continue it, or another -o",
         ));
     }
-    let model = init_model(&o.init, o.input, o.seed)?;
+    let mut model = init_model(&o.init, o.input, o.seed)?;
+    if o.zero_fc {
+        model.fc_weight = Tensor::zeros(model.fc_weight.shape());
+        model.fc_bias = Tensor::zeros(model.fc_bias.shape());
+    }
     let state = RunState {
         epoch: 0,
         position: 0,
@@ -371,6 +338,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         bn: o.bn.name().into(),
         input: o.input,
         target: o.target,
+        zero_fc: o.zero_fc,
         input_size: o.input_size,
         crop_size: o.crop_size,
         augment: o.augment,

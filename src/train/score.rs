@@ -6,22 +6,22 @@
 
 use std::path::Path;
 
+use crate::data::atomic::write_atomic;
 use crate::flow::FlowBackend;
-use crate::models::weights::write_atomic;
 
 use serde::{Deserialize, Serialize};
 
 use super::cache::{assemble, fill_cache, CropCache};
-use super::data::{find_videos, read_samples};
 use super::data::TrainSample;
+use super::data::{find_videos, read_samples};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use glam::Vec2;
 
 use crate::models::{DtpModel, DtpTarget, GpuResNet18};
 use crate::trajectory::{
-    apply_correction, constant_acceleration, constant_velocity, CaParams, CaVelocity, CvParams, Metrics,
-    MetricsAccumulator, CORRECTION_DIM, FUTURE, PAST,
+    apply_correction, constant_acceleration, constant_velocity, CaParams, CaVelocity, CvParams,
+    Metrics, MetricsAccumulator, CORRECTION_DIM, FUTURE, PAST,
 };
 
 /// One method's errors in 1280x720 pixels.
@@ -77,9 +77,15 @@ fn chunk(channels: usize, size: usize) -> usize {
 }
 
 /// The forecast from the network's 30 outputs, as its target reads them.
-pub fn forecast(target: DtpTarget, past: &[Vec2; PAST], out: &[f32; CORRECTION_DIM]) -> [Vec2; FUTURE] {
+pub fn forecast(
+    target: DtpTarget,
+    past: &[Vec2; PAST],
+    out: &[f32; CORRECTION_DIM],
+) -> [Vec2; FUTURE] {
     match target {
-        DtpTarget::Correction => apply_correction(&constant_velocity(past, &CvParams::default()), out),
+        DtpTarget::Correction => {
+            apply_correction(&constant_velocity(past, &CvParams::default()), out)
+        }
         DtpTarget::Displacement => {
             let last = past[PAST - 1];
             std::array::from_fn(|k| last + Vec2::new(out[k], out[FUTURE + k]))
@@ -108,7 +114,14 @@ pub fn score(
     };
     for part in samples.chunks(chunk(model.input.channels(), size)) {
         let refs: Vec<&TrainSample> = part.iter().collect();
-        let input = assemble(cache, &refs, &vec![(0, 0); refs.len()], model.input, size, size)?;
+        let input = assemble(
+            cache,
+            &refs,
+            &vec![(0, 0); refs.len()],
+            model.input,
+            size,
+            size,
+        )?;
         let out = match &device {
             Some((g, net)) => net.forward(g, &input)?,
             None => model.net.forward_cpu(&input)?,

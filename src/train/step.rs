@@ -4,38 +4,13 @@
 
 use super::cpu::CpuOps;
 use super::gpu::GpuOps;
-use super::graph::{Graph, TrainOps};
+use super::graph::{BnMode, Graph, TrainOps};
 use crate::error::{Error, Result};
 use crate::models::resnet18::OUTPUTS;
 use crate::models::ResNet18;
 use crate::ops::adam::AdamConfig;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
-
-/// Which batch norms train. TSN partial BN (`Partial`) is the paper's
-/// choice and the default: with small, strongly correlated batches of one
-/// pedestrian's flow, batch statistics deep in the network are noisy, and
-/// the ImageNet statistics of the deeper layers are kept.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BnMode {
-    /// bn1 trains on batch statistics and updates its running statistics;
-    /// every other BN uses its running statistics, affine frozen.
-    Partial,
-    /// Every BN trains (PyTorch `model.train()`).
-    Train,
-    /// Every BN uses its running statistics, affine frozen.
-    Frozen,
-}
-
-impl BnMode {
-    pub fn name(self) -> &'static str {
-        match self {
-            BnMode::Partial => "partial",
-            BnMode::Train => "train",
-            BnMode::Frozen => "frozen",
-        }
-    }
-}
 
 #[derive(Clone, Debug)]
 pub struct StepConfig {

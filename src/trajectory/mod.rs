@@ -11,4 +11,4 @@ mod types;
 pub use head::{apply_correction, correction_target, flatten, unflatten};
 pub use metrics::{Metrics, MetricsAccumulator};
 pub use predictors::{constant_acceleration, constant_velocity, CaParams, CaVelocity, CvParams};
-pub use types::{BBox, Sample, Track, TrackBox, CORRECTION_DIM, FUTURE, PAST, WINDOW};
+pub use types::{BBox, Forecast, Sample, Track, TrackBox, CORRECTION_DIM, FUTURE, PAST, WINDOW};

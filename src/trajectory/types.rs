@@ -112,3 +112,17 @@ impl Sample {
         self.past[PAST - 1]
     }
 }
+
+/// One pedestrian's forecast at one step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Forecast {
+    pub id: i64,
+    pub step: u64,
+    pub bbox: BBox,
+    /// `L[t-9..=t]`.
+    pub past: [Vec2; PAST],
+    pub cv: [Vec2; FUTURE],
+    pub ca: [Vec2; FUTURE],
+    /// With a model and its m consecutive flows (or, RGB, a crop now).
+    pub dtp: Option<[Vec2; FUTURE]>,
+}

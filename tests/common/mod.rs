@@ -47,7 +47,10 @@ pub fn missing_fixture(msg: &str) {
     if std::env::var_os("DTP_REQUIRE_REFERENCES").is_some() {
         panic!("{msg} (DTP_REQUIRE_REFERENCES is set, so this is a failure)");
     }
-    eprintln!("SKIPPED: {msg}");
+    // Straight to the stream: the test harness captures `eprintln!` of
+    // passing tests, and a skip must show in the summary.
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIPPED: {msg}");
 }
 
 /// A fresh empty directory for one test: `dtp-<binary>-<name>-<pid>` in

@@ -6,14 +6,15 @@
 //!   `data::video_writer::VideoWriter` (H.264, or MPEG-4 Part 2 without
 //!   libx264) to a temporary MP4, so the decode stage is a real decode of a
 //!   1280x720 stream through `data::video::VideoReader`.
-//! - Stages, each its own submission waited for (so they are serialised:
-//!   the device does not overlap one stage with the next, and each pays one
-//!   submit-and-wait): decode (plus the resize to 1280x720, a copy at this
-//!   size), flow (frames to the device and the flow method, the result left
-//!   there), crop/stack (every pedestrian's crop into the ring, the batch of
-//!   stacks), ResNet-18 (batch = pedestrians), head (the past centroids up,
-//!   the CV-corrected head), read-back (the forecasts to the host). The
-//!   stages use the ops `pipeline::Forecaster::step` records.
+//! - Stages: decode (plus the resize to 1280x720, a copy at this size) and
+//!   flow (frames to the device and the flow method, the result left
+//!   there), each submitted and waited for alone; then `Forecaster::step`
+//!   itself, profiled (`Forecaster::set_profile`): every dispatch its own
+//!   submission, waited for, summed by stage (crop/stack: every
+//!   pedestrian's crop into the ring and the batch of stacks; ResNet-18,
+//!   batch = pedestrians; head: the CV-corrected head; read-back: the
+//!   forecasts to the host). Serialised so: the device does not overlap one
+//!   stage with the next, and each dispatch pays one submit-and-wait.
 //! - End to end: the pipeline's decode thread (`pipeline::source`, which
 //!   decodes ahead while the device works), `FlowEngine::flow` and
 //!   `Forecaster::step` itself, frame after frame with no waits between
@@ -35,22 +36,23 @@ use std::time::Instant;
 use image::RgbImage;
 use serde::Serialize;
 
-use super::bench::Common;
+use super::timing::{median, timed, Runs};
+use super::{emit, Common};
+use crate::data::timebase::{WORK_H, WORK_W};
 use crate::data::video::VideoReader;
 use crate::data::video_writer::VideoWriter;
 use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
-use crate::flow::{Farneback, FarnebackParams};
+use crate::flow::{Farneback, FarnebackParams, FlowEngine};
 use crate::models::flownet2css::{run_size, GpuFlowNet2Css};
 use crate::models::{DtpInput, DtpModel, DtpTarget, GpuResNet18, ResNet18};
-use crate::ops::crop::{crop_region, CropJob, FlowRing, CROP};
+use crate::ops::crop::CROP;
 use crate::ops::cv_head::cv_head;
 use crate::ops::Backend;
-use crate::pipeline::run::{resize_bilinear, FlowEngine};
-use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions, StepFrame};
-use crate::pipeline::timebase::{WORK_H, WORK_W};
+use crate::pipeline::source::{resize_bilinear, Decoder, Event, Picture, SourceOptions, StepFrame};
+use crate::pipeline::synthetic::{synthetic_boxes, synthetic_frame};
 use crate::pipeline::{Forecaster, ForecasterConfig};
-use crate::trajectory::{BBox, CvParams, PAST};
+use crate::trajectory::{CvParams, PAST};
 use crate::Tensor;
 
 #[derive(clap::Args, Debug)]
@@ -119,168 +121,30 @@ fn wait(gpu: &Gpu) -> Result<()> {
     gpu.check_errors()
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
-/// Frame `i` of the synthetic clip: a separable texture of a few waves per
-/// channel moving 3 px right and 1 px down per frame, plus fixed-pattern
-/// noise so the encoder has detail to keep.
-pub fn synthetic_frame(w: u32, h: u32, i: u32) -> RgbImage {
-    let (dx, dy) = (3.0 * i as f32, i as f32);
-    let cols: Vec<[f32; 3]> = (0..w)
-        .map(|x| {
-            let x = x as f32 - dx;
-            [0.031, 0.017, 0.052].map(|f| (x * f).sin())
-        })
-        .collect();
-    let rows: Vec<[f32; 3]> = (0..h)
-        .map(|y| {
-            let y = y as f32 - dy;
-            [0.023, 0.041, 0.013].map(|f| (y * f + 1.0).cos())
-        })
-        .collect();
-    RgbImage::from_fn(w, h, |x, y| {
-        let (c, r) = (cols[x as usize], rows[y as usize]);
-        let noise = ((x.wrapping_mul(73_856_093) ^ y.wrapping_mul(19_349_663)) % 17) as f32;
-        image::Rgb(std::array::from_fn(|k| {
-            (120.0 + 90.0 * c[k] * r[k] + noise).clamp(0.0, 255.0) as u8
-        }))
-    })
-}
-
-/// `n` pedestrian-shaped boxes (0.4 wide per 1 high) on a grid over the
-/// 1280x720 frame, walking right 1.5 px per step.
-pub fn synthetic_boxes(n: usize, step: u64) -> Vec<(i64, BBox)> {
-    let cols = ((n as f32 * 16.0 / 9.0).sqrt().ceil() as usize).max(1);
-    let rows = n.div_ceil(cols);
-    let (cw, ch) = (WORK_W as f32 / cols as f32, WORK_H as f32 / rows as f32);
-    let bh = (0.8 * ch).min(300.0);
-    let bw = (0.4 * bh).min(0.8 * cw);
-    (0..n)
-        .map(|i| {
-            let cx = ((i % cols) as f32 + 0.5) * cw + 1.5 * step as f32 - 15.0;
-            let cy = ((i / cols) as f32 + 0.5) * ch;
-            let b = BBox::new(cx - bw / 2.0, cy - bh / 2.0, cx + bw / 2.0, cy + bh / 2.0);
-            (i as i64 + 1, b)
-        })
-        .collect()
-}
-
-/// Timed runs of `f` (after `warm` untimed ones): at least `min` and at most
-/// `max`, stopping once `budget_s` has been spent.
-fn timed(
-    warm: usize,
-    min: usize,
-    max: usize,
-    budget_s: f64,
-    mut f: impl FnMut() -> Result<()>,
-) -> Result<Vec<f64>> {
-    for _ in 0..warm {
-        f()?;
+/// The flow and the step's stages: a few runs, fewer once 30 s are spent.
+fn slow_runs(iters: usize) -> Runs {
+    Runs {
+        warm: 0,
+        min: 1,
+        max: iters,
+        budget_s: SLOW_BUDGET_S,
     }
-    let start = Instant::now();
-    let mut times = Vec::new();
-    while times.len() < max.max(min) {
-        let t = Instant::now();
-        f()?;
-        times.push(t.elapsed().as_secs_f64());
-        if times.len() >= min && start.elapsed().as_secs_f64() > budget_s {
-            break;
-        }
-    }
-    Ok(times)
 }
 
-struct StageTimes {
-    crop_stack: f64,
-    resnet18: f64,
-    head: f64,
-    readback: f64,
-}
-
-/// The stages after the flow for `n` pedestrians, each submitted and waited
-/// for alone, from the device flow `flow`.
-fn stages(
-    gpu: &Gpu,
-    model: &ResNet18,
-    flow: &GpuTensor,
-    n: usize,
-    iters: usize,
-) -> Result<StageTimes> {
-    let net = GpuResNet18::new(gpu, model)?;
-    let ring = FlowRing::new(gpu, n, M, CROP)?;
-    let boxes = synthetic_boxes(n, 0);
-    let jobs = |slot: usize| -> Vec<CropJob> {
-        boxes
-            .iter()
-            .enumerate()
-            .filter_map(|(row, (_, b))| {
-                crop_region([b.x1, b.y1, b.x2, b.y2], WORK_W as usize, WORK_H as usize)
-                    .map(|region| CropJob { row, slot, region })
-            })
-            .collect()
-    };
-    // Fill every slot, so the stacks read crops, not uninitialised memory.
-    let mut pass = gpu.pass();
-    for slot in 0..M {
-        ring.record_crops(&mut pass, flow, &jobs(slot))?;
-    }
-    pass.submit()?;
-    wait(gpu)?;
-    let stacks: Vec<(usize, usize)> = (0..n).map(|row| (row, M - 1)).collect();
-    let past: Vec<f32> = (0..n)
-        .flat_map(|i| {
-            (0..PAST as u64).flat_map(move |s| {
-                let c = synthetic_boxes(n, s)[i].1.centroid();
-                [c.x, c.y]
-            })
-        })
-        .collect();
-    let cv_steps = CvParams::default().steps();
-    let mut times: [Vec<f64>; 4] = Default::default();
-    let mut slot = 0;
-    timed(0, 1, iters, SLOW_BUDGET_S, || {
-        let mut t = Instant::now();
-        let mut lap = |times: &mut [Vec<f64>; 4], i: usize| {
-            times[i].push(t.elapsed().as_secs_f64());
-            t = Instant::now();
-        };
-        let mut pass = gpu.pass();
-        ring.record_crops(&mut pass, flow, &jobs(slot))?;
-        slot = (slot + 1) % M;
-        let batch = ring.record_stacks(&mut pass, &stacks, M)?;
-        pass.submit()?;
-        wait(gpu)?;
-        lap(&mut times, 0);
-        let mut pass = gpu.pass();
-        let corrections = net.record(&mut pass, &batch)?;
-        pass.submit()?;
-        wait(gpu)?;
-        lap(&mut times, 1);
-        let mut pass = gpu.pass();
-        let past = gpu.upload_slice(&[n, PAST, 2], &past)?;
-        let out = cv_head(&mut pass, &past, &corrections, cv_steps)?;
-        pass.submit()?;
-        wait(gpu)?;
-        lap(&mut times, 2);
-        gpu.download(&out)?;
-        lap(&mut times, 3);
-        Ok(())
-    })?;
-    let [c, r, h, b] = times.map(median);
-    Ok(StageTimes {
-        crop_stack: c,
-        resnet18: r,
-        head: h,
-        readback: b,
-    })
+/// What one pedestrian count measured.
+struct Measured {
+    /// End-to-end frame times.
+    frames: Vec<f64>,
+    /// The engine's peak device memory end to end.
+    peak_bytes: u64,
+    /// Median seconds of each of `forecaster::STAGES` in the profiled steps.
+    stages: [f64; 4],
 }
 
 /// Decode, flow and `Forecaster::step` per frame, after a history warm-up
-/// on `warm_flow`; returns the frame times and the peak device memory.
-fn end_to_end(
+/// on `warm_flow`; then the same forecaster's steps profiled stage by stage
+/// on `warm_flow`.
+fn measure(
     gpu: &Gpu,
     engine: &FlowEngine,
     model: &ResNet18,
@@ -288,7 +152,7 @@ fn end_to_end(
     warm_flow: &GpuTensor,
     n: usize,
     iters: usize,
-) -> Result<(Vec<f64>, u64)> {
+) -> Result<Measured> {
     let dtp = DtpModel {
         net: model.clone(),
         input: DtpInput::Flow(M),
@@ -329,7 +193,7 @@ fn end_to_end(
     };
     let mut prev = next_work()?;
     let mut step = M as u64;
-    let times = timed(0, 1, iters, SLOW_BUDGET_S, || {
+    let frames = timed(slow_runs(iters), || {
         let work = next_work()?;
         let flow = engine.flow(&prev, &work)?;
         let out = fc.step(step, Some(&flow), &synthetic_boxes(n, step))?;
@@ -343,7 +207,27 @@ fn end_to_end(
         step += 1;
         Ok(())
     })?;
-    Ok((times, gpu.memory().peak_bytes))
+    let peak_bytes = gpu.memory().peak_bytes;
+    fc.set_profile(true);
+    let mut stages: [Vec<f64>; 4] = Default::default();
+    timed(slow_runs(iters), || {
+        fc.step(step, Some(warm_flow), &synthetic_boxes(n, step))?;
+        step += 1;
+        for (times, (_, s)) in stages.iter_mut().zip(fc.last_profile()) {
+            times.push(*s);
+        }
+        Ok(())
+    })?;
+    if stages[0].is_empty() {
+        return Err(Error::Invalid(format!(
+            "bench: the profiled steps ran no ResNet-18 for {n} pedestrians"
+        )));
+    }
+    Ok(Measured {
+        frames,
+        peak_bytes,
+        stages: stages.map(median),
+    })
 }
 
 pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
@@ -422,7 +306,7 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
     wait(gpu)?;
     let mut flow = None;
     let mut runs = 0;
-    let flow_times = timed(0, 1, iters, SLOW_BUDGET_S, || {
+    let flow_times = timed(slow_runs(iters), || {
         runs += 1;
         eprintln!("bench pipeline: flow at {w}x{h}, run {runs}");
         let f = engine.flow(&decoded[0], &decoded[1])?;
@@ -437,27 +321,26 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
 
     let mut rows = Vec::new();
     for &n in &args.pedestrians {
-        eprintln!("bench pipeline: {n} pedestrians, end to end");
-        let (e2e, peak) = end_to_end(gpu, &engine, &model, &clip, &flow, n, iters)?;
-        eprintln!("bench pipeline: {n} pedestrians, stage by stage");
-        let st = stages(gpu, &model, &flow, n, iters)?;
-        let stages_s = decode_s + flow_s + st.crop_stack + st.resnet18 + st.head + st.readback;
-        let end_to_end_runs = e2e.len();
-        let end_to_end_s = median(e2e);
+        eprintln!("bench pipeline: {n} pedestrians, end to end, then stage by stage");
+        let m = measure(gpu, &engine, &model, &clip, &flow, n, iters)?;
+        let [crop_stack_s, resnet18_s, head_s, readback_s] = m.stages;
+        let stages_s = decode_s + flow_s + crop_stack_s + resnet18_s + head_s + readback_s;
+        let end_to_end_runs = m.frames.len();
+        let end_to_end_s = median(m.frames);
         rows.push(Row {
             pedestrians: n,
             decode_s,
             flow_s,
-            crop_stack_s: st.crop_stack,
-            resnet18_s: st.resnet18,
-            head_s: st.head,
-            readback_s: st.readback,
+            crop_stack_s,
+            resnet18_s,
+            head_s,
+            readback_s,
             stages_s,
             end_to_end_s,
             fps: 1.0 / end_to_end_s,
             flow_fraction: flow_s / stages_s,
             end_to_end_runs,
-            peak_bytes: peak,
+            peak_bytes: m.peak_bytes,
         });
     }
     std::fs::remove_dir_all(&dir).ok();
@@ -472,35 +355,29 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
         flow_runs,
         rows,
     };
-    if args.common.json {
+    emit(args.common.json, &report, |report| {
+        println!("adapter: {}", report.adapter);
         println!(
-            "{}",
-            serde_json::to_string_pretty(&report).expect("serialisable")
-        );
-        return Ok(());
-    }
-    println!("adapter: {}", report.adapter);
-    println!(
-        "pipeline at {}: flow {} (runs at {}, median of {} runs), clip {}; stages submitted and waited for one by one, end to end without waits",
+        "pipeline at {}: flow {} (runs at {}, median of {} runs), clip {}; stages submitted and waited for one by one (the step dispatch by dispatch), end to end without waits",
         report.frame, report.flow, report.flow_run_size, report.flow_runs, report.clip_codec
     );
-    println!(
-        "{:>5} {:>9} {:>10} {:>10} {:>10} {:>8} {:>9} {:>10} {:>10} {:>7} {:>6} {:>9}",
-        "peds",
-        "decode ms",
-        "flow ms",
-        "crop ms",
-        "resnet ms",
-        "head ms",
-        "read ms",
-        "sum ms",
-        "e2e ms",
-        "fps",
-        "flow%",
-        "peak MiB"
-    );
-    for r in &report.rows {
         println!(
+            "{:>5} {:>9} {:>10} {:>10} {:>10} {:>8} {:>9} {:>10} {:>10} {:>7} {:>6} {:>9}",
+            "peds",
+            "decode ms",
+            "flow ms",
+            "crop ms",
+            "resnet ms",
+            "head ms",
+            "read ms",
+            "sum ms",
+            "e2e ms",
+            "fps",
+            "flow%",
+            "peak MiB"
+        );
+        for r in &report.rows {
+            println!(
             "{:>5} {:>9.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>9.2} {:>10.1} {:>10.1} {:>7.3} {:>5.1}% {:>9.1}",
             r.pedestrians,
             1e3 * r.decode_s,
@@ -515,6 +392,6 @@ pub fn run(args: PipelineArgs, gpu: &Gpu) -> Result<()> {
             100.0 * r.flow_fraction,
             r.peak_bytes as f64 / (1 << 20) as f64
         );
-    }
-    Ok(())
+        }
+    })
 }

@@ -5,12 +5,14 @@
 
 use serde::Serialize;
 
-use super::bench::{attainable, print_attainable, FrameSize};
+use super::attainable::{attainable, print_attainable};
+use super::timing::{median, timed, Runs};
+use super::{emit, FrameSize};
 use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::ResNet18;
 use crate::ops::adam::AdamConfig;
-use crate::ops::shape::Conv2dGeom;
+use crate::ops::shape::ConvGeom;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 use crate::train::{BnMode, StepConfig, Trainer};
@@ -28,7 +30,7 @@ pub struct TrainArgs {
     pub m: usize,
     /// Which batch norms train.
     #[arg(long, value_enum, default_value = "partial")]
-    pub bn: super::train::BnArg,
+    pub bn: crate::cli::train::BnArg,
     /// Timed steps per row, after one untimed warm-up step (a step of 64
     /// stacks at 224x224 takes minutes on lavapipe: 1 is enough there).
     #[arg(long, default_value_t = 3)]
@@ -68,7 +70,7 @@ struct Report {
 pub fn step_macs(model: &ResNet18, h: usize, w: usize) -> u64 {
     let forward = model.macs(h, w);
     let ws = model.conv1.weight.shape();
-    let conv1 = Conv2dGeom::new(
+    let conv1 = ConvGeom::new(
         [1, model.in_channels, h, w],
         [ws[0], ws[1], ws[2], ws[3]],
         (2, 2),
@@ -99,15 +101,9 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         let mut trainer = Trainer::new(Backend::Gpu(gpu), &model, config)?;
         let x = Tensor::random(&[batch, 2 * args.m, args.size.h, args.size.w], 7, 0.0, 1.0);
         let t = Tensor::random(&[batch, 30], 8, -5.0, 5.0);
-        trainer.step(&x, &t)?;
-        let mut times = Vec::new();
-        for _ in 0..args.iters.max(1) {
-            let start = std::time::Instant::now();
-            trainer.step(&x, &t)?;
-            times.push(start.elapsed().as_secs_f64());
-        }
-        times.sort_by(|a, b| a.total_cmp(b));
-        let median_s = times[times.len() / 2];
+        let median_s = median(timed(Runs::exactly(1, args.iters), || {
+            trainer.step(&x, &t).map(|_| ())
+        })?);
         let gflops = flop * batch as f64 / median_s / 1e9;
         rows.push(Row {
             batch,
@@ -127,16 +123,10 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         attainable_gflops: att.gflops,
         rows,
     };
-    if args.json {
+    emit(args.json, &report, |report| {
+        println!("adapter: {}", report.adapter);
+        print_attainable(&att);
         println!(
-            "{}",
-            serde_json::to_string_pretty(&report).expect("serialisable")
-        );
-        return Ok(());
-    }
-    println!("adapter: {}", report.adapter);
-    print_attainable(&att);
-    println!(
         "training step, bn {}, 2m = {}, {}: {:.3} GFLOP per sample, {:.1} MiB of weights, gradients and moments",
         report.bn,
         2 * args.m,
@@ -144,19 +134,19 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         report.gflop_per_sample,
         report.state_bytes as f64 / (1 << 20) as f64
     );
-    println!(
-        "{:>6} {:>12} {:>10} {:>10} {:>14}",
-        "batch", "median_s", "samples/s", "GFLOP/s", "of attainable"
-    );
-    for r in &report.rows {
         println!(
-            "{:>6} {:>12.3} {:>10.3} {:>10.2} {:>13.0}%",
-            r.batch,
-            r.median_s,
-            r.samples_per_s,
-            r.gflops,
-            100.0 * r.of_attainable
+            "{:>6} {:>12} {:>10} {:>10} {:>14}",
+            "batch", "median_s", "samples/s", "GFLOP/s", "of attainable"
         );
-    }
-    Ok(())
+        for r in &report.rows {
+            println!(
+                "{:>6} {:>12.3} {:>10.3} {:>10.2} {:>13.0}%",
+                r.batch,
+                r.median_s,
+                r.samples_per_s,
+                r.gflops,
+                100.0 * r.of_attainable
+            );
+        }
+    })
 }

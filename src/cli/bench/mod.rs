@@ -1,0 +1,107 @@
+//! `dtp bench`: latency and arithmetic rate on the chosen adapter, one file
+//! per target. Every report goes out through `emit` (JSON with `--json`,
+//! otherwise a table) and every measurement through `timing`.
+
+mod annotate;
+mod attainable;
+mod flownet2css;
+mod pipeline;
+mod resnet18;
+mod timing;
+mod train;
+
+use serde::Serialize;
+
+use crate::cli::Global;
+use crate::error::Result;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(subcommand)]
+    pub target: Target,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Target {
+    /// The DTP ResNet-18 at 224x224 with 2m = 18 input channels.
+    Resnet18(resnet18::ResnetArgs),
+    /// Only the attainable rate: a large matmul of the engine's own.
+    Matmul(Common),
+    /// FlowNet2-CSS on one frame pair per size.
+    #[command(name = "flownet2css")]
+    Flownet2css(flownet2css::FlowArgs),
+    /// Machine annotation: YOLOv3 person detection on letterboxed frames
+    /// plus DeepSORT tracking, frames per second.
+    Annotate(annotate::AnnotateArgs),
+    /// The main job at 1280x720: per-stage latency and end-to-end frames
+    /// per second for some pedestrian counts (see src/cli/bench/pipeline.rs).
+    Pipeline(pipeline::PipelineArgs),
+    /// Training steps of the DTP ResNet-18 (forward, backward, Adam): samples
+    /// per second (see src/cli/bench/train.rs).
+    Train(train::TrainArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct Common {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Timed runs per row (at least 3; fewer when a row is slow).
+    #[arg(long, default_value_t = 7)]
+    pub iters: usize,
+}
+
+/// `HEIGHTxWIDTH`, e.g. `384x512`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameSize {
+    pub h: usize,
+    pub w: usize,
+}
+
+impl std::fmt::Display for FrameSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.h, self.w)
+    }
+}
+
+impl std::str::FromStr for FrameSize {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("`{s}` is not HEIGHTxWIDTH (e.g. 384x512)");
+        let (h, w) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+        let (h, w) = (
+            h.trim().parse().map_err(|_| bad())?,
+            w.trim().parse().map_err(|_| bad())?,
+        );
+        if h < crate::models::flownet2css::MIN_SIDE || w < crate::models::flownet2css::MIN_SIDE {
+            return Err(format!("`{s}`: both sides must be at least 64"));
+        }
+        Ok(FrameSize { h, w })
+    }
+}
+
+/// The epilogue of every target: the report as JSON with `--json`,
+/// otherwise `table` prints it.
+fn emit<R: Serialize>(json: bool, report: &R, table: impl FnOnce(&R)) -> Result<()> {
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(report).expect("serialisable")
+        );
+    } else {
+        table(report);
+    }
+    Ok(())
+}
+
+pub fn run(args: Args, global: &Global) -> Result<()> {
+    let gpu = global.gpu()?;
+    match args.target {
+        Target::Resnet18(a) => resnet18::run(a, &gpu),
+        Target::Matmul(c) => attainable::run(c, &gpu),
+        Target::Flownet2css(a) => flownet2css::run(a, &gpu),
+        Target::Annotate(a) => annotate::run(a, &gpu),
+        Target::Pipeline(a) => pipeline::run(a, &gpu),
+        Target::Train(a) => train::run(a, &gpu),
+    }
+}

@@ -1,0 +1,179 @@
+//! The one kernel-selection policy for convolutions and transposed
+//! convolutions: what the models, the trainer and `dtp bench` all run.
+
+use super::kernels::Kernel;
+use crate::error::{Error, Result};
+
+/// What the adapter is, used to choose kernel variants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// A software rasteriser such as lavapipe: register tiling, no shared memory.
+    Cpu,
+    /// A real GPU.
+    Gpu,
+}
+
+/// Which GPU convolution kernel to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvAlgo {
+    /// One invocation per output element: the reference.
+    Direct,
+    /// One pixel per invocation, 16 channels per workgroup.
+    RegisterTiled,
+    /// Workgroup shared-memory tiles of 64 channels x 64 pixels (GPUs).
+    WorkgroupTiled,
+    /// 8 channels x 8 pixels per invocation (CPU adapters, few channels).
+    Blocked,
+    /// 32 channels x 8 pixels per invocation (CPU adapters).
+    BlockedDeep,
+    /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
+    BlockedWide,
+}
+
+impl ConvAlgo {
+    /// The `DTP_CONV_KERNEL` values, in the enum's order.
+    const NAMES: [(&'static str, ConvAlgo); 6] = [
+        ("direct", ConvAlgo::Direct),
+        ("register", ConvAlgo::RegisterTiled),
+        ("workgroup", ConvAlgo::WorkgroupTiled),
+        ("blocked", ConvAlgo::Blocked),
+        ("deep", ConvAlgo::BlockedDeep),
+        ("wide", ConvAlgo::BlockedWide),
+    ];
+
+    pub fn kernel(self) -> Kernel {
+        match self {
+            ConvAlgo::Direct => Kernel::Conv2dDirect,
+            ConvAlgo::RegisterTiled => Kernel::Conv2dRegisterTiled,
+            ConvAlgo::WorkgroupTiled => Kernel::Conv2dWorkgroupTiled,
+            ConvAlgo::Blocked => Kernel::Conv2dBlocked,
+            ConvAlgo::BlockedDeep => Kernel::Conv2dBlockedDeep,
+            ConvAlgo::BlockedWide => Kernel::Conv2dBlockedWide,
+        }
+    }
+}
+
+/// Which GPU transposed-convolution kernel to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeconvAlgo {
+    /// One invocation per output element: the reference.
+    Direct,
+    /// One pixel per invocation, 16 channels per workgroup (uniform weights).
+    RegisterTiled,
+    /// 32 channels x 8 pixels per invocation: fastest on CPU adapters.
+    Blocked,
+}
+
+impl DeconvAlgo {
+    /// The `DTP_DECONV_KERNEL` values, in the enum's order.
+    const NAMES: [(&'static str, DeconvAlgo); 3] = [
+        ("direct", DeconvAlgo::Direct),
+        ("register", DeconvAlgo::RegisterTiled),
+        ("blocked", DeconvAlgo::Blocked),
+    ];
+
+    pub fn kernel(self) -> Kernel {
+        match self {
+            DeconvAlgo::Direct => Kernel::Deconv2dDirect,
+            DeconvAlgo::RegisterTiled => Kernel::Deconv2dRegisterTiled,
+            DeconvAlgo::Blocked => Kernel::Deconv2dBlocked,
+        }
+    }
+}
+
+/// The kernel choice: a forced kernel where `conv` or `deconv` is set, else
+/// per layer by adapter type (and, for convolutions, layer shape).
+/// `Gpu::kernels` is read from the environment once, when the `Gpu` is
+/// made; a model starts from it and `set_kernels` replaces it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KernelPolicy {
+    pub adapter: AdapterChoice,
+    /// `DTP_CONV_KERNEL=direct|register|workgroup|blocked|deep|wide`.
+    pub conv: Option<ConvAlgo>,
+    /// `DTP_DECONV_KERNEL=direct|register|blocked`.
+    pub deconv: Option<DeconvAlgo>,
+}
+
+impl KernelPolicy {
+    /// `DTP_CONV_KERNEL` and `DTP_DECONV_KERNEL` if set; an unknown value
+    /// is an error listing the valid ones.
+    pub fn from_env(adapter: AdapterChoice) -> Result<Self> {
+        Ok(KernelPolicy {
+            adapter,
+            conv: forced("DTP_CONV_KERNEL", &ConvAlgo::NAMES)?,
+            deconv: forced("DTP_DECONV_KERNEL", &DeconvAlgo::NAMES)?,
+        })
+    }
+
+    /// The kernel for a convolution with `cout` output channels and output
+    /// rows `wo` wide: on CPU adapters the register-blocked kernels (8
+    /// channels per invocation when there are fewer than 32, as in
+    /// FlowNet's flow predictions, else 32; 16 pixels on rows of at least
+    /// 32, else 8), on GPUs workgroup tiling.
+    pub fn conv(&self, cout: usize, wo: usize) -> ConvAlgo {
+        self.conv.unwrap_or(match self.adapter {
+            AdapterChoice::Cpu if cout < 32 => ConvAlgo::Blocked,
+            AdapterChoice::Cpu if wo >= 32 => ConvAlgo::BlockedWide,
+            AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
+            AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
+        })
+    }
+
+    /// Blocked on CPU adapters, register-tiled on GPUs.
+    pub fn deconv(&self) -> DeconvAlgo {
+        self.deconv.unwrap_or(match self.adapter {
+            AdapterChoice::Cpu => DeconvAlgo::Blocked,
+            AdapterChoice::Gpu => DeconvAlgo::RegisterTiled,
+        })
+    }
+}
+
+/// The algorithm environment variable `var` names, if it is set.
+fn forced<A: Copy>(var: &str, names: &[(&str, A)]) -> Result<Option<A>> {
+    std::env::var_os(var)
+        .map(|v| parse(var, &v.to_string_lossy(), names))
+        .transpose()
+}
+
+/// The algorithm `names` gives `value`, or an error listing the names.
+fn parse<A: Copy>(var: &str, value: &str, names: &[(&str, A)]) -> Result<A> {
+    match names.iter().find(|(name, _)| *name == value) {
+        Some(&(_, algo)) => Ok(algo),
+        None => {
+            let valid: Vec<&str> = names.iter().map(|(name, _)| *name).collect();
+            Err(Error::Invalid(format!(
+                "{var}={value:?} is not a kernel; valid values: {}",
+                valid.join(", ")
+            )))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_name_parses_and_others_are_refused() {
+        for (name, algo) in ConvAlgo::NAMES {
+            assert_eq!(
+                parse("DTP_CONV_KERNEL", name, &ConvAlgo::NAMES).unwrap(),
+                algo
+            );
+        }
+        for (name, algo) in DeconvAlgo::NAMES {
+            assert_eq!(
+                parse("DTP_DECONV_KERNEL", name, &DeconvAlgo::NAMES).unwrap(),
+                algo
+            );
+        }
+        let e = parse("DTP_CONV_KERNEL", "narrow", &ConvAlgo::NAMES)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("\"narrow\"")
+                && e.contains("direct, register, workgroup, blocked, deep, wide"),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,69 @@
+//! Parts of NCHW tensors that several ops work on: a channel range of a
+//! device tensor (convolutions, correlation, warp, resample, normalize) and
+//! the planes of a host one (the CPU references, on all cores), and the
+//! per-channel layout that batch norm and bias gradients reduce over.
+
+use crate::engine::GpuTensor;
+use crate::error::{Error, Result};
+
+/// A channel range of an NCHW device tensor: lets a convolution read part of
+/// a concatenation or write into one without copies.
+#[derive(Clone, Copy, Debug)]
+pub struct Channels<'a> {
+    pub tensor: &'a GpuTensor,
+    pub offset: usize,
+    pub count: usize,
+}
+
+impl<'a> Channels<'a> {
+    pub fn all(tensor: &'a GpuTensor) -> Self {
+        Channels {
+            tensor,
+            offset: 0,
+            count: tensor.shape.get(1).copied().unwrap_or(0),
+        }
+    }
+
+    pub fn range(tensor: &'a GpuTensor, offset: usize, count: usize) -> Self {
+        Channels {
+            tensor,
+            offset,
+            count,
+        }
+    }
+}
+
+/// Run `f(plane_index, plane)` over the planes of `data`, on all cores.
+pub(crate) fn for_each_plane(data: &mut [f32], plane: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    if plane == 0 {
+        return;
+    }
+    let planes = data.len() / plane;
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(planes.max(1));
+    let per = planes.div_ceil(threads);
+    std::thread::scope(|s| {
+        for (t, chunk) in data.chunks_mut(per * plane).enumerate() {
+            let f = &f;
+            s.spawn(move || {
+                for (i, p) in chunk.chunks_mut(plane).enumerate() {
+                    f(t * per + i, p);
+                }
+            });
+        }
+    });
+}
+
+/// (images, channels, values per channel and image) of an `[N, C, H, W]` or
+/// `[N, C]` tensor.
+pub(crate) fn channel_layout(op: &'static str, shape: &[usize]) -> Result<(usize, usize, usize)> {
+    match *shape {
+        [n, c] => Ok((n, c, 1)),
+        [n, c, h, w] => Ok((n, c, h * w)),
+        _ => Err(Error::op(
+            op,
+            format!("expected an [N, C, H, W] or [N, C] tensor, got shape {shape:?}"),
+        )),
+    }
+}
