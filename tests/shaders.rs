@@ -72,6 +72,7 @@ fn generated_wgsl_is_up_to_date() {
 
 /// A Rust params struct as the test sees it: its size, and the name, byte
 /// offset and scalar type of each field that is not padding.
+#[derive(Clone)]
 struct RustLayout {
     size: usize,
     fields: Vec<(&'static str, usize, &'static str)>,
@@ -147,38 +148,37 @@ fn wgsl_layout(shader: Shader) -> (usize, Vec<(String, usize, String)>) {
 #[test]
 fn uniform_structs_match_rust() {
     use dtp::ops::*;
+    // conv2d.wgsl and deconv2d.wgsl share one params struct.
+    let conv_params = layout!(conv2d::ConvParams {
+        n,
+        cin,
+        h,
+        w,
+        cout,
+        ho,
+        wo,
+        kh,
+        kw,
+        stride_h,
+        stride_w,
+        pad_h,
+        pad_w,
+        cout_pad,
+        in_c_offset,
+        in_c_total,
+        out_c_offset,
+        out_c_total,
+        has_bias,
+        has_residual,
+        activation,
+        alpha,
+        res_c_offset,
+        res_c_total,
+        qh,
+        qw
+    });
     let expected = [
-        (
-            Shader::Conv2d,
-            layout!(conv2d::ConvParams {
-                n,
-                cin,
-                h,
-                w,
-                cout,
-                ho,
-                wo,
-                kh,
-                kw,
-                stride_h,
-                stride_w,
-                pad_h,
-                pad_w,
-                cout_pad,
-                in_c_offset,
-                in_c_total,
-                out_c_offset,
-                out_c_total,
-                has_bias,
-                has_residual,
-                activation,
-                alpha,
-                res_c_offset,
-                res_c_total,
-                qh,
-                qw
-            }),
-        ),
+        (Shader::Conv2d, conv_params.clone()),
         (
             Shader::BatchNorm,
             layout!(batch_norm::BatchNormParams {
@@ -279,37 +279,7 @@ fn uniform_structs_match_rust() {
                 block
             }),
         ),
-        (
-            Shader::Deconv2d,
-            layout!(conv2d::ConvParams {
-                n,
-                cin,
-                h,
-                w,
-                cout,
-                ho,
-                wo,
-                kh,
-                kw,
-                stride_h,
-                stride_w,
-                pad_h,
-                pad_w,
-                cout_pad,
-                in_c_offset,
-                in_c_total,
-                out_c_offset,
-                out_c_total,
-                has_bias,
-                has_residual,
-                activation,
-                alpha,
-                res_c_offset,
-                res_c_total,
-                qh,
-                qw
-            }),
-        ),
+        (Shader::Deconv2d, conv_params),
         (
             Shader::Correlation,
             layout!(correlation::CorrelationParams {
