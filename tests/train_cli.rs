@@ -179,8 +179,7 @@ fn tensors(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<u32>)> {
 }
 
 fn metadata(path: &Path) -> std::collections::HashMap<String, String> {
-    let bytes = std::fs::read(path).unwrap();
-    dtp::train::checkpoint::read_metadata(path, &bytes).unwrap()
+    dtp::models::dtp::read_metadata(path).unwrap()
 }
 
 #[test]

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{AdamState, Trainer};
 use crate::error::{Error, Result};
+use crate::models::dtp::read_metadata;
 use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::{DtpInput, DtpTarget, ResNet18};
 use crate::tensor::Tensor;
@@ -174,24 +175,6 @@ pub(super) fn save_tensors(
     save_with_metadata(path, tensors, SaveDtype::F32, Some(metadata))
 }
 
-/// The safetensors metadata of a file (empty when it has none).
-pub fn read_metadata(path: &Path, bytes: &[u8]) -> Result<HashMap<String, String>> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-        .map_err(|e| Error::file(path, format!("not a safetensors file: {e:?}")))?;
-    Ok(meta.metadata().clone().unwrap_or_default())
-}
-
-/// Metadata of a plain weights file: what `dtp forecast` needs to feed it.
-pub(super) fn weights_metadata(settings: &Settings, epoch: usize) -> HashMap<String, String> {
-    HashMap::from([
-        ("input_size".to_string(), settings.input_size.to_string()),
-        ("input".to_string(), settings.input.to_string()),
-        ("target".to_string(), settings.target.name().to_string()),
-        ("epoch".to_string(), epoch.to_string()),
-        ("bn".to_string(), settings.bn.clone()),
-    ])
-}
-
 /// Structs as metadata: one key per field, its value as JSON text.
 fn to_metadata(value: &impl Serialize, out: &mut HashMap<String, String>) {
     if let serde_json::Value::Object(map) = serde_json::to_value(value).expect("plain data") {
@@ -247,7 +230,7 @@ pub(super) fn write_checkpoint(
 /// A checkpoint: the model, Adam's state, the settings and where it was.
 pub(super) fn read_checkpoint(path: &Path) -> Result<(ResNet18, AdamState, Settings, RunState)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let meta = read_metadata(path, &bytes)?;
+    let meta = read_metadata(path)?;
     if meta.get("format").map(String::as_str) != Some(FORMAT) {
         return Err(Error::file(
             path,

@@ -18,8 +18,8 @@ use rand_chacha::ChaCha8Rng;
 
 use super::cache::{assemble, fill_cache, CropCache, FillReport};
 use super::checkpoint::{
-    read_checkpoint, save_tensors, weights_metadata, write_checkpoint, Augment, EpochRecord,
-    Plateau, RunState, Settings, Validation,
+    read_checkpoint, write_checkpoint, Augment, EpochRecord, Plateau, RunState, Settings,
+    Validation,
 };
 use super::data::{find_videos, read_samples, split_by_track, TrainSample};
 use super::init::{init_model, InitSpec};
@@ -30,6 +30,7 @@ use crate::data::atomic::write_atomic;
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::models::weights::SaveDtype;
 use crate::models::{DtpInput, DtpModel, DtpTarget, ResNet18};
 use crate::ops::adam::AdamConfig;
 use crate::ops::Backend;
@@ -458,11 +459,20 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         let score = validation.as_ref().map_or(train_loss, |v| v.mse);
         if state.plateau.observe(score) {
             state.best_epoch = epoch + 1;
-            let model = trainer.model()?;
-            save_tensors(
+            // Plain weights with what `dtp forecast` needs to feed them.
+            DtpModel {
+                net: trainer.model()?,
+                input: o.input,
+                target: o.target,
+                input_size: o.input_size,
+            }
+            .save(
                 &o.output.join("best.safetensors"),
-                &model.named_tensors(),
-                weights_metadata(&settings, epoch + 1),
+                SaveDtype::F32,
+                &[
+                    ("epoch", (epoch + 1).to_string()),
+                    ("bn", settings.bn.clone()),
+                ],
             )?;
         }
         // The plateau rule: validation MSE saturated for `patience` epochs.
