@@ -2,7 +2,7 @@
 # `make test` runs the test suite. Both install missing system packages first.
 # `make test-references` runs the comparisons with PyTorch, OpenCV and JAAD.
 
-.PHONY: setup demo test lint test-references
+.PHONY: setup demo test lint test-references reference-fixtures run-references
 
 SHELL := /bin/bash
 
@@ -27,6 +27,10 @@ lint: setup
 # missing fixture fails instead of skipping. `make test` builds with the test
 # profile, which this reuses; locally `make test-references CARGO_TEST="cargo
 # test --release"` reuses a release build instead.
+# `make reference-fixtures` only writes the fixtures and `make run-references`
+# only runs the tests on them: CI does the first before the Rust build, then
+# deletes the virtualenv (torch from PyPI brings about 6 GB of CUDA libraries)
+# so that the disk holds the build.
 CARGO_TEST ?= cargo test
 VENV := .venv-references
 PY := $(VENV)/bin/python
@@ -59,7 +63,7 @@ JAAD_TESTS := jaad:real_training_annotations jaad_tracking
 $(VENV)/installed:
 	./scripts/setup-system.sh python3-venv
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check \
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-cache-dir \
 		torch torchvision safetensors numpy "opencv-python-headless<5"
 	touch $@
 
@@ -78,9 +82,14 @@ $(FLOWNET) &: tools/flownet2css_reference.py $(VENV)/installed
 $(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
 	$(PY) $<
 
-test-references: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV)
+reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV)
+
+test-references: reference-fixtures
+	$(MAKE) run-references
+
+run-references: setup
 	@for f in $(REFERENCE_FIXTURES); do \
-		[ -e "$$f" ] || { echo "missing reference fixture: $$f" >&2; exit 1; }; \
+		[ -e "$$f" ] || { echo "missing reference fixture: $$f (make reference-fixtures writes it)" >&2; exit 1; }; \
 	done
 	@set -eo pipefail; log=target/test-references.log; mkdir -p target; \
 	tests="$(REFERENCE_TESTS)"; \
