@@ -531,3 +531,31 @@ fn skipping_frames_keeps_the_reader_in_step() {
     assert!(!r.skip_frame().unwrap() && r.next_frame().unwrap().is_none());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The batch ETA after the first of several videos: the finished video is
+/// counted once (it was counted twice, which gave ETA 0:00:00 for two).
+#[test]
+fn batch_eta_is_not_zero_after_the_first_video() {
+    use dtp::annotate::batch::BatchProgress;
+    let mut p = BatchProgress::new(2);
+    p.start("a");
+    p.frame(50, Some(100));
+    assert_eq!(p.fraction(), 0.25);
+    p.frame(100, Some(100));
+    p.finish_video();
+    assert_eq!(p.fraction(), 0.5);
+    // 10 s for one video of two: 10 s to go.
+    assert_eq!(p.eta(10.0), Some(10.0));
+    assert!(p.status(10.0).contains("ETA 0:00:10"), "{}", p.status(10.0));
+    p.start("b");
+    assert_eq!(p.eta(10.0), Some(10.0));
+    p.frame(30, Some(100));
+    assert!((p.fraction() - 0.65).abs() < 1e-12);
+    assert_eq!(p.frames, 130);
+    let mut three = BatchProgress::new(3);
+    three.start("a");
+    three.frame(10, None);
+    assert_eq!(three.eta(5.0), None);
+    three.finish_video();
+    assert_eq!(three.eta(5.0), Some(10.0));
+}

@@ -256,3 +256,255 @@ fn bad_boxes_are_errors() {
         .to_string()
         .contains("two boxes"));
 }
+
+/// `n` pedestrians in a grid inside the 64x48 flow, drifting right.
+fn crowd(n: usize, s: u64) -> Vec<(i64, BBox)> {
+    (0..n)
+        .map(|i| {
+            let (x, y) = ((i % 10) as f32 * 4.5, (i / 10 % 10) as f32 * 3.0);
+            let dx = 0.3 * s as f32 + 0.01 * i as f32;
+            (i as i64, BBox::new(x + dx, y, x + dx + 12.0, y + 16.0))
+        })
+        .collect()
+}
+
+/// A crowd of 100 in ring chunks of 7 rows and ResNet-18 batches of 7 (a
+/// lowered binding limit stands in for the adapter's) gives exactly the
+/// forecasts of one ring and one batch, for flow stacks and RGB crops. Only
+/// every fifth pedestrian stays in view at step 1, so 20 reach DTP at step
+/// 9 (their rows spread over all chunks) and the others reuse freed rows.
+#[test]
+fn crowd_in_chunks_matches_one_batch() {
+    let gpu = gpu();
+    let s = seed(3);
+    // Tiny crops keep the ResNet-18 runs cheap.
+    let size = 16;
+    let flows: Vec<Tensor> = (0..10)
+        .map(|i| Tensor::random(&[2, H, W], s + 300 + i, -20.0, 20.0))
+        .collect();
+    let frames: Vec<RgbImage> = (0..10)
+        .map(|i| {
+            let t = Tensor::random(&[H * W * 3], s + 400 + i, 0.0, 255.0);
+            RgbImage::from_raw(
+                W as u32,
+                H as u32,
+                t.data().iter().map(|v| *v as u8).collect(),
+            )
+            .unwrap()
+        })
+        .collect();
+    let boxes = |step: u64| -> Vec<(i64, BBox)> {
+        let all = crowd(100, step);
+        all.into_iter()
+            .filter(|(i, _)| step != 1 || i % 5 == 0)
+            .collect()
+    };
+    for (input, per_item) in [
+        (DtpInput::Flow(9), 9 * 2 * size * size * 4),
+        (DtpInput::Rgb, 64 * 8 * 8 * 4),
+    ] {
+        let channels = if input == DtpInput::Rgb { 3 } else { 18 };
+        let model = DtpModel {
+            net: ResNet18::random(channels, s),
+            input,
+            target: DtpTarget::Correction,
+            input_size: size,
+        };
+        let run = |max_binding: Option<u64>| {
+            let config = ForecasterConfig {
+                input_size: size,
+                max_binding,
+                ..Default::default()
+            };
+            let mut fc = Forecaster::new(gpu, Some(&model), config).unwrap();
+            let mut got = Vec::new();
+            for step in 0..10 {
+                let out = if input == DtpInput::Rgb {
+                    fc.step_frame(step, Some(&frames[step as usize]), &boxes(step))
+                } else {
+                    let flow = (step > 0).then(|| gpu.upload(&flows[step as usize]).unwrap());
+                    fc.step(step, flow.as_ref(), &boxes(step))
+                };
+                got.extend(out.unwrap());
+            }
+            (fc.chunk_sizes().unwrap(), got)
+        };
+        let (whole_sizes, whole) = run(None);
+        let (chunked_sizes, chunked) = run(Some(7 * per_item as u64 + 5));
+        assert!(
+            whole_sizes.0 >= 100 && whole_sizes.1 >= 100,
+            "{whole_sizes:?}"
+        );
+        assert_eq!(chunked_sizes.1, 7, "{input:?}");
+        if input != DtpInput::Rgb {
+            assert_eq!(chunked_sizes.0, 7);
+        }
+        assert_eq!(
+            whole.iter().filter(|f| f.dtp.is_some()).count(),
+            20,
+            "{input:?}"
+        );
+        assert_eq!(whole.len(), chunked.len());
+        for (a, b) in whole.iter().zip(&chunked) {
+            assert_eq!((a.id, a.step, a.cv, a.ca), (b.id, b.step, b.cv, b.ca));
+            assert_eq!(
+                a.dtp, b.dtp,
+                "{input:?}: pedestrian {} at step {}",
+                a.id, a.step
+            );
+        }
+    }
+}
+
+/// 100 pedestrians at the paper's 224x224 crops: the ring alone would be
+/// [128, 9, 2, 224, 224], beyond lavapipe's largest binding; the chunks
+/// derived from the adapter's limits each fit it.
+#[test]
+fn crowd_at_full_size_fits_the_adapter() {
+    let gpu = gpu();
+    let dtp = DtpModel::paper(ResNet18::random(18, seed(4))).unwrap();
+    let mut fc = Forecaster::new(gpu, Some(&dtp), ForecasterConfig::default()).unwrap();
+    let flow = gpu.upload(&Tensor::zeros(&[2, H, W])).unwrap();
+    // Crops into every row, no ResNet-18 yet (10 centroids needed).
+    for step in 0..3 {
+        let out = fc
+            .step(step, (step > 0).then_some(&flow), &crowd(100, step))
+            .unwrap();
+        assert!(out.is_empty());
+    }
+    let limit = gpu
+        .limits
+        .max_storage_buffer_binding_size
+        .min(gpu.limits.max_buffer_size);
+    let (rows, batch) = fc.chunk_sizes().unwrap();
+    assert!(rows as u64 * (9 * 2 * CROP * CROP * 4) as u64 <= limit);
+    assert!(batch as u64 * (18 * CROP * CROP * 4) as u64 <= limit);
+    assert!(batch as u64 * (64 * 112 * 112 * 4) as u64 <= limit);
+}
+
+/// Without a model nothing is allocated on the device, and the baselines
+/// need no device at all: the same forecasts come from `baselines`.
+#[test]
+fn without_model_nothing_on_the_device() {
+    let gpu = dtp::engine::Gpu::new(&Default::default()).unwrap();
+    let flow = gpu.upload(&Tensor::zeros(&[2, H, W])).unwrap();
+    let before = gpu.memory().live_bytes;
+    let mut fc = Forecaster::new(&gpu, None, ForecasterConfig::default()).unwrap();
+    let mut cpu = Forecaster::baselines(ForecasterConfig::default());
+    assert!(fc.chunk_sizes().is_none() && !cpu.has_model());
+    for step in 0..12 {
+        let a = fc
+            .step(step, (step > 0).then_some(&flow), &crowd(40, step))
+            .unwrap();
+        let b = cpu.step(step, None, &crowd(40, step)).unwrap();
+        assert_eq!(a.len(), b.len());
+        for (a, b) in a.iter().zip(&b) {
+            assert_eq!((a.id, a.step, a.cv, a.ca), (b.id, b.step, b.cv, b.ca));
+        }
+    }
+    assert_eq!(
+        gpu.memory().live_bytes,
+        before,
+        "bytes allocated without a model"
+    );
+}
+
+fn demo(name: &str) -> String {
+    format!("{}/assets/demo/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `forecast` without DTP weights asks for no adapter: it runs with an
+/// adapter name that matches none.
+#[test]
+fn forecast_without_weights_needs_no_gpu() {
+    let dir = common::temp_dir("forecaster", "no-gpu");
+    let csv = dir.join("f.csv");
+    let out = common::dtp_output(&[
+        "--adapter",
+        "no-such-adapter-anywhere",
+        "forecast",
+        "--video",
+        &demo("vtest_clip.mp4"),
+        "--tracks",
+        &demo("tracks.txt"),
+        "--frames",
+        "12",
+        "-o",
+        csv.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(text.lines().count() > 1, "{text}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Options that would have no effect are refused, before any work: flow
+/// without DTP weights (flow feeds only DTP), `flow --method farneback
+/// --weights`; tracks with a box twice in a frame or no boxes name the file.
+#[test]
+fn forecast_and_flow_refuse_options_without_effect() {
+    let dir = common::temp_dir("forecaster", "no-effect");
+    let csv = dir.join("f.csv");
+    let text = dir.join("text.safetensors");
+    std::fs::write(&text, "not weights").unwrap();
+    let flow = format!("flownet2css:{}", text.display());
+    let video = demo("vtest_clip.mp4");
+    let forecast = |tracks: &str, extra: &[&str]| {
+        let mut args = vec![
+            "forecast",
+            "--video",
+            &video,
+            "--tracks",
+            tracks,
+            "--frames",
+            "3",
+            "-o",
+            csv.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let out = common::dtp_output(&args);
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let tracks = demo("tracks.txt");
+    for f in [flow.as_str(), "farneback"] {
+        let e = forecast(&tracks, &["--flow", f]);
+        assert!(e.contains("--flow") && e.contains("--dtp-weights"), "{e}");
+    }
+    let dup = dir.join("dup.txt");
+    std::fs::write(
+        &dup,
+        "1,1,10,20,30,40,1,-1,-1,-1\n1,1,50,20,30,40,1,-1,-1,-1\n",
+    )
+    .unwrap();
+    let e = forecast(dup.to_str().unwrap(), &[]);
+    assert!(e.contains("dup.txt:2: "), "{e}");
+    let empty = dir.join("empty.txt");
+    std::fs::write(&empty, "").unwrap();
+    let e = forecast(empty.to_str().unwrap(), &[]);
+    assert!(e.contains("empty.txt") && e.contains("no boxes"), "{e}");
+    assert!(!csv.exists());
+
+    let png = dir.join("a.png");
+    image::RgbImage::new(8, 8).save(&png).unwrap();
+    let p = png.to_str().unwrap();
+    let out = common::dtp_output(&[
+        "flow",
+        "--method",
+        "farneback",
+        "--weights",
+        text.to_str().unwrap(),
+        p,
+        p,
+        "-o",
+        dir.join("a.flo").to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("--weights") && e.contains("farneback"),
+        "{e}"
+    );
+    assert!(!dir.join("a.flo").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

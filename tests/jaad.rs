@@ -7,7 +7,9 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use dtp::data::csv::{csv_header, write_samples_csv};
-use dtp::data::jaad::{jaad_samples, parse_jaad, read_jaad_dir, video_number, JaadParams};
+use dtp::data::jaad::{
+    jaad_samples, parse_jaad, parse_jaad_dom, read_jaad_dir, video_number, JaadParams,
+};
 use dtp::data::splits::{fold_validation, Split, Subset};
 use dtp::trajectory::{constant_acceleration, constant_velocity, CaParams, CvParams};
 use dtp::trajectory::{MetricsAccumulator, Sample};
@@ -180,6 +182,11 @@ fn text_where_a_number_belongs_is_an_error() {
             "xbr=\"166\"",
             "xbr=\"inf\"",
             "`xbr`: expected a finite number",
+        ),
+        (
+            "xbr=\"166\"",
+            "xbr=\"1e308\"",
+            "`xbr`: 1e308 is out of range: expected a number from -3.4028235e38 to 3.4028235e38",
         ),
         (
             "frame=\"2\"",
@@ -459,7 +466,15 @@ fn random_mutations_never_panic() {
         &[("pedestrian", "a", walk(0..55)), ("ped", "b", walk(3..9))],
     )
     .into_bytes();
-    let tokens: [&[u8]; 12] = [
+    let tokens: [&[u8]; 20] = [
+        b"<?xml version=\"1.0\"?>",
+        b"<!-- c -->",
+        b"\t",
+        b" xmlns=\"x\"",
+        b"<task>",
+        b"<job><size>7</size></job>",
+        b"<attribute name=\"id\">q</attribute>",
+        b"\r\n",
         b"<",
         b">",
         b"\"",
@@ -513,7 +528,14 @@ fn random_mutations_never_panic() {
         let Ok(text) = std::str::from_utf8(&b) else {
             continue;
         };
-        if let Ok(v) = parse(text) {
+        // The streaming pass and the DOM parser agree: values and errors.
+        let dom = parse_jaad_dom(text, Path::new("video_0042.xml"));
+        match (&parse(text), &dom) {
+            (Ok(a), Ok(b)) => assert_eq!(a, b, "{text}"),
+            (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+            (a, b) => panic!("stream {a:?}, DOM {b:?} on\n{text}"),
+        }
+        if let Ok(v) = dom {
             parsed += 1;
             let videos = vec![v];
             let _ = jaad_samples(&videos, &JaadParams::default());
@@ -580,10 +602,11 @@ fn real_training_annotations() {
     let (mut cv, mut ca) = (MetricsAccumulator::new(), MetricsAccumulator::new());
     for s in &samples {
         cv.add(&constant_velocity(&s.past, &CvParams::default()), &s.future);
-        ca.add(
-            &constant_acceleration(&s.past, &CaParams::default()),
-            &s.future,
-        );
+        // These CA figures are the `last` velocity's (the default is `mean`).
+        let last = CaParams {
+            velocity: dtp::trajectory::CaVelocity::Last,
+        };
+        ca.add(&constant_acceleration(&s.past, &last), &s.future);
     }
     let (cv, ca) = (cv.finish(), ca.finish());
     let close = |a: f64, b: f64| (a - b).abs() < 1e-3 * b.abs().max(1.0) * 1e-2;
@@ -612,5 +635,23 @@ fn real_training_annotations() {
         });
         assert_eq!(a + b, samples.len(), "fold {k}");
         assert!(b > 0, "fold {k}");
+    }
+}
+
+/// The streaming pass gives what the DOM parser gives on every real file.
+#[test]
+fn real_annotations_stream_equals_dom() {
+    let Some(dir) = real_annotations() else {
+        return;
+    };
+    let r = read_jaad_dir(&dir).unwrap();
+    for v in &r.videos {
+        let text = std::fs::read_to_string(&v.path).unwrap();
+        assert_eq!(
+            v,
+            &parse_jaad_dom(&text, &v.path).unwrap(),
+            "{}",
+            v.path.display()
+        );
     }
 }

@@ -58,11 +58,11 @@ fn opts(video: &Path, tracks: &Path) -> RunOptions {
 }
 
 fn run_ok(o: &RunOptions) -> RunSummary {
-    run(gpu(), o).unwrap_or_else(|e| panic!("run failed: {e}"))
+    run(Some(gpu()), o).unwrap_or_else(|e| panic!("run failed: {e}"))
 }
 
 fn run_err(o: &RunOptions) -> Error {
-    match run(gpu(), o) {
+    match run(Some(gpu()), o) {
         Err(e) => e,
         Ok(s) => panic!("expected an error, got {} steps", s.steps),
     }
@@ -334,6 +334,23 @@ fn folders_of_numbered_images() {
     let cv: Vec<f32> = s.forecasts[0].cv.iter().map(|p| p.x).collect();
     // 2 px a frame at 64 px wide is 40 px a step at 1280.
     assert!((cv[1] - cv[0] - 40.0).abs() < 1e-3, "{cv:?}");
+    // Slower than 2.5 fps: every step from the first frame to the last
+    // exists (frames repeat), none silently missing.
+    for (fps, steps) in [(2.0, 87), (1.0, 173)] {
+        let s = run_ok(&RunOptions {
+            fps: Some(fps),
+            ..opts(&imgs, &tracks)
+        });
+        assert_eq!(s.steps, steps, "{fps} fps");
+        let mut seen: Vec<u64> = s.forecasts.iter().map(|f| f.step).collect();
+        seen.dedup();
+        assert!(!seen.is_empty(), "{fps} fps: no forecasts");
+        assert_eq!(
+            seen,
+            (seen[0]..=*seen.last().unwrap()).collect::<Vec<_>>(),
+            "{fps} fps"
+        );
+    }
 
     // A missing number and an unreadable image are corrupt frames.
     std::fs::remove_file(imgs.join("000005.png")).unwrap();

@@ -427,3 +427,146 @@ fn parser_survives_garbage() {
         }
     }
 }
+
+#[test]
+fn duplicate_id_in_a_frame_is_refused_with_file_and_line() {
+    let text = "1,3,1,2,3,4,1,-1,-1,-1\n1,4,1,2,3,4,1,-1,-1,-1\n2,3,1,2,3,4,1,-1,-1,-1\n\
+                1,3,5,6,7,8,1,-1,-1,-1\n";
+    let (line, msg) = line_error(text);
+    assert_eq!(line, 4, "{msg}");
+    assert!(
+        msg.contains("id 3") && msg.contains("frame 1") && msg.contains("line 1"),
+        "{msg}"
+    );
+    let e = parse_mot_bytes(text.as_bytes(), Path::new("det.txt")).unwrap_err();
+    assert!(e.to_string().starts_with("det.txt:4: "), "{e}");
+    // Detections (id -1) share a frame freely.
+    let dets = "1,-1,1,2,3,4,1,-1,-1,-1\n1,-1,5,6,7,8,1,-1,-1,-1\n";
+    assert_eq!(parse_mot_str(dets, Path::new("det.txt")).unwrap().len(), 2);
+}
+
+#[test]
+fn utf8_bom_is_stripped() {
+    let text = "\u{feff}1,2,10,20,30,40,1,-1,-1,-1\n2,2,11,20,30,40,1,-1,-1,-1\n";
+    let want = parse_mot_str(&text[3..], Path::new("t.txt")).unwrap();
+    assert_eq!(parse_mot_str(text, Path::new("t.txt")).unwrap(), want);
+    assert_eq!(
+        parse_mot_bytes(text.as_bytes(), Path::new("t.txt")).unwrap(),
+        want
+    );
+    // Only at the start of the file: elsewhere it is a bad field.
+    let inner = "1,2,10,20,30,40,1,-1,-1,-1\n\u{feff}2,2,11,20,30,40,1,-1,-1,-1\n";
+    assert_eq!(line_error(inner).0, 2);
+}
+
+#[test]
+fn track_and_mot_eval_refuse_bad_inputs_clearly() {
+    let dir = common::temp_dir("tracker", "cli-inputs");
+    let good = dir.join("good.txt");
+    std::fs::write(
+        &good,
+        "1,1,10,20,30,40,1,-1,-1,-1\n2,1,11,20,30,40,1,-1,-1,-1\n",
+    )
+    .unwrap();
+    let dup = dir.join("dup.txt");
+    std::fs::write(
+        &dup,
+        "1,1,10,20,30,40,1,-1,-1,-1\n1,1,50,20,30,40,1,-1,-1,-1\n",
+    )
+    .unwrap();
+    let empty = dir.join("empty.txt");
+    std::fs::write(&empty, "\n").unwrap();
+    let dtp = |args: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+            .args(args)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        (out.status.success(), stdout, stderr)
+    };
+    let o = dir.join("out.txt");
+    let (ok, _, err) = dtp(&[
+        "track".as_ref(),
+        "--fps".as_ref(),
+        "30".as_ref(),
+        "--detections".as_ref(),
+        dup.as_os_str(),
+        "-o".as_ref(),
+        o.as_os_str(),
+    ]);
+    assert!(
+        !ok && err.contains("dup.txt:2: ") && err.contains("id 1"),
+        "{err}"
+    );
+    assert!(!o.exists());
+    for (gt, pred) in [(&dup, &good), (&good, &dup)] {
+        let (ok, _, err) = dtp(&[
+            "mot-eval".as_ref(),
+            "--gt".as_ref(),
+            gt.as_os_str(),
+            "--pred".as_ref(),
+            pred.as_os_str(),
+        ]);
+        assert!(!ok && err.contains("dup.txt:2: "), "{err}");
+    }
+    // Empty ground truth: no metric is defined, so an error, never NaN.
+    let (ok, out, err) = dtp(&[
+        "mot-eval".as_ref(),
+        "--gt".as_ref(),
+        empty.as_os_str(),
+        "--pred".as_ref(),
+        good.as_os_str(),
+    ]);
+    assert!(
+        !ok && err.contains("empty.txt") && err.contains("no boxes"),
+        "{err}"
+    );
+    assert!(!out.contains("NaN") && !err.contains("NaN"), "{out}{err}");
+    // Empty predictions: defined metrics (all misses), a warning, no NaN.
+    let (ok, out, err) = dtp(&[
+        "mot-eval".as_ref(),
+        "--gt".as_ref(),
+        good.as_os_str(),
+        "--pred".as_ref(),
+        empty.as_os_str(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("empty.txt") && err.contains("no boxes"),
+        "{err}"
+    );
+    assert!(!out.contains("NaN") && out.contains("MOTA 0.0%"), "{out}");
+    // Empty detections: a warning, and an empty track file.
+    let (ok, _, err) = dtp(&[
+        "track".as_ref(),
+        "--fps".as_ref(),
+        "30".as_ref(),
+        "--detections".as_ref(),
+        empty.as_os_str(),
+        "-o".as_ref(),
+        o.as_os_str(),
+    ]);
+    assert!(
+        ok && err.contains("empty.txt") && err.contains("no boxes"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn metrics_of_empty_sides_are_not_nan() {
+    let gt = [rec(1, 1, 50.0, 50.0, 10.0, 20.0)];
+    // No predictions: every ground-truth box is missed; what divides by the
+    // predictions or the matches is undefined and says so.
+    let m = evaluate(&gt, &[], IOU_THRESHOLD);
+    assert_eq!((m.mota(), m.idf1(), m.recall()), (0.0, 0.0, 0.0));
+    let s = m.summary();
+    assert!(
+        !s.contains("NaN") && s.contains("precision n/a") && s.contains("MOTP n/a"),
+        "{s}"
+    );
+    // No ground truth: MOTA, recall and IDR are undefined.
+    let s = evaluate(&[], &gt, IOU_THRESHOLD).summary();
+    assert!(!s.contains("NaN") && s.contains("MOTA n/a"), "{s}");
+}

@@ -362,7 +362,10 @@ fn bad_input_is_named_and_leaves_no_file() {
             vec!["--samples".into(), no_video.display().to_string()],
             vec!["novideo.csv:2:", "`elsewhere`"],
         ),
-        (vec!["--batch".into(), "0".into()], vec!["--batch 0"]),
+        (
+            vec!["--batch".into(), "0".into()],
+            vec!["--batch", "from 1 to 4096"],
+        ),
         (
             vec!["--init".into(), other_model.display().to_string()],
             vec!["other.safetensors", "conv1.weight"],

@@ -80,13 +80,16 @@ fn constant_acceleration_walker_has_zero_ca_error() {
         DVec2::new(0.5, -0.25),
     );
     let (past, future) = walker(|s| l0 + v0 * s + 0.5 * a * s * s);
-    let ca = constant_acceleration(&past, &CaParams::default());
+    let last = CaParams {
+        velocity: CaVelocity::Last,
+    };
+    let ca = constant_acceleration(&past, &last);
     assert_eq!(ca, future);
     assert_eq!(max_error(&ca, &future), 0.0);
 
     // Hand-computed: the mean of d_1..d_9 is v0 + 4.5 a, the velocity at
     // t = 9 is v0 + 9 a.
-    let (v, acc) = ca_velocity_acceleration(&past, &CaParams::default());
+    let (v, acc) = ca_velocity_acceleration(&past, &last);
     assert!((v - (v0 + 9.0 * a)).length() < 1e-12);
     assert!((acc - a).length() < 1e-12);
     let (v_mean, _) = ca_velocity_acceleration(
@@ -485,5 +488,16 @@ fn mot_files_feed_the_same_builder() {
     assert!(
         (c.x - 652.0).abs() < 1e-3 && (c.y - 316.666_66).abs() < 1e-3,
         "{c}"
+    );
+}
+
+/// The paper's CA baseline (SPEC.md's plain mean velocity) is the default
+/// everywhere CA is computed; `last` is the option.
+#[test]
+fn ca_default_is_the_mean_velocity() {
+    assert_eq!(CaParams::default().velocity, CaVelocity::Mean);
+    assert_eq!(
+        dtp::pipeline::ForecasterConfig::default().ca.velocity,
+        CaVelocity::Mean
     );
 }

@@ -180,3 +180,189 @@ fn same_pixels_as_the_ffmpeg_command_line() {
         assert_eq!(diff, 0, "frame {i}: {diff} values differ from ffmpeg's PNG");
     }
 }
+
+/// (pts, byte position of the data, size) of each video packet, from ffprobe.
+fn packets(v: &Path) -> Vec<(i64, usize, usize)> {
+    let out = Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v", "-show_packets"])
+        .args(["-show_entries", "packet=pts,pos,size", "-of", "csv=p=0"])
+        .arg(v)
+        .output()
+        .expect("ffprobe comes with ffmpeg");
+    assert!(out.status.success(), "ffprobe {v:?} failed");
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let n = |i: usize| f[i].trim().parse::<i64>().unwrap();
+            // ffprobe writes the fields in its own order: pts, size, pos.
+            (n(0), n(2) as usize, n(1) as usize)
+        })
+        .collect()
+}
+
+/// A copy of `src` whose frames `lost` (0-based, presentation order) have
+/// their packet data overwritten: the container keeps their timestamps, the
+/// decoder drops them (with or without an error), as with bytes lost on disk.
+fn lose_frames(src: &Path, dst: &Path, lost: &[usize]) {
+    let mut pk = packets(src);
+    pk.sort_by_key(|p| p.0);
+    let mut bytes = std::fs::read(src).unwrap();
+    for &i in lost {
+        let (_, pos, size) = pk[i];
+        bytes[pos..pos + size].fill(0xFF);
+    }
+    std::fs::write(dst, bytes).unwrap();
+}
+
+/// Every frame of `v` as (index, image, or None when lost).
+fn decode_all(v: &Path) -> Vec<(usize, Option<image::RgbImage>)> {
+    use dtp::data::video::Decoded;
+    let mut r = VideoReader::open(v).unwrap();
+    let mut out = Vec::new();
+    while let Some(d) = r.next_decoded().unwrap() {
+        out.push(match d {
+            Decoded::Frame(f) => (f.index, Some(f.image)),
+            Decoded::Corrupt { index, .. } => (index, None),
+        });
+    }
+    out
+}
+
+#[test]
+fn lost_frames_keep_every_later_frame_in_place() {
+    let dir = common::temp_dir("video", "lost");
+    let src = "testsrc=size=64x48:rate=10";
+    // Intra-only MP4 (H.264) and AVI (MPEG-4): a lost packet loses only its
+    // frame; and H.264 with B-frames (decode order != presentation order),
+    // whose non-reference B-frames can be lost alone.
+    let clips = [
+        (
+            "intra.mp4",
+            vec!["-c:v", "libx264", "-g", "1"],
+            vec![vec![0], vec![9], vec![19], vec![0, 1, 7, 18, 19]],
+        ),
+        (
+            "intra.avi",
+            vec!["-c:v", "mpeg4", "-g", "1"],
+            vec![vec![0], vec![9], vec![19], vec![0, 1, 7, 18, 19]],
+        ),
+        (
+            "bframes.mp4",
+            vec![
+                "-c:v",
+                "libx264",
+                "-bf",
+                "2",
+                "-x264-params",
+                "b-pyramid=none",
+                "-g",
+                "20",
+            ],
+            vec![vec![2], vec![2, 11]],
+        ),
+    ];
+    for (name, codec, cases) in clips {
+        let v = dir.join(name);
+        let mut args = vec!["-f", "lavfi", "-i", src, "-frames:v", "20"];
+        args.extend(codec);
+        args.push(v.to_str().unwrap());
+        if !ffmpeg(&args) {
+            return;
+        }
+        let reference = decode_all(&v);
+        assert_eq!(reference.len(), 20, "{name}");
+        for lost in cases {
+            let bad = dir.join(format!("lost_{name}"));
+            lose_frames(&v, &bad, &lost);
+            let got = decode_all(&bad);
+            let indices: Vec<usize> = got.iter().map(|g| g.0).collect();
+            assert_eq!(
+                indices,
+                (0..20).collect::<Vec<_>>(),
+                "{name} losing {lost:?}"
+            );
+            for (i, image) in got {
+                match image {
+                    None => assert!(
+                        lost.contains(&i),
+                        "{name} losing {lost:?}: frame {i} lost too"
+                    ),
+                    Some(img) => {
+                        assert!(
+                            !lost.contains(&i),
+                            "{name} losing {lost:?}: frame {i} came out"
+                        );
+                        assert!(
+                            img == *reference[i].1.as_ref().unwrap(),
+                            "{name} losing {lost:?}: frame {i} has another frame's pixels"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_variable_frame_rate_holds_the_frame_until_the_next_timestamp() {
+    let dir = common::temp_dir("video", "vfr");
+    for name in ["vfr.mp4", "vfr.avi"] {
+        let v = dir.join(name);
+        let codec = if name.ends_with("mp4") {
+            "libx264"
+        } else {
+            "mpeg4"
+        };
+        // 30 fps with source frames 5, 6 and 7 left out: timestamps jump
+        // from 4/30 s to 8/30 s, and no packet exists in between.
+        if !ffmpeg(&[
+            "-f",
+            "lavfi",
+            "-i",
+            "testsrc=size=64x48:rate=30",
+            "-vf",
+            "select='not(between(n\\,5\\,7))'",
+            "-fps_mode",
+            "passthrough",
+            "-frames:v",
+            "17",
+            "-c:v",
+            codec,
+            v.to_str().unwrap(),
+        ]) {
+            return;
+        }
+        let mut r = VideoReader::open(&v).unwrap();
+        assert_eq!(r.info().frame_rate, Some(30.0), "{name}");
+        let frames: Vec<_> = r.by_ref().collect::<Result<_, _>>().unwrap();
+        let indices: Vec<usize> = frames.iter().map(|f| f.index).collect();
+        assert_eq!(indices, (0..20).collect::<Vec<_>>(), "{name}");
+        for i in 5..=7 {
+            assert!(
+                frames[i].image == frames[4].image,
+                "{name}: frame {i} holds frame 4"
+            );
+        }
+        assert!(frames[8].image != frames[4].image, "{name}");
+        let t = frames[8].timestamp.unwrap();
+        assert!((t - 8.0 / 30.0).abs() < 1e-3, "{name}: frame 8 at {t}");
+        assert_eq!(r.held_frames(), [5, 6, 7], "{name}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn an_image_is_not_a_video() {
+    let dir = common::temp_dir("video", "png");
+    let png = dir.join("one.png");
+    image::RgbImage::new(8, 6).save(&png).unwrap();
+    let e = VideoReader::open(&png)
+        .err()
+        .expect("opened a PNG as a video")
+        .to_string();
+    assert!(e.contains("one.png") && e.contains("folder"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -581,3 +581,217 @@ fn detector_matches_the_cpu_pipeline() {
         assert!(g.x >= 0.0 && g.y >= 0.0 && g.x + g.w <= 100.0 && g.y + g.h <= 60.0);
     }
 }
+
+/// `Cfg::parse` error for TINY_CFG with `from` replaced by `to`, and the line
+/// `to` starts on.
+fn bad_cfg(from: &str, to: &str) -> (String, usize) {
+    let at = TINY_CFG.find(from).unwrap_or_else(|| panic!("{from}"));
+    let line = TINY_CFG[..at].matches('\n').count() + 1;
+    let text = TINY_CFG.replacen(from, to, 1);
+    match Cfg::parse(Path::new("bad.cfg"), &text) {
+        Ok(_) => ("parsed".to_string(), line),
+        Err(e) => (e.to_string(), line),
+    }
+}
+
+#[test]
+fn huge_zero_and_non_finite_cfg_numbers_are_refused_with_the_line() {
+    let cases = [
+        ("filters=8", "filters=8680820740569200761", "1 to 65536"),
+        ("filters=8", "filters=0", "1 to 65536"),
+        ("size=3", "size=4294967297", "1 to 64"),
+        ("stride=2", "stride=99999999999", "1 to 64"),
+        ("channels=3", "channels=0", "1 to 65536"),
+        ("classes=4", "classes=9223372036854775807", "1 to 65536"),
+        ("anchors = 10,13", "anchors = nan,13", "greater than 0"),
+        ("anchors = 10,13", "anchors = 1e308,13", "at most 65536"),
+        ("anchors = 10,13", "anchors = -10,13", "greater than 0"),
+        ("mask = 1,2", "mask = -1,2", "not a valid number"),
+        ("mask = 1,2", "mask = 1.5,2", "not a valid number"),
+    ];
+    for (from, to, what) in cases {
+        let (err, line) = bad_cfg(from, to);
+        assert!(
+            err.contains(&format!("bad.cfg:{line}:")) && err.contains(what),
+            "{to}: {err}"
+        );
+    }
+    // 65536 x 65536 1x1 weights: past 2^30, named at the section.
+    let text = "[net]\nchannels=65536\n\n[convolutional]\nfilters=65536\n";
+    let err = Cfg::parse(Path::new("bad.cfg"), text)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.starts_with("bad.cfg:4:") && err.contains("weights"),
+        "{err}"
+    );
+    // Routes that double the channels: refused before any sum overflows.
+    let text = format!(
+        "{TINY_CFG}\n[convolutional]\nfilters=8\nactivation=linear\n{}",
+        "\n[route]\nlayers = -1, -1\n".repeat(70)
+    );
+    let err = Cfg::parse(Path::new("bad.cfg"), &text)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("more than 65536"), "{err}");
+    // Upsamplings that grow the map past any size: an error from `shapes`.
+    let text = format!("{TINY_CFG}{}", "\n[upsample]\nstride=64\n".repeat(12));
+    let cfg = Cfg::parse(Path::new("big.cfg"), &text).unwrap();
+    let err = cfg.shapes(64, 64).unwrap_err().to_string();
+    assert!(err.contains("largest map side"), "{err}");
+    assert!(cfg.macs(64, 64).is_err());
+    assert!(cfg.shapes(usize::MAX, 64).is_err());
+}
+
+/// A Darknet header (v0.2: 20 bytes) and `floats` deterministic values.
+fn weights_bytes(floats: usize) -> Vec<u8> {
+    let mut b: Vec<u8> = [0i32, 2, 0]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .chain(5i64.to_le_bytes())
+        .collect();
+    b.extend((0..floats).flat_map(|i| ((i % 7) as f32 * 0.1 + 0.5).to_le_bytes()));
+    b
+}
+
+#[test]
+fn non_finite_weight_names_its_byte_offset() {
+    let cfg = tiny();
+    let mut bytes = weights_bytes(cfg.weight_floats());
+    bytes[20 + 4 * 3..20 + 4 * 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let path = Path::new("nan.weights");
+    let err = dtp::models::darknet::parse_weights(path, &bytes, &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("nan.weights") && err.contains("byte 32"),
+        "{err}"
+    );
+}
+
+#[test]
+fn random_cfg_and_weights_mutations_never_panic() {
+    // A bounded stand-in for `cargo fuzz run darknet_cfg / darknet_weights`
+    // that CI runs: token insertions, deletions, byte flips and truncations of
+    // the tiny cfg, and, for each cfg that parses, of its .weights bytes; what
+    // parses is sized, loaded and, when small, run on the CPU.
+    let tokens: [&[u8]; 16] = [
+        b"=8680820740569200761",
+        b"=-1",
+        b"=0",
+        b"=nan",
+        b"=1e308",
+        b"=64",
+        b",",
+        b"-1",
+        b"\n[route]\nlayers=-1,-1\n",
+        b"\n[upsample]\nstride=64\n",
+        b"\n[shortcut]\nfrom=-2\n",
+        b"\n[yolo]\nmask=0\nanchors=1,1\nclasses=1\n",
+        b"\n[convolutional]\nfilters=6\nsize=1\n",
+        b"\npad=1\n",
+        b"\nbatch_normalize=1\n",
+        b"\n#",
+    ];
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        // xorshift64*: deterministic, no dependency.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        state.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    };
+    let mutate = |b: &mut Vec<u8>, next: &mut dyn FnMut() -> u64, tokens: &[&[u8]]| {
+        for _ in 0..1 + next() % 3 {
+            if b.is_empty() {
+                return;
+            }
+            let at = (next() as usize) % b.len();
+            match next() % 5 {
+                0 => b[at] = next() as u8,
+                4 => {
+                    // A number of the cfg replaced by one of the file-controlled
+                    // values that broke readers: huge, zero, negative, NaN.
+                    let nums = [
+                        "8680820740569200761",
+                        "0",
+                        "-1",
+                        "nan",
+                        "1e308",
+                        "65536",
+                        "4294967297",
+                        "64",
+                    ];
+                    if let Some(d) = b[at..].iter().position(u8::is_ascii_digit) {
+                        let start = at + d;
+                        let len = b[start..].iter().take_while(|c| c.is_ascii_digit()).count();
+                        let n = nums[(next() as usize) % nums.len()];
+                        b.splice(start..start + len, n.bytes());
+                    }
+                }
+                1 => {
+                    let n = (1 + next() % 16) as usize;
+                    b.drain(at..(at + n).min(b.len()));
+                }
+                2 => {
+                    let t = tokens[(next() as usize) % tokens.len()];
+                    b.splice(at..at, t.iter().copied());
+                }
+                _ => b.truncate(at),
+            }
+        }
+    };
+    let path = Path::new("fuzz.cfg");
+    let start = std::time::Instant::now();
+    let (mut runs, mut parsed, mut loaded) = (0u32, 0u32, 0u32);
+    while start.elapsed().as_secs_f64() < 2.0 && runs < 20_000 {
+        runs += 1;
+        let mut b = TINY_CFG.as_bytes().to_vec();
+        mutate(&mut b, &mut next, &tokens);
+        let Ok(text) = std::str::from_utf8(&b) else {
+            continue;
+        };
+        let Ok(cfg) = Cfg::parse(path, text) else {
+            continue;
+        };
+        parsed += 1;
+        // No size may overflow: the weights count, in u128, is the same.
+        let exact: u128 = cfg
+            .convs()
+            .iter()
+            .map(|(_, s, bn)| {
+                let s = s.map(|d| d as u128);
+                s[0] * s[1] * s[2] * s[3] + s[0] * if *bn { 4 } else { 1 }
+            })
+            .sum();
+        assert_eq!(cfg.weight_floats() as u128, exact, "{text}");
+        let _ = cfg.shapes(64, 64);
+        let _ = cfg.macs(416, 416);
+        let n = cfg.weight_floats();
+        if n > 200_000 {
+            continue;
+        }
+        let mut w = weights_bytes(n);
+        if next() % 2 == 0 {
+            mutate(&mut w, &mut next, &tokens);
+        }
+        let Ok(convs) = dtp::models::darknet::parse_weights(Path::new("fuzz.weights"), &w, &cfg)
+        else {
+            continue;
+        };
+        loaded += 1;
+        if cfg.macs(32, 32).is_ok_and(|m| m < 2_000_000) {
+            let model = YoloV3::from_darknet(cfg.clone(), convs);
+            let x = Tensor::zeros(&[1, cfg.channels, 32, 32]);
+            let _ = model.forward_cpu(&x);
+        }
+    }
+    eprintln!(
+        "random mutations: {runs} cfgs, {parsed} parsed, {loaded} with weights loaded, {:.1?}",
+        start.elapsed()
+    );
+    assert!(
+        runs > 100 && parsed > 10 && loaded > 0,
+        "{runs} {parsed} {loaded}"
+    );
+}

@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::job::{samples_csv, AnnotateParams, Annotation};
-use crate::data::atomic::write_atomic;
+use crate::data::atomic::{write_atomic, Outputs};
 use crate::data::mot::format_mot;
 use crate::error::{Error, Result};
 
@@ -210,9 +210,55 @@ pub enum Status {
     Missing,
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
-    let bytes = std::fs::read(path).ok()?;
-    serde_json::from_slice(&bytes).ok()
+/// `None` when there is no such file; a file that is not valid JSON (cut
+/// short, say) is an error, not "not annotated yet".
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Option<T>> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    serde_json::from_slice(&bytes).map(Some).map_err(|e| {
+        Error::file(
+            path,
+            format!("damaged ({e}); remove it to annotate the video again"),
+        )
+    })
+}
+
+/// A finished video's tracks and samples must hold what its summary counts:
+/// an empty or cut-short file is damage, not a result.
+fn check_counts(files: &VideoFiles, s: &VideoSummary) -> Result<()> {
+    let lines = |p: &Path| -> Result<u64> {
+        let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+        Ok(b.iter().filter(|&&c| c == b'\n').count() as u64)
+    };
+    for (path, found, expected, what) in [
+        (
+            &files.tracks,
+            lines(&files.tracks)?,
+            s.counts.boxes_kept,
+            "boxes",
+        ),
+        // The header, then one row a sample.
+        (
+            &files.samples,
+            lines(&files.samples)?.saturating_sub(1),
+            s.counts.samples,
+            "samples",
+        ),
+    ] {
+        if found != expected {
+            return Err(Error::file(
+                path,
+                format!(
+                    "damaged: {found} {what}, but {} says {expected}; remove it to annotate the video again",
+                    files.summary.display()
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The video's status in `dir`. With `settings`, finished files made with
@@ -242,13 +288,14 @@ pub fn status(dir: &Path, entry: &VideoEntry, settings: Option<&Settings>) -> Re
             _ => Ok(()),
         }
     };
-    if let Some(s) = read_json::<VideoSummary>(&files.summary) {
+    if let Some(s) = read_json::<VideoSummary>(&files.summary)? {
         check(&s.video, &s.settings, &files.summary)?;
         if files.tracks.is_file() && files.samples.is_file() {
+            check_counts(&files, &s)?;
             return Ok(Status::Done(s));
         }
     }
-    if let Some(f) = read_json::<VideoFailure>(&files.failed) {
+    if let Some(f) = read_json::<VideoFailure>(&files.failed)? {
         check(&f.video, &f.settings, &files.failed)?;
         return Ok(Status::Failed(f));
     }
@@ -363,6 +410,17 @@ pub struct BatchSummary {
 /// there. Every video of the list must be finished or failed, all with one
 /// set of settings.
 pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
+    let (csv, summary) = combined(entries, &vec![dir; entries.len()])?;
+    let mut out = Outputs::new();
+    out.add(&dir.join("samples.csv"), &csv)?;
+    out.add(&dir.join("summary.json"), &to_json(&summary))?;
+    out.commit()?;
+    Ok(summary)
+}
+
+/// `samples.csv` and `summary.json` of the list, each video's files read
+/// from its folder in `dirs`.
+fn combined(entries: &[VideoEntry], dirs: &[&Path]) -> Result<(Vec<u8>, BatchSummary)> {
     let mut summary = BatchSummary {
         videos: entries.len(),
         done: 0,
@@ -372,7 +430,7 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
     };
     let mut csv: Vec<u8> = Vec::new();
     let mut missing = Vec::new();
-    for e in entries {
+    for (e, &dir) in entries.iter().zip(dirs) {
         let st = status(dir, e, summary.settings.as_ref())?;
         let made = match &st {
             Status::Done(s) => &s.settings,
@@ -408,8 +466,15 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
     }
     if !missing.is_empty() {
         let shown: Vec<&str> = missing.iter().take(10).copied().collect();
+        let mut named: Vec<String> = Vec::new();
+        for d in dirs {
+            let d = d.display().to_string();
+            if !named.contains(&d) {
+                named.push(d);
+            }
+        }
         return Err(Error::file(
-            dir,
+            named.join(", "),
             format!(
                 "{} of {} videos not annotated yet: {}{}",
                 missing.len(),
@@ -426,9 +491,7 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
     if csv.is_empty() {
         csv = format!("{}\n", crate::data::csv::csv_header()).into_bytes();
     }
-    write_atomic(&dir.join("samples.csv"), &csv)?;
-    write_atomic(&dir.join("summary.json"), &to_json(&summary))?;
-    Ok(summary)
+    Ok((csv, summary))
 }
 
 /// `dtp annotate merge`: gathers each video's files from the shards'
@@ -436,16 +499,20 @@ pub fn combine(dir: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
 /// same video finished in two directories must have identical files), then
 /// [`combine`]s them.
 pub fn merge(inputs: &[PathBuf], out: &Path, entries: &[VideoEntry]) -> Result<BatchSummary> {
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let out_abs = out.canonicalize().map_err(|e| Error::io(out, e))?;
-    for d in inputs {
-        if d.canonicalize().map_err(|e| Error::io(d, e))? == out_abs {
-            return Err(Error::file(
-                out,
-                "the merge output must not be one of the --out-dir inputs",
-            ));
+    if let Ok(out_abs) = out.canonicalize() {
+        for d in inputs {
+            if d.canonicalize().map_err(|e| Error::io(d, e))? == out_abs {
+                return Err(Error::file(
+                    out,
+                    "the merge output must not be one of the --out-dir inputs",
+                ));
+            }
         }
     }
+    // Every check before anything is written: a failed merge leaves `out`
+    // as it was.
+    let mut source: Vec<(&Path, bool)> = Vec::with_capacity(entries.len());
+    let mut missing = Vec::new();
     for e in entries {
         let mut done: Option<&Path> = None;
         let mut failed: Option<&Path> = None;
@@ -461,24 +528,48 @@ pub fn merge(inputs: &[PathBuf], out: &Path, entries: &[VideoEntry]) -> Result<B
                 Status::Missing => {}
             }
         }
-        let to = VideoFiles::new(out, &e.stem);
-        if let Some(d) = done {
-            let from = VideoFiles::new(d, &e.stem);
-            copy(&from.tracks, &to.tracks)?;
-            copy(&from.samples, &to.samples)?;
-            copy(&from.summary, &to.summary)?;
-            remove_if_there(&to.failed)?;
-        } else if let Some(d) = failed {
-            remove_if_there(&to.summary)?;
-            copy(&VideoFiles::new(d, &e.stem).failed, &to.failed)?;
+        match (done, failed) {
+            (Some(d), _) => source.push((d, true)),
+            (None, Some(d)) => source.push((d, false)),
+            (None, None) => missing.push(e.listed.as_str()),
         }
     }
-    combine(out, entries)
+    if !missing.is_empty() {
+        return Err(Error::Invalid(format!(
+            "merge: {} of {} videos not annotated yet (in none of the --out-dir folders): {}",
+            missing.len(),
+            entries.len(),
+            missing.join(", ")
+        )));
+    }
+    let dirs: Vec<&Path> = source.iter().map(|s| s.0).collect();
+    let (csv, summary) = combined(entries, &dirs)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut staged = Outputs::new();
+    for (e, &(d, done)) in entries.iter().zip(&source) {
+        let (from, to) = (VideoFiles::new(d, &e.stem), VideoFiles::new(out, &e.stem));
+        if done {
+            copy(&mut staged, &from.tracks, &to.tracks)?;
+            copy(&mut staged, &from.samples, &to.samples)?;
+            copy(&mut staged, &from.summary, &to.summary)?;
+        } else {
+            copy(&mut staged, &from.failed, &to.failed)?;
+        }
+    }
+    staged.add(&out.join("samples.csv"), &csv)?;
+    staged.add(&out.join("summary.json"), &to_json(&summary))?;
+    staged.commit()?;
+    // The other state of each video, from an earlier merge.
+    for (e, &(_, done)) in entries.iter().zip(&source) {
+        let to = VideoFiles::new(out, &e.stem);
+        remove_if_there(if done { &to.failed } else { &to.summary })?;
+    }
+    Ok(summary)
 }
 
-fn copy(from: &Path, to: &Path) -> Result<()> {
+fn copy(staged: &mut Outputs, from: &Path, to: &Path) -> Result<()> {
     let bytes = std::fs::read(from).map_err(|e| Error::io(from, e))?;
-    write_atomic(to, &bytes)
+    staged.add(to, &bytes)
 }
 
 fn same_files(a: &Path, b: &Path, stem: &str) -> Result<()> {
@@ -501,6 +592,81 @@ fn same_files(a: &Path, b: &Path, stem: &str) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// How far a batch run is, for its progress line: videos finished, and the
+/// frames of the one being annotated. No I/O, so the ETA is testable.
+#[derive(Clone, Debug)]
+pub struct BatchProgress {
+    pub total: usize,
+    pub done: usize,
+    /// Frames decoded so far in this run, over all its videos.
+    pub frames: u64,
+    /// The current video: its name, frames decoded, and frames in all when
+    /// the header says. `None` between videos, so a finished video is not
+    /// counted twice (that made the ETA 0:00:00 after the first video).
+    current: Option<(String, u64, Option<u64>)>,
+}
+
+impl BatchProgress {
+    pub fn new(total: usize) -> Self {
+        BatchProgress {
+            total,
+            done: 0,
+            frames: 0,
+            current: None,
+        }
+    }
+
+    pub fn start(&mut self, name: &str) {
+        self.current = Some((name.to_string(), 0, None));
+    }
+
+    /// The current video has `frames` decoded of `total`.
+    pub fn frame(&mut self, frames: u64, total: Option<u64>) {
+        if let Some((_, f, t)) = &mut self.current {
+            self.frames += frames.saturating_sub(*f);
+            *f = frames;
+            *t = total;
+        }
+    }
+
+    /// The current video finished (or failed).
+    pub fn finish_video(&mut self) {
+        self.done += 1;
+        self.current = None;
+    }
+
+    /// The part of the batch done: whole videos plus the current one's share.
+    pub fn fraction(&self) -> f64 {
+        let part = match &self.current {
+            Some((_, f, Some(t))) if *t > 0 => (*f as f64 / *t as f64).min(1.0),
+            _ => 0.0,
+        };
+        ((self.done as f64 + part) / self.total.max(1) as f64).min(1.0)
+    }
+
+    /// Seconds left after `elapsed` seconds of this run.
+    pub fn eta(&self, elapsed: f64) -> Option<f64> {
+        crate::data::progress::eta_seconds(elapsed, self.fraction())
+    }
+
+    /// "[1/3 videos] 120 frames, 30.0 frames/s, ETA 0:00:08 | clip02 frame 40/100"
+    pub fn status(&self, elapsed: f64) -> String {
+        let fps = self.frames as f64 / elapsed.max(1e-9);
+        let current = match &self.current {
+            None => String::new(),
+            Some((name, f, Some(t))) => format!(" | {name} {f}/{t} frames"),
+            Some((name, f, None)) => format!(" | {name} {f} frames"),
+        };
+        format!(
+            "[{}/{} videos] {} frames, {fps:.1} frames/s, ETA {}{current}",
+            self.done,
+            self.total,
+            self.frames,
+            crate::data::progress::clock(self.eta(elapsed))
+        )
+    }
 }
 
 #[cfg(test)]

@@ -94,22 +94,37 @@ impl MotMetrics {
         self.mostly_lost += o.mostly_lost;
     }
 
-    /// One-line summary, percentages as MOTChallenge prints them.
+    /// One-line summary, percentages as MOTChallenge prints them; a metric
+    /// whose denominator is zero (no ground truth, no predictions or no
+    /// matches) shows as `n/a`, never NaN.
     pub fn summary(&self) -> String {
+        let pct = |v: f64| {
+            if v.is_finite() {
+                format!("{:.1}%", 100.0 * v)
+            } else {
+                "n/a".to_string()
+            }
+        };
+        let motp = self.motp();
+        let motp = if motp.is_finite() {
+            format!("{motp:.3}")
+        } else {
+            "n/a".to_string()
+        };
         format!(
-            "MOTA {:.1}%  IDF1 {:.1}%  IDsw {}  MOTP {:.3}  FP {}  FN {}  recall {:.1}%  \
-             precision {:.1}%  IDP {:.1}%  IDR {:.1}%  MT {}  ML {}  GT {} ids / {} boxes  \
+            "MOTA {}  IDF1 {}  IDsw {}  MOTP {}  FP {}  FN {}  recall {}  \
+             precision {}  IDP {}  IDR {}  MT {}  ML {}  GT {} ids / {} boxes  \
              pred {} ids / {} boxes  frames {}",
-            100.0 * self.mota(),
-            100.0 * self.idf1(),
+            pct(self.mota()),
+            pct(self.idf1()),
             self.id_switches,
-            self.motp(),
+            motp,
             self.false_positives,
             self.misses,
-            100.0 * self.recall(),
-            100.0 * self.precision(),
-            100.0 * self.idp(),
-            100.0 * self.idr(),
+            pct(self.recall()),
+            pct(self.precision()),
+            pct(self.idp()),
+            pct(self.idr()),
             self.mostly_tracked,
             self.mostly_lost,
             self.gt_ids,

@@ -11,20 +11,20 @@
 //! `<stem>.failed.json`, and the batch goes on; the exit status is nonzero
 //! at the end when any video of the run failed (a rerun tries them again).
 
-use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::annotate::batch::{
-    combine, merge, read_video_list, status, write_failure, write_video, BatchSummary, Settings,
-    Shard, Status, Totals, VideoEntry,
+    combine, merge, read_video_list, status, write_failure, write_video, BatchProgress,
+    BatchSummary, Settings, Shard, Status, Totals, VideoEntry,
 };
 use crate::annotate::job::{annotate_video, samples_csv, AnnotateParams, Annotation};
 use crate::annotate::tracker::{MotionCost, TrackerParams};
 use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
-use crate::data::atomic::write_atomic;
-use crate::data::mot::write_mot;
+use crate::data::atomic::{check_outputs, Outputs};
+use crate::data::mot::format_mot;
+use crate::data::progress::Progress;
 use crate::detect::{
     yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector, HogParams,
 };
@@ -76,28 +76,28 @@ pub struct RunArgs {
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendArg,
     /// Drop detections scoring below this before tracking (default: keep all).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(-1e9_f32, 1e9_f32))]
     pub min_confidence: Option<f32>,
     /// Frame rate to use instead of the container's.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(0.1_f64, 1000.0_f64))]
     pub fps: Option<f64>,
     /// Frames (at 30 fps) a confirmed track survives unmatched.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, value_parser = crate::cli::bounded::range(1_u32, 1000_u32))]
     pub max_age: u32,
     /// Consecutive hits (at 30 fps) that confirm a new track.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(1_u32, 100_u32))]
     pub n_init: u32,
     /// IoU matching rejects pairs with 1 - IoU above this.
-    #[arg(long, default_value_t = 0.7)]
+    #[arg(long, default_value_t = 0.7, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
     pub max_iou_distance: f64,
     /// Cascade cost between gated pairs (see `dtp track`).
     #[arg(long, value_enum, default_value_t = MotionCost::Gate)]
     pub motion_cost: MotionCost,
     /// Post-filter: boxes at most this high at 1280x720 are dropped.
-    #[arg(long, default_value_t = 50.0)]
+    #[arg(long, default_value_t = 50.0, value_parser = crate::cli::bounded::range(0.0_f64, 720.0_f64))]
     pub min_height: f64,
     /// Post-filter: tracks with fewer 15 fps steps are dropped.
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = 25, value_parser = crate::cli::bounded::range(1_usize, 100000_usize))]
     pub min_steps: usize,
 }
 
@@ -233,20 +233,26 @@ fn single(a: &RunArgs, video: &Path, global: &Global) -> Result<()> {
         .as_ref()
         .ok_or_else(|| Error::Invalid("annotate --video needs -o tracks.txt".into()))?;
     let params = a.params()?;
+    let mut outputs = vec![("-o", output.as_path())];
+    outputs.extend(a.samples.as_deref().map(|s| ("--samples", s)));
+    check_outputs(&outputs)?;
     let gpu = make_gpu(a, global)?;
     let mut source = Source::new(&a.detector, gpu.as_ref())?;
-    let mut progress = Progress::new(1);
+    let mut progress = BatchBar::new(1);
     progress.start(&video.display().to_string());
     let start = Instant::now();
     let ann = source.annotate(video, None, &params, &mut |f, t| progress.frame(f, t))?;
-    progress.clear();
-    write_mot(output, &ann.records)?;
+    progress.finish();
+    // Both or neither.
+    let mut out = Outputs::new();
+    out.add(output, format_mot(&ann.records).as_bytes())?;
     if let Some(s) = &a.samples {
         let name = video
             .file_stem()
             .map_or("video".into(), |s| s.to_string_lossy());
-        write_atomic(s, &samples_csv(&name, &ann))?;
+        out.add(s, &samples_csv(&name, &ann))?;
     }
+    out.commit()?;
     eprintln!(
         "{}: {} frames ({} tracked at {} fps), {} detections, {} tracks, {} kept ({} boxes), {} samples; {:.1} s -> {}",
         video.display(),
@@ -314,7 +320,7 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
         Some(Source::new(&a.detector, gpu.as_ref())?)
     };
     let start = Instant::now();
-    let mut progress = Progress::new(todo.len());
+    let mut progress = BatchBar::new(todo.len());
     let mut failed: Vec<&VideoEntry> = Vec::new();
     let mut frames_now = 0u64;
     for e in &todo {
@@ -340,6 +346,7 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
             }
         }
     }
+    progress.finish();
     let combined = if shard.count == 1 {
         Some(combine(out_dir, &entries)?)
     } else {
@@ -407,112 +414,46 @@ fn run_merge(m: MergeArgs) -> Result<()> {
     failures(&failed, &m.output)
 }
 
-/// The progress bar on stderr: videos done of total, frames per second, ETA.
-/// Redrawn in place on a terminal; otherwise one line per finished video.
-struct Progress {
-    total: usize,
-    done: usize,
+/// The batch's progress on stderr through `data::progress`: a bar over the
+/// videos on a terminal, periodic plain lines otherwise.
+struct BatchBar {
+    state: BatchProgress,
+    out: Progress,
     start: Instant,
-    frames: u64,
-    tty: bool,
-    last_draw: Option<Instant>,
-    current: String,
-    current_frames: u64,
-    current_total: Option<u64>,
 }
 
-impl Progress {
+impl BatchBar {
     fn new(total: usize) -> Self {
-        Progress {
-            total,
-            done: 0,
+        BatchBar {
+            state: BatchProgress::new(total),
+            out: Progress::new(Some(total as u64)),
             start: Instant::now(),
-            frames: 0,
-            tty: std::io::stderr().is_terminal(),
-            last_draw: None,
-            current: String::new(),
-            current_frames: 0,
-            current_total: None,
         }
     }
 
     fn start(&mut self, name: &str) {
-        self.current = name.to_string();
-        self.current_frames = 0;
-        self.current_total = None;
+        self.state.start(name);
+        self.draw();
     }
 
     fn frame(&mut self, frames: u64, total: Option<u64>) {
-        self.frames += frames - self.current_frames;
-        self.current_frames = frames;
-        self.current_total = total;
-        if self.tty
-            && self
-                .last_draw
-                .is_none_or(|t| t.elapsed().as_secs_f64() > 0.25)
-        {
-            self.draw();
-        }
-    }
-
-    fn status(&self) -> String {
-        let secs = self.start.elapsed().as_secs_f64();
-        let fps = self.frames as f64 / secs.max(1e-9);
-        let part = match self.current_total {
-            Some(t) if t > 0 && self.done < self.total => {
-                (self.current_frames as f64 / t as f64).min(1.0)
-            }
-            _ => 0.0,
-        };
-        let fraction = (self.done as f64 + part) / self.total.max(1) as f64;
-        let eta = if fraction > 0.0 {
-            clock(secs / fraction - secs)
-        } else {
-            "?".into()
-        };
-        format!(
-            "[{}/{} videos] {} frames, {fps:.1} frames/s, ETA {eta}",
-            self.done, self.total, self.frames
-        )
+        self.state.frame(frames, total);
+        self.draw();
     }
 
     fn draw(&mut self) {
-        self.last_draw = Some(Instant::now());
-        let current = match (self.current.is_empty(), self.current_total) {
-            (true, _) => String::new(),
-            (false, Some(t)) => format!(" | {} frame {}/{t}", self.current, self.current_frames),
-            (false, None) => format!(" | {} frame {}", self.current, self.current_frames),
-        };
-        let mut err = std::io::stderr().lock();
-        let _ = write!(err, "\r\x1b[K{}{current}", self.status());
-        let _ = err.flush();
-    }
-
-    fn clear(&self) {
-        if self.tty {
-            eprint!("\r\x1b[K");
-        }
+        let (state, elapsed) = (&self.state, self.start.elapsed().as_secs_f64());
+        self.out.update(state.done as u64, || state.status(elapsed));
     }
 
     /// One video finished (or failed): its line, then the bar.
     fn done(&mut self, line: &str) {
-        self.done += 1;
-        self.current.clear();
-        self.clear();
-        eprintln!("{line}");
-        if self.tty {
-            self.draw();
-            if self.done == self.total {
-                eprintln!();
-            }
-        } else {
-            eprintln!("{}", self.status());
-        }
+        self.state.finish_video();
+        self.out.println(line);
+        self.draw();
     }
-}
 
-/// Seconds as h:mm:ss.
-fn clock(secs: f64) -> String {
-    let s = secs.max(0.0).round() as u64;
-    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+    fn finish(&mut self) {
+        self.out.finish();
+    }
 }

@@ -20,10 +20,11 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "test")]
     pub split: Split,
 
-    /// CA velocity: `last` moves the mean velocity to the last step (exact
-    /// for constant acceleration); `mean` uses the plain mean of the 9
-    /// differences.
-    #[arg(long, value_enum, default_value = "last")]
+    /// CA velocity: `mean` (the default, SPEC.md's and the paper's) uses the
+    /// plain mean of the 9 differences; `last` moves it to the last step
+    /// (exact for constant acceleration, worse on JAAD: DE@15 71.18 against
+    /// 52.75 on the test split).
+    #[arg(long, value_enum, default_value = "mean")]
     pub ca_velocity: CaVelocityArg,
 
     /// Also give MSE and DE at every step 1..=15.
@@ -180,7 +181,14 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
         }
     }
     if report.rows.iter().any(|r| r.samples == 0) {
-        log::warn!("no samples: every track is shorter than 25 kept steps");
+        if report.tracks == 0 {
+            log::warn!(
+                "no samples: no track has the labels {}",
+                args.protocol.labels.join(",")
+            );
+        } else {
+            log::warn!("no samples: every track is shorter than 25 kept steps");
+        }
     }
     Ok(())
 }

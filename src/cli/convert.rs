@@ -44,6 +44,7 @@ pub fn load_cfg(path: Option<&PathBuf>) -> Result<Cfg> {
 pub fn run(args: Args, _global: &Global) -> Result<()> {
     match args.format {
         Format::Darknet(a) => {
+            crate::data::atomic::check_outputs(&[("-o", &a.output)])?;
             let cfg = load_cfg(a.cfg.as_ref())?;
             let convs = read_weights(&a.weights, &cfg)?;
             let model = YoloV3::from_darknet(cfg, convs);

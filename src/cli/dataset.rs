@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use super::protocol::ProtocolArgs;
 use crate::cli::Global;
+use crate::data::atomic::{check_outputs, write_atomic};
 use crate::data::csv::write_samples_csv;
 use crate::data::splits::Split;
 use crate::error::{Error, Result};
@@ -24,6 +25,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args, _global: &Global) -> Result<()> {
+    if args.out.as_os_str() != "-" {
+        check_outputs(&[("--out", &args.out)])?;
+    }
     let loaded = args.protocol.load(args.split)?;
     let names = loaded.videos.as_slice();
     if args.out.as_os_str() == "-" {
@@ -32,9 +36,10 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
             .map_err(|e| Error::io("<stdout>", e))?;
         return Ok(());
     }
-    let file = std::fs::File::create(&args.out).map_err(|e| Error::io(&args.out, e))?;
-    write_samples_csv(BufWriter::new(file), &loaded.samples, names, &loaded.cv)
+    let mut csv = Vec::new();
+    write_samples_csv(&mut csv, &loaded.samples, names, &loaded.cv)
         .map_err(|e| Error::io(&args.out, e))?;
+    write_atomic(&args.out, &csv)?;
     eprintln!(
         "{}: {} samples, {} video(s), {} track(s)",
         args.out.display(),

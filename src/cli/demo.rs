@@ -27,7 +27,7 @@ pub struct Args {
     #[arg(short, long, default_value = "demo_out")]
     pub output: PathBuf,
     /// Source frames to process (the clip has 40).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = crate::cli::bounded::range(1_u64, 100000_u64))]
     pub frames: u64,
     /// DTP weights to use instead of the shipped vtest model.
     #[arg(long, conflicts_with = "no_dtp")]
@@ -63,9 +63,10 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             None => "CV and CA only".to_string(),
         }
     );
-    let gpu = global.gpu()?;
+    // Only DTP needs the device.
+    let gpu = dtp_weights.as_ref().map(|_| global.gpu()).transpose()?;
     let summary = run(
-        &gpu,
+        gpu.as_ref(),
         &RunOptions {
             video: clip,
             tracks,
@@ -116,7 +117,5 @@ fn write_strip(dir: &std::path::Path, path: &std::path::Path, steps: u64) -> Res
     for (i, t) in tiles.iter().enumerate() {
         image::imageops::replace(&mut strip, t, (i as u32 * w) as i64, 0);
     }
-    strip
-        .save(path)
-        .map_err(|e| Error::file(path, e.to_string()))
+    crate::data::atomic::write_png(path, &strip)
 }

@@ -28,7 +28,7 @@ pub struct Args {
     #[arg(long)]
     pub video: PathBuf,
     /// Only the first N frames.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(1_usize, 100000000_usize))]
     pub frames: Option<usize>,
     /// Output detections, MOTChallenge format.
     #[arg(short, long)]
@@ -43,13 +43,13 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendArg,
     /// SVM score a window needs to count as a hit.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = crate::cli::bounded::range(-1000.0_f64, 1000.0_f64))]
     pub hit_threshold: f64,
     /// Pyramid scale step.
-    #[arg(long, default_value_t = 1.05)]
+    #[arg(long, default_value_t = 1.05, value_parser = crate::cli::bounded::range(1.01_f64, 4.0_f64))]
     pub scale: f64,
     /// Keep groups of more than this many overlapping windows.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = crate::cli::bounded::range(0_usize, 1000_usize))]
     pub group_threshold: usize,
 }
 
@@ -82,6 +82,7 @@ pub fn draw_detections(img: &mut RgbImage, dets: &[Detection]) {
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
+    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
     if args.frames == Some(0) {
         return Err(Error::Invalid("--frames must be at least 1".into()));
     }
@@ -133,8 +134,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             let mut img = frame.image;
             draw_detections(&mut img, &dets);
             let path = dir.join(format!("{:06}.png", frame.index + 1));
-            img.save(&path)
-                .map_err(|e| Error::file(&path, format!("cannot write image: {e}")))?;
+            crate::data::atomic::write_png(&path, &img)?;
         }
     }
     if times.is_empty() {

@@ -42,7 +42,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "test")]
     pub split: Split,
     /// Fold 1..=5 for `--split train|val`.
-    #[arg(long, value_name = "K")]
+    #[arg(long, value_name = "K", value_parser = crate::cli::bounded::range(1_u8, 5_u8))]
     pub fold: Option<u8>,
     /// Track labels to use, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "pedestrian")]
@@ -97,7 +97,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     if model.is_none() {
         eprintln!("no --dtp-weights: evaluating CV and CA only");
     }
-    let gpu = global.gpu()?;
+    // Only DTP needs the device.
+    let gpu = model.as_ref().map(|_| global.gpu()).transpose()?;
     let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
     let (mut videos_run, mut samples, mut forecast) = (0, 0, 0);
     let mut missing = Vec::new();
@@ -114,7 +115,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         };
         let boxes = jaad_boxes(video, Some(&protocol.labels));
         let summary = run_with_tracks(
-            &gpu,
+            gpu.as_ref(),
             &opts,
             model.as_ref(),
             &boxes,

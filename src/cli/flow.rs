@@ -8,7 +8,8 @@ use std::time::Instant;
 
 use crate::cli::infer::Backend;
 use crate::cli::Global;
-use crate::data::flo::{write_flo, write_flow_png};
+use crate::data::atomic::check_outputs;
+use crate::data::flo::write_flo_and_png;
 use crate::data::image_folder::read_rgb;
 use crate::error::{Error, Result};
 use crate::models::flownet2css::run_size;
@@ -40,7 +41,7 @@ pub struct Args {
     pub backend: Backend,
     /// Farneback: compute the flow this many times and report the timings
     /// (the first run also compiles the GPU pipelines).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = crate::cli::bounded::range(1_usize, 1000_usize))]
     pub repeat: usize,
 }
 
@@ -51,11 +52,21 @@ pub enum FlowMethod {
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
+    let mut outputs = vec![("-o", args.output.as_path())];
+    outputs.extend(args.viz.as_deref().map(|v| ("--viz", v)));
+    check_outputs(&outputs)?;
     let method = args.method.unwrap_or(if args.weights.is_some() {
         FlowMethod::Flownet2css
     } else {
         FlowMethod::Farneback
     });
+    if let (FlowMethod::Farneback, Some(w)) = (method, &args.weights) {
+        return Err(Error::Invalid(format!(
+            "--weights {} has no effect with --method farneback (it has no weights): \
+             drop --weights, or use --method flownet2css",
+            w.display()
+        )));
+    }
     let weights =
         match (method, &args.weights) {
             (FlowMethod::Farneback, _) => {
@@ -117,7 +128,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         }
     };
     let flow = flow.reshape(&[2, h, w])?;
-    write_flo(&args.output, &flow)?;
+    write_flo_and_png(&args.output, args.viz.as_deref(), &flow)?;
     let (u, v) = flow.data().split_at(w * h);
     let max = u
         .iter()
@@ -132,7 +143,6 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         mean(v)
     );
     if let Some(viz) = &args.viz {
-        write_flow_png(viz, &flow)?;
         eprintln!("wrote {}", viz.display());
     }
     Ok(())

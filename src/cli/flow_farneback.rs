@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use crate::data::flo::{write_flo, write_flow_png};
+use crate::data::flo::write_flo_and_png;
 use crate::error::{Error, Result};
 use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowField};
 use crate::ops::Backend;
@@ -14,22 +14,22 @@ use crate::ops::Backend;
 #[derive(clap::Args, Debug, Clone)]
 pub struct FarnebackArgs {
     /// Farneback: scale between pyramid levels.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = crate::cli::bounded::range(0.1_f64, 0.9_f64))]
     pub pyr_scale: f64,
     /// Farneback: pyramid levels above the original.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(0_usize, 32_usize))]
     pub levels: usize,
     /// Farneback: side of the averaging window.
-    #[arg(long, default_value_t = 15)]
+    #[arg(long, default_value_t = 15, value_parser = crate::cli::bounded::range(1_usize, 255_usize))]
     pub winsize: usize,
     /// Farneback: refinement rounds per level.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(1_usize, 100_usize))]
     pub iterations: usize,
     /// Farneback: half-size of the polynomial expansion neighbourhood.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = crate::cli::bounded::range(1_usize, 15_usize))]
     pub poly_n: usize,
     /// Farneback: Gaussian sigma of the polynomial expansion.
-    #[arg(long, default_value_t = 1.2)]
+    #[arg(long, default_value_t = 1.2, value_parser = crate::cli::bounded::range(0.0_f64, 100.0_f64))]
     pub poly_sigma: f64,
 }
 
@@ -91,10 +91,7 @@ pub fn run_farneback(
     }
     let flow = flow.expect("computed at least once");
     let planar = flow.to_planar();
-    write_flo(out, &planar)?;
-    if let Some(p) = viz_path {
-        write_flow_png(p, &planar)?;
-    }
+    write_flo_and_png(out, viz_path, &planar)?;
     Ok((flow, times))
 }
 

@@ -4,9 +4,9 @@
 use std::path::PathBuf;
 
 use crate::cli::Global;
-use crate::data::atomic::write_atomic;
+use crate::data::atomic::{Outputs, Temporary};
 use crate::data::forecasts::forecasts_csv;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::pipeline::run::{run, RunOptions};
 use crate::pipeline::source::OnCorrupt;
@@ -18,7 +18,7 @@ pub struct Args {
     #[arg(long)]
     pub video: PathBuf,
     /// Frame rate of a folder of images; for a video it overrides the container's.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(0.1_f64, 1000.0_f64))]
     pub fps: Option<f64>,
     /// A frame that cannot be decoded: `stop` with an error naming it, or
     /// `skip` it with a warning (CV and CA go on; flow histories restart).
@@ -27,9 +27,10 @@ pub struct Args {
     /// Pedestrian tracks: MOTChallenge text (frame 1-based) or JAAD XML.
     #[arg(long)]
     pub tracks: PathBuf,
-    /// `farneback` (built in) or `flownet2css:W.safetensors`.
-    #[arg(long, default_value = "farneback")]
-    pub flow: FlowBackend,
+    /// `farneback` (built in, the default) or `flownet2css:W.safetensors`;
+    /// flow feeds only DTP, so it needs --dtp-weights.
+    #[arg(long)]
+    pub flow: Option<FlowBackend>,
     /// DTP ResNet-18 weights; without them only CV and CA are forecast.
     #[arg(long)]
     pub dtp_weights: Option<PathBuf>,
@@ -42,29 +43,66 @@ pub struct Args {
     #[arg(long)]
     pub render: Option<PathBuf>,
     /// Stop after this many source frames.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(1_u64, 100000000_u64))]
     pub frames: Option<u64>,
 }
 
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
-    if args.dtp_weights.is_none() {
-        eprintln!("no --dtp-weights: forecasting CV and CA only");
+    // Every output's folder before any work; a video render is a file.
+    let mut outputs = vec![("-o", args.output.as_path())];
+    // A video render is staged under a temporary name and renamed with the
+    // CSV: both or neither.
+    let mut staged_video = None;
+    if let Some(r) = &args.render {
+        if let crate::pipeline::render::RenderTarget::Video(_) =
+            crate::pipeline::render::RenderTarget::from_path(r)
+        {
+            outputs.push(("--render", r));
+            let to = crate::data::atomic::resolve(r)?;
+            let ext = r.extension().unwrap_or_default().to_string_lossy();
+            let name = Temporary::name_beside(to.path(), "staged");
+            staged_video = Some(Temporary::reserve(
+                format!("{}.{ext}", name.display()).into(),
+            ));
+        }
     }
-    let gpu = global.gpu()?;
+    crate::data::atomic::check_outputs(&outputs)?;
+    if let (Some(flow), None) = (&args.flow, &args.dtp_weights) {
+        return Err(Error::Invalid(format!(
+            "--flow {flow} has no effect without --dtp-weights: flow feeds only DTP \
+             (CV and CA come from the tracks); drop --flow or give --dtp-weights"
+        )));
+    }
+    // Without DTP weights no device is needed: CV and CA are CPU work.
+    let gpu = match &args.dtp_weights {
+        Some(_) => Some(global.gpu()?),
+        None => {
+            eprintln!("no --dtp-weights: forecasting CV and CA only");
+            None
+        }
+    };
     let summary = run(
-        &gpu,
+        gpu.as_ref(),
         &RunOptions {
             video: args.video,
             tracks: args.tracks,
-            flow: args.flow,
+            flow: args.flow.unwrap_or(FlowBackend::Farneback),
             dtp_weights: args.dtp_weights,
             max_frames: args.frames,
-            render: args.render.clone(),
+            render: match &staged_video {
+                Some(t) => Some(t.path().to_path_buf()),
+                None => args.render.clone(),
+            },
             fps: args.fps,
             on_corrupt: args.on_corrupt,
         },
     )?;
-    write_atomic(&args.output, forecasts_csv(&summary.forecasts).as_bytes())?;
+    let mut out = Outputs::new();
+    out.add(&args.output, forecasts_csv(&summary.forecasts).as_bytes())?;
+    if let (Some(r), Some(t)) = (&args.render, staged_video) {
+        out.add_written(r, t)?;
+    }
+    out.commit()?;
     eprintln!(
         "{} steps, {} forecasts ({} with DTP) in {:.1} s{}; wrote {}{}",
         summary.steps,

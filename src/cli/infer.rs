@@ -72,6 +72,7 @@ pub fn read_input(path: &std::path::Path) -> Result<crate::Tensor> {
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
+    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
     let x = read_input(&args.input)?;
     if args.model == Model::Yolov3 {
         return yolov3(&args, x, global);

@@ -18,6 +18,12 @@ pub struct Cli {
     #[arg(long, global = true)]
     pub adapter: Option<String>,
 
+    /// More on stderr: dtp's debug messages and FFmpeg's own log lines
+    /// (without it FFmpeg's errors are folded into dtp's). `-vv`: every
+    /// library's debug messages too.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+
     #[command(subcommand)]
     pub command: Command,
 }
@@ -59,6 +65,7 @@ pub enum Command {
 pub mod annotate;
 pub mod baselines;
 pub mod bench;
+pub mod bounded;
 pub mod convert;
 pub mod dataset;
 pub mod demo;
@@ -88,6 +95,8 @@ impl Global {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    // Ctrl-C or a kill leaves no temporary output files behind.
+    crate::data::atomic::remove_temporaries_on_signal();
     let global = Global {
         adapter: cli.adapter,
     };

@@ -18,7 +18,7 @@ pub struct Args {
     #[arg(long)]
     pub pred: PathBuf,
     /// Boxes match when their IoU is at least this (MOTChallenge: 0.5).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = crate::cli::bounded::above(0.0_f64, 1.0_f64))]
     pub iou: f64,
 }
 
@@ -31,6 +31,19 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
     }
     let gt = read_mot(&args.gt)?;
     let pred = read_mot(&args.pred)?;
+    // Every metric is relative to the ground truth: without it none is defined.
+    if gt.is_empty() {
+        return Err(Error::file(
+            &args.gt,
+            "no boxes: the ground truth is empty, so MOTA, IDF1 and recall are undefined",
+        ));
+    }
+    if pred.is_empty() {
+        log::warn!(
+            "{}: no boxes: every ground-truth box counts as missed",
+            args.pred.display()
+        );
+    }
     println!("{}", evaluate(&gt, &pred, args.iou).summary());
     Ok(())
 }

@@ -25,16 +25,16 @@ pub struct ProtocolArgs {
     pub labels: Vec<String>,
 
     /// K, the number of last differences the CV velocity averages (1..=9).
-    #[arg(long, value_name = "K", default_value_t = CvParams::DEFAULT_STEPS)]
+    #[arg(long, value_name = "K", default_value_t = CvParams::DEFAULT_STEPS, value_parser = crate::cli::bounded::range(1_usize, 9_usize))]
     pub cv_steps: usize,
 
     /// Frame rate of the annotated videos (JAAD: 30).
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = crate::cli::bounded::range(0.1_f64, 1000.0_f64))]
     pub fps: f64,
 
     /// Boxes whose height after scaling to 1280x720 is at most this many
     /// pixels are dropped.
-    #[arg(long, value_name = "PX", default_value_t = 50.0)]
+    #[arg(long, value_name = "PX", default_value_t = 50.0, value_parser = crate::cli::bounded::range(0.0_f32, 720.0_f32))]
     pub min_height: f32,
 
     /// Keep boxes marked occluded (the protocol drops them).
@@ -83,6 +83,20 @@ impl ProtocolArgs {
         };
         let dir = read_jaad_dir(&self.jaad)?;
         let found = dir.videos.len();
+        // A label no annotation file has is a typo, not a split without it.
+        let known: std::collections::BTreeSet<&str> = dir
+            .videos
+            .iter()
+            .flat_map(|v| v.tracks.iter().map(|t| t.track.label.as_str()))
+            .collect();
+        let unknown = params.labels.iter().find(|l| !known.contains(l.as_str()));
+        if let (Some(l), false) = (unknown, known.is_empty()) {
+            return Err(Error::Invalid(format!(
+                "--labels: unknown label `{l}`: the tracks of {} are labelled {}",
+                self.jaad.display(),
+                known.iter().copied().collect::<Vec<_>>().join(", ")
+            )));
+        }
         let videos: Vec<JaadVideo> = dir
             .videos
             .into_iter()

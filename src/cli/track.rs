@@ -22,23 +22,23 @@ pub struct Args {
     #[arg(long)]
     pub detections: PathBuf,
     /// Frame rate of the detected sequence.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(0.1_f64, 1000.0_f64))]
     pub fps: f64,
     /// Output tracks, MOTChallenge text (written atomically).
     #[arg(short, long)]
     pub output: PathBuf,
     /// Frames (at 30 fps) a confirmed track survives unmatched; cascade depth.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, value_parser = crate::cli::bounded::range(1_u32, 1000_u32))]
     pub max_age: u32,
     /// Consecutive hits (at 30 fps) that confirm a new track.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(1_u32, 100_u32))]
     pub n_init: u32,
     /// IoU matching rejects pairs with 1 - IoU above this.
-    #[arg(long, default_value_t = 0.7)]
+    #[arg(long, default_value_t = 0.7, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
     pub max_iou_distance: f64,
     /// Detections with lower confidence are dropped before tracking
     /// (the reference application's default).
-    #[arg(long, default_value_t = 0.8)]
+    #[arg(long, default_value_t = 0.8, value_parser = crate::cli::bounded::range(-1e9_f32, 1e9_f32))]
     pub min_confidence: f32,
     /// Cascade cost between gated pairs: `gate` (squared Mahalanobis),
     /// `iou`, or `constant` (ties broken by solver order, as DeepSORT
@@ -48,6 +48,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args, _global: &Global) -> Result<()> {
+    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
     if !(args.fps > 0.0 && args.fps.is_finite()) {
         return Err(Error::Invalid(format!(
             "track: --fps must be a positive number, found {}",
@@ -63,6 +64,12 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
     };
     let params = base.at_fps(args.fps);
     let dets = read_mot(&args.detections)?;
+    if dets.is_empty() {
+        log::warn!(
+            "{}: no boxes: the track file will be empty",
+            args.detections.display()
+        );
+    }
     let degenerate = dets.iter().filter(|r| r.w <= 0.0 || r.h <= 0.0).count();
     if degenerate > 0 {
         log::warn!(

@@ -106,7 +106,7 @@ pub struct RunArgs {
     /// Hold out whole tracks of --samples, about this fraction of the
     /// samples, for validation (the paper's 80/20 split of machine-annotated
     /// data: `--val-fraction 0.2`); instead of --val-samples.
-    #[arg(long, conflicts_with = "val_samples")]
+    #[arg(long, conflicts_with = "val_samples", value_parser = crate::cli::bounded::range(0.01_f64, 0.99_f64))]
     pub val_fraction: Option<f64>,
     /// Test samples: best.safetensors is scored on them after the last
     /// epoch, beside CV and CA (OUTDIR/test.json).
@@ -125,21 +125,21 @@ pub struct RunArgs {
     /// Output directory: checkpoint.safetensors, best.safetensors, log.jsonl, loss.png.
     #[arg(short, long, required = true)]
     pub output: Option<PathBuf>,
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
     pub epochs: usize,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = crate::cli::bounded::range(1_usize, 4096_usize))]
     pub batch: usize,
-    #[arg(long, default_value_t = 1e-5)]
+    #[arg(long, default_value_t = 1e-5, value_parser = crate::cli::bounded::above(0.0_f64, 1.0_f64))]
     pub lr: f64,
     /// Divide lr by 10 from this (1-based) epoch on; without it lr drops once
     /// when validation MSE has not improved for --patience epochs.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
     pub lr_drop_epoch: Option<usize>,
     /// Epochs without a better validation MSE before the plateau rule drops lr.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(0_usize, 1000_usize))]
     pub patience: usize,
     /// L2 penalty added to the gradient (PyTorch `Adam(weight_decay=...)`).
-    #[arg(long, default_value_t = 1e-2)]
+    #[arg(long, default_value_t = 1e-2, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
     pub weight_decay: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -147,10 +147,10 @@ pub struct RunArgs {
     /// `none`: the forecaster's crops at --input-size.
     #[arg(long, value_enum, default_value = "random-crop")]
     pub augment: Augment,
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::bounded::range(16_usize, 4096_usize))]
     pub crop_size: usize,
     /// The network's input side (stored in the weights' metadata).
-    #[arg(long, default_value_t = 224)]
+    #[arg(long, default_value_t = 224, value_parser = crate::cli::bounded::range(16_usize, 1024_usize))]
     pub input_size: usize,
     /// Flow-crop cache directory (default OUTDIR/cache); share it between runs.
     #[arg(long)]
@@ -174,13 +174,13 @@ pub struct RunArgs {
     #[arg(long)]
     pub zero_fc: bool,
     /// Also write the checkpoint every this many batches inside an epoch.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cli::bounded::range(1_usize, 100000000_usize))]
     pub checkpoint_every: Option<usize>,
     /// Where the network trains and the flow is computed.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendArg,
     /// Stop after this many batches, as if killed (for tests of --resume).
-    #[arg(long, hide = true)]
+    #[arg(long, hide = true, value_parser = crate::cli::bounded::range(1_usize, 100000000_usize))]
     pub stop_after_batches: Option<usize>,
 }
 
@@ -243,6 +243,9 @@ fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[P
 }
 
 fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
+    if let Some(out) = &a.output {
+        crate::data::atomic::check_outputs(&[("-o", out)])?;
+    }
     let gpu = match a.backend {
         BackendArg::Gpu => Some(global.gpu()?),
         BackendArg::Cpu => None,

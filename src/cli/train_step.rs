@@ -45,12 +45,12 @@ pub struct StepArgs {
     #[arg(long)]
     pub batch: PathBuf,
     /// Full-batch steps to take.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = crate::cli::bounded::range(1_usize, 100000_usize))]
     pub steps: usize,
-    #[arg(long, default_value_t = 1e-5)]
+    #[arg(long, default_value_t = 1e-5, value_parser = crate::cli::bounded::above(0.0_f64, 1.0_f64))]
     pub lr: f64,
     /// L2 penalty added to the gradient (PyTorch Adam's weight_decay).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
     pub weight_decay: f64,
     /// Which batch norms train.
     #[arg(long, value_enum, default_value = "partial")]
@@ -76,6 +76,7 @@ fn batch_tensor(w: &Weights, name: &str) -> Result<Tensor> {
 }
 
 pub fn run(args: &StepArgs, global: &Global) -> Result<()> {
+    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
     if args.steps == 0 {
         return Err(Error::Invalid("--steps must be at least 1".into()));
     }

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use crate::data::atomic::write_atomic;
+use crate::data::atomic::{write_atomic, Outputs};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -181,6 +181,10 @@ pub fn flow_to_rgb(flow: &Tensor) -> Result<image::RgbImage> {
 /// Write the visualisation as PNG, atomically.
 pub fn write_flow_png(path: impl AsRef<Path>, flow: &Tensor) -> Result<()> {
     let path = path.as_ref();
+    write_atomic(path, &encode_flow_png(path, flow)?)
+}
+
+fn encode_flow_png(path: &Path, flow: &Tensor) -> Result<Vec<u8>> {
     let img = flow_to_rgb(flow)?;
     let mut bytes = Vec::new();
     img.write_to(
@@ -188,5 +192,15 @@ pub fn write_flow_png(path: impl AsRef<Path>, flow: &Tensor) -> Result<()> {
         image::ImageFormat::Png,
     )
     .map_err(|e| Error::file(path, format!("encoding PNG: {e}")))?;
-    write_atomic(path, &bytes)
+    Ok(bytes)
+}
+
+/// The .flo and, with `viz`, its PNG: both or neither.
+pub fn write_flo_and_png(flo: &Path, viz: Option<&Path>, flow: &Tensor) -> Result<()> {
+    let mut out = Outputs::new();
+    out.add(flo, &encode_flo(flow)?)?;
+    if let Some(p) = viz {
+        out.add(p, &encode_flow_png(p, flow)?)?;
+    }
+    out.commit()
 }

@@ -3,11 +3,13 @@
 
 pub mod atomic;
 pub mod csv;
+pub mod ffmpeg_log;
 pub mod flo;
 pub mod forecasts;
 pub mod image_folder;
 pub mod jaad;
 pub mod mot;
+pub mod progress;
 pub mod samples;
 pub mod splits;
 pub mod timebase;

@@ -4,10 +4,11 @@
 //!
 //! Reading accepts 7 to 10 fields, so MOT16/17 ground truth (9 fields:
 //! `...,conf,class,visibility`) and short detection files load too; fields after
-//! `conf` are checked to be numbers and otherwise ignored. Blank lines are skipped.
-//! Every malformed line is an error naming the file and the 1-based line.
+//! `conf` are checked to be numbers and otherwise ignored. Blank lines are skipped,
+//! and so is a UTF-8 byte order mark at the start (editors on Windows write one).
+//! Every malformed line is an error naming the file and the 1-based line, and so
+//! is a track id (any id but -1, the detections' id) twice in one frame.
 
-use std::io::Write;
 use std::path::Path;
 
 use crate::error::{Error, Result};
@@ -45,26 +46,65 @@ pub fn read_mot(path: impl AsRef<Path>) -> Result<Vec<MotRecord>> {
 /// Parses the bytes of a MOTChallenge file; `origin` names it in errors.
 /// Lines that are not UTF-8 are errors too (the fuzz target's entry point).
 pub fn parse_mot_bytes(bytes: &[u8], origin: &Path) -> Result<Vec<MotRecord>> {
-    let mut out = Vec::new();
+    let bytes = bytes.strip_prefix(BOM.as_bytes()).unwrap_or(bytes);
+    let mut out = Records::new(origin);
     for (i, raw) in bytes.split(|&b| b == b'\n').enumerate() {
         let line =
             std::str::from_utf8(raw).map_err(|_| Error::line(origin, i + 1, "not UTF-8 text"))?;
-        if let Some(r) = parse_line_numbered(line, origin, i + 1)? {
-            out.push(r);
-        }
+        out.add(line, i + 1)?;
     }
-    Ok(out)
+    Ok(out.records)
 }
 
 /// Parses the text of a MOTChallenge file; `origin` names it in errors.
 pub fn parse_mot_str(text: &str, origin: &Path) -> Result<Vec<MotRecord>> {
-    let mut out = Vec::new();
+    let text = text.strip_prefix(BOM).unwrap_or(text);
+    let mut out = Records::new(origin);
     for (i, line) in text.split('\n').enumerate() {
-        if let Some(r) = parse_line_numbered(line, origin, i + 1)? {
-            out.push(r);
+        out.add(line, i + 1)?;
+    }
+    Ok(out.records)
+}
+
+const BOM: &str = "\u{feff}";
+
+/// The records read so far, and the line of each (frame, track id), so a
+/// second box of a track in one frame is refused where it is.
+struct Records<'a> {
+    origin: &'a Path,
+    records: Vec<MotRecord>,
+    seen: std::collections::HashMap<(u32, i64), usize>,
+}
+
+impl<'a> Records<'a> {
+    fn new(origin: &'a Path) -> Self {
+        Records {
+            origin,
+            records: Vec::new(),
+            seen: Default::default(),
         }
     }
-    Ok(out)
+
+    fn add(&mut self, line: &str, n: usize) -> Result<()> {
+        let Some(r) = parse_line_numbered(line, self.origin, n)? else {
+            return Ok(());
+        };
+        if r.id != -1 {
+            if let Some(first) = self.seen.insert((r.frame, r.id), n) {
+                return Err(Error::line(
+                    self.origin,
+                    n,
+                    format!(
+                        "id {} has a second box in frame {} (the first is on line {first}); \
+                         a track has one box per frame",
+                        r.id, r.frame
+                    ),
+                ));
+            }
+        }
+        self.records.push(r);
+        Ok(())
+    }
 }
 
 fn parse_line_numbered(line: &str, origin: &Path, n: usize) -> Result<Option<MotRecord>> {
@@ -160,25 +200,8 @@ pub fn format_mot(records: &[MotRecord]) -> String {
     s
 }
 
-/// Writes records to `path` atomically: a temporary file beside it, then a
-/// rename, so a reader never sees half a file and a failure leaves the old one.
+/// Writes records to `path` through the one atomic writer: a reader never
+/// sees half a file and a failure leaves the old one.
 pub fn write_mot(path: impl AsRef<Path>, records: &[MotRecord]) -> Result<()> {
-    let path = path.as_ref();
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::file(path, "not a file name"))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".tmp{}", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(format_mot(records).as_bytes())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
+    super::atomic::write_atomic(path.as_ref(), format_mot(records).as_bytes())
 }

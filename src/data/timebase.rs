@@ -41,11 +41,14 @@ impl TimeBase {
 
     /// The steps whose chosen frame is `frame`: none when it is dropped,
     /// several when the source is slower than 15 fps and the frame repeats.
+    /// Frame f is kept for the steps whose exact source position lies in
+    /// (f - 1/2, f + 1/2], so the candidates span (f +- 1/2) * 15 / rate
+    /// (one step of margin for rounding), however slow the source.
     pub fn steps_of_frame(&self, frame: u64) -> Vec<u64> {
-        let approx = (frame as f64 * STEP_FPS / self.source_fps).floor() as i64;
-        (approx - 2..=approx + 3)
-            .filter(|&k| k >= 0)
-            .map(|k| k as u64)
+        let per_frame = STEP_FPS / self.source_fps;
+        let lo = ((frame as f64 - 0.5) * per_frame).floor() - 1.0;
+        let hi = ((frame as f64 + 0.5) * per_frame).ceil() + 1.0;
+        (lo.max(0.0) as u64..=hi.max(0.0) as u64)
             .filter(|&k| self.frame_of_step(k) == frame)
             .collect()
     }
@@ -84,6 +87,37 @@ mod tests {
         );
         assert_eq!(tb.steps_of_frame(1), [1, 2]);
         assert!(TimeBase::new(0.0).is_none() && TimeBase::new(f64::NAN).is_none());
+    }
+
+    #[test]
+    fn every_step_has_a_frame_at_any_rate() {
+        // Between the first and the last frame every step exists exactly
+        // once, whatever the rate; slower than 15 fps, frames repeat.
+        for fps in [1.0, 2.0, 7.5, 10.0, 15.0, 24.0, 25.0, 29.97, 30.0, 60.0] {
+            let tb = TimeBase::new(fps).unwrap();
+            let frames = 40u64;
+            let steps: Vec<u64> = (0..frames).flat_map(|f| tb.steps_of_frame(f)).collect();
+            let end = *steps.last().unwrap();
+            assert_eq!(steps, (0..=end).collect::<Vec<_>>(), "{fps} fps");
+            for k in 0..=end {
+                let f = tb.frame_of_step(k);
+                assert!(tb.steps_of_frame(f).contains(&k), "{fps} fps step {k}");
+            }
+            // The frame of a step is the one nearest its time.
+            for k in 0..=end {
+                let t = k as f64 / STEP_FPS;
+                let f = tb.frame_of_step(k) as f64;
+                assert!(
+                    (f / fps - t).abs() <= 0.5 / fps + 1e-9,
+                    "{fps} fps step {k}"
+                );
+            }
+        }
+        // 2 fps: each frame covers 7 or 8 steps.
+        let tb = TimeBase::new(2.0).unwrap();
+        assert_eq!(tb.steps_of_frame(0), (0..=3).collect::<Vec<_>>());
+        assert_eq!(tb.steps_of_frame(1), (4..=11).collect::<Vec<_>>());
+        assert_eq!(tb.steps_of_frame(2), (12..=18).collect::<Vec<_>>());
     }
 
     #[test]

@@ -5,29 +5,38 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::jaad::JaadVideo;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::trajectory::BBox;
 
 /// Boxes per source frame (0-based), in source pixels.
 pub type FrameBoxes = BTreeMap<u64, Vec<(i64, BBox)>>;
 
 /// Tracks from a MOTChallenge file (frames 1-based) or a JAAD XML file.
-/// Returns the boxes and, for JAAD, the size they are in.
+/// Returns the boxes and, for JAAD, the size they are in. A file without a
+/// box (inside the image, for JAAD) is an error: there is nothing to forecast.
 pub fn read_tracks(path: &Path) -> Result<(FrameBoxes, Option<(u32, u32)>)> {
-    if path
+    let (out, size) = if path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("xml"))
     {
         let video = super::jaad::read_jaad_file(path)?;
-        return Ok((jaad_boxes(&video, None), Some((video.width, video.height))));
+        (jaad_boxes(&video, None), Some((video.width, video.height)))
+    } else {
+        let mut out = FrameBoxes::new();
+        for r in super::mot::read_mot(path)? {
+            out.entry(r.frame as u64 - 1)
+                .or_default()
+                .push((r.id, BBox::from_xywh(r.x, r.y, r.w, r.h)));
+        }
+        (out, None)
+    };
+    if out.is_empty() {
+        return Err(Error::file(
+            path,
+            "no boxes (none in the file, or all marked outside): nothing to forecast",
+        ));
     }
-    let mut out = FrameBoxes::new();
-    for r in super::mot::read_mot(path)? {
-        out.entry(r.frame as u64 - 1)
-            .or_default()
-            .push((r.id, BBox::from_xywh(r.x, r.y, r.w, r.h)));
-    }
-    Ok((out, None))
+    Ok((out, size))
 }
 
 /// The boxes of a JAAD video's tracks (all, or those with one of `labels`),

@@ -8,7 +8,7 @@
 //! reference frames exist). Frame rate conversion and resizing are the
 //! caller's (`pipeline::source`, the decode thread).
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
@@ -23,7 +23,8 @@ use crate::error::{Error, Result};
 /// One decoded frame.
 #[derive(Clone, Debug)]
 pub struct VideoFrame {
-    /// 0-based position in decoding output order.
+    /// 0-based position in the stream, from its timestamp: frames lost
+    /// before it count, so the index is the same with or without them.
     pub index: usize,
     /// Presentation time in seconds (best-effort timestamp times the stream
     /// time base), when the container gives one.
@@ -36,7 +37,9 @@ pub struct VideoFrame {
 pub struct VideoInfo {
     pub width: u32,
     pub height: u32,
-    /// Average frame rate, when known.
+    /// Frame rate, when known: the stream's base rate (FFmpeg's
+    /// r_frame_rate, the rate whose ticks all timestamps fall on), else its
+    /// average. Frame indices count frames at this rate.
     pub frame_rate: Option<f64>,
     /// Frame count from the container header, when it has one (0 means unknown
     /// in FFmpeg and is reported as `None`).
@@ -94,6 +97,20 @@ pub struct VideoReader {
     last_timestamp: Option<f64>,
     /// Decoded (not yet converted) or lost frames not yet handed out.
     queue: VecDeque<Slot>,
+    /// Frame identity from timestamps: the first timestamp (stream time base
+    /// units) and the frame rate; `None` without them (frames are counted).
+    start_pts: Option<i64>,
+    grid_fps: Option<f64>,
+    /// Packets read whose frames have not come out yet, by frame index,
+    /// with where they are (for the error when the decoder drops one).
+    unanswered: BTreeMap<usize, String>,
+    /// The last decoded frame, held for timestamps the container skips.
+    last_frame: Option<ffmpeg::frame::Video>,
+    /// Indices with no packet in the container (a variable frame rate): the
+    /// frame before them is held.
+    held: Vec<usize>,
+    /// Frames dropped because an earlier one had their index already.
+    extra: usize,
 }
 
 pub(crate) fn init() {
@@ -102,7 +119,8 @@ pub(crate) fn init() {
         // Only fails when FFmpeg's network layer cannot start, which reading
         // local files does not need.
         let _ = ffmpeg::init();
-        ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Error);
+        // FFmpeg's own lines only with -v; else folded into dtp's errors.
+        super::ffmpeg_log::install();
     });
 }
 
@@ -126,13 +144,32 @@ impl VideoReader {
                 format!("cannot open as a video container: {e}"),
             )
         })?;
+        // FFmpeg opens a single image as a one-frame video: refuse it, since
+        // images come as a folder.
+        let format = input.format().name().to_string();
+        if format == "image2" || format.ends_with("_pipe") {
+            return Err(Error::video(
+                &path,
+                None,
+                format!(
+                    "this is an image ({format}), not a video; give a folder of numbered images (with --fps) instead"
+                ),
+            ));
+        }
         let stream = input
             .streams()
             .best(Type::Video)
             .ok_or_else(|| Error::video(&path, None, "the file has no video stream"))?;
         let stream_index = stream.index();
         let time_base = rational(stream.time_base()).unwrap_or(0.0);
-        let frame_rate = rational(stream.avg_frame_rate()).or_else(|| rational(stream.rate()));
+        let avg = rational(stream.avg_frame_rate());
+        // The base rate, when it is one a camera gives (a variable-rate file
+        // averages less: its frames sit on the base rate's ticks with gaps).
+        let base = rational(stream.rate())
+            .filter(|&r| avg.is_none_or(|a| r >= a * 0.999 && r <= a * 4.0) && r <= 1000.0);
+        let frame_rate = base.or(avg);
+        // AV_NOPTS_VALUE (i64::MIN) when the container does not say.
+        let start_pts = Some(stream.start_time()).filter(|&t| t != i64::MIN);
         let frames = (stream.frames() > 0).then_some(stream.frames() as u64);
         let context = ffmpeg::codec::context::Context::from_parameters(stream.parameters())
             .map_err(|e| Error::video(&path, None, format!("reading codec parameters: {e}")))?;
@@ -172,6 +209,12 @@ impl VideoReader {
             pending_error: None,
             last_timestamp: None,
             queue: VecDeque::new(),
+            start_pts,
+            grid_fps: frame_rate.filter(|_| time_base > 0.0),
+            unanswered: BTreeMap::new(),
+            last_frame: None,
+            held: Vec::new(),
+            extra: 0,
         })
     }
 
@@ -181,6 +224,25 @@ impl VideoReader {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Indices the container has no frame for (a variable frame rate),
+    /// which came out as the frame before them, so far.
+    pub fn held_frames(&self) -> &[usize] {
+        &self.held
+    }
+
+    /// Frames dropped so far because they fell on an index an earlier frame
+    /// had (timestamps closer than one frame at `info().frame_rate`).
+    pub fn extra_frames(&self) -> usize {
+        self.extra
+    }
+
+    /// The frame index of a timestamp, when frames have timestamps;
+    /// negative before the stream's start.
+    fn index_of(&self, pts: i64) -> Option<i64> {
+        let (start, fps) = (self.start_pts?, self.grid_fps?);
+        Some(((pts - start) as f64 * self.time_base * fps).round() as i64)
     }
 
     /// The next frame, or `None` after the last one. A corrupt packet is an
@@ -197,11 +259,14 @@ impl VideoReader {
     /// go on after it), or `None` after the last one. Other errors end the
     /// video.
     ///
-    /// Frames keep the indices they have in the stream when some are lost:
-    /// after a packet the decoder rejects (with frame threads the error may
-    /// come a packet late, and the packets in flight may be lost with it),
-    /// the next frame's timestamp says how many frames are missing, and each
-    /// comes out as `Decoded::Corrupt` with its index. Without timestamps a
+    /// Frame identity comes from timestamps, never from a count of decoded
+    /// frames: a frame's index is its timestamp from the stream's start
+    /// times the frame rate. An index between two decoded frames whose packet
+    /// was read (the decoder dropped it, with or without an error), or any
+    /// after an error, comes out as `Decoded::Corrupt` with its index, as do
+    /// packets left unanswered at the end. An index the container has no
+    /// packet for (a variable frame rate) comes out as the frame before it,
+    /// held (`held_frames`). Without timestamps frames are counted, and a
     /// rejected packet counts as one lost frame. An error that loses no frame
     /// (the decoder concealed it) is not reported.
     pub fn next_decoded(&mut self) -> Result<Option<Decoded>> {
@@ -272,15 +337,59 @@ impl VideoReader {
         }
     }
 
-    /// The stream is over; an error after the last frame lost one more.
+    /// The stream is over: packets the decoder never answered are lost
+    /// frames; without timestamps, an error after the last frame lost one.
     fn end(&mut self) {
         self.finished = true;
-        if let Some(msg) = self.pending_error.take() {
+        let error = self.pending_error.take();
+        if let Some(&last) = self.unanswered.keys().next_back() {
+            self.fill_gap(last + 1, error);
+        } else if let Some(msg) =
+            error.filter(|_| self.start_pts.is_none() || self.grid_fps.is_none())
+        {
             self.lose(1, msg);
         }
     }
 
+    /// Queue the indices from `next_index` up to `end` (excluded), which no
+    /// frame came out for: lost when their packet was read, after an error,
+    /// or before the first frame; else held (the container skips them).
+    fn fill_gap(&mut self, end: usize, error: Option<String>) {
+        while self.next_index < end {
+            let i = self.next_index;
+            let packet = self.unanswered.remove(&i);
+            match (&self.last_frame, &error, packet) {
+                (Some(prev), None, None) => {
+                    let frame = prev.clone();
+                    self.held.push(i);
+                    self.next_index += 1;
+                    let timestamp = self.grid_fps.map(|fps| {
+                        self.start_pts.unwrap_or(0) as f64 * self.time_base + i as f64 / fps
+                    });
+                    self.queue.push_back(Slot::Frame {
+                        index: i,
+                        timestamp,
+                        frame,
+                    });
+                }
+                (_, error, packet) => {
+                    let msg = match (error, packet) {
+                        (Some(e), _) => e.clone(),
+                        (None, Some(at)) => {
+                            format!("the decoder gave no frame for the packet {at}")
+                        }
+                        (None, None) => {
+                            "no packet for it in the container before the first frame".into()
+                        }
+                    };
+                    self.lose(1, msg);
+                }
+            }
+        }
+    }
+
     fn lose(&mut self, n: usize, msg: String) {
+        let msg = super::ffmpeg_log::with_recent(msg);
         for _ in 0..n {
             let index = self.next_index;
             self.next_index += 1;
@@ -297,6 +406,30 @@ impl VideoReader {
             .timestamp()
             .filter(|_| self.time_base > 0.0)
             .map(|t| t as f64 * self.time_base);
+        if let Some(pts) = frame.timestamp().filter(|_| self.grid_fps.is_some()) {
+            let start = *self.start_pts.get_or_insert(pts);
+            let index = self.index_of(pts).unwrap_or(0);
+            if index < self.next_index as i64 {
+                // Before the start, or on an index already given out.
+                if pts >= start {
+                    self.extra += 1;
+                }
+                return;
+            }
+            let index = index as usize;
+            let error = self.pending_error.take();
+            self.fill_gap(index, error);
+            // Packets of earlier indices are answered (or were lost above).
+            self.unanswered = self.unanswered.split_off(&(index + 1));
+            self.last_frame = Some(frame.clone());
+            self.next_index = index + 1;
+            self.queue.push_back(Slot::Frame {
+                index,
+                timestamp,
+                frame,
+            });
+            return;
+        }
         if let Some(msg) = self.pending_error.take() {
             let lost = match (timestamp, self.info.frame_rate) {
                 (Some(t), Some(fps)) => {
@@ -331,6 +464,16 @@ impl VideoReader {
                 Ok(()) => {
                     if packet.stream() != self.stream_index {
                         continue;
+                    }
+                    if let Some(i) = packet.pts().and_then(|p| self.index_of(p)) {
+                        if i >= self.next_index as i64 {
+                            let at = format!(
+                                "at byte {} (pts {})",
+                                packet.position(),
+                                packet.pts().unwrap_or(0)
+                            );
+                            self.unanswered.insert(i as usize, at);
+                        }
                     }
                     return Ok(self.decoder.send_packet(&packet).err().map(|e| {
                         format!(

@@ -15,6 +15,7 @@ use ffmpeg::{codec, encoder, format, Dictionary, Packet, Rational};
 use ffmpeg_next as ffmpeg;
 use image::RgbImage;
 
+use super::atomic::{resolve, Target, Temporary};
 use crate::error::{Error, Result};
 
 struct Encoding {
@@ -28,7 +29,10 @@ struct Encoding {
 
 pub struct VideoWriter {
     path: PathBuf,
-    tmp: PathBuf,
+    /// Where `finish` renames the temporary: `path`'s final target.
+    target: PathBuf,
+    /// Removed when dropped unfinished, or on a signal.
+    tmp: Option<Temporary>,
     /// `None` once finished.
     inner: Option<Encoding>,
     /// Size of the frames passed in, and as encoded (padded to even for yuv420p).
@@ -39,12 +43,12 @@ pub struct VideoWriter {
     codec: String,
 }
 
-/// `dir/.name.partial.ext`: same folder (so the rename is atomic) and same
-/// extension (FFmpeg picks the container from it).
+/// `dir/.name.partial-PID.ext`: same folder (so the rename is atomic) and
+/// same extension (FFmpeg picks the container from it).
 fn temp_path(path: &Path) -> PathBuf {
     let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or("video");
     let ext = path.extension().and_then(|s| s.to_str()).unwrap_or("mp4");
-    path.with_file_name(format!(".{name}.partial.{ext}"))
+    path.with_file_name(format!(".{name}.partial-{}.{ext}", std::process::id()))
 }
 
 fn even(v: u32) -> u32 {
@@ -96,9 +100,21 @@ impl VideoWriter {
                 "the encoder `{encoder_name}` takes neither yuv420p nor rgb24"
             )));
         };
-        let tmp = temp_path(&path);
-        let mut output = format::output(&tmp)
-            .map_err(|e| err(format!("cannot create a video container here: {e}")))?;
+        // Through a symlink to its target; a FIFO or device cannot take a
+        // container that is finished by seeking back.
+        let target = match resolve(&path)? {
+            Target::Regular(p) => p,
+            Target::Special(_) => {
+                return Err(err(
+                    "not a regular file: a video is written under a temporary name and renamed"
+                        .into(),
+                ))
+            }
+        };
+        let (tmp, mut output) = Temporary::create(temp_path(&target), false, |p| {
+            format::output(p).map_err(std::io::Error::other)
+        })
+        .map_err(|e| err(format!("cannot create a video container here: {e}")))?;
         let global_header = output
             .format()
             .flags()
@@ -150,7 +166,8 @@ impl VideoWriter {
                 .map_err(|e| err(format!("no RGB to {pixel:?} conversion: {e}")))?;
         Ok(VideoWriter {
             path,
-            tmp,
+            target,
+            tmp: Some(tmp),
             inner: Some(Encoding {
                 output,
                 encoder,
@@ -231,7 +248,9 @@ impl VideoWriter {
             .map_err(|x| err(format!("writing the container trailer: {x}")))?;
         // Closes the file before the rename.
         drop(e);
-        std::fs::rename(&self.tmp, &self.path).map_err(|x| Error::io(&self.path, x))?;
+        let tmp = self.tmp.take().expect("finished once");
+        tmp.persist(&self.target)
+            .map_err(|x| Error::io(&self.path, x))?;
         Ok(self.frames)
     }
 }
@@ -261,9 +280,9 @@ fn drain(e: &mut Encoding) -> std::result::Result<(), ffmpeg::Error> {
 impl Drop for VideoWriter {
     fn drop(&mut self) {
         if let Some(e) = self.inner.take() {
-            // Not finished: close and remove the partial file.
+            // Not finished: close, then the partial file goes with `tmp`.
             drop(e);
-            let _ = std::fs::remove_file(&self.tmp);
+            self.tmp = None;
         }
     }
 }

@@ -181,11 +181,16 @@ impl<'g> HogDetector<'g> {
                 params.scale
             )));
         }
-        if !params.hit_threshold.is_finite() || params.group_eps.is_nan() || params.group_eps < 0.0
-        {
+        if !params.hit_threshold.is_finite() {
             return Err(Error::Invalid(format!(
-                "HOG hit threshold {} and group eps {} must be finite and non-negative eps",
-                params.hit_threshold, params.group_eps
+                "HOG hit threshold must be a finite number, got {}",
+                params.hit_threshold
+            )));
+        }
+        if !(params.group_eps >= 0.0 && params.group_eps.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "HOG group eps must be a finite number of at least 0, got {}",
+                params.group_eps
             )));
         }
         let device = match backend {

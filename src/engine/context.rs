@@ -116,10 +116,30 @@ impl GpuTensor {
     }
 }
 
+/// Turn off Mesa's Vulkan device-selection layer unless the user steers it
+/// (`MESA_VK_DEVICE_SELECT`, `DRI_PRIME`) or set `NODEVICE_SELECT` already.
+/// The layer only reorders adapters, which wgpu and `--adapter` do
+/// themselves, and while doing so it connects to Wayland, whose client
+/// library prints "error: XDG_RUNTIME_DIR is invalid or not set" on
+/// headless machines. `main` calls this before any thread starts; the
+/// instance calls it again for library users (it runs once).
+pub fn quiet_vulkan_layers() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let steered = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
+            .iter()
+            .any(|k| std::env::var_os(k).is_some());
+        if !steered {
+            std::env::set_var("NODEVICE_SELECT", "1");
+        }
+    });
+}
+
 /// An instance over `WGPU_BACKEND`'s backends, or by default the primary
 /// ones (Vulkan, Metal, DX12); `wide` adds GL, which is only probed when no
 /// primary adapter exists because probing EGL prints noise on headless Linux.
 fn instance(wide: bool) -> wgpu::Instance {
+    quiet_vulkan_layers();
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     if std::env::var_os("WGPU_BACKEND").is_none() && !wide {
         desc.backends = wgpu::Backends::PRIMARY;
@@ -155,9 +175,18 @@ impl Gpu {
             .map(|s| s.to_lowercase());
         let adapter = match wanted {
             Some(name) => {
-                let adapters = instance(true)
+                // The primary backends first; GL only when none of theirs matches.
+                let mut adapters = instance(false)
                     .enumerate_adapters(wgpu::Backends::all())
                     .await;
+                if !adapters
+                    .iter()
+                    .any(|a| a.get_info().name.to_lowercase().contains(&name))
+                {
+                    adapters = instance(true)
+                        .enumerate_adapters(wgpu::Backends::all())
+                        .await;
+                }
                 let names: Vec<String> = adapters
                     .iter()
                     .map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend))

@@ -25,6 +25,19 @@ pub const BN_EPS: f32 = 1e-5;
 /// models/README.md).
 pub const YOLOV3_CFG: &str = include_str!("../../models/yolov3.cfg");
 
+/// Bounds on the numbers a cfg controls, far above any YOLO network (YOLOv3
+/// has at most 1024 channels, 3x3 kernels, stride 2, 62M weights) and low
+/// enough that no size computed from them overflows: channels, filters and
+/// classes at most `MAX_CHANNELS`, kernel size, stride and padding at most
+/// `MAX_KERNEL`, the whole network at most `MAX_WEIGHTS` floats (4 GiB).
+pub const MAX_CHANNELS: usize = 1 << 16;
+pub const MAX_KERNEL: usize = 64;
+pub const MAX_WEIGHTS: usize = 1 << 30;
+/// The largest feature map side `shapes` computes (input or upsampled).
+pub const MAX_MAP_SIDE: usize = 1 << 16;
+/// Anchors are sizes in network-input pixels.
+pub const MAX_ANCHOR: f64 = MAX_MAP_SIDE as f64;
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum LayerKind {
     Conv {
@@ -142,6 +155,18 @@ fn parse_num<T: std::str::FromStr>(path: &Path, key: &str, v: &str, line: usize)
         .map_err(|_| Error::line(path, line, format!("`{key}={v}`: not a valid number")))
 }
 
+/// `v` as a usize in `min..=max`, else an error naming the option and the range.
+fn in_range(path: &Path, key: &str, v: i64, min: i64, max: usize, line: usize) -> Result<usize> {
+    if v < min || v as u64 > max as u64 {
+        return Err(Error::line(
+            path,
+            line,
+            format!("`{key}={v}` is out of range: {min} to {max}"),
+        ));
+    }
+    Ok(v as usize)
+}
+
 impl Cfg {
     /// The embedded YOLOv3 description.
     pub fn yolov3() -> Self {
@@ -169,9 +194,18 @@ impl Cfg {
             ));
         }
         let channels = match first.get("channels") {
-            Some((v, l)) => parse_num(path, "channels", v, l)?,
+            Some((v, l)) => in_range(
+                path,
+                "channels",
+                parse_num(path, "channels", v, l)?,
+                1,
+                MAX_CHANNELS,
+                l,
+            )?,
             None => 3,
         };
+        // Floats of the .weights file so far, kept below MAX_WEIGHTS.
+        let mut weights = 0usize;
         let mut layers: Vec<Layer> = Vec::new();
         for sec in &secs[1..] {
             let index = layers.len();
@@ -248,23 +282,39 @@ impl Cfg {
                 }
                 Ok(abs as usize)
             };
-            let positive = |key: &str, v: i64| -> Result<usize> {
-                if v <= 0 {
-                    let l = sec.get(key).map_or(sec.line, |(_, l)| l);
-                    return Err(err(l, format!("`{key}={v}` must be positive")));
-                }
-                Ok(v as usize)
+            // An option in 1..=max (0..=max for `padding`), named with its line.
+            let bounded = |key: &str, v: i64, max: usize| -> Result<usize> {
+                let l = sec.get(key).map_or(sec.line, |(_, l)| l);
+                let min = i64::from(key != "padding");
+                in_range(path, key, v, min, max, l)
             };
             let (kind, cout) = match sec.name.as_str() {
                 "convolutional" | "conv" => {
-                    let filters = positive("filters", int("filters", Some(1))?)?;
-                    let size = positive("size", int("size", Some(1))?)?;
-                    let stride = positive("stride", int("stride", Some(1))?)?;
+                    let filters = bounded("filters", int("filters", Some(1))?, MAX_CHANNELS)?;
+                    let size = bounded("size", int("size", Some(1))?, MAX_KERNEL)?;
+                    let stride = bounded("stride", int("stride", Some(1))?, MAX_KERNEL)?;
                     let pad = if int("pad", Some(0))? != 0 {
                         size / 2
                     } else {
-                        int("padding", Some(0))?.max(0) as usize
+                        bounded("padding", int("padding", Some(0))?, MAX_KERNEL)?
                     };
+                    let batch_normalize = int("batch_normalize", Some(0))? != 0;
+                    // filters * cin * size^2 weights plus 4 (batch norm) or 1
+                    // (bias) per filter: at most 2^44 each, so no overflow here.
+                    let n =
+                        filters * cin * size * size + filters * if batch_normalize { 4 } else { 1 };
+                    weights = weights
+                        .checked_add(n)
+                        .filter(|&t| t <= MAX_WEIGHTS)
+                        .ok_or_else(|| {
+                            err(
+                                sec.line,
+                                format!(
+                                    "this convolution ({filters} filters, {cin} channels, \
+                                 {size}x{size}) brings the network past {MAX_WEIGHTS} weights"
+                                ),
+                            )
+                        })?;
                     let activation = match sec.get("activation").map_or("logistic", |a| a.0) {
                         "leaky" => Activation::LeakyRelu(0.1),
                         "linear" => Activation::None,
@@ -285,7 +335,7 @@ impl Cfg {
                             size,
                             stride,
                             pad,
-                            batch_normalize: int("batch_normalize", Some(0))? != 0,
+                            batch_normalize,
                             activation,
                         },
                         filters,
@@ -324,11 +374,17 @@ impl Cfg {
                         .split(',')
                         .map(|s| resolve(parse_num(path, "layers", s, l)?, l))
                         .collect::<Result<Vec<_>>>()?;
-                    let c = refs.iter().map(|&r| layers[r].cout).sum();
+                    let c: usize = refs.iter().map(|&r| layers[r].cout).sum();
+                    if c > MAX_CHANNELS {
+                        return Err(err(
+                            l,
+                            format!("the route joins {c} channels, more than {MAX_CHANNELS}"),
+                        ));
+                    }
                     (LayerKind::Route { layers: refs }, c)
                 }
                 "upsample" => {
-                    let stride = positive("stride", int("stride", Some(2))?)?;
+                    let stride = bounded("stride", int("stride", Some(2))?, MAX_KERNEL)?;
                     (LayerKind::Upsample { stride }, cin)
                 }
                 "yolo" => {
@@ -350,12 +406,25 @@ impl Cfg {
                             "`anchors=` needs width,height pairs".to_string(),
                         ));
                     }
+                    if let Some(a) = anchors.iter().find(|a| !(**a > 0.0 && **a <= MAX_ANCHOR)) {
+                        return Err(err(
+                            aline,
+                            format!(
+                                "anchor {a} is out of range: anchors are sizes in pixels, \
+                                 greater than 0 and at most {MAX_ANCHOR}"
+                            ),
+                        ));
+                    }
                     let pairs: Vec<(f32, f32)> = anchors
                         .chunks(2)
                         .map(|p| (p[0] as f32, p[1] as f32))
                         .collect();
                     let mask: Vec<usize> = match sec.get("mask") {
-                        Some(_) => list("mask")?.iter().map(|&m| m as usize).collect(),
+                        Some((v, l)) => v
+                            .split(',')
+                            .filter(|s| !s.is_empty())
+                            .map(|s| parse_num(path, "mask", s, l))
+                            .collect::<Result<_>>()?,
                         None => (0..pairs.len()).collect(),
                     };
                     let mline = sec.get("mask").map_or(sec.line, |m| m.1);
@@ -376,7 +445,7 @@ impl Cfg {
                     }
                     let head = YoloHead {
                         anchors: chosen,
-                        classes: positive("classes", int("classes", Some(20))?)?,
+                        classes: bounded("classes", int("classes", Some(20))?, MAX_CHANNELS)?,
                     };
                     if head.channels() != cin {
                         return Err(err(
@@ -414,6 +483,12 @@ impl Cfg {
     /// `[C, H, W]` of every layer's output for an `h x w` input, or an error
     /// naming the layer whose inputs do not fit together.
     pub fn shapes(&self, h: usize, w: usize) -> Result<Vec<[usize; 3]>> {
+        if h == 0 || w == 0 || h > MAX_MAP_SIDE || w > MAX_MAP_SIDE {
+            return Err(Error::Invalid(format!(
+                "{}: input {h}x{w}: each side must be 1 to {MAX_MAP_SIDE}",
+                self.path.display()
+            )));
+        }
         let mut out: Vec<[usize; 3]> = Vec::with_capacity(self.layers.len());
         for (i, l) in self.layers.iter().enumerate() {
             let prev = out.last().copied().unwrap_or([self.channels, h, w]);
@@ -455,7 +530,17 @@ impl Cfg {
                     }
                     [l.cout, rh, rw]
                 }
-                LayerKind::Upsample { stride } => [prev[0], prev[1] * stride, prev[2] * stride],
+                LayerKind::Upsample { stride } => {
+                    let (uh, uw) = (prev[1] * stride, prev[2] * stride);
+                    if uh > MAX_MAP_SIDE || uw > MAX_MAP_SIDE {
+                        return Err(bad(format!(
+                            "upsampling {}x{} by {stride} passes the largest map side, \
+                             {MAX_MAP_SIDE}",
+                            prev[1], prev[2]
+                        )));
+                    }
+                    [prev[0], uh, uw]
+                }
                 LayerKind::Yolo(_) => prev,
             };
             out.push(s);
@@ -504,14 +589,21 @@ impl Cfg {
     /// BFLOPs are twice this).
     pub fn macs(&self, h: usize, w: usize) -> Result<u64> {
         let shapes = self.shapes(h, w)?;
-        Ok(self
-            .convs()
+        // Checked: maps up to 2^32 pixels times up to 2^30 weights.
+        self.convs()
             .iter()
-            .map(|&(i, s, _)| {
+            .try_fold(0u64, |total, &(i, s, _)| {
                 let [_, ho, wo] = shapes[i];
-                (ho * wo) as u64 * (s[0] * s[1] * s[2] * s[3]) as u64
+                ((ho * wo) as u64)
+                    .checked_mul((s[0] * s[1] * s[2] * s[3]) as u64)
+                    .and_then(|m| total.checked_add(m))
             })
-            .sum())
+            .ok_or_else(|| {
+                Error::Invalid(format!(
+                    "{}: more than 2^64 multiply-adds at input {h}x{w}",
+                    self.path.display()
+                ))
+            })
     }
 }
 
@@ -537,10 +629,15 @@ fn header_len(bytes: &[u8]) -> Option<usize> {
     let int = |i: usize| {
         bytes
             .get(4 * i..4 * i + 4)
-            .map(|b| i32::from_le_bytes(b.try_into().unwrap()))
+            .map(|b| i64::from(i32::from_le_bytes(b.try_into().unwrap())))
     };
     let (major, minor) = (int(0)?, int(1)?);
-    let len = if major * 10 + minor >= 2 { 20 } else { 16 };
+    // As Darknet's load_weights: i64, so that no version overflows.
+    let len = if major * 10 + minor >= 2 && major < 1000 && minor < 1000 {
+        20
+    } else {
+        16
+    };
     (bytes.len() >= len).then_some(len)
 }
 
@@ -549,7 +646,12 @@ fn header_len(bytes: &[u8]) -> Option<usize> {
 /// weights `[filters, channels, size, size]`.
 pub fn read_weights(path: &Path, cfg: &Cfg) -> Result<Vec<(usize, ConvWeights)>> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let header = header_len(&bytes).ok_or_else(|| {
+    parse_weights(path, &bytes, cfg)
+}
+
+/// `read_weights` on the bytes of a file; `path` is only used in messages.
+pub fn parse_weights(path: &Path, bytes: &[u8], cfg: &Cfg) -> Result<Vec<(usize, ConvWeights)>> {
+    let header = header_len(bytes).ok_or_else(|| {
         Error::file(
             path,
             format!(
@@ -560,7 +662,7 @@ pub fn read_weights(path: &Path, cfg: &Cfg) -> Result<Vec<(usize, ConvWeights)>>
     })?;
     let expected = cfg.weight_floats();
     let body = bytes.len() - header;
-    if body != 4 * expected {
+    if Some(body) != expected.checked_mul(4) {
         return Err(Error::file(
             path,
             format!(
@@ -569,7 +671,7 @@ pub fn read_weights(path: &Path, cfg: &Cfg) -> Result<Vec<(usize, ConvWeights)>>
                 cfg.path.display(),
                 cfg.convs().len(),
                 body / 4,
-                if body % 4 != 0 {
+                if !body.is_multiple_of(4) {
                     format!(" and {} stray bytes", body % 4)
                 } else {
                     String::new()
@@ -580,22 +682,34 @@ pub fn read_weights(path: &Path, cfg: &Cfg) -> Result<Vec<(usize, ConvWeights)>>
     let mut at = header;
     let mut take = |shape: &[usize], what: &str, layer: usize| -> Result<Tensor> {
         let n: usize = shape.iter().product();
-        let data: Vec<f32> = bytes[at..at + 4 * n]
+        // The length was checked against the cfg's sizes; `get` keeps a
+        // mismatch an error all the same.
+        let chunk = n
+            .checked_mul(4)
+            .and_then(|len| bytes.get(at..at.checked_add(len)?))
+            .ok_or_else(|| {
+                Error::file(
+                    path,
+                    format!("layer {layer} {what}: {n} floats from byte {at} pass the end"),
+                )
+            })?;
+        let data: Vec<f32> = chunk
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        at += 4 * n;
         let t = Tensor::new(shape.to_vec(), data)?;
         if let Some(i) = t.first_non_finite() {
             return Err(Error::file(
                 path,
                 format!(
-                    "layer {layer} {what}: non-finite value {} at index {:?}",
+                    "layer {layer} {what}: non-finite value {} at index {:?} (byte {})",
                     t.data()[i],
-                    t.unravel(i)
+                    t.unravel(i),
+                    at + 4 * i
                 ),
             ));
         }
+        at += 4 * n;
         Ok(t)
     };
     let mut out = Vec::new();

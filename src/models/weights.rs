@@ -29,9 +29,14 @@ pub struct Weights {
     used: RefCell<BTreeSet<String>>,
 }
 
-fn describe(e: safetensors::SafeTensorError) -> String {
+fn describe(e: safetensors::SafeTensorError, bytes: &[u8]) -> String {
     use safetensors::SafeTensorError as E;
     match e {
+        // The crate names no tensor (or only its name): find which one and
+        // say what is wrong with it.
+        E::TensorInvalidInfo | E::ValidationOverflow | E::InvalidOffset(_) => {
+            bad_tensor(bytes).unwrap_or_else(|| format!("invalid safetensors file: {e:?}"))
+        }
         E::HeaderTooSmall | E::InvalidHeaderLength | E::HeaderTooLarge => {
             "not a safetensors file (too short, or the header length does not fit the file)".into()
         }
@@ -45,6 +50,61 @@ fn describe(e: safetensors::SafeTensorError) -> String {
     }
 }
 
+/// The first tensor whose header entry does not fit: dtype and shape against
+/// its `data_offsets`, and the offsets against the previous tensor's end.
+fn bad_tensor(bytes: &[u8]) -> Option<String> {
+    let n = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
+    let header = bytes.get(8..8usize.checked_add(usize::try_from(n).ok()?)?)?;
+    let map: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(header).ok()?;
+    let mut entries: Vec<(&String, &str, Vec<u64>, u64, u64)> = Vec::new();
+    for (name, v) in map.iter().filter(|(k, _)| *k != "__metadata__") {
+        let dtype = v.get("dtype")?.as_str()?;
+        let shape = v.get("shape")?.as_array()?;
+        let shape: Vec<u64> = shape.iter().map(|d| d.as_u64()).collect::<Option<_>>()?;
+        let off = v.get("data_offsets")?.as_array()?;
+        let (s, e) = (off.first()?.as_u64()?, off.get(1)?.as_u64()?);
+        entries.push((name, dtype, shape, s, e));
+    }
+    entries.sort_by_key(|t| (t.3, t.4));
+    let mut end = 0u64;
+    for (name, dtype, shape, s, e) in entries {
+        if s != end || e < s {
+            return Some(format!(
+                "tensor `{name}`: data_offsets [{s}, {e}] must start where the previous \
+                 tensor ends, at byte {end} of the data, and not end before they start"
+            ));
+        }
+        end = e;
+        let size: u64 = match dtype {
+            "BOOL" | "U8" | "I8" | "F8_E5M2" | "F8_E4M3" => 1,
+            "I16" | "U16" | "F16" | "BF16" => 2,
+            "I32" | "U32" | "F32" => 4,
+            "I64" | "U64" | "F64" => 8,
+            _ => return Some(format!("tensor `{name}`: unknown dtype `{dtype}`")),
+        };
+        let need = shape
+            .iter()
+            .try_fold(size, |acc, &d| acc.checked_mul(d))
+            .filter(|&b| b <= usize::MAX as u64);
+        match need {
+            None => {
+                return Some(format!(
+                    "tensor `{name}`: shape {shape:?} of {dtype} is too large to address"
+                ))
+            }
+            Some(b) if b != e - s => {
+                return Some(format!(
+                    "tensor `{name}`: shape {shape:?} of {dtype} needs {b} bytes, its \
+                     data_offsets [{s}, {e}] hold {}",
+                    e - s
+                ))
+            }
+            Some(_) => {}
+        }
+    }
+    None
+}
+
 impl Weights {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
@@ -55,8 +115,8 @@ impl Weights {
     /// `path` is only used in messages.
     pub fn from_bytes(path: impl Into<PathBuf>, bytes: Vec<u8>) -> Result<Self> {
         let path = path.into();
-        let (header, metadata) =
-            SafeTensors::read_metadata(&bytes).map_err(|e| Error::file(&path, describe(e)))?;
+        let (header, metadata) = SafeTensors::read_metadata(&bytes)
+            .map_err(|e| Error::file(&path, describe(e, &bytes)))?;
         let infos = metadata
             .tensors()
             .into_iter()

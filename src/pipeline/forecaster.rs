@@ -10,6 +10,11 @@
 //! step's frame instead (`step_frame`): its one crop per pedestrian is cut
 //! on the CPU and uploaded. The head follows the model's target: the CV
 //! correction or the displacement from L[t].
+//!
+//! A crowd does not fit one storage binding: the ring is held in chunks of
+//! rows and the ResNet-18 runs in batches, each within the adapter's largest
+//! binding (`ForecasterConfig::max_binding` lowers it). Without a model
+//! nothing is put on the device, and `baselines` needs no device at all.
 
 use std::collections::{HashMap, VecDeque};
 
@@ -36,6 +41,10 @@ pub struct ForecasterConfig {
     /// Side the crops are resized to: the size the model was trained at
     /// (`DtpModel::input_size`), 224 by default.
     pub input_size: usize,
+    /// Bytes a ring chunk or a ResNet-18 batch's largest activation may
+    /// take; `None`: the adapter's largest storage binding. Lower it to
+    /// force chunks (tests), never above the adapter's.
+    pub max_binding: Option<u64>,
 }
 
 impl Default for ForecasterConfig {
@@ -45,6 +54,7 @@ impl Default for ForecasterConfig {
             ca: CaParams::default(),
             initial_rows: 8,
             input_size: CROP,
+            max_binding: None,
         }
     }
 }
@@ -66,14 +76,69 @@ enum Source<'a> {
     Frame(Option<&'a RgbImage>),
 }
 
-pub struct Forecaster<'g> {
+/// What DTP keeps on the device: only with a model.
+struct Device<'g> {
     gpu: &'g Gpu,
-    model: Option<GpuResNet18>,
+    model: GpuResNet18,
+    /// The flow ring as chunks of `chunk_rows` rows (the last may have
+    /// fewer); row r is row r % chunk_rows of chunk r / chunk_rows. Empty
+    /// for the RGB input, whose crops are cut on the CPU.
+    rings: Vec<FlowRing>,
+    chunk_rows: usize,
+    /// Pedestrians per ResNet-18 batch.
+    batch: usize,
+}
+
+/// How many items of `item_bytes` each fit in `limit` bytes (at least 1:
+/// a single one too big is the allocation's error, which names its shape).
+fn fit(limit: u64, item_bytes: u64) -> usize {
+    (limit / item_bytes.max(1)).clamp(1, usize::MAX as u64) as usize
+}
+
+impl Device<'_> {
+    /// Ring rows covered by the chunks.
+    fn ring_rows(&self) -> usize {
+        self.rings.iter().map(|r| r.rows).sum()
+    }
+
+    /// Grow the ring to at least `rows` rows, keeping every row's crops: the
+    /// last chunk doubles (copied) up to `chunk_rows`, then new chunks follow.
+    fn reserve(&mut self, rows: usize, m: usize, size: usize) -> Result<()> {
+        while self.ring_rows() < rows {
+            let need = rows - self.ring_rows();
+            match self.rings.last_mut() {
+                Some(last) if last.rows < self.chunk_rows => {
+                    let grown = (last.rows * 2).max(last.rows + need).min(self.chunk_rows);
+                    let bigger = FlowRing::new(self.gpu, grown, m, size)?;
+                    let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
+                    encoder.copy_buffer_to_buffer(
+                        &last.ring.buffer,
+                        0,
+                        &bigger.ring.buffer,
+                        0,
+                        last.ring.bytes(),
+                    );
+                    self.gpu.queue.submit([encoder.finish()]);
+                    *last = bigger;
+                }
+                _ => {
+                    let rows = need.min(self.chunk_rows);
+                    self.rings.push(FlowRing::new(self.gpu, rows, m, size)?);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+pub struct Forecaster<'g> {
+    device: Option<Device<'g>>,
     input: DtpInput,
     target: DtpTarget,
     m: usize,
     config: ForecasterConfig,
-    ring: FlowRing,
+    /// Row slots handed to pedestrians (the ring's rows, with a flow model).
+    rows: usize,
     free_rows: Vec<usize>,
     peds: HashMap<i64, Pedestrian>,
     /// Time the stages of each step (`set_profile`).
@@ -81,59 +146,102 @@ pub struct Forecaster<'g> {
     last_profile: Vec<(&'static str, f64)>,
 }
 
+/// Seconds per stage of `STAGES`.
+type Profile = Vec<(&'static str, f64)>;
+
 /// The stages of a step with DTP, as `last_profile` names them.
 pub const STAGES: [&str; 4] = ["crop/stack", "resnet18", "head", "read-back"];
 
 /// Finish a step's pass: at once, or with `profile` each dispatch as its own
 /// submission, waited for, and the seconds of each of `STAGES` (what `finish`
 /// spends besides the dispatches is the read-back).
+/// Several batches add their seconds to `stages` (zeros at first).
 fn finish(
     pass: Pass,
     out: &GpuTensor,
     profile: bool,
-) -> Result<(Tensor, Vec<(&'static str, f64)>)> {
+    stages: &mut [(&'static str, f64)],
+) -> Result<Tensor> {
     if !profile {
-        return Ok((pass.finish(&[out])?.remove(0), Vec::new()));
+        return Ok(pass.finish(&[out])?.remove(0));
     }
     let start = std::time::Instant::now();
     let (mut y, steps) = pass.finish_profiled(&[out])?;
     let total = start.elapsed().as_secs_f64();
-    let mut stages: Vec<(&'static str, f64)> = STAGES.iter().map(|&s| (s, 0.0)).collect();
     for step in &steps {
         if let Some(s) = stages.iter_mut().find(|(s, _)| *s == step.label) {
             s.1 += step.seconds;
         }
     }
     let dispatches: f64 = steps.iter().map(|s| s.seconds).sum();
-    stages[3].1 = total - dispatches;
-    Ok((y.remove(0), stages))
+    stages[3].1 += total - dispatches;
+    Ok(y.remove(0))
 }
 
 impl<'g> Forecaster<'g> {
-    /// Without a model only CV and CA are forecast.
+    /// Without a model only CV and CA are forecast, and nothing is
+    /// allocated on `gpu` (`baselines` does the same without one).
     pub fn new(gpu: &'g Gpu, model: Option<&DtpModel>, config: ForecasterConfig) -> Result<Self> {
-        let input = model.map_or(DtpInput::Flow(9), |m| m.input);
-        let target = model.map_or(DtpTarget::Correction, |m| m.target);
-        let m = input.steps();
-        let net = model.map(|m| GpuResNet18::new(gpu, &m.net)).transpose()?;
-        let rows = config.initial_rows.max(1);
-        Ok(Forecaster {
+        let mut fc = Self::baselines(config);
+        let Some(model) = model else {
+            return Ok(fc);
+        };
+        fc.input = model.input;
+        fc.target = model.target;
+        fc.m = model.input.steps();
+        let size = config.input_size;
+        let limit = gpu
+            .limits
+            .max_storage_buffer_binding_size
+            .min(gpu.limits.max_buffer_size)
+            .min(config.max_binding.unwrap_or(u64::MAX));
+        // A ResNet-18 batch's largest tensors: the input and conv1's output
+        // (64 channels at half the side); every later one is smaller.
+        let channels = match model.input {
+            DtpInput::Rgb => 3,
+            DtpInput::Flow(m) => 2 * m,
+        };
+        let half = size.div_ceil(2);
+        let per_sample = 4 * (channels * size * size).max(64 * half * half) as u64;
+        let mut device = Device {
             gpu,
-            model: net,
-            input,
-            target,
-            m,
+            model: GpuResNet18::new(gpu, &model.net)?,
+            rings: Vec::new(),
+            chunk_rows: fit(limit, (4 * fc.m * 2 * size * size) as u64),
+            batch: fit(limit, per_sample),
+        };
+        if model.input != DtpInput::Rgb {
+            device.reserve(fc.rows, fc.m, size)?;
+        }
+        fc.device = Some(device);
+        Ok(fc)
+    }
+
+    /// CV and CA only, on the CPU: no device is needed.
+    pub fn baselines(config: ForecasterConfig) -> Forecaster<'static> {
+        let rows = config.initial_rows.max(1);
+        Forecaster {
+            device: None,
+            input: DtpInput::Flow(9),
+            target: DtpTarget::Correction,
+            m: DtpInput::Flow(9).steps(),
             config,
-            ring: FlowRing::new(gpu, rows, m, config.input_size)?,
+            rows,
             free_rows: (0..rows).rev().collect(),
             peds: HashMap::new(),
             profile: false,
             last_profile: Vec::new(),
-        })
+        }
     }
 
     pub fn has_model(&self) -> bool {
-        self.model.is_some()
+        self.device.is_some()
+    }
+
+    /// With a model: the ring rows per chunk and the pedestrians per
+    /// ResNet-18 batch, as derived from the binding limit.
+    pub fn chunk_sizes(&self) -> Option<(usize, usize)> {
+        self.device.as_ref().map(|d| (d.chunk_rows, d.batch))
     }
 
     /// Consecutive crops the model needs (m flows, or 1 RGB crop).
@@ -158,20 +266,15 @@ impl<'g> Forecaster<'g> {
         &self.last_profile
     }
 
-    /// Double the ring, keeping every row's crops.
+    /// Double the rows, keeping every row's crops.
     fn grow(&mut self) -> Result<()> {
-        let old = self.ring.rows;
-        let bigger = FlowRing::new(self.gpu, old * 2, self.m, self.config.input_size)?;
-        let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
-        encoder.copy_buffer_to_buffer(
-            &self.ring.ring.buffer,
-            0,
-            &bigger.ring.buffer,
-            0,
-            self.ring.ring.bytes(),
-        );
-        self.gpu.queue.submit([encoder.finish()]);
-        self.ring = bigger;
+        let old = self.rows;
+        if let Some(d) = &mut self.device {
+            if self.input != DtpInput::Rgb {
+                d.reserve(old * 2, self.m, self.config.input_size)?;
+            }
+        }
+        self.rows = old * 2;
         self.free_rows.extend((old..old * 2).rev());
         Ok(())
     }
@@ -185,7 +288,7 @@ impl<'g> Forecaster<'g> {
         flow: Option<&GpuTensor>,
         boxes: &[(i64, BBox)],
     ) -> Result<Vec<Forecast>> {
-        if self.model.is_some() && self.input == DtpInput::Rgb {
+        if self.device.is_some() && self.input == DtpInput::Rgb {
             return Err(Error::Invalid(format!(
                 "step {step}: the model takes RGB crops: give frames (step_frame), not flow"
             )));
@@ -207,6 +310,104 @@ impl<'g> Forecaster<'g> {
             )));
         }
         self.advance(step, Source::Frame(frame), boxes)
+    }
+
+    /// The device work of a step: this step's crops into the ring, then
+    /// the DTP forecasts of `ready[i]` for each i of `with_stack`, in
+    /// batches of `device.batch` (a batch's stacks from one ring chunk).
+    /// Returns one entry per `ready` pedestrian, and the seconds of each of
+    /// `STAGES` when profiled and the model ran.
+    fn record_dtp(
+        &self,
+        device: &Device,
+        slot: usize,
+        source: Source,
+        jobs: &[CropJob],
+        ready: &[(i64, BBox, [Vec2; PAST])],
+        with_stack: &[usize],
+    ) -> Result<(Vec<Option<[Vec2; FUTURE]>>, Profile)> {
+        let gpu = device.gpu;
+        let (rows, size) = (device.chunk_rows, self.config.input_size);
+        let mut pass = gpu.pass();
+        pass.set_label(STAGES[0]);
+        if let Source::Flow(Some(f)) = source {
+            for (c, ring) in device.rings.iter().enumerate() {
+                let local: Vec<CropJob> = jobs
+                    .iter()
+                    .filter(|j| j.row / rows == c)
+                    .map(|j| CropJob {
+                        row: j.row % rows,
+                        ..*j
+                    })
+                    .collect();
+                ring.record_crops(&mut pass, f, &local)?;
+            }
+        }
+        // Batches: by ring chunk for flow stacks (one chunk for RGB), then
+        // at most `device.batch` each.
+        let chunk_of = |i: usize| match source {
+            Source::Flow(_) => self.peds[&ready[i].0].row / rows,
+            Source::Frame(_) => 0,
+        };
+        let mut batches: Vec<Vec<usize>> = Vec::new();
+        let mut sorted = with_stack.to_vec();
+        sorted.sort_by_key(|&i| chunk_of(i));
+        for group in sorted.chunk_by(|&a, &b| chunk_of(a) == chunk_of(b)) {
+            batches.extend(group.chunks(device.batch).map(<[usize]>::to_vec));
+        }
+        let mut stages: Vec<(&'static str, f64)> = STAGES.iter().map(|&s| (s, 0.0)).collect();
+        let mut dtp: Vec<Option<[Vec2; FUTURE]>> = vec![None; ready.len()];
+        // The first batch shares the crops' submission; each later one is
+        // its own, so only one batch's activations are alive at a time.
+        let mut pass = Some(pass);
+        for batch in &batches {
+            let mut pass = pass.take().unwrap_or_else(|| gpu.pass());
+            pass.set_label(STAGES[0]);
+            let input = match source {
+                Source::Flow(_) => {
+                    let c = chunk_of(batch[0]);
+                    let stacks: Vec<(usize, usize)> = batch
+                        .iter()
+                        .map(|&i| (self.peds[&ready[i].0].row % rows, slot))
+                        .collect();
+                    device.rings[c].record_stacks(&mut pass, &stacks, self.m)?
+                }
+                Source::Frame(frame) => {
+                    let frame = frame.expect("crops were taken, so there is a frame");
+                    let mut data = Vec::with_capacity(batch.len() * 3 * size * size);
+                    for &i in batch {
+                        let region = self.peds[&ready[i].0].region.expect("has a crop");
+                        let crop = crop_rgb(frame, region, size, IMAGENET_MEAN, IMAGENET_STD)?;
+                        data.extend_from_slice(crop.data());
+                    }
+                    gpu.upload_slice(&[batch.len(), 3, size, size], &data)?
+                }
+            };
+            pass.set_label(STAGES[1]);
+            let outputs = device.model.record(&mut pass, &input)?;
+            pass.set_label(STAGES[2]);
+            let past: Vec<f32> = batch
+                .iter()
+                .flat_map(|&i| ready[i].2.iter().flat_map(|v| [v.x, v.y]))
+                .collect();
+            let past = gpu.upload_slice(&[batch.len(), PAST, 2], &past)?;
+            let out = match self.target {
+                DtpTarget::Correction => {
+                    cv_head(&mut pass, &past, &outputs, self.config.cv.steps())?
+                }
+                DtpTarget::Displacement => displacement_head(&mut pass, &past, &outputs)?,
+            };
+            let points = finish(pass, &out, self.profile, &mut stages)?;
+            for (j, &i) in batch.iter().enumerate() {
+                let d = &points.data()[j * 2 * FUTURE..(j + 1) * 2 * FUTURE];
+                dtp[i] = Some(std::array::from_fn(|k| Vec2::new(d[2 * k], d[2 * k + 1])));
+            }
+        }
+        if let Some(pass) = pass {
+            pass.submit()?;
+        }
+        let profiled = self.profile && !batches.is_empty();
+        Ok((dtp, if profiled { stages } else { Vec::new() }))
     }
 
     fn advance(
@@ -319,57 +520,11 @@ impl<'g> Forecaster<'g> {
             ready.push((*id, *b, past));
         }
 
-        let mut pass = self.gpu.pass();
-        pass.set_label(STAGES[0]);
-        self.last_profile.clear();
-        if let Some(f) = flow {
-            self.ring.record_crops(&mut pass, f, &jobs)?;
-        }
-        let size = self.config.input_size;
-        let mut dtp: Vec<Option<[Vec2; FUTURE]>> = vec![None; ready.len()];
-        match (&self.model, with_stack.is_empty()) {
-            (Some(model), false) => {
-                let stacks: Vec<(usize, usize)> = with_stack
-                    .iter()
-                    .map(|&i| (self.peds[&ready[i].0].row, slot))
-                    .collect();
-                let batch = match source {
-                    Source::Flow(_) => self.ring.record_stacks(&mut pass, &stacks, self.m)?,
-                    Source::Frame(frame) => {
-                        let frame = frame.expect("crops were taken, so there is a frame");
-                        let mut data = Vec::with_capacity(with_stack.len() * 3 * size * size);
-                        for &i in &with_stack {
-                            let region = self.peds[&ready[i].0].region.expect("has a crop");
-                            let crop = crop_rgb(frame, region, size, IMAGENET_MEAN, IMAGENET_STD)?;
-                            data.extend_from_slice(crop.data());
-                        }
-                        self.gpu
-                            .upload_slice(&[with_stack.len(), 3, size, size], &data)?
-                    }
-                };
-                pass.set_label(STAGES[1]);
-                let outputs = model.record(&mut pass, &batch)?;
-                pass.set_label(STAGES[2]);
-                let past: Vec<f32> = with_stack
-                    .iter()
-                    .flat_map(|&i| ready[i].2.iter().flat_map(|v| [v.x, v.y]))
-                    .collect();
-                let past = self.gpu.upload_slice(&[with_stack.len(), PAST, 2], &past)?;
-                let out = match self.target {
-                    DtpTarget::Correction => {
-                        cv_head(&mut pass, &past, &outputs, self.config.cv.steps())?
-                    }
-                    DtpTarget::Displacement => displacement_head(&mut pass, &past, &outputs)?,
-                };
-                let (points, profile) = finish(pass, &out, self.profile)?;
-                self.last_profile = profile;
-                for (j, &i) in with_stack.iter().enumerate() {
-                    let d = &points.data()[j * 2 * FUTURE..(j + 1) * 2 * FUTURE];
-                    dtp[i] = Some(std::array::from_fn(|k| Vec2::new(d[2 * k], d[2 * k + 1])));
-                }
-            }
-            _ => pass.submit()?,
-        }
+        let (dtp, profile) = match &self.device {
+            Some(device) => self.record_dtp(device, slot, source, &jobs, &ready, &with_stack)?,
+            None => (vec![None; ready.len()], Vec::new()),
+        };
+        self.last_profile = profile;
         Ok(ready
             .into_iter()
             .zip(dtp)

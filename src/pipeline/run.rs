@@ -7,10 +7,11 @@ use image::RgbImage;
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use super::{Forecaster, ForecasterConfig};
+use crate::data::progress::Progress;
 use crate::data::timebase::{WORK_H, WORK_W};
 use crate::data::tracks::{read_tracks, FrameBoxes};
 use crate::engine::Gpu;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::flow::{FlowBackend, FlowEngine};
 use crate::models::{DtpInput, DtpModel};
 use crate::ops::crop::{crop_region, CROP};
@@ -59,12 +60,13 @@ pub struct RunSummary {
     pub rendered: Option<usize>,
 }
 
-fn warn(warnings: &mut Vec<String>, msg: String) {
-    eprintln!("\nwarning: {msg}");
+fn warn(progress: &mut Progress, warnings: &mut Vec<String>, msg: String) {
+    progress.println(&format!("warning: {msg}"));
     warnings.push(msg);
 }
 
-pub fn run(gpu: &Gpu, opts: &RunOptions) -> Result<RunSummary> {
+/// `gpu` is needed with DTP weights only: CV and CA are CPU work.
+pub fn run(gpu: Option<&Gpu>, opts: &RunOptions) -> Result<RunSummary> {
     // The weights first: a wrong file fails before any decoding.
     let model = opts
         .dtp_weights
@@ -79,13 +81,23 @@ pub fn run(gpu: &Gpu, opts: &RunOptions) -> Result<RunSummary> {
 /// video's) and the model (`DtpModel::load`) already loaded; `opts.tracks`
 /// only names them.
 pub fn run_with_tracks(
-    gpu: &Gpu,
+    gpu: Option<&Gpu>,
     opts: &RunOptions,
     model: Option<&DtpModel>,
     tracks: &FrameBoxes,
     track_size: Option<(u32, u32)>,
 ) -> Result<RunSummary> {
     let start = std::time::Instant::now();
+    // Only DTP uses the device (flow, crops, ResNet-18).
+    let gpu = match (model, gpu) {
+        (Some(_), None) => {
+            return Err(Error::Invalid(
+                "DTP weights need a GPU adapter, and none was given".into(),
+            ))
+        }
+        (Some(_), g) => g,
+        (None, _) => None,
+    };
     let mut warnings = Vec::new();
     let mut decoder = Decoder::spawn(SourceOptions {
         path: opts.video.clone(),
@@ -98,17 +110,49 @@ pub fn run_with_tracks(
         capacity: 4,
     })?;
     let info = decoder.info().video.clone();
+    // The bar runs over source frames (the header's count, or --frames).
+    let mut progress = Progress::new(match (info.frames, opts.max_frames) {
+        (Some(n), Some(m)) => Some(n.min(m)),
+        (n, m) => n.or(m),
+    });
     let (bw, bh) = track_size.unwrap_or((info.width, info.height));
+    if (bw, bh) != (info.width, info.height) {
+        // JAAD boxes are in the XML's original_size: scaled from it they fit
+        // a resized copy of the video, but not a video of another shape.
+        let (vw, vh) = (info.width, info.height);
+        let ratio = (bw as f64 * vh as f64) / (bh as f64 * vw as f64);
+        if (ratio - 1.0).abs() > 0.01 {
+            return Err(Error::file(
+                &opts.tracks,
+                format!(
+                    "original_size {bw}x{bh} has another shape than the video's {vw}x{vh} \
+                     ({}): the annotations are not of this video",
+                    opts.video.display()
+                ),
+            ));
+        }
+        let msg = format!(
+            "{}: original_size {bw}x{bh} differs from the video's {vw}x{vh} ({}); the boxes \
+             are scaled from {bw}x{bh}",
+            opts.tracks.display(),
+            opts.video.display()
+        );
+        warn(&mut progress, &mut warnings, msg);
+    }
     let (sx, sy) = (WORK_W as f64 / bw as f64, WORK_H as f64 / bh as f64);
     let rgb = model.is_some_and(|m| m.input == DtpInput::Rgb);
-    let flow_engine = (model.is_some() && !rgb)
-        .then(|| FlowEngine::new(gpu, &opts.flow))
+    let flow_engine = gpu
+        .filter(|_| !rgb)
+        .map(|g| FlowEngine::new(g, &opts.flow))
         .transpose()?;
     let config = ForecasterConfig {
         input_size: model.map_or(CROP, |m| m.input_size),
         ..ForecasterConfig::default()
     };
-    let mut fc = Forecaster::new(gpu, model, config)?;
+    let mut fc = match gpu {
+        Some(g) => Forecaster::new(g, model, config)?,
+        None => Forecaster::baselines(config),
+    };
     let mut render = opts
         .render
         .as_ref()
@@ -124,7 +168,7 @@ pub fn run_with_tracks(
     while let Some(event) = decoder.next_event()? {
         let sf = match event {
             Event::Warning(w) => {
-                warn(&mut warnings, w);
+                warn(&mut progress, &mut warnings, w);
                 continue;
             }
             Event::End { frames: n } => {
@@ -145,8 +189,8 @@ pub fn run_with_tracks(
             }
             // A source slower than 15 fps repeats frames: the flow between a
             // frame and itself is zero, no need to compute it.
-            Picture::Repeat => match (&flow_engine, &prev) {
-                (Some(_), Some(_)) => (
+            Picture::Repeat => match (gpu.filter(|_| flow_engine.is_some()), &prev) {
+                (Some(gpu), Some(_)) => (
                     Some(gpu.upload(&Tensor::zeros(&[2, WORK_H as usize, WORK_W as usize]))?),
                     None,
                 ),
@@ -178,15 +222,16 @@ pub fn run_with_tracks(
         }
         all.extend(out);
         steps += 1;
-        eprint!(
-            "\rstep {steps} (frame {}), {:.2} steps/s   ",
-            f + 1,
-            steps as f64 / start.elapsed().as_secs_f64()
-        );
+        // 0-based step and frame, as in the forecasts CSV.
+        let rate = steps as f64 / start.elapsed().as_secs_f64().max(1e-9);
+        progress.update(f + 1, || {
+            format!("step {} (frame {f}), {rate:.2} steps/s", sf.step)
+        });
     }
-    eprintln!();
+    progress.finish();
     if let Some(&(id, f)) = outside.first() {
         warn(
+            &mut progress,
             &mut warnings,
             format!(
                 "{}: {} boxes lie wholly outside the image (the first: pedestrian {id} at frame {f}); \
@@ -201,6 +246,7 @@ pub fn run_with_tracks(
         let beyond: Vec<u64> = tracks.range(frames..).map(|(&f, _)| f).collect();
         if let (Some(first), Some(last)) = (beyond.first(), beyond.last()) {
             warn(
+                &mut progress,
                 &mut warnings,
                 format!(
                     "{} has boxes at frames {first}..={last} (0-based) but {} ends after {frames} frames; those boxes are ignored",

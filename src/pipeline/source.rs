@@ -105,7 +105,8 @@ pub struct SourceInfo {
 }
 
 enum Input {
-    Video(VideoReader),
+    // Boxed: the reader is much larger than the folder.
+    Video(Box<VideoReader>),
     Folder(ImageFolder),
 }
 
@@ -117,7 +118,7 @@ impl Input {
             })?;
             return Ok(Input::Folder(ImageFolder::open(path, fps)?));
         }
-        Ok(Input::Video(VideoReader::open(path)?))
+        Ok(Input::Video(Box::new(VideoReader::open(path)?)))
     }
 
     fn info(&self) -> &VideoInfo {
@@ -125,6 +126,29 @@ impl Input {
             Input::Video(r) => r.info(),
             Input::Folder(f) => f.info(),
         }
+    }
+
+    /// A variable frame rate, in words, when the video has one: the indices
+    /// its frames were held for, and frames dropped on a shared index.
+    fn irregular(&self) -> Option<String> {
+        let Input::Video(r) = self else { return None };
+        let (held, extra) = (r.held_frames(), r.extra_frames());
+        if held.is_empty() && extra == 0 {
+            return None;
+        }
+        let first: Vec<String> = held.iter().take(5).map(|i| i.to_string()).collect();
+        Some(format!(
+            "{}: variable frame rate: no frame at {} of its {:.3} fps indices (first: {}), \
+             the frame before each is held; {extra} frames closer than one index dropped",
+            r.path().display(),
+            held.len(),
+            r.info().frame_rate.unwrap_or(0.0),
+            if first.is_empty() {
+                "none".into()
+            } else {
+                first.join(", ")
+            },
+        ))
     }
 
     fn next_decoded(&mut self) -> Result<Option<Decoded>> {
@@ -289,6 +313,9 @@ fn decode(
                 return;
             }
         }
+    }
+    if let Some(w) = input.irregular() {
+        send(Ok(Event::Warning(w)));
     }
     if let Some(n) = header_frames.filter(|&n| !stopped_early && seen < n) {
         send(Ok(Event::Warning(format!(

@@ -27,6 +27,7 @@ use super::plot::write_loss_curve;
 use super::score::{score, TestReport};
 use super::{BnMode, StepConfig, Trainer};
 use crate::data::atomic::write_atomic;
+use crate::data::progress::{clock, Progress};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
@@ -197,21 +198,10 @@ fn check_options(o: &TrainOptions) -> Result<()> {
     Ok(())
 }
 
-/// Progress on stderr: one line, rewritten in place.
-fn progress(epoch: usize, epochs: usize, done: usize, total: usize, rate: f64) {
-    const BAR: usize = 24;
-    let filled = (done * BAR).checked_div(total).unwrap_or(BAR);
-    let eta = if rate > 0.0 {
-        let s = ((total - done) as f64 / rate).round() as u64;
-        format!("{}:{:02}", s / 60, s % 60)
-    } else {
-        "?".into()
-    };
-    eprint!(
-        "\repoch {epoch}/{epochs} [{}{}] {done}/{total} samples, {rate:.2} samples/s, ETA {eta}   ",
-        "#".repeat(filled),
-        ".".repeat(BAR - filled)
-    );
+/// The progress message of one batch (the bar or line is `data::progress`).
+fn progress_message(epoch: usize, epochs: usize, done: usize, total: usize, rate: f64) -> String {
+    let eta = clock((rate > 0.0).then(|| (total - done) as f64 / rate));
+    format!("epoch {epoch}/{epochs}: {done}/{total} samples, {rate:.2} samples/s, ETA {eta}")
 }
 
 /// OUTDIR/log.jsonl and OUTDIR/loss.png from the epochs so far, rewritten
@@ -408,6 +398,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         let seconds_before = state.seconds;
         // Samples trained in this epoch by this process, for the rate.
         let mut trained_now = 0;
+        let mut bar = Progress::new(Some(samples.len() as u64));
         for b in state.position..batches_per_epoch {
             let picked: Vec<usize> =
                 order[b * o.batch..((b + 1) * o.batch).min(samples.len())].to_vec();
@@ -432,14 +423,17 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
             let done = (state.position * o.batch).min(samples.len());
             let elapsed = start.elapsed().as_secs_f64();
             let rate = trained_now as f64 / elapsed.max(1e-9);
-            progress(epoch + 1, o.epochs, done, samples.len(), rate);
+            bar.update(done as u64, || {
+                progress_message(epoch + 1, o.epochs, done, samples.len(), rate)
+            });
             let mid_epoch = state.position < batches_per_epoch;
             if mid_epoch && o.checkpoint_every.is_some_and(|k| state.position % k == 0) {
                 state.seconds = seconds_before + elapsed;
                 write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
             }
             if o.stop_after_batches == Some(batches) {
-                eprintln!("\nstopped after {batches} batches (--stop-after-batches)");
+                bar.finish();
+                eprintln!("stopped after {batches} batches (--stop-after-batches)");
                 return Ok(TrainSummary {
                     cache: report,
                     history: state.history,
@@ -449,7 +443,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
                 });
             }
         }
-        eprintln!();
+        bar.finish();
 
         let validation = (!val.is_empty())
             .then(|| validate(&mut trainer, &cache, &val, o, o.batch))

@@ -20,8 +20,8 @@ use glam::Vec2;
 
 use crate::models::{DtpModel, DtpTarget, GpuResNet18};
 use crate::trajectory::{
-    apply_correction, constant_acceleration, constant_velocity, CaParams, CaVelocity, CvParams,
-    Metrics, MetricsAccumulator, CORRECTION_DIM, FUTURE, PAST,
+    apply_correction, constant_acceleration, constant_velocity, CaParams, CvParams, Metrics,
+    MetricsAccumulator, CORRECTION_DIM, FUTURE, PAST,
 };
 
 /// One method's errors in 1280x720 pixels.
@@ -107,11 +107,10 @@ pub fn score(
         .map(|g| GpuResNet18::new(g, &model.net).map(|n| (g, n)))
         .transpose()?;
     let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
-    // CA as SPEC.md writes it and the paper reports it (the mean velocity).
+    // CA as SPEC.md writes it and the paper reports it: the default, the
+    // mean velocity, as in `dtp baselines`.
     let cv_params = CvParams::default();
-    let ca_params = CaParams {
-        velocity: CaVelocity::Mean,
-    };
+    let ca_params = CaParams::default();
     for part in samples.chunks(chunk(model.input.channels(), size)) {
         let refs: Vec<&TrainSample> = part.iter().collect();
         let input = assemble(

@@ -41,17 +41,20 @@ impl Default for CvParams {
     }
 }
 
-/// Where the CA velocity is taken.
+/// Where the CA velocity is taken. The default is `Mean`, the paper's: on
+/// JAAD's test videos it gives CA MSE 1182.9 and DE@15 52.75 (the paper
+/// reports 52.8); `Last` gives 2257.9 and 71.18.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum CaVelocity {
     /// The mean of the 9 differences moved from the middle of the window
     /// (t-4.5) to t: `v = mean + 4.5 a`. With it a constant-acceleration
-    /// walker is forecast exactly, as the issue asks.
-    #[default]
+    /// walker is forecast exactly, but noisy real tracks do worse: the
+    /// acceleration's noise is amplified.
     Last,
-    /// The plain mean of the 9 differences, SPEC.md read literally. It is the
-    /// velocity at t-4.5, so a constant-acceleration walker is off by
-    /// `4.5 a k` at step k.
+    /// The plain mean of the 9 differences, SPEC.md's formula and the
+    /// paper's baseline. It is the velocity at t-4.5, so a
+    /// constant-acceleration walker is off by `4.5 a k` at step k.
+    #[default]
     Mean,
 }
 

@@ -21,14 +21,14 @@ pub struct AnnotateArgs {
     #[arg(long, default_value = "720x1280")]
     pub size: FrameSize,
     /// Side of the letterboxed network input (416 or 608).
-    #[arg(long, default_value_t = 416)]
+    #[arg(long, default_value_t = 416, value_parser = crate::cli::bounded::range(32_u32, 1024_u32))]
     pub input_size: u32,
     /// YOLOv3 weights as safetensors; random weights (written to a temporary
     /// file) without it.
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
     /// Frames detected and tracked (a sequence, after one warm-up frame).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
     pub frames: usize,
     /// Also time every layer of the network on its own (one submission each).
     #[arg(long)]

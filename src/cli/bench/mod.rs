@@ -47,7 +47,7 @@ pub struct Common {
     #[arg(long)]
     pub json: bool,
     /// Timed runs per row (at least 3; fewer when a row is slow).
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, default_value_t = 7, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
     pub iters: usize,
 }
 

@@ -26,14 +26,14 @@ pub struct TrainArgs {
     #[arg(long, default_value = "224x224")]
     pub size: FrameSize,
     /// Flows per stack (2m input channels).
-    #[arg(long, default_value_t = 9)]
+    #[arg(long, default_value_t = 9, value_parser = crate::cli::bounded::range(1_usize, 9_usize))]
     pub m: usize,
     /// Which batch norms train.
     #[arg(long, value_enum, default_value = "partial")]
     pub bn: crate::cli::train::BnArg,
     /// Timed steps per row, after one untimed warm-up step (a step of 64
     /// stacks at 224x224 takes minutes on lavapipe: 1 is enough there).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
     pub iters: usize,
     /// Print JSON instead of a table.
     #[arg(long)]
