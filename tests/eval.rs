@@ -112,5 +112,18 @@ fn eval_matches_baselines_on_a_synthetic_jaad_video() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("video_0300.mp4"), "{stderr}");
+
+    // --flow without DTP weights would have no effect: refused.
+    let out = Command::new(env!("CARGO_BIN_EXE_dtp"))
+        .args(["eval", "--jaad-annotations", s(&ann), "--videos", s(&vids)])
+        .args(["--flow", "farneback"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("--flow farneback has no effect"),
+        "{stderr}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -485,6 +485,34 @@ fn a_reused_render_folder_holds_only_this_runs_steps() {
         long[..short.len()].to_vec(),
         "stale or hidden files left"
     );
+    // dtp detect --render: the same, and a failed run keeps the old frames.
+    let det = |frames: &str, out: &Path| {
+        dtp(&[
+            "detect",
+            "--video",
+            &format!("{ASSETS}/vtest_clip.mp4"),
+            "--backend",
+            "cpu",
+            "-o",
+            s(out),
+            "--render",
+            s(&render),
+            "--frames",
+            frames,
+        ])
+    };
+    std::fs::remove_dir_all(&render).unwrap();
+    ok(&det("3", &dir.join("d.txt")));
+    let long = steps();
+    assert_eq!(long, ["000001.png", "000002.png", "000003.png"]);
+    ok(&det("2", &dir.join("d.txt")));
+    assert_eq!(steps(), long[..2].to_vec(), "stale or hidden files left");
+    fails(&det("1", &full_device(&dir)));
+    assert_eq!(
+        steps(),
+        long[..2].to_vec(),
+        "a failed run changed the render"
+    );
 }
 
 #[test]

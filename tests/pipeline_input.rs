@@ -531,3 +531,82 @@ fn the_writer_falls_back_to_mpeg4_and_checks_its_input() {
     assert_eq!(left, [std::ffi::OsString::from("m.avi")]);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The case: bytes 61409..64409 of the demo clip overwritten (one
+/// H.264 packet lost). `dtp forecast` stops naming the frame by default;
+/// with `--on-corrupt skip` every later step shows its own frame, not the
+/// next one (as when frames were counted rather than timed).
+#[test]
+fn a_lost_packet_shifts_no_later_frame_through_the_command_line() {
+    let dir = common::temp_dir("pipeline_input", "lost-packet");
+    let clip = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/demo/vtest_clip.mp4");
+    let tracks = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/demo/tracks.txt");
+    let mut bytes = std::fs::read(clip).unwrap();
+    for (i, b) in bytes[61409..64409].iter_mut().enumerate() {
+        *b = (i as u32).wrapping_mul(2654435761).to_le_bytes()[3];
+    }
+    let bad = dir.join("c.mp4");
+    std::fs::write(&bad, &bytes).unwrap();
+    let forecast = |video: &Path, render: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "forecast".to_string(),
+            "--video".into(),
+            video.display().to_string(),
+            "--tracks".into(),
+            tracks.into(),
+            "-o".into(),
+            dir.join("f.csv").display().to_string(),
+            "--render".into(),
+            render.display().to_string(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        common::dtp_output(&args)
+    };
+    let out = forecast(&bad, &dir.join("stop"), &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("c.mp4 (frame 4)"), "{err}");
+
+    let intact = dir.join("intact");
+    let skipped = dir.join("skip");
+    let out = forecast(Path::new(clip), &intact, &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = forecast(&bad, &skipped, &["--on-corrupt", "skip"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("frame 4"), "{err}");
+    let step = |d: &Path, s: usize| image::open(d.join(format!("step_{s:05}.png"))).unwrap();
+    let diff = |a: &image::DynamicImage, b: &image::DynamicImage| {
+        let (a, b) = (a.to_rgb8(), b.to_rgb8());
+        let sum: u64 = a
+            .iter()
+            .zip(b.iter())
+            .map(|(x, y)| x.abs_diff(*y) as u64)
+            .sum();
+        sum as f64 / a.len() as f64
+    };
+    // 40 frames at 10 fps: steps 0..=58 in both runs.
+    let count = |d: &Path| std::fs::read_dir(d).unwrap().count();
+    assert_eq!(count(&skipped), count(&intact));
+    // The frames after the lost packet decode with artifacts (their
+    // reference is gone), so no step equals the intact one; but each is
+    // nearest its own step of the intact run, not a later one, as it was
+    // when a count of decoded frames gave frame k+1 to step k.
+    for s in [30, 40, 48, 56] {
+        let got = step(&skipped, s);
+        let same = diff(&got, &step(&intact, s));
+        for t in s - 2..=s + 2 {
+            let other = diff(&got, &step(&intact, t));
+            assert!(
+                same <= other,
+                "step {s}: {same:.2} from its own frame, {other:.2} from step {t}'s"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

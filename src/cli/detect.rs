@@ -99,9 +99,12 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     let backend = gpu.as_ref().map_or(Backend::Cpu, Backend::Gpu);
     let Detector::Builtin = args.detector;
     let detector = HogDetector::new(backend, params)?;
-    if let Some(dir) = &args.render {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
+    // The frames replace an earlier render's only when the run succeeds.
+    let render = args
+        .render
+        .as_deref()
+        .map(|dir| crate::data::atomic::PngFolder::create(dir, is_frame_png))
+        .transpose()?;
     let mut video = VideoReader::open(&args.video)?;
     let limit = args.frames.unwrap_or(usize::MAX);
     let mut records = Vec::new();
@@ -130,17 +133,19 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             h: d.h,
             conf: d.score,
         }));
-        if let Some(dir) = &args.render {
+        if let Some(folder) = &render {
             let mut img = frame.image;
             draw_detections(&mut img, &dets);
-            let path = dir.join(format!("{:06}.png", frame.index + 1));
-            crate::data::atomic::write_png(&path, &img)?;
+            folder.save(&format!("{:06}.png", frame.index + 1), &img)?;
         }
     }
     if times.is_empty() {
         return Err(Error::video(&args.video, None, "the video has no frames"));
     }
     write_mot(&args.output, &records)?;
+    if let Some(folder) = render {
+        folder.commit()?;
+    }
     let mean = times.iter().sum::<f64>() / times.len() as f64;
     // The first frame also compiles pipelines and allocates; report the rest
     // separately when there are any.
@@ -158,4 +163,10 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         args.output.display()
     );
     Ok(())
+}
+
+/// `NNNNNN.png`: the files `--render` writes (1-based frame numbers).
+fn is_frame_png(name: &str) -> bool {
+    name.strip_suffix(".png")
+        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
 }

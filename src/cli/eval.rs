@@ -32,9 +32,10 @@ pub struct Args {
     /// Directory of the videos, named as the annotations (`video_0001.mp4`).
     #[arg(long, value_name = "DIR")]
     pub videos: PathBuf,
-    /// `farneback` (built in) or `flownet2css:W.safetensors`.
-    #[arg(long, default_value = "farneback")]
-    pub flow: FlowBackend,
+    /// `farneback` (built in, the default) or `flownet2css:W.safetensors`;
+    /// flow feeds only DTP, so it needs --dtp-weights of a flow model.
+    #[arg(long)]
+    pub flow: Option<FlowBackend>,
     /// DTP ResNet-18 weights; without them only CV and CA are evaluated.
     #[arg(long)]
     pub dtp_weights: Option<PathBuf>,
@@ -94,9 +95,23 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         .as_deref()
         .map(DtpModel::load)
         .transpose()?;
-    if model.is_none() {
-        eprintln!("no --dtp-weights: evaluating CV and CA only");
+    match (&model, &args.flow) {
+        (None, Some(flow)) => {
+            return Err(Error::Invalid(format!(
+                "--flow {flow} has no effect without --dtp-weights: flow feeds only DTP \
+                 (CV and CA come from the annotations); drop --flow or give --dtp-weights"
+            )))
+        }
+        (Some(m), Some(flow)) if m.input == crate::models::dtp::DtpInput::Rgb => {
+            return Err(Error::Invalid(format!(
+                "--flow {flow} has no effect with an RGB-input model (it reads RGB crops, \
+                 not flow); drop --flow"
+            )))
+        }
+        (None, None) => eprintln!("no --dtp-weights: evaluating CV and CA only"),
+        _ => {}
     }
+    let flow = args.flow.clone().unwrap_or(FlowBackend::Farneback);
     // Only DTP needs the device.
     let gpu = model.as_ref().map(|_| global.gpu()).transpose()?;
     let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
@@ -109,7 +124,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         };
         eprintln!("{}: {}", video.name, path.display());
         let opts = RunOptions {
-            flow: args.flow.clone(),
+            flow: flow.clone(),
             on_corrupt: args.on_corrupt,
             ..RunOptions::new(&path, &video.path)
         };
@@ -189,7 +204,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         report.videos,
         report.samples,
         report.forecast,
-        args.flow,
+        flow,
         if model.is_some() {
             "DTP"
         } else {

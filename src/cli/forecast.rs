@@ -73,6 +73,20 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
              (CV and CA come from the tracks); drop --flow or give --dtp-weights"
         )));
     }
+    if let (Some(flow), Some(w)) = (&args.flow, &args.dtp_weights) {
+        if crate::models::dtp::read_metadata(w)?
+            .get("input")
+            .map(String::as_str)
+            == Some("rgb")
+        {
+            return Err(Error::file(
+                w,
+                format!(
+                    "an RGB-input model: --flow {flow} has no effect (it reads RGB crops,                      not flow); drop --flow"
+                ),
+            ));
+        }
+    }
     // Without DTP weights no device is needed: CV and CA are CPU work.
     let gpu = match &args.dtp_weights {
         Some(_) => Some(global.gpu()?),

@@ -335,3 +335,59 @@ impl Outputs {
         Ok(())
     }
 }
+
+/// A folder of images written as one output: the images go to a hidden
+/// folder inside it and, at `commit`, replace an earlier run's (the names
+/// `ours` accepts), so a shorter run leaves no stale images and a failed
+/// one leaves the earlier run's as they were.
+pub struct PngFolder {
+    dir: PathBuf,
+    tmp: Temporary,
+    ours: fn(&str) -> bool,
+}
+
+impl PngFolder {
+    pub fn create(dir: &Path, ours: fn(&str) -> bool) -> Result<PngFolder> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let name = dir.join(format!(".partial-{}", std::process::id()));
+        let (tmp, ()) = Temporary::create(name, true, |p| std::fs::create_dir(p))
+            .map_err(|e| Error::io(dir, e))?;
+        Ok(PngFolder {
+            dir: dir.to_path_buf(),
+            tmp,
+            ours,
+        })
+    }
+
+    pub fn save(&self, name: &str, img: &image::RgbImage) -> Result<()> {
+        img.save(self.tmp.path().join(name))
+            .map_err(|e| Error::file(self.dir.join(name), format!("cannot write: {e}")))
+    }
+
+    /// Removes the earlier run's images that this run did not write, then
+    /// moves this run's in.
+    pub fn commit(self) -> Result<()> {
+        let names = |d: &Path| -> Result<Vec<std::ffi::OsString>> {
+            let mut v = Vec::new();
+            for e in std::fs::read_dir(d).map_err(|e| Error::io(d, e))? {
+                let name = e.map_err(|e| Error::io(d, e))?.file_name();
+                if name.to_str().is_some_and(self.ours) {
+                    v.push(name);
+                }
+            }
+            Ok(v)
+        };
+        let new = names(self.tmp.path())?;
+        for old in names(&self.dir)? {
+            if !new.contains(&old) {
+                let p = self.dir.join(&old);
+                std::fs::remove_file(&p).map_err(|e| Error::io(&p, e))?;
+            }
+        }
+        for name in new {
+            let to = self.dir.join(&name);
+            std::fs::rename(self.tmp.path().join(&name), &to).map_err(|e| Error::io(&to, e))?;
+        }
+        Ok(())
+    }
+}

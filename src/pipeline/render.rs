@@ -9,7 +9,7 @@ use std::thread::JoinHandle;
 use glam::Vec2;
 use image::{Rgb, RgbImage};
 
-use crate::data::atomic::Temporary;
+use crate::data::atomic::PngFolder;
 use crate::data::timebase::{WORK_H, WORK_W};
 use crate::data::video_writer::VideoWriter;
 use crate::error::{Error, Result};
@@ -236,21 +236,13 @@ impl RenderSink {
 
 fn render_thread(target: RenderTarget, size: (u32, u32), rx: Receiver<RenderJob>) -> Result<usize> {
     enum Out {
-        /// The PNGs go to `tmp` and replace the folder's at the end.
-        Pngs {
-            dir: PathBuf,
-            tmp: Temporary,
-        },
+        /// The PNGs replace the folder's earlier steps at the end.
+        Pngs(PngFolder),
         Video(VideoWriter),
     }
     let mut out = match target {
         RenderTarget::Video(path) => Out::Video(VideoWriter::create(path, size.0, size.1, 15)?),
-        RenderTarget::Pngs(dir) => {
-            let name = dir.join(format!(".partial-{}", std::process::id()));
-            let (tmp, ()) = Temporary::create(name, true, |p| std::fs::create_dir(p))
-                .map_err(|e| Error::io(&dir, e))?;
-            Out::Pngs { dir, tmp }
-        }
+        RenderTarget::Pngs(dir) => Out::Pngs(PngFolder::create(&dir, is_step_png)?),
     };
     let mut last = RgbImage::new(size.0, size.1);
     let mut written = 0;
@@ -266,11 +258,7 @@ fn render_thread(target: RenderTarget, size: (u32, u32), rx: Receiver<RenderJob>
         draw(&mut img, &forecasts, scale);
         match &mut out {
             Out::Video(w) => w.write(&img)?,
-            Out::Pngs { dir, tmp } => {
-                let name = format!("step_{step:05}.png");
-                img.save(tmp.path().join(&name))
-                    .map_err(|e| Error::file(dir.join(&name), format!("cannot write: {e}")))?;
-            }
+            Out::Pngs(folder) => folder.save(&format!("step_{step:05}.png"), &img)?,
         }
         written += 1;
     }
@@ -278,7 +266,7 @@ fn render_thread(target: RenderTarget, size: (u32, u32), rx: Receiver<RenderJob>
         Out::Video(w) => {
             w.finish()?;
         }
-        Out::Pngs { dir, tmp } => replace_steps(&dir, tmp.path())?,
+        Out::Pngs(folder) => folder.commit()?,
     }
     Ok(written)
 }
@@ -288,31 +276,4 @@ fn is_step_png(name: &str) -> bool {
     name.strip_prefix("step_")
         .and_then(|n| n.strip_suffix(".png"))
         .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
-}
-
-/// Removes the step PNGs of an earlier render from `dir` (a shorter run
-/// must not leave stale steps) and moves this run's in from `tmp`.
-fn replace_steps(dir: &Path, tmp: &Path) -> Result<()> {
-    let names = |d: &Path| -> Result<Vec<std::ffi::OsString>> {
-        let mut v = Vec::new();
-        for e in std::fs::read_dir(d).map_err(|e| Error::io(d, e))? {
-            let name = e.map_err(|e| Error::io(d, e))?.file_name();
-            if name.to_str().is_some_and(is_step_png) {
-                v.push(name);
-            }
-        }
-        Ok(v)
-    };
-    let new = names(tmp)?;
-    for old in names(dir)? {
-        if !new.contains(&old) {
-            let p = dir.join(&old);
-            std::fs::remove_file(&p).map_err(|e| Error::io(&p, e))?;
-        }
-    }
-    for name in new {
-        let to = dir.join(&name);
-        std::fs::rename(tmp.join(&name), &to).map_err(|e| Error::io(&to, e))?;
-    }
-    Ok(())
 }
