@@ -99,6 +99,25 @@ fn numeric_options_out_of_range_are_refused_with_the_range() {
         ),
         (&["baselines", "--fps", "inf"], "from 0.1 to 1000"),
         (&["baselines", "--cv-steps", "10"], "from 1 to 9"),
+        (
+            &["bench", "resnet18", "--batch", "1000000"],
+            "from 1 to 1024",
+        ),
+        (
+            &["bench", "pipeline", "--pedestrians", "1,0"],
+            "from 1 to 1000",
+        ),
+        (
+            &["bench", "flownet2css", "--size", "384x99999999"],
+            "both sides from 64 to 8192",
+        ),
+        (
+            &[
+                "forecast", "--video", "v.mp4", "--tracks", "t.txt", "-o", "f.csv", "--frames", "0",
+            ],
+            "from 1 to",
+        ),
+        (&["demo", "--frames", "0"], "from 1 to"),
     ];
     for (args, want) in cases {
         let out = dtp_output(args);

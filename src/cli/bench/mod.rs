@@ -51,6 +51,9 @@ pub struct Common {
     pub iters: usize,
 }
 
+/// The largest side a benchmark takes (4K is 3840).
+const MAX_SIDE: usize = 8192;
+
 /// `HEIGHTxWIDTH`, e.g. `384x512`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FrameSize {
@@ -73,8 +76,11 @@ impl std::str::FromStr for FrameSize {
             h.trim().parse().map_err(|_| bad())?,
             w.trim().parse().map_err(|_| bad())?,
         );
-        if h < crate::models::flownet2css::MIN_SIDE || w < crate::models::flownet2css::MIN_SIDE {
-            return Err(format!("`{s}`: both sides must be at least 64"));
+        let (min, max) = (crate::models::flownet2css::MIN_SIDE, MAX_SIDE);
+        if !(min..=max).contains(&h) || !(min..=max).contains(&w) {
+            return Err(format!(
+                "`{s}` is out of range: both sides from {min} to {max}"
+            ));
         }
         Ok(FrameSize { h, w })
     }

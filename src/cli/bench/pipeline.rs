@@ -58,7 +58,8 @@ use crate::Tensor;
 #[derive(clap::Args, Debug)]
 pub struct PipelineArgs {
     /// Pedestrian counts, comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 5, 20])]
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 5, 20],
+          value_parser = crate::cli::bounded::range(1_usize, 1000_usize))]
     pub pedestrians: Vec<usize>,
     /// Flow method (FlowNet2-CSS with random weights).
     #[arg(long, value_enum, default_value_t = BenchFlow::Flownet2css)]

@@ -13,7 +13,8 @@ use crate::Tensor;
 #[derive(clap::Args, Debug)]
 pub struct ResnetArgs {
     /// Batch sizes (repeatable).
-    #[arg(long = "batch", default_values_t = [1, 8, 32])]
+    #[arg(long = "batch", default_values_t = [1, 8, 32],
+          value_parser = crate::cli::bounded::range(1_usize, 1024_usize))]
     pub batches: Vec<usize>,
     /// Weights to use; random weights without it (speed does not depend on them).
     #[arg(long)]

@@ -20,7 +20,8 @@ use crate::train::{BnMode, StepConfig, Trainer};
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
     /// Batch sizes (repeatable).
-    #[arg(long = "batch", default_values_t = [8])]
+    #[arg(long = "batch", default_values_t = [8],
+          value_parser = crate::cli::bounded::range(1_usize, 1024_usize))]
     pub batches: Vec<usize>,
     /// Input size HEIGHTxWIDTH of the flow stacks.
     #[arg(long, default_value = "224x224")]
