@@ -116,21 +116,7 @@ pub struct MergeArgs {
 
 impl RunArgs {
     fn params(&self) -> Result<AnnotateParams> {
-        let bad = |m: String| Err(Error::Invalid(format!("annotate: {m}")));
-        if let Some(f) = self.fps {
-            if !(f.is_finite() && f > 0.0) {
-                return bad(format!("--fps must be a positive number, found {f}"));
-            }
-        }
-        if self.min_confidence.is_some_and(f32::is_nan) {
-            return bad("--min-confidence is NaN".into());
-        }
-        if !self.min_height.is_finite() {
-            return bad(format!(
-                "--min-height must be finite, found {}",
-                self.min_height
-            ));
-        }
+        // Every number was bounded when it was parsed (cli::bounded).
         Ok(AnnotateParams {
             tracker: TrackerParams {
                 max_age: self.max_age,

@@ -83,9 +83,6 @@ pub fn draw_detections(img: &mut RgbImage, dets: &[Detection]) {
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
     crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
-    if args.frames == Some(0) {
-        return Err(Error::Invalid("--frames must be at least 1".into()));
-    }
     let params = HogParams {
         hit_threshold: args.hit_threshold,
         scale: args.scale,

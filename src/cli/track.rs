@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use crate::annotate::tracker::{track_mot, MotionCost, TrackerParams};
 use crate::cli::Global;
 use crate::data::mot::{read_mot, write_mot};
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 /// Track MOTChallenge detections with DeepSORT (motion and IoU; no appearance
 /// embeddings from a file) and write the confirmed tracks per frame, as the
@@ -49,12 +49,6 @@ pub struct Args {
 
 pub fn run(args: Args, _global: &Global) -> Result<()> {
     crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
-    if !(args.fps > 0.0 && args.fps.is_finite()) {
-        return Err(Error::Invalid(format!(
-            "track: --fps must be a positive number, found {}",
-            args.fps
-        )));
-    }
     let base = TrackerParams {
         max_iou_distance: args.max_iou_distance,
         max_age: args.max_age,
