@@ -8,6 +8,7 @@ pub mod engine;
 pub mod error;
 pub mod flow;
 pub mod models;
+pub mod online;
 pub mod ops;
 pub mod pipeline;
 pub mod tensor;
@@ -15,4 +16,5 @@ pub mod train;
 pub mod trajectory;
 
 pub use error::{Error, Result};
+pub use online::{OnlineConfig, OnlinePipeline};
 pub use tensor::Tensor;

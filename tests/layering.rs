@@ -28,7 +28,8 @@ const LAYERS: &[(&str, u32)] = &[
     ("annotate", 7),
     ("pipeline", 7),
     ("train", 7),
-    ("cli", 8),
+    ("online", 8),
+    ("cli", 9),
 ];
 
 /// Imports between different modules of one layer that the order allows:

@@ -13,7 +13,9 @@
 //! and written in source pixels, with the source's 1-based frame numbers, so
 //! the tracks line up with the video (`dtp forecast` reads them as they are).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
 
 use super::postfilter::{postfilter, PostFilter};
 use super::tracker::{Detection as TrackDetection, Tracker, TrackerParams};
@@ -77,6 +79,108 @@ pub struct Annotation {
     pub samples: Vec<Sample>,
 }
 
+/// Detection and tracking one frame at a time on the 15 fps time base: the
+/// per-frame half of the chain, shared by [`annotate_video`] (which then
+/// post-filters whole tracks) and the online pipeline (which cannot).
+/// Frames must come in order, each index once; the detector is passed to
+/// each call so that its owner decides where it lives.
+pub struct FrameTracker {
+    /// What errors name (the video, or the online source).
+    source: PathBuf,
+    time_base: TimeBase,
+    tracker: Tracker,
+    min_confidence: Option<f32>,
+    /// Detections passed to the tracker so far.
+    pub detections: u64,
+    /// Frames tracked so far (those of the time base).
+    pub tracked: u64,
+}
+
+impl FrameTracker {
+    /// `fps` is the source's frame rate; the tracker's durations follow it
+    /// (at most 15 fps: only the time base's frames are tracked).
+    pub fn new(source: impl Into<PathBuf>, fps: f64, params: &AnnotateParams) -> Result<Self> {
+        let source = source.into();
+        let time_base = TimeBase::new(fps)
+            .ok_or_else(|| Error::video(&source, None, format!("unusable frame rate {fps}")))?;
+        Ok(FrameTracker {
+            source,
+            time_base,
+            tracker: Tracker::new(params.tracker.at_fps(fps.min(STEP_FPS)))?,
+            min_confidence: params.min_confidence,
+            detections: 0,
+            tracked: 0,
+        })
+    }
+
+    pub fn time_base(&self) -> &TimeBase {
+        &self.time_base
+    }
+
+    /// What errors name.
+    pub fn source(&self) -> &Path {
+        &self.source
+    }
+
+    /// The 15 fps steps source frame `index` (0-based) stands for; none
+    /// when the time base drops it (then call `skip`, not `track`).
+    pub fn steps_of_frame(&self, index: u64) -> Vec<u64> {
+        self.time_base.steps_of_frame(index)
+    }
+
+    /// A frame the time base drops: only the detector is told, so that a
+    /// replayed detection file stays in step with the video.
+    pub fn skip(&mut self, detector: &mut dyn Detector) {
+        detector.skip_frame();
+    }
+
+    /// Detect on frame `index` (`None`: the frame was lost, so nothing is
+    /// detected and the tracks coast on their motion model) and track it.
+    /// Returns the confirmed tracks DeepSORT reports for it as MOT records
+    /// (1-based frame, source pixels, sorted by id), before any post-filter.
+    pub fn track(
+        &mut self,
+        detector: &mut dyn Detector,
+        index: u64,
+        image: Option<&RgbImage>,
+    ) -> Result<Vec<MotRecord>> {
+        let at = usize::try_from(index).ok();
+        let dets = match image {
+            Some(img) => detector
+                .detect(img)
+                .map_err(|e| Error::video(&self.source, at, format!("detection failed: {e}")))?,
+            None => {
+                detector.skip_frame();
+                Vec::new()
+            }
+        };
+        let dets: Vec<TrackDetection> = dets
+            .iter()
+            .filter(|d| self.min_confidence.is_none_or(|m| d.score >= m))
+            .map(|d| TrackDetection::new([d.x as f64, d.y as f64, d.w as f64, d.h as f64], d.score))
+            .collect();
+        self.detections += dets.len() as u64;
+        self.tracker.step(&dets)?;
+        self.tracked += 1;
+        let mut boxes = self.tracker.outputs();
+        boxes.sort_by_key(|b| b.id);
+        let frame = u32::try_from(index + 1)
+            .map_err(|_| Error::video(&self.source, at, "more than 2^32 frames"))?;
+        Ok(boxes
+            .into_iter()
+            .map(|b| MotRecord {
+                frame,
+                id: b.id as i64,
+                x: b.tlwh[0] as f32,
+                y: b.tlwh[1] as f32,
+                w: b.tlwh[2] as f32,
+                h: b.tlwh[3] as f32,
+                conf: 1.0,
+            })
+            .collect())
+    }
+}
+
 /// Runs the chain on `path`. `progress` is called after each decoded frame
 /// with the number of frames decoded so far and the container's frame count.
 pub fn annotate_video(
@@ -91,48 +195,21 @@ pub fn annotate_video(
         .fps
         .or(info.frame_rate)
         .ok_or_else(|| Error::video(path, None, "the video has no frame rate; give --fps"))?;
-    let tb = TimeBase::new(fps)
-        .ok_or_else(|| Error::video(path, None, format!("unusable frame rate {fps}")))?;
-    let mut tracker = Tracker::new(params.tracker.at_fps(fps.min(STEP_FPS)))?;
+    let mut ft = FrameTracker::new(path, fps, params)?;
     let mut raw: Vec<MotRecord> = Vec::new();
-    let (mut frames, mut tracked, mut detections) = (0u64, 0u64, 0u64);
+    let mut frames = 0u64;
     loop {
-        let index = reader.position();
-        if tb.steps_of_frame(index as u64).is_empty() {
+        let index = reader.position() as u64;
+        if ft.steps_of_frame(index).is_empty() {
             if !reader.skip_frame()? {
                 break;
             }
-            detector.skip_frame();
+            ft.skip(detector);
         } else {
             let Some(frame) = reader.next_frame()? else {
                 break;
             };
-            let dets = detector
-                .detect(&frame.image)
-                .map_err(|e| Error::video(path, Some(index), format!("detection failed: {e}")))?;
-            let dets: Vec<TrackDetection> = dets
-                .iter()
-                .filter(|d| params.min_confidence.is_none_or(|m| d.score >= m))
-                .map(|d| {
-                    TrackDetection::new([d.x as f64, d.y as f64, d.w as f64, d.h as f64], d.score)
-                })
-                .collect();
-            detections += dets.len() as u64;
-            tracker.step(&dets)?;
-            let mut boxes = tracker.outputs();
-            boxes.sort_by_key(|b| b.id);
-            let frame_no = u32::try_from(index + 1)
-                .map_err(|_| Error::video(path, Some(index), "more than 2^32 frames"))?;
-            raw.extend(boxes.into_iter().map(|b| MotRecord {
-                frame: frame_no,
-                id: b.id as i64,
-                x: b.tlwh[0] as f32,
-                y: b.tlwh[1] as f32,
-                w: b.tlwh[2] as f32,
-                h: b.tlwh[3] as f32,
-                conf: 1.0,
-            }));
-            tracked += 1;
+            raw.extend(ft.track(detector, index, Some(&frame.image))?);
         }
         frames += 1;
         progress(frames, info.frames);
@@ -162,8 +239,8 @@ pub fn annotate_video(
         height: info.height,
         fps,
         frames,
-        tracked_frames: tracked,
-        detections,
+        tracked_frames: ft.tracked,
+        detections: ft.detections,
         tracks: distinct_ids(&raw),
         tracks_kept: sample_tracks.len() as u64,
         records,

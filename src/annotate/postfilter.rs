@@ -45,22 +45,46 @@ pub fn steps_at_frame(i: u64, fps: f64) -> usize {
     TimeBase::new(fps).map_or(0, |tb| tb.steps_of_frame(i).len())
 }
 
+/// The height filter on one box: SPEC.md drops boxes whose height is
+/// <= 50 px at 720, as the JAAD protocol does. A box-level test, so the
+/// online pipeline applies it frame by frame exactly as here.
+pub fn tall_enough(r: &MotRecord, p: &PostFilter) -> bool {
+    r.h as f64 * p.height_scale > p.min_height
+}
+
+/// The length filter's count: 15 fps steps per track id, over the boxes
+/// added so far. Whole-track, so only final once the video has ended.
+#[derive(Clone, Debug, Default)]
+pub struct TrackLengths {
+    steps: HashMap<i64, usize>,
+}
+
+impl TrackLengths {
+    pub fn add(&mut self, r: &MotRecord, fps: f64) {
+        // MOT frames are 1-based; the time base counts source frames from 0.
+        *self.steps.entry(r.id).or_default() +=
+            steps_at_frame(u64::from(r.frame).saturating_sub(1), fps);
+    }
+
+    /// The track has at least `min_steps` steps.
+    pub fn passes(&self, id: i64, min_steps: usize) -> bool {
+        self.steps.get(&id).is_some_and(|&n| n >= min_steps)
+    }
+}
+
 /// Applies the height filter, then the length filter; records keep their order.
 pub fn postfilter(tracks: &[MotRecord], p: &PostFilter) -> Vec<MotRecord> {
     let tall: Vec<MotRecord> = tracks
         .iter()
-        // SPEC.md drops boxes whose height is <= 50 px, as the JAAD protocol does.
-        .filter(|r| r.h as f64 * p.height_scale > p.min_height)
+        .filter(|r| tall_enough(r, p))
         .copied()
         .collect();
-    let mut steps: HashMap<i64, usize> = HashMap::new();
+    let mut lengths = TrackLengths::default();
     for r in &tall {
-        // MOT frames are 1-based; the time base counts source frames from 0.
-        *steps.entry(r.id).or_default() +=
-            steps_at_frame(u64::from(r.frame).saturating_sub(1), p.fps);
+        lengths.add(r, p.fps);
     }
     tall.into_iter()
-        .filter(|r| steps[&r.id] >= p.min_steps)
+        .filter(|r| lengths.passes(r.id, p.min_steps))
         .collect()
 }
 

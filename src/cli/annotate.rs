@@ -72,15 +72,23 @@ pub struct RunArgs {
     /// form a directory holding `<stem>.txt` per video), `yolov3:W.safetensors`.
     #[arg(long, default_value = "builtin")]
     pub detector: DetectorSpec,
+    /// Frame rate to use instead of the container's.
+    #[arg(long, value_parser = crate::cli::bounded::range(0.1_f64, 1000.0_f64))]
+    pub fps: Option<f64>,
+    #[command(flatten)]
+    pub chain: ChainArgs,
+}
+
+/// The annotation chain's detector backend, tracker and post-filter
+/// settings: `dtp annotate` and `dtp forecast --detector` share them.
+#[derive(clap::Args, Debug)]
+pub struct ChainArgs {
     /// Where the built-in and YOLOv3 detectors run.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendArg,
     /// Drop detections scoring below this before tracking (default: keep all).
     #[arg(long, value_parser = crate::cli::bounded::range(-1e9_f32, 1e9_f32))]
     pub min_confidence: Option<f32>,
-    /// Frame rate to use instead of the container's.
-    #[arg(long, value_parser = crate::cli::bounded::range(0.1_f64, 1000.0_f64))]
-    pub fps: Option<f64>,
     /// Frames (at 30 fps) a confirmed track survives unmatched.
     #[arg(long, default_value_t = 30, value_parser = crate::cli::bounded::range(1_u32, 1000_u32))]
     pub max_age: u32,
@@ -101,6 +109,26 @@ pub struct RunArgs {
     pub min_steps: usize,
 }
 
+impl ChainArgs {
+    /// The chain's parameters; `fps` overrides the container's rate.
+    pub fn params(&self, fps: Option<f64>) -> AnnotateParams {
+        // Every number was bounded when it was parsed (cli::bounded).
+        AnnotateParams {
+            tracker: TrackerParams {
+                max_age: self.max_age,
+                n_init: self.n_init,
+                max_iou_distance: self.max_iou_distance,
+                motion_cost: self.motion_cost,
+                ..TrackerParams::default()
+            },
+            min_confidence: self.min_confidence,
+            fps,
+            min_height: self.min_height,
+            min_steps: self.min_steps,
+        }
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct MergeArgs {
     /// The list the shards ran on.
@@ -116,20 +144,7 @@ pub struct MergeArgs {
 
 impl RunArgs {
     fn params(&self) -> Result<AnnotateParams> {
-        // Every number was bounded when it was parsed (cli::bounded).
-        Ok(AnnotateParams {
-            tracker: TrackerParams {
-                max_age: self.max_age,
-                n_init: self.n_init,
-                max_iou_distance: self.max_iou_distance,
-                motion_cost: self.motion_cost,
-                ..TrackerParams::default()
-            },
-            min_confidence: self.min_confidence,
-            fps: self.fps,
-            min_height: self.min_height,
-            min_steps: self.min_steps,
-        })
+        Ok(self.chain.params(self.fps))
     }
 }
 
@@ -209,7 +224,7 @@ impl<'g> Source<'g> {
 }
 
 fn make_gpu(a: &RunArgs, global: &Global) -> Result<Option<Gpu>> {
-    let needs = !matches!(a.detector, DetectorSpec::File(_)) && a.backend == BackendArg::Gpu;
+    let needs = !matches!(a.detector, DetectorSpec::File(_)) && a.chain.backend == BackendArg::Gpu;
     needs.then(|| global.gpu()).transpose()
 }
 

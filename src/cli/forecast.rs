@@ -1,17 +1,25 @@
 //! `dtp forecast`: a video and its pedestrian tracks to one-second forecasts
-//! (DTP, CV and CA) as CSV, optionally drawn on the frames.
+//! (DTP, CV and CA) as CSV, optionally drawn on the frames. The tracks come
+//! from a file (`--tracks`) or are made in the same pass (`--detector`:
+//! detect and track as `dtp annotate` does, through `online::OnlinePipeline`).
 
 use std::path::PathBuf;
 
+use crate::cli::annotate::ChainArgs;
+use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
 use crate::data::atomic::{Outputs, Temporary};
 use crate::data::forecasts::forecasts_csv;
+use crate::data::mot::format_mot;
+use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::pipeline::run::{run, RunOptions};
+use crate::online::{run_video, OnlineConfig, VideoOptions};
+use crate::pipeline::run::{run, RunOptions, RunSummary};
 use crate::pipeline::source::OnCorrupt;
 
 #[derive(clap::Args, Debug)]
+#[command(group(clap::ArgGroup::new("boxes").args(["tracks", "detector"]).required(true)))]
 pub struct Args {
     /// The video (any container and codec FFmpeg reads), or a folder of
     /// numbered PNG/JPEG images (needs --fps).
@@ -26,7 +34,18 @@ pub struct Args {
     pub on_corrupt: OnCorrupt,
     /// Pedestrian tracks: MOTChallenge text (frame 1-based) or JAAD XML.
     #[arg(long)]
-    pub tracks: PathBuf,
+    pub tracks: Option<PathBuf>,
+    /// Detect and track in the same pass instead of reading --tracks:
+    /// `builtin` (HOG), `file:det.txt`, `yolov3:W.safetensors`; the tracker
+    /// and post-filter options are `dtp annotate`'s.
+    #[arg(long)]
+    pub detector: Option<DetectorSpec>,
+    /// With --detector: also write the tracks (post-filtered, as `dtp
+    /// annotate -o` writes them).
+    #[arg(long, requires = "detector")]
+    pub tracks_out: Option<PathBuf>,
+    #[command(flatten, next_help_heading = "With --detector")]
+    pub chain: ChainArgs,
     /// `farneback` (built in, the default) or `flownet2css:W.safetensors`;
     /// flow feeds only DTP, so it needs --dtp-weights.
     #[arg(long)]
@@ -50,6 +69,7 @@ pub struct Args {
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     // Every output's folder before any work; a video render is a file.
     let mut outputs = vec![("-o", args.output.as_path())];
+    outputs.extend(args.tracks_out.as_deref().map(|t| ("--tracks-out", t)));
     // A video render is staged under a temporary name and renamed with the
     // CSV: both or neither.
     let mut staged_video = None;
@@ -87,32 +107,70 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             ));
         }
     }
-    // Without DTP weights no device is needed: CV and CA are CPU work.
-    let gpu = match &args.dtp_weights {
-        Some(_) => Some(global.gpu()?),
-        None => {
-            eprintln!("no --dtp-weights: forecasting CV and CA only");
-            None
-        }
+    let render = match &staged_video {
+        Some(t) => Some(t.path().to_path_buf()),
+        None => args.render.clone(),
     };
-    let summary = run(
-        gpu.as_ref(),
-        &RunOptions {
-            video: args.video,
-            tracks: args.tracks,
-            flow: args.flow.unwrap_or(FlowBackend::Farneback),
-            dtp_weights: args.dtp_weights,
-            max_frames: args.frames,
-            render: match &staged_video {
-                Some(t) => Some(t.path().to_path_buf()),
-                None => args.render.clone(),
-            },
-            fps: args.fps,
-            on_corrupt: args.on_corrupt,
-        },
-    )?;
+    let flow = args.flow.clone().unwrap_or(FlowBackend::Farneback);
+    // The device: for DTP, and for a detector that runs on it.
+    let detector_on_gpu = args.detector.as_ref().is_some_and(|d| {
+        !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendArg::Gpu
+    });
+    if args.dtp_weights.is_none() {
+        eprintln!("no --dtp-weights: forecasting CV and CA only");
+    }
+    let gpu = (args.dtp_weights.is_some() || detector_on_gpu)
+        .then(|| global.gpu())
+        .transpose()?;
+    let (summary, tracks) = match (&args.tracks, &args.detector) {
+        (Some(tracks), _) => {
+            let summary = run(
+                gpu.as_ref(),
+                &RunOptions {
+                    video: args.video,
+                    tracks: tracks.clone(),
+                    flow,
+                    dtp_weights: args.dtp_weights,
+                    max_frames: args.frames,
+                    render,
+                    fps: args.fps,
+                    on_corrupt: args.on_corrupt,
+                },
+            )?;
+            (summary, None)
+        }
+        (None, Some(detector)) => {
+            let config = OnlineConfig {
+                detector: detector.clone(),
+                flow,
+                dtp_weights: args.dtp_weights,
+                params: args.chain.params(args.fps),
+                ..OnlineConfig::new(args.fps.unwrap_or(15.0))
+            };
+            let opts = VideoOptions {
+                video: args.video,
+                fps: args.fps,
+                max_frames: args.frames,
+                on_corrupt: args.on_corrupt,
+                render,
+            };
+            let s = run_video(gpu.as_ref(), &opts, &config)?;
+            let summary = RunSummary {
+                steps: s.steps,
+                forecasts: s.forecasts,
+                seconds: s.seconds,
+                warnings: s.warnings,
+                rendered: s.rendered,
+            };
+            (summary, Some(s.tracks))
+        }
+        (None, None) => unreachable!("clap requires --tracks or --detector"),
+    };
     let mut out = Outputs::new();
     out.add(&args.output, forecasts_csv(&summary.forecasts).as_bytes())?;
+    if let (Some(t), Some(tracks)) = (&args.tracks_out, &tracks) {
+        out.add(t, format_mot(tracks).as_bytes())?;
+    }
     if let (Some(r), Some(t)) = (&args.render, staged_video) {
         out.add_written(r, t)?;
     }

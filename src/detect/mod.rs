@@ -74,6 +74,18 @@ impl std::fmt::Display for DetectorSpec {
     }
 }
 
+/// The detector `spec` names: HOG and YOLOv3 on `backend`, a file replayed.
+pub fn open_detector<'g>(
+    spec: &DetectorSpec,
+    backend: Backend<'g>,
+) -> Result<Box<dyn Detector + 'g>> {
+    Ok(match spec {
+        DetectorSpec::Builtin => Box::new(HogDetector::new(backend, HogParams::default())?),
+        DetectorSpec::YoloV3(w) => yolov3_detector(w, backend)?,
+        DetectorSpec::File(p) => Box::new(FileDetector::open(p)?),
+    })
+}
+
 /// The YOLOv3 detector on `backend` with weights from `weights`
 /// (safetensors). The single place YOLOv3 is plugged into `dtp annotate`.
 /// The network input is 416 x 416 (letterboxed).

@@ -6,6 +6,7 @@ pub mod forecaster;
 pub mod render;
 pub mod run;
 pub mod source;
+pub mod stepper;
 pub mod synthetic;
 
 pub use forecaster::{Forecaster, ForecasterConfig};

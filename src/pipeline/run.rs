@@ -2,20 +2,17 @@
 
 use std::path::PathBuf;
 
-use image::RgbImage;
-
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
-use super::{Forecaster, ForecasterConfig};
+use super::stepper::Stepper;
 use crate::data::progress::Progress;
 use crate::data::timebase::{WORK_H, WORK_W};
 use crate::data::tracks::{read_tracks, FrameBoxes};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
-use crate::flow::{FlowBackend, FlowEngine};
-use crate::models::{DtpInput, DtpModel};
-use crate::ops::crop::{crop_region, CROP};
-use crate::tensor::Tensor;
+use crate::flow::FlowBackend;
+use crate::models::DtpModel;
+use crate::ops::crop::crop_region;
 use crate::trajectory::{BBox, Forecast};
 
 pub struct RunOptions {
@@ -88,16 +85,7 @@ pub fn run_with_tracks(
     track_size: Option<(u32, u32)>,
 ) -> Result<RunSummary> {
     let start = std::time::Instant::now();
-    // Only DTP uses the device (flow, crops, ResNet-18).
-    let gpu = match (model, gpu) {
-        (Some(_), None) => {
-            return Err(Error::Invalid(
-                "DTP weights need a GPU adapter, and none was given".into(),
-            ))
-        }
-        (Some(_), g) => g,
-        (None, _) => None,
-    };
+    let mut stepper = Stepper::new(gpu, model, &opts.flow)?;
     let mut warnings = Vec::new();
     let mut decoder = Decoder::spawn(SourceOptions {
         path: opts.video.clone(),
@@ -105,7 +93,7 @@ pub fn run_with_tracks(
         on_corrupt: opts.on_corrupt,
         max_frames: opts.max_frames,
         // Working frames feed only DTP (flow, or RGB crops).
-        work_frames: model.is_some(),
+        work_frames: stepper.needs_work_frames(),
         source_frames: opts.render.is_some(),
         capacity: 4,
     })?;
@@ -140,26 +128,11 @@ pub fn run_with_tracks(
         warn(&mut progress, &mut warnings, msg);
     }
     let (sx, sy) = (WORK_W as f64 / bw as f64, WORK_H as f64 / bh as f64);
-    let rgb = model.is_some_and(|m| m.input == DtpInput::Rgb);
-    let flow_engine = gpu
-        .filter(|_| !rgb)
-        .map(|g| FlowEngine::new(g, &opts.flow))
-        .transpose()?;
-    let config = ForecasterConfig {
-        input_size: model.map_or(CROP, |m| m.input_size),
-        ..ForecasterConfig::default()
-    };
-    let mut fc = match gpu {
-        Some(g) => Forecaster::new(g, model, config)?,
-        None => Forecaster::baselines(config),
-    };
     let mut render = opts
         .render
         .as_ref()
         .map(|p| RenderSink::spawn(RenderTarget::from_path(p), (info.width, info.height)))
         .transpose()?;
-    // The previous step's working frame; `None` after a lost frame.
-    let mut prev: Option<RgbImage> = None;
     // Source frames read, from the decoder's end event.
     let mut frames = 0u64;
     let mut outside: Vec<(i64, u64)> = Vec::new();
@@ -178,28 +151,11 @@ pub fn run_with_tracks(
             Event::Step(sf) => sf,
         };
         let f = sf.frame;
-        let (flow, source) = match sf.picture {
-            Picture::New { work, source } => {
-                let flow = match (&flow_engine, &prev, &work) {
-                    (Some(engine), Some(p), Some(w)) => Some(engine.flow(p, w)?),
-                    _ => None,
-                };
-                prev = work;
-                (flow, source)
-            }
-            // A source slower than 15 fps repeats frames: the flow between a
-            // frame and itself is zero, no need to compute it.
-            Picture::Repeat => match (gpu.filter(|_| flow_engine.is_some()), &prev) {
-                (Some(gpu), Some(_)) => (
-                    Some(gpu.upload(&Tensor::zeros(&[2, WORK_H as usize, WORK_W as usize]))?),
-                    None,
-                ),
-                _ => (None, None),
-            },
-            Picture::Lost => {
-                prev = None;
-                (None, None)
-            }
+        let mut picture = sf.picture;
+        // The source frame goes to the renderer, the rest to the stepper.
+        let source = match &mut picture {
+            Picture::New { source, .. } => source.take(),
+            _ => None,
         };
         let boxes: Vec<(i64, BBox)> = tracks
             .get(&f)
@@ -210,13 +166,7 @@ pub fn run_with_tracks(
                 outside.push((*id, f));
             }
         }
-        let out = if rgb {
-            // `prev` is now this step's frame: the new one, the repeated
-            // one, or none after a lost frame.
-            fc.step_frame(sf.step, prev.as_ref(), &boxes)?
-        } else {
-            fc.step(sf.step, flow.as_ref(), &boxes)?
-        };
+        let out = stepper.step(sf.step, picture, &boxes)?;
         if let Some(r) = &mut render {
             r.send(sf.step, source, &out)?;
         }
