@@ -247,3 +247,30 @@ fn a_gap_in_the_timestamps_is_lost_frames() {
     assert_eq!(gap[2].tracks[0].frame, 15);
     assert!(p.passes_length_filter(1) == false, "fewer than 25 steps");
 }
+
+#[test]
+fn forecast_takes_exactly_one_of_tracks_and_detector() {
+    let dir = common::temp_dir("online", "args");
+    let out = dir.join("f.csv");
+    let base = ["forecast", "--video", "v.mp4", "-o", out.to_str().unwrap()];
+    for (extra, want) in [
+        (&[][..], "--tracks <TRACKS>|--detector <DETECTOR>"),
+        (
+            &["--tracks", "t.txt", "--detector", "builtin"][..],
+            "cannot be used with",
+        ),
+        (
+            &["--tracks", "t.txt", "--tracks-out", "u.txt"][..],
+            "--tracks-out u.txt goes with --detector",
+        ),
+    ] {
+        let args: Vec<&str> = base.iter().chain(extra).copied().collect();
+        let out = common::dtp_output(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(want),
+            "{extra:?}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -42,7 +42,7 @@ pub struct Args {
     pub detector: Option<DetectorSpec>,
     /// With --detector: also write the tracks (post-filtered, as `dtp
     /// annotate -o` writes them).
-    #[arg(long, requires = "detector")]
+    #[arg(long)]
     pub tracks_out: Option<PathBuf>,
     #[command(flatten, next_help_heading = "With --detector")]
     pub chain: ChainArgs,
@@ -85,6 +85,12 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 format!("{}.{ext}", name.display()).into(),
             ));
         }
+    }
+    if let (Some(t), Some(_)) = (&args.tracks_out, &args.tracks) {
+        return Err(Error::Invalid(format!(
+            "--tracks-out {} goes with --detector: with --tracks the tracks are known already",
+            t.display()
+        )));
     }
     crate::data::atomic::check_outputs(&outputs)?;
     if let (Some(flow), None) = (&args.flow, &args.dtp_weights) {
