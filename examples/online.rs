@@ -36,7 +36,14 @@ fn probe(video: &str) -> (u32, u32, f64) {
     (f[0].parse().unwrap(), f[1].parse().unwrap(), fps)
 }
 
-fn main() -> dtp::Result<()> {
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> dtp::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let video = args
         .first()
@@ -72,16 +79,33 @@ fn main() -> dtp::Result<()> {
     });
 
     let mut forecasts = Vec::new();
+    let mut failed = None;
     for (i, rgb) in rx.iter().enumerate() {
         // A constant-rate file: frame i is at i / fps (a camera would give
         // its capture times).
-        for step in online.push_frame(&rgb, w, h, i as f64 / fps)? {
-            eprintln!("step {}: {} forecasts", step.step, step.forecasts.len());
-            forecasts.extend(step.forecasts);
+        match online.push_frame(&rgb, w, h, i as f64 / fps) {
+            Ok(steps) => {
+                for step in steps {
+                    eprintln!("step {}: {} forecasts", step.step, step.forecasts.len());
+                    forecasts.extend(step.forecasts);
+                }
+            }
+            Err(e) => {
+                failed = Some(e);
+                break;
+            }
         }
     }
+    // Stop the reader and ffmpeg however the loop ended.
+    drop(rx);
+    if failed.is_some() {
+        let _ = child.kill();
+    }
+    let _ = child.wait();
     reader.join().unwrap();
-    child.wait().expect("ffmpeg ran");
+    if let Some(e) = failed {
+        return Err(e);
+    }
     print!("{}", forecasts_csv(&forecasts));
     Ok(())
 }

@@ -245,7 +245,7 @@ fn a_gap_in_the_timestamps_is_lost_frames() {
     assert_eq!(kinds, [(12, true, 1), (13, true, 0), (14, false, 1)]);
     // The replayed file stayed in step: frame 14 (MOT frame 15) has its detection.
     assert_eq!(gap[2].tracks[0].frame, 15);
-    assert!(p.passes_length_filter(1) == false, "fewer than 25 steps");
+    assert!(!p.passes_length_filter(1), "fewer than 25 steps");
 }
 
 #[test]
