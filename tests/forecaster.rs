@@ -493,6 +493,7 @@ fn forecast_and_flow_refuse_options_without_effect() {
         e.contains("RGB-input model") && e.contains("rgb.safetensors"),
         "{e}"
     );
+    assert!(!e.contains("  "), "a run of spaces in the message: {e}");
     let dup = dir.join("dup.txt");
     std::fs::write(
         &dup,

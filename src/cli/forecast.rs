@@ -108,7 +108,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             return Err(Error::file(
                 w,
                 format!(
-                    "an RGB-input model: --flow {flow} has no effect (it reads RGB crops,                      not flow); drop --flow"
+                    "--flow {flow} has no effect with an RGB-input model (it reads RGB crops, \
+                     not flow); drop --flow"
                 ),
             ));
         }
