@@ -94,6 +94,8 @@ pub struct FrameTracker {
     pub detections: u64,
     /// Frames tracked so far (those of the time base).
     pub tracked: u64,
+    /// Seconds the detector took on the last frame tracked.
+    pub last_detect_seconds: f64,
 }
 
 impl FrameTracker {
@@ -110,6 +112,7 @@ impl FrameTracker {
             min_confidence: params.min_confidence,
             detections: 0,
             tracked: 0,
+            last_detect_seconds: 0.0,
         })
     }
 
@@ -145,6 +148,7 @@ impl FrameTracker {
         image: Option<&RgbImage>,
     ) -> Result<Vec<MotRecord>> {
         let at = usize::try_from(index).ok();
+        let started = std::time::Instant::now();
         let dets = match image {
             Some(img) => detector
                 .detect(img)
@@ -154,6 +158,7 @@ impl FrameTracker {
                 Vec::new()
             }
         };
+        self.last_detect_seconds = started.elapsed().as_secs_f64();
         let dets: Vec<TrackDetection> = dets
             .iter()
             .filter(|d| self.min_confidence.is_none_or(|m| d.score >= m))

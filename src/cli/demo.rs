@@ -1,29 +1,33 @@
 //! `dtp demo`: the main job on an embedded default that runs offline. The
 //! clip is 4 s of OpenCV's `vtest.avi` (pedestrians in a hall, 768x576,
 //! 10 fps, frames 720-759: inside the last 30% of the video, which the
-//! shipped model never saw); its tracks were made by the project's own
-//! annotator (`dtp detect` with the built-in HOG detector, then `dtp
-//! track`); flow is the built-in Farneback method. The DTP model is the one
-//! shipped in models/dtp_vtest.safetensors, trained by `dtp train` on the
-//! first 70% of the video (models/README.md).
+//! shipped model never saw). It runs the online path, as `dtp forecast
+//! --detector builtin` does: the built-in HOG detector and DeepSORT make the
+//! tracks frame by frame (computed, not replayed), the built-in Farneback
+//! method the flow, and the DTP model shipped in
+//! models/dtp_vtest.safetensors (trained by `dtp train` on the first 70% of
+//! the video, models/README.md) the forecasts. No weights to fetch, no
+//! network.
 
 use std::path::PathBuf;
 
+use crate::annotate::job::AnnotateParams;
 use crate::cli::Global;
 use crate::data::atomic::write_atomic;
 use crate::data::forecasts::forecasts_csv;
+use crate::data::mot::format_mot;
+use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::pipeline::run::{run, RunOptions};
-use crate::pipeline::source::OnCorrupt;
+use crate::online::{run_video, OnlineConfig, VideoOptions};
 
 const CLIP: &[u8] = include_bytes!("../../assets/demo/vtest_heldout.mp4");
-const TRACKS: &[u8] = include_bytes!("../../assets/demo/heldout_tracks.txt");
 const DTP: &[u8] = include_bytes!("../../models/dtp_vtest.safetensors");
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Output folder: forecasts.csv, frames/step_NNNNN.png and strip.png.
+    /// Output folder: forecasts.csv, tracks.txt, frames/step_NNNNN.png and
+    /// strip.png.
     #[arg(short, long, default_value = "demo_out")]
     pub output: PathBuf,
     /// Source frames to process (the clip has 40).
@@ -42,9 +46,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     let frames_dir = out.join("frames");
     std::fs::create_dir_all(&frames_dir).map_err(|e| Error::io(&frames_dir, e))?;
     let clip = out.join("vtest_heldout.mp4");
-    let tracks = out.join("tracks.txt");
     write_atomic(&clip, CLIP)?;
-    write_atomic(&tracks, TRACKS)?;
     let dtp_weights = match (&args.dtp_weights, args.no_dtp) {
         (_, true) => None,
         (Some(w), false) => Some(w.clone()),
@@ -55,39 +57,56 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         }
     };
     eprintln!(
-        "demo: {} frames of vtest.avi (held out from training), HOG + DeepSORT tracks, \
-         Farneback flow, {}",
+        "demo: {} frames of vtest.avi (held out from training), detected (built-in HOG) and \
+         tracked (DeepSORT) as they come, Farneback flow, {}",
         args.frames,
         match &dtp_weights {
             Some(w) => format!("DTP {} (red), CV (green), CA (blue)", w.display()),
             None => "CV and CA only".to_string(),
         }
     );
-    // Only DTP needs the device.
+    // DTP needs the device; HOG runs on it too when it is there, else on
+    // the CPU (--no-dtp needs no adapter at all).
     let gpu = dtp_weights.as_ref().map(|_| global.gpu()).transpose()?;
-    let summary = run(
-        gpu.as_ref(),
-        &RunOptions {
-            video: clip,
-            tracks,
-            flow: FlowBackend::Farneback,
-            dtp_weights,
-            max_frames: Some(args.frames),
-            render: Some(frames_dir.clone()),
-            fps: None,
-            on_corrupt: OnCorrupt::Stop,
+    let config = OnlineConfig {
+        detector: DetectorSpec::Builtin,
+        flow: FlowBackend::Farneback,
+        dtp_weights,
+        // The length filter is for training samples; a forecast needs no
+        // long track, so the CSV keeps every track the frames show.
+        params: AnnotateParams {
+            min_steps: 1,
+            ..AnnotateParams::default()
         },
-    )?;
+        ..OnlineConfig::new(10.0)
+    };
+    let opts = VideoOptions {
+        max_frames: Some(args.frames),
+        render: Some(frames_dir.clone()),
+        ..VideoOptions::new(clip)
+    };
+    let summary = run_video(gpu.as_ref(), &opts, &config, None)?;
     let csv = out.join("forecasts.csv");
     write_atomic(&csv, forecasts_csv(&summary.forecasts).as_bytes())?;
+    let tracks = out.join("tracks.txt");
+    write_atomic(&tracks, format_mot(&summary.tracks).as_bytes())?;
     let strip = out.join("strip.png");
     write_strip(&frames_dir, &strip, summary.steps)?;
+    eprint!("{}", summary.latency.table(true));
     println!(
-        "{} steps, {} forecasts in {:.1} s\nwrote {}, {} (4 frames side by side) and {}/step_*.png",
+        "{} steps, {} tracks, {} forecasts in {:.1} s\nwrote {}, {}, {} (4 frames side by side) \
+         and {}/step_*.png",
         summary.steps,
+        {
+            let mut ids: Vec<i64> = summary.tracks.iter().map(|r| r.id).collect();
+            ids.sort_unstable();
+            ids.dedup();
+            ids.len()
+        },
         summary.forecasts.len(),
         summary.seconds,
         csv.display(),
+        tracks.display(),
         strip.display(),
         frames_dir.display()
     );

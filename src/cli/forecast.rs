@@ -1,9 +1,12 @@
 //! `dtp forecast`: a video and its pedestrian tracks to one-second forecasts
 //! (DTP, CV and CA) as CSV, optionally drawn on the frames. The tracks come
-//! from a file (`--tracks`) or are made in the same pass (`--detector`:
-//! detect and track as `dtp annotate` does, through `online::OnlinePipeline`).
+//! from a file (`--tracks`) or are made in the same pass (`--detector`, the
+//! default: detect and track as `dtp annotate` does, through
+//! `online::OnlinePipeline`), from a file or a live source, in real time or
+//! not, with each step as a JSON line as it is computed.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use crate::cli::annotate::ChainArgs;
 use crate::cli::infer::Backend as BackendArg;
@@ -14,15 +17,18 @@ use crate::data::mot::format_mot;
 use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::online::jsonl::JsonLines;
 use crate::online::{run_video, OnlineConfig, VideoOptions};
 use crate::pipeline::run::{run, RunOptions, RunSummary};
 use crate::pipeline::source::OnCorrupt;
 
 #[derive(clap::Args, Debug)]
-#[command(group(clap::ArgGroup::new("boxes").args(["tracks", "detector"]).required(true)))]
+#[command(group(clap::ArgGroup::new("boxes").args(["tracks", "detector"])))]
 pub struct Args {
-    /// The video (any container and codec FFmpeg reads), or a folder of
-    /// numbered PNG/JPEG images (needs --fps).
+    /// The video (any container and codec FFmpeg reads), a folder of
+    /// numbered PNG/JPEG images (needs --fps), or a live source: a URL
+    /// (udp://, rtsp://, http://, ...), a V4L2 camera (/dev/video0), or `-`
+    /// for a stream on standard input.
     #[arg(long)]
     pub video: PathBuf,
     /// Frame rate of a folder of images; for a video it overrides the container's.
@@ -36,10 +42,25 @@ pub struct Args {
     #[arg(long)]
     pub tracks: Option<PathBuf>,
     /// Detect and track in the same pass instead of reading --tracks:
-    /// `builtin` (HOG), `file:det.txt`, `yolov3:W.safetensors`; the tracker
-    /// and post-filter options are `dtp annotate`'s.
+    /// `builtin` (HOG, the default without --tracks), `file:det.txt`,
+    /// `yolov3:W.safetensors`; the tracker and post-filter options are
+    /// `dtp annotate`'s.
     #[arg(long)]
     pub detector: Option<DetectorSpec>,
+    /// With --detector: drop the frames that arrive while one is being
+    /// processed (counted and reported; each is a lost frame, so flow
+    /// histories restart), instead of processing every frame. For live
+    /// sources.
+    #[arg(long)]
+    pub realtime: bool,
+    /// With --detector: write each step as a JSON line as soon as it is
+    /// computed, flushed (`-`: standard output; README "Streaming output").
+    #[arg(long, value_name = "PATH|-")]
+    pub jsonl: Option<PathBuf>,
+    /// How long a live source may send nothing, in seconds: before the
+    /// first frame that is an error, later the end of the stream.
+    #[arg(long, default_value_t = 5.0, value_parser = crate::cli::bounded::range(0.1_f64, 3600.0_f64))]
+    pub live_timeout: f64,
     /// With --detector: also write the tracks (post-filtered, as `dtp
     /// annotate -o` writes them).
     #[arg(long)]
@@ -53,9 +74,10 @@ pub struct Args {
     /// DTP ResNet-18 weights; without them only CV and CA are forecast.
     #[arg(long)]
     pub dtp_weights: Option<PathBuf>,
-    /// The forecasts CSV (header in README).
+    /// The forecasts CSV (header in README), written when the run ends.
+    /// One of -o, --jsonl and --render is needed.
     #[arg(short, long)]
-    pub output: PathBuf,
+    pub output: Option<PathBuf>,
     /// Draw each step's forecasts on its frame: a video at 15 fps when the
     /// name ends in .mp4, .mkv, .avi or .mov (H.264, or MPEG-4 without
     /// libx264), else PNGs in this folder.
@@ -67,9 +89,35 @@ pub struct Args {
 }
 
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
+    if args.output.is_none() && args.jsonl.is_none() && args.render.is_none() {
+        return Err(Error::Invalid(
+            "nothing to write: give -o (the forecasts CSV), --jsonl or --render".into(),
+        ));
+    }
+    if let Some(tracks) = &args.tracks {
+        for (given, option) in [
+            (args.realtime, "--realtime"),
+            (args.jsonl.is_some(), "--jsonl"),
+        ] {
+            if given {
+                return Err(Error::Invalid(format!(
+                    "{option} goes with --detector: with --tracks {} every frame's boxes are \
+                     known, and the frames are replayed in full",
+                    tracks.display()
+                )));
+            }
+        }
+    }
     // Every output's folder before any work; a video render is a file.
-    let mut outputs = vec![("-o", args.output.as_path())];
+    let mut outputs = Vec::new();
+    outputs.extend(args.output.as_deref().map(|o| ("-o", o)));
     outputs.extend(args.tracks_out.as_deref().map(|t| ("--tracks-out", t)));
+    outputs.extend(
+        args.jsonl
+            .as_deref()
+            .filter(|j| j.as_os_str() != "-")
+            .map(|j| ("--jsonl", j)),
+    );
     // A video render is staged under a temporary name and renamed with the
     // CSV: both or neither.
     let mut staged_video = None;
@@ -119,8 +167,18 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         None => args.render.clone(),
     };
     let flow = args.flow.clone().unwrap_or(FlowBackend::Farneback);
+    // Without --tracks, the tracks are made here: the built-in detector
+    // unless another is named.
+    let detector = match (&args.tracks, args.detector.clone()) {
+        (Some(_), _) => None,
+        (None, Some(d)) => Some(d),
+        (None, None) => {
+            eprintln!("no --tracks: detecting with the built-in HOG detector (--detector)");
+            Some(DetectorSpec::Builtin)
+        }
+    };
     // The device: for DTP, and for a detector that runs on it.
-    let detector_on_gpu = args.detector.as_ref().is_some_and(|d| {
+    let detector_on_gpu = detector.as_ref().is_some_and(|d| {
         !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendArg::Gpu
     });
     if args.dtp_weights.is_none() {
@@ -129,7 +187,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     let gpu = (args.dtp_weights.is_some() || detector_on_gpu)
         .then(|| global.gpu())
         .transpose()?;
-    let (summary, tracks) = match (&args.tracks, &args.detector) {
+    let mut jsonl = args.jsonl.as_deref().map(JsonLines::create).transpose()?;
+    let (summary, tracks, (made, with_dtp)) = match (&args.tracks, &detector) {
         (Some(tracks), _) => {
             let summary = run(
                 gpu.as_ref(),
@@ -144,7 +203,9 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     on_corrupt: args.on_corrupt,
                 },
             )?;
-            (summary, None)
+            let made = summary.forecasts.len() as u64;
+            let dtp = summary.forecasts.iter().filter(|f| f.dtp.is_some()).count() as u64;
+            (summary, None, (made, dtp))
         }
         (None, Some(detector)) => {
             let config = OnlineConfig {
@@ -160,8 +221,20 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 max_frames: args.frames,
                 on_corrupt: args.on_corrupt,
                 render,
+                realtime: args.realtime,
+                live_timeout: Duration::from_secs_f64(args.live_timeout),
+                keep: args.output.is_some() || args.tracks_out.is_some(),
             };
-            let s = run_video(gpu.as_ref(), &opts, &config)?;
+            let s = run_video(gpu.as_ref(), &opts, &config, jsonl.as_mut())?;
+            eprint!("{}", s.latency.table(!s.kind.is_live()));
+            if args.realtime {
+                eprintln!(
+                    "real time: {} frames dropped (a newer one arrived while they waited); \
+                     {} of {} steps had no frame (dropped, lost or corrupt)",
+                    s.dropped, s.lost_steps, s.steps
+                );
+            }
+            let counts = (s.forecast_count, s.dtp_count);
             let summary = RunSummary {
                 steps: s.steps,
                 forecasts: s.forecasts,
@@ -169,12 +242,20 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 warnings: s.warnings,
                 rendered: s.rendered,
             };
-            (summary, Some(s.tracks))
+            (summary, Some(s.tracks), counts)
         }
-        (None, None) => unreachable!("clap requires --tracks or --detector"),
+        (None, None) => unreachable!("the built-in detector without --tracks"),
     };
     let mut out = Outputs::new();
-    out.add(&args.output, forecasts_csv(&summary.forecasts).as_bytes())?;
+    if let Some(o) = &args.output {
+        out.add(o, forecasts_csv(&summary.forecasts).as_bytes())?;
+    }
+    let lines = jsonl.as_ref().map(JsonLines::lines);
+    if let (Some(path), Some(j)) = (&args.jsonl, jsonl) {
+        if let Some(tmp) = j.finish()? {
+            out.add_written(path, tmp)?;
+        }
+    }
     if let (Some(t), Some(tracks)) = (&args.tracks_out, &tracks) {
         out.add(t, format_mot(tracks).as_bytes())?;
     }
@@ -182,17 +263,26 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         out.add_written(r, t)?;
     }
     out.commit()?;
+    let mut wrote: Vec<String> = Vec::new();
+    wrote.extend(args.output.iter().map(|o| o.display().to_string()));
+    if let (Some(j), Some(n)) = (&args.jsonl, lines) {
+        wrote.push(format!("{n} JSON lines to {}", j.display()));
+    }
     eprintln!(
         "{} steps, {} forecasts ({} with DTP) in {:.1} s{}; wrote {}{}",
         summary.steps,
-        summary.forecasts.len(),
-        summary.forecasts.iter().filter(|f| f.dtp.is_some()).count(),
+        made,
+        with_dtp,
         summary.seconds,
         match summary.warnings.len() {
             0 => String::new(),
             n => format!(", {n} warnings"),
         },
-        args.output.display(),
+        if wrote.is_empty() {
+            "nothing else".to_string()
+        } else {
+            wrote.join(" and ")
+        },
         match (&args.render, summary.rendered) {
             (Some(r), Some(n)) => format!(" and {n} rendered frames to {}", r.display()),
             _ => String::new(),

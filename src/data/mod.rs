@@ -8,6 +8,7 @@ pub mod flo;
 pub mod forecasts;
 pub mod image_folder;
 pub mod jaad;
+pub mod live;
 pub mod mot;
 pub mod progress;
 pub mod samples;

@@ -11,6 +11,7 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Once;
+use std::time::Duration;
 
 use ffmpeg::format::Pixel;
 use ffmpeg::media::Type;
@@ -18,6 +19,7 @@ use ffmpeg::software::scaling;
 use ffmpeg_next as ffmpeg;
 use image::RgbImage;
 
+use super::live::{open_input, source_kind, SourceKind, Watchdog, DEFAULT_TIMEOUT};
 use crate::error::{Error, Result};
 
 /// One decoded frame.
@@ -111,6 +113,12 @@ pub struct VideoReader {
     held: Vec<usize>,
     /// Frames dropped because an earlier one had their index already.
     extra: usize,
+    kind: SourceKind,
+    /// Why a live source ended: it sent nothing for the timeout, or its
+    /// connection failed after frames had come.
+    stopped: Option<String>,
+    /// The input's interrupt callback state; dropped after `input`.
+    watchdog: Box<Watchdog>,
 }
 
 pub(crate) fn init() {
@@ -130,20 +138,19 @@ fn rational(r: ffmpeg::Rational) -> Option<f64> {
 }
 
 impl VideoReader {
-    /// Open `path` and its best video stream.
+    /// Open `path` (a file, or a live source: see `data::live`) and its
+    /// best video stream.
     pub fn open(path: impl AsRef<Path>) -> Result<VideoReader> {
-        init();
+        Self::open_with_timeout(path, DEFAULT_TIMEOUT)
+    }
+
+    /// `open`, where a live source may send nothing for `timeout` before
+    /// the wait ends (opening: an error; later: the end of the stream).
+    pub fn open_with_timeout(path: impl AsRef<Path>, timeout: Duration) -> Result<VideoReader> {
         let path = path.as_ref().to_path_buf();
-        // FFmpeg's own message for a missing file is a bare errno; check first
-        // so the error says what happened.
-        std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?;
-        let input = ffmpeg::format::input(&path).map_err(|e| {
-            Error::video(
-                &path,
-                None,
-                format!("cannot open as a video container: {e}"),
-            )
-        })?;
+        let kind = source_kind(&path);
+        let watchdog = Watchdog::new(timeout);
+        let input = open_input(&path, kind, &watchdog)?;
         // FFmpeg opens a single image as a one-frame video: refuse it, since
         // images come as a folder.
         let format = input.format().name().to_string();
@@ -215,7 +222,24 @@ impl VideoReader {
             last_frame: None,
             held: Vec::new(),
             extra: 0,
+            kind,
+            stopped: None,
+            watchdog,
         })
+    }
+
+    /// Frames arrive at the source's pace (a stream, a camera, a pipe).
+    pub fn is_live(&self) -> bool {
+        self.kind.is_live()
+    }
+
+    pub fn kind(&self) -> SourceKind {
+        self.kind
+    }
+
+    /// Why a live source ended before its end of stream, when it did.
+    pub fn stopped(&self) -> Option<&str> {
+        self.stopped.as_deref()
     }
 
     pub fn info(&self) -> &VideoInfo {
@@ -353,13 +377,16 @@ impl VideoReader {
 
     /// Queue the indices from `next_index` up to `end` (excluded), which no
     /// frame came out for: lost when their packet was read, after an error,
-    /// or before the first frame; else held (the container skips them).
+    /// before the first frame, or from a live source (a camera or network
+    /// that skips a timestamp dropped the frame); else held (the file has
+    /// a variable frame rate).
     fn fill_gap(&mut self, end: usize, error: Option<String>) {
+        let live = self.is_live();
         while self.next_index < end {
             let i = self.next_index;
             let packet = self.unanswered.remove(&i);
             match (&self.last_frame, &error, packet) {
-                (Some(prev), None, None) => {
+                (Some(prev), None, None) if !live => {
                     let frame = prev.clone();
                     self.held.push(i);
                     self.next_index += 1;
@@ -377,6 +404,9 @@ impl VideoReader {
                         (Some(e), _) => e.clone(),
                         (None, Some(at)) => {
                             format!("the decoder gave no frame for the packet {at}")
+                        }
+                        (None, None) if live && self.last_frame.is_some() => {
+                            "no frame for it in the stream (the source dropped it)".into()
                         }
                         (None, None) => {
                             "no packet for it in the container before the first frame".into()
@@ -460,6 +490,9 @@ impl VideoReader {
     fn feed(&mut self) -> Result<Option<String>> {
         let mut packet = ffmpeg::Packet::empty();
         loop {
+            if self.is_live() {
+                self.watchdog.arm();
+            }
             match packet.read(&mut self.input) {
                 Ok(()) => {
                     if packet.stream() != self.stream_index {
@@ -483,17 +516,41 @@ impl VideoReader {
                         )
                     }));
                 }
-                Err(ffmpeg::Error::Eof) => {
-                    self.eof_sent = true;
-                    return self
-                        .decoder
-                        .send_eof()
-                        .map(|()| None)
-                        .map_err(|e| self.error(format!("flushing the decoder: {e}")));
+                Err(ffmpeg::Error::Eof) => return self.drain(),
+                // A live source that stalls, or whose connection fails
+                // after frames came, has ended; its frames so far stand.
+                Err(e) if self.is_live() && self.last_frame.is_some() => {
+                    self.stopped = Some(match e {
+                        ffmpeg::Error::Exit => format!(
+                            "nothing arrived for {:.1} s after frame {}: the stream stopped",
+                            self.watchdog.timeout().as_secs_f64(),
+                            self.next_index.saturating_sub(1)
+                        ),
+                        e => format!(
+                            "reading failed after frame {}: {e}",
+                            self.next_index.saturating_sub(1)
+                        ),
+                    });
+                    return self.drain();
+                }
+                Err(ffmpeg::Error::Exit) if self.is_live() => {
+                    return Err(self.error(format!(
+                        "nothing arrived for {:.1} s before the first frame: the stream stalled",
+                        self.watchdog.timeout().as_secs_f64()
+                    )))
                 }
                 Err(e) => return Err(self.error(format!("reading the container: {e}"))),
             }
         }
+    }
+
+    /// End of input: the decoder gives out what it holds.
+    fn drain(&mut self) -> Result<Option<String>> {
+        self.eof_sent = true;
+        self.decoder
+            .send_eof()
+            .map(|()| None)
+            .map_err(|e| self.error(format!("flushing the decoder: {e}")))
     }
 
     fn error(&self, msg: String) -> Error {

@@ -448,6 +448,15 @@ impl Gpu {
         }
     }
 
+    /// Wait until the device has done all work submitted so far (for
+    /// timing one stage apart from the next).
+    pub fn wait_idle(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
+        self.check_errors()
+    }
+
     pub(crate) fn finish_readback(&self, staging: &GpuTensor, shape: &[usize]) -> Result<Tensor> {
         let staging = &staging.buffer;
         let slice = staging.slice(..);

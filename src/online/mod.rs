@@ -22,9 +22,22 @@
 //! (as `run_video` does with the decode thread, and examples/online.rs with
 //! an `ffmpeg` child process), so decoding overlaps the work here.
 //!
-//! Not yet (issue #15): live sources, `--realtime` frame dropping, JSON lines,
-//! latency reports. Frames must come at a known rate (`OnlineConfig::fps`):
-//! the time base picks frames by index, the index from the timestamp.
+//! Frames must come at a known rate (`OnlineConfig::fps`): the time base
+//! picks frames by index, the index from the timestamp, and a frame that
+//! skips indices makes the ones between lost (a real-time caller that drops
+//! frames gets exactly that). [`OnlinePipeline::last_timing`] says where the
+//! last frame's time went.
+//!
+//! video.rs feeds it from the decode thread (`dtp forecast --detector`, a
+//! file or a live source, in real time or not); jsonl.rs writes its steps
+//! as JSON lines; latency.rs sums up the per-frame times.
+
+pub mod jsonl;
+pub mod latency;
+pub mod video;
+
+pub use latency::FrameTiming;
+pub use video::{run_video, VideoOptions, VideoSummary};
 
 use std::path::{Path, PathBuf};
 
@@ -40,8 +53,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::DtpModel;
 use crate::ops::Backend;
-use crate::pipeline::render::{RenderSink, RenderTarget};
-use crate::pipeline::source::{resize_bilinear, Decoder, Event, OnCorrupt, Picture, SourceOptions};
+use crate::pipeline::source::{resize_bilinear, Picture};
 use crate::pipeline::stepper::Stepper;
 use crate::trajectory::{BBox, Forecast};
 
@@ -95,6 +107,8 @@ pub struct Step {
     /// The confirmed tracks of the frame after the height filter, as
     /// `dtp annotate` writes them (1-based frame, source pixels).
     pub tracks: Vec<MotRecord>,
+    /// The same tracks' boxes in 1280x720 pixels, as the forecasts see them.
+    pub boxes: Vec<(i64, BBox)>,
     /// The step's forecasts (1280x720 pixels), as `dtp forecast` writes them.
     pub forecasts: Vec<Forecast>,
 }
@@ -114,6 +128,7 @@ pub struct OnlinePipeline<'g> {
     /// The index the next frame should have.
     next_index: u64,
     dropped: u64,
+    timing: FrameTiming,
 }
 
 impl<'g> OnlinePipeline<'g> {
@@ -151,6 +166,7 @@ impl<'g> OnlinePipeline<'g> {
             first_timestamp: None,
             next_index: 0,
             dropped: 0,
+            timing: FrameTiming::default(),
         })
     }
 
@@ -238,6 +254,7 @@ impl<'g> OnlinePipeline<'g> {
             Some(_) => {}
         }
         let mut out = self.lose_until(index)?;
+        self.timing = FrameTiming::default();
         out.extend(self.frame(index, Some(rgb))?);
         self.next_index = index + 1;
         Ok(out)
@@ -267,6 +284,12 @@ impl<'g> OnlinePipeline<'g> {
     /// Frames dropped for an index not after the previous frame's.
     pub fn dropped(&self) -> u64 {
         self.dropped
+    }
+
+    /// Where the time of the last frame pushed went (zero for a frame the
+    /// time base drops): detection, tracking, flow, forecasts.
+    pub fn last_timing(&self) -> FrameTiming {
+        self.timing
     }
 
     /// Detections passed to the tracker so far.
@@ -303,9 +326,13 @@ impl<'g> OnlinePipeline<'g> {
             fps: self.fps,
             height_scale: WORK_H as f64 / h as f64,
         };
-        let tracks: Vec<MotRecord> = self
+        let started = std::time::Instant::now();
+        let tracked = self
             .tracker
-            .track(self.detector.as_mut(), index, image.as_ref())?
+            .track(self.detector.as_mut(), index, image.as_ref())?;
+        let detect = self.tracker.last_detect_seconds;
+        let track = started.elapsed().as_secs_f64() - detect;
+        let tracks: Vec<MotRecord> = tracked
             .into_iter()
             .filter(|r| tall_enough(r, &filter))
             .collect();
@@ -318,10 +345,12 @@ impl<'g> OnlinePipeline<'g> {
             .iter()
             .map(|r| (r.id, BBox::from_xywh(r.x, r.y, r.w, r.h).scaled(sx, sy)))
             .collect();
+        let resizing = std::time::Instant::now();
         let mut work = image
             .as_ref()
             .filter(|_| self.stepper.needs_work_frames())
             .map(|img| resize_bilinear(img, WORK_W, WORK_H));
+        let resize = resizing.elapsed().as_secs_f64();
         let mut out = Vec::with_capacity(steps.len());
         for (i, &step) in steps.iter().enumerate() {
             let picture = match &image {
@@ -333,142 +362,25 @@ impl<'g> OnlinePipeline<'g> {
                 },
             };
             let forecasts = self.stepper.step(step, picture, &boxes)?;
+            if image.is_some() {
+                let t = &mut self.timing;
+                t.flow += self.stepper.last_flow_seconds;
+                t.forecast += self.stepper.last_forecast_seconds;
+            }
             out.push(Step {
                 step,
                 frame: index,
                 lost: image.is_none(),
                 tracks: tracks.clone(),
+                boxes: boxes.clone(),
                 forecasts,
             });
         }
+        if image.is_some() {
+            self.timing.detect = detect;
+            self.timing.track = track;
+            self.timing.resize = resize;
+        }
         Ok(out)
     }
-}
-
-/// How `run_video` reads its video.
-#[derive(Clone, Debug)]
-pub struct VideoOptions {
-    /// A video file or a folder of numbered images.
-    pub video: PathBuf,
-    /// Frame rate of a folder of images; for a video it overrides the container's.
-    pub fps: Option<f64>,
-    /// Stop after this many source frames.
-    pub max_frames: Option<u64>,
-    pub on_corrupt: OnCorrupt,
-    /// Draw each step's forecasts on its frame (a video file or a PNG folder).
-    pub render: Option<PathBuf>,
-}
-
-/// What `run_video` gave, after the length filter.
-pub struct VideoSummary {
-    pub steps: u64,
-    /// The kept tracks' boxes, as `dtp annotate -o` writes them.
-    pub tracks: Vec<MotRecord>,
-    /// The kept tracks' forecasts, as `dtp forecast` writes them.
-    pub forecasts: Vec<Forecast>,
-    pub warnings: Vec<String>,
-    pub rendered: Option<usize>,
-    pub seconds: f64,
-}
-
-/// A video through an `OnlinePipeline` built from `config` (its `fps` and
-/// `source` come from the video): the pipeline's decode thread feeds it,
-/// and once the video has ended the tracks the length filter drops are
-/// dropped from the outputs, so they equal `dtp annotate` then `dtp
-/// forecast --tracks` (tests/online.rs).
-pub fn run_video(
-    gpu: Option<&Gpu>,
-    opts: &VideoOptions,
-    config: &OnlineConfig,
-) -> Result<VideoSummary> {
-    let start = std::time::Instant::now();
-    let mut decoder = Decoder::spawn(SourceOptions {
-        path: opts.video.clone(),
-        fps: opts.fps,
-        on_corrupt: opts.on_corrupt,
-        max_frames: opts.max_frames,
-        // The pipeline resizes what it needs; the detector sees the source.
-        work_frames: false,
-        source_frames: true,
-        capacity: 4,
-    })?;
-    let info = decoder.info().clone();
-    let config = OnlineConfig {
-        fps: info.time_base.source_fps,
-        source: opts.video.clone(),
-        ..config.clone()
-    };
-    let mut online = OnlinePipeline::new(gpu, &config)?;
-    let mut render = opts
-        .render
-        .as_ref()
-        .map(|p| {
-            RenderSink::spawn(
-                RenderTarget::from_path(p),
-                (info.video.width, info.video.height),
-            )
-        })
-        .transpose()?;
-    let mut warnings = Vec::new();
-    let mut all: Vec<Step> = Vec::new();
-    while let Some(event) = decoder.next_event()? {
-        let sf = match event {
-            Event::Warning(w) => {
-                eprintln!("warning: {w}");
-                warnings.push(w);
-                continue;
-            }
-            Event::End { .. } => continue,
-            Event::Step(sf) => sf,
-        };
-        let (steps, image) = match sf.picture {
-            Picture::New {
-                source: Some(img), ..
-            } => {
-                let steps =
-                    online.push_indexed(sf.frame, img.as_raw(), img.width(), img.height())?;
-                (steps, Some(img))
-            }
-            Picture::Lost => (online.push_lost(sf.frame)?, None),
-            // The pushed frame made its repeats already.
-            Picture::Repeat | Picture::New { source: None, .. } => continue,
-        };
-        if let Some(r) = &mut render {
-            let mut image = image;
-            for s in &steps {
-                // The image goes with its frame's first step; lost frames
-                // and repeats draw on the last one.
-                let frame = if s.frame == sf.frame {
-                    image.take()
-                } else {
-                    None
-                };
-                r.send(s.step, frame, &s.forecasts)?;
-            }
-        }
-        all.extend(steps);
-    }
-    let rendered = render.map(RenderSink::finish).transpose()?;
-    let kept = |id: i64| online.passes_length_filter(id);
-    let mut tracks = Vec::new();
-    let mut last_frame = None;
-    for s in &all {
-        // A frame's tracks once, however many steps it stands for.
-        if last_frame != Some(s.frame) {
-            tracks.extend(s.tracks.iter().filter(|r| kept(r.id)).copied());
-            last_frame = Some(s.frame);
-        }
-    }
-    let forecasts: Vec<Forecast> = all
-        .iter()
-        .flat_map(|s| s.forecasts.iter().filter(|f| kept(f.id)).cloned())
-        .collect();
-    Ok(VideoSummary {
-        steps: all.len() as u64,
-        tracks,
-        forecasts,
-        warnings,
-        rendered,
-        seconds: start.elapsed().as_secs_f64(),
-    })
 }

@@ -3,6 +3,7 @@
 //! CV-corrected head.
 
 pub mod forecaster;
+pub mod handoff;
 pub mod render;
 pub mod run;
 pub mod source;

@@ -96,6 +96,8 @@ pub fn run_with_tracks(
         work_frames: stepper.needs_work_frames(),
         source_frames: opts.render.is_some(),
         capacity: 4,
+        realtime: false,
+        live_timeout: crate::data::live::DEFAULT_TIMEOUT,
     })?;
     let info = decoder.info().video.clone();
     // The bar runs over source frames (the header's count, or --frames).

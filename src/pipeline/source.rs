@@ -10,14 +10,24 @@
 //! so CV and CA go on), but there is no flow into it nor out of it, so every
 //! pedestrian's flow history restarts and DTP comes back 9 good flows later.
 //! No pixels are invented for the lost frame.
+//!
+//! Real time (`SourceOptions::realtime`, for live sources): the thread reads
+//! as fast as frames arrive and hands over one event per frame (no
+//! `Picture::Repeat`s: the receiver makes a frame's later steps itself);
+//! a frame still waiting when a newer one arrives is dropped
+//! (`Decoder::dropped`), so the receiver sees a gap in the frame indices,
+//! which it handles as lost frames.
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::mpsc::sync_channel;
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
+use super::handoff::{handoff, Receiver, Sender, WhenFull};
 use crate::data::image_folder::ImageFolder;
+use crate::data::live::{SourceKind, DEFAULT_TIMEOUT};
 use crate::data::timebase::{TimeBase, WORK_H, WORK_W};
 use crate::data::video::{Decoded, VideoInfo, VideoReader};
 use crate::error::{Error, Result};
@@ -48,6 +58,11 @@ pub struct SourceOptions {
     pub source_frames: bool,
     /// Steps buffered between the threads.
     pub capacity: usize,
+    /// Drop frames that arrive while one waits (see the module); one
+    /// event per frame.
+    pub realtime: bool,
+    /// How long a live source may send nothing before the wait ends.
+    pub live_timeout: Duration,
 }
 
 impl SourceOptions {
@@ -60,6 +75,8 @@ impl SourceOptions {
             work_frames: true,
             source_frames: false,
             capacity: 4,
+            realtime: false,
+            live_timeout: DEFAULT_TIMEOUT,
         }
     }
 }
@@ -84,6 +101,11 @@ pub struct StepFrame {
     /// 0-based source frame of the step.
     pub frame: u64,
     pub picture: Picture,
+    /// When the decode thread had the frame (what latency counts from).
+    pub arrived: Instant,
+    /// Time the decode thread took to get it: reading (for a live source,
+    /// waiting for it), decoding and converting.
+    pub decode_seconds: f64,
 }
 
 #[derive(Debug)]
@@ -111,14 +133,17 @@ enum Input {
 }
 
 impl Input {
-    fn open(path: &Path, fps: Option<f64>) -> Result<Self> {
+    fn open(path: &Path, fps: Option<f64>, live_timeout: Duration) -> Result<Self> {
         if path.is_dir() {
             let fps = fps.ok_or_else(|| {
                 Error::file(path, "a folder of images needs its frame rate (--fps)")
             })?;
             return Ok(Input::Folder(ImageFolder::open(path, fps)?));
         }
-        Ok(Input::Video(Box::new(VideoReader::open(path)?)))
+        Ok(Input::Video(Box::new(VideoReader::open_with_timeout(
+            path,
+            live_timeout,
+        )?)))
     }
 
     fn info(&self) -> &VideoInfo {
@@ -151,6 +176,13 @@ impl Input {
         ))
     }
 
+    /// Why a live source ended early, in words naming it.
+    fn stopped(&self) -> Option<String> {
+        let Input::Video(r) = self else { return None };
+        r.stopped()
+            .map(|s| format!("{}: {s}; ending", r.path().display()))
+    }
+
     fn next_decoded(&mut self) -> Result<Option<Decoded>> {
         match self {
             Input::Video(r) => r.next_decoded(),
@@ -165,13 +197,17 @@ pub struct Decoder {
     info: SourceInfo,
     rx: Receiver<Result<Event>>,
     handle: Option<JoinHandle<()>>,
+    kind: SourceKind,
 }
 
 impl Decoder {
     /// Start the thread; returns once the input is open (or failed to open).
     pub fn spawn(opts: SourceOptions) -> Result<Decoder> {
         let (info_tx, info_rx) = sync_channel(1);
-        let (tx, rx) = sync_channel(opts.capacity.max(1));
+        let (tx, rx) = match opts.realtime {
+            true => handoff(1, WhenFull::ReplaceOldest),
+            false => handoff(opts.capacity, WhenFull::Wait),
+        };
         let path = opts.path.clone();
         let handle = std::thread::Builder::new()
             .name("dtp-decode".into())
@@ -179,7 +215,7 @@ impl Decoder {
             .map_err(|e| {
                 Error::video(&path, None, format!("cannot start the decode thread: {e}"))
             })?;
-        let info = match info_rx.recv() {
+        let (info, kind) = match info_rx.recv() {
             Ok(Ok(info)) => info,
             Ok(Err(e)) => return Err(e),
             // It hung up without a word: it panicked.
@@ -193,6 +229,7 @@ impl Decoder {
             info,
             rx,
             handle: Some(handle),
+            kind,
         })
     }
 
@@ -200,12 +237,23 @@ impl Decoder {
         &self.info
     }
 
+    /// What the input is (a file, or a live source: see `data::live`).
+    pub fn source_kind(&self) -> SourceKind {
+        self.kind
+    }
+
+    /// Frames dropped in real time because a newer one arrived while they
+    /// waited (none otherwise).
+    pub fn dropped(&self) -> u64 {
+        self.rx.replaced()
+    }
+
     /// The next step or warning; `None` after the last step.
     pub fn next_event(&mut self) -> Result<Option<Event>> {
         match self.rx.recv() {
-            Ok(Ok(e)) => Ok(Some(e)),
-            Ok(Err(e)) => Err(e),
-            Err(_) => self.ended().map(|()| None),
+            Some(Ok(e)) => Ok(Some(e)),
+            Some(Err(e)) => Err(e),
+            None => self.ended().map(|()| None),
         }
     }
 
@@ -220,10 +268,10 @@ impl Decoder {
 
 fn decode(
     opts: SourceOptions,
-    info_tx: SyncSender<Result<SourceInfo>>,
-    tx: SyncSender<Result<Event>>,
+    info_tx: std::sync::mpsc::SyncSender<Result<(SourceInfo, SourceKind)>>,
+    tx: Sender<Result<Event>>,
 ) {
-    let opened = Input::open(&opts.path, opts.fps).and_then(|input| {
+    let opened = Input::open(&opts.path, opts.fps, opts.live_timeout).and_then(|input| {
         let fps = opts
             .fps
             .or(input.info().frame_rate)
@@ -245,14 +293,19 @@ fn decode(
     };
     let tb = info.time_base;
     let header_frames = info.video.frames;
-    if info_tx.send(Ok(info)).is_err() {
+    let kind = match &input {
+        Input::Video(r) => r.kind(),
+        Input::Folder(_) => SourceKind::File,
+    };
+    if info_tx.send(Ok((info, kind))).is_err() {
         return;
     }
     // A send fails only when the main thread has stopped listening.
-    let send = |e: Result<Event>| tx.send(e).is_ok();
+    let send = |e: Result<Event>| tx.send(e, false).is_ok();
     let mut seen = 0u64;
     let mut stopped_early = false;
     loop {
+        let started = Instant::now();
         let decoded = match input.next_decoded() {
             Ok(Some(d)) => d,
             Ok(None) => break,
@@ -293,7 +346,11 @@ fn decode(
                 None
             }
         };
+        let (arrived, decode_seconds) = (Instant::now(), started.elapsed().as_secs_f64());
         for (i, &step) in steps.iter().enumerate() {
+            if opts.realtime && i > 0 {
+                break;
+            }
             let picture = match &image {
                 None => Picture::Lost,
                 Some(_) if i > 0 => Picture::Repeat,
@@ -308,13 +365,19 @@ fn decode(
                 step,
                 frame: index,
                 picture,
+                arrived,
+                decode_seconds,
             };
-            if !send(Ok(Event::Step(frame))) {
+            // Frames may give way to newer ones (in real time).
+            if tx.send(Ok(Event::Step(frame)), true).is_err() {
                 return;
             }
         }
     }
     if let Some(w) = input.irregular() {
+        send(Ok(Event::Warning(w)));
+    }
+    if let Some(w) = input.stopped() {
         send(Ok(Event::Warning(w)));
     }
     if let Some(n) = header_frames.filter(|&n| !stopped_early && seen < n) {

@@ -25,6 +25,10 @@ pub struct Stepper<'g> {
     rgb: bool,
     /// The previous step's working frame; `None` after a lost frame.
     prev: Option<RgbImage>,
+    /// Seconds the last step spent on flow (device work waited for) and
+    /// on the forecasts (crops, ResNet-18, CV and CA).
+    pub last_flow_seconds: f64,
+    pub last_forecast_seconds: f64,
 }
 
 impl<'g> Stepper<'g> {
@@ -59,6 +63,8 @@ impl<'g> Stepper<'g> {
             forecaster,
             rgb,
             prev: None,
+            last_flow_seconds: 0.0,
+            last_forecast_seconds: 0.0,
         })
     }
 
@@ -76,6 +82,7 @@ impl<'g> Stepper<'g> {
         picture: Picture,
         boxes: &[(i64, BBox)],
     ) -> Result<Vec<Forecast>> {
+        let started = std::time::Instant::now();
         let flow = match picture {
             Picture::New { work, .. } => {
                 let flow = match (&self.flow, &self.prev, &work) {
@@ -99,12 +106,19 @@ impl<'g> Stepper<'g> {
                 None
             }
         };
-        if self.rgb {
+        if let (Some(gpu), Some(_)) = (self.gpu, &flow) {
+            gpu.wait_idle()?;
+        }
+        let flowed = std::time::Instant::now();
+        self.last_flow_seconds = (flowed - started).as_secs_f64();
+        let forecasts = if self.rgb {
             // `prev` is now this step's frame: the new one, the repeated
             // one, or none after a lost frame.
             self.forecaster.step_frame(step, self.prev.as_ref(), boxes)
         } else {
             self.forecaster.step(step, flow.as_ref(), boxes)
-        }
+        };
+        self.last_forecast_seconds = flowed.elapsed().as_secs_f64();
+        forecasts
     }
 }
