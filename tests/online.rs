@@ -249,12 +249,21 @@ fn a_gap_in_the_timestamps_is_lost_frames() {
 }
 
 #[test]
-fn forecast_takes_exactly_one_of_tracks_and_detector() {
+fn forecast_takes_at_most_one_of_tracks_and_detector() {
     let dir = common::temp_dir("online", "args");
     let out = dir.join("f.csv");
     let base = ["forecast", "--video", "v.mp4", "-o", out.to_str().unwrap()];
     for (extra, want) in [
-        (&[][..], "--tracks <TRACKS>|--detector <DETECTOR>"),
+        // Neither: the built-in detector, which then finds no video.
+        (&[][..], "v.mp4: No such file"),
+        (
+            &["--tracks", "t.txt", "--realtime"][..],
+            "--realtime goes with --detector",
+        ),
+        (
+            &["--tracks", "t.txt", "--jsonl", "-"][..],
+            "--jsonl goes with --detector",
+        ),
         (
             &["--tracks", "t.txt", "--detector", "builtin"][..],
             "cannot be used with",
@@ -272,5 +281,11 @@ fn forecast_takes_exactly_one_of_tracks_and_detector() {
             "{extra:?}: {err}"
         );
     }
+    let out = common::dtp_output(&["forecast", "--video", "v.mp4"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("nothing to write: give -o"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -20,7 +20,7 @@ pub fn set_verbose(on: bool) {
     VERBOSE.store(on, Ordering::Relaxed);
 }
 
-/// Installs the callback; `data::video::init` calls it once.
+/// Installs the callback; `init` calls it once.
 pub(crate) fn install() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| unsafe {
@@ -86,4 +86,17 @@ pub fn with_recent(msg: String) -> String {
     } else {
         format!("{msg}; FFmpeg: {}", lines.join("; "))
     }
+}
+
+/// FFmpeg's set-up, once per process, before anything opens a file or a
+/// stream: its libraries, its network layer, and this log callback.
+pub(crate) fn init() {
+    static INIT: std::sync::Once = std::sync::Once::new();
+    INIT.call_once(|| {
+        // Only fails when FFmpeg's network layer cannot start, which reading
+        // local files does not need.
+        let _ = ffmpeg_next::init();
+        // FFmpeg's own lines only with -v; else folded into dtp's errors.
+        install();
+    });
 }

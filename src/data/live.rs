@@ -135,7 +135,7 @@ pub fn open_input(
     kind: SourceKind,
     watchdog: &Watchdog,
 ) -> Result<ffmpeg::format::context::Input> {
-    super::video::init();
+    super::ffmpeg_log::init();
     let url = match kind {
         // FFmpeg's pipe protocol; "-" would be a file of that name.
         SourceKind::Stdin => cstring(path, b"pipe:0")?,

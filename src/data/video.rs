@@ -10,7 +10,6 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 use std::time::Duration;
 
 use ffmpeg::format::Pixel;
@@ -119,17 +118,6 @@ pub struct VideoReader {
     stopped: Option<String>,
     /// The input's interrupt callback state; dropped after `input`.
     watchdog: Box<Watchdog>,
-}
-
-pub(crate) fn init() {
-    static INIT: Once = Once::new();
-    INIT.call_once(|| {
-        // Only fails when FFmpeg's network layer cannot start, which reading
-        // local files does not need.
-        let _ = ffmpeg::init();
-        // FFmpeg's own lines only with -v; else folded into dtp's errors.
-        super::ffmpeg_log::install();
-    });
 }
 
 fn rational(r: ffmpeg::Rational) -> Option<f64> {

@@ -76,7 +76,7 @@ impl VideoWriter {
         fps: u32,
         encoder_name: &str,
     ) -> Result<Self> {
-        super::video::init();
+        super::ffmpeg_log::init();
         let path = path.as_ref().to_path_buf();
         let err = |msg: String| Error::video(&path, None, msg);
         if width == 0 || height == 0 || fps == 0 {

@@ -97,6 +97,13 @@ pub fn run_video(
     mut jsonl: Option<&mut JsonLines>,
 ) -> Result<VideoSummary> {
     let start = Instant::now();
+    if crate::data::live::source_kind(&opts.video).is_live() {
+        eprintln!(
+            "opening {} (live: waits of up to {:.1} s for data)",
+            opts.video.display(),
+            opts.live_timeout.as_secs_f64()
+        );
+    }
     let mut decoder = Decoder::spawn(SourceOptions {
         path: opts.video.clone(),
         fps: opts.fps,
