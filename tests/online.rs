@@ -257,6 +257,10 @@ fn forecast_takes_at_most_one_of_tracks_and_detector() {
         // Neither: the built-in detector, which then finds no video.
         (&[][..], "v.mp4: No such file"),
         (
+            &["--tracks", "t.txt", "--max-age", "5", "--min-steps", "2"][..],
+            "--max-age, --min-steps set the detector, tracker and post-filters, which --tracks t.txt replaces",
+        ),
+        (
             &["--tracks", "t.txt", "--realtime"][..],
             "--realtime goes with --detector",
         ),

@@ -110,6 +110,28 @@ pub struct ChainArgs {
 }
 
 impl ChainArgs {
+    /// The options given with values other than their defaults, by name
+    /// (for `dtp forecast --tracks`, where they would have no effect).
+    pub fn changed(&self) -> Vec<&'static str> {
+        use clap::{Args, FromArgMatches};
+        let cmd = ChainArgs::augment_args(clap::Command::new("defaults"));
+        let d = ChainArgs::from_arg_matches(&cmd.get_matches_from(["defaults"]))
+            .expect("the defaults parse");
+        [
+            ("--backend", self.backend != d.backend),
+            ("--min-confidence", self.min_confidence != d.min_confidence),
+            ("--max-age", self.max_age != d.max_age),
+            ("--n-init", self.n_init != d.n_init),
+            ("--max-iou-distance", self.max_iou_distance != d.max_iou_distance),
+            ("--motion-cost", self.motion_cost != d.motion_cost),
+            ("--min-height", self.min_height != d.min_height),
+            ("--min-steps", self.min_steps != d.min_steps),
+        ]
+        .into_iter()
+        .filter_map(|(name, changed)| changed.then_some(name))
+        .collect()
+    }
+
     /// The chain's parameters; `fps` overrides the container's rate.
     pub fn params(&self, fps: Option<f64>) -> AnnotateParams {
         // Every number was bounded when it was parsed (cli::bounded).

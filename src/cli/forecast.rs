@@ -95,6 +95,15 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         ));
     }
     if let Some(tracks) = &args.tracks {
+        let changed = args.chain.changed();
+        if !changed.is_empty() {
+            return Err(Error::Invalid(format!(
+                "{} set the detector, tracker and post-filters, which --tracks {} replaces; \
+                 drop them, or use --detector",
+                changed.join(", "),
+                tracks.display()
+            )));
+        }
         for (given, option) in [
             (args.realtime, "--realtime"),
             (args.jsonl.is_some(), "--jsonl"),
