@@ -49,12 +49,12 @@ fn every_shader_file_is_known() {
     }
 }
 
-/// The generated regions of the conv and deconv shaders are what
+/// The generated regions of the conv, deconv and Winograd shaders are what
 /// tools/unrolled_wgsl.rs writes; `DTP_REGENERATE_WGSL=1` rewrites them.
 #[test]
 fn generated_wgsl_is_up_to_date() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
-    for file in ["conv2d.wgsl", "deconv2d.wgsl"] {
+    for file in ["conv2d.wgsl", "deconv2d.wgsl", "winograd.wgsl"] {
         let path = dir.join(file);
         let text = std::fs::read_to_string(&path).unwrap();
         let fresh = unrolled_wgsl::regenerate(file, &text);
@@ -406,6 +406,37 @@ fn uniform_structs_match_rust() {
                 eps,
                 step_size,
                 bc2_sqrt
+            }),
+        ),
+        (
+            Shader::Winograd,
+            layout!(winograd::WinogradParams {
+                n,
+                cin,
+                h,
+                w,
+                cout,
+                ho,
+                wo,
+                pad_h,
+                pad_w,
+                cout_pad,
+                in_c_offset,
+                in_c_total,
+                out_c_offset,
+                out_c_total,
+                has_bias,
+                has_residual,
+                activation,
+                alpha,
+                res_c_offset,
+                res_c_total,
+                tiles_h,
+                tiles_w,
+                tiles,
+                tiles_pad,
+                point0,
+                points
             }),
         ),
     ];

@@ -8,17 +8,24 @@
 //! `// end generated`, and tests/shaders.rs checks that the text there is
 //! what `region(NAME)` writes. After changing this file, regenerate with
 //! `DTP_REGENERATE_WGSL=1 cargo test --release --test shaders generated`.
+//! The Winograd kernels' transforms are written out from the matrices in
+//! src/ops/winograd.rs, so the shader and the weight transform share them.
 
 use std::fmt::Write;
 
+use dtp::ops::winograd::{AT, BT, POINTS, TILE, TILE_BLOCK};
+
 /// The generated regions: (shader file, name).
-const REGIONS: [(&str, &str); 6] = [
+const REGIONS: [(&str, &str); 9] = [
     ("conv2d.wgsl", "ConvParams"),
     ("conv2d.wgsl", "conv2d_blocked"),
     ("conv2d.wgsl", "conv2d_blocked_deep"),
     ("conv2d.wgsl", "conv2d_blocked_wide"),
     ("deconv2d.wgsl", "ConvParams"),
     ("deconv2d.wgsl", "deconv2d_blocked"),
+    ("winograd.wgsl", "winograd_input"),
+    ("winograd.wgsl", "winograd_gemm"),
+    ("winograd.wgsl", "winograd_output"),
 ];
 
 /// The text of region `name`: a struct or an entry point.
@@ -29,6 +36,9 @@ fn region(name: &str) -> String {
         "conv2d_blocked_deep" => conv(name, 8, 32),
         "conv2d_blocked_wide" => conv(name, 16, 32),
         "deconv2d_blocked" => deconv(name, 8, 32),
+        "winograd_input" => winograd_input(name),
+        "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, 32),
+        "winograd_output" => winograd_output(name),
         _ => panic!("no generated region {name}"),
     }
 }
@@ -259,4 +269,208 @@ fn lines(w: &mut String, depth: usize, text: &[&str]) {
     for l in text {
         writeln!(w, "{pad}{l}").unwrap();
     }
+}
+
+/// `sum_k coefs[k] * term(k)` as WGSL, zero terms left out.
+fn lin(coefs: &[f64], term: impl Fn(usize) -> String) -> String {
+    let mut s = String::new();
+    for (k, &c) in coefs.iter().enumerate() {
+        if c == 0.0 {
+            continue;
+        }
+        let t = if c.abs() == 1.0 {
+            term(k)
+        } else {
+            format!("{:?} * {}", c.abs(), term(k))
+        };
+        s += match (s.is_empty(), c < 0.0) {
+            (true, false) => "",
+            (true, true) => "-",
+            (false, false) => " + ",
+            (false, true) => " - ",
+        };
+        s += &t;
+    }
+    s
+}
+
+/// Winograd input transform: one invocation per (padded tile, input
+/// channel) loads a 6x6 input tile `d_R_C` (zero outside the map and for
+/// padding tiles) and writes the 36 values of `BT d B`, point (I, J) to
+/// `vout[(I * 6 + J) * cin * tiles_pad + ci * tiles_pad + tile]`.
+fn winograd_input(name: &str) -> String {
+    let n = POINTS;
+    let mut s = entry_point(name);
+    let w = &mut s;
+    lines(
+        w,
+        1,
+        &[
+            "let id = gid.x + gid.y * nwg.x * 64u;",
+            "if (id >= p.tiles_pad * p.cin) {",
+            "    return;",
+            "}",
+            "let tile = id % p.tiles_pad;",
+            "let ci = id / p.tiles_pad;",
+            "let live = tile < p.tiles;",
+            "let tq = min(tile, p.tiles - 1u);",
+            "let tx = tq % p.tiles_w;",
+            "let ty = (tq / p.tiles_w) % p.tiles_h;",
+            "let img = tq / (p.tiles_w * p.tiles_h);",
+            "let base = (img * p.in_c_total + p.in_c_offset + ci) * p.h * p.w;",
+            &format!("let iy0 = i32(ty * {TILE}u) - i32(p.pad_h);"),
+            &format!("let ix0 = i32(tx * {TILE}u) - i32(p.pad_w);"),
+        ],
+    );
+    for r in 0..n {
+        for c in 0..n {
+            writeln!(
+                w,
+                "    let d_{r}_{c} = tap(live, base, iy0 + {r}, ix0 + {c});"
+            )
+            .unwrap();
+        }
+    }
+    // BT d: combine rows; then (BT d) B: combine columns.
+    for i in 0..n {
+        for c in 0..n {
+            let e = lin(&BT[i], |r| format!("d_{r}_{c}"));
+            writeln!(w, "    let t_{i}_{c} = {e};").unwrap();
+        }
+    }
+    lines(
+        w,
+        1,
+        &[
+            "let at = ci * p.tiles_pad + tile;",
+            "let step = p.cin * p.tiles_pad;",
+        ],
+    );
+    for i in 0..n {
+        for j in 0..n {
+            let e = lin(&BT[j], |c| format!("t_{i}_{c}"));
+            writeln!(w, "    vout[at + {}u * step] = {e};", i * n + j).unwrap();
+        }
+    }
+    writeln!(w, "}}").unwrap();
+    s
+}
+
+/// The batched GEMM over the transform points of one weight chunk (from
+/// `point0`, `points` of them): `px` tiles x `ch` output
+/// channels of one point per invocation, all loads whole vec4s of padded
+/// buffers, so the loop over input channels has no bounds checks.
+fn winograd_gemm(name: &str, px: usize, ch: usize) -> String {
+    let mut s = entry_point(name);
+    let w = &mut s;
+    lines(
+        w,
+        1,
+        &[
+            "let id = gid.x + gid.y * nwg.x * 64u;",
+            &format!("let tblocks = p.tiles_pad / {px}u;"),
+            &format!("let cblocks = p.cout_pad / {ch}u;"),
+            "if (id >= tblocks * cblocks * p.points) {",
+            "    return;",
+            "}",
+            "let tb = id % tblocks;",
+            "let cb = (id / tblocks) % cblocks;",
+            "let tu = id / (tblocks * cblocks);",
+            "let t = p.point0 + tu;",
+            "let tp4 = p.tiles_pad / 4u;",
+            "let cp4 = p.cout_pad / 4u;",
+            &format!("var vk = t * p.cin * tp4 + tb * {}u;", px / 4),
+            &format!("var wk = tu * p.cin * cp4 + cb * {}u;", ch / 4),
+        ],
+    );
+    accumulators(w, px, ch);
+    lines(w, 1, &["for (var ci = 0u; ci < p.cin; ci++) {"]);
+    let pad = " ".repeat(8);
+    for q in 0..px / 4 {
+        writeln!(w, "{pad}let x{q} = vin[vk + {q}u];").unwrap();
+    }
+    for c in 0..ch / 4 {
+        writeln!(w, "{pad}let w{c} = uw[wk + {c}u];").unwrap();
+    }
+    for j in 0..px {
+        let lane = ["x", "y", "z", "w"][j % 4];
+        writeln!(w, "{pad}let v{j} = vec4<f32>(x{}.{lane});", j / 4).unwrap();
+    }
+    for j in 0..px {
+        for c in 0..ch / 4 {
+            writeln!(w, "{pad}acc_{j}_{c} = fma(v{j}, w{c}, acc_{j}_{c});").unwrap();
+        }
+    }
+    lines(
+        w,
+        1,
+        &[
+            "    vk += tp4;",
+            "    wk += cp4;",
+            "}",
+            &format!(
+                "let m = (t * p.tiles_pad + tb * {px}u) * cp4 + cb * {}u;",
+                ch / 4
+            ),
+        ],
+    );
+    for j in 0..px {
+        for c in 0..ch / 4 {
+            writeln!(w, "    mout[m + {j}u * cp4 + {c}u] = acc_{j}_{c};").unwrap();
+        }
+    }
+    writeln!(w, "}}").unwrap();
+    s
+}
+
+/// Winograd output transform: one invocation per (tile, 4 output channels)
+/// loads the 36 GEMM products `m_I_J` and stores the 4x4 outputs of
+/// `AT m A` through the epilogue.
+fn winograd_output(name: &str) -> String {
+    let n = POINTS;
+    let mut s = entry_point(name);
+    let w = &mut s;
+    lines(
+        w,
+        1,
+        &[
+            "let id = gid.x + gid.y * nwg.x * 64u;",
+            "let c4 = (p.cout + 3u) / 4u;",
+            "if (id >= p.tiles * c4) {",
+            "    return;",
+            "}",
+            "let cq = id % c4;",
+            "let tile = id / c4;",
+            "let tx = tile % p.tiles_w;",
+            "let ty = (tile / p.tiles_w) % p.tiles_h;",
+            "let img = tile / (p.tiles_w * p.tiles_h);",
+            "let cp4 = p.cout_pad / 4u;",
+            "let at = tile * cp4 + cq;",
+            "let step = p.tiles_pad * cp4;",
+        ],
+    );
+    for i in 0..n {
+        for j in 0..n {
+            writeln!(w, "    let m_{i}_{j} = prods[at + {}u * step];", i * n + j).unwrap();
+        }
+    }
+    // m A: combine columns; then AT (m A): combine rows.
+    for i in 0..n {
+        for c in 0..TILE {
+            let e = lin(&AT[c], |j| format!("m_{i}_{j}"));
+            writeln!(w, "    let s_{i}_{c} = {e};").unwrap();
+        }
+    }
+    for r in 0..TILE {
+        for c in 0..TILE {
+            let e = lin(&AT[r], |i| format!("s_{i}_{c}"));
+            writeln!(
+                w,
+                "    put(img, ty * {TILE}u + {r}u, tx * {TILE}u + {c}u, cq * 4u, {e});"
+            )
+            .unwrap();
+        }
+    }
+    writeln!(w, "}}").unwrap();
+    s
 }

@@ -26,10 +26,11 @@ pub enum Shader {
     BatchNormTrain,
     Loss,
     Adam,
+    Winograd,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 23] = [
+    pub const ALL: [Shader; 24] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -53,6 +54,7 @@ impl Shader {
         Shader::BatchNormTrain,
         Shader::Loss,
         Shader::Adam,
+        Shader::Winograd,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -80,6 +82,7 @@ impl Shader {
             Shader::BatchNormTrain => "batch_norm_train.wgsl",
             Shader::Loss => "loss.wgsl",
             Shader::Adam => "adam.wgsl",
+            Shader::Winograd => "winograd.wgsl",
         }
     }
 
@@ -108,6 +111,7 @@ impl Shader {
             Shader::BatchNormTrain => include_str!("../../shaders/batch_norm_train.wgsl"),
             Shader::Loss => include_str!("../../shaders/loss.wgsl"),
             Shader::Adam => include_str!("../../shaders/adam.wgsl"),
+            Shader::Winograd => include_str!("../../shaders/winograd.wgsl"),
         }
     }
 }
@@ -126,6 +130,12 @@ pub enum Kernel {
     Conv2dBlockedDeep,
     /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
     Conv2dBlockedWide,
+    /// Winograd F(4x4, 3x3): 6x6 input tiles to the 36 transform points.
+    WinogradInput,
+    /// Winograd: one [tiles x cin] x [cin x cout] GEMM per transform point.
+    WinogradGemm,
+    /// Winograd: 4x4 output tiles from the GEMM products, with the epilogue.
+    WinogradOutput,
     /// Transpose and zero-pad a master conv weight into a packed layout.
     TransposePad,
     /// Weight gradient as a split-K GEMM, 8 channels x 8 taps per invocation.
@@ -208,6 +218,9 @@ impl Kernel {
             | Kernel::Conv2dBlocked
             | Kernel::Conv2dBlockedDeep
             | Kernel::Conv2dBlockedWide => Shader::Conv2d,
+            Kernel::WinogradInput | Kernel::WinogradGemm | Kernel::WinogradOutput => {
+                Shader::Winograd
+            }
             Kernel::BatchNorm => Shader::BatchNorm,
             Kernel::TransposePad | Kernel::Conv2dWeightGrad | Kernel::ConvGradSumSplits => {
                 Shader::Conv2dGrad
@@ -263,6 +276,9 @@ impl Kernel {
             Kernel::Conv2dBlocked => "conv2d_blocked",
             Kernel::Conv2dBlockedDeep => "conv2d_blocked_deep",
             Kernel::Conv2dBlockedWide => "conv2d_blocked_wide",
+            Kernel::WinogradInput => "winograd_input",
+            Kernel::WinogradGemm => "winograd_gemm",
+            Kernel::WinogradOutput => "winograd_output",
             Kernel::BatchNorm => "batch_norm",
             Kernel::TransposePad => "transpose_pad",
             Kernel::Conv2dWeightGrad => "conv2d_weight_grad",

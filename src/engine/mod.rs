@@ -10,7 +10,7 @@ mod policy;
 pub use context::{list_adapters, quiet_vulkan_layers, Gpu, GpuOptions, GpuTensor, MemoryStats};
 pub use kernels::{Kernel, Shader};
 pub use pass::{grid_1d, grid_2d, Pass, StepTime};
-pub use policy::{AdapterChoice, ConvAlgo, DeconvAlgo, KernelPolicy};
+pub use policy::{AdapterChoice, ConvAlgo, ConvShape, DeconvAlgo, KernelPolicy};
 
 /// Invocations per workgroup of every 1-D kernel; the WGSL files use the same.
 pub const WORKGROUP: u32 = 64;

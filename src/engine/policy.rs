@@ -28,17 +28,38 @@ pub enum ConvAlgo {
     BlockedDeep,
     /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
     BlockedWide,
+    /// Winograd F(4x4, 3x3), 3x3 stride-1 only: input transform, 36 GEMMs
+    /// of 32 channels x 8 tiles per invocation, output transform.
+    Winograd,
+}
+
+/// What the kernel choice looks at in a convolution layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvShape {
+    pub n: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub ho: usize,
+    pub wo: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: (usize, usize),
+    /// Whether the layer holds Winograd-transformed weights (made at load
+    /// for 3x3 stride-1 convolutions; not for weights packed on the device
+    /// by the trainer).
+    pub winograd_weights: bool,
 }
 
 impl ConvAlgo {
     /// The `DTP_CONV_KERNEL` values, in the enum's order.
-    const NAMES: [(&'static str, ConvAlgo); 6] = [
+    const NAMES: [(&'static str, ConvAlgo); 7] = [
         ("direct", ConvAlgo::Direct),
         ("register", ConvAlgo::RegisterTiled),
         ("workgroup", ConvAlgo::WorkgroupTiled),
         ("blocked", ConvAlgo::Blocked),
         ("deep", ConvAlgo::BlockedDeep),
         ("wide", ConvAlgo::BlockedWide),
+        ("winograd", ConvAlgo::Winograd),
     ];
 
     pub fn kernel(self) -> Kernel {
@@ -49,6 +70,8 @@ impl ConvAlgo {
             ConvAlgo::Blocked => Kernel::Conv2dBlocked,
             ConvAlgo::BlockedDeep => Kernel::Conv2dBlockedDeep,
             ConvAlgo::BlockedWide => Kernel::Conv2dBlockedWide,
+            // The GEMM, where the time goes; the transforms are labelled apart.
+            ConvAlgo::Winograd => Kernel::WinogradGemm,
         }
     }
 }
@@ -88,8 +111,12 @@ impl DeconvAlgo {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct KernelPolicy {
     pub adapter: AdapterChoice,
-    /// `DTP_CONV_KERNEL=direct|register|workgroup|blocked|deep|wide`.
+    /// `DTP_CONV_KERNEL=direct|register|workgroup|blocked|deep|wide|winograd`
+    /// (winograd where a layer allows it, the adapter's default elsewhere).
     pub conv: Option<ConvAlgo>,
+    /// False with `DTP_WINOGRAD=off`: the per-layer choice among the direct
+    /// kernels only, as before Winograd.
+    pub winograd: bool,
     /// `DTP_DECONV_KERNEL=direct|register|blocked`.
     pub deconv: Option<DeconvAlgo>,
 }
@@ -101,22 +128,66 @@ impl KernelPolicy {
         Ok(KernelPolicy {
             adapter,
             conv: forced("DTP_CONV_KERNEL", &ConvAlgo::NAMES)?,
+            winograd: forced("DTP_WINOGRAD", &[("on", true), ("off", false)])?.unwrap_or(true),
             deconv: forced("DTP_DECONV_KERNEL", &DeconvAlgo::NAMES)?,
         })
     }
 
-    /// The kernel for a convolution with `cout` output channels and output
-    /// rows `wo` wide: on CPU adapters the register-blocked kernels (8
-    /// channels per invocation when there are fewer than 32, as in
-    /// FlowNet's flow predictions, else 32; 16 pixels on rows of at least
-    /// 32, else 8), on GPUs workgroup tiling.
-    pub fn conv(&self, cout: usize, wo: usize) -> ConvAlgo {
-        self.conv.unwrap_or(match self.adapter {
-            AdapterChoice::Cpu if cout < 32 => ConvAlgo::Blocked,
-            AdapterChoice::Cpu if wo >= 32 => ConvAlgo::BlockedWide,
+    /// The kernel for a convolution layer: a forced one where it applies,
+    /// else Winograd where `winograd_pays` says so, else the adapter's
+    /// direct kernel (`direct_conv`).
+    pub fn conv(&self, s: &ConvShape) -> ConvAlgo {
+        let winograd_ok = s.winograd_weights && s.kh == 3 && s.kw == 3 && s.stride == (1, 1);
+        match self.conv {
+            Some(ConvAlgo::Winograd) if !winograd_ok => self.direct_conv(s),
+            Some(algo) => algo,
+            None if winograd_ok && self.winograd && winograd_pays(self.adapter, s) => {
+                ConvAlgo::Winograd
+            }
+            None => self.direct_conv(s),
+        }
+    }
+
+    /// On CPU adapters the register-blocked kernels (8 channels per
+    /// invocation when there are fewer than 32, as in FlowNet's flow
+    /// predictions, else 32; 16 pixels on rows of at least 32, else 8), on
+    /// GPUs workgroup tiling.
+    pub fn direct_conv(&self, s: &ConvShape) -> ConvAlgo {
+        match self.adapter {
+            AdapterChoice::Cpu if s.cout < 32 => ConvAlgo::Blocked,
+            AdapterChoice::Cpu if s.wo >= 32 => ConvAlgo::BlockedWide,
             AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
             AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
-        })
+        }
+    }
+
+    /// The convolution rule in words, for benchmark reports.
+    pub fn summary(&self) -> String {
+        let direct = |cout, wo| {
+            self.direct_conv(&ConvShape {
+                n: 1,
+                cin: 64,
+                cout,
+                ho: wo,
+                wo,
+                kh: 1,
+                kw: 1,
+                stride: (1, 1),
+                winograd_weights: false,
+            })
+        };
+        let rest = format!(
+            "{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32",
+            direct(64, 64),
+            direct(64, 8),
+            direct(2, 64)
+        );
+        match self.conv {
+            Some(ConvAlgo::Winograd) => format!("Winograd on every 3x3 stride-1 layer; {rest}"),
+            Some(algo) => format!("{algo:?} (forced)"),
+            None if !self.winograd => format!("{rest} (DTP_WINOGRAD=off)"),
+            None => format!("{}; {rest}", WINOGRAD_RULE[self.adapter as usize]),
+        }
     }
 
     /// Blocked on CPU adapters, register-tiled on GPUs.
@@ -125,6 +196,23 @@ impl KernelPolicy {
             AdapterChoice::Cpu => DeconvAlgo::Blocked,
             AdapterChoice::Gpu => DeconvAlgo::RegisterTiled,
         })
+    }
+}
+
+/// `winograd_pays` in words, by adapter.
+const WINOGRAD_RULE: [&str; 2] = [
+    "Winograd on 3x3 stride-1 layers with 16+ channels in and out",
+    "no Winograd (not measured on GPUs)",
+];
+
+/// Whether Winograd F(4x4, 3x3) beats the direct kernel on a 3x3 stride-1
+/// layer, by adapter type (measurements in tests/winograd.rs's notes and
+/// the #17 report).
+fn winograd_pays(adapter: AdapterChoice, s: &ConvShape) -> bool {
+    match adapter {
+        AdapterChoice::Cpu => s.cin >= 16 && s.cout >= 16,
+        // Not measured on a GPU yet: keep the shared-memory direct kernel.
+        AdapterChoice::Gpu => false,
     }
 }
 
@@ -172,7 +260,7 @@ mod tests {
             .to_string();
         assert!(
             e.contains("\"narrow\"")
-                && e.contains("direct, register, workgroup, blocked, deep, wide"),
+                && e.contains("direct, register, workgroup, blocked, deep, wide, winograd"),
             "{e}"
         );
     }

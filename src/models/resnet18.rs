@@ -468,7 +468,7 @@ impl GpuResNet18 {
             }
         }
         let a = |c: &GpuConv2d, x: &GpuTensor| -> Result<ConvAlgo> {
-            Ok(self.kernels.conv(c.cout, c.geom(&x.shape)?.wo))
+            c.choose(&self.kernels, &x.shape)
         };
         let mut h = self
             .conv1

@@ -429,8 +429,8 @@ impl GpuYoloV3 {
                         slots[target] = Some(alloc_slot(&mut tensors, target)?);
                     }
                     let out = slots[target].clone().expect("set above");
-                    let [_, _, wo] = shapes[i];
-                    let algo = self.kernels.conv(conv.cout, wo);
+                    let input = &tensors[prev(&slots).tensor].shape;
+                    let algo = conv.choose(&self.kernels, input)?;
                     pass.set_label(&format!("conv {i} {}x{}", conv.kh, conv.kw));
                     let ch = |s: &Slot| Channels::range(&tensors[s.tensor], s.offset, s.count);
                     conv.record_into(

@@ -2,8 +2,9 @@
 
 use super::channels::{for_each_plane, Channels};
 use super::shape::{check_bias, dims4, ConvGeom};
+use super::winograd;
 use super::{placeholder, Activation};
-use crate::engine::{grid_1d, Gpu, GpuTensor, Pass, WORKGROUP};
+use crate::engine::{grid_1d, ConvShape, Gpu, GpuTensor, KernelPolicy, Pass, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -199,14 +200,14 @@ pub enum Residual<'a> {
 }
 
 impl<'a> Residual<'a> {
-    fn channels(&self) -> Channels<'a> {
+    pub(crate) fn channels(&self) -> Channels<'a> {
         match *self {
             Residual::BeforeActivation(c) | Residual::AfterActivation(c) => c,
         }
     }
 
     /// The `has_residual` code of the WGSL epilogue.
-    fn code(&self) -> u32 {
+    pub(crate) fn code(&self) -> u32 {
         match self {
             Residual::BeforeActivation(_) => 1,
             Residual::AfterActivation(_) => 2,
@@ -248,6 +249,9 @@ pub(crate) fn check_packed(
 /// by `TrainConv2d`).
 pub struct GpuConv2d {
     wt: GpuTensor,
+    /// `G g GT` of a 3x3 weight for Winograd (3x3 stride-1 layers loaded
+    /// from host weights only).
+    winograd: Option<winograd::WinogradWeights>,
     bias: Option<GpuTensor>,
     placeholder: GpuTensor,
     pub cout: usize,
@@ -277,14 +281,18 @@ impl GpuConv2d {
                 wt[kk * cout_pad + co] = weight.data()[co * k + kk];
             }
         }
-        Self::from_device(
+        let mut conv = Self::from_device(
             gpu,
             gpu.upload_slice(&[k, cout_pad], &wt)?,
             bias.map(|b| gpu.upload(b)).transpose()?,
             [cout, cin, kh, kw],
             stride,
             pad,
-        )
+        )?;
+        if winograd::applies(kh, kw, stride) {
+            conv.winograd = Some(winograd::WinogradWeights::new(gpu, weight)?);
+        }
+        Ok(conv)
     }
 
     /// Over a packed weight already on the device: `wt` is
@@ -310,6 +318,7 @@ impl GpuConv2d {
         )?;
         Ok(GpuConv2d {
             wt,
+            winograd: None,
             bias,
             placeholder: placeholder(gpu)?,
             cout,
@@ -330,6 +339,27 @@ impl GpuConv2d {
             self.stride,
             self.pad,
         )
+    }
+
+    /// What the kernel choice sees of this layer on an input of shape `input`.
+    pub fn shape(&self, input: &[usize]) -> Result<ConvShape> {
+        let g = self.geom(input)?;
+        Ok(ConvShape {
+            n: g.n,
+            cin: g.cin,
+            cout: g.cout,
+            ho: g.ho,
+            wo: g.wo,
+            kh: g.kh,
+            kw: g.kw,
+            stride: g.stride,
+            winograd_weights: self.winograd.as_ref().is_some_and(|u| u.fits(&g)),
+        })
+    }
+
+    /// The kernel `policy` chooses for this layer on an input of shape `input`.
+    pub fn choose(&self, policy: &KernelPolicy, input: &[usize]) -> Result<ConvAlgo> {
+        Ok(policy.conv(&self.shape(input)?))
     }
 
     /// Convolve `x` into a new tensor; `residual` (same shape as the output)
@@ -366,6 +396,36 @@ impl GpuConv2d {
         algo: ConvAlgo,
     ) -> Result<()> {
         let g = self.geom(&x.tensor.shape)?;
+        if algo == ConvAlgo::Winograd {
+            let u = self.winograd.as_ref().ok_or_else(|| {
+                Error::op(
+                    "conv2d",
+                    format!(
+                        "Winograd needs a 3x3 stride-1 layer with host-loaded weights; this is \
+                         {}x{} stride {:?}{}",
+                        self.kh,
+                        self.kw,
+                        self.stride,
+                        if winograd::applies(self.kh, self.kw, self.stride) {
+                            " with weights packed on the device"
+                        } else {
+                            ""
+                        }
+                    ),
+                )
+            })?;
+            return winograd::record(
+                pass,
+                &g,
+                u,
+                self.bias.as_ref(),
+                &self.placeholder,
+                x,
+                out,
+                residual,
+                act,
+            );
+        }
         let params = ConvParams::new(
             &g,
             self.cout_pad,
@@ -405,6 +465,7 @@ impl GpuConv2d {
                 pixels.div_ceil(64) * self.cout_pad.div_ceil(64),
                 1,
             )?,
+            ConvAlgo::Winograd => unreachable!("recorded above"),
         };
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
         let residual = residual.map_or(&self.placeholder, |r| r.channels().tensor);

@@ -298,6 +298,16 @@ impl TrainConv2d {
 
     /// Convolution plus bias, no activation, with the forward's kernels
     /// (`algo` as `KernelPolicy::conv` picks it).
+    /// The forward kernel `policy` chooses on an input of shape `input`
+    /// (never Winograd: the packed weights change every step).
+    pub fn choose(
+        &self,
+        policy: &crate::engine::KernelPolicy,
+        input: &[usize],
+    ) -> Result<ConvAlgo> {
+        self.conv.choose(policy, input)
+    }
+
     pub fn record_forward(
         &self,
         pass: &mut Pass,

@@ -24,6 +24,7 @@ pub mod pool;
 pub mod resample;
 pub mod shape;
 pub mod warp;
+pub mod winograd;
 pub mod yolo;
 
 pub use activation::Activation;

@@ -26,7 +26,6 @@ use crate::ops::loss::mse_loss_slice;
 use crate::ops::pool::{
     global_avg_pool, global_avg_pool_backward, max_pool2d, max_pool2d_backward,
 };
-use crate::ops::shape::window_out;
 use crate::ops::Activation;
 use crate::tensor::Tensor;
 
@@ -214,13 +213,12 @@ impl TrainOps for GpuOps<'_> {
     type T = Slices;
 
     fn conv(&mut self, c: &ConvLayer, x: &Slices) -> Result<Slices> {
-        let ws = self.slots[c.weight].shape.clone();
         let first = x
             .first()
             .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
-        let wo = window_out("conv2d", first.shape[3], ws[3], c.stride, c.pad)?;
-        let algo = self.gpu.kernels.conv(ws[0], wo);
         let conv = &self.convs[c.index];
+        // Weights packed on the device: no Winograd weights, a direct kernel.
+        let algo = conv.choose(&self.gpu.kernels, &first.shape)?;
         let pass = self.pass.as_mut().expect("begin() before recording");
         x.iter()
             .map(|x| conv.record_forward(pass, x, algo))

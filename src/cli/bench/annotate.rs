@@ -128,12 +128,7 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         track_s,
         detections_per_frame: count as f64 / timed_frames as f64,
         fps: 1.0 / (detect_s + track_s),
-        // Every YOLOv3 convolution has 32 or more output channels.
-        conv_kernels: format!(
-            "{:?} on rows of 32+ pixels, {:?} on narrower ones",
-            gpu.kernels.conv(64, 64),
-            gpu.kernels.conv(64, 8),
-        ),
+        conv_kernels: gpu.kernels.summary(),
     };
     emit(args.json, &report, |report| {
         println!("adapter: {}", report.adapter);

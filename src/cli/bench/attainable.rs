@@ -45,8 +45,8 @@ pub fn attainable(gpu: &Gpu, iters: usize) -> Result<Attainable> {
     // B as a [1, k, 30, 34] image, A as 1020 1x1 filters.
     let x = gpu.upload(&Tensor::random(&[1, k, 30, 34], 3, -1.0, 1.0))?;
     let w = Tensor::random(&[m, k, 1, 1], 4, -1.0, 1.0);
-    let algo = gpu.kernels.conv(m, 34);
     let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (0, 0))?;
+    let algo = conv.choose(&gpu.kernels, &x.shape)?;
     let t = median_time(Runs::row(iters), || {
         let mut pass = gpu.pass();
         let y = conv.record(&mut pass, &x, None, Activation::None, algo)?;

@@ -82,10 +82,8 @@ pub fn run(args: FlowArgs, gpu: &Gpu) -> Result<()> {
         model: "flownet2css",
         adapter: gpu.adapter_name(),
         conv_kernel: format!(
-            "{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32; deconv {:?}",
-            gpu.kernels.conv(64, 64),
-            gpu.kernels.conv(64, 8),
-            gpu.kernels.conv(2, 64),
+            "{}; deconv {:?}",
+            gpu.kernels.summary(),
             gpu.kernels.deconv()
         ),
         parameters: model.parameters(),

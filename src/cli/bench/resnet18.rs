@@ -75,11 +75,7 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let report = Report {
         model: "resnet18",
         adapter: gpu.adapter_name(),
-        conv_kernel: format!(
-            "per layer: {:?} on rows of 32+, {:?} on narrower ones",
-            gpu.kernels.conv(64, 64),
-            gpu.kernels.conv(64, 8)
-        ),
+        conv_kernel: gpu.kernels.summary(),
         gflop_per_stack: flop / 1e9,
         attainable_gflops: att.gflops,
         rows,

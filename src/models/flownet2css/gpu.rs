@@ -76,8 +76,7 @@ impl GpuLayer {
         pass.set_label(&self.name);
         match &self.op {
             GpuOp::Conv(c) => {
-                let wo = c.geom(&x.tensor.shape)?.wo;
-                let algo = kernels.conv(self.spec.cout, wo);
+                let algo = c.choose(&kernels, &x.tensor.shape)?;
                 c.record_into(pass, x, out, None, self.spec.act, algo)
             }
             GpuOp::Deconv(d) => d.record_into(pass, x, out, self.spec.act, kernels.deconv()),
