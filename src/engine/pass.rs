@@ -9,6 +9,8 @@ struct Step {
     kernel: Kernel,
     /// What the dispatch belongs to (a layer name), for profiles.
     label: Option<std::sync::Arc<str>>,
+    /// Direct-convolution FLOPs the op counts for this dispatch, for profiles.
+    flop: f64,
     uniform_offset: u64,
     uniform_size: u64,
     /// Held as tensors so their memory counts until the pass is done.
@@ -24,6 +26,8 @@ pub struct Pass<'g> {
     uniforms: Vec<u8>,
     steps: Vec<Step>,
     label: Option<std::sync::Arc<str>>,
+    /// FLOPs from `add_flop`, given to the next dispatch.
+    pending_flop: f64,
 }
 
 /// Wall time of the dispatches recorded under one label, from
@@ -33,6 +37,9 @@ pub struct StepTime {
     pub label: String,
     pub kernel: Kernel,
     pub seconds: f64,
+    /// What the op counts for it (`Pass::add_flop`): the direct-convolution
+    /// FLOPs of a convolution, whatever the algorithm; 0 elsewhere.
+    pub flop: f64,
 }
 
 /// Workgroup counts for `n` invocations of a kernel with `wg` invocations per
@@ -83,6 +90,7 @@ impl<'g> Pass<'g> {
             uniforms: Vec::new(),
             steps: Vec::new(),
             label: None,
+            pending_flop: 0.0,
         }
     }
 
@@ -93,6 +101,12 @@ impl<'g> Pass<'g> {
     /// Label the dispatches recorded from now on (for `finish_profiled`).
     pub fn set_label(&mut self, label: &str) {
         self.label = Some(label.into());
+    }
+
+    /// Count `flop` for the next dispatch (an op's nominal FLOPs, for
+    /// profiles; a convolution counts the direct algorithm's).
+    pub fn add_flop(&mut self, flop: f64) {
+        self.pending_flop += flop;
     }
 
     /// Number of dispatches recorded so far.
@@ -124,6 +138,7 @@ impl<'g> Pass<'g> {
         self.steps.push(Step {
             kernel,
             label: self.label.clone(),
+            flop: std::mem::take(&mut self.pending_flop),
             uniform_offset: offset as u64,
             uniform_size: size.div_ceil(16) * 16,
             buffers: buffers.iter().map(|&t| t.clone()).collect(),
@@ -171,6 +186,7 @@ impl<'g> Pass<'g> {
                 label: step.label.as_deref().unwrap_or("").to_string(),
                 kernel: step.kernel,
                 seconds: t.elapsed().as_secs_f64(),
+                flop: step.flop,
             });
         }
         drop(uniform);

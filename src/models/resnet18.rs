@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use super::weights::{save, SaveDtype, Scope, Weights};
-use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass};
+use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass, StepTime};
 use crate::error::{Error, Result};
 use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
 use crate::ops::conv2d::conv2d_ref;
@@ -470,18 +470,25 @@ impl GpuResNet18 {
         let a = |c: &GpuConv2d, x: &GpuTensor| -> Result<ConvAlgo> {
             c.choose(&self.kernels, &x.shape)
         };
+        pass.set_label("conv1");
         let mut h = self
             .conv1
             .record(pass, x, None, Activation::Relu, a(&self.conv1, x)?)?;
+        pass.set_label("maxpool");
         h = max_pool2d(pass, &h, 3, 2, 1)?;
-        for b in &self.blocks {
+        for (i, b) in self.blocks.iter().enumerate() {
+            // Two blocks per stage: `layer1.0` .. `layer4.1`, as PyTorch names them.
+            let name = format!("layer{}.{}", i / 2 + 1, i % 2);
+            pass.set_label(&format!("{name}.downsample"));
             let identity = match &b.downsample {
                 Some(d) => d.record(pass, &h, None, Activation::None, a(d, &h)?)?,
                 None => h.clone(),
             };
+            pass.set_label(&format!("{name}.conv1"));
             let y = b
                 .conv1
                 .record(pass, &h, None, Activation::Relu, a(&b.conv1, &h)?)?;
+            pass.set_label(&format!("{name}.conv2"));
             h = b.conv2.record(
                 pass,
                 &y,
@@ -490,8 +497,20 @@ impl GpuResNet18 {
                 a(&b.conv2, &y)?,
             )?;
         }
+        pass.set_label("avgpool + fc");
         let pooled = global_avg_pool(pass, &h)?;
         self.fc.record(pass, &pooled)
+    }
+
+    /// Run with every dispatch submitted and timed on its own, labelled by
+    /// layer (for profiles; slower than `forward`).
+    pub fn forward_profiled(&self, gpu: &Gpu, x: &Tensor) -> Result<(Tensor, Vec<StepTime>)> {
+        super::check_finite("ResNet-18", x)?;
+        let gx = gpu.upload(x)?;
+        let mut pass = gpu.pass();
+        let y = self.record(&mut pass, &gx)?;
+        let (mut out, times) = pass.finish_profiled(&[&y])?;
+        Ok((out.remove(0), times))
     }
 
     /// Upload, run in one submission, read back.

@@ -396,6 +396,7 @@ impl GpuConv2d {
         algo: ConvAlgo,
     ) -> Result<()> {
         let g = self.geom(&x.tensor.shape)?;
+        pass.add_flop(2.0 * g.macs() as f64);
         if algo == ConvAlgo::Winograd {
             let u = self.winograd.as_ref().ok_or_else(|| {
                 Error::op(

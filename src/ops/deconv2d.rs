@@ -227,6 +227,7 @@ impl GpuDeconv2d {
             )?,
         };
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
+        pass.add_flop(2.0 * g.macs() as f64);
         pass.dispatch(
             algo.kernel(),
             &params,

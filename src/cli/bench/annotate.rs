@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use super::attainable::{attainable, print_attainable};
 use super::timing::{median, print_profile};
 use super::{emit, FrameSize};
 use crate::annotate::{Detection as TrackDet, Tracker, TrackerParams};
@@ -116,7 +117,10 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         let s = args.input_size as usize;
         let model = GpuYoloV3::new(gpu, &YoloV3::load(Cfg::yolov3(), &weights)?)?;
         let x = Tensor::random(&[1, 3, s, s], 5, 0.0, 1.0);
-        print_profile(model.forward_profiled(gpu, &x)?.1, x.shape(), flop);
+        let yardstick = attainable(gpu, 3)?;
+        print_attainable(&yardstick);
+        let times = model.forward_profiled(gpu, &x)?.1;
+        print_profile(times, x.shape(), flop, Some(yardstick.gflops));
     }
     let report = Report {
         adapter: gpu.adapter_name(),

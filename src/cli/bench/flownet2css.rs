@@ -2,6 +2,7 @@
 
 use serde::Serialize;
 
+use super::attainable::{attainable, print_attainable};
 use super::timing::{median_time, print_profile, Runs};
 use super::{emit, Common, FrameSize};
 use crate::engine::Gpu;
@@ -55,6 +56,13 @@ pub fn run(args: FlowArgs, gpu: &Gpu) -> Result<()> {
         Some(p) => GpuFlowNet2Css::load(gpu, p)?,
         None => GpuFlowNet2Css::random(gpu, 42)?,
     };
+    let yardstick = match args.profile {
+        true => Some(attainable(gpu, 3)?),
+        false => None,
+    };
+    if let Some(a) = &yardstick {
+        print_attainable(a);
+    }
     let mut rows = Vec::new();
     for size in &args.sizes {
         let (h64, w64) = run_size(size.h, size.w);
@@ -67,7 +75,8 @@ pub fn run(args: FlowArgs, gpu: &Gpu) -> Result<()> {
             Ok(())
         })?;
         if args.profile {
-            print_profile(model.forward_profiled(gpu, &x)?.1, x.shape(), flop);
+            let times = model.forward_profiled(gpu, &x)?.1;
+            print_profile(times, x.shape(), flop, yardstick.as_ref().map(|a| a.gflops));
         }
         rows.push(Row {
             size: size.to_string(),

@@ -3,7 +3,7 @@
 use serde::Serialize;
 
 use super::attainable::{attainable, print_attainable};
-use super::timing::{median_time, Runs};
+use super::timing::{median_time, print_profile, Runs};
 use super::{emit, Common};
 use crate::engine::Gpu;
 use crate::error::Result;
@@ -16,6 +16,9 @@ pub struct ResnetArgs {
     #[arg(long = "batch", default_values_t = [1, 8, 32],
           value_parser = crate::cli::bounded::range(1_usize, 1024_usize))]
     pub batches: Vec<usize>,
+    /// Also time every layer on its own (one submission each) at each batch.
+    #[arg(long)]
+    pub profile: bool,
     /// Weights to use; random weights without it (speed does not depend on them).
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
@@ -71,6 +74,10 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
             of_attainable: gflops / att.gflops,
             bytes: weight_bytes + (x.len() as u64 + 30 * batch as u64) * 4,
         });
+        if args.profile {
+            let times = g.forward_profiled(gpu, &x)?.1;
+            print_profile(times, x.shape(), flop * batch as f64, Some(att.gflops));
+        }
     }
     let report = Report {
         model: "resnet18",

@@ -69,28 +69,77 @@ pub fn median_time(runs: Runs, f: impl FnMut() -> Result<()>) -> Result<f64> {
     timed(runs, f).map(median)
 }
 
-/// Per-layer wall times of one run, slowest first, to stderr.
-pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64) {
-    let mut by_label: Vec<(String, f64, usize)> = Vec::new();
+/// One label's dispatches in a profile.
+struct LayerTime {
+    label: String,
+    /// Distinct kernels in order, Winograd's three as one.
+    kernels: Vec<String>,
+    seconds: f64,
+    flop: f64,
+    dispatches: usize,
+}
+
+/// Per-layer wall times of one run in execution order, to stderr: each
+/// layer's kernels, time, direct-convolution GFLOP and effective GFLOP/s,
+/// and that rate against `yardstick` (the plain matmul's GFLOP/s) if given.
+pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick: Option<f64>) {
+    let mut layers: Vec<LayerTime> = Vec::new();
     for t in times {
-        match by_label.iter_mut().find(|(l, _, _)| *l == t.label) {
-            Some(e) => {
-                e.1 += t.seconds;
-                e.2 += 1;
+        let name = match format!("{:?}", t.kernel) {
+            k if k.starts_with("Winograd") => "Winograd".to_string(),
+            k => k,
+        };
+        let i = match layers.iter().position(|l| l.label == t.label) {
+            Some(i) => i,
+            None => {
+                layers.push(LayerTime {
+                    label: t.label,
+                    kernels: Vec::new(),
+                    seconds: 0.0,
+                    flop: 0.0,
+                    dispatches: 0,
+                });
+                layers.len() - 1
             }
-            None => by_label.push((t.label, t.seconds, 1)),
+        };
+        let l = &mut layers[i];
+        if !l.kernels.contains(&name) {
+            l.kernels.push(name);
         }
+        l.seconds += t.seconds;
+        l.flop += t.flop;
+        l.dispatches += 1;
     }
-    let total: f64 = by_label.iter().map(|e| e.1).sum();
-    by_label.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let total: f64 = layers.iter().map(|l| l.seconds).sum();
     eprintln!(
-        "profile of {shape:?} ({total:.3} s dispatch by dispatch, {:.2} GFLOP/s):",
-        flop / total / 1e9
+        "profile of {shape:?} ({total:.3} s dispatch by dispatch, {:.2} GFLOP/s{}):",
+        flop / total / 1e9,
+        yardstick.map_or(String::new(), |y| format!(
+            ", {:.2}x the plain matmul's {y:.2}",
+            flop / total / 1e9 / y
+        ))
     );
-    for (label, s, n) in by_label {
+    eprintln!(
+        "  {:<28} {:<22} {:>9} {:>6} {:>8} {:>8} {:>8}",
+        "layer", "kernel", "s", "%", "GFLOP", "GFLOP/s", "x matmul"
+    );
+    for l in layers {
+        let rate = l.flop / l.seconds / 1e9;
+        let (gflop, rate, x) = if l.flop > 0.0 {
+            (
+                format!("{:.3}", l.flop / 1e9),
+                format!("{rate:.2}"),
+                yardstick.map_or(String::new(), |y| format!("{:.2}", rate / y)),
+            )
+        } else {
+            Default::default()
+        };
         eprintln!(
-            "  {label:<28} {s:>9.4} s {:>5.1}% ({n} dispatches)",
-            100.0 * s / total
+            "  {:<28} {:<22} {:>9.4} {:>5.1}% {gflop:>8} {rate:>8} {x:>8}",
+            l.label,
+            l.kernels.join("+"),
+            l.seconds,
+            100.0 * l.seconds / total
         );
     }
 }
