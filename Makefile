@@ -50,10 +50,12 @@ OPENCV := $(addprefix tools/out/opencv/,hog_frame1.safetensors hog_det.txt \
 	$(foreach f,000001 000002 000003 000050 000051,frames/$(f).png) \
 	gray_000001.png gray_000050.png \
 	farneback_000001_000002.flo farneback_000050_000051.flo)
-REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(VTEST)
+FASTERRCNN := tools/out/fasterrcnn/weights.safetensors $(foreach s,240x320 237x311,\
+	tools/out/fasterrcnn/$(s)/input.safetensors tools/out/fasterrcnn/$(s)/expected.safetensors)
+REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(VTEST)
 
 # BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
-REFERENCE_TESTS := resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch \
+REFERENCE_TESTS := resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
 	farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their
@@ -79,10 +81,12 @@ $(TRAIN) &: tools/train_reference.py $(VENV)/installed
 	$(PY) $<
 $(FLOWNET) &: tools/flownet2css_reference.py $(VENV)/installed
 	$(PY) $<
+$(FASTERRCNN) &: tools/fasterrcnn_reference.py $(VENV)/installed
+	$(PY) $<
 $(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
 	$(PY) $<
 
-reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV)
+reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN)
 
 test-references: reference-fixtures
 	$(MAKE) run-references
