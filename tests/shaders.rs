@@ -408,6 +408,45 @@ fn uniform_structs_match_rust() {
                 bc2_sqrt
             }),
         ),
+        (
+            Shader::Boxes,
+            layout!(boxes::BoxDecodeParams {
+                n,
+                classes,
+                head_anchors,
+                head_h,
+                head_w,
+                clip,
+                clip_h,
+                clip_w,
+                wx,
+                wy,
+                ww,
+                wh,
+                clamp
+            }),
+        ),
+        (
+            Shader::Nms,
+            layout!(nms::NmsParams {
+                n,
+                words,
+                iou_threshold
+            }),
+        ),
+        (
+            Shader::RoiAlign,
+            layout!(roi_align::RoiAlignParams {
+                count,
+                c,
+                h,
+                w,
+                pooled,
+                sampling_ratio,
+                aligned,
+                spatial_scale
+            }),
+        ),
     ];
     assert_eq!(
         expected.len(),

@@ -26,10 +26,13 @@ pub enum Shader {
     BatchNormTrain,
     Loss,
     Adam,
+    Boxes,
+    Nms,
+    RoiAlign,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 23] = [
+    pub const ALL: [Shader; 26] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -53,6 +56,9 @@ impl Shader {
         Shader::BatchNormTrain,
         Shader::Loss,
         Shader::Adam,
+        Shader::Boxes,
+        Shader::Nms,
+        Shader::RoiAlign,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -80,6 +86,9 @@ impl Shader {
             Shader::BatchNormTrain => "batch_norm_train.wgsl",
             Shader::Loss => "loss.wgsl",
             Shader::Adam => "adam.wgsl",
+            Shader::Boxes => "boxes.wgsl",
+            Shader::Nms => "nms.wgsl",
+            Shader::RoiAlign => "roi_align.wgsl",
         }
     }
 
@@ -108,6 +117,9 @@ impl Shader {
             Shader::BatchNormTrain => include_str!("../../shaders/batch_norm_train.wgsl"),
             Shader::Loss => include_str!("../../shaders/loss.wgsl"),
             Shader::Adam => include_str!("../../shaders/adam.wgsl"),
+            Shader::Boxes => include_str!("../../shaders/boxes.wgsl"),
+            Shader::Nms => include_str!("../../shaders/nms.wgsl"),
+            Shader::RoiAlign => include_str!("../../shaders/roi_align.wgsl"),
         }
     }
 }
@@ -197,6 +209,12 @@ pub enum Kernel {
     NormalizeFrames,
     /// Sigmoid offsets, anchor-scaled sizes and probabilities of a YOLO head.
     YoloDecode,
+    /// BoxCoder.decode fused with clipping (detection heads).
+    BoxDecode,
+    /// NMS suppression bitmask of score-sorted boxes.
+    NmsMask,
+    /// RoIAlign of one pyramid level's boxes.
+    RoiAlign,
 }
 
 impl Kernel {
@@ -252,6 +270,9 @@ impl Kernel {
             Kernel::ResizeBilinear | Kernel::UpsampleNearest => Shader::Resample,
             Kernel::ChannelMean | Kernel::NormalizeFrames => Shader::Normalize,
             Kernel::YoloDecode => Shader::Yolo,
+            Kernel::BoxDecode => Shader::Boxes,
+            Kernel::NmsMask => Shader::Nms,
+            Kernel::RoiAlign => Shader::RoiAlign,
         }
     }
 
@@ -320,6 +341,9 @@ impl Kernel {
             Kernel::ChannelMean => "channel_mean",
             Kernel::NormalizeFrames => "normalize_frames",
             Kernel::YoloDecode => "yolo_decode",
+            Kernel::BoxDecode => "box_decode",
+            Kernel::NmsMask => "nms_mask",
+            Kernel::RoiAlign => "roi_align",
         }
     }
 }
