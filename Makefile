@@ -52,11 +52,13 @@ OPENCV := $(addprefix tools/out/opencv/,hog_frame1.safetensors hog_det.txt \
 	farneback_000001_000002.flo farneback_000050_000051.flo)
 FASTERRCNN := tools/out/fasterrcnn/weights.safetensors $(foreach s,240x320 237x311,\
 	tools/out/fasterrcnn/$(s)/input.safetensors tools/out/fasterrcnn/$(s)/expected.safetensors)
-REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(VTEST)
+DETECTION_OPS := $(addprefix tools/out/detection_ops/,anchors.safetensors decode.safetensors \
+	remove_small.safetensors nms.safetensors roi_align.safetensors multiscale.safetensors)
+REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(VTEST)
 
 # BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
 REFERENCE_TESTS := resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
-	farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
+	detection_ops_torchvision farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their
 # tests are skipped with a line saying so; every generated fixture is required.
@@ -83,10 +85,12 @@ $(FLOWNET) &: tools/flownet2css_reference.py $(VENV)/installed
 	$(PY) $<
 $(FASTERRCNN) &: tools/fasterrcnn_reference.py $(VENV)/installed
 	$(PY) $<
+$(DETECTION_OPS) &: tools/detection_ops_reference.py $(VENV)/installed
+	$(PY) $<
 $(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
 	$(PY) $<
 
-reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN)
+reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS)
 
 test-references: reference-fixtures
 	$(MAKE) run-references
