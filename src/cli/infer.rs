@@ -20,6 +20,11 @@ pub enum Model {
     /// `head0` (stride 32), `head1` (16), `head2` (8).
     #[value(name = "yolov3")]
     Yolov3,
+    /// Faster R-CNN (torchvision's fasterrcnn_resnet50_fpn): `image` `[3, H,
+    /// W]` RGB 0..1 -> FPN features, RPN head outputs, proposals and the
+    /// final `boxes`, `scores`, `labels`.
+    #[value(name = "fasterrcnn")]
+    Fasterrcnn,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -48,16 +53,27 @@ pub struct Args {
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: Backend,
+    /// Faster R-CNN: the resized image's short side.
+    #[arg(long, default_value_t = 800, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    pub min_size: u32,
+    /// Faster R-CNN: the resized image's long side at most.
+    #[arg(long, default_value_t = 1333, value_parser = clap::value_parser!(u32).range(1..=8192))]
+    pub max_size: u32,
 }
 
 /// The tensor named `input` of an exchange file.
 pub fn read_input(path: &std::path::Path) -> Result<crate::Tensor> {
+    read_named(path, "input")
+}
+
+/// The tensor `name` of an exchange file, its absence an error naming it.
+fn read_named(path: &std::path::Path, name: &str) -> Result<crate::Tensor> {
     let w = Weights::open(path)?;
-    if !w.contains("input") {
+    if !w.contains(name) {
         let keys: Vec<&str> = w.keys().take(5).collect();
         return Err(Error::tensor(
             path,
-            "input",
+            name,
             format!(
                 "missing (the file holds: {})",
                 if keys.is_empty() {
@@ -68,11 +84,14 @@ pub fn read_input(path: &std::path::Path) -> Result<crate::Tensor> {
             ),
         ));
     }
-    w.tensor_any("input")
+    w.tensor_any(name)
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
     crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
+    if args.model == Model::Fasterrcnn {
+        return fasterrcnn(&args, global);
+    }
     let x = read_input(&args.input)?;
     if args.model == Model::Yolov3 {
         return yolov3(&args, x, global);
@@ -110,7 +129,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 }
             }
         }
-        Model::Yolov3 => unreachable!("handled above"),
+        Model::Yolov3 | Model::Fasterrcnn => unreachable!("handled above"),
     };
     save(&args.output, &[("output".to_string(), &y)], SaveDtype::F32)?;
     eprintln!("wrote output {:?} to {}", y.shape(), args.output.display());
@@ -140,5 +159,32 @@ fn yolov3(args: &Args, x: crate::Tensor, global: &Global) -> Result<()> {
         .map(|(n, t)| format!("{n} {:?}", t.shape()))
         .collect();
     eprintln!("wrote {} to {}", shapes.join(", "), args.output.display());
+    Ok(())
+}
+
+fn fasterrcnn(args: &Args, global: &Global) -> Result<()> {
+    use crate::models::fasterrcnn::{self, transform::Transform, FasterRcnn, GpuFasterRcnn};
+    let image = read_named(&args.input, "image")?;
+    fasterrcnn::check_image(image.shape(), Some(&image))
+        .map_err(|e| Error::tensor(&args.input, "image", e.to_string()))?;
+    let t = Transform {
+        min_size: args.min_size as usize,
+        max_size: args.max_size as usize,
+    };
+    let model = FasterRcnn::load(&args.weights)?;
+    let out = match args.backend {
+        Backend::Cpu => model.forward_cpu(&image, &t)?,
+        Backend::Gpu => {
+            let gpu = global.gpu()?;
+            GpuFasterRcnn::new(&gpu, &model)?.forward(&gpu, &image, &t)?
+        }
+    };
+    fasterrcnn::save_outputs(&args.output, &out)?;
+    eprintln!(
+        "wrote {} proposals and {} detections to {}",
+        out.proposals.shape()[0],
+        out.detections.scores.len(),
+        args.output.display()
+    );
     Ok(())
 }

@@ -3,6 +3,7 @@
 
 pub mod darknet;
 pub mod dtp;
+pub mod fasterrcnn;
 pub mod flownet2css;
 pub mod resnet18;
 pub mod weights;

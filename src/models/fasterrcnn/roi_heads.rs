@@ -1,0 +1,174 @@
+//! `roi_heads`: MultiScaleRoIAlign (7 x 7, 2 samples, levels 0..3), the
+//! TwoMLPHead (`box_head.fc6`, `fc7`, ReLU each), the predictor
+//! (`box_predictor.cls_score`, `bbox_pred`) and torchvision's
+//! `postprocess_detections`: boxes decoded with weights (10, 10, 5, 5) and
+//! clipped, softmax scores, background dropped, score > 0.05, boxes under
+//! 1e-2 removed, NMS at 0.5 per class, the best 100.
+//!
+//! The fully connected layers run as convolutions (fc6 a 7x7 one over the
+//! pooled `[K, 256, 7, 7]`, the others 1x1), whose kernels are tiled.
+
+use super::{batched_nms, Conv};
+use crate::engine::{GpuTensor, Pass};
+use crate::error::Result;
+use crate::models::Scope;
+use crate::ops::boxes::{decode_boxes_ref, remove_small_boxes, BoxCoder, DeltaLayout};
+use crate::ops::roi_align::{multiscale_roi_align, multiscale_roi_align_ref, RoiAlign};
+use crate::ops::{Activation, Backend, GpuConv2d};
+use crate::tensor::Tensor;
+
+/// COCO classes with the background (index 0); person is 1.
+pub const CLASSES: usize = 91;
+const REPRESENTATION: usize = 1024;
+const POOLED: usize = 7;
+const SCORE_THRESH: f32 = 0.05;
+const NMS_THRESH: f32 = 0.5;
+const DETECTIONS: usize = 100;
+const MIN_SIZE: f32 = 1e-2;
+
+#[derive(Clone, Debug)]
+pub struct RoiHeads {
+    pub fc6: Conv,
+    pub fc7: Conv,
+    pub cls_score: Conv,
+    pub bbox_pred: Conv,
+}
+
+impl RoiHeads {
+    /// From the scope `roi_heads`; linear weights become 1x1 (fc6: 7x7) convs.
+    pub fn load(s: &Scope) -> Result<Self> {
+        let fc = |path: &str, out: usize, cin: usize, k: usize| -> Result<Conv> {
+            let s = s.pp(path);
+            let weight = s.tensor("weight", &[out, cin * k * k])?;
+            Ok(Conv {
+                weight: weight.reshape(&[out, cin, k, k])?,
+                bias: s.tensor("bias", &[out])?,
+                stride: 1,
+                pad: 0,
+            })
+        };
+        Ok(RoiHeads {
+            fc6: fc("box_head.fc6", REPRESENTATION, 256, POOLED)?,
+            fc7: fc("box_head.fc7", REPRESENTATION, REPRESENTATION, 1)?,
+            cls_score: fc("box_predictor.cls_score", CLASSES, REPRESENTATION, 1)?,
+            bbox_pred: fc("box_predictor.bbox_pred", CLASSES * 4, REPRESENTATION, 1)?,
+        })
+    }
+
+    /// CPU reference: class logits `[K, 91]` and box deltas `[K, 364]`.
+    pub fn forward_cpu(
+        &self,
+        features: &[Tensor],
+        proposals: &Tensor,
+        resized: [usize; 2],
+    ) -> Result<(Tensor, Tensor)> {
+        let k = proposals.shape()[0];
+        let levels: Vec<&Tensor> = features[..4].iter().collect();
+        let pooled = multiscale_roi_align_ref(&levels, proposals, resized, &RoiAlign::fasterrcnn())?;
+        let h = self.fc6.cpu(&pooled, Activation::Relu, None)?;
+        let h = self.fc7.cpu(&h, Activation::Relu, None)?;
+        Ok((
+            self.cls_score.cpu(&h, Activation::None, None)?.reshape(&[k, CLASSES])?,
+            self.bbox_pred.cpu(&h, Activation::None, None)?.reshape(&[k, CLASSES * 4])?,
+        ))
+    }
+
+    pub fn macs(&self, k: usize) -> u64 {
+        let mut total = 0;
+        let s = self.fc6.count(&mut total, [k, 256, POOLED, POOLED]);
+        let s = self.fc7.count(&mut total, s);
+        self.cls_score.count(&mut total, s);
+        self.bbox_pred.count(&mut total, s);
+        total
+    }
+}
+
+pub struct GpuRoiHeads {
+    fc6: GpuConv2d,
+    fc7: GpuConv2d,
+    cls_score: GpuConv2d,
+    bbox_pred: GpuConv2d,
+}
+
+impl GpuRoiHeads {
+    pub fn new(gpu: &crate::engine::Gpu, r: &RoiHeads) -> Result<Self> {
+        Ok(GpuRoiHeads {
+            fc6: r.fc6.gpu(gpu)?,
+            fc7: r.fc7.gpu(gpu)?,
+            cls_score: r.cls_score.gpu(gpu)?,
+            bbox_pred: r.bbox_pred.gpu(gpu)?,
+        })
+    }
+
+    /// Record the pooling and the head for `proposals` (K > 0): logits
+    /// `[K, 91, 1, 1]` and deltas `[K, 364, 1, 1]`.
+    pub fn record(
+        &self,
+        pass: &mut Pass,
+        features: &[GpuTensor],
+        proposals: &Tensor,
+        resized: [usize; 2],
+    ) -> Result<(GpuTensor, GpuTensor)> {
+        let levels: Vec<&GpuTensor> = features[..4].iter().collect();
+        let cfg = RoiAlign::fasterrcnn();
+        let pooled = multiscale_roi_align(pass, &levels, proposals, resized, &cfg)?;
+        let rec = super::record_conv;
+        let h = rec(pass, &self.fc6, &pooled, Activation::Relu, None)?;
+        let h = rec(pass, &self.fc7, &h, Activation::Relu, None)?;
+        Ok((
+            rec(pass, &self.cls_score, &h, Activation::None, None)?,
+            rec(pass, &self.bbox_pred, &h, Activation::None, None)?,
+        ))
+    }
+}
+
+/// Final detections in the resized image's pixels.
+#[derive(Clone, Debug)]
+pub struct Detections {
+    /// `[D, 4]`, best first.
+    pub boxes: Tensor,
+    pub scores: Vec<f32>,
+    /// COCO category ids (person = 1).
+    pub labels: Vec<usize>,
+}
+
+/// `postprocess_detections` for one image: `logits` `[K, 91]`, `deltas`
+/// `[K, 364]` against `proposals` `[K, 4]`.
+pub fn postprocess(
+    backend: Backend,
+    logits: &Tensor,
+    deltas: &Tensor,
+    proposals: &Tensor,
+    resized: [usize; 2],
+) -> Result<Detections> {
+    let k = proposals.shape()[0];
+    let layout = DeltaLayout::Rows { classes: CLASSES };
+    let decoded = decode_boxes_ref(deltas, proposals, layout, &BoxCoder::roi_heads(), Some(resized))?;
+    let (mut boxes, mut scores, mut labels) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..k {
+        let row = &logits.data()[i * CLASSES..(i + 1) * CLASSES];
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+        let sum: f64 = row.iter().map(|&v| (v as f64 - max).exp()).sum();
+        // Class 0 is the background: dropped before thresholding.
+        for (j, &v) in row.iter().enumerate().skip(1) {
+            let p = ((v as f64 - max).exp() / sum) as f32;
+            if p > SCORE_THRESH {
+                let b = (i * CLASSES + j) * 4;
+                boxes.extend_from_slice(&decoded.data()[b..b + 4]);
+                scores.push(p);
+                labels.push(j);
+            }
+        }
+    }
+    let boxes = Tensor::new(vec![scores.len(), 4], boxes)?;
+    let keep = remove_small_boxes(&boxes, MIN_SIZE)?;
+    let (boxes, scores, labels) = super::select(&boxes, &scores, &labels, &keep)?;
+    let mut kept = batched_nms(backend, &boxes, &scores, &labels, NMS_THRESH)?;
+    kept.truncate(DETECTIONS);
+    let (boxes, scores, labels) = super::select(&boxes, &scores, &labels, &kept)?;
+    Ok(Detections {
+        boxes,
+        scores,
+        labels,
+    })
+}
