@@ -85,7 +85,13 @@ impl GpuFpn {
         let n = self.inner.len();
         let rec = super::record_conv;
         let mut last = rec(pass, &self.inner[n - 1], &x[n - 1], Activation::None, None)?;
-        let mut outs = vec![rec(pass, &self.layer[n - 1], &last, Activation::None, None)?];
+        let mut outs = vec![rec(
+            pass,
+            &self.layer[n - 1],
+            &last,
+            Activation::None,
+            None,
+        )?];
         for i in (0..n - 1).rev() {
             let (h, w) = (x[i].shape[2], x[i].shape[3]);
             let up = resize(pass, &last, h, w, Filter::Nearest, FlowScale::NONE)?;

@@ -245,7 +245,9 @@ impl FasterRcnn {
         let detections = if proposals.shape()[0] == 0 {
             empty_detections()?
         } else {
-            let (logits, deltas) = self.roi_heads.forward_cpu(&features, &proposals, p.resized)?;
+            let (logits, deltas) = self
+                .roi_heads
+                .forward_cpu(&features, &proposals, p.resized)?;
             roi_heads::postprocess(Backend::Cpu, &logits, &deltas, &proposals, p.resized)?
         };
         finish(features, head, proposals, detections, &p)
@@ -351,13 +353,19 @@ impl GpuFasterRcnn {
             empty_detections()?
         } else {
             let mut pass = gpu.pass();
-            let (logits, deltas) =
-                self.roi_heads
-                    .record(&mut pass, &features, &proposals, p.resized)?;
+            let (logits, deltas) = self
+                .roi_heads
+                .record(&mut pass, &features, &proposals, p.resized)?;
             let mut out = pass.finish(&[&logits, &deltas])?.into_iter();
             let k = proposals.shape()[0];
-            let logits = out.next().expect("two outputs").reshape(&[k, roi_heads::CLASSES])?;
-            let deltas = out.next().expect("two outputs").reshape(&[k, roi_heads::CLASSES * 4])?;
+            let logits = out
+                .next()
+                .expect("two outputs")
+                .reshape(&[k, roi_heads::CLASSES])?;
+            let deltas = out
+                .next()
+                .expect("two outputs")
+                .reshape(&[k, roi_heads::CLASSES * 4])?;
             roi_heads::postprocess(backend, &logits, &deltas, &proposals, p.resized)?
         };
         finish(host_features, host_head, proposals, detections, &p)
@@ -369,22 +377,51 @@ impl GpuFasterRcnn {
 /// `proposals`, `boxes`, `scores` (f32) and `labels` (int64).
 pub fn save_outputs(path: &Path, out: &Outputs) -> Result<()> {
     use safetensors::tensor::{Dtype, TensorView};
-    let f32_bytes = |t: &Tensor| -> Vec<u8> { t.data().iter().flat_map(|v| v.to_le_bytes()).collect() };
+    let f32_bytes =
+        |t: &Tensor| -> Vec<u8> { t.data().iter().flat_map(|v| v.to_le_bytes()).collect() };
     let mut named: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
     for (i, f) in out.features.iter().enumerate() {
-        let name = if i == 4 { "features.pool".to_string() } else { format!("features.{i}") };
+        let name = if i == 4 {
+            "features.pool".to_string()
+        } else {
+            format!("features.{i}")
+        };
         named.push((name, Dtype::F32, f.shape().to_vec(), f32_bytes(f)));
     }
     for (l, (o, d)) in out.rpn.iter().enumerate() {
-        named.push((format!("rpn.objectness.{l}"), Dtype::F32, o.shape().to_vec(), f32_bytes(o)));
-        named.push((format!("rpn.deltas.{l}"), Dtype::F32, d.shape().to_vec(), f32_bytes(d)));
+        named.push((
+            format!("rpn.objectness.{l}"),
+            Dtype::F32,
+            o.shape().to_vec(),
+            f32_bytes(o),
+        ));
+        named.push((
+            format!("rpn.deltas.{l}"),
+            Dtype::F32,
+            d.shape().to_vec(),
+            f32_bytes(d),
+        ));
     }
     let det = &out.detections;
-    named.push(("proposals".into(), Dtype::F32, out.proposals.shape().to_vec(), f32_bytes(&out.proposals)));
-    named.push(("boxes".into(), Dtype::F32, det.boxes.shape().to_vec(), f32_bytes(&det.boxes)));
+    named.push((
+        "proposals".into(),
+        Dtype::F32,
+        out.proposals.shape().to_vec(),
+        f32_bytes(&out.proposals),
+    ));
+    named.push((
+        "boxes".into(),
+        Dtype::F32,
+        det.boxes.shape().to_vec(),
+        f32_bytes(&det.boxes),
+    ));
     let scores: Vec<u8> = det.scores.iter().flat_map(|v| v.to_le_bytes()).collect();
     named.push(("scores".into(), Dtype::F32, vec![det.scores.len()], scores));
-    let labels: Vec<u8> = det.labels.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect();
+    let labels: Vec<u8> = det
+        .labels
+        .iter()
+        .flat_map(|&v| (v as i64).to_le_bytes())
+        .collect();
     named.push(("labels".into(), Dtype::I64, vec![det.labels.len()], labels));
     let views = named
         .iter()
@@ -394,6 +431,7 @@ pub fn save_outputs(path: &Path, out: &Outputs) -> Result<()> {
                 .map_err(|e| Error::tensor(path, n, format!("{e:?}")))
         })
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(views, &None).map_err(|e| Error::file(path, format!("{e:?}")))?;
+    let bytes =
+        safetensors::serialize(views, &None).map_err(|e| Error::file(path, format!("{e:?}")))?;
     crate::data::atomic::write_atomic(path, &bytes)
 }

@@ -64,12 +64,17 @@ impl RoiHeads {
     ) -> Result<(Tensor, Tensor)> {
         let k = proposals.shape()[0];
         let levels: Vec<&Tensor> = features[..4].iter().collect();
-        let pooled = multiscale_roi_align_ref(&levels, proposals, resized, &RoiAlign::fasterrcnn())?;
+        let pooled =
+            multiscale_roi_align_ref(&levels, proposals, resized, &RoiAlign::fasterrcnn())?;
         let h = self.fc6.cpu(&pooled, Activation::Relu, None)?;
         let h = self.fc7.cpu(&h, Activation::Relu, None)?;
         Ok((
-            self.cls_score.cpu(&h, Activation::None, None)?.reshape(&[k, CLASSES])?,
-            self.bbox_pred.cpu(&h, Activation::None, None)?.reshape(&[k, CLASSES * 4])?,
+            self.cls_score
+                .cpu(&h, Activation::None, None)?
+                .reshape(&[k, CLASSES])?,
+            self.bbox_pred
+                .cpu(&h, Activation::None, None)?
+                .reshape(&[k, CLASSES * 4])?,
         ))
     }
 
@@ -143,7 +148,13 @@ pub fn postprocess(
 ) -> Result<Detections> {
     let k = proposals.shape()[0];
     let layout = DeltaLayout::Rows { classes: CLASSES };
-    let decoded = decode_boxes_ref(deltas, proposals, layout, &BoxCoder::roi_heads(), Some(resized))?;
+    let decoded = decode_boxes_ref(
+        deltas,
+        proposals,
+        layout,
+        &BoxCoder::roi_heads(),
+        Some(resized),
+    )?;
     let (mut boxes, mut scores, mut labels) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..k {
         let row = &logits.data()[i * CLASSES..(i + 1) * CLASSES];

@@ -9,7 +9,9 @@ use super::{batched_nms, Conv};
 use crate::engine::{GpuTensor, Pass};
 use crate::error::{Error, Result};
 use crate::models::Scope;
-use crate::ops::boxes::{anchors, decode_boxes_ref, remove_small_boxes, AnchorSpec, BoxCoder, DeltaLayout};
+use crate::ops::boxes::{
+    anchors, decode_boxes_ref, remove_small_boxes, AnchorSpec, BoxCoder, DeltaLayout,
+};
 use crate::ops::{Activation, Backend, GpuConv2d};
 use crate::tensor::Tensor;
 
@@ -119,9 +121,17 @@ pub fn proposals(
     let levels = anchors(&AnchorSpec::fasterrcnn(), padded, &sizes)?;
     let (mut boxes, mut scores, mut level_of) = (Vec::new(), Vec::new(), Vec::new());
     for (l, ((obj, deltas), anchors)) in head.iter().zip(&levels).enumerate() {
-        let [_, a, h, w] = [obj.shape()[0], obj.shape()[1], obj.shape()[2], obj.shape()[3]];
+        let [_, a, h, w] = [
+            obj.shape()[0],
+            obj.shape()[1],
+            obj.shape()[2],
+            obj.shape()[3],
+        ];
         if a != ANCHORS {
-            return Err(Error::op("rpn", format!("objectness of shape {:?}", obj.shape())));
+            return Err(Error::op(
+                "rpn",
+                format!("objectness of shape {:?}", obj.shape()),
+            ));
         }
         // permute_and_flatten: anchor (y * W + x) * A + a.
         let logits: Vec<f32> = (0..h * w * a)

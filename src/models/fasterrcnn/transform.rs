@@ -54,7 +54,12 @@ impl Transform {
     pub fn prepare(&self, image: &Tensor) -> Result<Prepared> {
         let [c, h, w] = match image.shape() {
             &[c, h, w] => [c, h, w],
-            s => return Err(Error::op("fasterrcnn transform", format!("image of shape {s:?}"))),
+            s => {
+                return Err(Error::op(
+                    "fasterrcnn transform",
+                    format!("image of shape {s:?}"),
+                ))
+            }
         };
         let mut x = image.clone().reshape(&[1, c, h, w])?;
         for (ch, plane) in x.data_mut().chunks_mut(h * w).enumerate() {
@@ -66,7 +71,10 @@ impl Transform {
         // The resize's sampling ratio is in/out, as torchvision's with the
         // recomputed scale factor.
         let r = resize_ref(&x, rh, rw, Filter::Bilinear, FlowScale::NONE)?;
-        let (ph, pw) = (rh.div_ceil(DIVISIBLE) * DIVISIBLE, rw.div_ceil(DIVISIBLE) * DIVISIBLE);
+        let (ph, pw) = (
+            rh.div_ceil(DIVISIBLE) * DIVISIBLE,
+            rw.div_ceil(DIVISIBLE) * DIVISIBLE,
+        );
         let mut padded = Tensor::zeros(&[1, c, ph, pw]);
         for ch in 0..c {
             for y in 0..rh {
