@@ -110,6 +110,31 @@ fn decode_matches_torchvision_on_cpu_and_gpu() {
 }
 
 #[test]
+fn conv_head_decode_is_the_rpns_flattening() {
+    let Some(w) = case("decode") else { return };
+    let head = get(&w, "head");
+    let anchors = get(&w, "head_anchors");
+    let want = get(&w, "head_decoded");
+    let [_, c, h, wd] = head.shape() else {
+        panic!("head {:?}", head.shape())
+    };
+    let layout = DeltaLayout::ConvHead {
+        anchors: c / 4,
+        h: *h,
+        w: *wd,
+    };
+    let coder = BoxCoder::rpn();
+    let cpu = decode_boxes_ref(&head, &anchors, layout, &coder, None).unwrap();
+    assert_close("conv head (CPU)", cpu.data(), want.data(), 1e-6);
+    let g = gpu();
+    let mut pass = g.pass();
+    let (d, b) = (g.upload(&head).unwrap(), g.upload(&anchors).unwrap());
+    let out = decode_boxes(&mut pass, &d, &b, layout, &coder, None).unwrap();
+    let got = pass.finish(&[&out]).unwrap().remove(0);
+    assert_close("conv head (GPU)", got.data(), want.data(), 1e-5);
+}
+
+#[test]
 fn remove_small_boxes_equals_torchvisions() {
     let Some(w) = case("remove_small") else {
         return;
@@ -129,6 +154,11 @@ fn nms_keeps_torchvisions_indices() {
         let scores = get(&w, &format!("{name}.scores"));
         let thr = get(&w, &format!("{name}.iou")).data()[0];
         let want = indices(&get(&w, &format!("{name}.keep")));
+        eprintln!(
+            "{name}: {} boxes, {} kept at {thr}",
+            boxes.shape()[0],
+            want.len()
+        );
         assert_eq!(
             nms(&boxes, scores.data(), thr).unwrap(),
             want,

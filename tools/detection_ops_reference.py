@@ -9,7 +9,9 @@ outputs (kept indices) are stored as F32, exact below 2^24:
                           (`anchors` [sum, 4], `image_hw`, `feature_hw` [5, 2])
   decode.safetensors      BoxCoder((10, 10, 5, 5)) on [N, 4 * 91] deltas and
                           BoxCoder((1, 1, 1, 1)) on [N, 4], both unclipped and
-                          clipped by clip_boxes_to_image (`clip_hw`)
+                          clipped by clip_boxes_to_image (`clip_hw`); an RPN
+                          head's [1, 12, 13, 17] bbox_pred flattened as the
+                          RPN does (`head`, `head_anchors`, `head_decoded`)
   remove_small.safetensors  remove_small_boxes(boxes, 1e-2)
   nms.safetensors         nms at 0.7 and 0.5 (tied scores included) and
                           batched_nms on 300 boxes (the coordinate trick) and
@@ -32,6 +34,7 @@ from safetensors.torch import save_file
 from torchvision.models.detection._utils import BoxCoder
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.image_list import ImageList
+from torchvision.models.detection.rpn import concat_box_prediction_layers
 from torchvision.ops import boxes as box_ops
 
 G = torch.Generator().manual_seed(13)
@@ -83,6 +86,13 @@ def decode_case():
     rpn_deltas = rand(n, 4, lo=-2, hi=2)
     rpn = BoxCoder((1.0, 1.0, 1.0, 1.0)).decode(rpn_deltas, [boxes]).reshape(n, 4)
 
+    # An RPN head's bbox_pred [1, A * 4, H, W], flattened as the RPN does.
+    a, h, w = 3, 13, 17
+    head = rand(1, a * 4, h, w, lo=-1, hi=1)
+    _, head_rows = concat_box_prediction_layers([torch.zeros(1, a, h, w)], [head])
+    head_anchors = random_boxes(h * w * a, 0, 200, 8, 90)
+    head_decoded = BoxCoder((1.0, 1.0, 1.0, 1.0)).decode(head_rows, [head_anchors]).reshape(-1, 4)
+
     def clip(b):
         return box_ops.clip_boxes_to_image(b.reshape(-1, 4), clip_hw).reshape(b.shape)
 
@@ -95,6 +105,9 @@ def decode_case():
         "rpn": rpn.contiguous(),
         "rpn_clipped": clip(rpn).contiguous(),
         "clip_hw": torch.tensor(clip_hw, dtype=torch.float32),
+        "head": head,
+        "head_anchors": head_anchors,
+        "head_decoded": head_decoded.contiguous(),
     }
 
 
