@@ -26,7 +26,8 @@ use crate::data::atomic::{check_outputs, Outputs};
 use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
-    yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector, HogParams,
+    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector,
+    HogParams,
 };
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
@@ -187,6 +188,7 @@ impl<'g> Source<'g> {
                 Source::Shared(Box::new(HogDetector::new(backend, HogParams::default())?))
             }
             DetectorSpec::YoloV3(w) => Source::Shared(yolov3_detector(w, backend)?),
+            DetectorSpec::FasterRcnn(w) => Source::Shared(fasterrcnn_detector(w, backend)?),
             DetectorSpec::File(p) => Source::Files(p.clone()),
         })
     }

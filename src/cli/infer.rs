@@ -172,13 +172,31 @@ fn fasterrcnn(args: &Args, global: &Global) -> Result<()> {
         max_size: args.max_size as usize,
     };
     let model = FasterRcnn::load(&args.weights)?;
+    let start = std::time::Instant::now();
     let out = match args.backend {
         Backend::Cpu => model.forward_cpu(&image, &t)?,
         Backend::Gpu => {
             let gpu = global.gpu()?;
-            GpuFasterRcnn::new(&gpu, &model)?.forward(&gpu, &image, &t)?
+            let dev = GpuFasterRcnn::new(&gpu, &model)?;
+            let weights = gpu.memory().live_bytes;
+            let start = std::time::Instant::now();
+            let out = dev.forward(&gpu, &image, &t)?;
+            eprintln!(
+                "device forward {:.2} s; peak device memory {:.1} MiB ({:.1} MiB of weights)",
+                start.elapsed().as_secs_f64(),
+                gpu.memory().peak_bytes as f64 / (1 << 20) as f64,
+                weights as f64 / (1 << 20) as f64
+            );
+            out
         }
     };
+    let [h, w] = [image.shape()[1], image.shape()[2]];
+    eprintln!(
+        "{:.2} s in all; {:.1} GMAC at {h}x{w} with {} proposals",
+        start.elapsed().as_secs_f64(),
+        model.macs(h, w, &t, out.proposals.shape()[0]) as f64 * 1e-9,
+        out.proposals.shape()[0]
+    );
     fasterrcnn::save_outputs(&args.output, &out)?;
     eprintln!(
         "wrote {} proposals and {} detections to {}",

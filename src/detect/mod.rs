@@ -1,14 +1,16 @@
 //! Pedestrian detectors behind one interface ([`Detector`]): `hog` is the
 //! built-in, weights-free default (OpenCV's HOG people detector, SVM shipped
 //! in models/); `file` replays a MOTChallenge detection file, so any external
-//! detector can feed the tracker; YOLOv3 runs on the engine.
+//! detector can feed the tracker; YOLOv3 and Faster R-CNN run on the engine.
 
+pub mod fasterrcnn;
 pub mod file;
 pub mod hog;
 pub mod yolo;
 
 use std::path::{Path, PathBuf};
 
+pub use fasterrcnn::FasterRcnnDetector;
 pub use file::FileDetector;
 pub use hog::{HogDetector, HogParams};
 pub use yolo::{YoloParams, YoloV3Detector};
@@ -34,12 +36,13 @@ impl Detector for HogDetector<'_> {
 }
 
 /// Which detector, as given to `--detector`: `builtin` (or `hog`),
-/// `file:det.txt`, `yolov3:W.safetensors`.
+/// `file:det.txt`, `yolov3:W.safetensors`, `fasterrcnn:W.safetensors`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum DetectorSpec {
     Builtin,
     File(PathBuf),
     YoloV3(PathBuf),
+    FasterRcnn(PathBuf),
 }
 
 impl std::str::FromStr for DetectorSpec {
@@ -57,8 +60,10 @@ impl std::str::FromStr for DetectorSpec {
             None if s == "builtin" || s == "hog" => Ok(DetectorSpec::Builtin),
             Some(("file", p)) => path("file", p).map(DetectorSpec::File),
             Some(("yolov3", p)) => path("yolov3", p).map(DetectorSpec::YoloV3),
+            Some(("fasterrcnn", p)) => path("fasterrcnn", p).map(DetectorSpec::FasterRcnn),
             _ => Err(format!(
-                "unknown detector `{s}`: expected `builtin`, `file:det.txt` or `yolov3:W.safetensors`"
+                "unknown detector `{s}`: expected `builtin`, `file:det.txt`, \
+                 `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`"
             )),
         }
     }
@@ -70,6 +75,7 @@ impl std::fmt::Display for DetectorSpec {
             DetectorSpec::Builtin => write!(f, "builtin"),
             DetectorSpec::File(p) => write!(f, "file:{}", p.display()),
             DetectorSpec::YoloV3(p) => write!(f, "yolov3:{}", p.display()),
+            DetectorSpec::FasterRcnn(p) => write!(f, "fasterrcnn:{}", p.display()),
         }
     }
 }
@@ -82,6 +88,7 @@ pub fn open_detector<'g>(
     Ok(match spec {
         DetectorSpec::Builtin => Box::new(HogDetector::new(backend, HogParams::default())?),
         DetectorSpec::YoloV3(w) => yolov3_detector(w, backend)?,
+        DetectorSpec::FasterRcnn(w) => fasterrcnn_detector(w, backend)?,
         DetectorSpec::File(p) => Box::new(FileDetector::open(p)?),
     })
 }
@@ -97,6 +104,28 @@ pub fn yolov3_detector<'g>(weights: &Path, backend: Backend<'g>) -> Result<Box<d
              takes minutes per frame)",
             weights.display()
         ))),
+    }
+}
+
+/// The Faster R-CNN detector on `backend` (person, score > 0.6), weights
+/// from torchvision's state dict in safetensors.
+pub fn fasterrcnn_detector<'g>(
+    weights: &Path,
+    backend: Backend<'g>,
+) -> Result<Box<dyn Detector + 'g>> {
+    match backend {
+        Backend::Gpu(gpu) => Ok(Box::new(FasterRcnnDetector::new(gpu, weights)?)),
+        Backend::Cpu => Err(Error::Invalid(format!(
+            "--detector fasterrcnn:{}: Faster R-CNN runs on the GPU backend only (its CPU \
+             reference takes minutes per frame)",
+            weights.display()
+        ))),
+    }
+}
+
+impl Detector for FasterRcnnDetector<'_> {
+    fn detect(&mut self, frame: &image::RgbImage) -> Result<Vec<Detection>> {
+        FasterRcnnDetector::detect(self, frame)
     }
 }
 

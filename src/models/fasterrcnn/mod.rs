@@ -329,6 +329,15 @@ impl GpuFasterRcnn {
     /// Two submissions: backbone, FPN and RPN head (the features stay on the
     /// device), then, after the proposals on the host, RoIAlign and the box head.
     pub fn forward(&self, gpu: &Gpu, image: &Tensor, t: &Transform) -> Result<Outputs> {
+        self.run(gpu, image, t, true)
+    }
+
+    /// `forward` without reading the features back: the final detections.
+    pub fn detect(&self, gpu: &Gpu, image: &Tensor, t: &Transform) -> Result<Detections> {
+        Ok(self.run(gpu, image, t, false)?.detections)
+    }
+
+    fn run(&self, gpu: &Gpu, image: &Tensor, t: &Transform, features_out: bool) -> Result<Outputs> {
         check_image(image.shape(), Some(image))?;
         let p = t.prepare(image)?;
         let x = gpu.upload(&p.tensor)?;
@@ -336,13 +345,17 @@ impl GpuFasterRcnn {
         let body = self.backbone.record(&mut pass, &x)?;
         let features = self.fpn.record(&mut pass, &body)?;
         let head = self.rpn.record(&mut pass, &features)?;
-        let mut wanted: Vec<&GpuTensor> = features.iter().collect();
+        let mut wanted: Vec<&GpuTensor> = Vec::new();
+        if features_out {
+            wanted.extend(features.iter());
+        }
         for (o, d) in &head {
             wanted.push(o);
             wanted.push(d);
         }
         let mut read = pass.finish(&wanted)?.into_iter();
-        let host_features: Vec<Tensor> = read.by_ref().take(features.len()).collect();
+        let n = if features_out { features.len() } else { 0 };
+        let host_features: Vec<Tensor> = read.by_ref().take(n).collect();
         let mut host_head = Vec::new();
         while let (Some(o), Some(d)) = (read.next(), read.next()) {
             host_head.push((o, d));
