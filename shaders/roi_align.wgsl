@@ -3,7 +3,7 @@
 // row rows[r] of out [K, C, P, P]. Each bin averages grid_h x grid_w
 // bilinear samples; a sample beyond -1 or past H (W) counts 0, one within
 // a pixel of the edge is clamped onto it. Coordinates are computed in f32
-// in torchvision's order. One invocation per output element.
+// in torchvision's order.
 
 struct RoiAlignParams {
     count: u32, c: u32, h: u32, w: u32,
@@ -16,11 +16,23 @@ struct RoiAlignParams {
 @group(0) @binding(3) var<storage, read> rows: array<u32>;
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 
-fn bilinear(base: u32, y_in: f32, x_in: f32) -> f32 {
-    let hf = f32(p.h);
-    let wf = f32(p.w);
-    if (y_in < -1.0 || y_in > hf || x_in < -1.0 || x_in > wf) {
-        return 0.0;
+// Channels per invocation: the sample positions and weights are computed
+// once and applied to all of them.
+const CB: u32 = 16u;
+
+// One bilinear sample: the four source offsets within a plane and their
+// weights, all zero outside the map.
+struct Taps {
+    pos: vec4<u32>,
+    wt: vec4<f32>,
+}
+
+fn taps(y_in: f32, x_in: f32) -> Taps {
+    var t: Taps;
+    t.pos = vec4<u32>(0u);
+    t.wt = vec4<f32>(0.0);
+    if (y_in < -1.0 || y_in > f32(p.h) || x_in < -1.0 || x_in > f32(p.w)) {
+        return t;
     }
     var y = max(y_in, 0.0);
     var x = max(x_in, 0.0);
@@ -46,21 +58,25 @@ fn bilinear(base: u32, y_in: f32, x_in: f32) -> f32 {
     let lx = x - f32(x0);
     let hy = 1.0 - ly;
     let hx = 1.0 - lx;
-    return hy * hx * feature[base + y0 * p.w + x0] + hy * lx * feature[base + y0 * p.w + x1]
-        + ly * hx * feature[base + y1 * p.w + x0] + ly * lx * feature[base + y1 * p.w + x1];
+    t.pos = vec4<u32>(y0 * p.w + x0, y0 * p.w + x1, y1 * p.w + x0, y1 * p.w + x1);
+    t.wt = vec4<f32>(hy * hx, hy * lx, ly * hx, ly * lx);
+    return t;
 }
 
+// One invocation per (box, block of CB channels, bin).
 @compute @workgroup_size(64)
 fn roi_align(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = gid.x + gid.y * nwg.x * 64u;
     let pp = p.pooled * p.pooled;
-    if (id >= p.count * p.c * pp) {
+    let blocks = (p.c + CB - 1u) / CB;
+    if (id >= p.count * blocks * pp) {
         return;
     }
-    let pw = id % p.pooled;
-    let ph = (id / p.pooled) % p.pooled;
-    let ch = (id / pp) % p.c;
-    let row = rows[id / (pp * p.c)];
+    let bin = id % pp;
+    let pw = bin % p.pooled;
+    let ph = bin / p.pooled;
+    let c0 = ((id / pp) % blocks) * CB;
+    let row = rows[id / (pp * blocks)];
     let off = select(0.0, 0.5, p.aligned != 0u);
     let x_start = boxes[row * 4u] * p.spatial_scale - off;
     let y_start = boxes[row * 4u + 1u] * p.spatial_scale - off;
@@ -81,14 +97,26 @@ fn roi_align(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
         grid_h = u32(ceil(roi_h / pf));
         grid_w = u32(ceil(roi_w / pf));
     }
-    let base = ch * p.h * p.w;
-    var sum = 0.0;
+    let nc = min(CB, p.c - c0);
+    let hw = p.h * p.w;
+    var acc: array<f32, 16>;
+    for (var j = 0u; j < CB; j++) {
+        acc[j] = 0.0;
+    }
     for (var iy = 0u; iy < grid_h; iy++) {
         let y = y_start + f32(ph) * bin_h + (f32(iy) + 0.5) * bin_h / f32(grid_h);
         for (var ix = 0u; ix < grid_w; ix++) {
             let x = x_start + f32(pw) * bin_w + (f32(ix) + 0.5) * bin_w / f32(grid_w);
-            sum += bilinear(base, y, x);
+            let t = taps(y, x);
+            for (var j = 0u; j < nc; j++) {
+                let base = (c0 + j) * hw;
+                acc[j] += t.wt.x * feature[base + t.pos.x] + t.wt.y * feature[base + t.pos.y]
+                    + t.wt.z * feature[base + t.pos.z] + t.wt.w * feature[base + t.pos.w];
+            }
         }
     }
-    out[(row * p.c + ch) * pp + ph * p.pooled + pw] = sum / f32(max(grid_h * grid_w, 1u));
+    let count = f32(max(grid_h * grid_w, 1u));
+    for (var j = 0u; j < nc; j++) {
+        out[(row * p.c + c0 + j) * pp + bin] = acc[j] / count;
+    }
 }

@@ -230,7 +230,8 @@ fn roi_align_matches_reference() {
     let s = seed(4);
     let mut rng = ChaCha8Rng::seed_from_u64(s);
     let g = gpu();
-    let (feature, boxes) = roi_case(&mut rng, 5, 23, 29, 37, 0.25);
+    // 37 channels: two whole blocks of 16 and a partial one.
+    let (feature, boxes) = roi_case(&mut rng, 37, 23, 29, 37, 0.25);
     for cfg in [
         RoiAlign::fasterrcnn(),
         RoiAlign {

@@ -10,6 +10,7 @@
 //! boxes mapped to it, each writing its rows of the one output.
 
 use super::boxes::box_area;
+use super::channels::for_each_plane;
 use super::dispatch_linear;
 use crate::engine::{GpuTensor, Kernel, Pass};
 use crate::error::{Error, Result};
@@ -97,10 +98,11 @@ impl Roi {
     }
 }
 
-/// The bilinear value at `(y, x)` with torchvision's border rules (f64).
-fn bilinear(plane: &[f32], h: usize, w: usize, y: f32, x: f32) -> f64 {
+/// One bilinear sample with torchvision's border rules: the four plane
+/// offsets and their f32 weights (all 0 more than a pixel outside).
+fn taps(h: usize, w: usize, y: f32, x: f32) -> ([usize; 4], [f32; 4]) {
     if y < -1.0 || y > h as f32 || x < -1.0 || x > w as f32 {
-        return 0.0;
+        return ([0; 4], [0.0; 4]);
     }
     let axis = |v: f32, n: usize| -> (usize, usize, f32) {
         let v = v.max(0.0);
@@ -114,15 +116,16 @@ fn bilinear(plane: &[f32], h: usize, w: usize, y: f32, x: f32) -> f64 {
     let (y0, y1, ly) = axis(y, h);
     let (x0, x1, lx) = axis(x, w);
     let (hy, hx) = (1.0 - ly, 1.0 - lx);
-    let at = |yy: usize, xx: usize| plane[yy * w + xx] as f64;
-    (hy * hx) as f64 * at(y0, x0)
-        + (hy * lx) as f64 * at(y0, x1)
-        + (ly * hx) as f64 * at(y1, x0)
-        + (ly * lx) as f64 * at(y1, x1)
+    (
+        [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1],
+        [hy * hx, hy * lx, ly * hx, ly * lx],
+    )
 }
 
 /// CPU reference: RoIAlign of `boxes` on one feature map at `spatial_scale`
-/// (map pixels per image pixel).
+/// (map pixels per image pixel). As torchvision, the samples of a box are
+/// computed once and applied to every channel; sums are f64. Boxes run on
+/// all cores.
 pub fn roi_align_ref(
     feature: &Tensor,
     boxes: &Tensor,
@@ -134,25 +137,34 @@ pub fn roi_align_ref(
     check_boxes(boxes)?;
     let p = cfg.output;
     let mut out = vec![0f32; k * c * p * p];
-    for (r, b) in boxes.data().chunks(4).enumerate() {
-        let roi = Roi::new(b, spatial_scale, cfg);
+    let f = feature.data();
+    for_each_plane(&mut out, c * p * p, |r, row| {
+        let roi = Roi::new(&boxes.data()[r * 4..r * 4 + 4], spatial_scale, cfg);
         let count = (roi.grid[0] * roi.grid[1]).max(1) as f64;
-        for ch in 0..c {
-            let plane = &feature.data()[ch * h * w..(ch + 1) * h * w];
-            for ph in 0..p {
-                for pw in 0..p {
-                    let mut sum = 0.0;
-                    for iy in 0..roi.grid[0] {
-                        let y = roi.sample(0, ph, iy);
-                        for ix in 0..roi.grid[1] {
-                            sum += bilinear(plane, h, w, y, roi.sample(1, pw, ix));
-                        }
+        for ph in 0..p {
+            for pw in 0..p {
+                let mut samples = Vec::with_capacity(roi.grid[0] * roi.grid[1]);
+                for iy in 0..roi.grid[0] {
+                    let y = roi.sample(0, ph, iy);
+                    for ix in 0..roi.grid[1] {
+                        samples.push(taps(h, w, y, roi.sample(1, pw, ix)));
                     }
-                    out[((r * c + ch) * p + ph) * p + pw] = (sum / count) as f32;
+                }
+                for ch in 0..c {
+                    let plane = &f[ch * h * w..(ch + 1) * h * w];
+                    let sum: f64 = samples
+                        .iter()
+                        .map(|(pos, wt)| {
+                            (0..4)
+                                .map(|t| wt[t] as f64 * plane[pos[t]] as f64)
+                                .sum::<f64>()
+                        })
+                        .sum();
+                    row[(ch * p + ph) * p + pw] = (sum / count) as f32;
                 }
             }
         }
-    }
+    });
     Tensor::new(vec![k, c, p, p], out)
 }
 
@@ -267,6 +279,9 @@ pub fn multiscale_roi_align_ref(
     Ok(out)
 }
 
+/// Channels per invocation (`CB` in shaders/roi_align.wgsl).
+const CHANNEL_BLOCK: usize = 16;
+
 /// Mirrors `RoiAlignParams` in shaders/roi_align.wgsl.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
@@ -326,7 +341,7 @@ pub fn roi_align_rows(
             Kernel::RoiAlign,
             &params,
             &[feature, boxes, rows, out],
-            count * c * p * p,
+            count * c.div_ceil(CHANNEL_BLOCK) * p * p,
         )?;
     }
     Ok(())
