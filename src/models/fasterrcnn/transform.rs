@@ -41,12 +41,12 @@ pub struct Prepared {
 }
 
 impl Transform {
-    /// The resized `[h, w]` of an `h x w` image: the scale is computed in f32
-    /// as torchvision does, and `F.interpolate(recompute_scale_factor=True)`
-    /// floors `side * scale` (in f64).
+    /// The resized `[h, w]` of an `h x w` image: torchvision computes the
+    /// scale in Python floats (f64) outside scripting, and
+    /// `F.interpolate(recompute_scale_factor=True)` floors `side * scale`.
     pub fn resized_size(&self, h: usize, w: usize) -> [usize; 2] {
-        let (lo, hi) = (h.min(w) as f32, h.max(w) as f32);
-        let scale = (self.min_size as f32 / lo).min(self.max_size as f32 / hi) as f64;
+        let (lo, hi) = (h.min(w) as f64, h.max(w) as f64);
+        let scale = (self.min_size as f64 / lo).min(self.max_size as f64 / hi);
         [h, w].map(|s| ((s as f64 * scale).floor() as usize).max(1))
     }
 
