@@ -289,6 +289,25 @@ fn multiscale_roi_align_matches_reference() {
 }
 
 #[test]
+fn no_boxes_give_empty_results() {
+    let g = gpu();
+    let none = Tensor::zeros(&[0, 4]);
+    assert!(nms_gpu(g, &none, &[], 0.5).unwrap().is_empty());
+    assert!(batched_nms_gpu(g, &none, &[], &[], 0.5).unwrap().is_empty());
+    let f = g.upload(&Tensor::zeros(&[3, 4, 4])).unwrap();
+    let mut pass = g.pass();
+    let pooled =
+        multiscale_roi_align(&mut pass, &[&f], &none, [16, 16], &RoiAlign::fasterrcnn()).unwrap();
+    let d = g.upload(&Tensor::zeros(&[0, 8])).unwrap();
+    let b = g.upload(&none).unwrap();
+    let layout = DeltaLayout::Rows { classes: 2 };
+    let decoded = decode_boxes(&mut pass, &d, &b, layout, &BoxCoder::roi_heads(), None).unwrap();
+    let out = pass.finish(&[&pooled, &decoded]).unwrap();
+    assert_eq!(out[0].shape(), &[0, 3, 7, 7]);
+    assert_eq!(out[1].shape(), &[0, 8]);
+}
+
+#[test]
 fn bad_shapes_are_errors() {
     let g = gpu();
     let mut pass = g.pass();
