@@ -261,31 +261,16 @@ fn bad_images_are_refused_naming_the_tensor() {
     let tmp = common::temp_dir("fasterrcnn-pytorch", "bad-images");
     // The image is checked before the weights are read: no checkpoint needed.
     let weights = tmp.join("absent.safetensors");
-    let cases: Vec<(&str, Vec<(&str, dtp::Tensor)>, &str)> = vec![
-        (
-            "four-channels",
-            vec![("image", dtp::Tensor::zeros(&[4, 8, 8]))],
-            "[4, 8, 8]",
-        ),
-        (
-            "no-pixels",
-            vec![("image", dtp::Tensor::zeros(&[3, 0, 8]))],
-            "[3, 0, 8]",
-        ),
-        (
-            "batched",
-            vec![("image", dtp::Tensor::zeros(&[1, 3, 8, 8]))],
-            "[1, 3, 8, 8]",
-        ),
-        (
-            "misnamed",
-            vec![("input", dtp::Tensor::zeros(&[3, 8, 8]))],
-            "missing",
-        ),
+    // (file, tensor name, its shape, what the error says)
+    let cases = [
+        ("four-channels", "image", vec![4, 8, 8], "[4, 8, 8]"),
+        ("no-pixels", "image", vec![3, 0, 8], "[3, 0, 8]"),
+        ("batched", "image", vec![1, 3, 8, 8], "[1, 3, 8, 8]"),
+        ("misnamed", "input", vec![3, 8, 8], "missing"),
     ];
-    for (name, tensors, says) in cases {
+    for (name, tensor, shape, says) in cases {
         let input = tmp.join(format!("{name}.safetensors"));
-        write(&input, &tensors);
+        write(&input, &[(tensor, dtp::Tensor::zeros(&shape))]);
         let err = refused(&weights, &input);
         assert!(err.contains("image") && err.contains(says), "{name}: {err}");
     }
