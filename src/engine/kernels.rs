@@ -27,10 +27,13 @@ pub enum Shader {
     Loss,
     Adam,
     Winograd,
+    Boxes,
+    Nms,
+    RoiAlign,
 }
 
 impl Shader {
-    pub const ALL: [Shader; 24] = [
+    pub const ALL: [Shader; 27] = [
         Shader::Conv2d,
         Shader::BatchNorm,
         Shader::Activation,
@@ -55,6 +58,9 @@ impl Shader {
         Shader::Loss,
         Shader::Adam,
         Shader::Winograd,
+        Shader::Boxes,
+        Shader::Nms,
+        Shader::RoiAlign,
     ];
 
     pub fn file_name(self) -> &'static str {
@@ -83,6 +89,9 @@ impl Shader {
             Shader::Loss => "loss.wgsl",
             Shader::Adam => "adam.wgsl",
             Shader::Winograd => "winograd.wgsl",
+            Shader::Boxes => "boxes.wgsl",
+            Shader::Nms => "nms.wgsl",
+            Shader::RoiAlign => "roi_align.wgsl",
         }
     }
 
@@ -112,6 +121,9 @@ impl Shader {
             Shader::Loss => include_str!("../../shaders/loss.wgsl"),
             Shader::Adam => include_str!("../../shaders/adam.wgsl"),
             Shader::Winograd => include_str!("../../shaders/winograd.wgsl"),
+            Shader::Boxes => include_str!("../../shaders/boxes.wgsl"),
+            Shader::Nms => include_str!("../../shaders/nms.wgsl"),
+            Shader::RoiAlign => include_str!("../../shaders/roi_align.wgsl"),
         }
     }
 }
@@ -207,6 +219,12 @@ pub enum Kernel {
     NormalizeFrames,
     /// Sigmoid offsets, anchor-scaled sizes and probabilities of a YOLO head.
     YoloDecode,
+    /// BoxCoder.decode fused with clipping (detection heads).
+    BoxDecode,
+    /// NMS suppression bitmask of score-sorted boxes.
+    NmsMask,
+    /// RoIAlign of one pyramid level's boxes.
+    RoiAlign,
 }
 
 impl Kernel {
@@ -265,6 +283,9 @@ impl Kernel {
             Kernel::ResizeBilinear | Kernel::UpsampleNearest => Shader::Resample,
             Kernel::ChannelMean | Kernel::NormalizeFrames => Shader::Normalize,
             Kernel::YoloDecode => Shader::Yolo,
+            Kernel::BoxDecode => Shader::Boxes,
+            Kernel::NmsMask => Shader::Nms,
+            Kernel::RoiAlign => Shader::RoiAlign,
         }
     }
 
@@ -336,6 +357,9 @@ impl Kernel {
             Kernel::ChannelMean => "channel_mean",
             Kernel::NormalizeFrames => "normalize_frames",
             Kernel::YoloDecode => "yolo_decode",
+            Kernel::BoxDecode => "box_decode",
+            Kernel::NmsMask => "nms_mask",
+            Kernel::RoiAlign => "roi_align",
         }
     }
 }
