@@ -2,7 +2,8 @@
 //! random weights, using the files written by `python3
 //! tools/fasterrcnn_reference.py` (skipped with a note when absent), at
 //! 240x320 and at the odd 237x311 (min_size 240, max_size 400); and the
-//! command's errors on bad images and checkpoints.
+//! command's errors on bad images and checkpoints; `dtp detect` and `dtp
+//! annotate` with `--detector fasterrcnn:W` on a short clip.
 
 mod common;
 
@@ -342,4 +343,110 @@ fn other_checkpoints_are_refused_naming_the_tensor() {
         err.contains(bent) && err.contains("[5, 256, 1, 1]"),
         "{err}"
     );
+}
+
+/// Five frames of the demo clip, cropped to 256x256 around pedestrians, as a
+/// raw grey video.
+fn crop_clip(dir: &Path) -> PathBuf {
+    let clip = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo/vtest_clip.mp4");
+    let mut reader = dtp::data::video::VideoReader::open(&clip).unwrap();
+    let (side, x0, y0) = (256usize, 180u32, 120u32);
+    let mut y4m = format!("YUV4MPEG2 W{side} H{side} F10:1 Ip A1:1 C420jpeg\n").into_bytes();
+    for _ in 0..5 {
+        let f = reader.next_frame().unwrap().unwrap().image;
+        y4m.extend_from_slice(b"FRAME\n");
+        for r in 0..side as u32 {
+            for c in 0..side as u32 {
+                let p = f.get_pixel(x0 + c, y0 + r).0;
+                y4m.push((0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) as u8);
+            }
+        }
+        y4m.extend(std::iter::repeat_n(128u8, side * side / 2));
+    }
+    let video = dir.join("crop.y4m");
+    std::fs::write(&video, y4m).unwrap();
+    video
+}
+
+#[test]
+fn annotate_with_fasterrcnn_writes_tracks_and_samples() {
+    // The random-weight checkpoint: its person scores sit far below the
+    // paper's 0.6, so --min-confidence lowers the detector's threshold.
+    let Some(dir) = reference_dir() else { return };
+    let weights = dir.join("weights.safetensors");
+    let tmp = common::temp_dir("fasterrcnn-pytorch", "annotate");
+    let video = crop_clip(&tmp);
+    let spec = format!("fasterrcnn:{}", weights.display());
+    let sizes = ["--min-size", "240", "--max-size", "400"];
+    let run = |args: &[&str]| {
+        let o = common::dtp_output(args);
+        assert!(
+            o.status.success(),
+            "dtp {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let det = tmp.join("det.txt");
+    let mut args = vec!["detect", "--video", video.to_str().unwrap(), "--detector", &spec];
+    args.extend(sizes);
+    args.extend(["--min-confidence", "0.05", "-o", det.to_str().unwrap()]);
+    run(&args);
+    let dets = std::fs::read_to_string(&det).unwrap();
+    let frames: std::collections::BTreeSet<&str> =
+        dets.lines().filter_map(|l| l.split(',').next()).collect();
+    assert!(
+        frames.len() >= 3,
+        "too few frames with detections to test with:\n{dets}"
+    );
+
+    // annotate with the detector, and with its detections replayed: the
+    // same tracks; the samples file is written beside them.
+    let annotate = |detector: &str, out: &Path, samples: Option<&Path>| {
+        let mut args = vec![
+            "annotate",
+            "--video",
+            video.to_str().unwrap(),
+            "--detector",
+            detector,
+            "--min-confidence",
+            "0.05",
+            "--min-steps",
+            "1",
+            "--n-init",
+            "1",
+            "-o",
+            out.to_str().unwrap(),
+        ];
+        if detector.starts_with("fasterrcnn:") {
+            args.extend(sizes);
+        }
+        if let Some(s) = samples {
+            args.extend(["--samples", s.to_str().unwrap()]);
+        }
+        run(&args);
+    };
+    let (a, b, samples) = (
+        tmp.join("fasterrcnn.txt"),
+        tmp.join("replayed.txt"),
+        tmp.join("samples.csv"),
+    );
+    annotate(&spec, &a, Some(&samples));
+    annotate(&format!("file:{}", det.display()), &b, None);
+    let tracks = std::fs::read_to_string(&a).unwrap();
+    assert!(!tracks.is_empty(), "no tracks from\n{dets}");
+    assert_eq!(tracks, std::fs::read_to_string(&b).unwrap());
+    let csv = std::fs::read_to_string(&samples).unwrap();
+    assert!(csv.lines().next().is_some_and(|h| h.contains(',')), "{csv}");
+
+    // The resize options belong to Faster R-CNN.
+    let mut args = vec!["annotate", "--video", video.to_str().unwrap(), "-o"];
+    args.push(a.to_str().unwrap());
+    args.extend(["--min-size", "240"]);
+    let o = common::dtp_output(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--min-size") && err.contains("builtin"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&tmp).ok();
 }

@@ -242,7 +242,7 @@ fn concatenation_by_slices_matches_cat() {
         gpu.upload(&flow).unwrap(),
     );
     let mut pass = gpu.pass();
-    let algo = gpu.kernels.conv(5, 4);
+    let algo = conv.choose(&gpu.kernels, &gf.shape).unwrap();
     conv.record_into(
         &mut pass,
         Channels::all(&gf),

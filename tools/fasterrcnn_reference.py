@@ -119,20 +119,38 @@ def main():
               f"{len(expected['boxes'])} detections")
 
     if args.bench:
+        # The stages of GeneralizedRCNN.forward timed one by one, as dtp's
+        # StageTimes splits them (torchvision's rpn holds the head and the
+        # proposals together; the head alone is timed on the side).
         big = build(800, 1333, args.seed)
         image = torch.rand(3, 720, 1280, generator=g)
-        times = []
+        stages = {k: [] for k in ("transform", "backbone_fpn", "rpn_head", "rpn",
+                                  "roi_heads", "postprocess", "total")}
         with torch.no_grad():
             big([image])
             for _ in range(3):
-                t = time.perf_counter()
-                big([image])
-                times.append(time.perf_counter() - t)
-        times.sort()
+                t0 = time.perf_counter()
+                images, _ = big.transform([image])
+                t1 = time.perf_counter()
+                features = big.backbone(images.tensors)
+                t2 = time.perf_counter()
+                proposals, _ = big.rpn(images, features)
+                t3 = time.perf_counter()
+                dets, _ = big.roi_heads(features, proposals, images.image_sizes)
+                t4 = time.perf_counter()
+                big.transform.postprocess(dets, images.image_sizes, [(720, 1280)])
+                t5 = time.perf_counter()
+                big.rpn.head(list(features.values()))
+                t6 = time.perf_counter()
+                for k, v in zip(stages, (t1 - t0, t2 - t1, t6 - t5, t3 - t2, t4 - t3,
+                                         t5 - t4, t5 - t0)):
+                    stages[k].append(v)
+        median = {k: sorted(v)[len(v) // 2] for k, v in stages.items()}
         print(json.dumps({"model": "fasterrcnn_resnet50_fpn", "backend": "pytorch-cpu",
-                          "threads": 2, "torch": torch.__version__, "size": [720, 1280],
-                          "min_size": 800, "median_s": times[len(times) // 2]}))
-
+                          "threads": torch.get_num_threads(), "torch": torch.__version__,
+                          "size": [720, 1280], "min_size": 800,
+                          "padded": list(images.tensors.shape[-2:]),
+                          "median_s": median}))
 
 if __name__ == "__main__":
     main()

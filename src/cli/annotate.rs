@@ -26,7 +26,7 @@ use crate::data::atomic::{check_outputs, Outputs};
 use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
-    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector,
+    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FasterRcnnSettings, FileDetector, HogDetector,
     HogParams,
 };
 use crate::engine::Gpu;
@@ -108,6 +108,12 @@ pub struct ChainArgs {
     /// Post-filter: tracks with fewer 15 fps steps are dropped.
     #[arg(long, default_value_t = 25, value_parser = crate::cli::bounded::range(1_usize, 100000_usize))]
     pub min_steps: usize,
+    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
+    #[arg(long, default_value_t = 800, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
+    pub min_size: usize,
+    /// Faster R-CNN: the resized frame's long side at most (max_size).
+    #[arg(long, default_value_t = 1333, value_parser = crate::cli::bounded::range(32_usize, 8192_usize))]
+    pub max_size: usize,
 }
 
 impl ChainArgs {
@@ -127,10 +133,39 @@ impl ChainArgs {
             ("--motion-cost", self.motion_cost != d.motion_cost),
             ("--min-height", self.min_height != d.min_height),
             ("--min-steps", self.min_steps != d.min_steps),
+            ("--min-size", self.min_size != d.min_size),
+            ("--max-size", self.max_size != d.max_size),
         ]
         .into_iter()
         .filter_map(|(name, changed)| changed.then_some(name))
         .collect()
+    }
+
+    /// `spec` with this chain's Faster R-CNN settings: the resize, and
+    /// `--min-confidence` as its score threshold (the paper's 0.6 without
+    /// it). The resize options are refused with another detector.
+    pub fn detector(&self, spec: &DetectorSpec) -> Result<DetectorSpec> {
+        if let DetectorSpec::FasterRcnn(w, _) = spec {
+            let mut s = FasterRcnnSettings::default();
+            s.transform.min_size = self.min_size;
+            s.transform.max_size = self.max_size;
+            if let Some(m) = self.min_confidence {
+                s.threshold = m;
+            }
+            return Ok(DetectorSpec::FasterRcnn(w.clone(), s));
+        }
+        let sizes: Vec<_> = self
+            .changed()
+            .into_iter()
+            .filter(|o| *o == "--min-size" || *o == "--max-size")
+            .collect();
+        if !sizes.is_empty() {
+            return Err(Error::Invalid(format!(
+                "{} resize frames for Faster R-CNN; the detector is {spec}",
+                sizes.join(" and ")
+            )));
+        }
+        Ok(spec.clone())
     }
 
     /// The chain's parameters; `fps` overrides the container's rate.
@@ -175,7 +210,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     match args.command {
         Some(Sub::Merge(m)) => run_merge(m),
         None => {
-            let a = args.run;
+            let mut a = args.run;
+            a.detector = a.chain.detector(&a.detector)?;
             let bad = |m: &str| Err(Error::Invalid(format!("annotate: {m}")));
             match (&a.video, &a.videos) {
                 (Some(_), None) if a.out_dir.is_some() || a.shard.is_some() => {
@@ -210,7 +246,7 @@ impl<'g> Source<'g> {
                 Source::Shared(Box::new(HogDetector::new(backend, HogParams::default())?))
             }
             DetectorSpec::YoloV3(w) => Source::Shared(yolov3_detector(w, backend)?),
-            DetectorSpec::FasterRcnn(w) => Source::Shared(fasterrcnn_detector(w, backend)?),
+            DetectorSpec::FasterRcnn(w, s) => Source::Shared(fasterrcnn_detector(w, *s, backend)?),
             DetectorSpec::File(p) => Source::Files(p.clone()),
         })
     }

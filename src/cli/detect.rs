@@ -1,4 +1,4 @@
-//! `dtp detect --video V [--frames N] -o det.txt [--render DIR]`: pedestrian
+//! `dtp detect --video V [--detector D] [--frames N] -o det.txt [--render DIR]`: pedestrian
 //! detection on a video, written as MOTChallenge detections
 //! (`frame,-1,x,y,w,h,score,-1,-1,-1`, frames 1-based).
 
@@ -11,16 +11,12 @@ use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
 use crate::data::mot::{write_mot, MotRecord};
 use crate::data::video::VideoReader;
-use crate::detect::{Detection, HogDetector, HogParams};
+use crate::detect::{
+    fasterrcnn_detector, yolov3_detector, Detection, Detector, DetectorSpec, FasterRcnnSettings,
+    HogDetector, HogParams,
+};
 use crate::error::{Error, Result};
 use crate::ops::Backend;
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Detector {
-    /// HOG + linear SVM (OpenCV's default people detector), no weights needed.
-    #[value(alias = "hog")]
-    Builtin,
-}
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -36,19 +32,29 @@ pub struct Args {
     /// Also write each frame with its boxes drawn, as DIR/000001.png, ...
     #[arg(long)]
     pub render: Option<PathBuf>,
-    /// Which detector.
-    #[arg(long, value_enum, default_value = "builtin")]
-    pub detector: Detector,
+    /// `builtin` (HOG + linear SVM, OpenCV's default people detector, no
+    /// weights), `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`.
+    #[arg(long, default_value = "builtin")]
+    pub detector: DetectorSpec,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendArg,
-    /// SVM score a window needs to count as a hit.
+    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
+    #[arg(long, default_value_t = 800, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
+    pub min_size: usize,
+    /// Faster R-CNN: the resized frame's long side at most (max_size).
+    #[arg(long, default_value_t = 1333, value_parser = crate::cli::bounded::range(32_usize, 8192_usize))]
+    pub max_size: usize,
+    /// Faster R-CNN: the score a person needs (the paper's 0.6 without it).
+    #[arg(long, value_parser = crate::cli::bounded::range(0.0_f32, 1.0_f32))]
+    pub min_confidence: Option<f32>,
+    /// HOG: SVM score a window needs to count as a hit.
     #[arg(long, default_value_t = 0.0, value_parser = crate::cli::bounded::range(-1000.0_f64, 1000.0_f64))]
     pub hit_threshold: f64,
-    /// Pyramid scale step.
+    /// HOG: pyramid scale step.
     #[arg(long, default_value_t = 1.05, value_parser = crate::cli::bounded::range(1.01_f64, 4.0_f64))]
     pub scale: f64,
-    /// Keep groups of more than this many overlapping windows.
+    /// HOG: keep groups of more than this many overlapping windows.
     #[arg(long, default_value_t = 2, value_parser = crate::cli::bounded::range(0_usize, 1000_usize))]
     pub group_threshold: usize,
 }
@@ -94,8 +100,31 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         BackendArg::Cpu => None,
     };
     let backend = gpu.as_ref().map_or(Backend::Cpu, Backend::Gpu);
-    let Detector::Builtin = args.detector;
-    let detector = HogDetector::new(backend, params)?;
+    let mut detector = match &args.detector {
+        DetectorSpec::Builtin => {
+            refuse_given(&args, &["--min-size", "--max-size", "--min-confidence"])?;
+            Box::new(HogDetector::new(backend, params)?) as Box<dyn Detector>
+        }
+        DetectorSpec::YoloV3(w) => {
+            refuse_given(&args, &["--hit-threshold", "--scale", "--group-threshold"])?;
+            refuse_given(&args, &["--min-size", "--max-size", "--min-confidence"])?;
+            yolov3_detector(w, backend)?
+        }
+        DetectorSpec::FasterRcnn(w, _) => {
+            refuse_given(&args, &["--hit-threshold", "--scale", "--group-threshold"])?;
+            let mut s = FasterRcnnSettings::default();
+            s.transform.min_size = args.min_size;
+            s.transform.max_size = args.max_size;
+            s.threshold = args.min_confidence.unwrap_or(s.threshold);
+            fasterrcnn_detector(w, s, backend)?
+        }
+        DetectorSpec::File(p) => {
+            return Err(Error::Invalid(format!(
+                "--detector file:{} replays detections; dtp detect makes them (use                  builtin, yolov3:W or fasterrcnn:W)",
+                p.display()
+            )))
+        }
+    };
     // The frames replace an earlier render's only when the run succeeds.
     let render = args
         .render
@@ -160,6 +189,33 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         args.output.display()
     );
     Ok(())
+}
+
+/// Refuse `options` given with values other than their defaults: they set
+/// another detector than `--detector`'s.
+fn refuse_given(args: &Args, options: &[&str]) -> Result<()> {
+    let given: Vec<&str> = options
+        .iter()
+        .copied()
+        .filter(|o| match *o {
+            "--min-size" => args.min_size != 800,
+            "--max-size" => args.max_size != 1333,
+            "--min-confidence" => args.min_confidence.is_some(),
+            "--hit-threshold" => args.hit_threshold != 0.0,
+            "--scale" => args.scale != 1.05,
+            "--group-threshold" => args.group_threshold != 2,
+            _ => false,
+        })
+        .collect();
+    if given.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Invalid(format!(
+        "{} {} not apply to --detector {}",
+        given.join(", "),
+        if given.len() == 1 { "does" } else { "do" },
+        args.detector
+    )))
 }
 
 /// `NNNNNN.png`: the files `--render` writes (1-based frame numbers).

@@ -180,10 +180,10 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     // unless another is named.
     let detector = match (&args.tracks, args.detector.clone()) {
         (Some(_), _) => None,
-        (None, Some(d)) => Some(d),
+        (None, Some(d)) => Some(args.chain.detector(&d)?),
         (None, None) => {
             eprintln!("no --tracks: detecting with the built-in HOG detector (--detector)");
-            Some(DetectorSpec::Builtin)
+            Some(args.chain.detector(&DetectorSpec::Builtin)?)
         }
     };
     // The device: for DTP, and for a detector that runs on it.

@@ -181,9 +181,17 @@ fn fasterrcnn(args: &Args, global: &Global) -> Result<()> {
             let weights = gpu.memory().live_bytes;
             let start = std::time::Instant::now();
             let out = dev.forward(&gpu, &image, &t)?;
+            let s = dev.last_times();
             eprintln!(
-                "device forward {:.2} s; peak device memory {:.1} MiB ({:.1} MiB of weights)",
+                "device forward {:.2} s (transform {:.3}, backbone+FPN+RPN head {:.3}, \
+                 proposals {:.3}, box head {:.3}, detections {:.3}); peak device memory \
+                 {:.1} MiB ({:.1} MiB of weights)",
                 start.elapsed().as_secs_f64(),
+                s.transform,
+                s.features,
+                s.proposals,
+                s.box_head,
+                s.detections,
                 gpu.memory().peak_bytes as f64 / (1 << 20) as f64,
                 weights as f64 / (1 << 20) as f64
             );

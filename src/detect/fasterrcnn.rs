@@ -11,13 +11,31 @@ use super::Detection;
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::models::fasterrcnn::transform::Transform;
-use crate::models::fasterrcnn::{FasterRcnn, GpuFasterRcnn};
+use crate::models::fasterrcnn::{FasterRcnn, GpuFasterRcnn, StageTimes};
 use crate::tensor::Tensor;
 
 /// COCO's category id of a person in torchvision's detection models.
 pub const PERSON: usize = 1;
 /// The paper's score threshold.
 pub const THRESHOLD: f32 = 0.6;
+
+/// What `--detector fasterrcnn:W` can be given besides the weights.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FasterRcnnSettings {
+    pub transform: Transform,
+    /// Person detections scoring at most this are dropped.
+    pub threshold: f32,
+}
+
+impl Default for FasterRcnnSettings {
+    /// torchvision's resize and the paper's threshold.
+    fn default() -> Self {
+        FasterRcnnSettings {
+            transform: Transform::default(),
+            threshold: THRESHOLD,
+        }
+    }
+}
 
 pub struct FasterRcnnDetector<'g> {
     gpu: &'g Gpu,
@@ -35,6 +53,12 @@ impl<'g> FasterRcnnDetector<'g> {
             transform: Transform::default(),
             threshold: THRESHOLD,
         })
+    }
+
+    /// The stages of the last `detect` (the frame's conversion to a tensor
+    /// is in `transform`'s share only as far as the model's own prepare).
+    pub fn last_times(&self) -> StageTimes {
+        self.model.last_times()
     }
 
     pub fn detect(&mut self, frame: &RgbImage) -> Result<Vec<Detection>> {

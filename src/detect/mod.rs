@@ -10,7 +10,7 @@ pub mod yolo;
 
 use std::path::{Path, PathBuf};
 
-pub use fasterrcnn::FasterRcnnDetector;
+pub use fasterrcnn::{FasterRcnnDetector, FasterRcnnSettings};
 pub use file::FileDetector;
 pub use hog::{HogDetector, HogParams};
 pub use yolo::{YoloParams, YoloV3Detector};
@@ -27,6 +27,12 @@ pub trait Detector {
 
     /// The caller passed over one frame without detecting on it.
     fn skip_frame(&mut self) {}
+
+    /// Seconds of the last `detect` by stage, where the detector splits
+    /// them (Faster R-CNN); empty otherwise.
+    fn stages(&self) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
 }
 
 impl Detector for HogDetector<'_> {
@@ -37,12 +43,14 @@ impl Detector for HogDetector<'_> {
 
 /// Which detector, as given to `--detector`: `builtin` (or `hog`),
 /// `file:det.txt`, `yolov3:W.safetensors`, `fasterrcnn:W.safetensors`.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum DetectorSpec {
     Builtin,
     File(PathBuf),
     YoloV3(PathBuf),
-    FasterRcnn(PathBuf),
+    /// The weights, the resize and the score threshold (the paper's when
+    /// parsed; `--min-size`, `--max-size` and `--min-confidence` change them).
+    FasterRcnn(PathBuf, FasterRcnnSettings),
 }
 
 impl std::str::FromStr for DetectorSpec {
@@ -60,7 +68,9 @@ impl std::str::FromStr for DetectorSpec {
             None if s == "builtin" || s == "hog" => Ok(DetectorSpec::Builtin),
             Some(("file", p)) => path("file", p).map(DetectorSpec::File),
             Some(("yolov3", p)) => path("yolov3", p).map(DetectorSpec::YoloV3),
-            Some(("fasterrcnn", p)) => path("fasterrcnn", p).map(DetectorSpec::FasterRcnn),
+            Some(("fasterrcnn", p)) => {
+                path("fasterrcnn", p).map(|w| DetectorSpec::FasterRcnn(w, FasterRcnnSettings::default()))
+            }
             _ => Err(format!(
                 "unknown detector `{s}`: expected `builtin`, `file:det.txt`, \
                  `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`"
@@ -75,7 +85,17 @@ impl std::fmt::Display for DetectorSpec {
             DetectorSpec::Builtin => write!(f, "builtin"),
             DetectorSpec::File(p) => write!(f, "file:{}", p.display()),
             DetectorSpec::YoloV3(p) => write!(f, "yolov3:{}", p.display()),
-            DetectorSpec::FasterRcnn(p) => write!(f, "fasterrcnn:{}", p.display()),
+            DetectorSpec::FasterRcnn(p, s) if *s == FasterRcnnSettings::default() => {
+                write!(f, "fasterrcnn:{}", p.display())
+            }
+            DetectorSpec::FasterRcnn(p, s) => write!(
+                f,
+                "fasterrcnn:{} (min_size {}, max_size {}, score > {})",
+                p.display(),
+                s.transform.min_size,
+                s.transform.max_size,
+                s.threshold
+            ),
         }
     }
 }
@@ -88,7 +108,7 @@ pub fn open_detector<'g>(
     Ok(match spec {
         DetectorSpec::Builtin => Box::new(HogDetector::new(backend, HogParams::default())?),
         DetectorSpec::YoloV3(w) => yolov3_detector(w, backend)?,
-        DetectorSpec::FasterRcnn(w) => fasterrcnn_detector(w, backend)?,
+        DetectorSpec::FasterRcnn(w, s) => fasterrcnn_detector(w, *s, backend)?,
         DetectorSpec::File(p) => Box::new(FileDetector::open(p)?),
     })
 }
@@ -111,10 +131,16 @@ pub fn yolov3_detector<'g>(weights: &Path, backend: Backend<'g>) -> Result<Box<d
 /// from torchvision's state dict in safetensors.
 pub fn fasterrcnn_detector<'g>(
     weights: &Path,
+    settings: FasterRcnnSettings,
     backend: Backend<'g>,
 ) -> Result<Box<dyn Detector + 'g>> {
     match backend {
-        Backend::Gpu(gpu) => Ok(Box::new(FasterRcnnDetector::new(gpu, weights)?)),
+        Backend::Gpu(gpu) => {
+            let mut d = FasterRcnnDetector::new(gpu, weights)?;
+            d.transform = settings.transform;
+            d.threshold = settings.threshold;
+            Ok(Box::new(d))
+        }
         Backend::Cpu => Err(Error::Invalid(format!(
             "--detector fasterrcnn:{}: Faster R-CNN runs on the GPU backend only (its CPU \
              reference takes minutes per frame)",
@@ -126,6 +152,17 @@ pub fn fasterrcnn_detector<'g>(
 impl Detector for FasterRcnnDetector<'_> {
     fn detect(&mut self, frame: &image::RgbImage) -> Result<Vec<Detection>> {
         FasterRcnnDetector::detect(self, frame)
+    }
+
+    fn stages(&self) -> Vec<(&'static str, f64)> {
+        let s = self.last_times();
+        vec![
+            ("transform", s.transform),
+            ("backbone+fpn+rpn_head", s.features),
+            ("proposals", s.proposals),
+            ("box_head", s.box_head),
+            ("detections", s.detections),
+        ]
     }
 }
 

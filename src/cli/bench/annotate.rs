@@ -1,5 +1,6 @@
-//! `dtp bench annotate`: machine annotation's frame rate, YOLOv3 person
-//! detection on letterboxed frames plus DeepSORT tracking.
+//! `dtp bench annotate`: machine annotation's frame rate, person detection
+//! (YOLOv3 on letterboxed frames by default, `--detector` for Faster R-CNN
+//! or HOG) plus DeepSORT tracking.
 
 use std::time::Instant;
 
@@ -9,7 +10,10 @@ use super::attainable::{attainable, print_attainable};
 use super::timing::{median, print_profile};
 use super::{emit, FrameSize};
 use crate::annotate::{Detection as TrackDet, Tracker, TrackerParams};
-use crate::detect::YoloV3Detector;
+use crate::detect::{
+    fasterrcnn_detector, Detector, DetectorSpec, FasterRcnnSettings, HogDetector, HogParams,
+    YoloV3Detector,
+};
 use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::darknet::Cfg;
@@ -28,6 +32,14 @@ pub struct AnnotateArgs {
     /// file) without it.
     #[arg(long)]
     pub weights: Option<std::path::PathBuf>,
+    /// `yolov3:W` (as --weights), `fasterrcnn:W` (torchvision's state dict;
+    /// short side resized to --min-size) or `builtin` (HOG); YOLOv3 with
+    /// --weights or random weights without it.
+    #[arg(long, conflicts_with = "weights")]
+    pub detector: Option<DetectorSpec>,
+    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
+    #[arg(long, default_value_t = 800, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
+    pub min_size: usize,
     /// Frames detected and tracked (a sequence, after one warm-up frame).
     #[arg(long, default_value_t = 2, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
     pub frames: usize,
@@ -43,8 +55,12 @@ pub struct AnnotateArgs {
 struct Report {
     adapter: String,
     frame: String,
-    input_size: u32,
-    /// 2 FLOPs per multiply-add of the convolutions (Darknet's count).
+    detector: String,
+    /// The network's input: YOLOv3's letterboxed side, Faster R-CNN's
+    /// resized and padded frame (HxW).
+    input_size: String,
+    /// 2 FLOPs per multiply-add of the convolutions and linear layers (0 for
+    /// HOG, whose work is not counted).
     gflop_per_frame: f64,
     /// Letterbox, network, decoding, thresholds and NMS, per frame (median).
     detect_s: f64,
@@ -55,6 +71,9 @@ struct Report {
     detections_per_frame: f64,
     fps: f64,
     conv_kernels: String,
+    /// The detector's stages, seconds (median over the frames), where it
+    /// splits them.
+    stages: Vec<(String, f64)>,
 }
 
 /// A file removed when dropped.
@@ -68,19 +87,50 @@ impl Drop for TempFile {
 
 pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
     let tmp;
-    let weights = match &args.weights {
-        Some(p) => p.clone(),
-        None => {
+    let spec = match (&args.detector, &args.weights) {
+        (Some(d), _) => d.clone(),
+        (None, Some(p)) => DetectorSpec::YoloV3(p.clone()),
+        (None, None) => {
             tmp = TempFile(std::env::temp_dir().join(format!(
                 "dtp-bench-yolov3-{}.safetensors",
                 std::process::id()
             )));
             YoloV3::random(Cfg::yolov3(), 42).save(&tmp.0)?;
-            tmp.0.clone()
+            DetectorSpec::YoloV3(tmp.0.clone())
         }
     };
-    let mut det = YoloV3Detector::new(gpu, &weights, args.input_size)?;
-    let flop = 2.0 * det.macs()? as f64;
+    let (h, w) = (args.size.h, args.size.w);
+    let (mut det, flop, input_size): (Box<dyn Detector>, f64, String) = match &spec {
+        DetectorSpec::YoloV3(weights) => {
+            let d = YoloV3Detector::new(gpu, weights, args.input_size)?;
+            let flop = 2.0 * d.macs()? as f64;
+            let side = args.input_size;
+            (Box::new(d), flop, format!("{side}x{side}"))
+        }
+        DetectorSpec::FasterRcnn(weights, _) => {
+            let mut s = FasterRcnnSettings::default();
+            s.transform.min_size = args.min_size;
+            let model = crate::models::fasterrcnn::FasterRcnn::load(weights)?;
+            // The RoI heads' share with the test-time 1000 proposals.
+            let flop = 2.0 * model.macs(h, w, &s.transform, 1000) as f64;
+            let [rh, rw] = s.transform.resized_size(h, w);
+            let d = crate::models::fasterrcnn::transform::DIVISIBLE;
+            let size = format!("{}x{}", rh.div_ceil(d) * d, rw.div_ceil(d) * d);
+            drop(model);
+            let det = fasterrcnn_detector(weights, s, crate::ops::Backend::Gpu(gpu))?;
+            (det, flop, size)
+        }
+        DetectorSpec::Builtin => {
+            let det = HogDetector::new(crate::ops::Backend::Gpu(gpu), HogParams::default())?;
+            (Box::new(det), 0.0, format!("{h}x{w} pyramid"))
+        }
+        DetectorSpec::File(p) => {
+            return Err(crate::error::Error::Invalid(format!(
+                "bench annotate: --detector file:{} replays detections; nothing to time",
+                p.display()
+            )))
+        }
+    };
     // A sequence of frames: detection then tracking, timed separately (two
     // times per frame, so not through `timing::timed`); one more frame
     // first compiles the pipelines.
@@ -94,6 +144,7 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         .collect();
     let mut tracker = Tracker::new(TrackerParams::default().at_fps(15.0))?;
     let (mut detect_t, mut track_t, mut count) = (Vec::new(), Vec::new(), 0usize);
+    let mut stage_t: Vec<(&'static str, Vec<f64>)> = Vec::new();
     for (i, f) in frames.iter().enumerate() {
         let t = Instant::now();
         let dets = det.detect(f)?;
@@ -106,6 +157,12 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         tracker.step(&boxes)?;
         let tt = t.elapsed().as_secs_f64();
         if i > 0 {
+            for (k, (name, t)) in det.stages().into_iter().enumerate() {
+                if stage_t.len() <= k {
+                    stage_t.push((name, Vec::new()));
+                }
+                stage_t[k].1.push(t);
+            }
             detect_t.push(dt);
             track_t.push(tt);
             count += dets.len();
@@ -114,6 +171,11 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
     let timed_frames = detect_t.len();
     let (detect_s, track_s) = (median(detect_t), median(track_t));
     if args.profile {
+        let DetectorSpec::YoloV3(weights) = &spec else {
+            return Err(crate::error::Error::Invalid(format!(
+                "bench annotate --profile times YOLOv3's layers; the detector is {spec}"
+            )));
+        };
         let s = args.input_size as usize;
         let model = GpuYoloV3::new(gpu, &YoloV3::load(Cfg::yolov3(), &weights)?)?;
         let x = Tensor::random(&[1, 3, s, s], 5, 0.0, 1.0);
@@ -125,7 +187,12 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
     let report = Report {
         adapter: gpu.adapter_name(),
         frame: format!("{}x{}", args.size.w, args.size.h),
-        input_size: args.input_size,
+        detector: match &spec {
+            DetectorSpec::YoloV3(_) => "yolov3".into(),
+            DetectorSpec::FasterRcnn(..) => "fasterrcnn".into(),
+            _ => "hog".into(),
+        },
+        input_size,
         gflop_per_frame: flop / 1e9,
         detect_s,
         detect_gflops: flop / detect_s / 1e9,
@@ -133,12 +200,20 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         detections_per_frame: count as f64 / timed_frames as f64,
         fps: 1.0 / (detect_s + track_s),
         conv_kernels: gpu.kernels.summary(),
+        stages: stage_t
+            .into_iter()
+            .map(|(name, t)| (name.to_string(), median(t)))
+            .collect(),
     };
     emit(args.json, &report, |report| {
         println!("adapter: {}", report.adapter);
         println!(
-            "yolov3 at {0}x{0} letterboxed from {1}: {2:.1} GFLOP per frame, conv kernels {3}",
-            report.input_size, report.frame, report.gflop_per_frame, report.conv_kernels
+            "{} at {} from {}: {:.1} GFLOP per frame, conv kernels {}",
+            report.detector,
+            report.input_size,
+            report.frame,
+            report.gflop_per_frame,
+            report.conv_kernels
         );
         println!(
             "{:>10} {:>10} {:>10} {:>12} {:>8}",
@@ -152,5 +227,8 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
             report.detections_per_frame,
             report.fps
         );
+        for (name, t) in &report.stages {
+            println!("  {name:<24} {t:>8.3} s");
+        }
     })
 }

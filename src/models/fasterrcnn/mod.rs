@@ -116,7 +116,7 @@ fn record_conv(
     act: Activation,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    let algo = pass.gpu().kernels.conv(conv.cout, conv.geom(&x.shape)?.wo);
+    let algo = conv.choose(&pass.gpu().kernels, &x.shape)?;
     conv.record(pass, x, residual, act, algo)
 }
 
@@ -308,12 +308,28 @@ fn finish(
     })
 }
 
+/// Seconds of the last device run, by stage (wall clock on the host).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StageTimes {
+    /// Normalise, resize and pad (CPU).
+    pub transform: f64,
+    /// Backbone, FPN and RPN head in one submission, with the read-back.
+    pub features: f64,
+    /// Anchors, decoding, top-n, clipping and NMS (host and device).
+    pub proposals: f64,
+    /// MultiScaleRoIAlign and the box head (device).
+    pub box_head: f64,
+    /// Box decoding, thresholds and per-class NMS.
+    pub detections: f64,
+}
+
 /// The detector on the device.
 pub struct GpuFasterRcnn {
     backbone: GpuBackbone,
     fpn: GpuFpn,
     rpn: GpuRpnHead,
     roi_heads: GpuRoiHeads,
+    last_times: std::cell::Cell<StageTimes>,
 }
 
 impl GpuFasterRcnn {
@@ -323,7 +339,13 @@ impl GpuFasterRcnn {
             fpn: GpuFpn::new(gpu, &m.fpn)?,
             rpn: GpuRpnHead::new(gpu, &m.rpn)?,
             roi_heads: GpuRoiHeads::new(gpu, &m.roi_heads)?,
+            last_times: Default::default(),
         })
+    }
+
+    /// The stages of the last `forward` or `detect`.
+    pub fn last_times(&self) -> StageTimes {
+        self.last_times.get()
     }
 
     /// Two submissions: backbone, FPN and RPN head (the features stay on the
@@ -339,7 +361,15 @@ impl GpuFasterRcnn {
 
     fn run(&self, gpu: &Gpu, image: &Tensor, t: &Transform, features_out: bool) -> Result<Outputs> {
         check_image(image.shape(), Some(image))?;
+        let mut times = StageTimes::default();
+        let mut clock = std::time::Instant::now();
+        let mut lap = || {
+            let s = clock.elapsed().as_secs_f64();
+            clock = std::time::Instant::now();
+            s
+        };
         let p = t.prepare(image)?;
+        times.transform = lap();
         let x = gpu.upload(&p.tensor)?;
         let mut pass = gpu.pass();
         let body = self.backbone.record(&mut pass, &x)?;
@@ -360,8 +390,10 @@ impl GpuFasterRcnn {
         while let (Some(o), Some(d)) = (read.next(), read.next()) {
             host_head.push((o, d));
         }
+        times.features = lap();
         let backend = Backend::Gpu(gpu);
         let proposals = rpn::proposals(backend, &host_head, padded(&p), p.resized)?;
+        times.proposals = lap();
         let detections = if proposals.shape()[0] == 0 {
             empty_detections()?
         } else {
@@ -379,8 +411,11 @@ impl GpuFasterRcnn {
                 .next()
                 .expect("two outputs")
                 .reshape(&[k, roi_heads::CLASSES * 4])?;
+            times.box_head = lap();
             roi_heads::postprocess(backend, &logits, &deltas, &proposals, p.resized)?
         };
+        times.detections = lap();
+        self.last_times.set(times);
         finish(host_features, host_head, proposals, detections, &p)
     }
 }
