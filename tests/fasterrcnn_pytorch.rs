@@ -387,7 +387,13 @@ fn annotate_with_fasterrcnn_writes_tracks_and_samples() {
         );
     };
     let det = tmp.join("det.txt");
-    let mut args = vec!["detect", "--video", video.to_str().unwrap(), "--detector", &spec];
+    let mut args = vec![
+        "detect",
+        "--video",
+        video.to_str().unwrap(),
+        "--detector",
+        &spec,
+    ];
     args.extend(sizes);
     args.extend(["--min-confidence", "0.05", "-o", det.to_str().unwrap()]);
     run(&args);

@@ -26,8 +26,8 @@ use crate::data::atomic::{check_outputs, Outputs};
 use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
-    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FasterRcnnSettings, FileDetector, HogDetector,
-    HogParams,
+    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FasterRcnnSettings, FileDetector,
+    HogDetector, HogParams,
 };
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
@@ -129,7 +129,10 @@ impl ChainArgs {
             ("--min-confidence", self.min_confidence != d.min_confidence),
             ("--max-age", self.max_age != d.max_age),
             ("--n-init", self.n_init != d.n_init),
-            ("--max-iou-distance", self.max_iou_distance != d.max_iou_distance),
+            (
+                "--max-iou-distance",
+                self.max_iou_distance != d.max_iou_distance,
+            ),
             ("--motion-cost", self.motion_cost != d.motion_cost),
             ("--min-height", self.min_height != d.min_height),
             ("--min-steps", self.min_steps != d.min_steps),

@@ -68,9 +68,8 @@ impl std::str::FromStr for DetectorSpec {
             None if s == "builtin" || s == "hog" => Ok(DetectorSpec::Builtin),
             Some(("file", p)) => path("file", p).map(DetectorSpec::File),
             Some(("yolov3", p)) => path("yolov3", p).map(DetectorSpec::YoloV3),
-            Some(("fasterrcnn", p)) => {
-                path("fasterrcnn", p).map(|w| DetectorSpec::FasterRcnn(w, FasterRcnnSettings::default()))
-            }
+            Some(("fasterrcnn", p)) => path("fasterrcnn", p)
+                .map(|w| DetectorSpec::FasterRcnn(w, FasterRcnnSettings::default())),
             _ => Err(format!(
                 "unknown detector `{s}`: expected `builtin`, `file:det.txt`, \
                  `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`"

@@ -1,6 +1,8 @@
 //! 2-D convolution (NCHW, PyTorch weight layout `[cout, cin, kh, kw]`).
 
+use super::channels::check_slice;
 use super::channels::{for_each_plane, Channels};
+pub use super::channels::{packed_channels, Residual};
 use super::shape::{check_bias, dims4, ConvGeom};
 use super::winograd;
 use super::{placeholder, Activation};
@@ -158,67 +160,6 @@ impl ConvParams {
             _pad1: 0,
         })
     }
-}
-
-/// That `c` is `count` channels inside its 4-D tensor and, with `nhw`,
-/// that the tensor has that batch and spatial size.
-pub(crate) fn check_slice(
-    op: &'static str,
-    what: &str,
-    c: &Channels,
-    count: usize,
-    nhw: Option<[usize; 3]>,
-) -> Result<()> {
-    let [n, total, h, w] = dims4(op, &c.tensor.shape)?;
-    let end = c.offset + c.count;
-    if c.count == count && end <= total && nhw.is_none_or(|e| e == [n, h, w]) {
-        return Ok(());
-    }
-    let msg = match nhw {
-        Some([n, h, w]) => format!(
-            "{what} channels {}..{end} of shape {:?} cannot hold a result of shape {:?}",
-            c.offset,
-            c.tensor.shape,
-            [n, count, h, w]
-        ),
-        None => format!(
-            "{what} has {} channels ({}..{end} of a {total}-channel tensor) but the weight \
-             expects {count}",
-            c.count, c.offset
-        ),
-    };
-    Err(Error::op(op, msg))
-}
-
-/// A tensor (channel range) of the output's shape added in the epilogue.
-#[derive(Clone, Copy, Debug)]
-pub enum Residual<'a> {
-    /// Added before the activation, as in a ResNet block.
-    BeforeActivation(Channels<'a>),
-    /// Added after it: Darknet's `[shortcut]` after a leaky convolution.
-    AfterActivation(Channels<'a>),
-}
-
-impl<'a> Residual<'a> {
-    pub(crate) fn channels(&self) -> Channels<'a> {
-        match *self {
-            Residual::BeforeActivation(c) | Residual::AfterActivation(c) => c,
-        }
-    }
-
-    /// The `has_residual` code of the WGSL epilogue.
-    pub(crate) fn code(&self) -> u32 {
-        match self {
-            Residual::BeforeActivation(_) => 1,
-            Residual::AfterActivation(_) => 2,
-        }
-    }
-}
-
-/// Output channels rounded up to a multiple of every kernel's channel tile
-/// (16, 32 and 64): the row length of the packed conv and deconv weights.
-pub fn packed_channels(c: usize) -> usize {
-    c.div_ceil(64) * 64
 }
 
 /// That `wt` is a packed weight of `rows` rows of `packed_channels(cout)`

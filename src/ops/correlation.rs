@@ -4,8 +4,8 @@
 //! `stride2`), the channel-mean of `a[c, y, x] * b[c, y + dy, x + dx]`, zero
 //! outside `b`.
 
+use super::channels::check_slice;
 use super::channels::Channels;
-use super::conv2d::check_slice;
 use super::shape::CorrelationGeom;
 use super::Activation;
 use crate::engine::{grid_1d, GpuTensor, Kernel, Pass};

@@ -10,8 +10,7 @@
 //! The interpolation points are 0, 1, -1, 2, -2 and infinity; the float32
 //! error this adds is measured in tests/winograd.rs.
 
-use super::channels::Channels;
-use super::conv2d::{check_slice, packed_channels, Residual};
+use super::channels::{check_slice, packed_channels, Channels, Residual};
 use super::shape::ConvGeom;
 use super::Activation;
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
