@@ -180,11 +180,10 @@ fn refused_where_it_does_not_apply() {
     let w = Tensor::zeros(&[5, 4, 3, 3]);
     let strided = GpuConv2d::new(gpu, &w, None, (2, 2), (1, 1)).unwrap();
     let mut pass = gpu.pass();
-    let e = strided
-        .record(&mut pass, &x, None, Activation::None, ConvAlgo::Winograd)
-        .err()
-        .expect("stride 2 is refused")
-        .to_string();
+    let Err(e) = strided.record(&mut pass, &x, None, Activation::None, ConvAlgo::Winograd) else {
+        panic!("stride 2 was not refused");
+    };
+    let e = e.to_string();
     assert!(
         e.contains("3x3 stride-1") && e.contains("stride (2, 2)"),
         "{e}"

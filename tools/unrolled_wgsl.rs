@@ -298,6 +298,9 @@ fn lin(coefs: &[f64], term: impl Fn(usize) -> String) -> String {
 /// channel) loads a 6x6 input tile `d_R_C` (zero outside the map and for
 /// padding tiles) and writes the 36 values of `BT d B`, point (I, J) to
 /// `vout[(I * 6 + J) * cin * tiles_pad + ci * tiles_pad + tile]`.
+// The loop indices name the WGSL variables (d_r_c, t_i_c, ...) as well as
+// index the transform matrices, so range loops read best here.
+#[allow(clippy::needless_range_loop)]
 fn winograd_input(name: &str) -> String {
     let n = POINTS;
     let mut s = entry_point(name);
@@ -426,6 +429,9 @@ fn winograd_gemm(name: &str, px: usize, ch: usize) -> String {
 /// Winograd output transform: one invocation per (tile, 4 output channels)
 /// loads the 36 GEMM products `m_I_J` and stores the 4x4 outputs of
 /// `AT m A` through the epilogue.
+// The loop indices name the WGSL variables (d_r_c, t_i_c, ...) as well as
+// index the transform matrices, so range loops read best here.
+#[allow(clippy::needless_range_loop)]
 fn winograd_output(name: &str) -> String {
     let n = POINTS;
     let mut s = entry_point(name);

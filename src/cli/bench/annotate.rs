@@ -177,7 +177,7 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
             )));
         };
         let s = args.input_size as usize;
-        let model = GpuYoloV3::new(gpu, &YoloV3::load(Cfg::yolov3(), &weights)?)?;
+        let model = GpuYoloV3::new(gpu, &YoloV3::load(Cfg::yolov3(), weights)?)?;
         let x = Tensor::random(&[1, 3, s, s], 5, 0.0, 1.0);
         let yardstick = attainable(gpu, 3)?;
         print_attainable(&yardstick);
