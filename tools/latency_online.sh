@@ -3,7 +3,8 @@
 # --detector builtin` (HOG) with Farneback flow on the embedded held-out clip
 # scaled to 1280x720, without and with DTP weights, from a file (every frame
 # processed), then live over loopback UDP at the clip's real rate with
-# --realtime (frames that arrive during a step are dropped). Each run prints
+# --realtime (frames that arrive during a step are dropped; the clip looped 4
+# times, 16 s). Each run prints
 # its latency table (median, p95, max by stage).
 # Usage: tools/latency_online.sh [DTP] [FRAMES]   (FRAMES: source frames, 40)
 set -euo pipefail
@@ -26,5 +27,5 @@ port=$((20000 + RANDOM % 20000))
     --dtp-weights models/dtp_vtest.safetensors -o "$dir/c.csv" &
 receiver=$!
 sleep 3   # the receiver binds the port before the first packet
-ffmpeg -v error -re -i "$clip" -c copy -f mpegts "udp://127.0.0.1:$port?pkt_size=1316"
+ffmpeg -v error -re -stream_loop 3 -i "$clip" -c copy -f mpegts "udp://127.0.0.1:$port?pkt_size=1316"
 wait "$receiver"
