@@ -20,14 +20,15 @@ use crate::annotate::batch::{
 };
 use crate::annotate::job::{annotate_video, samples_csv, AnnotateParams, Annotation};
 use crate::annotate::tracker::{MotionCost, TrackerParams};
+use crate::cli::detect::FasterRcnnResize;
 use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
 use crate::data::atomic::{check_outputs, Outputs};
 use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
-    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FasterRcnnSettings, FileDetector,
-    HogDetector, HogParams,
+    fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector,
+    HogParams,
 };
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
@@ -108,12 +109,8 @@ pub struct ChainArgs {
     /// Post-filter: tracks with fewer 15 fps steps are dropped.
     #[arg(long, default_value_t = 25, value_parser = crate::cli::bounded::range(1_usize, 100000_usize))]
     pub min_steps: usize,
-    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
-    #[arg(long, default_value_t = 800, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
-    pub min_size: usize,
-    /// Faster R-CNN: the resized frame's long side at most (max_size).
-    #[arg(long, default_value_t = 1333, value_parser = crate::cli::bounded::range(32_usize, 8192_usize))]
-    pub max_size: usize,
+    #[command(flatten)]
+    pub resize: FasterRcnnResize,
 }
 
 impl ChainArgs {
@@ -136,11 +133,10 @@ impl ChainArgs {
             ("--motion-cost", self.motion_cost != d.motion_cost),
             ("--min-height", self.min_height != d.min_height),
             ("--min-steps", self.min_steps != d.min_steps),
-            ("--min-size", self.min_size != d.min_size),
-            ("--max-size", self.max_size != d.max_size),
         ]
         .into_iter()
         .filter_map(|(name, changed)| changed.then_some(name))
+        .chain(self.resize.changed())
         .collect()
     }
 
@@ -149,19 +145,10 @@ impl ChainArgs {
     /// it). The resize options are refused with another detector.
     pub fn detector(&self, spec: &DetectorSpec) -> Result<DetectorSpec> {
         if let DetectorSpec::FasterRcnn(w, _) = spec {
-            let mut s = FasterRcnnSettings::default();
-            s.transform.min_size = self.min_size;
-            s.transform.max_size = self.max_size;
-            if let Some(m) = self.min_confidence {
-                s.threshold = m;
-            }
+            let s = self.resize.settings(self.min_confidence);
             return Ok(DetectorSpec::FasterRcnn(w.clone(), s));
         }
-        let sizes: Vec<_> = self
-            .changed()
-            .into_iter()
-            .filter(|o| *o == "--min-size" || *o == "--max-size")
-            .collect();
+        let sizes = self.resize.changed();
         if !sizes.is_empty() {
             return Err(Error::Invalid(format!(
                 "{} resize frames for Faster R-CNN; the detector is {spec}",

@@ -16,6 +16,7 @@ use crate::detect::{
     HogDetector, HogParams,
 };
 use crate::error::{Error, Result};
+use crate::models::fasterrcnn::transform::Transform;
 use crate::ops::Backend;
 
 #[derive(clap::Args, Debug)]
@@ -39,12 +40,8 @@ pub struct Args {
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendArg,
-    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
-    #[arg(long, default_value_t = 800, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
-    pub min_size: usize,
-    /// Faster R-CNN: the resized frame's long side at most (max_size).
-    #[arg(long, default_value_t = 1333, value_parser = crate::cli::bounded::range(32_usize, 8192_usize))]
-    pub max_size: usize,
+    #[command(flatten)]
+    pub resize: FasterRcnnResize,
     /// Faster R-CNN: the score a person needs (the paper's 0.6 without it).
     #[arg(long, value_parser = crate::cli::bounded::range(0.0_f32, 1.0_f32))]
     pub min_confidence: Option<f32>,
@@ -112,15 +109,13 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         }
         DetectorSpec::FasterRcnn(w, _) => {
             refuse_given(&args, &["--hit-threshold", "--scale", "--group-threshold"])?;
-            let mut s = FasterRcnnSettings::default();
-            s.transform.min_size = args.min_size;
-            s.transform.max_size = args.max_size;
-            s.threshold = args.min_confidence.unwrap_or(s.threshold);
+            let s = args.resize.settings(args.min_confidence);
             fasterrcnn_detector(w, s, backend)?
         }
         DetectorSpec::File(p) => {
             return Err(Error::Invalid(format!(
-                "--detector file:{} replays detections; dtp detect makes them (use                  builtin, yolov3:W or fasterrcnn:W)",
+                "--detector file:{} replays detections; dtp detect makes them (use \
+                 builtin, yolov3:W or fasterrcnn:W)",
                 p.display()
             )))
         }
@@ -191,6 +186,42 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     Ok(())
 }
 
+/// Faster R-CNN's resize options (torchvision's `min_size`, `max_size`),
+/// shared by `dtp detect`, `dtp annotate` and `dtp forecast --detector`.
+#[derive(clap::Args, Clone, Copy, Debug)]
+pub struct FasterRcnnResize {
+    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
+    #[arg(long, default_value_t = Transform::default().min_size, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
+    pub min_size: usize,
+    /// Faster R-CNN: the resized frame's long side at most (max_size).
+    #[arg(long, default_value_t = Transform::default().max_size, value_parser = crate::cli::bounded::range(32_usize, 8192_usize))]
+    pub max_size: usize,
+}
+
+impl FasterRcnnResize {
+    /// The options given with values other than torchvision's defaults.
+    pub fn changed(&self) -> Vec<&'static str> {
+        let d = Transform::default();
+        [
+            ("--min-size", self.min_size != d.min_size),
+            ("--max-size", self.max_size != d.max_size),
+        ]
+        .into_iter()
+        .filter_map(|(name, changed)| changed.then_some(name))
+        .collect()
+    }
+
+    /// The detector's settings: this resize, and `threshold` instead of the
+    /// paper's 0.6 where given.
+    pub fn settings(&self, threshold: Option<f32>) -> FasterRcnnSettings {
+        let mut s = FasterRcnnSettings::default();
+        s.transform.min_size = self.min_size;
+        s.transform.max_size = self.max_size;
+        s.threshold = threshold.unwrap_or(s.threshold);
+        s
+    }
+}
+
 /// Refuse `options` given with values other than their defaults: they set
 /// another detector than `--detector`'s.
 fn refuse_given(args: &Args, options: &[&str]) -> Result<()> {
@@ -198,8 +229,7 @@ fn refuse_given(args: &Args, options: &[&str]) -> Result<()> {
         .iter()
         .copied()
         .filter(|o| match *o {
-            "--min-size" => args.min_size != 800,
-            "--max-size" => args.max_size != 1333,
+            "--min-size" | "--max-size" => args.resize.changed().contains(o),
             "--min-confidence" => args.min_confidence.is_some(),
             "--hit-threshold" => args.hit_threshold != 0.0,
             "--scale" => args.scale != 1.05,
