@@ -1,5 +1,9 @@
-//! Writes the register-blocked kernels of shaders/conv2d.wgsl and
-//! shaders/deconv2d.wgsl, and the parameter struct the two files share.
+//! Writes the register-blocked kernels of shaders/conv2d.wgsl,
+//! shaders/deconv2d.wgsl and shaders/winograd.wgsl, and the parameter
+//! struct the first two share. They are one family: every K step is the
+//! same outer-product micro-kernel (`outer_product`), fed by taps of the
+//! input (direct and transposed convolutions), by vec4 rows of a 1x1
+//! convolution's input (`gemm_1x1`), or by Winograd's transformed input.
 //! The kernels keep every accumulator in a named variable and every
 //! multiply-add on its own line, because lavapipe spills dynamically
 //! indexed private arrays; this file writes that text once for all of
@@ -16,11 +20,13 @@ use std::fmt::Write;
 use dtp::ops::winograd::{AT, BT, POINTS, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
-const REGIONS: [(&str, &str); 9] = [
+const REGIONS: [(&str, &str); 11] = [
     ("conv2d.wgsl", "ConvParams"),
     ("conv2d.wgsl", "conv2d_blocked"),
     ("conv2d.wgsl", "conv2d_blocked_deep"),
     ("conv2d.wgsl", "conv2d_blocked_wide"),
+    ("conv2d.wgsl", "conv2d_gemm_1x1"),
+    ("conv2d.wgsl", "conv2d_gemm_1x1_scalar"),
     ("deconv2d.wgsl", "ConvParams"),
     ("deconv2d.wgsl", "deconv2d_blocked"),
     ("winograd.wgsl", "winograd_input"),
@@ -35,6 +41,8 @@ fn region(name: &str) -> String {
         "conv2d_blocked" => conv(name, 8, 8),
         "conv2d_blocked_deep" => conv(name, 8, 32),
         "conv2d_blocked_wide" => conv(name, 16, 32),
+        "conv2d_gemm_1x1" => gemm_1x1(name, 16, 32, true),
+        "conv2d_gemm_1x1_scalar" => gemm_1x1(name, 16, 32, false),
         "deconv2d_blocked" => deconv(name, 8, 32),
         "winograd_input" => winograd_input(name),
         "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, 32),
@@ -250,17 +258,114 @@ fn accumulators(w: &mut String, px: usize, ch: usize) {
 /// values (`tap(j)` reads pixel j's), and every multiply-add.
 fn step(w: &mut String, px: usize, ch: usize, tap: impl Fn(usize) -> String) {
     let pad = " ".repeat(16);
+    let values: Vec<String> = (0..px).map(tap).collect();
+    outer_product(w, &pad, "wt", ch, &values);
+}
+
+/// The micro-kernel every GEMM-shaped kernel here shares (the direct
+/// convolutions, the 1x1 GEMM, Winograd's GEMM): `ch / 4` vec4 loads of
+/// weights from `weights[wk + c]`, the `px` input values broadcast, and the
+/// outer product into the named accumulators, one multiply-add a line.
+fn outer_product(w: &mut String, pad: &str, weights: &str, ch: usize, values: &[String]) {
     for c in 0..ch / 4 {
-        writeln!(w, "{pad}let w{c} = wt[wk + {c}u];").unwrap();
+        writeln!(w, "{pad}let w{c} = {weights}[wk + {c}u];").unwrap();
     }
-    for j in 0..px {
-        writeln!(w, "{pad}let v{j} = vec4<f32>({});", tap(j)).unwrap();
+    for (j, v) in values.iter().enumerate() {
+        writeln!(w, "{pad}let v{j} = vec4<f32>({v});").unwrap();
     }
-    for j in 0..px {
+    for j in 0..values.len() {
         for c in 0..ch / 4 {
             writeln!(w, "{pad}acc_{j}_{c} = fma(v{j}, w{c}, acc_{j}_{c});").unwrap();
         }
     }
+}
+
+/// The `px` input values of a K step as lanes of the vec4 loads `x0`, `x1`, ...
+/// (loaded by the caller), for kernels whose input rows are whole vec4s.
+fn vec4_lanes(px: usize) -> Vec<String> {
+    (0..px)
+        .map(|j| format!("x{}.{}", j / 4, ["x", "y", "z", "w"][j % 4]))
+        .collect()
+}
+
+/// A 1x1 stride-1 unpadded convolution as a plain GEMM over the flattened
+/// pixels of each image: `px` consecutive pixels x `ch` output channels per
+/// invocation. With `vec4` the input is read as vec4s (h * w a multiple of
+/// 4, so every channel row starts on a vec4), else as scalars. The weights
+/// are the direct kernels' `wt[cin][cout_pad]`, and the K loop is pointer
+/// bumps with no index arithmetic or bounds selects: only the stores check
+/// bounds. The last pixel block of an image may read into the next channel
+/// row; those lanes are never stored.
+fn gemm_1x1(name: &str, px: usize, ch: usize, vec4: bool) -> String {
+    let mut s = entry_point(name);
+    let w = &mut s;
+    lines(
+        w,
+        1,
+        &[
+            "let id = gid.x + gid.y * nwg.x * 64u;",
+            "let hw = p.h * p.w;",
+            &format!("let pblocks = (hw + {}u) / {px}u;", px - 1),
+            "let pix_blocks = p.n * pblocks;",
+            &format!("let co_blocks = (p.cout + {}u) / {ch}u;", ch - 1),
+            "if (id >= pix_blocks * co_blocks) {",
+            "    return;",
+            "}",
+            "let pb = id % pix_blocks;",
+            "let cb = id / pix_blocks;",
+            &format!("let q0 = (pb % pblocks) * {px}u;"),
+            "let img = pb / pblocks;",
+            if vec4 {
+                "let hw4 = hw / 4u;"
+            } else {
+                "let hw4 = hw;"
+            },
+            if vec4 {
+                "var xk = ((img * p.in_c_total + p.in_c_offset) * hw + q0) / 4u;"
+            } else {
+                "var xk = (img * p.in_c_total + p.in_c_offset) * hw + q0;"
+            },
+            "let wrow = p.cout_pad / 4u;",
+            &format!("var wk = cb * {}u;", ch / 4),
+        ],
+    );
+    accumulators(w, px, ch);
+    lines(w, 1, &["for (var ci = 0u; ci < p.cin; ci++) {"]);
+    let pad = " ".repeat(8);
+    let values = if vec4 {
+        for q in 0..px / 4 {
+            writeln!(w, "{pad}let x{q} = input4[xk + {q}u];").unwrap();
+        }
+        vec4_lanes(px)
+    } else {
+        (0..px).map(|j| format!("input[xk + {j}u]")).collect()
+    };
+    outer_product(w, &pad, "wt", ch, &values);
+    lines(
+        w,
+        1,
+        &[
+            "    xk += hw4;",
+            "    wk += wrow;",
+            "}",
+            "let row = img * hw;",
+            &format!("let co0 = cb * {ch}u;"),
+        ],
+    );
+    for j in 0..px {
+        for pair in 0..ch / 8 {
+            let c = 2 * pair;
+            writeln!(
+                w,
+                "    store_pixel_block(row, q0 + {j}u, co0 + {}u, acc_{j}_{c}, acc_{j}_{});",
+                8 * pair,
+                c + 1
+            )
+            .unwrap();
+        }
+    }
+    writeln!(w, "}}").unwrap();
+    s
 }
 
 /// Each of `text` on its own line, indented by `depth` levels of 4 spaces.
@@ -392,18 +497,7 @@ fn winograd_gemm(name: &str, px: usize, ch: usize) -> String {
     for q in 0..px / 4 {
         writeln!(w, "{pad}let x{q} = vin[vk + {q}u];").unwrap();
     }
-    for c in 0..ch / 4 {
-        writeln!(w, "{pad}let w{c} = uw[wk + {c}u];").unwrap();
-    }
-    for j in 0..px {
-        let lane = ["x", "y", "z", "w"][j % 4];
-        writeln!(w, "{pad}let v{j} = vec4<f32>(x{}.{lane});", j / 4).unwrap();
-    }
-    for j in 0..px {
-        for c in 0..ch / 4 {
-            writeln!(w, "{pad}acc_{j}_{c} = fma(v{j}, w{c}, acc_{j}_{c});").unwrap();
-        }
-    }
+    outer_product(w, &pad, "uw", ch, &vec4_lanes(px));
     lines(
         w,
         1,

@@ -142,6 +142,10 @@ pub enum Kernel {
     Conv2dBlockedDeep,
     /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
     Conv2dBlockedWide,
+    /// 1x1 stride-1 convolution as a GEMM: 32 channels x 8 pixels per invocation.
+    Conv2dGemm1x1,
+    /// 1x1 GEMM with 16 pixels per invocation.
+    Conv2dGemm1x1Scalar,
     /// Winograd F(4x4, 3x3): 6x6 input tiles to the 36 transform points.
     WinogradInput,
     /// Winograd: one [tiles x cin] x [cin x cout] GEMM per transform point.
@@ -235,7 +239,9 @@ impl Kernel {
             | Kernel::Conv2dWorkgroupTiled
             | Kernel::Conv2dBlocked
             | Kernel::Conv2dBlockedDeep
-            | Kernel::Conv2dBlockedWide => Shader::Conv2d,
+            | Kernel::Conv2dBlockedWide
+            | Kernel::Conv2dGemm1x1
+            | Kernel::Conv2dGemm1x1Scalar => Shader::Conv2d,
             Kernel::WinogradInput | Kernel::WinogradGemm | Kernel::WinogradOutput => {
                 Shader::Winograd
             }
@@ -297,6 +303,8 @@ impl Kernel {
             Kernel::Conv2dBlocked => "conv2d_blocked",
             Kernel::Conv2dBlockedDeep => "conv2d_blocked_deep",
             Kernel::Conv2dBlockedWide => "conv2d_blocked_wide",
+            Kernel::Conv2dGemm1x1 => "conv2d_gemm_1x1",
+            Kernel::Conv2dGemm1x1Scalar => "conv2d_gemm_1x1_scalar",
             Kernel::WinogradInput => "winograd_input",
             Kernel::WinogradGemm => "winograd_gemm",
             Kernel::WinogradOutput => "winograd_output",

@@ -31,6 +31,12 @@ pub enum ConvAlgo {
     /// Winograd F(4x4, 3x3), 3x3 stride-1 only: input transform, 36 GEMMs
     /// of 32 channels x 8 tiles per invocation, output transform.
     Winograd,
+    /// 1x1 stride-1 unpadded convolutions as a plain GEMM, 32 channels x
+    /// 16 pixels per invocation, the input read as vec4s: maps of a
+    /// multiple of 4 pixels only.
+    Gemm1x1,
+    /// As `Gemm1x1` with scalar input loads, for maps of any size.
+    Gemm1x1Scalar,
 }
 
 /// What the kernel choice looks at in a convolution layer.
@@ -44,6 +50,7 @@ pub struct ConvShape {
     pub kh: usize,
     pub kw: usize,
     pub stride: (usize, usize),
+    pub pad: (usize, usize),
     /// Whether the layer holds Winograd-transformed weights (made at load
     /// for 3x3 stride-1 convolutions; not for weights packed on the device
     /// by the trainer).
@@ -52,7 +59,7 @@ pub struct ConvShape {
 
 impl ConvAlgo {
     /// The `DTP_CONV_KERNEL` values, in the enum's order.
-    const NAMES: [(&'static str, ConvAlgo); 7] = [
+    const NAMES: [(&'static str, ConvAlgo); 9] = [
         ("direct", ConvAlgo::Direct),
         ("register", ConvAlgo::RegisterTiled),
         ("workgroup", ConvAlgo::WorkgroupTiled),
@@ -60,6 +67,8 @@ impl ConvAlgo {
         ("deep", ConvAlgo::BlockedDeep),
         ("wide", ConvAlgo::BlockedWide),
         ("winograd", ConvAlgo::Winograd),
+        ("gemm1x1", ConvAlgo::Gemm1x1),
+        ("gemm1x1scalar", ConvAlgo::Gemm1x1Scalar),
     ];
 
     pub fn kernel(self) -> Kernel {
@@ -72,7 +81,29 @@ impl ConvAlgo {
             ConvAlgo::BlockedWide => Kernel::Conv2dBlockedWide,
             // The GEMM, where the time goes; the transforms are labelled apart.
             ConvAlgo::Winograd => Kernel::WinogradGemm,
+            ConvAlgo::Gemm1x1 => Kernel::Conv2dGemm1x1,
+            ConvAlgo::Gemm1x1Scalar => Kernel::Conv2dGemm1x1Scalar,
         }
+    }
+
+    /// Whether this kernel can run a layer of shape `s` (the special-case
+    /// kernels cover only some shapes; the direct ones every shape).
+    pub fn applies(self, s: &ConvShape) -> bool {
+        match self {
+            ConvAlgo::Winograd => {
+                s.winograd_weights && s.kh == 3 && s.kw == 3 && s.stride == (1, 1)
+            }
+            ConvAlgo::Gemm1x1 => s.is_pointwise() && (s.ho * s.wo) % 4 == 0,
+            ConvAlgo::Gemm1x1Scalar => s.is_pointwise(),
+            _ => true,
+        }
+    }
+}
+
+impl ConvShape {
+    /// A 1x1 stride-1 unpadded convolution: a plain GEMM per image.
+    pub fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == (1, 1) && self.pad == (0, 0)
     }
 }
 
@@ -135,13 +166,16 @@ impl KernelPolicy {
 
     /// The kernel for a convolution layer: a forced one where it applies,
     /// else Winograd where `winograd_pays` says so, else the adapter's
-    /// direct kernel (`direct_conv`).
+    /// direct kernel (`direct_conv`, which takes the 1x1 GEMM where it
+    /// applies).
     pub fn conv(&self, s: &ConvShape) -> ConvAlgo {
-        let winograd_ok = s.winograd_weights && s.kh == 3 && s.kw == 3 && s.stride == (1, 1);
         match self.conv {
-            Some(ConvAlgo::Winograd) if !winograd_ok => self.direct_conv(s),
+            Some(algo) if !algo.applies(s) => self.direct_conv(s),
             Some(algo) => algo,
-            None if winograd_ok && self.winograd && winograd_pays(self.adapter, s) => {
+            None if self.winograd
+                && ConvAlgo::Winograd.applies(s)
+                && winograd_pays(self.adapter, s) =>
+            {
                 ConvAlgo::Winograd
             }
             None => self.direct_conv(s),
@@ -154,6 +188,8 @@ impl KernelPolicy {
     /// GPUs workgroup tiling.
     pub fn direct_conv(&self, s: &ConvShape) -> ConvAlgo {
         match self.adapter {
+            AdapterChoice::Cpu if s.cout >= 32 && ConvAlgo::Gemm1x1.applies(s) => ConvAlgo::Gemm1x1,
+            AdapterChoice::Cpu if s.cout >= 32 && s.is_pointwise() => ConvAlgo::Gemm1x1Scalar,
             AdapterChoice::Cpu if s.cout < 32 => ConvAlgo::Blocked,
             AdapterChoice::Cpu if s.wo >= 32 => ConvAlgo::BlockedWide,
             AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
@@ -170,14 +206,16 @@ impl KernelPolicy {
                 cout,
                 ho: wo,
                 wo,
-                kh: 1,
-                kw: 1,
+                kh: 3,
+                kw: 3,
                 stride: (1, 1),
+                pad: (1, 1),
                 winograd_weights: false,
             })
         };
         let rest = format!(
-            "{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32",
+            "{}{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32",
+            GEMM_1X1_RULE[self.adapter as usize],
             direct(64, 64),
             direct(64, 8),
             direct(2, 64)
@@ -198,6 +236,12 @@ impl KernelPolicy {
         })
     }
 }
+
+/// `direct_conv`'s 1x1 rule in words, by adapter.
+const GEMM_1X1_RULE: [&str; 2] = [
+    "Gemm1x1 on 1x1 stride-1 layers with 32+ outputs (Gemm1x1Scalar where the map is not 4k pixels); ",
+    "",
+];
 
 /// `winograd_pays` in words, by adapter.
 const WINOGRAD_RULE: [&str; 2] = [

@@ -294,6 +294,7 @@ impl GpuConv2d {
             kh: g.kh,
             kw: g.kw,
             stride: g.stride,
+            pad: g.pad,
             winograd_weights: self.winograd.as_ref().is_some_and(|u| u.fits(&g)),
         })
     }
@@ -368,6 +369,28 @@ impl GpuConv2d {
                 act,
             );
         }
+        if matches!(algo, ConvAlgo::Gemm1x1 | ConvAlgo::Gemm1x1Scalar)
+            && !algo.applies(&self.shape(&x.tensor.shape)?)
+        {
+            return Err(Error::op(
+                "conv2d",
+                format!(
+                    "{algo:?} needs a 1x1 stride-1 unpadded convolution{}; this is {}x{} \
+                     stride {:?} pad {:?} on {}x{}",
+                    if algo == ConvAlgo::Gemm1x1 {
+                        " on maps of a multiple of 4 pixels"
+                    } else {
+                        ""
+                    },
+                    self.kh,
+                    self.kw,
+                    self.stride,
+                    self.pad,
+                    g.h,
+                    g.w
+                ),
+            ));
+        }
         let params = ConvParams::new(
             &g,
             self.cout_pad,
@@ -406,6 +429,11 @@ impl GpuConv2d {
                 pass.gpu(),
                 pixels.div_ceil(64) * self.cout_pad.div_ceil(64),
                 1,
+            )?,
+            ConvAlgo::Gemm1x1 | ConvAlgo::Gemm1x1Scalar => grid_1d(
+                pass.gpu(),
+                g.n * (g.ho * g.wo).div_ceil(16) * self.cout.div_ceil(32),
+                WORKGROUP,
             )?,
             ConvAlgo::Winograd => unreachable!("recorded above"),
         };

@@ -182,7 +182,7 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         let yardstick = attainable(gpu, 3)?;
         print_attainable(&yardstick);
         let times = model.forward_profiled(gpu, &x)?.1;
-        print_profile(times, x.shape(), flop, Some(yardstick.gflops));
+        print_profile(times, x.shape(), flop, Some(yardstick.matmul_gflops));
     }
     let report = Report {
         adapter: gpu.adapter_name(),

@@ -1,5 +1,6 @@
-//! The adapter's attainable rate, which every row is read against: the
-//! engine's own GEMM kernels at a large size (`dtp bench matmul`).
+//! The adapter's yardstick, which every row is read against: the plain
+//! 8x8-tile matmul at 1024^3, beside the engine's fastest GEMM kernel at
+//! that size (`dtp bench matmul`).
 
 use serde::Serialize;
 
@@ -13,23 +14,26 @@ use crate::Tensor;
 
 #[derive(Serialize)]
 pub struct Attainable {
-    /// The fastest of the engine's GEMM kernels at this size.
-    pub kernel: String,
+    /// The yardstick every network is read against: the plain 8x8-tile
+    /// matmul (`MatmulTile::Large`), in GFLOP/s.
+    pub matmul_gflops: f64,
+    /// The fastest of the engine's GEMM kernels at this size, and its rate.
+    pub best_kernel: String,
+    pub best_gflops: f64,
     pub m: usize,
     pub n: usize,
     pub k: usize,
-    pub median_s: f64,
-    pub gflops: f64,
     /// Every kernel tried, with its GFLOP/s.
     pub tried: Vec<(String, f64)>,
 }
 
-/// The attainable rate: the best GFLOP/s (2 FLOPs per multiply-add) among the
-/// engine's GEMM kernels at m = n = k = 1020 (= 30 x 34, the 1x1
-/// convolution's image): both matmul tiles, and the convolution kernel the
-/// models use, as a 1x1 convolution (the same GEMM).
+/// The rates (2 FLOPs per multiply-add) of the engine's GEMM kernels at
+/// m = n = k = 1024: both matmul tiles, and the kernel the models would run
+/// on a 1x1 convolution of a [1, 1024, 32, 32] image by 1024 filters (the
+/// same GEMM). The plain 8x8 tile is the yardstick; the 1x1 GEMM kernel
+/// beats it on CPU adapters, and is printed beside it.
 pub fn attainable(gpu: &Gpu, iters: usize) -> Result<Attainable> {
-    let (m, n, k) = (1020, 1020, 1020);
+    let (m, n, k) = (1024, 1024, 1024);
     let flop = 2.0 * macs(m, k, n) as f64;
     let at = gpu.upload(&Tensor::random(&[k, m], 1, -1.0, 1.0))?;
     let b = gpu.upload(&Tensor::random(&[k, n], 2, -1.0, 1.0))?;
@@ -40,10 +44,9 @@ pub fn attainable(gpu: &Gpu, iters: usize) -> Result<Attainable> {
             let c = matmul_with(&mut pass, &at, &b, tile)?;
             pass.finish(&[&c]).map(|_| ())
         })?;
-        tried.push((format!("matmul {tile:?} tile"), t));
+        tried.push((format!("matmul {tile:?} tile"), flop / t / 1e9));
     }
-    // B as a [1, k, 30, 34] image, A as 1020 1x1 filters.
-    let x = gpu.upload(&Tensor::random(&[1, k, 30, 34], 3, -1.0, 1.0))?;
+    let x = gpu.upload(&Tensor::random(&[1, k, 32, 32], 3, -1.0, 1.0))?;
     let w = Tensor::random(&[m, k, 1, 1], 4, -1.0, 1.0);
     let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (0, 0))?;
     let algo = conv.choose(&gpu.kernels, &x.shape)?;
@@ -52,23 +55,20 @@ pub fn attainable(gpu: &Gpu, iters: usize) -> Result<Attainable> {
         let y = conv.record(&mut pass, &x, None, Activation::None, algo)?;
         pass.finish(&[&y]).map(|_| ())
     })?;
-    tried.push((format!("conv2d 1x1 {algo:?}"), t));
-    let (kernel, median_s) = tried
+    tried.push((format!("conv2d 1x1 {algo:?}"), flop / t / 1e9));
+    let (best_kernel, best_gflops) = tried
         .iter()
-        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .max_by(|a, b| a.1.total_cmp(&b.1))
         .cloned()
         .expect("three kernels were timed");
     Ok(Attainable {
-        kernel,
+        matmul_gflops: tried[0].1,
+        best_kernel,
+        best_gflops,
         m,
         n,
         k,
-        median_s,
-        gflops: flop / median_s / 1e9,
-        tried: tried
-            .into_iter()
-            .map(|(name, t)| (name, flop / t / 1e9))
-            .collect(),
+        tried,
     })
 }
 
@@ -79,12 +79,14 @@ pub fn print_attainable(att: &Attainable) {
         .map(|(k, g)| format!("{k} {g:.1}"))
         .collect();
     println!(
-        "attainable: {:.1} GFLOP/s ({}, {}x{}x{}; tried: {})",
-        att.gflops,
-        att.kernel,
+        "yardstick: the plain 8x8-tile matmul at {}x{}x{}: {:.1} GFLOP/s; fastest engine GEMM {} {:.1} ({:.2}x; tried: {})",
         att.m,
         att.k,
         att.n,
+        att.matmul_gflops,
+        att.best_kernel,
+        att.best_gflops,
+        att.best_gflops / att.matmul_gflops,
         tried.join(", ")
     );
 }

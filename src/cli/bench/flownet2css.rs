@@ -76,7 +76,12 @@ pub fn run(args: FlowArgs, gpu: &Gpu) -> Result<()> {
         })?;
         if args.profile {
             let times = model.forward_profiled(gpu, &x)?.1;
-            print_profile(times, x.shape(), flop, yardstick.as_ref().map(|a| a.gflops));
+            print_profile(
+                times,
+                x.shape(),
+                flop,
+                yardstick.as_ref().map(|a| a.matmul_gflops),
+            );
         }
         rows.push(Row {
             size: size.to_string(),

@@ -31,8 +31,8 @@ struct Row {
     batch: usize,
     median_s: f64,
     gflops: f64,
-    /// Fraction of the attainable matmul rate.
-    of_attainable: f64,
+    /// GFLOP/s over the plain matmul yardstick's.
+    x_matmul: f64,
     /// Bytes of weights read plus input uploaded and output read back per run.
     bytes: u64,
 }
@@ -43,7 +43,9 @@ struct Report {
     adapter: String,
     conv_kernel: String,
     gflop_per_stack: f64,
-    attainable_gflops: f64,
+    /// The plain 8x8-tile matmul yardstick, and the fastest engine GEMM.
+    matmul_gflops: f64,
+    best_gemm_gflops: f64,
     rows: Vec<Row>,
 }
 
@@ -71,12 +73,17 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
             batch,
             median_s,
             gflops,
-            of_attainable: gflops / att.gflops,
+            x_matmul: gflops / att.matmul_gflops,
             bytes: weight_bytes + (x.len() as u64 + 30 * batch as u64) * 4,
         });
         if args.profile {
             let times = g.forward_profiled(gpu, &x)?.1;
-            print_profile(times, x.shape(), flop * batch as f64, Some(att.gflops));
+            print_profile(
+                times,
+                x.shape(),
+                flop * batch as f64,
+                Some(att.matmul_gflops),
+            );
         }
     }
     let report = Report {
@@ -84,7 +91,8 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
         adapter: gpu.adapter_name(),
         conv_kernel: gpu.kernels.summary(),
         gflop_per_stack: flop / 1e9,
-        attainable_gflops: att.gflops,
+        matmul_gflops: att.matmul_gflops,
+        best_gemm_gflops: att.best_gflops,
         rows,
     };
     emit(args.common.json, &report, |report| {
@@ -97,15 +105,15 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
         );
         println!(
             "{:>6} {:>12} {:>10} {:>14} {:>12}",
-            "batch", "median_s", "GFLOP/s", "of attainable", "stacks/s"
+            "batch", "median_s", "GFLOP/s", "x matmul", "stacks/s"
         );
         for r in &report.rows {
             println!(
-                "{:>6} {:>12.4} {:>10.2} {:>13.0}% {:>12.1}",
+                "{:>6} {:>12.4} {:>10.2} {:>13.2}x {:>12.1}",
                 r.batch,
                 r.median_s,
                 r.gflops,
-                100.0 * r.of_attainable,
+                r.x_matmul,
                 r.batch as f64 / r.median_s
             );
         }

@@ -47,7 +47,7 @@ struct Row {
     median_s: f64,
     samples_per_s: f64,
     gflops: f64,
-    of_attainable: f64,
+    x_matmul: f64,
 }
 
 #[derive(Serialize)]
@@ -63,7 +63,9 @@ struct Report {
     /// Bytes of the step's parameter state: weights, gradients and Adam's
     /// two moments, each read or written at least once per step.
     state_bytes: u64,
-    attainable_gflops: f64,
+    /// The plain 8x8-tile matmul yardstick, and the fastest engine GEMM.
+    matmul_gflops: f64,
+    best_gemm_gflops: f64,
     rows: Vec<Row>,
 }
 
@@ -111,7 +113,7 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
             median_s,
             samples_per_s: batch as f64 / median_s,
             gflops,
-            of_attainable: gflops / att.gflops,
+            x_matmul: gflops / att.matmul_gflops,
         });
     }
     let report = Report {
@@ -121,7 +123,8 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         m: args.m,
         gflop_per_sample: flop / 1e9,
         state_bytes: 4 * params,
-        attainable_gflops: att.gflops,
+        matmul_gflops: att.matmul_gflops,
+        best_gemm_gflops: att.best_gflops,
         rows,
     };
     emit(args.json, &report, |report| {
@@ -137,16 +140,12 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
     );
         println!(
             "{:>6} {:>12} {:>10} {:>10} {:>14}",
-            "batch", "median_s", "samples/s", "GFLOP/s", "of attainable"
+            "batch", "median_s", "samples/s", "GFLOP/s", "x matmul"
         );
         for r in &report.rows {
             println!(
-                "{:>6} {:>12.3} {:>10.3} {:>10.2} {:>13.0}%",
-                r.batch,
-                r.median_s,
-                r.samples_per_s,
-                r.gflops,
-                100.0 * r.of_attainable
+                "{:>6} {:>12.3} {:>10.3} {:>10.2} {:>13.2}x",
+                r.batch, r.median_s, r.samples_per_s, r.gflops, r.x_matmul
             );
         }
     })
