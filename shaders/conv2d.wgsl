@@ -17,7 +17,7 @@ struct ConvParams {
     pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
-    qh: u32, qw: u32, _pad0: u32, _pad1: u32,
+    qh: u32, qw: u32, img0: u32, _pad1: u32,
 }
 // end generated
 
@@ -27,9 +27,10 @@ struct ConvParams {
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> residual: array<f32>;
 @group(0) @binding(5) var<storage, read_write> output: array<f32>;
-// The same input buffer as whole vec4s, for the 1x1 GEMM kernels only
-// (an entry point binds only what it uses).
+// The same input buffer as whole vec4s, for the 1x1 GEMM kernels only,
+// and conv2d_im2col's output (an entry point binds only what it uses).
 @group(0) @binding(1) var<storage, read> input4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> columns: array<f32>;
 
 const ACT_NONE: u32 = 0u;
 const ACT_RELU: u32 = 1u;
@@ -43,10 +44,10 @@ fn weight(k: u32, co: u32) -> f32 {
 }
 
 // Bias, residual and activation for output channel `co` of pixel `pix`
-// (pix = (img * ho + oy) * wo + ox), then the store.
+// (pix = (img * ho + oy) * wo + ox, img counted from p.img0), then the store.
 fn store(pix: u32, co: u32, acc: f32) {
     let hw = p.ho * p.wo;
-    let img = pix / hw;
+    let img = p.img0 + pix / hw;
     let r = pix % hw;
     var v = acc;
     if (p.has_bias != 0u) {
@@ -1795,3 +1796,33 @@ fn conv2d_gemm_1x1_scalar(@builtin(global_invocation_id) gid: vec3<u32>, @builti
     store_pixel_block(row, q0 + 15u, co0 + 24u, acc_15_6, acc_15_7);
 }
 // end generated
+
+// The im2col column matrix of images p.img0 .. p.img0 + p.n, zero in the
+// padding: columns[((i * cin + ci) * kh + ky) * kw + kx][oy * wo + ox] for
+// image i of the chunk, the row order of the packed weights, so that a 1x1
+// GEMM of these columns is the convolution (the Im2colGemm path). One
+// invocation per element; the bounds checks the direct kernels repeat per
+// output channel block run here once.
+@compute @workgroup_size(64)
+fn conv2d_im2col(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let hw = p.ho * p.wo;
+    let kk = p.cin * p.kh * p.kw;
+    if (id >= p.n * kk * hw) {
+        return;
+    }
+    let q = id % hw;
+    let k = (id / hw) % kk;
+    let i = id / (hw * kk);
+    let kx = k % p.kw;
+    let ky = (k / p.kw) % p.kh;
+    let ci = k / (p.kw * p.kh);
+    let iy = i32((q / p.wo) * p.stride_h + ky) - i32(p.pad_h);
+    let ix = i32((q % p.wo) * p.stride_w + kx) - i32(p.pad_w);
+    var v = 0.0;
+    if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
+        let plane = (p.img0 + i) * p.in_c_total + p.in_c_offset + ci;
+        v = input[(plane * p.h + u32(iy)) * p.w + u32(ix)];
+    }
+    columns[id] = v;
+}

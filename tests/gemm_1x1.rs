@@ -204,6 +204,7 @@ fn policy_takes_the_1x1_gemm_on_cpu_adapters_where_it_applies() {
         kw: 1,
         stride: (stride, stride),
         pad: (pad, pad),
+        im2col_fits: true,
         winograd_weights: false,
     };
     assert_eq!(cpu.conv(&shape(128, 52, 1, 0)), ConvAlgo::Gemm1x1);

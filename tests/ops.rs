@@ -110,6 +110,56 @@ fn conv2d_blocked_wide_matches_reference() {
 }
 
 #[test]
+fn conv2d_im2col_gemm_matches_reference() {
+    run_conv(ConvAlgo::Im2colGemm, 42);
+}
+
+#[test]
+fn conv2d_im2col_gemm_in_chunks_of_images() {
+    // Five images, the column matrix capped at two images' worth: chunks
+    // of 2, 2 and 1, each written to its own images of the output, with a
+    // residual read from a channel slice.
+    let gpu = gpu();
+    let s = seed(43);
+    let x = Tensor::random(&[5, 6, 9, 11], s, -1.0, 1.0);
+    let w = Tensor::random(&[37, 6, 3, 3], s + 1, -0.5, 0.5);
+    let b = Tensor::random(&[37], s + 2, -1.0, 1.0);
+    let big = Tensor::random(&[5, 40, 5, 6], s + 3, -1.0, 1.0);
+    let r = slice_channels_ref(&big, 3, 37).unwrap();
+    let mut conv = GpuConv2d::new(gpu, &w, Some(&b), (2, 2), (1, 1)).unwrap();
+    conv.limit_im2col_bytes((2 * 6 * 9 * 5 * 6 * 4) as u64);
+    let act = Activation::LeakyRelu(0.1);
+    let base = conv2d_ref(&x, &w, Some(&b), (2, 2), (1, 1)).unwrap();
+    let expect = activation_ref(&add_ref(&base, &r).unwrap(), act);
+    let (gx, gbig) = (gpu.upload(&x).unwrap(), gpu.upload(&big).unwrap());
+    let mut pass = gpu.pass();
+    let out = gpu.alloc(&[5, 37, 5, 6]).unwrap();
+    conv.record_into(
+        &mut pass,
+        Channels::all(&gx),
+        Channels::all(&out),
+        Some(Residual::BeforeActivation(Channels::range(&gbig, 3, 37))),
+        act,
+        ConvAlgo::Im2colGemm,
+    )
+    .unwrap();
+    let got = pass.finish(&[&out]).unwrap().remove(0);
+    assert_close("im2col in chunks", got.data(), expect.data(), TOL);
+    // Under one image's worth it is refused, and the policy does not pick it.
+    conv.limit_im2col_bytes(1000);
+    let policy = dtp::engine::KernelPolicy {
+        conv: Some(ConvAlgo::Im2colGemm),
+        ..gpu.kernels
+    };
+    assert_ne!(conv.choose(&policy, &x.shape()).unwrap(), ConvAlgo::Im2colGemm);
+    let mut pass = gpu.pass();
+    let err = conv
+        .record(&mut pass, &gx, None, act, ConvAlgo::Im2colGemm)
+        .unwrap_err();
+    assert!(err.to_string().contains("column matrix"), "{err}");
+}
+
+#[test]
 fn conv2d_epilogue_residual_and_activations() {
     let gpu = gpu();
     let s = seed(40);
@@ -129,6 +179,7 @@ fn conv2d_epilogue_residual_and_activations() {
             ConvAlgo::Blocked,
             ConvAlgo::BlockedDeep,
             ConvAlgo::BlockedWide,
+            ConvAlgo::Im2colGemm,
         ] {
             let mut pass = gpu.pass();
             let y = conv.record(&mut pass, &gx, Some(&gr), act, algo).unwrap();
@@ -196,13 +247,14 @@ fn conv2d_residual_after_activation_from_a_channel_slice() {
     assert!(err.to_string().contains("residual"), "{err}");
 }
 
-const ALL_ALGOS: [ConvAlgo; 6] = [
+const ALL_ALGOS: [ConvAlgo; 7] = [
     ConvAlgo::Direct,
     ConvAlgo::RegisterTiled,
     ConvAlgo::WorkgroupTiled,
     ConvAlgo::Blocked,
     ConvAlgo::BlockedDeep,
     ConvAlgo::BlockedWide,
+    ConvAlgo::Im2colGemm,
 ];
 
 #[test]
@@ -226,6 +278,7 @@ fn conv2d_reads_and_writes_channel_slices() {
         ConvAlgo::Blocked,
         ConvAlgo::BlockedDeep,
         ConvAlgo::BlockedWide,
+        ConvAlgo::Im2colGemm,
     ] {
         let out = gpu.alloc(&[2, 12, 7, 6]).unwrap();
         let mut pass = gpu.pass();

@@ -175,7 +175,8 @@ fn uniform_structs_match_rust() {
         res_c_offset,
         res_c_total,
         qh,
-        qw
+        qw,
+        img0
     });
     let expected = [
         (Shader::Conv2d, conv_params.clone()),

@@ -208,6 +208,7 @@ fn policy_chooses_winograd_on_deep_3x3_stride_1_layers_only() {
         kw: k,
         stride: (stride, stride),
         pad: (k / 2, k / 2),
+        im2col_fits: true,
         winograd_weights: ready,
     };
     assert_eq!(cpu.conv(&shape(64, 64, 3, 1, true)), ConvAlgo::Winograd);

@@ -144,8 +144,10 @@ pub enum Kernel {
     Conv2dBlockedWide,
     /// 1x1 stride-1 convolution as a GEMM: 32 channels x 8 pixels per invocation.
     Conv2dGemm1x1,
-    /// 1x1 GEMM with 16 pixels per invocation.
+    /// 1x1 GEMM with scalar input loads (maps of any size).
     Conv2dGemm1x1Scalar,
+    /// The zero-padded im2col column matrix of a chunk of images.
+    Conv2dIm2col,
     /// Winograd F(4x4, 3x3): 6x6 input tiles to the 36 transform points.
     WinogradInput,
     /// Winograd: one [tiles x cin] x [cin x cout] GEMM per transform point.
@@ -241,7 +243,8 @@ impl Kernel {
             | Kernel::Conv2dBlockedDeep
             | Kernel::Conv2dBlockedWide
             | Kernel::Conv2dGemm1x1
-            | Kernel::Conv2dGemm1x1Scalar => Shader::Conv2d,
+            | Kernel::Conv2dGemm1x1Scalar
+            | Kernel::Conv2dIm2col => Shader::Conv2d,
             Kernel::WinogradInput | Kernel::WinogradGemm | Kernel::WinogradOutput => {
                 Shader::Winograd
             }
@@ -305,6 +308,7 @@ impl Kernel {
             Kernel::Conv2dBlockedWide => "conv2d_blocked_wide",
             Kernel::Conv2dGemm1x1 => "conv2d_gemm_1x1",
             Kernel::Conv2dGemm1x1Scalar => "conv2d_gemm_1x1_scalar",
+            Kernel::Conv2dIm2col => "conv2d_im2col",
             Kernel::WinogradInput => "winograd_input",
             Kernel::WinogradGemm => "winograd_gemm",
             Kernel::WinogradOutput => "winograd_output",

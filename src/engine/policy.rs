@@ -37,6 +37,9 @@ pub enum ConvAlgo {
     Gemm1x1,
     /// As `Gemm1x1` with scalar input loads, for maps of any size.
     Gemm1x1Scalar,
+    /// Explicit GEMM for any convolution: an im2col pass writes the
+    /// zero-padded column matrix, then the 1x1 GEMM kernel multiplies it.
+    Im2colGemm,
 }
 
 /// What the kernel choice looks at in a convolution layer.
@@ -51,6 +54,8 @@ pub struct ConvShape {
     pub kw: usize,
     pub stride: (usize, usize),
     pub pad: (usize, usize),
+    /// Whether one image's im2col column matrix fits a storage binding.
+    pub im2col_fits: bool,
     /// Whether the layer holds Winograd-transformed weights (made at load
     /// for 3x3 stride-1 convolutions; not for weights packed on the device
     /// by the trainer).
@@ -59,7 +64,7 @@ pub struct ConvShape {
 
 impl ConvAlgo {
     /// The `DTP_CONV_KERNEL` values, in the enum's order.
-    const NAMES: [(&'static str, ConvAlgo); 9] = [
+    const NAMES: [(&'static str, ConvAlgo); 10] = [
         ("direct", ConvAlgo::Direct),
         ("register", ConvAlgo::RegisterTiled),
         ("workgroup", ConvAlgo::WorkgroupTiled),
@@ -69,6 +74,7 @@ impl ConvAlgo {
         ("winograd", ConvAlgo::Winograd),
         ("gemm1x1", ConvAlgo::Gemm1x1),
         ("gemm1x1scalar", ConvAlgo::Gemm1x1Scalar),
+        ("im2col", ConvAlgo::Im2colGemm),
     ];
 
     pub fn kernel(self) -> Kernel {
@@ -83,6 +89,7 @@ impl ConvAlgo {
             ConvAlgo::Winograd => Kernel::WinogradGemm,
             ConvAlgo::Gemm1x1 => Kernel::Conv2dGemm1x1,
             ConvAlgo::Gemm1x1Scalar => Kernel::Conv2dGemm1x1Scalar,
+            ConvAlgo::Im2colGemm => Kernel::Conv2dIm2col,
         }
     }
 
@@ -95,6 +102,7 @@ impl ConvAlgo {
             }
             ConvAlgo::Gemm1x1 => s.is_pointwise() && (s.ho * s.wo) % 4 == 0,
             ConvAlgo::Gemm1x1Scalar => s.is_pointwise(),
+            ConvAlgo::Im2colGemm => s.im2col_fits,
             _ => true,
         }
     }
@@ -210,6 +218,7 @@ impl KernelPolicy {
                 kw: 3,
                 stride: (1, 1),
                 pad: (1, 1),
+                im2col_fits: false,
                 winograd_weights: false,
             })
         };

@@ -6,7 +6,7 @@ pub use super::channels::{packed_channels, Residual};
 use super::shape::{check_bias, dims4, ConvGeom};
 use super::winograd;
 use super::{placeholder, Activation};
-use crate::engine::{grid_1d, ConvShape, Gpu, GpuTensor, KernelPolicy, Pass, WORKGROUP};
+use crate::engine::{grid_1d, ConvShape, Gpu, GpuTensor, Kernel, KernelPolicy, Pass, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -98,7 +98,9 @@ pub struct ConvParams {
     /// (see deconv2d.wgsl).
     pub qh: u32,
     pub qw: u32,
-    pub _pad0: u32,
+    /// The first image of a chunk (the im2col path runs a batch in chunks
+    /// whose column matrix fits one storage binding); 0 elsewhere.
+    pub img0: u32,
     pub _pad1: u32,
 }
 
@@ -156,7 +158,7 @@ impl ConvParams {
             res_c_total: res.map_or(0, |r| r.tensor.shape[1] as u32),
             qh: g.ho.div_ceil(g.stride.0) as u32,
             qw: g.wo.div_ceil(g.stride.1) as u32,
-            _pad0: 0,
+            img0: 0,
             _pad1: 0,
         })
     }
@@ -185,6 +187,11 @@ pub(crate) fn check_packed(
     check_bias(op, bias.map(|b| b.shape.as_slice()), cout)
 }
 
+/// Bytes of one image's im2col column matrix.
+fn im2col_bytes(g: &ConvGeom) -> u64 {
+    (g.cin * g.kh * g.kw * g.ho * g.wo * 4) as u64
+}
+
 /// A convolution whose weights live on the device, transposed to
 /// `[cin*kh*kw][cout_pad]` once at load time (or packed there on the device
 /// by `TrainConv2d`).
@@ -202,6 +209,8 @@ pub struct GpuConv2d {
     cout_pad: usize,
     pub stride: (usize, usize),
     pub pad: (usize, usize),
+    /// The adapter's largest storage binding, which bounds im2col chunks.
+    max_binding: u64,
 }
 
 impl GpuConv2d {
@@ -269,6 +278,10 @@ impl GpuConv2d {
             cout_pad,
             stride,
             pad,
+            max_binding: gpu
+                .limits
+                .max_storage_buffer_binding_size
+                .min(gpu.limits.max_buffer_size),
         })
     }
 
@@ -295,6 +308,7 @@ impl GpuConv2d {
             kw: g.kw,
             stride: g.stride,
             pad: g.pad,
+            im2col_fits: self.im2col_fits(&g),
             winograd_weights: self.winograd.as_ref().is_some_and(|u| u.fits(&g)),
         })
     }
@@ -369,6 +383,9 @@ impl GpuConv2d {
                 act,
             );
         }
+        if algo == ConvAlgo::Im2colGemm {
+            return self.record_im2col(pass, &g, x, out, residual, act);
+        }
         if matches!(algo, ConvAlgo::Gemm1x1 | ConvAlgo::Gemm1x1Scalar)
             && !algo.applies(&self.shape(&x.tensor.shape)?)
         {
@@ -435,7 +452,7 @@ impl GpuConv2d {
                 g.n * (g.ho * g.wo).div_ceil(16) * self.cout.div_ceil(32),
                 WORKGROUP,
             )?,
-            ConvAlgo::Winograd => unreachable!("recorded above"),
+            ConvAlgo::Winograd | ConvAlgo::Im2colGemm => unreachable!("recorded above"),
         };
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
         let residual = residual.map_or(&self.placeholder, |r| r.channels().tensor);
@@ -445,6 +462,111 @@ impl GpuConv2d {
             &[x.tensor, &self.wt, bias, residual, out.tensor],
             groups,
         );
+        Ok(())
+    }
+
+    /// Images per chunk of the im2col path: as many as fit one storage
+    /// binding's column matrix `[images][cin * kh * kw][ho * wo]`; 0 when
+    /// not even one does.
+    fn im2col_images(&self, g: &ConvGeom) -> usize {
+        (self.max_binding / im2col_bytes(g).max(1)).min(g.n as u64) as usize
+    }
+
+    /// Cap the im2col path's column matrix at `bytes` (it defaults to the
+    /// adapter's largest storage binding): a batch then runs in more,
+    /// smaller chunks, for devices short of memory.
+    pub fn limit_im2col_bytes(&mut self, bytes: u64) {
+        self.max_binding = self.max_binding.min(bytes);
+    }
+
+    fn im2col_fits(&self, g: &ConvGeom) -> bool {
+        im2col_bytes(g) <= self.max_binding
+    }
+
+    /// The explicit-GEMM path: per chunk of images, `conv2d_im2col` writes
+    /// the zero-padded column matrix, then the 1x1 GEMM kernel multiplies
+    /// it by the packed weights (whose rows are already im2col's order) with
+    /// the usual epilogue, into images `img0..` of the output.
+    fn record_im2col(
+        &self,
+        pass: &mut Pass,
+        g: &ConvGeom,
+        x: Channels,
+        out: Channels,
+        residual: Option<Residual>,
+        act: Activation,
+    ) -> Result<()> {
+        let chunk = self.im2col_images(g);
+        if chunk == 0 {
+            return Err(Error::op(
+                "conv2d",
+                format!(
+                    "Im2colGemm: the column matrix of one image ({} x {} floats) does not fit a \
+                     storage binding",
+                    g.cin * g.kh * g.kw,
+                    g.ho * g.wo
+                ),
+            ));
+        }
+        let params = ConvParams::new(
+            g,
+            self.cout_pad,
+            x,
+            out,
+            residual,
+            self.bias.is_some(),
+            act,
+        )?;
+        let (k, hw) = (g.cin * g.kh * g.kw, g.ho * g.wo);
+        let columns = pass.gpu().alloc(&[chunk, k, g.ho, g.wo])?;
+        let gemm = if hw % 4 == 0 {
+            ConvAlgo::Gemm1x1
+        } else {
+            ConvAlgo::Gemm1x1Scalar
+        };
+        let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
+        let res = residual.map_or(&self.placeholder, |r| r.channels().tensor);
+        for img0 in (0..g.n).step_by(chunk) {
+            let images = chunk.min(g.n - img0);
+            let gather = ConvParams {
+                n: images as u32,
+                img0: img0 as u32,
+                ..params
+            };
+            pass.dispatch(
+                Kernel::Conv2dIm2col,
+                &gather,
+                &[x.tensor, &columns],
+                grid_1d(pass.gpu(), images * k * hw, WORKGROUP)?,
+            );
+            // The same layer as a 1x1 convolution of the columns.
+            let multiply = ConvParams {
+                n: images as u32,
+                cin: k as u32,
+                h: g.ho as u32,
+                w: g.wo as u32,
+                kh: 1,
+                kw: 1,
+                stride_h: 1,
+                stride_w: 1,
+                pad_h: 0,
+                pad_w: 0,
+                in_c_offset: 0,
+                in_c_total: k as u32,
+                img0: img0 as u32,
+                ..params
+            };
+            pass.dispatch(
+                gemm.kernel(),
+                &multiply,
+                &[&columns, &self.wt, bias, res, out.tensor],
+                grid_1d(
+                    pass.gpu(),
+                    images * hw.div_ceil(16) * self.cout.div_ceil(32),
+                    WORKGROUP,
+                )?,
+            );
+        }
         Ok(())
     }
 }
