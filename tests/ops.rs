@@ -151,7 +151,10 @@ fn conv2d_im2col_gemm_in_chunks_of_images() {
         conv: Some(ConvAlgo::Im2colGemm),
         ..gpu.kernels
     };
-    assert_ne!(conv.choose(&policy, &x.shape()).unwrap(), ConvAlgo::Im2colGemm);
+    assert_ne!(
+        conv.choose(&policy, x.shape()).unwrap(),
+        ConvAlgo::Im2colGemm
+    );
     let mut pass = gpu.pass();
     let err = conv
         .record(&mut pass, &gx, None, act, ConvAlgo::Im2colGemm)

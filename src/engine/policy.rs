@@ -100,7 +100,7 @@ impl ConvAlgo {
             ConvAlgo::Winograd => {
                 s.winograd_weights && s.kh == 3 && s.kw == 3 && s.stride == (1, 1)
             }
-            ConvAlgo::Gemm1x1 => s.is_pointwise() && (s.ho * s.wo) % 4 == 0,
+            ConvAlgo::Gemm1x1 => s.is_pointwise() && (s.ho * s.wo).is_multiple_of(4),
             ConvAlgo::Gemm1x1Scalar => s.is_pointwise(),
             ConvAlgo::Im2colGemm => s.im2col_fits,
             _ => true,

@@ -508,18 +508,10 @@ impl GpuConv2d {
                 ),
             ));
         }
-        let params = ConvParams::new(
-            g,
-            self.cout_pad,
-            x,
-            out,
-            residual,
-            self.bias.is_some(),
-            act,
-        )?;
+        let params = ConvParams::new(g, self.cout_pad, x, out, residual, self.bias.is_some(), act)?;
         let (k, hw) = (g.cin * g.kh * g.kw, g.ho * g.wo);
         let columns = pass.gpu().alloc(&[chunk, k, g.ho, g.wo])?;
-        let gemm = if hw % 4 == 0 {
+        let gemm = if hw.is_multiple_of(4) {
             ConvAlgo::Gemm1x1
         } else {
             ConvAlgo::Gemm1x1Scalar
