@@ -1801,28 +1801,37 @@ fn conv2d_gemm_1x1_scalar(@builtin(global_invocation_id) gid: vec3<u32>, @builti
 // padding: columns[((i * cin + ci) * kh + ky) * kw + kx][oy * wo + ox] for
 // image i of the chunk, the row order of the packed weights, so that a 1x1
 // GEMM of these columns is the convolution (the Im2colGemm path). One
-// invocation per element; the bounds checks the direct kernels repeat per
-// output channel block run here once.
+// invocation per 16 consecutive pixels of one output row and one column-
+// matrix row, so the index arithmetic (divisions by non-constant sizes are
+// slow on CPU adapters) runs once per 16 elements.
+// Invocations: n * cin * kh * kw * ho * ceil(wo / 16).
 @compute @workgroup_size(64)
 fn conv2d_im2col(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = gid.x + gid.y * nwg.x * 64u;
-    let hw = p.ho * p.wo;
+    let xblocks = (p.wo + 15u) / 16u;
     let kk = p.cin * p.kh * p.kw;
-    if (id >= p.n * kk * hw) {
+    if (id >= p.n * kk * p.ho * xblocks) {
         return;
     }
-    let q = id % hw;
-    let k = (id / hw) % kk;
-    let i = id / (hw * kk);
+    let ox0 = (id % xblocks) * 16u;
+    let row = id / xblocks;
+    let oy = row % p.ho;
+    let k = (row / p.ho) % kk;
+    let i = row / (p.ho * kk);
     let kx = k % p.kw;
     let ky = (k / p.kw) % p.kh;
     let ci = k / (p.kw * p.kh);
-    let iy = i32((q / p.wo) * p.stride_h + ky) - i32(p.pad_h);
-    let ix = i32((q % p.wo) * p.stride_w + kx) - i32(p.pad_w);
-    var v = 0.0;
-    if (iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w)) {
-        let plane = (p.img0 + i) * p.in_c_total + p.in_c_offset + ci;
-        v = input[(plane * p.h + u32(iy)) * p.w + u32(ix)];
+    let iy = i32(oy * p.stride_h + ky) - i32(p.pad_h);
+    let row_ok = iy >= 0 && iy < i32(p.h);
+    let plane = (p.img0 + i) * p.in_c_total + p.in_c_offset + ci;
+    let rbase = (plane * p.h + u32(max(iy, 0))) * p.w;
+    let ix0 = i32(ox0 * p.stride_w + kx) - i32(p.pad_w);
+    let sw = i32(p.stride_w);
+    let out0 = row * p.wo + ox0;
+    let n = min(16u, p.wo - ox0);
+    for (var j = 0u; j < n; j++) {
+        let ix = ix0 + i32(j) * sw;
+        let ok = row_ok && ix >= 0 && ix < i32(p.w);
+        columns[out0 + j] = select(0.0, input[rbase + u32(max(ix, 0))], ok);
     }
-    columns[id] = v;
 }

@@ -17,10 +17,10 @@
 
 use std::fmt::Write;
 
-use dtp::ops::winograd::{AT, BT, POINTS, TILE, TILE_BLOCK};
+use dtp::ops::winograd::{AT, BT, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
-const REGIONS: [(&str, &str); 11] = [
+const REGIONS: [(&str, &str); 12] = [
     ("conv2d.wgsl", "ConvParams"),
     ("conv2d.wgsl", "conv2d_blocked"),
     ("conv2d.wgsl", "conv2d_blocked_deep"),
@@ -31,6 +31,7 @@ const REGIONS: [(&str, &str); 11] = [
     ("deconv2d.wgsl", "deconv2d_blocked"),
     ("winograd.wgsl", "winograd_input"),
     ("winograd.wgsl", "winograd_gemm"),
+    ("winograd.wgsl", "winograd_gemm_small"),
     ("winograd.wgsl", "winograd_output"),
 ];
 
@@ -46,6 +47,7 @@ fn region(name: &str) -> String {
         "deconv2d_blocked" => deconv(name, 8, 32),
         "winograd_input" => winograd_input(name),
         "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, 32),
+        "winograd_gemm_small" => winograd_gemm(name, SMALL_TILE_BLOCK, 32),
         "winograd_output" => winograd_output(name),
         _ => panic!("no generated region {name}"),
     }

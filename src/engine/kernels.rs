@@ -152,6 +152,8 @@ pub enum Kernel {
     WinogradInput,
     /// Winograd: one [tiles x cin] x [cin x cout] GEMM per transform point.
     WinogradGemm,
+    /// Winograd's GEMM with 4 tiles per invocation, for layers of few tiles.
+    WinogradGemmSmall,
     /// Winograd: 4x4 output tiles from the GEMM products, with the epilogue.
     WinogradOutput,
     /// Transpose and zero-pad a master conv weight into a packed layout.
@@ -245,7 +247,10 @@ impl Kernel {
             | Kernel::Conv2dGemm1x1
             | Kernel::Conv2dGemm1x1Scalar
             | Kernel::Conv2dIm2col => Shader::Conv2d,
-            Kernel::WinogradInput | Kernel::WinogradGemm | Kernel::WinogradOutput => {
+            Kernel::WinogradInput
+            | Kernel::WinogradGemm
+            | Kernel::WinogradGemmSmall
+            | Kernel::WinogradOutput => {
                 Shader::Winograd
             }
             Kernel::BatchNorm => Shader::BatchNorm,
@@ -311,6 +316,7 @@ impl Kernel {
             Kernel::Conv2dIm2col => "conv2d_im2col",
             Kernel::WinogradInput => "winograd_input",
             Kernel::WinogradGemm => "winograd_gemm",
+            Kernel::WinogradGemmSmall => "winograd_gemm_small",
             Kernel::WinogradOutput => "winograd_output",
             Kernel::BatchNorm => "batch_norm",
             Kernel::TransposePad => "transpose_pad",

@@ -190,14 +190,17 @@ impl KernelPolicy {
         }
     }
 
-    /// On CPU adapters the register-blocked kernels (8 channels per
+    /// On CPU adapters: the 1x1 GEMM on 1x1 stride-1 layers with 32+
+    /// outputs; im2col plus that GEMM on strided layers where
+    /// `im2col_pays`; else the register-blocked kernels (8 channels per
     /// invocation when there are fewer than 32, as in FlowNet's flow
-    /// predictions, else 32; 16 pixels on rows of at least 32, else 8), on
+    /// predictions, else 32; 16 pixels on rows of at least 32, else 8). On
     /// GPUs workgroup tiling.
     pub fn direct_conv(&self, s: &ConvShape) -> ConvAlgo {
         match self.adapter {
             AdapterChoice::Cpu if s.cout >= 32 && ConvAlgo::Gemm1x1.applies(s) => ConvAlgo::Gemm1x1,
             AdapterChoice::Cpu if s.cout >= 32 && s.is_pointwise() => ConvAlgo::Gemm1x1Scalar,
+            AdapterChoice::Cpu if im2col_pays(s) => ConvAlgo::Im2colGemm,
             AdapterChoice::Cpu if s.cout < 32 => ConvAlgo::Blocked,
             AdapterChoice::Cpu if s.wo >= 32 => ConvAlgo::BlockedWide,
             AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
@@ -248,9 +251,30 @@ impl KernelPolicy {
 
 /// `direct_conv`'s 1x1 rule in words, by adapter.
 const GEMM_1X1_RULE: [&str; 2] = [
-    "Gemm1x1 on 1x1 stride-1 layers with 32+ outputs (Gemm1x1Scalar where the map is not 4k pixels); ",
+    "Gemm1x1 on 1x1 stride-1 layers with 32+ outputs (Gemm1x1Scalar where the map is not 4k pixels); \
+     Im2colGemm on strided layers with 64+ outputs (256+ above 3x3) and maps of 4k or 128+ pixels; ",
     "",
 ];
+
+/// Whether im2col plus the 1x1 GEMM beats the blocked kernels on a CPU
+/// adapter (per-layer profiles of ResNet-18, FlowNet2-CSS and YOLOv3 on
+/// lavapipe, #17 notes): on strided layers with many outputs, where the
+/// column matrix's cost (cin * kh * kw * ho * wo, independent of cout) is
+/// spread over enough GEMM work: 64+ outputs up to 3x3 (ResNet's and
+/// Darknet's 3x3 stride-2 layers, 1.2-1.7x faster), 256+ for larger
+/// kernels (FlowNet's 5x5 conv3 was 1.1x faster; its conv2 with 128
+/// outputs, and both 7x7 conv1s with 64, slower); not on maps under 128
+/// pixels unless they are whole vec4s (ResNet's 7x7 layer4 was 1.7x
+/// slower on the scalar GEMM), nor on 1x1 layers (mixed).
+fn im2col_pays(s: &ConvShape) -> bool {
+    let hw = s.ho * s.wo;
+    let taps = s.kh * s.kw;
+    s.im2col_fits
+        && s.stride != (1, 1)
+        && taps > 1
+        && s.cout >= if taps <= 9 { 64 } else { 256 }
+        && (hw.is_multiple_of(4) || hw >= 128)
+}
 
 /// `winograd_pays` in words, by adapter.
 const WINOGRAD_RULE: [&str; 2] = [

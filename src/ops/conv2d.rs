@@ -529,7 +529,11 @@ impl GpuConv2d {
                 Kernel::Conv2dIm2col,
                 &gather,
                 &[x.tensor, &columns],
-                grid_1d(pass.gpu(), images * k * hw, WORKGROUP)?,
+                grid_1d(
+                    pass.gpu(),
+                    images * k * g.ho * g.wo.div_ceil(16),
+                    WORKGROUP,
+                )?,
             );
             // The same layer as a 1x1 convolution of the columns.
             let multiply = ConvParams {

@@ -23,6 +23,11 @@ pub const TILE: usize = 4;
 pub const POINTS: usize = 6;
 /// Tiles per GEMM invocation (the tile count is padded to a multiple).
 pub const TILE_BLOCK: usize = 8;
+/// Tiles per invocation of the small-map GEMM (`winograd_gemm_4`), for
+/// layers of at most this many tiles (a 7x7 or 8x6 map at batch 1:
+/// ResNet-18's layer4, FlowNet's conv6_1), where padding to `TILE_BLOCK`
+/// would double the GEMM's work.
+pub const SMALL_TILE_BLOCK: usize = 4;
 
 /// Input transform BT (6 x 6).
 pub const BT: [[f64; 6]; 6] = [
@@ -117,7 +122,7 @@ pub struct WinogradParams {
     pub res_c_offset: u32,
     pub res_c_total: u32,
     /// Tile rows and columns per image, their product times n, and that
-    /// rounded up to a multiple of `TILE_BLOCK`.
+    /// rounded up to a multiple of the GEMM's tile block (`tile_block`).
     pub tiles_h: u32,
     pub tiles_w: u32,
     pub tiles: u32,
@@ -178,7 +183,17 @@ impl WinogradWeights {
 pub fn tile_counts(g: &ConvGeom) -> (usize, usize, usize, usize) {
     let (th, tw) = (g.ho.div_ceil(TILE), g.wo.div_ceil(TILE));
     let tiles = g.n * th * tw;
-    (th, tw, tiles, tiles.div_ceil(TILE_BLOCK) * TILE_BLOCK)
+    let block = tile_block(tiles);
+    (th, tw, tiles, tiles.div_ceil(block) * block)
+}
+
+/// Tiles per GEMM invocation for a layer of `tiles` tiles.
+pub fn tile_block(tiles: usize) -> usize {
+    if tiles <= SMALL_TILE_BLOCK {
+        SMALL_TILE_BLOCK
+    } else {
+        TILE_BLOCK
+    }
 }
 
 /// Record the Winograd dispatches of `g` with transformed weights `u`:
@@ -270,13 +285,18 @@ pub(crate) fn record(
             points: count as u32,
             ..p
         };
+        let block = tile_block(tiles);
         pass.dispatch(
-            Kernel::WinogradGemm,
+            if block == SMALL_TILE_BLOCK {
+                Kernel::WinogradGemmSmall
+            } else {
+                Kernel::WinogradGemm
+            },
             &p,
             &[&v, chunk, &m],
             grid_1d(
                 gpu,
-                count * (tiles_pad / TILE_BLOCK) * cout_pad.div_ceil(32),
+                count * (tiles_pad / block) * cout_pad.div_ceil(32),
                 WORKGROUP,
             )?,
         );
