@@ -17,7 +17,7 @@ struct ConvParams {
     pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
-    qh: u32, qw: u32, img0: u32, _pad1: u32,
+    qh: u32, qw: u32, img0: u32, col_pitch: u32,
 }
 // end generated
 
@@ -1354,7 +1354,7 @@ fn conv2d_gemm_1x1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
         xk += hw4;
         wk += wrow;
     }
-    let row = img * hw;
+    let row = img * p.ho * p.wo;
     let co0 = cb * 32u;
     store_pixel_block(row, q0 + 0u, co0 + 0u, acc_0_0, acc_0_1);
     store_pixel_block(row, q0 + 0u, co0 + 8u, acc_0_2, acc_0_3);
@@ -1728,7 +1728,7 @@ fn conv2d_gemm_1x1_scalar(@builtin(global_invocation_id) gid: vec3<u32>, @builti
         xk += hw4;
         wk += wrow;
     }
-    let row = img * hw;
+    let row = img * p.ho * p.wo;
     let co0 = cb * 32u;
     store_pixel_block(row, q0 + 0u, co0 + 0u, acc_0_0, acc_0_1);
     store_pixel_block(row, q0 + 0u, co0 + 8u, acc_0_2, acc_0_3);
@@ -1799,7 +1799,8 @@ fn conv2d_gemm_1x1_scalar(@builtin(global_invocation_id) gid: vec3<u32>, @builti
 
 // The im2col column matrix of images p.img0 .. p.img0 + p.n, zero in the
 // padding: columns[((i * cin + ci) * kh + ky) * kw + kx][oy * wo + ox] for
-// image i of the chunk, the row order of the packed weights, so that a 1x1
+// image i of the chunk, rows p.col_pitch long (whole vec4s; the tail is
+// never written, and the GEMM never stores what it makes of it), the row order of the packed weights, so that a 1x1
 // GEMM of these columns is the convolution (the Im2colGemm path). One
 // invocation per 16 consecutive pixels of one output row and one column-
 // matrix row, so the index arithmetic (divisions by non-constant sizes are
@@ -1827,7 +1828,7 @@ fn conv2d_im2col(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let rbase = (plane * p.h + u32(max(iy, 0))) * p.w;
     let ix0 = i32(ox0 * p.stride_w + kx) - i32(p.pad_w);
     let sw = i32(p.stride_w);
-    let out0 = row * p.wo + ox0;
+    let out0 = (row / p.ho) * p.col_pitch + oy * p.wo + ox0;
     let n = min(16u, p.wo - ox0);
     for (var j = 0u; j < n; j++) {
         let ix = ix0 + i32(j) * sw;

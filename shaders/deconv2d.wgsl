@@ -20,7 +20,7 @@ struct ConvParams {
     pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
-    qh: u32, qw: u32, img0: u32, _pad1: u32,
+    qh: u32, qw: u32, img0: u32, col_pitch: u32,
 }
 // end generated
 

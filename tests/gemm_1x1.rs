@@ -222,3 +222,53 @@ fn policy_takes_the_1x1_gemm_on_cpu_adapters_where_it_applies() {
     };
     assert_eq!(gpu.conv(&shape(128, 52, 1, 0)), ConvAlgo::WorkgroupTiled);
 }
+
+#[test]
+fn policy_takes_im2col_on_strided_layers_where_it_measured_faster() {
+    let cpu = KernelPolicy {
+        adapter: AdapterChoice::Cpu,
+        conv: None,
+        winograd: true,
+        deconv: None,
+    };
+    let shape = |cin, cout, k, side, fits| ConvShape {
+        n: 1,
+        cin,
+        cout,
+        ho: side,
+        wo: side,
+        kh: k,
+        kw: k,
+        stride: (2, 2),
+        pad: (k / 2, k / 2),
+        im2col_fits: fits,
+        winograd_weights: false,
+    };
+    // ResNet's layer2.0.conv1, Darknet's 416 -> 52 downsampling, FlowNet's conv3.
+    assert_eq!(cpu.conv(&shape(64, 128, 3, 28, true)), ConvAlgo::Im2colGemm);
+    assert_eq!(
+        cpu.conv(&shape(128, 256, 3, 52, true)),
+        ConvAlgo::Im2colGemm
+    );
+    assert_eq!(
+        cpu.conv(&shape(128, 256, 5, 48, true)),
+        ConvAlgo::Im2colGemm
+    );
+    // ResNet's conv1 (7x7, 64 outputs) and layer4.0.conv1 (a 7x7 map),
+    // FlowNet's conv2 (5x5, 128 outputs), a matrix that does not fit.
+    assert_ne!(cpu.conv(&shape(18, 64, 7, 112, true)), ConvAlgo::Im2colGemm);
+    assert_ne!(cpu.conv(&shape(256, 512, 3, 7, true)), ConvAlgo::Im2colGemm);
+    assert_ne!(cpu.conv(&shape(64, 128, 5, 96, true)), ConvAlgo::Im2colGemm);
+    assert_ne!(
+        cpu.conv(&shape(64, 128, 3, 28, false)),
+        ConvAlgo::Im2colGemm
+    );
+    let gpu = KernelPolicy {
+        adapter: AdapterChoice::Gpu,
+        ..cpu
+    };
+    assert_eq!(
+        gpu.conv(&shape(64, 128, 3, 28, true)),
+        ConvAlgo::WorkgroupTiled
+    );
+}

@@ -176,7 +176,8 @@ fn uniform_structs_match_rust() {
         res_c_total,
         qh,
         qw,
-        img0
+        img0,
+        col_pitch
     });
     let expected = [
         (Shader::Conv2d, conv_params.clone()),

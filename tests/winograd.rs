@@ -228,8 +228,9 @@ fn policy_chooses_winograd_on_deep_3x3_stride_1_layers_only() {
         ..cpu
     };
     assert_eq!(forced.conv(&shape(1024, 2, 3, 1, true)), ConvAlgo::Winograd);
+    // Where it does not apply, the table's own choice.
     assert_eq!(
         forced.conv(&shape(64, 64, 3, 2, true)),
-        ConvAlgo::BlockedDeep
+        cpu.conv(&shape(64, 64, 3, 2, true))
     );
 }

@@ -61,7 +61,7 @@ const PARAMS: &str = "struct ConvParams {
     pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
-    qh: u32, qw: u32, img0: u32, _pad1: u32,
+    qh: u32, qw: u32, img0: u32, col_pitch: u32,
 }
 ";
 
@@ -350,7 +350,7 @@ fn gemm_1x1(name: &str, px: usize, ch: usize, vec4: bool) -> String {
             "    xk += hw4;",
             "    wk += wrow;",
             "}",
-            "let row = img * hw;",
+            "let row = img * p.ho * p.wo;",
             &format!("let co0 = cb * {ch}u;"),
         ],
     );

@@ -250,9 +250,7 @@ impl Kernel {
             Kernel::WinogradInput
             | Kernel::WinogradGemm
             | Kernel::WinogradGemmSmall
-            | Kernel::WinogradOutput => {
-                Shader::Winograd
-            }
+            | Kernel::WinogradOutput => Shader::Winograd,
             Kernel::BatchNorm => Shader::BatchNorm,
             Kernel::TransposePad | Kernel::Conv2dWeightGrad | Kernel::ConvGradSumSplits => {
                 Shader::Conv2dGrad

@@ -252,7 +252,7 @@ impl KernelPolicy {
 /// `direct_conv`'s 1x1 rule in words, by adapter.
 const GEMM_1X1_RULE: [&str; 2] = [
     "Gemm1x1 on 1x1 stride-1 layers with 32+ outputs (Gemm1x1Scalar where the map is not 4k pixels); \
-     Im2colGemm on strided layers with 64+ outputs (256+ above 3x3) and maps of 4k or 128+ pixels; ",
+     Im2colGemm on strided layers with 64+ outputs (256+ above 3x3) and maps of 64+ pixels; ",
     "",
 ];
 
@@ -263,17 +263,16 @@ const GEMM_1X1_RULE: [&str; 2] = [
 /// spread over enough GEMM work: 64+ outputs up to 3x3 (ResNet's and
 /// Darknet's 3x3 stride-2 layers, 1.2-1.7x faster), 256+ for larger
 /// kernels (FlowNet's 5x5 conv3 was 1.1x faster; its conv2 with 128
-/// outputs, and both 7x7 conv1s with 64, slower); not on maps under 128
-/// pixels unless they are whole vec4s (ResNet's 7x7 layer4 was 1.7x
-/// slower on the scalar GEMM), nor on 1x1 layers (mixed).
+/// outputs, and both 7x7 conv1s with 64, slower); on maps of 64+ pixels
+/// (ResNet's 7x7 layer4 was 1.4x slower: its GEMM is one workgroup, one
+/// core); not on 1x1 layers (mixed).
 fn im2col_pays(s: &ConvShape) -> bool {
-    let hw = s.ho * s.wo;
     let taps = s.kh * s.kw;
     s.im2col_fits
         && s.stride != (1, 1)
         && taps > 1
         && s.cout >= if taps <= 9 { 64 } else { 256 }
-        && (hw.is_multiple_of(4) || hw >= 128)
+        && s.ho * s.wo >= 64
 }
 
 /// `winograd_pays` in words, by adapter.

@@ -101,7 +101,9 @@ pub struct ConvParams {
     /// The first image of a chunk (the im2col path runs a batch in chunks
     /// whose column matrix fits one storage binding); 0 elsewhere.
     pub img0: u32,
-    pub _pad1: u32,
+    /// The im2col column matrix's row length: ho * wo rounded up to a
+    /// multiple of 4, so its 1x1 GEMM reads whole vec4s; 0 elsewhere.
+    pub col_pitch: u32,
 }
 
 impl ConvParams {
@@ -159,7 +161,7 @@ impl ConvParams {
             qh: g.ho.div_ceil(g.stride.0) as u32,
             qw: g.wo.div_ceil(g.stride.1) as u32,
             img0: 0,
-            _pad1: 0,
+            col_pitch: 0,
         })
     }
 }
@@ -187,9 +189,9 @@ pub(crate) fn check_packed(
     check_bias(op, bias.map(|b| b.shape.as_slice()), cout)
 }
 
-/// Bytes of one image's im2col column matrix.
+/// Bytes of one image's im2col column matrix (rows padded to vec4s).
 fn im2col_bytes(g: &ConvGeom) -> u64 {
-    (g.cin * g.kh * g.kw * g.ho * g.wo * 4) as u64
+    (g.cin * g.kh * g.kw * (g.ho * g.wo).next_multiple_of(4) * 4) as u64
 }
 
 /// A convolution whose weights live on the device, transposed to
@@ -509,13 +511,9 @@ impl GpuConv2d {
             ));
         }
         let params = ConvParams::new(g, self.cout_pad, x, out, residual, self.bias.is_some(), act)?;
-        let (k, hw) = (g.cin * g.kh * g.kw, g.ho * g.wo);
-        let columns = pass.gpu().alloc(&[chunk, k, g.ho, g.wo])?;
-        let gemm = if hw.is_multiple_of(4) {
-            ConvAlgo::Gemm1x1
-        } else {
-            ConvAlgo::Gemm1x1Scalar
-        };
+        let k = g.cin * g.kh * g.kw;
+        let pitch = (g.ho * g.wo).next_multiple_of(4);
+        let columns = pass.gpu().alloc(&[chunk, k, pitch])?;
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
         let res = residual.map_or(&self.placeholder, |r| r.channels().tensor);
         for img0 in (0..g.n).step_by(chunk) {
@@ -523,24 +521,23 @@ impl GpuConv2d {
             let gather = ConvParams {
                 n: images as u32,
                 img0: img0 as u32,
+                col_pitch: pitch as u32,
                 ..params
             };
             pass.dispatch(
                 Kernel::Conv2dIm2col,
                 &gather,
                 &[x.tensor, &columns],
-                grid_1d(
-                    pass.gpu(),
-                    images * k * g.ho * g.wo.div_ceil(16),
-                    WORKGROUP,
-                )?,
+                grid_1d(pass.gpu(), images * k * g.ho * g.wo.div_ceil(16), WORKGROUP)?,
             );
-            // The same layer as a 1x1 convolution of the columns.
+            // The same layer as a 1x1 convolution of the columns, whose
+            // "maps" are rows of `pitch` (h = 1, w = pitch) and whose
+            // output maps are ho x wo.
             let multiply = ConvParams {
                 n: images as u32,
                 cin: k as u32,
-                h: g.ho as u32,
-                w: g.wo as u32,
+                h: 1,
+                w: pitch as u32,
                 kh: 1,
                 kw: 1,
                 stride_h: 1,
@@ -553,12 +550,12 @@ impl GpuConv2d {
                 ..params
             };
             pass.dispatch(
-                gemm.kernel(),
+                Kernel::Conv2dGemm1x1,
                 &multiply,
                 &[&columns, &self.wt, bias, res, out.tensor],
                 grid_1d(
                     pass.gpu(),
-                    images * hw.div_ceil(16) * self.cout.div_ceil(32),
+                    images * pitch.div_ceil(16) * self.cout.div_ceil(32),
                     WORKGROUP,
                 )?,
             );
