@@ -392,15 +392,19 @@ fn conv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
 
 // Channels co0..co0 + 8 of pixel `ox` of the output row starting at `row`.
 fn store_block(row: u32, ox: u32, co0: u32, lo: vec4<f32>, hi: vec4<f32>) {
-    if (ox >= p.wo) {
-        return;
+    if (ox < p.wo) {
+        store_channels(row + ox, co0, lo, hi);
     }
+}
+
+// Channels co0..co0 + 8 (those below cout) of pixel `pix`.
+fn store_channels(pix: u32, co0: u32, lo: vec4<f32>, hi: vec4<f32>) {
     for (var c = 0u; c < 4u; c++) {
         if (co0 + c < p.cout) {
-            store(row + ox, co0 + c, lo[c]);
+            store(pix, co0 + c, lo[c]);
         }
         if (co0 + 4u + c < p.cout) {
-            store(row + ox, co0 + 4u + c, hi[c]);
+            store(pix, co0 + 4u + c, hi[c]);
         }
     }
 }
@@ -1024,16 +1028,8 @@ fn conv2d_blocked_wide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
 // Channels co0..co0 + 8 of pixel `q` of the image whose pixels start at
 // `row` (pixels flattened, as the 1x1 GEMM kernels walk them).
 fn store_pixel_block(row: u32, q: u32, co0: u32, lo: vec4<f32>, hi: vec4<f32>) {
-    if (q >= p.ho * p.wo) {
-        return;
-    }
-    for (var c = 0u; c < 4u; c++) {
-        if (co0 + c < p.cout) {
-            store(row + q, co0 + c, lo[c]);
-        }
-        if (co0 + 4u + c < p.cout) {
-            store(row + q, co0 + 4u + c, hi[c]);
-        }
+    if (q < p.ho * p.wo) {
+        store_channels(row + q, co0, lo, hi);
     }
 }
 

@@ -143,18 +143,7 @@ fn conv(name: &str, px: usize, ch: usize) -> String {
             &format!("let co0 = cb * {ch}u;"),
         ],
     );
-    for j in 0..px {
-        for pair in 0..ch / 8 {
-            let c = 2 * pair;
-            writeln!(
-                w,
-                "    store_block(row, ox0 + {j}u, co0 + {}u, acc_{j}_{c}, acc_{j}_{});",
-                8 * pair,
-                c + 1
-            )
-            .unwrap();
-        }
-    }
+    block_stores(w, px, ch, "store_block", "ox0");
     writeln!(w, "}}").unwrap();
     s
 }
@@ -354,20 +343,26 @@ fn gemm_1x1(name: &str, px: usize, ch: usize, vec4: bool) -> String {
             &format!("let co0 = cb * {ch}u;"),
         ],
     );
+    block_stores(w, px, ch, "store_pixel_block", "q0");
+    writeln!(w, "}}").unwrap();
+    s
+}
+
+/// The epilogue of a `px` x `ch` block: `store(row, X0 + j, co0 + 8k, lo,
+/// hi)` for every pixel j and every 8 channels, from the accumulators.
+fn block_stores(w: &mut String, px: usize, ch: usize, store: &str, x0: &str) {
     for j in 0..px {
         for pair in 0..ch / 8 {
             let c = 2 * pair;
             writeln!(
                 w,
-                "    store_pixel_block(row, q0 + {j}u, co0 + {}u, acc_{j}_{c}, acc_{j}_{});",
+                "    {store}(row, {x0} + {j}u, co0 + {}u, acc_{j}_{c}, acc_{j}_{});",
                 8 * pair,
                 c + 1
             )
             .unwrap();
         }
     }
-    writeln!(w, "}}").unwrap();
-    s
 }
 
 /// Each of `text` on its own line, indented by `depth` levels of 4 spaces.
