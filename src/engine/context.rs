@@ -264,6 +264,13 @@ impl Gpu {
         })
     }
 
+    /// The largest buffer one storage binding can hold, in bytes.
+    pub fn max_binding(&self) -> u64 {
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
+    }
+
     /// "name (backend, type)", for tables and logs.
     pub fn adapter_name(&self) -> String {
         format!(
@@ -343,10 +350,7 @@ impl Gpu {
 
     fn check_size(&self, what: &str, shape: &[usize]) -> Result<u64> {
         let bytes = shape.iter().product::<usize>().max(1) as u64 * 4;
-        let max = self
-            .limits
-            .max_storage_buffer_binding_size
-            .min(self.limits.max_buffer_size);
+        let max = self.max_binding();
         if bytes > max {
             return Err(Error::Gpu(format!(
                 "{what} of shape {shape:?} needs {bytes} bytes, more than this adapter's largest storage binding ({max} bytes); use a smaller batch or size"

@@ -227,7 +227,7 @@ impl KernelPolicy {
         };
         let rest = format!(
             "{}{:?} on rows of 32+, {:?} on narrower ones, {:?} where cout < 32",
-            GEMM_1X1_RULE[self.adapter as usize],
+            GEMM_RULE[self.adapter as usize],
             direct(64, 64),
             direct(64, 8),
             direct(2, 64)
@@ -249,8 +249,8 @@ impl KernelPolicy {
     }
 }
 
-/// `direct_conv`'s 1x1 rule in words, by adapter.
-const GEMM_1X1_RULE: [&str; 2] = [
+/// `direct_conv`'s GEMM rules (1x1 and im2col) in words, by adapter.
+const GEMM_RULE: [&str; 2] = [
     "Gemm1x1 on 1x1 stride-1 layers with 32+ outputs (Gemm1x1Scalar where the map is not 4k pixels); \
      Im2colGemm on strided layers with 64+ outputs (256+ above 3x3) and maps of 64+ pixels; ",
     "",

@@ -280,10 +280,7 @@ impl GpuConv2d {
             cout_pad,
             stride,
             pad,
-            max_binding: gpu
-                .limits
-                .max_storage_buffer_binding_size
-                .min(gpu.limits.max_buffer_size),
+            max_binding: gpu.max_binding(),
         })
     }
 

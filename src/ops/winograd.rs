@@ -23,7 +23,7 @@ pub const TILE: usize = 4;
 pub const POINTS: usize = 6;
 /// Tiles per GEMM invocation (the tile count is padded to a multiple).
 pub const TILE_BLOCK: usize = 8;
-/// Tiles per invocation of the small-map GEMM (`winograd_gemm_4`), for
+/// Tiles per invocation of the small-map GEMM (`winograd_gemm_small`), for
 /// layers of at most this many tiles (a 7x7 or 8x6 map at batch 1:
 /// ResNet-18's layer4, FlowNet's conv6_1), where padding to `TILE_BLOCK`
 /// would double the GEMM's work.
@@ -148,10 +148,7 @@ impl WinogradWeights {
     pub fn new(gpu: &Gpu, weight: &Tensor) -> Result<Self> {
         let u = transform_weights(weight)?;
         let (cin, cp) = (weight.shape()[1], packed_channels(weight.shape()[0]));
-        let max_binding = gpu
-            .limits
-            .max_storage_buffer_binding_size
-            .min(gpu.limits.max_buffer_size);
+        let max_binding = gpu.max_binding();
         let per_point = (cin * cp * 4) as u64;
         let step = ((max_binding / per_point) as usize).clamp(1, POINTS * POINTS);
         let chunks = (0..POINTS * POINTS)
@@ -278,6 +275,12 @@ pub(crate) fn record(
         &[x.tensor, &v],
         grid_1d(gpu, tiles_pad * g.cin, WORKGROUP)?,
     );
+    let block = tile_block(tiles);
+    let gemm = if block == SMALL_TILE_BLOCK {
+        Kernel::WinogradGemmSmall
+    } else {
+        Kernel::WinogradGemm
+    };
     for (t0, chunk) in &u.chunks {
         let count = chunk.shape[0] / g.cin;
         let p = WinogradParams {
@@ -285,13 +288,8 @@ pub(crate) fn record(
             points: count as u32,
             ..p
         };
-        let block = tile_block(tiles);
         pass.dispatch(
-            if block == SMALL_TILE_BLOCK {
-                Kernel::WinogradGemmSmall
-            } else {
-                Kernel::WinogradGemm
-            },
+            gemm,
             &p,
             &[&v, chunk, &m],
             grid_1d(

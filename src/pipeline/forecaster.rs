@@ -191,9 +191,7 @@ impl<'g> Forecaster<'g> {
         fc.m = model.input.steps();
         let size = config.input_size;
         let limit = gpu
-            .limits
-            .max_storage_buffer_binding_size
-            .min(gpu.limits.max_buffer_size)
+            .max_binding()
             .min(config.max_binding.unwrap_or(u64::MAX));
         // A ResNet-18 batch's largest tensors: the input and conv1's output
         // (64 channels at half the side); every later one is smaller.

@@ -101,11 +101,7 @@ impl<'g> GpuOps<'g> {
         let (c, h, w) = (shape[1], shape[2], shape[3]);
         let (h1, w1) = (h.div_ceil(2), w.div_ceil(2));
         let per_sample = 4 * (c * h * w).max(64 * h1 * w1) as u64;
-        let limit = self
-            .gpu
-            .limits
-            .max_storage_buffer_binding_size
-            .min(self.gpu.limits.max_buffer_size);
+        let limit = self.gpu.max_binding();
         let fit = (limit / per_sample.max(1)).max(1) as usize;
         max.map_or(fit, |m| m.min(fit))
     }
