@@ -38,16 +38,13 @@ fn weight(k: u32, co: u32) -> f32 {
     return wt[i / 4u][i % 4u];
 }
 
+// Bias and activation, then the store; selects, not branches, as
+// conv2d.wgsl's `store` (SwiftShader's compile time).
 fn store(img: u32, co: u32, oy: u32, ox: u32, acc: f32) {
-    var v = acc;
-    if (p.has_bias != 0u) {
-        v += bias[co];
-    }
-    if (p.activation == ACT_RELU) {
-        v = max(v, 0.0);
-    } else if (p.activation == ACT_LEAKY) {
-        v = select(v * p.alpha, v, v >= 0.0);
-    }
+    let b = bias[select(0u, co, p.has_bias != 0u)];
+    var v = acc + select(0.0, b, p.has_bias != 0u);
+    v = select(v, max(v, 0.0), p.activation == ACT_RELU);
+    v = select(v, select(v * p.alpha, v, v >= 0.0), p.activation == ACT_LEAKY);
     output[((img * p.out_c_total + p.out_c_offset + co) * p.ho + oy) * p.wo + ox] = v;
 }
 
@@ -183,10 +180,8 @@ fn deconv2d_register_tiled(
 
 // Input value at column `ix` of the row starting at `rbase`, zero outside.
 fn tap_row(row_ok: bool, rbase: u32, ix: i32) -> f32 {
-    if (row_ok && ix >= 0 && ix < i32(p.w)) {
-        return input[rbase + u32(ix)];
-    }
-    return 0.0;
+    let ok = row_ok & (ix >= 0) & (ix < i32(p.w));
+    return select(0.0, input[select(0u, rbase + u32(ix), ok)], ok);
 }
 
 fn store4(img: u32, co0: u32, oy: i32, ox: i32, v: vec4<f32>) {
@@ -393,69 +388,73 @@ fn deconv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
     let sx = i32(p.stride_w);
     let ox0 = qx0 * sx + i32(rx) - i32(p.pad_w);
     let co0 = cb * 32u;
-    store4(img, co0 + 0u, oy, ox0 + 0 * sx, acc_0_0);
-    store4(img, co0 + 4u, oy, ox0 + 0 * sx, acc_0_1);
-    store4(img, co0 + 8u, oy, ox0 + 0 * sx, acc_0_2);
-    store4(img, co0 + 12u, oy, ox0 + 0 * sx, acc_0_3);
-    store4(img, co0 + 16u, oy, ox0 + 0 * sx, acc_0_4);
-    store4(img, co0 + 20u, oy, ox0 + 0 * sx, acc_0_5);
-    store4(img, co0 + 24u, oy, ox0 + 0 * sx, acc_0_6);
-    store4(img, co0 + 28u, oy, ox0 + 0 * sx, acc_0_7);
-    store4(img, co0 + 0u, oy, ox0 + 1 * sx, acc_1_0);
-    store4(img, co0 + 4u, oy, ox0 + 1 * sx, acc_1_1);
-    store4(img, co0 + 8u, oy, ox0 + 1 * sx, acc_1_2);
-    store4(img, co0 + 12u, oy, ox0 + 1 * sx, acc_1_3);
-    store4(img, co0 + 16u, oy, ox0 + 1 * sx, acc_1_4);
-    store4(img, co0 + 20u, oy, ox0 + 1 * sx, acc_1_5);
-    store4(img, co0 + 24u, oy, ox0 + 1 * sx, acc_1_6);
-    store4(img, co0 + 28u, oy, ox0 + 1 * sx, acc_1_7);
-    store4(img, co0 + 0u, oy, ox0 + 2 * sx, acc_2_0);
-    store4(img, co0 + 4u, oy, ox0 + 2 * sx, acc_2_1);
-    store4(img, co0 + 8u, oy, ox0 + 2 * sx, acc_2_2);
-    store4(img, co0 + 12u, oy, ox0 + 2 * sx, acc_2_3);
-    store4(img, co0 + 16u, oy, ox0 + 2 * sx, acc_2_4);
-    store4(img, co0 + 20u, oy, ox0 + 2 * sx, acc_2_5);
-    store4(img, co0 + 24u, oy, ox0 + 2 * sx, acc_2_6);
-    store4(img, co0 + 28u, oy, ox0 + 2 * sx, acc_2_7);
-    store4(img, co0 + 0u, oy, ox0 + 3 * sx, acc_3_0);
-    store4(img, co0 + 4u, oy, ox0 + 3 * sx, acc_3_1);
-    store4(img, co0 + 8u, oy, ox0 + 3 * sx, acc_3_2);
-    store4(img, co0 + 12u, oy, ox0 + 3 * sx, acc_3_3);
-    store4(img, co0 + 16u, oy, ox0 + 3 * sx, acc_3_4);
-    store4(img, co0 + 20u, oy, ox0 + 3 * sx, acc_3_5);
-    store4(img, co0 + 24u, oy, ox0 + 3 * sx, acc_3_6);
-    store4(img, co0 + 28u, oy, ox0 + 3 * sx, acc_3_7);
-    store4(img, co0 + 0u, oy, ox0 + 4 * sx, acc_4_0);
-    store4(img, co0 + 4u, oy, ox0 + 4 * sx, acc_4_1);
-    store4(img, co0 + 8u, oy, ox0 + 4 * sx, acc_4_2);
-    store4(img, co0 + 12u, oy, ox0 + 4 * sx, acc_4_3);
-    store4(img, co0 + 16u, oy, ox0 + 4 * sx, acc_4_4);
-    store4(img, co0 + 20u, oy, ox0 + 4 * sx, acc_4_5);
-    store4(img, co0 + 24u, oy, ox0 + 4 * sx, acc_4_6);
-    store4(img, co0 + 28u, oy, ox0 + 4 * sx, acc_4_7);
-    store4(img, co0 + 0u, oy, ox0 + 5 * sx, acc_5_0);
-    store4(img, co0 + 4u, oy, ox0 + 5 * sx, acc_5_1);
-    store4(img, co0 + 8u, oy, ox0 + 5 * sx, acc_5_2);
-    store4(img, co0 + 12u, oy, ox0 + 5 * sx, acc_5_3);
-    store4(img, co0 + 16u, oy, ox0 + 5 * sx, acc_5_4);
-    store4(img, co0 + 20u, oy, ox0 + 5 * sx, acc_5_5);
-    store4(img, co0 + 24u, oy, ox0 + 5 * sx, acc_5_6);
-    store4(img, co0 + 28u, oy, ox0 + 5 * sx, acc_5_7);
-    store4(img, co0 + 0u, oy, ox0 + 6 * sx, acc_6_0);
-    store4(img, co0 + 4u, oy, ox0 + 6 * sx, acc_6_1);
-    store4(img, co0 + 8u, oy, ox0 + 6 * sx, acc_6_2);
-    store4(img, co0 + 12u, oy, ox0 + 6 * sx, acc_6_3);
-    store4(img, co0 + 16u, oy, ox0 + 6 * sx, acc_6_4);
-    store4(img, co0 + 20u, oy, ox0 + 6 * sx, acc_6_5);
-    store4(img, co0 + 24u, oy, ox0 + 6 * sx, acc_6_6);
-    store4(img, co0 + 28u, oy, ox0 + 6 * sx, acc_6_7);
-    store4(img, co0 + 0u, oy, ox0 + 7 * sx, acc_7_0);
-    store4(img, co0 + 4u, oy, ox0 + 7 * sx, acc_7_1);
-    store4(img, co0 + 8u, oy, ox0 + 7 * sx, acc_7_2);
-    store4(img, co0 + 12u, oy, ox0 + 7 * sx, acc_7_3);
-    store4(img, co0 + 16u, oy, ox0 + 7 * sx, acc_7_4);
-    store4(img, co0 + 20u, oy, ox0 + 7 * sx, acc_7_5);
-    store4(img, co0 + 24u, oy, ox0 + 7 * sx, acc_7_6);
-    store4(img, co0 + 28u, oy, ox0 + 7 * sx, acc_7_7);
+    var block: array<vec4<f32>, 64>;
+    block[0] = acc_0_0;
+    block[1] = acc_0_1;
+    block[2] = acc_0_2;
+    block[3] = acc_0_3;
+    block[4] = acc_0_4;
+    block[5] = acc_0_5;
+    block[6] = acc_0_6;
+    block[7] = acc_0_7;
+    block[8] = acc_1_0;
+    block[9] = acc_1_1;
+    block[10] = acc_1_2;
+    block[11] = acc_1_3;
+    block[12] = acc_1_4;
+    block[13] = acc_1_5;
+    block[14] = acc_1_6;
+    block[15] = acc_1_7;
+    block[16] = acc_2_0;
+    block[17] = acc_2_1;
+    block[18] = acc_2_2;
+    block[19] = acc_2_3;
+    block[20] = acc_2_4;
+    block[21] = acc_2_5;
+    block[22] = acc_2_6;
+    block[23] = acc_2_7;
+    block[24] = acc_3_0;
+    block[25] = acc_3_1;
+    block[26] = acc_3_2;
+    block[27] = acc_3_3;
+    block[28] = acc_3_4;
+    block[29] = acc_3_5;
+    block[30] = acc_3_6;
+    block[31] = acc_3_7;
+    block[32] = acc_4_0;
+    block[33] = acc_4_1;
+    block[34] = acc_4_2;
+    block[35] = acc_4_3;
+    block[36] = acc_4_4;
+    block[37] = acc_4_5;
+    block[38] = acc_4_6;
+    block[39] = acc_4_7;
+    block[40] = acc_5_0;
+    block[41] = acc_5_1;
+    block[42] = acc_5_2;
+    block[43] = acc_5_3;
+    block[44] = acc_5_4;
+    block[45] = acc_5_5;
+    block[46] = acc_5_6;
+    block[47] = acc_5_7;
+    block[48] = acc_6_0;
+    block[49] = acc_6_1;
+    block[50] = acc_6_2;
+    block[51] = acc_6_3;
+    block[52] = acc_6_4;
+    block[53] = acc_6_5;
+    block[54] = acc_6_6;
+    block[55] = acc_6_7;
+    block[56] = acc_7_0;
+    block[57] = acc_7_1;
+    block[58] = acc_7_2;
+    block[59] = acc_7_3;
+    block[60] = acc_7_4;
+    block[61] = acc_7_5;
+    block[62] = acc_7_6;
+    block[63] = acc_7_7;
+    for (var i = 0u; i < 64u; i++) {
+        store4(img, co0 + 4u * (i % 8u), oy, ox0 + i32(i / 8u) * sx, block[i]);
+    }
 }
 // end generated

@@ -272,3 +272,75 @@ fn policy_takes_im2col_on_strided_layers_where_it_measured_faster() {
         ConvAlgo::WorkgroupTiled
     );
 }
+
+/// Very deep 1x1 layers, as Faster R-CNN's fc6 run as a GEMM over the boxes
+/// (12544 = 256 x 7 x 7 inputs): every kernel that takes a 1x1 layer, against
+/// the reference. Above about 11000 input channels these once returned
+/// wrong values (relative L2 0.35 at 12544).
+#[test]
+fn deep_1x1_matches_reference() {
+    let gpu = gpu();
+    for (i, (cin, w_px)) in [(12544, 37), (11000, 36), (13001, 5)]
+        .into_iter()
+        .enumerate()
+    {
+        let s = seed(140 + i as u64);
+        let x = Tensor::random(&[1, cin, 1, w_px], s, -1.0, 1.0);
+        let w = Tensor::random(&[64, cin, 1, 1], s + 1, -0.5, 0.5);
+        let b = Tensor::random(&[64], s + 2, -1.0, 1.0);
+        let expect = conv2d_ref(&x, &w, Some(&b), (1, 1), (0, 0)).unwrap();
+        let conv = GpuConv2d::new(gpu, &w, Some(&b), (1, 1), (0, 0)).unwrap();
+        let gx = gpu.upload(&x).unwrap();
+        let algos = [
+            ConvAlgo::Direct,
+            ConvAlgo::RegisterTiled,
+            ConvAlgo::WorkgroupTiled,
+            ConvAlgo::Blocked,
+            ConvAlgo::BlockedDeep,
+            ConvAlgo::BlockedWide,
+            ConvAlgo::Gemm1x1,
+            ConvAlgo::Gemm1x1Scalar,
+            ConvAlgo::Im2colGemm,
+        ];
+        for algo in algos {
+            if algo == ConvAlgo::Gemm1x1 && w_px % 4 != 0 {
+                continue;
+            }
+            let mut pass = gpu.pass();
+            let y = conv
+                .record(&mut pass, &gx, None, Activation::None, algo)
+                .unwrap();
+            let got = pass.finish(&[&y]).unwrap().remove(0);
+            assert_close(
+                &format!("{algo:?} [1, {cin}, 1, {w_px}] -> 64"),
+                got.data(),
+                expect.data(),
+                TOL,
+            );
+        }
+    }
+}
+
+/// Where the driver ends loops silently (llvmpipe), a convolution whose K
+/// loop would pass that limit is refused with the layer's shape, never run.
+#[test]
+fn k_past_the_loop_limit_is_refused() {
+    let gpu = gpu();
+    let Some(limit) = gpu.loop_limit() else {
+        eprintln!("SKIPPED: {} has no loop limit", gpu.adapter_name());
+        return;
+    };
+    let cin = limit as usize;
+    let x = gpu.alloc(&[1, cin, 1, 4]).unwrap();
+    let w = Tensor::zeros(&[32, cin, 1, 1]);
+    let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (0, 0)).unwrap();
+    let mut pass = gpu.pass();
+    let e = conv
+        .record(&mut pass, &x, None, Activation::None, ConvAlgo::Gemm1x1)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("{cin} input channels")) && e.contains("65535"),
+        "{e}"
+    );
+}

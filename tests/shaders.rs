@@ -2,7 +2,7 @@
 //! has the size of the Rust struct that fills it, and its members the names,
 //! byte offsets and scalar types of the Rust fields (padding left out).
 
-use dtp::engine::Shader;
+use dtp::engine::{Kernel, Shader};
 
 #[path = "../tools/unrolled_wgsl.rs"]
 mod unrolled_wgsl;
@@ -35,6 +35,32 @@ fn every_shader_validates() {
     for shader in Shader::ALL {
         module(shader);
     }
+}
+
+/// `Kernel::ALL` (what `Gpu::prepare` and `dtp bench compile` walk) names
+/// every compute entry point of every shader once, each in its own file.
+#[test]
+fn kernel_all_is_every_entry_point() {
+    let mut listed: Vec<(&str, &str)> = Kernel::ALL
+        .iter()
+        .map(|k| (k.shader().file_name(), k.entry_point()))
+        .collect();
+    listed.sort();
+    let before = listed.len();
+    listed.dedup();
+    assert_eq!(listed.len(), before, "Kernel::ALL lists a kernel twice");
+    let mut found = Vec::new();
+    for shader in Shader::ALL {
+        for ep in module(shader).entry_points {
+            found.push((shader.file_name(), ep.name.clone()));
+        }
+    }
+    found.sort();
+    let found: Vec<(&str, &str)> = found.iter().map(|(f, e)| (*f, e.as_str())).collect();
+    assert_eq!(
+        listed, found,
+        "Kernel::ALL against the shaders' entry points"
+    );
 }
 
 #[test]

@@ -118,26 +118,30 @@ fn conv(name: &str, px: usize, ch: usize) -> String {
         w,
         1,
         &[
-            "var k = 0u;",
-            "for (var ci = 0u; ci < p.cin; ci++) {",
-            "    let cbase = base + ci * in_hw;",
-            "    for (var ky = 0u; ky < p.kh; ky++) {",
-            "        let iy = iy0 + i32(ky);",
-            "        let row_ok = iy >= 0 && iy < i32(p.h);",
-            "        let rbase = cbase + u32(max(iy, 0)) * p.w;",
-            "        for (var kx = 0u; kx < p.kw; kx++) {",
-            "            let ix = ix0 + i32(kx);",
-            "            let wk = k * wrow + co4;",
+            // One loop over K, not three nested ones: see `conv2d_direct`.
+            "var ci = 0u;",
+            "var ky = 0u;",
+            "var kx = 0u;",
+            "let kdim = p.cin * p.kh * p.kw;",
+            "for (var k = 0u; k < kdim; k++) {",
+            "    let iy = iy0 + i32(ky);",
+            "    let row_ok = (iy >= 0) & (iy < i32(p.h));",
+            "    let rbase = base + ci * in_hw + u32(max(iy, 0)) * p.w;",
+            "    let ix = ix0 + i32(kx);",
+            "    let wk = k * wrow + co4;",
         ],
     );
-    step(w, px, ch, |j| format!("tap(row_ok, rbase, ix + {j} * sw)"));
+    step_at(w, 8, px, ch, |j| {
+        format!("tap(row_ok, rbase, ix + {j} * sw)")
+    });
     lines(
         w,
         1,
         &[
-            "            k++;",
-            "        }",
-            "    }",
+            "    let next = next_tap(ci, ky, kx);",
+            "    ci = next.x;",
+            "    ky = next.y;",
+            "    kx = next.z;",
             "}",
             "let row = (img * p.ho + oy) * p.wo;",
             &format!("let co0 = cb * {ch}u;"),
@@ -213,16 +217,25 @@ fn deconv(name: &str, px: usize, ch: usize) -> String {
             &format!("let co0 = cb * {ch}u;"),
         ],
     );
+    // One store loop over a private copy, as `block_stores`.
+    let quads = ch / 4;
+    writeln!(w, "    var block: array<vec4<f32>, {}>;", px * quads).unwrap();
     for j in 0..px {
-        for c in 0..ch / 4 {
-            writeln!(
-                w,
-                "    store4(img, co0 + {}u, oy, ox0 + {j} * sx, acc_{j}_{c});",
-                4 * c
-            )
-            .unwrap();
+        for c in 0..quads {
+            writeln!(w, "    block[{}] = acc_{j}_{c};", j * quads + c).unwrap();
         }
     }
+    lines(
+        w,
+        1,
+        &[
+            &format!("for (var i = 0u; i < {}u; i++) {{", px * quads),
+            &format!(
+                "    store4(img, co0 + 4u * (i % {quads}u), oy, ox0 + i32(i / {quads}u) * sx, block[i]);"
+            ),
+            "}",
+        ],
+    );
     writeln!(w, "}}").unwrap();
     s
 }
@@ -248,7 +261,12 @@ fn accumulators(w: &mut String, px: usize, ch: usize) {
 /// One K step at weight row `wk`: the block's weights, the `px` input
 /// values (`tap(j)` reads pixel j's), and every multiply-add.
 fn step(w: &mut String, px: usize, ch: usize, tap: impl Fn(usize) -> String) {
-    let pad = " ".repeat(16);
+    step_at(w, 16, px, ch, tap)
+}
+
+/// `step` at an indentation of `indent` spaces.
+fn step_at(w: &mut String, indent: usize, px: usize, ch: usize, tap: impl Fn(usize) -> String) {
+    let pad = " ".repeat(indent);
     let values: Vec<String> = (0..px).map(tap).collect();
     outer_product(w, &pad, "wt", ch, &values);
 }
@@ -349,20 +367,31 @@ fn gemm_1x1(name: &str, px: usize, ch: usize, vec4: bool) -> String {
 }
 
 /// The epilogue of a `px` x `ch` block: `store(row, X0 + j, co0 + 8k, lo,
-/// hi)` for every pixel j and every 8 channels, from the accumulators.
+/// hi)` for every pixel j and every 8 channels. The accumulators are
+/// copied into one private array that a loop stores, so the epilogue
+/// (bias, residual, activation, bounds) is compiled once per kernel, not
+/// once per 8 channels of every pixel: SwiftShader inlines every call, and
+/// its compile time grew with the copies.
 fn block_stores(w: &mut String, px: usize, ch: usize, store: &str, x0: &str) {
+    let quads = ch / 4;
+    let pairs = ch / 8;
+    writeln!(w, "    var block: array<vec4<f32>, {}>;", px * quads).unwrap();
     for j in 0..px {
-        for pair in 0..ch / 8 {
-            let c = 2 * pair;
-            writeln!(
-                w,
-                "    {store}(row, {x0} + {j}u, co0 + {}u, acc_{j}_{c}, acc_{j}_{});",
-                8 * pair,
-                c + 1
-            )
-            .unwrap();
+        for c in 0..quads {
+            writeln!(w, "    block[{}] = acc_{j}_{c};", j * quads + c).unwrap();
         }
     }
+    lines(
+        w,
+        1,
+        &[
+            &format!("for (var i = 0u; i < {}u; i++) {{", px * pairs),
+            &format!(
+                "    {store}(row, {x0} + i / {pairs}u, co0 + 8u * (i % {pairs}u), block[2u * i], block[2u * i + 1u]);"
+            ),
+            "}",
+        ],
+    );
 }
 
 /// Each of `text` on its own line, indented by `depth` levels of 4 spaces.

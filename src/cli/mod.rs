@@ -3,7 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
-use crate::engine::{Gpu, GpuOptions};
+use crate::engine::{Gpu, GpuOptions, LimitsChoice};
 use crate::error::Result;
 
 #[derive(Parser, Debug)]
@@ -17,6 +17,12 @@ pub struct Cli {
     /// Without it WGPU_ADAPTER_NAME, WGPU_BACKEND and WGPU_POWER_PREF apply.
     #[arg(long, global = true)]
     pub adapter: Option<String>,
+
+    /// Device limits to request: `adapter`, all it offers, or `webgpu`,
+    /// exactly what every WebGPU implementation guarantees. Without it
+    /// DTP_LIMITS, else adapter.
+    #[arg(long, global = true, value_enum)]
+    pub limits: Option<LimitsChoice>,
 
     /// More on stderr: dtp's debug messages and FFmpeg's own log lines
     /// (without it FFmpeg's errors are folded into dtp's). `-vv`: every
@@ -83,6 +89,7 @@ pub mod train_step;
 
 pub struct Global {
     pub adapter: Option<String>,
+    pub limits: Option<LimitsChoice>,
 }
 
 impl Global {
@@ -90,6 +97,7 @@ impl Global {
         Gpu::new(&GpuOptions {
             adapter: self.adapter.clone(),
             poison: false,
+            limits: self.limits,
         })
     }
 }
@@ -99,6 +107,7 @@ pub fn run(cli: Cli) -> Result<()> {
     crate::data::atomic::remove_temporaries_on_signal();
     let global = Global {
         adapter: cli.adapter,
+        limits: cli.limits,
     };
     match cli.command {
         Command::Adapters => {

@@ -17,6 +17,35 @@ pub struct GpuOptions {
     /// Fill every newly allocated output with NaN, so that a kernel that
     /// leaves elements unwritten fails its test.
     pub poison: bool,
+    /// Which device limits to request; `DTP_LIMITS` without it (the
+    /// `--limits` option).
+    pub limits: Option<LimitsChoice>,
+}
+
+/// The device limits dtp asks for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LimitsChoice {
+    /// Everything the adapter offers (the default): the largest storage
+    /// bindings it has, so large weights and batches split least.
+    Adapter,
+    /// Exactly `wgpu::Limits::default()`, what every WebGPU implementation
+    /// guarantees (128 MiB a storage binding, 256 MiB a buffer, 8 storage
+    /// buffers a stage, 16 KiB of workgroup memory, 256 invocations a
+    /// workgroup): a run that passes here runs in a browser or on a phone.
+    Webgpu,
+}
+
+impl LimitsChoice {
+    /// `DTP_LIMITS=adapter|webgpu`, adapter where it is not set.
+    pub fn from_env() -> Result<LimitsChoice> {
+        match std::env::var("DTP_LIMITS").ok().as_deref() {
+            None | Some("adapter") => Ok(LimitsChoice::Adapter),
+            Some("webgpu") => Ok(LimitsChoice::Webgpu),
+            Some(v) => Err(Error::Invalid(format!(
+                "DTP_LIMITS={v:?} is not a limits choice; valid values: adapter, webgpu"
+            ))),
+        }
+    }
 }
 
 pub struct Gpu {
@@ -33,6 +62,8 @@ pub struct Gpu {
     pipelines: Mutex<HashMap<Kernel, wgpu::ComputePipeline>>,
     errors: Arc<Mutex<Vec<String>>>,
     memory: Arc<MemoryCounter>,
+    /// Nanoseconds spent creating pipelines (all threads together).
+    compile_nanos: AtomicU64,
 }
 
 /// Bytes of device buffers alive now, and the most alive at once.
@@ -225,9 +256,30 @@ impl Gpu {
             }
         };
         let info = adapter.get_info();
-        // Ask for everything the adapter offers: large weights and activations
-        // need the biggest storage bindings it has.
-        let limits = adapter.limits();
+        let choice = match opts.limits {
+            Some(c) => c,
+            None => LimitsChoice::from_env()?,
+        };
+        let limits = match choice {
+            // Large weights and activations need the biggest storage
+            // bindings the adapter has.
+            LimitsChoice::Adapter => adapter.limits(),
+            LimitsChoice::Webgpu => {
+                let webgpu = wgpu::Limits::default();
+                let mut short = Vec::new();
+                webgpu.check_limits_with_fail_fn(&adapter.limits(), false, |name, want, have| {
+                    short.push(format!("{name} {have} (WebGPU: {want})"))
+                });
+                if !short.is_empty() {
+                    return Err(Error::Gpu(format!(
+                        "--limits webgpu: `{}` offers less than WebGPU's default limits: {}",
+                        info.name,
+                        short.join(", ")
+                    )));
+                }
+                webgpu
+            }
+        };
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("dtp"),
@@ -239,6 +291,8 @@ impl Gpu {
             })
             .await
             .map_err(|e| Error::Gpu(format!("cannot open device on `{}`: {e}", info.name)))?;
+        // What the device holds to, which may differ from what was asked.
+        let limits = device.limits();
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -261,6 +315,7 @@ impl Gpu {
             pipelines: Mutex::new(HashMap::new()),
             errors,
             memory: Arc::new(MemoryCounter::default()),
+            compile_nanos: AtomicU64::new(0),
         })
     }
 
@@ -269,6 +324,19 @@ impl Gpu {
         self.limits
             .max_storage_buffer_binding_size
             .min(self.limits.max_buffer_size)
+    }
+
+    /// The most loop iterations one invocation may run, all its loops
+    /// together, where the driver ends them silently past a limit: Mesa's
+    /// llvmpipe (lavapipe, and GL on llvmpipe) stops after 65535
+    /// (`LP_MAX_TGSI_LOOP_ITERATIONS`). Kernels whose loop counts follow
+    /// from their parameters check against it. None elsewhere.
+    pub fn loop_limit(&self) -> Option<u64> {
+        self.info
+            .name
+            .to_lowercase()
+            .contains("llvmpipe")
+            .then_some(65535)
     }
 
     /// "name (backend, type)", for tables and logs.
@@ -317,20 +385,8 @@ impl Gpu {
         if let Some(p) = self.pipelines.lock().unwrap().get(&kernel) {
             return p.clone();
         }
-        let shader = kernel.shader();
-        let module = {
-            let mut modules = self.modules.lock().unwrap();
-            modules
-                .entry(shader)
-                .or_insert_with(|| {
-                    self.device
-                        .create_shader_module(wgpu::ShaderModuleDescriptor {
-                            label: Some(shader.file_name()),
-                            source: wgpu::ShaderSource::Wgsl(shader.source().into()),
-                        })
-                })
-                .clone()
-        };
+        let start = std::time::Instant::now();
+        let module = self.module(kernel.shader());
         let pipeline = self
             .device
             .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -341,11 +397,85 @@ impl Gpu {
                 compilation_options: Default::default(),
                 cache: None,
             });
+        self.compile_nanos
+            .fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        // Two threads may have compiled the same kernel; keep the first.
         self.pipelines
             .lock()
             .unwrap()
-            .insert(kernel, pipeline.clone());
-        pipeline
+            .entry(kernel)
+            .or_insert(pipeline)
+            .clone()
+    }
+
+    /// The shader module of `shader`, parsed and validated once per device.
+    fn module(&self, shader: Shader) -> wgpu::ShaderModule {
+        if let Some(m) = self.modules.lock().unwrap().get(&shader) {
+            return m.clone();
+        }
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(shader.file_name()),
+                source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+            });
+        self.modules
+            .lock()
+            .unwrap()
+            .entry(shader)
+            .or_insert(module)
+            .clone()
+    }
+
+    /// Compile the pipelines of `kernels` now, on all cores, instead of at
+    /// their first dispatch: a model calls this when it is built, so that
+    /// its first step does not pay the driver's compiler. Returns the wall
+    /// time it took.
+    pub fn prepare(&self, kernels: &[Kernel]) -> std::time::Duration {
+        let start = std::time::Instant::now();
+        let mut todo: Vec<Kernel> = {
+            let have = self.pipelines.lock().unwrap();
+            kernels
+                .iter()
+                .copied()
+                .filter(|k| !have.contains_key(k))
+                .collect()
+        };
+        todo.sort_by_key(|k| k.entry_point());
+        todo.dedup();
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(todo.len());
+        if threads <= 1 {
+            for k in todo {
+                self.pipeline(k);
+            }
+        } else {
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            std::thread::scope(|scope| {
+                for _ in 0..threads {
+                    scope.spawn(|| loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        match todo.get(i) {
+                            Some(&k) => {
+                                self.pipeline(k);
+                            }
+                            None => break,
+                        }
+                    });
+                }
+            });
+        }
+        start.elapsed()
+    }
+
+    /// Pipelines compiled so far and the time spent compiling them (summed
+    /// over threads, so it can exceed the wall time of `prepare`).
+    pub fn compile_stats(&self) -> (usize, std::time::Duration) {
+        (
+            self.pipelines.lock().unwrap().len(),
+            std::time::Duration::from_nanos(self.compile_nanos.load(Ordering::Relaxed)),
+        )
     }
 
     fn check_size(&self, what: &str, shape: &[usize]) -> Result<u64> {

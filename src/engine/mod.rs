@@ -7,7 +7,9 @@ mod kernels;
 mod pass;
 mod policy;
 
-pub use context::{list_adapters, quiet_vulkan_layers, Gpu, GpuOptions, GpuTensor, MemoryStats};
+pub use context::{
+    list_adapters, quiet_vulkan_layers, Gpu, GpuOptions, GpuTensor, LimitsChoice, MemoryStats,
+};
 pub use kernels::{Kernel, Shader};
 pub use pass::{grid_1d, grid_2d, Pass, StepTime};
 pub use policy::{AdapterChoice, ConvAlgo, ConvShape, DeconvAlgo, KernelPolicy};

@@ -162,10 +162,14 @@ pub struct KernelPolicy {
 
 impl KernelPolicy {
     /// `DTP_CONV_KERNEL` and `DTP_DECONV_KERNEL` if set; an unknown value
-    /// is an error listing the valid ones.
+    /// is an error listing the valid ones. `DTP_KERNEL_TABLE=gpu|cpu`
+    /// replaces the adapter's own type in every choice, so that a CPU
+    /// adapter such as lavapipe runs the table discrete GPUs get (and
+    /// the other way round).
     pub fn from_env(adapter: AdapterChoice) -> Result<Self> {
+        let table = [("cpu", AdapterChoice::Cpu), ("gpu", AdapterChoice::Gpu)];
         Ok(KernelPolicy {
-            adapter,
+            adapter: forced("DTP_KERNEL_TABLE", &table)?.unwrap_or(adapter),
             conv: forced("DTP_CONV_KERNEL", &ConvAlgo::NAMES)?,
             winograd: forced("DTP_WINOGRAD", &[("on", true), ("off", false)])?.unwrap_or(true),
             deconv: forced("DTP_DECONV_KERNEL", &DeconvAlgo::NAMES)?,

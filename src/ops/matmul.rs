@@ -61,7 +61,7 @@ pub enum MatmulTile {
 
 impl MatmulTile {
     pub fn for_adapter(gpu: &crate::engine::Gpu) -> Self {
-        match gpu.kind {
+        match gpu.kernels.adapter {
             crate::engine::AdapterChoice::Cpu => MatmulTile::Small,
             crate::engine::AdapterChoice::Gpu => MatmulTile::Large,
         }

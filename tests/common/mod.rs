@@ -14,6 +14,7 @@ pub fn gpu() -> &'static Gpu {
         Gpu::new(&GpuOptions {
             adapter: None,
             poison: true,
+            limits: None,
         })
         .expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)")
     })

@@ -4,6 +4,7 @@
 
 mod annotate;
 mod attainable;
+mod compile;
 mod flownet2css;
 mod pipeline;
 mod resnet18;
@@ -36,6 +37,9 @@ pub enum Target {
     /// The main job at 1280x720: per-stage latency and end-to-end frames
     /// per second for some pedestrian counts (see src/cli/bench/pipeline.rs).
     Pipeline(pipeline::PipelineArgs),
+    /// Pipeline compilation: seconds and resident memory per kernel (a
+    /// cold start's cost, and where a driver's compiler struggles).
+    Compile(compile::CompileArgs),
     /// Training steps of the DTP ResNet-18 (forward, backward, Adam): samples
     /// per second (see src/cli/bench/train.rs).
     Train(train::TrainArgs),
@@ -109,5 +113,6 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         Target::Annotate(a) => annotate::run(a, &gpu),
         Target::Pipeline(a) => pipeline::run(a, &gpu),
         Target::Train(a) => train::run(a, &gpu),
+        Target::Compile(a) => compile::run(a, &gpu),
     }
 }
