@@ -6,7 +6,7 @@
 # Packages named as arguments are added (`make test-references`: opencv-doc).
 set -euo pipefail
 pkgs=(mesa-vulkan-drivers libvulkan1 libavcodec-dev libavformat-dev libavutil-dev
-      libswscale-dev libavfilter-dev libavdevice-dev libclang-dev pkg-config ffmpeg "$@")
+      libswscale-dev libavfilter-dev libavdevice-dev libclang-dev pkg-config ffmpeg time "$@")
 missing=()
 for p in "${pkgs[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

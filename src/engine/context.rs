@@ -443,9 +443,12 @@ impl Gpu {
         };
         todo.sort_by_key(|k| k.entry_point());
         todo.dedup();
-        let threads = std::thread::available_parallelism()
-            .map_or(1, |n| n.get())
-            .min(todo.len());
+        // GL has one context, locked per call: its compiles are serial.
+        let threads = match self.info.backend {
+            wgpu::Backend::Gl => 1,
+            _ => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        }
+        .min(todo.len());
         if threads <= 1 {
             for k in todo {
                 self.pipeline(k);
