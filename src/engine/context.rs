@@ -66,6 +66,22 @@ pub struct Gpu {
     compile_nanos: AtomicU64,
 }
 
+impl Drop for Gpu {
+    /// `-v`: how many pipelines were created and the time it took. Drivers
+    /// that compile at creation (SwiftShader) count here; lavapipe compiles
+    /// at a kernel's first launch, which the first step's time shows.
+    fn drop(&mut self) {
+        let (n, t) = self.compile_stats();
+        if n > 0 {
+            log::debug!(
+                "{n} pipelines created in {:.2} s on {}",
+                t.as_secs_f64(),
+                self.info.name
+            );
+        }
+    }
+}
+
 /// Bytes of device buffers alive now, and the most alive at once.
 #[derive(Default, Debug)]
 struct MemoryCounter {
