@@ -219,22 +219,14 @@ fn deconv(name: &str, px: usize, ch: usize) -> String {
     );
     // One store loop over a private copy, as `block_stores`.
     let quads = ch / 4;
-    writeln!(w, "    var block: array<vec4<f32>, {}>;", px * quads).unwrap();
-    for j in 0..px {
-        for c in 0..quads {
-            writeln!(w, "    block[{}] = acc_{j}_{c};", j * quads + c).unwrap();
-        }
-    }
-    lines(
+    store_loop(
         w,
-        1,
-        &[
-            &format!("for (var i = 0u; i < {}u; i++) {{", px * quads),
-            &format!(
-                "    store4(img, co0 + 4u * (i % {quads}u), oy, ox0 + i32(i / {quads}u) * sx, block[i]);"
-            ),
-            "}",
-        ],
+        px,
+        ch,
+        px * quads,
+        &format!(
+            "store4(img, co0 + 4u * (i % {quads}u), oy, ox0 + i32(i / {quads}u) * sx, block[i]);"
+        ),
     );
     writeln!(w, "}}").unwrap();
     s
@@ -373,8 +365,22 @@ fn gemm_1x1(name: &str, px: usize, ch: usize, vec4: bool) -> String {
 /// once per 8 channels of every pixel: SwiftShader inlines every call, and
 /// its compile time grew with the copies.
 fn block_stores(w: &mut String, px: usize, ch: usize, store: &str, x0: &str) {
-    let quads = ch / 4;
     let pairs = ch / 8;
+    store_loop(
+        w,
+        px,
+        ch,
+        px * pairs,
+        &format!(
+            "{store}(row, {x0} + i / {pairs}u, co0 + 8u * (i % {pairs}u), block[2u * i], block[2u * i + 1u]);"
+        ),
+    );
+}
+
+/// The accumulators of a `px` x `ch` block copied into `block` (pixel-major,
+/// 4 channels a vec4), then `body` run for i in 0..count.
+fn store_loop(w: &mut String, px: usize, ch: usize, count: usize, body: &str) {
+    let quads = ch / 4;
     writeln!(w, "    var block: array<vec4<f32>, {}>;", px * quads).unwrap();
     for j in 0..px {
         for c in 0..quads {
@@ -385,10 +391,8 @@ fn block_stores(w: &mut String, px: usize, ch: usize, store: &str, x0: &str) {
         w,
         1,
         &[
-            &format!("for (var i = 0u; i < {}u; i++) {{", px * pairs),
-            &format!(
-                "    {store}(row, {x0} + i / {pairs}u, co0 + 8u * (i % {pairs}u), block[2u * i], block[2u * i + 1u]);"
-            ),
+            &format!("for (var i = 0u; i < {count}u; i++) {{"),
+            &format!("    {body}"),
             "}",
         ],
     );
