@@ -657,3 +657,49 @@ fn ops_reject_mismatched_shapes() {
     .unwrap_err();
     assert!(e.to_string().contains("channel_norm"), "{e}");
 }
+
+/// Deep transposed convolutions near llvmpipe's loop limit: every deconv
+/// kernel against the reference just below the refusal's bound (4x4 stride
+/// 2, FlowNet's shape, and 1x1), and the refusal above it on llvmpipe.
+#[test]
+fn deep_deconv_matches_reference_and_past_the_limit_is_refused() {
+    let gpu = gpu();
+    // 2 * cin * (1 + kh + kh * kw) just under 65535.
+    for (i, (cin, k, stride, pad)) in [(1560, 4, 2, 1), (10900, 1, 1, 0)].into_iter().enumerate() {
+        let s = seed(300 + i as u64);
+        let x = Tensor::random(&[1, cin, 3, 5], s, -1.0, 1.0);
+        let w = Tensor::random(&[cin, 8, k, k], s + 1, -0.5, 0.5);
+        let expect = deconv2d_ref(&x, &w, None, (stride, stride), (pad, pad)).unwrap();
+        let d = GpuDeconv2d::new(gpu, &w, None, (stride, stride), (pad, pad)).unwrap();
+        let gx = gpu.upload(&x).unwrap();
+        for algo in [
+            DeconvAlgo::Direct,
+            DeconvAlgo::RegisterTiled,
+            DeconvAlgo::Blocked,
+        ] {
+            let mut pass = gpu.pass();
+            let y = d.record(&mut pass, &gx, Activation::None, algo).unwrap();
+            let got = pass.finish(&[&y]).unwrap().remove(0);
+            assert_close(
+                &format!("{algo:?} cin {cin} k {k}"),
+                got.data(),
+                expect.data(),
+                1e-4,
+            );
+        }
+    }
+    if gpu.loop_limit().is_some() {
+        let w = Tensor::zeros(&[11000, 8, 1, 1]);
+        let d = GpuDeconv2d::new(gpu, &w, None, (1, 1), (0, 0)).unwrap();
+        let x = gpu.alloc(&[1, 11000, 1, 4]).unwrap();
+        let mut pass = gpu.pass();
+        let e = d
+            .record(&mut pass, &x, Activation::None, DeconvAlgo::Blocked)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("11000 input channels") && e.contains("65535"),
+            "{e}"
+        );
+    }
+}
