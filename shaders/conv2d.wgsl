@@ -95,19 +95,14 @@ fn conv2d_direct(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     let iy0 = i32(oy * p.stride_h) - i32(p.pad_h);
     let ix0 = i32(ox * p.stride_w) - i32(p.pad_w);
     var acc = 0.0;
-    var ci = 0u;
-    var ky = 0u;
-    var kx = 0u;
+    var t = vec3<u32>(0u); // (ci, ky, kx) of step k
     let kdim = p.cin * p.kh * p.kw;
     for (var k = 0u; k < kdim; k++) {
-        let iy = iy0 + i32(ky);
+        let iy = iy0 + i32(t.y);
         let row_ok = (iy >= 0) & (iy < i32(p.h));
-        let v = tap(row_ok, base + ci * p.h * p.w + u32(max(iy, 0)) * p.w, ix0 + i32(kx));
+        let v = tap(row_ok, base + t.x * p.h * p.w + u32(max(iy, 0)) * p.w, ix0 + i32(t.z));
         acc += v * weight(k, co);
-        let next = next_tap(ci, ky, kx);
-        ci = next.x;
-        ky = next.y;
-        kx = next.z;
+        t = next_tap(t);
     }
     store(pix, co, acc);
 }
@@ -145,24 +140,19 @@ fn conv2d_register_tiled(
     var acc2 = vec4<f32>(0.0);
     var acc3 = vec4<f32>(0.0);
     // One loop over K, as `conv2d_direct`.
-    var ci = 0u;
-    var ky = 0u;
-    var kx = 0u;
+    var t = vec3<u32>(0u); // (ci, ky, kx) of step k
     let kdim = p.cin * p.kh * p.kw;
     for (var k = 0u; k < kdim; k++) {
-        let iy = iy0 + i32(ky);
+        let iy = iy0 + i32(t.y);
         let row_ok = (iy >= 0) & (iy < i32(p.h));
-        let v = tap(row_ok, base + ci * in_hw + u32(max(iy, 0)) * p.w, ix0 + i32(kx));
+        let v = tap(row_ok, base + t.x * in_hw + u32(max(iy, 0)) * p.w, ix0 + i32(t.z));
         let wk = k * wrow + co4;
         let vv = vec4<f32>(v);
         acc0 = fma(vv, wt[wk], acc0);
         acc1 = fma(vv, wt[wk + 1u], acc1);
         acc2 = fma(vv, wt[wk + 2u], acc2);
         acc3 = fma(vv, wt[wk + 3u], acc3);
-        let next = next_tap(ci, ky, kx);
-        ci = next.x;
-        ky = next.y;
-        kx = next.z;
+        t = next_tap(t);
     }
     if (!valid) {
         return;
@@ -299,15 +289,15 @@ fn tap(row_ok: bool, rbase: u32, ix: i32) -> f32 {
     return select(0.0, input[select(0u, rbase + u32(ix), ok)], ok);
 }
 
-// The K step after (ci, ky, kx): kx first, then ky, then ci; selects, so
-// that the flat K loops stay free of branches.
-fn next_tap(ci: u32, ky: u32, kx: u32) -> vec3<u32> {
-    let x_wrap = kx + 1u == p.kw;
-    let y_wrap = x_wrap & (ky + 1u == p.kh);
+// The K step after t = (ci, ky, kx): kx first, then ky, then ci; selects,
+// so that the flat K loops stay free of branches.
+fn next_tap(t: vec3<u32>) -> vec3<u32> {
+    let x_wrap = t.z + 1u == p.kw;
+    let y_wrap = x_wrap & (t.y + 1u == p.kh);
     return vec3<u32>(
-        select(ci, ci + 1u, y_wrap),
-        select(select(ky, ky + 1u, x_wrap), 0u, y_wrap),
-        select(kx + 1u, 0u, x_wrap),
+        select(t.x, t.x + 1u, y_wrap),
+        select(select(t.y, t.y + 1u, x_wrap), 0u, y_wrap),
+        select(t.z + 1u, 0u, x_wrap),
     );
 }
 
@@ -357,15 +347,13 @@ fn conv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     var acc_6_1 = vec4<f32>(0.0);
     var acc_7_0 = vec4<f32>(0.0);
     var acc_7_1 = vec4<f32>(0.0);
-    var ci = 0u;
-    var ky = 0u;
-    var kx = 0u;
+    var t = vec3<u32>(0u); // (ci, ky, kx) of step k
     let kdim = p.cin * p.kh * p.kw;
     for (var k = 0u; k < kdim; k++) {
-        let iy = iy0 + i32(ky);
+        let iy = iy0 + i32(t.y);
         let row_ok = (iy >= 0) & (iy < i32(p.h));
-        let rbase = base + ci * in_hw + u32(max(iy, 0)) * p.w;
-        let ix = ix0 + i32(kx);
+        let rbase = base + t.x * in_hw + u32(max(iy, 0)) * p.w;
+        let ix = ix0 + i32(t.z);
         let wk = k * wrow + co4;
         let w0 = wt[wk + 0u];
         let w1 = wt[wk + 1u];
@@ -393,10 +381,7 @@ fn conv2d_blocked(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
         acc_6_1 = fma(v6, w1, acc_6_1);
         acc_7_0 = fma(v7, w0, acc_7_0);
         acc_7_1 = fma(v7, w1, acc_7_1);
-        let next = next_tap(ci, ky, kx);
-        ci = next.x;
-        ky = next.y;
-        kx = next.z;
+        t = next_tap(t);
     }
     let row = (img * p.ho + oy) * p.wo;
     let co0 = cb * 8u;
@@ -537,15 +522,13 @@ fn conv2d_blocked_deep(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
     var acc_7_5 = vec4<f32>(0.0);
     var acc_7_6 = vec4<f32>(0.0);
     var acc_7_7 = vec4<f32>(0.0);
-    var ci = 0u;
-    var ky = 0u;
-    var kx = 0u;
+    var t = vec3<u32>(0u); // (ci, ky, kx) of step k
     let kdim = p.cin * p.kh * p.kw;
     for (var k = 0u; k < kdim; k++) {
-        let iy = iy0 + i32(ky);
+        let iy = iy0 + i32(t.y);
         let row_ok = (iy >= 0) & (iy < i32(p.h));
-        let rbase = base + ci * in_hw + u32(max(iy, 0)) * p.w;
-        let ix = ix0 + i32(kx);
+        let rbase = base + t.x * in_hw + u32(max(iy, 0)) * p.w;
+        let ix = ix0 + i32(t.z);
         let wk = k * wrow + co4;
         let w0 = wt[wk + 0u];
         let w1 = wt[wk + 1u];
@@ -627,10 +610,7 @@ fn conv2d_blocked_deep(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
         acc_7_5 = fma(v7, w5, acc_7_5);
         acc_7_6 = fma(v7, w6, acc_7_6);
         acc_7_7 = fma(v7, w7, acc_7_7);
-        let next = next_tap(ci, ky, kx);
-        ci = next.x;
-        ky = next.y;
-        kx = next.z;
+        t = next_tap(t);
     }
     let row = (img * p.ho + oy) * p.wo;
     let co0 = cb * 32u;
@@ -860,15 +840,13 @@ fn conv2d_blocked_wide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
     var acc_15_5 = vec4<f32>(0.0);
     var acc_15_6 = vec4<f32>(0.0);
     var acc_15_7 = vec4<f32>(0.0);
-    var ci = 0u;
-    var ky = 0u;
-    var kx = 0u;
+    var t = vec3<u32>(0u); // (ci, ky, kx) of step k
     let kdim = p.cin * p.kh * p.kw;
     for (var k = 0u; k < kdim; k++) {
-        let iy = iy0 + i32(ky);
+        let iy = iy0 + i32(t.y);
         let row_ok = (iy >= 0) & (iy < i32(p.h));
-        let rbase = base + ci * in_hw + u32(max(iy, 0)) * p.w;
-        let ix = ix0 + i32(kx);
+        let rbase = base + t.x * in_hw + u32(max(iy, 0)) * p.w;
+        let ix = ix0 + i32(t.z);
         let wk = k * wrow + co4;
         let w0 = wt[wk + 0u];
         let w1 = wt[wk + 1u];
@@ -1022,10 +1000,7 @@ fn conv2d_blocked_wide(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
         acc_15_5 = fma(v15, w5, acc_15_5);
         acc_15_6 = fma(v15, w6, acc_15_6);
         acc_15_7 = fma(v15, w7, acc_15_7);
-        let next = next_tap(ci, ky, kx);
-        ci = next.x;
-        ky = next.y;
-        kx = next.z;
+        t = next_tap(t);
     }
     let row = (img * p.ho + oy) * p.wo;
     let co0 = cb * 32u;

@@ -119,15 +119,13 @@ fn conv(name: &str, px: usize, ch: usize) -> String {
         1,
         &[
             // One loop over K, not three nested ones: see `conv2d_direct`.
-            "var ci = 0u;",
-            "var ky = 0u;",
-            "var kx = 0u;",
+            "var t = vec3<u32>(0u); // (ci, ky, kx) of step k",
             "let kdim = p.cin * p.kh * p.kw;",
             "for (var k = 0u; k < kdim; k++) {",
-            "    let iy = iy0 + i32(ky);",
+            "    let iy = iy0 + i32(t.y);",
             "    let row_ok = (iy >= 0) & (iy < i32(p.h));",
-            "    let rbase = base + ci * in_hw + u32(max(iy, 0)) * p.w;",
-            "    let ix = ix0 + i32(kx);",
+            "    let rbase = base + t.x * in_hw + u32(max(iy, 0)) * p.w;",
+            "    let ix = ix0 + i32(t.z);",
             "    let wk = k * wrow + co4;",
         ],
     );
@@ -138,10 +136,7 @@ fn conv(name: &str, px: usize, ch: usize) -> String {
         w,
         1,
         &[
-            "    let next = next_tap(ci, ky, kx);",
-            "    ci = next.x;",
-            "    ky = next.y;",
-            "    kx = next.z;",
+            "    t = next_tap(t);",
             "}",
             "let row = (img * p.ho + oy) * p.wo;",
             &format!("let co0 = cb * {ch}u;"),

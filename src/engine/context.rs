@@ -64,6 +64,8 @@ pub struct Gpu {
     memory: Arc<MemoryCounter>,
     /// Nanoseconds spent creating pipelines (all threads together).
     compile_nanos: AtomicU64,
+    /// See `loop_limit`; found from the adapter's name once.
+    loop_limit: Option<u64>,
 }
 
 impl Drop for Gpu {
@@ -314,6 +316,11 @@ impl Gpu {
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
             sink.lock().unwrap().push(e.to_string());
         }));
+        let loop_limit = info
+            .name
+            .to_lowercase()
+            .contains("llvmpipe")
+            .then_some(65535);
         let kind = if info.device_type == wgpu::DeviceType::Cpu {
             AdapterChoice::Cpu
         } else {
@@ -332,6 +339,7 @@ impl Gpu {
             errors,
             memory: Arc::new(MemoryCounter::default()),
             compile_nanos: AtomicU64::new(0),
+            loop_limit,
         })
     }
 
@@ -345,14 +353,27 @@ impl Gpu {
     /// The most loop iterations one invocation may run, all its loops
     /// together, where the driver ends them silently past a limit: Mesa's
     /// llvmpipe (lavapipe, and GL on llvmpipe) stops after 65535
-    /// (`LP_MAX_TGSI_LOOP_ITERATIONS`). Kernels whose loop counts follow
-    /// from their parameters check against it. None elsewhere.
+    /// (`LP_MAX_TGSI_LOOP_ITERATIONS`). None elsewhere.
     pub fn loop_limit(&self) -> Option<u64> {
-        self.info
-            .name
-            .to_lowercase()
-            .contains("llvmpipe")
-            .then_some(65535)
+        self.loop_limit
+    }
+
+    /// Refuse a dispatch of `op` whose invocations would run `count` loop
+    /// iterations, where the driver would cut them short (`loop_limit`):
+    /// for kernels whose loop counts follow from their parameters. `layer`
+    /// describes the layer for the message.
+    pub fn check_loop_count(&self, op: &'static str, layer: &str, count: u64) -> Result<()> {
+        match self.loop_limit {
+            Some(limit) if count >= limit => Err(Error::op(
+                op,
+                format!(
+                    "{layer} needs {count} loop iterations an invocation, and `{}` ends a \
+                     kernel's loops after {limit} (it would compute only part of the layer)",
+                    self.info.name
+                ),
+            )),
+            _ => Ok(()),
+        }
     }
 
     /// "name (backend, type)", for tables and logs.
@@ -443,10 +464,10 @@ impl Gpu {
             .clone()
     }
 
-    /// Compile the pipelines of `kernels` now, on all cores, instead of at
-    /// their first dispatch: a model calls this when it is built, so that
-    /// its first step does not pay the driver's compiler. Returns the wall
-    /// time it took.
+    /// Create the pipelines of `kernels` now, on all cores (one thread on
+    /// GL), instead of at their first dispatch, and return the wall time.
+    /// Drivers that compile at creation (SwiftShader) pay their compiler
+    /// here; lavapipe compiles at a kernel's first launch instead.
     pub fn prepare(&self, kernels: &[Kernel]) -> std::time::Duration {
         let start = std::time::Instant::now();
         let mut todo: Vec<Kernel> = {

@@ -351,23 +351,12 @@ impl GpuConv2d {
         algo: ConvAlgo,
     ) -> Result<()> {
         let g = self.geom(&x.tensor.shape)?;
-        if let Some(limit) = pass.gpu().loop_limit() {
-            // Every kernel's K loop runs cin * kh * kw times at most.
-            let k = (g.cin * g.kh * g.kw) as u64;
-            if k >= limit {
-                return Err(Error::op(
-                    "conv2d",
-                    format!(
-                        "a {}x{} layer with {} input channels has K = {k}, and `{}` ends a \
-                         kernel's loops after {limit} iterations (it would sum only part of K)",
-                        g.kh,
-                        g.kw,
-                        g.cin,
-                        pass.gpu().info.name
-                    ),
-                ));
-            }
-        }
+        // Every kernel's K loop runs cin * kh * kw times at most.
+        pass.gpu().check_loop_count(
+            "conv2d",
+            &format!("a {}x{} layer with {} input channels", g.kh, g.kw, g.cin),
+            (g.cin * g.kh * g.kw) as u64,
+        )?;
         pass.add_flop(2.0 * g.macs() as f64);
         if algo == ConvAlgo::Winograd {
             let u = self.winograd.as_ref().ok_or_else(|| {

@@ -208,26 +208,15 @@ impl GpuDeconv2d {
         algo: DeconvAlgo,
     ) -> Result<()> {
         let g = self.geom(&x.tensor.shape)?;
-        if let Some(limit) = pass.gpu().loop_limit() {
-            // The deconv kernels still nest their ci, ky and kx loops: about
-            // two of the driver's loop counts per iteration of each (6 per
-            // input channel measured on a 1x1 convolution), bounded here by
-            // all kh x kw taps although a phase visits fewer.
-            let count = 2 * g.cin as u64 * (1 + g.kh + g.kh * g.kw) as u64;
-            if count >= limit {
-                return Err(Error::op(
-                    "conv_transpose2d",
-                    format!(
-                        "a {}x{} layer with {} input channels needs about {count} loop \
-                         iterations an invocation, and `{}` ends a kernel's loops after {limit}",
-                        g.kh,
-                        g.kw,
-                        g.cin,
-                        pass.gpu().info.name
-                    ),
-                ));
-            }
-        }
+        // The deconv kernels still nest their ci, ky and kx loops: about two
+        // of the driver's loop counts per iteration of each (6 per input
+        // channel measured on a 1x1 convolution), bounded here by all kh x kw
+        // taps although a phase visits fewer.
+        pass.gpu().check_loop_count(
+            "conv_transpose2d",
+            &format!("a {}x{} layer with {} input channels", g.kh, g.kw, g.cin),
+            2 * g.cin as u64 * (1 + g.kh + g.kh * g.kw) as u64,
+        )?;
         let params = ConvParams::new(&g, self.cout_pad, x, out, None, self.bias.is_some(), act)?;
         let (qh, qw) = (params.qh as usize, params.qw as usize);
         let groups = match algo {

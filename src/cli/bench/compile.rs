@@ -41,17 +41,19 @@ pub struct CompileReport {
 }
 
 /// Resident memory of this process in MB, from /proc/self/status.
-pub fn resident_mb() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+fn resident_mb() -> Option<f64> {
+    status_mb("VmRSS:")
 }
 
 /// Peak resident memory of this process in MB (VmHWM).
-pub fn peak_resident_mb() -> Option<f64> {
+fn peak_resident_mb() -> Option<f64> {
+    status_mb("VmHWM:")
+}
+
+/// The kB figure of /proc/self/status's line `key`, in MB.
+fn status_mb(key: &str) -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = status.lines().find(|l| l.starts_with(key))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
 }
