@@ -1,6 +1,7 @@
 // RoIAlign as torchvision.ops.roi_align, for the boxes of one pyramid
 // level: box rows[r] of boxes [K, 4] is pooled from the map [C, H, W] into
-// row rows[r] of out [K, C, P, P]. Each bin averages grid_h x grid_w
+// row rows[r] of out [K, C, P, P], or, channel-major, into column rows[r]
+// of out [C * P * P, K] (the input of a 1x1 convolution over the boxes). Each bin averages grid_h x grid_w
 // bilinear samples; a sample beyond -1 or past H (W) counts 0, one within
 // a pixel of the edge is clamped onto it. Coordinates are computed in f32
 // in torchvision's order.
@@ -8,6 +9,7 @@
 struct RoiAlignParams {
     count: u32, c: u32, h: u32, w: u32,
     pooled: u32, sampling_ratio: u32, aligned: u32, spatial_scale: f32,
+    total: u32, channel_major: u32, _pad0: u32, _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: RoiAlignParams;
@@ -117,6 +119,9 @@ fn roi_align(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
     }
     let count = f32(max(grid_h * grid_w, 1u));
     for (var j = 0u; j < nc; j++) {
-        out[(row * p.c + c0 + j) * pp + bin] = acc[j] / count;
+        let feature_index = (c0 + j) * pp + bin;
+        let i = select(row * p.c * pp + feature_index, feature_index * p.total + row,
+                       p.channel_major != 0u);
+        out[i] = acc[j] / count;
     }
 }

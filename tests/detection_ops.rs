@@ -6,12 +6,13 @@ mod common;
 
 use common::{gpu, seed};
 use dtp::ops::boxes::{anchors, decode_boxes, decode_boxes_ref, AnchorSpec, BoxCoder, DeltaLayout};
+use dtp::ops::matmul::transpose;
 use dtp::ops::nms::{
     batched_nms, batched_nms_gpu, mask_words, nms, nms_gpu, nms_mask, nms_mask_ref, order_by_score,
 };
 use dtp::ops::roi_align::{
     level_scales, multiscale_roi_align, multiscale_roi_align_ref, roi_align, roi_align_ref,
-    LevelMapper, RoiAlign,
+    LevelMapper, RoiAlign, RoiLayout,
 };
 use dtp::Tensor;
 use rand::{Rng, SeedableRng};
@@ -282,10 +283,29 @@ fn multiscale_roi_align_matches_reference() {
     let dev: Vec<_> = maps.iter().map(|m| g.upload(m).unwrap()).collect();
     let dev_refs: Vec<_> = dev.iter().collect();
     let mut pass = g.pass();
-    let out = multiscale_roi_align(&mut pass, &dev_refs, &boxes, [100, 130], &cfg).unwrap();
-    let got = pass.finish(&[&out]).unwrap().remove(0);
-    assert_eq!(got.shape(), &[k, c, 7, 7]);
-    assert_close("multiscale_roi_align", got.data(), want.data(), TOL);
+    let hw = [100, 130];
+    let out = multiscale_roi_align(&mut pass, &dev_refs, &boxes, hw, &cfg, RoiLayout::BoxMajor);
+    let columns = multiscale_roi_align(
+        &mut pass,
+        &dev_refs,
+        &boxes,
+        hw,
+        &cfg,
+        RoiLayout::ChannelMajor,
+    );
+    let got = pass.finish(&[&out.unwrap(), &columns.unwrap()]).unwrap();
+    assert_eq!(got[0].shape(), &[k, c, 7, 7]);
+    assert_close("multiscale_roi_align", got[0].data(), want.data(), TOL);
+    // Channel-major: box i is column i of [C * 49, K], every entry written
+    // over the NaN-poisoned output.
+    assert_eq!(got[1].shape(), &[1, c * 49, k, 1]);
+    let rows = transpose(&got[1].clone().reshape(&[c * 49, k]).unwrap()).unwrap();
+    assert_close(
+        "multiscale_roi_align, channel-major",
+        rows.data(),
+        want.data(),
+        TOL,
+    );
 }
 
 #[test]
@@ -296,8 +316,9 @@ fn no_boxes_give_empty_results() {
     assert!(batched_nms_gpu(g, &none, &[], &[], 0.5).unwrap().is_empty());
     let f = g.upload(&Tensor::zeros(&[3, 4, 4])).unwrap();
     let mut pass = g.pass();
+    let cfg = RoiAlign::fasterrcnn();
     let pooled =
-        multiscale_roi_align(&mut pass, &[&f], &none, [16, 16], &RoiAlign::fasterrcnn()).unwrap();
+        multiscale_roi_align(&mut pass, &[&f], &none, [16, 16], &cfg, RoiLayout::BoxMajor).unwrap();
     let d = g.upload(&Tensor::zeros(&[0, 8])).unwrap();
     let b = g.upload(&none).unwrap();
     let layout = DeltaLayout::Rows { classes: 2 };

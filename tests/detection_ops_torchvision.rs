@@ -14,7 +14,7 @@ use dtp::ops::boxes::{
 };
 use dtp::ops::nms::{batched_nms, batched_nms_gpu, batched_nms_per_category, nms, nms_gpu};
 use dtp::ops::roi_align::{
-    multiscale_roi_align, multiscale_roi_align_ref, roi_align, roi_align_ref, RoiAlign,
+    multiscale_roi_align, multiscale_roi_align_ref, roi_align, roi_align_ref, RoiAlign, RoiLayout,
 };
 use dtp::Tensor;
 
@@ -257,7 +257,8 @@ fn multiscale_roi_align_matches_torchvision_on_cpu_and_gpu() {
     let dev: Vec<_> = maps.iter().map(|m| g.upload(m).unwrap()).collect();
     let dev: Vec<_> = dev.iter().collect();
     let mut pass = g.pass();
-    let out = multiscale_roi_align(&mut pass, &dev, &boxes, image, &cfg).unwrap();
+    let layout = RoiLayout::BoxMajor;
+    let out = multiscale_roi_align(&mut pass, &dev, &boxes, image, &cfg, layout).unwrap();
     let got = pass.finish(&[&out]).unwrap().remove(0);
     assert_close("multiscale (GPU)", got.data(), want.data(), 1e-5);
 }

@@ -503,7 +503,11 @@ fn uniform_structs_match_rust() {
                 pooled,
                 sampling_ratio,
                 aligned,
-                spatial_scale
+                spatial_scale,
+                total,
+                channel_major,
+                _pad0,
+                _pad1
             }),
         ),
     ];

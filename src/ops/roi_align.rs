@@ -1,7 +1,7 @@
 //! RoIAlign as `torchvision.ops.roi_align`, and `MultiScaleRoIAlign`'s
 //! level mapper (Feature Pyramid Networks, eq. 1). A feature map is `[C, H,
 //! W]` (or `[1, C, H, W]`), boxes `[K, 4]` in image pixels; the result is
-//! `[K, C, P, P]`. Each bin averages `sampling_ratio^2` bilinear samples at
+//! `[K, C, P, P]` (on the device also `[1, C * P * P, K, 1]`, see `RoiLayout`). Each bin averages `sampling_ratio^2` bilinear samples at
 //! the centres of a regular sub-grid; a sample more than one pixel outside
 //! the map counts as 0, one within a pixel of it is clamped onto the edge.
 //! Sample coordinates are computed in f32 in torchvision's order, so both
@@ -297,11 +297,38 @@ pub struct RoiAlignParams {
     pub sampling_ratio: u32,
     pub aligned: u32,
     pub spatial_scale: f32,
+    /// Boxes in the whole output (K).
+    pub total: u32,
+    /// 1: the output is `[C * P * P, K]`.
+    pub channel_major: u32,
+    pub _pad0: u32,
+    pub _pad1: u32,
+}
+
+/// How the pooled boxes lie in memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RoiLayout {
+    /// `[K, C, P, P]`, torchvision's.
+    BoxMajor,
+    /// `[1, C * P * P, K, 1]`: the boxes are the pixels of one map, so a
+    /// fully connected layer over them is a 1x1 convolution, a GEMM with the
+    /// boxes as its long side (not K maps of one pixel each).
+    ChannelMajor,
+}
+
+impl RoiLayout {
+    fn shape(self, k: usize, c: usize, p: usize) -> Vec<usize> {
+        match self {
+            RoiLayout::BoxMajor => vec![k, c, p, p],
+            RoiLayout::ChannelMajor => vec![1, c * p * p, k, 1],
+        }
+    }
 }
 
 /// RoIAlign on the device of the boxes `rows` (indices into `boxes`, as u32
 /// bits in an f32 tensor) on one map, each written to its row of `out`
-/// `[K, C, P, P]`.
+/// (`[K, C, P, P]`, or its column of `[1, C * P * P, K, 1]` in `layout`).
+#[allow(clippy::too_many_arguments)]
 pub fn roi_align_rows(
     pass: &mut Pass,
     feature: &GpuTensor,
@@ -309,19 +336,17 @@ pub fn roi_align_rows(
     rows: &GpuTensor,
     spatial_scale: f32,
     cfg: &RoiAlign,
+    layout: RoiLayout,
     out: &GpuTensor,
 ) -> Result<()> {
     let [c, h, w] = chw(&feature.shape)?;
     let k = box_count(&boxes.shape)?;
     let p = cfg.output;
-    if out.shape != [k, c, p, p] {
+    let want = layout.shape(k, c, p);
+    if out.shape != want {
         return Err(Error::op(
             "roi_align",
-            format!(
-                "output of shape {:?}, expected {:?}",
-                out.shape,
-                [k, c, p, p]
-            ),
+            format!("output of shape {:?}, expected {want:?}", out.shape),
         ));
     }
     let count = rows.len();
@@ -334,6 +359,10 @@ pub fn roi_align_rows(
         sampling_ratio: cfg.sampling_ratio as u32,
         aligned: cfg.aligned as u32,
         spatial_scale,
+        total: k as u32,
+        channel_major: (layout == RoiLayout::ChannelMajor) as u32,
+        _pad0: 0,
+        _pad1: 0,
     };
     if count > 0 {
         dispatch_linear(
@@ -367,18 +396,29 @@ pub fn roi_align(
     let out = pass.gpu().alloc(&[k, c, cfg.output, cfg.output])?;
     let dev_boxes = pass.gpu().upload(boxes)?;
     let rows = upload_rows(pass, &(0..k).collect::<Vec<_>>())?;
-    roi_align_rows(pass, feature, &dev_boxes, &rows, spatial_scale, cfg, &out)?;
+    let layout = RoiLayout::BoxMajor;
+    roi_align_rows(
+        pass,
+        feature,
+        &dev_boxes,
+        &rows,
+        spatial_scale,
+        cfg,
+        layout,
+        &out,
+    )?;
     Ok(out)
 }
 
 /// `MultiScaleRoIAlign` on the device: the level mapper on the CPU, then one
-/// dispatch per level over its boxes, all into one `[K, C, P, P]` output.
+/// dispatch per level over its boxes, all into one output in `layout`.
 pub fn multiscale_roi_align(
     pass: &mut Pass,
     features: &[&GpuTensor],
     boxes: &Tensor,
     image_hw: [usize; 2],
     cfg: &RoiAlign,
+    layout: RoiLayout,
 ) -> Result<GpuTensor> {
     let shapes: Vec<&[usize]> = features.iter().map(|f| f.shape.as_slice()).collect();
     let scales = level_scales(&shapes, image_hw)?;
@@ -387,7 +427,7 @@ pub fn multiscale_roi_align(
     let levels = mapper.levels(boxes)?;
     let c = chw(&features[0].shape)?[0];
     let k = levels.len();
-    let out = pass.gpu().alloc(&[k, c, cfg.output, cfg.output])?;
+    let out = pass.gpu().alloc(&layout.shape(k, c, cfg.output))?;
     let dev_boxes = pass.gpu().upload(boxes)?;
     for (l, (f, &scale)) in features.iter().zip(&scales).enumerate() {
         if chw(&f.shape)?[0] != c {
@@ -401,7 +441,7 @@ pub fn multiscale_roi_align(
             continue;
         }
         let rows = upload_rows(pass, &rows)?;
-        roi_align_rows(pass, f, &dev_boxes, &rows, scale, cfg, &out)?;
+        roi_align_rows(pass, f, &dev_boxes, &rows, scale, cfg, layout, &out)?;
     }
     Ok(out)
 }

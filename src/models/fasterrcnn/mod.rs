@@ -402,15 +402,8 @@ impl GpuFasterRcnn {
                 .roi_heads
                 .record(&mut pass, &features, &proposals, p.resized)?;
             let mut out = pass.finish(&[&logits, &deltas])?.into_iter();
-            let k = proposals.shape()[0];
-            let logits = out
-                .next()
-                .expect("two outputs")
-                .reshape(&[k, roi_heads::CLASSES])?;
-            let deltas = out
-                .next()
-                .expect("two outputs")
-                .reshape(&[k, roi_heads::CLASSES * 4])?;
+            let logits = roi_heads::boxes_last(out.next().expect("two outputs"))?;
+            let deltas = roi_heads::boxes_last(out.next().expect("two outputs"))?;
             times.box_head = lap();
             roi_heads::postprocess(backend, &logits, &deltas, &proposals, p.resized)?
         };

@@ -5,15 +5,20 @@
 //! clipped, softmax scores, background dropped, score > 0.05, boxes under
 //! 1e-2 removed, NMS at 0.5 per class, the best 100.
 //!
-//! The fully connected layers run as convolutions (fc6 a 7x7 one over the
-//! pooled `[K, 256, 7, 7]`, the others 1x1), whose kernels are tiled.
+//! The fully connected layers run as convolutions. The CPU reference takes
+//! fc6 as a 7x7 one over the pooled `[K, 256, 7, 7]`. On the device the boxes
+//! are pooled channel-major, `[1, 12544, K, 1]`, so that every layer is a 1x1
+//! convolution with the K boxes as its pixels: one GEMM each, tiled over the
+//! boxes (as K maps of one pixel, fc6 ran 8x slower). The outputs come back
+//! as `[1, 91, K, 1]` and `[1, 364, K, 1]` and are transposed on the host.
 
 use super::{batched_nms, Conv};
 use crate::engine::{GpuTensor, Pass};
 use crate::error::Result;
 use crate::models::Scope;
 use crate::ops::boxes::{decode_boxes_ref, remove_small_boxes, BoxCoder, DeltaLayout};
-use crate::ops::roi_align::{multiscale_roi_align, multiscale_roi_align_ref, RoiAlign};
+use crate::ops::matmul::transpose;
+use crate::ops::roi_align::{multiscale_roi_align, multiscale_roi_align_ref, RoiAlign, RoiLayout};
 use crate::ops::{Activation, Backend, GpuConv2d};
 use crate::tensor::Tensor;
 
@@ -97,8 +102,16 @@ pub struct GpuRoiHeads {
 
 impl GpuRoiHeads {
     pub fn new(gpu: &crate::engine::Gpu, r: &RoiHeads) -> Result<Self> {
+        // fc6 over the channel-major pooled boxes: a 1x1 conv of 12544 inputs.
+        let w = r.fc6.weight.shape();
+        let fc6 = Conv {
+            weight: r.fc6.weight.clone().reshape(&[w[0], w[1] * w[2] * w[3], 1, 1])?,
+            bias: r.fc6.bias.clone(),
+            stride: 1,
+            pad: 0,
+        };
         Ok(GpuRoiHeads {
-            fc6: r.fc6.gpu(gpu)?,
+            fc6: fc6.gpu(gpu)?,
             fc7: r.fc7.gpu(gpu)?,
             cls_score: r.cls_score.gpu(gpu)?,
             bbox_pred: r.bbox_pred.gpu(gpu)?,
@@ -106,7 +119,8 @@ impl GpuRoiHeads {
     }
 
     /// Record the pooling and the head for `proposals` (K > 0): logits
-    /// `[K, 91, 1, 1]` and deltas `[K, 364, 1, 1]`.
+    /// `[1, 91, K, 1]` and deltas `[1, 364, K, 1]` (`boxes_last` reads them
+    /// back as rows).
     pub fn record(
         &self,
         pass: &mut Pass,
@@ -116,7 +130,8 @@ impl GpuRoiHeads {
     ) -> Result<(GpuTensor, GpuTensor)> {
         let levels: Vec<&GpuTensor> = features[..4].iter().collect();
         let cfg = RoiAlign::fasterrcnn();
-        let pooled = multiscale_roi_align(pass, &levels, proposals, resized, &cfg)?;
+        let layout = RoiLayout::ChannelMajor;
+        let pooled = multiscale_roi_align(pass, &levels, proposals, resized, &cfg, layout)?;
         let rec = super::record_conv;
         let h = rec(pass, &self.fc6, &pooled, Activation::Relu, None)?;
         let h = rec(pass, &self.fc7, &h, Activation::Relu, None)?;
@@ -124,6 +139,17 @@ impl GpuRoiHeads {
             rec(pass, &self.cls_score, &h, Activation::None, None)?,
             rec(pass, &self.bbox_pred, &h, Activation::None, None)?,
         ))
+    }
+}
+
+/// A head output read back as `[1, N, K, 1]`, as rows `[K, N]`.
+pub fn boxes_last(t: Tensor) -> Result<Tensor> {
+    match *t.shape() {
+        [1, n, k, 1] => transpose(&t.reshape(&[n, k])?),
+        ref s => Err(crate::error::Error::op(
+            "roi_heads",
+            format!("head output of shape {s:?}, expected [1, N, K, 1]"),
+        )),
     }
 }
 
