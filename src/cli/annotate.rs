@@ -23,7 +23,7 @@ use crate::annotate::tracker::{MotionCost, TrackerParams};
 use crate::cli::detect::FasterRcnnResize;
 use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
-use crate::data::atomic::{check_outputs, Outputs};
+use crate::data::atomic::{check_folder_output, check_outputs, Outputs};
 use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
@@ -286,7 +286,9 @@ fn single(a: &RunArgs, video: &Path, global: &Global) -> Result<()> {
     let params = a.params()?;
     let mut outputs = vec![("-o", output.as_path())];
     outputs.extend(a.samples.as_deref().map(|s| ("--samples", s)));
-    check_outputs(&outputs)?;
+    let mut inputs = vec![("--video", video)];
+    inputs.extend(a.detector.path().map(|p| ("--detector", p)));
+    check_outputs(&outputs, &inputs)?;
     let gpu = make_gpu(a, global)?;
     let mut source = Source::new(&a.detector, gpu.as_ref())?;
     let mut progress = BatchBar::new(1);
@@ -321,6 +323,41 @@ fn single(a: &RunArgs, video: &Path, global: &Global) -> Result<()> {
     Ok(())
 }
 
+/// No file a batch writes in `out_dir` may be one it reads: the list, a
+/// listed video, a `file:` detector's `<stem>.txt` or the weights.
+fn check_batch_inputs(
+    a: &RunArgs,
+    list: &Path,
+    entries: &[VideoEntry],
+    out_dir: &Path,
+) -> Result<()> {
+    let detections: Vec<PathBuf> = match &a.detector {
+        DetectorSpec::File(dir) => entries
+            .iter()
+            .map(|e| dir.join(format!("{}.txt", e.stem)))
+            .collect(),
+        _ => Vec::new(),
+    };
+    let mut inputs: Vec<(&str, &Path)> = vec![("--videos", list)];
+    inputs.extend(
+        entries
+            .iter()
+            .map(|e| ("--videos (a listed video)", e.path.as_path())),
+    );
+    inputs.extend(detections.iter().map(|d| ("--detector", d.as_path())));
+    if !matches!(a.detector, DetectorSpec::File(_)) {
+        inputs.extend(a.detector.path().map(|p| ("--detector", p)));
+    }
+    let mut written: std::collections::HashSet<String> =
+        ["samples.csv", "summary.json"].map(String::from).into();
+    for e in entries {
+        for suffix in ["txt", "samples.csv", "summary.json", "failed.json"] {
+            written.insert(format!("{}.{suffix}", e.stem));
+        }
+    }
+    check_folder_output("--out-dir", out_dir, &|n| written.contains(n), &inputs)
+}
+
 fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
     let out_dir = a
         .out_dir
@@ -337,6 +374,7 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
             ));
         }
     }
+    check_batch_inputs(a, list, &entries, out_dir)?;
     std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     let settings = Settings::new(&a.detector.to_string(), &params);
     let mine: Vec<&VideoEntry> = entries

@@ -44,7 +44,9 @@ pub fn load_cfg(path: Option<&PathBuf>) -> Result<Cfg> {
 pub fn run(args: Args, _global: &Global) -> Result<()> {
     match args.format {
         Format::Darknet(a) => {
-            crate::data::atomic::check_outputs(&[("-o", &a.output)])?;
+            let mut inputs = vec![("--weights", a.weights.as_path())];
+            inputs.extend(a.cfg.as_deref().map(|c| ("--cfg", c)));
+            crate::data::atomic::check_outputs(&[("-o", &a.output)], &inputs)?;
             let cfg = load_cfg(a.cfg.as_ref())?;
             let convs = read_weights(&a.weights, &cfg)?;
             let model = YoloV3::from_darknet(cfg, convs);

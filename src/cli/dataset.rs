@@ -26,7 +26,7 @@ pub struct Args {
 
 pub fn run(args: Args, _global: &Global) -> Result<()> {
     if args.out.as_os_str() != "-" {
-        check_outputs(&[("--out", &args.out)])?;
+        check_outputs(&[("--out", &args.out)], &[("--jaad", &args.protocol.jaad)])?;
     }
     let loaded = args.protocol.load(args.split)?;
     let names = loaded.videos.as_slice();

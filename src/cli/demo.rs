@@ -9,7 +9,7 @@
 //! the video, models/README.md) the forecasts. No weights to fetch, no
 //! network.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::annotate::job::AnnotateParams;
 use crate::cli::Global;
@@ -44,6 +44,25 @@ pub struct Args {
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     let out = &args.output;
     let frames_dir = out.join("frames");
+    // The one input it may be given is not a file it writes (the shipped
+    // model is written only without --dtp-weights).
+    let inputs: Vec<(&str, &Path)> = args
+        .dtp_weights
+        .iter()
+        .map(|w| ("--dtp-weights", w.as_path()))
+        .collect();
+    let written = |name: &str| {
+        [
+            "vtest_heldout.mp4",
+            "forecasts.csv",
+            "tracks.txt",
+            "strip.png",
+        ]
+        .contains(&name)
+    };
+    crate::data::atomic::check_folder_output("-o", out, &written, &inputs)?;
+    let ours = crate::pipeline::render::is_step_png;
+    crate::data::atomic::check_folder_output("-o", &frames_dir, &ours, &inputs)?;
     std::fs::create_dir_all(&frames_dir).map_err(|e| Error::io(&frames_dir, e))?;
     let clip = out.join("vtest_heldout.mp4");
     write_atomic(&clip, CLIP)?;

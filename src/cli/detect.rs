@@ -85,7 +85,12 @@ pub fn draw_detections(img: &mut RgbImage, dets: &[Detection]) {
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
-    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
+    let mut inputs = vec![("--video", args.video.as_path())];
+    inputs.extend(args.detector.path().map(|p| ("--detector", p)));
+    crate::data::atomic::check_outputs(&[("-o", &args.output)], &inputs)?;
+    if let Some(dir) = &args.render {
+        crate::data::atomic::check_folder_output("--render", dir, &is_frame_png, &inputs)?;
+    }
     let params = HogParams {
         hit_threshold: args.hit_threshold,
         scale: args.scale,

@@ -54,7 +54,9 @@ pub enum FlowMethod {
 pub fn run(args: Args, global: &Global) -> Result<()> {
     let mut outputs = vec![("-o", args.output.as_path())];
     outputs.extend(args.viz.as_deref().map(|v| ("--viz", v)));
-    check_outputs(&outputs)?;
+    let mut inputs = vec![("FIRST", args.first.as_path()), ("SECOND", &args.second)];
+    inputs.extend(args.weights.as_deref().map(|w| ("--weights", w)));
+    check_outputs(&outputs, &inputs)?;
     let method = args.method.unwrap_or(if args.weights.is_some() {
         FlowMethod::Flownet2css
     } else {

@@ -149,7 +149,30 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             t.display()
         )));
     }
-    crate::data::atomic::check_outputs(&outputs)?;
+    let mut inputs = vec![("--video", args.video.as_path())];
+    inputs.extend(args.tracks.as_deref().map(|t| ("--tracks", t)));
+    inputs.extend(
+        args.detector
+            .as_ref()
+            .and_then(|d| d.path())
+            .map(|p| ("--detector", p)),
+    );
+    inputs.extend(args.dtp_weights.as_deref().map(|w| ("--dtp-weights", w)));
+    inputs.extend(
+        args.flow
+            .as_ref()
+            .and_then(|f| f.weights())
+            .map(|w| ("--flow", w)),
+    );
+    crate::data::atomic::check_outputs(&outputs, &inputs)?;
+    if let Some(r) = &args.render {
+        if let crate::pipeline::render::RenderTarget::Pngs(dir) =
+            crate::pipeline::render::RenderTarget::from_path(r)
+        {
+            let ours = crate::pipeline::render::is_step_png;
+            crate::data::atomic::check_folder_output("--render", &dir, &ours, &inputs)?;
+        }
+    }
     if let (Some(flow), None) = (&args.flow, &args.dtp_weights) {
         return Err(Error::Invalid(format!(
             "--flow {flow} has no effect without --dtp-weights: flow feeds only DTP \

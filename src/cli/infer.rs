@@ -88,7 +88,12 @@ fn read_named(path: &std::path::Path, name: &str) -> Result<crate::Tensor> {
 }
 
 pub fn run(args: Args, global: &Global) -> Result<()> {
-    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
+    let mut inputs = vec![
+        ("--weights", args.weights.as_path()),
+        ("--input", &args.input),
+    ];
+    inputs.extend(args.cfg.as_deref().map(|c| ("--cfg", c)));
+    crate::data::atomic::check_outputs(&[("-o", &args.output)], &inputs)?;
     if args.model == Model::Fasterrcnn {
         return fasterrcnn(&args, global);
     }

@@ -48,7 +48,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args, _global: &Global) -> Result<()> {
-    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
+    let inputs = [("--detections", args.detections.as_path())];
+    crate::data::atomic::check_outputs(&[("-o", &args.output)], &inputs)?;
     let base = TrackerParams {
         max_iou_distance: args.max_iou_distance,
         max_age: args.max_age,

@@ -244,7 +244,12 @@ fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[P
 
 fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
     if let Some(out) = &a.output {
-        crate::data::atomic::check_outputs(&[("-o", out)])?;
+        let mut inputs = vec![
+            ("--weights", a.weights.as_path()),
+            ("--samples", &a.samples),
+        ];
+        inputs.extend(a.flow.weights().map(|w| ("--flow", w)));
+        crate::data::atomic::check_outputs(&[("-o", out)], &inputs)?;
     }
     let gpu = match a.backend {
         BackendArg::Gpu => Some(global.gpu()?),
@@ -319,6 +324,24 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     }
     let a = args.run;
     let output = a.output.expect("required");
+    // No file the run writes may be one it reads.
+    let mut inputs: Vec<(&str, &Path)> = Vec::new();
+    inputs.extend(a.samples.as_deref().map(|s| ("--samples", s)));
+    inputs.extend(a.val_samples.as_deref().map(|s| ("--val-samples", s)));
+    inputs.extend(a.test_samples.as_deref().map(|s| ("--test-samples", s)));
+    inputs.extend(
+        a.init
+            .as_ref()
+            .and_then(|i| i.path())
+            .map(|p| ("--init", p)),
+    );
+    inputs.extend(a.flow.weights().map(|w| ("--flow", w)));
+    let written = |name: &str| {
+        crate::train::run::RUN_FILES.contains(&name)
+            || (a.jaad_annotations.is_some()
+                && ["train.csv", "val.csv", "test.csv"].contains(&name))
+    };
+    crate::data::atomic::check_folder_output("-o", &output, &written, &inputs)?;
     let (samples, val_samples, test_samples) = match (&a.jaad_annotations, a.fold) {
         (Some(jaad), Some(k)) => {
             let [train, val, test] = write_fold(jaad, k, &a.labels, &output)?;

@@ -76,7 +76,11 @@ fn batch_tensor(w: &Weights, name: &str) -> Result<Tensor> {
 }
 
 pub fn run(args: &StepArgs, global: &Global) -> Result<()> {
-    crate::data::atomic::check_outputs(&[("-o", &args.output)])?;
+    let inputs = [
+        ("--weights", args.weights.as_path()),
+        ("--batch", &args.batch),
+    ];
+    crate::data::atomic::check_outputs(&[("-o", &args.output)], &inputs)?;
     if args.steps == 0 {
         return Err(Error::Invalid("--steps must be at least 1".into()));
     }

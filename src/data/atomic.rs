@@ -85,9 +85,12 @@ fn parent_of(path: &Path) -> &Path {
 }
 
 /// Checks, before any work, that each output `(option, path)` can be
-/// written: its folder exists, it is not a folder, and no file is named by
-/// two options. Every subcommand calls it with all its file outputs.
-pub fn check_outputs(outputs: &[(&str, &Path)]) -> Result<()> {
+/// written: its folder exists, it is not a folder, no file is named by two
+/// options, and none is one of the command's `inputs` (`(option, path)`, files
+/// or folders; `-` and missing paths are skipped), however it is spelled: a
+/// symlink or a hard link to an input is the input. Every subcommand calls it
+/// with all its file outputs and all the files it reads.
+pub fn check_outputs(outputs: &[(&str, &Path)], inputs: &[(&str, &Path)]) -> Result<()> {
     let mut seen: Vec<(&str, PathBuf)> = Vec::new();
     for &(option, path) in outputs {
         let target = resolve(path)?;
@@ -113,6 +116,63 @@ pub fn check_outputs(outputs: &[(&str, &Path)]) -> Result<()> {
             ));
         }
         seen.push((option, key));
+        check_not_an_input(option, path, inputs)?;
+    }
+    Ok(())
+}
+
+/// A file's identity, following symlinks: its device and inode (a hard
+/// link shares them). `None` where it does not exist.
+pub fn file_identity(path: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
+}
+
+/// Refuses an output `(option, path)` that is one of `inputs`.
+pub fn check_not_an_input(option: &str, path: &Path, inputs: &[(&str, &Path)]) -> Result<()> {
+    let Some(id) = file_identity(path) else {
+        // Not there yet: it cannot be an input that exists.
+        return Ok(());
+    };
+    for &(input_option, input) in inputs {
+        if input.as_os_str() == "-" || file_identity(input) != Some(id) {
+            continue;
+        }
+        let same = if input == path {
+            String::new()
+        } else {
+            format!(" ({} is the same file)", input.display())
+        };
+        return Err(Error::file(
+            path,
+            format!(
+                "{option} would write over the input {input_option}{same}, destroying what \
+                 this command reads; give {option} another path"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Refuses a folder output `(option, dir)` where a file it writes (a name
+/// `ours` accepts) is already one of `inputs`, through a symlink or a hard
+/// link too. Files it would create cannot be inputs, so only the files there
+/// are looked at.
+pub fn check_folder_output(
+    option: &str,
+    dir: &Path,
+    ours: &dyn Fn(&str) -> bool,
+    inputs: &[(&str, &Path)],
+) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        // Not there yet (or unreadable, which writing it will report).
+        return Ok(());
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        if name.to_str().is_some_and(ours) {
+            check_not_an_input(option, &entry.path(), inputs)?;
+        }
     }
     Ok(())
 }

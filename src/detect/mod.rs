@@ -53,6 +53,18 @@ pub enum DetectorSpec {
     FasterRcnn(PathBuf, FasterRcnnSettings),
 }
 
+impl DetectorSpec {
+    /// The file it reads, if any: detections or weights.
+    pub fn path(&self) -> Option<&std::path::Path> {
+        match self {
+            DetectorSpec::Builtin => None,
+            DetectorSpec::File(p) | DetectorSpec::YoloV3(p) | DetectorSpec::FasterRcnn(p, _) => {
+                Some(p)
+            }
+        }
+    }
+}
+
 impl std::str::FromStr for DetectorSpec {
     type Err = String;
 

@@ -88,6 +88,16 @@ pub enum FlowBackend {
     FlowNet2Css { weights: PathBuf },
 }
 
+impl FlowBackend {
+    /// The weights file it reads, if any.
+    pub fn weights(&self) -> Option<&Path> {
+        match self {
+            FlowBackend::Farneback => None,
+            FlowBackend::FlowNet2Css { weights } => Some(weights),
+        }
+    }
+}
+
 impl FromStr for FlowBackend {
     type Err = Error;
 

@@ -272,7 +272,7 @@ fn render_thread(target: RenderTarget, size: (u32, u32), rx: Receiver<RenderJob>
 }
 
 /// `step_NNNNN.png`: the files a PNG render writes.
-fn is_step_png(name: &str) -> bool {
+pub fn is_step_png(name: &str) -> bool {
     name.strip_prefix("step_")
         .and_then(|n| n.strip_suffix(".png"))
         .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))

@@ -33,6 +33,16 @@ pub enum InitSpec {
     Weights(PathBuf),
 }
 
+impl InitSpec {
+    /// The weights file it reads, if any.
+    pub fn path(&self) -> Option<&std::path::Path> {
+        match self {
+            InitSpec::ImageNet(p) | InitSpec::Weights(p) => Some(p),
+            InitSpec::Random => None,
+        }
+    }
+}
+
 impl FromStr for InitSpec {
     type Err = Error;
 

@@ -290,6 +290,17 @@ fn open_run<'g>(
     Ok((Trainer::new(backend, &model, config)?, state))
 }
 
+/// The files a run writes in its output folder, beside `cache/` (with
+/// `--jaad-annotations`, `dtp train` adds train.csv, val.csv and test.csv).
+pub const RUN_FILES: [&str; 6] = [
+    "best.safetensors",
+    "checkpoint.safetensors",
+    "log.jsonl",
+    "loss.png",
+    "test.json",
+    "validation_tracks.csv",
+];
+
 /// Runs `dtp train`; `gpu` `None` trains (and computes flow) on the CPU references.
 pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     check_options(o)?;

@@ -63,9 +63,15 @@ pub fn temp_dir(binary: &str, name: &str) -> std::path::PathBuf {
     d
 }
 
+/// The dtp binary under test: this build's, or `DTP_TEST_BIN` (to show that
+/// a test fails on an older binary).
+pub fn dtp_bin() -> std::ffi::OsString {
+    std::env::var_os("DTP_TEST_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_dtp").into())
+}
+
 /// `dtp ARGS`: its output, whatever the status.
 pub fn dtp_output(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+    std::process::Command::new(dtp_bin())
         .args(args)
         .output()
         .unwrap()

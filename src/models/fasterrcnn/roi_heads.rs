@@ -105,7 +105,11 @@ impl GpuRoiHeads {
         // fc6 over the channel-major pooled boxes: a 1x1 conv of 12544 inputs.
         let w = r.fc6.weight.shape();
         let fc6 = Conv {
-            weight: r.fc6.weight.clone().reshape(&[w[0], w[1] * w[2] * w[3], 1, 1])?,
+            weight: r
+                .fc6
+                .weight
+                .clone()
+                .reshape(&[w[0], w[1] * w[2] * w[3], 1, 1])?,
             bias: r.fc6.bias.clone(),
             stride: 1,
             pad: 0,
