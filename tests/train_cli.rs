@@ -20,11 +20,10 @@ fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
+/// This build's dtp, or `DTP_TEST_BIN` (to show a test failing on another).
 fn dtp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dtp"))
-        .args(args)
-        .output()
-        .expect("run dtp")
+    let bin = std::env::var_os("DTP_TEST_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_dtp").into());
+    Command::new(bin).args(args).output().expect("run dtp")
 }
 
 fn ok(out: Output) -> String {
@@ -302,6 +301,46 @@ fn stopped_mid_epoch_and_resumed_is_bit_identical() {
         "{msg}"
     );
     std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
+    use dtp::data::lock::FolderLock;
+    let f = fixture();
+    let out = temp_dir("locked");
+    let me = format!("pid {}", std::process::id());
+    // A live holder (this test): refused, naming it, nothing written.
+    let held = FolderLock::acquire(&out, "the test").unwrap();
+    let res = run_train(&train_args(f, &out, &f.cache), &[]);
+    let msg = String::from_utf8_lossy(&res.stderr).into_owned();
+    assert!(
+        !res.status.success() && msg.contains("another run is writing here") && msg.contains(&me),
+        "{msg}"
+    );
+    assert!(!out.join("best.safetensors").exists() && !out.join("log.jsonl").exists());
+    // Another run's crop cache, being filled: refused too.
+    let cache = temp_dir("locked-cache");
+    let filling = FolderLock::acquire(&cache, "the test").unwrap();
+    let other = temp_dir("locked-other");
+    let res = run_train(&train_args(f, &other, &cache), &[]);
+    let msg = String::from_utf8_lossy(&res.stderr).into_owned();
+    assert!(
+        !res.status.success() && msg.contains(cache.to_str().unwrap()) && msg.contains(&me),
+        "{msg}"
+    );
+    drop((held, filling));
+    // The file a killed run left: nobody holds it, so the run goes on.
+    let lock = out.join(".dtp.lock");
+    std::fs::write(&lock, "pid 4000000, started 1 (Unix time), dtp train -o").unwrap();
+    let msg = ok(run_train(&train_args(f, &out, &f.cache), &[]));
+    assert!(
+        msg.contains("taking over the lock") && msg.contains("pid 4000000"),
+        "{msg}"
+    );
+    assert!(out.join("best.safetensors").exists() && !lock.exists());
+    for d in [out, cache, other] {
+        std::fs::remove_dir_all(d).ok();
+    }
 }
 
 #[test]

@@ -9,6 +9,7 @@ pub mod forecasts;
 pub mod image_folder;
 pub mod jaad;
 pub mod live;
+pub mod lock;
 pub mod mot;
 pub mod progress;
 pub mod samples;

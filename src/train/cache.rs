@@ -307,6 +307,8 @@ pub fn fill_cache(
     flow: &FlowBackend,
     gpu: Option<&Gpu>,
 ) -> Result<FillReport> {
+    // Two runs filling one cache would compute (and write) the same crops.
+    let _lock = crate::data::lock::FolderLock::acquire(&cache.dir, "filling the crop cache")?;
     let mut report = FillReport::default();
     // video -> step -> crops; a BTreeMap so videos and steps go in order.
     let mut missing: BTreeMap<&str, BTreeMap<u64, Vec<Missing>>> = BTreeMap::new();

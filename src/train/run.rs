@@ -27,6 +27,7 @@ use super::plot::write_loss_curve;
 use super::score::{score, TestReport};
 use super::{BnMode, StepConfig, Trainer};
 use crate::data::atomic::write_atomic;
+use crate::data::lock::FolderLock;
 use crate::data::progress::{clock, Progress};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
@@ -365,9 +366,24 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
         momentum: 0.1,
     };
     let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
-    let (mut trainer, mut state) = open_run(o, &settings, &checkpoint, backend, config)?;
-
+    // One run per folder, held until this returns: a second `-o` here is
+    // refused, naming this one.
+    let created = !o.output.exists();
     std::fs::create_dir_all(&o.output).map_err(|e| Error::io(&o.output, e))?;
+    let lock = FolderLock::acquire(&o.output, "dtp train -o");
+    let opened = lock.and_then(|l| Ok((l, open_run(o, &settings, &checkpoint, backend, config)?)));
+    let (_lock, (mut trainer, mut state)) = match opened {
+        Ok(o) => o,
+        Err(e) => {
+            // A folder made for a run that could not start goes again
+            // (remove_dir only removes it empty).
+            if created {
+                let _ = std::fs::remove_dir(&o.output);
+            }
+            return Err(e);
+        }
+    };
+
     let cache_dir = o.cache.clone().unwrap_or_else(|| o.output.join("cache"));
     let cache = CropCache::open(&cache_dir, o.input, &o.flow)?;
     let stored = match o.augment {
