@@ -343,6 +343,44 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     }
 }
 
+/// Every file under `from`, copied to `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    for f in files_under(from) {
+        let dest = to.join(f.strip_prefix(from).unwrap());
+        std::fs::create_dir_all(dest.parent().unwrap()).unwrap();
+        std::fs::copy(&f, dest).unwrap();
+    }
+}
+
+#[test]
+fn a_corrupt_cached_crop_is_computed_again_with_a_warning() {
+    let f = fixture();
+    let cache = temp_dir("corrupt-cache");
+    copy_tree(&f.cache, &cache);
+    // The case: a value of 1e30 under a valid header.
+    let crop = files_under(&cache)
+        .into_iter()
+        .find(|p| p.extension().is_some_and(|e| e == "crop"))
+        .expect("a crop in the cache");
+    let good = std::fs::read(&crop).unwrap();
+    let mut bad = good.clone();
+    let header = 8 + 4 + 16 + 4 + "farneback".len();
+    bad[header..header + 4].copy_from_slice(&1e30f32.to_le_bytes());
+    std::fs::write(&crop, &bad).unwrap();
+    let out = temp_dir("corrupt-run");
+    let err = ok(run_train(&train_args(f, &out, &cache), &[]));
+    let named = format!("warning: {}: corrupt cached crop", crop.display());
+    assert!(err.contains(&named), "no warning naming the crop:\n{err}");
+    assert_eq!(
+        std::fs::read(&crop).unwrap(),
+        good,
+        "the crop was not recomputed"
+    );
+    for d in [cache, out] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
 #[test]
 fn bad_input_is_named_and_leaves_no_file() {
     let f = fixture();

@@ -14,7 +14,7 @@ use dtp::data::csv::csv_header;
 use dtp::flow::FlowBackend;
 use dtp::models::{DtpInput, ResNet18};
 use dtp::tensor::Tensor;
-use dtp::train::cache::{CropCache, CropKey};
+use dtp::train::cache::{CropCache, CropKey, Stored};
 use dtp::train::checkpoint::Plateau;
 use dtp::train::data::{find_videos, read_samples};
 use dtp::train::init::{init_model, InitSpec};
@@ -180,14 +180,14 @@ fn cache_round_trips_and_misses_other_boxes_and_flows() {
     cache.put(&key, &crop).unwrap();
     // The name stays inside the cache directory.
     assert!(cache.path(&key).starts_with(&dir));
-    assert!(cache.contains(&key).unwrap());
+    assert!(matches!(cache.load(&key).unwrap(), Stored::Valid(_)));
     assert_eq!(cache.get(&key).unwrap().unwrap(), crop);
     let moved = CropKey {
         bbox: BBox::new(1.5, 2.0, 30.0, 41.0),
         ..key
     };
     assert!(cache.get(&moved).unwrap().is_none());
-    assert!(!cache.contains(&moved).unwrap());
+    assert_eq!(cache.load(&moved).unwrap(), Stored::Missing);
     let other_flow = CropCache::open(
         &dir,
         DtpInput::Flow(9),
@@ -203,6 +203,57 @@ fn cache_round_trips_and_misses_other_boxes_and_flows() {
         .unwrap_err()
         .to_string()
         .contains("crop_cache"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn corrupt_crops_are_found_by_checksum_and_range() {
+    let dir = temp_dir("corrupt");
+    let cache = CropCache::open(&dir, DtpInput::Flow(9), &FlowBackend::Farneback).unwrap();
+    let key = CropKey {
+        video: "v",
+        track: "0_1_3b",
+        step: 5,
+        size: 7,
+        bbox: BBox::new(1.0, 2.0, 30.0, 40.0),
+    };
+    let crop = Tensor::random(&[2, 7, 7], common::seed(3), 0.0, 1.0);
+    cache.put(&key, &crop).unwrap();
+    let path = cache.path(&key);
+    // A value overwritten with 1e30 under an intact header: the checksum.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let header = 8 + 4 + 16 + 4 + "farneback".len();
+    bytes[header + 4 * 10..header + 4 * 11].copy_from_slice(&1e30f32.to_le_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    let Stored::Corrupt(why) = cache.load(&key).unwrap() else {
+        panic!("not found corrupt")
+    };
+    assert!(why.contains("checksum"), "{why}");
+    let err = cache.get(&key).unwrap_err().to_string();
+    assert!(
+        err.contains(path.to_str().unwrap()) && err.contains("corrupt"),
+        "{err}"
+    );
+    // Values outside flow's 0..1 with a right checksum (NaN too): the range.
+    for bad in [1e30, -0.5, f32::NAN] {
+        let mut t = crop.clone();
+        t.data_mut()[60] = bad;
+        cache.put(&key, &t).unwrap();
+        let Stored::Corrupt(why) = cache.load(&key).unwrap() else {
+            panic!("{bad} not found")
+        };
+        assert!(why.contains("value 60") && why.contains("outside"), "{why}");
+    }
+    // RGB crops hold ImageNet-normalised values: 2.5 is in range, 3 is not.
+    let rgb = CropCache::open(&dir, DtpInput::Rgb, &FlowBackend::Farneback).unwrap();
+    let mut t = Tensor::zeros(&[3, 7, 7]);
+    t.data_mut()[0] = 2.0;
+    t.data_mut()[100] = 2.5;
+    rgb.put(&key, &t).unwrap();
+    assert!(matches!(rgb.load(&key).unwrap(), Stored::Valid(_)));
+    t.data_mut()[100] = 3.0;
+    rgb.put(&key, &t).unwrap();
+    assert!(matches!(rgb.load(&key).unwrap(), Stored::Corrupt(_)));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -502,5 +553,30 @@ fn val_fraction_splits_by_track_and_targets_follow_the_variant() {
         );
     }
     assert_eq!(x.target_of(DtpTarget::Correction), x.target);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn non_finite_weights_are_never_written() {
+    // The best.safetensors had bn1.running_var = inf.
+    let dir = temp_dir("non-finite");
+    let mut net = dtp::models::ResNet18::random(4, common::seed(9));
+    net.bn1.var.data_mut()[3] = f32::INFINITY;
+    let model = dtp::models::DtpModel {
+        net,
+        input: DtpInput::Flow(2),
+        target: dtp::models::DtpTarget::Correction,
+        input_size: 32,
+    };
+    let path = dir.join("best.safetensors");
+    let err = model
+        .save(&path, dtp::models::weights::SaveDtype::F32, &[])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("best.safetensors") && err.contains("bn1.running_var") && err.contains("inf"),
+        "{err}"
+    );
+    assert!(!path.exists());
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -221,7 +221,9 @@ impl DtpModel {
         for (k, v) in extra {
             meta.insert(k.to_string(), v.clone());
         }
-        save_with_metadata(path, &self.net.named_tensors(), dtype, Some(meta))
+        let tensors = self.net.named_tensors();
+        crate::models::weights::check_finite(path, &tensors)?;
+        save_with_metadata(path, &tensors, dtype, Some(meta))
     }
 
     /// The metadata that describes this model (see `load`).

@@ -337,6 +337,25 @@ pub fn save(path: impl AsRef<Path>, tensors: &[(String, &Tensor)], dtype: SaveDt
     save_with_metadata(path, tensors, dtype, None)
 }
 
+/// Refuses weights with a value that is not finite (a diverged training),
+/// naming `path` (the file not written), the tensor and the element.
+pub fn check_finite(path: &Path, tensors: &[(String, &Tensor)]) -> Result<()> {
+    for (name, t) in tensors {
+        if let Some(i) = t.data().iter().position(|v| !v.is_finite()) {
+            return Err(Error::tensor(
+                path,
+                name,
+                format!(
+                    "element {i} is {}: the weights are not finite (did the training \
+                     diverge?), so they are not written",
+                    t.data()[i]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// `save` with safetensors `__metadata__` (string keys and values).
 pub fn save_with_metadata(
     path: impl AsRef<Path>,

@@ -9,21 +9,25 @@
 //! in a file name):
 //!
 //! ```text
-//! b"DTPCROP1"          magic
+//! b"DTPCROP2"          magic
 //! u32 size             crop side
 //! f32 x1, y1, x2, y2   the box the crop was taken from (1280x720 pixels)
 //! u32 n, n bytes       the flow method (`farneback`, `flownet2css:W`) or `rgb`
 //! C*size*size f32      the planes (u then v; or R, G, B), row-major
+//! u64                  FNV-1a of the planes' bytes
 //! ```
 //!
 //! All little-endian; f32 keeps the crops exactly as computed. A file whose
-//! box or flow method differs from what is asked counts as missing and is
-//! rewritten. Files are written atomically (temporary file, fsync, rename);
-//! a failed write (a full disk) removes its temporary file and is an error
-//! naming the crop's file.
+//! box or flow method differs from what is asked (or of the older
+//! `DTPCROP1` format, without a checksum) counts as missing and is
+//! rewritten. A file whose checksum fails, or whose values leave the range
+//! its input has (flow 0..1; RGB the ImageNet-normalised 0..1), is corrupt:
+//! filling the cache recomputes it with a warning naming it, and a read
+//! during training is an error naming it. Files are written atomically
+//! (temporary file, fsync, rename); a failed write (a full disk) removes its
+//! temporary file and is an error naming the crop's file.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
@@ -43,12 +47,32 @@ use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
 use crate::tensor::Tensor;
 use crate::trajectory::BBox;
 
-const MAGIC: &[u8; 8] = b"DTPCROP1";
+const MAGIC: &[u8; 8] = b"DTPCROP2";
+/// Slack on the documented ranges for f32 rounding in the crop's scaling.
+const RANGE_SLACK: f32 = 1e-4;
 
 /// Bytes of one cached crop of `channels` planes of side `size` taken with
 /// `method` (the flow method, or `rgb`).
 pub fn crop_file_bytes(size: usize, method: &str, channels: usize) -> usize {
-    MAGIC.len() + 4 + 16 + 4 + method.len() + channels * size * size * 4
+    MAGIC.len() + 4 + 16 + 4 + method.len() + channels * size * size * 4 + 8
+}
+
+/// FNV-1a (64 bit) of `bytes`: catches a flipped or overwritten value.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
+/// What the cache holds for a key.
+#[derive(Debug, PartialEq)]
+pub enum Stored {
+    /// Nothing, or a crop of another box, flow method or format: computed
+    /// again.
+    Missing,
+    /// A file of the right key whose checksum or values are wrong.
+    Corrupt(String),
+    Valid(Tensor),
 }
 
 /// What identifies a crop.
@@ -123,46 +147,83 @@ impl CropCache {
         }
         bytes.extend_from_slice(&(self.method.len() as u32).to_le_bytes());
         bytes.extend_from_slice(self.method.as_bytes());
+        let start = bytes.len();
         for v in crop.data() {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
+        let sum = fnv1a(&bytes[start..]);
+        bytes.extend_from_slice(&sum.to_le_bytes());
         bytes
     }
 
-    /// The cached crop, or `None` when there is none for this key (or it was
-    /// taken from another box or with another flow method).
-    pub fn get(&self, key: &CropKey) -> Result<Option<Tensor>> {
+    /// The header a crop for `key` starts with.
+    fn header(&self, key: &CropKey) -> Vec<u8> {
+        let mut h = self.encode(key, &Tensor::zeros(&[0]));
+        h.truncate(h.len() - 8);
+        h
+    }
+
+    /// The range a value of channel `c` lies in: flow 0..1; RGB (0..1 - mean) / std.
+    fn range(&self, c: usize) -> (f32, f32) {
+        if self.channels == 3 {
+            let (m, s) = (IMAGENET_MEAN[c], IMAGENET_STD[c]);
+            (-m / s - RANGE_SLACK, (1.0 - m) / s + RANGE_SLACK)
+        } else {
+            (-RANGE_SLACK, 1.0 + RANGE_SLACK)
+        }
+    }
+
+    /// What the cache holds for `key`, read and checked whole.
+    pub fn load(&self, key: &CropKey) -> Result<Stored> {
         let path = self.path(key);
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Stored::Missing),
             Err(e) => return Err(Error::io(&path, e)),
         };
-        let expected = self.encode(key, &Tensor::zeros(&[0]));
-        if bytes.len() != self.file_bytes(key.size) || !bytes.starts_with(&expected) {
-            return Ok(None);
+        let header = self.header(key);
+        if bytes.len() != self.file_bytes(key.size) || !bytes.starts_with(&header) {
+            return Ok(Stored::Missing);
         }
-        let data = bytes[expected.len()..]
+        let (planes, sum) = bytes[header.len()..].split_at(bytes.len() - header.len() - 8);
+        let sum = u64::from_le_bytes(sum.try_into().expect("8 bytes"));
+        if fnv1a(planes) != sum {
+            return Ok(Stored::Corrupt(
+                "its checksum does not match its values".into(),
+            ));
+        }
+        let data: Vec<f32> = planes
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
-        Tensor::new(vec![self.channels, key.size, key.size], data).map(Some)
+        let plane = key.size * key.size;
+        for (i, &v) in data.iter().enumerate() {
+            let (lo, hi) = self.range(i / plane);
+            // `!(..)` so that NaN is caught too.
+            if !(v >= lo && v <= hi) {
+                return Ok(Stored::Corrupt(format!(
+                    "value {i} is {v}, outside the {lo:.4}..{hi:.4} a crop of this input holds"
+                )));
+            }
+        }
+        Tensor::new(vec![self.channels, key.size, key.size], data).map(Stored::Valid)
     }
 
-    /// Whether a crop for `key` is stored: its header is read, not its data.
-    pub fn contains(&self, key: &CropKey) -> Result<bool> {
-        let path = self.path(key);
-        let mut file = match std::fs::File::open(&path) {
-            Ok(f) => f,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
-            Err(e) => return Err(Error::io(&path, e)),
-        };
-        let expected = self.encode(key, &Tensor::zeros(&[0]));
-        let mut header = vec![0u8; expected.len()];
-        let len = file.metadata().map_err(|e| Error::io(&path, e))?.len();
-        Ok(len == self.file_bytes(key.size) as u64
-            && file.read_exact(&mut header).is_ok()
-            && header == expected)
+    /// The cached crop, or `None` when there is none for this key (or it was
+    /// taken from another box or with another flow method). A corrupt file
+    /// is an error naming it.
+    pub fn get(&self, key: &CropKey) -> Result<Option<Tensor>> {
+        match self.load(key)? {
+            Stored::Missing => Ok(None),
+            Stored::Valid(t) => Ok(Some(t)),
+            Stored::Corrupt(why) => Err(Error::file(
+                self.path(key),
+                format!(
+                    "corrupt cached crop: {why}; it changed after the cache was checked \
+                     (delete it, or run again to recompute it)"
+                ),
+            )),
+        }
     }
 
     /// Store `crop` (`[C, size, size]`) under `key`.
@@ -327,7 +388,14 @@ pub fn fill_cache(
                     continue;
                 }
                 report.needed += 1;
-                if !cache.contains(&key)? {
+                let stored = cache.load(&key)?;
+                if let Stored::Corrupt(why) = &stored {
+                    eprintln!(
+                        "warning: {}: corrupt cached crop ({why}); computing it again",
+                        cache.path(&key).display()
+                    );
+                }
+                if !matches!(stored, Stored::Valid(_)) {
                     missing
                         .entry(&s.video)
                         .or_default()

@@ -172,6 +172,7 @@ pub(super) fn save_tensors(
     tensors: &[(String, &Tensor)],
     metadata: HashMap<String, String>,
 ) -> Result<()> {
+    crate::models::weights::check_finite(path, tensors)?;
     save_with_metadata(path, tensors, SaveDtype::F32, Some(metadata))
 }
 
