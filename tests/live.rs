@@ -21,7 +21,7 @@ fn clip() -> PathBuf {
 }
 
 fn dtp() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dtp"))
+    Command::new(common::dtp_bin())
 }
 
 /// A UDP port nothing listens on now.
@@ -265,4 +265,89 @@ fn a_pipe_cut_mid_stream_ends_with_the_frames_that_came() {
     );
     assert!(csv.exists(), "the CSV is written at the end");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `dtp forecast --video -` fed `input`, after which the pipe stays open
+/// (a writer that stalls) for up to `hold`: its output, and whether it
+/// ended on its own while the pipe was still open.
+fn forecast_stalled_stdin(
+    input: Vec<u8>,
+    hold: Duration,
+    extra: &[&str],
+) -> (std::process::Output, bool) {
+    let mut child = dtp()
+        .args(["forecast", "--video", "-", "--backend", "cpu"])
+        .args(extra)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    let _ = stdin.write_all(&input);
+    let start = Instant::now();
+    let mut ended = false;
+    while start.elapsed() < hold {
+        if child.try_wait().unwrap().is_some() {
+            ended = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    if !ended {
+        let _ = child.kill();
+    }
+    drop(stdin);
+    (child.wait_with_output().unwrap(), ended)
+}
+
+#[test]
+fn a_pipe_that_sends_nothing_ends_after_the_live_timeout() {
+    let (out, ended) = forecast_stalled_stdin(
+        Vec::new(),
+        Duration::from_secs(30),
+        &["--jsonl", "-", "--live-timeout", "1"],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        ended,
+        "still waiting on the silent pipe after 30 s: {stderr}"
+    );
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("-: nothing arrived on standard input in 1.0 s"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_pipe_that_stalls_mid_stream_ends_after_the_live_timeout() {
+    let ts = Command::new("ffmpeg")
+        .args(mpegts_args(10, 1))
+        .arg("-")
+        .output()
+        .expect("ffmpeg runs");
+    assert!(ts.status.success());
+    let dets = format!(
+        "file:{}",
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("assets/demo/detections.txt")
+            .display()
+    );
+    let (out, ended) = forecast_stalled_stdin(
+        ts.stdout[..ts.stdout.len() / 3].to_vec(),
+        Duration::from_secs(60),
+        &["--detector", &dets, "--jsonl", "-", "--live-timeout", "1"],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        ended,
+        "still waiting on the stalled pipe after 60 s: {stderr}"
+    );
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("the stream stopped"), "{stderr}");
+    assert!(
+        !out.stdout.is_empty(),
+        "no forecasts of the frames that came"
+    );
 }

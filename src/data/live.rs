@@ -79,6 +79,49 @@ pub fn source_kind(path: &Path) -> SourceKind {
     SourceKind::File
 }
 
+/// Standard input switched to non-blocking reads while a video is read
+/// from it. FFmpeg's pipe protocol blocks in read(2), where no interrupt
+/// callback is asked, so a stalled pipe was waited on until its writer
+/// closed it. Non-blocking, the read returns EAGAIN, and FFmpeg's retry loop
+/// sleeps a millisecond and asks the [`Watchdog`] before each retry. Only a
+/// pipe or a socket is switched (a terminal's flags are shared with the
+/// shell, and a regular file never blocks); the old flags come back on drop.
+pub struct NonBlockingStdin {
+    flags: c_int,
+}
+
+impl NonBlockingStdin {
+    /// Switches fd 0 where it is a pipe or a socket; `None` otherwise.
+    pub fn set() -> Option<NonBlockingStdin> {
+        // SAFETY: fstat and fcntl on fd 0 with a zeroed stat buffer of the
+        // right type; nothing is dereferenced but that buffer.
+        unsafe {
+            let mut st: libc::stat = std::mem::zeroed();
+            if libc::fstat(0, &mut st) != 0 {
+                return None;
+            }
+            let kind = st.st_mode & libc::S_IFMT;
+            if kind != libc::S_IFIFO && kind != libc::S_IFSOCK {
+                return None;
+            }
+            let flags = libc::fcntl(0, libc::F_GETFL);
+            if flags < 0 || libc::fcntl(0, libc::F_SETFL, flags | libc::O_NONBLOCK) < 0 {
+                return None;
+            }
+            Some(NonBlockingStdin { flags })
+        }
+    }
+}
+
+impl Drop for NonBlockingStdin {
+    fn drop(&mut self) {
+        // SAFETY: restores the flags read from fd 0 in `set`.
+        unsafe {
+            libc::fcntl(0, libc::F_SETFL, self.flags);
+        }
+    }
+}
+
 /// Milliseconds since the first call, on a monotonic clock.
 fn now_ms() -> u64 {
     static START: OnceLock<Instant> = OnceLock::new();

@@ -18,7 +18,9 @@ use ffmpeg::software::scaling;
 use ffmpeg_next as ffmpeg;
 use image::RgbImage;
 
-use super::live::{open_input, source_kind, SourceKind, Watchdog, DEFAULT_TIMEOUT};
+use super::live::{
+    open_input, source_kind, NonBlockingStdin, SourceKind, Watchdog, DEFAULT_TIMEOUT,
+};
 use crate::error::{Error, Result};
 
 /// One decoded frame.
@@ -118,6 +120,9 @@ pub struct VideoReader {
     stopped: Option<String>,
     /// The input's interrupt callback state; dropped after `input`.
     watchdog: Box<Watchdog>,
+    /// Standard input made non-blocking while it is read (`-`), so that the
+    /// watchdog bounds its waits too; dropped after `input`.
+    _stdin: Option<NonBlockingStdin>,
 }
 
 fn rational(r: ffmpeg::Rational) -> Option<f64> {
@@ -138,6 +143,9 @@ impl VideoReader {
         let path = path.as_ref().to_path_buf();
         let kind = source_kind(&path);
         let watchdog = Watchdog::new(timeout);
+        let stdin = (kind == SourceKind::Stdin)
+            .then(NonBlockingStdin::set)
+            .flatten();
         let input = open_input(&path, kind, &watchdog)?;
         // FFmpeg opens a single image as a one-frame video: refuse it, since
         // images come as a folder.
@@ -213,6 +221,7 @@ impl VideoReader {
             kind,
             stopped: None,
             watchdog,
+            _stdin: stdin,
         })
     }
 
