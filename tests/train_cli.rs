@@ -820,3 +820,157 @@ fn ctrl_c_during_a_checkpoint_write_leaves_every_file_whole() {
     assert_outputs_whole(&out);
     std::fs::remove_dir_all(&out).ok();
 }
+
+/// One mutation of `good`: bit flips (half of them in the first 4 KiB,
+/// where the headers are), a cut, a header length replaced, bytes inserted
+/// or removed, or a digit of the header changed.
+fn mutate(good: &[u8], rng: &mut rand_chacha::ChaCha8Rng) -> Vec<u8> {
+    use rand::Rng;
+    let mut b = good.to_vec();
+    let head = b.len().min(4096);
+    match rng.gen_range(0..6) {
+        0 => {
+            for _ in 0..rng.gen_range(1..9) {
+                let i = if rng.gen_bool(0.5) {
+                    rng.gen_range(0..head)
+                } else {
+                    rng.gen_range(0..b.len())
+                };
+                b[i] ^= 1 << rng.gen_range(0..8);
+            }
+        }
+        1 => b.truncate(rng.gen_range(0..b.len())),
+        2 => {
+            let v: u64 = match rng.gen_range(0..3) {
+                0 => rng.gen(),
+                1 => rng.gen_range(0..b.len() as u64 * 2),
+                _ => u64::MAX - rng.gen_range(0..16),
+            };
+            let at = rng.gen_range(0..head.saturating_sub(8).max(1));
+            b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+        }
+        3 => {
+            let at = rng.gen_range(0..head);
+            let n = rng.gen_range(1..64);
+            let junk: Vec<u8> = (0..n).map(|_| rng.gen()).collect();
+            b.splice(at..at, junk);
+        }
+        4 => {
+            let at = rng.gen_range(0..head);
+            let n = rng.gen_range(1..64).min(b.len() - at);
+            b.drain(at..at + n);
+        }
+        _ => {
+            let digits: Vec<usize> = (0..head).filter(|&i| b[i].is_ascii_digit()).collect();
+            if let Some(&i) = digits.get(rng.gen_range(0..digits.len().max(1))) {
+                b[i] = b"0123456789-9"[rng.gen_range(0..12)];
+            }
+        }
+    }
+    b
+}
+
+/// Runs `read` on mutations of `good` (written to `path`) for `seconds`:
+/// none may panic, and every error must name the file. A failing input is
+/// kept in target/ to be replayed.
+fn fuzz(what: &str, good: &[u8], path: &Path, seconds: f64, read: &dyn Fn() -> dtp::Result<()>) {
+    use rand::SeedableRng;
+    let seed = common_seed();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let start = std::time::Instant::now();
+    let (mut runs, mut refused) = (0usize, 0usize);
+    while start.elapsed().as_secs_f64() < seconds {
+        let bytes = mutate(good, &mut rng);
+        std::fs::write(path, &bytes).unwrap();
+        let got = std::panic::catch_unwind(std::panic::AssertUnwindSafe(read));
+        let failed = match &got {
+            Err(_) => Some("panicked".to_string()),
+            Ok(Err(e)) if !e.to_string().contains(path.to_str().unwrap()) => {
+                Some(format!("an error that does not name the file: {e}"))
+            }
+            _ => None,
+        };
+        if let Some(why) = failed {
+            let keep = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("target")
+                .join(format!("fuzz-{what}-{seed}-{runs}"));
+            std::fs::write(&keep, &bytes).unwrap();
+            panic!(
+                "{what}, mutation {runs} (seed {seed}): {why}; input kept in {}",
+                keep.display()
+            );
+        }
+        refused += usize::from(matches!(got, Ok(Err(_))));
+        runs += 1;
+    }
+    eprintln!("{what}: {runs} mutations in {seconds} s, {refused} refused, none panicked");
+}
+
+/// DTP_SEED, else the clock: each run fuzzes from a new seed (printed).
+fn common_seed() -> u64 {
+    std::env::var("DTP_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos() as u64
+        })
+}
+
+#[test]
+fn the_checkpoint_and_crop_readers_survive_mutations() {
+    // DTP_FUZZ_SECONDS per reader (CI's bounded loop: the default).
+    let seconds: f64 = std::env::var("DTP_FUZZ_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(15.0);
+    let f = fixture();
+    let dir = temp_dir("fuzz");
+    // The checkpoint --resume reads.
+    let good = std::fs::read(f.run.join("checkpoint.safetensors")).unwrap();
+    let path = dir.join("checkpoint.safetensors");
+    fuzz("checkpoint", &good, &path, seconds, &|| {
+        dtp::train::checkpoint::check_checkpoint(&path)
+    });
+    // A cached crop, read with the key it was stored under (its path and
+    // its header's box).
+    let crop = files_under(&f.cache)
+        .into_iter()
+        .find(|p| p.extension().is_some_and(|e| e == "crop"))
+        .unwrap();
+    let good = std::fs::read(&crop).unwrap();
+    let rel = crop.strip_prefix(&f.cache).unwrap();
+    let parts: Vec<String> = rel
+        .iter()
+        .map(|c| c.to_string_lossy().into_owned())
+        .collect();
+    let (step, size) = parts[2].trim_end_matches(".crop").split_once('-').unwrap();
+    let f32_at = |i: usize| f32::from_le_bytes(good[i..i + 4].try_into().unwrap());
+    let key = dtp::train::cache::CropKey {
+        video: &parts[0],
+        track: &parts[1],
+        step: step.parse().unwrap(),
+        size: size.parse().unwrap(),
+        bbox: dtp::trajectory::BBox::new(f32_at(12), f32_at(16), f32_at(20), f32_at(24)),
+    };
+    let cache = dtp::train::cache::CropCache::open(
+        &dir,
+        DtpInput::Flow(2),
+        &dtp::flow::FlowBackend::Farneback,
+    )
+    .unwrap();
+    let path = cache.path(&key);
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, &good).unwrap();
+    assert!(
+        matches!(
+            cache.load(&key).unwrap(),
+            dtp::train::cache::Stored::Valid(_)
+        ),
+        "the key does not match the crop"
+    );
+    fuzz("crop", &good, &path, seconds, &|| cache.get(&key).map(drop));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -229,6 +229,12 @@ pub(super) fn write_checkpoint(
 }
 
 /// A checkpoint: the model, Adam's state, the settings and where it was.
+/// Reads a checkpoint as `--resume` does and keeps nothing: its errors
+/// (for the readers' fuzz loop in tests/train_cli.rs).
+pub fn check_checkpoint(path: &Path) -> Result<()> {
+    read_checkpoint(path).map(drop)
+}
+
 pub(super) fn read_checkpoint(path: &Path) -> Result<(ResNet18, AdamState, Settings, RunState)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let meta = read_metadata(path)?;
