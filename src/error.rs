@@ -66,6 +66,25 @@ pub enum Error {
 }
 
 impl Error {
+    /// The same error, naming `to` where it named `from` (a staged
+    /// temporary the user never gave, for the output it stands for).
+    pub fn naming(mut self, from: &std::path::Path, to: &std::path::Path) -> Self {
+        match &mut self {
+            Error::Io { path, .. }
+            | Error::File { path, .. }
+            | Error::Parse { path, .. }
+            | Error::Line { path, .. }
+            | Error::Tensor { path, .. }
+            | Error::Video { path, .. }
+                if path == from =>
+            {
+                *path = to.to_path_buf();
+            }
+            _ => {}
+        }
+        self
+    }
+
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
@@ -127,5 +146,15 @@ impl Error {
             op,
             msg: msg.into(),
         }
+    }
+}
+
+/// `text` as an error message quotes it: whole up to 60 characters, else
+/// its start and its length (a 50 MB cell must not make a 50 MB message).
+pub fn quote(text: &str) -> String {
+    const MAX: usize = 60;
+    match text.char_indices().nth(MAX) {
+        None => text.to_string(),
+        Some((end, _)) => format!("{}… ({} bytes)", &text[..end], text.len()),
     }
 }

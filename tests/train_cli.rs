@@ -332,12 +332,16 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     // The file a killed run left: nobody holds it, so the run goes on.
     let lock = out.join(".dtp.lock");
     std::fs::write(&lock, "pid 4000000, started 1 (Unix time), dtp train -o").unwrap();
+    // And the temporary it was writing: removed, and said.
+    let stale = out.join(".checkpoint.safetensors.tmp4000000-0");
+    std::fs::write(&stale, "half a checkpoint").unwrap();
     let msg = ok(run_train(&train_args(f, &out, &f.cache), &[]));
     assert!(
         msg.contains("taking over the lock") && msg.contains("pid 4000000"),
         "{msg}"
     );
     assert!(out.join("best.safetensors").exists() && !lock.exists());
+    assert!(!stale.exists() && msg.contains("left by a run that ended"), "{msg}");
     for d in [out, cache, other] {
         std::fs::remove_dir_all(d).ok();
     }

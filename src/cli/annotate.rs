@@ -374,6 +374,7 @@ fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {
             ));
         }
     }
+    crate::data::atomic::check_output_folder("--out-dir", out_dir)?;
     check_batch_inputs(a, list, &entries, out_dir)?;
     std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     let settings = Settings::new(&a.detector.to_string(), &params);

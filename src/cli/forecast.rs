@@ -194,6 +194,13 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             ));
         }
     }
+    // Errors name the user's --render, not the hidden file staged for it.
+    let staged_path = staged_video.as_ref().map(|t| t.path().to_path_buf());
+    let user_render = args.render.clone();
+    let shown = |e: Error| match (&staged_path, &user_render) {
+        (Some(t), Some(r)) => e.naming(t, r),
+        _ => e,
+    };
     let render = match &staged_video {
         Some(t) => Some(t.path().to_path_buf()),
         None => args.render.clone(),
@@ -234,7 +241,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     fps: args.fps,
                     on_corrupt: args.on_corrupt,
                 },
-            )?;
+            )
+            .map_err(shown)?;
             let made = summary.forecasts.len() as u64;
             let dtp = summary.forecasts.iter().filter(|f| f.dtp.is_some()).count() as u64;
             (summary, None, (made, dtp))
@@ -257,7 +265,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 live_timeout: Duration::from_secs_f64(args.live_timeout),
                 keep: args.output.is_some() || args.tracks_out.is_some(),
             };
-            let s = run_video(gpu.as_ref(), &opts, &config, jsonl.as_mut())?;
+            let s = run_video(gpu.as_ref(), &opts, &config, jsonl.as_mut()).map_err(shown)?;
             eprint!("{}", s.latency.table(!s.kind.is_live()));
             if args.realtime {
                 eprintln!(

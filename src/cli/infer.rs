@@ -54,10 +54,10 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: Backend,
     /// Faster R-CNN: the resized image's short side.
-    #[arg(long, default_value_t = 800, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    #[arg(long, default_value_t = 800, value_parser = clap::value_parser!(u32).range(32..=4096))]
     pub min_size: u32,
     /// Faster R-CNN: the resized image's long side at most.
-    #[arg(long, default_value_t = 1333, value_parser = clap::value_parser!(u32).range(1..=8192))]
+    #[arg(long, default_value_t = 1333, value_parser = clap::value_parser!(u32).range(32..=8192))]
     pub max_size: u32,
 }
 

@@ -13,7 +13,6 @@ use super::protocol::ProtocolArgs;
 pub use super::train_step::BnArg;
 use super::train_step::StepArgs;
 use super::Global;
-use crate::data::atomic::write_atomic;
 use crate::data::csv::write_samples_csv;
 use crate::data::splits::Split;
 use crate::error::{Error, Result};
@@ -187,7 +186,6 @@ pub struct RunArgs {
 /// The samples of a JAAD fold as OUTDIR/{train,val,test}.csv (what `dtp
 /// dataset` writes), for `dtp train --jaad-annotations DIR --fold K`.
 fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[PathBuf; 3]> {
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let protocol = ProtocolArgs {
         jaad: jaad.to_path_buf(),
         fold: Some(fold),
@@ -197,7 +195,9 @@ fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[P
         min_height: 50.0,
         keep_occluded: false,
     };
-    let mut paths = Vec::new();
+    // Every split is made before any is written: a fold that fails (a
+    // split with no samples) leaves no file, and no folder made for it.
+    let mut made = Vec::new();
     for (split, name) in [
         (Split::Train, "train"),
         (Split::Val, "val"),
@@ -230,16 +230,29 @@ fn write_fold(jaad: &Path, fold: u8, labels: &[String], out: &Path) -> Result<[P
             &loaded.cv,
         )
         .map_err(|e| Error::io(&path, e))?;
-        write_atomic(&path, &bytes)?;
-        eprintln!(
+        let said = format!(
             "{}: {} samples from {} videos",
             path.display(),
             loaded.samples.len(),
             loaded.videos.len()
         );
-        paths.push(path);
+        made.push((path, bytes, said));
     }
-    Ok(paths.try_into().expect("three splits"))
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut files = crate::data::atomic::Outputs::new();
+    for (path, bytes, _) in &made {
+        files.add(path, bytes)?;
+    }
+    files.commit()?;
+    for (_, _, said) in &made {
+        eprintln!("{said}");
+    }
+    Ok(made
+        .into_iter()
+        .map(|(p, _, _)| p)
+        .collect::<Vec<_>>()
+        .try_into()
+        .expect("three splits"))
 }
 
 fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
@@ -276,6 +289,7 @@ fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
 fn summary(a: &SummaryArgs) -> Result<()> {
     let mut reports = Vec::new();
     let mut names = Vec::new();
+    let mut seen: Vec<((u64, u64), PathBuf)> = Vec::new();
     for r in &a.runs {
         let path = if r.is_dir() {
             r.join("test.json")
@@ -283,6 +297,19 @@ fn summary(a: &SummaryArgs) -> Result<()> {
             r.clone()
         };
         reports.push(TestReport::read(&path)?);
+        // One run counted twice would narrow the interval it reports.
+        if let Some(id) = crate::data::atomic::file_identity(&path) {
+            if let Some((_, first)) = seen.iter().find(|(i, _)| *i == id) {
+                return Err(Error::file(
+                    &path,
+                    format!(
+                        "is the report of {} already: each run counts once",
+                        first.display()
+                    ),
+                ));
+            }
+            seen.push((id, path.clone()));
+        }
         names.push(path.display().to_string());
     }
     let rows = summarize(&reports, &names)?;
@@ -341,6 +368,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             || (a.jaad_annotations.is_some()
                 && ["train.csv", "val.csv", "test.csv"].contains(&name))
     };
+    crate::data::atomic::check_output_folder("-o", &output)?;
     crate::data::atomic::check_folder_output("-o", &output, &written, &inputs)?;
     let (samples, val_samples, test_samples) = match (&a.jaad_annotations, a.fold) {
         (Some(jaad), Some(k)) => {

@@ -117,8 +117,63 @@ pub fn check_outputs(outputs: &[(&str, &Path)], inputs: &[(&str, &Path)]) -> Res
         }
         seen.push((option, key));
         check_not_an_input(option, path, inputs)?;
+        // A FIFO or device is written in place: its folder need not be writable.
+        if let Target::Regular(_) = target {
+            probe_writable(option, path, dir)?;
+        }
     }
     Ok(())
+}
+
+/// Creates and removes a file in `dir`, so that a folder it cannot write is
+/// found before the work, not after a whole video or epoch.
+fn probe_writable(option: &str, path: &Path, dir: &Path) -> Result<()> {
+    let probe = dir.join(format!(".dtp-probe-{}", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(Error::file(
+            path,
+            format!(
+                "cannot write {option}: the folder {} does not take new files ({e})",
+                dir.display()
+            ),
+        )),
+    }
+}
+
+/// Checks, before any work, a folder output `(option, dir)`: not a file,
+/// and writable (where it is not there yet, its first existing parent).
+pub fn check_output_folder(option: &str, dir: &Path) -> Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        return Err(Error::file(
+            dir,
+            format!("is a file; {option} names a folder (the outputs go inside it)"),
+        ));
+    }
+    let mut there = dir;
+    while !there.exists() {
+        match there.parent() {
+            Some(p) if !p.as_os_str().is_empty() => there = p,
+            _ => {
+                there = Path::new(".");
+                break;
+            }
+        }
+    }
+    if !there.is_dir() {
+        return Err(Error::file(
+            dir,
+            format!("cannot make {option}: {} is a file", there.display()),
+        ));
+    }
+    probe_writable(option, dir, there)
 }
 
 /// A file's identity, following symlinks: its device and inode (a hard
@@ -175,6 +230,47 @@ pub fn check_folder_output(
         }
     }
     Ok(())
+}
+
+/// Removes from `dir` the temporaries ([`Temporary::name_beside`]) of the
+/// files `names` that a killed process left: those whose pid no longer
+/// runs (Linux's /proc tells; elsewhere nothing is removed). Each removal
+/// is said. The caller holds the folder's lock, so no live run of ours is
+/// writing them.
+pub fn remove_stale_temporaries(dir: &Path, names: &[&str]) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = names
+            .iter()
+            .find_map(|n| file.strip_prefix(&format!(".{n}.")))
+        else {
+            continue;
+        };
+        // TAG<pid>-<n>: the digits before the last `-`.
+        let Some((head, n)) = rest.rsplit_once('-') else {
+            continue;
+        };
+        let digits = head.len() - head.trim_end_matches(|c: char| c.is_ascii_digit()).len();
+        let pid = &head[head.len() - digits..];
+        if digits == 0 || n.is_empty() || !n.bytes().all(|b| b.is_ascii_digit()) {
+            continue;
+        }
+        if Path::new("/proc").join(pid).exists() {
+            continue;
+        }
+        if std::fs::remove_file(entry.path()).is_ok() {
+            eprintln!(
+                "removed {}, left by a run that ended without cleaning up (pid {pid})",
+                entry.path().display()
+            );
+        }
+    }
 }
 
 /// The live temporaries: removed by [`remove_temporaries_on_signal`]'s

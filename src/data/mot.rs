@@ -118,6 +118,9 @@ fn parse_line_numbered(line: &str, origin: &Path, n: usize) -> Result<Option<Mot
         .map_err(|msg| Error::line(origin, n, msg))
 }
 
+/// The largest box coordinate or side a MOT line may hold, in pixels.
+const MAX_COORDINATE: f64 = 1e5;
+
 /// Parses one non-blank line; the message says what is wrong with it.
 pub fn parse_mot_line(line: &str) -> std::result::Result<MotRecord, String> {
     let fields: Vec<&str> = line.split(',').map(str::trim).collect();
@@ -133,9 +136,14 @@ pub fn parse_mot_line(line: &str) -> std::result::Result<MotRecord, String> {
     ];
     let mut v = [0f64; 10];
     for (k, f) in fields.iter().enumerate() {
-        let x: f64 = f
-            .parse()
-            .map_err(|_| format!("field {} ({}) is not a number: `{f}`", k + 1, NAMES[k]))?;
+        let x: f64 = f.parse().map_err(|_| {
+            format!(
+                "field {} ({}) is not a number: `{}`",
+                k + 1,
+                NAMES[k],
+                crate::error::quote(f)
+            )
+        })?;
         if !x.is_finite() {
             return Err(format!(
                 "field {} ({}) is not finite: `{f}`",
@@ -154,19 +162,29 @@ pub fn parse_mot_line(line: &str) -> std::result::Result<MotRecord, String> {
     }
     let id = v[1];
     // 2^53: past it an f64 no longer holds every whole number.
-    if id.fract() != 0.0 || id.abs() > 9.007_199_254_740_992e15 {
+    if id.fract() != 0.0 {
         return Err(format!("id must be a whole number, found `{}`", fields[1]));
     }
-    // Values that overflow f32 would turn into infinities downstream.
-    for k in 2..7 {
-        if v[k].abs() > f32::MAX as f64 {
+    if id.abs() > 9.007_199_254_740_992e15 {
+        return Err(format!(
+            "id {} is out of range: ids up to 2^53 (9007199254740992) are read exactly",
+            fields[1]
+        ));
+    }
+    // A box is pixels of a frame: beyond ±1e5 (80 widths of a 1280 frame)
+    // it is not one, and such values overflow what the tracker computes.
+    for k in 2..6 {
+        if v[k].abs() > MAX_COORDINATE {
             return Err(format!(
-                "field {} ({}) is out of range: `{}`",
+                "field {} ({}) is out of range: `{}` (boxes are pixels, within ±{MAX_COORDINATE})",
                 k + 1,
                 NAMES[k],
                 fields[k]
             ));
         }
+    }
+    if v[6].abs() > f32::MAX as f64 {
+        return Err(format!("field 7 (conf) is out of range: `{}`", fields[6]));
     }
     if v[4] < 0.0 || v[5] < 0.0 {
         return Err(format!(

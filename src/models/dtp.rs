@@ -10,7 +10,7 @@ use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
 
-use crate::error::{Error, Result};
+use crate::error::{quote, Error, Result};
 use crate::models::weights::{save_with_metadata, SaveDtype};
 use crate::models::ResNet18;
 use crate::ops::crop::CROP;
@@ -201,11 +201,18 @@ impl DtpModel {
         };
         let input_size = match key("input_size") {
             None => CROP,
+            // `dtp train --input-size`'s range: a 1x1 crop or a huge one is
+            // not a model dtp made.
             Some(s) => s
                 .parse()
                 .ok()
-                .filter(|&n: &usize| n > 0)
-                .ok_or_else(|| bad("input_size", format!("`{s}` is not a positive number")))?,
+                .filter(|n: &usize| (16..=1024).contains(n))
+                .ok_or_else(|| {
+                    bad(
+                        "input_size",
+                        format!("`{}` is not a crop side from 16 to 1024", quote(s)),
+                    )
+                })?,
         };
         Ok(DtpModel {
             net,

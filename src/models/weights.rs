@@ -13,7 +13,7 @@ use safetensors::tensor::{Dtype, TensorInfo};
 use safetensors::SafeTensors;
 
 use crate::data::atomic::write_atomic;
-use crate::error::{Error, Result};
+use crate::error::{quote, Error, Result};
 use crate::tensor::Tensor;
 
 /// Keys no model asks for that are never reported as unused.
@@ -37,10 +37,16 @@ fn describe(e: safetensors::SafeTensorError, bytes: &[u8]) -> String {
         E::TensorInvalidInfo | E::ValidationOverflow | E::InvalidOffset(_) => {
             bad_tensor(bytes).unwrap_or_else(|| format!("invalid safetensors file: {e:?}"))
         }
-        E::HeaderTooSmall | E::InvalidHeaderLength | E::HeaderTooLarge => {
+        E::HeaderTooLarge => format!(
+            "header of {} bytes: the safetensors format allows headers up to 100 MB",
+            header_length(bytes).unwrap_or(0)
+        ),
+        E::HeaderTooSmall | E::InvalidHeaderLength => {
             "not a safetensors file (too short, or the header length does not fit the file)".into()
         }
-        E::InvalidHeader | E::InvalidHeaderStart | E::InvalidHeaderDeserialization => {
+        E::InvalidHeaderDeserialization => bad_entry(bytes)
+            .unwrap_or_else(|| "not a safetensors file (the header is not valid JSON)".into()),
+        E::InvalidHeader | E::InvalidHeaderStart => {
             "not a safetensors file (the header is not valid JSON)".into()
         }
         E::MetadataIncompleteBuffer => {
@@ -48,6 +54,48 @@ fn describe(e: safetensors::SafeTensorError, bytes: &[u8]) -> String {
         }
         other => format!("invalid safetensors file: {other:?}"),
     }
+}
+
+/// The header length the first 8 bytes give.
+fn header_length(bytes: &[u8]) -> Option<u64> {
+    Some(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?))
+}
+
+/// In a header that is JSON but not a safetensors header, the first entry
+/// that is wrong: an unknown dtype, a shape or offsets that are not
+/// non-negative whole numbers.
+fn bad_entry(bytes: &[u8]) -> Option<String> {
+    let n = usize::try_from(header_length(bytes)?).ok()?;
+    let header = bytes.get(8..8usize.checked_add(n)?)?;
+    let map: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(header).ok()?;
+    const DTYPES: [&str; 15] = [
+        "BOOL", "U8", "I8", "F8_E5M2", "F8_E4M3", "I16", "U16", "F16", "BF16", "I32", "U32", "F32",
+        "I64", "U64", "F64",
+    ];
+    let whole =
+        |v: &serde_json::Value| v.as_array().map(|a| a.iter().all(|d| d.as_u64().is_some()));
+    for (name, v) in map.iter().filter(|(k, _)| *k != "__metadata__") {
+        let name = quote(name);
+        match v.get("dtype").and_then(|d| d.as_str()) {
+            Some(d) if DTYPES.contains(&d) => {}
+            Some(d) => return Some(format!("tensor `{name}`: unknown dtype `{}`", quote(d))),
+            None => return Some(format!("tensor `{name}`: no dtype string")),
+        }
+        if whole(v.get("shape")?) != Some(true) {
+            return Some(format!(
+                "tensor `{name}`: shape {} is not a list of non-negative whole numbers",
+                quote(&v["shape"].to_string())
+            ));
+        }
+        let offsets = v.get("data_offsets")?;
+        if whole(offsets) != Some(true) || offsets.as_array().map(Vec::len) != Some(2) {
+            return Some(format!(
+                "tensor `{name}`: data_offsets {} are not two non-negative whole numbers",
+                quote(&offsets.to_string())
+            ));
+        }
+    }
+    None
 }
 
 /// The first tensor whose header entry does not fit: dtype and shape against

@@ -79,12 +79,26 @@ impl JsonLines {
             Sink::Stdout(std::io::stdout())
         } else {
             match resolve(path)? {
-                Target::Special(p) => Sink::InPlace(BufWriter::new(
-                    std::fs::OpenOptions::new()
+                Target::Special(p) => {
+                    // Opening a FIFO to write waits for a reader: say so
+                    // first. The probe stays open until the real writer is,
+                    // so a reader that came never sees the writers gone.
+                    let probe = fifo_probe(&p);
+                    if let Err(e) = &probe {
+                        if e.raw_os_error() == Some(libc::ENXIO) {
+                            eprintln!(
+                                "{}: a FIFO nothing reads yet; waiting for a reader (--jsonl)",
+                                path.display()
+                            );
+                        }
+                    }
+                    let file = std::fs::OpenOptions::new()
                         .write(true)
                         .open(&p)
-                        .map_err(|e| Error::io(path, e))?,
-                )),
+                        .map_err(|e| Error::io(path, e))?;
+                    drop(probe);
+                    Sink::InPlace(BufWriter::new(file))
+                }
                 Target::Regular(p) => {
                     let name = Temporary::name_beside(&p, "partial");
                     let (tmp, file) = Temporary::create(name, false, |p| File::create(p))
@@ -177,4 +191,18 @@ impl JsonLines {
             }
         }
     }
+}
+
+/// A non-blocking open for writing of `p` where it is a FIFO: ENXIO when
+/// no process has it open for reading. Not a FIFO: `Ok(None)`.
+fn fifo_probe(p: &Path) -> std::io::Result<Option<File>> {
+    use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+    if !std::fs::metadata(p)?.file_type().is_fifo() {
+        return Ok(None);
+    }
+    std::fs::OpenOptions::new()
+        .write(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(p)
+        .map(Some)
 }

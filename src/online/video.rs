@@ -129,6 +129,16 @@ pub fn run_video(
         eprintln!("warning: {w}");
         warnings.push(w);
     }
+    if !kind.is_live() && opts.realtime {
+        let w = format!(
+            "{}: --realtime on a file: it is read as fast as the disk goes, so every frame that \
+             arrives while the one before is still processed is dropped; without --realtime \
+             every frame is processed",
+            opts.video.display()
+        );
+        eprintln!("warning: {w}");
+        warnings.push(w);
+    }
     let config = OnlineConfig {
         fps: info.time_base.source_fps,
         source: opts.video.clone(),

@@ -121,6 +121,8 @@ pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
         )));
     }
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    // A byte-order mark (spreadsheets write one) is not part of `video`.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
     let mut lines = text.lines().enumerate();
     let Some((_, header)) = lines.next() else {
         return Err(Error::file(path, "empty file: expected the samples header"));
@@ -192,13 +194,17 @@ pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
                 .trim()
                 .parse::<f32>()
                 .ok()
-                .filter(|v| v.is_finite())
+                .filter(|v| v.is_finite() && v.abs() <= MAX_COORDINATE)
                 .ok_or_else(|| {
                     Error::parse(
                         path,
                         line_no,
                         *c,
-                        format!("column `{name}`: `{text}` is not a finite number"),
+                        format!(
+                            "column `{name}`: `{}` is not a number within \
+                             ±{MAX_COORDINATE} pixels",
+                            crate::error::quote(text)
+                        ),
                     )
                 })?;
         }
@@ -209,7 +215,10 @@ pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
                     path,
                     line_no,
                     *c,
-                    format!("column `{name}`: `{text}` is not a step number"),
+                    format!(
+                        "column `{name}`: `{}` is not a step number",
+                        crate::error::quote(text)
+                    ),
                 )
             })
         };
@@ -250,6 +259,19 @@ pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
                 "column `video` is empty",
             ));
         }
+        // A name, looked up inside --videos: no folder may lead out of it.
+        if video.contains(['/', '\\']) || video == ".." || video == "." {
+            return Err(Error::parse(
+                path,
+                line_no,
+                cells[video_col].1,
+                format!(
+                    "column `video`: `{}` is not a video name (a file stem inside --videos, \
+                     without folders)",
+                    crate::error::quote(&video)
+                ),
+            ));
+        }
         out.push(TrainSample {
             line: line_no,
             video,
@@ -268,7 +290,34 @@ pub fn read_samples(path: &Path, input: DtpInput) -> Result<Vec<TrainSample>> {
     if out.is_empty() {
         return Err(Error::file(path, "no samples after the header"));
     }
+    warn_duplicates(path, &out);
     Ok(out)
+}
+
+/// Coordinates (and their differences) beyond this are not pixels of a
+/// 1280x720 frame, whatever the track did: 80 frame widths.
+const MAX_COORDINATE: f32 = 1e5;
+
+/// A sample twice (same video, track and step) trains twice: said, with
+/// the lines, since a concatenated or re-exported file makes them.
+fn warn_duplicates(path: &Path, samples: &[TrainSample]) {
+    let mut first: HashMap<(&str, &str, u64), usize> = HashMap::new();
+    let mut repeats = Vec::new();
+    for s in samples {
+        if let Some(&line) = first.get(&(s.video.as_str(), s.track.as_str(), s.step)) {
+            repeats.push((s.line, line));
+        } else {
+            first.insert((&s.video, &s.track, s.step), s.line);
+        }
+    }
+    if let Some(&(line, of)) = repeats.first() {
+        eprintln!(
+            "warning: {}: {} samples repeat an earlier one (video, track and step; first: line \
+             {line} repeats line {of}); each copy trains as a sample of its own",
+            path.display(),
+            repeats.len()
+        );
+    }
 }
 
 /// `DIR/NAME.mp4` or another video extension, as `dtp eval` looks for

@@ -371,6 +371,9 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
     let created = !o.output.exists();
     std::fs::create_dir_all(&o.output).map_err(|e| Error::io(&o.output, e))?;
     let lock = FolderLock::acquire(&o.output, "dtp train -o");
+    if lock.is_ok() {
+        crate::data::atomic::remove_stale_temporaries(&o.output, &RUN_FILES);
+    }
     let opened = lock.and_then(|l| Ok((l, open_run(o, &settings, &checkpoint, backend, config)?)));
     let (_lock, (mut trainer, mut state)) = match opened {
         Ok(o) => o,

@@ -61,8 +61,26 @@ pub struct TestReport {
 impl TestReport {
     pub fn read(path: &Path) -> Result<TestReport> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        serde_json::from_str(&text)
-            .map_err(|e| Error::file(path, format!("not a `dtp train` test report: {e}")))
+        let report: TestReport = serde_json::from_str(&text)
+            .map_err(|e| Error::file(path, format!("not a `dtp train` test report: {e}")))?;
+        // Errors in pixels of a 1280x720 frame: anything past 1e12 (squared
+        // pixels) is not a score, and would overflow the interval's sums.
+        for r in &report.rows {
+            for (name, v) in [
+                ("mse", r.mse),
+                ("de5", r.de5),
+                ("de10", r.de10),
+                ("de15", r.de15),
+            ] {
+                if !(0.0..=1e12).contains(&v) {
+                    return Err(Error::file(
+                        path,
+                        format!("method {}: {name} {v:e} is not a score (0 to 1e12)", r.method),
+                    ));
+                }
+            }
+        }
+        Ok(report)
     }
 
     pub fn row(&self, method: &str) -> Option<&Score> {
