@@ -205,8 +205,10 @@ fn safetensors_headers_are_explained() {
         err.contains("conv1.weight") && err.contains("shape [-1]"),
         "{err}"
     );
+    // A real 150 MB header (spaces after `{}`).
     let mut big = 150_000_000u64.to_le_bytes().to_vec();
     big.extend_from_slice(b"{}");
+    big.resize(8 + 150_000_000, b' ');
     std::fs::write(&w, big).unwrap();
     let (_, err) = infer(&w);
     assert!(

@@ -37,11 +37,17 @@ fn describe(e: safetensors::SafeTensorError, bytes: &[u8]) -> String {
         E::TensorInvalidInfo | E::ValidationOverflow | E::InvalidOffset(_) => {
             bad_tensor(bytes).unwrap_or_else(|| format!("invalid safetensors file: {e:?}"))
         }
-        E::HeaderTooLarge => format!(
-            "header of {} bytes: the safetensors format allows headers up to 100 MB",
-            header_length(bytes).unwrap_or(0)
-        ),
-        E::HeaderTooSmall | E::InvalidHeaderLength => {
+        // A length that fits the file is a real header, too large for the
+        // format; one past the file's end is not a safetensors file at all.
+        E::HeaderTooLarge
+            if header_length(bytes).is_some_and(|n| n.saturating_add(8) <= bytes.len() as u64) =>
+        {
+            format!(
+                "header of {} bytes: the safetensors format allows headers up to 100 MB",
+                header_length(bytes).unwrap_or(0)
+            )
+        }
+        E::HeaderTooSmall | E::InvalidHeaderLength | E::HeaderTooLarge => {
             "not a safetensors file (too short, or the header length does not fit the file)".into()
         }
         E::InvalidHeaderDeserialization => bad_entry(bytes)
