@@ -341,7 +341,10 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
         "{msg}"
     );
     assert!(out.join("best.safetensors").exists() && !lock.exists());
-    assert!(!stale.exists() && msg.contains("left by a run that ended"), "{msg}");
+    assert!(
+        !stale.exists() && msg.contains("left by a run that ended"),
+        "{msg}"
+    );
     for d in [out, cache, other] {
         std::fs::remove_dir_all(d).ok();
     }

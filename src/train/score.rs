@@ -75,7 +75,10 @@ impl TestReport {
                 if !(0.0..=1e12).contains(&v) {
                     return Err(Error::file(
                         path,
-                        format!("method {}: {name} {v:e} is not a score (0 to 1e12)", r.method),
+                        format!(
+                            "method {}: {name} {v:e} is not a score (0 to 1e12)",
+                            r.method
+                        ),
                     ));
                 }
             }
