@@ -505,9 +505,7 @@ fn uniform_structs_match_rust() {
                 aligned,
                 spatial_scale,
                 total,
-                channel_major,
-                _pad0,
-                _pad1
+                channel_major
             }),
         ),
     ];

@@ -390,6 +390,14 @@ fn record_channel_reduction(
     params: &BatchNormTrainParams,
     buffers: &[&GpuTensor],
 ) -> Result<GpuTensor> {
+    // One workgroup per channel: each invocation loops over a 64th of the
+    // channel's N x HW values, plus the workgroup sum's 6 halvings.
+    let m = params.n as u64 * params.hw as u64;
+    pass.gpu().check_loop_count(
+        "batch_norm",
+        &format!("a channel reduction over {} x {} values", params.n, params.hw),
+        m.div_ceil(64) + 6,
+    )?;
     let out = pass.gpu().alloc(&[params.channels as usize])?;
     let mut all = vec![&out];
     all.extend_from_slice(buffers);

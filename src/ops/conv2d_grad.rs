@@ -192,8 +192,13 @@ impl ConvGradParams {
 /// The weight-gradient GEMM aims for about this many invocations (8 x 8
 /// blocks times pixel splits), enough to fill a device...
 const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
-/// ...but never splits the pixels into ranges shorter than this.
+/// ...but never splits the pixels into ranges shorter than this...
 const MIN_PIXELS_PER_SPLIT: usize = 64;
+/// ...nor longer than this: one invocation loops over its range, and
+/// lavapipe ends a kernel's loops after 65535 iterations (`Gpu::loop_limit`),
+/// which conv1's weight gradient at batch 100 (1.25M pixels, 19 splits)
+/// would pass.
+const MAX_PIXELS_PER_SPLIT: usize = 32768;
 
 /// `(splits, pixels per split)` of the weight-gradient GEMM: one split when
 /// the 8 x 8 blocks alone fill the device (deep layers), many when the
@@ -202,7 +207,9 @@ const MIN_PIXELS_PER_SPLIT: usize = 64;
 fn weight_grad_splits(blocks: usize, pixels: usize) -> (usize, usize) {
     let wanted = WEIGHT_GRAD_INVOCATIONS.div_ceil(blocks.max(1));
     let most = pixels.div_ceil(MIN_PIXELS_PER_SPLIT).max(1);
-    let per = pixels.div_ceil(wanted.clamp(1, most)).max(1);
+    let per = pixels
+        .div_ceil(wanted.clamp(1, most))
+        .clamp(1, MAX_PIXELS_PER_SPLIT);
     (pixels.div_ceil(per).max(1), per)
 }
 

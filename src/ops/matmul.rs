@@ -91,6 +91,8 @@ pub fn matmul_with(
             ))
         }
     };
+    pass.gpu()
+        .check_loop_count("matmul", &format!("A^T [{k}, {m}]"), k as u64 + 16)?;
     let c = pass.gpu().alloc(&[m, n])?;
     let params = MatmulParams {
         m: m as u32,
