@@ -613,3 +613,51 @@ fn bad_shapes_give_errors() {
     assert!(batch_norm_train_backward(&mut pass, &bxg, &bxg, &c4g, &sg, 1e-5).is_err());
     assert!(batch_norm_frozen_backward(&mut pass, &bxg, &c3g, &c4g, 1e-5).is_err());
 }
+
+/// A batch-norm channel reduction loops over a 64th of the channel's values
+/// per invocation: just below lavapipe's 65535-iteration limit it matches
+/// the reference (f64 sums here); past it, it is refused instead of summing
+/// a prefix.
+#[test]
+fn batch_norm_reductions_at_the_loop_limit() {
+    let g = gpu();
+    let Some(limit) = g.loop_limit() else {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: {} has no loop limit to test at",
+            g.adapter_name()
+        );
+        return;
+    };
+    // 64 x (limit - 8) values: limit - 2 iterations with the 6 halvings.
+    let m = 64 * (limit as usize - 8);
+    let x = Tensor::random(&[1, 1, 1, m], seed(260), -1.0, 1.0);
+    let mut pass = g.pass();
+    let stats = batch_norm_stats(&mut pass, &g.upload(&x).unwrap()).unwrap();
+    let got = pass.finish(&[&stats.mean, &stats.var]).unwrap();
+    let mean = x.data().iter().map(|&v| v as f64).sum::<f64>() / m as f64;
+    let var = x
+        .data()
+        .iter()
+        .map(|&v| (v as f64 - mean).powi(2))
+        .sum::<f64>()
+        / m as f64;
+    assert!(
+        (got[0].data()[0] as f64 - mean).abs() < 1e-5,
+        "mean {} vs {mean}",
+        got[0].data()[0]
+    );
+    assert!(
+        (got[1].data()[0] as f64 / var - 1.0).abs() < 1e-4,
+        "var {} vs {var}",
+        got[1].data()[0]
+    );
+    let past = g.alloc(&[1, 1, 1, 64 * limit as usize]).unwrap();
+    let mut pass = g.pass();
+    let e = batch_norm_stats(&mut pass, &past)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("loop iterations") && e.contains("65535"), "{e}");
+}

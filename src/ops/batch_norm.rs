@@ -395,7 +395,10 @@ fn record_channel_reduction(
     let m = params.n as u64 * params.hw as u64;
     pass.gpu().check_loop_count(
         "batch_norm",
-        &format!("a channel reduction over {} x {} values", params.n, params.hw),
+        &format!(
+            "a channel reduction over {} x {} values",
+            params.n, params.hw
+        ),
         m.div_ceil(64) + 6,
     )?;
     let out = pass.gpu().alloc(&[params.channels as usize])?;

@@ -415,3 +415,21 @@ impl TrainConv2d {
         Ok(dw)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weight_grad_splits_cover_the_pixels_within_the_loop_limit() {
+        // conv1 of the 9-flow model at batch 64 and 100, a deep layer, a tiny one.
+        for (blocks, pixels) in [(888, 802_816), (888, 1_254_400), (36_864, 200_704), (1, 10)] {
+            let (splits, per) = weight_grad_splits(blocks, pixels);
+            assert!(splits * per >= pixels && (splits - 1) * per < pixels);
+            assert!(
+                per <= MAX_PIXELS_PER_SPLIT,
+                "{blocks} blocks, {pixels} pixels: {per}"
+            );
+        }
+    }
+}
