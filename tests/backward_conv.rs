@@ -655,9 +655,9 @@ fn batch_norm_reductions_at_the_loop_limit() {
     );
     let past = g.alloc(&[1, 1, 1, 64 * limit as usize]).unwrap();
     let mut pass = g.pass();
-    let e = batch_norm_stats(&mut pass, &past)
-        .err()
-        .expect("refused")
-        .to_string();
+    let e = match batch_norm_stats(&mut pass, &past) {
+        Ok(_) => panic!("a reduction past the limit was recorded"),
+        Err(e) => e.to_string(),
+    };
     assert!(e.contains("loop iterations") && e.contains("65535"), "{e}");
 }
