@@ -128,7 +128,9 @@ pub fn check_outputs(outputs: &[(&str, &Path)], inputs: &[(&str, &Path)]) -> Res
 /// Creates and removes a file in `dir`, so that a folder it cannot write is
 /// found before the work, not after a whole video or epoch.
 fn probe_writable(option: &str, path: &Path, dir: &Path) -> Result<()> {
-    let probe = dir.join(format!(".dtp-probe-{}", std::process::id()));
+    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let probe = dir.join(format!(".dtp-probe-{}-{n}", std::process::id()));
     match std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
