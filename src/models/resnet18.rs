@@ -202,6 +202,15 @@ enum Module<C, B> {
     Bn(B),
 }
 
+/// Bytes of one sample's largest activation in a ResNet-18 batch of
+/// `channels` x `h` x `w` inputs: the input itself or conv1's output (64
+/// channels at half the side); every later one is smaller. Batches are cut
+/// into slices of as many samples as fit one storage binding.
+pub fn largest_activation_bytes(channels: usize, h: usize, w: usize) -> u64 {
+    let (h1, w1) = (h.div_ceil(2), w.div_ceil(2));
+    4 * (channels * h * w).max(64 * h1 * w1) as u64
+}
+
 impl ResNet18 {
     /// Load from safetensors with torchvision names (prefixes in `PREFIXES` accepted).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {

@@ -193,14 +193,8 @@ impl<'g> Forecaster<'g> {
         let limit = gpu
             .max_binding()
             .min(config.max_binding.unwrap_or(u64::MAX));
-        // A ResNet-18 batch's largest tensors: the input and conv1's output
-        // (64 channels at half the side); every later one is smaller.
-        let channels = match model.input {
-            DtpInput::Rgb => 3,
-            DtpInput::Flow(m) => 2 * m,
-        };
-        let half = size.div_ceil(2);
-        let per_sample = 4 * (channels * size * size).max(64 * half * half) as u64;
+        let per_sample =
+            crate::models::resnet18::largest_activation_bytes(model.input.channels(), size, size);
         let mut device = Device {
             gpu,
             model: GpuResNet18::new(gpu, &model.net)?,

@@ -98,9 +98,8 @@ impl<'g> GpuOps<'g> {
     /// largest storage binding in the biggest activation (the input or
     /// conv1's output), at most `max` when given.
     fn slice_rows(&self, shape: &[usize], max: Option<usize>) -> usize {
-        let (c, h, w) = (shape[1], shape[2], shape[3]);
-        let (h1, w1) = (h.div_ceil(2), w.div_ceil(2));
-        let per_sample = 4 * (c * h * w).max(64 * h1 * w1) as u64;
+        let per_sample =
+            crate::models::resnet18::largest_activation_bytes(shape[1], shape[2], shape[3]);
         let limit = self.gpu.max_binding();
         let fit = (limit / per_sample.max(1)).max(1) as usize;
         max.map_or(fit, |m| m.min(fit))
