@@ -622,12 +622,10 @@ fn bad_shapes_give_errors() {
 fn batch_norm_reductions_at_the_loop_limit() {
     let g = gpu();
     let Some(limit) = g.loop_limit() else {
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "SKIPPED: {} has no loop limit to test at",
+        common::skip(&format!(
+            "{} has no loop limit to test at",
             g.adapter_name()
-        );
+        ));
         return;
     };
     // 64 x (limit - 8) values: limit - 2 iterations with the 6 halvings.

@@ -327,14 +327,10 @@ fn deep_1x1_matches_reference() {
 fn k_past_the_loop_limit_is_refused() {
     let gpu = gpu();
     let Some(limit) = gpu.loop_limit() else {
-        // Straight to the stream, as `missing_fixture`: the harness captures
-        // `eprintln!` of passing tests, and a skip must show.
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "SKIPPED: {} has no loop limit to refuse past",
+        common::skip(&format!(
+            "{} has no loop limit to refuse past",
             gpu.adapter_name()
-        );
+        ));
         return;
     };
     let cin = limit as usize;

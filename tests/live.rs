@@ -203,8 +203,9 @@ fn a_camera_that_does_not_exist_is_named() {
     assert!(stderr.contains("/dev/video63: no such camera"), "{stderr}");
 }
 
-/// `dtp forecast --video -` with `input` on standard input.
-fn forecast_stdin(input: Vec<u8>, extra: &[&str]) -> std::process::Output {
+/// `dtp forecast --video - --backend cpu EXTRA` started, with the writing
+/// end of its standard input.
+fn spawn_forecast_stdin(extra: &[&str]) -> (std::process::Child, std::process::ChildStdin) {
     let mut child = dtp()
         .args(["forecast", "--video", "-", "--backend", "cpu"])
         .args(extra)
@@ -213,7 +214,24 @@ fn forecast_stdin(input: Vec<u8>, extra: &[&str]) -> std::process::Output {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let mut stdin = child.stdin.take().unwrap();
+    let stdin = child.stdin.take().unwrap();
+    (child, stdin)
+}
+
+/// The demo clip once at 10 fps as MPEG-TS bytes (`mpegts_args`).
+fn mpegts_clip() -> Vec<u8> {
+    let ts = Command::new("ffmpeg")
+        .args(mpegts_args(10, 1))
+        .arg("-")
+        .output()
+        .expect("ffmpeg runs");
+    assert!(ts.status.success());
+    ts.stdout
+}
+
+/// `dtp forecast --video -` with `input` on standard input.
+fn forecast_stdin(input: Vec<u8>, extra: &[&str]) -> std::process::Output {
+    let (child, mut stdin) = spawn_forecast_stdin(extra);
     // dtp may stop reading early (an error); a broken pipe is fine here.
     let writer = std::thread::spawn(move || {
         let _ = stdin.write_all(&input);
@@ -237,18 +255,13 @@ fn a_pipe_closed_before_a_header_came_is_an_error() {
 
 #[test]
 fn a_pipe_cut_mid_stream_ends_with_the_frames_that_came() {
-    let ts = Command::new("ffmpeg")
-        .args(mpegts_args(10, 1))
-        .arg("-")
-        .output()
-        .expect("ffmpeg runs");
-    assert!(ts.status.success());
+    let ts = mpegts_clip();
     // About a third of the clip, cut in the middle of a packet.
-    let cut = ts.stdout.len() / 3 + 17;
+    let cut = ts.len() / 3 + 17;
     let dir = common::temp_dir("live", "cut");
     let csv = dir.join("f.csv");
     let out = forecast_stdin(
-        ts.stdout[..cut].to_vec(),
+        ts[..cut].to_vec(),
         &["--jsonl", "-", "-o", csv.to_str().unwrap()],
     );
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -275,15 +288,7 @@ fn forecast_stalled_stdin(
     hold: Duration,
     extra: &[&str],
 ) -> (std::process::Output, bool) {
-    let mut child = dtp()
-        .args(["forecast", "--video", "-", "--backend", "cpu"])
-        .args(extra)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stdin = child.stdin.take().unwrap();
+    let (mut child, mut stdin) = spawn_forecast_stdin(extra);
     let _ = stdin.write_all(&input);
     let start = Instant::now();
     let mut ended = false;
@@ -322,12 +327,7 @@ fn a_pipe_that_sends_nothing_ends_after_the_live_timeout() {
 
 #[test]
 fn a_pipe_that_stalls_mid_stream_ends_after_the_live_timeout() {
-    let ts = Command::new("ffmpeg")
-        .args(mpegts_args(10, 1))
-        .arg("-")
-        .output()
-        .expect("ffmpeg runs");
-    assert!(ts.status.success());
+    let ts = mpegts_clip();
     let dets = format!(
         "file:{}",
         PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -335,7 +335,7 @@ fn a_pipe_that_stalls_mid_stream_ends_after_the_live_timeout() {
             .display()
     );
     let (out, ended) = forecast_stalled_stdin(
-        ts.stdout[..ts.stdout.len() / 3].to_vec(),
+        ts[..ts.len() / 3].to_vec(),
         Duration::from_secs(60),
         &["--detector", &dets, "--jsonl", "-", "--live-timeout", "1"],
     );

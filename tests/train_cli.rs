@@ -6,6 +6,8 @@
 //! ends bit-identical to the uninterrupted one; bad input is an error that
 //! names what is wrong and leaves no file behind, a full disk included.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -22,8 +24,10 @@ fn temp_dir(name: &str) -> PathBuf {
 
 /// This build's dtp, or `DTP_TEST_BIN` (to show a test failing on another).
 fn dtp(args: &[&str]) -> Output {
-    let bin = std::env::var_os("DTP_TEST_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_dtp").into());
-    Command::new(bin).args(args).output().expect("run dtp")
+    Command::new(common::dtp_bin())
+        .args(args)
+        .output()
+        .expect("run dtp")
 }
 
 fn ok(out: Output) -> String {
@@ -882,7 +886,7 @@ fn mutate(good: &[u8], rng: &mut rand_chacha::ChaCha8Rng) -> Vec<u8> {
 /// kept in target/ to be replayed.
 fn fuzz(what: &str, good: &[u8], path: &Path, seconds: f64, read: &dyn Fn() -> dtp::Result<()>) {
     use rand::SeedableRng;
-    let seed = common_seed();
+    let seed = common::seed(0xF022);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let start = std::time::Instant::now();
     let (mut runs, mut refused) = (0usize, 0usize);
@@ -911,19 +915,6 @@ fn fuzz(what: &str, good: &[u8], path: &Path, seconds: f64, read: &dyn Fn() -> d
         runs += 1;
     }
     eprintln!("{what}: {runs} mutations in {seconds} s, {refused} refused, none panicked");
-}
-
-/// DTP_SEED, else the clock: each run fuzzes from a new seed (printed).
-fn common_seed() -> u64 {
-    std::env::var("DTP_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .unwrap()
-                .as_nanos() as u64
-        })
 }
 
 #[test]

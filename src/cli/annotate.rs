@@ -23,7 +23,7 @@ use crate::annotate::tracker::{MotionCost, TrackerParams};
 use crate::cli::detect::FasterRcnnResize;
 use crate::cli::infer::Backend as BackendArg;
 use crate::cli::Global;
-use crate::data::atomic::{check_folder_output, check_outputs, Outputs};
+use crate::data::atomic::{check_folder_keeps_inputs, check_outputs, Outputs};
 use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
@@ -355,7 +355,7 @@ fn check_batch_inputs(
             written.insert(format!("{}.{suffix}", e.stem));
         }
     }
-    check_folder_output("--out-dir", out_dir, &|n| written.contains(n), &inputs)
+    check_folder_keeps_inputs("--out-dir", out_dir, &|n| written.contains(n), &inputs)
 }
 
 fn batch(a: &RunArgs, list: &Path, global: &Global) -> Result<()> {

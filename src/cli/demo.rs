@@ -61,9 +61,9 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         .contains(&name)
     };
     crate::data::atomic::check_output_folder("-o", out)?;
-    crate::data::atomic::check_folder_output("-o", out, &written, &inputs)?;
+    crate::data::atomic::check_folder_keeps_inputs("-o", out, &written, &inputs)?;
     let ours = crate::pipeline::render::is_step_png;
-    crate::data::atomic::check_folder_output("-o", &frames_dir, &ours, &inputs)?;
+    crate::data::atomic::check_folder_keeps_inputs("-o", &frames_dir, &ours, &inputs)?;
     // Weights that cannot be read stop it before anything is written.
     if let (Some(w), false) = (&args.dtp_weights, args.no_dtp) {
         crate::models::DtpModel::load(w)?;

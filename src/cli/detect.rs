@@ -89,7 +89,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     inputs.extend(args.detector.path().map(|p| ("--detector", p)));
     crate::data::atomic::check_outputs(&[("-o", &args.output)], &inputs)?;
     if let Some(dir) = &args.render {
-        crate::data::atomic::check_folder_output("--render", dir, &is_frame_png, &inputs)?;
+        crate::data::atomic::check_folder_keeps_inputs("--render", dir, &is_frame_png, &inputs)?;
     }
     let params = HogParams {
         hit_threshold: args.hit_threshold,

@@ -170,7 +170,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             crate::pipeline::render::RenderTarget::from_path(r)
         {
             let ours = crate::pipeline::render::is_step_png;
-            crate::data::atomic::check_folder_output("--render", &dir, &ours, &inputs)?;
+            crate::data::atomic::check_folder_keeps_inputs("--render", &dir, &ours, &inputs)?;
         }
     }
     if let (Some(flow), None) = (&args.flow, &args.dtp_weights) {

@@ -369,7 +369,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 && ["train.csv", "val.csv", "test.csv"].contains(&name))
     };
     crate::data::atomic::check_output_folder("-o", &output)?;
-    crate::data::atomic::check_folder_output("-o", &output, &written, &inputs)?;
+    crate::data::atomic::check_folder_keeps_inputs("-o", &output, &written, &inputs)?;
     let (samples, val_samples, test_samples) = match (&a.jaad_annotations, a.fold) {
         (Some(jaad), Some(k)) => {
             let [train, val, test] = write_fold(jaad, k, &a.labels, &output)?;

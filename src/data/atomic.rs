@@ -215,7 +215,7 @@ pub fn check_not_an_input(option: &str, path: &Path, inputs: &[(&str, &Path)]) -
 /// `ours` accepts) is already one of `inputs`, through a symlink or a hard
 /// link too. Files it would create cannot be inputs, so only the files there
 /// are looked at.
-pub fn check_folder_output(
+pub fn check_folder_keeps_inputs(
     option: &str,
     dir: &Path,
     ours: &dyn Fn(&str) -> bool,

@@ -82,10 +82,8 @@ impl FolderLock {
 /// Whether `path` still names the file `file` has open.
 fn same_file(file: &File, path: &Path) -> bool {
     use std::os::unix::fs::MetadataExt;
-    match (file.metadata(), std::fs::metadata(path)) {
-        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
-        _ => false,
-    }
+    let open = file.metadata().ok().map(|m| (m.dev(), m.ino()));
+    open.is_some() && open == crate::data::atomic::file_identity(path)
 }
 
 /// What the lock file says about its holder (its first line, capped).

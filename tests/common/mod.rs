@@ -48,8 +48,12 @@ pub fn missing_fixture(msg: &str) {
     if std::env::var_os("DTP_REQUIRE_REFERENCES").is_some() {
         panic!("{msg} (DTP_REQUIRE_REFERENCES is set, so this is a failure)");
     }
-    // Straight to the stream: the test harness captures `eprintln!` of
-    // passing tests, and a skip must show in the summary.
+    skip(msg);
+}
+
+/// A visible skip: `SKIPPED: msg` straight to the stream, since the test
+/// harness captures `eprintln!` of passing tests.
+pub fn skip(msg: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "SKIPPED: {msg}");
 }
