@@ -34,7 +34,7 @@ pub struct Args {
     #[arg(long)]
     pub render: Option<PathBuf>,
     /// `builtin` (HOG + linear SVM, OpenCV's default people detector, no
-    /// weights), `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`.
+    /// weights), `yolov3:W.safetensors` or `fasterrcnn:W`.
     #[arg(long, default_value = "builtin")]
     pub detector: DetectorSpec,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.

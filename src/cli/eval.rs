@@ -32,7 +32,7 @@ pub struct Args {
     /// Directory of the videos, named as the annotations (`video_0001.mp4`).
     #[arg(long, value_name = "DIR")]
     pub videos: PathBuf,
-    /// `farneback` (built in, the default) or `flownet2css:W.safetensors`;
+    /// `farneback` (built in, the default) or `flownet2css:W`;
     /// flow feeds only DTP, so it needs --dtp-weights of a flow model.
     #[arg(long)]
     pub flow: Option<FlowBackend>,

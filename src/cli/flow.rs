@@ -21,7 +21,7 @@ pub struct Args {
     /// default is flownet2css when weights are given, else farneback.
     #[arg(long, value_enum)]
     pub method: Option<FlowMethod>,
-    /// FlowNet2-CSS weights as safetensors (the public checkpoint's names).
+    /// FlowNet2-CSS weights, safetensors or the public .pth checkpoint (its names).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     #[command(flatten)]

@@ -67,7 +67,7 @@ pub struct Args {
     pub tracks_out: Option<PathBuf>,
     #[command(flatten, next_help_heading = "With --detector")]
     pub chain: ChainArgs,
-    /// `farneback` (built in, the default) or `flownet2css:W.safetensors`;
+    /// `farneback` (built in, the default) or `flownet2css:W`;
     /// flow feeds only DTP, so it needs --dtp-weights.
     #[arg(long)]
     pub flow: Option<FlowBackend>,

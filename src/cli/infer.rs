@@ -37,7 +37,8 @@ pub enum Backend {
 pub struct Args {
     /// Which network.
     pub model: Model,
-    /// Weights as safetensors (PyTorch state-dict names).
+    /// Weights: safetensors or a PyTorch checkpoint (`torch.save`, zip or
+    /// legacy format), in PyTorch state-dict names.
     #[arg(long)]
     pub weights: PathBuf,
     /// Safetensors file holding the tensor `input`.

@@ -54,7 +54,7 @@ pub struct ScoreArgs {
     /// Directory of the videos, named as the samples' `video` column.
     #[arg(long)]
     pub videos: PathBuf,
-    /// `farneback` (built in) or `flownet2css:W.safetensors`: the flow the
+    /// `farneback` (built in) or `flownet2css:W`: the flow the
     /// model was trained with.
     #[arg(long, default_value = "farneback")]
     pub flow: FlowBackend,
@@ -111,10 +111,10 @@ pub struct RunArgs {
     /// epoch, beside CV and CA (OUTDIR/test.json).
     #[arg(long)]
     pub test_samples: Option<PathBuf>,
-    /// `farneback` (built in) or `flownet2css:W.safetensors`.
+    /// `farneback` (built in) or `flownet2css:W`.
     #[arg(long, default_value = "farneback")]
     pub flow: FlowBackend,
-    /// `imagenet:R.safetensors` (TSN cross-modality), `random`
+    /// `imagenet:R` (TSN cross-modality), `random`
     /// (torchvision's init) or a DTP `W.safetensors` to continue from.
     #[arg(long, required = true)]
     pub init: Option<InitSpec>,

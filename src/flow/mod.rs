@@ -81,7 +81,7 @@ impl FlowField {
 }
 
 /// Which flow method a command uses: `farneback` (built in, no weights) or
-/// `flownet2css:W.safetensors` (the learned network and its weights).
+/// `flownet2css:W` (the learned network and its weights).
 #[derive(Clone, Debug, PartialEq)]
 pub enum FlowBackend {
     Farneback,
@@ -110,10 +110,10 @@ impl FromStr for FlowBackend {
                 })
             }
             Some((m, _)) if m.eq_ignore_ascii_case("flownet2css") => Err(Error::Invalid(
-                "flownet2css needs its weights: --flow flownet2css:W.safetensors".into(),
+                "flownet2css needs its weights: --flow flownet2css:W".into(),
             )),
             _ => Err(Error::Invalid(format!(
-                "unknown flow method `{s}`: expected farneback or flownet2css:W.safetensors"
+                "unknown flow method `{s}`: expected farneback or flownet2css:W"
             ))),
         }
     }

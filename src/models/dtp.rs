@@ -11,7 +11,7 @@ use std::path::Path;
 use std::str::FromStr;
 
 use crate::error::{quote, Error, Result};
-use crate::models::weights::{save_with_metadata, SaveDtype};
+use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::ResNet18;
 use crate::ops::crop::CROP;
 
@@ -167,8 +167,11 @@ impl DtpModel {
     /// without them (a checkpoint of the public code) is read as the paper's
     /// model: flows (m from conv1), correction, 224.
     pub fn load(path: &Path) -> Result<DtpModel> {
-        let net = ResNet18::load(path)?;
-        let meta = read_metadata(path)?;
+        let mut w = Weights::open(path)?;
+        w.strip_common_prefix(&crate::models::resnet18::PREFIXES);
+        let net = ResNet18::from_weights(&w)?;
+        w.finish()?;
+        let meta = w.metadata();
         let key = |k: &str| meta.get(k).map(String::as_str);
         let bad = |k: &str, msg: String| Error::file(path, format!("metadata `{k}`: {msg}"));
         let input = match key("input") {
@@ -243,14 +246,24 @@ impl DtpModel {
     }
 }
 
-/// The `__metadata__` map of a safetensors file (empty when it has none);
-/// only the header is read.
+/// The `__metadata__` map of a safetensors file (empty when it has none,
+/// and for a PyTorch checkpoint, which has none); only the header is read.
 pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    use std::io::Read;
+    use std::io::{Read, Seek};
     let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut len = [0u8; 8];
-    file.read_exact(&mut len).map_err(|e| Error::io(path, e))?;
-    let len = u64::from_le_bytes(len);
+    let mut head = Vec::with_capacity(32);
+    (&mut file)
+        .take(32)
+        .read_to_end(&mut head)
+        .map_err(|e| Error::io(path, e))?;
+    if crate::models::pth::is_pth(&head) {
+        return Ok(HashMap::new());
+    }
+    let Some(len) = head.get(..8) else {
+        return Err(Error::file(path, "too short for a weights file"));
+    };
+    let len = u64::from_le_bytes(len.try_into().expect("8 bytes"));
+    file.seek(std::io::SeekFrom::Start(8)).map_err(|e| Error::io(path, e))?;
     let size = file.metadata().map_err(|e| Error::io(path, e))?.len();
     if len > size.saturating_sub(8) {
         return Err(Error::file(

@@ -5,6 +5,8 @@ pub mod darknet;
 pub mod dtp;
 pub mod fasterrcnn;
 pub mod flownet2css;
+pub mod pickle;
+pub mod pth;
 pub mod resnet18;
 pub mod weights;
 pub mod yolov3;

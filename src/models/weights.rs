@@ -1,4 +1,5 @@
-//! Safetensors files: weights and tensor exchange.
+//! Weights files: safetensors, and PyTorch checkpoints in either `torch.save`
+//! format (`models::pth`), told apart by their first bytes.
 //!
 //! A `Weights` file is read once; tensors convert to f32 on request. Models
 //! take tensors through a `Scope` (`root.pp("layer1").pp(0).tensor("conv1.weight", shape)`),
@@ -9,7 +10,7 @@ use std::cell::RefCell;
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
-use safetensors::tensor::{Dtype, TensorInfo};
+use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 
 use crate::data::atomic::write_atomic;
@@ -22,8 +23,11 @@ const IGNORED_SUFFIXES: [&str; 1] = ["num_batches_tracked"];
 pub struct Weights {
     path: PathBuf,
     bytes: Vec<u8>,
-    data_start: usize,
-    infos: HashMap<String, TensorInfo>,
+    infos: HashMap<String, Stored>,
+    /// Safetensors `__metadata__` (empty for a PyTorch checkpoint).
+    metadata: HashMap<String, String>,
+    /// What the file is, for messages and converted files' metadata.
+    origin: String,
     /// Prefix stripped from every stored key (e.g. `module.resnet18.`).
     prefix: String,
     used: RefCell<BTreeSet<String>>,
@@ -159,31 +163,159 @@ fn bad_tensor(bytes: &[u8]) -> Option<String> {
     None
 }
 
+/// One tensor in place in the file: `strides` in elements, `start` the
+/// byte of element [0, 0, ...]. Safetensors tensors are contiguous; a
+/// PyTorch tensor may be any view of its storage.
+#[derive(Clone, Debug)]
+struct Stored {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    strides: Vec<usize>,
+    start: usize,
+}
+
+impl Stored {
+    fn contiguous(dtype: Dtype, shape: Vec<usize>, start: usize) -> Stored {
+        let strides = contiguous_strides(&shape);
+        Stored {
+            dtype,
+            shape,
+            strides,
+            start,
+        }
+    }
+
+    /// The tensor's bytes in row-major order: a slice of the file where the
+    /// layout is contiguous, else gathered element by element. Bounds were
+    /// checked when the file was read.
+    fn raw<'a>(&self, bytes: &'a [u8]) -> std::borrow::Cow<'a, [u8]> {
+        let size = self.dtype.size();
+        let numel: usize = self.shape.iter().product();
+        let contiguous = self
+            .shape
+            .iter()
+            .zip(self.strides.iter().zip(contiguous_strides(&self.shape)))
+            .all(|(&d, (&s, c))| d <= 1 || s == c);
+        // An empty tensor's offset may point anywhere: PyTorch never reads it.
+        if numel == 0 {
+            return std::borrow::Cow::Borrowed(&[]);
+        }
+        if contiguous {
+            return std::borrow::Cow::Borrowed(&bytes[self.start..self.start + numel * size]);
+        }
+        let mut out = Vec::with_capacity(numel * size);
+        let mut index = vec![0usize; self.shape.len()];
+        for _ in 0..numel {
+            let elem: usize = index.iter().zip(&self.strides).map(|(i, s)| i * s).sum();
+            let at = self.start + elem * size;
+            out.extend_from_slice(&bytes[at..at + size]);
+            for d in (0..index.len()).rev() {
+                index[d] += 1;
+                if index[d] < self.shape[d] {
+                    break;
+                }
+                index[d] = 0;
+            }
+        }
+        std::borrow::Cow::Owned(out)
+    }
+}
+
+fn contiguous_strides(shape: &[usize]) -> Vec<usize> {
+    let mut strides = vec![1; shape.len()];
+    for d in (0..shape.len().saturating_sub(1)).rev() {
+        strides[d] = strides[d + 1] * shape[d + 1];
+    }
+    strides
+}
+
 impl Weights {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        Self::open_key(path, None)
+    }
+
+    /// `open`, with a PyTorch checkpoint's state dict taken from under `key`
+    /// (`dtp convert pth --key`); a safetensors file has no keys to choose.
+    pub fn open_key(path: impl AsRef<Path>, key: Option<&str>) -> Result<Self> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        Self::from_bytes(path, bytes)
+        Self::from_bytes_key(path, bytes, key)
     }
 
     /// `path` is only used in messages.
     pub fn from_bytes(path: impl Into<PathBuf>, bytes: Vec<u8>) -> Result<Self> {
+        Self::from_bytes_key(path, bytes, None)
+    }
+
+    fn from_bytes_key(path: impl Into<PathBuf>, bytes: Vec<u8>, key: Option<&str>) -> Result<Self> {
         let path = path.into();
-        let (header, metadata) = SafeTensors::read_metadata(&bytes)
-            .map_err(|e| Error::file(&path, describe(e, &bytes)))?;
-        let infos = metadata
-            .tensors()
-            .into_iter()
-            .map(|(k, v)| (k, v.clone()))
-            .collect();
+        let (infos, metadata, origin) = if crate::models::pth::is_pth(&bytes) {
+            let c = crate::models::pth::read(&bytes, key).map_err(|e| Error::file(&path, e))?;
+            let infos = c
+                .tensors
+                .into_iter()
+                .map(|(k, t)| {
+                    let stored = Stored {
+                        dtype: t.dtype,
+                        shape: t.shape,
+                        strides: t.strides,
+                        start: t.start,
+                    };
+                    (k, stored)
+                })
+                .collect();
+            (infos, HashMap::new(), c.origin)
+        } else {
+            if let Some(k) = key {
+                return Err(Error::file(
+                    &path,
+                    format!(
+                        "--key {}: a safetensors file has no state dict to choose",
+                        quote(k)
+                    ),
+                ));
+            }
+            let (header, st) = SafeTensors::read_metadata(&bytes)
+                .map_err(|e| Error::file(&path, describe(e, &bytes)))?;
+            let infos = st
+                .tensors()
+                .into_iter()
+                .map(|(k, v)| {
+                    let start = 8 + header + v.data_offsets.0;
+                    (k, Stored::contiguous(v.dtype, v.shape.clone(), start))
+                })
+                .collect();
+            let metadata = st.metadata().clone().unwrap_or_default();
+            (infos, metadata, "safetensors".to_string())
+        };
         Ok(Weights {
             path,
-            data_start: 8 + header,
             bytes,
             infos,
+            metadata,
+            origin,
             prefix: String::new(),
             used: RefCell::new(BTreeSet::new()),
         })
+    }
+
+    /// Safetensors `__metadata__`; empty for a PyTorch checkpoint.
+    pub fn metadata(&self) -> &HashMap<String, String> {
+        &self.metadata
+    }
+
+    /// What the file is: `safetensors`, or which PyTorch format and where
+    /// in it the state dict was.
+    pub fn origin(&self) -> &str {
+        &self.origin
+    }
+
+    /// A tensor's dtype and its bytes in row-major order, as stored (for
+    /// `dtp convert pth`, which keeps every dtype).
+    pub fn raw(&self, name: &str) -> Result<(Dtype, Vec<usize>, std::borrow::Cow<'_, [u8]>)> {
+        let info = self.info(name)?;
+        self.used.borrow_mut().insert(self.stored_name(name));
+        Ok((info.dtype, info.shape.clone(), info.raw(&self.bytes)))
     }
 
     pub fn path(&self) -> &Path {
@@ -221,7 +353,7 @@ impl Weights {
         format!("{}{name}", self.prefix)
     }
 
-    fn info(&self, name: &str) -> Result<&TensorInfo> {
+    fn info(&self, name: &str) -> Result<&Stored> {
         self.infos.get(&self.stored_name(name)).ok_or_else(|| {
             let near: Vec<&str> = self
                 .infos
@@ -256,8 +388,7 @@ impl Weights {
     pub fn tensor_any(&self, name: &str) -> Result<Tensor> {
         let info = self.info(name)?;
         let stored = self.stored_name(name);
-        let raw = &self.bytes
-            [self.data_start + info.data_offsets.0..self.data_start + info.data_offsets.1];
+        let raw = info.raw(&self.bytes);
         let data: Vec<f32> = match info.dtype {
             Dtype::F32 => raw
                 .chunks_exact(4)

@@ -1,6 +1,6 @@
 //! `--init`: the weights a training run starts from.
 //!
-//! - `imagenet:R.safetensors`: TSN cross-modality init from torchvision's
+//! - `imagenet:R`: TSN cross-modality init from torchvision's
 //!   ImageNet ResNet-18 state dict. conv1's 2m input channels each get the
 //!   mean over RGB of the ImageNet filters (an RGB input keeps them as they
 //!   are); conv1.bias and fc (Linear(512,
@@ -50,12 +50,12 @@ impl FromStr for InitSpec {
         match s.split_once(':') {
             Some(("imagenet", p)) if !p.is_empty() => Ok(InitSpec::ImageNet(p.into())),
             Some(("imagenet", _)) => Err(Error::Invalid(
-                "--init imagenet needs the torchvision file: imagenet:R.safetensors".into(),
+                "--init imagenet needs the torchvision file: imagenet:R".into(),
             )),
             _ if s == "random" => Ok(InitSpec::Random),
             _ if !s.is_empty() => Ok(InitSpec::Weights(s.into())),
             _ => Err(Error::Invalid(
-                "--init: expected imagenet:R.safetensors, random or W.safetensors".into(),
+                "--init: expected imagenet:R, random or W.safetensors".into(),
             )),
         }
     }
