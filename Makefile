@@ -54,10 +54,16 @@ FASTERRCNN := tools/out/fasterrcnn/weights.safetensors $(foreach s,240x320 237x3
 	tools/out/fasterrcnn/$(s)/input.safetensors tools/out/fasterrcnn/$(s)/expected.safetensors)
 DETECTION_OPS := $(addprefix tools/out/detection_ops/,anchors.safetensors decode.safetensors \
 	remove_small.safetensors nms.safetensors roi_align.safetensors multiscale.safetensors)
-REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(VTEST)
+PTH := $(addprefix tools/out/pth/,$(foreach m,resnet18 dtp flownet2css fasterrcnn dtypes,$(m)_zip.pth $(m)_legacy.pth) \
+	resnet18.safetensors dtp.safetensors dtypes.safetensors \
+	$(foreach m,resnet18 dtp flownet2css fasterrcnn,$(m)_input.safetensors) \
+	refuse_os_system_zip.pth refuse_os_system_legacy.pth refuse_eval.pth refuse_short_storage.pth \
+	refuse_huge_size.pth refuse_huge_view.pth refuse_zip_bomb.pth refuse_no_tensors_zip.pth \
+	refuse_no_tensors_legacy.pth)
+REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH) $(VTEST)
 
 # BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
-REFERENCE_TESTS := resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
+REFERENCE_TESTS := pth resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
 	detection_ops_torchvision farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their
@@ -87,10 +93,14 @@ $(FASTERRCNN) &: tools/fasterrcnn_reference.py $(VENV)/installed
 	$(PY) $<
 $(DETECTION_OPS) &: tools/detection_ops_reference.py $(VENV)/installed
 	$(PY) $<
+# Its FlowNet2-CSS and Faster R-CNN checkpoints hold those fixtures' weights.
+$(PTH) &: tools/pth_reference.py tools/out/flownet2css/weights.safetensors \
+		tools/out/fasterrcnn/weights.safetensors $(VENV)/installed
+	$(PY) $<
 $(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
 	$(PY) $<
 
-reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS)
+reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH)
 
 test-references: reference-fixtures
 	$(MAKE) run-references

@@ -17,8 +17,7 @@ const FORMATS: [&str; 2] = ["zip", "legacy"];
 /// tools/out/pth, or a visible skip (a failure where CI requires it).
 fn fixtures() -> Option<PathBuf> {
     let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/out/pth");
-    if d.join("refuse_no_tensors_legacy.pth").exists() && d.join("fasterrcnn.safetensors").exists()
-    {
+    if d.join("refuse_no_tensors_legacy.pth").exists() && d.join("fasterrcnn_legacy.pth").exists() {
         Some(d)
     } else {
         missing_fixture(&format!(
@@ -26,6 +25,15 @@ fn fixtures() -> Option<PathBuf> {
             d.display()
         ));
         None
+    }
+}
+
+/// The safetensors file of the same weights as `NAME_{zip,legacy}.pth`:
+/// FlowNet2-CSS and Faster R-CNN reuse their own fixtures' files.
+fn reference(d: &Path, name: &str) -> PathBuf {
+    match name {
+        "flownet2css" | "fasterrcnn" => d.join(format!("../{name}/weights.safetensors")),
+        _ => d.join(format!("{name}.safetensors")),
     }
 }
 
@@ -48,7 +56,7 @@ fn assert_same_tensors(a: &Weights, b: &Weights) {
 fn every_checkpoint_reads_as_its_safetensors() {
     let Some(d) = fixtures() else { return };
     for name in MODELS {
-        let st = Weights::open(d.join(format!("{name}.safetensors"))).unwrap();
+        let st = Weights::open(reference(&d, name)).unwrap();
         for fmt in FORMATS {
             let pth = Weights::open(d.join(format!("{name}_{fmt}.pth"))).unwrap();
             assert_same_tensors(&pth, &st);
@@ -86,13 +94,15 @@ fn infer_three(name: &str, model: &str, extra: &[&str]) {
     let dir = temp_dir("pth", &format!("infer-{name}"));
     let input = d.join(format!("{name}_input.safetensors"));
     let mut outputs = Vec::new();
-    for weights in [
-        format!("{name}.safetensors"),
-        format!("{name}_zip.pth"),
-        format!("{name}_legacy.pth"),
-    ] {
-        let out = dir.join(format!("{weights}.out.safetensors"));
-        let w = d.join(&weights);
+    for (i, w) in [
+        reference(&d, name),
+        d.join(format!("{name}_zip.pth")),
+        d.join(format!("{name}_legacy.pth")),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let out = dir.join(format!("{i}.out.safetensors"));
         let mut args = vec![
             "infer",
             model,
@@ -189,6 +199,7 @@ fn hostile_and_damaged_checkpoints_are_refused_by_name_in_bounded_memory() {
         ("refuse_eval.pth", "refused global `__builtin__.eval`"),
         ("refuse_short_storage.pth", "claims 64 float32 elements (256 bytes) and holds 100 bytes"),
         ("refuse_huge_size.pth", "claims 4611686018427387904 float32 elements"),
+        ("refuse_huge_view.pth", "reads element 4611686018427387903 of a storage of 4"),
         ("refuse_zip_bomb.pth", "is compressed (deflate)"),
         ("refuse_no_tensors_zip.pth", "no tensors"),
         ("refuse_no_tensors_legacy.pth", "no tensors"),
@@ -377,5 +388,22 @@ fn mutated_checkpoints_never_panic() {
             runs += 1;
         }
         eprintln!("{what}: {runs} mutations in {seconds} s, {read} still read, none panicked");
+    }
+}
+
+#[test]
+fn a_dtp_model_loads_from_the_authors_wrapping() {
+    let Some(d) = fixtures() else { return };
+    let st = dtp::models::DtpModel::load(&d.join("dtp.safetensors")).unwrap();
+    for fmt in FORMATS {
+        // {'state_dict': {'module.' + key: ...}, 'epoch': ...}: no metadata,
+        // so the paper's model (flows from conv1, correction, 224).
+        let m = dtp::models::DtpModel::load(&d.join(format!("dtp_{fmt}.pth"))).unwrap();
+        assert_eq!(m.metadata(), st.metadata());
+        assert_eq!(m.metadata()["input"], "flow9");
+        for ((na, a), (nb, b)) in m.net.named_tensors().iter().zip(st.net.named_tensors()) {
+            assert_eq!(na, &nb);
+            assert!(a.data().iter().zip(b.data()).all(|(x, y)| x.to_bits() == y.to_bits()), "{na}");
+        }
     }
 }

@@ -4,7 +4,8 @@
 Each model is written three times from one state dict: `NAME_zip.pth`
 (torch.save's zip format), `NAME_legacy.pth` (`_use_new_zipfile_serialization
 =False`, the format of checkpoints older than PyTorch 1.6) and
-`NAME.safetensors` (safetensors.torch, the same tensors under the same keys).
+`NAME.safetensors` (safetensors.torch, the same tensors under the same keys;
+for FlowNet2-CSS and Faster R-CNN, their own fixtures' files).
 dtp must read the three bit-identically. Into tools/out/pth/ (or --out):
 
   resnet18_*       torchvision ResNet-18 (ImageNet shape: 3 inputs, fc 1000)
@@ -12,8 +13,10 @@ dtp must read the three bit-identically. Into tools/out/pth/ (or --out):
                    authors' training code saves it: {'state_dict': {'module.' +
                    key: ...}, 'epoch': 12, 'best_loss': 0.5}
   flownet2css_*    FlowNet2-CSS in the public key names, as NVIDIA's
-                   checkpoints hold it: {'arch', 'epoch', 'state_dict', 'best_EPE'}
-  fasterrcnn_*     torchvision fasterrcnn_resnet50_fpn (about 167 MB)
+                   checkpoints hold it: {'arch', 'epoch', 'state_dict', 'best_EPE'};
+                   the tensors of tools/out/flownet2css/weights.safetensors
+  fasterrcnn_*     torchvision fasterrcnn_resnet50_fpn (about 167 MB), the
+                   tensors of tools/out/fasterrcnn/weights.safetensors
   dtypes_*         F16, BF16, F64 and I64 tensors, a transposed view, two
                    slices sharing one storage (the .safetensors holds their
                    contiguous copies)
@@ -25,7 +28,8 @@ and the files dtp must refuse, each with a clear error:
   refuse_os_system_{zip,legacy}.pth   a dict whose value reduces to os.system
   refuse_eval.pth                     a zip whose data.pkl names builtins.eval
   refuse_short_storage.pth            a storage entry shorter than its tensor
-  refuse_huge_size.pth                a tensor claiming 2^62 elements
+  refuse_huge_size.pth                a storage claiming 2^62 elements
+  refuse_huge_view.pth                a tensor of 2^62 elements in a 4-element storage
   refuse_zip_bomb.pth                 data.pkl and a 256 MB storage deflated
   refuse_no_tensors_{zip,legacy}.pth  {'epoch': 3, 'state_dict': {}}
 
@@ -41,18 +45,23 @@ import sys
 import zipfile
 
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fasterrcnn_reference import build as build_fasterrcnn  # noqa: E402
-from flownet2css_reference import FlowNet2CSS, frames  # noqa: E402
+tools = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, tools)
+from flownet2css_reference import frames  # noqa: E402
 from resnet18_reference import dtp_resnet18  # noqa: E402
+
+
+def save_two(out, name, obj):
+    """obj via torch.save in both formats."""
+    torch.save(obj, os.path.join(out, f"{name}_zip.pth"))
+    torch.save(obj, os.path.join(out, f"{name}_legacy.pth"), _use_new_zipfile_serialization=False)
 
 
 def save_three(out, name, obj, flat):
     """obj via torch.save in both formats; flat (the state dict) as safetensors."""
-    torch.save(obj, os.path.join(out, f"{name}_zip.pth"))
-    torch.save(obj, os.path.join(out, f"{name}_legacy.pth"), _use_new_zipfile_serialization=False)
+    save_two(out, name, obj)
     save_file({k: v.contiguous().clone() for k, v in flat.items()}, os.path.join(out, f"{name}.safetensors"))
     print(f"{name}: {len(flat)} tensors, {sum(v.numel() * v.element_size() for v in flat.values())} bytes")
 
@@ -129,18 +138,17 @@ def main():
     save_three(out, "dtp", {"state_dict": sd, "epoch": 12, "best_loss": 0.5}, sd)
     save_file({"input": torch.rand(2, 18, 61, 70)}, os.path.join(out, "dtp_input.safetensors"))
 
-    torch.manual_seed(1)
-    css = FlowNet2CSS().eval()
-    sd = plain(css.state_dict())
-    save_three(out, "flownet2css",
-               {"arch": "FlowNet2CSS", "epoch": 40, "state_dict": sd, "best_EPE": 1.9}, sd)
+    # The two large models come from their own fixtures' safetensors, which
+    # are then the files to match (466 and 167 MB not written twice).
+    sd = load_file(os.path.join(tools, "out", "flownet2css", "weights.safetensors"))
+    sd = collections.OrderedDict(sorted(sd.items()))
+    save_two(out, "flownet2css",
+             {"arch": "FlowNet2CSS", "epoch": 40, "state_dict": sd, "best_EPE": 1.9})
     save_file({"input": frames(1, 64, 64, 2).contiguous()},
               os.path.join(out, "flownet2css_input.safetensors"))
 
-    frcnn = build_fasterrcnn(64, 96, 3)
-    sd = collections.OrderedDict((k, v.detach()) for k, v in frcnn.state_dict().items()
-                                 if not k.endswith("num_batches_tracked"))
-    save_three(out, "fasterrcnn", sd, sd)
+    sd = load_file(os.path.join(tools, "out", "fasterrcnn", "weights.safetensors"))
+    save_two(out, "fasterrcnn", collections.OrderedDict(sorted(sd.items())))
     save_file({"image": torch.rand(3, 64, 80)}, os.path.join(out, "fasterrcnn_input.safetensors"))
 
     g = torch.Generator().manual_seed(5)
@@ -176,6 +184,9 @@ def main():
                  {"0": bytes(100)})
     handmade_zip(os.path.join(out, "refuse_huge_size.pth"),
                  {"w": rebuild(FakeStorage("0", 1 << 62), 0, (1 << 31, 1 << 31), (1 << 31, 1))},
+                 {"0": bytes(16)})
+    handmade_zip(os.path.join(out, "refuse_huge_view.pth"),
+                 {"w": rebuild(FakeStorage("0", 4), 0, (1 << 31, 1 << 31), (1 << 31, 1))},
                  {"0": bytes(16)})
     handmade_zip(os.path.join(out, "refuse_zip_bomb.pth"),
                  {"w": rebuild(FakeStorage("0", 1 << 26), 0, (1 << 26,), (1,))},
