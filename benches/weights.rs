@@ -27,7 +27,10 @@ fn bench(c: &mut Criterion) {
         ("pth_legacy", out.join("pth/fasterrcnn_legacy.pth")),
     ];
     if let Some((_, f)) = files.iter().find(|(_, f)| !f.exists()) {
-        eprintln!("note: {} is absent (make reference-fixtures); nothing to bench", f.display());
+        eprintln!(
+            "note: {} is absent (make reference-fixtures); nothing to bench",
+            f.display()
+        );
         return;
     }
     let mut g = c.benchmark_group("weights_load");

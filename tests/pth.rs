@@ -43,12 +43,23 @@ fn assert_same_tensors(a: &Weights, b: &Weights) {
     let mut kb: Vec<&str> = b.keys().collect();
     ka.sort_unstable();
     kb.sort_unstable();
-    assert_eq!(ka, kb, "{} and {}: keys differ", a.path().display(), b.path().display());
+    assert_eq!(
+        ka,
+        kb,
+        "{} and {}: keys differ",
+        a.path().display(),
+        b.path().display()
+    );
     for k in ka {
         let (da, sa, ra) = a.raw(k).unwrap();
         let (db, sb, rb) = b.raw(k).unwrap();
         assert_eq!((da, &sa), (db, &sb), "{k}: dtype or shape differs");
-        assert!(ra == rb, "{k}: bytes differ between {} and {}", a.path().display(), b.path().display());
+        assert!(
+            ra == rb,
+            "{k}: bytes differ between {} and {}",
+            a.path().display(),
+            b.path().display()
+        );
     }
 }
 
@@ -60,7 +71,9 @@ fn every_checkpoint_reads_as_its_safetensors() {
         for fmt in FORMATS {
             let pth = Weights::open(d.join(format!("{name}_{fmt}.pth"))).unwrap();
             assert_same_tensors(&pth, &st);
-            assert!(pth.origin().contains(if fmt == "zip" { "zip" } else { "legacy" }));
+            assert!(pth
+                .origin()
+                .contains(if fmt == "zip" { "zip" } else { "legacy" }));
         }
     }
     // The views: a transposed one, and two slices of one storage.
@@ -68,8 +81,11 @@ fn every_checkpoint_reads_as_its_safetensors() {
     let t = w.tensor_any("transposed").unwrap();
     let f64s = w.tensor_any("f64").unwrap();
     assert_eq!(t.shape(), [7, 5]);
-    assert_eq!(t.data()[5], f64s.data()[1] as f32, "transposed[1][0] is f64[0][1]");
-    let (a, b) = (w.tensor_any("shared_a").unwrap(), w.tensor_any("shared_b").unwrap());
+    assert_eq!(t.data()[5], f64s.data()[1], "transposed[1][0] is f64[0][1]");
+    let (a, b) = (
+        w.tensor_any("shared_a").unwrap(),
+        w.tensor_any("shared_b").unwrap(),
+    );
     assert_eq!(a.data()[2], b.data()[0], "base[3] is in both slices");
     assert_eq!(w.tensor_any("empty").unwrap().shape(), [0, 3]);
     assert_eq!(w.tensor_any("scalar").unwrap().data(), [2.5]);
@@ -134,7 +150,11 @@ fn infer_flownet2css_from_pth_is_bit_identical() {
 
 #[test]
 fn infer_fasterrcnn_from_pth_is_bit_identical() {
-    infer_three("fasterrcnn", "fasterrcnn", &["--min-size", "64", "--max-size", "96"]);
+    infer_three(
+        "fasterrcnn",
+        "fasterrcnn",
+        &["--min-size", "64", "--max-size", "96"],
+    );
 }
 
 #[test]
@@ -180,10 +200,29 @@ fn convert_pth_writes_the_same_tensors_with_their_origin() {
     // --key chooses the state dict; a key that is not there lists the keys.
     let out = dir.join("keyed.safetensors");
     let src = d.join("dtp_legacy.pth");
-    dtp_ok(&["convert", "pth", src.to_str().unwrap(), "-o", out.to_str().unwrap(), "--key", "state_dict"]);
-    let o = dtp_output(&["convert", "pth", src.to_str().unwrap(), "-o", out.to_str().unwrap(), "--key", "model"]);
+    dtp_ok(&[
+        "convert",
+        "pth",
+        src.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--key",
+        "state_dict",
+    ]);
+    let o = dtp_output(&[
+        "convert",
+        "pth",
+        src.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--key",
+        "model",
+    ]);
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("no key `model`") && e.contains("`state_dict`"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("no key `model`") && e.contains("`state_dict`"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -195,11 +234,23 @@ fn hostile_and_damaged_checkpoints_are_refused_by_name_in_bounded_memory() {
     let _ = std::fs::remove_file(&marker);
     let cases = [
         ("refuse_os_system_zip.pth", "refused global `posix.system`"),
-        ("refuse_os_system_legacy.pth", "refused global `posix.system`"),
+        (
+            "refuse_os_system_legacy.pth",
+            "refused global `posix.system`",
+        ),
         ("refuse_eval.pth", "refused global `__builtin__.eval`"),
-        ("refuse_short_storage.pth", "claims 64 float32 elements (256 bytes) and holds 100 bytes"),
-        ("refuse_huge_size.pth", "claims 4611686018427387904 float32 elements"),
-        ("refuse_huge_view.pth", "reads element 4611686018427387903 of a storage of 4"),
+        (
+            "refuse_short_storage.pth",
+            "claims 64 float32 elements (256 bytes) and holds 100 bytes",
+        ),
+        (
+            "refuse_huge_size.pth",
+            "claims 4611686018427387904 float32 elements",
+        ),
+        (
+            "refuse_huge_view.pth",
+            "reads element 4611686018427387903 of a storage of 4",
+        ),
         ("refuse_zip_bomb.pth", "is compressed (deflate)"),
         ("refuse_no_tensors_zip.pth", "no tensors"),
         ("refuse_no_tensors_legacy.pth", "no tensors"),
@@ -210,9 +261,23 @@ fn hostile_and_damaged_checkpoints_are_refused_by_name_in_bounded_memory() {
         let out = dir.join("out.safetensors");
         // Through a model's loader and through the converter.
         for args in [
-            vec!["infer", "resnet18", "--weights", path.to_str().unwrap(), "--input",
-                 path.to_str().unwrap(), "--output", out.to_str().unwrap()],
-            vec!["convert", "pth", path.to_str().unwrap(), "-o", out.to_str().unwrap()],
+            vec![
+                "infer",
+                "resnet18",
+                "--weights",
+                path.to_str().unwrap(),
+                "--input",
+                path.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+            ],
+            vec![
+                "convert",
+                "pth",
+                path.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+            ],
         ] {
             let (ok, e, kb) = run_measured(&args);
             assert!(!ok, "{file}: dtp {} accepted it", args[0]);
@@ -232,6 +297,8 @@ fn hostile_and_damaged_checkpoints_are_refused_by_name_in_bounded_memory() {
 
 /// `dtp ARGS`: whether it succeeded, its stderr, and its own peak resident
 /// set in kB (wait4's, for this child alone).
+// wait4 reaps the child (std's `wait` would find it gone).
+#[allow(clippy::zombie_processes)]
 fn run_measured(args: &[&str]) -> (bool, String, i64) {
     use std::io::Read;
     let mut child = std::process::Command::new(common::dtp_bin())
@@ -241,7 +308,12 @@ fn run_measured(args: &[&str]) -> (bool, String, i64) {
         .spawn()
         .unwrap();
     let mut stderr = String::new();
-    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
     let mut status = 0;
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
     let pid = child.id() as libc::pid_t;
@@ -253,12 +325,20 @@ fn run_measured(args: &[&str]) -> (bool, String, i64) {
 #[test]
 fn truncated_checkpoints_are_refused() {
     let Some(d) = fixtures() else { return };
-    for file in ["dtypes_zip.pth", "dtypes_legacy.pth", "dtp_zip.pth", "dtp_legacy.pth"] {
+    for file in [
+        "dtypes_zip.pth",
+        "dtypes_legacy.pth",
+        "dtp_zip.pth",
+        "dtp_legacy.pth",
+    ] {
         let bytes = std::fs::read(d.join(file)).unwrap();
         let cuts: Vec<usize> = if bytes.len() < 5000 {
             (0..bytes.len()).collect()
         } else {
-            (0..64).map(|i| i * bytes.len() / 64).chain([bytes.len() - 1]).collect()
+            (0..64)
+                .map(|i| i * bytes.len() / 64)
+                .chain([bytes.len() - 1])
+                .collect()
         };
         for n in cuts {
             match Weights::from_bytes(file, bytes[..n].to_vec()) {
@@ -274,8 +354,8 @@ fn truncated_checkpoints_are_refused() {
 fn zip_of(pickle: &[u8], storages: &[Vec<u8>]) -> Vec<u8> {
     use std::io::Write;
     let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opt = zip::write::SimpleFileOptions::default()
-        .compression_method(zip::CompressionMethod::Stored);
+    let opt =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     z.start_file("archive/data.pkl", opt).unwrap();
     z.write_all(pickle).unwrap();
     for (i, s) in storages.iter().enumerate() {
@@ -311,7 +391,8 @@ fn mutate(good: &[u8], rng: &mut impl rand::Rng) -> Vec<u8> {
             1 => b[at] = rng.gen(),
             2 => {
                 // A length or count field: small, huge or negative.
-                let v: u32 = [0, 1, 0xff, 0xffff, 0x7fff_ffff, 0xffff_ffff, rng.gen()][rng.gen_range(0..7)];
+                let v: u32 =
+                    [0, 1, 0xff, 0xffff, 0x7fff_ffff, 0xffff_ffff, rng.gen()][rng.gen_range(0..7)];
                 let n = 4.min(b.len() - at);
                 b[at..at + n].copy_from_slice(&v.to_le_bytes()[..n]);
             }
@@ -354,11 +435,19 @@ fn mutated_checkpoints_never_panic() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let zip_file = std::fs::read(d.join("dtypes_zip.pth")).unwrap();
     let entries = unzip(&zip_file);
-    let pickle = entries.iter().find(|(n, _)| n.ends_with("data.pkl")).unwrap().1.clone();
+    let pickle = entries
+        .iter()
+        .find(|(n, _)| n.ends_with("data.pkl"))
+        .unwrap()
+        .1
+        .clone();
     let storages: Vec<Vec<u8>> = (0..)
         .map_while(|i| {
             let name = format!("/data/{i}");
-            entries.iter().find(|(n, _)| n.ends_with(&name)).map(|(_, v)| v.clone())
+            entries
+                .iter()
+                .find(|(n, _)| n.ends_with(&name))
+                .map(|(_, v)| v.clone())
         })
         .collect();
     let legacy = std::fs::read(d.join("dtypes_legacy.pth")).unwrap();
@@ -366,7 +455,10 @@ fn mutated_checkpoints_never_panic() {
     let kinds: [(&str, Make); 3] = [
         ("legacy file", Box::new(|r| mutate(&legacy, r))),
         ("zip file", Box::new(|r| mutate(&zip_file, r))),
-        ("pickle in a zip", Box::new(|r| zip_of(&mutate(&pickle, r), &storages))),
+        (
+            "pickle in a zip",
+            Box::new(|r| zip_of(&mutate(&pickle, r), &storages)),
+        ),
     ];
     for (what, make) in kinds {
         let start = std::time::Instant::now();
@@ -380,7 +472,10 @@ fn mutated_checkpoints_never_panic() {
                         .join("target")
                         .join(format!("fuzz-pth-{seed}-{runs}"));
                     std::fs::write(&keep, &bytes).unwrap();
-                    panic!("{what}, mutation {runs} (seed {seed}) panicked; kept in {}", keep.display());
+                    panic!(
+                        "{what}, mutation {runs} (seed {seed}) panicked; kept in {}",
+                        keep.display()
+                    );
                 }
                 Ok(Err(e)) => assert!(e.to_string().contains("fuzz.pth"), "{e}"),
                 Ok(Ok(())) => read += 1,
@@ -403,7 +498,13 @@ fn a_dtp_model_loads_from_the_authors_wrapping() {
         assert_eq!(m.metadata()["input"], "flow9");
         for ((na, a), (nb, b)) in m.net.named_tensors().iter().zip(st.net.named_tensors()) {
             assert_eq!(na, &nb);
-            assert!(a.data().iter().zip(b.data()).all(|(x, y)| x.to_bits() == y.to_bits()), "{na}");
+            assert!(
+                a.data()
+                    .iter()
+                    .zip(b.data())
+                    .all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{na}"
+            );
         }
     }
 }

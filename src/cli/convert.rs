@@ -14,8 +14,8 @@ use safetensors::tensor::TensorView;
 use crate::cli::Global;
 use crate::data::atomic::write_atomic;
 use crate::error::{Error, Result};
-use crate::models::weights::Weights;
 use crate::models::darknet::{read_weights, Cfg};
+use crate::models::weights::Weights;
 use crate::models::YoloV3;
 
 #[derive(clap::Args, Debug)]
@@ -85,7 +85,10 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
             Ok(())
         }
         Format::Pth(a) => {
-            crate::data::atomic::check_outputs(&[("-o", &a.output)], &[("CHECKPOINT", &a.checkpoint)])?;
+            crate::data::atomic::check_outputs(
+                &[("-o", &a.output)],
+                &[("CHECKPOINT", &a.checkpoint)],
+            )?;
             let w = Weights::open_key(&a.checkpoint, a.key.as_deref())?;
             if w.origin() == "safetensors" {
                 return Err(Error::file(

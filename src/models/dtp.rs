@@ -263,7 +263,8 @@ pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
         return Err(Error::file(path, "too short for a weights file"));
     };
     let len = u64::from_le_bytes(len.try_into().expect("8 bytes"));
-    file.seek(std::io::SeekFrom::Start(8)).map_err(|e| Error::io(path, e))?;
+    file.seek(std::io::SeekFrom::Start(8))
+        .map_err(|e| Error::io(path, e))?;
     let size = file.metadata().map_err(|e| Error::io(path, e))?.len();
     if len > size.saturating_sub(8) {
         return Err(Error::file(

@@ -76,9 +76,17 @@ pub enum Global {
 
 const ALLOWED: [(&str, &str, Global); 16] = [
     ("collections", "OrderedDict", Global::OrderedDict),
-    ("torch._utils", "_rebuild_tensor_v2", Global::RebuildTensorV2),
+    (
+        "torch._utils",
+        "_rebuild_tensor_v2",
+        Global::RebuildTensorV2,
+    ),
     ("torch._utils", "_rebuild_tensor", Global::RebuildTensor),
-    ("torch._utils", "_rebuild_parameter", Global::RebuildParameter),
+    (
+        "torch._utils",
+        "_rebuild_parameter",
+        Global::RebuildParameter,
+    ),
     ("torch", "DoubleStorage", Global::Storage(Dtype::F64)),
     ("torch", "FloatStorage", Global::Storage(Dtype::F32)),
     ("torch", "HalfStorage", Global::Storage(Dtype::F16)),
@@ -90,7 +98,11 @@ const ALLOWED: [(&str, &str, Global); 16] = [
     ("torch", "ByteStorage", Global::Storage(Dtype::U8)),
     ("torch", "BoolStorage", Global::Storage(Dtype::BOOL)),
     ("torch", "UntypedStorage", Global::Storage(Dtype::U8)),
-    ("torch.storage", "UntypedStorage", Global::Storage(Dtype::U8)),
+    (
+        "torch.storage",
+        "UntypedStorage",
+        Global::Storage(Dtype::U8),
+    ),
 ];
 
 /// A storage a persistent id names: the container holds its bytes under
@@ -248,7 +260,9 @@ pub fn load(bytes: &[u8]) -> Result<(Value, usize), String> {
         marks: Vec::new(),
         memo: HashMap::new(),
     };
-    let value = m.run().map_err(|e| format!("pickle, byte {}: {e}", m.op_at))?;
+    let value = m
+        .run()
+        .map_err(|e| format!("pickle, byte {}: {e}", m.op_at))?;
     Ok((value, m.pos))
 }
 
@@ -360,11 +374,6 @@ impl<'a> Machine<'a> {
         Ok(Value::Int(v))
     }
 
-    fn push_container(&mut self, v: Value) -> Result<(), String> {
-        self.stack.push(v);
-        Ok(())
-    }
-
     fn append(&mut self, items: Vec<Value>) -> Result<(), String> {
         let Value::List(node) = self.top()?.clone() else {
             return Err(format!("APPEND to {}, not a list", self.top()?.kind()));
@@ -378,7 +387,7 @@ impl<'a> Machine<'a> {
     }
 
     fn set_items(&mut self, items: Vec<Value>) -> Result<(), String> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err("SETITEMS with a key and no value".into());
         }
         let Value::Dict(node) = self.top()?.clone() else {
@@ -527,7 +536,7 @@ impl<'a> Machine<'a> {
                 }
                 b']' => {
                     let v = new_container(Vec::new(), false)?;
-                    self.push_container(v)?;
+                    self.stack.push(v);
                 }
                 b'l' => {
                     let items = self.pop_mark()?;
@@ -544,11 +553,11 @@ impl<'a> Machine<'a> {
                 }
                 b'}' => {
                     let v = new_dict(Vec::new())?;
-                    self.push_container(v)?;
+                    self.stack.push(v);
                 }
                 b'd' => {
                     let items = self.pop_mark()?;
-                    if items.len() % 2 != 0 {
+                    if !items.len().is_multiple_of(2) {
                         return Err("DICT with a key and no value".into());
                     }
                     let mut pairs = Vec::with_capacity(items.len() / 2);
@@ -673,7 +682,10 @@ fn dims(v: &Value, what: &str) -> Result<Vec<u64>, String> {
 /// A call of one of the allowed globals, interpreted rather than run.
 fn reduce(func: Value, args: Value) -> Result<Value, String> {
     let Value::Global(g) = func else {
-        return Err(format!("REDUCE calls {}, not an allowed global", func.kind()));
+        return Err(format!(
+            "REDUCE calls {}, not an allowed global",
+            func.kind()
+        ));
     };
     args.seal();
     let args = items_of(&args).ok_or("REDUCE's arguments are not a tuple")?;
@@ -694,10 +706,16 @@ fn reduce(func: Value, args: Value) -> Result<Value, String> {
         },
         Global::RebuildTensorV2 | Global::RebuildTensor => {
             if args.len() < 4 {
-                return Err(format!("_rebuild_tensor with {} arguments, not 4 or more", args.len()));
+                return Err(format!(
+                    "_rebuild_tensor with {} arguments, not 4 or more",
+                    args.len()
+                ));
             }
             let Value::Storage(storage) = &args[0] else {
-                return Err(format!("_rebuild_tensor of {}, not a storage", args[0].kind()));
+                return Err(format!(
+                    "_rebuild_tensor of {}, not a storage",
+                    args[0].kind()
+                ));
             };
             let offset = nonneg(&args[1], "storage offset")?;
             let shape = dims(&args[2], "size")?;
@@ -708,7 +726,9 @@ fn reduce(func: Value, args: Value) -> Result<Value, String> {
             Some(t @ Value::Tensor(_)) => Ok(t.clone()),
             _ => Err("_rebuild_parameter of something other than a tensor".into()),
         },
-        Global::Storage(_) => Err("a storage class called directly (not through a persistent id)".into()),
+        Global::Storage(_) => {
+            Err("a storage class called directly (not through a persistent id)".into())
+        }
     }
 }
 
@@ -786,7 +806,10 @@ fn persistent_storage(pid: &Value) -> Result<Value, String> {
         return Err("a persistent id that is not ('storage', class, key, location, size)".into());
     }
     let Value::Global(Global::Storage(dtype)) = items[1] else {
-        return Err(format!("a persistent id whose storage class is {}", items[1].kind()));
+        return Err(format!(
+            "a persistent id whose storage class is {}",
+            items[1].kind()
+        ));
     };
     let key = match &items[2] {
         Value::Str(s) => s.to_string(),
@@ -831,12 +854,15 @@ mod tests {
     #[test]
     fn plain_values_and_the_memo() {
         // {'a': [1, -2, 3.5], 'b': <the same list>} at protocol 2.
-        let mut p = b"\x80\x02}q\x00(X\x01\x00\x00\x00aq\x01]q\x02(K\x01J\xfe\xff\xff\xffG".to_vec();
+        let mut p =
+            b"\x80\x02}q\x00(X\x01\x00\x00\x00aq\x01]q\x02(K\x01J\xfe\xff\xff\xffG".to_vec();
         p.extend(3.5f64.to_be_bytes());
         p.extend(b"eX\x01\x00\x00\x00bh\x02u.");
         let (v, used) = load(&p).unwrap();
         assert_eq!(used, p.len());
-        let Some(Value::List(a)) = v.get("a") else { panic!("{v:?}") };
+        let Some(Value::List(a)) = v.get("a") else {
+            panic!("{v:?}")
+        };
         let items = a.items.borrow();
         assert!(matches!(items[..], [Value::Int(1), Value::Int(-2), Value::Float(f)] if f == 3.5));
         assert!(matches!(v.get("b"), Some(Value::List(b)) if Rc::ptr_eq(&b, &a)));
@@ -845,7 +871,10 @@ mod tests {
     #[test]
     fn a_global_outside_the_list_is_refused_by_name() {
         let e = err(b"\x80\x02cos\nsystem\nX\x02\x00\x00\x00lsq\x00\x85R.");
-        assert!(e.contains("refused global `os.system`") && e.contains("byte 2"), "{e}");
+        assert!(
+            e.contains("refused global `os.system`") && e.contains("byte 2"),
+            "{e}"
+        );
         // STACK_GLOBAL (protocol 4) the same way.
         let e = err(b"\x80\x04\x8c\x08builtins\x8c\x04eval\x93.");
         assert!(e.contains("`builtins.eval`"), "{e}");
@@ -893,7 +922,10 @@ mod tests {
         ] {
             let e = err(p);
             assert!(
-                e.contains("remain") || e.contains("never stored") || e.contains("at most 16") || e.contains("empty"),
+                e.contains("remain")
+                    || e.contains("never stored")
+                    || e.contains("at most 16")
+                    || e.contains("empty"),
                 "{e}"
             );
         }

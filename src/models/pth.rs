@@ -75,7 +75,9 @@ pub fn read(bytes: &[u8], key: Option<&str>) -> Result<Checkpoint, String> {
         let (top, storages) = read_legacy(bytes)?;
         ("PyTorch legacy checkpoint", top, storages)
     } else {
-        return Err("not a PyTorch checkpoint (neither a zip archive nor the legacy format)".into());
+        return Err(
+            "not a PyTorch checkpoint (neither a zip archive nor the legacy format)".into(),
+        );
     };
     let (place, dict) = select(&top, key)?;
     let mut tensors = Vec::new();
@@ -86,7 +88,8 @@ pub fn read(bytes: &[u8], key: Option<&str>) -> Result<Checkpoint, String> {
             .as_str()
             .ok_or_else(|| format!("{place}: a tensor under a key that is {}", k.kind()))?
             .to_string();
-        let stored = locate(&t, &storages).map_err(|e| format!("tensor `{}`: {e}", quote(&name)))?;
+        let stored =
+            locate(&t, &storages).map_err(|e| format!("tensor `{}`: {e}", quote(&name)))?;
         claimed = claimed.saturating_add(t.numel().saturating_mul(size_of_dtype(stored.dtype)));
         tensors.push((name, stored));
     }
@@ -137,14 +140,21 @@ fn holds_tensor(v: &Value) -> bool {
 
 fn select(top: &Value, key: Option<&str>) -> Result<(String, Value), String> {
     if !matches!(top, Value::Dict(_)) {
-        return Err(format!("the checkpoint is {}, not a dict of tensors", top.kind()));
+        return Err(format!(
+            "the checkpoint is {}, not a dict of tensors",
+            top.kind()
+        ));
     }
     if let Some(k) = key {
         let v = top
             .get(k)
             .ok_or_else(|| format!("no key `{}` at the top level{}", quote(k), top_keys(top)))?;
         if !matches!(v, Value::Dict(_)) {
-            return Err(format!("`{}` is {}, not a dict of tensors", quote(k), v.kind()));
+            return Err(format!(
+                "`{}` is {}, not a dict of tensors",
+                quote(k),
+                v.kind()
+            ));
         }
         return Ok((format!("state dict under `{}`", quote(k)), v));
     }
@@ -235,9 +245,14 @@ fn read_zip(bytes: &[u8]) -> Result<(Value, Storages), String> {
     for i in 0..archive.len() {
         let f = archive.by_index_raw(i).map_err(zip_error)?;
         let name = String::from_utf8_lossy(f.name_raw()).into_owned();
-        let start = f.data_start().ok_or_else(|| format!("entry `{}` has no data", quote(&name)))?;
+        let start = f
+            .data_start()
+            .ok_or_else(|| format!("entry `{}` has no data", quote(&name)))?;
         let len = f.compressed_size();
-        if start.checked_add(len).is_none_or(|end| end > bytes.len() as u64) {
+        if start
+            .checked_add(len)
+            .is_none_or(|end| end > bytes.len() as u64)
+        {
             return Err(format!(
                 "entry `{}` of {len} bytes at byte {start} runs past the end of the file \
                  ({} bytes): a truncated archive",
@@ -261,7 +276,9 @@ fn read_zip(bytes: &[u8]) -> Result<(Value, Storages), String> {
         .collect();
     let folder = match pickles.as_slice() {
         [one] => one.trim_end_matches("data.pkl").to_string(),
-        [] => return Err("a zip archive without NAME/data.pkl: not a torch.save checkpoint".into()),
+        [] => {
+            return Err("a zip archive without NAME/data.pkl: not a torch.save checkpoint".into())
+        }
         _ => return Err("a zip archive with several NAME/data.pkl".into()),
     };
     let entry = |name: &str| -> Result<&[u8], String> {
@@ -318,9 +335,11 @@ fn storage_refs(top: &Value) -> Result<Vec<Rc<StorageRef>>, String> {
         match v {
             Value::Tensor(t) => out.push(t.storage.clone()),
             Value::Storage(s) => out.push(s.clone()),
-            Value::Tuple(n) | Value::List(n) => {
-                n.items.borrow().iter().for_each(|x| walk(x, depth + 1, out))
-            }
+            Value::Tuple(n) | Value::List(n) => n
+                .items
+                .borrow()
+                .iter()
+                .for_each(|x| walk(x, depth + 1, out)),
             Value::Dict(n) => n.items.borrow().iter().for_each(|(k, x)| {
                 walk(k, depth + 1, out);
                 walk(x, depth + 1, out)
@@ -373,7 +392,10 @@ fn read_legacy(bytes: &[u8]) -> Result<(Value, Storages), String> {
     let top = next("object")?;
     let keys = next("storage keys")?;
     let Value::List(keys) = keys else {
-        return Err(format!("legacy storage keys are {}, not a list", keys.kind()));
+        return Err(format!(
+            "legacy storage keys are {}, not a list",
+            keys.kind()
+        ));
     };
     let refs: HashMap<String, Rc<StorageRef>> = storage_refs(&top)?
         .into_iter()
@@ -389,9 +411,9 @@ fn read_legacy(bytes: &[u8]) -> Result<(Value, Storages), String> {
         let s = refs
             .get(&key)
             .ok_or_else(|| format!("legacy storage `{}` is listed but never used", quote(&key)))?;
-        let header = bytes.get(pos..pos + 8).ok_or_else(|| {
-            format!("the file ends before storage `{}`: truncated", quote(&key))
-        })?;
+        let header = bytes
+            .get(pos..pos + 8)
+            .ok_or_else(|| format!("the file ends before storage `{}`: truncated", quote(&key)))?;
         let count = u64::from_le_bytes(header.try_into().expect("8 bytes"));
         pos += 8;
         if count != s.numel {
