@@ -295,31 +295,24 @@ fn hostile_and_damaged_checkpoints_are_refused_by_name_in_bounded_memory() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `dtp ARGS`: whether it succeeded, its stderr, and its own peak resident
-/// set in kB (wait4's, for this child alone).
-// wait4 reaps the child (std's `wait` would find it gone).
-#[allow(clippy::zombie_processes)]
+/// `dtp ARGS`: whether it succeeded, its stderr, and its peak resident set
+/// in kB, by GNU time (a child's own rusage would count this test process's
+/// memory too: Linux keeps the parent's high-water mark across fork and exec).
 fn run_measured(args: &[&str]) -> (bool, String, i64) {
-    use std::io::Read;
-    let mut child = std::process::Command::new(common::dtp_bin())
+    let out = std::process::Command::new("/usr/bin/time")
+        .args(["-f", "peak-kb %M"])
+        .arg(common::dtp_bin())
         .args(args)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stderr = String::new();
-    child
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut stderr)
-        .unwrap();
-    let mut status = 0;
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    let pid = child.id() as libc::pid_t;
-    assert_eq!(unsafe { libc::wait4(pid, &mut status, 0, &mut usage) }, pid);
-    let ok = libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0;
-    (ok, stderr, usage.ru_maxrss)
+        .output()
+        .expect("GNU time (Debian's `time`, which scripts/setup-system.sh installs)");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let kb = stderr
+        .lines()
+        .filter_map(|l| l.strip_prefix("peak-kb "))
+        .next_back()
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no peak from /usr/bin/time: {stderr}"));
+    (out.status.success(), stderr, kb)
 }
 
 #[test]

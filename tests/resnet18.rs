@@ -244,9 +244,10 @@ fn truncated_and_foreign_files_rejected() {
         b"PK\x03\x04 this is a zip file, as a .pth checkpoint is",
     )
     .unwrap();
+    // Read as a PyTorch zip checkpoint (by its first bytes, not its name).
     let e = load_err(&foreign);
     assert!(
-        e.contains("foreign.safetensors") && e.contains("not a safetensors"),
+        e.contains("foreign.safetensors") && e.contains("not a readable zip archive"),
         "{e}"
     );
     let e = load_err(&tmp("does-not-exist.safetensors"));

@@ -368,8 +368,6 @@ pub fn fill_cache(
     flow: &FlowBackend,
     gpu: Option<&Gpu>,
 ) -> Result<FillReport> {
-    // Two runs filling one cache would compute (and write) the same crops.
-    let _lock = crate::data::lock::FolderLock::acquire(&cache.dir, "filling the crop cache")?;
     let mut report = FillReport::default();
     // video -> step -> crops; a BTreeMap so videos and steps go in order.
     let mut missing: BTreeMap<&str, BTreeMap<u64, Vec<Missing>>> = BTreeMap::new();
@@ -413,6 +411,9 @@ pub fn fill_cache(
     if missing.is_empty() {
         return Ok(report);
     }
+    // Two runs filling one cache would compute (and write) the same crops;
+    // runs that only read a filled cache do not need the lock.
+    let _lock = crate::data::lock::FolderLock::acquire(&cache.dir, "filling the crop cache")?;
     let total_steps: usize = missing.values().map(|v| v.len()).sum();
     // RGB crops need no flow.
     let flow = match (input, gpu, flow) {
