@@ -71,7 +71,6 @@ fn rgb_displacement_model_matches_cpu_reference() {
         Some(&model),
         ForecasterConfig {
             initial_rows: 2,
-            input_size: size,
             ..Default::default()
         },
     )
@@ -312,7 +311,6 @@ fn crowd_in_chunks_matches_one_batch() {
         };
         let run = |max_binding: Option<u64>| {
             let config = ForecasterConfig {
-                input_size: size,
                 max_binding,
                 ..Default::default()
             };

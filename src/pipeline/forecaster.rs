@@ -25,7 +25,7 @@ use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::{DtpInput, DtpModel, DtpTarget, GpuResNet18};
-use crate::ops::crop::{crop_region, crop_rgb, CropJob, FlowRing, CROP};
+use crate::ops::crop::{crop_region, crop_rgb, CropJob, FlowRing};
 use crate::ops::cv_head::{cv_head, displacement_head};
 use crate::tensor::Tensor;
 use crate::trajectory::{
@@ -38,9 +38,6 @@ pub struct ForecasterConfig {
     pub ca: CaParams,
     /// Ring rows allocated at start; the ring grows when more pedestrians are visible.
     pub initial_rows: usize,
-    /// Side the crops are resized to: the size the model was trained at
-    /// (`DtpModel::input_size`), 224 by default.
-    pub input_size: usize,
     /// Bytes a ring chunk or a ResNet-18 batch's largest activation may
     /// take; `None`: the adapter's largest storage binding. Lower it to
     /// force chunks (tests), never above the adapter's.
@@ -53,7 +50,6 @@ impl Default for ForecasterConfig {
             cv: CvParams::default(),
             ca: CaParams::default(),
             initial_rows: 8,
-            input_size: CROP,
             max_binding: None,
         }
     }
@@ -80,6 +76,9 @@ enum Source<'a> {
 struct Device<'g> {
     gpu: &'g Gpu,
     model: GpuResNet18,
+    /// Side the crops are resized to: the size the model was trained at
+    /// (`DtpModel::input_size`).
+    input_size: usize,
     /// The flow ring as chunks of `chunk_rows` rows (the last may have
     /// fewer); row r is row r % chunk_rows of chunk r / chunk_rows. Empty
     /// for the RGB input, whose crops are cut on the CPU.
@@ -189,7 +188,7 @@ impl<'g> Forecaster<'g> {
         fc.input = model.input;
         fc.target = model.target;
         fc.m = model.input.steps();
-        let size = config.input_size;
+        let size = model.input_size;
         let limit = gpu
             .max_binding()
             .min(config.max_binding.unwrap_or(u64::MAX));
@@ -198,6 +197,7 @@ impl<'g> Forecaster<'g> {
         let mut device = Device {
             gpu,
             model: GpuResNet18::new(gpu, &model.net)?,
+            input_size: size,
             rings: Vec::new(),
             chunk_rows: fit(limit, (4 * fc.m * 2 * size * size) as u64),
             batch: fit(limit, per_sample),
@@ -263,7 +263,8 @@ impl<'g> Forecaster<'g> {
         let old = self.rows;
         if let Some(d) = &mut self.device {
             if self.input != DtpInput::Rgb {
-                d.reserve(old * 2, self.m, self.config.input_size)?;
+                let size = d.input_size;
+                d.reserve(old * 2, self.m, size)?;
             }
         }
         self.rows = old * 2;
@@ -319,7 +320,7 @@ impl<'g> Forecaster<'g> {
         with_stack: &[usize],
     ) -> Result<(Vec<Option<[Vec2; FUTURE]>>, Profile)> {
         let gpu = device.gpu;
-        let (rows, size) = (device.chunk_rows, self.config.input_size);
+        let (rows, size) = (device.chunk_rows, device.input_size);
         let mut pass = gpu.pass();
         pass.set_label(STAGES[0]);
         if let Source::Flow(Some(f)) = source {

@@ -13,7 +13,6 @@ use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::{FlowBackend, FlowEngine};
 use crate::models::{DtpInput, DtpModel};
-use crate::ops::crop::CROP;
 use crate::tensor::Tensor;
 use crate::trajectory::{BBox, Forecast};
 
@@ -49,10 +48,7 @@ impl<'g> Stepper<'g> {
             .filter(|_| !rgb)
             .map(|g| FlowEngine::new(g, flow))
             .transpose()?;
-        let config = ForecasterConfig {
-            input_size: model.map_or(CROP, |m| m.input_size),
-            ..ForecasterConfig::default()
-        };
+        let config = ForecasterConfig::default();
         let forecaster = match gpu {
             Some(g) => Forecaster::new(g, model, config)?,
             None => Forecaster::baselines(config),
