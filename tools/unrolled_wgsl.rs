@@ -17,7 +17,8 @@
 
 use std::fmt::Write;
 
-use dtp::ops::winograd::{AT, BT, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
+use dtp::ops::conv2d::{Block, BLOCKED, BLOCKED_DEEP, BLOCKED_WIDE, DECONV_BLOCKED, GEMM_1X1};
+use dtp::ops::winograd::{AT, BT, GEMM_CHANNELS, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
 const REGIONS: [(&str, &str); 12] = [
@@ -39,15 +40,15 @@ const REGIONS: [(&str, &str); 12] = [
 fn region(name: &str) -> String {
     match name {
         "ConvParams" => PARAMS.to_string(),
-        "conv2d_blocked" => conv(name, 8, 8),
-        "conv2d_blocked_deep" => conv(name, 8, 32),
-        "conv2d_blocked_wide" => conv(name, 16, 32),
-        "conv2d_gemm_1x1" => gemm_1x1(name, 16, 32, true),
-        "conv2d_gemm_1x1_scalar" => gemm_1x1(name, 16, 32, false),
-        "deconv2d_blocked" => deconv(name, 8, 32),
+        "conv2d_blocked" => conv(name, BLOCKED),
+        "conv2d_blocked_deep" => conv(name, BLOCKED_DEEP),
+        "conv2d_blocked_wide" => conv(name, BLOCKED_WIDE),
+        "conv2d_gemm_1x1" => gemm_1x1(name, GEMM_1X1, true),
+        "conv2d_gemm_1x1_scalar" => gemm_1x1(name, GEMM_1X1, false),
+        "deconv2d_blocked" => deconv(name, DECONV_BLOCKED),
         "winograd_input" => winograd_input(name),
-        "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, 32),
-        "winograd_gemm_small" => winograd_gemm(name, SMALL_TILE_BLOCK, 32),
+        "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, GEMM_CHANNELS),
+        "winograd_gemm_small" => winograd_gemm(name, SMALL_TILE_BLOCK, GEMM_CHANNELS),
         "winograd_output" => winograd_output(name),
         _ => panic!("no generated region {name}"),
     }
@@ -83,9 +84,10 @@ pub fn regenerate(file: &str, text: &str) -> String {
     out
 }
 
-/// Convolution: `px` consecutive pixels of one output row x `ch` output
-/// channels per invocation.
-fn conv(name: &str, px: usize, ch: usize) -> String {
+/// Convolution: `block.pixels` consecutive pixels of one output row x
+/// `block.channels` output channels per invocation.
+fn conv(name: &str, block: Block) -> String {
+    let (px, ch) = (block.pixels, block.channels);
     let mut s = entry_point(name);
     let w = &mut s;
     lines(
@@ -147,9 +149,10 @@ fn conv(name: &str, px: usize, ch: usize) -> String {
     s
 }
 
-/// Transposed convolution, one output phase: `px` consecutive pixels of
-/// one phase row x `ch` output channels per invocation.
-fn deconv(name: &str, px: usize, ch: usize) -> String {
+/// Transposed convolution, one output phase: `block.pixels` consecutive
+/// pixels of one phase row x `block.channels` output channels per invocation.
+fn deconv(name: &str, block: Block) -> String {
+    let (px, ch) = (block.pixels, block.channels);
     let mut s = entry_point(name);
     let w = &mut s;
     lines(
@@ -292,7 +295,8 @@ fn vec4_lanes(px: usize) -> Vec<String> {
 /// bumps with no index arithmetic or bounds selects: only the stores check
 /// bounds. The last pixel block of an image may read into the next channel
 /// row; those lanes are never stored.
-fn gemm_1x1(name: &str, px: usize, ch: usize, vec4: bool) -> String {
+fn gemm_1x1(name: &str, block: Block, vec4: bool) -> String {
+    let (px, ch) = (block.pixels, block.channels);
     let mut s = entry_point(name);
     let w = &mut s;
     lines(

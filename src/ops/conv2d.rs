@@ -65,6 +65,47 @@ pub fn conv2d_ref(
     Ok(out)
 }
 
+/// The output block one thread of a register-blocked kernel computes:
+/// `pixels` consecutive outputs of a row (of a whole map for the 1x1 GEMM,
+/// of a phase row for the deconvolution) by `channels` output channels.
+/// tools/unrolled_wgsl.rs writes each generated kernel from its block and
+/// the dispatches count threads from the same one (tests/shaders.rs checks
+/// the shaders hold what it writes), so the two cannot disagree.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Block {
+    pub pixels: usize,
+    pub channels: usize,
+}
+
+impl Block {
+    /// Threads for `rows` rows of `row_len` outputs and `cout` channels.
+    pub fn threads(self, rows: usize, row_len: usize, cout: usize) -> usize {
+        rows * row_len.div_ceil(self.pixels) * cout.div_ceil(self.channels)
+    }
+}
+
+pub const BLOCKED: Block = Block {
+    pixels: 8,
+    channels: 8,
+};
+pub const BLOCKED_DEEP: Block = Block {
+    pixels: 8,
+    channels: 32,
+};
+pub const BLOCKED_WIDE: Block = Block {
+    pixels: 16,
+    channels: 32,
+};
+/// Both 1x1 GEMMs (vec4 and scalar), and im2col's multiply.
+pub const GEMM_1X1: Block = Block {
+    pixels: 16,
+    channels: 32,
+};
+pub const DECONV_BLOCKED: Block = Block {
+    pixels: 8,
+    channels: 32,
+};
+
 /// The uniform parameters of every kernel in conv2d.wgsl and deconv2d.wgsl
 /// (`ConvParams` there).
 #[repr(C)]
@@ -431,21 +472,18 @@ impl GpuConv2d {
                 pixels.div_ceil(WORKGROUP as usize) * self.cout.div_ceil(16),
                 1,
             )?,
-            ConvAlgo::Blocked => grid_1d(
-                pass.gpu(),
-                g.n * g.ho * g.wo.div_ceil(8) * self.cout.div_ceil(8),
-                WORKGROUP,
-            )?,
-            ConvAlgo::BlockedDeep => grid_1d(
-                pass.gpu(),
-                g.n * g.ho * g.wo.div_ceil(8) * self.cout.div_ceil(32),
-                WORKGROUP,
-            )?,
-            ConvAlgo::BlockedWide => grid_1d(
-                pass.gpu(),
-                g.n * g.ho * g.wo.div_ceil(16) * self.cout.div_ceil(32),
-                WORKGROUP,
-            )?,
+            ConvAlgo::Blocked | ConvAlgo::BlockedDeep | ConvAlgo::BlockedWide => {
+                let block = match algo {
+                    ConvAlgo::Blocked => BLOCKED,
+                    ConvAlgo::BlockedDeep => BLOCKED_DEEP,
+                    _ => BLOCKED_WIDE,
+                };
+                grid_1d(
+                    pass.gpu(),
+                    block.threads(g.n * g.ho, g.wo, self.cout),
+                    WORKGROUP,
+                )?
+            }
             // One workgroup per 64 x 64 tile.
             ConvAlgo::WorkgroupTiled => grid_1d(
                 pass.gpu(),
@@ -454,7 +492,7 @@ impl GpuConv2d {
             )?,
             ConvAlgo::Gemm1x1 | ConvAlgo::Gemm1x1Scalar => grid_1d(
                 pass.gpu(),
-                g.n * (g.ho * g.wo).div_ceil(16) * self.cout.div_ceil(32),
+                GEMM_1X1.threads(g.n, g.ho * g.wo, self.cout),
                 WORKGROUP,
             )?,
             ConvAlgo::Winograd | ConvAlgo::Im2colGemm => unreachable!("recorded above"),
@@ -558,7 +596,7 @@ impl GpuConv2d {
                 &[&columns, &self.wt, bias, res, out.tensor],
                 grid_1d(
                     pass.gpu(),
-                    images * pitch.div_ceil(16) * self.cout.div_ceil(32),
+                    GEMM_1X1.threads(images, pitch, self.cout),
                     WORKGROUP,
                 )?,
             );

@@ -3,7 +3,7 @@
 //! padding, which is how a convolution's input gradient gets its size).
 
 use super::channels::{for_each_plane, Channels};
-use super::conv2d::{check_packed, packed_channels, ConvParams};
+use super::conv2d::{check_packed, packed_channels, ConvParams, DECONV_BLOCKED};
 use super::shape::{check_bias, dims4, ConvGeom};
 use super::{placeholder, Activation};
 use crate::engine::{grid_1d, Gpu, GpuTensor, Pass, WORKGROUP};
@@ -229,9 +229,10 @@ impl GpuDeconv2d {
                     * g.stride.1,
                 1,
             )?,
+            // Each output phase is its own grid of qh x qw outputs.
             DeconvAlgo::Blocked => grid_1d(
                 pass.gpu(),
-                g.n * qh * qw.div_ceil(8) * g.cout.div_ceil(32) * g.stride.0 * g.stride.1,
+                DECONV_BLOCKED.threads(g.n * qh * g.stride.0 * g.stride.1, qw, g.cout),
                 WORKGROUP,
             )?,
         };

@@ -28,6 +28,9 @@ pub const TILE_BLOCK: usize = 8;
 /// ResNet-18's layer4, FlowNet's conv6_1), where padding to `TILE_BLOCK`
 /// would double the GEMM's work.
 pub const SMALL_TILE_BLOCK: usize = 4;
+/// Output channels per thread of both Winograd GEMMs (tools/unrolled_wgsl.rs
+/// writes them with it, the dispatch counts with it).
+pub const GEMM_CHANNELS: usize = 32;
 
 /// Input transform BT (6 x 6).
 pub const BT: [[f64; 6]; 6] = [
@@ -294,7 +297,7 @@ pub(crate) fn record(
             &[&v, chunk, &m],
             grid_1d(
                 gpu,
-                count * (tiles_pad / block) * cout_pad.div_ceil(32),
+                count * (tiles_pad / block) * cout_pad.div_ceil(GEMM_CHANNELS),
                 WORKGROUP,
             )?,
         );
