@@ -400,3 +400,71 @@ fn bad_batches_and_state_are_errors() {
     .to_string();
     assert!(e.contains("does not train"), "{e}");
 }
+
+#[test]
+fn a_profiled_step_is_the_same_step_with_every_layer_and_phase_named() {
+    let s = whole_network_seed(7);
+    let model = ResNet18::random(4, s);
+    let (x, t) = batch(2, 2, 37, 33, s + 1);
+    let cfg = config(BnMode::Partial, 1e-3, 1e-4);
+    let mut plain = Trainer::new(Backend::Gpu(gpu()), &model, cfg.clone()).unwrap();
+    let mut profiled = Trainer::new(Backend::Gpu(gpu()), &model, cfg).unwrap();
+    for _ in 0..2 {
+        let a = plain.step(&x, &t).unwrap();
+        let (b, times) = profiled.step_profiled(&x, &t).unwrap();
+        // The same dispatches, only submitted one by one.
+        assert_eq!(a.to_bits(), b.to_bits());
+        let has = |label: &str| times.iter().any(|s| s.label == label && s.seconds >= 0.0);
+        for conv in [
+            "conv1",
+            "layer1.0.conv1",
+            "layer2.0.downsample.0",
+            "layer4.1.conv2",
+        ] {
+            assert!(has(&format!("{conv} forward")), "{conv} forward");
+            assert!(has(&format!("{conv} weight grad")), "{conv} weight grad");
+            // The network input needs no gradient.
+            assert_eq!(
+                has(&format!("{conv} input grad")),
+                conv != "conv1",
+                "{conv}"
+            );
+        }
+        for op in [
+            "pack weights",
+            "batch norm",
+            "batch norm backward",
+            "adam",
+            "mse",
+        ] {
+            assert!(has(op), "{op}");
+        }
+        assert!(
+            times.iter().all(|s| !s.label.is_empty()),
+            "an unlabelled dispatch"
+        );
+        // Every convolution phase counts its FLOPs.
+        let conv_flop: f64 = times
+            .iter()
+            .filter(|s| s.label.ends_with(" forward") || s.label.ends_with(" grad"))
+            .map(|s| s.flop)
+            .sum();
+        assert!(conv_flop > 0.0);
+    }
+    let (a, b) = (plain.model().unwrap(), profiled.model().unwrap());
+    for ((n, x), (_, y)) in a.named_tensors().iter().zip(b.named_tensors()) {
+        assert!(
+            x.data()
+                .iter()
+                .zip(y.data())
+                .all(|(p, q)| p.to_bits() == q.to_bits()),
+            "{n}"
+        );
+    }
+    assert!(
+        Trainer::new(Backend::Cpu, &model, config(BnMode::Partial, 1e-3, 0.0))
+            .unwrap()
+            .step_profiled(&x, &t)
+            .is_err()
+    );
+}

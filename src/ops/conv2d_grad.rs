@@ -391,6 +391,7 @@ impl TrainConv2d {
             ..ConvGradParams::geometry(&g)
         };
         let dw = pass.gpu().alloc(&[g.cout, g.cin, g.kh, g.kw])?;
+        pass.add_flop(2.0 * g.macs() as f64);
         let partial = if splits == 1 {
             dw.clone()
         } else {

@@ -11,7 +11,7 @@
 //! gradients are one-slice values.
 
 use super::graph::{BnLayer, ConvGrads, ConvLayer, Graph, TrainOps};
-use crate::engine::{Gpu, GpuTensor, Pass};
+use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
 use crate::ops::activation::{activation, relu_backward};
 use crate::ops::adam::{adam, AdamConfig};
@@ -140,6 +140,7 @@ impl<'g> GpuOps<'g> {
     /// Start recording: the convolutions' packed weights from their masters first.
     pub fn begin(&mut self) -> Result<()> {
         let mut pass = self.gpu.pass();
+        pass.set_label("pack weights");
         for c in &self.convs {
             c.record_pack(&mut pass)?;
         }
@@ -149,15 +150,32 @@ impl<'g> GpuOps<'g> {
 
     /// Submit what was recorded and read `outputs` back.
     pub fn finish(&mut self, outputs: &[&GpuTensor]) -> Result<Vec<Tensor>> {
-        let pass = self
-            .pass
+        self.take_pass()?.finish(outputs)
+    }
+
+    /// `finish`, each dispatch timed on its own (`Pass::finish_profiled`).
+    pub fn finish_profiled(
+        &mut self,
+        outputs: &[&GpuTensor],
+    ) -> Result<(Vec<Tensor>, Vec<StepTime>)> {
+        self.take_pass()?.finish_profiled(outputs)
+    }
+
+    fn take_pass(&mut self) -> Result<Pass<'g>> {
+        self.pass
             .take()
-            .ok_or_else(|| Error::Invalid("no training pass was begun".into()))?;
-        pass.finish(outputs)
+            .ok_or_else(|| Error::Invalid("no training pass was begun".into()))
     }
 
     fn pass(&mut self) -> &mut Pass<'g> {
         self.pass.as_mut().expect("begin() before recording")
+    }
+
+    /// Names the dispatches recorded from now on, for profiles.
+    fn label(&mut self, label: &str) -> &mut Pass<'g> {
+        let pass = self.pass();
+        pass.set_label(label);
+        pass
     }
 
     /// `f` on every slice of `xs`.
@@ -215,6 +233,7 @@ impl TrainOps for GpuOps<'_> {
         // Weights packed on the device: no Winograd weights, a direct kernel.
         let algo = conv.choose(&self.gpu.kernels, &first.shape)?;
         let pass = self.pass.as_mut().expect("begin() before recording");
+        pass.set_label(&format!("{} forward", c.name));
         x.iter()
             .map(|x| conv.record_forward(pass, x, algo))
             .collect()
@@ -229,6 +248,7 @@ impl TrainOps for GpuOps<'_> {
     ) -> Result<ConvGrads<Slices>> {
         let conv = &self.convs[c.index];
         let pass = self.pass.as_mut().expect("begin() before recording");
+        pass.set_label(&format!("{} input grad", c.name));
         let dx = if input_grad {
             let dx = x
                 .iter()
@@ -239,6 +259,7 @@ impl TrainOps for GpuOps<'_> {
         } else {
             None
         };
+        pass.set_label(&format!("{} weight grad", c.name));
         let dw = x
             .iter()
             .zip(dy)
@@ -273,7 +294,7 @@ impl TrainOps for GpuOps<'_> {
             self.slots[bn.gamma].clone(),
             self.slots[bn.beta].clone(),
         );
-        let pass = self.pass();
+        let pass = self.label("batch norm");
         let stats = batch_norm_stats_slices(pass, x)?;
         let count = x.iter().map(|t| t.len()).sum::<usize>() / x[0].shape[1];
         update_running_stats(pass, &mean, &var, &stats, count, momentum)?;
@@ -297,6 +318,7 @@ impl TrainOps for GpuOps<'_> {
             self.slots[bn.gamma].clone(),
             self.slots[bn.beta].clone(),
         );
+        self.label("batch norm");
         self.map(x, |p, x| {
             batch_norm_apply(p, x, &mean, &var, &gamma, &beta, bn.eps)
         })
@@ -314,48 +336,63 @@ impl TrainOps for GpuOps<'_> {
             mean: stats.mean[0].clone(),
             var: stats.var[0].clone(),
         };
-        let (dx, dgamma, dbeta) =
-            batch_norm_train_backward_slices(self.pass(), x, dy, &gamma, &stats, bn.eps)?;
+        let (dx, dgamma, dbeta) = batch_norm_train_backward_slices(
+            self.label("batch norm backward"),
+            x,
+            dy,
+            &gamma,
+            &stats,
+            bn.eps,
+        )?;
         Ok((dx, vec![dgamma], vec![dbeta]))
     }
 
     fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &Slices) -> Result<Slices> {
         let (gamma, var) = (self.slots[bn.gamma].clone(), self.slots[bn.var].clone());
+        self.label("batch norm backward");
         self.map(dy, |p, dy| {
             batch_norm_frozen_backward(p, dy, &gamma, &var, bn.eps)
         })
     }
 
     fn relu(&mut self, x: &Slices) -> Result<Slices> {
+        self.label("relu");
         self.map(x, |p, x| activation(p, x, Activation::Relu))
     }
 
     fn relu_backward(&mut self, y: &Slices, dy: &Slices) -> Result<Slices> {
+        self.label("relu backward");
         self.map2(y, dy, relu_backward)
     }
 
     fn max_pool(&mut self, x: &Slices) -> Result<Slices> {
+        self.label("max pool");
         self.map(x, |p, x| max_pool2d(p, x, 3, 2, 1))
     }
 
     fn max_pool_backward(&mut self, x: &Slices, dy: &Slices) -> Result<Slices> {
+        self.label("max pool backward");
         self.map2(x, dy, |p, x, dy| max_pool2d_backward(p, x, dy, 3, 2, 1))
     }
 
     fn avg_pool(&mut self, x: &Slices) -> Result<Slices> {
+        self.label("avg pool");
         self.map(x, global_avg_pool)
     }
 
     fn avg_pool_backward(&mut self, dy: &Slices, h: usize, w: usize) -> Result<Slices> {
+        self.label("avg pool backward");
         self.map(dy, |p, dy| global_avg_pool_backward(p, dy, h, w))
     }
 
     fn add(&mut self, a: &Slices, b: &Slices) -> Result<Slices> {
+        self.label("residual add");
         self.map2(a, b, add)
     }
 
     fn linear(&mut self, weight: usize, bias: usize, x: &Slices) -> Result<Slices> {
         let (w, b) = (self.slots[weight].clone(), self.slots[bias].clone());
+        self.label("fc");
         self.map(x, |p, x| linear(p, x, &w, Some(&b)))
     }
 
@@ -366,6 +403,7 @@ impl TrainOps for GpuOps<'_> {
         dy: &Slices,
     ) -> Result<(Slices, Slices, Slices)> {
         let w = self.slots[weight].clone();
+        self.label("fc backward");
         let (mut dx, mut dw, mut db) = (Vec::new(), Vec::new(), Vec::new());
         for (x, dy) in x.iter().zip(dy) {
             let g = linear_backward(self.pass(), x, &w, dy)?;
@@ -378,6 +416,7 @@ impl TrainOps for GpuOps<'_> {
 
     fn mse(&mut self, pred: &Slices, target: &Slices) -> Result<(Slices, Slices)> {
         let count: usize = pred.iter().map(|t| t.len()).sum();
+        self.label("mse");
         let (mut losses, mut grads) = (Vec::new(), Vec::new());
         for (p, t) in pred.iter().zip(target) {
             let (l, g) = mse_loss_slice(self.pass(), p, t, count)?;
@@ -394,7 +433,7 @@ impl TrainOps for GpuOps<'_> {
             )));
         };
         let (param, cfg) = (self.slots[slot].clone(), self.adam);
-        adam(self.pass(), &param, &grad[0], &m, &v, step, &cfg)
+        adam(self.label("adam"), &param, &grad[0], &m, &v, step, &cfg)
     }
 
     fn hw(&self, t: &Slices) -> (usize, usize) {

@@ -39,6 +39,8 @@ impl BnMode {
 /// A convolution's slots and geometry.
 #[derive(Clone, Debug)]
 pub struct ConvLayer {
+    /// The module path (`layer1.0.conv1`), for profiles.
+    pub name: String,
     /// Position among the network's convolutions (backends keep per-conv state).
     pub index: usize,
     pub weight: usize,
@@ -107,6 +109,7 @@ impl<'a> Slots<'a> {
             .map(|b| self.push(format!("{p}.bias"), b, true));
         self.convs += 1;
         ConvLayer {
+            name: p.to_string(),
             index: self.convs - 1,
             weight,
             bias,

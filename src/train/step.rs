@@ -186,6 +186,36 @@ impl<'g> Trainer<'g> {
         Ok(())
     }
 
+    /// `step` on the device with every dispatch timed on its own, labelled
+    /// by layer and phase (`dtp bench train --profile`): the loss and the
+    /// times. Slower than `step`; for finding hot spots.
+    pub fn step_profiled(
+        &mut self,
+        input: &Tensor,
+        target: &Tensor,
+    ) -> Result<(f64, Vec<crate::engine::StepTime>)> {
+        self.check_batch(input, Some(target))?;
+        let step = self.step + 1;
+        let momentum = self.config.momentum;
+        let Engine::Gpu(ops) = &mut self.engine else {
+            return Err(Error::Invalid(
+                "a profiled training step runs on the device (--backend gpu)".into(),
+            ));
+        };
+        let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
+        ops.begin()?;
+        let loss = self.graph.train_step(ops, &x, &t, step, momentum)?;
+        let (out, times) = ops.finish_profiled(&[&loss[0]])?;
+        let loss = out[0].data()[0];
+        if !loss.is_finite() {
+            return Err(Error::Invalid(format!(
+                "the loss became {loss} at step {step}; lower the learning rate"
+            )));
+        }
+        self.step = step;
+        Ok((loss as f64, times))
+    }
+
     /// One Adam step on `input` `[N, 2m, H, W]` and `target` `[N, 30]`;
     /// returns the MSE loss before the update.
     pub fn step(&mut self, input: &Tensor, target: &Tensor) -> Result<f64> {

@@ -120,7 +120,7 @@ pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick
         ))
     );
     eprintln!(
-        "  {:<28} {:<22} {:>9} {:>6} {:>8} {:>8} {:>8}",
+        "  {:<34} {:<22} {:>9} {:>6} {:>8} {:>8} {:>8}",
         "layer", "kernel", "s", "%", "GFLOP", "GFLOP/s", "x matmul"
     );
     for l in layers {
@@ -135,7 +135,7 @@ pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick
             Default::default()
         };
         eprintln!(
-            "  {:<28} {:<22} {:>9.4} {:>5.1}% {gflop:>8} {rate:>8} {x:>8}",
+            "  {:<34} {:<22} {:>9.4} {:>5.1}% {gflop:>8} {rate:>8} {x:>8}",
             l.label,
             l.kernels.join("+"),
             l.seconds,

@@ -2,11 +2,12 @@
 //! step `dtp train` runs: forward in training mode, MSE, backward, Adam),
 //! read against the adapter's attainable matmul rate measured in the same
 //! run. `tools/bench_train.sh` puts PyTorch's CPU step beside it.
+//! `--profile` times one step dispatch by dispatch, per layer and phase.
 
 use serde::Serialize;
 
 use super::attainable::{attainable, print_attainable};
-use super::timing::{median, timed, Runs};
+use super::timing::{median, print_profile, timed, Runs};
 use super::{emit, FrameSize};
 use crate::engine::Gpu;
 use crate::error::Result;
@@ -39,6 +40,11 @@ pub struct TrainArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Also time one step of the first batch size dispatch by dispatch, to
+    /// stderr: per layer its forward, input gradient and weight gradient,
+    /// each with its kernels, seconds and GFLOP/s against the plain matmul.
+    #[arg(long)]
+    pub profile: bool,
 }
 
 #[derive(Serialize)]
@@ -107,6 +113,15 @@ pub fn run(args: TrainArgs, gpu: &Gpu) -> Result<()> {
         let median_s = median(timed(Runs::exactly(1, args.iters), || {
             trainer.step(&x, &t).map(|_| ())
         })?);
+        if args.profile && rows.is_empty() {
+            let (_, times) = trainer.step_profiled(&x, &t)?;
+            print_profile(
+                times,
+                x.shape(),
+                flop * batch as f64,
+                Some(att.matmul_gflops),
+            );
+        }
         let gflops = flop * batch as f64 / median_s / 1e9;
         rows.push(Row {
             batch,
