@@ -63,7 +63,10 @@ PTH := $(addprefix tools/out/pth/,$(foreach m,resnet18 dtp flownet2css fasterrcn
 REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH) $(VTEST)
 
 # BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
-REFERENCE_TESTS := pth resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
+# For pth only the parity test runs again: it requires every fixture its
+# binary reads, which `make test` then found too, so its slow `dtp infer`
+# tests (3 minutes in the test profile) are not run twice.
+REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
 	detection_ops_torchvision farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their

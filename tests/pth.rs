@@ -501,3 +501,68 @@ fn a_dtp_model_loads_from_the_authors_wrapping() {
         }
     }
 }
+
+/// A protocol-2 pickle of `{name: _rebuild_tensor_v2(storage "0" of
+/// `numel` floats, offset, (size,), (1,), False, OrderedDict())}` for each
+/// `(name, offset, size)`, the storage memoised and shared.
+fn views_pickle(numel: u32, views: &[(&str, u64, u32)]) -> Vec<u8> {
+    let mut p = b"\x80\x02}(".to_vec();
+    for (i, (name, offset, size)) in views.iter().enumerate() {
+        p.push(b'X');
+        p.extend((name.len() as u32).to_le_bytes());
+        p.extend(name.as_bytes());
+        p.extend(b"ctorch._utils\n_rebuild_tensor_v2\n(");
+        if i == 0 {
+            p.extend(b"(X\x07\x00\x00\x00storagectorch\nFloatStorage\nX\x01\x00\x00\x000");
+            p.extend(b"X\x03\x00\x00\x00cpuJ");
+            p.extend(numel.to_le_bytes());
+            p.extend(b"tQq\x01");
+        } else {
+            p.extend(b"h\x01");
+        }
+        p.extend(b"\x8a\x08");
+        p.extend(offset.to_le_bytes());
+        p.push(b'J');
+        p.extend(size.to_le_bytes());
+        p.extend(b"\x85K\x01\x85\x89ccollections\nOrderedDict\n)RtR");
+    }
+    p.extend(b"u.");
+    p
+}
+
+#[test]
+fn an_empty_tensor_s_offset_is_never_read() {
+    // Found by the mutation loop: an empty view whose offset points past
+    // the file (here 2^63 - 1 elements in) panicked on a slice.
+    let pickle = views_pickle(4, &[("empty", (1 << 63) - 1, 0), ("full", 0, 4)]);
+    let w = Weights::from_bytes("empty.pth", zip_of(&pickle, &[vec![0u8; 16]])).unwrap();
+    assert_eq!(w.tensor_any("empty").unwrap().shape(), [0]);
+    assert_eq!(w.tensor_any("full").unwrap().data(), [0.0; 4]);
+}
+
+#[test]
+fn views_sharing_a_storage_may_not_claim_many_times_the_file() {
+    let numel = 1 << 18; // 1 MiB of f32
+    let storage = vec![0u8; 4 << 18];
+    let names: Vec<String> = (0..8).map(|i| format!("view{i}")).collect();
+    // Two views of the whole storage: shared storages are fine.
+    let two: Vec<(&str, u64, u32)> = names[..2].iter().map(|n| (n.as_str(), 0, numel)).collect();
+    let w = Weights::from_bytes(
+        "two.pth",
+        zip_of(&views_pickle(numel, &two), &[storage.clone()]),
+    );
+    assert_eq!(w.unwrap().keys().count(), 2);
+    // Eight: 8 MiB claimed from a file of 1 MiB, past 4x the file (+1 MiB).
+    let eight: Vec<(&str, u64, u32)> = names.iter().map(|n| (n.as_str(), 0, numel)).collect();
+    let e = Weights::from_bytes(
+        "eight.pth",
+        zip_of(&views_pickle(numel, &eight), &[storage]),
+    )
+    .err()
+    .expect("refused")
+    .to_string();
+    assert!(
+        e.contains("eight.pth") && e.contains("more than 4 times the file"),
+        "{e}"
+    );
+}

@@ -202,13 +202,17 @@ fn locate(t: &TensorRef, storages: &Storages) -> Result<PthTensor, String> {
             dtype_name(s.dtype)
         ));
     }
-    // pickle::tensor checked the view's last element against `s.numel`.
-    let first = (view_offset + t.offset) * size;
+    // pickle::tensor checked the view's last element against `s.numel`;
+    // an empty tensor's offset was not checked, and is never read.
+    let first = match t.numel() {
+        0 => 0,
+        _ => ((view_offset + t.offset) * size) as usize,
+    };
     Ok(PthTensor {
         dtype: s.dtype,
         shape: t.shape.clone(),
         strides: t.strides.clone(),
-        start: start + first as usize,
+        start: start + first,
     })
 }
 
