@@ -549,7 +549,7 @@ fn views_sharing_a_storage_may_not_claim_many_times_the_file() {
     let two: Vec<(&str, u64, u32)> = names[..2].iter().map(|n| (n.as_str(), 0, numel)).collect();
     let w = Weights::from_bytes(
         "two.pth",
-        zip_of(&views_pickle(numel, &two), &[storage.clone()]),
+        zip_of(&views_pickle(numel, &two), std::slice::from_ref(&storage)),
     );
     assert_eq!(w.unwrap().keys().count(), 2);
     // Eight: 8 MiB claimed from a file of 1 MiB, past 4x the file (+1 MiB).
