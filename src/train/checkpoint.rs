@@ -11,7 +11,6 @@ use serde::{Deserialize, Serialize};
 
 use super::{AdamState, Trainer};
 use crate::error::{Error, Result};
-use crate::models::dtp::read_metadata;
 use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::{DtpInput, DtpTarget, ResNet18};
 use crate::tensor::Tensor;
@@ -236,17 +235,16 @@ pub fn check_checkpoint(path: &Path) -> Result<()> {
 }
 
 pub(super) fn read_checkpoint(path: &Path) -> Result<(ResNet18, AdamState, Settings, RunState)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let meta = read_metadata(path)?;
+    let w = Weights::open(path)?;
+    let meta = w.metadata();
     if meta.get("format").map(String::as_str) != Some(FORMAT) {
         return Err(Error::file(
             path,
             format!("not a `dtp train` checkpoint (metadata format {FORMAT} missing)"),
         ));
     }
-    let settings: Settings = from_metadata(path, &meta)?;
-    let state: RunState = from_metadata(path, &meta)?;
-    let w = Weights::from_bytes(path, bytes)?;
+    let settings: Settings = from_metadata(path, meta)?;
+    let state: RunState = from_metadata(path, meta)?;
     let model = ResNet18::from_weights(&w)?;
     let mut m = Vec::new();
     let mut v = Vec::new();
