@@ -74,20 +74,21 @@ fn tap_offset(k: u32) -> vec3<u32> {
 }
 
 // Register blocking for CPU adapters (every storage load is a gather there):
-// each invocation computes 8 output channels x 8 taps of one split, so each
-// pixel costs 8 dy loads and 8 input loads for 64 FMAs.
+// each invocation computes 16 output channels x 8 taps of one split, so each
+// pixel costs 8 input loads (the gathers with their padding checks) and 16
+// dy loads for 128 FMAs.
 // Writes out[split][cout][K] (the partial sums, or dw itself when splits = 1).
-// Invocations: splits x ceil(cout / 8) x ceil(K / 8), 1-D folded.
+// Invocations: splits x ceil(cout / 16) x ceil(K / 8), 1-D folded.
 @compute @workgroup_size(64)
 fn conv2d_weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = gid.x + gid.y * nwg.x * 64u;
     let k_blocks = (p.k + 7u) / 8u;
-    let co_blocks = (p.cout + 7u) / 8u;
+    let co_blocks = (p.cout + 15u) / 16u;
     if (id >= p.splits * co_blocks * k_blocks) {
         return;
     }
     let k0 = (id % k_blocks) * 8u;
-    let co0 = ((id / k_blocks) % co_blocks) * 8u;
+    let co0 = ((id / k_blocks) % co_blocks) * 16u;
     let split = id / (k_blocks * co_blocks);
 
     // Per-tap offsets, rows and columns of this block's 8 taps.
@@ -107,16 +108,22 @@ fn conv2d_weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
         ky_hi[j] = i32(hi.y);
         kx_hi[j] = i32(hi.z);
     }
-    // dy plane offsets of the block's channels (clamped like the taps).
+    // dy plane offsets of the block's four groups of 4 channels (clamped
+    // like the taps).
     let hw_out = p.ho * p.wo;
-    let last = p.cout - 1u;
-    let co_lo = vec4<u32>(min(co0, last), min(co0 + 1u, last), min(co0 + 2u, last), min(co0 + 3u, last)) * hw_out;
-    let co_hi = vec4<u32>(min(co0 + 4u, last), min(co0 + 5u, last), min(co0 + 6u, last), min(co0 + 7u, last)) * hw_out;
+    let co_a = planes4(co0, hw_out);
+    let co_b = planes4(co0 + 4u, hw_out);
+    let co_c = planes4(co0 + 8u, hw_out);
+    let co_d = planes4(co0 + 12u, hw_out);
 
-    var acc_lo_lo = mat4x4<f32>();
-    var acc_lo_hi = mat4x4<f32>();
-    var acc_hi_lo = mat4x4<f32>();
-    var acc_hi_hi = mat4x4<f32>();
+    var acc_a_lo = mat4x4<f32>();
+    var acc_a_hi = mat4x4<f32>();
+    var acc_b_lo = mat4x4<f32>();
+    var acc_b_hi = mat4x4<f32>();
+    var acc_c_lo = mat4x4<f32>();
+    var acc_c_hi = mat4x4<f32>();
+    var acc_d_lo = mat4x4<f32>();
+    var acc_d_hi = mat4x4<f32>();
     let pixels = p.n * hw_out;
     let first = split * p.pixels_per_split;
     let end = min(first + p.pixels_per_split, pixels);
@@ -132,14 +139,22 @@ fn conv2d_weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
         let x_lo = taps4(img_base, off_lo, ky_lo, kx_lo, iy0, ix0);
         let x_hi = taps4(img_base, off_hi, ky_hi, kx_hi, iy0, ix0);
         let d = vec4<u32>(img * p.cout * hw_out + oy * p.wo + ox);
-        let dl = d + co_lo;
-        let dh = d + co_hi;
-        let dy_lo = vec4<f32>(dy[dl.x], dy[dl.y], dy[dl.z], dy[dl.w]);
-        let dy_hi = vec4<f32>(dy[dh.x], dy[dh.y], dy[dh.z], dy[dh.w]);
-        acc_lo_lo += outer(dy_lo, x_lo);
-        acc_lo_hi += outer(dy_lo, x_hi);
-        acc_hi_lo += outer(dy_hi, x_lo);
-        acc_hi_hi += outer(dy_hi, x_hi);
+        let da = d + co_a;
+        let db = d + co_b;
+        let dc = d + co_c;
+        let dd = d + co_d;
+        let dy_a = vec4<f32>(dy[da.x], dy[da.y], dy[da.z], dy[da.w]);
+        let dy_b = vec4<f32>(dy[db.x], dy[db.y], dy[db.z], dy[db.w]);
+        let dy_c = vec4<f32>(dy[dc.x], dy[dc.y], dy[dc.z], dy[dc.w]);
+        let dy_d = vec4<f32>(dy[dd.x], dy[dd.y], dy[dd.z], dy[dd.w]);
+        acc_a_lo += outer(dy_a, x_lo);
+        acc_a_hi += outer(dy_a, x_hi);
+        acc_b_lo += outer(dy_b, x_lo);
+        acc_b_hi += outer(dy_b, x_hi);
+        acc_c_lo += outer(dy_c, x_lo);
+        acc_c_hi += outer(dy_c, x_hi);
+        acc_d_lo += outer(dy_d, x_lo);
+        acc_d_hi += outer(dy_d, x_hi);
         ox++;
         if (ox == p.wo) {
             ox = 0u;
@@ -151,10 +166,21 @@ fn conv2d_weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
         }
     }
     let base = split * p.cout * p.k;
-    store_block(base, co0, k0, acc_lo_lo);
-    store_block(base, co0, k0 + 4u, acc_lo_hi);
-    store_block(base, co0 + 4u, k0, acc_hi_lo);
-    store_block(base, co0 + 4u, k0 + 4u, acc_hi_hi);
+    store_block(base, co0, k0, acc_a_lo);
+    store_block(base, co0, k0 + 4u, acc_a_hi);
+    store_block(base, co0 + 4u, k0, acc_b_lo);
+    store_block(base, co0 + 4u, k0 + 4u, acc_b_hi);
+    store_block(base, co0 + 8u, k0, acc_c_lo);
+    store_block(base, co0 + 8u, k0 + 4u, acc_c_hi);
+    store_block(base, co0 + 12u, k0, acc_d_lo);
+    store_block(base, co0 + 12u, k0 + 4u, acc_d_hi);
+}
+
+// The dy plane offsets of channels co0 .. co0 + 3, each clamped to the
+// last channel (their sums are not stored).
+fn planes4(co0: u32, hw_out: u32) -> vec4<u32> {
+    let last = p.cout - 1u;
+    return vec4<u32>(min(co0, last), min(co0 + 1u, last), min(co0 + 2u, last), min(co0 + 3u, last)) * hw_out;
 }
 
 // Store acc[j][i] at channel co0 + i, tap k0 + j, where both exist.

@@ -133,10 +133,20 @@ fn input_gradient_matches_cpu_in_every_deconv_algo() {
 #[test]
 fn weight_gradient_matches_cpu() {
     let mut cases = conv_cases();
-    // Many pixels, few 8 x 8 blocks: the pixels split into many ranges.
+    // Many pixels, few 16 x 8 blocks: the pixels split into many ranges.
     cases.push(ConvCase {
         input: [3, 3, 41, 39],
         cout: 5,
+        k: 3,
+        stride: 1,
+        pad: 1,
+        bias: false,
+    });
+    // 33 channels: two whole 16-channel blocks and one of a single channel,
+    // over several pixel ranges.
+    cases.push(ConvCase {
+        input: [2, 5, 23, 19],
+        cout: 33,
         k: 3,
         stride: 1,
         pad: 1,

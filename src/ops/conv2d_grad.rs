@@ -189,7 +189,7 @@ impl ConvGradParams {
     }
 }
 
-/// The weight-gradient GEMM aims for about this many invocations (8 x 8
+/// The weight-gradient GEMM aims for about this many invocations (16 x 8
 /// blocks times pixel splits), enough to fill a device...
 const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
 /// ...but never splits the pixels into ranges shorter than this...
@@ -201,8 +201,8 @@ const MIN_PIXELS_PER_SPLIT: usize = 64;
 const MAX_PIXELS_PER_SPLIT: usize = 32768;
 
 /// `(splits, pixels per split)` of the weight-gradient GEMM: one split when
-/// the 8 x 8 blocks alone fill the device (deep layers), many when the
-/// pixels dominate (conv1 at batch 64: 802816 pixels, 888 blocks). Depends
+/// the 16 x 8 blocks alone fill the device (deep layers), many when the
+/// pixels dominate (conv1 at batch 64: 802816 pixels, 444 blocks). Depends
 /// on the shapes only, so a step's reduction order never changes.
 fn weight_grad_splits(blocks: usize, pixels: usize) -> (usize, usize) {
     let wanted = WEIGHT_GRAD_INVOCATIONS.div_ceil(blocks.max(1));
@@ -383,7 +383,8 @@ impl TrainConv2d {
         let g = ConvGeom::new(xs, [c.cout, c.cin, c.kh, c.kw], c.stride, c.pad)?;
         g.expect_output(OP, &dy.shape)?;
         let k = g.cin * g.kh * g.kw;
-        let blocks = g.cout.div_ceil(8) * k.div_ceil(8);
+        // conv2d_weight_grad's block: 16 output channels x 8 taps.
+        let blocks = g.cout.div_ceil(16) * k.div_ceil(8);
         let (splits, per) = weight_grad_splits(blocks, g.n * g.ho * g.wo);
         let params = ConvGradParams {
             splits: splits as u32,
@@ -424,7 +425,7 @@ mod tests {
     #[test]
     fn weight_grad_splits_cover_the_pixels_within_the_loop_limit() {
         // conv1 of the 9-flow model at batch 64 and 100, a deep layer, a tiny one.
-        for (blocks, pixels) in [(888, 802_816), (888, 1_254_400), (36_864, 200_704), (1, 10)] {
+        for (blocks, pixels) in [(444, 802_816), (444, 1_254_400), (18_432, 200_704), (1, 10)] {
             let (splits, per) = weight_grad_splits(blocks, pixels);
             assert!(splits * per >= pixels && (splits - 1) * per < pixels);
             assert!(
