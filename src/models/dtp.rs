@@ -11,7 +11,7 @@ use std::path::Path;
 use std::str::FromStr;
 
 use crate::error::{quote, Error, Result};
-use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
+use crate::models::weights::{save_with_metadata, SaveDtype};
 use crate::models::ResNet18;
 use crate::ops::crop::CROP;
 
@@ -167,11 +167,7 @@ impl DtpModel {
     /// without them (a checkpoint of the public code) is read as the paper's
     /// model: flows (m from conv1), correction, 224.
     pub fn load(path: &Path) -> Result<DtpModel> {
-        let mut w = Weights::open(path)?;
-        w.strip_common_prefix(&crate::models::resnet18::PREFIXES);
-        let net = ResNet18::from_weights(&w)?;
-        w.finish()?;
-        let meta = w.metadata();
+        let (net, meta) = ResNet18::load_with_metadata(path)?;
         let key = |k: &str| meta.get(k).map(String::as_str);
         let bad = |k: &str, msg: String| Error::file(path, format!("metadata `{k}`: {msg}"));
         let input = match key("input") {

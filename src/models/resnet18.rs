@@ -214,11 +214,19 @@ pub fn largest_activation_bytes(channels: usize, h: usize, w: usize) -> u64 {
 impl ResNet18 {
     /// Load from safetensors with torchvision names (prefixes in `PREFIXES` accepted).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        Self::load_with_metadata(path).map(|(model, _)| model)
+    }
+
+    /// `load`, and the file's safetensors metadata from the same read
+    /// (empty for a PyTorch checkpoint).
+    pub fn load_with_metadata(
+        path: impl AsRef<Path>,
+    ) -> Result<(Self, std::collections::HashMap<String, String>)> {
         let mut w = Weights::open(path)?;
         w.strip_common_prefix(&PREFIXES);
         let model = Self::from_weights(&w)?;
         w.finish()?;
-        Ok(model)
+        Ok((model, w.metadata().clone()))
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self> {

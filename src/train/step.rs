@@ -194,44 +194,45 @@ impl<'g> Trainer<'g> {
         input: &Tensor,
         target: &Tensor,
     ) -> Result<(f64, Vec<crate::engine::StepTime>)> {
-        self.check_batch(input, Some(target))?;
-        let step = self.step + 1;
-        let momentum = self.config.momentum;
-        let Engine::Gpu(ops) = &mut self.engine else {
-            return Err(Error::Invalid(
-                "a profiled training step runs on the device (--backend gpu)".into(),
-            ));
-        };
-        let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
-        ops.begin()?;
-        let loss = self.graph.train_step(ops, &x, &t, step, momentum)?;
-        let (out, times) = ops.finish_profiled(&[&loss[0]])?;
-        let loss = out[0].data()[0];
-        if !loss.is_finite() {
-            return Err(Error::Invalid(format!(
-                "the loss became {loss} at step {step}; lower the learning rate"
-            )));
-        }
-        self.step = step;
-        Ok((loss as f64, times))
+        self.run_step(input, target, true)
     }
 
     /// One Adam step on `input` `[N, 2m, H, W]` and `target` `[N, 30]`;
     /// returns the MSE loss before the update.
     pub fn step(&mut self, input: &Tensor, target: &Tensor) -> Result<f64> {
+        self.run_step(input, target, false).map(|(loss, _)| loss)
+    }
+
+    /// `step`, its dispatches timed one by one when `profiled` (device only).
+    fn run_step(
+        &mut self,
+        input: &Tensor,
+        target: &Tensor,
+        profiled: bool,
+    ) -> Result<(f64, Vec<crate::engine::StepTime>)> {
         self.check_batch(input, Some(target))?;
         let step = self.step + 1;
         let momentum = self.config.momentum;
-        let loss = match &mut self.engine {
-            Engine::Cpu(ops) => self
-                .graph
-                .train_step(ops, input, target, step, momentum)?
-                .data()[0],
+        let (loss, times) = match &mut self.engine {
+            Engine::Cpu(_) if profiled => {
+                return Err(Error::Invalid(
+                    "a profiled training step runs on the device (--backend gpu)".into(),
+                ))
+            }
+            Engine::Cpu(ops) => {
+                let loss = self.graph.train_step(ops, input, target, step, momentum)?;
+                (loss.data()[0], Vec::new())
+            }
             Engine::Gpu(ops) => {
                 let (x, t) = ops.upload_batch(input, target, self.max_slice)?;
                 ops.begin()?;
                 let loss = self.graph.train_step(ops, &x, &t, step, momentum)?;
-                ops.finish(&[&loss[0]])?[0].data()[0]
+                let (out, times) = if profiled {
+                    ops.finish_profiled(&[&loss[0]])?
+                } else {
+                    (ops.finish(&[&loss[0]])?, Vec::new())
+                };
+                (out[0].data()[0], times)
             }
         };
         if !loss.is_finite() {
@@ -240,7 +241,7 @@ impl<'g> Trainer<'g> {
             )));
         }
         self.step = step;
-        Ok(loss as f64)
+        Ok((loss as f64, times))
     }
 
     /// The training-mode loss at the current weights, without a backward
