@@ -381,9 +381,9 @@ fn imagenet_init_is_tsn_cross_modality() {
             assert_eq!(copied[&name], t, "{name} not copied");
         }
     }
-    assert_eq!(model.fc_weight.shape(), [30, 512]);
+    assert_eq!(model.fc.weight.shape(), [30, 512]);
     let b = 1.0 / 512f32.sqrt();
-    assert!(model.fc_weight.data().iter().all(|v| v.abs() <= b));
+    assert!(model.fc.weight.data().iter().all(|v| v.abs() <= b));
 
     // A DTP model where the ImageNet file belongs, and the other way round.
     let dtp_file = dir.join("dtp.safetensors");

@@ -352,8 +352,8 @@ fn every_input_and_target_variant_runs_in_eval_forecast_and_score() {
     ] {
         let what = format!("{input} {}", target.name());
         let mut net = ResNet18::random(input.channels(), seed);
-        net.fc_weight = Tensor::zeros(&[30, 512]);
-        net.fc_bias = Tensor::new(vec![30], bias.clone()).unwrap();
+        net.fc.weight = Tensor::zeros(&[30, 512]);
+        net.fc.bias = Tensor::new(vec![30], bias.clone()).unwrap();
         let model = DtpModel {
             net,
             input,

@@ -1,5 +1,7 @@
-//! The DTP ResNet-18 as a training graph, written once over `TrainOps` so the
-//! device and the CPU references run the same forward, backward and update.
+//! The DTP ResNet-18 as a training graph: the network's one forward pass
+//! (`Net::forward`) run over `TrainOps`, keeping what backward needs, and
+//! the backward pass and update, so the device and the CPU references run
+//! the same step.
 //!
 //! Every tensor of the state dict is one parameter slot, in torchvision's
 //! order (`ResNet18::named_tensors`); layers refer to slots by index. The
@@ -7,7 +9,7 @@
 //! its kernels want them.
 
 use crate::error::Result;
-use crate::models::resnet18::{Conv, ResNet18};
+use crate::models::resnet18::{Conv, Forward, Layer, Net, ResNet18};
 use crate::ops::batch_norm::{BatchNorm, BnBatchStats};
 use crate::tensor::Tensor;
 
@@ -62,46 +64,39 @@ pub struct BnLayer {
     pub eps: f32,
 }
 
-#[derive(Clone, Debug)]
-pub struct Block {
-    pub conv1: ConvLayer,
-    pub bn1: BnLayer,
-    pub conv2: ConvLayer,
-    pub bn2: BnLayer,
-    pub downsample: Option<(ConvLayer, BnLayer)>,
+/// The head's slots.
+#[derive(Clone, Copy, Debug)]
+pub struct FcLayer {
+    pub weight: usize,
+    pub bias: usize,
 }
 
 /// The network: layers over parameter slots.
 #[derive(Clone, Debug)]
 pub struct Graph {
-    pub in_channels: usize,
-    pub conv1: ConvLayer,
-    pub bn1: BnLayer,
-    pub blocks: Vec<Block>,
-    pub fc_weight: usize,
-    pub fc_bias: usize,
-    /// Slot names (torchvision's), shapes and whether Adam updates them.
+    pub net: Net<ConvLayer, BnLayer, FcLayer>,
+    /// Slot names (torchvision's) and whether Adam updates them.
     pub names: Vec<String>,
     pub trained: Vec<bool>,
 }
 
 /// Builds slots in state-dict order while the graph is laid out.
-struct Slots<'a> {
+struct Slots {
     names: Vec<String>,
-    values: Vec<&'a Tensor>,
+    values: Vec<Tensor>,
     trained: Vec<bool>,
     convs: usize,
 }
 
-impl<'a> Slots<'a> {
-    fn push(&mut self, name: String, t: &'a Tensor, trained: bool) -> usize {
+impl Slots {
+    fn push(&mut self, name: String, t: &Tensor, trained: bool) -> usize {
         self.names.push(name);
-        self.values.push(t);
+        self.values.push(t.clone());
         self.trained.push(trained);
         self.names.len() - 1
     }
 
-    fn conv(&mut self, p: &str, c: &'a Conv) -> ConvLayer {
+    fn conv(&mut self, p: &str, c: &Conv) -> ConvLayer {
         let weight = self.push(format!("{p}.weight"), &c.weight, true);
         let bias = c
             .bias
@@ -118,7 +113,7 @@ impl<'a> Slots<'a> {
         }
     }
 
-    fn bn(&mut self, p: &str, b: &'a BatchNorm, train: bool) -> BnLayer {
+    fn bn(&mut self, p: &str, b: &BatchNorm, train: bool) -> BnLayer {
         BnLayer {
             gamma: self.push(format!("{p}.weight"), &b.gamma, train),
             beta: self.push(format!("{p}.bias"), &b.beta, train),
@@ -139,62 +134,40 @@ impl Graph {
             trained: Vec::new(),
             convs: 0,
         };
-        let stem_trains = bn != BnMode::Frozen;
-        let rest_trains = bn == BnMode::Train;
-        let conv1 = s.conv("conv1", &model.conv1);
-        let bn1 = s.bn("bn1", &model.bn1, stem_trains);
-        let mut blocks = Vec::new();
-        for (li, layer) in model.layers.iter().enumerate() {
-            for (bi, b) in layer.iter().enumerate() {
-                let p = format!("layer{}.{bi}", li + 1);
-                let conv1 = s.conv(&format!("{p}.conv1"), &b.conv1);
-                let bn1 = s.bn(&format!("{p}.bn1"), &b.bn1, rest_trains);
-                let conv2 = s.conv(&format!("{p}.conv2"), &b.conv2);
-                let bn2 = s.bn(&format!("{p}.bn2"), &b.bn2, rest_trains);
-                let downsample = b.downsample.as_ref().map(|(c, n)| {
-                    (
-                        s.conv(&format!("{p}.downsample.0"), c),
-                        s.bn(&format!("{p}.downsample.1"), n, rest_trains),
-                    )
-                });
-                blocks.push(Block {
-                    conv1,
-                    bn1,
-                    conv2,
-                    bn2,
-                    downsample,
-                });
-            }
-        }
-        let fc_weight = s.push("fc.weight".into(), &model.fc_weight, true);
-        let fc_bias = s.push("fc.bias".into(), &model.fc_bias, true);
-        let values = s.values.iter().map(|&t| t.clone()).collect();
-        (
-            Graph {
-                in_channels: model.in_channels,
-                conv1,
-                bn1,
-                blocks,
-                fc_weight,
-                fc_bias,
-                names: s.names,
-                trained: s.trained,
-            },
-            values,
-        )
+        let net = model
+            .map(
+                &mut s,
+                |s, layer, c, n| {
+                    let trains = match layer {
+                        Layer::Stem => bn != BnMode::Frozen,
+                        _ => bn == BnMode::Train,
+                    };
+                    let conv = s.conv(&layer.conv_path(), c);
+                    Ok((conv, s.bn(&layer.norm_path(), n, trains)))
+                },
+                |s, fc| {
+                    Ok(FcLayer {
+                        weight: s.push("fc.weight".into(), &fc.weight, true),
+                        bias: s.push("fc.bias".into(), &fc.bias, true),
+                    })
+                },
+            )
+            .expect("slot layout cannot fail");
+        let graph = Graph {
+            net,
+            names: s.names,
+            trained: s.trained,
+        };
+        (graph, s.values)
+    }
+
+    pub fn in_channels(&self) -> usize {
+        self.net.in_channels
     }
 
     /// Every convolution, in slot order.
     pub fn convs(&self) -> Vec<&ConvLayer> {
-        let mut out = vec![&self.conv1];
-        for b in &self.blocks {
-            out.push(&b.conv1);
-            out.push(&b.conv2);
-            if let Some((c, _)) = &b.downsample {
-                out.push(c);
-            }
-        }
-        out
+        self.net.layers().into_iter().map(|(_, c, _)| c).collect()
     }
 
     /// The model with the slot values `values` (same order as `new` gave).
@@ -272,21 +245,88 @@ pub trait TrainOps {
     fn hw(&self, t: &Self::T) -> (usize, usize);
 }
 
-/// A norm's output, and its batch statistics when it trains.
-type NormOut<T> = (T, Option<BnBatchStats<T>>);
+/// What backward needs from one convolution-and-norm pair's forward.
+struct ConvNormSaved<T> {
+    input: T,
+    /// The convolution's output, the norm's input.
+    conv: T,
+    stats: Option<BnBatchStats<T>>,
+    /// The output after its ReLU, where it has one.
+    relu: Option<T>,
+}
 
-/// A norm's forward in the graph's mode; the batch statistics when training.
-fn bn_forward<O: TrainOps>(
-    ops: &mut O,
-    bn: &BnLayer,
-    x: &O::T,
-    momentum: f64,
-) -> Result<NormOut<O::T>> {
-    if bn.train {
-        let (y, s) = ops.bn_train(bn, x, momentum)?;
-        Ok((y, Some(s)))
-    } else {
-        Ok((ops.bn_eval(bn, x)?, None))
+/// The activations the backward pass reads, in forward order.
+pub struct Saved<T> {
+    layers: Vec<ConvNormSaved<T>>,
+    /// The max pool's input.
+    pool_input: Option<T>,
+    /// The head's pooled input, and the spatial size before pooling.
+    head: Option<(T, (usize, usize))>,
+}
+
+/// `Forward` over a `TrainOps` backend: with `momentum`, batch statistics
+/// where a norm trains and everything backward reads kept in `saved`;
+/// without, running statistics everywhere and nothing kept.
+struct Recording<'o, O: TrainOps> {
+    ops: &'o mut O,
+    momentum: Option<f64>,
+    saved: Saved<O::T>,
+}
+
+impl<O: TrainOps> Forward for Recording<'_, O> {
+    type T = O::T;
+    type Conv = ConvLayer;
+    type Norm = BnLayer;
+    type Fc = FcLayer;
+
+    fn conv_norm(
+        &mut self,
+        _: Layer,
+        c: &ConvLayer,
+        n: &BnLayer,
+        x: &O::T,
+        residual: Option<&O::T>,
+        relu: bool,
+    ) -> Result<O::T> {
+        let a = self.ops.conv(c, x)?;
+        let (mut y, stats) = match self.momentum {
+            Some(momentum) if n.train => {
+                let (y, s) = self.ops.bn_train(n, &a, momentum)?;
+                (y, Some(s))
+            }
+            _ => (self.ops.bn_eval(n, &a)?, None),
+        };
+        if let Some(r) = residual {
+            y = self.ops.add(&y, r)?;
+        }
+        if relu {
+            y = self.ops.relu(&y)?;
+        }
+        if self.momentum.is_some() {
+            self.saved.layers.push(ConvNormSaved {
+                input: x.clone(),
+                conv: a,
+                stats,
+                relu: relu.then(|| y.clone()),
+            });
+        }
+        Ok(y)
+    }
+
+    fn max_pool(&mut self, x: &O::T) -> Result<O::T> {
+        if self.momentum.is_some() {
+            self.saved.pool_input = Some(x.clone());
+        }
+        self.ops.max_pool(x)
+    }
+
+    fn head(&mut self, fc: &FcLayer, x: &O::T) -> Result<O::T> {
+        let pooled = self.ops.avg_pool(x)?;
+        let y = self.ops.linear(fc.weight, fc.bias, &pooled)?;
+        if self.momentum.is_some() {
+            self.saved.head = Some((pooled, self.ops.hw(x)));
+        }
+        Ok(y)
     }
 }
 
@@ -310,44 +350,28 @@ fn bn_backward<O: TrainOps>(
     }
 }
 
-fn conv_backward<O: TrainOps>(
+/// Backward through one convolution-and-norm pair from the gradient of its
+/// output (after the ReLU, where it has one): the gradient before the
+/// ReLU (what a residual receives) and, with `input_grad`, the input's.
+fn conv_norm_backward<O: TrainOps>(
     ops: &mut O,
-    c: &ConvLayer,
-    x: &O::T,
+    (c, n): (&ConvLayer, &BnLayer),
+    saved: ConvNormSaved<O::T>,
     dy: &O::T,
     input_grad: bool,
     grads: &mut Vec<(usize, O::T)>,
-) -> Result<Option<O::T>> {
-    let g = ops.conv_backward(c, x, dy, input_grad)?;
+) -> Result<(O::T, Option<O::T>)> {
+    let dsum = match &saved.relu {
+        Some(y) => ops.relu_backward(y, dy)?,
+        None => dy.clone(),
+    };
+    let da = bn_backward(ops, n, &saved.conv, &dsum, &saved.stats, grads)?;
+    let g = ops.conv_backward(c, &saved.input, &da, input_grad)?;
     grads.push((c.weight, g.dw));
     if let (Some(slot), Some(db)) = (c.bias, g.db) {
         grads.push((slot, db));
     }
-    Ok(g.dx)
-}
-
-/// What one block's backward needs from its forward.
-struct BlockSaved<T> {
-    input: T,
-    a1: T,
-    s1: Option<BnBatchStats<T>>,
-    r1: T,
-    a2: T,
-    s2: Option<BnBatchStats<T>>,
-    down: Option<(T, Option<BnBatchStats<T>>)>,
-    out: T,
-}
-
-/// The activations the backward pass reads.
-pub struct Saved<T> {
-    input: T,
-    a0: T,
-    s0: Option<BnBatchStats<T>>,
-    r0: T,
-    blocks: Vec<BlockSaved<T>>,
-    pooled: T,
-    /// Spatial size of the last block's output.
-    last_hw: (usize, usize),
+    Ok((dsum, g.dx))
 }
 
 impl Graph {
@@ -358,119 +382,77 @@ impl Graph {
         x: &O::T,
         momentum: f64,
     ) -> Result<(O::T, Saved<O::T>)> {
-        let a0 = ops.conv(&self.conv1, x)?;
-        let (b0, s0) = bn_forward(ops, &self.bn1, &a0, momentum)?;
-        let r0 = ops.relu(&b0)?;
-        let mut h = ops.max_pool(&r0)?;
-        let mut blocks = Vec::with_capacity(self.blocks.len());
-        for b in &self.blocks {
-            let (identity, down) = match &b.downsample {
-                Some((c, n)) => {
-                    let ad = ops.conv(c, &h)?;
-                    let (bd, sd) = bn_forward(ops, n, &ad, momentum)?;
-                    (bd, Some((ad, sd)))
-                }
-                None => (h.clone(), None),
-            };
-            let a1 = ops.conv(&b.conv1, &h)?;
-            let (b1, s1) = bn_forward(ops, &b.bn1, &a1, momentum)?;
-            let r1 = ops.relu(&b1)?;
-            let a2 = ops.conv(&b.conv2, &r1)?;
-            let (b2, s2) = bn_forward(ops, &b.bn2, &a2, momentum)?;
-            let sum = ops.add(&b2, &identity)?;
-            let out = ops.relu(&sum)?;
-            blocks.push(BlockSaved {
-                input: h,
-                a1,
-                s1,
-                r1,
-                a2,
-                s2,
-                down,
-                out: out.clone(),
-            });
-            h = out;
-        }
-        let last_hw = ops.hw(&h);
-        let pooled = ops.avg_pool(&h)?;
-        let y = ops.linear(self.fc_weight, self.fc_bias, &pooled)?;
-        Ok((
-            y,
-            Saved {
-                input: x.clone(),
-                a0,
-                s0,
-                r0,
-                blocks,
-                pooled,
-                last_hw,
+        let mut run = Recording {
+            ops,
+            momentum: Some(momentum),
+            saved: Saved {
+                layers: Vec::new(),
+                pool_input: None,
+                head: None,
             },
-        ))
+        };
+        let y = self.net.forward(&mut run, x)?;
+        Ok((y, run.saved))
     }
 
-    /// Backward from `dy` (`[N, 30]`): (slot, gradient) for every trained slot.
+    /// Forward with running statistics everywhere (what `dtp forecast` runs).
+    pub fn forward_eval<O: TrainOps>(&self, ops: &mut O, x: &O::T) -> Result<O::T> {
+        let mut run = Recording {
+            ops,
+            momentum: None,
+            saved: Saved {
+                layers: Vec::new(),
+                pool_input: None,
+                head: None,
+            },
+        };
+        self.net.forward(&mut run, x)
+    }
+
+    /// Backward from `dy` (`[N, 30]`): (slot, gradient) for every trained
+    /// slot. Walks `Net::forward`'s order in reverse.
     pub fn backward<O: TrainOps>(
         &self,
         ops: &mut O,
         saved: Saved<O::T>,
         dy: &O::T,
     ) -> Result<Vec<(usize, O::T)>> {
+        let missing = || crate::error::Error::Invalid("backward without a training forward".into());
         let mut grads = Vec::new();
-        let (dpooled, dw, db) = ops.linear_backward(self.fc_weight, &saved.pooled, dy)?;
-        grads.push((self.fc_weight, dw));
-        grads.push((self.fc_bias, db));
-        let (h, w) = saved.last_hw;
+        let (pooled, (h, w)) = saved.head.ok_or_else(missing)?;
+        let fc = &self.net.fc;
+        let (dpooled, dw, db) = ops.linear_backward(fc.weight, &pooled, dy)?;
+        grads.push((fc.weight, dw));
+        grads.push((fc.bias, db));
         let mut dh = ops.avg_pool_backward(&dpooled, h, w)?;
-        for (b, s) in self.blocks.iter().zip(saved.blocks).rev() {
-            let dsum = ops.relu_backward(&s.out, &dh)?;
-            let da2 = bn_backward(ops, &b.bn2, &s.a2, &dsum, &s.s2, &mut grads)?;
-            let dr1 = conv_backward(ops, &b.conv2, &s.r1, &da2, true, &mut grads)?
-                .expect("input gradient asked for");
-            let db1 = ops.relu_backward(&s.r1, &dr1)?;
-            let da1 = bn_backward(ops, &b.bn1, &s.a1, &db1, &s.s1, &mut grads)?;
-            let dmain = conv_backward(ops, &b.conv1, &s.input, &da1, true, &mut grads)?
-                .expect("input gradient asked for");
-            let dskip = match (&b.downsample, s.down) {
-                (Some((c, n)), Some((ad, sd))) => {
-                    let dad = bn_backward(ops, n, &ad, &dsum, &sd, &mut grads)?;
-                    conv_backward(ops, c, &s.input, &dad, true, &mut grads)?
+        let mut layers = saved.layers;
+        let mut pop = || layers.pop().ok_or_else(missing);
+        for b in self.net.blocks.iter().rev() {
+            // Forward kept the downsample (if any), then conv1, then conv2.
+            let (s2, s1) = (pop()?, pop()?);
+            let sd = b.downsample.as_ref().map(|_| pop()).transpose()?;
+            let (dsum, dr1) =
+                conv_norm_backward(ops, (&b.conv2, &b.bn2), s2, &dh, true, &mut grads)?;
+            let dr1 = dr1.expect("input gradient asked for");
+            let (_, dmain) =
+                conv_norm_backward(ops, (&b.conv1, &b.bn1), s1, &dr1, true, &mut grads)?;
+            let dmain = dmain.expect("input gradient asked for");
+            let dskip = match (&b.downsample, sd) {
+                (Some((c, n)), Some(sd)) => {
+                    conv_norm_backward(ops, (c, n), sd, &dsum, true, &mut grads)?
+                        .1
                         .expect("input gradient asked for")
                 }
                 _ => dsum,
             };
             dh = ops.add(&dmain, &dskip)?;
         }
-        let dr0 = ops.max_pool_backward(&saved.r0, &dh)?;
-        let db0 = ops.relu_backward(&saved.r0, &dr0)?;
-        let da0 = bn_backward(ops, &self.bn1, &saved.a0, &db0, &saved.s0, &mut grads)?;
-        conv_backward(ops, &self.conv1, &saved.input, &da0, false, &mut grads)?;
+        let pool_input = saved.pool_input.ok_or_else(missing)?;
+        let dr0 = ops.max_pool_backward(&pool_input, &dh)?;
+        let stem = pop()?;
+        let net = &self.net;
+        conv_norm_backward(ops, (&net.conv1, &net.bn1), stem, &dr0, false, &mut grads)?;
         Ok(grads)
-    }
-
-    /// Forward with running statistics everywhere (what `dtp forecast` runs).
-    pub fn forward_eval<O: TrainOps>(&self, ops: &mut O, x: &O::T) -> Result<O::T> {
-        let a0 = ops.conv(&self.conv1, x)?;
-        let b0 = ops.bn_eval(&self.bn1, &a0)?;
-        let r0 = ops.relu(&b0)?;
-        let mut h = ops.max_pool(&r0)?;
-        for b in &self.blocks {
-            let identity = match &b.downsample {
-                Some((c, n)) => {
-                    let ad = ops.conv(c, &h)?;
-                    ops.bn_eval(n, &ad)?
-                }
-                None => h.clone(),
-            };
-            let a1 = ops.conv(&b.conv1, &h)?;
-            let b1 = ops.bn_eval(&b.bn1, &a1)?;
-            let r1 = ops.relu(&b1)?;
-            let a2 = ops.conv(&b.conv2, &r1)?;
-            let b2 = ops.bn_eval(&b.bn2, &a2)?;
-            let sum = ops.add(&b2, &identity)?;
-            h = ops.relu(&sum)?;
-        }
-        let pooled = ops.avg_pool(&h)?;
-        ops.linear(self.fc_weight, self.fc_bias, &pooled)
     }
 
     /// One training step: forward, loss, backward, Adam on every trained

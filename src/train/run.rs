@@ -274,8 +274,8 @@ fn open_run<'g>(
     }
     let mut model = init_model(&o.init, o.input, o.seed)?;
     if o.zero_fc {
-        model.fc_weight = Tensor::zeros(model.fc_weight.shape());
-        model.fc_bias = Tensor::zeros(model.fc_bias.shape());
+        model.fc.weight = Tensor::zeros(model.fc.weight.shape());
+        model.fc.bias = Tensor::zeros(model.fc.bias.shape());
     }
     let state = RunState {
         epoch: 0,

@@ -154,7 +154,7 @@ impl<'g> Trainer<'g> {
     }
 
     fn check_batch(&self, input: &Tensor, target: Option<&Tensor>) -> Result<()> {
-        let channels = self.graph.in_channels;
+        let channels = self.graph.in_channels();
         let n = match input.shape() {
             [n, c, h, w] if *n > 0 && *c == channels && *h > 0 && *w > 0 => *n,
             s => {
