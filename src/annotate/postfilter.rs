@@ -2,7 +2,7 @@
 //! they become training samples: boxes under 50 px high (at 1280x720) are
 //! dropped, then tracks with fewer than 25 steps at 15 fps.
 //!
-//! Steps follow the time base of `../shared/SPEC.md` ([`TimeBase`]): step k of
+//! Steps follow the time base of docs/SPEC.md ([`TimeBase`]): step k of
 //! a sequence at `fps` is the source frame nearest to time k/15 s (at 30 fps,
 //! the even 0-based frames). A track's length is the number of steps whose frame it has,
 //! so a 30 fps track needs about 50 frames. The filtered tracks keep their

@@ -1,4 +1,4 @@
-//! MOTChallenge text files for detections and tracks (`../shared/SPEC.md`, "Files"):
+//! MOTChallenge text files for detections and tracks (docs/SPEC.md, "Files"):
 //! one box per line, `frame,id,x,y,w,h,conf,-1,-1,-1`, frame 1-based, box as
 //! top-left corner plus width and height in pixels.
 //!
