@@ -445,6 +445,21 @@ impl Weights {
         self.tensor_any(name)
     }
 
+    /// Open `path`, strip the first of `prefixes` every name has, build a
+    /// model with `build`, and refuse tensors it left unused: how every
+    /// model loads. The weights come back for their metadata.
+    pub fn load<M>(
+        path: impl AsRef<Path>,
+        prefixes: &[&str],
+        build: impl FnOnce(&Weights) -> Result<M>,
+    ) -> Result<(M, Weights)> {
+        let mut w = Weights::open(path)?;
+        w.strip_common_prefix(prefixes);
+        let model = build(&w)?;
+        w.finish()?;
+        Ok((model, w))
+    }
+
     /// Error if the file holds tensors nobody asked for (`num_batches_tracked` aside):
     /// a checkpoint for another architecture must not load silently.
     pub fn finish(&self) -> Result<()> {
@@ -539,6 +554,20 @@ pub fn check_finite(path: &Path, tensors: &[(String, &Tensor)]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `save` with every name prefixed by `prefix` (e.g. "module.").
+pub fn save_prefixed(
+    path: impl AsRef<Path>,
+    prefix: &str,
+    tensors: Vec<(String, &Tensor)>,
+    dtype: SaveDtype,
+) -> Result<()> {
+    let named: Vec<(String, &Tensor)> = tensors
+        .into_iter()
+        .map(|(n, t)| (format!("{prefix}{n}"), t))
+        .collect();
+    save(path, &named, dtype)
 }
 
 /// `save` with safetensors `__metadata__` (string keys and values).

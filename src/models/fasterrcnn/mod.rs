@@ -206,11 +206,7 @@ impl FasterRcnn {
     /// Load from safetensors with torchvision's names; a missing, misshapen
     /// or unused tensor is an error naming it.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        let mut w = Weights::open(path)?;
-        w.strip_common_prefix(&PREFIXES);
-        let model = Self::from_weights(&w)?;
-        w.finish()?;
-        Ok(model)
+        Weights::load(path, &PREFIXES, Self::from_weights).map(|(model, _)| model)
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self> {

@@ -8,7 +8,7 @@ use super::{
     check_input, run_size, CORR_STRIDE, DIV_FLOW, LEAKY, MAX_DISPLACEMENT, PREFIXES, RGB_MAX,
 };
 use crate::error::Result;
-use crate::models::weights::{save, SaveDtype, Weights};
+use crate::models::weights::{save_prefixed, SaveDtype, Weights};
 use crate::ops::activation::activation_ref;
 use crate::ops::concat::{concat_channels_ref, slice_channels_ref};
 use crate::ops::conv2d::conv2d_ref;
@@ -140,11 +140,7 @@ impl FlowNet2Css<Layer> {
     /// Load from safetensors with the public port's names (a leading
     /// `module.` accepted); every shape checked, unused tensors an error.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        let mut w = Weights::open(path)?;
-        w.strip_common_prefix(&PREFIXES);
-        let model = Self::from_weights(&w)?;
-        w.finish()?;
-        Ok(model)
+        Weights::load(path, &PREFIXES, Self::from_weights).map(|(model, _)| model)
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self> {
@@ -175,12 +171,7 @@ impl FlowNet2Css<Layer> {
 
     /// Save as safetensors, each name prefixed with `prefix` (e.g. "module.").
     pub fn save(&self, path: impl AsRef<Path>, prefix: &str, dtype: SaveDtype) -> Result<()> {
-        let named: Vec<(String, &Tensor)> = self
-            .named_tensors()
-            .into_iter()
-            .map(|(n, t)| (format!("{prefix}{n}"), t))
-            .collect();
-        save(path, &named, dtype)
+        save_prefixed(path, prefix, self.named_tensors(), dtype)
     }
 
     /// CPU reference forward pass: `[N, 3, 2, H, W]` RGB 0..255 -> `[N, 2, H, W]`

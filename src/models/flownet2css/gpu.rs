@@ -229,14 +229,13 @@ impl GpuFlowNet2Css {
     /// uploaded into its own buffer and dropped, so the host never holds
     /// the whole model as f32.
     pub fn load(gpu: &Gpu, path: impl AsRef<Path>) -> Result<Self> {
-        let mut w = Weights::open(path)?;
-        w.strip_common_prefix(&PREFIXES);
         let before = gpu.memory().live_bytes;
-        let net = FlowNet2Css::build(&mut |name, spec| {
-            let l = Layer::load(&w, name, spec)?;
-            GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
+        let (net, _) = Weights::load(path, &PREFIXES, |w| {
+            FlowNet2Css::build(&mut |name, spec| {
+                let l = Layer::load(w, name, spec)?;
+                GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
+            })
         })?;
-        w.finish()?;
         Ok(Self::with_net(gpu, net, before))
     }
 

@@ -8,7 +8,7 @@ use super::{
     dtp_input_channels, Block, Forward, Layer, Net, BLOCKS, MAX_FLOWS, OUTPUTS, PREFIXES, WIDTHS,
 };
 use crate::error::{Error, Result};
-use crate::models::weights::{save, SaveDtype, Scope, Weights};
+use crate::models::weights::{save_prefixed, SaveDtype, Scope, Weights};
 use crate::ops::add::add_ref;
 use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
 use crate::ops::conv2d::conv2d_ref;
@@ -140,10 +140,7 @@ impl ResNet18 {
     pub fn load_with_metadata(
         path: impl AsRef<Path>,
     ) -> Result<(Self, std::collections::HashMap<String, String>)> {
-        let mut w = Weights::open(path)?;
-        w.strip_common_prefix(&PREFIXES);
-        let model = Self::from_weights(&w)?;
-        w.finish()?;
+        let (model, w) = Weights::load(path, &PREFIXES, Self::from_weights)?;
         Ok((model, w.metadata().clone()))
     }
 
@@ -282,12 +279,7 @@ impl ResNet18 {
 
     /// Save as safetensors, each name prefixed with `prefix` (e.g. "module.resnet18.").
     pub fn save(&self, path: impl AsRef<Path>, prefix: &str, dtype: SaveDtype) -> Result<()> {
-        let named: Vec<(String, &Tensor)> = self
-            .named_tensors()
-            .into_iter()
-            .map(|(n, t)| (format!("{prefix}{n}"), t))
-            .collect();
-        save(path, &named, dtype)
+        save_prefixed(path, prefix, self.named_tensors(), dtype)
     }
 
     /// The input must be `[N, 2m, H, W]` and finite.
