@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The conv core against the adapter and against PyTorch CPU (#17), in one
+# The conv core against the adapter and against PyTorch CPU, in one
 # run so that all see the same machine load: the engine's GEMMs at 1024^3
 # (the 8x8-tile "Large" matmul is the plain yardstick), ResNet-18 at batch 1
 # and 8, FlowNet2-CSS at 384x512 and YOLOv3 at 416, each with the per-layer

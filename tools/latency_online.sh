@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Online forecasting's per-frame latency at 1280x720 (#15): `dtp forecast
+# Online forecasting's per-frame latency at 1280x720: `dtp forecast
 # --detector builtin` (HOG) with Farneback flow on the embedded held-out clip
 # scaled to 1280x720, without and with DTP weights, from a file (every frame
 # processed), then live over loopback UDP at the clip's real rate with
