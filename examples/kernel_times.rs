@@ -9,7 +9,7 @@ use dtp::flow::{gray_from_rgb, FarnebackParams};
 use dtp::ops::farneback as fb;
 
 use dtp::detect::hog::pyramid;
-use dtp::detect::HogParams;
+use dtp::detect::HogSettings;
 use dtp::engine::{Gpu, GpuOptions};
 use dtp::ops::hog as k;
 
@@ -44,7 +44,7 @@ fn main() {
         )
         .unwrap();
     let frame = gpu.upload(&k::image_tensor(&img)).unwrap();
-    let levels = pyramid(w, h, &HogParams::default());
+    let levels = pyramid(w, h, &HogSettings::default());
     let mut imgs = Vec::new();
     let mut grads = Vec::new();
     let mut hists = Vec::new();

@@ -129,11 +129,11 @@ fn numeric_options_out_of_range_are_refused_with_the_range() {
 
 #[test]
 fn hog_parameters_are_named_one_at_a_time() {
-    use dtp::detect::hog::{HogDetector, HogParams};
+    use dtp::detect::hog::{HogDetector, HogSettings};
     use dtp::ops::Backend;
-    let nan = HogParams {
+    let nan = HogSettings {
         hit_threshold: f64::NAN,
-        ..HogParams::default()
+        ..HogSettings::default()
     };
     let err = HogDetector::new(Backend::Cpu, nan)
         .err()
@@ -143,9 +143,9 @@ fn hog_parameters_are_named_one_at_a_time() {
         err.contains("hit threshold must be a finite number, got NaN") && !err.contains("eps"),
         "{err}"
     );
-    let eps = HogParams {
+    let eps = HogSettings {
         group_eps: -1.0,
-        ..HogParams::default()
+        ..HogSettings::default()
     };
     let err = HogDetector::new(Backend::Cpu, eps)
         .err()

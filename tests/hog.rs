@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use common::{assert_close, gpu, seed};
 use dtp::detect::hog::{load_svm, pyramid};
-use dtp::detect::{clip_to_image, group_rectangles, Detection, HogDetector, HogParams, Rect};
+use dtp::detect::{clip_to_image, group_rectangles, Detection, HogDetector, HogSettings, Rect};
 use dtp::models::weights::Weights;
 use dtp::ops::hog as k;
 use dtp::ops::Backend;
@@ -192,7 +192,7 @@ fn scores_match_reference() {
 fn detector_backends_agree() {
     let gpu = gpu();
     let img = random_image(150, 200, seed(6));
-    let params = HogParams::default();
+    let params = HogSettings::default();
     let cpu = HogDetector::new(Backend::Cpu, params.clone()).unwrap();
     let dev = HogDetector::new(Backend::Gpu(gpu), params).unwrap();
     let (a, b) = (
@@ -226,12 +226,12 @@ fn detector_backends_agree() {
 
 #[test]
 fn pyramid_matches_opencv_levels() {
-    let levels = pyramid(768, 576, &HogParams::default());
+    let levels = pyramid(768, 576, &HogSettings::default());
     assert_eq!(levels.len(), 31);
     let last = levels.last().unwrap();
     assert!((last.scale - 4.3219).abs() < 1e-4, "{}", last.scale);
     assert_eq!((levels[1].width, levels[1].height), (731, 549));
-    assert!(pyramid(63, 500, &HogParams::default()).is_empty());
+    assert!(pyramid(63, 500, &HogSettings::default()).is_empty());
 }
 
 fn r(x: i32, y: i32, w: i32, h: i32) -> Rect {
@@ -278,7 +278,7 @@ fn grouping_averages_clusters_and_drops_weak_ones() {
 
 #[test]
 fn svm_loading_checks_shape_and_finiteness() {
-    let det = HogDetector::new(Backend::Cpu, HogParams::default()).unwrap();
+    let det = HogDetector::new(Backend::Cpu, HogSettings::default()).unwrap();
     assert_eq!(det.svm().len(), 3781);
     assert!(
         (det.svm()[3780] + 6.6657915).abs() < 1e-6,
@@ -300,10 +300,10 @@ fn svm_loading_checks_shape_and_finiteness() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("svm") && err.contains("3781"), "{err}");
-    assert!(HogDetector::with_svm(Backend::Cpu, HogParams::default(), vec![0.0; 5]).is_err());
-    let bad = HogParams {
+    assert!(HogDetector::with_svm(Backend::Cpu, HogSettings::default(), vec![0.0; 5]).is_err());
+    let bad = HogSettings {
         scale: 1.0,
-        ..HogParams::default()
+        ..HogSettings::default()
     };
     assert!(HogDetector::new(Backend::Cpu, bad).is_err());
     std::fs::remove_dir_all(&dir).ok();
@@ -376,9 +376,9 @@ fn descriptors_and_scores_match_opencv() {
     .unwrap();
     let gpu = gpu();
     // Level 0 only: the pyramid is covered by the detection test.
-    let params = HogParams {
+    let params = HogSettings {
         max_levels: 1,
-        ..HogParams::default()
+        ..HogSettings::default()
     };
     for backend in [Backend::Cpu, Backend::Gpu(gpu)] {
         let det = HogDetector::new(backend, params.clone()).unwrap();
@@ -446,7 +446,7 @@ fn opencv_detections(dir: &std::path::Path, f: usize) -> Vec<Detection> {
 #[test]
 fn detections_match_opencv_on_real_frames() {
     let Some(dir) = reference_dir() else { return };
-    let det = HogDetector::new(Backend::Gpu(gpu()), HogParams::default()).unwrap();
+    let det = HogDetector::new(Backend::Gpu(gpu()), HogSettings::default()).unwrap();
     let (mut matched, mut ours_total, mut theirs_total) = (0, 0, 0);
     for f in 1..=3 {
         let ours = det.detect(&frame(&dir, f)).unwrap();

@@ -7,7 +7,7 @@ mod common;
 use std::path::Path;
 
 use common::{assert_close, gpu, seed};
-use dtp::detect::yolo::{candidates, nms, postprocess, Letterbox, YoloParams};
+use dtp::detect::yolo::{candidates, nms, postprocess, Letterbox, YoloSettings};
 use dtp::detect::Detection;
 use dtp::models::darknet::{read_weights, Cfg, LayerKind};
 use dtp::models::{GpuYoloV3, YoloV3};
@@ -419,7 +419,7 @@ fn decode_of_a_known_cell_and_anchor() {
     // Through a letterbox of a 128 x 64 frame into 64 x 64 (scale 0.5, 16 px bars).
     let lb = Letterbox::new(128, 64, 64).unwrap();
     assert_eq!((lb.new_w, lb.new_h, lb.dx, lb.dy), (64, 32, 0, 16));
-    let dets = postprocess(&[d], &[head], &lb, &YoloParams::default()).unwrap();
+    let dets = postprocess(&[d], &[head], &lb, &YoloSettings::default()).unwrap();
     assert_eq!(dets.len(), 1);
     let want = [76.0, 28.0, 40.0, 40.0]; // (48 - 10) * 2, (24 - 10 - 16) * 2 clipped at 0
     let got = dets[0];
@@ -533,9 +533,9 @@ fn detector_matches_the_cpu_pipeline() {
             b.data_mut()[a * 9 + 5] = 3.0;
         }
     }
-    let params = YoloParams {
+    let params = YoloSettings {
         input_size: 64,
-        ..YoloParams::default()
+        ..YoloSettings::default()
     };
     let px = Tensor::random(&[100 * 60 * 3], s + 1, 0.0, 255.0);
     let frame =

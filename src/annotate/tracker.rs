@@ -150,8 +150,10 @@ pub enum TrackState {
     Deleted,
 }
 
+/// A track while the tracker follows it: its Kalman filter, counters and
+/// appearance gallery (`trajectory::Track` is a finished, stored track).
 #[derive(Clone, Debug)]
-pub struct Track {
+pub struct LiveTrack {
     pub id: u64,
     pub state: TrackState,
     pub filter: Gaussian,
@@ -165,7 +167,7 @@ pub struct Track {
     gallery: VecDeque<Vec<f32>>,
 }
 
-impl Track {
+impl LiveTrack {
     /// The filtered (or predicted, if missed) box as `[x, y, w, h]`.
     pub fn tlwh(&self) -> [f64; 4] {
         kalman::xyah_to_tlwh(&self.filter.mean[..4])
@@ -185,9 +187,10 @@ impl Track {
     }
 }
 
-/// A reported box: a confirmed track matched this frame or missed only in it.
+/// A box the tracker reports for one frame: a confirmed track matched in it
+/// or missed only in it.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct TrackBox {
+pub struct ReportedBox {
     pub id: u64,
     pub tlwh: [f64; 4],
 }
@@ -196,7 +199,7 @@ pub struct TrackBox {
 #[derive(Clone, Debug)]
 pub struct Tracker {
     params: TrackerParams,
-    tracks: Vec<Track>,
+    tracks: Vec<LiveTrack>,
     next_id: u64,
     feature_dim: Option<usize>,
 }
@@ -221,17 +224,17 @@ impl Tracker {
     }
 
     /// Live tracks (tentative and confirmed).
-    pub fn tracks(&self) -> &[Track] {
+    pub fn tracks(&self) -> &[LiveTrack] {
         &self.tracks
     }
 
     /// What the reference DeepSORT application writes for the frame just
     /// stepped: confirmed tracks updated in it or missed only in it.
-    pub fn outputs(&self) -> Vec<TrackBox> {
+    pub fn outputs(&self) -> Vec<ReportedBox> {
         self.tracks
             .iter()
             .filter(|t| t.state == TrackState::Confirmed && t.time_since_update <= 1)
-            .map(|t| TrackBox {
+            .map(|t| ReportedBox {
                 id: t.id,
                 tlwh: t.tlwh(),
             })
@@ -311,7 +314,7 @@ impl Tracker {
             if let Some(f) = &d.feature {
                 gallery.push_back(f.clone());
             }
-            self.tracks.push(Track {
+            self.tracks.push(LiveTrack {
                 id: self.next_id,
                 // One hit can already be enough (n_init 1, e.g. at low fps).
                 state: if self.params.n_init <= 1 {
@@ -403,7 +406,7 @@ impl Tracker {
     }
 
     /// Cascade cost, scaled so that 1 is the acceptance threshold.
-    fn cascade_cost(&self, t: &Track, d: &Detection) -> f64 {
+    fn cascade_cost(&self, t: &LiveTrack, d: &Detection) -> f64 {
         let z = kalman::tlwh_to_xyah(d.tlwh);
         let gate = CHI2INV95[4];
         let m2 = kalman::gating_distance(&t.filter, &[z], false)[0];

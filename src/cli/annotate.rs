@@ -28,7 +28,7 @@ use crate::data::mot::format_mot;
 use crate::data::progress::Progress;
 use crate::detect::{
     fasterrcnn_detector, yolov3_detector, Detector, DetectorSpec, FileDetector, HogDetector,
-    HogParams,
+    HogSettings,
 };
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
@@ -233,7 +233,7 @@ impl<'g> Source<'g> {
         let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
         Ok(match spec {
             DetectorSpec::Builtin => {
-                Source::Shared(Box::new(HogDetector::new(backend, HogParams::default())?))
+                Source::Shared(Box::new(HogDetector::new(backend, HogSettings::default())?))
             }
             DetectorSpec::YoloV3(w) => Source::Shared(yolov3_detector(w, backend)?),
             DetectorSpec::FasterRcnn(w, s) => Source::Shared(fasterrcnn_detector(w, *s, backend)?),

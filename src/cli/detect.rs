@@ -13,7 +13,7 @@ use crate::data::mot::{write_mot, MotRecord};
 use crate::data::video::VideoReader;
 use crate::detect::{
     fasterrcnn_detector, yolov3_detector, Detection, Detector, DetectorSpec, FasterRcnnSettings,
-    HogDetector, HogParams,
+    HogDetector, HogSettings,
 };
 use crate::error::{Error, Result};
 use crate::models::fasterrcnn::transform::Transform;
@@ -91,11 +91,11 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     if let Some(dir) = &args.render {
         crate::data::atomic::check_folder_keeps_inputs("--render", dir, &is_frame_png, &inputs)?;
     }
-    let params = HogParams {
+    let params = HogSettings {
         hit_threshold: args.hit_threshold,
         scale: args.scale,
         group_threshold: args.group_threshold,
-        ..HogParams::default()
+        ..HogSettings::default()
     };
     let gpu = match args.backend {
         BackendArg::Gpu => Some(global.gpu()?),

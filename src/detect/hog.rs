@@ -28,7 +28,7 @@ const DEFAULT_SVM: &[u8] = include_bytes!("../../models/hog_people_default.safet
 
 /// Detection settings; the defaults are OpenCV's usual `detectMultiScale` call.
 #[derive(Clone, Debug, PartialEq)]
-pub struct HogParams {
+pub struct HogSettings {
     /// A window is a hit when its SVM score is at least this.
     pub hit_threshold: f64,
     /// Pyramid scale step.
@@ -41,9 +41,9 @@ pub struct HogParams {
     pub max_levels: usize,
 }
 
-impl Default for HogParams {
+impl Default for HogSettings {
     fn default() -> Self {
-        HogParams {
+        HogSettings {
             hit_threshold: 0.0,
             scale: 1.05,
             group_threshold: 2,
@@ -63,7 +63,7 @@ pub struct Level {
 
 /// OpenCV's pyramid: scales 1, s, s^2, ... (repeated multiplication in f64)
 /// while the rounded level still holds a window.
-pub fn pyramid(width: usize, height: usize, params: &HogParams) -> Vec<Level> {
+pub fn pyramid(width: usize, height: usize, params: &HogSettings) -> Vec<Level> {
     let mut levels = Vec::new();
     let mut scale = 1.0f64;
     for _ in 0..params.max_levels.max(1) {
@@ -149,7 +149,7 @@ struct PlanLevel {
 
 pub struct HogDetector<'g> {
     backend: Backend<'g>,
-    params: HogParams,
+    params: HogSettings,
     svm: Vec<f32>,
     /// Constant tables and SVM on the device.
     device: Option<(GpuTensor, GpuTensor)>,
@@ -158,7 +158,7 @@ pub struct HogDetector<'g> {
 
 impl<'g> HogDetector<'g> {
     /// The detector with OpenCV's default people SVM (embedded in the binary).
-    pub fn new(backend: Backend<'g>, params: HogParams) -> Result<Self> {
+    pub fn new(backend: Backend<'g>, params: HogSettings) -> Result<Self> {
         let svm = load_svm(
             DEFAULT_SVM,
             Path::new("models/hog_people_default.safetensors"),
@@ -167,7 +167,7 @@ impl<'g> HogDetector<'g> {
     }
 
     /// The detector with another linear SVM over the same descriptor.
-    pub fn with_svm(backend: Backend<'g>, params: HogParams, svm: Vec<f32>) -> Result<Self> {
+    pub fn with_svm(backend: Backend<'g>, params: HogSettings, svm: Vec<f32>) -> Result<Self> {
         if svm.len() != DESCRIPTOR_LEN + 1 {
             return Err(Error::Invalid(format!(
                 "HOG SVM has {} coefficients, expected {} weights and a bias",
@@ -209,7 +209,7 @@ impl<'g> HogDetector<'g> {
         })
     }
 
-    pub fn params(&self) -> &HogParams {
+    pub fn params(&self) -> &HogSettings {
         &self.params
     }
 

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 
 pub use fasterrcnn::{FasterRcnnDetector, FasterRcnnSettings};
 pub use file::FileDetector;
-pub use hog::{HogDetector, HogParams};
-pub use yolo::{YoloParams, YoloV3Detector};
+pub use hog::{HogDetector, HogSettings};
+pub use yolo::{YoloSettings, YoloV3Detector};
 
 use crate::error::{Error, Result};
 use crate::ops::Backend;
@@ -117,7 +117,7 @@ pub fn open_detector<'g>(
     backend: Backend<'g>,
 ) -> Result<Box<dyn Detector + 'g>> {
     Ok(match spec {
-        DetectorSpec::Builtin => Box::new(HogDetector::new(backend, HogParams::default())?),
+        DetectorSpec::Builtin => Box::new(HogDetector::new(backend, HogSettings::default())?),
         DetectorSpec::YoloV3(w) => yolov3_detector(w, backend)?,
         DetectorSpec::FasterRcnn(w, s) => fasterrcnn_detector(w, *s, backend)?,
         DetectorSpec::File(p) => Box::new(FileDetector::open(p)?),

@@ -23,7 +23,7 @@ pub const PERSON: usize = 0;
 
 /// Detection settings; the defaults are the paper's.
 #[derive(Clone, Debug, PartialEq)]
-pub struct YoloParams {
+pub struct YoloSettings {
     /// Side of the square network input (a multiple of 32: 416 or 608).
     pub input_size: usize,
     /// The class kept.
@@ -34,9 +34,9 @@ pub struct YoloParams {
     pub nms_iou: f32,
 }
 
-impl Default for YoloParams {
+impl Default for YoloSettings {
     fn default() -> Self {
-        YoloParams {
+        YoloSettings {
             input_size: 416,
             class: PERSON,
             threshold: 0.6,
@@ -242,7 +242,7 @@ pub fn postprocess(
     decoded: &[Tensor],
     heads: &[YoloHead],
     lb: &Letterbox,
-    params: &YoloParams,
+    params: &YoloSettings,
 ) -> Result<Vec<Detection>> {
     let mut dets = Vec::new();
     for (d, head) in decoded.iter().zip(heads) {
@@ -262,21 +262,21 @@ pub struct YoloV3Detector<'g> {
     gpu: &'g Gpu,
     model: GpuYoloV3,
     heads: Vec<YoloHead>,
-    params: YoloParams,
+    params: YoloSettings,
 }
 
 impl<'g> YoloV3Detector<'g> {
     /// The embedded yolov3.cfg with safetensors weights (`dtp convert
     /// darknet`), letterboxing into `input_size` squared (416 or 608).
     pub fn new(gpu: &'g Gpu, weights: &Path, input_size: u32) -> Result<Self> {
-        let params = YoloParams {
+        let params = YoloSettings {
             input_size: input_size as usize,
-            ..YoloParams::default()
+            ..YoloSettings::default()
         };
         Self::from_model(gpu, &YoloV3::load(Cfg::yolov3(), weights)?, params)
     }
 
-    pub fn from_model(gpu: &'g Gpu, model: &YoloV3, params: YoloParams) -> Result<Self> {
+    pub fn from_model(gpu: &'g Gpu, model: &YoloV3, params: YoloSettings) -> Result<Self> {
         let s = params.input_size;
         if s == 0 || !s.is_multiple_of(crate::models::yolov3::STRIDE) {
             return Err(Error::Invalid(format!(
@@ -303,7 +303,7 @@ impl<'g> YoloV3Detector<'g> {
         })
     }
 
-    pub fn params(&self) -> &YoloParams {
+    pub fn params(&self) -> &YoloSettings {
         &self.params
     }
 

@@ -11,7 +11,7 @@ use super::timing::{median, print_profile};
 use super::{emit, FrameSize};
 use crate::annotate::{Detection as TrackDet, Tracker, TrackerParams};
 use crate::detect::{
-    fasterrcnn_detector, Detector, DetectorSpec, FasterRcnnSettings, HogDetector, HogParams,
+    fasterrcnn_detector, Detector, DetectorSpec, FasterRcnnSettings, HogDetector, HogSettings,
     YoloV3Detector,
 };
 use crate::engine::Gpu;
@@ -121,7 +121,7 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
             (det, flop, size)
         }
         DetectorSpec::Builtin => {
-            let det = HogDetector::new(crate::ops::Backend::Gpu(gpu), HogParams::default())?;
+            let det = HogDetector::new(crate::ops::Backend::Gpu(gpu), HogSettings::default())?;
             (Box::new(det), 0.0, format!("{h}x{w} pyramid"))
         }
         DetectorSpec::File(p) => {

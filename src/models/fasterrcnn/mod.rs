@@ -169,7 +169,7 @@ pub struct FasterRcnn {
 
 /// Everything `dtp infer fasterrcnn` writes.
 #[derive(Clone, Debug)]
-pub struct Outputs {
+pub struct FasterRcnnOutputs {
     /// The five FPN levels `[256, H, W]` (`0`..`3`, `pool`) of the padded image.
     pub features: Vec<Tensor>,
     /// Per level, the RPN head's objectness `[3, H, W]` and deltas `[12, H, W]`.
@@ -235,7 +235,7 @@ impl FasterRcnn {
     }
 
     /// CPU reference of the whole detector on `image` `[3, H, W]`.
-    pub fn forward_cpu(&self, image: &Tensor, t: &Transform) -> Result<Outputs> {
+    pub fn forward_cpu(&self, image: &Tensor, t: &Transform) -> Result<FasterRcnnOutputs> {
         check_image(image.shape(), Some(image))?;
         let p = t.prepare(image)?;
         let body = self.backbone.forward_cpu(&p.tensor)?;
@@ -295,9 +295,9 @@ fn finish(
     proposals: Tensor,
     mut detections: Detections,
     p: &Prepared,
-) -> Result<Outputs> {
+) -> Result<FasterRcnnOutputs> {
     transform::boxes_to_original(&mut detections.boxes, p);
-    Ok(Outputs {
+    Ok(FasterRcnnOutputs {
         features: features.into_iter().map(unbatch).collect::<Result<_>>()?,
         rpn: head
             .into_iter()
@@ -350,7 +350,7 @@ impl GpuFasterRcnn {
 
     /// Two submissions: backbone, FPN and RPN head (the features stay on the
     /// device), then, after the proposals on the host, RoIAlign and the box head.
-    pub fn forward(&self, gpu: &Gpu, image: &Tensor, t: &Transform) -> Result<Outputs> {
+    pub fn forward(&self, gpu: &Gpu, image: &Tensor, t: &Transform) -> Result<FasterRcnnOutputs> {
         self.run(gpu, image, t, true)
     }
 
@@ -359,7 +359,7 @@ impl GpuFasterRcnn {
         Ok(self.run(gpu, image, t, false)?.detections)
     }
 
-    fn run(&self, gpu: &Gpu, image: &Tensor, t: &Transform, features_out: bool) -> Result<Outputs> {
+    fn run(&self, gpu: &Gpu, image: &Tensor, t: &Transform, features_out: bool) -> Result<FasterRcnnOutputs> {
         check_image(image.shape(), Some(image))?;
         let mut times = StageTimes::default();
         let mut clock = std::time::Instant::now();
@@ -416,7 +416,7 @@ impl GpuFasterRcnn {
 /// Write `out` as safetensors with the names of `dtp infer fasterrcnn`:
 /// `features.0..3`, `features.pool`, `rpn.objectness.L`, `rpn.deltas.L`,
 /// `proposals`, `boxes`, `scores` (f32) and `labels` (int64).
-pub fn save_outputs(path: &Path, out: &Outputs) -> Result<()> {
+pub fn save_outputs(path: &Path, out: &FasterRcnnOutputs) -> Result<()> {
     use safetensors::tensor::{Dtype, TensorView};
     let f32_bytes =
         |t: &Tensor| -> Vec<u8> { t.data().iter().flat_map(|v| v.to_le_bytes()).collect() };
