@@ -19,9 +19,7 @@ use crate::annotate::batch::{
     BatchSummary, Settings, Shard, Status, Totals, VideoEntry,
 };
 use crate::annotate::job::{annotate_video, samples_csv, AnnotateParams, Annotation};
-use crate::annotate::tracker::{MotionCost, TrackerParams};
-use crate::cli::detect::FasterRcnnResize;
-use crate::cli::infer::Backend as BackendArg;
+use crate::cli::options::{BackendChoice, ChainArgs};
 use crate::cli::Global;
 use crate::data::atomic::{check_folder_keeps_inputs, check_outputs, Outputs};
 use crate::data::mot::format_mot;
@@ -70,8 +68,9 @@ pub struct RunArgs {
     /// Only the list's videos at positions i, i+N, i+2N, ... (0-based).
     #[arg(long)]
     pub shard: Option<Shard>,
-    /// `builtin` (HOG), `file:det.txt` (MOTChallenge detections; in the batch
-    /// form a directory holding `<stem>.txt` per video), `yolov3:W.safetensors`.
+    /// `builtin` (HOG; also `hog`), `file:det.txt` (MOTChallenge detections;
+    /// in the batch form a directory holding `<stem>.txt` per video),
+    /// `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`.
     #[arg(long, default_value = "builtin")]
     pub detector: DetectorSpec,
     /// Frame rate to use instead of the container's.
@@ -79,102 +78,6 @@ pub struct RunArgs {
     pub fps: Option<f64>,
     #[command(flatten)]
     pub chain: ChainArgs,
-}
-
-/// The annotation chain's detector backend, tracker and post-filter
-/// settings: `dtp annotate` and `dtp forecast --detector` share them.
-#[derive(clap::Args, Debug)]
-pub struct ChainArgs {
-    /// Where the built-in and YOLOv3 detectors run.
-    #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: BackendArg,
-    /// Drop detections scoring below this before tracking (default: keep all).
-    #[arg(long, value_parser = crate::cli::bounded::range(-1e9_f32, 1e9_f32))]
-    pub min_confidence: Option<f32>,
-    /// Frames (at 30 fps) a confirmed track survives unmatched.
-    #[arg(long, default_value_t = 30, value_parser = crate::cli::bounded::range(1_u32, 1000_u32))]
-    pub max_age: u32,
-    /// Consecutive hits (at 30 fps) that confirm a new track.
-    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(1_u32, 100_u32))]
-    pub n_init: u32,
-    /// IoU matching rejects pairs with 1 - IoU above this.
-    #[arg(long, default_value_t = 0.7, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
-    pub max_iou_distance: f64,
-    /// Cascade cost between gated pairs (see `dtp track`).
-    #[arg(long, value_enum, default_value_t = MotionCost::Gate)]
-    pub motion_cost: MotionCost,
-    /// Post-filter: boxes at most this high at 1280x720 are dropped.
-    #[arg(long, default_value_t = 50.0, value_parser = crate::cli::bounded::range(0.0_f64, 720.0_f64))]
-    pub min_height: f64,
-    /// Post-filter: tracks with fewer 15 fps steps are dropped.
-    #[arg(long, default_value_t = 25, value_parser = crate::cli::bounded::range(1_usize, 100000_usize))]
-    pub min_steps: usize,
-    #[command(flatten)]
-    pub resize: FasterRcnnResize,
-}
-
-impl ChainArgs {
-    /// The options given with values other than their defaults, by name
-    /// (for `dtp forecast --tracks`, where they would have no effect).
-    pub fn changed(&self) -> Vec<&'static str> {
-        use clap::{Args, FromArgMatches};
-        let cmd = ChainArgs::augment_args(clap::Command::new("defaults"));
-        let d = ChainArgs::from_arg_matches(&cmd.get_matches_from(["defaults"]))
-            .expect("the defaults parse");
-        [
-            ("--backend", self.backend != d.backend),
-            ("--min-confidence", self.min_confidence != d.min_confidence),
-            ("--max-age", self.max_age != d.max_age),
-            ("--n-init", self.n_init != d.n_init),
-            (
-                "--max-iou-distance",
-                self.max_iou_distance != d.max_iou_distance,
-            ),
-            ("--motion-cost", self.motion_cost != d.motion_cost),
-            ("--min-height", self.min_height != d.min_height),
-            ("--min-steps", self.min_steps != d.min_steps),
-        ]
-        .into_iter()
-        .filter_map(|(name, changed)| changed.then_some(name))
-        .chain(self.resize.changed())
-        .collect()
-    }
-
-    /// `spec` with this chain's Faster R-CNN settings: the resize, and
-    /// `--min-confidence` as its score threshold (the paper's 0.6 without
-    /// it). The resize options are refused with another detector.
-    pub fn detector(&self, spec: &DetectorSpec) -> Result<DetectorSpec> {
-        if let DetectorSpec::FasterRcnn(w, _) = spec {
-            let s = self.resize.settings(self.min_confidence);
-            return Ok(DetectorSpec::FasterRcnn(w.clone(), s));
-        }
-        let sizes = self.resize.changed();
-        if !sizes.is_empty() {
-            return Err(Error::Invalid(format!(
-                "{} resize frames for Faster R-CNN; the detector is {spec}",
-                sizes.join(" and ")
-            )));
-        }
-        Ok(spec.clone())
-    }
-
-    /// The chain's parameters; `fps` overrides the container's rate.
-    pub fn params(&self, fps: Option<f64>) -> AnnotateParams {
-        // Every number was bounded when it was parsed (cli::bounded).
-        AnnotateParams {
-            tracker: TrackerParams {
-                max_age: self.max_age,
-                n_init: self.n_init,
-                max_iou_distance: self.max_iou_distance,
-                motion_cost: self.motion_cost,
-                ..TrackerParams::default()
-            },
-            min_confidence: self.min_confidence,
-            fps,
-            min_height: self.min_height,
-            min_steps: self.min_steps,
-        }
-    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -274,7 +177,8 @@ impl<'g> Source<'g> {
 }
 
 fn make_gpu(a: &RunArgs, global: &Global) -> Result<Option<Gpu>> {
-    let needs = !matches!(a.detector, DetectorSpec::File(_)) && a.chain.backend == BackendArg::Gpu;
+    let needs =
+        !matches!(a.detector, DetectorSpec::File(_)) && a.chain.backend == BackendChoice::Gpu;
     needs.then(|| global.gpu()).transpose()
 }
 

@@ -7,16 +7,15 @@ use std::time::Instant;
 
 use image::{Rgb, RgbImage};
 
-use crate::cli::infer::Backend as BackendArg;
+use crate::cli::options::{BackendChoice, FasterRcnnResize};
 use crate::cli::Global;
 use crate::data::mot::{write_mot, MotRecord};
 use crate::data::video::VideoReader;
 use crate::detect::{
-    fasterrcnn_detector, yolov3_detector, Detection, Detector, DetectorSpec, FasterRcnnSettings,
-    HogDetector, HogSettings,
+    fasterrcnn_detector, yolov3_detector, Detection, Detector, DetectorSpec, HogDetector,
+    HogSettings,
 };
 use crate::error::{Error, Result};
-use crate::models::fasterrcnn::transform::Transform;
 use crate::ops::Backend;
 
 #[derive(clap::Args, Debug)]
@@ -33,13 +32,14 @@ pub struct Args {
     /// Also write each frame with its boxes drawn, as DIR/000001.png, ...
     #[arg(long)]
     pub render: Option<PathBuf>,
-    /// `builtin` (HOG + linear SVM, OpenCV's default people detector, no
-    /// weights), `yolov3:W.safetensors` or `fasterrcnn:W`.
+    /// `builtin` (also `hog`: HOG + linear SVM, OpenCV's default people
+    /// detector, no weights), `yolov3:W.safetensors` or
+    /// `fasterrcnn:W.safetensors`.
     #[arg(long, default_value = "builtin")]
     pub detector: DetectorSpec,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: BackendArg,
+    pub backend: BackendChoice,
     #[command(flatten)]
     pub resize: FasterRcnnResize,
     /// Faster R-CNN: the score a person needs (the paper's 0.6 without it).
@@ -98,8 +98,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         ..HogSettings::default()
     };
     let gpu = match args.backend {
-        BackendArg::Gpu => Some(global.gpu()?),
-        BackendArg::Cpu => None,
+        BackendChoice::Gpu => Some(global.gpu()?),
+        BackendChoice::Cpu => None,
     };
     let backend = gpu.as_ref().map_or(Backend::Cpu, Backend::Gpu);
     let mut detector = match &args.detector {
@@ -189,42 +189,6 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         args.output.display()
     );
     Ok(())
-}
-
-/// Faster R-CNN's resize options (torchvision's `min_size`, `max_size`),
-/// shared by `dtp detect`, `dtp annotate` and `dtp forecast --detector`.
-#[derive(clap::Args, Clone, Copy, Debug)]
-pub struct FasterRcnnResize {
-    /// Faster R-CNN: the resized frame's short side (torchvision's min_size).
-    #[arg(long, default_value_t = Transform::default().min_size, value_parser = crate::cli::bounded::range(32_usize, 4096_usize))]
-    pub min_size: usize,
-    /// Faster R-CNN: the resized frame's long side at most (max_size).
-    #[arg(long, default_value_t = Transform::default().max_size, value_parser = crate::cli::bounded::range(32_usize, 8192_usize))]
-    pub max_size: usize,
-}
-
-impl FasterRcnnResize {
-    /// The options given with values other than torchvision's defaults.
-    pub fn changed(&self) -> Vec<&'static str> {
-        let d = Transform::default();
-        [
-            ("--min-size", self.min_size != d.min_size),
-            ("--max-size", self.max_size != d.max_size),
-        ]
-        .into_iter()
-        .filter_map(|(name, changed)| changed.then_some(name))
-        .collect()
-    }
-
-    /// The detector's settings: this resize, and `threshold` instead of the
-    /// paper's 0.6 where given.
-    pub fn settings(&self, threshold: Option<f32>) -> FasterRcnnSettings {
-        let mut s = FasterRcnnSettings::default();
-        s.transform.min_size = self.min_size;
-        s.transform.max_size = self.max_size;
-        s.threshold = threshold.unwrap_or(s.threshold);
-        s
-    }
 }
 
 /// Refuse `options` given with values other than their defaults: they set

@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use crate::cli::infer::Backend;
+use crate::cli::options::BackendChoice;
 use crate::cli::Global;
 use crate::data::atomic::check_outputs;
 use crate::data::flo::write_flo_and_png;
@@ -38,7 +38,7 @@ pub struct Args {
     pub viz: Option<PathBuf>,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference (slow).
     #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: Backend,
+    pub backend: BackendChoice,
     /// Farneback: compute the flow this many times and report the timings
     /// (the first run also compiles the GPU pipelines).
     #[arg(long, default_value_t = 1, value_parser = crate::cli::bounded::range(1_usize, 1000_usize))]
@@ -73,8 +73,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         match (method, &args.weights) {
             (FlowMethod::Farneback, _) => {
                 let gpu = match args.backend {
-                    Backend::Gpu => Some(global.gpu()?),
-                    Backend::Cpu => None,
+                    BackendChoice::Gpu => Some(global.gpu()?),
+                    BackendChoice::Cpu => None,
                 };
                 let backend = gpu
                     .as_ref()
@@ -113,8 +113,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     let (h64, w64) = run_size(h, w);
     let start = Instant::now();
     let flow = match args.backend {
-        Backend::Cpu => FlowNet2Css::load(&weights)?.forward_cpu(&x)?,
-        Backend::Gpu => {
+        BackendChoice::Cpu => FlowNet2Css::load(&weights)?.forward_cpu(&x)?,
+        BackendChoice::Gpu => {
             let gpu = global.gpu()?;
             let model = GpuFlowNet2Css::load(&gpu, &weights)?;
             let loaded = start.elapsed().as_secs_f64();

@@ -8,8 +8,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::cli::annotate::ChainArgs;
-use crate::cli::infer::Backend as BackendArg;
+use crate::cli::options::{BackendChoice, ChainArgs};
 use crate::cli::Global;
 use crate::data::atomic::{Outputs, Temporary};
 use crate::data::forecasts::forecasts_csv;
@@ -42,9 +41,9 @@ pub struct Args {
     #[arg(long)]
     pub tracks: Option<PathBuf>,
     /// Detect and track in the same pass instead of reading --tracks:
-    /// `builtin` (HOG, the default without --tracks), `file:det.txt`,
-    /// `yolov3:W.safetensors`; the tracker and post-filter options are
-    /// `dtp annotate`'s.
+    /// `builtin` (HOG, also `hog`; the default without --tracks),
+    /// `file:det.txt`, `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`;
+    /// the tracker and post-filter options are `dtp annotate`'s.
     #[arg(long)]
     pub detector: Option<DetectorSpec>,
     /// With --detector: drop the frames that arrive while one is being
@@ -218,7 +217,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     };
     // The device: for DTP, and for a detector that runs on it.
     let detector_on_gpu = detector.as_ref().is_some_and(|d| {
-        !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendArg::Gpu
+        !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendChoice::Gpu
     });
     if args.dtp_weights.is_none() {
         eprintln!("no --dtp-weights: forecasting CV and CA only");

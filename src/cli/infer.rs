@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 
+use crate::cli::options::BackendChoice;
 use crate::cli::Global;
 use crate::error::{Error, Result};
 use crate::models::flownet2css::check_input;
@@ -27,12 +28,6 @@ pub enum Model {
     Fasterrcnn,
 }
 
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Backend {
-    Gpu,
-    Cpu,
-}
-
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Which network.
@@ -53,7 +48,7 @@ pub struct Args {
     pub cfg: Option<PathBuf>,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: Backend,
+    pub backend: BackendChoice,
     /// Faster R-CNN: the resized image's short side.
     #[arg(long, default_value_t = 800, value_parser = clap::value_parser!(u32).range(32..=4096))]
     pub min_size: u32,
@@ -109,8 +104,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 .check_input(x.shape(), Some(&x))
                 .map_err(|e| Error::tensor(&args.input, "input", e.to_string()))?;
             match args.backend {
-                Backend::Cpu => model.forward_cpu(&x)?,
-                Backend::Gpu => {
+                BackendChoice::Cpu => model.forward_cpu(&x)?,
+                BackendChoice::Gpu => {
                     let gpu = global.gpu()?;
                     GpuResNet18::new(&gpu, &model)?.forward(&gpu, &x)?
                 }
@@ -121,8 +116,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             check_input(x.shape(), Some(&x))
                 .map_err(|e| Error::tensor(&args.input, "input", e.to_string()))?;
             match args.backend {
-                Backend::Cpu => FlowNet2Css::load(&args.weights)?.forward_cpu(&x)?,
-                Backend::Gpu => {
+                BackendChoice::Cpu => FlowNet2Css::load(&args.weights)?.forward_cpu(&x)?,
+                BackendChoice::Gpu => {
                     let gpu = global.gpu()?;
                     let model = GpuFlowNet2Css::load(&gpu, &args.weights)?;
                     let (y, mem) = model.forward_with_memory(&gpu, &x)?;
@@ -148,8 +143,8 @@ fn yolov3(args: &Args, x: crate::Tensor, global: &Global) -> Result<()> {
         .map_err(|e| Error::tensor(&args.input, "input", e.to_string()))?;
     let model = YoloV3::load(cfg, &args.weights)?;
     let heads = match args.backend {
-        Backend::Cpu => model.forward_cpu(&x)?,
-        Backend::Gpu => {
+        BackendChoice::Cpu => model.forward_cpu(&x)?,
+        BackendChoice::Gpu => {
             let gpu = global.gpu()?;
             GpuYoloV3::new(&gpu, &model)?.forward(&gpu, &x)?
         }
@@ -180,8 +175,8 @@ fn fasterrcnn(args: &Args, global: &Global) -> Result<()> {
     let model = FasterRcnn::load(&args.weights)?;
     let start = std::time::Instant::now();
     let out = match args.backend {
-        Backend::Cpu => model.forward_cpu(&image, &t)?,
-        Backend::Gpu => {
+        BackendChoice::Cpu => model.forward_cpu(&image, &t)?,
+        BackendChoice::Gpu => {
             let gpu = global.gpu()?;
             let dev = GpuFasterRcnn::new(&gpu, &model)?;
             let weights = gpu.memory().live_bytes;

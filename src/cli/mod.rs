@@ -82,6 +82,7 @@ pub mod flow_farneback;
 pub mod forecast;
 pub mod infer;
 pub mod moteval;
+pub mod options;
 pub mod protocol;
 pub mod track;
 pub mod train;

@@ -2,7 +2,8 @@
 
 use std::path::PathBuf;
 
-use crate::annotate::tracker::{track_mot, MotionCost, TrackerParams};
+use crate::annotate::tracker::track_mot;
+use crate::cli::options::TrackerArgs;
 use crate::cli::Global;
 use crate::data::mot::{read_mot, write_mot};
 use crate::error::Result;
@@ -27,37 +28,18 @@ pub struct Args {
     /// Output tracks, MOTChallenge text (written atomically).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Frames (at 30 fps) a confirmed track survives unmatched; cascade depth.
-    #[arg(long, default_value_t = 30, value_parser = crate::cli::bounded::range(1_u32, 1000_u32))]
-    pub max_age: u32,
-    /// Consecutive hits (at 30 fps) that confirm a new track.
-    #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(1_u32, 100_u32))]
-    pub n_init: u32,
-    /// IoU matching rejects pairs with 1 - IoU above this.
-    #[arg(long, default_value_t = 0.7, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
-    pub max_iou_distance: f64,
+    #[command(flatten)]
+    pub tracker: TrackerArgs,
     /// Detections with lower confidence are dropped before tracking
     /// (the reference application's default).
     #[arg(long, default_value_t = 0.8, value_parser = crate::cli::bounded::range(-1e9_f32, 1e9_f32))]
     pub min_confidence: f32,
-    /// Cascade cost between gated pairs: `gate` (squared Mahalanobis),
-    /// `iou`, or `constant` (ties broken by solver order, as DeepSORT
-    /// without appearance features).
-    #[arg(long, value_enum, default_value_t = MotionCost::Gate)]
-    pub motion_cost: MotionCost,
 }
 
 pub fn run(args: Args, _global: &Global) -> Result<()> {
     let inputs = [("--detections", args.detections.as_path())];
     crate::data::atomic::check_outputs(&[("-o", &args.output)], &inputs)?;
-    let base = TrackerParams {
-        max_iou_distance: args.max_iou_distance,
-        max_age: args.max_age,
-        n_init: args.n_init,
-        motion_cost: args.motion_cost,
-        ..TrackerParams::default()
-    };
-    let params = base.at_fps(args.fps);
+    let params = args.tracker.params().at_fps(args.fps);
     let dets = read_mot(&args.detections)?;
     if dets.is_empty() {
         log::warn!(

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use super::baselines::{print_table, Row};
-use super::infer::Backend as BackendArg;
+use super::options::BackendChoice;
 use super::protocol::ProtocolArgs;
 // `pub`: `dtp bench train` takes the same `--bn` through `train::BnArg`.
 pub use super::train_step::BnArg;
@@ -65,7 +65,7 @@ pub struct ScoreArgs {
     #[arg(short, long)]
     pub output: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: BackendArg,
+    pub backend: BackendChoice,
 }
 
 #[derive(clap::Args, Debug)]
@@ -177,7 +177,7 @@ pub struct RunArgs {
     pub checkpoint_every: Option<usize>,
     /// Where the network trains and the flow is computed.
     #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: BackendArg,
+    pub backend: BackendChoice,
     /// Stop after this many batches, as if killed (for tests of --resume).
     #[arg(long, hide = true, value_parser = crate::cli::bounded::range(1_usize, 100000000_usize))]
     pub stop_after_batches: Option<usize>,
@@ -265,8 +265,8 @@ fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
         crate::data::atomic::check_outputs(&[("-o", out)], &inputs)?;
     }
     let gpu = match a.backend {
-        BackendArg::Gpu => Some(global.gpu()?),
-        BackendArg::Cpu => None,
+        BackendChoice::Gpu => Some(global.gpu()?),
+        BackendChoice::Cpu => None,
     };
     let report = score_file(
         &ScoreOptions {
@@ -408,8 +408,8 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         stop_after_batches: a.stop_after_batches,
     };
     let gpu = match a.backend {
-        BackendArg::Gpu => Some(global.gpu()?),
-        BackendArg::Cpu => None,
+        BackendChoice::Gpu => Some(global.gpu()?),
+        BackendChoice::Cpu => None,
     };
     let summary = train(&opts, gpu.as_ref())?;
     eprintln!(

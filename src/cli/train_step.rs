@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use super::infer::Backend;
+use super::options::BackendChoice;
 use super::Global;
 use crate::error::{Error, Result};
 use crate::models::resnet18::PREFIXES;
@@ -57,7 +57,7 @@ pub struct StepArgs {
     pub bn: BnArg,
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust references.
     #[arg(long, value_enum, default_value = "gpu")]
-    pub backend: Backend,
+    pub backend: BackendChoice,
     /// The state after the last step: the model's tensors under the input's
     /// names, `adam.m.<name>`, `adam.v.<name>` and `loss` [K].
     #[arg(short = 'o', long)]
@@ -103,8 +103,8 @@ pub fn run(args: &StepArgs, global: &Global) -> Result<()> {
         momentum: 0.1,
     };
     let gpu = match args.backend {
-        Backend::Gpu => Some(global.gpu()?),
-        Backend::Cpu => None,
+        BackendChoice::Gpu => Some(global.gpu()?),
+        BackendChoice::Cpu => None,
     };
     let backend = match &gpu {
         Some(g) => crate::ops::Backend::Gpu(g),

@@ -359,7 +359,13 @@ impl GpuFasterRcnn {
         Ok(self.run(gpu, image, t, false)?.detections)
     }
 
-    fn run(&self, gpu: &Gpu, image: &Tensor, t: &Transform, features_out: bool) -> Result<FasterRcnnOutputs> {
+    fn run(
+        &self,
+        gpu: &Gpu,
+        image: &Tensor,
+        t: &Transform,
+        features_out: bool,
+    ) -> Result<FasterRcnnOutputs> {
         check_image(image.shape(), Some(image))?;
         let mut times = StageTimes::default();
         let mut clock = std::time::Instant::now();
