@@ -56,7 +56,7 @@ fn run() -> dtp::Result<()> {
     if let Some(d) = args.get(1) {
         config.detector = d.parse().map_err(dtp::Error::Invalid)?;
     }
-    let mut online = OnlinePipeline::new(None, &config)?;
+    let mut online = OnlinePipeline::new(None, &config, None)?;
 
     // Decoding elsewhere: ffmpeg's raw frames, read on their own thread;
     // at most 4 frames wait, so a slow pipeline holds the decoder back.

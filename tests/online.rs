@@ -159,7 +159,7 @@ fn push_frame_with_timestamps_gives_the_offline_forecasts() {
     dtp_ok(&["forecast", "--video", v, "--tracks", t, "-o", c]);
     let mut config = OnlineConfig::new(10.0);
     config.detector = detections().parse().unwrap();
-    let mut online = OnlinePipeline::new(None, &config).unwrap();
+    let mut online = OnlinePipeline::new(None, &config, None).unwrap();
     let mut all: Vec<Forecast> = Vec::new();
     for frame in dtp::data::video::VideoReader::open(&video).unwrap() {
         let f = frame.unwrap();
@@ -192,7 +192,7 @@ fn walker() -> OnlinePipeline<'static> {
     config.params.min_height = 0.0;
     config.params.tracker.n_init = 1;
     let det = Box::new(FileDetector::from_records(&records, "walker"));
-    OnlinePipeline::with_detector(None, det, &config).unwrap()
+    OnlinePipeline::with_detector(None, det, &config, None).unwrap()
 }
 
 const FRAME: [u8; 64 * 48 * 3] = [0u8; 64 * 48 * 3];

@@ -15,6 +15,7 @@ use common::gpu;
 use dtp::data::video::{Decoded, VideoReader};
 use dtp::data::video_writer::VideoWriter;
 use dtp::models::weights::{save, SaveDtype};
+use dtp::models::DtpModel;
 use dtp::pipeline::run::{run, RunOptions, RunSummary};
 use dtp::pipeline::source::OnCorrupt;
 use dtp::{Error, Tensor};
@@ -58,11 +59,11 @@ fn opts(video: &Path, tracks: &Path) -> RunOptions {
 }
 
 fn run_ok(o: &RunOptions) -> RunSummary {
-    run(Some(gpu()), o).unwrap_or_else(|e| panic!("run failed: {e}"))
+    run(Some(gpu()), o, None).unwrap_or_else(|e| panic!("run failed: {e}"))
 }
 
 fn run_err(o: &RunOptions) -> Error {
-    match run(Some(gpu()), o) {
+    match run(Some(gpu()), o, None) {
         Err(e) => e,
         Ok(s) => panic!("expected an error, got {} steps", s.steps),
     }
@@ -451,10 +452,6 @@ fn tracks_beyond_the_video_outside_the_image_and_short() {
 #[test]
 fn weights_of_another_model_name_the_tensor() {
     let dir = common::temp_dir("pipeline", "weights");
-    let clip = dir.join("clip.mp4");
-    write_clip(&clip, 2, 64, 48, 15, "libx264");
-    let tracks = dir.join("t.txt");
-    write_mot(&tracks, &[(1, 1, 2, 5.0, 8.0)]);
     let t = Tensor::zeros(&[64, 6, 7, 7]);
     // A FlowNet2-CSS tensor name.
     let flownet = dir.join("flownet.safetensors");
@@ -464,11 +461,7 @@ fn weights_of_another_model_name_the_tensor() {
         SaveDtype::F32,
     )
     .unwrap();
-    let e = run_err(&RunOptions {
-        dtp_weights: Some(flownet),
-        ..opts(&clip, &tracks)
-    })
-    .to_string();
+    let e = DtpModel::load(&flownet).unwrap_err().to_string();
     assert!(
         e.contains("flownet.safetensors") && e.contains("conv1.weight"),
         "{e}"
@@ -481,11 +474,7 @@ fn weights_of_another_model_name_the_tensor() {
         SaveDtype::F32,
     )
     .unwrap();
-    let e = run_err(&RunOptions {
-        dtp_weights: Some(odd),
-        ..opts(&clip, &tracks)
-    })
-    .to_string();
+    let e = DtpModel::load(&odd).unwrap_err().to_string();
     assert!(
         e.contains("tensor `conv1.weight`") && e.contains("[64, 5, 7, 7]"),
         "{e}"
@@ -493,11 +482,7 @@ fn weights_of_another_model_name_the_tensor() {
     // Not safetensors at all.
     let junk = dir.join("junk.safetensors");
     std::fs::write(&junk, "hello").unwrap();
-    let e = run_err(&RunOptions {
-        dtp_weights: Some(junk),
-        ..opts(&clip, &tracks)
-    })
-    .to_string();
+    let e = DtpModel::load(&junk).unwrap_err().to_string();
     assert!(e.contains("junk.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

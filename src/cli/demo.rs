@@ -19,6 +19,7 @@ use crate::data::mot::format_mot;
 use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::models::DtpModel;
 use crate::online::{run_video, OnlineConfig, VideoOptions};
 
 const CLIP: &[u8] = include_bytes!("../../assets/demo/vtest_heldout.mp4");
@@ -65,37 +66,39 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     let ours = crate::pipeline::render::is_step_png;
     crate::data::atomic::check_folder_keeps_inputs("-o", &frames_dir, &ours, &inputs)?;
     // Weights that cannot be read stop it before anything is written.
-    if let (Some(w), false) = (&args.dtp_weights, args.no_dtp) {
-        crate::models::DtpModel::load(w)?;
-    }
+    let given = match (&args.dtp_weights, args.no_dtp) {
+        (Some(w), false) => Some((w.clone(), DtpModel::load(w)?)),
+        _ => None,
+    };
     std::fs::create_dir_all(&frames_dir).map_err(|e| Error::io(&frames_dir, e))?;
     let clip = out.join("vtest_heldout.mp4");
     write_atomic(&clip, CLIP)?;
-    let dtp_weights = match (&args.dtp_weights, args.no_dtp) {
+    let dtp = match (given, args.no_dtp) {
         (_, true) => None,
-        (Some(w), false) => Some(w.clone()),
+        (Some(given), false) => Some(given),
         (None, false) => {
             let shipped = out.join("dtp_vtest.safetensors");
             write_atomic(&shipped, DTP)?;
-            Some(shipped)
+            let model = DtpModel::load(&shipped)?;
+            Some((shipped, model))
         }
     };
     eprintln!(
         "demo: {} frames of vtest.avi (held out from training), detected (built-in HOG) and \
          tracked (DeepSORT) as they come, Farneback flow, {}",
         args.frames,
-        match &dtp_weights {
-            Some(w) => format!("DTP {} (red), CV (green), CA (blue)", w.display()),
+        match &dtp {
+            Some((w, _)) => format!("DTP {} (red), CV (green), CA (blue)", w.display()),
             None => "CV and CA only".to_string(),
         }
     );
     // DTP needs the device; HOG runs on it too when it is there, else on
     // the CPU (--no-dtp needs no adapter at all).
-    let gpu = dtp_weights.as_ref().map(|_| global.gpu()).transpose()?;
+    let model = dtp.as_ref().map(|(_, m)| m);
+    let gpu = model.map(|_| global.gpu()).transpose()?;
     let config = OnlineConfig {
         detector: DetectorSpec::Builtin,
         flow: FlowBackend::Farneback,
-        dtp_weights,
         // The length filter is for training samples; a forecast needs no
         // long track, so the CSV keeps every track the frames show.
         params: AnnotateParams {
@@ -109,7 +112,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         render: Some(frames_dir.clone()),
         ..VideoOptions::new(clip)
     };
-    let summary = run_video(gpu.as_ref(), &opts, &config, None)?;
+    let summary = run_video(gpu.as_ref(), &opts, &config, model, None)?;
     let csv = out.join("forecasts.csv");
     write_atomic(&csv, forecasts_csv(&summary.forecasts).as_bytes())?;
     let tracks = out.join("tracks.txt");

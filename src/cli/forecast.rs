@@ -16,6 +16,7 @@ use crate::data::mot::format_mot;
 use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::models::{DtpInput, DtpModel};
 use crate::online::jsonl::JsonLines;
 use crate::online::{run_video, OnlineConfig, VideoOptions};
 use crate::pipeline::run::{run, RunOptions, RunSummary};
@@ -178,12 +179,14 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
              (CV and CA come from the tracks); drop --flow or give --dtp-weights"
         )));
     }
-    if let (Some(flow), Some(w)) = (&args.flow, &args.dtp_weights) {
-        if crate::models::dtp::read_metadata(w)?
-            .get("input")
-            .map(String::as_str)
-            == Some("rgb")
-        {
+    // The weights before any decoding: a wrong file fails first.
+    let model = args
+        .dtp_weights
+        .as_deref()
+        .map(DtpModel::load)
+        .transpose()?;
+    if let (Some(flow), Some(m), Some(w)) = (&args.flow, &model, &args.dtp_weights) {
+        if m.input == DtpInput::Rgb {
             return Err(Error::file(
                 w,
                 format!(
@@ -219,10 +222,10 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     let detector_on_gpu = detector.as_ref().is_some_and(|d| {
         !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendChoice::Gpu
     });
-    if args.dtp_weights.is_none() {
+    if model.is_none() {
         eprintln!("no --dtp-weights: forecasting CV and CA only");
     }
-    let gpu = (args.dtp_weights.is_some() || detector_on_gpu)
+    let gpu = (model.is_some() || detector_on_gpu)
         .then(|| global.gpu())
         .transpose()?;
     let mut jsonl = args.jsonl.as_deref().map(JsonLines::create).transpose()?;
@@ -234,12 +237,12 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     video: args.video,
                     tracks: tracks.clone(),
                     flow,
-                    dtp_weights: args.dtp_weights,
                     max_frames: args.frames,
                     render,
                     fps: args.fps,
                     on_corrupt: args.on_corrupt,
                 },
+                model.as_ref(),
             )
             .map_err(shown)?;
             let made = summary.forecasts.len() as u64;
@@ -250,7 +253,6 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             let config = OnlineConfig {
                 detector: detector.clone(),
                 flow,
-                dtp_weights: args.dtp_weights,
                 params: args.chain.params(args.fps),
                 ..OnlineConfig::new(args.fps.unwrap_or(15.0))
             };
@@ -264,7 +266,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 live_timeout: Duration::from_secs_f64(args.live_timeout),
                 keep: args.output.is_some() || args.tracks_out.is_some(),
             };
-            let s = run_video(gpu.as_ref(), &opts, &config, jsonl.as_mut()).map_err(shown)?;
+            let s = run_video(gpu.as_ref(), &opts, &config, model.as_ref(), jsonl.as_mut())
+                .map_err(shown)?;
             eprint!("{}", s.latency.table(!s.kind.is_live()));
             if args.realtime {
                 eprintln!(

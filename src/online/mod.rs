@@ -70,8 +70,6 @@ pub struct OnlineConfig {
     /// one is given, else (HOG only) on the CPU.
     pub detector: DetectorSpec,
     pub flow: FlowBackend,
-    /// Without them only CV and CA are forecast, and no GPU is needed.
-    pub dtp_weights: Option<PathBuf>,
     /// Tracker settings and post-filters as `dtp annotate` takes them
     /// (`fps` there is ignored: see `fps` here; `min_steps`: see the module).
     pub params: AnnotateParams,
@@ -80,14 +78,12 @@ pub struct OnlineConfig {
 }
 
 impl OnlineConfig {
-    /// The built-in detector, Farneback flow, no DTP weights, `dtp annotate`'s
-    /// defaults.
+    /// The built-in detector, Farneback flow, `dtp annotate`'s defaults.
     pub fn new(fps: f64) -> Self {
         OnlineConfig {
             fps,
             detector: DetectorSpec::Builtin,
             flow: FlowBackend::Farneback,
-            dtp_weights: None,
             params: AnnotateParams::default(),
             source: PathBuf::from("<pushed frames>"),
         }
@@ -133,12 +129,16 @@ pub struct OnlinePipeline<'g> {
 
 impl<'g> OnlinePipeline<'g> {
     /// The detector of `config.detector`; `gpu` runs it (HOG, YOLOv3) and
-    /// DTP, and may be `None` for HOG on the CPU or a replayed file without
-    /// DTP weights.
-    pub fn new(gpu: Option<&'g Gpu>, config: &OnlineConfig) -> Result<Self> {
+    /// `model` (`DtpModel::load`; without it only CV and CA are forecast),
+    /// and may be `None` for HOG on the CPU or a replayed file without DTP.
+    pub fn new(
+        gpu: Option<&'g Gpu>,
+        config: &OnlineConfig,
+        model: Option<&DtpModel>,
+    ) -> Result<Self> {
         let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
         let detector = open_detector(&config.detector, backend)?;
-        Self::with_detector(gpu, detector, config)
+        Self::with_detector(gpu, detector, config, model)
     }
 
     /// With a detector of the caller's (`config.detector` is not used).
@@ -146,14 +146,9 @@ impl<'g> OnlinePipeline<'g> {
         gpu: Option<&'g Gpu>,
         detector: Box<dyn Detector + 'g>,
         config: &OnlineConfig,
+        model: Option<&DtpModel>,
     ) -> Result<Self> {
-        let model = config
-            .dtp_weights
-            .as_deref()
-            .map(DtpModel::load)
-            .transpose()?;
-        // The model's weights are on the device now; the host copy goes.
-        let stepper = Stepper::new(gpu, model.as_ref(), &config.flow)?;
+        let stepper = Stepper::new(gpu, model, &config.flow)?;
         Ok(OnlinePipeline {
             detector,
             tracker: FrameTracker::new(&config.source, config.fps, &config.params)?,

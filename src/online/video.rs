@@ -23,6 +23,7 @@ use crate::data::live::SourceKind;
 use crate::data::mot::MotRecord;
 use crate::engine::Gpu;
 use crate::error::Result;
+use crate::models::DtpModel;
 use crate::pipeline::render::{RenderSink, RenderTarget};
 use crate::pipeline::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use crate::trajectory::Forecast;
@@ -88,12 +89,13 @@ pub struct VideoSummary {
 }
 
 /// Runs `opts.video` through an `OnlinePipeline` built from `config` (its
-/// `fps` and `source` come from the video), writing each step to `jsonl`
+/// `fps` and `source` come from the video) and `model`, writing each step to `jsonl`
 /// as it is computed.
 pub fn run_video(
     gpu: Option<&Gpu>,
     opts: &VideoOptions,
     config: &OnlineConfig,
+    model: Option<&DtpModel>,
     mut jsonl: Option<&mut JsonLines>,
 ) -> Result<VideoSummary> {
     let start = Instant::now();
@@ -144,7 +146,7 @@ pub fn run_video(
         source: opts.video.clone(),
         ..config.clone()
     };
-    let mut online = OnlinePipeline::new(gpu, &config)?;
+    let mut online = OnlinePipeline::new(gpu, &config, model)?;
     let mut render = opts
         .render
         .as_ref()

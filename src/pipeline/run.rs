@@ -20,7 +20,6 @@ pub struct RunOptions {
     pub video: PathBuf,
     pub tracks: PathBuf,
     pub flow: FlowBackend,
-    pub dtp_weights: Option<PathBuf>,
     /// Stop after this many source frames.
     pub max_frames: Option<u64>,
     /// Draw each step's forecasts on its frame: a video file (`.mp4`,
@@ -38,7 +37,6 @@ impl RunOptions {
             video: video.into(),
             tracks: tracks.into(),
             flow: FlowBackend::Farneback,
-            dtp_weights: None,
             max_frames: None,
             render: None,
             fps: None,
@@ -62,21 +60,15 @@ fn warn(progress: &mut Progress, warnings: &mut Vec<String>, msg: String) {
     warnings.push(msg);
 }
 
-/// `gpu` is needed with DTP weights only: CV and CA are CPU work.
-pub fn run(gpu: Option<&Gpu>, opts: &RunOptions) -> Result<RunSummary> {
-    // The weights first: a wrong file fails before any decoding.
-    let model = opts
-        .dtp_weights
-        .as_deref()
-        .map(DtpModel::load)
-        .transpose()?;
+/// `model` (`DtpModel::load`), when given, forecasts beside CV and CA and
+/// needs `gpu`: CV and CA are CPU work.
+pub fn run(gpu: Option<&Gpu>, opts: &RunOptions, model: Option<&DtpModel>) -> Result<RunSummary> {
     let (tracks, track_size) = read_tracks(&opts.tracks)?;
-    run_with_tracks(gpu, opts, model.as_ref(), &tracks, track_size)
+    run_with_tracks(gpu, opts, model, &tracks, track_size)
 }
 
 /// `run` with the tracks (and the size their boxes are in, when not the
-/// video's) and the model (`DtpModel::load`) already loaded; `opts.tracks`
-/// only names them.
+/// video's) already loaded; `opts.tracks` only names them.
 pub fn run_with_tracks(
     gpu: Option<&Gpu>,
     opts: &RunOptions,
