@@ -9,7 +9,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::{dtp_output, missing_fixture, temp_dir};
-use dtp::models::weights::Weights;
+use dtp::models::pth::PthFormat;
+use dtp::models::weights::{Origin, Weights};
 
 const MODELS: [&str; 5] = ["resnet18", "dtp", "flownet2css", "fasterrcnn", "dtypes"];
 const FORMATS: [&str; 2] = ["zip", "legacy"];
@@ -71,9 +72,16 @@ fn every_checkpoint_reads_as_its_safetensors() {
         for fmt in FORMATS {
             let pth = Weights::open(d.join(format!("{name}_{fmt}.pth"))).unwrap();
             assert_same_tensors(&pth, &st);
-            assert!(pth
-                .origin()
-                .contains(if fmt == "zip" { "zip" } else { "legacy" }));
+            let format = if fmt == "zip" {
+                PthFormat::Zip
+            } else {
+                PthFormat::Legacy
+            };
+            assert!(
+                matches!(pth.origin(), Origin::Pth { format: f, .. } if *f == format),
+                "{name}_{fmt}.pth: {}",
+                pth.origin()
+            );
         }
     }
     // The views: a transposed one, and two slices of one storage.

@@ -15,7 +15,7 @@ use crate::cli::Global;
 use crate::data::atomic::write_atomic;
 use crate::error::{Error, Result};
 use crate::models::darknet::{read_weights, Cfg};
-use crate::models::weights::Weights;
+use crate::models::weights::{Origin, Weights};
 use crate::models::YoloV3;
 
 #[derive(clap::Args, Debug)]
@@ -90,7 +90,7 @@ pub fn run(args: Args, _global: &Global) -> Result<()> {
                 &[("CHECKPOINT", &a.checkpoint)],
             )?;
             let w = Weights::open_key(&a.checkpoint, a.key.as_deref())?;
-            if w.origin() == "safetensors" {
+            if *w.origin() == Origin::Safetensors {
                 return Err(Error::file(
                     &a.checkpoint,
                     "already safetensors: every command reads it as it is",

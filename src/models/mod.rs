@@ -8,6 +8,7 @@ pub mod flownet2css;
 pub mod pickle;
 pub mod pth;
 pub mod resnet18;
+pub mod stored_tensor;
 pub mod weights;
 pub mod yolov3;
 

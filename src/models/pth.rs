@@ -20,22 +20,32 @@ use safetensors::Dtype;
 
 use crate::error::quote;
 use crate::models::pickle::{self, dtype_name, StorageRef, TensorRef, Value, MAX_DEPTH};
+use crate::models::stored_tensor::StoredTensor;
 
-/// One tensor of a checkpoint, in place in the file's bytes.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct PthTensor {
-    pub dtype: Dtype,
-    pub shape: Vec<usize>,
-    /// In elements, as PyTorch gives them.
-    pub strides: Vec<usize>,
-    /// Byte of the file where element [0, 0, ...] is.
-    pub start: usize,
+/// Which of `torch.save`'s two containers a checkpoint is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PthFormat {
+    Zip,
+    Legacy,
 }
 
-/// The tensors of a state dict, and a line saying where they came from.
+impl std::fmt::Display for PthFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PthFormat::Zip => "PyTorch zip checkpoint",
+            PthFormat::Legacy => "PyTorch legacy checkpoint",
+        })
+    }
+}
+
+/// The tensors of a state dict, in place in the file's bytes, and where
+/// they came from.
 pub struct Checkpoint {
-    pub tensors: Vec<(String, PthTensor)>,
-    pub origin: String,
+    pub tensors: Vec<(String, StoredTensor)>,
+    pub format: PthFormat,
+    /// Where the state dict was: "state dict at the top level", "state dict
+    /// under `model`".
+    pub place: String,
 }
 
 /// The legacy format's first pickle: 0x1950a86a20f9469cfc6c as LONG1.
@@ -70,10 +80,10 @@ pub fn is_pth(bytes: &[u8]) -> bool {
 pub fn read(bytes: &[u8], key: Option<&str>) -> Result<Checkpoint, String> {
     let (format, top, storages) = if is_zip(bytes) {
         let (top, storages) = read_zip(bytes)?;
-        ("PyTorch zip checkpoint", top, storages)
+        (PthFormat::Zip, top, storages)
     } else if is_legacy(bytes) {
         let (top, storages) = read_legacy(bytes)?;
-        ("PyTorch legacy checkpoint", top, storages)
+        (PthFormat::Legacy, top, storages)
     } else {
         return Err(
             "not a PyTorch checkpoint (neither a zip archive nor the legacy format)".into(),
@@ -106,7 +116,8 @@ pub fn read(bytes: &[u8], key: Option<&str>) -> Result<Checkpoint, String> {
     }
     Ok(Checkpoint {
         tensors,
-        origin: format!("{format}, {place}"),
+        format,
+        place,
     })
 }
 
@@ -176,7 +187,7 @@ fn select(top: &Value, key: Option<&str>) -> Result<(String, Value), String> {
 /// Where a storage's bytes are: start and length in the file.
 type Storages = HashMap<String, (usize, usize)>;
 
-fn locate(t: &TensorRef, storages: &Storages) -> Result<PthTensor, String> {
+fn locate(t: &TensorRef, storages: &Storages) -> Result<StoredTensor, String> {
     let s: &StorageRef = &t.storage;
     let (root, view_offset) = match &s.view {
         Some((_, off, _)) => (&s.key, *off),
@@ -208,7 +219,7 @@ fn locate(t: &TensorRef, storages: &Storages) -> Result<PthTensor, String> {
         0 => 0,
         _ => ((view_offset + t.offset) * size) as usize,
     };
-    Ok(PthTensor {
+    Ok(StoredTensor {
         dtype: s.dtype,
         shape: t.shape.clone(),
         strides: t.strides.clone(),

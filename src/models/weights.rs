@@ -15,19 +15,43 @@ use safetensors::SafeTensors;
 
 use crate::data::atomic::write_atomic;
 use crate::error::{quote, Error, Result};
+use crate::models::pth::PthFormat;
+use crate::models::stored_tensor::StoredTensor;
 use crate::tensor::Tensor;
 
 /// Keys no model asks for that are never reported as unused.
 const IGNORED_SUFFIXES: [&str; 1] = ["num_batches_tracked"];
 
+/// What a weights file is; shown as `safetensors` or, for a checkpoint,
+/// its format and where in it the state dict was ("PyTorch zip
+/// checkpoint, state dict under `model`").
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Origin {
+    Safetensors,
+    Pth {
+        format: PthFormat,
+        /// Where the state dict was ("state dict at the top level").
+        place: String,
+    },
+}
+
+impl std::fmt::Display for Origin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Origin::Safetensors => write!(f, "safetensors"),
+            Origin::Pth { format, place } => write!(f, "{format}, {place}"),
+        }
+    }
+}
+
 pub struct Weights {
     path: PathBuf,
     bytes: Vec<u8>,
-    infos: HashMap<String, Stored>,
+    infos: HashMap<String, StoredTensor>,
     /// Safetensors `__metadata__` (empty for a PyTorch checkpoint).
     metadata: HashMap<String, String>,
     /// What the file is, for messages and converted files' metadata.
-    origin: String,
+    origin: Origin,
     /// Prefix stripped from every stored key (e.g. `module.resnet18.`).
     prefix: String,
     used: RefCell<BTreeSet<String>>,
@@ -163,72 +187,6 @@ fn bad_tensor(bytes: &[u8]) -> Option<String> {
     None
 }
 
-/// One tensor in place in the file: `strides` in elements, `start` the
-/// byte of element [0, 0, ...]. Safetensors tensors are contiguous; a
-/// PyTorch tensor may be any view of its storage.
-#[derive(Clone, Debug)]
-struct Stored {
-    dtype: Dtype,
-    shape: Vec<usize>,
-    strides: Vec<usize>,
-    start: usize,
-}
-
-impl Stored {
-    fn contiguous(dtype: Dtype, shape: Vec<usize>, start: usize) -> Stored {
-        let strides = contiguous_strides(&shape);
-        Stored {
-            dtype,
-            shape,
-            strides,
-            start,
-        }
-    }
-
-    /// The tensor's bytes in row-major order: a slice of the file where the
-    /// layout is contiguous, else gathered element by element. Bounds were
-    /// checked when the file was read.
-    fn raw<'a>(&self, bytes: &'a [u8]) -> std::borrow::Cow<'a, [u8]> {
-        let size = self.dtype.size();
-        let numel: usize = self.shape.iter().product();
-        let contiguous = self
-            .shape
-            .iter()
-            .zip(self.strides.iter().zip(contiguous_strides(&self.shape)))
-            .all(|(&d, (&s, c))| d <= 1 || s == c);
-        // An empty tensor's offset may point anywhere: PyTorch never reads it.
-        if numel == 0 {
-            return std::borrow::Cow::Borrowed(&[]);
-        }
-        if contiguous {
-            return std::borrow::Cow::Borrowed(&bytes[self.start..self.start + numel * size]);
-        }
-        let mut out = Vec::with_capacity(numel * size);
-        let mut index = vec![0usize; self.shape.len()];
-        for _ in 0..numel {
-            let elem: usize = index.iter().zip(&self.strides).map(|(i, s)| i * s).sum();
-            let at = self.start + elem * size;
-            out.extend_from_slice(&bytes[at..at + size]);
-            for d in (0..index.len()).rev() {
-                index[d] += 1;
-                if index[d] < self.shape[d] {
-                    break;
-                }
-                index[d] = 0;
-            }
-        }
-        std::borrow::Cow::Owned(out)
-    }
-}
-
-fn contiguous_strides(shape: &[usize]) -> Vec<usize> {
-    let mut strides = vec![1; shape.len()];
-    for d in (0..shape.len().saturating_sub(1)).rev() {
-        strides[d] = strides[d + 1] * shape[d + 1];
-    }
-    strides
-}
-
 impl Weights {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         Self::open_key(path, None)
@@ -251,20 +209,11 @@ impl Weights {
         let path = path.into();
         let (infos, metadata, origin) = if crate::models::pth::is_pth(&bytes) {
             let c = crate::models::pth::read(&bytes, key).map_err(|e| Error::file(&path, e))?;
-            let infos = c
-                .tensors
-                .into_iter()
-                .map(|(k, t)| {
-                    let stored = Stored {
-                        dtype: t.dtype,
-                        shape: t.shape,
-                        strides: t.strides,
-                        start: t.start,
-                    };
-                    (k, stored)
-                })
-                .collect();
-            (infos, HashMap::new(), c.origin)
+            let origin = Origin::Pth {
+                format: c.format,
+                place: c.place,
+            };
+            (c.tensors.into_iter().collect(), HashMap::new(), origin)
         } else {
             if let Some(k) = key {
                 return Err(Error::file(
@@ -282,11 +231,11 @@ impl Weights {
                 .into_iter()
                 .map(|(k, v)| {
                     let start = 8 + header + v.data_offsets.0;
-                    (k, Stored::contiguous(v.dtype, v.shape.clone(), start))
+                    (k, StoredTensor::contiguous(v.dtype, v.shape.clone(), start))
                 })
                 .collect();
             let metadata = st.metadata().clone().unwrap_or_default();
-            (infos, metadata, "safetensors".to_string())
+            (infos, metadata, Origin::Safetensors)
         };
         Ok(Weights {
             path,
@@ -304,9 +253,9 @@ impl Weights {
         &self.metadata
     }
 
-    /// What the file is: `safetensors`, or which PyTorch format and where
-    /// in it the state dict was.
-    pub fn origin(&self) -> &str {
+    /// What the file is: safetensors, or which PyTorch format and where in
+    /// it the state dict was.
+    pub fn origin(&self) -> &Origin {
         &self.origin
     }
 
@@ -353,7 +302,7 @@ impl Weights {
         format!("{}{name}", self.prefix)
     }
 
-    fn info(&self, name: &str) -> Result<&Stored> {
+    fn info(&self, name: &str) -> Result<&StoredTensor> {
         self.infos.get(&self.stored_name(name)).ok_or_else(|| {
             let near: Vec<&str> = self
                 .infos
