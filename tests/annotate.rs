@@ -19,19 +19,6 @@ use dtp::data::timebase::TimeBase;
 const W: u32 = 128;
 const H: u32 = 72;
 
-fn dtp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dtp"))
-        .args(args)
-        .output()
-        .expect("run dtp")
-}
-
-fn ok(out: Output) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "dtp failed: {err}");
-    err
-}
-
 /// A YUV4MPEG2 file (8-bit 4:2:0) from luma planes; chroma is flat.
 fn y4m_bytes(w: u32, h: u32, fps: u32, luma: &[Vec<u8>]) -> Vec<u8> {
     let mut v = format!("YUV4MPEG2 W{w} H{h} F{fps}:1 Ip A1:1 C420jpeg\n").into_bytes();
@@ -172,14 +159,14 @@ fn batch(dir: &Path, list: &Path, out: &str, extra: &[&str]) -> Output {
         &dets,
     ];
     args.extend_from_slice(extra);
-    dtp(&args)
+    common::dtp_output(&args)
 }
 
 #[test]
 fn two_shards_merged_match_one_machine() {
     let dir = common::temp_dir("annotate", "shards");
     let list = make_inputs(&dir);
-    let err = ok(batch(&dir, &list, "one", &[]));
+    let err = common::stderr_ok(&batch(&dir, &list, "one", &[]));
     assert!(err.contains("5 videos"), "{err}");
     let s = summary(&dir.join("one"));
     assert_eq!(s["done"], 5);
@@ -218,8 +205,8 @@ fn two_shards_merged_match_one_machine() {
         1 + s["samples"].as_u64().unwrap()
     );
 
-    let e0 = ok(batch(&dir, &list, "s0", &["--shard", "0/2"]));
-    let e1 = ok(batch(&dir, &list, "s1", &["--shard", "1/2"]));
+    let e0 = common::stderr_ok(&batch(&dir, &list, "s0", &["--shard", "0/2"]));
+    let e1 = common::stderr_ok(&batch(&dir, &list, "s1", &["--shard", "1/2"]));
     assert!(
         e0.contains("3 videos") && e1.contains("2 videos"),
         "{e0}\n{e1}"
@@ -228,7 +215,7 @@ fn two_shards_merged_match_one_machine() {
     assert!(dir.join("s1/b.txt").is_file() && !dir.join("s1/a.txt").exists());
     assert!(!dir.join("s0/summary.json").exists());
     let (s0, s1, merged) = (dir.join("s0"), dir.join("s1"), dir.join("merged"));
-    ok(dtp(&[
+    common::dtp_ok(&[
         "annotate",
         "merge",
         "--videos",
@@ -239,11 +226,11 @@ fn two_shards_merged_match_one_machine() {
         s1.to_str().unwrap(),
         "-o",
         merged.to_str().unwrap(),
-    ]));
+    ]);
     assert_same_tree(&dir.join("one"), &merged);
 
     // Merging one shard alone names what is missing.
-    let out = dtp(&[
+    let out = common::dtp_output(&[
         "annotate",
         "merge",
         "--videos",
@@ -262,7 +249,7 @@ fn two_shards_merged_match_one_machine() {
     // The single-video form writes the same tracks and samples.
     let t = dir.join("single.txt");
     let samples = dir.join("single.csv");
-    ok(dtp(&[
+    common::dtp_ok(&[
         "annotate",
         "--video",
         dir.join("videos/d.y4m").to_str().unwrap(),
@@ -272,7 +259,7 @@ fn two_shards_merged_match_one_machine() {
         t.to_str().unwrap(),
         "--samples",
         samples.to_str().unwrap(),
-    ]));
+    ]);
     assert_eq!(
         std::fs::read(&t).unwrap(),
         std::fs::read(dir.join("one/d.txt")).unwrap()
@@ -300,7 +287,7 @@ fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
     assert!(made.success());
     let out = dir.join("run");
     let dets = format!("file:{}", dir.join("dets").display());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let mut child = common::dtp_command()
         .args(["annotate", "--videos", list.to_str().unwrap()])
         .args(["--out-dir", out.to_str().unwrap(), "--detector", &dets])
         .stderr(Stdio::null())
@@ -341,17 +328,17 @@ fn killed_mid_video_and_rerun_gives_the_uninterrupted_outputs() {
         .modified()
         .unwrap();
 
-    let err = ok(batch(&dir, &list, "run", &[]));
+    let err = common::stderr_ok(&batch(&dir, &list, "run", &[]));
     assert!(err.contains("1 already done, 4 to do"), "{err}");
     let a_after = std::fs::metadata(out.join("a.summary.json"))
         .unwrap()
         .modified()
         .unwrap();
     assert_eq!(a_before, a_after, "a finished video was redone");
-    ok(batch(&dir, &list, "reference", &[]));
+    common::stderr_ok(&batch(&dir, &list, "reference", &[]));
     assert_same_tree(&dir.join("reference"), &out);
     // A third run finds everything done.
-    let err = ok(batch(&dir, &list, "run", &[]));
+    let err = common::stderr_ok(&batch(&dir, &list, "run", &[]));
     assert!(err.contains("5 already done, 0 to do"), "{err}");
     assert_same_tree(&dir.join("reference"), &out);
     std::fs::remove_dir_all(&dir).ok();
@@ -411,7 +398,7 @@ fn a_malformed_det_line_names_file_and_line() {
         "1,-1,1,2,3,4,0.9,-1,-1,-1\n\n3,-1,1,2,x,4,0.9,-1,-1,-1\n",
     )
     .unwrap();
-    let out = dtp(&[
+    let out = common::dtp_output(&[
         "annotate",
         "--video",
         video.to_str().unwrap(),
@@ -428,7 +415,7 @@ fn a_malformed_det_line_names_file_and_line() {
     );
     assert!(!dir.join("t.txt").exists());
     // YOLOv3 weights that are not there are named.
-    let out = dtp(&[
+    let out = common::dtp_output(&[
         "annotate",
         "--video",
         video.to_str().unwrap(),
@@ -468,7 +455,7 @@ fn builtin_detector_tracks_what_its_detections_replayed_do() {
     let video = dir.join("crop.y4m");
     std::fs::write(&video, y4m_bytes(cw, ch, 10, &luma)).unwrap();
     let det = dir.join("det.txt");
-    ok(dtp(&[
+    common::dtp_ok(&[
         "detect",
         "--video",
         video.to_str().unwrap(),
@@ -476,14 +463,14 @@ fn builtin_detector_tracks_what_its_detections_replayed_do() {
         "cpu",
         "-o",
         det.to_str().unwrap(),
-    ]));
+    ]);
     let dets = std::fs::read_to_string(&det).unwrap();
     assert!(
         dets.lines().count() >= 3,
         "too few HOG detections to test with:\n{dets}"
     );
     let run = |detector: &str, out: &Path| {
-        ok(dtp(&[
+        common::dtp_ok(&[
             "annotate",
             "--video",
             video.to_str().unwrap(),
@@ -495,7 +482,7 @@ fn builtin_detector_tracks_what_its_detections_replayed_do() {
             "1",
             "-o",
             out.to_str().unwrap(),
-        ]))
+        ])
     };
     let (a, b) = (dir.join("builtin.txt"), dir.join("file.txt"));
     run("builtin", &a);

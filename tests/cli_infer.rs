@@ -1,7 +1,8 @@
 //! `dtp infer` on bad inputs: one clear message naming file and tensor, exit code 1.
 
+mod common;
+
 use std::path::PathBuf;
-use std::process::Command;
 
 use dtp::models::weights::{save, SaveDtype};
 use dtp::models::ResNet18;
@@ -14,7 +15,7 @@ fn dir() -> PathBuf {
 }
 
 fn run(weights: &PathBuf, input: &PathBuf) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let out = common::dtp_command()
         .args(["infer", "resnet18", "--backend", "cpu", "--weights"])
         .arg(weights)
         .arg("--input")

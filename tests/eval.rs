@@ -5,7 +5,6 @@
 mod common;
 
 use std::path::Path;
-use std::process::Command;
 
 use dtp::data::video_writer::VideoWriter;
 use image::{Rgb, RgbImage};
@@ -105,7 +104,7 @@ fn eval_matches_baselines_on_a_synthetic_jaad_video() {
     // A video missing for the split is a clear error.
     let empty = dir.join("none");
     std::fs::create_dir_all(&empty).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let out = common::dtp_command()
         .args(["eval", "--jaad-annotations", s(&ann), "--videos", s(&empty)])
         .output()
         .unwrap();
@@ -114,7 +113,7 @@ fn eval_matches_baselines_on_a_synthetic_jaad_video() {
     assert!(stderr.contains("video_0300.mp4"), "{stderr}");
 
     // --flow without DTP weights would have no effect: refused.
-    let out = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let out = common::dtp_command()
         .args(["eval", "--jaad-annotations", s(&ann), "--videos", s(&vids)])
         .args(["--flow", "farneback"])
         .output()

@@ -307,7 +307,7 @@ fn flow_command_writes_flo_and_visualisation() {
     png(&pa, &a);
     png(&pb, &b);
     let (out, viz) = (tmp("out.flo"), tmp("out.png"));
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let status = common::dtp_command()
         .arg("flow")
         .arg("--weights")
         .arg(bf16_checkpoint())
@@ -343,7 +343,7 @@ fn flow_command_writes_flo_and_visualisation() {
 #[test]
 fn flow_command_rejects_bad_images() {
     let run = |args: &[&Path]| {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+        let out = common::dtp_command()
             .arg("flow")
             .arg("--weights")
             .arg(tmp("never-read.safetensors"))

@@ -54,7 +54,7 @@ fn infer_matches_pytorch() {
         let input = case.join("input.safetensors");
         let got = if i == 0 {
             let out = out_dir.join(format!("{name}.safetensors"));
-            let run = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+            let run = common::dtp_command()
                 .args(["infer", "flownet2css", "--weights"])
                 .arg(&weights)
                 .arg("--input")

@@ -343,7 +343,7 @@ fn a_fifo_with_no_reader_is_said_and_realtime_on_a_file_is_warned() {
         .unwrap();
     assert!(made.success());
     let dets = format!("file:{}", demo("detections.txt").display());
-    let mut child = std::process::Command::new(common::dtp_bin())
+    let mut child = common::dtp_command()
         .args([
             "forecast",
             "--video",

@@ -20,10 +20,6 @@ fn clip() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/demo/vtest_clip.mp4")
 }
 
-fn dtp() -> Command {
-    Command::new(common::dtp_bin())
-}
-
 /// A UDP port nothing listens on now.
 fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
@@ -67,7 +63,7 @@ fn mpegts_args(fps: u32, times: u32) -> Vec<String> {
 fn a_udp_stream_is_forecast_live_with_drops_and_a_clean_end() {
     let port = free_udp_port();
     let url = format!("udp://127.0.0.1:{port}");
-    let mut child = dtp()
+    let mut child = common::dtp_command()
         .args([
             "forecast",
             "--video",
@@ -173,7 +169,7 @@ fn a_udp_stream_is_forecast_live_with_drops_and_a_clean_end() {
 fn a_stream_that_never_starts_is_an_error_after_the_timeout() {
     let url = format!("udp://127.0.0.1:{}", free_udp_port());
     let started = Instant::now();
-    let out = dtp()
+    let out = common::dtp_command()
         .args(["forecast", "--video", &url, "--jsonl", "-"])
         .args(["--backend", "cpu", "--live-timeout", "0.5"])
         .output()
@@ -194,7 +190,7 @@ fn a_stream_that_never_starts_is_an_error_after_the_timeout() {
 
 #[test]
 fn a_camera_that_does_not_exist_is_named() {
-    let out = dtp()
+    let out = common::dtp_command()
         .args(["forecast", "--video", "/dev/video63", "--jsonl", "-"])
         .output()
         .unwrap();
@@ -206,7 +202,7 @@ fn a_camera_that_does_not_exist_is_named() {
 /// `dtp forecast --video - --backend cpu EXTRA` started, with the writing
 /// end of its standard input.
 fn spawn_forecast_stdin(extra: &[&str]) -> (std::process::Child, std::process::ChildStdin) {
-    let mut child = dtp()
+    let mut child = common::dtp_command()
         .args(["forecast", "--video", "-", "--backend", "cpu"])
         .args(extra)
         .stdin(Stdio::piped())

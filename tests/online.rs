@@ -21,15 +21,6 @@ fn asset(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-fn dtp_ok(args: &[&str]) {
-    let out = common::dtp_output(args);
-    assert!(
-        out.status.success(),
-        "dtp {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
@@ -57,10 +48,10 @@ fn both(
         &t_off,
     ];
     a.extend(chain);
-    dtp_ok(&a);
+    common::dtp_ok(&a);
     let mut f = vec!["forecast", "--video", video, "--tracks", &t_off, "-o", &off];
     f.extend(forecast);
-    dtp_ok(&f);
+    common::dtp_ok(&f);
     let mut o = vec![
         "forecast",
         "--video",
@@ -74,7 +65,7 @@ fn both(
     ];
     o.extend(chain);
     o.extend(forecast);
-    dtp_ok(&o);
+    common::dtp_ok(&o);
     let r = |s: &str| read(Path::new(s));
     (r(&t_off), r(&t_on), r(&off), r(&on))
 }
@@ -145,7 +136,7 @@ fn push_frame_with_timestamps_gives_the_offline_forecasts() {
         tracks.to_str().unwrap(),
         csv.to_str().unwrap(),
     );
-    dtp_ok(&[
+    common::dtp_ok(&[
         "annotate",
         "--video",
         v,
@@ -156,7 +147,7 @@ fn push_frame_with_timestamps_gives_the_offline_forecasts() {
         "-o",
         t,
     ]);
-    dtp_ok(&["forecast", "--video", v, "--tracks", t, "-o", c]);
+    common::dtp_ok(&["forecast", "--video", v, "--tracks", t, "-o", c]);
     let mut config = OnlineConfig::new(10.0);
     config.detector = detections().parse().unwrap();
     let mut online = OnlinePipeline::new(None, &config, None).unwrap();

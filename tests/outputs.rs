@@ -13,22 +13,6 @@ use std::process::{Command, Output};
 
 const ASSETS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/demo");
 
-fn dtp(args: &[&str]) -> Output {
-    common::dtp_output(args)
-}
-
-fn ok(out: &Output) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "dtp failed: {err}");
-    err
-}
-
-fn fails(out: &Output) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "dtp should have failed: {err}");
-    err
-}
-
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -39,7 +23,7 @@ fn dtp_with_file_limit(kib: u32, args: &[&str]) -> Output {
     Command::new("bash")
         .arg("-c")
         .arg(format!("trap '' XFSZ; ulimit -f {kib}; exec \"$0\" \"$@\""))
-        .arg(env!("CARGO_BIN_EXE_dtp"))
+        .arg(common::dtp_bin())
         .args(args)
         .output()
         .unwrap()
@@ -85,7 +69,7 @@ fn track_args(out: &Path) -> Vec<String> {
 }
 
 fn run(args: &[String]) -> Output {
-    dtp(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    common::dtp_output(&args.iter().map(String::as_str).collect::<Vec<_>>())
 }
 
 /// A JAAD annotation folder with one long walker: a CSV of a few KiB.
@@ -126,7 +110,7 @@ fn dataset_out_keeps_its_old_content_on_a_full_disk_and_leaves_no_temporary() {
         "--out",
         s(&csv),
     ];
-    ok(&dtp(&args));
+    common::dtp_ok(&args);
     let full = std::fs::read(&csv).unwrap();
     assert!(
         full.len() > 4096,
@@ -134,7 +118,7 @@ fn dataset_out_keeps_its_old_content_on_a_full_disk_and_leaves_no_temporary() {
         full.len()
     );
     std::fs::write(&csv, "old content\n").unwrap();
-    let err = fails(&dtp_with_file_limit(2, &args));
+    let err = common::stderr_failed(&dtp_with_file_limit(2, &args));
     assert_eq!(std::fs::read(&csv).unwrap(), b"old content\n");
     assert!(err.contains(s(&csv)), "the error names the output: {err}");
     assert!(!err.contains(".tmp"), "the error names a temporary: {err}");
@@ -151,7 +135,7 @@ fn every_writer_keeps_the_old_file_on_a_full_disk() {
     let dir = common::temp_dir("outputs", "full");
     let out = dir.join("tracks.txt");
     std::fs::write(&out, "old\n").unwrap();
-    let err = fails(&dtp_with_file_limit(
+    let err = common::stderr_failed(&dtp_with_file_limit(
         1,
         &track_args(&out)
             .iter()
@@ -162,7 +146,7 @@ fn every_writer_keeps_the_old_file_on_a_full_disk() {
     let (a, b) = frames(&dir);
     let flo = dir.join("a.flo");
     std::fs::write(&flo, "old\n").unwrap();
-    let err = fails(&dtp_with_file_limit(1, &flow_args(&a, &b, &flo, None)));
+    let err = common::stderr_failed(&dtp_with_file_limit(1, &flow_args(&a, &b, &flo, None)));
     assert_eq!(std::fs::read(&flo).unwrap(), b"old\n", "{err}");
     assert!(err.contains(s(&flo)) && !err.contains(".tmp"), "{err}");
     assert_eq!(
@@ -185,7 +169,7 @@ fn a_fifo_output_is_written_in_place() {
         let fifo = fifo.clone();
         std::thread::spawn(move || std::fs::read(fifo).unwrap())
     };
-    ok(&run(&track_args(&fifo)));
+    common::stderr_ok(&run(&track_args(&fifo)));
     // Before joining: a replaced FIFO would leave the reader waiting.
     use std::os::unix::fs::FileTypeExt;
     let kind = std::fs::symlink_metadata(&fifo).unwrap().file_type();
@@ -201,7 +185,7 @@ fn a_fifo_output_is_written_in_place() {
 #[test]
 fn dev_full_is_an_error_and_stays_a_device() {
     let full = full_device(&common::temp_dir("outputs", "devfull"));
-    let err = fails(&run(&track_args(&full)));
+    let err = common::stderr_failed(&run(&track_args(&full)));
     assert!(err.contains(s(&full)), "{err}");
     use std::os::unix::fs::FileTypeExt;
     let kind = std::fs::symlink_metadata(&full).unwrap().file_type();
@@ -218,8 +202,8 @@ fn a_symlink_output_is_written_through() {
     // A dangling link creates the file it names.
     let dangling = dir.join("dangling.txt");
     std::os::unix::fs::symlink("new.txt", &dangling).unwrap();
-    ok(&run(&track_args(&link)));
-    ok(&run(&track_args(&dangling)));
+    common::stderr_ok(&run(&track_args(&link)));
+    common::stderr_ok(&run(&track_args(&dangling)));
     for (l, target) in [(&link, &real), (&dangling, &dir.join("new.txt"))] {
         assert!(std::fs::symlink_metadata(l)
             .unwrap()
@@ -284,7 +268,7 @@ fn a_missing_output_folder_is_found_before_any_work() {
         vec!["convert", "darknet", "--weights", n, "-o", b],
     ];
     for args in cases {
-        let err = fails(&dtp(&args));
+        let err = common::stderr_failed(&common::dtp_output(&args));
         assert!(
             err.contains("nodir") && err.contains("does not exist"),
             "dtp {args:?}: {err}"
@@ -299,7 +283,7 @@ fn a_failed_output_replaces_none_of_the_others() {
     let flo = dir.join("a.flo");
     std::fs::write(&flo, "old\n").unwrap();
     // The folder is checked first; a device that fails at the end too.
-    let err = fails(&dtp(&flow_args(
+    let err = common::stderr_failed(&common::dtp_output(&flow_args(
         &a,
         &b,
         &flo,
@@ -307,7 +291,7 @@ fn a_failed_output_replaces_none_of_the_others() {
     )));
     assert!(err.contains("nodir"), "{err}");
     let full = full_device(&dir);
-    let err = fails(&dtp(&flow_args(&a, &b, &flo, Some(&full))));
+    let err = common::stderr_failed(&common::dtp_output(&flow_args(&a, &b, &flo, Some(&full))));
     assert!(err.contains(s(&full)), "{err}");
     assert_eq!(std::fs::read(&flo).unwrap(), b"old\n", "a.flo was replaced");
     // annotate: tracks and samples.
@@ -316,7 +300,7 @@ fn a_failed_output_replaces_none_of_the_others() {
     let video = format!("{ASSETS}/vtest_clip.mp4");
     let dets = format!("file:{ASSETS}/detections.txt");
     for samples in [dir.join("nodir/s.csv"), full.clone()] {
-        let err = fails(&dtp(&[
+        let err = common::stderr_failed(&common::dtp_output(&[
             "annotate",
             "--video",
             &video,
@@ -337,7 +321,7 @@ fn a_failed_output_replaces_none_of_the_others() {
     // forecast: the CSV and a rendered video.
     let video_out = dir.join("r.mp4");
     std::fs::write(&video_out, "old\n").unwrap();
-    let err = fails(&dtp(&[
+    let err = common::stderr_failed(&common::dtp_output(&[
         "forecast",
         "--video",
         &video,
@@ -365,7 +349,7 @@ fn the_same_path_for_two_outputs_is_refused() {
     let (a, b) = frames(&dir);
     let x = dir.join("x");
     let also_x = dir.join(".").join("x");
-    let err = fails(&dtp(&flow_args(&a, &b, &x, Some(&also_x))));
+    let err = common::stderr_failed(&common::dtp_output(&flow_args(&a, &b, &x, Some(&also_x))));
     assert!(err.contains("same file"), "{err}");
     assert!(!x.exists());
 }
@@ -397,7 +381,7 @@ fn merge_refuses_damaged_shards_and_leaves_its_output_as_it_was() {
     let (list, dets) = batch_inputs(&dir, 60);
     let shard = dir.join("shard");
     let det = format!("file:{}", dets.display());
-    ok(&dtp(&[
+    common::dtp_ok(&[
         "annotate",
         "--videos",
         s(&list),
@@ -407,10 +391,10 @@ fn merge_refuses_damaged_shards_and_leaves_its_output_as_it_was() {
         &det,
         "--min-height",
         "0",
-    ]));
+    ]);
     let merged = dir.join("merged");
     let merge = |out: &Path| {
-        dtp(&[
+        common::dtp_output(&[
             "annotate",
             "merge",
             "--videos",
@@ -421,21 +405,21 @@ fn merge_refuses_damaged_shards_and_leaves_its_output_as_it_was() {
             s(out),
         ])
     };
-    ok(&merge(&merged));
+    common::stderr_ok(&merge(&merged));
     let before = std::fs::read(merged.join("summary.json")).unwrap();
     // An empty tracks file in the shard.
     let tracks = shard.join("v.txt");
     let good = std::fs::read(&tracks).unwrap();
     assert!(!good.is_empty(), "the shard found no tracks");
     std::fs::write(&tracks, "").unwrap();
-    let err = fails(&merge(&merged));
+    let err = common::stderr_failed(&merge(&merged));
     assert!(err.contains("v.txt") && err.contains("damaged"), "{err}");
     std::fs::write(&tracks, &good).unwrap();
     // A cut-short summary is damage, not "not annotated yet".
     let summary = shard.join("v.summary.json");
     let text = std::fs::read(&summary).unwrap();
     std::fs::write(&summary, &text[..text.len() / 2]).unwrap();
-    let err = fails(&merge(&merged));
+    let err = common::stderr_failed(&merge(&merged));
     assert!(
         err.contains("v.summary.json") && err.contains("damaged"),
         "{err}"
@@ -444,7 +428,7 @@ fn merge_refuses_damaged_shards_and_leaves_its_output_as_it_was() {
     // Neither failed merge touched the merged folder, nor made a new one.
     assert_eq!(std::fs::read(merged.join("summary.json")).unwrap(), before);
     let fresh = dir.join("fresh");
-    fails(&merge(&fresh));
+    common::stderr_failed(&merge(&fresh));
     assert!(!fresh.exists(), "a failed merge made {}", fresh.display());
 }
 
@@ -453,7 +437,7 @@ fn a_reused_render_folder_holds_only_this_runs_steps() {
     let dir = common::temp_dir("outputs", "render");
     let render = dir.join("r");
     let forecast = |frames: &str| {
-        dtp(&[
+        common::dtp_output(&[
             "forecast",
             "--video",
             &format!("{ASSETS}/vtest_clip.mp4"),
@@ -475,9 +459,9 @@ fn a_reused_render_folder_holds_only_this_runs_steps() {
         v.sort();
         v
     };
-    ok(&forecast("12"));
+    common::stderr_ok(&forecast("12"));
     let long = steps();
-    ok(&forecast("6"));
+    common::stderr_ok(&forecast("6"));
     let short = steps();
     assert!(short.len() < long.len(), "{short:?} vs {long:?}");
     assert_eq!(
@@ -487,7 +471,7 @@ fn a_reused_render_folder_holds_only_this_runs_steps() {
     );
     // dtp detect --render: the same, and a failed run keeps the old frames.
     let det = |frames: &str, out: &Path| {
-        dtp(&[
+        common::dtp_output(&[
             "detect",
             "--video",
             &format!("{ASSETS}/vtest_clip.mp4"),
@@ -502,12 +486,12 @@ fn a_reused_render_folder_holds_only_this_runs_steps() {
         ])
     };
     std::fs::remove_dir_all(&render).unwrap();
-    ok(&det("3", &dir.join("d.txt")));
+    common::stderr_ok(&det("3", &dir.join("d.txt")));
     let long = steps();
     assert_eq!(long, ["000001.png", "000002.png", "000003.png"]);
-    ok(&det("2", &dir.join("d.txt")));
+    common::stderr_ok(&det("2", &dir.join("d.txt")));
     assert_eq!(steps(), long[..2].to_vec(), "stale or hidden files left");
-    fails(&det("1", &full_device(&dir)));
+    common::stderr_failed(&det("1", &full_device(&dir)));
     assert_eq!(
         steps(),
         long[..2].to_vec(),
@@ -518,7 +502,7 @@ fn a_reused_render_folder_holds_only_this_runs_steps() {
 #[test]
 fn ctrl_c_removes_the_partial_video() {
     let dir = common::temp_dir("outputs", "sigint");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let mut child = common::dtp_command()
         .args([
             "forecast",
             "--video",

@@ -9,7 +9,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use common::gpu;
 use dtp::data::video::{Decoded, VideoReader};
@@ -166,7 +165,7 @@ fn no_video_stream_and_non_videos_are_clear_errors() {
     assert!(e.contains("missing.mp4"), "{e}");
 
     // And through the binary: an exit status and the message, no panic.
-    let out = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let out = common::dtp_command()
         .args(["forecast", "--video"])
         .arg(&wav)
         .arg("--tracks")

@@ -4,7 +4,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use dtp::models::Weights;
 use dtp::tensor::compare;
@@ -28,7 +27,7 @@ fn infer(weights: &Path, input: &Path, backend: &str) -> Vec<f32> {
         std::process::id(),
         weights.file_stem().unwrap().to_string_lossy()
     ));
-    let status = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let status = common::dtp_command()
         .args(["infer", "resnet18", "--backend", backend, "--weights"])
         .arg(weights)
         .arg("--input")

@@ -2,18 +2,15 @@
 //! warnings, and progress as plain lines (no `\r`) when stderr is not a
 //! terminal. Each test runs the built binary with stderr piped.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-stderr-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use std::path::Path;
+use std::process::Output;
 
-fn dtp(args: &[&str], env: &[(&str, &str)]) -> Output {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dtp"));
+/// `dtp ARGS` with `env` set, and without the variables of the session
+/// running the tests that would change what dtp prints.
+fn dtp_with_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut c = common::dtp_command();
     c.args(args)
         .env_remove("XDG_RUNTIME_DIR")
         .env_remove("RUST_LOG");
@@ -21,12 +18,6 @@ fn dtp(args: &[&str], env: &[(&str, &str)]) -> Output {
         c.env(k, v);
     }
     c.output().expect("run dtp")
-}
-
-fn stderr_ok(out: &Output) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "dtp failed: {err}");
-    err
 }
 
 fn demo(name: &str) -> String {
@@ -45,14 +36,14 @@ fn s(p: &Path) -> &str {
 /// "error: XDG_RUNTIME_DIR is invalid or not set" twice per GPU command.
 #[test]
 fn gpu_command_prints_no_xdg_runtime_dir_error() {
-    let dir = temp_dir("xdg");
+    let dir = common::temp_dir("stderr", "xdg");
     for (name, shift) in [("a.png", 0u8), ("b.png", 3)] {
         let img = image::RgbImage::from_fn(32, 32, |x, y| {
             image::Rgb([(x as u8 * 7).wrapping_add(shift), (y as u8) * 5, 90])
         });
         img.save(dir.join(name)).unwrap();
     }
-    let out = dtp(
+    let out = dtp_with_env(
         &[
             "flow",
             s(&dir.join("a.png")),
@@ -62,7 +53,7 @@ fn gpu_command_prints_no_xdg_runtime_dir_error() {
         ],
         &[],
     );
-    let err = stderr_ok(&out);
+    let err = common::stderr_ok(&out);
     assert!(!err.contains("XDG_RUNTIME_DIR"), "stray lines: {err}");
     assert!(!err.contains("error"), "stray lines: {err}");
 }
@@ -72,8 +63,8 @@ fn gpu_command_prints_no_xdg_runtime_dir_error() {
 /// DTP_PROGRESS_EVERY=0.
 #[test]
 fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
-    let dir = temp_dir("progress");
-    let out = dtp(
+    let dir = common::temp_dir("stderr", "progress");
+    let out = dtp_with_env(
         &[
             "forecast",
             "--video",
@@ -85,7 +76,7 @@ fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
         ],
         &[("DTP_PROGRESS_EVERY", "0")],
     );
-    let err = stderr_ok(&out);
+    let err = common::stderr_ok(&out);
     assert!(!err.contains('\r'), "a \\r on stderr: {err:?}");
     assert!(
         !err.contains("\x1b["),
@@ -95,7 +86,7 @@ fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
     assert!(steps.len() > 10, "one line per step expected: {err}");
     assert!(steps[0].starts_with("step 0 (frame 0)"), "{err}");
     // The default interval gives a first and a last line only on a short run.
-    let out = dtp(
+    let out = dtp_with_env(
         &[
             "forecast",
             "--video",
@@ -107,7 +98,7 @@ fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
         ],
         &[],
     );
-    let err = stderr_ok(&out);
+    let err = common::stderr_ok(&out);
     let steps = err.lines().filter(|l| l.starts_with("step ")).count();
     assert!((1..=3).contains(&steps), "periodic lines expected: {err}");
 }
@@ -116,14 +107,14 @@ fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
 /// env_logger's `[... WARN dtp::...]`.
 #[test]
 fn logged_warnings_use_the_one_style() {
-    let dir = temp_dir("style");
+    let dir = common::temp_dir("stderr", "style");
     let dets = dir.join("det.txt");
     std::fs::write(
         &dets,
         "1,-1,10,10,20,40,0.9,-1,-1,-1\n2,-1,12,10,0,40,0.9,-1,-1,-1\n",
     )
     .unwrap();
-    let out = dtp(
+    let out = dtp_with_env(
         &[
             "track",
             "--detections",
@@ -146,7 +137,7 @@ fn logged_warnings_use_the_one_style() {
 /// FFmpeg's raw lines (`[h264 @ 0x...]`) only with -v.
 #[test]
 fn ffmpeg_lines_only_with_verbose() {
-    let dir = temp_dir("ffmpeg");
+    let dir = common::temp_dir("stderr", "ffmpeg");
     let mut bytes = std::fs::read(demo("vtest_clip.mp4")).unwrap();
     bytes[61409..64409].fill(0);
     let video = dir.join("c.mp4");
@@ -163,7 +154,7 @@ fn ffmpeg_lines_only_with_verbose() {
     ];
     for verbose in [false, true] {
         let a: Vec<&str> = verbose.then_some("-v").into_iter().chain(base).collect();
-        let out = dtp(&a, &[]);
+        let out = dtp_with_env(&a, &[]);
         let err = String::from_utf8_lossy(&out.stderr).into_owned();
         let raw = err.lines().any(|l| l.contains(" @ 0x"));
         assert_eq!(raw, verbose, "-v {verbose}: {err}");

@@ -348,7 +348,7 @@ fn cli_reports_the_bad_line() {
     let dir = common::temp_dir("tracker", "cli");
     let det = dir.join("det.txt");
     std::fs::write(&det, "1,-1,1,2,3,4,1,-1,-1,-1\n2,-1,1,2,x,4,1,-1,-1,-1\n").unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let out = common::dtp_command()
         .args(["track", "--fps", "30", "-o"])
         .arg(dir.join("tracks.txt"))
         .arg("--detections")
@@ -477,10 +477,7 @@ fn track_and_mot_eval_refuse_bad_inputs_clearly() {
     let empty = dir.join("empty.txt");
     std::fs::write(&empty, "\n").unwrap();
     let dtp = |args: &[&std::ffi::OsStr]| {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
-            .args(args)
-            .output()
-            .unwrap();
+        let out = common::dtp_command().args(args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
         let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
         (out.status.success(), stdout, stderr)

@@ -15,27 +15,6 @@ use std::sync::OnceLock;
 
 use dtp::models::{DtpInput, Weights};
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-train-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// This build's dtp, or `DTP_TEST_BIN` (to show a test failing on another).
-fn dtp(args: &[&str]) -> Output {
-    Command::new(common::dtp_bin())
-        .args(args)
-        .output()
-        .expect("run dtp")
-}
-
-fn ok(out: Output) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "dtp failed: {err}");
-    err
-}
-
 struct Fixture {
     dir: PathBuf,
     videos: PathBuf,
@@ -87,7 +66,7 @@ fn train_args<'a>(f: &'a Fixture, out: &'a Path, cache: &'a Path) -> Vec<String>
 fn run_train(args: &[String], extra: &[&str]) -> Output {
     let mut all: Vec<&str> = args.iter().map(String::as_str).collect();
     all.extend(extra);
-    dtp(&all)
+    common::dtp_output(&all)
 }
 
 /// The fixture outlives the tests (nothing runs after the last one), so
@@ -115,13 +94,13 @@ fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
         remove_stale_fixtures();
-        let dir = temp_dir("fixture");
+        let dir = common::temp_dir("train-cli", "fixture");
         let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
         let videos = dir.join("videos");
         std::fs::create_dir_all(&videos).unwrap();
         std::fs::copy(assets.join("vtest_clip.mp4"), videos.join("vtest_clip.mp4")).unwrap();
         let all = dir.join("all.csv");
-        ok(dtp(&[
+        common::dtp_ok(&[
             "annotate",
             "--video",
             videos.join("vtest_clip.mp4").to_str().unwrap(),
@@ -131,7 +110,7 @@ fn fixture() -> &'static Fixture {
             dir.join("tracks.txt").to_str().unwrap(),
             "--samples",
             all.to_str().unwrap(),
-        ]));
+        ]);
         let text = std::fs::read_to_string(&all).unwrap();
         let mut lines = text.lines();
         let header = lines.next().unwrap();
@@ -163,7 +142,7 @@ fn fixture() -> &'static Fixture {
             val,
             stderr: String::new(),
         };
-        f.stderr = ok(run_train(&train_args(&f, &f.run, &f.cache), &[]));
+        f.stderr = common::stderr_ok(&run_train(&train_args(&f, &f.run, &f.cache), &[]));
         f
     })
 }
@@ -260,7 +239,7 @@ fn stopped_mid_epoch_and_resumed_is_bit_identical() {
     let _ = std::fs::remove_dir_all(&out);
     let args = train_args(f, &out, &f.cache);
     // Epoch 2's first batch of two: mid-epoch.
-    let err = ok(run_train(
+    let err = common::stderr_ok(&run_train(
         &args,
         &["--checkpoint-every", "1", "--stop-after-batches", "3"],
     ));
@@ -275,7 +254,7 @@ fn stopped_mid_epoch_and_resumed_is_bit_identical() {
     let again = run_train(&args, &[]);
     let msg = String::from_utf8_lossy(&again.stderr);
     assert!(!again.status.success() && msg.contains("--resume"), "{msg}");
-    ok(run_train(&args, &["--resume"]));
+    common::stderr_ok(&run_train(&args, &["--resume"]));
     for name in ["checkpoint.safetensors", "best.safetensors"] {
         let (a, b) = (tensors(&f.run.join(name)), tensors(&out.join(name)));
         assert_eq!(a.len(), b.len(), "{name}");
@@ -311,7 +290,7 @@ fn stopped_mid_epoch_and_resumed_is_bit_identical() {
 fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     use dtp::data::lock::FolderLock;
     let f = fixture();
-    let out = temp_dir("locked");
+    let out = common::temp_dir("train-cli", "locked");
     let me = format!("pid {}", std::process::id());
     // A live holder (this test): refused, naming it, nothing written.
     let held = FolderLock::acquire(&out, "the test").unwrap();
@@ -323,9 +302,9 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     );
     assert!(!out.join("best.safetensors").exists() && !out.join("log.jsonl").exists());
     // Another run's crop cache, being filled: refused too.
-    let cache = temp_dir("locked-cache");
+    let cache = common::temp_dir("train-cli", "locked-cache");
     let filling = FolderLock::acquire(&cache, "the test").unwrap();
-    let other = temp_dir("locked-other");
+    let other = common::temp_dir("train-cli", "locked-other");
     let res = run_train(&train_args(f, &other, &cache), &[]);
     let msg = String::from_utf8_lossy(&res.stderr).into_owned();
     assert!(
@@ -339,7 +318,7 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     // And the temporary it was writing: removed, and said.
     let stale = out.join(".checkpoint.safetensors.tmp4000000-0");
     std::fs::write(&stale, "half a checkpoint").unwrap();
-    let msg = ok(run_train(&train_args(f, &out, &f.cache), &[]));
+    let msg = common::stderr_ok(&run_train(&train_args(f, &out, &f.cache), &[]));
     assert!(
         msg.contains("taking over the lock") && msg.contains("pid 4000000"),
         "{msg}"
@@ -366,7 +345,7 @@ fn copy_tree(from: &Path, to: &Path) {
 #[test]
 fn a_corrupt_cached_crop_is_computed_again_with_a_warning() {
     let f = fixture();
-    let cache = temp_dir("corrupt-cache");
+    let cache = common::temp_dir("train-cli", "corrupt-cache");
     copy_tree(&f.cache, &cache);
     // The case: a value of 1e30 under a valid header.
     let crop = files_under(&cache)
@@ -378,8 +357,8 @@ fn a_corrupt_cached_crop_is_computed_again_with_a_warning() {
     let header = 8 + 4 + 16 + 4 + "farneback".len();
     bad[header..header + 4].copy_from_slice(&1e30f32.to_le_bytes());
     std::fs::write(&crop, &bad).unwrap();
-    let out = temp_dir("corrupt-run");
-    let err = ok(run_train(&train_args(f, &out, &cache), &[]));
+    let out = common::temp_dir("train-cli", "corrupt-run");
+    let err = common::stderr_ok(&run_train(&train_args(f, &out, &cache), &[]));
     let named = format!("warning: {}: corrupt cached crop", crop.display());
     assert!(err.contains(&named), "no warning naming the crop:\n{err}");
     assert_eq!(
@@ -395,7 +374,7 @@ fn a_corrupt_cached_crop_is_computed_again_with_a_warning() {
 #[test]
 fn bad_input_is_named_and_leaves_no_file() {
     let f = fixture();
-    let dir = temp_dir("bad");
+    let dir = common::temp_dir("train-cli", "bad");
     let text = std::fs::read_to_string(&f.train).unwrap();
     let (header, rows) = text.split_once('\n').unwrap();
     let edit = |name: &str, header: &str, rows: &str| {
@@ -508,13 +487,13 @@ fn a_full_disk_for_the_cache_is_an_error_and_leaves_no_crop() {
     // makes the first crop's write fail part-way, as a full disk does; with
     // SIGXFSZ ignored the write returns an error instead of killing dtp.
     let f = fixture();
-    let dir = temp_dir("full");
+    let dir = common::temp_dir("train-cli", "full");
     let (out, cache) = (dir.join("out"), dir.join("cache"));
     let args = train_args(f, &out, &cache);
     let quoted: Vec<String> = args.iter().map(|a| format!("'{a}'")).collect();
     let script = format!(
         "trap '' XFSZ; ulimit -f 16; exec '{}' {}",
-        env!("CARGO_BIN_EXE_dtp"),
+        common::dtp_bin().to_string_lossy(),
         quoted.join(" ")
     );
     let res = Command::new("sh").arg("-c").arg(&script).output().unwrap();
@@ -538,13 +517,13 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
     // cached 32x32 crops that validation scored (flow on the device there,
     // on the CPU here, hence the tolerance).
     let f = fixture();
-    let dir = temp_dir("forecast");
+    let dir = common::temp_dir("train-cli", "forecast");
     let val = dtp::train::data::read_samples(&f.val, DtpInput::Flow(2)).unwrap();
     let s = &val[0];
     let csv = dir.join("forecast.csv");
     // The clip runs at 10 fps: step t is frame floor(t * 10 / 15 + 1/2).
     let frames = (s.step * 10).div_ceil(15) + 1;
-    ok(dtp(&[
+    common::dtp_ok(&[
         "forecast",
         "--video",
         f.videos.join("vtest_clip.mp4").to_str().unwrap(),
@@ -556,7 +535,7 @@ fn forecast_feeds_best_weights_crops_of_their_input_size() {
         &frames.to_string(),
         "-o",
         csv.to_str().unwrap(),
-    ]));
+    ]);
     let text = std::fs::read_to_string(&csv).unwrap();
     let row: Vec<f64> = text
         .lines()
@@ -633,12 +612,12 @@ fn on_the_device_it_matches_the_cpu_and_resumes_bit_identically() {
     for d in [&whole, &resumed] {
         let _ = std::fs::remove_dir_all(d);
     }
-    ok(run_train(&gpu_args(&whole), &[]));
-    ok(run_train(
+    common::stderr_ok(&run_train(&gpu_args(&whole), &[]));
+    common::stderr_ok(&run_train(
         &gpu_args(&resumed),
         &["--checkpoint-every", "1", "--stop-after-batches", "1"],
     ));
-    ok(run_train(&gpu_args(&resumed), &["--resume"]));
+    common::stderr_ok(&run_train(&gpu_args(&resumed), &["--resume"]));
     let (a, b) = (
         tensors(&whole.join("checkpoint.safetensors")),
         tensors(&resumed.join("checkpoint.safetensors")),
@@ -680,7 +659,7 @@ fn killed_for_real_and_resumed_is_bit_identical() {
     let out = f.dir.join("killed");
     let _ = std::fs::remove_dir_all(&out);
     let args = train_args(f, &out, &f.cache);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let mut child = common::dtp_command()
         .args(&args)
         .args(["--checkpoint-every", "1"])
         .stderr(std::process::Stdio::null())
@@ -694,7 +673,7 @@ fn killed_for_real_and_resumed_is_bit_identical() {
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(ckpt.exists(), "no checkpoint within two minutes");
-    ok(run_train(&args, &["--resume"]));
+    common::stderr_ok(&run_train(&args, &["--resume"]));
     let (a, b) = (
         tensors(&f.run.join("checkpoint.safetensors")),
         tensors(&ckpt),
@@ -711,7 +690,7 @@ fn lr_drops_at_the_epoch_asked_and_no_augment_trains_on_forecaster_crops() {
     let out = f.dir.join("drop");
     let _ = std::fs::remove_dir_all(&out);
     let args = train_args(f, &out, &f.cache);
-    let err = ok(run_train(
+    let err = common::stderr_ok(&run_train(
         &args,
         &["--lr-drop-epoch", "2", "--augment", "none"],
     ));
@@ -778,7 +757,7 @@ fn ctrl_c_during_a_checkpoint_write_leaves_every_file_whole() {
         } else {
             &[]
         };
-        let mut child = Command::new(env!("CARGO_BIN_EXE_dtp"))
+        let mut child = common::dtp_command()
             .args(&args)
             .args(["--checkpoint-every", "1"])
             .args(resume)
@@ -827,7 +806,7 @@ fn ctrl_c_during_a_checkpoint_write_leaves_every_file_whole() {
     } else {
         &[]
     };
-    ok(run_train(&args, resume));
+    common::stderr_ok(&run_train(&args, resume));
     assert_outputs_whole(&out);
     std::fs::remove_dir_all(&out).ok();
 }
@@ -925,7 +904,7 @@ fn the_checkpoint_and_crop_readers_survive_mutations() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(15.0);
     let f = fixture();
-    let dir = temp_dir("fuzz");
+    let dir = common::temp_dir("train-cli", "fuzz");
     // The checkpoint --resume reads.
     let good = std::fs::read(f.run.join("checkpoint.safetensors")).unwrap();
     let path = dir.join("checkpoint.safetensors");

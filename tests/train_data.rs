@@ -21,13 +21,6 @@ use dtp::train::init::{init_model, InitSpec};
 use dtp::train::run::{crop_window, epoch_order};
 use dtp::trajectory::BBox;
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dtp-train-data-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// A samples CSV row: value `i` for numeric column `i`, boxes inside the
 /// image, the video name given (quoted when it needs to be).
 fn row(video: &str, step: u64, seed: u64) -> String {
@@ -68,7 +61,7 @@ fn column_of(line: &str, name: &str) -> usize {
 
 #[test]
 fn samples_read_back_with_targets_and_boxes() {
-    let dir = temp_dir("read");
+    let dir = common::temp_dir("train-data", "read");
     let s = common::seed(1) % 1000;
     let p = write_csv(&dir, &[row("\"a,b\"", 20, s), row("clip", 9, s + 1)]);
     let samples = read_samples(&p, DtpInput::Flow(9)).unwrap();
@@ -92,7 +85,7 @@ fn samples_read_back_with_targets_and_boxes() {
 
 #[test]
 fn bad_cells_are_named_by_line_and_column() {
-    let dir = temp_dir("bad");
+    let dir = common::temp_dir("train-data", "bad");
     let good = row("clip", 20, 3);
     let header = csv_header();
 
@@ -147,7 +140,7 @@ fn bad_cells_are_named_by_line_and_column() {
 
 #[test]
 fn videos_are_found_by_name_or_the_sample_is_named() {
-    let dir = temp_dir("videos");
+    let dir = common::temp_dir("train-data", "videos");
     let p = write_csv(&dir, &[row("here", 20, 0), row("gone", 21, 0)]);
     let samples = read_samples(&p, DtpInput::Flow(9)).unwrap();
     std::fs::write(dir.join("here.mkv"), b"").unwrap();
@@ -165,7 +158,7 @@ fn videos_are_found_by_name_or_the_sample_is_named() {
 
 #[test]
 fn cache_round_trips_and_misses_other_boxes_and_flows() {
-    let dir = temp_dir("cache");
+    let dir = common::temp_dir("train-data", "cache");
     let s = common::seed(2);
     let cache = CropCache::open(&dir, DtpInput::Flow(9), &FlowBackend::Farneback).unwrap();
     let key = CropKey {
@@ -208,7 +201,7 @@ fn cache_round_trips_and_misses_other_boxes_and_flows() {
 
 #[test]
 fn corrupt_crops_are_found_by_checksum_and_range() {
-    let dir = temp_dir("corrupt");
+    let dir = common::temp_dir("train-data", "corrupt");
     let cache = CropCache::open(&dir, DtpInput::Flow(9), &FlowBackend::Farneback).unwrap();
     let key = CropKey {
         video: "v",
@@ -262,7 +255,7 @@ fn a_failed_write_leaves_no_file() {
     // The temporary file cannot be made (its directory is a file): the
     // error names the target and nothing appears. A full disk in the middle
     // of a write is tested through the CLI in tests/train_cli.rs.
-    let dir = temp_dir("full");
+    let dir = common::temp_dir("train-data", "full");
     let blocker = dir.join("not-a-dir");
     std::fs::write(&blocker, b"x").unwrap();
     let target = blocker.join("x.crop");
@@ -351,7 +344,7 @@ fn imagenet_file(dir: &Path, seed: u64) -> (PathBuf, ResNet18) {
 
 #[test]
 fn imagenet_init_is_tsn_cross_modality() {
-    let dir = temp_dir("imagenet");
+    let dir = common::temp_dir("train-data", "imagenet");
     let s = common::seed(4);
     let (path, donor) = imagenet_file(&dir, s);
     let m = 3;
@@ -485,7 +478,7 @@ fn the_plateau_rule_drops_lr_once_after_patience_epochs_without_a_better_score()
 fn val_fraction_splits_by_track_and_targets_follow_the_variant() {
     use dtp::models::DtpTarget;
     use dtp::train::data::split_by_track;
-    let dir = temp_dir("split");
+    let dir = common::temp_dir("train-data", "split");
     let s = common::seed(5);
     // 10 tracks of 1..=10 samples, interleaved in the file.
     let mut rows = Vec::new();
@@ -559,7 +552,7 @@ fn val_fraction_splits_by_track_and_targets_follow_the_variant() {
 #[test]
 fn non_finite_weights_are_never_written() {
     // The best.safetensors had bn1.running_var = inf.
-    let dir = temp_dir("non-finite");
+    let dir = common::temp_dir("train-data", "non-finite");
     let mut net = dtp::models::ResNet18::random(4, common::seed(9));
     net.bn1.var.data_mut()[3] = f32::INFINITY;
     let model = dtp::models::DtpModel {

@@ -10,7 +10,6 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use dtp::models::resnet18::PREFIXES;
 use dtp::models::{ResNet18, Weights};
@@ -68,7 +67,7 @@ fn train_step(dir: &Path, backend: &str, bn: &str, steps: usize) -> BTreeMap<Str
         std::process::id()
     ));
     let t = std::time::Instant::now();
-    let status = Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let status = common::dtp_command()
         .args(["train", "step", "--backend", backend, "--bn", bn])
         .arg("--weights")
         .arg(dir.join("init.safetensors"))

@@ -6,7 +6,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use dtp::models::Weights;
 use dtp::tensor::compare;
@@ -24,20 +23,12 @@ fn reference_dir() -> Option<PathBuf> {
     }
 }
 
-fn dtp(args: &[&std::ffi::OsStr]) {
-    let status = Command::new(env!("CARGO_BIN_EXE_dtp"))
-        .args(args)
-        .status()
-        .expect("run dtp");
-    assert!(status.success(), "dtp {args:?} failed");
-}
-
 #[test]
 fn converted_darknet_weights_match_pytorch_heads() {
     let Some(dir) = reference_dir() else { return };
     let tmp = common::temp_dir("yolov3-pytorch", "out");
     let converted = tmp.join("yolov3.safetensors");
-    dtp(&[
+    common::dtp_ok(&[
         "convert".as_ref(),
         "darknet".as_ref(),
         "--weights".as_ref(),
@@ -65,7 +56,7 @@ fn converted_darknet_weights_match_pytorch_heads() {
     let expected = Weights::open(dir.join("expected.safetensors")).unwrap();
     for backend in ["gpu", "cpu"] {
         let out = tmp.join(format!("heads-{backend}.safetensors"));
-        dtp(&[
+        common::dtp_ok(&[
             "infer".as_ref(),
             "yolov3".as_ref(),
             "--backend".as_ref(),

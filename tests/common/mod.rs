@@ -1,5 +1,6 @@
-//! Shared test helpers: one poisoned GPU per test binary, fresh seeds, and
-//! comparison with a message that names the worst element.
+//! Shared test helpers: one poisoned GPU per test binary, fresh seeds,
+//! comparison with a message that names the worst element, temporary
+//! directories, and running the dtp binary.
 #![allow(dead_code)]
 
 use std::sync::OnceLock;
@@ -73,12 +74,37 @@ pub fn dtp_bin() -> std::ffi::OsString {
     std::env::var_os("DTP_TEST_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_dtp").into())
 }
 
-/// `dtp ARGS`: its output, whatever the status.
-pub fn dtp_output(args: &[&str]) -> std::process::Output {
+/// The dtp binary under test as a command to add arguments, pipes or an
+/// environment to.
+pub fn dtp_command() -> std::process::Command {
     std::process::Command::new(dtp_bin())
-        .args(args)
-        .output()
-        .unwrap()
+}
+
+/// `dtp ARGS`: its output, whatever the status.
+pub fn dtp_output<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Output {
+    dtp_command().args(args).output().expect("run dtp")
+}
+
+/// `dtp ARGS`, which must succeed; its stderr.
+pub fn dtp_ok<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String {
+    let out = dtp_output(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "dtp {args:?} failed: {stderr}");
+    stderr
+}
+
+/// The stderr of a dtp run that must have succeeded.
+pub fn stderr_ok(out: &std::process::Output) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "dtp failed: {stderr}");
+    stderr
+}
+
+/// The stderr of a dtp run that must have failed.
+pub fn stderr_failed(out: &std::process::Output) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "dtp should have failed: {stderr}");
+    stderr
 }
 
 /// `dtp ARGS --json`-style: must succeed; its stdout as JSON.
