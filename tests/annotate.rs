@@ -240,11 +240,8 @@ fn two_shards_merged_match_one_machine() {
         "-o",
         dir.join("partial").to_str().unwrap(),
     ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("2 of 5 videos not annotated yet"),
-        "{err}"
-    );
+    let err = common::stderr_failed(&out);
+    assert!(err.contains("2 of 5 videos not annotated yet"), "{err}");
 
     // The single-video form writes the same tracks and samples.
     let t = dir.join("single.txt");
@@ -424,11 +421,8 @@ fn a_malformed_det_line_names_file_and_line() {
         "-o",
         dir.join("t.txt").to_str().unwrap(),
     ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("w.safetensors"),
-        "{err}"
-    );
+    let err = common::stderr_failed(&out);
+    assert!(err.contains("w.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

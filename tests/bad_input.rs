@@ -8,119 +8,60 @@ use common::dtp_output;
 
 #[test]
 fn numeric_options_out_of_range_are_refused_with_the_range() {
-    // (arguments, what the error must say); each fails in clap, before any work.
-    let cases: &[(&[&str], &str)] = &[
+    // A command with its required arguments, none of them read: each case
+    // fails in clap, before any work.
+    const TRACK: &[&str] = &["track", "--detections", "d.txt", "-o", "t.txt"];
+    const FORECAST: &[&str] = &[
+        "forecast", "--video", "v.mp4", "--tracks", "t.txt", "-o", "f.csv",
+    ];
+    const FLOW: &[&str] = &["flow", "a.png", "b.png", "-o", "f.flo"];
+    const DETECT: &[&str] = &["detect", "--video", "v.mp4", "-o", "d.txt"];
+    const MOT_EVAL: &[&str] = &["mot-eval", "--gt", "g.txt", "--pred", "p.txt"];
+    // (command, the options given, what the error must say)
+    let cases: &[(&[&str], &[&str], &str)] = &[
+        (TRACK, &["--fps", "1e9"], "from 0.1 to 1000"),
+        (TRACK, &["--fps", "1e-300"], "from 0.1 to 1000"),
         (
-            &[
-                "track",
-                "--detections",
-                "d.txt",
-                "-o",
-                "t.txt",
-                "--fps",
-                "1e9",
-            ],
-            "from 0.1 to 1000",
-        ),
-        (
-            &[
-                "track",
-                "--detections",
-                "d.txt",
-                "-o",
-                "t.txt",
-                "--fps",
-                "1e-300",
-            ],
-            "from 0.1 to 1000",
-        ),
-        (
-            &[
-                "track",
-                "--detections",
-                "d.txt",
-                "-o",
-                "t.txt",
-                "--fps",
-                "30",
-                "--max-age",
-                "4000000000",
-            ],
+            TRACK,
+            &["--fps", "30", "--max-age", "4000000000"],
             "from 1 to 1000",
         ),
         (
-            &[
-                "track",
-                "--detections",
-                "d.txt",
-                "-o",
-                "t.txt",
-                "--fps",
-                "30",
-                "--min-confidence",
-                "NaN",
-            ],
+            TRACK,
+            &["--fps", "30", "--min-confidence", "NaN"],
             "NaN is out of range",
         ),
+        (FLOW, &["--iterations", "1000000000"], "from 1 to 100"),
         (
-            &[
-                "flow",
-                "a.png",
-                "b.png",
-                "-o",
-                "f.flo",
-                "--iterations",
-                "1000000000",
-            ],
-            "from 1 to 100",
-        ),
-        (
-            &[
-                "forecast", "--video", "v.mp4", "--tracks", "t.txt", "-o", "f.csv", "--fps",
-                "1e308",
-            ],
+            FORECAST,
+            &["--fps", "1e308"],
             "1e308 is out of range: expected a number from 0.1 to 1000",
         ),
+        (DETECT, &["--hit-threshold", "NaN"], "from -1000 to 1000"),
+        (MOT_EVAL, &["--iou", "0"], "greater than 0 and at most 1"),
+        (&["baselines"], &["--fps", "inf"], "from 0.1 to 1000"),
+        (&["baselines"], &["--cv-steps", "10"], "from 1 to 9"),
         (
-            &[
-                "detect",
-                "--video",
-                "v.mp4",
-                "-o",
-                "d.txt",
-                "--hit-threshold",
-                "NaN",
-            ],
-            "from -1000 to 1000",
-        ),
-        (
-            &["mot-eval", "--gt", "g.txt", "--pred", "p.txt", "--iou", "0"],
-            "greater than 0 and at most 1",
-        ),
-        (&["baselines", "--fps", "inf"], "from 0.1 to 1000"),
-        (&["baselines", "--cv-steps", "10"], "from 1 to 9"),
-        (
-            &["bench", "resnet18", "--batch", "1000000"],
+            &["bench", "resnet18"],
+            &["--batch", "1000000"],
             "from 1 to 1024",
         ),
         (
-            &["bench", "pipeline", "--pedestrians", "1,0"],
+            &["bench", "pipeline"],
+            &["--pedestrians", "1,0"],
             "from 1 to 1000",
         ),
         (
-            &["bench", "flownet2css", "--size", "384x99999999"],
+            &["bench", "flownet2css"],
+            &["--size", "384x99999999"],
             "both sides from 64 to 8192",
         ),
-        (
-            &[
-                "forecast", "--video", "v.mp4", "--tracks", "t.txt", "-o", "f.csv", "--frames", "0",
-            ],
-            "from 1 to",
-        ),
-        (&["demo", "--frames", "0"], "from 1 to"),
+        (FORECAST, &["--frames", "0"], "from 1 to"),
+        (&["demo"], &["--frames", "0"], "from 1 to"),
     ];
-    for (args, want) in cases {
-        let out = dtp_output(args);
+    for (command, options, want) in cases {
+        let args = [*command, *options].concat();
+        let out = dtp_output(&args);
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(want), "{args:?}: `{want}` not in: {err}");

@@ -449,9 +449,9 @@ fn annotate_with_fasterrcnn_writes_tracks_and_samples() {
     args.push(a.to_str().unwrap());
     args.extend(["--min-size", "240"]);
     let o = common::dtp_output(&args);
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = common::stderr_failed(&o);
     assert!(
-        !o.status.success() && err.contains("--min-size") && err.contains("builtin"),
+        err.contains("--min-size") && err.contains("builtin"),
         "{err}"
     );
     std::fs::remove_dir_all(&tmp).ok();

@@ -520,11 +520,8 @@ fn forecast_and_flow_refuse_options_without_effect() {
         "-o",
         dir.join("a.flo").to_str().unwrap(),
     ]);
-    let e = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && e.contains("--weights") && e.contains("farneback"),
-        "{e}"
-    );
+    let e = common::stderr_failed(&out);
+    assert!(e.contains("--weights") && e.contains("farneback"), "{e}");
     assert!(!dir.join("a.flo").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }

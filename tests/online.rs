@@ -277,10 +277,7 @@ fn forecast_takes_at_most_one_of_tracks_and_detector() {
         );
     }
     let out = common::dtp_output(&["forecast", "--video", "v.mp4"]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("nothing to write: give -o"),
-        "{err}"
-    );
+    let err = common::stderr_failed(&out);
+    assert!(err.contains("nothing to write: give -o"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -226,9 +226,9 @@ fn convert_pth_writes_the_same_tensors_with_their_origin() {
         "--key",
         "model",
     ]);
-    let e = String::from_utf8_lossy(&o.stderr);
+    let e = common::stderr_failed(&o);
     assert!(
-        !o.status.success() && e.contains("no key `model`") && e.contains("`state_dict`"),
+        e.contains("no key `model`") && e.contains("`state_dict`"),
         "{e}"
     );
     std::fs::remove_dir_all(&dir).unwrap();

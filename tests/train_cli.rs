@@ -278,11 +278,8 @@ fn stopped_mid_epoch_and_resumed_is_bit_identical() {
     let i = other.iter().position(|a| a == "--seed").unwrap();
     other[i + 1] = "8".into();
     let res = run_train(&other, &["--resume"]);
-    let msg = String::from_utf8_lossy(&res.stderr);
-    assert!(
-        !res.status.success() && msg.contains("other settings"),
-        "{msg}"
-    );
+    let msg = common::stderr_failed(&res);
+    assert!(msg.contains("other settings"), "{msg}");
     std::fs::remove_dir_all(&out).ok();
 }
 
@@ -295,9 +292,9 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     // A live holder (this test): refused, naming it, nothing written.
     let held = FolderLock::acquire(&out, "the test").unwrap();
     let res = run_train(&train_args(f, &out, &f.cache), &[]);
-    let msg = String::from_utf8_lossy(&res.stderr).into_owned();
+    let msg = common::stderr_failed(&res);
     assert!(
-        !res.status.success() && msg.contains("another run is writing here") && msg.contains(&me),
+        msg.contains("another run is writing here") && msg.contains(&me),
         "{msg}"
     );
     assert!(!out.join("best.safetensors").exists() && !out.join("log.jsonl").exists());
@@ -306,9 +303,9 @@ fn one_run_per_folder_and_a_stale_lock_is_taken_over() {
     let filling = FolderLock::acquire(&cache, "the test").unwrap();
     let other = common::temp_dir("train-cli", "locked-other");
     let res = run_train(&train_args(f, &other, &cache), &[]);
-    let msg = String::from_utf8_lossy(&res.stderr).into_owned();
+    let msg = common::stderr_failed(&res);
     assert!(
-        !res.status.success() && msg.contains(cache.to_str().unwrap()) && msg.contains(&me),
+        msg.contains(cache.to_str().unwrap()) && msg.contains(&me),
         "{msg}"
     );
     drop((held, filling));
