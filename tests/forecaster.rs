@@ -41,6 +41,21 @@ fn boxes(s: u64) -> Vec<(i64, BBox)> {
     v
 }
 
+/// `n` frames of H x W random RGB, frame i from seed `seed + i`.
+fn random_frames(n: u64, seed: u64) -> Vec<RgbImage> {
+    (0..n)
+        .map(|i| {
+            let t = Tensor::random(&[H * W * 3], seed + i, 0.0, 255.0);
+            RgbImage::from_raw(
+                W as u32,
+                H as u32,
+                t.data().iter().map(|v| *v as u8).collect(),
+            )
+            .unwrap()
+        })
+        .collect()
+}
+
 /// A model of the RGB input variant with the displacement target: its crop
 /// at t only (cut on the CPU, `crop_rgb`), and `Lhat = L[t] + D`.
 #[test]
@@ -49,17 +64,7 @@ fn rgb_displacement_model_matches_cpu_reference() {
     let s = seed(2);
     let size = 40;
     let net = ResNet18::random(3, s);
-    let frames: Vec<RgbImage> = (0..STEPS)
-        .map(|i| {
-            let t = Tensor::random(&[H * W * 3], s + 200 + i, 0.0, 255.0);
-            RgbImage::from_raw(
-                W as u32,
-                H as u32,
-                t.data().iter().map(|v| *v as u8).collect(),
-            )
-            .unwrap()
-        })
-        .collect();
+    let frames = random_frames(STEPS, s + 200);
     let model = DtpModel {
         net: net.clone(),
         input: DtpInput::Rgb,
@@ -281,17 +286,7 @@ fn crowd_in_chunks_matches_one_batch() {
     let flows: Vec<Tensor> = (0..10)
         .map(|i| Tensor::random(&[2, H, W], s + 300 + i, -20.0, 20.0))
         .collect();
-    let frames: Vec<RgbImage> = (0..10)
-        .map(|i| {
-            let t = Tensor::random(&[H * W * 3], s + 400 + i, 0.0, 255.0);
-            RgbImage::from_raw(
-                W as u32,
-                H as u32,
-                t.data().iter().map(|v| *v as u8).collect(),
-            )
-            .unwrap()
-        })
-        .collect();
+    let frames = random_frames(10, s + 400);
     let boxes = |step: u64| -> Vec<(i64, BBox)> {
         let all = crowd(100, step);
         all.into_iter()

@@ -64,19 +64,23 @@ fn gpu_command_prints_no_xdg_runtime_dir_error() {
 #[test]
 fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
     let dir = common::temp_dir("stderr", "progress");
-    let out = dtp_with_env(
-        &[
-            "forecast",
-            "--video",
-            &demo("vtest_clip.mp4"),
-            "--tracks",
-            &demo("tracks.txt"),
-            "-o",
-            s(&dir.join("f.csv")),
-        ],
-        &[("DTP_PROGRESS_EVERY", "0")],
-    );
-    let err = common::stderr_ok(&out);
+    // The demo clip's forecasts, with `env`; its stderr.
+    let forecast = |csv: &str, env: &[(&str, &str)]| {
+        let out = dtp_with_env(
+            &[
+                "forecast",
+                "--video",
+                &demo("vtest_clip.mp4"),
+                "--tracks",
+                &demo("tracks.txt"),
+                "-o",
+                s(&dir.join(csv)),
+            ],
+            env,
+        );
+        common::stderr_ok(&out)
+    };
+    let err = forecast("f.csv", &[("DTP_PROGRESS_EVERY", "0")]);
     assert!(!err.contains('\r'), "a \\r on stderr: {err:?}");
     assert!(
         !err.contains("\x1b["),
@@ -86,19 +90,7 @@ fn progress_is_plain_lines_when_stderr_is_not_a_terminal() {
     assert!(steps.len() > 10, "one line per step expected: {err}");
     assert!(steps[0].starts_with("step 0 (frame 0)"), "{err}");
     // The default interval gives a first and a last line only on a short run.
-    let out = dtp_with_env(
-        &[
-            "forecast",
-            "--video",
-            &demo("vtest_clip.mp4"),
-            "--tracks",
-            &demo("tracks.txt"),
-            "-o",
-            s(&dir.join("g.csv")),
-        ],
-        &[],
-    );
-    let err = common::stderr_ok(&out);
+    let err = forecast("g.csv", &[]);
     let steps = err.lines().filter(|l| l.starts_with("step ")).count();
     assert!((1..=3).contains(&steps), "periodic lines expected: {err}");
 }

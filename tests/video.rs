@@ -23,10 +23,26 @@ fn ffmpeg(args: &[&str]) -> bool {
             true
         }
         Err(_) => {
-            eprintln!("skipped: no ffmpeg command line to make test videos");
+            common::skip("no ffmpeg command line to make test videos");
             false
         }
     }
+}
+
+/// `frames` frames of FFmpeg's moving test pattern, 64x48 at 10 fps, in
+/// `codec`; false when there is no ffmpeg command line.
+fn testsrc_video(path: &Path, frames: u32, codec: &str) -> bool {
+    ffmpeg(&[
+        "-f",
+        "lavfi",
+        "-i",
+        "testsrc=size=64x48:rate=10",
+        "-frames:v",
+        &frames.to_string(),
+        "-c:v",
+        codec,
+        path.to_str().unwrap(),
+    ])
 }
 
 #[test]
@@ -52,17 +68,7 @@ fn missing_and_non_video_files_are_clear_errors() {
 fn decodes_frames_with_indices_and_timestamps() {
     let dir = common::temp_dir("video", "ok");
     let v = dir.join("t.avi");
-    if !ffmpeg(&[
-        "-f",
-        "lavfi",
-        "-i",
-        "testsrc=size=64x48:rate=10",
-        "-frames:v",
-        "7",
-        "-c:v",
-        "mpeg4",
-        v.to_str().unwrap(),
-    ]) {
+    if !testsrc_video(&v, 7, "mpeg4") {
         return;
     }
     let mut r = VideoReader::open(&v).unwrap();
@@ -110,17 +116,7 @@ fn a_corrupt_packet_is_an_error_naming_its_frame() {
     let dir = common::temp_dir("video", "corrupt");
     let v = dir.join("png.avi");
     // PNG frames: a damaged one cannot be concealed, the decoder must refuse it.
-    if !ffmpeg(&[
-        "-f",
-        "lavfi",
-        "-i",
-        "testsrc=size=64x48:rate=10",
-        "-frames:v",
-        "5",
-        "-c:v",
-        "png",
-        v.to_str().unwrap(),
-    ]) {
+    if !testsrc_video(&v, 5, "png") {
         return;
     }
     let mut bytes = std::fs::read(&v).unwrap();
