@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use dtp::annotate::metrics::{evaluate, IOU_THRESHOLD};
-use dtp::annotate::tracker::{track_mot, Detection, MotionCost, Tracker, TrackerParams};
+use dtp::annotate::tracker::{track_mot, MotionCost, Tracker, TrackerDetection, TrackerParams};
 use dtp::annotate::MotMetrics;
 use dtp::data::mot::{format_mot, parse_mot_bytes, parse_mot_str, read_mot, write_mot, MotRecord};
 use dtp::Error;
@@ -123,7 +123,7 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
     .unwrap();
     let mut pred = Vec::new();
     for f in 1..=60u32 {
-        let frame_dets: Vec<Detection> = dets
+        let frame_dets: Vec<TrackerDetection> = dets
             .iter()
             .filter(|d| d.frame == f)
             .map(|d| {
@@ -138,7 +138,7 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
                 } else {
                     vec![0.0, 0.1, 1.0]
                 };
-                Detection {
+                TrackerDetection {
                     tlwh: [d.x as f64, d.y as f64, d.w as f64, d.h as f64],
                     confidence: 1.0,
                     feature: Some(feature),

@@ -4,7 +4,7 @@
 use dtp::data::mot::{read_mot, write_mot, MotRecord};
 use dtp::data::samples::{
     build_samples, frame_of_step, resample_track, tracks_from_mot, tracks_from_observations,
-    SampleParams, Source,
+    SampleParams, SourceVideo,
 };
 use dtp::trajectory::head::CvHead;
 use dtp::trajectory::metrics::evaluate;
@@ -257,7 +257,7 @@ fn dense_track(frames: std::ops::RangeInclusive<u32>, bbox: impl Fn(u32) -> BBox
     }
 }
 
-const JAAD_1080: Source = Source {
+const JAAD_1080: SourceVideo = SourceVideo {
     fps: 30.0,
     width: 1920,
     height: 1080,
@@ -375,7 +375,7 @@ fn other_frame_rates_take_the_nearest_frame() {
             .collect::<Vec<_>>(),
         [0, 2, 3, 5, 7, 8, 10]
     );
-    let src = Source::new(25.0, 1280, 720);
+    let src = SourceVideo::new(25.0, 1280, 720);
     let t = dense_track(0..=10, walking_box);
     let steps = resample_track(&t, &src, &SampleParams::default());
     let frames: Vec<u32> = steps.iter().map(|s| s.frame).collect();
@@ -386,7 +386,7 @@ fn other_frame_rates_take_the_nearest_frame() {
     );
 
     // 10 fps: steps 0, 1, 2, 3 take frames 0, 1, 1, 2.
-    let src = Source::new(10.0, 1280, 720);
+    let src = SourceVideo::new(10.0, 1280, 720);
     let t = dense_track(0..=2, walking_box);
     let steps = resample_track(&t, &src, &SampleParams::default());
     assert_eq!(
@@ -397,9 +397,9 @@ fn other_frame_rates_take_the_nearest_frame() {
     // 60 fps keeps every 4th frame.
     assert_eq!(frame_of_step(3, 60.0, 15.0), 12);
 
-    let bad = Source::new(0.0, 1280, 720);
+    let bad = SourceVideo::new(0.0, 1280, 720);
     assert!(build_samples(&[], &bad, &SampleParams::default(), 0).is_err());
-    let bad = Source::new(30.0, 0, 720);
+    let bad = SourceVideo::new(30.0, 0, 720);
     assert!(build_samples(&[], &bad, &SampleParams::default(), 0).is_err());
 }
 
@@ -436,7 +436,7 @@ fn observations_become_tracks() {
     let tracks = tracks_from_observations(walk, 1, "pedestrian").unwrap();
     let samples = build_samples(
         &tracks,
-        &Source::new(30.0, 1280, 720),
+        &SourceVideo::new(30.0, 1280, 720),
         &SampleParams::default(),
         0,
     )
@@ -477,7 +477,7 @@ fn mot_files_feed_the_same_builder() {
     let tracks = tracks_from_mot(&back, "pedestrian").unwrap();
     assert_eq!(tracks.len(), 1);
     assert_eq!(tracks[0].id, "3");
-    let src = Source::new(25.0, 1920, 1080);
+    let src = SourceVideo::new(25.0, 1920, 1080);
     let samples = build_samples(&tracks, &src, &SampleParams::default(), 0).unwrap();
     // 0-based frames 0..=59 cover steps 0..=35 (frame round(5k/3) <= 59):
     // 36 steps, 12 samples.

@@ -18,10 +18,10 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::postfilter::{postfilter, PostFilter};
-use super::tracker::{Detection as TrackDetection, Tracker, TrackerParams};
+use super::tracker::{Tracker, TrackerDetection, TrackerParams};
 use crate::data::csv::{write_samples_csv, SampleNames};
 use crate::data::mot::MotRecord;
-use crate::data::samples::{build_samples, tracks_from_mot, SampleParams, Source};
+use crate::data::samples::{build_samples, tracks_from_mot, SampleParams, SourceVideo};
 use crate::data::timebase::{TimeBase, STEP_FPS};
 use crate::data::video::VideoReader;
 use crate::detect::Detector;
@@ -159,10 +159,12 @@ impl FrameTracker {
             }
         };
         self.last_detect_seconds = started.elapsed().as_secs_f64();
-        let dets: Vec<TrackDetection> = dets
+        let dets: Vec<TrackerDetection> = dets
             .iter()
             .filter(|d| self.min_confidence.is_none_or(|m| d.score >= m))
-            .map(|d| TrackDetection::new([d.x as f64, d.y as f64, d.w as f64, d.h as f64], d.score))
+            .map(|d| {
+                TrackerDetection::new([d.x as f64, d.y as f64, d.w as f64, d.h as f64], d.score)
+            })
             .collect();
         self.detections += dets.len() as u64;
         self.tracker.step(&dets)?;
@@ -232,7 +234,7 @@ pub fn annotate_video(
     let sample_tracks = tracks_from_mot(&records, "pedestrian")?;
     let samples = build_samples(
         &sample_tracks,
-        &Source::new(fps, info.width, info.height),
+        &SourceVideo::new(fps, info.width, info.height),
         &SampleParams {
             min_height: params.min_height as f32,
             ..SampleParams::default()

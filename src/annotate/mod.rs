@@ -14,7 +14,7 @@ pub mod tracker;
 
 pub use job::{annotate_video, AnnotateParams, Annotation};
 pub use metrics::{evaluate, MotAccumulator, MotMetrics};
-pub use tracker::{track_mot, Detection, MotionCost, Tracker, TrackerParams};
+pub use tracker::{track_mot, MotionCost, Tracker, TrackerDetection, TrackerParams};
 
 /// Intersection over union of two `[x, y, w, h]` boxes (top-left corner);
 /// 0 when either is empty.

@@ -118,9 +118,10 @@ impl TrackerParams {
     }
 }
 
-/// One detection in one frame.
+/// One detection in one frame as the tracker takes it (`detect::Detection`
+/// is a detector's output, without an appearance embedding).
 #[derive(Clone, Debug, PartialEq)]
-pub struct Detection {
+pub struct TrackerDetection {
     /// `[x, y, w, h]`, top-left corner, pixels.
     pub tlwh: [f64; 4],
     pub confidence: f32,
@@ -128,9 +129,9 @@ pub struct Detection {
     pub feature: Option<Vec<f32>>,
 }
 
-impl Detection {
+impl TrackerDetection {
     pub fn new(tlwh: [f64; 4], confidence: f32) -> Self {
-        Detection {
+        TrackerDetection {
             tlwh,
             confidence,
             feature: None,
@@ -244,8 +245,8 @@ impl Tracker {
     /// Advances one frame with its detections. Detections without a finite box
     /// of positive width and height are ignored. Embeddings are normalised to
     /// unit length; they must all have the same length.
-    pub fn step(&mut self, detections: &[Detection]) -> Result<()> {
-        let mut dets: Vec<Detection> = detections
+    pub fn step(&mut self, detections: &[TrackerDetection]) -> Result<()> {
+        let mut dets: Vec<TrackerDetection> = detections
             .iter()
             .filter(|d| d.is_usable())
             .cloned()
@@ -336,7 +337,10 @@ impl Tracker {
 
     /// Cascade then IoU matching. Returns (track, detection) pairs and the
     /// unmatched tracks and detections, as indices.
-    fn associate(&self, dets: &[Detection]) -> (Vec<(usize, usize)>, Vec<usize>, Vec<usize>) {
+    fn associate(
+        &self,
+        dets: &[TrackerDetection],
+    ) -> (Vec<(usize, usize)>, Vec<usize>, Vec<usize>) {
         let confirmed: Vec<usize> = (0..self.tracks.len())
             .filter(|&i| self.tracks[i].state == TrackState::Confirmed)
             .collect();
@@ -406,7 +410,7 @@ impl Tracker {
     }
 
     /// Cascade cost, scaled so that 1 is the acceptance threshold.
-    fn cascade_cost(&self, t: &LiveTrack, d: &Detection) -> f64 {
+    fn cascade_cost(&self, t: &LiveTrack, d: &TrackerDetection) -> f64 {
         let z = kalman::tlwh_to_xyah(d.tlwh);
         let gate = CHI2INV95[4];
         let m2 = kalman::gating_distance(&t.filter, &[z], false)[0];
@@ -504,7 +508,7 @@ pub fn track_mot(
         let mut dets = Vec::new();
         while k < by_frame.len() && by_frame[k].frame == frame {
             let r = by_frame[k];
-            dets.push(Detection::new(
+            dets.push(TrackerDetection::new(
                 [r.x as f64, r.y as f64, r.w as f64, r.h as f64],
                 r.conf,
             ));

@@ -10,15 +10,15 @@ use crate::trajectory::{BBox, Sample, Track, TrackBox, PAST, WINDOW};
 
 /// What the builder needs to know about the source video.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Source {
+pub struct SourceVideo {
     pub fps: f64,
     pub width: u32,
     pub height: u32,
 }
 
-impl Source {
+impl SourceVideo {
     pub fn new(fps: f64, width: u32, height: u32) -> Self {
-        Source { fps, width, height }
+        SourceVideo { fps, width, height }
     }
 }
 
@@ -56,7 +56,7 @@ impl Default for SampleParams {
 const MAX_UPSAMPLING: f64 = 100.0;
 
 impl SampleParams {
-    pub fn validate(&self, source: &Source) -> Result<()> {
+    pub fn validate(&self, source: &SourceVideo) -> Result<()> {
         let bad = |m: String| Err(Error::Invalid(format!("sample builder: {m}")));
         if !(self.target_fps.is_finite() && self.target_fps > 0.0) {
             return bad(format!("target fps {} is not positive", self.target_fps));
@@ -94,7 +94,7 @@ pub use crate::data::timebase::frame_of_step;
 /// One kept box of a track: step at 15 fps, its source frame, the box in
 /// 1280x720 pixels.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Step {
+pub struct StepBox {
     pub step: u32,
     pub frame: u32,
     pub bbox: BBox,
@@ -104,11 +104,11 @@ pub struct Step {
 /// outside/occluded dropped (before subsampling, so a dropped even frame is
 /// a gap, not replaced by its odd neighbour), scaled, too-small dropped.
 /// Sorted by step.
-pub fn resample_track(track: &Track, source: &Source, params: &SampleParams) -> Vec<Step> {
+pub fn resample_track(track: &Track, source: &SourceVideo, params: &SampleParams) -> Vec<StepBox> {
     let sx = params.target_width as f64 / source.width as f64;
     let sy = params.target_height as f64 / source.height as f64;
     let ratio = params.target_fps / source.fps;
-    let mut out: Vec<Step> = Vec::new();
+    let mut out: Vec<StepBox> = Vec::new();
     for b in &track.boxes {
         if (params.drop_outside && b.outside) || (params.drop_occluded && b.occluded) {
             continue;
@@ -133,7 +133,7 @@ pub fn resample_track(track: &Track, source: &Source, params: &SampleParams) -> 
                 continue;
             }
             let Ok(step) = u32::try_from(k) else { continue };
-            out.push(Step {
+            out.push(StepBox {
                 step,
                 frame: b.frame,
                 bbox,
@@ -149,7 +149,7 @@ pub fn resample_track(track: &Track, source: &Source, params: &SampleParams) -> 
 
 /// Samples of one resampled track (steps sorted, as `resample_track` gives
 /// them): one at every step t whose steps t-9..=t+15 are all present.
-pub fn samples_from_steps(steps: &[Step], video: u32, track: u32, out: &mut Vec<Sample>) {
+pub fn samples_from_steps(steps: &[StepBox], video: u32, track: u32, out: &mut Vec<Sample>) {
     let mut start = 0;
     while start < steps.len() {
         // A run of consecutive steps.
@@ -179,7 +179,7 @@ pub fn samples_from_steps(steps: &[Step], video: u32, track: u32, out: &mut Vec<
 /// Samples of one track; `video` and `track` are stored in each sample.
 pub fn track_samples(
     track: &Track,
-    source: &Source,
+    source: &SourceVideo,
     params: &SampleParams,
     video: u32,
     track_index: u32,
@@ -193,7 +193,7 @@ pub fn track_samples(
 /// `track` is the index in `tracks`.
 pub fn build_samples(
     tracks: &[Track],
-    source: &Source,
+    source: &SourceVideo,
     params: &SampleParams,
     video: u32,
 ) -> Result<Vec<Sample>> {

@@ -40,7 +40,7 @@ impl std::fmt::Display for PthFormat {
 
 /// The tensors of a state dict, in place in the file's bytes, and where
 /// they came from.
-pub struct Checkpoint {
+pub struct StateDict {
     pub tensors: Vec<(String, StoredTensor)>,
     pub format: PthFormat,
     /// Where the state dict was: "state dict at the top level", "state dict
@@ -77,7 +77,7 @@ pub fn is_pth(bytes: &[u8]) -> bool {
 
 /// The state dict of a checkpoint: under `key` when given, else the top
 /// level if it holds tensors, else under `state_dict`, else under `model`.
-pub fn read(bytes: &[u8], key: Option<&str>) -> Result<Checkpoint, String> {
+pub fn read(bytes: &[u8], key: Option<&str>) -> Result<StateDict, String> {
     let (format, top, storages) = if is_zip(bytes) {
         let (top, storages) = read_zip(bytes)?;
         (PthFormat::Zip, top, storages)
@@ -114,7 +114,7 @@ pub fn read(bytes: &[u8], key: Option<&str>) -> Result<Checkpoint, String> {
             bytes.len()
         ));
     }
-    Ok(Checkpoint {
+    Ok(StateDict {
         tensors,
         format,
         place,

@@ -37,7 +37,7 @@ pub mod latency;
 pub mod video;
 
 pub use latency::FrameTiming;
-pub use video::{run_video, VideoOptions, VideoSummary};
+pub use video::{run_video, OnlineSummary, VideoOptions};
 
 use std::path::{Path, PathBuf};
 

@@ -66,7 +66,7 @@ impl VideoOptions {
 }
 
 /// What `run_video` gave, after the length filter.
-pub struct VideoSummary {
+pub struct OnlineSummary {
     pub steps: u64,
     /// Steps with no frame: lost, corrupt, or dropped in real time.
     pub lost_steps: u64,
@@ -97,7 +97,7 @@ pub fn run_video(
     config: &OnlineConfig,
     model: Option<&DtpModel>,
     mut jsonl: Option<&mut JsonLines>,
-) -> Result<VideoSummary> {
+) -> Result<OnlineSummary> {
     let start = Instant::now();
     if crate::data::live::source_kind(&opts.video).is_live() {
         eprintln!(
@@ -228,7 +228,7 @@ pub fn run_video(
     let kept = |id: i64| online.passes_length_filter(id);
     tracks.retain(|r| kept(r.id));
     forecasts.retain(|f| kept(f.id));
-    Ok(VideoSummary {
+    Ok(OnlineSummary {
         steps: steps_done,
         lost_steps,
         tracks,

@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::attainable::{attainable, print_attainable};
 use super::timing::{median, print_profile};
 use super::{emit, FrameSize};
-use crate::annotate::{Detection as TrackDet, Tracker, TrackerParams};
+use crate::annotate::{Tracker, TrackerDetection, TrackerParams};
 use crate::detect::{
     fasterrcnn_detector, Detector, DetectorSpec, FasterRcnnSettings, HogDetector, HogSettings,
     YoloV3Detector,
@@ -149,9 +149,11 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         let t = Instant::now();
         let dets = det.detect(f)?;
         let dt = t.elapsed().as_secs_f64();
-        let boxes: Vec<TrackDet> = dets
+        let boxes: Vec<TrackerDetection> = dets
             .iter()
-            .map(|d| TrackDet::new([d.x as f64, d.y as f64, d.w as f64, d.h as f64], d.score))
+            .map(|d| {
+                TrackerDetection::new([d.x as f64, d.y as f64, d.w as f64, d.h as f64], d.score)
+            })
             .collect();
         let t = Instant::now();
         tracker.step(&boxes)?;

@@ -19,11 +19,11 @@ use crate::error::Result;
 #[derive(clap::Args, Debug)]
 pub struct Args {
     #[command(subcommand)]
-    pub target: Target,
+    pub target: Benchmark,
 }
 
 #[derive(clap::Subcommand, Debug)]
-pub enum Target {
+pub enum Benchmark {
     /// The DTP ResNet-18 at 224x224 with 2m = 18 input channels.
     Resnet18(resnet18::ResnetArgs),
     /// Only the attainable rate: a large matmul of the engine's own.
@@ -107,12 +107,12 @@ fn emit<R: Serialize>(json: bool, report: &R, table: impl FnOnce(&R)) -> Result<
 pub fn run(args: Args, global: &Global) -> Result<()> {
     let gpu = global.gpu()?;
     match args.target {
-        Target::Resnet18(a) => resnet18::run(a, &gpu),
-        Target::Matmul(c) => attainable::run(c, &gpu),
-        Target::Flownet2css(a) => flownet2css::run(a, &gpu),
-        Target::Annotate(a) => annotate::run(a, &gpu),
-        Target::Pipeline(a) => pipeline::run(a, &gpu),
-        Target::Train(a) => train::run(a, &gpu),
-        Target::Compile(a) => compile::run(a, &gpu),
+        Benchmark::Resnet18(a) => resnet18::run(a, &gpu),
+        Benchmark::Matmul(c) => attainable::run(c, &gpu),
+        Benchmark::Flownet2css(a) => flownet2css::run(a, &gpu),
+        Benchmark::Annotate(a) => annotate::run(a, &gpu),
+        Benchmark::Pipeline(a) => pipeline::run(a, &gpu),
+        Benchmark::Train(a) => train::run(a, &gpu),
+        Benchmark::Compile(a) => compile::run(a, &gpu),
     }
 }

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 pub use dom::parse_jaad_dom;
 
-use super::samples::{track_samples, SampleParams, Source};
+use super::samples::{track_samples, SampleParams, SourceVideo};
 use crate::error::{Error, Result};
 use crate::trajectory::{Sample, Track};
 
@@ -202,7 +202,7 @@ impl Default for JaadParams {
 pub fn jaad_samples(videos: &[JaadVideo], params: &JaadParams) -> Result<Vec<Sample>> {
     let mut out = Vec::new();
     for (vi, v) in videos.iter().enumerate() {
-        let source = Source::new(params.fps, v.width, v.height);
+        let source = SourceVideo::new(params.fps, v.width, v.height);
         params.samples.validate(&source)?;
         for (ti, t) in v.tracks_labelled(&params.labels) {
             track_samples(
