@@ -465,14 +465,16 @@ fn forecast_and_flow_refuse_options_without_effect() {
         let e = forecast(&tracks, &["--flow", f]);
         assert!(e.contains("--flow") && e.contains("--dtp-weights"), "{e}");
     }
-    // An RGB-input model reads no flow: --flow is refused (only the
-    // metadata is read before the refusal, so a header is enough).
+    // An RGB-input model reads no flow: --flow is refused.
     let rgb = dir.join("rgb.safetensors");
-    let mut header = br#"{"__metadata__":{"input":"rgb"}}"#.to_vec();
-    header.resize(header.len().next_multiple_of(8), b' ');
-    let mut file = (header.len() as u64).to_le_bytes().to_vec();
-    file.extend_from_slice(&header);
-    std::fs::write(&rgb, file).unwrap();
+    DtpModel {
+        net: ResNet18::random(3, 1),
+        input: DtpInput::Rgb,
+        target: DtpTarget::Correction,
+        input_size: CROP,
+    }
+    .save(&rgb, dtp::models::weights::SaveDtype::F16, &[])
+    .unwrap();
     let e = forecast(
         &tracks,
         &[
