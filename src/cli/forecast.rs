@@ -65,8 +65,6 @@ pub struct Args {
     /// annotate -o` writes them).
     #[arg(long)]
     pub tracks_out: Option<PathBuf>,
-    #[command(flatten, next_help_heading = "With --detector")]
-    pub chain: ChainArgs,
     /// `farneback` (built in, the default) or `flownet2css:W`;
     /// flow feeds only DTP, so it needs --dtp-weights.
     #[arg(long)]
@@ -86,6 +84,9 @@ pub struct Args {
     /// Stop after this many source frames.
     #[arg(long, value_parser = crate::cli::bounded::range(1_u64, 100000000_u64))]
     pub frames: Option<u64>,
+    // Last: the heading holds for every option declared after it.
+    #[command(flatten, next_help_heading = "With --detector")]
+    pub chain: ChainArgs,
 }
 
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
