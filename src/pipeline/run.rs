@@ -31,7 +31,7 @@ pub struct RunOptions {
 }
 
 impl RunOptions {
-    /// Farneback flow, no DTP weights, every frame, no rendering, stop on corrupt frames.
+    /// Farneback flow, every frame, no rendering, stop on corrupt frames.
     pub fn new(video: impl Into<PathBuf>, tracks: impl Into<PathBuf>) -> Self {
         RunOptions {
             video: video.into(),
