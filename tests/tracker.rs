@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use dtp::annotate::metrics::{evaluate, IOU_THRESHOLD};
-use dtp::annotate::tracker::{track_mot, Detection, MotionCost, Tracker, TrackerParams};
+use dtp::annotate::tracker::{track_mot, MotionCost, Tracker, TrackerDetection, TrackerParams};
 use dtp::annotate::MotMetrics;
 use dtp::data::mot::{format_mot, parse_mot_bytes, parse_mot_str, read_mot, write_mot, MotRecord};
 use dtp::Error;
@@ -123,7 +123,7 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
     .unwrap();
     let mut pred = Vec::new();
     for f in 1..=60u32 {
-        let frame_dets: Vec<Detection> = dets
+        let frame_dets: Vec<TrackerDetection> = dets
             .iter()
             .filter(|d| d.frame == f)
             .map(|d| {
@@ -138,7 +138,7 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
                 } else {
                     vec![0.0, 0.1, 1.0]
                 };
-                Detection {
+                TrackerDetection {
                     tlwh: [d.x as f64, d.y as f64, d.w as f64, d.h as f64],
                     confidence: 1.0,
                     feature: Some(feature),
@@ -348,7 +348,7 @@ fn cli_reports_the_bad_line() {
     let dir = common::temp_dir("tracker", "cli");
     let det = dir.join("det.txt");
     std::fs::write(&det, "1,-1,1,2,3,4,1,-1,-1,-1\n2,-1,1,2,x,4,1,-1,-1,-1\n").unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
+    let out = common::dtp_command()
         .args(["track", "--fps", "30", "-o"])
         .arg(dir.join("tracks.txt"))
         .arg("--detections")
@@ -477,10 +477,7 @@ fn track_and_mot_eval_refuse_bad_inputs_clearly() {
     let empty = dir.join("empty.txt");
     std::fs::write(&empty, "\n").unwrap();
     let dtp = |args: &[&std::ffi::OsStr]| {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_dtp"))
-            .args(args)
-            .output()
-            .unwrap();
+        let out = common::dtp_command().args(args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
         let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
         (out.status.success(), stdout, stderr)

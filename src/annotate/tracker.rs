@@ -118,9 +118,10 @@ impl TrackerParams {
     }
 }
 
-/// One detection in one frame.
+/// One detection in one frame as the tracker takes it (`detect::Detection`
+/// is a detector's output, without an appearance embedding).
 #[derive(Clone, Debug, PartialEq)]
-pub struct Detection {
+pub struct TrackerDetection {
     /// `[x, y, w, h]`, top-left corner, pixels.
     pub tlwh: [f64; 4],
     pub confidence: f32,
@@ -128,9 +129,9 @@ pub struct Detection {
     pub feature: Option<Vec<f32>>,
 }
 
-impl Detection {
+impl TrackerDetection {
     pub fn new(tlwh: [f64; 4], confidence: f32) -> Self {
-        Detection {
+        TrackerDetection {
             tlwh,
             confidence,
             feature: None,
@@ -150,8 +151,10 @@ pub enum TrackState {
     Deleted,
 }
 
+/// A track while the tracker follows it: its Kalman filter, counters and
+/// appearance gallery (`trajectory::Track` is a finished, stored track).
 #[derive(Clone, Debug)]
-pub struct Track {
+pub struct LiveTrack {
     pub id: u64,
     pub state: TrackState,
     pub filter: Gaussian,
@@ -165,7 +168,7 @@ pub struct Track {
     gallery: VecDeque<Vec<f32>>,
 }
 
-impl Track {
+impl LiveTrack {
     /// The filtered (or predicted, if missed) box as `[x, y, w, h]`.
     pub fn tlwh(&self) -> [f64; 4] {
         kalman::xyah_to_tlwh(&self.filter.mean[..4])
@@ -185,9 +188,10 @@ impl Track {
     }
 }
 
-/// A reported box: a confirmed track matched this frame or missed only in it.
+/// A box the tracker reports for one frame: a confirmed track matched in it
+/// or missed only in it.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct TrackBox {
+pub struct ReportedBox {
     pub id: u64,
     pub tlwh: [f64; 4],
 }
@@ -196,7 +200,7 @@ pub struct TrackBox {
 #[derive(Clone, Debug)]
 pub struct Tracker {
     params: TrackerParams,
-    tracks: Vec<Track>,
+    tracks: Vec<LiveTrack>,
     next_id: u64,
     feature_dim: Option<usize>,
 }
@@ -221,17 +225,17 @@ impl Tracker {
     }
 
     /// Live tracks (tentative and confirmed).
-    pub fn tracks(&self) -> &[Track] {
+    pub fn tracks(&self) -> &[LiveTrack] {
         &self.tracks
     }
 
     /// What the reference DeepSORT application writes for the frame just
     /// stepped: confirmed tracks updated in it or missed only in it.
-    pub fn outputs(&self) -> Vec<TrackBox> {
+    pub fn outputs(&self) -> Vec<ReportedBox> {
         self.tracks
             .iter()
             .filter(|t| t.state == TrackState::Confirmed && t.time_since_update <= 1)
-            .map(|t| TrackBox {
+            .map(|t| ReportedBox {
                 id: t.id,
                 tlwh: t.tlwh(),
             })
@@ -241,8 +245,8 @@ impl Tracker {
     /// Advances one frame with its detections. Detections without a finite box
     /// of positive width and height are ignored. Embeddings are normalised to
     /// unit length; they must all have the same length.
-    pub fn step(&mut self, detections: &[Detection]) -> Result<()> {
-        let mut dets: Vec<Detection> = detections
+    pub fn step(&mut self, detections: &[TrackerDetection]) -> Result<()> {
+        let mut dets: Vec<TrackerDetection> = detections
             .iter()
             .filter(|d| d.is_usable())
             .cloned()
@@ -311,7 +315,7 @@ impl Tracker {
             if let Some(f) = &d.feature {
                 gallery.push_back(f.clone());
             }
-            self.tracks.push(Track {
+            self.tracks.push(LiveTrack {
                 id: self.next_id,
                 // One hit can already be enough (n_init 1, e.g. at low fps).
                 state: if self.params.n_init <= 1 {
@@ -333,7 +337,10 @@ impl Tracker {
 
     /// Cascade then IoU matching. Returns (track, detection) pairs and the
     /// unmatched tracks and detections, as indices.
-    fn associate(&self, dets: &[Detection]) -> (Vec<(usize, usize)>, Vec<usize>, Vec<usize>) {
+    fn associate(
+        &self,
+        dets: &[TrackerDetection],
+    ) -> (Vec<(usize, usize)>, Vec<usize>, Vec<usize>) {
         let confirmed: Vec<usize> = (0..self.tracks.len())
             .filter(|&i| self.tracks[i].state == TrackState::Confirmed)
             .collect();
@@ -403,7 +410,7 @@ impl Tracker {
     }
 
     /// Cascade cost, scaled so that 1 is the acceptance threshold.
-    fn cascade_cost(&self, t: &Track, d: &Detection) -> f64 {
+    fn cascade_cost(&self, t: &LiveTrack, d: &TrackerDetection) -> f64 {
         let z = kalman::tlwh_to_xyah(d.tlwh);
         let gate = CHI2INV95[4];
         let m2 = kalman::gating_distance(&t.filter, &[z], false)[0];
@@ -501,7 +508,7 @@ pub fn track_mot(
         let mut dets = Vec::new();
         while k < by_frame.len() && by_frame[k].frame == frame {
             let r = by_frame[k];
-            dets.push(Detection::new(
+            dets.push(TrackerDetection::new(
                 [r.x as f64, r.y as f64, r.w as f64, r.h as f64],
                 r.conf,
             ));

@@ -8,8 +8,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::cli::annotate::ChainArgs;
-use crate::cli::infer::Backend as BackendArg;
+use crate::cli::options::{BackendChoice, ChainArgs};
 use crate::cli::Global;
 use crate::data::atomic::{Outputs, Temporary};
 use crate::data::forecasts::forecasts_csv;
@@ -17,6 +16,7 @@ use crate::data::mot::format_mot;
 use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::models::{DtpInput, DtpModel};
 use crate::online::jsonl::JsonLines;
 use crate::online::{run_video, OnlineConfig, VideoOptions};
 use crate::pipeline::run::{run, RunOptions, RunSummary};
@@ -42,9 +42,9 @@ pub struct Args {
     #[arg(long)]
     pub tracks: Option<PathBuf>,
     /// Detect and track in the same pass instead of reading --tracks:
-    /// `builtin` (HOG, the default without --tracks), `file:det.txt`,
-    /// `yolov3:W.safetensors`; the tracker and post-filter options are
-    /// `dtp annotate`'s.
+    /// `builtin` (HOG, also `hog`; the default without --tracks),
+    /// `file:det.txt`, `yolov3:W.safetensors` or `fasterrcnn:W.safetensors`;
+    /// the tracker and post-filter options are `dtp annotate`'s.
     #[arg(long)]
     pub detector: Option<DetectorSpec>,
     /// With --detector: drop the frames that arrive while one is being
@@ -65,8 +65,6 @@ pub struct Args {
     /// annotate -o` writes them).
     #[arg(long)]
     pub tracks_out: Option<PathBuf>,
-    #[command(flatten, next_help_heading = "With --detector")]
-    pub chain: ChainArgs,
     /// `farneback` (built in, the default) or `flownet2css:W`;
     /// flow feeds only DTP, so it needs --dtp-weights.
     #[arg(long)]
@@ -86,6 +84,9 @@ pub struct Args {
     /// Stop after this many source frames.
     #[arg(long, value_parser = crate::cli::bounded::range(1_u64, 100000000_u64))]
     pub frames: Option<u64>,
+    // Last: the heading holds for every option declared after it.
+    #[command(flatten, next_help_heading = "With --detector")]
+    pub chain: ChainArgs,
 }
 
 pub fn run_cli(args: Args, global: &Global) -> Result<()> {
@@ -179,12 +180,14 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
              (CV and CA come from the tracks); drop --flow or give --dtp-weights"
         )));
     }
-    if let (Some(flow), Some(w)) = (&args.flow, &args.dtp_weights) {
-        if crate::models::dtp::read_metadata(w)?
-            .get("input")
-            .map(String::as_str)
-            == Some("rgb")
-        {
+    // The weights before any decoding: a wrong file fails first.
+    let model = args
+        .dtp_weights
+        .as_deref()
+        .map(DtpModel::load)
+        .transpose()?;
+    if let (Some(flow), Some(m), Some(w)) = (&args.flow, &model, &args.dtp_weights) {
+        if m.input == DtpInput::Rgb {
             return Err(Error::file(
                 w,
                 format!(
@@ -218,12 +221,12 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     };
     // The device: for DTP, and for a detector that runs on it.
     let detector_on_gpu = detector.as_ref().is_some_and(|d| {
-        !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendArg::Gpu
+        !matches!(d, DetectorSpec::File(_)) && args.chain.backend == BackendChoice::Gpu
     });
-    if args.dtp_weights.is_none() {
+    if model.is_none() {
         eprintln!("no --dtp-weights: forecasting CV and CA only");
     }
-    let gpu = (args.dtp_weights.is_some() || detector_on_gpu)
+    let gpu = (model.is_some() || detector_on_gpu)
         .then(|| global.gpu())
         .transpose()?;
     let mut jsonl = args.jsonl.as_deref().map(JsonLines::create).transpose()?;
@@ -235,12 +238,12 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     video: args.video,
                     tracks: tracks.clone(),
                     flow,
-                    dtp_weights: args.dtp_weights,
                     max_frames: args.frames,
                     render,
                     fps: args.fps,
                     on_corrupt: args.on_corrupt,
                 },
+                model.as_ref(),
             )
             .map_err(shown)?;
             let made = summary.forecasts.len() as u64;
@@ -251,7 +254,6 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             let config = OnlineConfig {
                 detector: detector.clone(),
                 flow,
-                dtp_weights: args.dtp_weights,
                 params: args.chain.params(args.fps),
                 ..OnlineConfig::new(args.fps.unwrap_or(15.0))
             };
@@ -265,7 +267,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 live_timeout: Duration::from_secs_f64(args.live_timeout),
                 keep: args.output.is_some() || args.tracks_out.is_some(),
             };
-            let s = run_video(gpu.as_ref(), &opts, &config, jsonl.as_mut()).map_err(shown)?;
+            let s = run_video(gpu.as_ref(), &opts, &config, model.as_ref(), jsonl.as_mut())
+                .map_err(shown)?;
             eprint!("{}", s.latency.table(!s.kind.is_live()));
             if args.realtime {
                 eprintln!(

@@ -23,6 +23,7 @@ use crate::data::live::SourceKind;
 use crate::data::mot::MotRecord;
 use crate::engine::Gpu;
 use crate::error::Result;
+use crate::models::DtpModel;
 use crate::pipeline::render::{RenderSink, RenderTarget};
 use crate::pipeline::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use crate::trajectory::Forecast;
@@ -65,7 +66,7 @@ impl VideoOptions {
 }
 
 /// What `run_video` gave, after the length filter.
-pub struct VideoSummary {
+pub struct OnlineSummary {
     pub steps: u64,
     /// Steps with no frame: lost, corrupt, or dropped in real time.
     pub lost_steps: u64,
@@ -88,14 +89,15 @@ pub struct VideoSummary {
 }
 
 /// Runs `opts.video` through an `OnlinePipeline` built from `config` (its
-/// `fps` and `source` come from the video), writing each step to `jsonl`
+/// `fps` and `source` come from the video) and `model`, writing each step to `jsonl`
 /// as it is computed.
 pub fn run_video(
     gpu: Option<&Gpu>,
     opts: &VideoOptions,
     config: &OnlineConfig,
+    model: Option<&DtpModel>,
     mut jsonl: Option<&mut JsonLines>,
-) -> Result<VideoSummary> {
+) -> Result<OnlineSummary> {
     let start = Instant::now();
     if crate::data::live::source_kind(&opts.video).is_live() {
         eprintln!(
@@ -144,7 +146,7 @@ pub fn run_video(
         source: opts.video.clone(),
         ..config.clone()
     };
-    let mut online = OnlinePipeline::new(gpu, &config)?;
+    let mut online = OnlinePipeline::new(gpu, &config, model)?;
     let mut render = opts
         .render
         .as_ref()
@@ -226,7 +228,7 @@ pub fn run_video(
     let kept = |id: i64| online.passes_length_filter(id);
     tracks.retain(|r| kept(r.id));
     forecasts.retain(|f| kept(f.id));
-    Ok(VideoSummary {
+    Ok(OnlineSummary {
         steps: steps_done,
         lost_steps,
         tracks,
