@@ -161,7 +161,7 @@ fn tensors(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<u32>)> {
 }
 
 fn metadata(path: &Path) -> std::collections::HashMap<String, String> {
-    dtp::models::dtp::read_metadata(path).unwrap()
+    dtp::models::Weights::open(path).unwrap().metadata().clone()
 }
 
 #[test]
