@@ -4,7 +4,7 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dtp::engine::{Gpu, GpuOptions};
 use dtp::models::{GpuResNet18, ResNet18};
-use dtp::ops::matmul::{matmul, transpose};
+use dtp::ops::nn::matmul::{matmul, transpose};
 use dtp::Tensor;
 
 fn bench(c: &mut Criterion) {

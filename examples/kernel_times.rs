@@ -6,12 +6,12 @@ use std::time::Instant;
 
 use dtp::flow::farneback::flow_levels;
 use dtp::flow::{gray_from_rgb, FarnebackParams};
-use dtp::ops::farneback as fb;
+use dtp::ops::image::farneback as fb;
 
 use dtp::detect::hog::pyramid;
 use dtp::detect::HogParams;
 use dtp::engine::{Gpu, GpuOptions};
-use dtp::ops::hog as k;
+use dtp::ops::image::hog as k;
 
 /// CPU time of this process (all threads, so lavapipe's workers too) in ms:
 /// steadier than wall time on a shared machine.

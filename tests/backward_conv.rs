@@ -6,15 +6,18 @@
 mod common;
 
 use common::{gpu, seed};
-use dtp::ops::batch_norm::{
-    batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref, batch_norm_ref,
-    batch_norm_stats, batch_norm_train_backward, batch_norm_train_backward_ref,
-    batch_norm_train_ref, update_running_stats, update_running_stats_ref, BatchNorm, BnBatchStats,
-};
-use dtp::ops::conv2d::conv2d_ref;
-use dtp::ops::conv2d_grad::{
+use dtp::ops::conv::conv2d::conv2d_ref;
+use dtp::ops::conv::grad::{
     channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
     TrainConv2d,
+};
+use dtp::ops::nn::batch_norm::{
+    batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref, batch_norm_ref,
+    BatchNorm,
+};
+use dtp::ops::train::batch_norm::{
+    batch_norm_stats, batch_norm_train_backward, batch_norm_train_backward_ref,
+    batch_norm_train_ref, update_running_stats, update_running_stats_ref, BnBatchStats,
 };
 use dtp::ops::{ConvAlgo, DeconvAlgo, GpuDeconv2d};
 use dtp::Tensor;

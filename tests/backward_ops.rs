@@ -5,14 +5,14 @@
 mod common;
 
 use common::{gpu, seed};
-use dtp::ops::activation::{activation_ref, relu_backward, relu_backward_ref};
-use dtp::ops::adam::{adam, adam_ref, AdamConfig};
-use dtp::ops::linear::{linear, linear_backward, linear_backward_ref, linear_ref, GpuLinear};
-use dtp::ops::loss::{mse_loss, mse_loss_ref};
-use dtp::ops::pool::{
+use dtp::ops::nn::activation::{activation_ref, relu_backward, relu_backward_ref};
+use dtp::ops::nn::linear::{linear, linear_backward, linear_backward_ref, linear_ref, GpuLinear};
+use dtp::ops::nn::pool::{
     global_avg_pool_backward, global_avg_pool_backward_ref, global_avg_pool_ref,
     max_pool2d_backward, max_pool2d_backward_ref, max_pool2d_ref,
 };
+use dtp::ops::train::adam::{adam, adam_ref, AdamConfig};
+use dtp::ops::train::loss::{mse_loss, mse_loss_ref};
 use dtp::ops::Activation;
 use dtp::tensor::compare;
 use dtp::Tensor;

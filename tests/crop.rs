@@ -3,7 +3,7 @@
 mod common;
 
 use common::{assert_close, gpu, seed};
-use dtp::ops::crop::{crop_flow_ref, crop_region, stack_ref, CropJob, FlowRing, CLIP};
+use dtp::ops::image::crop::{crop_flow_ref, crop_region, stack_ref, CropJob, FlowRing, CLIP};
 use dtp::Tensor;
 
 #[test]
@@ -120,7 +120,7 @@ fn bad_jobs_rejected() {
 /// four); an empty or outside region is an error naming the op.
 #[test]
 fn rgb_crop_normalises_and_resizes_like_pytorch() {
-    use dtp::ops::crop::crop_rgb;
+    use dtp::ops::image::crop::crop_rgb;
     let s = seed(40);
     let (w, h) = (13u32, 9u32);
     let raw: Vec<u8> = Tensor::random(&[(w * h * 3) as usize], s, 0.0, 255.0)

@@ -5,15 +5,17 @@
 mod common;
 
 use common::{gpu, seed};
-use dtp::ops::boxes::{anchors, decode_boxes, decode_boxes_ref, AnchorSpec, BoxCoder, DeltaLayout};
-use dtp::ops::matmul::transpose;
-use dtp::ops::nms::{
+use dtp::ops::detect::boxes::{
+    anchors, decode_boxes, decode_boxes_ref, AnchorSpec, BoxCoder, DeltaLayout,
+};
+use dtp::ops::detect::nms::{
     batched_nms, batched_nms_gpu, mask_words, nms, nms_gpu, nms_mask, nms_mask_ref, order_by_score,
 };
-use dtp::ops::roi_align::{
+use dtp::ops::detect::roi_align::{
     level_scales, multiscale_roi_align, multiscale_roi_align_ref, roi_align, roi_align_ref,
     LevelMapper, RoiAlign, RoiLayout,
 };
+use dtp::ops::nn::matmul::transpose;
 use dtp::Tensor;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

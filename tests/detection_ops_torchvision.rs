@@ -9,11 +9,11 @@ use std::path::PathBuf;
 
 use common::gpu;
 use dtp::models::Weights;
-use dtp::ops::boxes::{
+use dtp::ops::detect::boxes::{
     anchors, decode_boxes, decode_boxes_ref, remove_small_boxes, AnchorSpec, BoxCoder, DeltaLayout,
 };
-use dtp::ops::nms::{batched_nms, batched_nms_gpu, batched_nms_per_category, nms, nms_gpu};
-use dtp::ops::roi_align::{
+use dtp::ops::detect::nms::{batched_nms, batched_nms_gpu, batched_nms_per_category, nms, nms_gpu};
+use dtp::ops::detect::roi_align::{
     multiscale_roi_align, multiscale_roi_align_ref, roi_align, roi_align_ref, RoiAlign, RoiLayout,
 };
 use dtp::Tensor;

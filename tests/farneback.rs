@@ -11,7 +11,7 @@ use common::{assert_close, gpu, seed};
 use dtp::data::flo::{read_flo, write_flo};
 use dtp::flow::farneback::flow_levels;
 use dtp::flow::{farneback, gray_from_rgb, Farneback, FarnebackParams, FlowBackend, FlowField};
-use dtp::ops::farneback as k;
+use dtp::ops::image::farneback as k;
 use dtp::ops::Backend;
 use dtp::Tensor;
 use image::GrayImage;

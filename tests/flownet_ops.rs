@@ -5,18 +5,18 @@
 mod common;
 
 use common::{gpu, seed};
-use dtp::ops::activation::activation_ref;
 use dtp::ops::concat::{concat_channels_ref, slice_channels_ref};
-use dtp::ops::conv2d::conv2d_ref;
-use dtp::ops::correlation::{correlation, correlation_into, correlation_ref};
-use dtp::ops::deconv2d::deconv2d_ref;
-use dtp::ops::normalize::{channel_means, normalize_into, normalize_ref};
-use dtp::ops::resample::{resize, resize_into, resize_ref, Filter, FlowScale};
-use dtp::ops::warp::{
+use dtp::ops::conv::conv2d::conv2d_ref;
+use dtp::ops::conv::deconv2d::deconv2d_ref;
+use dtp::ops::image::correlation::{correlation, correlation_into, correlation_ref};
+use dtp::ops::image::normalize::{channel_means, normalize_into, normalize_ref};
+use dtp::ops::image::resample::{resize, resize_into, resize_ref, Filter, FlowScale};
+use dtp::ops::image::warp::{
     channel_norm, channel_norm_into, channel_norm_ref, stage_input_into, stage_input_ref, warp,
     warp_into, warp_ref,
 };
-use dtp::ops::{Activation, Channels, DeconvAlgo, GpuConv2d, GpuDeconv2d};
+use dtp::ops::nn::activation::activation_ref;
+use dtp::ops::{Activation, Channels, DeconvAlgo, GpuConv2d, GpuDeconv2d, KernelPolicy};
 use dtp::Tensor;
 
 const TOL: f64 = 1e-4;
@@ -242,7 +242,9 @@ fn concatenation_by_slices_matches_cat() {
         gpu.upload(&flow).unwrap(),
     );
     let mut pass = gpu.pass();
-    let algo = conv.choose(&gpu.kernels, &gf.shape).unwrap();
+    let algo = conv
+        .choose(&KernelPolicy::for_gpu(&gpu).unwrap(), &gf.shape)
+        .unwrap();
     conv.record_into(
         &mut pass,
         Channels::all(&gf),
@@ -252,7 +254,7 @@ fn concatenation_by_slices_matches_cat() {
         algo,
     )
     .unwrap();
-    let dalgo = gpu.kernels.deconv();
+    let dalgo = KernelPolicy::for_gpu(&gpu).unwrap().deconv();
     dec.record_into(
         &mut pass,
         Channels::all(&gc),

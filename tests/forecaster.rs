@@ -7,7 +7,7 @@ mod common;
 use common::{gpu, seed};
 use dtp::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use dtp::models::{DtpInput, DtpModel, DtpTarget, ResNet18};
-use dtp::ops::crop::{crop_flow_ref, crop_region, crop_rgb, stack_ref, CLIP, CROP};
+use dtp::ops::image::crop::{crop_flow_ref, crop_region, crop_rgb, stack_ref, CLIP, CROP};
 use dtp::pipeline::{Forecaster, ForecasterConfig};
 use dtp::tensor::compare;
 use dtp::trajectory::{apply_correction, constant_velocity, BBox, CvParams, PAST};

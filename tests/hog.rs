@@ -11,7 +11,7 @@ use common::{assert_close, gpu, seed};
 use dtp::detect::hog::{load_svm, pyramid};
 use dtp::detect::{clip_to_image, group_rectangles, Detection, HogDetector, HogParams, Rect};
 use dtp::models::weights::Weights;
-use dtp::ops::hog as k;
+use dtp::ops::image::hog as k;
 use dtp::ops::Backend;
 use dtp::Tensor;
 use image::RgbImage;

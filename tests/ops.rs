@@ -4,15 +4,15 @@
 mod common;
 
 use common::{assert_close, gpu, seed};
-use dtp::ops::activation::{activation, activation_ref};
-use dtp::ops::add::{add, add_ref};
-use dtp::ops::batch_norm::{batch_norm_ref, BatchNorm, GpuBatchNorm};
 use dtp::ops::channels::Channels;
 use dtp::ops::concat::slice_channels_ref;
-use dtp::ops::conv2d::{conv2d_ref, Residual};
-use dtp::ops::linear::{linear_ref, GpuLinear};
-use dtp::ops::matmul::{matmul, matmul_ref, transpose};
-use dtp::ops::pool::{global_avg_pool, global_avg_pool_ref, max_pool2d, max_pool2d_ref};
+use dtp::ops::conv::conv2d::{conv2d_ref, Residual};
+use dtp::ops::nn::activation::{activation, activation_ref};
+use dtp::ops::nn::add::{add, add_ref};
+use dtp::ops::nn::batch_norm::{batch_norm_ref, BatchNorm, GpuBatchNorm};
+use dtp::ops::nn::linear::{linear_ref, GpuLinear};
+use dtp::ops::nn::matmul::{matmul, matmul_ref, transpose};
+use dtp::ops::nn::pool::{global_avg_pool, global_avg_pool_ref, max_pool2d, max_pool2d_ref};
 use dtp::ops::{Activation, ConvAlgo, GpuConv2d};
 use dtp::Tensor;
 
@@ -147,9 +147,9 @@ fn conv2d_im2col_gemm_in_chunks_of_images() {
     assert_close("im2col in chunks", got.data(), expect.data(), TOL);
     // Under one image's worth it is refused, and the policy does not pick it.
     conv.limit_im2col_bytes(1000);
-    let policy = dtp::engine::KernelPolicy {
+    let policy = dtp::ops::KernelPolicy {
         conv: Some(ConvAlgo::Im2colGemm),
-        ..gpu.kernels
+        ..dtp::ops::KernelPolicy::for_gpu(&gpu).unwrap()
     };
     assert_ne!(
         conv.choose(&policy, x.shape()).unwrap(),

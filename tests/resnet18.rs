@@ -4,13 +4,13 @@
 mod common;
 
 use common::{assert_close, gpu, seed};
-use dtp::engine::KernelPolicy;
 use dtp::models::weights::{save, SaveDtype, Weights};
 use dtp::models::{GpuResNet18, ResNet18};
 use dtp::ops::ConvAlgo;
+use dtp::ops::KernelPolicy;
 use dtp::Tensor;
 
-/// `algo` `None`: the default, each layer's kernel by `Gpu::kernels`.
+/// `algo` `None`: the default, each layer's kernel by `KernelPolicy::for_gpu`.
 fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: Option<ConvAlgo>, salt: u64) {
     let s = seed(salt);
     let model = ResNet18::random(18, s);
@@ -21,7 +21,7 @@ fn check_gpu_vs_cpu(batch: usize, h: usize, w: usize, algo: Option<ConvAlgo>, sa
     if algo.is_some() {
         g.set_kernels(KernelPolicy {
             conv: algo,
-            ..gpu().kernels
+            ..KernelPolicy::for_gpu(gpu()).unwrap()
         });
     }
     let got = g.forward(gpu(), &x).unwrap();

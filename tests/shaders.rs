@@ -2,64 +2,59 @@
 //! has the size of the Rust struct that fills it, and its members the names,
 //! byte offsets and scalar types of the Rust fields (padding left out).
 
-use dtp::engine::{Kernel, Shader};
+use dtp::engine::Shader;
+use dtp::ops;
 
 #[path = "../tools/unrolled_wgsl.rs"]
 mod unrolled_wgsl;
 
-fn module(shader: Shader) -> naga::Module {
-    let module = naga::front::wgsl::parse_str(shader.source()).unwrap_or_else(|e| {
-        panic!(
-            "{}: {}",
-            shader.file_name(),
-            e.emit_to_string(shader.source())
-        )
-    });
+fn module(shader: &Shader) -> naga::Module {
+    let module = naga::front::wgsl::parse_str(shader.source)
+        .unwrap_or_else(|e| panic!("{}: {}", shader.file, e.emit_to_string(shader.source)));
     naga::valid::Validator::new(
         naga::valid::ValidationFlags::all(),
         naga::valid::Capabilities::empty(),
     )
     .validate(&module)
-    .unwrap_or_else(|e| {
-        panic!(
-            "{}: {}",
-            shader.file_name(),
-            e.emit_to_string(shader.source())
-        )
-    });
+    .unwrap_or_else(|e| panic!("{}: {}", shader.file, e.emit_to_string(shader.source)));
     module
 }
 
 #[test]
 fn every_shader_validates() {
-    for shader in Shader::ALL {
+    for shader in ops::shaders() {
         module(shader);
     }
 }
 
-/// `Kernel::ALL` (what `Gpu::prepare` and `dtp bench compile` walk) names
-/// every compute entry point of every shader once, each in its own file.
+/// `ops::all_kernels` (what `Gpu::prepare` and `dtp bench compile` walk)
+/// names every compute entry point of every shader once, each in its own
+/// file.
 #[test]
-fn kernel_all_is_every_entry_point() {
-    let mut listed: Vec<(&str, &str)> = Kernel::ALL
+fn all_kernels_is_every_entry_point() {
+    let mut listed: Vec<(&str, &str)> = ops::all_kernels()
         .iter()
-        .map(|k| (k.shader().file_name(), k.entry_point()))
+        .map(|k| (k.shader.file, k.entry))
         .collect();
     listed.sort();
     let before = listed.len();
     listed.dedup();
-    assert_eq!(listed.len(), before, "Kernel::ALL lists a kernel twice");
+    assert_eq!(
+        listed.len(),
+        before,
+        "ops::all_kernels lists a kernel twice"
+    );
     let mut found = Vec::new();
-    for shader in Shader::ALL {
+    for shader in ops::shaders() {
         for ep in module(shader).entry_points {
-            found.push((shader.file_name(), ep.name.clone()));
+            found.push((shader.file, ep.name.clone()));
         }
     }
     found.sort();
     let found: Vec<(&str, &str)> = found.iter().map(|(f, e)| (*f, e.as_str())).collect();
     assert_eq!(
         listed, found,
-        "Kernel::ALL against the shaders' entry points"
+        "ops::all_kernels against the shaders' entry points"
     );
 }
 
@@ -69,8 +64,8 @@ fn every_shader_file_is_known() {
     for entry in std::fs::read_dir(dir).unwrap() {
         let name = entry.unwrap().file_name().into_string().unwrap();
         assert!(
-            Shader::ALL.iter().any(|s| s.file_name() == name),
-            "shaders/{name} is not listed in Shader::ALL"
+            ops::shaders().iter().any(|s| s.file == name),
+            "shaders/{name} has no kernel in ops::all_kernels"
         );
     }
 }
@@ -141,7 +136,7 @@ fn wgsl_scalar(types: &naga::UniqueArena<naga::Type>, ty: naga::Handle<naga::Typ
 
 /// The uniform struct of `shader`: its size and its members that are not
 /// padding (names starting with `_`), as (name, offset, scalar).
-fn wgsl_layout(shader: Shader) -> (usize, Vec<(String, usize, String)>) {
+fn wgsl_layout(shader: &Shader) -> (usize, Vec<(String, usize, String)>) {
     let m = module(shader);
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(m.to_ctx()).unwrap();
@@ -154,11 +149,11 @@ fn wgsl_layout(shader: Shader) -> (usize, Vec<(String, usize, String)>) {
         uniforms.len(),
         1,
         "{}: one uniform struct expected",
-        shader.file_name()
+        shader.file
     );
     let ty = uniforms[0].1.ty;
     let naga::TypeInner::Struct { members, .. } = &m.types[ty].inner else {
-        panic!("{}: the uniform is not a struct", shader.file_name());
+        panic!("{}: the uniform is not a struct", shader.file);
     };
     let named = members
         .iter()
@@ -175,7 +170,7 @@ fn wgsl_layout(shader: Shader) -> (usize, Vec<(String, usize, String)>) {
 fn uniform_structs_match_rust() {
     use dtp::ops::*;
     // conv2d.wgsl and deconv2d.wgsl share one params struct.
-    let conv_params = layout!(conv2d::ConvParams {
+    let conv_params = layout!(conv::conv2d::ConvParams {
         n,
         cin,
         h,
@@ -206,10 +201,10 @@ fn uniform_structs_match_rust() {
         col_pitch
     });
     let expected = [
-        (Shader::Conv2d, conv_params.clone()),
+        (&conv::conv2d::SHADER, conv_params.clone()),
         (
-            Shader::BatchNorm,
-            layout!(batch_norm::BatchNormParams {
+            &nn::batch_norm::SHADER,
+            layout!(nn::batch_norm::BatchNormParams {
                 len,
                 channels,
                 hw,
@@ -217,13 +212,13 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Activation,
-            layout!(activation::ActivationParams { len, alpha }),
+            &nn::activation::SHADER,
+            layout!(nn::activation::ActivationParams { len, alpha }),
         ),
-        (Shader::Binary, layout!(add::BinaryParams { len })),
+        (&nn::add::SHADER, layout!(nn::add::BinaryParams { len })),
         (
-            Shader::Pool,
-            layout!(pool::PoolParams {
+            &nn::pool::SHADER,
+            layout!(nn::pool::PoolParams {
                 n,
                 c,
                 h,
@@ -236,18 +231,21 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Linear,
-            layout!(linear::LinearParams {
+            &nn::linear::SHADER,
+            layout!(nn::linear::LinearParams {
                 n,
                 in_features,
                 out_features,
                 has_bias
             }),
         ),
-        (Shader::Matmul, layout!(matmul::MatmulParams { m, n, k })),
         (
-            Shader::Crop,
-            layout!(crop::CropParams {
+            &nn::matmul::SHADER,
+            layout!(nn::matmul::MatmulParams { m, n, k }),
+        ),
+        (
+            &image::crop::SHADER,
+            layout!(image::crop::CropParams {
                 flow_h,
                 flow_w,
                 jobs,
@@ -258,16 +256,16 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Head,
-            layout!(cv_head::HeadParams {
+            &nn::cv_head::SHADER,
+            layout!(nn::cv_head::HeadParams {
                 n,
                 cv_steps,
                 add_cv
             }),
         ),
         (
-            Shader::Hog,
-            layout!(hog::HogParams {
+            &image::hog::SHADER,
+            layout!(image::hog::HogParams {
                 src_w,
                 src_h,
                 w,
@@ -277,8 +275,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::HogScores,
-            layout!(hog::HogScoreParams {
+            &image::hog::SCORES_SHADER,
+            layout!(image::hog::HogScoreParams {
                 nbx,
                 nby,
                 nwx,
@@ -287,8 +285,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Farneback,
-            layout!(farneback::FbParams {
+            &image::farneback::SHADER,
+            layout!(image::farneback::FbParams {
                 src_w,
                 src_h,
                 w,
@@ -299,18 +297,18 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::FarnebackBox,
-            layout!(farneback::FbBoxParams {
+            &image::farneback::BOX_SHADER,
+            layout!(image::farneback::FbBoxParams {
                 w,
                 h,
                 radius,
                 block
             }),
         ),
-        (Shader::Deconv2d, conv_params),
+        (&conv::deconv2d::SHADER, conv_params),
         (
-            Shader::Correlation,
-            layout!(correlation::CorrelationParams {
+            &image::correlation::SHADER,
+            layout!(image::correlation::CorrelationParams {
                 n,
                 c,
                 h,
@@ -325,8 +323,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Warp,
-            layout!(warp::WarpParams {
+            &image::warp::SHADER,
+            layout!(image::warp::WarpParams {
                 n,
                 c,
                 h,
@@ -343,8 +341,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Resample,
-            layout!(resample::ResampleParams {
+            &image::resample::SHADER,
+            layout!(image::resample::ResampleParams {
                 n,
                 c,
                 h,
@@ -362,8 +360,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Normalize,
-            layout!(normalize::NormalizeParams {
+            &image::normalize::SHADER,
+            layout!(image::normalize::NormalizeParams {
                 n,
                 h,
                 w,
@@ -373,8 +371,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Yolo,
-            layout!(yolo::YoloParams {
+            &detect::yolo::SHADER,
+            layout!(detect::yolo::YoloParams {
                 n,
                 anchors,
                 classes,
@@ -386,8 +384,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Conv2dGrad,
-            layout!(conv2d_grad::ConvGradParams {
+            &conv::grad::SHADER,
+            layout!(conv::grad::ConvGradParams {
                 n,
                 cin,
                 h,
@@ -411,8 +409,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::BatchNormTrain,
-            layout!(batch_norm::BatchNormTrainParams {
+            &train::batch_norm::SHADER,
+            layout!(train::batch_norm::BatchNormTrainParams {
                 n,
                 channels,
                 hw,
@@ -421,10 +419,13 @@ fn uniform_structs_match_rust() {
                 momentum
             }),
         ),
-        (Shader::Loss, layout!(loss::LossParams { len, count })),
         (
-            Shader::Adam,
-            layout!(adam::AdamParams {
+            &train::loss::SHADER,
+            layout!(train::loss::LossParams { len, count }),
+        ),
+        (
+            &train::adam::SHADER,
+            layout!(train::adam::AdamParams {
                 len,
                 beta1,
                 beta2,
@@ -437,8 +438,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Winograd,
-            layout!(winograd::WinogradParams {
+            &conv::winograd::SHADER,
+            layout!(conv::winograd::WinogradParams {
                 n,
                 cin,
                 h,
@@ -468,8 +469,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Boxes,
-            layout!(boxes::BoxDecodeParams {
+            &detect::boxes::SHADER,
+            layout!(detect::boxes::BoxDecodeParams {
                 n,
                 classes,
                 head_anchors,
@@ -486,16 +487,16 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            Shader::Nms,
-            layout!(nms::NmsParams {
+            &detect::nms::SHADER,
+            layout!(detect::nms::NmsParams {
                 n,
                 words,
                 iou_threshold
             }),
         ),
         (
-            Shader::RoiAlign,
-            layout!(roi_align::RoiAlignParams {
+            &detect::roi_align::SHADER,
+            layout!(detect::roi_align::RoiAlignParams {
                 count,
                 c,
                 h,
@@ -511,11 +512,11 @@ fn uniform_structs_match_rust() {
     ];
     assert_eq!(
         expected.len(),
-        Shader::ALL.len(),
+        ops::shaders().len(),
         "a shader is missing from this test"
     );
     for (shader, rust) in expected {
-        let file = shader.file_name();
+        let file = shader.file;
         let (wgsl_size, wgsl) = wgsl_layout(shader);
         assert_eq!(
             wgsl_size, rust.size,

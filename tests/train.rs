@@ -6,7 +6,7 @@ mod common;
 
 use common::{assert_close, gpu, seed};
 use dtp::models::ResNet18;
-use dtp::ops::adam::AdamConfig;
+use dtp::ops::train::adam::AdamConfig;
 use dtp::ops::Backend;
 use dtp::train::{BnMode, StepConfig, Trainer};
 use dtp::Tensor;

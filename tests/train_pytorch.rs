@@ -14,7 +14,7 @@ use std::process::Command;
 
 use dtp::models::resnet18::PREFIXES;
 use dtp::models::{ResNet18, Weights};
-use dtp::ops::adam::AdamConfig;
+use dtp::ops::train::adam::AdamConfig;
 use dtp::ops::Backend;
 use dtp::tensor::compare;
 use dtp::train::{BnMode, StepConfig, Trainer};

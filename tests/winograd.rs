@@ -7,12 +7,13 @@
 mod common;
 
 use common::{assert_close, gpu, seed};
-use dtp::engine::{AdapterChoice, ConvShape, KernelPolicy};
-use dtp::ops::activation::activation_ref;
-use dtp::ops::add::add_ref;
+use dtp::engine::AdapterChoice;
 use dtp::ops::channels::Channels;
 use dtp::ops::concat::slice_channels_ref;
-use dtp::ops::conv2d::{conv2d_ref, Residual};
+use dtp::ops::conv::conv2d::{conv2d_ref, Residual};
+use dtp::ops::conv::policy::{ConvShape, KernelPolicy};
+use dtp::ops::nn::activation::activation_ref;
+use dtp::ops::nn::add::add_ref;
 use dtp::ops::{Activation, ConvAlgo, GpuConv2d};
 use dtp::tensor::compare;
 use dtp::Tensor;

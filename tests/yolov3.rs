@@ -12,8 +12,8 @@ use dtp::detect::Detection;
 use dtp::models::darknet::{read_weights, Cfg, LayerKind};
 use dtp::models::{GpuYoloV3, YoloV3};
 use dtp::ops::channels::Channels;
-use dtp::ops::resample::{resize_into, resize_ref, Filter, FlowScale};
-use dtp::ops::yolo::{yolo_decode, yolo_decode_ref, YoloHead};
+use dtp::ops::detect::yolo::{yolo_decode, yolo_decode_ref, YoloHead};
+use dtp::ops::image::resample::{resize_into, resize_ref, Filter, FlowScale};
 use dtp::Tensor;
 
 /// Every layer kind YOLOv3 has, a few channels wide: a route of one layer,

@@ -17,8 +17,10 @@
 
 use std::fmt::Write;
 
-use dtp::ops::conv2d::{Block, BLOCKED, BLOCKED_DEEP, BLOCKED_WIDE, DECONV_BLOCKED, GEMM_1X1};
-use dtp::ops::winograd::{AT, BT, GEMM_CHANNELS, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
+use dtp::ops::conv::conv2d::{
+    Block, BLOCKED, BLOCKED_DEEP, BLOCKED_WIDE, DECONV_BLOCKED, GEMM_1X1,
+};
+use dtp::ops::conv::winograd::{AT, BT, GEMM_CHANNELS, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
 const REGIONS: [(&str, &str); 12] = [

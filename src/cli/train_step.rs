@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 use crate::models::resnet18::PREFIXES;
 use crate::models::weights::{save, SaveDtype, Weights};
 use crate::models::ResNet18;
-use crate::ops::adam::AdamConfig;
+use crate::ops::train::adam::AdamConfig;
 use crate::tensor::Tensor;
 use crate::train::{BnMode, StepConfig, Trainer};
 

@@ -18,7 +18,7 @@ use image::RgbImage;
 use super::{clip_to_image, cv_round, group_rectangles, Detection, Rect};
 use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
-use crate::ops::hog::{self as k, DESCRIPTOR_LEN, WIN_H, WIN_W};
+use crate::ops::image::hog::{self as k, DESCRIPTOR_LEN, WIN_H, WIN_W};
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 
@@ -380,7 +380,7 @@ impl<'g> HogDetector<'g> {
     }
 
     /// The normalised block histograms of `image` as it is (no pyramid),
-    /// `[rows, cols, 36]`; with `ops::hog::window_descriptor` this gives the
+    /// `[rows, cols, 36]`; with `ops::image::hog::window_descriptor` this gives the
     /// descriptor of any window on the 8-pixel grid.
     pub fn block_histograms(&self, image: &RgbImage) -> Result<Tensor> {
         match self.backend {

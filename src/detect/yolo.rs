@@ -1,7 +1,7 @@
 //! YOLOv3 pedestrian detection as Darknet's `detector test` does it, for
 //! one class (COCO's person, class 0): letterbox the frame into the square
 //! network input (aspect kept, grey 0.5 padding), run the network and decode
-//! the heads on the device (`ops::yolo`), then on the CPU keep boxes whose
+//! the heads on the device (`ops::detect::yolo`), then on the CPU keep boxes whose
 //! score objectness x class probability exceeds the threshold (0.6), suppress
 //! overlaps above IoU 0.45 (greedy, best first) and map the boxes back to
 //! the frame, clipped to it.
@@ -15,7 +15,7 @@ use crate::engine::{Gpu, GpuTensor};
 use crate::error::{Error, Result};
 use crate::models::darknet::Cfg;
 use crate::models::{GpuYoloV3, YoloV3};
-use crate::ops::yolo::{yolo_decode, YoloHead};
+use crate::ops::detect::yolo::{yolo_decode, YoloHead};
 use crate::tensor::Tensor;
 
 /// COCO's class index of a person.
@@ -168,7 +168,7 @@ impl Letterbox {
     }
 }
 
-/// Boxes of one decoded head (`ops::yolo` layout, image `img` of the batch)
+/// Boxes of one decoded head (`ops::detect::yolo` layout, image `img` of the batch)
 /// whose score for `class` exceeds `threshold`: centre-size in input pixels
 /// and the score.
 pub fn candidates(

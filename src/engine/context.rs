@@ -3,7 +3,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::kernels::{Kernel, Shader};
-use super::policy::{AdapterChoice, KernelPolicy};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -48,17 +47,23 @@ impl LimitsChoice {
     }
 }
 
+/// What the adapter is, which op families read to choose kernel variants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// A software rasteriser such as lavapipe: register tiling, no shared memory.
+    Cpu,
+    /// A real GPU.
+    Gpu,
+}
+
 pub struct Gpu {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     pub kind: AdapterChoice,
-    /// The convolution kernels to run, with `DTP_CONV_KERNEL` and
-    /// `DTP_DECONV_KERNEL` as read when the `Gpu` was made.
-    pub kernels: KernelPolicy,
     poison: bool,
-    modules: Mutex<HashMap<Shader, wgpu::ShaderModule>>,
+    modules: Mutex<HashMap<&'static Shader, wgpu::ShaderModule>>,
     pipelines: Mutex<HashMap<Kernel, wgpu::ComputePipeline>>,
     errors: Arc<Mutex<Vec<String>>>,
     memory: Arc<MemoryCounter>,
@@ -332,7 +337,6 @@ impl Gpu {
             info,
             limits,
             kind,
-            kernels: KernelPolicy::from_env(kind)?,
             poison: opts.poison,
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
@@ -423,14 +427,14 @@ impl Gpu {
             return p.clone();
         }
         let start = std::time::Instant::now();
-        let module = self.module(kernel.shader());
+        let module = self.module(kernel.shader);
         let pipeline = self
             .device
             .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(kernel.entry_point()),
+                label: Some(kernel.entry),
                 layout: None,
                 module: &module,
-                entry_point: Some(kernel.entry_point()),
+                entry_point: Some(kernel.entry),
                 compilation_options: Default::default(),
                 cache: None,
             });
@@ -446,15 +450,15 @@ impl Gpu {
     }
 
     /// The shader module of `shader`, parsed and validated once per device.
-    fn module(&self, shader: Shader) -> wgpu::ShaderModule {
+    fn module(&self, shader: &'static Shader) -> wgpu::ShaderModule {
         if let Some(m) = self.modules.lock().unwrap().get(&shader) {
             return m.clone();
         }
         let module = self
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(shader.file_name()),
-                source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+                label: Some(shader.file),
+                source: wgpu::ShaderSource::Wgsl(shader.source.into()),
             });
         self.modules
             .lock()
@@ -478,7 +482,7 @@ impl Gpu {
                 .filter(|k| !have.contains_key(k))
                 .collect()
         };
-        todo.sort_by_key(|k| k.entry_point());
+        todo.sort_by_key(|k| (k.shader.file, k.entry));
         todo.dedup();
         // GL has one context, locked per call: its compiles are serial.
         let threads = match self.info.backend {

@@ -5,14 +5,13 @@
 mod context;
 mod kernels;
 mod pass;
-mod policy;
 
 pub use context::{
-    list_adapters, quiet_vulkan_layers, Gpu, GpuOptions, GpuTensor, LimitsChoice, MemoryStats,
+    list_adapters, quiet_vulkan_layers, AdapterChoice, Gpu, GpuOptions, GpuTensor, LimitsChoice,
+    MemoryStats,
 };
 pub use kernels::{Kernel, Shader};
 pub use pass::{grid_1d, grid_2d, Pass, StepTime};
-pub use policy::{AdapterChoice, ConvAlgo, ConvShape, DeconvAlgo, KernelPolicy};
 
 /// Invocations per workgroup of every 1-D kernel; the WGSL files use the same.
 pub const WORKGROUP: u32 = 64;

@@ -250,7 +250,7 @@ impl<'g> Pass<'g> {
                     });
                 }
                 let bg = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some(step.kernel.entry_point()),
+                    label: Some(step.kernel.entry),
                     layout: &pipeline.get_bind_group_layout(0),
                     entries: &entries,
                 });

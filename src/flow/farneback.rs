@@ -17,7 +17,7 @@ use image::{GrayImage, RgbImage};
 use super::FlowField;
 use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
-use crate::ops::farneback as k;
+use crate::ops::image::farneback as k;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 

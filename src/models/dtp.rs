@@ -13,7 +13,7 @@ use std::str::FromStr;
 use crate::error::{quote, Error, Result};
 use crate::models::weights::{save_with_metadata, SaveDtype};
 use crate::models::ResNet18;
-use crate::ops::crop::CROP;
+use crate::ops::image::crop::CROP;
 
 use crate::models::resnet18::dtp_input_channels;
 pub use crate::models::resnet18::MAX_FLOWS;

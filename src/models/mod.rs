@@ -18,7 +18,7 @@ pub use weights::{Scope, Weights};
 pub use yolov3::{GpuYoloV3, YoloV3};
 
 use crate::error::{Error, Result};
-use crate::ops::batch_norm::BatchNorm;
+use crate::ops::nn::batch_norm::BatchNorm;
 use crate::tensor::Tensor;
 
 /// A batch norm's four tensors of `c` channels under torchvision's names

@@ -4,13 +4,15 @@
 use std::path::Path;
 
 use super::weights::{save, SaveDtype, Scope, Weights};
-use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass, StepTime};
+use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
-use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
-use crate::ops::conv2d::conv2d_ref;
-use crate::ops::linear::{linear_ref, GpuLinear};
-use crate::ops::pool::{global_avg_pool, global_avg_pool_ref, max_pool2d, max_pool2d_ref};
-use crate::ops::{activation::activation_ref, Activation, ConvAlgo, GpuConv2d};
+use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::nn::activation::activation_ref;
+use crate::ops::nn::batch_norm::{batch_norm_ref, BatchNorm};
+use crate::ops::nn::linear::{linear_ref, GpuLinear};
+use crate::ops::nn::pool::{global_avg_pool, global_avg_pool_ref, max_pool2d, max_pool2d_ref};
+use crate::ops::KernelPolicy;
+use crate::ops::{Activation, ConvAlgo, GpuConv2d};
 use crate::tensor::Tensor;
 
 /// Outputs of the head: 15 x offsets then 15 y offsets.
@@ -384,7 +386,7 @@ impl ResNet18 {
                 };
                 let y = relu(batch_norm_ref(&conv(&h, &b.conv1)?, &b.bn1)?);
                 let y = batch_norm_ref(&conv(&y, &b.conv2)?, &b.bn2)?;
-                h = relu(crate::ops::add::add_ref(&y, &identity)?);
+                h = relu(crate::ops::nn::add::add_ref(&y, &identity)?);
             }
         }
         let pooled = global_avg_pool_ref(&h)?;
@@ -409,7 +411,7 @@ impl ResNet18 {
             g.output_shape()
         };
         shape = add(shape, &self.conv1);
-        shape = crate::ops::pool::max_pool2d_shape(&shape, 3, 2, 1).expect("valid pool");
+        shape = crate::ops::nn::pool::max_pool2d_shape(&shape, 3, 2, 1).expect("valid pool");
         for layer in &self.layers {
             for b in layer {
                 if let Some((c, _)) = &b.downsample {
@@ -463,11 +465,11 @@ impl GpuResNet18 {
             conv1: folded(&model.conv1, &model.bn1)?,
             blocks,
             fc: GpuLinear::new(gpu, &model.fc_weight, Some(&model.fc_bias))?,
-            kernels: gpu.kernels,
+            kernels: KernelPolicy::for_gpu(gpu)?,
         })
     }
 
-    /// Choose the kernels by `kernels` instead of `Gpu::kernels`.
+    /// Choose the kernels by `kernels` instead of `KernelPolicy::for_gpu`'s.
     pub fn set_kernels(&mut self, kernels: KernelPolicy) {
         self.kernels = kernels;
     }

@@ -14,14 +14,15 @@ use std::path::Path;
 
 use super::darknet::{bn_name, conv_name, Cfg, ConvWeights, LayerKind, BN_EPS};
 use super::weights::{save, SaveDtype, Weights};
-use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass};
+use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
-use crate::ops::activation::activation_ref;
-use crate::ops::add::add_ref;
-use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
 use crate::ops::concat::concat_channels_ref;
-use crate::ops::conv2d::conv2d_ref;
-use crate::ops::resample::{resize_into, resize_ref, Filter, FlowScale};
+use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::image::resample::{resize_into, resize_ref, Filter, FlowScale};
+use crate::ops::nn::activation::activation_ref;
+use crate::ops::nn::add::add_ref;
+use crate::ops::nn::batch_norm::{batch_norm_ref, BatchNorm};
+use crate::ops::KernelPolicy;
 use crate::ops::{Activation, Channels, GpuConv2d, Residual};
 use crate::tensor::Tensor;
 
@@ -307,11 +308,11 @@ impl GpuYoloV3 {
             convs,
             fused,
             weight_bytes,
-            kernels: gpu.kernels,
+            kernels: KernelPolicy::for_gpu(gpu)?,
         })
     }
 
-    /// Choose the kernels by `kernels` instead of `Gpu::kernels`.
+    /// Choose the kernels by `kernels` instead of `KernelPolicy::for_gpu`'s.
     pub fn set_kernels(&mut self, kernels: KernelPolicy) {
         self.kernels = kernels;
     }

@@ -1,41 +1,37 @@
-//! Ops: each file holds the GPU launcher and, beside it, the plain-Rust CPU
-//! reference it is tested against.
+//! Ops, in families (one folder each): each file holds its GPU launchers
+//! and, beside them, the plain-Rust CPU references they are tested against,
+//! and declares its WGSL shader and kernels, which `all_kernels` collects.
+//! The engine knows none of them.
+//!
+//! - `conv`: convolutions, transposed convolutions, their gradients and the
+//!   kernel-choice policy;
+//! - `nn`: the other layers (activation, add, batch norm, pooling, linear);
+//! - `detect`: boxes, NMS, RoIAlign, YOLO decoding;
+//! - `image`: HOG, Farneback, resizing, FlowNet's correlation and warp, crops;
+//! - `train`: what only training runs.
+//!
+//! A backward op sits beside its forward, in the forward's family (the
+//! convolution gradients in `conv`, pooling's and ReLU's in `nn`); `train`
+//! holds the ops that have no inference forward: the loss, the optimiser
+//! step and batch norm over batch statistics. `channels`, `shape` and
+//! `concat` are the parts several families share.
 
-pub mod activation;
-pub mod adam;
-pub mod add;
-pub mod batch_norm;
-pub(crate) mod border;
-pub mod boxes;
 pub mod channels;
 pub mod concat;
-pub mod conv2d;
-pub mod conv2d_grad;
-pub mod correlation;
-pub mod crop;
-pub mod cv_head;
-pub mod deconv2d;
-pub mod farneback;
-pub mod hog;
-pub mod linear;
-pub mod loss;
-pub mod matmul;
-pub mod nms;
-pub mod normalize;
-pub mod pool;
-pub mod resample;
-pub mod roi_align;
+pub mod conv;
+pub mod detect;
+pub mod image;
+pub mod nn;
 pub mod shape;
-pub mod warp;
-pub mod winograd;
-pub mod yolo;
+pub mod train;
 
-pub use activation::Activation;
 pub use channels::Channels;
-pub use conv2d::{ConvAlgo, GpuConv2d, Residual};
-pub use deconv2d::{DeconvAlgo, GpuDeconv2d};
+pub use conv::conv2d::{GpuConv2d, Residual};
+pub use conv::deconv2d::GpuDeconv2d;
+pub use conv::policy::{ConvAlgo, DeconvAlgo, KernelPolicy};
+pub use nn::activation::Activation;
 
-use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, WORKGROUP};
+use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::Result;
 
 /// Where a whole algorithm (HOG detection, Farneback flow) runs: the WGSL
@@ -71,4 +67,29 @@ pub(crate) fn dispatch_linear<P: bytemuck::Pod>(
 /// A small buffer bound where a kernel's optional input is absent.
 pub(crate) fn placeholder(gpu: &Gpu) -> Result<GpuTensor> {
     gpu.upload_slice(&[4], &[0.0; 4])
+}
+
+/// Every kernel of every family (`Gpu::prepare`, `dtp bench compile`, the
+/// shader tests), in family order.
+pub fn all_kernels() -> Vec<Kernel> {
+    [
+        conv::KERNELS,
+        nn::KERNELS,
+        detect::KERNELS,
+        image::KERNELS,
+        train::KERNELS,
+    ]
+    .concat()
+    .concat()
+}
+
+/// Every shader the kernels come from, each once.
+pub fn shaders() -> Vec<&'static Shader> {
+    let mut out: Vec<&'static Shader> = Vec::new();
+    for k in all_kernels() {
+        if !out.contains(&k.shader) {
+            out.push(k.shader);
+        }
+    }
+    out
 }

@@ -25,8 +25,8 @@ use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::{DtpInput, DtpModel, DtpTarget, GpuResNet18};
-use crate::ops::crop::{crop_region, crop_rgb, CropJob, FlowRing};
-use crate::ops::cv_head::{cv_head, displacement_head};
+use crate::ops::image::crop::{crop_region, crop_rgb, CropJob, FlowRing};
+use crate::ops::nn::cv_head::{cv_head, displacement_head};
 use crate::tensor::Tensor;
 use crate::trajectory::{
     constant_acceleration, constant_velocity, BBox, CaParams, CvParams, Forecast, FUTURE, PAST,

@@ -12,7 +12,7 @@ use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::DtpModel;
-use crate::ops::crop::crop_region;
+use crate::ops::image::crop::crop_region;
 use crate::trajectory::{BBox, Forecast};
 
 pub struct RunOptions {

@@ -2,7 +2,7 @@
 //! disk, so an epoch reads crops instead of computing flow. A flow crop
 //! (SPEC.md "Flow input") is `[2, size, size]`, already clipped and scaled
 //! to 0..1; an RGB crop (the RGB input variant) `[3, size, size]`,
-//! ImageNet-normalised (`ops::crop::crop_rgb`).
+//! ImageNet-normalised (`ops::image::crop::crop_rgb`).
 //!
 //! One file per crop, `DIR/<video>/<track>/<step>-<size>.crop` for flow and
 //! `.rgb` for RGB (names percent-encoded where they hold characters unsafe
@@ -41,7 +41,7 @@ use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend, FlowEn
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::DtpInput;
 use crate::models::FlowNet2Css;
-use crate::ops::crop::{crop_flow_ref, crop_region, crop_rgb, CropJob, FlowRing, CLIP};
+use crate::ops::image::crop::{crop_flow_ref, crop_region, crop_rgb, CropJob, FlowRing, CLIP};
 use crate::ops::Backend;
 use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
 use crate::tensor::Tensor;

@@ -3,22 +3,22 @@
 
 use super::graph::{BnLayer, ConvGrads, ConvLayer, TrainOps};
 use crate::error::{Error, Result};
-use crate::ops::activation::{activation_ref, relu_backward_ref};
-use crate::ops::adam::{adam_ref, AdamConfig};
-use crate::ops::add::add_ref;
-use crate::ops::batch_norm::{
-    batch_norm_frozen_backward_ref, batch_norm_ref, batch_norm_train_backward_ref,
-    batch_norm_train_ref, update_running_stats_ref, BatchNorm, BnBatchStats,
-};
-use crate::ops::conv2d::conv2d_ref;
-use crate::ops::conv2d_grad::{
+use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::conv::grad::{
     channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
 };
-use crate::ops::linear::{linear_backward_ref, linear_ref};
-use crate::ops::loss::mse_loss_ref;
-use crate::ops::pool::{
+use crate::ops::nn::activation::{activation_ref, relu_backward_ref};
+use crate::ops::nn::add::add_ref;
+use crate::ops::nn::batch_norm::{batch_norm_frozen_backward_ref, batch_norm_ref, BatchNorm};
+use crate::ops::nn::linear::{linear_backward_ref, linear_ref};
+use crate::ops::nn::pool::{
     global_avg_pool_backward_ref, global_avg_pool_ref, max_pool2d_backward_ref, max_pool2d_ref,
 };
+use crate::ops::train::adam::{adam_ref, AdamConfig};
+use crate::ops::train::batch_norm::{
+    batch_norm_train_backward_ref, batch_norm_train_ref, update_running_stats_ref, BnBatchStats,
+};
+use crate::ops::train::loss::mse_loss_ref;
 use crate::ops::Activation;
 use crate::tensor::Tensor;
 

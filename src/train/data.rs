@@ -11,7 +11,7 @@ use crate::data::csv::csv_header;
 use crate::data::timebase::{WORK_H, WORK_W};
 use crate::error::{Error, Result};
 use crate::models::dtp::{DtpInput, DtpTarget, MAX_FLOWS};
-use crate::ops::crop::crop_region;
+use crate::ops::image::crop::crop_region;
 use crate::pipeline::render::VIDEO_EXTENSIONS;
 use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE, PAST};
 

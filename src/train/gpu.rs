@@ -13,20 +13,20 @@
 use super::graph::{BnLayer, ConvGrads, ConvLayer, Graph, TrainOps};
 use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
-use crate::ops::activation::{activation, relu_backward};
-use crate::ops::adam::{adam, AdamConfig};
-use crate::ops::add::add;
-use crate::ops::batch_norm::{
-    batch_norm_apply, batch_norm_frozen_backward, batch_norm_stats_slices,
-    batch_norm_train_backward_slices, update_running_stats, BnBatchStats,
-};
-use crate::ops::conv2d_grad::{channel_sum, TrainConv2d};
-use crate::ops::linear::{linear, linear_backward};
-use crate::ops::loss::mse_loss_slice;
-use crate::ops::pool::{
+use crate::ops::conv::grad::{channel_sum, TrainConv2d};
+use crate::ops::nn::activation::{activation, relu_backward};
+use crate::ops::nn::add::add;
+use crate::ops::nn::batch_norm::{batch_norm_apply, batch_norm_frozen_backward};
+use crate::ops::nn::linear::{linear, linear_backward};
+use crate::ops::nn::pool::{
     global_avg_pool, global_avg_pool_backward, max_pool2d, max_pool2d_backward,
 };
-use crate::ops::Activation;
+use crate::ops::train::adam::{adam, AdamConfig};
+use crate::ops::train::batch_norm::{
+    batch_norm_stats_slices, batch_norm_train_backward_slices, update_running_stats, BnBatchStats,
+};
+use crate::ops::train::loss::mse_loss_slice;
+use crate::ops::{Activation, KernelPolicy};
 use crate::tensor::Tensor;
 
 /// Slot buffers, Adam's moments and the packed convolutions on the device.
@@ -231,7 +231,7 @@ impl TrainOps for GpuOps<'_> {
             .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
         let conv = &self.convs[c.index];
         // Weights packed on the device: no Winograd weights, a direct kernel.
-        let algo = conv.choose(&self.gpu.kernels, &first.shape)?;
+        let algo = conv.choose(&KernelPolicy::for_gpu(&self.gpu)?, &first.shape)?;
         let pass = self.pass.as_mut().expect("begin() before recording");
         pass.set_label(&format!("{} forward", c.name));
         x.iter()

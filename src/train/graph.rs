@@ -8,7 +8,8 @@
 
 use crate::error::Result;
 use crate::models::resnet18::{Conv, ResNet18};
-use crate::ops::batch_norm::{BatchNorm, BnBatchStats};
+use crate::ops::nn::batch_norm::BatchNorm;
+use crate::ops::train::batch_norm::BnBatchStats;
 use crate::tensor::Tensor;
 
 /// Which batch norms train. TSN partial BN (`Partial`) is the paper's

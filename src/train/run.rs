@@ -34,7 +34,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::weights::SaveDtype;
 use crate::models::{DtpInput, DtpModel, DtpTarget, ResNet18};
-use crate::ops::adam::AdamConfig;
+use crate::ops::train::adam::AdamConfig;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 use crate::trajectory::{unflatten, MetricsAccumulator, CORRECTION_DIM};

@@ -8,7 +8,7 @@ use super::graph::{BnMode, Graph, TrainOps};
 use crate::error::{Error, Result};
 use crate::models::resnet18::OUTPUTS;
 use crate::models::ResNet18;
-use crate::ops::adam::AdamConfig;
+use crate::ops::train::adam::AdamConfig;
 use crate::ops::Backend;
 use crate::tensor::Tensor;
 

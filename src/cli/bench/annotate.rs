@@ -18,6 +18,7 @@ use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::darknet::Cfg;
 use crate::models::{GpuYoloV3, YoloV3};
+use crate::ops::KernelPolicy;
 use crate::Tensor;
 
 #[derive(clap::Args, Debug)]
@@ -199,7 +200,7 @@ pub fn run(args: AnnotateArgs, gpu: &Gpu) -> Result<()> {
         track_s,
         detections_per_frame: count as f64 / timed_frames as f64,
         fps: 1.0 / (detect_s + track_s),
-        conv_kernels: gpu.kernels.summary(),
+        conv_kernels: KernelPolicy::for_gpu(gpu)?.summary(),
         stages: stage_t
             .into_iter()
             .map(|(name, t)| (name.to_string(), median(t)))

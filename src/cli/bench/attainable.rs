@@ -8,8 +8,8 @@ use super::timing::{median_time, Runs};
 use super::{emit, Common};
 use crate::engine::Gpu;
 use crate::error::Result;
-use crate::ops::matmul::{macs, matmul_with, MatmulTile};
-use crate::ops::{Activation, GpuConv2d};
+use crate::ops::nn::matmul::{macs, matmul_with, MatmulTile};
+use crate::ops::{Activation, GpuConv2d, KernelPolicy};
 use crate::Tensor;
 
 #[derive(Serialize)]
@@ -49,7 +49,7 @@ pub fn attainable(gpu: &Gpu, iters: usize) -> Result<Attainable> {
     let x = gpu.upload(&Tensor::random(&[1, k, 32, 32], 3, -1.0, 1.0))?;
     let w = Tensor::random(&[m, k, 1, 1], 4, -1.0, 1.0);
     let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (0, 0))?;
-    let algo = conv.choose(&gpu.kernels, &x.shape)?;
+    let algo = conv.choose(&KernelPolicy::for_gpu(gpu)?, &x.shape)?;
     let t = median_time(Runs::row(iters), || {
         let mut pass = gpu.pass();
         let y = conv.record(&mut pass, &x, None, Activation::None, algo)?;

@@ -10,6 +10,7 @@ use serde::Serialize;
 use super::emit;
 use crate::engine::{Gpu, Kernel};
 use crate::error::{Error, Result};
+use crate::ops;
 
 #[derive(clap::Args, Debug)]
 pub struct CompileArgs {
@@ -59,23 +60,20 @@ fn status_mb(key: &str) -> Option<f64> {
 }
 
 fn chosen(names: &[String]) -> Result<Vec<Kernel>> {
+    let all = ops::all_kernels();
     if names.is_empty() {
-        return Ok(Kernel::ALL.to_vec());
+        return Ok(all);
     }
     names
         .iter()
         .map(|n| {
-            Kernel::ALL
-                .iter()
-                .copied()
-                .find(|k| k.entry_point() == n)
-                .ok_or_else(|| {
-                    let all: Vec<&str> = Kernel::ALL.iter().map(|k| k.entry_point()).collect();
-                    Error::Invalid(format!(
-                        "--kernels: no kernel `{n}`; kernels: {}",
-                        all.join(", ")
-                    ))
-                })
+            all.iter().copied().find(|k| k.entry == n).ok_or_else(|| {
+                let all: Vec<&str> = all.iter().map(|k| k.entry).collect();
+                Error::Invalid(format!(
+                    "--kernels: no kernel `{n}`; kernels: {}",
+                    all.join(", ")
+                ))
+            })
         })
         .collect()
 }
@@ -97,10 +95,10 @@ pub fn run(args: CompileArgs, gpu: &Gpu) -> Result<()> {
         let before = resident_mb();
         let t = gpu.prepare(&[k]).as_secs_f64();
         gpu.check_errors()
-            .map_err(|e| Error::Gpu(format!("compiling {}: {e}", k.entry_point())))?;
+            .map_err(|e| Error::Gpu(format!("compiling {}: {e}", k.entry)))?;
         let row = CompileRow {
-            kernel: k.entry_point(),
-            shader: k.shader().file_name(),
+            kernel: k.entry,
+            shader: k.shader.file,
             seconds: t,
             rss_growth_mb: before.zip(resident_mb()).map(|(b, a)| a - b),
         };

@@ -8,6 +8,7 @@ use super::{emit, Common, FrameSize};
 use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::flownet2css::{macs, run_size, GpuFlowNet2Css};
+use crate::ops::KernelPolicy;
 use crate::Tensor;
 
 #[derive(clap::Args, Debug)]
@@ -92,14 +93,11 @@ pub fn run(args: FlowArgs, gpu: &Gpu) -> Result<()> {
             peak_bytes: peak,
         });
     }
+    let policy = KernelPolicy::for_gpu(gpu)?;
     let report = Report {
         model: "flownet2css",
         adapter: gpu.adapter_name(),
-        conv_kernel: format!(
-            "{}; deconv {:?}",
-            gpu.kernels.summary(),
-            gpu.kernels.deconv()
-        ),
+        conv_kernel: format!("{}; deconv {:?}", policy.summary(), policy.deconv()),
         parameters: model.parameters(),
         weight_bytes: model.weight_bytes(),
         rows,

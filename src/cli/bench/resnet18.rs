@@ -8,6 +8,7 @@ use super::{emit, Common};
 use crate::engine::Gpu;
 use crate::error::Result;
 use crate::models::{GpuResNet18, ResNet18};
+use crate::ops::KernelPolicy;
 use crate::Tensor;
 
 #[derive(clap::Args, Debug)]
@@ -89,7 +90,7 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let report = Report {
         model: "resnet18",
         adapter: gpu.adapter_name(),
-        conv_kernel: gpu.kernels.summary(),
+        conv_kernel: KernelPolicy::for_gpu(gpu)?.summary(),
         gflop_per_stack: flop / 1e9,
         matmul_gflops: att.matmul_gflops,
         best_gemm_gflops: att.best_gflops,

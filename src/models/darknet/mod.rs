@@ -15,8 +15,8 @@ mod parse;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::ops::batch_norm::BatchNorm;
-use crate::ops::yolo::YoloHead;
+use crate::ops::detect::yolo::YoloHead;
+use crate::ops::nn::batch_norm::BatchNorm;
 use crate::ops::Activation;
 use crate::tensor::Tensor;
 

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use super::{Cfg, Layer, LayerKind, MAX_ANCHOR, MAX_CHANNELS, MAX_KERNEL, MAX_WEIGHTS};
 use crate::error::{Error, Result};
-use crate::ops::yolo::{YoloHead, MAX_ANCHORS};
+use crate::ops::detect::yolo::{YoloHead, MAX_ANCHORS};
 use crate::ops::Activation;
 
 struct Section {

@@ -6,7 +6,7 @@ use super::Conv;
 use crate::engine::{GpuTensor, Pass};
 use crate::error::Result;
 use crate::models::Scope;
-use crate::ops::pool::{max_pool2d, max_pool2d_ref};
+use crate::ops::nn::pool::{max_pool2d, max_pool2d_ref};
 use crate::ops::{Activation, GpuConv2d};
 use crate::tensor::Tensor;
 
@@ -93,7 +93,7 @@ impl Backbone {
     pub fn macs(&self, h: usize, w: usize) -> u64 {
         let mut total = 0;
         let mut shape = self.stem.count(&mut total, [1, 3, h, w]);
-        shape = crate::ops::pool::max_pool2d_shape(&shape, 3, 2, 1).expect("valid pool");
+        shape = crate::ops::nn::pool::max_pool2d_shape(&shape, 3, 2, 1).expect("valid pool");
         for b in self.layers.iter().flatten() {
             if let Some(d) = &b.downsample {
                 d.count(&mut total, shape);

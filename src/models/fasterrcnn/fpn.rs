@@ -10,9 +10,9 @@ use super::Conv;
 use crate::engine::{GpuTensor, Pass};
 use crate::error::Result;
 use crate::models::Scope;
-use crate::ops::add::add_ref;
-use crate::ops::pool::{max_pool2d, max_pool2d_ref};
-use crate::ops::resample::{resize, resize_ref, Filter, FlowScale};
+use crate::ops::image::resample::{resize, resize_ref, Filter, FlowScale};
+use crate::ops::nn::add::add_ref;
+use crate::ops::nn::pool::{max_pool2d, max_pool2d_ref};
 use crate::ops::{Activation, GpuConv2d};
 use crate::tensor::Tensor;
 

@@ -25,11 +25,12 @@ use super::weights::Weights;
 use super::Scope;
 use crate::engine::{Gpu, GpuTensor, Pass};
 use crate::error::{Error, Result};
-use crate::ops::activation::activation_ref;
-use crate::ops::add::add_ref;
-use crate::ops::conv2d::conv2d_ref;
+use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::detect::nms;
+use crate::ops::nn::activation::activation_ref;
+use crate::ops::nn::add::add_ref;
 use crate::ops::shape::ConvGeom;
-use crate::ops::{nms, Activation, Backend, GpuConv2d};
+use crate::ops::{Activation, Backend, GpuConv2d, KernelPolicy};
 use crate::tensor::Tensor;
 
 /// FrozenBatchNorm2d's epsilon.
@@ -116,7 +117,7 @@ fn record_conv(
     act: Activation,
     residual: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    let algo = conv.choose(&pass.gpu().kernels, &x.shape)?;
+    let algo = conv.choose(&KernelPolicy::for_gpu(pass.gpu())?, &x.shape)?;
     conv.record(pass, x, residual, act, algo)
 }
 

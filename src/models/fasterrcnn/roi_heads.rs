@@ -16,9 +16,11 @@ use super::{batched_nms, Conv};
 use crate::engine::{GpuTensor, Pass};
 use crate::error::Result;
 use crate::models::Scope;
-use crate::ops::boxes::{decode_boxes_ref, remove_small_boxes, BoxCoder, DeltaLayout};
-use crate::ops::matmul::transpose;
-use crate::ops::roi_align::{multiscale_roi_align, multiscale_roi_align_ref, RoiAlign, RoiLayout};
+use crate::ops::detect::boxes::{decode_boxes_ref, remove_small_boxes, BoxCoder, DeltaLayout};
+use crate::ops::detect::roi_align::{
+    multiscale_roi_align, multiscale_roi_align_ref, RoiAlign, RoiLayout,
+};
+use crate::ops::nn::matmul::transpose;
 use crate::ops::{Activation, Backend, GpuConv2d};
 use crate::tensor::Tensor;
 

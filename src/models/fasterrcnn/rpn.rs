@@ -9,7 +9,7 @@ use super::{batched_nms, Conv};
 use crate::engine::{GpuTensor, Pass};
 use crate::error::{Error, Result};
 use crate::models::Scope;
-use crate::ops::boxes::{
+use crate::ops::detect::boxes::{
     anchors, decode_boxes_ref, remove_small_boxes, AnchorSpec, BoxCoder, DeltaLayout,
 };
 use crate::ops::{Activation, Backend, GpuConv2d};

@@ -5,7 +5,7 @@
 //! mapping of the final boxes back to the input image.
 
 use crate::error::{Error, Result};
-use crate::ops::resample::{resize_ref, Filter, FlowScale};
+use crate::ops::image::resample::{resize_ref, Filter, FlowScale};
 use crate::tensor::Tensor;
 
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];

@@ -9,14 +9,14 @@ use super::{
 };
 use crate::error::Result;
 use crate::models::weights::{save, SaveDtype, Weights};
-use crate::ops::activation::activation_ref;
 use crate::ops::concat::{concat_channels_ref, slice_channels_ref};
-use crate::ops::conv2d::conv2d_ref;
-use crate::ops::correlation::correlation_ref;
-use crate::ops::deconv2d::deconv2d_ref;
-use crate::ops::normalize::normalize_ref;
-use crate::ops::resample::{resize_ref, Filter, FlowScale};
-use crate::ops::warp::stage_input_ref;
+use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::conv::deconv2d::deconv2d_ref;
+use crate::ops::image::correlation::correlation_ref;
+use crate::ops::image::normalize::normalize_ref;
+use crate::ops::image::resample::{resize_ref, Filter, FlowScale};
+use crate::ops::image::warp::stage_input_ref;
+use crate::ops::nn::activation::activation_ref;
 use crate::tensor::Tensor;
 
 impl Layer {

@@ -12,13 +12,14 @@ use super::{
     check_input, run_size, Layer, CORR_CHANNELS, CORR_STRIDE, DIV_FLOW, LEAKY, MAX_DISPLACEMENT,
     PREFIXES, RGB_MAX,
 };
-use crate::engine::{Gpu, GpuTensor, KernelPolicy, MemoryStats, Pass, StepTime};
+use crate::engine::{Gpu, GpuTensor, MemoryStats, Pass, StepTime};
 use crate::error::{Error, Result};
 use crate::models::weights::Weights;
-use crate::ops::correlation::correlation_into;
-use crate::ops::normalize::{channel_means_into, normalize_into};
-use crate::ops::resample::{resize_into, Filter, FlowScale};
-use crate::ops::warp::stage_input_into;
+use crate::ops::image::correlation::correlation_into;
+use crate::ops::image::normalize::{channel_means_into, normalize_into};
+use crate::ops::image::resample::{resize_into, Filter, FlowScale};
+use crate::ops::image::warp::stage_input_into;
+use crate::ops::KernelPolicy;
 use crate::ops::{Channels, GpuConv2d, GpuDeconv2d};
 use crate::tensor::Tensor;
 
@@ -237,7 +238,7 @@ impl GpuFlowNet2Css {
             GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
         })?;
         w.finish()?;
-        Ok(Self::with_net(gpu, net, before))
+        Self::with_net(gpu, net, before)
     }
 
     /// Random weights (as `FlowNet2Css::random`) made layer by layer on the
@@ -250,7 +251,7 @@ impl GpuFlowNet2Css {
             let l = Layer::random(spec, Layer::random_seed(seed, i));
             GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
         })?;
-        Ok(Self::with_net(gpu, net, before))
+        Self::with_net(gpu, net, before)
     }
 
     /// Upload a host model.
@@ -263,19 +264,19 @@ impl GpuFlowNet2Css {
                 .ok_or_else(|| Error::Invalid(format!("host model has no layer {name}")))?;
             GpuLayer::new(gpu, name, spec, &l.weight, l.bias.as_ref())
         })?;
-        Ok(Self::with_net(gpu, net, before))
+        Self::with_net(gpu, net, before)
     }
 
-    fn with_net(gpu: &Gpu, net: FlowNet2Css<GpuLayer>, before: u64) -> Self {
-        GpuFlowNet2Css {
+    fn with_net(gpu: &Gpu, net: FlowNet2Css<GpuLayer>, before: u64) -> Result<Self> {
+        Ok(GpuFlowNet2Css {
             net,
-            kernels: gpu.kernels,
+            kernels: KernelPolicy::for_gpu(gpu)?,
             workspace: Mutex::new(None),
             weight_bytes: gpu.memory().live_bytes.saturating_sub(before),
-        }
+        })
     }
 
-    /// Choose the kernels by `kernels` instead of `Gpu::kernels`.
+    /// Choose the kernels by `kernels` instead of `KernelPolicy::for_gpu`'s.
     pub fn set_kernels(&mut self, kernels: KernelPolicy) {
         self.kernels = kernels;
     }

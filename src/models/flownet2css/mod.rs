@@ -21,7 +21,7 @@ pub use arch::{
 pub use gpu::{FlowMemory, GpuFlowNet2Css, GpuLayer};
 
 use crate::error::{Error, Result};
-use crate::ops::normalize::frame_pair_dims;
+use crate::ops::image::normalize::frame_pair_dims;
 use crate::ops::shape::nearest_multiple_of_64;
 use crate::ops::Activation;
 use crate::tensor::Tensor;

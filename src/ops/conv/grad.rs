@@ -1,0 +1,448 @@
+//! Convolution gradients for training: the CPU references of the input,
+//! weight and bias gradients, and `TrainConv2d`, a convolution whose master
+//! weight lives on the device and is packed each step for the forward
+//! kernels (shaders/conv2d.wgsl) and for the transposed convolution that is
+//! its input gradient (shaders/deconv2d.wgsl); the weight-gradient GEMM and
+//! the packing are in shaders/conv2d_grad.wgsl.
+
+use super::conv2d::{packed_channels, GpuConv2d};
+use super::deconv2d::GpuDeconv2d;
+use super::policy::ConvAlgo;
+use super::policy::{DeconvAlgo, KernelPolicy};
+use crate::engine::{Gpu, GpuTensor, Kernel, Pass, Shader};
+use crate::error::Result;
+use crate::ops::channels::{channel_layout, for_each_plane};
+use crate::ops::shape::{dims4, ConvGeom};
+use crate::ops::{dispatch_linear, Activation};
+use crate::tensor::Tensor;
+
+pub const SHADER: Shader = Shader::new(
+    "conv2d_grad.wgsl",
+    include_str!("../../../shaders/conv2d_grad.wgsl"),
+);
+/// Transpose and zero-pad a master conv weight into a packed layout.
+pub const TRANSPOSE_PAD: Kernel = Kernel::new(&SHADER, "transpose_pad");
+/// Weight gradient as a split-K GEMM, 8 channels x 8 taps per invocation.
+pub const CONV2D_WEIGHT_GRAD: Kernel = Kernel::new(&SHADER, "conv2d_weight_grad");
+/// Adds the split-K partial weight gradients in split order.
+pub const CONV_GRAD_SUM_SPLITS: Kernel = Kernel::new(&SHADER, "conv_grad_sum_splits");
+/// Every kernel above, for `ops::all_kernels`.
+pub const KERNELS: &[Kernel] = &[TRANSPOSE_PAD, CONV2D_WEIGHT_GRAD, CONV_GRAD_SUM_SPLITS];
+
+/// CPU reference of the input gradient: dx `[n, cin, h, w]` of a convolution
+/// whose input was `input_hw`, written as a scatter of each output
+/// gradient through the taps that produced it (f64 accumulation).
+pub fn conv2d_backward_input_ref(
+    dy: &Tensor,
+    weight: &Tensor,
+    input_hw: (usize, usize),
+    stride: (usize, usize),
+    pad: (usize, usize),
+) -> Result<Tensor> {
+    const OP: &str = "conv2d_backward_input";
+    let [n, _, _, _] = dims4(OP, dy.shape())?;
+    let ws = dims4(OP, weight.shape())?;
+    let g = ConvGeom::new([n, ws[1], input_hw.0, input_hw.1], ws, stride, pad)?;
+    g.expect_output(OP, dy.shape())?;
+    let mut dx = Tensor::zeros(&[g.n, g.cin, g.h, g.w]);
+    let (dyd, wd) = (dy.data(), weight.data());
+    let out_plane = g.ho * g.wo;
+    // One input-gradient plane (image, input channel) at a time.
+    for_each_plane(dx.data_mut(), g.h * g.w, |idx, dst| {
+        let (img, ci) = (idx / g.cin, idx % g.cin);
+        let mut acc = vec![0f64; g.h * g.w];
+        for co in 0..g.cout {
+            let src = &dyd[(img * g.cout + co) * out_plane..][..out_plane];
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    let wv = wd[((co * g.cin + ci) * g.kh + ky) * g.kw + kx] as f64;
+                    for oy in 0..g.ho {
+                        let iy = (oy * g.stride.0 + ky) as isize - g.pad.0 as isize;
+                        if iy < 0 || iy >= g.h as isize {
+                            continue;
+                        }
+                        for ox in 0..g.wo {
+                            let ix = (ox * g.stride.1 + kx) as isize - g.pad.1 as isize;
+                            if ix >= 0 && (ix as usize) < g.w {
+                                acc[iy as usize * g.w + ix as usize] +=
+                                    wv * src[oy * g.wo + ox] as f64;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        for (d, a) in dst.iter_mut().zip(&acc) {
+            *d = *a as f32;
+        }
+    });
+    Ok(dx)
+}
+
+/// CPU reference of the weight gradient: dw `[cout, cin, kh, kw]`, the sum
+/// over images and output pixels of the output gradient times the input
+/// value under the tap (f64 accumulation).
+pub fn conv2d_backward_weight_ref(
+    x: &Tensor,
+    dy: &Tensor,
+    kernel: (usize, usize),
+    stride: (usize, usize),
+    pad: (usize, usize),
+) -> Result<Tensor> {
+    const OP: &str = "conv2d_backward_weight";
+    let xs = dims4(OP, x.shape())?;
+    let [_, cout, _, _] = dims4(OP, dy.shape())?;
+    let g = ConvGeom::new(xs, [cout, xs[1], kernel.0, kernel.1], stride, pad)?;
+    g.expect_output(OP, dy.shape())?;
+    let mut dw = Tensor::zeros(&[g.cout, g.cin, g.kh, g.kw]);
+    let (xd, dyd) = (x.data(), dy.data());
+    let (in_plane, out_plane) = (g.h * g.w, g.ho * g.wo);
+    // One (output channel, input channel) block of kh x kw taps at a time.
+    for_each_plane(dw.data_mut(), g.kh * g.kw, |idx, dst| {
+        let (co, ci) = (idx / g.cin, idx % g.cin);
+        let mut acc = vec![0f64; g.kh * g.kw];
+        for img in 0..g.n {
+            let src = &xd[(img * g.cin + ci) * in_plane..][..in_plane];
+            let grad = &dyd[(img * g.cout + co) * out_plane..][..out_plane];
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    let a = &mut acc[ky * g.kw + kx];
+                    for oy in 0..g.ho {
+                        let iy = (oy * g.stride.0 + ky) as isize - g.pad.0 as isize;
+                        if iy < 0 || iy >= g.h as isize {
+                            continue;
+                        }
+                        for ox in 0..g.wo {
+                            let ix = (ox * g.stride.1 + kx) as isize - g.pad.1 as isize;
+                            if ix >= 0 && (ix as usize) < g.w {
+                                *a += grad[oy * g.wo + ox] as f64
+                                    * src[iy as usize * g.w + ix as usize] as f64;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        for (d, a) in dst.iter_mut().zip(&acc) {
+            *d = *a as f32;
+        }
+    });
+    Ok(dw)
+}
+
+/// CPU reference: the sum over every axis but 1 of an `[N, C, H, W]` or
+/// `[N, C]` tensor, giving `[C]` (a bias gradient).
+pub fn channel_sum_ref(t: &Tensor) -> Result<Tensor> {
+    let (n, c, hw) = channel_layout("channel_sum", t.shape())?;
+    let mut out = Tensor::zeros(&[c]);
+    for (ch, o) in out.data_mut().iter_mut().enumerate() {
+        let mut acc = 0f64;
+        for img in 0..n {
+            acc += t.data()[(img * c + ch) * hw..][..hw]
+                .iter()
+                .map(|&v| v as f64)
+                .sum::<f64>();
+        }
+        *o = acc as f32;
+    }
+    Ok(out)
+}
+
+/// The sum over every axis but 1 of an `[N, C, H, W]` or `[N, C]` device
+/// tensor (a bias gradient), in a fixed order.
+pub fn channel_sum(pass: &mut Pass, t: &GpuTensor) -> Result<GpuTensor> {
+    crate::ops::train::batch_norm::record_channel_sum(pass, t)
+}
+
+/// Mirrors `ConvGradParams` in shaders/conv2d_grad.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ConvGradParams {
+    pub n: u32,
+    pub cin: u32,
+    pub h: u32,
+    pub w: u32,
+    pub cout: u32,
+    pub ho: u32,
+    pub wo: u32,
+    pub kh: u32,
+    pub kw: u32,
+    pub stride_h: u32,
+    pub stride_w: u32,
+    pub pad_h: u32,
+    pub pad_w: u32,
+    /// cin * kh * kw.
+    pub k: u32,
+    pub splits: u32,
+    pub pixels_per_split: u32,
+    /// transpose_pad: `[batches, rows, cols]` to `[batches, cols, rows_pad]`.
+    pub batches: u32,
+    pub rows: u32,
+    pub cols: u32,
+    pub rows_pad: u32,
+}
+
+impl ConvGradParams {
+    fn geometry(g: &ConvGeom) -> Self {
+        ConvGradParams {
+            n: g.n as u32,
+            cin: g.cin as u32,
+            h: g.h as u32,
+            w: g.w as u32,
+            cout: g.cout as u32,
+            ho: g.ho as u32,
+            wo: g.wo as u32,
+            kh: g.kh as u32,
+            kw: g.kw as u32,
+            stride_h: g.stride.0 as u32,
+            stride_w: g.stride.1 as u32,
+            pad_h: g.pad.0 as u32,
+            pad_w: g.pad.1 as u32,
+            k: (g.cin * g.kh * g.kw) as u32,
+            ..Default::default()
+        }
+    }
+}
+
+/// The weight-gradient GEMM aims for about this many invocations (16 x 8
+/// blocks times pixel splits), enough to fill a device...
+const WEIGHT_GRAD_INVOCATIONS: usize = 16384;
+/// ...but never splits the pixels into ranges shorter than this...
+const MIN_PIXELS_PER_SPLIT: usize = 64;
+/// ...nor longer than this: one invocation loops over its range, and
+/// lavapipe ends a kernel's loops after 65535 iterations (`Gpu::loop_limit`),
+/// which conv1's weight gradient at batch 100 (1.25M pixels, 19 splits)
+/// would pass.
+const MAX_PIXELS_PER_SPLIT: usize = 32768;
+
+/// `(splits, pixels per split)` of the weight-gradient GEMM: one split when
+/// the 16 x 8 blocks alone fill the device (deep layers), many when the
+/// pixels dominate (conv1 at batch 64: 802816 pixels, 444 blocks). Depends
+/// on the shapes only, so a step's reduction order never changes.
+fn weight_grad_splits(blocks: usize, pixels: usize) -> (usize, usize) {
+    let wanted = WEIGHT_GRAD_INVOCATIONS.div_ceil(blocks.max(1));
+    let most = pixels.div_ceil(MIN_PIXELS_PER_SPLIT).max(1);
+    let per = pixels
+        .div_ceil(wanted.clamp(1, most))
+        .clamp(1, MAX_PIXELS_PER_SPLIT);
+    (pixels.div_ceil(per).max(1), per)
+}
+
+/// A trainable convolution on the device: the master weight in PyTorch
+/// layout `[cout, cin, kh, kw]` (what Adam updates in place every step) and
+/// optional bias `[cout]`, plus the packed copies the forward conv kernels
+/// and the input-gradient deconv kernels read, refreshed by `record_pack`.
+pub struct TrainConv2d {
+    weight: GpuTensor,
+    bias: Option<GpuTensor>,
+    /// The forward convolution over `conv_packed` (`[K, packed_channels(cout)]`).
+    conv: GpuConv2d,
+    conv_packed: GpuTensor,
+    /// The input gradient: the weight read as a ConvTranspose2d weight
+    /// `[in = cout, out = cin, kh, kw]` (same memory, no flip) over
+    /// `deconv_packed` (`[cout * kh * kw, packed_channels(cin)]`).
+    deconv: GpuDeconv2d,
+    deconv_packed: GpuTensor,
+}
+
+impl TrainConv2d {
+    pub fn new(
+        gpu: &Gpu,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        stride: (usize, usize),
+        pad: (usize, usize),
+    ) -> Result<Self> {
+        let shape = dims4("conv2d", weight.shape())?;
+        let [cout, cin, kh, kw] = shape;
+        let weight = gpu.upload(weight)?;
+        let bias = bias.map(|b| gpu.upload(b)).transpose()?;
+        let conv_packed = gpu.alloc(&[cin * kh * kw, packed_channels(cout)])?;
+        let deconv_packed = gpu.alloc(&[cout * kh * kw, packed_channels(cin)])?;
+        let conv =
+            GpuConv2d::from_device(gpu, conv_packed.clone(), bias.clone(), shape, stride, pad)?;
+        let deconv = GpuDeconv2d::from_device(
+            gpu,
+            deconv_packed.clone(),
+            None,
+            [cout, cin, kh, kw],
+            stride,
+            pad,
+        )?;
+        Ok(TrainConv2d {
+            weight,
+            bias,
+            conv,
+            conv_packed,
+            deconv,
+            deconv_packed,
+        })
+    }
+
+    /// The master weight `[cout, cin, kh, kw]`.
+    pub fn weight(&self) -> &GpuTensor {
+        &self.weight
+    }
+
+    /// The bias `[cout]`, if any.
+    pub fn bias(&self) -> Option<&GpuTensor> {
+        self.bias.as_ref()
+    }
+
+    /// Re-pack the master weight into the forward and input-gradient
+    /// layouts (after every update, before the next forward).
+    pub fn record_pack(&self, pass: &mut Pass) -> Result<()> {
+        let c = &self.conv;
+        let taps = c.kh * c.kw;
+        // Conv: [cout, K] -> [K, cout_pad]. Deconv: per output channel,
+        // [cin, taps] -> [taps, cin_pad].
+        for (packed, batches, rows, cols) in [
+            (&self.conv_packed, 1, c.cout, c.cin * taps),
+            (&self.deconv_packed, c.cout, c.cin, taps),
+        ] {
+            let params = ConvGradParams {
+                batches: batches as u32,
+                rows: rows as u32,
+                cols: cols as u32,
+                rows_pad: packed_channels(rows) as u32,
+                ..Default::default()
+            };
+            dispatch_linear(
+                pass,
+                TRANSPOSE_PAD,
+                &params,
+                &[packed, &self.weight],
+                packed.len(),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Convolution plus bias, no activation, with the forward's kernels
+    /// (`algo` as `KernelPolicy::conv` picks it).
+    /// The forward kernel `policy` chooses on an input of shape `input`
+    /// (never Winograd: the packed weights change every step).
+    pub fn choose(&self, policy: &KernelPolicy, input: &[usize]) -> Result<ConvAlgo> {
+        self.conv.choose(policy, input)
+    }
+
+    pub fn record_forward(
+        &self,
+        pass: &mut Pass,
+        x: &GpuTensor,
+        algo: ConvAlgo,
+    ) -> Result<GpuTensor> {
+        self.conv.record(pass, x, None, Activation::None, algo)
+    }
+
+    /// dx for an input of `input_shape`, through the deconv kernels
+    /// `KernelPolicy::deconv` picks.
+    pub fn record_backward_input(
+        &self,
+        pass: &mut Pass,
+        dy: &GpuTensor,
+        input_shape: &[usize],
+    ) -> Result<GpuTensor> {
+        let algo = KernelPolicy::for_gpu(pass.gpu())?.deconv();
+        self.record_backward_input_with(pass, dy, input_shape, algo)
+    }
+
+    /// dx for an input of `input_shape` with a given deconv kernel: the
+    /// transposed convolution of dy, output-padded back to the input size
+    /// (a strided conv maps up to `stride` input sizes to one output size).
+    pub fn record_backward_input_with(
+        &self,
+        pass: &mut Pass,
+        dy: &GpuTensor,
+        input_shape: &[usize],
+        algo: DeconvAlgo,
+    ) -> Result<GpuTensor> {
+        const OP: &str = "conv2d_backward_input";
+        let c = &self.conv;
+        let [n, _, h, w] = dims4(OP, input_shape)?;
+        let g = ConvGeom::new(
+            [n, input_shape[1], h, w],
+            [c.cout, c.cin, c.kh, c.kw],
+            c.stride,
+            c.pad,
+        )?;
+        g.expect_output(OP, &dy.shape)?;
+        // What the deconvolution without output padding leaves short.
+        let short = |inp: usize, out: usize, k: usize, s: usize, p: usize| {
+            inp + 2 * p - ((out - 1) * s + k)
+        };
+        let output_padding = (
+            short(g.h, g.ho, g.kh, g.stride.0, g.pad.0),
+            short(g.w, g.wo, g.kw, g.stride.1, g.pad.1),
+        );
+        let deconv = self.deconv.clone().with_output_padding(output_padding)?;
+        deconv.record(pass, dy, Activation::None, algo)
+    }
+
+    /// dw `[cout, cin, kh, kw]` as the GEMM `dw[co, k] = sum over pixels of
+    /// dy[co, pixel] * im2col(x)[pixel, k]`, split over pixel ranges whose
+    /// partial sums are then added in split order.
+    pub fn record_backward_weight(
+        &self,
+        pass: &mut Pass,
+        x: &GpuTensor,
+        dy: &GpuTensor,
+    ) -> Result<GpuTensor> {
+        const OP: &str = "conv2d_backward_weight";
+        let c = &self.conv;
+        let xs = dims4(OP, &x.shape)?;
+        let g = ConvGeom::new(xs, [c.cout, c.cin, c.kh, c.kw], c.stride, c.pad)?;
+        g.expect_output(OP, &dy.shape)?;
+        let k = g.cin * g.kh * g.kw;
+        // conv2d_weight_grad's block: 16 output channels x 8 taps.
+        let blocks = g.cout.div_ceil(16) * k.div_ceil(8);
+        let (splits, per) = weight_grad_splits(blocks, g.n * g.ho * g.wo);
+        let params = ConvGradParams {
+            splits: splits as u32,
+            pixels_per_split: per as u32,
+            ..ConvGradParams::geometry(&g)
+        };
+        let dw = pass.gpu().alloc(&[g.cout, g.cin, g.kh, g.kw])?;
+        pass.add_flop(2.0 * g.macs() as f64);
+        let partial = if splits == 1 {
+            dw.clone()
+        } else {
+            pass.gpu().alloc(&[splits, g.cout, k])?
+        };
+        dispatch_linear(
+            pass,
+            CONV2D_WEIGHT_GRAD,
+            &params,
+            &[&partial, x, dy],
+            splits * blocks,
+        )?;
+        if splits > 1 {
+            dispatch_linear(
+                pass,
+                CONV_GRAD_SUM_SPLITS,
+                &params,
+                &[&dw, &partial],
+                dw.len(),
+            )?;
+        }
+        Ok(dw)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weight_grad_splits_cover_the_pixels_within_the_loop_limit() {
+        // conv1 of the 9-flow model at batch 64 and 100, a deep layer, a tiny one.
+        for (blocks, pixels) in [(444, 802_816), (444, 1_254_400), (18_432, 200_704), (1, 10)] {
+            let (splits, per) = weight_grad_splits(blocks, pixels);
+            assert!(splits * per >= pixels && (splits - 1) * per < pixels);
+            assert!(
+                per <= MAX_PIXELS_PER_SPLIT,
+                "{blocks} blocks, {pixels} pixels: {per}"
+            );
+        }
+    }
+}

@@ -1,0 +1,198 @@
+//! Resizing: bilinear with half-pixel centres and no antialiasing (PyTorch
+//! `F.interpolate(mode="bilinear", align_corners=False)`), and nearest
+//! (`mode="nearest"`), to any output size. Channel 0 of the result is
+//! multiplied by `u_scale` and channel 1 by `v_scale`, for flows.
+
+use crate::engine::{GpuTensor, Kernel, Pass, Shader};
+use crate::error::{Error, Result};
+use crate::ops::channels::Channels;
+use crate::ops::dispatch_linear;
+use crate::ops::shape::dims4;
+use crate::tensor::Tensor;
+
+pub const SHADER: Shader = Shader::new(
+    "resample.wgsl",
+    include_str!("../../../shaders/resample.wgsl"),
+);
+pub const RESIZE_BILINEAR: Kernel = Kernel::new(&SHADER, "resize_bilinear");
+pub const UPSAMPLE_NEAREST: Kernel = Kernel::new(&SHADER, "upsample_nearest");
+/// Every kernel above, for `ops::all_kernels`.
+pub const KERNELS: &[Kernel] = &[RESIZE_BILINEAR, UPSAMPLE_NEAREST];
+
+/// How values are interpolated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Filter {
+    Bilinear,
+    Nearest,
+}
+
+/// Per-channel multipliers of a resize: `[u_scale, v_scale]` for channels 0
+/// and 1, the rest unscaled.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlowScale(pub f32, pub f32);
+
+impl FlowScale {
+    pub const NONE: FlowScale = FlowScale(1.0, 1.0);
+
+    fn of(self, c: usize) -> f64 {
+        match c {
+            0 => self.0 as f64,
+            1 => self.1 as f64,
+            _ => 1.0,
+        }
+    }
+}
+
+/// Source index and weight of the two bilinear neighbours along one axis,
+/// with the coordinate in f32 as PyTorch computes it.
+fn bilinear_taps(dst: usize, input: usize, output: usize) -> (usize, usize, f64) {
+    let scale = input as f32 / output as f32;
+    let src = (scale * (dst as f32 + 0.5) - 0.5).max(0.0);
+    let i0 = (src as usize).min(input - 1);
+    let i1 = (i0 + 1).min(input - 1);
+    (i0, i1, (src - i0 as f32) as f64)
+}
+
+fn nearest_index(dst: usize, input: usize, output: usize) -> usize {
+    let scale = input as f32 / output as f32;
+    ((dst as f32 * scale).floor() as usize).min(input - 1)
+}
+
+/// CPU reference: resize `[N, C, H, W]` to `[N, C, ho, wo]`.
+pub fn resize_ref(
+    x: &Tensor,
+    ho: usize,
+    wo: usize,
+    filter: Filter,
+    scale: FlowScale,
+) -> Result<Tensor> {
+    let [n, c, h, w] = dims4("resize", x.shape())?;
+    if h == 0 || w == 0 || ho == 0 || wo == 0 {
+        return Err(Error::op(
+            "resize",
+            format!("cannot resize {:?} to {ho}x{wo}", x.shape()),
+        ));
+    }
+    let mut out = Tensor::zeros(&[n, c, ho, wo]);
+    for plane in 0..n * c {
+        let src = &x.data()[plane * h * w..][..h * w];
+        let s = scale.of(plane % c);
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let v = match filter {
+                    Filter::Bilinear => {
+                        let (y0, y1, ly) = bilinear_taps(oy, h, ho);
+                        let (x0, x1, lx) = bilinear_taps(ox, w, wo);
+                        let at = |y: usize, xx: usize| src[y * w + xx] as f64;
+                        (1.0 - ly) * ((1.0 - lx) * at(y0, x0) + lx * at(y0, x1))
+                            + ly * ((1.0 - lx) * at(y1, x0) + lx * at(y1, x1))
+                    }
+                    Filter::Nearest => {
+                        src[nearest_index(oy, h, ho) * w + nearest_index(ox, w, wo)] as f64
+                    }
+                };
+                out.data_mut()[(plane * ho + oy) * wo + ox] = (v * s) as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Mirrors `ResampleParams` in shaders/resample.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ResampleParams {
+    pub n: u32,
+    pub c: u32,
+    pub h: u32,
+    pub w: u32,
+    pub ho: u32,
+    pub wo: u32,
+    pub in_c_offset: u32,
+    pub in_c_total: u32,
+    pub out_c_offset: u32,
+    pub out_c_total: u32,
+    pub scale_y: f32,
+    pub scale_x: f32,
+    pub u_scale: f32,
+    pub v_scale: f32,
+    pub _pad0: u32,
+    pub _pad1: u32,
+}
+
+/// Resize a channel range of `x` into a channel range of `out`, whose
+/// spatial size is the target.
+pub fn resize_into(
+    pass: &mut Pass,
+    x: Channels,
+    out: Channels,
+    filter: Filter,
+    scale: FlowScale,
+) -> Result<()> {
+    let [n, xc, h, w] = dims4("resize", &x.tensor.shape)?;
+    let [on, oc, ho, wo] = dims4("resize", &out.tensor.shape)?;
+    if on != n
+        || x.count != out.count
+        || x.offset + x.count > xc
+        || out.offset + out.count > oc
+        || h * w * ho * wo == 0
+    {
+        return Err(Error::op(
+            "resize",
+            format!(
+                "channels {}..{} of {:?} cannot be resized into channels {}..{} of {:?}",
+                x.offset,
+                x.offset + x.count,
+                x.tensor.shape,
+                out.offset,
+                out.offset + out.count,
+                out.tensor.shape
+            ),
+        ));
+    }
+    if x.tensor.buffer == out.tensor.buffer {
+        return Err(Error::op(
+            "resize",
+            "the output must be a different tensor from the input",
+        ));
+    }
+    let params = ResampleParams {
+        n: n as u32,
+        c: x.count as u32,
+        h: h as u32,
+        w: w as u32,
+        ho: ho as u32,
+        wo: wo as u32,
+        in_c_offset: x.offset as u32,
+        in_c_total: xc as u32,
+        out_c_offset: out.offset as u32,
+        out_c_total: oc as u32,
+        scale_y: h as f32 / ho as f32,
+        scale_x: w as f32 / wo as f32,
+        u_scale: scale.0,
+        v_scale: scale.1,
+        _pad0: 0,
+        _pad1: 0,
+    };
+    let kernel = match filter {
+        Filter::Bilinear => RESIZE_BILINEAR,
+        Filter::Nearest => UPSAMPLE_NEAREST,
+    };
+    let len = n * x.count * ho * wo;
+    dispatch_linear(pass, kernel, &params, &[x.tensor, out.tensor], len)
+}
+
+/// Resize all of `x` into a new `[N, C, ho, wo]` tensor.
+pub fn resize(
+    pass: &mut Pass,
+    x: &GpuTensor,
+    ho: usize,
+    wo: usize,
+    filter: Filter,
+    scale: FlowScale,
+) -> Result<GpuTensor> {
+    let [n, c, _, _] = dims4("resize", &x.shape)?;
+    let out = pass.gpu().alloc(&[n, c, ho, wo])?;
+    resize_into(pass, Channels::all(x), Channels::all(&out), filter, scale)?;
+    Ok(out)
+}
