@@ -70,12 +70,18 @@ fn every_shader_file_is_known() {
     }
 }
 
-/// The generated regions of the conv, deconv and Winograd shaders are what
-/// tools/unrolled_wgsl.rs writes; `DTP_REGENERATE_WGSL=1` rewrites them.
+/// The generated regions of the conv, deconv, conv-gradient and Winograd
+/// shaders are what tools/unrolled_wgsl.rs writes; `DTP_REGENERATE_WGSL=1`
+/// rewrites them.
 #[test]
 fn generated_wgsl_is_up_to_date() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
-    for file in ["conv2d.wgsl", "deconv2d.wgsl", "winograd.wgsl"] {
+    for file in [
+        "conv2d.wgsl",
+        "deconv2d.wgsl",
+        "conv2d_grad.wgsl",
+        "winograd.wgsl",
+    ] {
         let path = dir.join(file);
         let text = std::fs::read_to_string(&path).unwrap();
         let fresh = unrolled_wgsl::regenerate(file, &text);
@@ -105,8 +111,22 @@ fn scalar_of<S, T>(_: fn(&S) -> &T) -> &'static str {
     name.trim_start_matches('[').split(';').next().unwrap()
 }
 
-/// `layout!(Type { a, b })`: the `RustLayout` of `Type` with fields `a`, `b`.
+/// `layout!(Type { a, b })`: the `RustLayout` of `Type` with fields `a`, `b`;
+/// `layout!(Type { geom, a })` puts the members of its `geom:
+/// conv::GeomParams` first.
 macro_rules! layout {
+    ($t:ty { geom, $($f:ident),* $(,)? }) => {{
+        let mut own = layout!($t { $($f),* });
+        let base = std::mem::offset_of!($t, geom);
+        let geom = layout!(conv::GeomParams {
+            n, cin, h, w, cout, ho, wo, kh, kw, stride_h, stride_w, pad_h, pad_w
+        });
+        own.fields.splice(
+            0..0,
+            geom.fields.into_iter().map(|(name, offset, ty)| (name, base + offset, ty)),
+        );
+        own
+    }};
     ($t:ty { $($f:ident),* $(,)? }) => {
         RustLayout {
             size: std::mem::size_of::<$t>(),
@@ -171,19 +191,7 @@ fn uniform_structs_match_rust() {
     use dtp::ops::*;
     // conv2d.wgsl and deconv2d.wgsl share one params struct.
     let conv_params = layout!(conv::conv2d::ConvParams {
-        n,
-        cin,
-        h,
-        w,
-        cout,
-        ho,
-        wo,
-        kh,
-        kw,
-        stride_h,
-        stride_w,
-        pad_h,
-        pad_w,
+        geom,
         cout_pad,
         in_c_offset,
         in_c_total,
@@ -198,7 +206,7 @@ fn uniform_structs_match_rust() {
         qh,
         qw,
         img0,
-        col_pitch
+        col_pitch,
     });
     let expected = [
         (&conv::conv2d::SHADER, conv_params.clone()),
@@ -386,26 +394,14 @@ fn uniform_structs_match_rust() {
         (
             &conv::grad::SHADER,
             layout!(conv::grad::ConvGradParams {
-                n,
-                cin,
-                h,
-                w,
-                cout,
-                ho,
-                wo,
-                kh,
-                kw,
-                stride_h,
-                stride_w,
-                pad_h,
-                pad_w,
+                geom,
                 k,
                 splits,
                 pixels_per_split,
                 batches,
                 rows,
                 cols,
-                rows_pad
+                rows_pad,
             }),
         ),
         (
@@ -440,15 +436,7 @@ fn uniform_structs_match_rust() {
         (
             &conv::winograd::SHADER,
             layout!(conv::winograd::WinogradParams {
-                n,
-                cin,
-                h,
-                w,
-                cout,
-                ho,
-                wo,
-                pad_h,
-                pad_w,
+                geom,
                 cout_pad,
                 in_c_offset,
                 in_c_total,
@@ -465,7 +453,7 @@ fn uniform_structs_match_rust() {
                 tiles,
                 tiles_pad,
                 point0,
-                points
+                points,
             }),
         ),
         (

@@ -1,6 +1,7 @@
 //! Writes the register-blocked kernels of shaders/conv2d.wgsl,
 //! shaders/deconv2d.wgsl and shaders/winograd.wgsl, and the parameter
-//! struct the first two share. They are one family: every K step is the
+//! structs of those and shaders/conv2d_grad.wgsl, which all start with the
+//! same geometry (`GEOMETRY`). The kernels are one family: every K step is the
 //! same outer-product micro-kernel (`outer_product`), fed by taps of the
 //! input (direct and transposed convolutions), by vec4 rows of a 1x1
 //! convolution's input (`gemm_1x1`), or by Winograd's transformed input.
@@ -13,7 +14,7 @@
 //! what `region(NAME)` writes. After changing this file, regenerate with
 //! `DTP_REGENERATE_WGSL=1 cargo test --release --test shaders generated`.
 //! The Winograd kernels' transforms are written out from the matrices in
-//! src/ops/winograd.rs, so the shader and the weight transform share them.
+//! src/ops/conv/winograd.rs, so the shader and the weight transform share them.
 
 use std::fmt::Write;
 
@@ -23,7 +24,7 @@ use dtp::ops::conv::conv2d::{
 use dtp::ops::conv::winograd::{AT, BT, GEMM_CHANNELS, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
-const REGIONS: [(&str, &str); 12] = [
+const REGIONS: [(&str, &str); 14] = [
     ("conv2d.wgsl", "ConvParams"),
     ("conv2d.wgsl", "conv2d_blocked"),
     ("conv2d.wgsl", "conv2d_blocked_deep"),
@@ -32,6 +33,8 @@ const REGIONS: [(&str, &str); 12] = [
     ("conv2d.wgsl", "conv2d_gemm_1x1_scalar"),
     ("deconv2d.wgsl", "ConvParams"),
     ("deconv2d.wgsl", "deconv2d_blocked"),
+    ("conv2d_grad.wgsl", "ConvGradParams"),
+    ("winograd.wgsl", "WinogradParams"),
     ("winograd.wgsl", "winograd_input"),
     ("winograd.wgsl", "winograd_gemm"),
     ("winograd.wgsl", "winograd_gemm_small"),
@@ -41,7 +44,7 @@ const REGIONS: [(&str, &str); 12] = [
 /// The text of region `name`: a struct or an entry point.
 fn region(name: &str) -> String {
     match name {
-        "ConvParams" => PARAMS.to_string(),
+        "ConvParams" | "ConvGradParams" | "WinogradParams" => params(name),
         "conv2d_blocked" => conv(name, BLOCKED),
         "conv2d_blocked_deep" => conv(name, BLOCKED_DEEP),
         "conv2d_blocked_wide" => conv(name, BLOCKED_WIDE),
@@ -56,17 +59,44 @@ fn region(name: &str) -> String {
     }
 }
 
-/// Mirrors `ConvParams` in src/ops/conv2d.rs.
-const PARAMS: &str = "struct ConvParams {
-    n: u32, cin: u32, h: u32, w: u32,
+/// The convolution geometry every params struct starts with; mirrors
+/// `GeomParams` in src/ops/conv/mod.rs.
+const GEOMETRY: &str = "    n: u32, cin: u32, h: u32, w: u32,
     cout: u32, ho: u32, wo: u32, kh: u32,
     kw: u32, stride_h: u32, stride_w: u32, pad_h: u32,
-    pad_w: u32, cout_pad: u32, in_c_offset: u32, in_c_total: u32,
+    pad_w: u32,
+";
+
+/// The params struct `name`, mirroring the Rust struct of that name
+/// (src/ops/conv/conv2d.rs, grad.rs, winograd.rs): the geometry, then the
+/// members of its own kernels.
+fn params(name: &str) -> String {
+    let own = match name {
+        "ConvParams" => {
+            "    cout_pad: u32, in_c_offset: u32, in_c_total: u32,
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
     qh: u32, qw: u32, img0: u32, col_pitch: u32,
+"
+        }
+        "ConvGradParams" => {
+            "    k: u32, splits: u32, pixels_per_split: u32,
+    // transpose_pad: src [batches, rows, cols] -> out [batches, cols, rows_pad]
+    batches: u32, rows: u32, cols: u32, rows_pad: u32,
+"
+        }
+        "WinogradParams" => {
+            "    cout_pad: u32, in_c_offset: u32, in_c_total: u32,
+    out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
+    activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
+    tiles_h: u32, tiles_w: u32, tiles: u32, tiles_pad: u32,
+    point0: u32, points: u32, _pad1: u32, _pad2: u32,
+"
+        }
+        _ => panic!("no params struct {name}"),
+    };
+    format!("struct {name} {{\n{GEOMETRY}{own}}}\n")
 }
-";
 
 /// `text` with every generated region of `file` replaced by what `region`
 /// writes now; panics on a missing or unterminated region.

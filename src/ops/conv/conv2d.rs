@@ -2,6 +2,7 @@
 
 use super::policy::{ConvShape, KernelPolicy};
 use super::winograd;
+use super::GeomParams;
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::ops::channels::check_slice;
@@ -26,7 +27,8 @@ pub const CONV2D_BLOCKED: Kernel = Kernel::new(&SHADER, "conv2d_blocked");
 pub const CONV2D_BLOCKED_DEEP: Kernel = Kernel::new(&SHADER, "conv2d_blocked_deep");
 /// 32 channels x 16 pixels per invocation (CPU adapters, wide maps).
 pub const CONV2D_BLOCKED_WIDE: Kernel = Kernel::new(&SHADER, "conv2d_blocked_wide");
-/// 1x1 stride-1 convolution as a GEMM: 32 channels x 8 pixels per invocation.
+/// 1x1 stride-1 convolution as a GEMM: 32 channels x 16 pixels per invocation
+/// (`GEMM_1X1`), the input read as vec4s.
 pub const CONV2D_GEMM_1X1: Kernel = Kernel::new(&SHADER, "conv2d_gemm_1x1");
 /// 1x1 GEMM with scalar input loads (maps of any size).
 pub const CONV2D_GEMM_1X1_SCALAR: Kernel = Kernel::new(&SHADER, "conv2d_gemm_1x1_scalar");
@@ -144,19 +146,7 @@ pub const DECONV_BLOCKED: Block = Block {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct ConvParams {
-    pub n: u32,
-    pub cin: u32,
-    pub h: u32,
-    pub w: u32,
-    pub cout: u32,
-    pub ho: u32,
-    pub wo: u32,
-    pub kh: u32,
-    pub kw: u32,
-    pub stride_h: u32,
-    pub stride_w: u32,
-    pub pad_h: u32,
-    pub pad_w: u32,
+    pub geom: GeomParams,
     pub cout_pad: u32,
     pub in_c_offset: u32,
     pub in_c_total: u32,
@@ -208,19 +198,7 @@ impl ConvParams {
         }
         let (activation, alpha) = act.code();
         Ok(ConvParams {
-            n: g.n as u32,
-            cin: g.cin as u32,
-            h: g.h as u32,
-            w: g.w as u32,
-            cout: g.cout as u32,
-            ho: g.ho as u32,
-            wo: g.wo as u32,
-            kh: g.kh as u32,
-            kw: g.kw as u32,
-            stride_h: g.stride.0 as u32,
-            stride_w: g.stride.1 as u32,
-            pad_h: g.pad.0 as u32,
-            pad_w: g.pad.1 as u32,
+            geom: GeomParams::new(g),
             cout_pad: cout_pad as u32,
             in_c_offset: x.offset as u32,
             in_c_total: x.tensor.shape[1] as u32,
@@ -593,7 +571,10 @@ impl GpuConv2d {
         for img0 in (0..g.n).step_by(chunk) {
             let images = chunk.min(g.n - img0);
             let gather = ConvParams {
-                n: images as u32,
+                geom: GeomParams {
+                    n: images as u32,
+                    ..params.geom
+                },
                 img0: img0 as u32,
                 col_pitch: pitch as u32,
                 ..params
@@ -608,16 +589,19 @@ impl GpuConv2d {
             // "maps" are rows of `pitch` (h = 1, w = pitch) and whose
             // output maps are ho x wo.
             let multiply = ConvParams {
-                n: images as u32,
-                cin: k as u32,
-                h: 1,
-                w: pitch as u32,
-                kh: 1,
-                kw: 1,
-                stride_h: 1,
-                stride_w: 1,
-                pad_h: 0,
-                pad_w: 0,
+                geom: GeomParams {
+                    n: images as u32,
+                    cin: k as u32,
+                    h: 1,
+                    w: pitch as u32,
+                    kh: 1,
+                    kw: 1,
+                    stride_h: 1,
+                    stride_w: 1,
+                    pad_h: 0,
+                    pad_w: 0,
+                    ..params.geom
+                },
                 in_c_offset: 0,
                 in_c_total: k as u32,
                 img0: img0 as u32,

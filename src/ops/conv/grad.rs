@@ -9,6 +9,7 @@ use super::conv2d::{packed_channels, GpuConv2d};
 use super::deconv2d::GpuDeconv2d;
 use super::policy::ConvAlgo;
 use super::policy::{DeconvAlgo, KernelPolicy};
+use super::GeomParams;
 use crate::engine::{Gpu, GpuTensor, Kernel, Pass, Shader};
 use crate::error::Result;
 use crate::ops::channels::{channel_layout, for_each_plane};
@@ -22,7 +23,7 @@ pub const SHADER: Shader = Shader::new(
 );
 /// Transpose and zero-pad a master conv weight into a packed layout.
 pub const TRANSPOSE_PAD: Kernel = Kernel::new(&SHADER, "transpose_pad");
-/// Weight gradient as a split-K GEMM, 8 channels x 8 taps per invocation.
+/// Weight gradient as a split-K GEMM, 16 channels x 8 taps per invocation.
 pub const CONV2D_WEIGHT_GRAD: Kernel = Kernel::new(&SHADER, "conv2d_weight_grad");
 /// Adds the split-K partial weight gradients in split order.
 pub const CONV_GRAD_SUM_SPLITS: Kernel = Kernel::new(&SHADER, "conv_grad_sum_splits");
@@ -158,19 +159,7 @@ pub fn channel_sum(pass: &mut Pass, t: &GpuTensor) -> Result<GpuTensor> {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct ConvGradParams {
-    pub n: u32,
-    pub cin: u32,
-    pub h: u32,
-    pub w: u32,
-    pub cout: u32,
-    pub ho: u32,
-    pub wo: u32,
-    pub kh: u32,
-    pub kw: u32,
-    pub stride_h: u32,
-    pub stride_w: u32,
-    pub pad_h: u32,
-    pub pad_w: u32,
+    pub geom: GeomParams,
     /// cin * kh * kw.
     pub k: u32,
     pub splits: u32,
@@ -185,19 +174,7 @@ pub struct ConvGradParams {
 impl ConvGradParams {
     fn geometry(g: &ConvGeom) -> Self {
         ConvGradParams {
-            n: g.n as u32,
-            cin: g.cin as u32,
-            h: g.h as u32,
-            w: g.w as u32,
-            cout: g.cout as u32,
-            ho: g.ho as u32,
-            wo: g.wo as u32,
-            kh: g.kh as u32,
-            kw: g.kw as u32,
-            stride_h: g.stride.0 as u32,
-            stride_w: g.stride.1 as u32,
-            pad_h: g.pad.0 as u32,
-            pad_w: g.pad.1 as u32,
+            geom: GeomParams::new(g),
             k: (g.cin * g.kh * g.kw) as u32,
             ..Default::default()
         }

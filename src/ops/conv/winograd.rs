@@ -10,6 +10,7 @@
 //! The interpolation points are 0, 1, -1, 2, -2 and infinity; the float32
 //! error this adds is measured in tests/winograd.rs.
 
+use super::GeomParams;
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::ops::channels::{check_slice, packed_channels, Channels, Residual};
@@ -124,15 +125,7 @@ pub fn transform_weights(weight: &Tensor) -> Result<Vec<f32>> {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct WinogradParams {
-    pub n: u32,
-    pub cin: u32,
-    pub h: u32,
-    pub w: u32,
-    pub cout: u32,
-    pub ho: u32,
-    pub wo: u32,
-    pub pad_h: u32,
-    pub pad_w: u32,
+    pub geom: GeomParams,
     pub cout_pad: u32,
     pub in_c_offset: u32,
     pub in_c_total: u32,
@@ -258,15 +251,7 @@ pub(crate) fn record(
     let points = POINTS * POINTS;
     let (activation, alpha) = act.code();
     let p = WinogradParams {
-        n: g.n as u32,
-        cin: g.cin as u32,
-        h: g.h as u32,
-        w: g.w as u32,
-        cout: g.cout as u32,
-        ho: g.ho as u32,
-        wo: g.wo as u32,
-        pad_h: g.pad.0 as u32,
-        pad_w: g.pad.1 as u32,
+        geom: GeomParams::new(g),
         cout_pad: cout_pad as u32,
         in_c_offset: x.offset as u32,
         in_c_total: x.tensor.shape[1] as u32,
