@@ -2,14 +2,14 @@
 
 use super::policy::{ConvShape, KernelPolicy};
 use super::winograd;
-use super::GeomParams;
+use super::{GeomParams, PackedConv};
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::ops::channels::check_slice;
 use crate::ops::channels::{for_each_plane, Channels};
 pub use crate::ops::channels::{packed_channels, Residual};
 use crate::ops::shape::{check_bias, dims4, ConvGeom};
-use crate::ops::{placeholder, Activation};
+use crate::ops::Activation;
 use crate::tensor::Tensor;
 
 use super::policy::ConvAlgo;
@@ -170,6 +170,30 @@ pub struct ConvParams {
     pub col_pitch: u32,
 }
 
+/// That the input, output and residual slices fit `g` and the residual is
+/// not the output; the residual's channels.
+pub(crate) fn check_slices<'t>(
+    g: &ConvGeom,
+    x: &Channels,
+    out: &Channels,
+    residual: Option<Residual<'t>>,
+) -> Result<Option<Channels<'t>>> {
+    let op = g.op();
+    check_slice(op, "input", x, g.cin, None)?;
+    check_slice(op, "output", out, g.cout, Some([g.n, g.ho, g.wo]))?;
+    let res = residual.map(|r| r.channels());
+    if let Some(r) = res {
+        check_slice(op, "residual", &r, g.cout, Some([g.n, g.ho, g.wo]))?;
+        if r.tensor.buffer == out.tensor.buffer {
+            return Err(Error::op(
+                op,
+                "the residual must be a different tensor from the output",
+            ));
+        }
+    }
+    Ok(res)
+}
+
 impl ConvParams {
     /// The parameters of `g` reading `x` and writing `out` (plus `residual`
     /// in the epilogue), after checking that each slice fits `g`; the packed
@@ -183,19 +207,7 @@ impl ConvParams {
         has_bias: bool,
         act: Activation,
     ) -> Result<Self> {
-        let op = g.op();
-        check_slice(op, "input", &x, g.cin, None)?;
-        check_slice(op, "output", &out, g.cout, Some([g.n, g.ho, g.wo]))?;
-        let res = residual.map(|r| r.channels());
-        if let Some(r) = res {
-            check_slice(op, "residual", &r, g.cout, Some([g.n, g.ho, g.wo]))?;
-            if r.tensor.buffer == out.tensor.buffer {
-                return Err(Error::op(
-                    op,
-                    "the residual must be a different tensor from the output",
-                ));
-            }
-        }
+        let res = check_slices(g, &x, &out, residual)?;
         let (activation, alpha) = act.code();
         Ok(ConvParams {
             geom: GeomParams::new(g),
@@ -218,29 +230,6 @@ impl ConvParams {
     }
 }
 
-/// That `wt` is a packed weight of `rows` rows of `packed_channels(cout)`
-/// (from a `weight_shape` weight) and `bias`, if any, has `cout` values.
-pub(crate) fn check_packed(
-    op: &'static str,
-    wt: &GpuTensor,
-    bias: Option<&GpuTensor>,
-    rows: usize,
-    cout: usize,
-    weight_shape: [usize; 4],
-) -> Result<()> {
-    let cols = packed_channels(cout);
-    if wt.shape != [rows, cols] {
-        return Err(Error::op(
-            op,
-            format!(
-                "packed weight of shape {:?}, expected [{rows}, {cols}] for a {weight_shape:?} weight",
-                wt.shape
-            ),
-        ));
-    }
-    check_bias(op, bias.map(|b| b.shape.as_slice()), cout)
-}
-
 /// Bytes of one image's im2col column matrix (rows padded to vec4s).
 fn im2col_bytes(g: &ConvGeom) -> u64 {
     (g.cin * g.kh * g.kw * (g.ho * g.wo).next_multiple_of(4) * 4) as u64
@@ -250,21 +239,20 @@ fn im2col_bytes(g: &ConvGeom) -> u64 {
 /// `[cin*kh*kw][cout_pad]` once at load time (or packed there on the device
 /// by `TrainConv2d`).
 pub struct GpuConv2d {
-    wt: GpuTensor,
+    layer: PackedConv,
     /// `G g GT` of a 3x3 weight for Winograd (3x3 stride-1 layers loaded
     /// from host weights only).
     winograd: Option<winograd::WinogradWeights>,
-    bias: Option<GpuTensor>,
-    placeholder: GpuTensor,
-    pub cout: usize,
-    pub cin: usize,
-    pub kh: usize,
-    pub kw: usize,
-    cout_pad: usize,
-    pub stride: (usize, usize),
-    pub pad: (usize, usize),
     /// The adapter's largest storage binding, which bounds im2col chunks.
     max_binding: u64,
+}
+
+/// The packed weight, bias and sizes: `conv.cout`, `conv.stride`.
+impl std::ops::Deref for GpuConv2d {
+    type Target = PackedConv;
+    fn deref(&self) -> &PackedConv {
+        &self.layer
+    }
 }
 
 impl GpuConv2d {
@@ -277,17 +265,11 @@ impl GpuConv2d {
     ) -> Result<Self> {
         let [cout, cin, kh, kw] = dims4("conv2d", weight.shape())?;
         check_bias("conv2d", bias.map(|b| b.shape()), cout)?;
-        let cout_pad = packed_channels(cout);
         let k = cin * kh * kw;
-        let mut wt = vec![0f32; k * cout_pad];
-        for co in 0..cout {
-            for kk in 0..k {
-                wt[kk * cout_pad + co] = weight.data()[co * k + kk];
-            }
-        }
+        let wt = PackedConv::pack(gpu, k, cout, |kk, co| weight.data()[co * k + kk])?;
         let mut conv = Self::from_device(
             gpu,
-            gpu.upload_slice(&[k, cout_pad], &wt)?,
+            wt,
             bias.map(|b| gpu.upload(b)).transpose()?,
             [cout, cin, kh, kw],
             stride,
@@ -311,27 +293,19 @@ impl GpuConv2d {
         pad: (usize, usize),
     ) -> Result<Self> {
         let [cout, cin, kh, kw] = weight_shape;
-        let cout_pad = packed_channels(cout);
-        check_packed(
+        let layer = PackedConv::from_device(
             "conv2d",
-            &wt,
-            bias.as_ref(),
-            cin * kh * kw,
-            cout,
-            weight_shape,
-        )?;
-        Ok(GpuConv2d {
+            gpu,
             wt,
-            winograd: None,
             bias,
-            placeholder: placeholder(gpu)?,
-            cout,
-            cin,
-            kh,
-            kw,
-            cout_pad,
+            [cin, cout, kh, kw],
+            weight_shape,
             stride,
             pad,
+        )?;
+        Ok(GpuConv2d {
+            layer,
+            winograd: None,
             max_binding: gpu.max_binding(),
         })
     }

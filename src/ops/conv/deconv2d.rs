@@ -2,12 +2,13 @@
 //! `[cin, cout, kh, kw]`, dilation 1; the GPU kernels take an output
 //! padding, which is how a convolution's input gradient gets its size).
 
-use super::conv2d::{check_packed, packed_channels, ConvParams, DECONV_BLOCKED};
+use super::conv2d::{ConvParams, DECONV_BLOCKED};
+use super::PackedConv;
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::ops::channels::{for_each_plane, Channels};
 use crate::ops::shape::{check_bias, dims4, ConvGeom};
-use crate::ops::{placeholder, Activation};
+use crate::ops::Activation;
 use crate::tensor::Tensor;
 
 use super::policy::DeconvAlgo;
@@ -84,18 +85,17 @@ pub fn deconv2d_ref(
 /// device by `TrainConv2d`). Clones share the device buffers.
 #[derive(Clone)]
 pub struct GpuDeconv2d {
-    wt: GpuTensor,
-    bias: Option<GpuTensor>,
-    placeholder: GpuTensor,
-    pub cin: usize,
-    pub cout: usize,
-    pub kh: usize,
-    pub kw: usize,
-    cout_pad: usize,
-    pub stride: (usize, usize),
-    pub pad: (usize, usize),
+    layer: PackedConv,
     /// Extra output rows and columns (see `with_output_padding`).
     pub output_padding: (usize, usize),
+}
+
+/// The packed weight, bias and sizes: `deconv.cout`, `deconv.stride`.
+impl std::ops::Deref for GpuDeconv2d {
+    type Target = PackedConv;
+    fn deref(&self) -> &PackedConv {
+        &self.layer
+    }
 }
 
 impl GpuDeconv2d {
@@ -108,20 +108,14 @@ impl GpuDeconv2d {
     ) -> Result<Self> {
         let [cin, cout, kh, kw] = dims4("deconv2d", weight.shape())?;
         check_bias("deconv2d", bias.map(|b| b.shape()), cout)?;
-        let cout_pad = packed_channels(cout);
         let taps = kh * kw;
-        let mut wt = vec![0f32; cin * taps * cout_pad];
-        let wd = weight.data();
-        for ci in 0..cin {
-            for co in 0..cout {
-                for t in 0..taps {
-                    wt[(ci * taps + t) * cout_pad + co] = wd[(ci * cout + co) * taps + t];
-                }
-            }
-        }
+        let wt = PackedConv::pack(gpu, cin * taps, cout, |row, co| {
+            let (ci, t) = (row / taps, row % taps);
+            weight.data()[(ci * cout + co) * taps + t]
+        })?;
         Self::from_device(
             gpu,
-            gpu.upload_slice(&[cin * taps, cout_pad], &wt)?,
+            wt,
             bias.map(|b| gpu.upload(b)).transpose()?,
             [cin, cout, kh, kw],
             stride,
@@ -129,9 +123,7 @@ impl GpuDeconv2d {
         )
     }
 
-    /// Over a packed weight already on the device: `wt` is
-    /// `[cin * kh * kw, packed_channels(cout)]`, row `(ci * kh + ky) * kw + kx`
-    /// holding the `cout` weights of that input channel and tap, zero padded;
+    /// Over a packed weight already on the device (`PackedConv`'s layout);
     /// `weight_shape` is the PyTorch `[cin, cout, kh, kw]` it was packed from.
     pub fn from_device(
         gpu: &Gpu,
@@ -141,27 +133,18 @@ impl GpuDeconv2d {
         stride: (usize, usize),
         pad: (usize, usize),
     ) -> Result<Self> {
-        let [cin, cout, kh, kw] = weight_shape;
-        let cout_pad = packed_channels(cout);
-        check_packed(
+        let layer = PackedConv::from_device(
             "deconv2d",
-            &wt,
-            bias.as_ref(),
-            cin * kh * kw,
-            cout,
-            weight_shape,
-        )?;
-        Ok(GpuDeconv2d {
+            gpu,
             wt,
             bias,
-            placeholder: placeholder(gpu)?,
-            cin,
-            cout,
-            kh,
-            kw,
-            cout_pad,
+            weight_shape,
+            weight_shape,
             stride,
             pad,
+        )?;
+        Ok(GpuDeconv2d {
+            layer,
             output_padding: (0, 0),
         })
     }

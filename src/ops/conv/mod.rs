@@ -8,8 +8,11 @@ pub mod grad;
 pub mod policy;
 pub mod winograd;
 
-use crate::engine::Kernel;
-use crate::ops::shape::ConvGeom;
+use crate::engine::{Gpu, GpuTensor, Kernel};
+use crate::error::{Error, Result};
+use crate::ops::channels::packed_channels;
+use crate::ops::placeholder;
+use crate::ops::shape::{check_bias, ConvGeom};
 
 /// The family's kernels, shader by shader.
 pub const KERNELS: &[&[Kernel]] = &[
@@ -57,5 +60,86 @@ impl GeomParams {
             pad_h: g.pad.0 as u32,
             pad_w: g.pad.1 as u32,
         }
+    }
+}
+
+/// What a convolution and a transposed convolution keep on the device: the
+/// weight packed as `[cin * kh * kw, packed_channels(cout)]` (row
+/// `(ci * kh + ky) * kw + kx` holds the `cout` weights of that input channel
+/// and tap, zero padded, so any channel tile is whole vec4 loads), the bias
+/// and the layer's sizes. `GpuConv2d` and `GpuDeconv2d` dereference to it.
+#[derive(Clone)]
+pub struct PackedConv {
+    pub(crate) wt: GpuTensor,
+    pub(crate) bias: Option<GpuTensor>,
+    /// Bound where the bias or the residual is absent.
+    pub(crate) placeholder: GpuTensor,
+    pub cin: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub(crate) cout_pad: usize,
+    pub stride: (usize, usize),
+    pub pad: (usize, usize),
+}
+
+impl PackedConv {
+    /// Pack a host weight: row `row`, column `co` is `weight(row, co)`.
+    pub(crate) fn pack(
+        gpu: &Gpu,
+        rows: usize,
+        cout: usize,
+        weight: impl Fn(usize, usize) -> f32,
+    ) -> Result<GpuTensor> {
+        let cout_pad = packed_channels(cout);
+        let mut wt = vec![0f32; rows * cout_pad];
+        for (row, packed) in wt.chunks_exact_mut(cout_pad).enumerate() {
+            for (co, v) in packed[..cout].iter_mut().enumerate() {
+                *v = weight(row, co);
+            }
+        }
+        gpu.upload_slice(&[rows, cout_pad], &wt)
+    }
+
+    /// Over `wt` packed already (on the device by `TrainConv2d`, or by
+    /// `pack`) for a layer of `cin` inputs, `cout` outputs and a `kh x kw`
+    /// kernel; `weight_shape`, the PyTorch weight it was packed from, names
+    /// it in errors.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn from_device(
+        op: &'static str,
+        gpu: &Gpu,
+        wt: GpuTensor,
+        bias: Option<GpuTensor>,
+        [cin, cout, kh, kw]: [usize; 4],
+        weight_shape: [usize; 4],
+        stride: (usize, usize),
+        pad: (usize, usize),
+    ) -> Result<Self> {
+        let rows = cin * kh * kw;
+        let cout_pad = packed_channels(cout);
+        if wt.shape != [rows, cout_pad] {
+            return Err(Error::op(
+                op,
+                format!(
+                    "packed weight of shape {:?}, expected [{rows}, {cout_pad}] for a \
+                     {weight_shape:?} weight",
+                    wt.shape
+                ),
+            ));
+        }
+        check_bias(op, bias.as_ref().map(|b| b.shape.as_slice()), cout)?;
+        Ok(PackedConv {
+            wt,
+            bias,
+            placeholder: placeholder(gpu)?,
+            cin,
+            cout,
+            kh,
+            kw,
+            cout_pad,
+            stride,
+            pad,
+        })
     }
 }

@@ -10,10 +10,11 @@
 //! The interpolation points are 0, 1, -1, 2, -2 and infinity; the float32
 //! error this adds is measured in tests/winograd.rs.
 
+use super::conv2d::check_slices;
 use super::GeomParams;
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
-use crate::ops::channels::{check_slice, packed_channels, Channels, Residual};
+use crate::ops::channels::{packed_channels, Channels, Residual};
 use crate::ops::shape::ConvGeom;
 use crate::ops::Activation;
 use crate::tensor::Tensor;
@@ -233,19 +234,7 @@ pub(crate) fn record(
             ),
         ));
     }
-    let op = g.op();
-    check_slice(op, "input", &x, g.cin, None)?;
-    check_slice(op, "output", &out, g.cout, Some([g.n, g.ho, g.wo]))?;
-    let res = residual.map(|r| r.channels());
-    if let Some(r) = res {
-        check_slice(op, "residual", &r, g.cout, Some([g.n, g.ho, g.wo]))?;
-        if r.tensor.buffer == out.tensor.buffer {
-            return Err(Error::op(
-                op,
-                "the residual must be a different tensor from the output",
-            ));
-        }
-    }
+    let res = check_slices(g, &x, &out, residual)?;
     let cout_pad = packed_channels(g.cout);
     let (th, tw, tiles, tiles_pad) = tile_counts(g);
     let points = POINTS * POINTS;

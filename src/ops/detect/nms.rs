@@ -126,12 +126,26 @@ pub fn batched_nms(
     idxs: &[usize],
     iou_threshold: f32,
 ) -> Result<Vec<usize>> {
+    per_category(boxes, scores, idxs, iou_threshold, |shifted| {
+        nms(shifted, scores, iou_threshold)
+    })
+}
+
+/// Check the `batched_nms` inputs, then `nms` (on the host or the device)
+/// over the boxes shifted apart by category.
+fn per_category(
+    boxes: &Tensor,
+    scores: &[f32],
+    idxs: &[usize],
+    iou_threshold: f32,
+    nms: impl FnOnce(&Tensor) -> Result<Vec<usize>>,
+) -> Result<Vec<usize>> {
     let n = check("batched_nms", boxes, scores, iou_threshold)?;
     check_idxs("batched_nms", idxs, n)?;
     if n == 0 {
         return Ok(Vec::new());
     }
-    nms(&offset_by_category(boxes, idxs)?, scores, iou_threshold)
+    nms(&offset_by_category(boxes, idxs)?)
 }
 
 /// `batched_nms` the other way (`_batched_nms_vanilla`, torchvision's
@@ -279,17 +293,9 @@ pub fn batched_nms_gpu(
     idxs: &[usize],
     iou_threshold: f32,
 ) -> Result<Vec<usize>> {
-    let n = check("batched_nms", boxes, scores, iou_threshold)?;
-    check_idxs("batched_nms", idxs, n)?;
-    if n == 0 {
-        return Ok(Vec::new());
-    }
-    nms_gpu(
-        gpu,
-        &offset_by_category(boxes, idxs)?,
-        scores,
-        iou_threshold,
-    )
+    per_category(boxes, scores, idxs, iou_threshold, |shifted| {
+        nms_gpu(gpu, shifted, scores, iou_threshold)
+    })
 }
 
 #[cfg(test)]

@@ -206,6 +206,30 @@ pub struct PoolParams {
     pub _pad: [u32; 3],
 }
 
+impl PoolParams {
+    /// A max pooling of an `input`-shaped tensor to `[n, c, ho, wo]`.
+    fn max_pool(
+        input: &[usize],
+        [n, c, ho, wo]: [usize; 4],
+        kernel: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Self {
+        PoolParams {
+            n: n as u32,
+            c: c as u32,
+            h: input[2] as u32,
+            w: input[3] as u32,
+            ho: ho as u32,
+            wo: wo as u32,
+            kernel: kernel as u32,
+            stride: stride as u32,
+            pad: pad as u32,
+            _pad: [0; 3],
+        }
+    }
+}
+
 pub fn max_pool2d(
     pass: &mut Pass,
     x: &GpuTensor,
@@ -215,18 +239,7 @@ pub fn max_pool2d(
 ) -> Result<GpuTensor> {
     let [n, c, ho, wo] = max_pool2d_shape(&x.shape, kernel, stride, pad)?;
     let y = pass.gpu().alloc(&[n, c, ho, wo])?;
-    let params = PoolParams {
-        n: n as u32,
-        c: c as u32,
-        h: x.shape[2] as u32,
-        w: x.shape[3] as u32,
-        ho: ho as u32,
-        wo: wo as u32,
-        kernel: kernel as u32,
-        stride: stride as u32,
-        pad: pad as u32,
-        _pad: [0; 3],
-    };
+    let params = PoolParams::max_pool(&x.shape, [n, c, ho, wo], kernel, stride, pad);
     dispatch_linear(pass, MAX_POOL2D, &params, &[&y, x], y.len())?;
     Ok(y)
 }
@@ -257,18 +270,7 @@ pub fn max_pool2d_backward(
 ) -> Result<GpuTensor> {
     let [n, c, ho, wo] = check_pool_grad(&x.shape, &dy.shape, kernel, stride, pad)?;
     let dx = pass.gpu().alloc(&x.shape)?;
-    let params = PoolParams {
-        n: n as u32,
-        c: c as u32,
-        h: x.shape[2] as u32,
-        w: x.shape[3] as u32,
-        ho: ho as u32,
-        wo: wo as u32,
-        kernel: kernel as u32,
-        stride: stride as u32,
-        pad: pad as u32,
-        _pad: [0; 3],
-    };
+    let params = PoolParams::max_pool(&x.shape, [n, c, ho, wo], kernel, stride, pad);
     dispatch_linear(pass, MAX_POOL2D_BACKWARD, &params, &[&dx, x, dy], x.len())?;
     Ok(dx)
 }
