@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reference cases for the detection ops (src/ops/boxes.rs, nms.rs,
+"""Reference cases for the detection ops (src/ops/detect/boxes.rs, nms.rs,
 roi_align.rs), from torchvision.ops and torchvision.models.detection.
 
 Writes into tools/out/detection_ops/ (or --out), one file per op; index

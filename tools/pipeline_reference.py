@@ -2,7 +2,7 @@
 """The DTP pipeline in plain PyTorch on the CPU, beside `dtp bench pipeline`.
 
 Per frame at 1280x720, as SPEC.md ("Flow input", "ResNet-18 (DTP)",
-"Trajectory maths") and src/ops/crop.rs define it, with random weights:
+"Trajectory maths") and src/ops/image/crop.rs define it, with random weights:
     flow       FlowNet2-CSS (tools/flownet2css_reference.py) on the pair of
                frames t-1, t; it runs at 1280x704 and is resized back
     crop/stack every pedestrian's box: integer bounds (floor/ceil, clamped),

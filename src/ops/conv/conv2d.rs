@@ -2,10 +2,9 @@
 
 use super::policy::{ConvShape, KernelPolicy};
 use super::winograd;
-use super::{GeomParams, PackedConv};
+use super::{check_slices, GeomParams, PackedConv};
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
-use crate::ops::channels::check_slice;
 use crate::ops::channels::{for_each_plane, Channels};
 pub use crate::ops::channels::{packed_channels, Residual};
 use crate::ops::shape::{check_bias, dims4, ConvGeom};
@@ -46,6 +45,25 @@ pub const KERNELS: &[Kernel] = &[
     CONV2D_GEMM_1X1_SCALAR,
     CONV2D_IM2COL,
 ];
+
+impl ConvAlgo {
+    /// The kernel dispatched for this algorithm (for Winograd its GEMM).
+    pub fn kernel(self) -> Kernel {
+        match self {
+            ConvAlgo::Direct => CONV2D_DIRECT,
+            ConvAlgo::RegisterTiled => CONV2D_REGISTER_TILED,
+            ConvAlgo::WorkgroupTiled => CONV2D_WORKGROUP_TILED,
+            ConvAlgo::Blocked => CONV2D_BLOCKED,
+            ConvAlgo::BlockedDeep => CONV2D_BLOCKED_DEEP,
+            ConvAlgo::BlockedWide => CONV2D_BLOCKED_WIDE,
+            // The GEMM, where the time goes; the transforms are labelled apart.
+            ConvAlgo::Winograd => winograd::WINOGRAD_GEMM,
+            ConvAlgo::Gemm1x1 => CONV2D_GEMM_1X1,
+            ConvAlgo::Gemm1x1Scalar => CONV2D_GEMM_1X1_SCALAR,
+            ConvAlgo::Im2colGemm => CONV2D_IM2COL,
+        }
+    }
+}
 
 /// CPU reference: direct convolution with f64 accumulation.
 pub fn conv2d_ref(
@@ -168,30 +186,6 @@ pub struct ConvParams {
     /// The im2col column matrix's row length: ho * wo rounded up to a
     /// multiple of 4, so its 1x1 GEMM reads whole vec4s; 0 elsewhere.
     pub col_pitch: u32,
-}
-
-/// That the input, output and residual slices fit `g` and the residual is
-/// not the output; the residual's channels.
-pub(crate) fn check_slices<'t>(
-    g: &ConvGeom,
-    x: &Channels,
-    out: &Channels,
-    residual: Option<Residual<'t>>,
-) -> Result<Option<Channels<'t>>> {
-    let op = g.op();
-    check_slice(op, "input", x, g.cin, None)?;
-    check_slice(op, "output", out, g.cout, Some([g.n, g.ho, g.wo]))?;
-    let res = residual.map(|r| r.channels());
-    if let Some(r) = res {
-        check_slice(op, "residual", &r, g.cout, Some([g.n, g.ho, g.wo]))?;
-        if r.tensor.buffer == out.tensor.buffer {
-            return Err(Error::op(
-                op,
-                "the residual must be a different tensor from the output",
-            ));
-        }
-    }
-    Ok(res)
 }
 
 impl ConvParams {

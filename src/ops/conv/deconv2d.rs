@@ -26,9 +26,21 @@ pub const DECONV2D_BLOCKED: Kernel = Kernel::new(&SHADER, "deconv2d_blocked");
 /// Every kernel above, for `ops::all_kernels`.
 pub const KERNELS: &[Kernel] = &[DECONV2D_DIRECT, DECONV2D_REGISTER_TILED, DECONV2D_BLOCKED];
 
+impl DeconvAlgo {
+    /// The kernel dispatched for this algorithm.
+    pub fn kernel(self) -> Kernel {
+        match self {
+            DeconvAlgo::Direct => DECONV2D_DIRECT,
+            DeconvAlgo::RegisterTiled => DECONV2D_REGISTER_TILED,
+            DeconvAlgo::Blocked => DECONV2D_BLOCKED,
+        }
+    }
+}
+
 /// CPU reference, written as a scatter (each input pixel adds its kernel
 /// footprint to the output) so it shares no indexing with the GPU gather;
 /// f64 accumulation.
+
 pub fn deconv2d_ref(
     x: &Tensor,
     weight: &Tensor,

@@ -10,7 +10,7 @@ pub mod winograd;
 
 use crate::engine::{Gpu, GpuTensor, Kernel};
 use crate::error::{Error, Result};
-use crate::ops::channels::packed_channels;
+use crate::ops::channels::{check_slice, packed_channels, Channels, Residual};
 use crate::ops::placeholder;
 use crate::ops::shape::{check_bias, ConvGeom};
 
@@ -142,4 +142,28 @@ impl PackedConv {
             pad,
         })
     }
+}
+
+/// That the input, output and residual slices fit `g` and the residual is
+/// not the output; the residual's channels.
+pub(crate) fn check_slices<'t>(
+    g: &ConvGeom,
+    x: &Channels,
+    out: &Channels,
+    residual: Option<Residual<'t>>,
+) -> Result<Option<Channels<'t>>> {
+    let op = g.op();
+    check_slice(op, "input", x, g.cin, None)?;
+    check_slice(op, "output", out, g.cout, Some([g.n, g.ho, g.wo]))?;
+    let res = residual.map(|r| r.channels());
+    if let Some(r) = res {
+        check_slice(op, "residual", &r, g.cout, Some([g.n, g.ho, g.wo]))?;
+        if r.tensor.buffer == out.tensor.buffer {
+            return Err(Error::op(
+                op,
+                "the residual must be a different tensor from the output",
+            ));
+        }
+    }
+    Ok(res)
 }

@@ -1,8 +1,7 @@
 //! The one kernel-selection policy for convolutions and transposed
 //! convolutions: what the models, the trainer and `dtp bench` all run.
 
-use super::{conv2d, deconv2d, winograd};
-use crate::engine::{AdapterChoice, Gpu, Kernel};
+use crate::engine::{AdapterChoice, Gpu};
 use crate::error::{Error, Result};
 
 /// Which GPU convolution kernel to run.
@@ -69,22 +68,6 @@ impl ConvAlgo {
         ("im2col", ConvAlgo::Im2colGemm),
     ];
 
-    pub fn kernel(self) -> Kernel {
-        match self {
-            ConvAlgo::Direct => conv2d::CONV2D_DIRECT,
-            ConvAlgo::RegisterTiled => conv2d::CONV2D_REGISTER_TILED,
-            ConvAlgo::WorkgroupTiled => conv2d::CONV2D_WORKGROUP_TILED,
-            ConvAlgo::Blocked => conv2d::CONV2D_BLOCKED,
-            ConvAlgo::BlockedDeep => conv2d::CONV2D_BLOCKED_DEEP,
-            ConvAlgo::BlockedWide => conv2d::CONV2D_BLOCKED_WIDE,
-            // The GEMM, where the time goes; the transforms are labelled apart.
-            ConvAlgo::Winograd => winograd::WINOGRAD_GEMM,
-            ConvAlgo::Gemm1x1 => conv2d::CONV2D_GEMM_1X1,
-            ConvAlgo::Gemm1x1Scalar => conv2d::CONV2D_GEMM_1X1_SCALAR,
-            ConvAlgo::Im2colGemm => conv2d::CONV2D_IM2COL,
-        }
-    }
-
     /// Whether this kernel can run a layer of shape `s` (the special-case
     /// kernels cover only some shapes; the direct ones every shape).
     pub fn applies(self, s: &ConvShape) -> bool {
@@ -125,14 +108,6 @@ impl DeconvAlgo {
         ("register", DeconvAlgo::RegisterTiled),
         ("blocked", DeconvAlgo::Blocked),
     ];
-
-    pub fn kernel(self) -> Kernel {
-        match self {
-            DeconvAlgo::Direct => deconv2d::DECONV2D_DIRECT,
-            DeconvAlgo::RegisterTiled => deconv2d::DECONV2D_REGISTER_TILED,
-            DeconvAlgo::Blocked => deconv2d::DECONV2D_BLOCKED,
-        }
-    }
 }
 
 /// The kernel choice: a forced kernel where `conv` or `deconv` is set, else

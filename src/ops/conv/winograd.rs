@@ -10,8 +10,7 @@
 //! The interpolation points are 0, 1, -1, 2, -2 and infinity; the float32
 //! error this adds is measured in tests/winograd.rs.
 
-use super::conv2d::check_slices;
-use super::GeomParams;
+use super::{check_slices, GeomParams};
 use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
 use crate::error::{Error, Result};
 use crate::ops::channels::{packed_channels, Channels, Residual};
