@@ -1,7 +1,7 @@
 // Farneback dense optical flow as OpenCV's calcOpticalFlowFarneback computes
 // it (CPU path, box-filter window): Gaussian pre-blur, bilinear pyramid,
 // polynomial expansion, matrix update (the box filter and solve are in
-// farneback_box.wgsl). See src/ops/farneback.rs for the CPU references.
+// farneback_box.wgsl). See src/ops/image/farneback/ for the CPU references.
 
 struct FbParams {
     src_w: u32, src_h: u32, w: u32, h: u32,

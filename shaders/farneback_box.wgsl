@@ -1,4 +1,4 @@
-// Farneback's box-filtered solve (see src/ops/farneback.rs): the matrices
+// Farneback's box-filtered solve (see src/ops/image/farneback/): the matrices
 // [G11, G12, G22, h1, h2, 0, 0, 0] per pixel are read as two vec4s, since on
 // CPU adapters such as lavapipe every per-invocation load is a gather and
 // the 15x15 window makes these the heaviest kernels of the flow.

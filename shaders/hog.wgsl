@@ -1,4 +1,4 @@
-// HOG as OpenCV's HOGDescriptor computes it (see src/ops/hog.rs and
+// HOG as OpenCV's HOGDescriptor computes it (see src/ops/image/hog.rs and
 // ../shared/data/hog/README.md): bit-exact pyramid resize, gradients, block
 // histograms with L2-Hys (window scores are in hog_scores.wgsl).
 //
@@ -19,7 +19,7 @@ struct HogParams {
 // Resize: coefficient table. Gradient and blocks: constant tables.
 @group(0) @binding(3) var<storage, read> aux: array<f32>;
 
-// Offsets into the constant table (src/ops/hog.rs `tables`).
+// Offsets into the constant table (src/ops/image/hog.rs `tables`).
 const GAUSS: u32 = 0u;
 const ATAN: u32 = 256u;
 const NBINS: u32 = 9u;

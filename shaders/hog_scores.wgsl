@@ -1,4 +1,4 @@
-// Linear-SVM scores of HOG windows (see src/ops/hog.rs), in two steps that
+// Linear-SVM scores of HOG windows (see src/ops/image/hog.rs), in two steps that
 // keep per-invocation loads (gathers on CPU adapters such as lavapipe) few:
 // first each block's histogram is dotted with all 105 block-weights of the
 // SVM, the weights being the same for every invocation; then each window

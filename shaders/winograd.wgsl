@@ -1,5 +1,5 @@
 // Winograd F(4x4, 3x3) for 3x3 stride-1 convolutions, NCHW (see
-// src/ops/winograd.rs): an input transform, 36 independent GEMMs (one per
+// src/ops/conv/winograd.rs): an input transform, 36 independent GEMMs (one per
 // transform point) and an output transform with the conv epilogue (bias,
 // then a residual before or after the activation, as conv2d.wgsl's store).
 // Input, output and residual may be channel slices of larger tensors.

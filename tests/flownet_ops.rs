@@ -243,7 +243,7 @@ fn concatenation_by_slices_matches_cat() {
     );
     let mut pass = gpu.pass();
     let algo = conv
-        .choose(&KernelPolicy::for_gpu(&gpu).unwrap(), &gf.shape)
+        .choose(&KernelPolicy::for_gpu(gpu).unwrap(), &gf.shape)
         .unwrap();
     conv.record_into(
         &mut pass,
@@ -254,7 +254,7 @@ fn concatenation_by_slices_matches_cat() {
         algo,
     )
     .unwrap();
-    let dalgo = KernelPolicy::for_gpu(&gpu).unwrap().deconv();
+    let dalgo = KernelPolicy::for_gpu(gpu).unwrap().deconv();
     dec.record_into(
         &mut pass,
         Channels::all(&gc),

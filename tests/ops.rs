@@ -149,7 +149,7 @@ fn conv2d_im2col_gemm_in_chunks_of_images() {
     conv.limit_im2col_bytes(1000);
     let policy = dtp::ops::KernelPolicy {
         conv: Some(ConvAlgo::Im2colGemm),
-        ..dtp::ops::KernelPolicy::for_gpu(&gpu).unwrap()
+        ..dtp::ops::KernelPolicy::for_gpu(gpu).unwrap()
     };
     assert_ne!(
         conv.choose(&policy, x.shape()).unwrap(),

@@ -231,7 +231,7 @@ impl TrainOps for GpuOps<'_> {
             .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
         let conv = &self.convs[c.index];
         // Weights packed on the device: no Winograd weights, a direct kernel.
-        let algo = conv.choose(&KernelPolicy::for_gpu(&self.gpu)?, &first.shape)?;
+        let algo = conv.choose(&KernelPolicy::for_gpu(self.gpu)?, &first.shape)?;
         let pass = self.pass.as_mut().expect("begin() before recording");
         pass.set_label(&format!("{} forward", c.name));
         x.iter()

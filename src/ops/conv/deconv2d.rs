@@ -40,7 +40,6 @@ impl DeconvAlgo {
 /// CPU reference, written as a scatter (each input pixel adds its kernel
 /// footprint to the output) so it shares no indexing with the GPU gather;
 /// f64 accumulation.
-
 pub fn deconv2d_ref(
     x: &Tensor,
     weight: &Tensor,
