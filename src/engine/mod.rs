@@ -1,6 +1,7 @@
 //! The GPU engine: device creation, device-resident tensors, a cache of
-//! compiled pipelines, and `Pass`, which records many dispatches into one
-//! command submission.
+//! compiled pipelines keyed by `Kernel`, and `Pass`, which records many
+//! dispatches into one command submission. It knows no op: the op families
+//! in `ops` declare their `Shader`s and `Kernel`s.
 
 mod context;
 mod kernels;

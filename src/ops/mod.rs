@@ -15,6 +15,12 @@
 //! holds the ops that have no inference forward: the loss, the optimiser
 //! step and batch norm over batch statistics. `channels`, `shape` and
 //! `concat` are the parts several families share.
+//!
+//! A new op: write its shader under shaders/; in the op's file declare
+//! `SHADER` (`Shader::new` over `include_str!`), a `Kernel` const per entry
+//! point and `KERNELS` listing them, beside the launcher, its params struct
+//! and the CPU reference; add `KERNELS` to its family's list in the family's
+//! mod.rs, and the params struct's layout to tests/shaders.rs.
 
 pub mod channels;
 pub mod concat;
