@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use dtp::models::resnet18::PREFIXES;
 use dtp::models::{ResNet18, Weights};
-use dtp::ops::adam::AdamConfig;
+use dtp::ops::train::adam::AdamConfig;
 use dtp::ops::Backend;
 use dtp::tensor::compare;
 use dtp::train::{BnMode, StepConfig, Trainer};

@@ -9,13 +9,14 @@ use super::{
 };
 use crate::error::{Error, Result};
 use crate::models::weights::{save_prefixed, SaveDtype, Scope, Weights};
-use crate::ops::add::add_ref;
-use crate::ops::batch_norm::{batch_norm_ref, BatchNorm};
-use crate::ops::conv2d::conv2d_ref;
-use crate::ops::linear::linear_ref;
-use crate::ops::pool::{global_avg_pool_ref, max_pool2d_ref, max_pool2d_shape};
+use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::nn::activation::activation_ref;
+use crate::ops::nn::add::add_ref;
+use crate::ops::nn::batch_norm::{batch_norm_ref, BatchNorm};
+use crate::ops::nn::linear::linear_ref;
+use crate::ops::nn::pool::{global_avg_pool_ref, max_pool2d_ref, max_pool2d_shape};
 use crate::ops::shape::ConvGeom;
-use crate::ops::{activation::activation_ref, Activation};
+use crate::ops::Activation;
 use crate::tensor::Tensor;
 
 const BN_EPS: f32 = 1e-5;

@@ -3,11 +3,11 @@
 //! of a block, every dispatch recorded into one `Pass`.
 
 use super::{Forward, Layer, Net, ResNet18};
-use crate::engine::{Gpu, GpuTensor, KernelPolicy, Pass, StepTime};
+use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
-use crate::ops::linear::GpuLinear;
-use crate::ops::pool::{global_avg_pool, max_pool2d};
-use crate::ops::{Activation, GpuConv2d};
+use crate::ops::nn::linear::GpuLinear;
+use crate::ops::nn::pool::{global_avg_pool, max_pool2d};
+use crate::ops::{Activation, GpuConv2d, KernelPolicy};
 use crate::tensor::Tensor;
 
 /// The ResNet-18 on the device, batch norms folded into the convolutions.
@@ -29,11 +29,11 @@ impl GpuResNet18 {
         )?;
         Ok(GpuResNet18 {
             net,
-            kernels: gpu.kernels,
+            kernels: KernelPolicy::for_gpu(gpu)?,
         })
     }
 
-    /// Choose the kernels by `kernels` instead of `Gpu::kernels`.
+    /// Choose the kernels by `kernels` instead of `KernelPolicy::for_gpu`'s.
     pub fn set_kernels(&mut self, kernels: KernelPolicy) {
         self.kernels = kernels;
     }
