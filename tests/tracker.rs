@@ -147,15 +147,7 @@ fn crossing_with_appearance_keeps_ids_even_with_constant_motion_cost() {
             .collect();
         tracker.step(&frame_dets).unwrap();
         for b in tracker.outputs() {
-            pred.push(MotRecord {
-                frame: f,
-                id: b.id as i64,
-                x: b.tlwh[0] as f32,
-                y: b.tlwh[1] as f32,
-                w: b.tlwh[2] as f32,
-                h: b.tlwh[3] as f32,
-                conf: 1.0,
-            });
+            pred.push(b.mot_record(f));
         }
     }
     let m = evaluate(&gt, &pred, IOU_THRESHOLD);

@@ -173,18 +173,7 @@ impl FrameTracker {
         boxes.sort_by_key(|b| b.id);
         let frame = u32::try_from(index + 1)
             .map_err(|_| Error::video(&self.source, at, "more than 2^32 frames"))?;
-        Ok(boxes
-            .into_iter()
-            .map(|b| MotRecord {
-                frame,
-                id: b.id as i64,
-                x: b.tlwh[0] as f32,
-                y: b.tlwh[1] as f32,
-                w: b.tlwh[2] as f32,
-                h: b.tlwh[3] as f32,
-                conf: 1.0,
-            })
-            .collect())
+        Ok(boxes.iter().map(|b| b.mot_record(frame)).collect())
     }
 }
 

@@ -196,6 +196,21 @@ pub struct ReportedBox {
     pub tlwh: [f64; 4],
 }
 
+impl ReportedBox {
+    /// The box as a MOTChallenge track line of `frame` (confidence 1).
+    pub fn mot_record(&self, frame: u32) -> MotRecord {
+        MotRecord {
+            frame,
+            id: self.id as i64,
+            x: self.tlwh[0] as f32,
+            y: self.tlwh[1] as f32,
+            w: self.tlwh[2] as f32,
+            h: self.tlwh[3] as f32,
+            conf: 1.0,
+        }
+    }
+}
+
 /// The DeepSORT multi-target tracker.
 #[derive(Clone, Debug)]
 pub struct Tracker {
@@ -517,15 +532,7 @@ pub fn track_mot(
         tracker.step(&dets)?;
         let mut boxes = tracker.outputs();
         boxes.sort_by_key(|b| b.id);
-        out.extend(boxes.into_iter().map(|b| MotRecord {
-            frame,
-            id: b.id as i64,
-            x: b.tlwh[0] as f32,
-            y: b.tlwh[1] as f32,
-            w: b.tlwh[2] as f32,
-            h: b.tlwh[3] as f32,
-            conf: 1.0,
-        }));
+        out.extend(boxes.iter().map(|b| b.mot_record(frame)));
         if frame == u32::MAX {
             break;
         }
