@@ -85,9 +85,11 @@ struct LayerTime {
 pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick: Option<f64>) {
     let mut layers: Vec<LayerTime> = Vec::new();
     for t in times {
-        let name = match format!("{:?}", t.kernel) {
-            k if k.starts_with("Winograd") => "Winograd".to_string(),
-            k => k,
+        // Entry points name kernels uniquely; Winograd's three passes are one.
+        let name = if *t.kernel.shader == crate::ops::conv::winograd::SHADER {
+            "winograd".to_string()
+        } else {
+            t.kernel.entry.to_string()
         };
         let i = match layers.iter().position(|l| l.label == t.label) {
             Some(i) => i,
