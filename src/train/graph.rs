@@ -9,7 +9,7 @@
 //! its kernels want them.
 
 use crate::error::Result;
-use crate::models::resnet18::{Conv, Forward, Layer, Net, ResNet18};
+use crate::models::resnet18::{Conv, Forward, LayerId, Net, ResNet18};
 use crate::ops::nn::batch_norm::BatchNorm;
 use crate::ops::train::batch_norm::BnBatchStats;
 use crate::tensor::Tensor;
@@ -140,7 +140,7 @@ impl Graph {
                 &mut s,
                 |s, layer, c, n| {
                     let trains = match layer {
-                        Layer::Stem => bn != BnMode::Frozen,
+                        LayerId::Stem => bn != BnMode::Frozen,
                         _ => bn == BnMode::Train,
                     };
                     let conv = s.conv(&layer.conv_path(), c);
@@ -282,7 +282,7 @@ impl<O: TrainOps> Forward for Recording<'_, O> {
 
     fn conv_norm(
         &mut self,
-        _: Layer,
+        _: LayerId,
         c: &ConvLayer,
         n: &BnLayer,
         x: &O::T,

@@ -5,7 +5,8 @@
 use std::path::Path;
 
 use super::{
-    dtp_input_channels, Block, Forward, Layer, Net, BLOCKS, MAX_FLOWS, OUTPUTS, PREFIXES, WIDTHS,
+    dtp_input_channels, BasicBlock, Forward, LayerId, Net, BLOCKS, MAX_FLOWS, OUTPUTS, PREFIXES,
+    WIDTHS,
 };
 use crate::error::{Error, Result};
 use crate::models::weights::{save_prefixed, SaveDtype, Scope, Weights};
@@ -182,7 +183,7 @@ impl ResNet18 {
         // Each convolution's tensors, then its norm's: the order in which a
         // checkpoint's errors are found.
         let pair = |init: &mut dyn Init,
-                    layer: Layer,
+                    layer: LayerId,
                     shape: [usize; 4],
                     stride,
                     pad,
@@ -197,7 +198,7 @@ impl ResNet18 {
             };
             Ok((conv, init.bn(&layer.norm_path(), shape[0])?))
         };
-        let (conv1, bn1) = pair(init, Layer::Stem, [64, in_channels, 7, 7], 2, 3, true)?;
+        let (conv1, bn1) = pair(init, LayerId::Stem, [64, in_channels, 7, 7], 2, 3, true)?;
         let mut blocks = Vec::new();
         let mut cin = 64;
         for (stage, &c) in WIDTHS.iter().enumerate() {
@@ -206,15 +207,15 @@ impl ResNet18 {
                 let stride = if i == 0 && stage > 0 { 2 } else { 1 };
                 // Made before the block's own convolutions: random seeds follow this order.
                 let downsample = if stride != 1 || cin != c {
-                    let layer = Layer::Downsample { block };
+                    let layer = LayerId::Downsample { block };
                     Some(pair(init, layer, [c, cin, 1, 1], stride, 0, false)?)
                 } else {
                     None
                 };
-                let conv = |which| Layer::Conv { block, which };
+                let conv = |which| LayerId::Conv { block, which };
                 let (conv1, bn1) = pair(init, conv(1), [c, cin, 3, 3], stride, 1, false)?;
                 let (conv2, bn2) = pair(init, conv(2), [c, c, 3, 3], 1, 1, false)?;
-                blocks.push(Block {
+                blocks.push(BasicBlock {
                     conv1,
                     bn1,
                     conv2,
@@ -326,7 +327,7 @@ impl Forward for Reference {
 
     fn conv_norm(
         &mut self,
-        _: Layer,
+        _: LayerId,
         c: &Conv,
         n: &BatchNorm,
         x: &Tensor,
@@ -371,7 +372,7 @@ impl Forward for Macs {
 
     fn conv_norm(
         &mut self,
-        _: Layer,
+        _: LayerId,
         c: &Conv,
         _: &BatchNorm,
         x: &[usize; 4],

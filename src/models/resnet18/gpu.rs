@@ -2,7 +2,7 @@
 //! convolution, the residual sum and ReLU fused into the second convolution
 //! of a block, every dispatch recorded into one `Pass`.
 
-use super::{Forward, Layer, Net, ResNet18};
+use super::{Forward, LayerId, Net, ResNet18};
 use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
 use crate::ops::nn::linear::GpuLinear;
@@ -93,7 +93,7 @@ impl Forward for Recorder<'_, '_> {
 
     fn conv_norm(
         &mut self,
-        layer: Layer,
+        layer: LayerId,
         conv: &GpuConv2d,
         _: &(),
         x: &GpuTensor,

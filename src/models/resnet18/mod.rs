@@ -45,7 +45,7 @@ pub fn largest_activation_bytes(channels: usize, h: usize, w: usize) -> u64 {
 /// One basic block: two 3x3 convolutions, each with its norm, and a
 /// projection of the input where the block changes stride or width.
 #[derive(Clone, Debug)]
-pub struct Block<C, N> {
+pub struct BasicBlock<C, N> {
     pub conv1: C,
     pub bn1: N,
     pub conv2: C,
@@ -62,13 +62,13 @@ pub struct Net<C, N, F> {
     pub conv1: C,
     pub bn1: N,
     /// `layer1.0` .. `layer4.1`, two blocks a stage.
-    pub blocks: Vec<Block<C, N>>,
+    pub blocks: Vec<BasicBlock<C, N>>,
     pub fc: F,
 }
 
 /// Which convolution-and-norm pair of the network, for module paths.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Layer {
+pub enum LayerId {
     /// `conv1`, `bn1`.
     Stem,
     /// A block's first (`1`) or second (`2`) convolution.
@@ -77,7 +77,7 @@ pub enum Layer {
     Downsample { block: usize },
 }
 
-impl Layer {
+impl LayerId {
     /// PyTorch's prefix of a block: `layer1.0` .. `layer4.1`.
     fn block_path(block: usize) -> String {
         format!("layer{}.{}", block / BLOCKS + 1, block % BLOCKS)
@@ -86,18 +86,18 @@ impl Layer {
     /// The convolution's module path (`layer2.0.downsample.0`).
     pub fn conv_path(self) -> String {
         match self {
-            Layer::Stem => "conv1".into(),
-            Layer::Conv { block, which } => format!("{}.conv{which}", Self::block_path(block)),
-            Layer::Downsample { block } => format!("{}.downsample.0", Self::block_path(block)),
+            LayerId::Stem => "conv1".into(),
+            LayerId::Conv { block, which } => format!("{}.conv{which}", Self::block_path(block)),
+            LayerId::Downsample { block } => format!("{}.downsample.0", Self::block_path(block)),
         }
     }
 
     /// The norm's module path (`layer2.0.downsample.1`).
     pub fn norm_path(self) -> String {
         match self {
-            Layer::Stem => "bn1".into(),
-            Layer::Conv { block, which } => format!("{}.bn{which}", Self::block_path(block)),
-            Layer::Downsample { block } => format!("{}.downsample.1", Self::block_path(block)),
+            LayerId::Stem => "bn1".into(),
+            LayerId::Conv { block, which } => format!("{}.bn{which}", Self::block_path(block)),
+            LayerId::Downsample { block } => format!("{}.downsample.1", Self::block_path(block)),
         }
     }
 }
@@ -113,7 +113,7 @@ pub trait Forward {
     /// the ReLU only with `relu`.
     fn conv_norm(
         &mut self,
-        layer: Layer,
+        layer: LayerId,
         conv: &Self::Conv,
         norm: &Self::Norm,
         x: &Self::T,
@@ -132,16 +132,16 @@ impl<C, N, F> Net<C, N, F> {
     where
         O: Forward<Conv = C, Norm = N, Fc = F>,
     {
-        let mut h = ops.conv_norm(Layer::Stem, &self.conv1, &self.bn1, x, None, true)?;
+        let mut h = ops.conv_norm(LayerId::Stem, &self.conv1, &self.bn1, x, None, true)?;
         h = ops.max_pool(&h)?;
         for (block, b) in self.blocks.iter().enumerate() {
             let identity = match &b.downsample {
                 Some((c, n)) => {
-                    ops.conv_norm(Layer::Downsample { block }, c, n, &h, None, false)?
+                    ops.conv_norm(LayerId::Downsample { block }, c, n, &h, None, false)?
                 }
                 None => h.clone(),
             };
-            let conv = |which| Layer::Conv { block, which };
+            let conv = |which| LayerId::Conv { block, which };
             let y = ops.conv_norm(conv(1), &b.conv1, &b.bn1, &h, None, true)?;
             h = ops.conv_norm(conv(2), &b.conv2, &b.bn2, &y, Some(&identity), true)?;
         }
@@ -149,26 +149,26 @@ impl<C, N, F> Net<C, N, F> {
     }
 
     /// Every convolution with its norm, in state-dict order.
-    pub fn layers(&self) -> Vec<(Layer, &C, &N)> {
-        let mut out = vec![(Layer::Stem, &self.conv1, &self.bn1)];
+    pub fn layers(&self) -> Vec<(LayerId, &C, &N)> {
+        let mut out = vec![(LayerId::Stem, &self.conv1, &self.bn1)];
         for (block, b) in self.blocks.iter().enumerate() {
-            out.push((Layer::Conv { block, which: 1 }, &b.conv1, &b.bn1));
-            out.push((Layer::Conv { block, which: 2 }, &b.conv2, &b.bn2));
+            out.push((LayerId::Conv { block, which: 1 }, &b.conv1, &b.bn1));
+            out.push((LayerId::Conv { block, which: 2 }, &b.conv2, &b.bn2));
             if let Some((c, n)) = &b.downsample {
-                out.push((Layer::Downsample { block }, c, n));
+                out.push((LayerId::Downsample { block }, c, n));
             }
         }
         out
     }
 
     /// `layers`, mutably, and the head.
-    pub fn parts_mut(&mut self) -> (Vec<(Layer, &mut C, &mut N)>, &mut F) {
-        let mut out = vec![(Layer::Stem, &mut self.conv1, &mut self.bn1)];
+    pub fn parts_mut(&mut self) -> (Vec<(LayerId, &mut C, &mut N)>, &mut F) {
+        let mut out = vec![(LayerId::Stem, &mut self.conv1, &mut self.bn1)];
         for (block, b) in self.blocks.iter_mut().enumerate() {
-            out.push((Layer::Conv { block, which: 1 }, &mut b.conv1, &mut b.bn1));
-            out.push((Layer::Conv { block, which: 2 }, &mut b.conv2, &mut b.bn2));
+            out.push((LayerId::Conv { block, which: 1 }, &mut b.conv1, &mut b.bn1));
+            out.push((LayerId::Conv { block, which: 2 }, &mut b.conv2, &mut b.bn2));
             if let Some((c, n)) = &mut b.downsample {
-                out.push((Layer::Downsample { block }, c, n));
+                out.push((LayerId::Downsample { block }, c, n));
             }
         }
         (out, &mut self.fc)
@@ -180,20 +180,20 @@ impl<C, N, F> Net<C, N, F> {
     pub fn map<S, C2, N2, F2>(
         &self,
         state: &mut S,
-        mut layer: impl FnMut(&mut S, Layer, &C, &N) -> Result<(C2, N2)>,
+        mut layer: impl FnMut(&mut S, LayerId, &C, &N) -> Result<(C2, N2)>,
         fc: impl FnOnce(&mut S, &F) -> Result<F2>,
     ) -> Result<Net<C2, N2, F2>> {
         let mut layer = |l, c, n| layer(state, l, c, n);
-        let (conv1, bn1) = layer(Layer::Stem, &self.conv1, &self.bn1)?;
+        let (conv1, bn1) = layer(LayerId::Stem, &self.conv1, &self.bn1)?;
         let mut blocks = Vec::with_capacity(self.blocks.len());
         for (block, b) in self.blocks.iter().enumerate() {
-            let (conv1, bn1) = layer(Layer::Conv { block, which: 1 }, &b.conv1, &b.bn1)?;
-            let (conv2, bn2) = layer(Layer::Conv { block, which: 2 }, &b.conv2, &b.bn2)?;
+            let (conv1, bn1) = layer(LayerId::Conv { block, which: 1 }, &b.conv1, &b.bn1)?;
+            let (conv2, bn2) = layer(LayerId::Conv { block, which: 2 }, &b.conv2, &b.bn2)?;
             let downsample = match &b.downsample {
-                Some((c, n)) => Some(layer(Layer::Downsample { block }, c, n)?),
+                Some((c, n)) => Some(layer(LayerId::Downsample { block }, c, n)?),
                 None => None,
             };
-            blocks.push(Block {
+            blocks.push(BasicBlock {
                 conv1,
                 bn1,
                 conv2,
