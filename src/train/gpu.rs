@@ -38,8 +38,6 @@ pub struct GpuOps<'g> {
     pub m: Vec<Option<GpuTensor>>,
     pub v: Vec<Option<GpuTensor>>,
     convs: Vec<TrainConv2d>,
-    /// The forward kernels' policy, read once.
-    kernels: KernelPolicy,
     pub adam: AdamConfig,
     pass: Option<Pass<'g>>,
 }
@@ -87,7 +85,6 @@ impl<'g> GpuOps<'g> {
             m,
             v,
             convs,
-            kernels: KernelPolicy::for_gpu(gpu)?,
             adam,
             pass: None,
         })
@@ -234,7 +231,7 @@ impl TrainOps for GpuOps<'_> {
             .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
         let conv = &self.convs[c.index];
         // Weights packed on the device: no Winograd weights, a direct kernel.
-        let algo = conv.choose(&self.kernels, &first.shape)?;
+        let algo = conv.choose(&KernelPolicy::for_gpu(self.gpu)?, &first.shape)?;
         let pass = self.pass.as_mut().expect("begin() before recording");
         pass.set_label(&format!("{} forward", c.name));
         x.iter()

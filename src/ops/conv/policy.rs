@@ -128,25 +128,20 @@ pub struct KernelPolicy {
 }
 
 impl KernelPolicy {
-    /// `DTP_CONV_KERNEL` and `DTP_DECONV_KERNEL` if set; an unknown value
-    /// is an error listing the valid ones. `DTP_KERNEL_TABLE=gpu|cpu`
-    /// replaces the adapter's own type in every choice, so that a CPU
-    /// adapter such as lavapipe runs the table discrete GPUs get (and
-    /// the other way round).
-    pub fn from_env(adapter: AdapterChoice) -> Result<Self> {
-        let table = [("cpu", AdapterChoice::Cpu), ("gpu", AdapterChoice::Gpu)];
-        Ok(KernelPolicy {
-            adapter: forced("DTP_KERNEL_TABLE", &table)?.unwrap_or(adapter),
-            conv: forced("DTP_CONV_KERNEL", &ConvAlgo::NAMES)?,
-            winograd: forced("DTP_WINOGRAD", &[("on", true), ("off", false)])?.unwrap_or(true),
-            deconv: forced("DTP_DECONV_KERNEL", &DeconvAlgo::NAMES)?,
-        })
-    }
-
-    /// The policy for `gpu`'s adapter with the environment's overrides
-    /// (`from_env`).
+    /// The policy for `gpu`'s adapter with the environment's overrides:
+    /// `DTP_CONV_KERNEL` and `DTP_DECONV_KERNEL` if set (an unknown value
+    /// is an error listing the valid ones), `DTP_WINOGRAD=off`, and
+    /// `DTP_KERNEL_TABLE=gpu|cpu`, which replaces the adapter's own type in
+    /// every choice, so that a CPU adapter such as lavapipe runs the table
+    /// discrete GPUs get (and the other way round).
     pub fn for_gpu(gpu: &Gpu) -> Result<Self> {
-        Self::from_env(gpu.kind)
+        let o = overrides()?;
+        Ok(KernelPolicy {
+            adapter: o.table.unwrap_or(gpu.kind),
+            conv: o.conv,
+            winograd: o.winograd,
+            deconv: o.deconv,
+        })
     }
 
     /// The kernel for a convolution layer: a forced one where it applies,
@@ -293,6 +288,36 @@ fn winograd_min_channels(adapter: AdapterChoice) -> Option<usize> {
 
 fn winograd_pays(adapter: AdapterChoice, s: &ConvShape) -> bool {
     winograd_min_channels(adapter).is_some_and(|c| s.cin >= c && s.cout >= c)
+}
+
+/// What the environment forces on the kernel choice.
+#[derive(Clone, Copy)]
+struct Overrides {
+    table: Option<AdapterChoice>,
+    conv: Option<ConvAlgo>,
+    winograd: bool,
+    deconv: Option<DeconvAlgo>,
+}
+
+/// The environment's overrides, read once per process: launchers that ask
+/// for the policy on every dispatch (Faster R-CNN's convolutions, the
+/// input gradients, the matmul) do not parse it each time, and every
+/// caller sees the same values.
+fn overrides() -> Result<Overrides> {
+    static ONCE: std::sync::OnceLock<std::result::Result<Overrides, String>> =
+        std::sync::OnceLock::new();
+    let read = || -> Result<Overrides> {
+        let table = [("cpu", AdapterChoice::Cpu), ("gpu", AdapterChoice::Gpu)];
+        Ok(Overrides {
+            table: forced("DTP_KERNEL_TABLE", &table)?,
+            conv: forced("DTP_CONV_KERNEL", &ConvAlgo::NAMES)?,
+            winograd: forced("DTP_WINOGRAD", &[("on", true), ("off", false)])?.unwrap_or(true),
+            deconv: forced("DTP_DECONV_KERNEL", &DeconvAlgo::NAMES)?,
+        })
+    };
+    ONCE.get_or_init(|| read().map_err(|e| e.to_string()))
+        .clone()
+        .map_err(Error::Invalid)
 }
 
 /// The algorithm environment variable `var` names, if it is set.
