@@ -265,6 +265,16 @@ pub struct Saved<T> {
     head: Option<(T, (usize, usize))>,
 }
 
+impl<T> Saved<T> {
+    fn empty() -> Self {
+        Saved {
+            layers: Vec::new(),
+            pool_input: None,
+            head: None,
+        }
+    }
+}
+
 /// `Forward` over a `TrainOps` backend: with `momentum`, batch statistics
 /// where a norm trains and everything backward reads kept in `saved`;
 /// without, running statistics everywhere and nothing kept.
@@ -386,11 +396,7 @@ impl Graph {
         let mut run = Recording {
             ops,
             momentum: Some(momentum),
-            saved: Saved {
-                layers: Vec::new(),
-                pool_input: None,
-                head: None,
-            },
+            saved: Saved::empty(),
         };
         let y = self.net.forward(&mut run, x)?;
         Ok((y, run.saved))
@@ -401,11 +407,7 @@ impl Graph {
         let mut run = Recording {
             ops,
             momentum: None,
-            saved: Saved {
-                layers: Vec::new(),
-                pool_input: None,
-                head: None,
-            },
+            saved: Saved::empty(),
         };
         self.net.forward(&mut run, x)
     }

@@ -286,15 +286,7 @@ impl ResNet18 {
 
     /// The input must be `[N, 2m, H, W]` and finite.
     pub fn check_input(&self, shape: &[usize], data: Option<&Tensor>) -> Result<()> {
-        match shape {
-            [n, c, h, w] if *n > 0 && *c == self.in_channels && *h > 0 && *w > 0 => {}
-            _ => {
-                return Err(Error::Invalid(format!(
-                "ResNet-18 input must be [N, {}, H, W] (the model's input channels), got {shape:?}",
-                self.in_channels
-            )))
-            }
-        }
+        self.check_input_shape(shape)?;
         match data {
             Some(t) => crate::models::check_finite("ResNet-18", t),
             None => Ok(()),

@@ -4,7 +4,7 @@
 
 use super::{Forward, LayerId, Net, ResNet18};
 use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::ops::nn::linear::GpuLinear;
 use crate::ops::nn::pool::{global_avg_pool, max_pool2d};
 use crate::ops::{Activation, GpuConv2d, KernelPolicy};
@@ -41,15 +41,7 @@ impl GpuResNet18 {
     /// Record the forward pass of `x` (`[N, 2m, H, W]`) into `pass`; the
     /// result `[N, 30]` stays on the device.
     pub fn record(&self, pass: &mut Pass, x: &GpuTensor) -> Result<GpuTensor> {
-        match x.shape.as_slice() {
-            [n, c, h, w] if *n > 0 && *c == self.net.in_channels && *h > 0 && *w > 0 => {}
-            s => {
-                return Err(Error::Invalid(format!(
-                    "ResNet-18 input must be [N, {}, H, W], got {s:?}",
-                    self.net.in_channels
-                )))
-            }
-        }
+        self.net.check_input_shape(&x.shape)?;
         let mut ops = Recorder {
             pass,
             kernels: &self.kernels,

@@ -148,6 +148,17 @@ impl<C, N, F> Net<C, N, F> {
         ops.head(&self.fc, &h)
     }
 
+    /// The input must be `[N, in_channels, H, W]`, nothing empty.
+    pub fn check_input_shape(&self, shape: &[usize]) -> Result<()> {
+        match shape {
+            [n, c, h, w] if *n > 0 && *c == self.in_channels && *h > 0 && *w > 0 => Ok(()),
+            _ => Err(crate::error::Error::Invalid(format!(
+                "ResNet-18 input must be [N, {}, H, W] (the model's input channels), got {shape:?}",
+                self.in_channels
+            ))),
+        }
+    }
+
     /// Every convolution with its norm, in state-dict order.
     pub fn layers(&self) -> Vec<(LayerId, &C, &N)> {
         let mut out = vec![(LayerId::Stem, &self.conv1, &self.bn1)];
