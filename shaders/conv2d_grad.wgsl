@@ -1,13 +1,16 @@
 // Convolution training kernels, NCHW, PyTorch weight layout
 // [cout, cin, kh, kw]: the packing of a master weight into the layouts the
 // forward conv and input-gradient deconv kernels read, and the weight
-// gradient as a GEMM
+// gradient in two forms. The first (conv2d_weight_grad, SplitK) is a GEMM
 //   dw[co, k] = sum over pixels p = (img, oy, ox) of dy[img, co, oy, ox] * col[p, k],
 // k = (ci * kh + ky) * kw + kx, col the implicit im2col of the input
 // (never materialised). The pixels are split into `splits` ranges (split-K)
 // so small K x cout layers with many pixels still fill the device; each
 // range writes its own partial [cout, K] slice and conv_grad_sum_splits adds
-// them in split order, so the result is the same bits on every run.
+// them in split order, so the result is the same bits on every run. The
+// second (Im2rowGemm, the CPU adapters' choice) writes both operands as
+// rows (weight_grad_input_rows, weight_grad_output_rows) and multiplies
+// them with conv2d.wgsl's batched 1x1 GEMM, one "image" per split.
 // Bindings: the output first, then the inputs, so every entry point uses a
 // prefix of them.
 
@@ -20,6 +23,9 @@ struct ConvGradParams {
     k: u32, splits: u32, pixels_per_split: u32,
     // transpose_pad: src [batches, rows, cols] -> out [batches, cols, rows_pad]
     batches: u32, rows: u32, cols: u32, rows_pad: u32,
+    // the GEMM path's rows: first split of the round, row pitches, and
+    // whether conv_grad_sum_splits adds to what out holds
+    split0: u32, k_pitch: u32, cout_pad: u32, accumulate: u32,
 }
 // end generated
 
@@ -197,7 +203,9 @@ fn store_block(base: u32, co0: u32, k0: u32, acc: mat4x4<f32>) {
     }
 }
 
-// out[i] = sum over splits s, in order, of src[s][i] (src: [splits, cout * K]).
+// out[i] = sum over splits s, in order, of src[s][i] (src: [splits, cout * K]),
+// added to what out holds when p.accumulate is set (the GEMM path's later
+// rounds), so the order is fixed by the shapes alone.
 @compute @workgroup_size(64)
 fn conv_grad_sum_splits(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
@@ -206,8 +214,86 @@ fn conv_grad_sum_splits(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(
         return;
     }
     var acc = 0.0;
+    if (p.accumulate != 0u) {
+        acc = out[i];
+    }
     for (var s = 0u; s < p.splits; s++) {
         acc += src[s * len + i];
     }
     out[i] = acc;
+}
+
+// The GEMM path (Im2rowGemm) writes both operands of one round of pixel
+// splits as rows, one per pixel g = split * pixels_per_split + l of the
+// batch (img, oy, ox), split = split0 ..split0 + splits; rows past the last
+// pixel are zero, so every split is a whole GEMM with no bounds checks.
+// The input's taps (im2row): out[row][k] for k < K is x under tap
+// k = (ci * kh + ky) * kw + kx, zero in the padding and for K <= k < k_pitch.
+// One invocation per 16 taps of one row, walking the taps with carries so
+// the divisions by non-constant sizes run once per 16 elements.
+// Invocations: splits * pixels_per_split * ceil(k_pitch / 16).
+@compute @workgroup_size(64)
+fn weight_grad_input_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let kblocks = (p.k_pitch + 15u) / 16u;
+    if (id >= p.splits * p.pixels_per_split * kblocks) {
+        return;
+    }
+    let k0 = (id % kblocks) * 16u;
+    let row = id / kblocks;
+    let g = p.split0 * p.pixels_per_split + row;
+    let hw_out = p.ho * p.wo;
+    let inside = g < p.n * hw_out;
+    let gg = min(g, p.n * hw_out - 1u);
+    let img = gg / hw_out;
+    let oy = (gg % hw_out) / p.wo;
+    let ox = gg % p.wo;
+    let iy0 = i32(oy * p.stride_h) - i32(p.pad_h);
+    let ix0 = i32(ox * p.stride_w) - i32(p.pad_w);
+    let taps = p.kh * p.kw;
+    let kk = min(k0, p.k - 1u);
+    var ci = kk / taps;
+    var ky = (kk % taps) / p.kw;
+    var kx = kk % p.kw;
+    let n = min(16u, p.k_pitch - k0);
+    for (var j = 0u; j < n; j++) {
+        let iy = iy0 + i32(ky);
+        let ix = ix0 + i32(kx);
+        let ok = inside && k0 + j < p.k && iy >= 0 && iy < i32(p.h) && ix >= 0 && ix < i32(p.w);
+        let idx = ((img * p.cin + ci) * p.h + u32(max(iy, 0))) * p.w + u32(max(ix, 0));
+        out[row * p.k_pitch + k0 + j] = select(0.0, src[select(0u, idx, ok)], ok);
+        // The next tap: kx first, then ky, then ci.
+        kx += 1u;
+        let row_end = kx == p.kw;
+        kx = select(kx, 0u, row_end);
+        ky = select(ky, ky + 1u, row_end);
+        let plane_end = ky == p.kh;
+        ky = select(ky, 0u, plane_end);
+        ci = select(ci, ci + 1u, plane_end);
+    }
+}
+
+// The output gradient's rows: out[row][co] = dy[img, co, oy, ox] for
+// co < cout, zero up to cout_pad (the GEMM reads whole vec4s of channels).
+// One invocation per 16 channels of one row.
+// Invocations: splits * pixels_per_split * (cout_pad / 16).
+@compute @workgroup_size(64)
+fn weight_grad_output_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    let cblocks = p.cout_pad / 16u;
+    if (id >= p.splits * p.pixels_per_split * cblocks) {
+        return;
+    }
+    let c0 = (id % cblocks) * 16u;
+    let row = id / cblocks;
+    let g = p.split0 * p.pixels_per_split + row;
+    let hw_out = p.ho * p.wo;
+    let inside = g < p.n * hw_out;
+    let gg = min(g, p.n * hw_out - 1u);
+    let base = (gg / hw_out) * p.cout * hw_out + gg % hw_out;
+    for (var j = 0u; j < 16u; j++) {
+        let co = c0 + j;
+        let ok = inside && co < p.cout;
+        out[row * p.cout_pad + co] = select(0.0, src[select(0u, base + co * hw_out, ok)], ok);
+    }
 }

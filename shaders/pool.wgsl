@@ -88,8 +88,24 @@ fn window_argmax(base: u32, oy: u32, ox: u32) -> u32 {
     return best;
 }
 
+// Each window's argmax (window_argmax's in-plane index, exact as an f32
+// below 2^24 pixels a plane), for max_pool2d_backward: found once per
+// window instead of once per window and input element under it.
+@compute @workgroup_size(64)
+fn max_pool2d_argmax(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * 64u;
+    if (i >= p.n * p.c * p.ho * p.wo) {
+        return;
+    }
+    let ox = i % p.wo;
+    let oy = (i / p.wo) % p.ho;
+    let plane = i / (p.wo * p.ho);
+    dst[i] = f32(window_argmax(plane * p.h * p.w, oy, ox));
+}
+
 // Gather form: one invocation per input element sums, in window order, the
-// dy of every window whose argmax it is. No atomics, so it is deterministic.
+// dy of every window whose argmax (src, from max_pool2d_argmax) it is. No
+// atomics, so it is deterministic.
 @compute @workgroup_size(64)
 fn max_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
@@ -110,8 +126,9 @@ fn max_pool2d_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
     var s = 0.0;
     for (var oy = oy0; oy < oy1; oy++) {
         for (var ox = ox0; ox < ox1; ox++) {
-            if (window_argmax(plane * p.h * p.w, oy, ox) == at) {
-                s += dy[(plane * p.ho + oy) * p.wo + ox];
+            let o = (plane * p.ho + oy) * p.wo + ox;
+            if (u32(src[o]) == at) {
+                s += dy[o];
             }
         }
     }

@@ -8,13 +8,15 @@ mod common;
 use common::{gpu, seed};
 use dtp::ops::conv::conv2d::conv2d_ref;
 use dtp::ops::conv::grad::{
-    channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
-    TrainConv2d,
+    channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref, rows_plan,
+    TrainConv2d, WeightGradScratch,
 };
+use dtp::ops::conv::policy::WeightGradAlgo;
 use dtp::ops::nn::batch_norm::{
     batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref, batch_norm_ref,
     BatchNorm,
 };
+use dtp::ops::shape::ConvGeom;
 use dtp::ops::train::batch_norm::{
     batch_norm_stats, batch_norm_train_backward, batch_norm_train_backward_ref,
     batch_norm_train_ref, update_running_stats, update_running_stats_ref, BnBatchStats,
@@ -164,6 +166,22 @@ fn weight_gradient_matches_cpu() {
         pad: 1,
         bias: false,
     });
+    // 70 outputs (two packed rows of 64 for the GEMM path's dy rows, three
+    // 32-channel blocks) and K = 99, not a whole number of vec4s.
+    cases.push(ConvCase {
+        input: [2, 11, 10, 9],
+        cout: 70,
+        k: 3,
+        stride: 1,
+        pad: 1,
+        bias: false,
+    });
+    // Both kernels; the GEMM path also with a budget of 16 KiB a set of
+    // rows, so a layer runs in many rounds, each added to dw. One scratch
+    // serves every case, as one serves every layer of a step: buffers grown
+    // for one layer are reused, with stale contents, by the next.
+    let mut small = WeightGradScratch::with_budget(16 << 10);
+    let mut scratch = WeightGradScratch::default();
     for (i, case) in cases.iter().enumerate() {
         let salt = 200 + 10 * i as u64;
         let x = random(&case.input, salt);
@@ -171,20 +189,121 @@ fn weight_gradient_matches_cpu() {
         let dy = random(&case.output_shape(), salt + 2);
         let conv = train_conv(case, &w, None);
         let (xg, dyg) = (gpu().upload(&x).unwrap(), gpu().upload(&dy).unwrap());
-        let mut pass = gpu().pass();
-        let dw = conv.record_backward_weight(&mut pass, &xg, &dyg).unwrap();
-        let got = pass.finish(&[&dw]).unwrap().remove(0);
         let s = (case.stride, case.stride);
         let p = (case.pad, case.pad);
         let want = conv2d_backward_weight_ref(&x, &dy, (case.k, case.k), s, p).unwrap();
-        assert_eq!(got.shape(), case.weight_shape());
-        assert_close(
-            &format!("conv weight grad {case:?}"),
-            got.data(),
-            want.data(),
-            TOL,
+        for (algo, budget) in [
+            (WeightGradAlgo::SplitK, "default"),
+            (WeightGradAlgo::Im2rowGemm, "default"),
+            (WeightGradAlgo::Im2rowGemm, "16 KiB"),
+        ] {
+            let scratch = match budget {
+                "default" => &mut scratch,
+                _ => &mut small,
+            };
+            let mut pass = gpu().pass();
+            let dw = conv
+                .record_backward_weight_with(&mut pass, &xg, &dyg, algo, scratch)
+                .unwrap();
+            let got = pass.finish(&[&dw]).unwrap().remove(0);
+            assert_eq!(got.shape(), case.weight_shape());
+            assert_close(
+                &format!("conv weight grad {algo:?} ({budget} rows) {case:?}"),
+                got.data(),
+                want.data(),
+                TOL,
+            );
+        }
+    }
+}
+
+/// Where the policy takes each weight-gradient kernel: the GEMM path on CPU
+/// adapters from 1024 taps (ResNet-18's 128-, 256- and 512-channel 3x3
+/// layers), split-K below (conv1, the 64-channel layers, the 1x1
+/// downsamples) and on GPUs.
+#[test]
+fn policy_takes_the_weight_gradient_gemm_on_deep_layers_of_cpu_adapters() {
+    use dtp::engine::AdapterChoice;
+    use dtp::ops::KernelPolicy;
+    let cpu = KernelPolicy {
+        adapter: AdapterChoice::Cpu,
+        conv: None,
+        winograd: true,
+        deconv: None,
+        weight_grad: None,
+    };
+    for (k, algo) in [
+        (128 * 9, WeightGradAlgo::Im2rowGemm),
+        (512 * 9, WeightGradAlgo::Im2rowGemm),
+        (18 * 49, WeightGradAlgo::SplitK),
+        (64 * 9, WeightGradAlgo::SplitK),
+        (256, WeightGradAlgo::SplitK),
+    ] {
+        assert_eq!(cpu.weight_grad(k), algo, "{k} taps");
+    }
+    let gpu = KernelPolicy {
+        adapter: AdapterChoice::Gpu,
+        ..cpu
+    };
+    assert_eq!(gpu.weight_grad(512 * 9), WeightGradAlgo::SplitK);
+    let forced = KernelPolicy {
+        weight_grad: Some(WeightGradAlgo::Im2rowGemm),
+        ..gpu
+    };
+    assert_eq!(forced.weight_grad(27), WeightGradAlgo::Im2rowGemm);
+}
+
+/// The GEMM path's cuts: every pixel in exactly one split, splits within
+/// the loop limit and the budget, enough splits in a round to fill the
+/// device; ResNet-18's conv1 at batch 64 needs many rounds, its layer4 at
+/// batch 8 one split.
+#[test]
+fn weight_gradient_rows_plan_covers_every_pixel() {
+    let geom = |n, cin, side, cout, k, stride| {
+        ConvGeom::new(
+            [n, cin, side, side],
+            [cout, cin, k, k],
+            (stride, stride),
+            (k / 2, k / 2),
+        )
+        .unwrap()
+    };
+    let budget = 128u64 << 20;
+    for (g, many_rounds) in [
+        (geom(64, 18, 224, 64, 7, 2), true),
+        (geom(8, 18, 224, 64, 7, 2), true),
+        (geom(8, 512, 7, 512, 3, 1), false),
+        (geom(64, 64, 56, 64, 3, 1), true),
+        (geom(8, 64, 56, 64, 3, 1), false),
+        (geom(1, 3, 5, 2, 3, 1), false),
+    ] {
+        let plan = rows_plan(&g, budget).unwrap();
+        let pixels = g.n * g.ho * g.wo;
+        let k = g.cin * g.kh * g.kw;
+        assert!(plan.splits * plan.per_split >= pixels, "{plan:?}");
+        assert!((plan.splits - 1) * plan.per_split < pixels, "{plan:?}");
+        assert!(plan.per_split <= 32768, "{plan:?}");
+        assert!(plan.k_pitch >= k && plan.k_pitch % 4 == 0, "{plan:?}");
+        let rows = (plan.per_round * plan.per_split * plan.k_pitch * 4) as u64;
+        assert!(rows <= budget, "{plan:?}");
+        assert_eq!(
+            plan.splits.div_ceil(plan.per_round) > 1,
+            many_rounds,
+            "{plan:?}"
+        );
+        // 32 x 16 GEMM blocks times the splits of a round.
+        let blocks = plan.k_pitch.div_ceil(16) * g.cout.div_ceil(32);
+        assert!(
+            blocks * plan.per_round >= 4096
+                || plan.per_split == 256
+                || plan.splits == plan.per_round,
+            "{plan:?}"
         );
     }
+    let plan = rows_plan(&geom(8, 512, 7, 512, 3, 1), budget).unwrap();
+    assert_eq!(plan.splits, 1, "{plan:?}");
+    // A budget below one pixel's taps is an error, not a panic.
+    assert!(rows_plan(&geom(1, 512, 7, 512, 3, 1), 1000).is_err());
 }
 
 /// A resumed training run must repeat an uninterrupted one bit for bit, so
@@ -207,24 +326,31 @@ fn weight_gradient_and_batch_statistics_repeat_bit_for_bit() {
     let (xg, dyg) = (gpu().upload(&x).unwrap(), gpu().upload(&dy).unwrap());
     let mut pass = gpu().pass();
     let mut outs = Vec::new();
+    let mut scratch = WeightGradScratch::default();
     for _ in 0..2 {
-        outs.push(conv.record_backward_weight(&mut pass, &xg, &dyg).unwrap());
+        for algo in [WeightGradAlgo::SplitK, WeightGradAlgo::Im2rowGemm] {
+            outs.push(
+                conv.record_backward_weight_with(&mut pass, &xg, &dyg, algo, &mut scratch)
+                    .unwrap(),
+            );
+        }
         let stats = batch_norm_stats(&mut pass, &xg).unwrap();
         outs.extend([stats.mean, stats.var]);
     }
     let got = pass.finish(&outs.iter().collect::<Vec<_>>()).unwrap();
     let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-    for (a, name) in got[..3].iter().zip(["dw", "mean", "var"]) {
+    let names = ["dw (split-K)", "dw (GEMM)", "mean", "var"];
+    for (a, name) in got[..4].iter().zip(names) {
         assert!(
             a.first_non_finite().is_none(),
             "{name} has non-finite values"
         );
     }
-    for i in 0..3 {
+    for (i, name) in names.iter().enumerate() {
         assert_eq!(
             bits(&got[i]),
-            bits(&got[i + 3]),
-            "output {i} differs between runs"
+            bits(&got[i + 4]),
+            "{name} differs between runs"
         );
     }
 }
@@ -577,11 +703,22 @@ fn bad_shapes_give_errors() {
     assert!(conv
         .record_backward_input(&mut pass, &dyg, &[1, 2, 8, 8])
         .is_err());
+    let mut scratch = WeightGradScratch::default();
     assert!(conv
-        .record_backward_weight(&mut pass, &up(&Tensor::zeros(&[1, 2, 8, 8])), &dyg)
+        .record_backward_weight(
+            &mut pass,
+            &up(&Tensor::zeros(&[1, 2, 8, 8])),
+            &dyg,
+            &mut scratch
+        )
         .is_err());
     assert!(conv
-        .record_backward_weight(&mut pass, &xg, &up(&Tensor::zeros(&[2, 4, 8, 8])))
+        .record_backward_weight(
+            &mut pass,
+            &xg,
+            &up(&Tensor::zeros(&[2, 4, 8, 8])),
+            &mut scratch
+        )
         .is_err());
     assert!(channel_sum(&mut pass, &up(&Tensor::zeros(&[2, 3, 4]))).is_err());
     // Output padding must stay below the stride.

@@ -181,6 +181,7 @@ fn gemm_1x1_refuses_what_it_does_not_cover() {
             conv: Some(ConvAlgo::Gemm1x1),
             winograd: true,
             deconv: None,
+            weight_grad: None,
         };
         let algo = conv.choose(&forced, &x.shape).unwrap();
         assert!(!matches!(algo, ConvAlgo::Gemm1x1), "case {i}: {algo:?}");
@@ -194,6 +195,7 @@ fn policy_takes_the_1x1_gemm_on_cpu_adapters_where_it_applies() {
         conv: None,
         winograd: true,
         deconv: None,
+        weight_grad: None,
     };
     let shape = |cout, side, stride, pad| ConvShape {
         n: 1,
@@ -231,6 +233,7 @@ fn policy_takes_im2col_on_strided_layers_where_it_measured_faster() {
         conv: None,
         winograd: true,
         deconv: None,
+        weight_grad: None,
     };
     let shape = |cin, cout, k, side, fits| ConvShape {
         n: 1,

@@ -402,6 +402,10 @@ fn uniform_structs_match_rust() {
                 rows,
                 cols,
                 rows_pad,
+                split0,
+                k_pitch,
+                cout_pad,
+                accumulate,
             }),
         ),
         (

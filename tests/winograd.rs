@@ -198,6 +198,7 @@ fn policy_chooses_winograd_on_deep_3x3_stride_1_layers_only() {
         conv: None,
         winograd: true,
         deconv: None,
+        weight_grad: None,
     };
     let shape = |cin, cout, k, stride, ready| ConvShape {
         n: 1,

@@ -24,13 +24,14 @@ use dtp::ops::conv::conv2d::{
 use dtp::ops::conv::winograd::{AT, BT, GEMM_CHANNELS, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
-const REGIONS: [(&str, &str); 14] = [
+const REGIONS: [(&str, &str); 15] = [
     ("conv2d.wgsl", "ConvParams"),
     ("conv2d.wgsl", "conv2d_blocked"),
     ("conv2d.wgsl", "conv2d_blocked_deep"),
     ("conv2d.wgsl", "conv2d_blocked_wide"),
     ("conv2d.wgsl", "conv2d_gemm_1x1"),
     ("conv2d.wgsl", "conv2d_gemm_1x1_scalar"),
+    ("conv2d.wgsl", "conv2d_gemm_1x1_batched"),
     ("deconv2d.wgsl", "ConvParams"),
     ("deconv2d.wgsl", "deconv2d_blocked"),
     ("conv2d_grad.wgsl", "ConvGradParams"),
@@ -48,8 +49,9 @@ fn region(name: &str) -> String {
         "conv2d_blocked" => conv(name, BLOCKED),
         "conv2d_blocked_deep" => conv(name, BLOCKED_DEEP),
         "conv2d_blocked_wide" => conv(name, BLOCKED_WIDE),
-        "conv2d_gemm_1x1" => gemm_1x1(name, GEMM_1X1, true),
-        "conv2d_gemm_1x1_scalar" => gemm_1x1(name, GEMM_1X1, false),
+        "conv2d_gemm_1x1" => gemm_1x1(name, GEMM_1X1, true, false),
+        "conv2d_gemm_1x1_scalar" => gemm_1x1(name, GEMM_1X1, false, false),
+        "conv2d_gemm_1x1_batched" => gemm_1x1(name, GEMM_1X1, true, true),
         "deconv2d_blocked" => deconv(name, DECONV_BLOCKED),
         "winograd_input" => winograd_input(name),
         "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, GEMM_CHANNELS),
@@ -83,6 +85,9 @@ fn params(name: &str) -> String {
             "    k: u32, splits: u32, pixels_per_split: u32,
     // transpose_pad: src [batches, rows, cols] -> out [batches, cols, rows_pad]
     batches: u32, rows: u32, cols: u32, rows_pad: u32,
+    // the GEMM path's rows: first split of the round, row pitches, and
+    // whether conv_grad_sum_splits adds to what out holds
+    split0: u32, k_pitch: u32, cout_pad: u32, accumulate: u32,
 "
         }
         "WinogradParams" => {
@@ -326,8 +331,10 @@ fn vec4_lanes(px: usize) -> Vec<String> {
 /// are the direct kernels' `wt[cin][cout_pad]`, and the K loop is pointer
 /// bumps with no index arithmetic or bounds selects: only the stores check
 /// bounds. The last pixel block of an image may read into the next channel
-/// row; those lanes are never stored.
-fn gemm_1x1(name: &str, block: Block, vec4: bool) -> String {
+/// row; those lanes are never stored. With `batched` each image has its own
+/// weight matrix, `wt[img][cin][cout_pad]` (the weight gradient's GEMM of
+/// pixel splits, src/ops/conv/grad.rs).
+fn gemm_1x1(name: &str, block: Block, vec4: bool, batched: bool) -> String {
     let (px, ch) = (block.pixels, block.channels);
     let mut s = entry_point(name);
     let w = &mut s;
@@ -358,7 +365,11 @@ fn gemm_1x1(name: &str, block: Block, vec4: bool) -> String {
                 "var xk = (img * p.in_c_total + p.in_c_offset) * hw + q0;"
             },
             "let wrow = p.cout_pad / 4u;",
-            &format!("var wk = cb * {}u;", ch / 4),
+            &if batched {
+                format!("var wk = img * p.cin * wrow + cb * {}u;", ch / 4)
+            } else {
+                format!("var wk = cb * {}u;", ch / 4)
+            },
         ],
     );
     accumulators(w, px, ch);

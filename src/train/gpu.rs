@@ -13,7 +13,7 @@
 use super::graph::{BnLayer, ConvGrads, ConvLayer, Graph, TrainOps};
 use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
-use crate::ops::conv::grad::{channel_sum, TrainConv2d};
+use crate::ops::conv::grad::{channel_sum, TrainConv2d, WeightGradScratch};
 use crate::ops::nn::activation::{activation, relu_backward};
 use crate::ops::nn::add::add;
 use crate::ops::nn::batch_norm::{batch_norm_apply, batch_norm_frozen_backward};
@@ -38,6 +38,8 @@ pub struct GpuOps<'g> {
     pub m: Vec<Option<GpuTensor>>,
     pub v: Vec<Option<GpuTensor>>,
     convs: Vec<TrainConv2d>,
+    /// The weight gradients' rows, one set of buffers for every layer.
+    scratch: WeightGradScratch,
     pub adam: AdamConfig,
     pass: Option<Pass<'g>>,
 }
@@ -85,6 +87,7 @@ impl<'g> GpuOps<'g> {
             m,
             v,
             convs,
+            scratch: WeightGradScratch::default(),
             adam,
             pass: None,
         })
@@ -263,7 +266,7 @@ impl TrainOps for GpuOps<'_> {
         let dw = x
             .iter()
             .zip(dy)
-            .map(|(x, dy)| conv.record_backward_weight(pass, x, dy))
+            .map(|(x, dy)| conv.record_backward_weight(pass, x, dy, &mut self.scratch))
             .collect::<Result<Slices>>()?;
         let db = match c.bias {
             Some(_) => {

@@ -72,8 +72,8 @@ pub fn median_time(runs: Runs, f: impl FnMut() -> Result<()>) -> Result<f64> {
 /// One label's dispatches in a profile.
 struct LayerTime {
     label: String,
-    /// Distinct kernels in order, Winograd's three as one.
-    kernels: Vec<String>,
+    /// Distinct kernels in order, Winograd's three as one, with their time.
+    kernels: Vec<(String, f64)>,
     seconds: f64,
     flop: f64,
     dispatches: usize,
@@ -105,8 +105,9 @@ pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick
             }
         };
         let l = &mut layers[i];
-        if !l.kernels.contains(&name) {
-            l.kernels.push(name);
+        match l.kernels.iter_mut().find(|(k, _)| *k == name) {
+            Some((_, s)) => *s += t.seconds,
+            None => l.kernels.push((name, t.seconds)),
         }
         l.seconds += t.seconds;
         l.flop += t.flop;
@@ -122,8 +123,8 @@ pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick
         ))
     );
     eprintln!(
-        "  {:<34} {:<22} {:>9} {:>6} {:>8} {:>8} {:>8}",
-        "layer", "kernel", "s", "%", "GFLOP", "GFLOP/s", "x matmul"
+        "  {:<34} {:>9} {:>6} {:>8} {:>8} {:>8}  kernels",
+        "layer", "s", "%", "GFLOP", "GFLOP/s", "x matmul"
     );
     for l in layers {
         let rate = l.flop / l.seconds / 1e9;
@@ -136,10 +137,18 @@ pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick
         } else {
             Default::default()
         };
+        // One kernel: its name; several: each with its share of the time.
+        let kernels = match l.kernels.as_slice() {
+            [(k, _)] => k.clone(),
+            ks => ks
+                .iter()
+                .map(|(k, s)| format!("{k} {s:.3}"))
+                .collect::<Vec<_>>()
+                .join(" + "),
+        };
         eprintln!(
-            "  {:<34} {:<22} {:>9.4} {:>5.1}% {gflop:>8} {rate:>8} {x:>8}",
+            "  {:<34} {:>9.4} {:>5.1}% {gflop:>8} {rate:>8} {x:>8}  {kernels}",
             l.label,
-            l.kernels.join("+"),
             l.seconds,
             100.0 * l.seconds / total
         );

@@ -2,16 +2,17 @@
 //! weight and bias gradients, and `TrainConv2d`, a convolution whose master
 //! weight lives on the device and is packed each step for the forward
 //! kernels (shaders/conv2d.wgsl) and for the transposed convolution that is
-//! its input gradient (shaders/deconv2d.wgsl); the weight-gradient GEMM and
-//! the packing are in shaders/conv2d_grad.wgsl.
+//! its input gradient (shaders/deconv2d.wgsl); the weight-gradient kernels
+//! and the packing are in shaders/conv2d_grad.wgsl, and the weight
+//! gradient's GEMM path also runs conv2d.wgsl's batched 1x1 GEMM.
 
-use super::conv2d::{packed_channels, GpuConv2d};
+use super::conv2d::{packed_channels, ConvParams, GpuConv2d, CONV2D_GEMM_1X1_BATCHED, GEMM_1X1};
 use super::deconv2d::GpuDeconv2d;
 use super::policy::ConvAlgo;
-use super::policy::{DeconvAlgo, KernelPolicy};
+use super::policy::{DeconvAlgo, KernelPolicy, WeightGradAlgo};
 use super::GeomParams;
-use crate::engine::{Gpu, GpuTensor, Kernel, Pass, Shader};
-use crate::error::Result;
+use crate::engine::{grid_1d, Gpu, GpuTensor, Kernel, Pass, Shader, WORKGROUP};
+use crate::error::{Error, Result};
 use crate::ops::channels::{channel_layout, for_each_plane};
 use crate::ops::shape::{dims4, ConvGeom};
 use crate::ops::{dispatch_linear, Activation};
@@ -25,10 +26,20 @@ pub const SHADER: Shader = Shader::new(
 pub const TRANSPOSE_PAD: Kernel = Kernel::new(&SHADER, "transpose_pad");
 /// Weight gradient as a split-K GEMM, 16 channels x 8 taps per invocation.
 pub const CONV2D_WEIGHT_GRAD: Kernel = Kernel::new(&SHADER, "conv2d_weight_grad");
-/// Adds the split-K partial weight gradients in split order.
+/// Adds the partial weight gradients of pixel splits in split order.
 pub const CONV_GRAD_SUM_SPLITS: Kernel = Kernel::new(&SHADER, "conv_grad_sum_splits");
+/// The GEMM path's input rows: the input's taps per pixel (im2row).
+pub const WEIGHT_GRAD_INPUT_ROWS: Kernel = Kernel::new(&SHADER, "weight_grad_input_rows");
+/// The GEMM path's output-gradient rows: dy's channels per pixel.
+pub const WEIGHT_GRAD_OUTPUT_ROWS: Kernel = Kernel::new(&SHADER, "weight_grad_output_rows");
 /// Every kernel above, for `ops::all_kernels`.
-pub const KERNELS: &[Kernel] = &[TRANSPOSE_PAD, CONV2D_WEIGHT_GRAD, CONV_GRAD_SUM_SPLITS];
+pub const KERNELS: &[Kernel] = &[
+    TRANSPOSE_PAD,
+    CONV2D_WEIGHT_GRAD,
+    CONV_GRAD_SUM_SPLITS,
+    WEIGHT_GRAD_INPUT_ROWS,
+    WEIGHT_GRAD_OUTPUT_ROWS,
+];
 
 /// CPU reference of the input gradient: dx `[n, cin, h, w]` of a convolution
 /// whose input was `input_hw`, written as a scatter of each output
@@ -169,6 +180,13 @@ pub struct ConvGradParams {
     pub rows: u32,
     pub cols: u32,
     pub rows_pad: u32,
+    /// The GEMM path: the round's first split, the input rows' length (K
+    /// rounded up to whole vec4s), the output-gradient rows' length, and
+    /// whether `conv_grad_sum_splits` adds to what dw holds.
+    pub split0: u32,
+    pub k_pitch: u32,
+    pub cout_pad: u32,
+    pub accumulate: u32,
 }
 
 impl ConvGradParams {
@@ -356,54 +374,299 @@ impl TrainConv2d {
         deconv.record(pass, dy, Activation::None, algo)
     }
 
-    /// dw `[cout, cin, kh, kw]` as the GEMM `dw[co, k] = sum over pixels of
-    /// dy[co, pixel] * im2col(x)[pixel, k]`, split over pixel ranges whose
-    /// partial sums are then added in split order.
+    /// dw `[cout, cin, kh, kw]` with the kernel `KernelPolicy::weight_grad`
+    /// picks for this layer; the GEMM path's rows go through `scratch`.
     pub fn record_backward_weight(
         &self,
         pass: &mut Pass,
         x: &GpuTensor,
         dy: &GpuTensor,
+        scratch: &mut WeightGradScratch,
+    ) -> Result<GpuTensor> {
+        let c = &self.conv;
+        let algo = KernelPolicy::for_gpu(pass.gpu())?.weight_grad(c.cin * c.kh * c.kw);
+        self.record_backward_weight_with(pass, x, dy, algo, scratch)
+    }
+
+    /// dw `[cout, cin, kh, kw]`, the GEMM `dw[co, k] = sum over pixels of
+    /// dy[co, pixel] * im2col(x)[pixel, k]`, with a given kernel.
+    pub fn record_backward_weight_with(
+        &self,
+        pass: &mut Pass,
+        x: &GpuTensor,
+        dy: &GpuTensor,
+        algo: WeightGradAlgo,
+        scratch: &mut WeightGradScratch,
     ) -> Result<GpuTensor> {
         const OP: &str = "conv2d_backward_weight";
         let c = &self.conv;
         let xs = dims4(OP, &x.shape)?;
         let g = ConvGeom::new(xs, [c.cout, c.cin, c.kh, c.kw], c.stride, c.pad)?;
         g.expect_output(OP, &dy.shape)?;
-        let k = g.cin * g.kh * g.kw;
-        // conv2d_weight_grad's block: 16 output channels x 8 taps.
-        let blocks = g.cout.div_ceil(16) * k.div_ceil(8);
-        let (splits, per) = weight_grad_splits(blocks, g.n * g.ho * g.wo);
-        let params = ConvGradParams {
-            splits: splits as u32,
-            pixels_per_split: per as u32,
-            ..ConvGradParams::geometry(&g)
-        };
         let dw = pass.gpu().alloc(&[g.cout, g.cin, g.kh, g.kw])?;
         pass.add_flop(2.0 * g.macs() as f64);
-        let partial = if splits == 1 {
-            dw.clone()
-        } else {
-            pass.gpu().alloc(&[splits, g.cout, k])?
-        };
+        match algo {
+            WeightGradAlgo::SplitK => record_split_k(pass, &g, x, dy, &dw)?,
+            WeightGradAlgo::Im2rowGemm => {
+                record_rows_gemm(pass, &g, x, dy, &dw, &c.placeholder, scratch)?
+            }
+        }
+        Ok(dw)
+    }
+}
+
+/// The split-K kernel: pixel ranges whose partial sums are then added in
+/// split order.
+fn record_split_k(
+    pass: &mut Pass,
+    g: &ConvGeom,
+    x: &GpuTensor,
+    dy: &GpuTensor,
+    dw: &GpuTensor,
+) -> Result<()> {
+    let k = g.cin * g.kh * g.kw;
+    // conv2d_weight_grad's block: 16 output channels x 8 taps.
+    let blocks = g.cout.div_ceil(16) * k.div_ceil(8);
+    let (splits, per) = weight_grad_splits(blocks, g.n * g.ho * g.wo);
+    let params = ConvGradParams {
+        splits: splits as u32,
+        pixels_per_split: per as u32,
+        ..ConvGradParams::geometry(g)
+    };
+    let partial = if splits == 1 {
+        dw.clone()
+    } else {
+        pass.gpu().alloc(&[splits, g.cout, k])?
+    };
+    dispatch_linear(
+        pass,
+        CONV2D_WEIGHT_GRAD,
+        &params,
+        &[&partial, x, dy],
+        splits * blocks,
+    )?;
+    if splits > 1 {
         dispatch_linear(
             pass,
-            CONV2D_WEIGHT_GRAD,
+            CONV_GRAD_SUM_SPLITS,
             &params,
-            &[&partial, x, dy],
-            splits * blocks,
+            &[dw, &partial],
+            dw.len(),
         )?;
-        if splits > 1 {
+    }
+    Ok(())
+}
+
+/// The GEMM path aims for about this many GEMM invocations (32 x 16 blocks
+/// times pixel splits), enough to keep every core of a CPU adapter busy...
+const ROWS_GEMM_INVOCATIONS: usize = 4096;
+/// ...with splits of at least this many pixels, so that writing and adding
+/// each split's partial dw stays small beside its GEMM...
+const MIN_ROWS_PER_SPLIT: usize = 256;
+/// ...and at most this many: the GEMM loops over a split's pixels, and
+/// lavapipe ends a kernel's loops after 65535 iterations.
+const MAX_ROWS_PER_SPLIT: usize = 32768;
+/// By default the rows of one round (of splits) take at most this much
+/// memory each (or the adapter's largest binding, if smaller): a batch's
+/// im2row is 2.8 GB at conv1, batch 64, so rounds reuse one scratch buffer.
+const ROWS_BYTES: u64 = 128 << 20;
+
+/// How the GEMM path cuts a layer's pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RowsPlan {
+    /// Pixels per split (the GEMM's K).
+    pub per_split: usize,
+    pub splits: usize,
+    /// Splits per round, whose rows fit the scratch budget at once.
+    pub per_round: usize,
+    /// Input rows' length: K rounded up to whole vec4s.
+    pub k_pitch: usize,
+}
+
+/// The GEMM path's plan for `g` when each set of rows may take `budget`
+/// bytes; depends on the shapes alone, so a step's reduction order never
+/// changes.
+pub fn rows_plan(g: &ConvGeom, budget: u64) -> Result<RowsPlan> {
+    let k = g.cin * g.kh * g.kw;
+    let k_pitch = k.next_multiple_of(4);
+    let row_bytes = (k_pitch.max(packed_channels(g.cout)) * 4) as u64;
+    let most = (budget / row_bytes) as usize;
+    if most == 0 {
+        return Err(Error::op(
+            "conv2d_backward_weight",
+            format!("one pixel's {k} taps do not fit a storage binding of {budget} bytes"),
+        ));
+    }
+    let pixels = g.n * g.ho * g.wo;
+    let blocks = k_pitch.div_ceil(GEMM_1X1.pixels) * g.cout.div_ceil(GEMM_1X1.channels);
+    let wanted = ROWS_GEMM_INVOCATIONS.div_ceil(blocks).max(1);
+    // Splits short enough that a round holds `wanted` of them where the
+    // budget allows: a round's GEMM is one dispatch, its splits its
+    // parallelism.
+    let per_split = pixels
+        .div_ceil(wanted)
+        .min(most / wanted)
+        .max(MIN_ROWS_PER_SPLIT)
+        .min(pixels)
+        .min(MAX_ROWS_PER_SPLIT)
+        .min(most)
+        .max(1);
+    let splits = pixels.div_ceil(per_split);
+    Ok(RowsPlan {
+        per_split,
+        splits,
+        per_round: (most / per_split).clamp(1, splits),
+        k_pitch,
+    })
+}
+
+/// Device buffers for the GEMM path's rows, shared by every layer of a
+/// training step: a pass keeps each buffer it binds alive until it is
+/// submitted, so buffers of their own per layer would add up to gigabytes
+/// at batch 64. Dispatches in one pass run in order, so reuse is safe.
+pub struct WeightGradScratch {
+    input_rows: Option<GpuTensor>,
+    output_rows: Option<GpuTensor>,
+    /// Bytes each set of rows may take (then capped by the binding limit).
+    budget: u64,
+}
+
+impl Default for WeightGradScratch {
+    fn default() -> Self {
+        Self::with_budget(ROWS_BYTES)
+    }
+}
+
+impl WeightGradScratch {
+    /// Rows of at most `bytes` each: a layer then runs in more, smaller
+    /// rounds, for devices short of memory (and for tests of the rounds).
+    pub fn with_budget(bytes: u64) -> Self {
+        WeightGradScratch {
+            input_rows: None,
+            output_rows: None,
+            budget: bytes,
+        }
+    }
+
+    /// At least `len` floats of `slot`, grown (replaced) when too small.
+    fn buffer(slot: &mut Option<GpuTensor>, gpu: &Gpu, len: usize) -> Result<GpuTensor> {
+        if let Some(t) = slot.as_ref().filter(|t| t.len() >= len) {
+            return Ok(t.clone());
+        }
+        let t = gpu.alloc(&[len])?;
+        *slot = Some(t.clone());
+        Ok(t)
+    }
+}
+
+/// The GEMM path (`WeightGradAlgo::Im2rowGemm`): per round of pixel
+/// splits, the input's taps and dy's channels written as rows per pixel,
+/// then the batched 1x1 GEMM, whose "image" s is split s (its weights
+/// split s's dy rows), into partial sums that `conv_grad_sum_splits` adds
+/// to dw in split order.
+fn record_rows_gemm(
+    pass: &mut Pass,
+    g: &ConvGeom,
+    x: &GpuTensor,
+    dy: &GpuTensor,
+    dw: &GpuTensor,
+    placeholder: &GpuTensor,
+    scratch: &mut WeightGradScratch,
+) -> Result<()> {
+    let gpu = pass.gpu();
+    let plan = rows_plan(g, scratch.budget.min(gpu.max_binding()))?;
+    gpu.check_loop_count(
+        "conv2d_backward_weight",
+        &format!("a split of {} pixels", plan.per_split),
+        plan.per_split as u64,
+    )?;
+    let k = g.cin * g.kh * g.kw;
+    let cout_pad = packed_channels(g.cout);
+    let rows = plan.per_round * plan.per_split;
+    let input_rows = WeightGradScratch::buffer(&mut scratch.input_rows, gpu, rows * plan.k_pitch)?;
+    let output_rows = WeightGradScratch::buffer(&mut scratch.output_rows, gpu, rows * cout_pad)?;
+    let partial = if plan.splits == 1 {
+        dw.clone()
+    } else {
+        gpu.alloc(&[plan.per_round, g.cout, k])?
+    };
+    for split0 in (0..plan.splits).step_by(plan.per_round) {
+        let splits = plan.per_round.min(plan.splits - split0);
+        let params = ConvGradParams {
+            splits: splits as u32,
+            pixels_per_split: plan.per_split as u32,
+            split0: split0 as u32,
+            k_pitch: plan.k_pitch as u32,
+            cout_pad: cout_pad as u32,
+            accumulate: (split0 > 0) as u32,
+            ..ConvGradParams::geometry(g)
+        };
+        let rows = splits * plan.per_split;
+        dispatch_linear(
+            pass,
+            WEIGHT_GRAD_INPUT_ROWS,
+            &params,
+            &[&input_rows, x],
+            rows * plan.k_pitch.div_ceil(16),
+        )?;
+        dispatch_linear(
+            pass,
+            WEIGHT_GRAD_OUTPUT_ROWS,
+            &params,
+            &[&output_rows, dy],
+            rows * cout_pad / 16,
+        )?;
+        // Split s as an "image" of `per_split` channels of one row of
+        // k_pitch pixels, its weights [per_split][cout_pad], its output
+        // [cout][K] (the first K of the row's pixels).
+        let multiply = ConvParams {
+            geom: GeomParams {
+                n: splits as u32,
+                cin: plan.per_split as u32,
+                h: 1,
+                w: plan.k_pitch as u32,
+                cout: g.cout as u32,
+                ho: 1,
+                wo: k as u32,
+                kh: 1,
+                kw: 1,
+                stride_h: 1,
+                stride_w: 1,
+                pad_h: 0,
+                pad_w: 0,
+            },
+            cout_pad: cout_pad as u32,
+            in_c_total: plan.per_split as u32,
+            out_c_total: g.cout as u32,
+            ..Default::default()
+        };
+        pass.dispatch(
+            CONV2D_GEMM_1X1_BATCHED,
+            &multiply,
+            &[
+                &input_rows,
+                &output_rows,
+                placeholder,
+                placeholder,
+                &partial,
+            ],
+            grid_1d(
+                gpu,
+                GEMM_1X1.threads(splits, plan.k_pitch, g.cout),
+                WORKGROUP,
+            )?,
+        );
+        if plan.splits > 1 {
             dispatch_linear(
                 pass,
                 CONV_GRAD_SUM_SPLITS,
                 &params,
-                &[&dw, &partial],
+                &[dw, &partial],
                 dw.len(),
             )?;
         }
-        Ok(dw)
     }
+    Ok(())
 }
 
 #[cfg(test)]

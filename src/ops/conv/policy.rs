@@ -110,6 +110,27 @@ impl DeconvAlgo {
     ];
 }
 
+/// How the trainer computes a convolution's weight gradient.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightGradAlgo {
+    /// A split-K GEMM over the implicit im2col of the input, 16 channels x
+    /// 8 taps per invocation, every input value a gathered tap.
+    SplitK,
+    /// Both operands written as rows per pixel (im2row of the input, the
+    /// output gradient transposed), then the batched 1x1 GEMM kernel, one
+    /// "image" per split of the pixels: 32 channels x 16 taps per
+    /// invocation, whole vec4 loads and no bounds checks in its K loop.
+    Im2rowGemm,
+}
+
+impl WeightGradAlgo {
+    /// The `DTP_WEIGHT_GRAD_KERNEL` values.
+    pub const NAMES: [(&'static str, WeightGradAlgo); 2] = [
+        ("splitk", WeightGradAlgo::SplitK),
+        ("gemm", WeightGradAlgo::Im2rowGemm),
+    ];
+}
+
 /// The kernel choice: a forced kernel where `conv` or `deconv` is set, else
 /// per layer by adapter type (and, for convolutions, layer shape). A model
 /// starts from `KernelPolicy::for_gpu` when it is made, and `set_kernels`
@@ -125,12 +146,15 @@ pub struct KernelPolicy {
     pub winograd: bool,
     /// `DTP_DECONV_KERNEL`, one of `DeconvAlgo::NAMES`.
     pub deconv: Option<DeconvAlgo>,
+    /// `DTP_WEIGHT_GRAD_KERNEL`, one of `WeightGradAlgo::NAMES`.
+    pub weight_grad: Option<WeightGradAlgo>,
 }
 
 impl KernelPolicy {
     /// The policy for `gpu`'s adapter with the environment's overrides:
     /// `DTP_CONV_KERNEL` and `DTP_DECONV_KERNEL` if set (an unknown value
-    /// is an error listing the valid ones), `DTP_WINOGRAD=off`, and
+    /// is an error listing the valid ones), `DTP_WEIGHT_GRAD_KERNEL`,
+    /// `DTP_WINOGRAD=off`, and
     /// `DTP_KERNEL_TABLE=gpu|cpu`, which replaces the adapter's own type in
     /// every choice, so that a CPU adapter such as lavapipe runs the table
     /// discrete GPUs get (and the other way round).
@@ -141,6 +165,7 @@ impl KernelPolicy {
             conv: o.conv,
             winograd: o.winograd,
             deconv: o.deconv,
+            weight_grad: o.weight_grad,
         })
     }
 
@@ -230,6 +255,17 @@ impl KernelPolicy {
         }
     }
 
+    /// The weight-gradient kernel for a layer of `k` = cin x kh x kw taps:
+    /// on CPU adapters the GEMM path from `WEIGHT_GRAD_GEMM_MIN_K` taps,
+    /// the split-K kernel below; on GPUs the split-K kernel, whose small
+    /// blocks suit their registers (the GEMM's 512 accumulators would not).
+    pub fn weight_grad(&self, k: usize) -> WeightGradAlgo {
+        self.weight_grad.unwrap_or(match self.adapter {
+            AdapterChoice::Cpu if k >= WEIGHT_GRAD_GEMM_MIN_K => WeightGradAlgo::Im2rowGemm,
+            _ => WeightGradAlgo::SplitK,
+        })
+    }
+
     /// Blocked on CPU adapters, register-tiled on GPUs.
     pub fn deconv(&self) -> DeconvAlgo {
         self.deconv.unwrap_or(match self.adapter {
@@ -250,6 +286,14 @@ const IM2COL_MIN_COUT: usize = 64;
 const IM2COL_MIN_COUT_LARGE: usize = 256;
 /// Output pixels from which im2col pays.
 const IM2COL_MIN_PIXELS: usize = 64;
+/// Taps (cin x kh x kw) from which the weight gradient's GEMM path beats
+/// the split-K kernel on CPU adapters. ResNet-18 at batch 8 on lavapipe
+/// (examples/weight_grad_times.rs): 1.5x faster on the 3x3 layers of 256 and
+/// 512 channels (K = 2304, 4608), 1.1x at 128 (K = 1152); level with it on
+/// conv1 (K = 882) and the 64-channel layers (K = 576), where its rows
+/// would cost memory for nothing (355 MB at conv1, batch 8); slower on the
+/// 1x1 downsamples.
+const WEIGHT_GRAD_GEMM_MIN_K: usize = 1024;
 
 /// Whether im2col plus the 1x1 GEMM beats the blocked kernels on a CPU
 /// adapter (per-layer profiles of ResNet-18, FlowNet2-CSS and YOLOv3 on
@@ -297,6 +341,7 @@ struct Overrides {
     conv: Option<ConvAlgo>,
     winograd: bool,
     deconv: Option<DeconvAlgo>,
+    weight_grad: Option<WeightGradAlgo>,
 }
 
 /// The environment's overrides, read once per process: launchers that ask
@@ -313,6 +358,7 @@ fn overrides() -> Result<Overrides> {
             conv: forced("DTP_CONV_KERNEL", &ConvAlgo::NAMES)?,
             winograd: forced("DTP_WINOGRAD", &[("on", true), ("off", false)])?.unwrap_or(true),
             deconv: forced("DTP_DECONV_KERNEL", &DeconvAlgo::NAMES)?,
+            weight_grad: forced("DTP_WEIGHT_GRAD_KERNEL", &WeightGradAlgo::NAMES)?,
         })
     };
     ONCE.get_or_init(|| read().map_err(|e| e.to_string()))
@@ -356,6 +402,12 @@ mod tests {
         for (name, algo) in DeconvAlgo::NAMES {
             assert_eq!(
                 parse("DTP_DECONV_KERNEL", name, &DeconvAlgo::NAMES).unwrap(),
+                algo
+            );
+        }
+        for (name, algo) in WeightGradAlgo::NAMES {
+            assert_eq!(
+                parse("DTP_WEIGHT_GRAD_KERNEL", name, &WeightGradAlgo::NAMES).unwrap(),
                 algo
             );
         }

@@ -9,6 +9,8 @@ use crate::tensor::Tensor;
 pub const SHADER: Shader = Shader::new("pool.wgsl", include_str!("../../../shaders/pool.wgsl"));
 pub const MAX_POOL2D: Kernel = Kernel::new(&SHADER, "max_pool2d");
 pub const GLOBAL_AVG_POOL: Kernel = Kernel::new(&SHADER, "global_avg_pool");
+/// Each window's argmax, for the backward.
+pub const MAX_POOL2D_ARGMAX: Kernel = Kernel::new(&SHADER, "max_pool2d_argmax");
 /// Gather form: each input element sums the dy of the windows it wins.
 pub const MAX_POOL2D_BACKWARD: Kernel = Kernel::new(&SHADER, "max_pool2d_backward");
 pub const GLOBAL_AVG_POOL_BACKWARD: Kernel = Kernel::new(&SHADER, "global_avg_pool_backward");
@@ -16,6 +18,7 @@ pub const GLOBAL_AVG_POOL_BACKWARD: Kernel = Kernel::new(&SHADER, "global_avg_po
 pub const KERNELS: &[Kernel] = &[
     MAX_POOL2D,
     GLOBAL_AVG_POOL,
+    MAX_POOL2D_ARGMAX,
     MAX_POOL2D_BACKWARD,
     GLOBAL_AVG_POOL_BACKWARD,
 ];
@@ -258,8 +261,10 @@ pub fn global_avg_pool(pass: &mut Pass, x: &GpuTensor) -> Result<GpuTensor> {
     Ok(y)
 }
 
-/// Gather form (each input element sums the dy of windows whose argmax it is,
-/// recomputing the argmax): no atomics, deterministic.
+/// Gather form (each input element sums the dy of windows whose argmax it
+/// is, the argmax found once per window first): no atomics, deterministic.
+/// Before the argmax pass each input element recomputed the argmax of every
+/// window over it: 0.55 s of a 13.6 s training step at batch 8 on lavapipe.
 pub fn max_pool2d_backward(
     pass: &mut Pass,
     x: &GpuTensor,
@@ -269,9 +274,18 @@ pub fn max_pool2d_backward(
     pad: usize,
 ) -> Result<GpuTensor> {
     let [n, c, ho, wo] = check_pool_grad(&x.shape, &dy.shape, kernel, stride, pad)?;
-    let dx = pass.gpu().alloc(&x.shape)?;
+    let (h, w) = (x.shape[2], x.shape[3]);
+    if h * w >= 1 << 24 {
+        return Err(Error::op(
+            "max_pool2d_backward",
+            format!("a {h}x{w} plane: the argmax index would not be exact as an f32"),
+        ));
+    }
     let params = PoolParams::max_pool(&x.shape, [n, c, ho, wo], kernel, stride, pad);
-    dispatch_linear(pass, MAX_POOL2D_BACKWARD, &params, &[&dx, x, dy], x.len())?;
+    let argmax = pass.gpu().alloc(&dy.shape)?;
+    dispatch_linear(pass, MAX_POOL2D_ARGMAX, &params, &[&argmax, x], argmax.len())?;
+    let dx = pass.gpu().alloc(&x.shape)?;
+    dispatch_linear(pass, MAX_POOL2D_BACKWARD, &params, &[&dx, &argmax, dy], x.len())?;
     Ok(dx)
 }
 
