@@ -1,7 +1,8 @@
 // Winograd F(4x4, 3x3) for 3x3 stride-1 convolutions, NCHW (see
 // src/ops/conv/winograd.rs): an input transform, 36 independent GEMMs (one per
 // transform point) and an output transform with the conv epilogue (bias,
-// then a residual before or after the activation, as conv2d.wgsl's store).
+// then a residual before or after the activation, as conv2d.wgsl's store),
+// plus the weight transform for weights that change on the device.
 // Input, output and residual may be channel slices of larger tensors.
 // Each entry point binds only what it uses; the buffers at one binding
 // number differ between entry points.
@@ -16,7 +17,7 @@ struct WinogradParams {
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
     tiles_h: u32, tiles_w: u32, tiles: u32, tiles_pad: u32,
-    point0: u32, points: u32, _pad1: u32, _pad2: u32,
+    point0: u32, points: u32, flip: u32, _pad: u32,
 }
 // end generated
 
@@ -32,6 +33,11 @@ struct WinogradParams {
 @group(0) @binding(1) var<storage, read> vin: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> uw: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> mout: array<vec4<f32>>;
+
+// winograd_weights: a master weight in PyTorch layout, one chunk of the
+// transformed weights [points][cin][cout_pad] from point p.point0.
+@group(0) @binding(1) var<storage, read> master: array<f32>;
+@group(0) @binding(2) var<storage, read_write> uout: array<f32>;
 
 // winograd_output
 @group(0) @binding(1) var<storage, read> prods: array<vec4<f32>>;
@@ -553,6 +559,69 @@ fn winograd_gemm_small(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(n
     mout[m + 3u * cp4 + 7u] = acc_3_7;
 }
 // end generated
+
+// G v (6 values) for a column v of 3 filter taps: the rows of G in
+// src/ops/conv/winograd.rs.
+fn g_times(v: vec3<f32>) -> array<f32, 6> {
+    return array<f32, 6>(
+        v.x / 4.0,
+        -(v.x + v.y + v.z) / 6.0,
+        -(v.x - v.y + v.z) / 6.0,
+        v.x / 24.0 + v.y / 12.0 + v.z / 6.0,
+        v.x / 24.0 - v.y / 12.0 + v.z / 6.0,
+        v.z,
+    );
+}
+
+// Tap (ky, kx) of this layer's filter from input channel ci to output
+// channel co. With p.flip the master is the weight [cin][cout][3][3] of the
+// convolution whose input gradient this layer is, flipped: the layer's
+// filter is W[ci][co][2 - ky][2 - kx].
+fn master_tap(co: u32, ci: u32, ky: u32, kx: u32) -> f32 {
+    if (p.flip != 0u) {
+        return master[((ci * p.cout + co) * 3u + 2u - ky) * 3u + 2u - kx];
+    }
+    return master[((co * p.cin + ci) * 3u + ky) * 3u + kx];
+}
+
+// The weight transform G g GT on the device, for weights that change every
+// step (training): one invocation per (input channel, padded output
+// channel) writes its 36 points that lie in the chunk, zero for the padding
+// channels, as transform_weights lays them out.
+@compute @workgroup_size(64)
+fn winograd_weights(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    if (id >= p.cin * p.cout_pad) {
+        return;
+    }
+    let co = id % p.cout_pad;
+    let ci = id / p.cout_pad;
+    // g[ky][kx], zero for the padding channels.
+    var g: array<vec3<f32>, 3>;
+    if (co < p.cout) {
+        for (var ky = 0u; ky < 3u; ky++) {
+            g[ky] = vec3<f32>(master_tap(co, ci, ky, 0u), master_tap(co, ci, ky, 1u), master_tap(co, ci, ky, 2u));
+        }
+    }
+    // t = G g (6 x 3), column by column.
+    var t: array<vec3<f32>, 6>;
+    for (var kx = 0u; kx < 3u; kx++) {
+        var column = g_times(vec3<f32>(g[0][kx], g[1][kx], g[2][kx]));
+        for (var i = 0u; i < 6u; i++) {
+            t[i][kx] = column[i];
+        }
+    }
+    // u = t GT (6 x 6), row by row.
+    for (var i = 0u; i < 6u; i++) {
+        var row = g_times(t[i]);
+        for (var j = 0u; j < 6u; j++) {
+            let point = i * 6u + j;
+            if (point >= p.point0 && point < p.point0 + p.points) {
+                uout[((point - p.point0) * p.cin + ci) * p.cout_pad + co] = row[j];
+            }
+        }
+    }
+}
 
 // Bias, residual and activation for channel `co` at `r` = oy * wo + ox of
 // image `img`, then the store (as conv2d.wgsl's store).

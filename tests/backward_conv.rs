@@ -302,6 +302,90 @@ fn pack_then_forward_equals_conv2d_ref() {
     }
 }
 
+/// On 3x3 stride-1 layers the trainer's forward and input gradient can run
+/// as Winograd over weights transformed on the device at each pack: against
+/// `conv2d_ref` and `conv2d_backward_input_ref`, at odd map sizes and
+/// channel counts, every padding the input gradient takes (2 - pad), and
+/// again after the master weight changes on the device.
+#[test]
+fn winograd_forward_and_input_gradient_match_cpu() {
+    let c = |input, cout, pad, bias| ConvCase {
+        input,
+        cout,
+        k: 3,
+        stride: 1,
+        pad,
+        bias,
+    };
+    let cases = [
+        c([3, 5, 13, 11], 7, 1, true),
+        c([3, 6, 13, 11], 70, 1, false),
+        c([2, 9, 11, 13], 10, 0, true),
+        c([1, 4, 7, 9], 5, 2, false),
+        c([1, 37, 6, 7], 40, 1, true),
+    ];
+    for (i, case) in cases.iter().enumerate() {
+        let salt = 700 + 10 * i as u64;
+        let x = random(&case.input, salt);
+        let dy = random(&case.output_shape(), salt + 1);
+        let b = case.bias.then(|| random(&[case.cout], salt + 2));
+        let w = random(&case.weight_shape(), salt + 3);
+        let w2 = random(&case.weight_shape(), salt + 4);
+        let conv = train_conv(case, &w, b.as_ref());
+        let (xg, dyg) = (gpu().upload(&x).unwrap(), gpu().upload(&dy).unwrap());
+        let s = (case.stride, case.stride);
+        let p = (case.pad, case.pad);
+        let hw = (case.input[2], case.input[3]);
+        for (round, weight) in [&w, &w2].into_iter().enumerate() {
+            if round > 0 {
+                gpu().queue.write_buffer(
+                    &conv.weight().buffer,
+                    0,
+                    bytemuck::cast_slice(weight.data()),
+                );
+            }
+            let mut pass = gpu().pass();
+            conv.record_pack(&mut pass).unwrap();
+            let y = conv
+                .record_forward(&mut pass, &xg, ConvAlgo::Winograd)
+                .unwrap();
+            let dx = conv
+                .record_backward_input_winograd(&mut pass, &dyg, &case.input)
+                .unwrap();
+            let got = pass.finish(&[&y, &dx]).unwrap();
+            let want_y = conv2d_ref(&x, weight, b.as_ref(), s, p).unwrap();
+            let want_dx = conv2d_backward_input_ref(&dy, weight, hw, s, p).unwrap();
+            assert_eq!(got[0].shape(), want_y.shape());
+            assert_eq!(got[1].shape(), case.input);
+            assert_close(
+                &format!("winograd forward {case:?} round {round}"),
+                got[0].data(),
+                want_y.data(),
+                TOL,
+            );
+            assert_close(
+                &format!("winograd input grad {case:?} round {round}"),
+                got[1].data(),
+                want_dx.data(),
+                TOL,
+            );
+        }
+    }
+    // Strided layers have no Winograd input gradient.
+    let strided = c([1, 4, 9, 9], 5, 1, false);
+    let strided = ConvCase {
+        stride: 2,
+        ..strided
+    };
+    let conv = train_conv(&strided, &random(&strided.weight_shape(), 790), None);
+    let dy = gpu().upload(&random(&strided.output_shape(), 791)).unwrap();
+    let mut pass = gpu().pass();
+    let Err(e) = conv.record_backward_input_winograd(&mut pass, &dy, &strided.input) else {
+        panic!("a stride-2 input gradient ran as Winograd");
+    };
+    assert!(e.to_string().contains("stride (2, 2)"), "{e}");
+}
+
 /// Central differences of `sum(r * f(x))` with respect to every element of
 /// `x`, against `analytic` (the backward of `f` at dy = r).
 fn finite_differences(

@@ -454,6 +454,7 @@ fn uniform_structs_match_rust() {
                 tiles_pad,
                 point0,
                 points,
+                flip,
             }),
         ),
         (

@@ -2,7 +2,8 @@
 //! (`conv2d_ref`, f64 accumulation): odd map sizes, channel counts that are
 //! not multiples of any tile, channel slices, the epilogue, and every 3x3
 //! stride-1 layer shape class of ResNet-18, YOLOv3 and FlowNet2-CSS on
-//! small maps. Outputs are poisoned with NaN.
+//! small maps; and the device weight transform against `transform_weights`.
+//! Outputs are poisoned with NaN.
 
 mod common;
 
@@ -12,6 +13,7 @@ use dtp::ops::channels::Channels;
 use dtp::ops::concat::slice_channels_ref;
 use dtp::ops::conv::conv2d::{conv2d_ref, Residual};
 use dtp::ops::conv::policy::{ConvShape, KernelPolicy};
+use dtp::ops::conv::winograd::{transform_weights, Filters, WinogradWeights};
 use dtp::ops::nn::activation::activation_ref;
 use dtp::ops::nn::add::add_ref;
 use dtp::ops::{Activation, ConvAlgo, GpuConv2d};
@@ -234,4 +236,86 @@ fn policy_chooses_winograd_on_deep_3x3_stride_1_layers_only() {
         forced.conv(&shape(64, 64, 3, 2, true)),
         cpu.conv(&shape(64, 64, 3, 2, true))
     );
+}
+
+/// `W'[ci][co][ky][kx] = W[co][ci][2 - ky][2 - kx]` of `w` `[cout, cin, 3, 3]`.
+fn flipped_transposed(w: &Tensor) -> Tensor {
+    let (cout, cin) = (w.shape()[0], w.shape()[1]);
+    let mut t = Tensor::zeros(&[cin, cout, 3, 3]);
+    for co in 0..cout {
+        for ci in 0..cin {
+            for k in 0..9 {
+                t.data_mut()[(ci * cout + co) * 9 + k] = w.data()[(co * cin + ci) * 9 + 8 - k];
+            }
+        }
+    }
+    t
+}
+
+/// The device transform of master `w` against `transform_weights` of the
+/// filters it is asked for, all chunks read back in point order.
+fn check_device_transform(w: &Tensor, filters: Filters, salt: u64) {
+    let gpu = gpu();
+    let filters_of = match filters {
+        Filters::Forward => w.clone(),
+        Filters::FlippedTransposed => flipped_transposed(w),
+    };
+    let (cout, cin) = (filters_of.shape()[0], filters_of.shape()[1]);
+    let u = WinogradWeights::on_device(gpu, cin, cout).unwrap();
+    let master = gpu.upload(w).unwrap();
+    let mut pass = gpu.pass();
+    u.record_transform(&mut pass, &master, filters).unwrap();
+    let chunks: Vec<_> = u.chunks().iter().map(|(_, c)| c).collect();
+    let got: Vec<f32> = pass
+        .finish(&chunks)
+        .unwrap()
+        .iter()
+        .flat_map(|t| t.data().to_vec())
+        .collect();
+    let want = transform_weights(&filters_of).unwrap();
+    eprintln!("{filters:?} of {:?}: {} chunks", w.shape(), chunks.len());
+    assert_close(
+        &format!(
+            "device weight transform {filters:?} of {:?} ({} chunks, salt {salt})",
+            w.shape(),
+            chunks.len()
+        ),
+        &got,
+        &want,
+        TOL,
+    );
+}
+
+#[test]
+fn device_weight_transform_matches_the_host_one() {
+    // Master shapes [cout, cin]: odd counts, and 70 (not a multiple of 4,
+    // over 64) as the layer's output channels in either mode.
+    for (i, [cout, cin]) in [[7, 5], [70, 9], [9, 70], [1, 3]].into_iter().enumerate() {
+        let s = seed(60 + i as u64);
+        let w = Tensor::random(&[cout, cin, 3, 3], s, -1.0, 1.0);
+        check_device_transform(&w, Filters::Forward, s);
+        check_device_transform(&w, Filters::FlippedTransposed, s);
+    }
+    // FlowNet's conv6_1 size: 151 MB of points, two storage bindings on
+    // lavapipe, so the chunks' first points are exercised (the chunking is
+    // the same in both modes).
+    let s = seed(65);
+    let w = Tensor::random(&[1024, 1024, 3, 3], s, -1.0, 1.0);
+    check_device_transform(&w, Filters::Forward, s);
+}
+
+#[test]
+fn device_weight_transform_refuses_a_master_of_another_shape() {
+    let gpu = gpu();
+    let u = WinogradWeights::on_device(gpu, 5, 7).unwrap();
+    let master = gpu.upload(&Tensor::zeros(&[7, 5, 3, 3])).unwrap();
+    let mut pass = gpu.pass();
+    u.record_transform(&mut pass, &master, Filters::Forward)
+        .unwrap();
+    let Err(e) = u.record_transform(&mut pass, &master, Filters::FlippedTransposed) else {
+        panic!("a [7, 5, 3, 3] master was taken as [5, 7, 3, 3]");
+    };
+    let e = e.to_string();
+    assert!(e.contains("[7, 5, 3, 3]") && e.contains("[5, 7, 3, 3]"), "{e}");
+    assert!(WinogradWeights::on_device(gpu, 0, 7).is_err());
 }

@@ -90,7 +90,7 @@ fn params(name: &str) -> String {
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
     tiles_h: u32, tiles_w: u32, tiles: u32, tiles_pad: u32,
-    point0: u32, points: u32, _pad1: u32, _pad2: u32,
+    point0: u32, points: u32, flip: u32, _pad: u32,
 "
         }
         _ => panic!("no params struct {name}"),

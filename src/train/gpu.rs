@@ -230,7 +230,7 @@ impl TrainOps for GpuOps<'_> {
             .first()
             .ok_or_else(|| Error::Invalid("an empty batch".into()))?;
         let conv = &self.convs[c.index];
-        // Weights packed on the device: no Winograd weights, a direct kernel.
+        // Winograd on 3x3 stride-1 layers where the policy chooses it.
         let algo = conv.choose(&KernelPolicy::for_gpu(self.gpu)?, &first.shape)?;
         let pass = self.pass.as_mut().expect("begin() before recording");
         pass.set_label(&format!("{} forward", c.name));

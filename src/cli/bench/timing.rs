@@ -85,8 +85,11 @@ struct LayerTime {
 pub fn print_profile(times: Vec<StepTime>, shape: &[usize], flop: f64, yardstick: Option<f64>) {
     let mut layers: Vec<LayerTime> = Vec::new();
     for t in times {
-        // Entry points name kernels uniquely; Winograd's three passes are one.
-        let name = if *t.kernel.shader == crate::ops::conv::winograd::SHADER {
+        // Entry points name kernels uniquely; Winograd's three passes are one
+        // (its weight transform, in the trainer's packing, is apart).
+        let name = if *t.kernel.shader == crate::ops::conv::winograd::SHADER
+            && t.kernel != crate::ops::conv::winograd::WINOGRAD_WEIGHTS
+        {
             "winograd".to_string()
         } else {
             t.kernel.entry.to_string()

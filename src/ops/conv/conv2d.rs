@@ -234,8 +234,8 @@ fn im2col_bytes(g: &ConvGeom) -> u64 {
 /// by `TrainConv2d`).
 pub struct GpuConv2d {
     layer: PackedConv,
-    /// `G g GT` of a 3x3 weight for Winograd (3x3 stride-1 layers loaded
-    /// from host weights only).
+    /// `G g GT` of a 3x3 weight for Winograd (3x3 stride-1 layers: made
+    /// at load from host weights, or filled on the device by `TrainConv2d`).
     winograd: Option<winograd::WinogradWeights>,
     /// The adapter's largest storage binding, which bounds im2col chunks.
     max_binding: u64,
@@ -302,6 +302,30 @@ impl GpuConv2d {
             winograd: None,
             max_binding: gpu.max_binding(),
         })
+    }
+
+    /// The same layer with Winograd weights that the caller fills on the
+    /// device (`WinogradWeights::record_transform`) before each forward, so
+    /// the policy may choose Winograd; an error unless 3x3 stride 1.
+    pub(crate) fn with_device_winograd(mut self, gpu: &Gpu) -> Result<Self> {
+        if !winograd::applies(self.kh, self.kw, self.stride) {
+            return Err(Error::op(
+                "conv2d",
+                format!(
+                    "Winograd needs a 3x3 stride-1 layer, not {}x{} stride {:?}",
+                    self.kh, self.kw, self.stride
+                ),
+            ));
+        }
+        self.winograd = Some(winograd::WinogradWeights::on_device(
+            gpu, self.cin, self.cout,
+        )?);
+        Ok(self)
+    }
+
+    /// The Winograd weights, where the layer has them.
+    pub(crate) fn winograd_weights(&self) -> Option<&winograd::WinogradWeights> {
+        self.winograd.as_ref()
     }
 
     pub fn geom(&self, input: &[usize]) -> Result<ConvGeom> {
@@ -383,13 +407,14 @@ impl GpuConv2d {
                 Error::op(
                     "conv2d",
                     format!(
-                        "Winograd needs a 3x3 stride-1 layer with host-loaded weights; this is \
-                         {}x{} stride {:?}{}",
+                        "Winograd needs a 3x3 stride-1 layer with transformed weights (loaded \
+                         from the host, or made on the device for training); this is {}x{} \
+                         stride {:?}{}",
                         self.kh,
                         self.kw,
                         self.stride,
                         if winograd::applies(self.kh, self.kw, self.stride) {
-                            " with weights packed on the device"
+                            " with weights packed on the device only"
                         } else {
                             ""
                         }

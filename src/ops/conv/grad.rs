@@ -2,17 +2,20 @@
 //! weight and bias gradients, and `TrainConv2d`, a convolution whose master
 //! weight lives on the device and is packed each step for the forward
 //! kernels (shaders/conv2d.wgsl) and for the transposed convolution that is
-//! its input gradient (shaders/deconv2d.wgsl); the weight-gradient GEMM and
-//! the packing are in shaders/conv2d_grad.wgsl.
+//! its input gradient (shaders/deconv2d.wgsl), and on 3x3 stride-1 layers
+//! also transformed for Winograd, forward and input gradient
+//! (shaders/winograd.wgsl); the weight-gradient GEMM and the packing are in
+//! shaders/conv2d_grad.wgsl.
 
 use super::conv2d::{packed_channels, GpuConv2d};
 use super::deconv2d::GpuDeconv2d;
 use super::policy::ConvAlgo;
-use super::policy::{DeconvAlgo, KernelPolicy};
+use super::policy::{ConvShape, DeconvAlgo, KernelPolicy};
+use super::winograd::{self, Filters, WinogradWeights};
 use super::GeomParams;
 use crate::engine::{Gpu, GpuTensor, Kernel, Pass, Shader};
-use crate::error::Result;
-use crate::ops::channels::{channel_layout, for_each_plane};
+use crate::error::{Error, Result};
+use crate::ops::channels::{channel_layout, for_each_plane, Channels};
 use crate::ops::shape::{dims4, ConvGeom};
 use crate::ops::{dispatch_linear, Activation};
 use crate::tensor::Tensor;
@@ -220,6 +223,12 @@ pub struct TrainConv2d {
     /// `deconv_packed` (`[cout * kh * kw, packed_channels(cin)]`).
     deconv: GpuDeconv2d,
     deconv_packed: GpuTensor,
+    /// On 3x3 stride-1 layers with padding up to 2: the input gradient as
+    /// Winograd, the 3x3 stride-1 convolution of dy with the flipped,
+    /// transposed weight and padding 2 - pad, whose output is exactly the
+    /// input's size. Its transformed weights are remade with each pack, as
+    /// are the forward's (`conv`'s).
+    input_grad_winograd: Option<WinogradWeights>,
 }
 
 impl TrainConv2d {
@@ -236,8 +245,15 @@ impl TrainConv2d {
         let bias = bias.map(|b| gpu.upload(b)).transpose()?;
         let conv_packed = gpu.alloc(&[cin * kh * kw, packed_channels(cout)])?;
         let deconv_packed = gpu.alloc(&[cout * kh * kw, packed_channels(cin)])?;
-        let conv =
+        let mut conv =
             GpuConv2d::from_device(gpu, conv_packed.clone(), bias.clone(), shape, stride, pad)?;
+        let mut input_grad_winograd = None;
+        if winograd::applies(kh, kw, stride) {
+            conv = conv.with_device_winograd(gpu)?;
+            if pad.0 <= 2 && pad.1 <= 2 {
+                input_grad_winograd = Some(WinogradWeights::on_device(gpu, cout, cin)?);
+            }
+        }
         let deconv = GpuDeconv2d::from_device(
             gpu,
             deconv_packed.clone(),
@@ -253,6 +269,7 @@ impl TrainConv2d {
             conv_packed,
             deconv,
             deconv_packed,
+            input_grad_winograd,
         })
     }
 
@@ -267,7 +284,8 @@ impl TrainConv2d {
     }
 
     /// Re-pack the master weight into the forward and input-gradient
-    /// layouts (after every update, before the next forward).
+    /// layouts, Winograd's included (after every update, before the next
+    /// forward).
     pub fn record_pack(&self, pass: &mut Pass) -> Result<()> {
         let c = &self.conv;
         let taps = c.kh * c.kw;
@@ -292,17 +310,23 @@ impl TrainConv2d {
                 packed.len(),
             )?;
         }
+        if let Some(u) = self.conv.winograd_weights() {
+            u.record_transform(pass, &self.weight, Filters::Forward)?;
+        }
+        if let Some(u) = &self.input_grad_winograd {
+            u.record_transform(pass, &self.weight, Filters::FlippedTransposed)?;
+        }
         Ok(())
     }
 
-    /// Convolution plus bias, no activation, with the forward's kernels
-    /// (`algo` as `KernelPolicy::conv` picks it).
     /// The forward kernel `policy` chooses on an input of shape `input`
-    /// (never Winograd: the packed weights change every step).
+    /// (Winograd possibly, on 3x3 stride-1 layers).
     pub fn choose(&self, policy: &KernelPolicy, input: &[usize]) -> Result<ConvAlgo> {
         self.conv.choose(policy, input)
     }
 
+    /// Convolution plus bias, no activation, with the forward's kernels
+    /// (`algo` as `KernelPolicy::conv` picks it).
     pub fn record_forward(
         &self,
         pass: &mut Pass,
@@ -312,16 +336,103 @@ impl TrainConv2d {
         self.conv.record(pass, x, None, Activation::None, algo)
     }
 
-    /// dx for an input of `input_shape`, through the deconv kernels
-    /// `KernelPolicy::deconv` picks.
+    /// dx for an input of `input_shape`: through Winograd where
+    /// `KernelPolicy::conv` chooses it for the convolution that is the
+    /// input gradient, else through the deconv kernels `KernelPolicy::deconv`
+    /// picks.
     pub fn record_backward_input(
         &self,
         pass: &mut Pass,
         dy: &GpuTensor,
         input_shape: &[usize],
     ) -> Result<GpuTensor> {
-        let algo = KernelPolicy::for_gpu(pass.gpu())?.deconv();
-        self.record_backward_input_with(pass, dy, input_shape, algo)
+        let policy = KernelPolicy::for_gpu(pass.gpu())?;
+        if let Some((g, u)) = self.input_grad_geom(dy, input_shape)? {
+            let shape = ConvShape {
+                n: g.n,
+                cin: g.cin,
+                cout: g.cout,
+                ho: g.ho,
+                wo: g.wo,
+                kh: 3,
+                kw: 3,
+                stride: (1, 1),
+                pad: g.pad,
+                // Only whether the choice is Winograd matters here.
+                im2col_fits: false,
+                winograd_weights: u.fits(&g),
+            };
+            if policy.conv(&shape) == ConvAlgo::Winograd {
+                return self.record_backward_input_winograd(pass, dy, input_shape);
+            }
+        }
+        self.record_backward_input_with(pass, dy, input_shape, policy.deconv())
+    }
+
+    /// The input gradient as a convolution of dy (its geometry), with its
+    /// Winograd weights, on layers that have them; after checking dy against
+    /// an input of `input_shape`.
+    fn input_grad_geom(
+        &self,
+        dy: &GpuTensor,
+        input_shape: &[usize],
+    ) -> Result<Option<(ConvGeom, &WinogradWeights)>> {
+        const OP: &str = "conv2d_backward_input";
+        let c = &self.conv;
+        ConvGeom::new(
+            dims4(OP, input_shape)?,
+            [c.cout, c.cin, c.kh, c.kw],
+            c.stride,
+            c.pad,
+        )?
+        .expect_output(OP, &dy.shape)?;
+        let Some(u) = &self.input_grad_winograd else {
+            return Ok(None);
+        };
+        let g = ConvGeom::new(
+            dims4(OP, &dy.shape)?,
+            [c.cin, c.cout, 3, 3],
+            (1, 1),
+            (2 - c.pad.0, 2 - c.pad.1),
+        )?;
+        Ok(Some((g, u)))
+    }
+
+    /// dx for an input of `input_shape` through Winograd F(4x4, 3x3), on
+    /// 3x3 stride-1 layers with padding up to 2 (an error elsewhere).
+    pub fn record_backward_input_winograd(
+        &self,
+        pass: &mut Pass,
+        dy: &GpuTensor,
+        input_shape: &[usize],
+    ) -> Result<GpuTensor> {
+        let Some((g, u)) = self.input_grad_geom(dy, input_shape)? else {
+            let c = &self.conv;
+            return Err(Error::op(
+                "conv2d_backward_input",
+                format!(
+                    "Winograd needs a 3x3 stride-1 layer with padding up to 2, not {}x{} \
+                     stride {:?} pad {:?}",
+                    c.kh, c.kw, c.stride, c.pad
+                ),
+            ));
+        };
+        let dx = pass.gpu().alloc(&g.output_shape())?;
+        // Counted as the deconvolution counts it (no padding taps), so the
+        // two kernels' profiles compare.
+        pass.add_flop(2.0 * self.deconv.geom(&dy.shape)?.macs() as f64);
+        winograd::record(
+            pass,
+            &g,
+            u,
+            None,
+            &self.conv.placeholder,
+            Channels::all(dy),
+            Channels::all(&dx),
+            None,
+            Activation::None,
+        )?;
+        Ok(dx)
     }
 
     /// dx for an input of `input_shape` with a given deconv kernel: the

@@ -48,8 +48,8 @@ pub struct ConvShape {
     /// Whether one image's im2col column matrix fits a storage binding.
     pub im2col_fits: bool,
     /// Whether the layer holds Winograd-transformed weights (made at load
-    /// for 3x3 stride-1 convolutions; not for weights packed on the device
-    /// by the trainer).
+    /// for 3x3 stride-1 convolutions, or on the device each step by the
+    /// trainer) that fit its map.
     pub winograd_weights: bool,
 }
 

@@ -5,7 +5,9 @@
 //! (shaders/winograd.wgsl): the input transform, 36 independent
 //! [tiles x cin] x [cin x cout] GEMMs (one per transform point), and the
 //! output transform with the usual bias, residual and activation epilogue.
-//! The weight transform `G g GT` runs here on the CPU, once, at load.
+//! The weight transform `G g GT` runs here on the CPU, once, at load, or
+//! on the device (`winograd_weights`) for weights that change every step
+//! (`TrainConv2d`).
 //!
 //! The interpolation points are 0, 1, -1, 2, -2 and infinity; the float32
 //! error this adds is measured in tests/winograd.rs.
@@ -30,12 +32,15 @@ pub const WINOGRAD_GEMM: Kernel = Kernel::new(&SHADER, "winograd_gemm");
 pub const WINOGRAD_GEMM_SMALL: Kernel = Kernel::new(&SHADER, "winograd_gemm_small");
 /// Winograd: 4x4 output tiles from the GEMM products, with the epilogue.
 pub const WINOGRAD_OUTPUT: Kernel = Kernel::new(&SHADER, "winograd_output");
+/// Winograd's weight transform on the device (the twin of `transform_weights`).
+pub const WINOGRAD_WEIGHTS: Kernel = Kernel::new(&SHADER, "winograd_weights");
 /// Every kernel above, for `ops::all_kernels`.
 pub const KERNELS: &[Kernel] = &[
     WINOGRAD_INPUT,
     WINOGRAD_GEMM,
     WINOGRAD_GEMM_SMALL,
     WINOGRAD_OUTPUT,
+    WINOGRAD_WEIGHTS,
 ];
 
 /// Output tile side (m in F(m x m, 3 x 3)).
@@ -147,8 +152,22 @@ pub struct WinogradParams {
     /// and how many the chunk holds.
     pub point0: u32,
     pub points: u32,
-    pub _pad1: u32,
-    pub _pad2: u32,
+    /// winograd_weights: 1 to transform the flipped, transposed master
+    /// (`Filters::FlippedTransposed`).
+    pub flip: u32,
+    pub _pad: u32,
+}
+
+/// Which filters of a master weight `[cout, cin, 3, 3]` the device weight
+/// transform writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Filters {
+    /// The convolution's own, for its forward.
+    Forward,
+    /// `W'[ci][co][ky][kx] = W[co][ci][2 - ky][2 - kx]`: the filters of the
+    /// 3x3 stride-1 convolution (cin and cout swapped, padding 2 - pad) of
+    /// dy that is the input gradient.
+    FlippedTransposed,
 }
 
 /// Transformed weights on the device, split by transform point into
@@ -157,28 +176,111 @@ pub struct WinogradParams {
 pub struct WinogradWeights {
     /// (first point, `[points * cin, packed_channels(cout)]`).
     chunks: Vec<(usize, GpuTensor)>,
+    cin: usize,
+    cout: usize,
     max_binding: u64,
 }
 
 impl WinogradWeights {
+    /// From a host weight `[cout, cin, 3, 3]`, transformed here.
     pub fn new(gpu: &Gpu, weight: &Tensor) -> Result<Self> {
         let u = transform_weights(weight)?;
-        let (cin, cp) = (weight.shape()[1], packed_channels(weight.shape()[0]));
+        let (cout, cin) = (weight.shape()[0], weight.shape()[1]);
+        let size = cin * packed_channels(cout);
+        Self::with_chunks(gpu, cin, cout, |t0, count| {
+            gpu.upload_slice(
+                &[count * cin, packed_channels(cout)],
+                &u[t0 * size..(t0 + count) * size],
+            )
+        })
+    }
+
+    /// For a layer of `cin` inputs and `cout` outputs, allocated only:
+    /// `record_transform` fills them from a master weight on the device.
+    pub fn on_device(gpu: &Gpu, cin: usize, cout: usize) -> Result<Self> {
+        Self::with_chunks(gpu, cin, cout, |_, count| {
+            gpu.alloc(&[count * cin, packed_channels(cout)])
+        })
+    }
+
+    /// The chunks `make(first point, points)` returns, as many points each
+    /// as fit one storage binding.
+    fn with_chunks(
+        gpu: &Gpu,
+        cin: usize,
+        cout: usize,
+        make: impl Fn(usize, usize) -> Result<GpuTensor>,
+    ) -> Result<Self> {
+        if cin == 0 || cout == 0 {
+            return Err(Error::op(
+                "winograd",
+                format!("a layer of {cin} inputs and {cout} outputs has no filters"),
+            ));
+        }
         let max_binding = gpu.max_binding();
-        let per_point = (cin * cp * 4) as u64;
+        let per_point = (cin * packed_channels(cout) * 4) as u64;
         let step = ((max_binding / per_point) as usize).clamp(1, POINTS * POINTS);
         let chunks = (0..POINTS * POINTS)
             .step_by(step)
-            .map(|t0| {
-                let count = step.min(POINTS * POINTS - t0);
-                let data = &u[t0 * cin * cp..(t0 + count) * cin * cp];
-                Ok((t0, gpu.upload_slice(&[count * cin, cp], data)?))
-            })
+            .map(|t0| Ok((t0, make(t0, step.min(POINTS * POINTS - t0))?)))
             .collect::<Result<_>>()?;
         Ok(WinogradWeights {
             chunks,
+            cin,
+            cout,
             max_binding,
         })
+    }
+
+    /// The chunks: (first transform point, `[points * cin,
+    /// packed_channels(cout)]`), together `transform_weights`' layout.
+    pub fn chunks(&self) -> &[(usize, GpuTensor)] {
+        &self.chunks
+    }
+
+    /// Record `G g GT` of `filters` of the device weight `master` into the
+    /// chunks: `master` is `[cout, cin, 3, 3]` of this layer for
+    /// `Filters::Forward`, `[cin, cout, 3, 3]` (the convolution whose input
+    /// gradient this layer is) for `Filters::FlippedTransposed`.
+    pub fn record_transform(
+        &self,
+        pass: &mut Pass,
+        master: &GpuTensor,
+        filters: Filters,
+    ) -> Result<()> {
+        let expected = match filters {
+            Filters::Forward => [self.cout, self.cin, 3, 3],
+            Filters::FlippedTransposed => [self.cin, self.cout, 3, 3],
+        };
+        if master.shape != expected {
+            return Err(Error::op(
+                "winograd",
+                format!(
+                    "master weight of shape {:?}, expected {expected:?} for {filters:?} filters \
+                     of a {} -> {} layer",
+                    master.shape, self.cin, self.cout
+                ),
+            ));
+        }
+        let cout_pad = packed_channels(self.cout);
+        for (t0, chunk) in &self.chunks {
+            let p = WinogradParams {
+                geom: GeomParams {
+                    cin: self.cin as u32,
+                    cout: self.cout as u32,
+                    ..Default::default()
+                },
+                cout_pad: cout_pad as u32,
+                point0: *t0 as u32,
+                points: (chunk.shape[0] / self.cin) as u32,
+                flip: (filters == Filters::FlippedTransposed) as u32,
+                ..Default::default()
+            };
+            let gpu = pass.gpu();
+            let groups = grid_1d(gpu, self.cin * cout_pad, WORKGROUP)?;
+            pass.dispatch(WINOGRAD_WEIGHTS, &p, &[master, chunk], groups);
+        }
+        Ok(())
     }
 
     /// Whether the transformed input and the GEMM products of `g` each fit
@@ -257,8 +359,8 @@ pub(crate) fn record(
         tiles_pad: tiles_pad as u32,
         point0: 0,
         points: 0,
-        _pad1: 0,
-        _pad2: 0,
+        flip: 0,
+        _pad: 0,
     };
     let gpu = pass.gpu();
     // Transformed input [36][cin][tiles_pad] and the GEMM products
