@@ -316,6 +316,9 @@ fn device_weight_transform_refuses_a_master_of_another_shape() {
         panic!("a [7, 5, 3, 3] master was taken as [5, 7, 3, 3]");
     };
     let e = e.to_string();
-    assert!(e.contains("[7, 5, 3, 3]") && e.contains("[5, 7, 3, 3]"), "{e}");
+    assert!(
+        e.contains("[7, 5, 3, 3]") && e.contains("[5, 7, 3, 3]"),
+        "{e}"
+    );
     assert!(WinogradWeights::on_device(gpu, 0, 7).is_err());
 }
