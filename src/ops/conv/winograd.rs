@@ -335,6 +335,15 @@ pub(crate) fn record(
             ),
         ));
     }
+    if (u.cin, u.cout) != (g.cin, g.cout) {
+        return Err(Error::op(
+            "conv2d",
+            format!(
+                "Winograd weights of a {} -> {} layer given a {} -> {} convolution",
+                u.cin, u.cout, g.cin, g.cout
+            ),
+        ));
+    }
     let res = check_slices(g, &x, &out, residual)?;
     let cout_pad = packed_channels(g.cout);
     let (th, tw, tiles, tiles_pad) = tile_counts(g);
