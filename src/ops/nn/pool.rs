@@ -283,9 +283,21 @@ pub fn max_pool2d_backward(
     }
     let params = PoolParams::max_pool(&x.shape, [n, c, ho, wo], kernel, stride, pad);
     let argmax = pass.gpu().alloc(&dy.shape)?;
-    dispatch_linear(pass, MAX_POOL2D_ARGMAX, &params, &[&argmax, x], argmax.len())?;
+    dispatch_linear(
+        pass,
+        MAX_POOL2D_ARGMAX,
+        &params,
+        &[&argmax, x],
+        argmax.len(),
+    )?;
     let dx = pass.gpu().alloc(&x.shape)?;
-    dispatch_linear(pass, MAX_POOL2D_BACKWARD, &params, &[&dx, &argmax, dy], x.len())?;
+    dispatch_linear(
+        pass,
+        MAX_POOL2D_BACKWARD,
+        &params,
+        &[&dx, &argmax, dy],
+        x.len(),
+    )?;
     Ok(dx)
 }
 
