@@ -9,7 +9,7 @@ use common::{gpu, seed};
 use dtp::ops::conv::conv2d::conv2d_ref;
 use dtp::ops::conv::grad::{
     channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref, rows_plan,
-    TrainConv2d, WeightGradScratch,
+    winograd_grad_plan, TrainConv2d, WeightGradScratch,
 };
 use dtp::ops::conv::policy::WeightGradAlgo;
 use dtp::ops::nn::batch_norm::{
@@ -176,7 +176,16 @@ fn weight_gradient_matches_cpu() {
         pad: 1,
         bias: false,
     });
-    // Both kernels; the GEMM path also with a budget of 16 KiB a set of
+    // Unpadded 3x3: Winograd's tiles overhang the output's edge.
+    cases.push(ConvCase {
+        input: [2, 6, 11, 13],
+        cout: 9,
+        k: 3,
+        stride: 1,
+        pad: 0,
+        bias: false,
+    });
+    // Every kernel (Winograd on the 3x3 stride-1 cases); the GEMM path also with a budget of 16 KiB a set of
     // rows, so a layer runs in many rounds, each added to dw. One scratch
     // serves every case, as one serves every layer of a step: buffers grown
     // for one layer are reused, with stale contents, by the next.
@@ -192,11 +201,16 @@ fn weight_gradient_matches_cpu() {
         let s = (case.stride, case.stride);
         let p = (case.pad, case.pad);
         let want = conv2d_backward_weight_ref(&x, &dy, (case.k, case.k), s, p).unwrap();
+        let winograd = (case.k, case.stride) == (3, 1);
         for (algo, budget) in [
             (WeightGradAlgo::SplitK, "default"),
             (WeightGradAlgo::Im2rowGemm, "default"),
             (WeightGradAlgo::Im2rowGemm, "16 KiB"),
+            (WeightGradAlgo::Winograd, "default"),
         ] {
+            if algo == WeightGradAlgo::Winograd && !winograd {
+                continue;
+            }
             let scratch = match budget {
                 "default" => &mut scratch,
                 _ => &mut small,
@@ -217,13 +231,14 @@ fn weight_gradient_matches_cpu() {
     }
 }
 
-/// Where the policy takes each weight-gradient kernel: the GEMM path on CPU
-/// adapters from 1024 taps (ResNet-18's 128-, 256- and 512-channel 3x3
-/// layers), split-K below (conv1, the 64-channel layers, the 1x1
-/// downsamples) and on GPUs.
+/// Where the policy takes each weight-gradient kernel: on CPU adapters
+/// Winograd on 3x3 stride-1 layers of 16+ channels, the GEMM path from 1024
+/// taps elsewhere (ResNet-18's 128- to 512-channel 3x3 stride-2 layers),
+/// split-K below (conv1, the 1x1 downsamples); split-K on GPUs.
 #[test]
-fn policy_takes_the_weight_gradient_gemm_on_deep_layers_of_cpu_adapters() {
+fn policy_picks_each_weight_gradient_kernel_where_it_measured_fastest() {
     use dtp::engine::AdapterChoice;
+    use dtp::ops::conv::policy::ConvShape;
     let cpu = KernelPolicy {
         adapter: AdapterChoice::Cpu,
         conv: None,
@@ -231,25 +246,99 @@ fn policy_takes_the_weight_gradient_gemm_on_deep_layers_of_cpu_adapters() {
         deconv: None,
         weight_grad: None,
     };
-    for (k, algo) in [
-        (128 * 9, WeightGradAlgo::Im2rowGemm),
-        (512 * 9, WeightGradAlgo::Im2rowGemm),
-        (18 * 49, WeightGradAlgo::SplitK),
-        (64 * 9, WeightGradAlgo::SplitK),
-        (256, WeightGradAlgo::SplitK),
+    let shape = |cin, cout, k, stride| ConvShape {
+        n: 8,
+        cin,
+        cout,
+        ho: 28,
+        wo: 28,
+        kh: k,
+        kw: k,
+        stride: (stride, stride),
+        pad: (k / 2, k / 2),
+        im2col_fits: true,
+        winograd_weights: false,
+    };
+    for (s, algo) in [
+        (shape(64, 64, 3, 1), WeightGradAlgo::Winograd),
+        (shape(512, 512, 3, 1), WeightGradAlgo::Winograd),
+        (shape(128, 256, 3, 2), WeightGradAlgo::Im2rowGemm),
+        (shape(1024, 512, 1, 1), WeightGradAlgo::Im2rowGemm),
+        (shape(18, 64, 7, 2), WeightGradAlgo::SplitK),
+        (shape(64, 128, 3, 2), WeightGradAlgo::SplitK),
+        (shape(256, 512, 1, 2), WeightGradAlgo::SplitK),
+        (shape(5, 7, 3, 1), WeightGradAlgo::SplitK),
     ] {
-        assert_eq!(cpu.weight_grad(k), algo, "{k} taps");
+        assert_eq!(cpu.weight_grad(&s), algo, "{s:?}");
     }
+    let off = KernelPolicy {
+        winograd: false,
+        ..cpu
+    };
+    assert_eq!(
+        off.weight_grad(&shape(64, 64, 3, 1)),
+        WeightGradAlgo::SplitK
+    );
     let gpu = KernelPolicy {
         adapter: AdapterChoice::Gpu,
         ..cpu
     };
-    assert_eq!(gpu.weight_grad(512 * 9), WeightGradAlgo::SplitK);
+    assert_eq!(
+        gpu.weight_grad(&shape(512, 512, 3, 1)),
+        WeightGradAlgo::SplitK
+    );
     let forced = KernelPolicy {
-        weight_grad: Some(WeightGradAlgo::Im2rowGemm),
+        weight_grad: Some(WeightGradAlgo::Winograd),
         ..gpu
     };
-    assert_eq!(forced.weight_grad(27), WeightGradAlgo::Im2rowGemm);
+    assert_eq!(
+        forced.weight_grad(&shape(5, 7, 3, 1)),
+        WeightGradAlgo::Winograd
+    );
+    // Where it does not apply, the table's own choice.
+    assert_eq!(
+        forced.weight_grad(&shape(5, 7, 3, 2)),
+        WeightGradAlgo::SplitK
+    );
+}
+
+/// Winograd's cuts: every tile in one split, the rows within the budget,
+/// enough GEMM blocks; None on other shapes or past the budget.
+#[test]
+fn winograd_weight_gradient_plan_covers_every_tile() {
+    let geom = |n, cin, side, cout, k, stride| {
+        ConvGeom::new(
+            [n, cin, side, side],
+            [cout, cin, k, k],
+            (stride, stride),
+            (k / 2, k / 2),
+        )
+        .unwrap()
+    };
+    let budget = 128u64 << 20;
+    for g in [
+        geom(8, 64, 56, 64, 3, 1),
+        geom(8, 512, 7, 512, 3, 1),
+        geom(3, 5, 13, 7, 3, 1),
+    ] {
+        let plan = winograd_grad_plan(&g, budget).unwrap();
+        let tiles = g.n * g.ho.div_ceil(4) * g.wo.div_ceil(4);
+        assert!(plan.tiles_pad >= tiles && plan.tiles_pad == plan.splits * plan.tiles_per_split);
+        assert!((plan.splits - 1) * plan.tiles_per_split < tiles, "{plan:?}");
+        assert!(
+            plan.row_pitch >= g.cin && plan.row_pitch % 4 == 0,
+            "{plan:?}"
+        );
+    }
+    // ResNet-18's layer1 at batch 8: 1568 tiles in splits for parallelism.
+    assert!(
+        winograd_grad_plan(&geom(8, 64, 56, 64, 3, 1), budget)
+            .unwrap()
+            .splits
+            > 1
+    );
+    assert!(winograd_grad_plan(&geom(8, 64, 56, 64, 3, 2), budget).is_none());
+    assert!(winograd_grad_plan(&geom(64, 64, 56, 64, 3, 1), 1 << 20).is_none());
 }
 
 /// The GEMM path's cuts: every pixel in exactly one split, splits within

@@ -459,6 +459,8 @@ fn uniform_structs_match_rust() {
                 point0,
                 points,
                 flip,
+                row_pitch,
+                splits,
             }),
         ),
         (

@@ -24,7 +24,7 @@ use dtp::ops::conv::conv2d::{
 use dtp::ops::conv::winograd::{AT, BT, GEMM_CHANNELS, POINTS, SMALL_TILE_BLOCK, TILE, TILE_BLOCK};
 
 /// The generated regions: (shader file, name).
-const REGIONS: [(&str, &str); 15] = [
+const REGIONS: [(&str, &str); 16] = [
     ("conv2d.wgsl", "ConvParams"),
     ("conv2d.wgsl", "conv2d_blocked"),
     ("conv2d.wgsl", "conv2d_blocked_deep"),
@@ -37,6 +37,7 @@ const REGIONS: [(&str, &str); 15] = [
     ("conv2d_grad.wgsl", "ConvGradParams"),
     ("winograd.wgsl", "WinogradParams"),
     ("winograd.wgsl", "winograd_input"),
+    ("winograd.wgsl", "winograd_input_rows"),
     ("winograd.wgsl", "winograd_gemm"),
     ("winograd.wgsl", "winograd_gemm_small"),
     ("winograd.wgsl", "winograd_output"),
@@ -53,7 +54,8 @@ fn region(name: &str) -> String {
         "conv2d_gemm_1x1_scalar" => gemm_1x1(name, GEMM_1X1, false, false),
         "conv2d_gemm_1x1_batched" => gemm_1x1(name, GEMM_1X1, true, true),
         "deconv2d_blocked" => deconv(name, DECONV_BLOCKED),
-        "winograd_input" => winograd_input(name),
+        "winograd_input" => winograd_input(name, false),
+        "winograd_input_rows" => winograd_input(name, true),
         "winograd_gemm" => winograd_gemm(name, TILE_BLOCK, GEMM_CHANNELS),
         "winograd_gemm_small" => winograd_gemm(name, SMALL_TILE_BLOCK, GEMM_CHANNELS),
         "winograd_output" => winograd_output(name),
@@ -95,7 +97,10 @@ fn params(name: &str) -> String {
     out_c_offset: u32, out_c_total: u32, has_bias: u32, has_residual: u32,
     activation: u32, alpha: f32, res_c_offset: u32, res_c_total: u32,
     tiles_h: u32, tiles_w: u32, tiles: u32, tiles_pad: u32,
-    point0: u32, points: u32, flip: u32, _pad: u32,
+    point0: u32, points: u32, flip: u32,
+    // the weight gradient: the rows' length (cin in whole vec4s) and the
+    // splits of the tiles
+    row_pitch: u32, splits: u32, _pad1: u32, _pad2: u32, _pad3: u32,
 "
         }
         _ => panic!("no params struct {name}"),
@@ -474,11 +479,14 @@ fn lin(coefs: &[f64], term: impl Fn(usize) -> String) -> String {
 /// Winograd input transform: one invocation per (padded tile, input
 /// channel) loads a 6x6 input tile `d_R_C` (zero outside the map and for
 /// padding tiles) and writes the 36 values of `BT d B`, point (I, J) to
-/// `vout[(I * 6 + J) * cin * tiles_pad + ci * tiles_pad + tile]`.
+/// `vout[(I * 6 + J) * cin * tiles_pad + ci * tiles_pad + tile]`; with
+/// `rows` (the weight gradient's operand) as rows of channels per tile,
+/// `vout[((I * 6 + J) * tiles_pad + tile) * row_pitch + ci]`, consecutive
+/// invocations taking consecutive channels so that they write together.
 // The loop indices name the WGSL variables (d_r_c, t_i_c, ...) as well as
 // index the transform matrices, so range loops read best here.
 #[allow(clippy::needless_range_loop)]
-fn winograd_input(name: &str) -> String {
+fn winograd_input(name: &str, rows: bool) -> String {
     let n = POINTS;
     let mut s = entry_point(name);
     let w = &mut s;
@@ -490,8 +498,16 @@ fn winograd_input(name: &str) -> String {
             "if (id >= p.tiles_pad * p.cin) {",
             "    return;",
             "}",
-            "let tile = id % p.tiles_pad;",
-            "let ci = id / p.tiles_pad;",
+            if rows {
+                "let ci = id % p.cin;"
+            } else {
+                "let tile = id % p.tiles_pad;"
+            },
+            if rows {
+                "let tile = id / p.cin;"
+            } else {
+                "let ci = id / p.tiles_pad;"
+            },
             "let live = tile < p.tiles;",
             "let tq = min(tile, p.tiles - 1u);",
             "let tx = tq % p.tiles_w;",
@@ -521,10 +537,17 @@ fn winograd_input(name: &str) -> String {
     lines(
         w,
         1,
-        &[
-            "let at = ci * p.tiles_pad + tile;",
-            "let step = p.cin * p.tiles_pad;",
-        ],
+        &if rows {
+            [
+                "let at = tile * p.row_pitch + ci;",
+                "let step = p.tiles_pad * p.row_pitch;",
+            ]
+        } else {
+            [
+                "let at = ci * p.tiles_pad + tile;",
+                "let step = p.cin * p.tiles_pad;",
+            ]
+        },
     );
     for i in 0..n {
         for j in 0..n {

@@ -528,8 +528,20 @@ impl TrainConv2d {
         dy: &GpuTensor,
         scratch: &mut WeightGradScratch,
     ) -> Result<GpuTensor> {
-        let c = &self.conv;
-        let algo = KernelPolicy::for_gpu(pass.gpu())?.weight_grad(c.cin * c.kh * c.kw);
+        let policy = KernelPolicy::for_gpu(pass.gpu())?;
+        let shape = self.conv.shape(&x.shape)?;
+        let mut algo = policy.weight_grad(&shape);
+        if algo == WeightGradAlgo::Winograd
+            && winograd_grad_plan(&self.conv.geom(&x.shape)?, scratch.budget(pass.gpu())).is_none()
+        {
+            // Its rows would not fit: the choice without Winograd.
+            let others = KernelPolicy {
+                winograd: false,
+                weight_grad: None,
+                ..policy
+            };
+            algo = others.weight_grad(&shape);
+        }
         self.record_backward_weight_with(pass, x, dy, algo, scratch)
     }
 
@@ -554,6 +566,9 @@ impl TrainConv2d {
             WeightGradAlgo::SplitK => record_split_k(pass, &g, x, dy, &dw)?,
             WeightGradAlgo::Im2rowGemm => {
                 record_rows_gemm(pass, &g, x, dy, &dw, &c.placeholder, scratch)?
+            }
+            WeightGradAlgo::Winograd => {
+                record_winograd(pass, &g, x, dy, &dw, &c.placeholder, scratch)?
             }
         }
         Ok(dw)
@@ -672,6 +687,8 @@ pub fn rows_plan(g: &ConvGeom, budget: u64) -> Result<RowsPlan> {
 pub struct WeightGradScratch {
     input_rows: Option<GpuTensor>,
     output_rows: Option<GpuTensor>,
+    /// Winograd's per-point products of every split.
+    products: Option<GpuTensor>,
     /// Bytes each set of rows may take (then capped by the binding limit).
     budget: u64,
 }
@@ -689,8 +706,14 @@ impl WeightGradScratch {
         WeightGradScratch {
             input_rows: None,
             output_rows: None,
+            products: None,
             budget: bytes,
         }
+    }
+
+    /// Bytes a set of rows may take on `gpu`.
+    fn budget(&self, gpu: &Gpu) -> u64 {
+        self.budget.min(gpu.max_binding())
     }
 
     /// At least `len` floats of `slot`, grown (replaced) when too small.
@@ -719,7 +742,7 @@ fn record_rows_gemm(
     scratch: &mut WeightGradScratch,
 ) -> Result<()> {
     let gpu = pass.gpu();
-    let plan = rows_plan(g, scratch.budget.min(gpu.max_binding()))?;
+    let plan = rows_plan(g, scratch.budget(gpu))?;
     gpu.check_loop_count(
         "conv2d_backward_weight",
         &format!("a split of {} pixels", plan.per_split),
@@ -812,6 +835,184 @@ fn record_rows_gemm(
         }
     }
     Ok(())
+}
+
+/// Winograd's weight gradient splits the tiles into runs of at least this
+/// many (its GEMM's K), aiming for `ROWS_GEMM_INVOCATIONS` over the 36
+/// points' GEMMs together.
+const MIN_TILES_PER_SPLIT: usize = 16;
+
+/// How Winograd's weight gradient cuts a layer's tiles.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WinogradGradPlan {
+    pub tiles_per_split: usize,
+    pub splits: usize,
+    /// `splits * tiles_per_split`: the tiles past the layer's are zero.
+    pub tiles_pad: usize,
+    /// cin rounded up to whole vec4s: the transformed input's rows.
+    pub row_pitch: usize,
+}
+
+/// The plan for a 3x3 stride-1 layer `g` whose transformed rows and
+/// products may each take `budget` bytes; None where they would not fit
+/// (the other kernels run then).
+pub fn winograd_grad_plan(g: &ConvGeom, budget: u64) -> Option<WinogradGradPlan> {
+    if !winograd::applies(g.kh, g.kw, g.stride) {
+        return None;
+    }
+    let (_, _, tiles, _) = winograd::tile_counts(g);
+    let points = winograd::POINTS * winograd::POINTS;
+    let row_pitch = g.cin.next_multiple_of(4);
+    let blocks = points * row_pitch.div_ceil(GEMM_1X1.pixels) * g.cout.div_ceil(GEMM_1X1.channels);
+    let wanted = ROWS_GEMM_INVOCATIONS.div_ceil(blocks).max(1);
+    let tiles_per_split = tiles
+        .div_ceil(wanted)
+        .max(MIN_TILES_PER_SPLIT)
+        .min(tiles)
+        .min(MAX_ROWS_PER_SPLIT)
+        .max(1);
+    let splits = tiles.div_ceil(tiles_per_split);
+    let tiles_pad = splits * tiles_per_split;
+    let rows = points * tiles_pad * row_pitch.max(packed_channels(g.cout)) * 4;
+    let products = points * splits * g.cout * g.cin * 4;
+    (rows.max(products) as u64 <= budget).then_some(WinogradGradPlan {
+        tiles_per_split,
+        splits,
+        tiles_pad,
+        row_pitch,
+    })
+}
+
+/// Winograd's weight gradient (`WeightGradAlgo::Winograd`): the input's
+/// tiles transformed (`BT d B`) and dy's (`A dy AT`) as rows per tile, the
+/// 36 points' sums over the tiles as the batched 1x1 GEMM (one "image" per
+/// point and split of the tiles, its weights that split's dy rows), then
+/// `GT M G` of the split-ordered sums.
+fn record_winograd(
+    pass: &mut Pass,
+    g: &ConvGeom,
+    x: &GpuTensor,
+    dy: &GpuTensor,
+    dw: &GpuTensor,
+    placeholder: &GpuTensor,
+    scratch: &mut WeightGradScratch,
+) -> Result<()> {
+    const OP: &str = "conv2d_backward_weight";
+    let gpu = pass.gpu();
+    let plan = winograd_grad_plan(g, scratch.budget(gpu)).ok_or_else(|| {
+        Error::op(
+            OP,
+            format!(
+                "Winograd needs a 3x3 stride-1 layer whose transformed tiles fit {} bytes; \
+                 this is {}x{} stride {:?} on [{}, {}, {}, {}]",
+                scratch.budget(gpu),
+                g.kh,
+                g.kw,
+                g.stride,
+                g.n,
+                g.cin,
+                g.h,
+                g.w
+            ),
+        )
+    })?;
+    gpu.check_loop_count(
+        OP,
+        &format!("a split of {} tiles", plan.tiles_per_split),
+        plan.tiles_per_split as u64,
+    )?;
+    let points = winograd::POINTS * winograd::POINTS;
+    let cout_pad = packed_channels(g.cout);
+    let (th, tw, tiles, _) = winograd::tile_counts(g);
+    let input_rows = WeightGradScratch::buffer(
+        &mut scratch.input_rows,
+        gpu,
+        points * plan.tiles_pad * plan.row_pitch,
+    )?;
+    let output_rows = WeightGradScratch::buffer(
+        &mut scratch.output_rows,
+        gpu,
+        points * plan.tiles_pad * cout_pad,
+    )?;
+    let products = WeightGradScratch::buffer(
+        &mut scratch.products,
+        gpu,
+        points * plan.splits * g.cout * g.cin,
+    )?;
+    let params = winograd::WinogradParams {
+        geom: GeomParams::new(g),
+        cout_pad: cout_pad as u32,
+        in_c_total: g.cin as u32,
+        tiles_h: th as u32,
+        tiles_w: tw as u32,
+        tiles: tiles as u32,
+        tiles_pad: plan.tiles_pad as u32,
+        row_pitch: plan.row_pitch as u32,
+        splits: plan.splits as u32,
+        ..Default::default()
+    };
+    dispatch_linear(
+        pass,
+        winograd::WINOGRAD_INPUT_ROWS,
+        &params,
+        &[x, &input_rows],
+        plan.tiles_pad * g.cin,
+    )?;
+    dispatch_linear(
+        pass,
+        winograd::WINOGRAD_GRAD_OUTPUT_ROWS,
+        &params,
+        &[dy, &output_rows],
+        plan.tiles_pad * cout_pad,
+    )?;
+    // Point t, split s as "image" t * splits + s: `tiles_per_split`
+    // channels of one row of row_pitch pixels, its weights
+    // [tiles_per_split][cout_pad], its output [cout][cin].
+    let images = points * plan.splits;
+    let multiply = ConvParams {
+        geom: GeomParams {
+            n: images as u32,
+            cin: plan.tiles_per_split as u32,
+            h: 1,
+            w: plan.row_pitch as u32,
+            cout: g.cout as u32,
+            ho: 1,
+            wo: g.cin as u32,
+            kh: 1,
+            kw: 1,
+            stride_h: 1,
+            stride_w: 1,
+            pad_h: 0,
+            pad_w: 0,
+        },
+        cout_pad: cout_pad as u32,
+        in_c_total: plan.tiles_per_split as u32,
+        out_c_total: g.cout as u32,
+        ..Default::default()
+    };
+    pass.dispatch(
+        CONV2D_GEMM_1X1_BATCHED,
+        &multiply,
+        &[
+            &input_rows,
+            &output_rows,
+            placeholder,
+            placeholder,
+            &products,
+        ],
+        grid_1d(
+            gpu,
+            GEMM_1X1.threads(images, plan.row_pitch, g.cout),
+            WORKGROUP,
+        )?,
+    );
+    dispatch_linear(
+        pass,
+        winograd::WINOGRAD_GRAD_WEIGHTS,
+        &params,
+        &[&products, dw],
+        g.cout * g.cin,
+    )
 }
 
 #[cfg(test)]

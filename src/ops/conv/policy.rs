@@ -121,13 +121,18 @@ pub enum WeightGradAlgo {
     /// "image" per split of the pixels: 32 channels x 16 taps per
     /// invocation, whole vec4 loads and no bounds checks in its K loop.
     Im2rowGemm,
+    /// 3x3 stride-1 only: Winograd F(4x4, 3x3) transposed, `dw = GT [sum
+    /// over tiles of (A dy AT) . (BT d B)] G`, the sums 36 GEMMs over the
+    /// tiles on the batched 1x1 GEMM kernel: 4x fewer multiplies.
+    Winograd,
 }
 
 impl WeightGradAlgo {
     /// The `DTP_WEIGHT_GRAD_KERNEL` values.
-    pub const NAMES: [(&'static str, WeightGradAlgo); 2] = [
+    pub const NAMES: [(&'static str, WeightGradAlgo); 3] = [
         ("splitk", WeightGradAlgo::SplitK),
         ("gemm", WeightGradAlgo::Im2rowGemm),
+        ("winograd", WeightGradAlgo::Winograd),
     ];
 }
 
@@ -255,15 +260,31 @@ impl KernelPolicy {
         }
     }
 
-    /// The weight-gradient kernel for a layer of `k` = cin x kh x kw taps:
-    /// on CPU adapters the GEMM path from `WEIGHT_GRAD_GEMM_MIN_K` taps,
-    /// the split-K kernel below; on GPUs the split-K kernel, whose small
-    /// blocks suit their registers (the GEMM's 512 accumulators would not).
-    pub fn weight_grad(&self, k: usize) -> WeightGradAlgo {
-        self.weight_grad.unwrap_or(match self.adapter {
+    /// The weight-gradient kernel for a layer of shape `s` (`im2col_fits`
+    /// and `winograd_weights` are not read; `ho`, `wo` are the output's):
+    /// on CPU adapters Winograd on 3x3 stride-1 layers where the forward
+    /// would take it (unless `DTP_WINOGRAD=off`), else the GEMM path from
+    /// `WEIGHT_GRAD_GEMM_MIN_K` taps, else the split-K kernel; on GPUs the
+    /// split-K kernel, whose small blocks suit their registers (the GEMM's
+    /// 512 accumulators would not). A forced kernel that does not apply
+    /// (Winograd on other layers) gives the table's own choice.
+    pub fn weight_grad(&self, s: &ConvShape) -> WeightGradAlgo {
+        let winograd_applies = s.kh == 3 && s.kw == 3 && s.stride == (1, 1);
+        match self.weight_grad {
+            Some(WeightGradAlgo::Winograd) if !winograd_applies => {}
+            Some(algo) => return algo,
+            None => {}
+        }
+        let k = s.cin * s.kh * s.kw;
+        match self.adapter {
+            AdapterChoice::Cpu
+                if self.winograd && winograd_applies && winograd_pays(self.adapter, s) =>
+            {
+                WeightGradAlgo::Winograd
+            }
             AdapterChoice::Cpu if k >= WEIGHT_GRAD_GEMM_MIN_K => WeightGradAlgo::Im2rowGemm,
             _ => WeightGradAlgo::SplitK,
-        })
+        }
     }
 
     /// Blocked on CPU adapters, register-tiled on GPUs.

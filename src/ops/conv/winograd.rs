@@ -34,6 +34,12 @@ pub const WINOGRAD_GEMM_SMALL: Kernel = Kernel::new(&SHADER, "winograd_gemm_smal
 pub const WINOGRAD_OUTPUT: Kernel = Kernel::new(&SHADER, "winograd_output");
 /// Winograd's weight transform on the device (the twin of `transform_weights`).
 pub const WINOGRAD_WEIGHTS: Kernel = Kernel::new(&SHADER, "winograd_weights");
+/// The weight gradient's transformed input, as rows of channels per tile.
+pub const WINOGRAD_INPUT_ROWS: Kernel = Kernel::new(&SHADER, "winograd_input_rows");
+/// The weight gradient's transformed output gradient, rows per tile.
+pub const WINOGRAD_GRAD_OUTPUT_ROWS: Kernel = Kernel::new(&SHADER, "winograd_grad_output_rows");
+/// The weight gradient `GT M G` from the per-point products.
+pub const WINOGRAD_GRAD_WEIGHTS: Kernel = Kernel::new(&SHADER, "winograd_grad_weights");
 /// Every kernel above, for `ops::all_kernels`.
 pub const KERNELS: &[Kernel] = &[
     WINOGRAD_INPUT,
@@ -41,6 +47,9 @@ pub const KERNELS: &[Kernel] = &[
     WINOGRAD_GEMM_SMALL,
     WINOGRAD_OUTPUT,
     WINOGRAD_WEIGHTS,
+    WINOGRAD_INPUT_ROWS,
+    WINOGRAD_GRAD_OUTPUT_ROWS,
+    WINOGRAD_GRAD_WEIGHTS,
 ];
 
 /// Output tile side (m in F(m x m, 3 x 3)).
@@ -155,7 +164,13 @@ pub struct WinogradParams {
     /// winograd_weights: 1 to transform the flipped, transposed master
     /// (`Filters::FlippedTransposed`).
     pub flip: u32,
-    pub _pad: u32,
+    /// The weight gradient: the transformed rows' length (cin rounded up to
+    /// whole vec4s) and how many splits of the tiles it sums.
+    pub row_pitch: u32,
+    pub splits: u32,
+    pub _pad1: u32,
+    pub _pad2: u32,
+    pub _pad3: u32,
 }
 
 /// Which filters of a master weight `[cout, cin, 3, 3]` the device weight
@@ -366,10 +381,7 @@ pub(crate) fn record(
         tiles_w: tw as u32,
         tiles: tiles as u32,
         tiles_pad: tiles_pad as u32,
-        point0: 0,
-        points: 0,
-        flip: 0,
-        _pad: 0,
+        ..Default::default()
     };
     let gpu = pass.gpu();
     // Transformed input [36][cin][tiles_pad] and the GEMM products
