@@ -38,8 +38,9 @@ pub struct GpuOps<'g> {
     pub m: Vec<Option<GpuTensor>>,
     pub v: Vec<Option<GpuTensor>>,
     convs: Vec<TrainConv2d>,
-    /// The weight gradients' rows, one set of buffers for every layer.
-    scratch: WeightGradScratch,
+    /// The weight gradients' rows, one set of buffers for every layer
+    /// (boxed: `Engine` holds a `GpuOps` or the CPU's ops by value).
+    scratch: Box<WeightGradScratch>,
     pub adam: AdamConfig,
     pass: Option<Pass<'g>>,
 }
@@ -87,7 +88,7 @@ impl<'g> GpuOps<'g> {
             m,
             v,
             convs,
-            scratch: WeightGradScratch::default(),
+            scratch: Box::default(),
             adam,
             pass: None,
         })

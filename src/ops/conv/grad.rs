@@ -867,10 +867,7 @@ pub fn winograd_grad_plan(g: &ConvGeom, budget: u64) -> Option<WinogradGradPlan>
     let wanted = ROWS_GEMM_INVOCATIONS.div_ceil(blocks).max(1);
     let tiles_per_split = tiles
         .div_ceil(wanted)
-        .max(MIN_TILES_PER_SPLIT)
-        .min(tiles)
-        .min(MAX_ROWS_PER_SPLIT)
-        .max(1);
+        .clamp(MIN_TILES_PER_SPLIT.min(tiles), tiles.min(MAX_ROWS_PER_SPLIT));
     let splits = tiles.div_ceil(tiles_per_split);
     let tiles_pad = splits * tiles_per_split;
     let rows = points * tiles_pad * row_pitch.max(packed_channels(g.cout)) * 4;
