@@ -371,7 +371,10 @@ fn weight_gradient_rows_plan_covers_every_pixel() {
         assert!(plan.splits * plan.per_split >= pixels, "{plan:?}");
         assert!((plan.splits - 1) * plan.per_split < pixels, "{plan:?}");
         assert!(plan.per_split <= 32768, "{plan:?}");
-        assert!(plan.k_pitch >= k && plan.k_pitch.is_multiple_of(4), "{plan:?}");
+        assert!(
+            plan.k_pitch >= k && plan.k_pitch.is_multiple_of(4),
+            "{plan:?}"
+        );
         let rows = (plan.per_round * plan.per_split * plan.k_pitch * 4) as u64;
         assert!(rows <= budget, "{plan:?}");
         assert_eq!(

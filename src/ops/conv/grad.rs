@@ -865,9 +865,10 @@ pub fn winograd_grad_plan(g: &ConvGeom, budget: u64) -> Option<WinogradGradPlan>
     let row_pitch = g.cin.next_multiple_of(4);
     let blocks = points * row_pitch.div_ceil(GEMM_1X1.pixels) * g.cout.div_ceil(GEMM_1X1.channels);
     let wanted = ROWS_GEMM_INVOCATIONS.div_ceil(blocks).max(1);
-    let tiles_per_split = tiles
-        .div_ceil(wanted)
-        .clamp(MIN_TILES_PER_SPLIT.min(tiles), tiles.min(MAX_ROWS_PER_SPLIT));
+    let tiles_per_split = tiles.div_ceil(wanted).clamp(
+        MIN_TILES_PER_SPLIT.min(tiles),
+        tiles.min(MAX_ROWS_PER_SPLIT),
+    );
     let splits = tiles.div_ceil(tiles_per_split);
     let tiles_pad = splits * tiles_per_split;
     let rows = points * tiles_pad * row_pitch.max(packed_channels(g.cout)) * 4;
