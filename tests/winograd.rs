@@ -323,3 +323,47 @@ fn device_weight_transform_refuses_a_master_of_another_shape() {
     );
     assert!(WinogradWeights::on_device(gpu, 0, 7).is_err());
 }
+
+/// Layers of one pass share Winograd's tile buffers (`Pass::scratch`): a
+/// large layer, a smaller one reusing the buffers' leading part, a larger
+/// one growing them, and the first again, all in one pass, each against
+/// the reference.
+#[test]
+fn layers_of_one_pass_share_the_tile_buffers() {
+    let gpu = gpu();
+    let s = seed(90);
+    let layer = |cin: usize, cout: usize, salt: u64| {
+        let w = Tensor::random(&[cout, cin, 3, 3], s + salt, -0.2, 0.2);
+        let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (1, 1)).unwrap();
+        (w, conv)
+    };
+    let (wa, a) = layer(24, 40, 1);
+    let (wb, b) = layer(17, 19, 2);
+    let (wc, c) = layer(33, 70, 3);
+    let xa = Tensor::random(&[2, 24, 13, 11], s + 4, -1.0, 1.0);
+    let xb = Tensor::random(&[1, 17, 6, 9], s + 5, -1.0, 1.0);
+    let xc = Tensor::random(&[2, 33, 15, 17], s + 6, -1.0, 1.0);
+    let xa2 = Tensor::random(&[2, 24, 13, 11], s + 7, -1.0, 1.0);
+    let mut pass = gpu.pass();
+    let mut outs = Vec::new();
+    for (conv, x) in [(&a, &xa), (&b, &xb), (&c, &xc), (&a, &xa2)] {
+        let gx = gpu.upload(x).unwrap();
+        outs.push(
+            conv.record(&mut pass, &gx, None, Activation::None, ConvAlgo::Winograd)
+                .unwrap(),
+        );
+    }
+    let got = pass.finish(&outs.iter().collect::<Vec<_>>()).unwrap();
+    for (i, (w, x)) in [(&wa, &xa), (&wb, &xb), (&wc, &xc), (&wa, &xa2)]
+        .into_iter()
+        .enumerate()
+    {
+        let want = conv2d_ref(x, w, None, (1, 1), (1, 1)).unwrap();
+        assert_close(
+            &format!("layer {i} of the pass"),
+            got[i].data(),
+            want.data(),
+            TOL,
+        );
+    }
+}

@@ -28,6 +28,10 @@ pub struct Pass<'g> {
     label: Option<std::sync::Arc<str>>,
     /// FLOPs from `add_flop`, given to the next dispatch.
     pending_flop: f64,
+    /// Buffers for intermediates that live for a few dispatches (Winograd's
+    /// transformed tiles, im2col's columns), by name, reused by every later
+    /// op of the pass that asks for the same name (`Pass::scratch`).
+    scratch: Vec<(&'static str, GpuTensor)>,
 }
 
 /// Wall time of the dispatches recorded under one label, from
@@ -91,7 +95,32 @@ impl<'g> Pass<'g> {
             steps: Vec::new(),
             label: None,
             pending_flop: 0.0,
+            scratch: Vec::new(),
         }
+    }
+
+    /// A buffer of `shape` for an intermediate that only the next few
+    /// dispatches of one op read (written before it is read, every time):
+    /// the buffer `name` of an earlier op of this pass where it is big
+    /// enough, else a new one that later ops reuse. A pass keeps every
+    /// buffer it binds until it is submitted, so without this a network's
+    /// layers would each hold their own (Winograd's tiles at batch 64 add up
+    /// to gigabytes). Dispatches of one pass run in order, with barriers
+    /// between a read and a later write, so reuse is safe; a pass is one
+    /// thread's, so no other pass shares them.
+    pub fn scratch(&mut self, name: &'static str, shape: &[usize]) -> Result<GpuTensor> {
+        let len: usize = shape.iter().product();
+        if let Some((_, t)) = self
+            .scratch
+            .iter()
+            .find(|(n, t)| *n == name && t.len() >= len)
+        {
+            return t.leading_view(shape);
+        }
+        let t = self.gpu.alloc(&[len.max(1)])?;
+        self.scratch.retain(|(n, _)| *n != name);
+        self.scratch.push((name, t.clone()));
+        t.leading_view(shape)
     }
 
     pub fn gpu(&self) -> &'g Gpu {

@@ -562,7 +562,7 @@ impl GpuConv2d {
         let params = ConvParams::new(g, self.cout_pad, x, out, residual, self.bias.is_some(), act)?;
         let k = g.cin * g.kh * g.kw;
         let pitch = (g.ho * g.wo).next_multiple_of(4);
-        let columns = pass.gpu().alloc(&[chunk, k, pitch])?;
+        let columns = pass.scratch("im2col columns", &[chunk, k, pitch])?;
         let bias = self.bias.as_ref().unwrap_or(&self.placeholder);
         let res = residual.map_or(&self.placeholder, |r| r.channels().tensor);
         for img0 in (0..g.n).step_by(chunk) {

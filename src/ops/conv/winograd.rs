@@ -386,8 +386,8 @@ pub(crate) fn record(
     let gpu = pass.gpu();
     // Transformed input [36][cin][tiles_pad] and the GEMM products
     // [36][tiles_pad][cout_pad]: padded, so the GEMM has no bounds checks.
-    let v = gpu.alloc(&[points, g.cin, tiles_pad])?;
-    let m = gpu.alloc(&[points, tiles_pad, cout_pad])?;
+    let v = pass.scratch("winograd input tiles", &[points, g.cin, tiles_pad])?;
+    let m = pass.scratch("winograd products", &[points, tiles_pad, cout_pad])?;
     pass.dispatch(
         WINOGRAD_INPUT,
         &p,
