@@ -784,46 +784,16 @@ fn record_rows_gemm(
             &[&output_rows, dy],
             rows * cout_pad / 16,
         )?;
-        // Split s as an "image" of `per_split` channels of one row of
-        // k_pitch pixels, its weights [per_split][cout_pad], its output
-        // [cout][K] (the first K of the row's pixels).
-        let multiply = ConvParams {
-            geom: GeomParams {
-                n: splits as u32,
-                cin: plan.per_split as u32,
-                h: 1,
-                w: plan.k_pitch as u32,
-                cout: g.cout as u32,
-                ho: 1,
-                wo: k as u32,
-                kh: 1,
-                kw: 1,
-                stride_h: 1,
-                stride_w: 1,
-                pad_h: 0,
-                pad_w: 0,
-            },
-            cout_pad: cout_pad as u32,
-            in_c_total: plan.per_split as u32,
-            out_c_total: g.cout as u32,
-            ..Default::default()
-        };
-        pass.dispatch(
-            CONV2D_GEMM_1X1_BATCHED,
-            &multiply,
-            &[
-                &input_rows,
-                &output_rows,
-                placeholder,
-                placeholder,
-                &partial,
-            ],
-            grid_1d(
-                gpu,
-                GEMM_1X1.threads(splits, plan.k_pitch, g.cout),
-                WORKGROUP,
-            )?,
-        );
+        // Split s as an "image": its per_split pixels' rows of taps times
+        // their dy rows, into split s's partial dw [cout][K].
+        BatchedGemm {
+            images: splits,
+            reduce: plan.per_split,
+            row_pitch: plan.k_pitch,
+            stored: k,
+            cout: g.cout,
+        }
+        .record(pass, &input_rows, &output_rows, placeholder, &partial)?;
         if plan.splits > 1 {
             dispatch_linear(
                 pass,
@@ -835,6 +805,66 @@ fn record_rows_gemm(
         }
     }
     Ok(())
+}
+
+/// One dispatch of conv2d_gemm_1x1_batched as both GEMM weight-gradient
+/// paths use it: `images` independent products, image i of `rows`
+/// `[reduce][row_pitch]` (its "input channels" x "pixels") times its
+/// weights `[reduce][cout_pad]`, writing `[cout][stored]` (the first
+/// `stored` of a row's values) to image i of `out`.
+struct BatchedGemm {
+    images: usize,
+    reduce: usize,
+    row_pitch: usize,
+    stored: usize,
+    cout: usize,
+}
+
+impl BatchedGemm {
+    fn record(
+        &self,
+        pass: &mut Pass,
+        rows: &GpuTensor,
+        weights: &GpuTensor,
+        placeholder: &GpuTensor,
+        out: &GpuTensor,
+    ) -> Result<()> {
+        // Each image as a 1x1 convolution of `reduce` channels over one row
+        // of row_pitch pixels, whose output row holds `stored` of them.
+        let params = ConvParams {
+            geom: GeomParams {
+                n: self.images as u32,
+                cin: self.reduce as u32,
+                h: 1,
+                w: self.row_pitch as u32,
+                cout: self.cout as u32,
+                ho: 1,
+                wo: self.stored as u32,
+                kh: 1,
+                kw: 1,
+                stride_h: 1,
+                stride_w: 1,
+                pad_h: 0,
+                pad_w: 0,
+            },
+            cout_pad: packed_channels(self.cout) as u32,
+            in_c_total: self.reduce as u32,
+            out_c_total: self.cout as u32,
+            ..Default::default()
+        };
+        let groups = grid_1d(
+            pass.gpu(),
+            GEMM_1X1.threads(self.images, self.row_pitch, self.cout),
+            WORKGROUP,
+        )?;
+        pass.dispatch(
+            CONV2D_GEMM_1X1_BATCHED,
+            &params,
+            &[rows, weights, placeholder, placeholder, out],
+            groups,
+        );
+        Ok(())
+    }
 }
 
 /// Winograd's weight gradient splits the tiles into runs of at least this
@@ -963,47 +993,17 @@ fn record_winograd(
         &[dy, &output_rows],
         plan.tiles_pad * cout_pad,
     )?;
-    // Point t, split s as "image" t * splits + s: `tiles_per_split`
-    // channels of one row of row_pitch pixels, its weights
-    // [tiles_per_split][cout_pad], its output [cout][cin].
-    let images = points * plan.splits;
-    let multiply = ConvParams {
-        geom: GeomParams {
-            n: images as u32,
-            cin: plan.tiles_per_split as u32,
-            h: 1,
-            w: plan.row_pitch as u32,
-            cout: g.cout as u32,
-            ho: 1,
-            wo: g.cin as u32,
-            kh: 1,
-            kw: 1,
-            stride_h: 1,
-            stride_w: 1,
-            pad_h: 0,
-            pad_w: 0,
-        },
-        cout_pad: cout_pad as u32,
-        in_c_total: plan.tiles_per_split as u32,
-        out_c_total: g.cout as u32,
-        ..Default::default()
-    };
-    pass.dispatch(
-        CONV2D_GEMM_1X1_BATCHED,
-        &multiply,
-        &[
-            &input_rows,
-            &output_rows,
-            placeholder,
-            placeholder,
-            &products,
-        ],
-        grid_1d(
-            gpu,
-            GEMM_1X1.threads(images, plan.row_pitch, g.cout),
-            WORKGROUP,
-        )?,
-    );
+    // Point t, split s as "image" t * splits + s: its tiles' rows of
+    // transformed input channels times their transformed dy rows, into
+    // that point and split's products [cout][cin].
+    BatchedGemm {
+        images: points * plan.splits,
+        reduce: plan.tiles_per_split,
+        row_pitch: plan.row_pitch,
+        stored: g.cin,
+        cout: g.cout,
+    }
+    .record(pass, &input_rows, &output_rows, placeholder, &products)?;
     dispatch_linear(
         pass,
         winograd::WINOGRAD_GRAD_WEIGHTS,
