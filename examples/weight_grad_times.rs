@@ -8,8 +8,9 @@
 use std::time::Instant;
 
 use dtp::engine::{Gpu, GpuOptions};
-use dtp::ops::conv::grad::{TrainConv2d, WeightGradScratch};
+use dtp::ops::conv::grad::TrainConv2d;
 use dtp::ops::conv::policy::WeightGradAlgo;
+use dtp::ops::conv::weight_grad::WeightGradScratch;
 use dtp::Tensor;
 
 /// CPU time of this process (all threads) in seconds.

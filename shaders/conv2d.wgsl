@@ -2045,7 +2045,7 @@ fn conv2d_gemm_1x1_scalar(@builtin(global_invocation_id) gid: vec3<u32>, @builti
 // end generated
 
 // As conv2d_gemm_1x1 with one weight matrix per image, wt[img][cin][cout_pad]:
-// the weight gradient's GEMM (src/ops/conv/grad.rs), whose "images" are
+// the weight gradient's GEMM (src/ops/conv/weight_grad.rs), whose "images" are
 // splits of the batch's pixels, "input channels" the pixels of a split,
 // "pixels" the taps k and "weights" the output gradient, so that image s
 // writes split s's partial dw[co][k].

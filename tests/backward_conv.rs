@@ -8,10 +8,11 @@ mod common;
 use common::{gpu, seed};
 use dtp::ops::conv::conv2d::conv2d_ref;
 use dtp::ops::conv::grad::{
-    channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref, rows_plan,
-    winograd_grad_plan, TrainConv2d, WeightGradScratch,
+    channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
+    TrainConv2d,
 };
 use dtp::ops::conv::policy::WeightGradAlgo;
+use dtp::ops::conv::weight_grad::{rows_plan, winograd_grad_plan, WeightGradScratch};
 use dtp::ops::nn::batch_norm::{
     batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref, batch_norm_ref,
     BatchNorm,

@@ -392,8 +392,8 @@ fn uniform_structs_match_rust() {
             }),
         ),
         (
-            &conv::grad::SHADER,
-            layout!(conv::grad::ConvGradParams {
+            &conv::weight_grad::SHADER,
+            layout!(conv::weight_grad::ConvGradParams {
                 geom,
                 k,
                 splits,

@@ -338,7 +338,7 @@ fn vec4_lanes(px: usize) -> Vec<String> {
 /// bounds. The last pixel block of an image may read into the next channel
 /// row; those lanes are never stored. With `batched` each image has its own
 /// weight matrix, `wt[img][cin][cout_pad]` (the weight gradient's GEMM of
-/// pixel splits, src/ops/conv/grad.rs).
+/// pixel splits, src/ops/conv/weight_grad.rs).
 fn gemm_1x1(name: &str, block: Block, vec4: bool, batched: bool) -> String {
     let (px, ch) = (block.pixels, block.channels);
     let mut s = entry_point(name);

@@ -13,7 +13,8 @@
 use super::graph::{BnLayer, ConvGrads, ConvLayer, Graph, TrainOps};
 use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
-use crate::ops::conv::grad::{channel_sum, TrainConv2d, WeightGradScratch};
+use crate::ops::conv::grad::{channel_sum, TrainConv2d};
+use crate::ops::conv::weight_grad::WeightGradScratch;
 use crate::ops::nn::activation::{activation, relu_backward};
 use crate::ops::nn::add::add;
 use crate::ops::nn::batch_norm::{batch_norm_apply, batch_norm_frozen_backward};

@@ -32,7 +32,7 @@ pub const CONV2D_GEMM_1X1: Kernel = Kernel::new(&SHADER, "conv2d_gemm_1x1");
 /// 1x1 GEMM with scalar input loads (maps of any size).
 pub const CONV2D_GEMM_1X1_SCALAR: Kernel = Kernel::new(&SHADER, "conv2d_gemm_1x1_scalar");
 /// The 1x1 GEMM with one weight matrix per image: the weight gradient's
-/// GEMM over pixel splits (src/ops/conv/grad.rs).
+/// GEMM over pixel splits (src/ops/conv/weight_grad.rs).
 pub const CONV2D_GEMM_1X1_BATCHED: Kernel = Kernel::new(&SHADER, "conv2d_gemm_1x1_batched");
 /// The zero-padded im2col column matrix of a chunk of images.
 pub const CONV2D_IM2COL: Kernel = Kernel::new(&SHADER, "conv2d_im2col");

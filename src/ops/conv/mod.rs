@@ -6,6 +6,7 @@ pub mod conv2d;
 pub mod deconv2d;
 pub mod grad;
 pub mod policy;
+pub mod weight_grad;
 pub mod winograd;
 
 use crate::engine::{Gpu, GpuTensor, Kernel};
@@ -19,7 +20,7 @@ pub const KERNELS: &[&[Kernel]] = &[
     conv2d::KERNELS,
     deconv2d::KERNELS,
     winograd::KERNELS,
-    grad::KERNELS,
+    weight_grad::KERNELS,
 ];
 
 /// A convolution's geometry as the convolution shaders read it: the leading
