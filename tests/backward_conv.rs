@@ -6,6 +6,7 @@
 mod common;
 
 use common::{gpu, seed};
+use dtp::ops::channels::packed_channels;
 use dtp::ops::conv::conv2d::conv2d_ref;
 use dtp::ops::conv::grad::{
     channel_sum, channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
@@ -303,19 +304,21 @@ fn policy_picks_each_weight_gradient_kernel_where_it_measured_fastest() {
     );
 }
 
-/// Winograd's cuts: every tile in one split, the rows within the budget,
-/// enough GEMM blocks; None on other shapes or past the budget.
+/// A square layer of kernel `k`, stride `stride` and padding k / 2.
+fn geom(n: usize, cin: usize, side: usize, cout: usize, k: usize, stride: usize) -> ConvGeom {
+    ConvGeom::new(
+        [n, cin, side, side],
+        [cout, cin, k, k],
+        (stride, stride),
+        (k / 2, k / 2),
+    )
+    .unwrap()
+}
+
+/// Winograd's cuts: every tile in one split, the rows and products within
+/// the budget; None on other shapes or past the budget.
 #[test]
 fn winograd_weight_gradient_plan_covers_every_tile() {
-    let geom = |n, cin, side, cout, k, stride| {
-        ConvGeom::new(
-            [n, cin, side, side],
-            [cout, cin, k, k],
-            (stride, stride),
-            (k / 2, k / 2),
-        )
-        .unwrap()
-    };
     let budget = 128u64 << 20;
     for g in [
         geom(8, 64, 56, 64, 3, 1),
@@ -330,6 +333,9 @@ fn winograd_weight_gradient_plan_covers_every_tile() {
             plan.row_pitch >= g.cin && plan.row_pitch.is_multiple_of(4),
             "{plan:?}"
         );
+        let rows = 36 * plan.tiles_pad * plan.row_pitch.max(packed_channels(g.cout)) * 4;
+        let products = 36 * plan.splits * g.cout * g.cin * 4;
+        assert!(rows.max(products) as u64 <= budget, "{plan:?}");
     }
     // ResNet-18's layer1 at batch 8: 1568 tiles in splits for parallelism.
     assert!(
@@ -348,15 +354,6 @@ fn winograd_weight_gradient_plan_covers_every_tile() {
 /// batch 8 one split.
 #[test]
 fn weight_gradient_rows_plan_covers_every_pixel() {
-    let geom = |n, cin, side, cout, k, stride| {
-        ConvGeom::new(
-            [n, cin, side, side],
-            [cout, cin, k, k],
-            (stride, stride),
-            (k / 2, k / 2),
-        )
-        .unwrap()
-    };
     let budget = 128u64 << 20;
     for (g, many_rounds) in [
         (geom(64, 18, 224, 64, 7, 2), true),
