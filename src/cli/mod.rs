@@ -64,6 +64,8 @@ pub enum Command {
     Annotate(annotate::Args),
     /// Optical flow between two images, as a .flo file (FlowNet2-CSS or Farneback).
     Flow(flow::Args),
+    /// FPL's ego-motion feature: the 4x3 grid flow of every step of a video, as CSV.
+    Egomotion(egomotion::Args),
     /// Train the DTP ResNet-18 on samples and their videos; `train step` for parity checks.
     Train(Box<train::Args>),
 }
@@ -76,6 +78,7 @@ pub mod convert;
 pub mod dataset;
 pub mod demo;
 pub mod detect;
+pub mod egomotion;
 pub mod eval;
 pub mod flow;
 pub mod flow_farneback;
@@ -129,6 +132,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::MotEval(args) => moteval::run(args, &global),
         Command::Detect(args) => detect::run(args, &global),
         Command::Flow(args) => flow::run(args, &global),
+        Command::Egomotion(args) => egomotion::run(args, &global),
         Command::Annotate(args) => annotate::run(args, &global),
         Command::Train(args) => train::run(*args, &global),
     }

@@ -3,6 +3,7 @@
 //! models/flownet2css.rs) is the learned one. `FlowBackend` is the `--flow`
 //! choice the commands share. Files: `data::flo`.
 
+pub mod egomotion;
 pub mod farneback;
 
 use std::path::{Path, PathBuf};

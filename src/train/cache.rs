@@ -37,12 +37,11 @@ use crate::data::atomic::write_atomic;
 use crate::data::timebase::{WORK_H, WORK_W};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
-use crate::flow::{gray_from_rgb, Farneback, FarnebackParams, FlowBackend, FlowEngine};
+use super::flow_source::FlowSource;
+use crate::flow::FlowBackend;
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::DtpInput;
-use crate::models::FlowNet2Css;
-use crate::ops::image::crop::{crop_flow_ref, crop_region, crop_rgb, CropJob, FlowRing, CLIP};
-use crate::ops::Backend;
+use crate::ops::image::crop::{crop_region, crop_rgb};
 use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
 use crate::tensor::Tensor;
 use crate::trajectory::BBox;
@@ -291,60 +290,6 @@ struct Missing<'a> {
     line: usize,
 }
 
-/// Flow between consecutive working frames, on the device or the CPU.
-enum FlowSource<'g> {
-    Device(FlowEngine<'g>, &'g Gpu),
-    Farneback(Box<Farneback<'static>>),
-    FlowNet2Css(Box<FlowNet2Css>),
-}
-
-impl FlowSource<'_> {
-    /// `F = flow(a, b)` as `[2, H, W]` and the crops of `jobs` from it
-    /// (through the forecaster's crop kernel on the device).
-    fn crops(
-        &self,
-        a: &RgbImage,
-        b: &RgbImage,
-        jobs: &[([usize; 4], usize)],
-    ) -> Result<Vec<Tensor>> {
-        let (w, h) = (a.width() as usize, a.height() as usize);
-        let host = match self {
-            FlowSource::Device(engine, gpu) => {
-                let flow = engine.flow(a, b)?;
-                let mut out = Vec::with_capacity(jobs.len());
-                // One ring per crop: jobs of a step are few and sizes differ.
-                for &(region, size) in jobs {
-                    let ring = FlowRing::new(gpu, 1, 1, size)?;
-                    let mut pass = gpu.pass();
-                    ring.record_crops(
-                        &mut pass,
-                        &flow,
-                        &[CropJob {
-                            row: 0,
-                            slot: 0,
-                            region,
-                        }],
-                    )?;
-                    let crop = pass.finish(&[&ring.ring])?.remove(0);
-                    out.push(crop.reshape(&[2, size, size])?);
-                }
-                return Ok(out);
-            }
-            FlowSource::Farneback(fb) => fb
-                .compute(&gray_from_rgb(a), &gray_from_rgb(b))?
-                .to_planar(),
-            FlowSource::FlowNet2Css(net) => {
-                let x =
-                    crate::flow::frame_pair(a, b, [Path::new("frame t-1"), Path::new("frame t")])?;
-                net.forward_cpu(&x)?.reshape(&[2, h, w])?
-            }
-        };
-        jobs.iter()
-            .map(|&(region, size)| crop_flow_ref(&host, region, size, CLIP))
-            .collect()
-    }
-}
-
 /// What filling the cache did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FillReport {
@@ -416,16 +361,9 @@ pub fn fill_cache(
     let _lock = crate::data::lock::FolderLock::acquire(&cache.dir, "filling the crop cache")?;
     let total_steps: usize = missing.values().map(|v| v.len()).sum();
     // RGB crops need no flow.
-    let flow = match (input, gpu, flow) {
-        (DtpInput::Rgb, ..) => None,
-        (_, Some(gpu), f) => Some(FlowSource::Device(FlowEngine::new(gpu, f)?, gpu)),
-        (_, None, FlowBackend::Farneback) => Some(FlowSource::Farneback(Box::new(Farneback::new(
-            Backend::Cpu,
-            FarnebackParams::default(),
-        )?))),
-        (_, None, FlowBackend::FlowNet2Css { weights }) => Some(FlowSource::FlowNet2Css(Box::new(
-            FlowNet2Css::load(weights)?,
-        ))),
+    let flow = match input {
+        DtpInput::Rgb => None,
+        _ => Some(FlowSource::new(flow, gpu)?),
     };
     let region_of = |n: &Missing| -> [usize; 4] {
         let b = n.key.bbox;

@@ -5,6 +5,8 @@ pub mod cache;
 pub mod checkpoint;
 mod cpu;
 pub mod data;
+pub mod egomotion;
+mod flow_source;
 mod gpu;
 mod graph;
 pub mod init;
