@@ -273,7 +273,8 @@ pub fn ego_stream(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trajectory::{BBox, Vec2, CORRECTION_DIM, FUTURE};
+    use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE};
+    use glam::Vec2;
 
     fn sample(step: u64) -> TrainSample {
         TrainSample {
