@@ -7,6 +7,7 @@ mod cpu;
 pub mod data;
 pub mod egomotion;
 mod flow_source;
+pub mod fpl_data;
 mod gpu;
 mod graph;
 pub mod init;
