@@ -15,8 +15,8 @@ use dtp::ops::conv::grad::{
 use dtp::ops::conv::policy::WeightGradAlgo;
 use dtp::ops::conv::weight_grad::{rows_plan, winograd_grad_plan, WeightGradScratch};
 use dtp::ops::nn::batch_norm::{
-    batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref, batch_norm_ref,
-    BatchNorm,
+    batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref,
+    batch_norm_fused, batch_norm_fused_ref, batch_norm_ref, BatchNorm, BnEpilogue,
 };
 use dtp::ops::shape::ConvGeom;
 use dtp::ops::train::batch_norm::{
@@ -824,7 +824,8 @@ fn frozen_batch_norm_backward_matches_cpu() {
         let up = |t: &Tensor| gpu().upload(t).unwrap();
         let mut pass = gpu().pass();
         let dx =
-            batch_norm_frozen_backward(&mut pass, &up(&dy), &up(&gamma), &up(&var), eps).unwrap();
+            batch_norm_frozen_backward(&mut pass, &up(&dy), &up(&gamma), &up(&var), eps, None)
+                .unwrap();
         let got = pass.finish(&[&dx]).unwrap().remove(0);
         assert_close(
             &format!("bn frozen dx {shape:?}"),
@@ -832,6 +833,65 @@ fn frozen_batch_norm_backward_matches_cpu() {
             want.data(),
             TOL,
         );
+    }
+}
+
+/// The norm with a ReLU mask before it and a residual and ReLU after it,
+/// in one pass, against the same steps on the CPU (every combination).
+#[test]
+fn fused_batch_norm_matches_cpu() {
+    let eps = 1e-5;
+    for (i, shape) in BN_SHAPES.iter().enumerate() {
+        let salt = 900 + 10 * i as u64;
+        let c = shape[1];
+        let bn = BatchNorm {
+            mean: random(&[c], salt),
+            var: Tensor::random(&[c], seed(salt + 1), 0.1, 3.0),
+            gamma: random(&[c], salt + 2),
+            beta: random(&[c], salt + 3),
+            eps,
+        };
+        let x = random(shape, salt + 4);
+        let r = random(shape, salt + 5);
+        // About half the mask is not positive, and some of it exactly 0.
+        let m = Tensor::from_fn(shape, |j| {
+            let v = x.data()[(j * 7 + 3) % x.len()];
+            if j % 5 == 0 { 0.0 } else { v }
+        });
+        let up = |t: &Tensor| gpu().upload(t).unwrap();
+        let (xg, rg, mg) = (up(&x), up(&r), up(&m));
+        let stats = [up(&bn.mean), up(&bn.var), up(&bn.gamma), up(&bn.beta)];
+        for flags in 0..8u32 {
+            let pick = |bit: u32| flags & bit != 0;
+            let want = batch_norm_fused_ref(
+                &x,
+                &bn,
+                BnEpilogue {
+                    mask: pick(4).then_some(&m),
+                    residual: pick(1).then_some(&r),
+                    relu: pick(2),
+                },
+            )
+            .unwrap();
+            let mut pass = gpu().pass();
+            let e = BnEpilogue {
+                mask: pick(4).then_some(&mg),
+                residual: pick(1).then_some(&rg),
+                relu: pick(2),
+            };
+            let y = batch_norm_fused(&mut pass, &xg, [&stats[0], &stats[1], &stats[2], &stats[3]], eps, e)
+                .unwrap();
+            let got = pass.finish(&[&y]).unwrap().remove(0);
+            assert_close(&format!("fused bn {flags:03b} {shape:?}"), got.data(), want.data(), TOL);
+        }
+        // The frozen backward with the mask is the fused kernel's scaling.
+        let want = batch_norm_frozen_backward_ref(&x, &bn.gamma, &bn.var, eps).unwrap();
+        let masked = Tensor::from_fn(shape, |j| if m.data()[j] > 0.0 { want.data()[j] } else { 0.0 });
+        let mut pass = gpu().pass();
+        let dx = batch_norm_frozen_backward(&mut pass, &xg, &stats[2], &stats[1], eps, Some(&mg))
+            .unwrap();
+        let got = pass.finish(&[&dx]).unwrap().remove(0);
+        assert_close(&format!("masked frozen dx {shape:?}"), got.data(), masked.data(), TOL);
     }
 }
 
@@ -955,7 +1015,7 @@ fn bad_shapes_give_errors() {
     )
     .is_err());
     assert!(batch_norm_train_backward(&mut pass, &bxg, &bxg, &c4g, &sg, 1e-5).is_err());
-    assert!(batch_norm_frozen_backward(&mut pass, &bxg, &c3g, &c4g, 1e-5).is_err());
+    assert!(batch_norm_frozen_backward(&mut pass, &bxg, &c3g, &c4g, 1e-5, None).is_err());
 }
 
 /// A batch-norm channel reduction loops over a 64th of the channel's values

@@ -216,7 +216,11 @@ fn uniform_structs_match_rust() {
                 len,
                 channels,
                 hw,
-                eps
+                eps,
+                flags,
+                _pad0,
+                _pad1,
+                _pad2
             }),
         ),
         (

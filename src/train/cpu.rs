@@ -9,7 +9,9 @@ use crate::ops::conv::grad::{
 };
 use crate::ops::nn::activation::{activation_ref, relu_backward_ref};
 use crate::ops::nn::add::add_ref;
-use crate::ops::nn::batch_norm::{batch_norm_frozen_backward_ref, batch_norm_ref, BatchNorm};
+use crate::ops::nn::batch_norm::{
+    batch_norm_frozen_backward_ref, batch_norm_fused_ref, BatchNorm, BnEpilogue,
+};
 use crate::ops::nn::linear::{linear_backward_ref, linear_ref};
 use crate::ops::nn::pool::{
     global_avg_pool_backward_ref, global_avg_pool_ref, max_pool2d_backward_ref, max_pool2d_ref,
@@ -90,9 +92,16 @@ impl TrainOps for CpuOps {
         bn: &BnLayer,
         x: &Tensor,
         momentum: f64,
+        e: BnEpilogue<Tensor>,
     ) -> Result<(Tensor, BnBatchStats<Tensor>)> {
-        let (y, stats) =
+        let (mut y, stats) =
             batch_norm_train_ref(x, &self.slots[bn.gamma], &self.slots[bn.beta], bn.eps)?;
+        if let Some(r) = e.residual {
+            y = add_ref(&y, r)?;
+        }
+        if e.relu {
+            y = activation_ref(&y, Activation::Relu);
+        }
         let count = x.len() / x.shape()[1];
         let (mut mean, mut var) = (self.slots[bn.mean].clone(), self.slots[bn.var].clone());
         update_running_stats_ref(&mut mean, &mut var, &stats, count, momentum)?;
@@ -101,8 +110,8 @@ impl TrainOps for CpuOps {
         Ok((y, stats))
     }
 
-    fn bn_eval(&mut self, bn: &BnLayer, x: &Tensor) -> Result<Tensor> {
-        batch_norm_ref(x, &self.bn(bn))
+    fn bn_eval(&mut self, bn: &BnLayer, x: &Tensor, e: BnEpilogue<Tensor>) -> Result<Tensor> {
+        batch_norm_fused_ref(x, &self.bn(bn), e)
     }
 
     fn bn_train_backward(
@@ -115,12 +124,17 @@ impl TrainOps for CpuOps {
         batch_norm_train_backward_ref(x, dy, &self.slots[bn.gamma], stats, bn.eps)
     }
 
-    fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &Tensor) -> Result<Tensor> {
-        batch_norm_frozen_backward_ref(dy, &self.slots[bn.gamma], &self.slots[bn.var], bn.eps)
-    }
-
-    fn relu(&mut self, x: &Tensor) -> Result<Tensor> {
-        Ok(activation_ref(x, Activation::Relu))
+    fn bn_frozen_backward(
+        &mut self,
+        bn: &BnLayer,
+        dy: &Tensor,
+        relu_output: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let dy = match relu_output {
+            Some(y) => relu_backward_ref(y, dy)?,
+            None => dy.clone(),
+        };
+        batch_norm_frozen_backward_ref(&dy, &self.slots[bn.gamma], &self.slots[bn.var], bn.eps)
     }
 
     fn relu_backward(&mut self, y: &Tensor, dy: &Tensor) -> Result<Tensor> {

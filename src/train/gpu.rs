@@ -15,9 +15,9 @@ use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
 use crate::ops::conv::grad::{channel_sum, TrainConv2d};
 use crate::ops::conv::weight_grad::WeightGradScratch;
-use crate::ops::nn::activation::{activation, relu_backward};
+use crate::ops::nn::activation::relu_backward;
 use crate::ops::nn::add::add;
-use crate::ops::nn::batch_norm::{batch_norm_apply, batch_norm_frozen_backward};
+use crate::ops::nn::batch_norm::{batch_norm_frozen_backward, batch_norm_fused, BnEpilogue};
 use crate::ops::nn::linear::{linear, linear_backward};
 use crate::ops::nn::pool::{
     global_avg_pool, global_avg_pool_backward, max_pool2d, max_pool2d_backward,
@@ -27,7 +27,7 @@ use crate::ops::train::batch_norm::{
     batch_norm_stats_slices, batch_norm_train_backward_slices, update_running_stats, BnBatchStats,
 };
 use crate::ops::train::loss::mse_loss_slice;
-use crate::ops::{Activation, KernelPolicy};
+use crate::ops::KernelPolicy;
 use crate::tensor::Tensor;
 
 /// Slot buffers, Adam's moments and the packed convolutions on the device.
@@ -227,6 +227,15 @@ impl<'g> GpuOps<'g> {
 /// A batch as slices along N (a parameter's value or gradient: one slice).
 pub type Slices = Vec<GpuTensor>;
 
+/// Slice `i`'s part of an epilogue over slices (split alike).
+fn slice_epilogue<'a>(e: &BnEpilogue<'a, Slices>, i: usize) -> BnEpilogue<'a, GpuTensor> {
+    BnEpilogue {
+        mask: e.mask.map(|m| &m[i]),
+        residual: e.residual.map(|r| &r[i]),
+        relu: e.relu,
+    }
+}
+
 impl TrainOps for GpuOps<'_> {
     type T = Slices;
 
@@ -292,6 +301,7 @@ impl TrainOps for GpuOps<'_> {
         bn: &BnLayer,
         x: &Slices,
         momentum: f64,
+        e: BnEpilogue<Slices>,
     ) -> Result<(Slices, BnBatchStats<Slices>)> {
         let (mean, var, gamma, beta) = (
             self.slots[bn.mean].clone(),
@@ -305,7 +315,11 @@ impl TrainOps for GpuOps<'_> {
         update_running_stats(pass, &mean, &var, &stats, count, momentum)?;
         let y = x
             .iter()
-            .map(|x| batch_norm_apply(pass, x, &stats.mean, &stats.var, &gamma, &beta, bn.eps))
+            .enumerate()
+            .map(|(i, x)| {
+                let s = [&stats.mean, &stats.var, &gamma, &beta];
+                batch_norm_fused(pass, x, s, bn.eps, slice_epilogue(&e, i))
+            })
             .collect::<Result<Slices>>()?;
         Ok((
             y,
@@ -316,17 +330,21 @@ impl TrainOps for GpuOps<'_> {
         ))
     }
 
-    fn bn_eval(&mut self, bn: &BnLayer, x: &Slices) -> Result<Slices> {
+    fn bn_eval(&mut self, bn: &BnLayer, x: &Slices, e: BnEpilogue<Slices>) -> Result<Slices> {
         let (mean, var, gamma, beta) = (
             self.slots[bn.mean].clone(),
             self.slots[bn.var].clone(),
             self.slots[bn.gamma].clone(),
             self.slots[bn.beta].clone(),
         );
-        self.label("batch norm");
-        self.map(x, |p, x| {
-            batch_norm_apply(p, x, &mean, &var, &gamma, &beta, bn.eps)
-        })
+        let pass = self.label("batch norm");
+        x.iter()
+            .enumerate()
+            .map(|(i, x)| {
+                let s = [&mean, &var, &gamma, &beta];
+                batch_norm_fused(pass, x, s, bn.eps, slice_epilogue(&e, i))
+            })
+            .collect()
     }
 
     fn bn_train_backward(
@@ -352,17 +370,21 @@ impl TrainOps for GpuOps<'_> {
         Ok((dx, vec![dgamma], vec![dbeta]))
     }
 
-    fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &Slices) -> Result<Slices> {
+    fn bn_frozen_backward(
+        &mut self,
+        bn: &BnLayer,
+        dy: &Slices,
+        relu_output: Option<&Slices>,
+    ) -> Result<Slices> {
         let (gamma, var) = (self.slots[bn.gamma].clone(), self.slots[bn.var].clone());
-        self.label("batch norm backward");
-        self.map(dy, |p, dy| {
-            batch_norm_frozen_backward(p, dy, &gamma, &var, bn.eps)
-        })
-    }
-
-    fn relu(&mut self, x: &Slices) -> Result<Slices> {
-        self.label("relu");
-        self.map(x, |p, x| activation(p, x, Activation::Relu))
+        let pass = self.label("batch norm backward");
+        dy.iter()
+            .enumerate()
+            .map(|(i, dy)| {
+                let mask = relu_output.map(|y| &y[i]);
+                batch_norm_frozen_backward(pass, dy, &gamma, &var, bn.eps, mask)
+            })
+            .collect()
     }
 
     fn relu_backward(&mut self, y: &Slices, dy: &Slices) -> Result<Slices> {

@@ -10,7 +10,7 @@
 
 use crate::error::Result;
 use crate::models::resnet18::{Conv, Forward, LayerId, Net, ResNet18};
-use crate::ops::nn::batch_norm::BatchNorm;
+use crate::ops::nn::batch_norm::{BatchNorm, BnEpilogue};
 use crate::ops::train::batch_norm::BnBatchStats;
 use crate::tensor::Tensor;
 
@@ -204,15 +204,19 @@ pub trait TrainOps {
         input_grad: bool,
     ) -> Result<ConvGrads<Self::T>>;
     /// Batch statistics, normalisation with them, and the running-statistics
-    /// update (momentum, unbiased variance), as PyTorch's train mode.
+    /// update (momentum, unbiased variance), as PyTorch's train mode; then
+    /// the epilogue's residual and ReLU (its mask is never set here).
     fn bn_train(
         &mut self,
         bn: &BnLayer,
         x: &Self::T,
         momentum: f64,
+        epilogue: BnEpilogue<Self::T>,
     ) -> Result<(Self::T, BnBatchStats<Self::T>)>;
-    /// Normalisation with the running statistics.
-    fn bn_eval(&mut self, bn: &BnLayer, x: &Self::T) -> Result<Self::T>;
+    /// Normalisation with the running statistics, then the epilogue's
+    /// residual and ReLU.
+    fn bn_eval(&mut self, bn: &BnLayer, x: &Self::T, epilogue: BnEpilogue<Self::T>)
+        -> Result<Self::T>;
     /// (dx, dgamma, dbeta) of a training-mode norm.
     fn bn_train_backward(
         &mut self,
@@ -221,9 +225,15 @@ pub trait TrainOps {
         dy: &Self::T,
         stats: &BnBatchStats<Self::T>,
     ) -> Result<(Self::T, Self::T, Self::T)>;
-    /// dx of a norm with running statistics and a frozen affine.
-    fn bn_frozen_backward(&mut self, bn: &BnLayer, dy: &Self::T) -> Result<Self::T>;
-    fn relu(&mut self, x: &Self::T) -> Result<Self::T>;
+    /// dx of a norm with running statistics and a frozen affine; with
+    /// `relu_output`, of the norm and the ReLU after it (dy masked where
+    /// that output is not positive).
+    fn bn_frozen_backward(
+        &mut self,
+        bn: &BnLayer,
+        dy: &Self::T,
+        relu_output: Option<&Self::T>,
+    ) -> Result<Self::T>;
     fn relu_backward(&mut self, y: &Self::T, dy: &Self::T) -> Result<Self::T>;
     fn max_pool(&mut self, x: &Self::T) -> Result<Self::T>;
     fn max_pool_backward(&mut self, x: &Self::T, dy: &Self::T) -> Result<Self::T>;
@@ -300,19 +310,19 @@ impl<O: TrainOps> Forward for Recording<'_, O> {
         relu: bool,
     ) -> Result<O::T> {
         let a = self.ops.conv(c, x)?;
-        let (mut y, stats) = match self.momentum {
+        // The residual and ReLU in the norm's pass over memory.
+        let e = BnEpilogue {
+            mask: None,
+            residual,
+            relu,
+        };
+        let (y, stats) = match self.momentum {
             Some(momentum) if n.train => {
-                let (y, s) = self.ops.bn_train(n, &a, momentum)?;
+                let (y, s) = self.ops.bn_train(n, &a, momentum, e)?;
                 (y, Some(s))
             }
-            _ => (self.ops.bn_eval(n, &a)?, None),
+            _ => (self.ops.bn_eval(n, &a, e)?, None),
         };
-        if let Some(r) = residual {
-            y = self.ops.add(&y, r)?;
-        }
-        if relu {
-            y = self.ops.relu(&y)?;
-        }
         if self.momentum.is_some() {
             self.saved.layers.push(ConvNormSaved {
                 input: x.clone(),
@@ -341,42 +351,38 @@ impl<O: TrainOps> Forward for Recording<'_, O> {
     }
 }
 
-/// A norm's backward: dx, and (slot, gradient) pairs for a trained affine.
-fn bn_backward<O: TrainOps>(
-    ops: &mut O,
-    bn: &BnLayer,
-    x: &O::T,
-    dy: &O::T,
-    stats: &Option<BnBatchStats<O::T>>,
-    grads: &mut Vec<(usize, O::T)>,
-) -> Result<O::T> {
-    match stats {
-        Some(s) => {
-            let (dx, dgamma, dbeta) = ops.bn_train_backward(bn, x, dy, s)?;
-            grads.push((bn.gamma, dgamma));
-            grads.push((bn.beta, dbeta));
-            Ok(dx)
-        }
-        None => ops.bn_frozen_backward(bn, dy),
-    }
-}
-
 /// Backward through one convolution-and-norm pair from the gradient of its
-/// output (after the ReLU, where it has one): the gradient before the
-/// ReLU (what a residual receives) and, with `input_grad`, the input's.
+/// output (after the ReLU, where it has one): with `want_dsum` the gradient
+/// before the ReLU (what a residual receives), and with `input_grad` the
+/// input's. A frozen norm whose pre-ReLU gradient nobody wants takes the
+/// ReLU's backward into its own pass.
 fn conv_norm_backward<O: TrainOps>(
     ops: &mut O,
     (c, n): (&ConvLayer, &BnLayer),
     saved: ConvNormSaved<O::T>,
     dy: &O::T,
-    input_grad: bool,
+    (want_dsum, input_grad): (bool, bool),
     grads: &mut Vec<(usize, O::T)>,
-) -> Result<(O::T, Option<O::T>)> {
-    let dsum = match &saved.relu {
-        Some(y) => ops.relu_backward(y, dy)?,
-        None => dy.clone(),
+) -> Result<(Option<O::T>, Option<O::T>)> {
+    let (dsum, da) = match (&saved.stats, &saved.relu) {
+        (None, Some(y)) if !want_dsum => (None, ops.bn_frozen_backward(n, dy, Some(y))?),
+        (stats, relu) => {
+            let dsum = match relu {
+                Some(y) => ops.relu_backward(y, dy)?,
+                None => dy.clone(),
+            };
+            let da = match stats {
+                Some(s) => {
+                    let (dx, dgamma, dbeta) = ops.bn_train_backward(n, &saved.conv, &dsum, s)?;
+                    grads.push((n.gamma, dgamma));
+                    grads.push((n.beta, dbeta));
+                    dx
+                }
+                None => ops.bn_frozen_backward(n, &dsum, None)?,
+            };
+            (want_dsum.then_some(dsum), da)
+        }
     };
-    let da = bn_backward(ops, n, &saved.conv, &dsum, &saved.stats, grads)?;
     let g = ops.conv_backward(c, &saved.input, &da, input_grad)?;
     grads.push((c.weight, g.dw));
     if let (Some(slot), Some(db)) = (c.bias, g.db) {
@@ -435,14 +441,14 @@ impl Graph {
             let (s2, s1) = (pop()?, pop()?);
             let sd = b.downsample.as_ref().map(|_| pop()).transpose()?;
             let (dsum, dr1) =
-                conv_norm_backward(ops, (&b.conv2, &b.bn2), s2, &dh, true, &mut grads)?;
-            let dr1 = dr1.expect("input gradient asked for");
+                conv_norm_backward(ops, (&b.conv2, &b.bn2), s2, &dh, (true, true), &mut grads)?;
+            let (dsum, dr1) = (dsum.expect("asked for"), dr1.expect("asked for"));
             let (_, dmain) =
-                conv_norm_backward(ops, (&b.conv1, &b.bn1), s1, &dr1, true, &mut grads)?;
+                conv_norm_backward(ops, (&b.conv1, &b.bn1), s1, &dr1, (false, true), &mut grads)?;
             let dmain = dmain.expect("input gradient asked for");
             let dskip = match (&b.downsample, sd) {
                 (Some((c, n)), Some(sd)) => {
-                    conv_norm_backward(ops, (c, n), sd, &dsum, true, &mut grads)?
+                    conv_norm_backward(ops, (c, n), sd, &dsum, (false, true), &mut grads)?
                         .1
                         .expect("input gradient asked for")
                 }
@@ -454,7 +460,7 @@ impl Graph {
         let dr0 = ops.max_pool_backward(&pool_input, &dh)?;
         let stem = pop()?;
         let net = &self.net;
-        conv_norm_backward(ops, (&net.conv1, &net.bn1), stem, &dr0, false, &mut grads)?;
+        conv_norm_backward(ops, (&net.conv1, &net.bn1), stem, &dr0, (false, false), &mut grads)?;
         Ok(grads)
     }
 

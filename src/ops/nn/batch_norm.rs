@@ -134,6 +134,81 @@ pub struct BatchNormParams {
     pub channels: u32,
     pub hw: u32,
     pub eps: f32,
+    pub flags: u32,
+    pub _pad: [u32; 3],
+}
+
+/// What `batch_norm_fused` does around the norm (shaders/batch_norm.wgsl).
+#[derive(Debug)]
+pub struct BnEpilogue<'a, T> {
+    /// Zero the input where this (a ReLU's output) is not positive: the
+    /// ReLU backward in front of a frozen norm's input gradient.
+    pub mask: Option<&'a T>,
+    /// Added after the norm (a residual block's skip).
+    pub residual: Option<&'a T>,
+    /// ReLU last.
+    pub relu: bool,
+}
+
+// By hand: derives would ask T for Clone and Default, which only the
+// references need.
+impl<T> Clone for BnEpilogue<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for BnEpilogue<'_, T> {}
+
+impl<T> Default for BnEpilogue<'_, T> {
+    fn default() -> Self {
+        BnEpilogue {
+            mask: None,
+            residual: None,
+            relu: false,
+        }
+    }
+}
+
+impl<T> BnEpilogue<'_, T> {
+    fn flags(&self) -> u32 {
+        self.residual.is_some() as u32 | (self.relu as u32) << 1 | (self.mask.is_some() as u32) << 2
+    }
+}
+
+/// CPU reference of `batch_norm_fused`: the same steps one after another.
+pub fn batch_norm_fused_ref(x: &Tensor, bn: &BatchNorm, e: BnEpilogue<Tensor>) -> Result<Tensor> {
+    const OP: &str = "batch_norm_fused";
+    let mut v = x.clone();
+    for (name, t) in [("mask", e.mask), ("residual", e.residual)] {
+        if let Some(t) = t {
+            if t.shape() != x.shape() {
+                return Err(Error::op(
+                    OP,
+                    format!("{name} has shape {:?}, the input {:?}", t.shape(), x.shape()),
+                ));
+            }
+        }
+    }
+    if let Some(m) = e.mask {
+        for (v, &m) in v.data_mut().iter_mut().zip(m.data()) {
+            if m <= 0.0 {
+                *v = 0.0;
+            }
+        }
+    }
+    let mut y = batch_norm_ref(&v, bn)?;
+    if let Some(r) = e.residual {
+        for (y, &r) in y.data_mut().iter_mut().zip(r.data()) {
+            *y += r;
+        }
+    }
+    if e.relu {
+        for y in y.data_mut() {
+            *y = y.max(0.0);
+        }
+    }
+    Ok(y)
 }
 
 /// A batch norm with its statistics on the device.
@@ -181,24 +256,58 @@ pub fn batch_norm_apply(
     beta: &GpuTensor,
     eps: f32,
 ) -> Result<GpuTensor> {
+    let stats = [mean, var, gamma, beta];
+    batch_norm_fused(pass, x, stats, eps, BnEpilogue::default())
+}
+
+/// `batch_norm_apply` with a mask before it and a residual and ReLU after
+/// it in the same pass over memory: `stats` are mean, variance, gamma, beta.
+pub fn batch_norm_fused(
+    pass: &mut Pass,
+    x: &GpuTensor,
+    stats: [&GpuTensor; 4],
+    eps: f32,
+    e: BnEpilogue<GpuTensor>,
+) -> Result<GpuTensor> {
     const OP: &str = "batch_norm";
     let [_, c, h, w] = dims4(OP, &x.shape)?;
-    expect_per_channel(OP, "mean", &mean.shape, c)?;
-    expect_per_channel(OP, "variance", &var.shape, c)?;
-    expect_per_channel(OP, "gamma", &gamma.shape, c)?;
-    expect_per_channel(OP, "beta", &beta.shape, c)?;
+    for (what, t) in ["mean", "variance", "gamma", "beta"].iter().zip(stats) {
+        expect_per_channel(OP, what, &t.shape, c)?;
+    }
+    for (what, t) in [("mask", e.mask), ("residual", e.residual)] {
+        if let Some(t) = t {
+            if t.shape != x.shape {
+                return Err(Error::op(
+                    OP,
+                    format!("{what} has shape {:?}, the input {:?}", t.shape, x.shape),
+                ));
+            }
+        }
+    }
     let y = pass.gpu().alloc(&x.shape)?;
     let params = BatchNormParams {
         len: x.len() as u32,
         channels: c as u32,
         hw: (h * w) as u32,
         eps,
+        flags: e.flags(),
+        _pad: [0; 3],
     };
+    let [mean, var, gamma, beta] = stats;
     dispatch_linear(
         pass,
         BATCH_NORM,
         &params,
-        &[x, mean, var, gamma, beta, &y],
+        &[
+            x,
+            mean,
+            var,
+            gamma,
+            beta,
+            e.residual.unwrap_or(x),
+            e.mask.unwrap_or(x),
+            &y,
+        ],
         x.len(),
     )?;
     Ok(y)
@@ -206,18 +315,25 @@ pub fn batch_norm_apply(
 
 /// The frozen norm's input gradient `dy gamma / sqrt(running_var + eps)`:
 /// the norm is that per-channel scaling plus a shift, so this is the
-/// inference kernel applied to dy with mean and beta zero.
+/// inference kernel applied to dy with mean and beta zero. With
+/// `relu_output`, dy is first masked where that ReLU's output is not
+/// positive: the ReLU's backward in the same pass.
 pub fn batch_norm_frozen_backward(
     pass: &mut Pass,
     dy: &GpuTensor,
     gamma: &GpuTensor,
     running_var: &GpuTensor,
     eps: f32,
+    relu_output: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
     const OP: &str = "batch_norm_frozen_backward";
     let [_, c, _, _] = dims4(OP, &dy.shape)?;
     expect_per_channel(OP, "gamma", &gamma.shape, c)?;
     expect_per_channel(OP, "running variance", &running_var.shape, c)?;
     let zeros = pass.gpu().upload(&Tensor::zeros(&[c]))?;
-    batch_norm_apply(pass, dy, &zeros, running_var, gamma, &zeros, eps)
+    let e = BnEpilogue {
+        mask: relu_output,
+        ..BnEpilogue::default()
+    };
+    batch_norm_fused(pass, dy, [&zeros, running_var, gamma, &zeros], eps, e)
 }
