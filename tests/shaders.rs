@@ -217,10 +217,7 @@ fn uniform_structs_match_rust() {
                 channels,
                 hw,
                 eps,
-                flags,
-                _pad0,
-                _pad1,
-                _pad2
+                flags
             }),
         ),
         (

@@ -135,7 +135,9 @@ pub struct BatchNormParams {
     pub hw: u32,
     pub eps: f32,
     pub flags: u32,
-    pub _pad: [u32; 3],
+    pub _pad0: u32,
+    pub _pad1: u32,
+    pub _pad2: u32,
 }
 
 /// What `batch_norm_fused` does around the norm (shaders/batch_norm.wgsl).
@@ -291,7 +293,9 @@ pub fn batch_norm_fused(
         hw: (h * w) as u32,
         eps,
         flags: e.flags(),
-        _pad: [0; 3],
+        _pad0: 0,
+        _pad1: 0,
+        _pad2: 0,
     };
     let [mean, var, gamma, beta] = stats;
     dispatch_linear(
