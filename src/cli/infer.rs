@@ -26,6 +26,13 @@ pub enum Model {
     /// final `boxes`, `scores`, `labels`.
     #[value(name = "fasterrcnn")]
     Fasterrcnn,
+    /// Keypoint R-CNN (torchvision's keypointrcnn_resnet50_fpn): `image`
+    /// `[3, H, W]` RGB 0..1 -> `boxes`, `scores`, `labels`, `keypoints`
+    /// `[D, 17, 3]`, `keypoints_scores`, `heatmaps`; with a tensor `boxes`
+    /// `[K, 4]` (image pixels) in the input, the keypoint head on those boxes
+    /// alone (what `dtp pose` runs).
+    #[value(name = "keypointrcnn")]
+    Keypointrcnn,
 }
 
 #[derive(clap::Args, Debug)]
@@ -49,10 +56,10 @@ pub struct Args {
     /// `gpu` runs the WGSL kernels; `cpu` the plain-Rust reference.
     #[arg(long, value_enum, default_value = "gpu")]
     pub backend: BackendChoice,
-    /// Faster R-CNN: the resized image's short side.
+    /// Faster and Keypoint R-CNN: the resized image's short side.
     #[arg(long, default_value_t = 800, value_parser = clap::value_parser!(u32).range(32..=4096))]
     pub min_size: u32,
-    /// Faster R-CNN: the resized image's long side at most.
+    /// Faster and Keypoint R-CNN: the resized image's long side at most.
     #[arg(long, default_value_t = 1333, value_parser = clap::value_parser!(u32).range(32..=8192))]
     pub max_size: u32,
 }
@@ -93,6 +100,9 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
     if args.model == Model::Fasterrcnn {
         return fasterrcnn(&args, global);
     }
+    if args.model == Model::Keypointrcnn {
+        return keypointrcnn(&args, global);
+    }
     let x = read_input(&args.input)?;
     if args.model == Model::Yolov3 {
         return yolov3(&args, x, global);
@@ -130,7 +140,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
                 }
             }
         }
-        Model::Yolov3 | Model::Fasterrcnn => unreachable!("handled above"),
+        Model::Yolov3 | Model::Fasterrcnn | Model::Keypointrcnn => unreachable!("handled above"),
     };
     save(&args.output, &[("output".to_string(), &y)], SaveDtype::F32)?;
     eprintln!("wrote output {:?} to {}", y.shape(), args.output.display());
@@ -211,6 +221,62 @@ fn fasterrcnn(args: &Args, global: &Global) -> Result<()> {
         "wrote {} proposals and {} detections to {}",
         out.proposals.shape()[0],
         out.detections.scores.len(),
+        args.output.display()
+    );
+    Ok(())
+}
+
+fn keypointrcnn(args: &Args, global: &Global) -> Result<()> {
+    use crate::models::fasterrcnn::{check_image, transform::Transform};
+    use crate::models::keypointrcnn::{self, GpuKeypointRcnn, KeypointRcnn};
+    let image = read_named(&args.input, "image")?;
+    check_image(image.shape(), Some(&image))
+        .map_err(|e| Error::tensor(&args.input, "image", e.to_string()))?;
+    let boxes = if Weights::open(&args.input)?.contains("boxes") {
+        let b = read_named(&args.input, "boxes")?;
+        keypointrcnn::check_boxes(&b)
+            .map_err(|e| Error::tensor(&args.input, "boxes", e.to_string()))?;
+        Some(b)
+    } else {
+        None
+    };
+    let t = Transform {
+        min_size: args.min_size as usize,
+        max_size: args.max_size as usize,
+    };
+    let model = KeypointRcnn::load(&args.weights)?;
+    let start = std::time::Instant::now();
+    let out = match (args.backend, &boxes) {
+        (BackendChoice::Cpu, Some(b)) => model.on_boxes_cpu(&image, b, &t)?,
+        (BackendChoice::Cpu, None) => model.forward_cpu(&image, &t)?,
+        (BackendChoice::Gpu, _) => {
+            let gpu = global.gpu()?;
+            let dev = GpuKeypointRcnn::new(&gpu, &model)?;
+            let weights = gpu.memory().live_bytes;
+            let start = std::time::Instant::now();
+            let out = match &boxes {
+                Some(b) => dev.on_boxes(&gpu, &image, b, &t)?,
+                None => dev.forward(&gpu, &image, &t)?,
+            };
+            eprintln!(
+                "device forward {:.2} s; peak device memory {:.1} MiB ({:.1} MiB of weights)",
+                start.elapsed().as_secs_f64(),
+                gpu.memory().peak_bytes as f64 / (1 << 20) as f64,
+                weights as f64 / (1 << 20) as f64
+            );
+            out
+        }
+    };
+    let d = out.boxes.shape()[0];
+    eprintln!(
+        "{:.2} s in all; keypoint head {:.1} GMAC on {d} boxes",
+        start.elapsed().as_secs_f64(),
+        model.head.macs(d) as f64 * 1e-9
+    );
+    keypointrcnn::save_outputs(&args.output, &out, boxes.is_none())?;
+    eprintln!(
+        "wrote {d} {} with keypoints to {}",
+        if boxes.is_some() { "given boxes" } else { "detections" },
         args.output.display()
     );
     Ok(())

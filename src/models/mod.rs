@@ -4,6 +4,7 @@
 pub mod darknet;
 pub mod dtp;
 pub mod fasterrcnn;
+pub mod keypointrcnn;
 pub mod flownet2css;
 pub mod pickle;
 pub mod pth;

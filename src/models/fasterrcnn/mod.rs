@@ -79,7 +79,7 @@ impl Conv {
     }
 
     /// CPU reference: conv, `residual` added, then `act`.
-    fn cpu(&self, x: &Tensor, act: Activation, residual: Option<&Tensor>) -> Result<Tensor> {
+    pub(crate) fn cpu(&self, x: &Tensor, act: Activation, residual: Option<&Tensor>) -> Result<Tensor> {
         let s = (self.stride, self.stride);
         let p = (self.pad, self.pad);
         let mut y = conv2d_ref(x, &self.weight, Some(&self.bias), s, p)?;
@@ -89,7 +89,7 @@ impl Conv {
         Ok(activation_ref(&y, act))
     }
 
-    fn gpu(&self, gpu: &Gpu) -> Result<GpuConv2d> {
+    pub(crate) fn gpu(&self, gpu: &Gpu) -> Result<GpuConv2d> {
         let s = (self.stride, self.stride);
         GpuConv2d::new(gpu, &self.weight, Some(&self.bias), s, (self.pad, self.pad))
     }
@@ -110,7 +110,7 @@ impl Conv {
 }
 
 /// A device conv with the kernel the policy picks for it.
-fn record_conv(
+pub(crate) fn record_conv(
     pass: &mut Pass,
     conv: &GpuConv2d,
     x: &GpuTensor,
@@ -211,6 +211,12 @@ impl FasterRcnn {
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self> {
+        Self::from_weights_as(w, "Faster R-CNN", roi_heads::CLASSES)
+    }
+
+    /// The detector of a torchvision state dict whose box predictor has
+    /// `classes` classes (Keypoint R-CNN's: 2); `model` names it in errors.
+    pub fn from_weights_as(w: &Weights, model: &str, classes: usize) -> Result<Self> {
         let root = w.root();
         if !root.contains("backbone.body.conv1.weight") {
             let some: Vec<&str> = w.keys().take(3).collect();
@@ -218,7 +224,7 @@ impl FasterRcnn {
                 w.path(),
                 "backbone.body.conv1.weight",
                 format!(
-                    "missing: not a torchvision Faster R-CNN state dict (it holds e.g. {})",
+                    "missing: not a torchvision {model} state dict (it holds e.g. {})",
                     some.join(", ")
                 ),
             ));
@@ -227,16 +233,28 @@ impl FasterRcnn {
             backbone: Backbone::load(&root.pp("backbone.body"))?,
             fpn: Fpn::load(&root.pp("backbone.fpn"))?,
             rpn: RpnHead::load(&root.pp("rpn.head"))?,
-            roi_heads: RoiHeads::load(&root.pp("roi_heads"))?,
+            roi_heads: RoiHeads::load(&root.pp("roi_heads"), classes)?,
         })
     }
 
     /// CPU reference of the whole detector on `image` `[3, H, W]`.
     pub fn forward_cpu(&self, image: &Tensor, t: &Transform) -> Result<FasterRcnnOutputs> {
+        let s = self.stages_cpu(image, t)?;
+        finish(s.features, s.rpn, s.proposals, s.detections, &s.prepared)
+    }
+
+    /// The five FPN levels `[1, 256, H, W]` of a prepared image (CPU).
+    pub fn features_cpu(&self, p: &Prepared) -> Result<Vec<Tensor>> {
+        let body = self.backbone.forward_cpu(&p.tensor)?;
+        self.fpn.forward_cpu(&body)
+    }
+
+    /// `forward_cpu` with its stages kept, the detections in the resized
+    /// image's pixels.
+    pub fn stages_cpu(&self, image: &Tensor, t: &Transform) -> Result<Stages<Tensor>> {
         check_image(image.shape(), Some(image))?;
         let p = t.prepare(image)?;
-        let body = self.backbone.forward_cpu(&p.tensor)?;
-        let features = self.fpn.forward_cpu(&body)?;
+        let features = self.features_cpu(&p)?;
         let head = self.rpn.forward_cpu(&features)?;
         let proposals = rpn::proposals(Backend::Cpu, &head, padded(&p), p.resized)?;
         let detections = if proposals.shape()[0] == 0 {
@@ -247,7 +265,13 @@ impl FasterRcnn {
                 .forward_cpu(&features, &proposals, p.resized)?;
             roi_heads::postprocess(Backend::Cpu, &logits, &deltas, &proposals, p.resized)?
         };
-        finish(features, head, proposals, detections, &p)
+        Ok(Stages {
+            features,
+            rpn: head,
+            proposals,
+            detections,
+            prepared: p,
+        })
     }
 
     /// Multiply-adds of the convolutions and linear layers for an `h x w`
@@ -271,6 +295,19 @@ impl FasterRcnn {
             + self.rpn.macs(&levels)
             + self.roi_heads.macs(proposals)
     }
+}
+
+/// One image through the detector, each stage's result kept.
+pub struct Stages<F> {
+    /// The five FPN levels (`0`..`3`, `pool`), `[1, 256, H, W]`.
+    pub features: Vec<F>,
+    /// Per level, the RPN head's objectness and deltas, `[1, A, H, W]`.
+    pub rpn: Vec<(Tensor, Tensor)>,
+    /// `[K, 4]` in the resized image's pixels.
+    pub proposals: Tensor,
+    /// The final detections, still in the resized image's pixels.
+    pub detections: Detections,
+    pub prepared: Prepared,
 }
 
 fn padded(p: &Prepared) -> [usize; 2] {
@@ -348,21 +385,34 @@ impl GpuFasterRcnn {
     /// Two submissions: backbone, FPN and RPN head (the features stay on the
     /// device), then, after the proposals on the host, RoIAlign and the box head.
     pub fn forward(&self, gpu: &Gpu, image: &Tensor, t: &Transform) -> Result<FasterRcnnOutputs> {
-        self.run(gpu, image, t, true)
+        let (s, host_features) = self.stages(gpu, image, t, true)?;
+        finish(host_features, s.rpn, s.proposals, s.detections, &s.prepared)
     }
 
     /// `forward` without reading the features back: the final detections.
     pub fn detect(&self, gpu: &Gpu, image: &Tensor, t: &Transform) -> Result<Detections> {
-        Ok(self.run(gpu, image, t, false)?.detections)
+        let (s, _) = self.stages(gpu, image, t, false)?;
+        let mut detections = s.detections;
+        transform::boxes_to_original(&mut detections.boxes, &s.prepared);
+        Ok(detections)
     }
 
-    fn run(
+    /// Record the backbone and the FPN on the prepared image `x`: the five
+    /// levels (`0`..`3`, `pool`).
+    pub fn record_features(&self, pass: &mut Pass, x: &GpuTensor) -> Result<Vec<GpuTensor>> {
+        let body = self.backbone.record(pass, x)?;
+        self.fpn.record(pass, &body)
+    }
+
+    /// The whole detector with the FPN levels left on the device, and, with
+    /// `features_out`, read back too (else that list is empty).
+    pub fn stages(
         &self,
         gpu: &Gpu,
         image: &Tensor,
         t: &Transform,
         features_out: bool,
-    ) -> Result<FasterRcnnOutputs> {
+    ) -> Result<(Stages<GpuTensor>, Vec<Tensor>)> {
         check_image(image.shape(), Some(image))?;
         let mut times = StageTimes::default();
         let mut clock = std::time::Instant::now();
@@ -375,8 +425,7 @@ impl GpuFasterRcnn {
         times.transform = lap();
         let x = gpu.upload(&p.tensor)?;
         let mut pass = gpu.pass();
-        let body = self.backbone.record(&mut pass, &x)?;
-        let features = self.fpn.record(&mut pass, &body)?;
+        let features = self.record_features(&mut pass, &x)?;
         let head = self.rpn.record(&mut pass, &features)?;
         let mut wanted: Vec<&GpuTensor> = Vec::new();
         if features_out {
@@ -412,7 +461,14 @@ impl GpuFasterRcnn {
         };
         times.detections = lap();
         self.last_times.set(times);
-        finish(host_features, host_head, proposals, detections, &p)
+        let stages = Stages {
+            features,
+            rpn: host_head,
+            proposals,
+            detections,
+            prepared: p,
+        };
+        Ok((stages, host_features))
     }
 }
 
@@ -420,10 +476,9 @@ impl GpuFasterRcnn {
 /// `features.0..3`, `features.pool`, `rpn.objectness.L`, `rpn.deltas.L`,
 /// `proposals`, `boxes`, `scores` (f32) and `labels` (int64).
 pub fn save_outputs(path: &Path, out: &FasterRcnnOutputs) -> Result<()> {
-    use safetensors::tensor::{Dtype, TensorView};
-    let f32_bytes =
-        |t: &Tensor| -> Vec<u8> { t.data().iter().flat_map(|v| v.to_le_bytes()).collect() };
-    let mut named: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    use safetensors::tensor::Dtype;
+    let f32_bytes = |t: &Tensor| f32_bytes(t.data());
+    let mut named: Vec<Named> = Vec::new();
     for (i, f) in out.features.iter().enumerate() {
         let name = if i == 4 {
             "features.pool".to_string()
@@ -459,7 +514,7 @@ pub fn save_outputs(path: &Path, out: &FasterRcnnOutputs) -> Result<()> {
         det.boxes.shape().to_vec(),
         f32_bytes(&det.boxes),
     ));
-    let scores: Vec<u8> = det.scores.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let scores = self::f32_bytes(&det.scores);
     named.push(("scores".into(), Dtype::F32, vec![det.scores.len()], scores));
     let labels: Vec<u8> = det
         .labels
@@ -467,6 +522,20 @@ pub fn save_outputs(path: &Path, out: &FasterRcnnOutputs) -> Result<()> {
         .flat_map(|&v| (v as i64).to_le_bytes())
         .collect();
     named.push(("labels".into(), Dtype::I64, vec![det.labels.len()], labels));
+    write_named(path, &named)
+}
+
+/// A tensor to write: name, dtype, shape and little-endian bytes.
+pub(crate) type Named = (String, safetensors::tensor::Dtype, Vec<usize>, Vec<u8>);
+
+/// The little-endian bytes of f32 values.
+pub(crate) fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// Write `named` as one safetensors file, atomically.
+pub(crate) fn write_named(path: &Path, named: &[Named]) -> Result<()> {
+    use safetensors::tensor::TensorView;
     let views = named
         .iter()
         .map(|(n, dt, s, b)| {

@@ -24,7 +24,8 @@ use crate::ops::nn::matmul::transpose;
 use crate::ops::{Activation, Backend, GpuConv2d};
 use crate::tensor::Tensor;
 
-/// COCO classes with the background (index 0); person is 1.
+/// COCO classes with the background (index 0); person is 1. Keypoint
+/// R-CNN's box head has 2: background and person.
 pub const CLASSES: usize = 91;
 const REPRESENTATION: usize = 1024;
 const POOLED: usize = 7;
@@ -35,6 +36,8 @@ const MIN_SIZE: f32 = 1e-2;
 
 #[derive(Clone, Debug)]
 pub struct RoiHeads {
+    /// Classes of the predictor, the background included.
+    pub classes: usize,
     pub fc6: Conv,
     pub fc7: Conv,
     pub cls_score: Conv,
@@ -42,8 +45,9 @@ pub struct RoiHeads {
 }
 
 impl RoiHeads {
-    /// From the scope `roi_heads`; linear weights become 1x1 (fc6: 7x7) convs.
-    pub fn load(s: &Scope) -> Result<Self> {
+    /// From the scope `roi_heads` with a predictor of `classes` classes;
+    /// linear weights become 1x1 (fc6: 7x7) convs.
+    pub fn load(s: &Scope, classes: usize) -> Result<Self> {
         let fc = |path: &str, out: usize, cin: usize, k: usize| -> Result<Conv> {
             let s = s.pp(path);
             let weight = s.tensor("weight", &[out, cin * k * k])?;
@@ -55,14 +59,15 @@ impl RoiHeads {
             })
         };
         Ok(RoiHeads {
+            classes,
             fc6: fc("box_head.fc6", REPRESENTATION, 256, POOLED)?,
             fc7: fc("box_head.fc7", REPRESENTATION, REPRESENTATION, 1)?,
-            cls_score: fc("box_predictor.cls_score", CLASSES, REPRESENTATION, 1)?,
-            bbox_pred: fc("box_predictor.bbox_pred", CLASSES * 4, REPRESENTATION, 1)?,
+            cls_score: fc("box_predictor.cls_score", classes, REPRESENTATION, 1)?,
+            bbox_pred: fc("box_predictor.bbox_pred", classes * 4, REPRESENTATION, 1)?,
         })
     }
 
-    /// CPU reference: class logits `[K, 91]` and box deltas `[K, 364]`.
+    /// CPU reference: class logits `[K, classes]` and box deltas `[K, 4 classes]`.
     pub fn forward_cpu(
         &self,
         features: &[Tensor],
@@ -78,10 +83,10 @@ impl RoiHeads {
         Ok((
             self.cls_score
                 .cpu(&h, Activation::None, None)?
-                .reshape(&[k, CLASSES])?,
+                .reshape(&[k, self.classes])?,
             self.bbox_pred
                 .cpu(&h, Activation::None, None)?
-                .reshape(&[k, CLASSES * 4])?,
+                .reshape(&[k, self.classes * 4])?,
         ))
     }
 
@@ -169,8 +174,8 @@ pub struct Detections {
     pub labels: Vec<usize>,
 }
 
-/// `postprocess_detections` for one image: `logits` `[K, 91]`, `deltas`
-/// `[K, 364]` against `proposals` `[K, 4]`.
+/// `postprocess_detections` for one image: `logits` `[K, classes]`,
+/// `deltas` `[K, 4 classes]` against `proposals` `[K, 4]`.
 pub fn postprocess(
     backend: Backend,
     logits: &Tensor,
@@ -179,7 +184,8 @@ pub fn postprocess(
     resized: [usize; 2],
 ) -> Result<Detections> {
     let k = proposals.shape()[0];
-    let layout = DeltaLayout::Rows { classes: CLASSES };
+    let classes = logits.shape()[1];
+    let layout = DeltaLayout::Rows { classes };
     let decoded = decode_boxes_ref(
         deltas,
         proposals,
@@ -189,14 +195,14 @@ pub fn postprocess(
     )?;
     let (mut boxes, mut scores, mut labels) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..k {
-        let row = &logits.data()[i * CLASSES..(i + 1) * CLASSES];
+        let row = &logits.data()[i * classes..(i + 1) * classes];
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
         let sum: f64 = row.iter().map(|&v| (v as f64 - max).exp()).sum();
         // Class 0 is the background: dropped before thresholding.
         for (j, &v) in row.iter().enumerate().skip(1) {
             let p = ((v as f64 - max).exp() / sum) as f32;
             if p > SCORE_THRESH {
-                let b = (i * CLASSES + j) * 4;
+                let b = (i * classes + j) * 4;
                 boxes.extend_from_slice(&decoded.data()[b..b + 4]);
                 scores.push(p);
                 labels.push(j);

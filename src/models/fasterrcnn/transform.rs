@@ -99,3 +99,22 @@ pub fn boxes_to_original(boxes: &mut Tensor, p: &Prepared) {
         *v *= if i % 2 == 0 { rx } else { ry };
     }
 }
+
+/// `resize_boxes` from the input image to the resized one (the boxes a
+/// caller gives in frame pixels, for the keypoint head): x by `rw / w`, y
+/// by `rh / h` (ratios in f32, as torchvision's).
+pub fn boxes_to_resized(boxes: &mut Tensor, p: &Prepared) {
+    let ry = p.resized[0] as f32 / p.original[0] as f32;
+    let rx = p.resized[1] as f32 / p.original[1] as f32;
+    for (i, v) in boxes.data_mut().iter_mut().enumerate() {
+        *v *= if i % 2 == 0 { rx } else { ry };
+    }
+}
+
+/// `resize_keypoints` back to the input image: points `(x, y)` scaled as
+/// `boxes_to_original` scales boxes.
+pub fn point_to_original(x: f32, y: f32, p: &Prepared) -> (f32, f32) {
+    let ry = p.original[0] as f32 / p.resized[0] as f32;
+    let rx = p.original[1] as f32 / p.resized[1] as f32;
+    (x * rx, y * ry)
+}

@@ -1,7 +1,9 @@
 //! Resizing: bilinear with half-pixel centres and no antialiasing (PyTorch
 //! `F.interpolate(mode="bilinear", align_corners=False)`), and nearest
 //! (`mode="nearest"`), to any output size. Channel 0 of the result is
-//! multiplied by `u_scale` and channel 1 by `v_scale`, for flows.
+//! multiplied by `u_scale` and channel 1 by `v_scale`, for flows. Bicubic
+//! (`mode="bicubic"`, what Keypoint R-CNN's decoding resizes heatmaps with)
+//! is CPU only: it runs on read-back heatmaps, one box at a time.
 
 use crate::engine::{GpuTensor, Kernel, Pass, Shader};
 use crate::error::{Error, Result};
@@ -92,6 +94,67 @@ pub fn resize_ref(
                     }
                 };
                 out.data_mut()[(plane * ho + oy) * wo + ox] = (v * s) as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// PyTorch's bicubic convolution constant.
+const CUBIC_A: f32 = -0.75;
+
+/// The four source indices (clamped to the border) and weights along one
+/// axis of output index `dst`, in f32 as PyTorch's CPU kernel: source
+/// position `scale * (dst + 0.5) - 0.5` unclamped, index its floor (at most
+/// `input - 1`), `t` the rest clamped to 0..1.
+fn bicubic_taps(dst: usize, input: usize, output: usize) -> ([usize; 4], [f32; 4]) {
+    let scale = input as f32 / output as f32;
+    let real = scale * (dst as f32 + 0.5) - 0.5;
+    let index = (real.floor() as i64).min(input as i64 - 1);
+    let t = (real - index as f32).clamp(0.0, 1.0);
+    let near = |x: f32| ((CUBIC_A + 2.0) * x - (CUBIC_A + 3.0)) * x * x + 1.0;
+    let far = |x: f32| ((CUBIC_A * x - 5.0 * CUBIC_A) * x + 8.0 * CUBIC_A) * x - 4.0 * CUBIC_A;
+    let weights = [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)];
+    let idx = [0, 1, 2, 3].map(|j| (index - 1 + j).clamp(0, input as i64 - 1) as usize);
+    (idx, weights)
+}
+
+/// CPU only: bicubic resize of `[N, C, H, W]` to `[N, C, ho, wo]` (PyTorch
+/// `mode="bicubic", align_corners=False`), each output the weighted sum over
+/// its 4 rows of the weighted sums over 4 columns, in f32 in PyTorch's order.
+pub fn resize_bicubic_ref(x: &Tensor, ho: usize, wo: usize) -> Result<Tensor> {
+    let [n, c, h, w] = dims4("resize", x.shape())?;
+    if h == 0 || w == 0 || ho == 0 || wo == 0 {
+        return Err(Error::op(
+            "resize",
+            format!("cannot resize {:?} to {ho}x{wo}", x.shape()),
+        ));
+    }
+    let cols: Vec<_> = (0..wo).map(|o| bicubic_taps(o, w, wo)).collect();
+    let rows: Vec<_> = (0..ho).map(|o| bicubic_taps(o, h, ho)).collect();
+    let mut out = Tensor::zeros(&[n, c, ho, wo]);
+    let mut across = vec![0f32; h * wo];
+    for plane in 0..n * c {
+        let src = &x.data()[plane * h * w..][..h * w];
+        // Each source row interpolated across first: the sum PyTorch takes inside.
+        for y in 0..h {
+            for (ox, (xi, xw)) in cols.iter().enumerate() {
+                let row = &src[y * w..][..w];
+                let mut t = row[xi[0]] * xw[0];
+                for j in 1..4 {
+                    t += row[xi[j]] * xw[j];
+                }
+                across[y * wo + ox] = t;
+            }
+        }
+        let dst = &mut out.data_mut()[plane * ho * wo..][..ho * wo];
+        for (oy, (yi, yw)) in rows.iter().enumerate() {
+            for ox in 0..wo {
+                let mut v = across[yi[0] * wo + ox] * yw[0];
+                for j in 1..4 {
+                    v += across[yi[j] * wo + ox] * yw[j];
+                }
+                dst[oy * wo + ox] = v;
             }
         }
     }
@@ -195,4 +258,35 @@ pub fn resize(
     let out = pass.gpu().alloc(&[n, c, ho, wo])?;
     resize_into(pass, Channels::all(x), Channels::all(&out), filter, scale)?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bicubic_keeps_a_linear_ramp_away_from_the_border() {
+        // Cubic convolution reproduces linear functions; the border clamps.
+        let x = Tensor::from_fn(&[1, 1, 6, 8], |i| (3 * (i / 8) + i % 8) as f32);
+        let y = resize_bicubic_ref(&x, 15, 19).unwrap();
+        for oy in 4..11 {
+            for ox in 4..15 {
+                let sy = 6.0 / 15.0 * (oy as f32 + 0.5) - 0.5;
+                let sx = 8.0 / 19.0 * (ox as f32 + 0.5) - 0.5;
+                let got = y.data()[oy * 19 + ox];
+                assert!((got - (3.0 * sy + sx)).abs() < 1e-4, "({oy}, {ox}): {got}");
+            }
+        }
+    }
+
+    #[test]
+    fn bicubic_weights_sum_to_one_and_identity_is_exact() {
+        for (dst, input, output) in [(0, 56, 131), (7, 56, 57), (130, 56, 131), (3, 5, 5)] {
+            let (_, w) = bicubic_taps(dst, input, output);
+            assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6, "{w:?}");
+        }
+        let x = Tensor::random(&[2, 3, 5, 7], 3, -1.0, 1.0);
+        let y = resize_bicubic_ref(&x, 5, 7).unwrap();
+        assert_eq!(x.data(), y.data());
+    }
 }
