@@ -66,6 +66,8 @@ pub enum Command {
     Flow(flow::Args),
     /// Train the DTP ResNet-18 on samples and their videos; `train step` for parity checks.
     Train(Box<train::Args>),
+    /// Keypoint R-CNN poses (OpenPose-18 keypoints) of each track and frame, as CSV.
+    Pose(pose::Args),
 }
 
 pub mod annotate;
@@ -83,6 +85,7 @@ pub mod forecast;
 pub mod infer;
 pub mod moteval;
 pub mod options;
+pub mod pose;
 pub mod protocol;
 pub mod track;
 pub mod train;
@@ -131,5 +134,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Flow(args) => flow::run(args, &global),
         Command::Annotate(args) => annotate::run(args, &global),
         Command::Train(args) => train::run(*args, &global),
+        Command::Pose(args) => pose::run(args, &global),
     }
 }

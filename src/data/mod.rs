@@ -11,6 +11,7 @@ pub mod jaad;
 pub mod live;
 pub mod lock;
 pub mod mot;
+pub mod poses;
 pub mod progress;
 pub mod samples;
 pub mod splits;

@@ -5,6 +5,7 @@
 pub mod forecaster;
 pub mod handoff;
 pub mod render;
+pub mod pose;
 pub mod run;
 pub mod source;
 pub mod stepper;
