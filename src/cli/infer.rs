@@ -276,7 +276,11 @@ fn keypointrcnn(args: &Args, global: &Global) -> Result<()> {
     keypointrcnn::save_outputs(&args.output, &out, boxes.is_none())?;
     eprintln!(
         "wrote {d} {} with keypoints to {}",
-        if boxes.is_some() { "given boxes" } else { "detections" },
+        if boxes.is_some() {
+            "given boxes"
+        } else {
+            "detections"
+        },
         args.output.display()
     );
     Ok(())

@@ -230,12 +230,7 @@ pub fn read_poses(path: impl AsRef<Path>) -> Result<Poses> {
                 found: match fields[j + 3] {
                     "1" => true,
                     "0" => false,
-                    f => {
-                        return Err(bad(format!(
-                            "{}_found `{f}` must be 0 or 1",
-                            OPENPOSE[k]
-                        )))
-                    }
+                    f => return Err(bad(format!("{}_found `{f}` must be 0 or 1", OPENPOSE[k]))),
                 },
             };
         }
@@ -326,7 +321,10 @@ mod tests {
         let err = read_poses(&path).unwrap_err().to_string();
         assert!(err.contains("line 4") && err.contains("twice"), "{err}");
         std::fs::write(&path, "frame,id\n").unwrap();
-        assert!(read_poses(&path).unwrap_err().to_string().contains("header"));
+        assert!(read_poses(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("header"));
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -4,8 +4,8 @@
 pub mod darknet;
 pub mod dtp;
 pub mod fasterrcnn;
-pub mod keypointrcnn;
 pub mod flownet2css;
+pub mod keypointrcnn;
 pub mod pickle;
 pub mod pth;
 pub mod resnet18;

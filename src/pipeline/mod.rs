@@ -4,8 +4,8 @@
 
 pub mod forecaster;
 pub mod handoff;
-pub mod render;
 pub mod pose;
+pub mod render;
 pub mod run;
 pub mod source;
 pub mod stepper;

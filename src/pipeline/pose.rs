@@ -68,7 +68,10 @@ pub fn run_poses(model: &PoseModel, opts: &PoseOptions) -> Result<Vec<Pose>> {
     }
     let (sx, sy) = (vw as f64 / bw as f64, vh as f64 / bh as f64);
     let missing = |frame: u64, why: String| {
-        let ids: Vec<String> = tracks[&frame].iter().map(|(id, _)| id.to_string()).collect();
+        let ids: Vec<String> = tracks[&frame]
+            .iter()
+            .map(|(id, _)| id.to_string())
+            .collect();
         Error::file(
             &opts.tracks,
             format!(
@@ -78,7 +81,10 @@ pub fn run_poses(model: &PoseModel, opts: &PoseOptions) -> Result<Vec<Pose>> {
             ),
         )
     };
-    let last = *tracks.keys().next_back().expect("read_tracks refuses empty files");
+    let last = *tracks
+        .keys()
+        .next_back()
+        .expect("read_tracks refuses empty files");
     if let Some(n) = info.frames.filter(|&n| last >= n) {
         return Err(missing(
             last,
@@ -99,7 +105,10 @@ pub fn run_poses(model: &PoseModel, opts: &PoseOptions) -> Result<Vec<Pose>> {
             None => break,
             Some(Decoded::Corrupt { index, error }) => {
                 if tracks.contains_key(&(index as u64)) {
-                    return Err(missing(index as u64, format!("could not be decoded ({error})")));
+                    return Err(missing(
+                        index as u64,
+                        format!("could not be decoded ({error})"),
+                    ));
                 }
                 continue;
             }

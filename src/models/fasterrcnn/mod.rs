@@ -79,7 +79,12 @@ impl Conv {
     }
 
     /// CPU reference: conv, `residual` added, then `act`.
-    pub(crate) fn cpu(&self, x: &Tensor, act: Activation, residual: Option<&Tensor>) -> Result<Tensor> {
+    pub(crate) fn cpu(
+        &self,
+        x: &Tensor,
+        act: Activation,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let s = (self.stride, self.stride);
         let p = (self.pad, self.pad);
         let mut y = conv2d_ref(x, &self.weight, Some(&self.bias), s, p)?;

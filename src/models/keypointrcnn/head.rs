@@ -84,7 +84,13 @@ impl KeypointHead {
         for c in &self.convs {
             x = c.cpu(&x, Activation::Relu, None)?;
         }
-        let low = deconv2d_ref(&x, &self.deconv_weight, Some(&self.deconv_bias), (2, 2), (1, 1))?;
+        let low = deconv2d_ref(
+            &x,
+            &self.deconv_weight,
+            Some(&self.deconv_bias),
+            (2, 2),
+            (1, 1),
+        )?;
         resize_ref(&low, HEATMAP, HEATMAP, Filter::Bilinear, FlowScale::NONE)
     }
 
@@ -111,13 +117,7 @@ impl GpuKeypointHead {
     pub fn new(gpu: &Gpu, h: &KeypointHead) -> Result<Self> {
         Ok(GpuKeypointHead {
             convs: h.convs.iter().map(|c| c.gpu(gpu)).collect::<Result<_>>()?,
-            deconv: GpuDeconv2d::new(
-                gpu,
-                &h.deconv_weight,
-                Some(&h.deconv_bias),
-                (2, 2),
-                (1, 1),
-            )?,
+            deconv: GpuDeconv2d::new(gpu, &h.deconv_weight, Some(&h.deconv_bias), (2, 2), (1, 1))?,
         })
     }
 
@@ -141,7 +141,14 @@ impl GpuKeypointHead {
         let low = self
             .deconv
             .record(pass, &x, Activation::None, policy.deconv())?;
-        resize(pass, &low, HEATMAP, HEATMAP, Filter::Bilinear, FlowScale::NONE)
+        resize(
+            pass,
+            &low,
+            HEATMAP,
+            HEATMAP,
+            Filter::Bilinear,
+            FlowScale::NONE,
+        )
     }
 
     /// Heatmaps `[K, 17, 56, 56]` of `boxes` `[K, 4]` (resized image's
@@ -158,7 +165,10 @@ impl GpuKeypointHead {
         let mut out = Vec::with_capacity(k * per);
         for start in (0..k).step_by(BOXES_PER_PASS) {
             let end = (start + BOXES_PER_PASS).min(k);
-            let chunk = Tensor::new(vec![end - start, 4], boxes.data()[start * 4..end * 4].to_vec())?;
+            let chunk = Tensor::new(
+                vec![end - start, 4],
+                boxes.data()[start * 4..end * 4].to_vec(),
+            )?;
             let mut pass = gpu.pass();
             let maps = self.record_chunk(&mut pass, features, &chunk, resized)?;
             let read = pass.finish(&[&maps])?;
@@ -201,7 +211,10 @@ pub fn heatmaps_to_keypoints(maps: &Tensor, boxes: &Tensor) -> Result<Vec<BoxKey
             let height = (b[3] - b[1]).max(1.0);
             let (wc, hc) = (width.ceil() as usize, height.ceil() as usize);
             let (wcorr, hcorr) = (width / wc as f32, height / hc as f32);
-            let one = Tensor::new(vec![1, n, h, w], maps.data()[i * per..(i + 1) * per].to_vec())?;
+            let one = Tensor::new(
+                vec![1, n, h, w],
+                maps.data()[i * per..(i + 1) * per].to_vec(),
+            )?;
             let map = resize_bicubic_ref(&one, hc, wc)?;
             Ok(map
                 .data()
@@ -250,7 +263,10 @@ mod tests {
         // fall on either of the two pixels that cover it).
         let b = Tensor::new(vec![1, 4], vec![0.0, 0.0, 112.0, 112.0]).unwrap();
         let [x, y, s] = heatmaps_to_keypoints(&m, &b).unwrap()[0][0];
-        assert!((x - 81.0).abs() <= 1.0 && (y - 21.0).abs() <= 1.0, "{x}, {y}");
+        assert!(
+            (x - 81.0).abs() <= 1.0 && (y - 21.0).abs() <= 1.0,
+            "{x}, {y}"
+        );
         assert!(s > 2.0 && s < 4.0, "{s}");
     }
 

@@ -213,8 +213,8 @@ impl GpuKeypointRcnn {
 /// `heatmaps` `[D, 17, 56, 56]` (f32), and for detections `scores` (f32)
 /// and `labels` (int64).
 pub fn save_outputs(path: &Path, out: &KeypointOutputs, detections: bool) -> Result<()> {
-    use safetensors::tensor::Dtype;
     use fasterrcnn::f32_bytes;
+    use safetensors::tensor::Dtype;
     let d = out.boxes.shape()[0];
     let n = head::KEYPOINTS;
     let xyv: Vec<f32> = out
@@ -225,9 +225,24 @@ pub fn save_outputs(path: &Path, out: &KeypointOutputs, detections: bool) -> Res
         .collect();
     let scores: Vec<f32> = out.keypoints.iter().flatten().map(|k| k[2]).collect();
     let mut named: Vec<fasterrcnn::Named> = vec![
-        ("boxes".into(), Dtype::F32, vec![d, 4], f32_bytes(out.boxes.data())),
-        ("keypoints".into(), Dtype::F32, vec![d, n, 3], f32_bytes(&xyv)),
-        ("keypoints_scores".into(), Dtype::F32, vec![d, n], f32_bytes(&scores)),
+        (
+            "boxes".into(),
+            Dtype::F32,
+            vec![d, 4],
+            f32_bytes(out.boxes.data()),
+        ),
+        (
+            "keypoints".into(),
+            Dtype::F32,
+            vec![d, n, 3],
+            f32_bytes(&xyv),
+        ),
+        (
+            "keypoints_scores".into(),
+            Dtype::F32,
+            vec![d, n],
+            f32_bytes(&scores),
+        ),
         (
             "heatmaps".into(),
             Dtype::F32,
