@@ -52,6 +52,8 @@ OPENCV := $(addprefix tools/out/opencv/,hog_frame1.safetensors hog_det.txt \
 	farneback_000001_000002.flo farneback_000050_000051.flo)
 FASTERRCNN := tools/out/fasterrcnn/weights.safetensors $(foreach s,240x320 237x311,\
 	tools/out/fasterrcnn/$(s)/input.safetensors tools/out/fasterrcnn/$(s)/expected.safetensors)
+KEYPOINTRCNN := tools/out/keypointrcnn/weights.safetensors $(foreach s,240x320 237x311,\
+	$(addprefix tools/out/keypointrcnn/$(s)/,input.safetensors input_boxes.safetensors expected.safetensors))
 DETECTION_OPS := $(addprefix tools/out/detection_ops/,anchors.safetensors decode.safetensors \
 	remove_small.safetensors nms.safetensors roi_align.safetensors multiscale.safetensors)
 PTH := $(addprefix tools/out/pth/,$(foreach m,resnet18 dtp flownet2css fasterrcnn dtypes,$(m)_zip.pth $(m)_legacy.pth) \
@@ -60,13 +62,13 @@ PTH := $(addprefix tools/out/pth/,$(foreach m,resnet18 dtp flownet2css fasterrcn
 	refuse_os_system_zip.pth refuse_os_system_legacy.pth refuse_eval.pth refuse_short_storage.pth \
 	refuse_huge_size.pth refuse_huge_view.pth refuse_zip_bomb.pth refuse_no_tensors_zip.pth \
 	refuse_no_tensors_legacy.pth)
-REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH) $(VTEST)
+REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(KEYPOINTRCNN) $(DETECTION_OPS) $(PTH) $(VTEST)
 
 # BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
 # For pth only the parity test runs again: it requires every fixture its
 # binary reads, which `make test` then found too, so its slow `dtp infer`
 # tests (3 minutes in the test profile) are not run twice.
-REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
+REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch keypointrcnn_pytorch \
 	detection_ops_torchvision farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their
@@ -94,6 +96,8 @@ $(FLOWNET) &: tools/flownet2css_reference.py $(VENV)/installed
 	$(PY) $<
 $(FASTERRCNN) &: tools/fasterrcnn_reference.py $(VENV)/installed
 	$(PY) $<
+$(KEYPOINTRCNN) &: tools/keypointrcnn_reference.py $(VENV)/installed
+	$(PY) $<
 $(DETECTION_OPS) &: tools/detection_ops_reference.py $(VENV)/installed
 	$(PY) $<
 # Its FlowNet2-CSS and Faster R-CNN checkpoints hold those fixtures' weights.
@@ -103,7 +107,7 @@ $(PTH) &: tools/pth_reference.py tools/out/flownet2css/weights.safetensors \
 $(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
 	$(PY) $<
 
-reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH)
+reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(KEYPOINTRCNN) $(DETECTION_OPS) $(PTH)
 
 test-references: reference-fixtures
 	$(MAKE) run-references
