@@ -237,6 +237,7 @@ fn roi_align_matches_reference() {
     let (feature, boxes) = roi_case(&mut rng, 37, 23, 29, 37, 0.25);
     for cfg in [
         RoiAlign::fasterrcnn(),
+        RoiAlign::keypointrcnn(),
         RoiAlign {
             output: 5,
             sampling_ratio: 0,
@@ -279,13 +280,22 @@ fn multiscale_roi_align_matches_reference() {
     for l in 0..4 {
         assert!(levels.contains(&l), "no box on level {l}: {levels:?}");
     }
-    let cfg = RoiAlign::fasterrcnn();
     let refs: Vec<&Tensor> = maps.iter().collect();
-    let want = multiscale_roi_align_ref(&refs, &boxes, [100, 130], &cfg).unwrap();
     let dev: Vec<_> = maps.iter().map(|m| g.upload(m).unwrap()).collect();
     let dev_refs: Vec<_> = dev.iter().collect();
-    let mut pass = g.pass();
     let hw = [100, 130];
+    // Keypoint R-CNN's 14 x 14, box-major as its head takes it.
+    let cfg = RoiAlign::keypointrcnn();
+    let want = multiscale_roi_align_ref(&refs, &boxes, hw, &cfg).unwrap();
+    let mut pass = g.pass();
+    let out = multiscale_roi_align(&mut pass, &dev_refs, &boxes, hw, &cfg, RoiLayout::BoxMajor);
+    let got = pass.finish(&[&out.unwrap()]).unwrap().remove(0);
+    assert_eq!(got.shape(), &[k, c, 14, 14]);
+    assert_close("multiscale_roi_align 14x14", got.data(), want.data(), TOL);
+
+    let cfg = RoiAlign::fasterrcnn();
+    let want = multiscale_roi_align_ref(&refs, &boxes, [100, 130], &cfg).unwrap();
+    let mut pass = g.pass();
     let out = multiscale_roi_align(&mut pass, &dev_refs, &boxes, hw, &cfg, RoiLayout::BoxMajor);
     let columns = multiscale_roi_align(
         &mut pass,

@@ -248,6 +248,7 @@ fn whole_model_matches_torchvision_at_both_sizes() {
             .zip(&theirs)
             .map(|(&i, &j)| (gs[i] - ws[j]).abs())
             .fold(0.0f32, f32::max);
+        eprintln!("{case}: detection scores worst {worst:.2e}");
         assert!(worst <= 1e-3, "{case}: a detection score {worst} away");
         check_keypoints(
             &format!("{case} detections"),

@@ -163,21 +163,34 @@ def main():
               f"scores {expected['scores'][:5].tolist()}")
 
     if args.bench:
+        # The whole model, and backbone + FPN + keypoint branch on the four
+        # boxes of tools/bench_keypointrcnn.sh (what `dtp pose` runs).
         big = build(800, 1333, args.seed)
+        g = torch.Generator().manual_seed(7)
         image = torch.rand(3, 720, 1280, generator=g)
-        times, counts = [], []
+        boxes = torch.tensor([[100., 200., 180., 420.], [500., 150., 620., 560.],
+                              [900., 300., 960., 450.], [20., 10., 400., 710.]])
+        times, head_times, counts = [], [], []
         with torch.no_grad():
             big([image])
             for _ in range(3):
                 t0 = time.perf_counter()
                 out = big([image])
-                times.append(time.perf_counter() - t0)
+                t1 = time.perf_counter()
+                images, _ = big.transform([image])
+                features = big.backbone(images.tensors)
+                resized = resize_boxes(boxes, (720, 1280), images.image_sizes[0])
+                maps = heatmaps(big, features, resized, images.image_sizes)
+                keypointrcnn_inference(maps, [resized])
+                t2 = time.perf_counter()
+                times.append(t1 - t0)
+                head_times.append(t2 - t1)
                 counts.append(len(out[0]["boxes"]))
         print(json.dumps({"model": "keypointrcnn_resnet50_fpn", "backend": "pytorch-cpu",
                           "threads": torch.get_num_threads(), "torch": torch.__version__,
                           "size": [720, 1280], "min_size": 800, "detections": counts,
-                          "median_s": sorted(times)[1]}))
-
+                          "median_s": sorted(times)[1],
+                          "given_4_boxes_median_s": sorted(head_times)[1]}))
 
 if __name__ == "__main__":
     main()

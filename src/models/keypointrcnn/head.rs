@@ -21,21 +21,13 @@ use crate::tensor::Tensor;
 pub const KEYPOINTS: usize = 17;
 /// Side of the heatmaps.
 pub const HEATMAP: usize = 56;
+/// RoIAlign's output side (`RoiAlign::keypointrcnn`).
 const POOLED: usize = 14;
 const LAYERS: usize = 8;
 const CHANNELS: usize = 512;
 /// Boxes per device pass: the 512-channel activations of 64 boxes take
 /// 25 MiB, within every storage binding limit.
 const BOXES_PER_PASS: usize = 64;
-
-/// `MultiScaleRoIAlign(["0", "1", "2", "3"], 14, 2)`.
-pub fn keypoint_roi_align() -> RoiAlign {
-    RoiAlign {
-        output: POOLED,
-        sampling_ratio: 2,
-        aligned: false,
-    }
-}
 
 /// The host weights of the keypoint branch.
 #[derive(Clone, Debug)]
@@ -80,7 +72,7 @@ impl KeypointHead {
         resized: [usize; 2],
     ) -> Result<Tensor> {
         let levels: Vec<&Tensor> = features[..4].iter().collect();
-        let mut x = multiscale_roi_align_ref(&levels, boxes, resized, &keypoint_roi_align())?;
+        let mut x = multiscale_roi_align_ref(&levels, boxes, resized, &RoiAlign::keypointrcnn())?;
         for c in &self.convs {
             x = c.cpu(&x, Activation::Relu, None)?;
         }
@@ -131,7 +123,7 @@ impl GpuKeypointHead {
         resized: [usize; 2],
     ) -> Result<GpuTensor> {
         let levels: Vec<&GpuTensor> = features[..4].iter().collect();
-        let cfg = keypoint_roi_align();
+        let cfg = RoiAlign::keypointrcnn();
         let mut x = multiscale_roi_align(pass, &levels, boxes, resized, &cfg, RoiLayout::BoxMajor)?;
         let policy = KernelPolicy::for_gpu(pass.gpu())?;
         for c in &self.convs {

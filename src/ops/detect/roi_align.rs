@@ -46,6 +46,14 @@ impl RoiAlign {
             aligned: false,
         }
     }
+
+    /// Keypoint R-CNN's `MultiScaleRoIAlign(["0", "1", "2", "3"], 14, 2)`.
+    pub fn keypointrcnn() -> Self {
+        RoiAlign {
+            output: 14,
+            ..Self::fasterrcnn()
+        }
+    }
 }
 
 /// `[C, H, W]` of a feature map given as 3-D or as a batch of one.
