@@ -312,7 +312,9 @@ mod tests {
 
         // A bad flag and a repeated row are errors naming their line.
         let text = poses_csv(&poses);
-        let flag = text.replacen(",1\n", ",2\n", 1);
+        // Row 1's last field, l_ear_found, set to 2.
+        let first = text.lines().nth(1).unwrap();
+        let flag = text.replacen(first, &format!("{}2", &first[..first.len() - 1]), 1);
         std::fs::write(&path, &flag).unwrap();
         let err = read_poses(&path).unwrap_err().to_string();
         assert!(err.contains("line 2") && err.contains("_found"), "{err}");

@@ -265,17 +265,20 @@ mod tests {
     use super::*;
 
     #[test]
-    fn bicubic_keeps_a_linear_ramp_away_from_the_border() {
-        // Cubic convolution reproduces linear functions; the border clamps.
-        let x = Tensor::from_fn(&[1, 1, 6, 8], |i| (3 * (i / 8) + i % 8) as f32);
-        let y = resize_bicubic_ref(&x, 15, 19).unwrap();
-        for oy in 4..11 {
-            for ox in 4..15 {
-                let sy = 6.0 / 15.0 * (oy as f32 + 0.5) - 0.5;
-                let sx = 8.0 / 19.0 * (ox as f32 + 0.5) - 0.5;
-                let got = y.data()[oy * 19 + ox];
-                assert!((got - (3.0 * sy + sx)).abs() < 1e-4, "({oy}, {ox}): {got}");
-            }
+    fn bicubic_matches_pytorch_on_a_small_map() {
+        // F.interpolate((arange(12.) ** 2).reshape(1, 1, 3, 4), size=(5, 7),
+        // mode="bicubic", align_corners=False), torch 2.16, to 5 decimals:
+        // the border clamps and the overshoot of A = -0.75 included.
+        let want = [
+            -1.55902, -1.59421, -1.42037, -0.563, 1.27324, 3.85524, 5.57989, 2.40198, 3.6142,
+            5.82281, 8.66902, 12.4941, 17.11087, 20.08293, 15.10706, 18.39021, 23.97694, 30.125,
+            37.25193, 45.24681, 50.28981, 45.09217, 50.44624, 59.41109, 68.861, 79.28979, 90.66278,
+            97.77673, 66.84517, 73.44663, 84.44626, 95.88501, 108.30264, 121.71039, 130.07176,
+        ];
+        let x = Tensor::from_fn(&[1, 1, 3, 4], |i| (i * i) as f32);
+        let y = resize_bicubic_ref(&x, 5, 7).unwrap();
+        for (i, (g, w)) in y.data().iter().zip(want).enumerate() {
+            assert!((g - w).abs() < 1e-4, "{i}: {g} against {w}");
         }
     }
 
