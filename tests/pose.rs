@@ -13,6 +13,9 @@ use dtp::data::video::VideoReader;
 use dtp::models::fasterrcnn::transform::Transform;
 use dtp::models::keypointrcnn::{GpuKeypointRcnn, KeypointRcnn};
 
+/// A frame and its (track, box) pairs.
+type FrameBoxes = (u64, Vec<(i64, [f32; 4])>);
+
 const SIZES: [&str; 4] = ["--min-size", "160", "--max-size", "240"];
 
 fn weights() -> Option<PathBuf> {
@@ -75,7 +78,8 @@ fn poses_are_the_keypoint_head_on_the_tracked_boxes() {
     };
     let mut reader = VideoReader::open(clip()).unwrap();
     let fps = reader.info().frame_rate.unwrap();
-    let expected: [(u64, Vec<(i64, [f32; 4])>); 2] = [
+    // (0-based frame, [(track, clipped box)]).
+    let expected: [FrameBoxes; 2] = [
         (
             1,
             vec![

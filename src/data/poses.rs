@@ -142,12 +142,13 @@ impl Poses {
     /// file, the track and the frame when the file has none.
     pub fn get(&self, track: i64, frame: u64) -> Result<&Pose> {
         self.by_key.get(&(track, frame)).ok_or_else(|| {
-            let frames = self
+            let mut frames = self
                 .by_key
                 .range((track, 0)..=(track, u64::MAX))
                 .map(|(k, _)| k.1);
-            let span = match (frames.clone().next(), frames.last()) {
+            let span = match (frames.next(), frames.next_back()) {
                 (Some(a), Some(b)) => format!("track {track} has frames {a}..={b}"),
+                (Some(a), None) => format!("track {track} has frame {a} only"),
                 _ => format!("no row has track {track}"),
             };
             Error::file(
