@@ -10,6 +10,7 @@
 //! | convert darknet | -o | --weights, --cfg |
 //! | detect | -o, --render's NNNNNN.png | --video, --detector's file |
 //! | track | -o | --detections |
+//! | pose | -o | --video, --tracks, --weights |
 //! | forecast | -o, --tracks-out, --jsonl, --render (video, or its step_N.png) | --video, --tracks, --detector's file, --dtp-weights, --flow's weights |
 //! | annotate --video | -o, --samples | --video, --detector's file |
 //! | annotate --videos (batch) | --out-dir's <stem>.txt, .samples.csv, .summary.json, .failed.json, samples.csv, summary.json | the list, each listed video, `file:DIR`'s <stem>.txt, the weights |
@@ -96,6 +97,15 @@ fn cases(dir: &Path) -> Vec<Case> {
         let mut a = a;
         a.extend(args(&["--output", &s(o)]));
         add(what, a, &x, "--input");
+    }
+    for (option, input) in [
+        ("--video", &video),
+        ("--tracks", &tracks),
+        ("--weights", &w),
+    ] {
+        let mut a = args(&["pose", "--video", &s(&video), "--tracks", &s(&tracks)]);
+        a.extend(args(&["--weights", &s(&w), "-o", &s(input)]));
+        add("pose", a, input, option);
     }
     let a = args(&["convert", "darknet", "--weights", &s(&w), "-o", &s(&w)]);
     add("convert darknet", a, &w, "--weights");
