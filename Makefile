@@ -68,7 +68,7 @@ REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FAST
 # For pth only the parity test runs again: it requires every fixture its
 # binary reads, which `make test` then found too, so its slow `dtp infer`
 # tests (3 minutes in the test profile) are not run twice.
-REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch keypointrcnn_pytorch \
+REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch keypointrcnn_pytorch pose \
 	detection_ops_torchvision farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their

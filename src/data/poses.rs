@@ -163,6 +163,13 @@ impl Poses {
         self.by_key.values()
     }
 
+    /// The poses of `track`, by frame.
+    pub fn track(&self, track: i64) -> impl Iterator<Item = &Pose> {
+        self.by_key
+            .range((track, 0)..=(track, u64::MAX))
+            .map(|(_, p)| p)
+    }
+
     pub fn len(&self) -> usize {
         self.by_key.len()
     }
@@ -297,6 +304,9 @@ mod tests {
         std::fs::write(&path, poses_csv(&poses)).unwrap();
         let read = read_poses(&path).unwrap();
         assert_eq!(read.len(), 2);
+        let frames: Vec<u64> = read.track(3).map(|p| p.frame).collect();
+        assert_eq!(frames, [10, 12]);
+        assert_eq!(read.track(2).count(), 0);
         let p = read.get(3, 12).unwrap();
         assert_eq!((p.frame, p.time), (12, 0.4));
         for (a, b) in p.keypoints.iter().zip(&kp) {
