@@ -163,5 +163,30 @@ fn bad_tracks_are_errors_naming_track_and_frame() {
         }
         assert!(!out.exists(), "{name}: an output was written");
     }
+    // A raw video has no frame count in its header: a frame past its end
+    // is found missing at the end, and still named.
+    let y4m = tmp.join("three.y4m");
+    let mut bytes = b"YUV4MPEG2 W64 H48 F10:1 Ip A1:1 C420jpeg\n".to_vec();
+    for i in 0..3u8 {
+        bytes.extend_from_slice(b"FRAME\n");
+        bytes.extend(std::iter::repeat_n(40 * i + 20, 64 * 48));
+        bytes.extend(std::iter::repeat_n(128u8, 64 * 48 / 2));
+    }
+    std::fs::write(&y4m, bytes).unwrap();
+    let tracks = tmp.join("late.txt");
+    std::fs::write(&tracks, "5,4,10,10,20,30,1,-1,-1,-1\n").unwrap();
+    let mut args = vec!["pose", "--video", y4m.to_str().unwrap(), "--tracks"];
+    args.extend([
+        tracks.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+    ]);
+    args.extend(["-o", out.to_str().unwrap()]);
+    let err = common::stderr_failed(&common::dtp_output(&args));
+    assert!(
+        err.contains("frame 4") && err.contains("tracks 4") && err.contains("is not in"),
+        "{err}"
+    );
+    assert!(!out.exists());
     std::fs::remove_dir_all(&tmp).ok();
 }
