@@ -4,6 +4,7 @@
 
 pub mod forecaster;
 pub mod handoff;
+pub mod pose;
 pub mod render;
 pub mod run;
 pub mod source;
