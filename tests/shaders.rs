@@ -225,6 +225,18 @@ fn uniform_structs_match_rust() {
         ),
         (&nn::add::SHADER, layout!(nn::add::BinaryParams { len })),
         (
+            &dtp::ops::concat::SHADER,
+            layout!(dtp::ops::concat::CopyChannelsParams {
+                len,
+                count,
+                hw,
+                src_channels,
+                src_offset,
+                dst_channels,
+                dst_offset
+            }),
+        ),
+        (
             &nn::pool::SHADER,
             layout!(nn::pool::PoolParams {
                 n,

@@ -134,6 +134,26 @@ impl FromStr for DtpTarget {
     }
 }
 
+/// A file another model of dtp wrote (its metadata `model`, FPL's `fpl`) is
+/// not a DTP checkpoint: say which model it is before any tensor is missed.
+pub fn refuse_other_model(w: &crate::models::Weights) -> Result<()> {
+    match w.metadata().get("model").map(String::as_str) {
+        None | Some("dtp") => Ok(()),
+        Some("fpl") => Err(Error::file(
+            w.path(),
+            "this is an FPL weights file (`dtp train --model fpl`), not a DTP one: load it \
+             as FPL (models::Fpl::load)",
+        )),
+        Some(other) => Err(Error::file(
+            w.path(),
+            format!(
+                "metadata `model` is `{}`: not a DTP weights file",
+                quote(other)
+            ),
+        )),
+    }
+}
+
 /// A DTP weights file: the network and how to feed and read it.
 #[derive(Clone, Debug)]
 pub struct DtpModel {

@@ -5,6 +5,7 @@ pub mod darknet;
 pub mod dtp;
 pub mod fasterrcnn;
 pub mod flownet2css;
+pub mod fpl;
 pub mod pickle;
 pub mod pth;
 pub mod resnet18;
@@ -14,6 +15,7 @@ pub mod yolov3;
 
 pub use dtp::{DtpInput, DtpModel, DtpTarget};
 pub use flownet2css::{FlowNet2Css, GpuFlowNet2Css};
+pub use fpl::{Fpl, FplStream, FplStreams, FplTarget, GpuFpl, FPL_OBS, FPL_PRED};
 pub use resnet18::{GpuResNet18, ResNet18};
 pub use weights::{Scope, Weights};
 pub use yolov3::{GpuYoloV3, YoloV3};

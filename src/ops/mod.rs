@@ -79,6 +79,7 @@ pub(crate) fn placeholder(gpu: &Gpu) -> Result<GpuTensor> {
 /// shader tests), in family order.
 pub fn all_kernels() -> Vec<Kernel> {
     [
+        &[concat::KERNELS][..],
         conv::KERNELS,
         nn::KERNELS,
         detect::KERNELS,
