@@ -1,11 +1,13 @@
 //! The training graph on the plain-Rust references (f64 accumulation): the
 //! twin every device step is checked against.
 
-use super::graph::{BnLayer, ConvGrads, ConvLayer, TrainOps};
+use super::graph::{BnLayer, ConvGrads, ConvLayer, DeconvLayer, TrainOps};
 use crate::error::{Error, Result};
+use crate::ops::concat::{concat_channels_ref, slice_channels_ref};
 use crate::ops::conv::conv2d::conv2d_ref;
+use crate::ops::conv::deconv2d::deconv2d_ref;
 use crate::ops::conv::grad::{
-    channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref,
+    channel_sum_ref, conv2d_backward_input_ref, conv2d_backward_weight_ref, deconv2d_backward_ref,
 };
 use crate::ops::nn::activation::{activation_ref, relu_backward_ref};
 use crate::ops::nn::add::add_ref;
@@ -83,6 +85,44 @@ impl TrainOps for CpuOps {
             dw: conv2d_backward_weight_ref(x, dy, k, s, p)?,
             db: c.bias.map(|_| channel_sum_ref(dy)).transpose()?,
         })
+    }
+
+    fn deconv(&mut self, d: &DeconvLayer, x: &Tensor) -> Result<Tensor> {
+        deconv2d_ref(
+            x,
+            &self.slots[d.weight],
+            Some(&self.slots[d.bias]),
+            (d.stride, d.stride),
+            (d.pad, d.pad),
+        )
+    }
+
+    fn deconv_backward(
+        &mut self,
+        d: &DeconvLayer,
+        x: &Tensor,
+        dy: &Tensor,
+    ) -> Result<ConvGrads<Tensor>> {
+        let (dx, dw) = deconv2d_backward_ref(
+            x,
+            dy,
+            &self.slots[d.weight],
+            (d.stride, d.stride),
+            (d.pad, d.pad),
+        )?;
+        Ok(ConvGrads {
+            dx: Some(dx),
+            dw,
+            db: Some(channel_sum_ref(dy)?),
+        })
+    }
+
+    fn concat(&mut self, parts: &[Tensor]) -> Result<Tensor> {
+        concat_channels_ref(&parts.iter().collect::<Vec<_>>())
+    }
+
+    fn slice_channels(&mut self, x: &Tensor, offset: usize, count: usize) -> Result<Tensor> {
+        slice_channels_ref(x, offset, count)
     }
 
     fn bn_train(

@@ -10,10 +10,11 @@
 //! so the result is the whole batch's, not gradient accumulation. Parameter
 //! gradients are one-slice values.
 
-use super::graph::{BnLayer, ConvGrads, ConvLayer, Graph, TrainOps};
+use super::graph::{BnLayer, ConvGrads, ConvLayer, DeconvLayer, TrainOps};
 use crate::engine::{Gpu, GpuTensor, Pass, StepTime};
 use crate::error::{Error, Result};
-use crate::ops::conv::grad::{channel_sum, TrainConv2d};
+use crate::ops::concat::{concat_channels, slice_channels};
+use crate::ops::conv::grad::{channel_sum, TrainConv2d, TrainDeconv2d};
 use crate::ops::conv::weight_grad::WeightGradScratch;
 use crate::ops::nn::activation::{activation, relu_backward};
 use crate::ops::nn::add::add;
@@ -39,6 +40,8 @@ pub struct GpuOps<'g> {
     pub m: Vec<Option<GpuTensor>>,
     pub v: Vec<Option<GpuTensor>>,
     convs: Vec<TrainConv2d>,
+    /// Likewise a transposed convolution's weight and bias slots.
+    deconvs: Vec<TrainDeconv2d>,
     /// The weight gradients' rows, one set of buffers for every layer
     /// (boxed: `Engine` holds a `GpuOps` or the CPU's ops by value).
     scratch: Box<WeightGradScratch>,
@@ -47,11 +50,20 @@ pub struct GpuOps<'g> {
 }
 
 impl<'g> GpuOps<'g> {
-    /// Upload `values` (the graph's slots) and zero moments for trained slots.
-    pub fn new(gpu: &'g Gpu, graph: &Graph, values: &[Tensor], adam: AdamConfig) -> Result<Self> {
+    /// Upload `values` (a graph's slots; `trained` says which Adam updates)
+    /// and zero moments for trained slots; `convs` and `deconvs` are the
+    /// graph's layers, each in its `index` order.
+    pub fn new(
+        gpu: &'g Gpu,
+        convs_in: &[&ConvLayer],
+        deconvs_in: &[&DeconvLayer],
+        trained: &[bool],
+        values: &[Tensor],
+        adam: AdamConfig,
+    ) -> Result<Self> {
         let mut slots: Vec<Option<GpuTensor>> = vec![None; values.len()];
         let mut convs = Vec::new();
-        for c in graph.convs() {
+        for c in convs_in {
             let tc = TrainConv2d::new(
                 gpu,
                 &values[c.weight],
@@ -66,6 +78,20 @@ impl<'g> GpuOps<'g> {
             debug_assert_eq!(convs.len(), c.index);
             convs.push(tc);
         }
+        let mut deconvs = Vec::new();
+        for d in deconvs_in {
+            let td = TrainDeconv2d::new(
+                gpu,
+                &values[d.weight],
+                &values[d.bias],
+                (d.stride, d.stride),
+                (d.pad, d.pad),
+            )?;
+            slots[d.weight] = Some(td.weight().clone());
+            slots[d.bias] = Some(td.bias().clone());
+            debug_assert_eq!(deconvs.len(), d.index);
+            deconvs.push(td);
+        }
         let slots = slots
             .into_iter()
             .zip(values)
@@ -75,7 +101,7 @@ impl<'g> GpuOps<'g> {
             })
             .collect::<Result<Vec<_>>>()?;
         let zeros = |i: usize| -> Result<Option<GpuTensor>> {
-            if graph.trained[i] {
+            if trained[i] {
                 Ok(Some(gpu.upload(&Tensor::zeros(values[i].shape()))?))
             } else {
                 Ok(None)
@@ -89,6 +115,7 @@ impl<'g> GpuOps<'g> {
             m,
             v,
             convs,
+            deconvs,
             scratch: Box::default(),
             adam,
             pass: None,
@@ -123,6 +150,11 @@ impl<'g> GpuOps<'g> {
             .collect()
     }
 
+    /// A batch in one slice (a network whose activations are small).
+    pub fn upload_whole(&self, t: &Tensor) -> Result<Slices> {
+        self.upload_rows(t, t.shape()[0].max(1))
+    }
+
     /// An input batch as device slices.
     pub fn upload_slices(&self, input: &Tensor, max: Option<usize>) -> Result<Slices> {
         self.upload_rows(input, self.slice_rows(input.shape(), max))
@@ -148,6 +180,9 @@ impl<'g> GpuOps<'g> {
         pass.set_label("pack weights");
         for c in &self.convs {
             c.record_pack(&mut pass)?;
+        }
+        for d in &self.deconvs {
+            d.record_pack(&mut pass)?;
         }
         self.pass = Some(pass);
         Ok(())
@@ -285,6 +320,62 @@ impl TrainOps for GpuOps<'_> {
             dw: vec![self.sum(dw)?],
             db,
         })
+    }
+
+    fn deconv(&mut self, d: &DeconvLayer, x: &Slices) -> Result<Slices> {
+        let deconv = &self.deconvs[d.index];
+        let pass = self.pass.as_mut().expect("begin() before recording");
+        pass.set_label(&format!("{} forward", d.name));
+        x.iter().map(|x| deconv.record_forward(pass, x)).collect()
+    }
+
+    fn deconv_backward(
+        &mut self,
+        d: &DeconvLayer,
+        x: &Slices,
+        dy: &Slices,
+    ) -> Result<ConvGrads<Slices>> {
+        let deconv = &self.deconvs[d.index];
+        let pass = self.pass.as_mut().expect("begin() before recording");
+        pass.set_label(&format!("{} input grad", d.name));
+        let dx = x
+            .iter()
+            .zip(dy)
+            .map(|(x, dy)| deconv.record_backward_input(pass, x, dy))
+            .collect::<Result<Slices>>()?;
+        pass.set_label(&format!("{} weight grad", d.name));
+        let dw = x
+            .iter()
+            .zip(dy)
+            .map(|(x, dy)| deconv.record_backward_weight(pass, x, dy, &mut self.scratch))
+            .collect::<Result<Slices>>()?;
+        let db = dy
+            .iter()
+            .map(|dy| channel_sum(pass, dy))
+            .collect::<Result<Slices>>()?;
+        Ok(ConvGrads {
+            dx: Some(dx),
+            dw: vec![self.sum(dw)?],
+            db: Some(vec![self.sum(db)?]),
+        })
+    }
+
+    fn concat(&mut self, parts: &[Slices]) -> Result<Slices> {
+        let slices = parts.first().map_or(0, |p| p.len());
+        if parts.iter().any(|p| p.len() != slices) {
+            return Err(Error::Invalid(
+                "concatenated batches are sliced differently".into(),
+            ));
+        }
+        let pass = self.label("concat");
+        (0..slices)
+            .map(|i| concat_channels(pass, &parts.iter().map(|p| &p[i]).collect::<Vec<_>>()))
+            .collect()
+    }
+
+    fn slice_channels(&mut self, x: &Slices, offset: usize, count: usize) -> Result<Slices> {
+        self.label("concat backward");
+        self.map(x, |p, x| slice_channels(p, x, offset, count))
     }
 
     fn bn_train(

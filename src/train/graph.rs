@@ -52,6 +52,19 @@ pub struct ConvLayer {
     pub pad: usize,
 }
 
+/// A transposed convolution's slots and geometry (FPL's decoder).
+#[derive(Clone, Debug)]
+pub struct DeconvLayer {
+    /// The module path (`decoder.0.deconv`), for profiles.
+    pub name: String,
+    /// Position among the network's transposed convolutions.
+    pub index: usize,
+    pub weight: usize,
+    pub bias: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
 /// A batch norm's slots, and whether it trains on batch statistics.
 #[derive(Clone, Debug)]
 pub struct BnLayer {
@@ -203,6 +216,19 @@ pub trait TrainOps {
         dy: &Self::T,
         input_grad: bool,
     ) -> Result<ConvGrads<Self::T>>;
+    /// Transposed convolution with bias, no activation.
+    fn deconv(&mut self, d: &DeconvLayer, x: &Self::T) -> Result<Self::T>;
+    /// Its gradients (dx always, `db` always).
+    fn deconv_backward(
+        &mut self,
+        d: &DeconvLayer,
+        x: &Self::T,
+        dy: &Self::T,
+    ) -> Result<ConvGrads<Self::T>>;
+    /// Concatenation along channels.
+    fn concat(&mut self, parts: &[Self::T]) -> Result<Self::T>;
+    /// Channels `offset..offset + count` (the concatenation's backward).
+    fn slice_channels(&mut self, x: &Self::T, offset: usize, count: usize) -> Result<Self::T>;
     /// Batch statistics, normalisation with them, and the running-statistics
     /// update (momentum, unbiased variance), as PyTorch's train mode.
     fn bn_train(

@@ -1,10 +1,12 @@
 //! Training DTP: the ResNet-18 training step (forward with saved
-//! activations, backward, Adam) on the device or the CPU references.
+//! activations, backward, Adam) on the device or the CPU references; and
+//! FPL's (fpl.rs), the baseline the paper compares with, on the same ops.
 
 pub mod cache;
 pub mod checkpoint;
 mod cpu;
 pub mod data;
+pub mod fpl;
 mod gpu;
 mod graph;
 pub mod init;
@@ -14,5 +16,6 @@ pub mod score;
 pub mod step;
 pub mod summary;
 
+pub use fpl::{FplTrainer, FPL_ADAM};
 pub use graph::BnMode;
 pub use step::{AdamState, StepConfig, Trainer};

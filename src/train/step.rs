@@ -71,7 +71,14 @@ impl<'g> Trainer<'g> {
                     adam: config.adam,
                 })
             }
-            Backend::Gpu(gpu) => Engine::Gpu(GpuOps::new(gpu, &graph, &values, config.adam)?),
+            Backend::Gpu(gpu) => Engine::Gpu(GpuOps::new(
+                gpu,
+                &graph.convs(),
+                &[],
+                &graph.trained,
+                &values,
+                config.adam,
+            )?),
         };
         Ok(Trainer {
             graph,

@@ -296,6 +296,15 @@ impl Fpl {
     /// and `target`, every tensor with its shape, nothing left over.
     pub fn load(path: &Path) -> Result<Fpl> {
         let w = Weights::open(path)?;
+        let fpl = Self::from_weights(&w)?;
+        w.finish()?;
+        Ok(fpl)
+    }
+
+    /// `load` from an open file, leaving the check for unused tensors to the
+    /// caller (a training state holds Adam's moments beside them).
+    pub fn from_weights(w: &Weights) -> Result<Fpl> {
+        let path = w.path();
         let meta = w.metadata();
         match meta.get("model").map(String::as_str) {
             Some("fpl") => {}
@@ -375,7 +384,6 @@ impl Fpl {
                 .collect::<Result<_>>()?,
             target: stats("target", FPL_OUT)?,
         };
-        w.finish()?;
         Ok(Fpl { net, target, norm })
     }
 

@@ -6,6 +6,14 @@
 //! also transformed for Winograd, forward and input gradient
 //! (shaders/winograd.wgsl). The packing kernel and the weight-gradient paths
 //! are in weight_grad.rs (shaders/conv2d_grad.wgsl).
+//!
+//! `TrainDeconv2d` is a trainable transposed convolution built on the same
+//! pieces: a transposed convolution is the input gradient of the
+//! convolution whose weight is its own (`[cin, cout, kh, kw]` read as a
+//! conv weight of `cin` outputs), so its forward is that convolution's
+//! input-gradient kernels, its input gradient that convolution's forward,
+//! and its weight gradient that convolution's weight gradient with the
+//! roles of input and output gradient swapped.
 
 use super::conv2d::{packed_channels, GpuConv2d};
 use super::deconv2d::GpuDeconv2d;
@@ -119,6 +127,34 @@ pub fn conv2d_backward_weight_ref(
         }
     });
     Ok(dw)
+}
+
+/// CPU reference of a transposed convolution's input and weight gradients
+/// (`deconv2d_ref`'s weight `[cin, cout, kh, kw]`, no output padding): dx
+/// is the convolution of dy with that weight, dw the weight gradient of
+/// that convolution with dy as its input and `x` as its output gradient.
+/// The bias gradient is `channel_sum_ref(dy)`.
+pub fn deconv2d_backward_ref(
+    x: &Tensor,
+    dy: &Tensor,
+    weight: &Tensor,
+    stride: (usize, usize),
+    pad: (usize, usize),
+) -> Result<(Tensor, Tensor)> {
+    let [_, _, kh, kw] = dims4("deconv2d_backward", weight.shape())?;
+    let dx = super::conv2d::conv2d_ref(dy, weight, None, stride, pad)?;
+    if dx.shape() != x.shape() {
+        return Err(Error::op(
+            "deconv2d_backward",
+            format!(
+                "dy {:?} does not come from an input of shape {:?}",
+                dy.shape(),
+                x.shape()
+            ),
+        ));
+    }
+    let dw = conv2d_backward_weight_ref(dy, x, (kh, kw), stride, pad)?;
+    Ok((dx, dw))
 }
 
 /// CPU reference: the sum over every axis but 1 of an `[N, C, H, W]` or
@@ -472,5 +508,94 @@ impl TrainConv2d {
         pass.add_flop(2.0 * g.macs() as f64);
         weight_grad::record(pass, &g, algo, x, dy, &dw, &c.placeholder, scratch)?;
         Ok(dw)
+    }
+}
+
+/// A trainable transposed convolution on the device (PyTorch
+/// `ConvTranspose2d`, no output padding): the master weight
+/// `[cin, cout, kh, kw]` and bias `[cout]`, over the convolution it is the
+/// input gradient of (see the file's opening).
+pub struct TrainDeconv2d {
+    /// The convolution with this weight, `cout` (its input) to `cin` (its
+    /// output), no bias: its packed input-gradient weight is this layer's
+    /// forward weight, its forward this layer's input gradient.
+    adjoint: TrainConv2d,
+    bias: GpuTensor,
+    /// The forward: the adjoint's packed deconv weight, with the bias.
+    forward: GpuDeconv2d,
+}
+
+impl TrainDeconv2d {
+    pub fn new(
+        gpu: &Gpu,
+        weight: &Tensor,
+        bias: &Tensor,
+        stride: (usize, usize),
+        pad: (usize, usize),
+    ) -> Result<Self> {
+        let shape = dims4("conv_transpose2d", weight.shape())?;
+        crate::ops::shape::check_bias("conv_transpose2d", Some(bias.shape()), shape[1])?;
+        let adjoint = TrainConv2d::new(gpu, weight, None, stride, pad)?;
+        let bias = gpu.upload(bias)?;
+        let forward = GpuDeconv2d::from_device(
+            gpu,
+            adjoint.deconv_packed.clone(),
+            Some(bias.clone()),
+            shape,
+            stride,
+            pad,
+        )?;
+        Ok(TrainDeconv2d {
+            adjoint,
+            bias,
+            forward,
+        })
+    }
+
+    /// The master weight `[cin, cout, kh, kw]` (what Adam updates in place).
+    pub fn weight(&self) -> &GpuTensor {
+        self.adjoint.weight()
+    }
+
+    pub fn bias(&self) -> &GpuTensor {
+        &self.bias
+    }
+
+    /// Re-pack the master weight (after every update, before the next forward).
+    pub fn record_pack(&self, pass: &mut Pass) -> Result<()> {
+        self.adjoint.record_pack(pass)
+    }
+
+    /// The transposed convolution plus bias, no activation.
+    pub fn record_forward(&self, pass: &mut Pass, x: &GpuTensor) -> Result<GpuTensor> {
+        let policy = KernelPolicy::for_gpu(pass.gpu())?;
+        self.forward
+            .record(pass, x, Activation::None, policy.deconv())
+    }
+
+    /// dx: the adjoint convolution of dy (its shape checked against `x`'s).
+    pub fn record_backward_input(
+        &self,
+        pass: &mut Pass,
+        x: &GpuTensor,
+        dy: &GpuTensor,
+    ) -> Result<GpuTensor> {
+        let g = self.forward.geom(&x.shape)?;
+        g.expect_output("conv_transpose2d_backward", &dy.shape)?;
+        let policy = KernelPolicy::for_gpu(pass.gpu())?;
+        let algo = self.adjoint.choose(&policy, &dy.shape)?;
+        self.adjoint.record_forward(pass, dy, algo)
+    }
+
+    /// dw `[cin, cout, kh, kw]`: the adjoint's weight gradient with dy as
+    /// its input and x as its output gradient.
+    pub fn record_backward_weight(
+        &self,
+        pass: &mut Pass,
+        x: &GpuTensor,
+        dy: &GpuTensor,
+        scratch: &mut WeightGradScratch,
+    ) -> Result<GpuTensor> {
+        self.adjoint.record_backward_weight(pass, dy, x, scratch)
     }
 }
