@@ -174,3 +174,207 @@ fn channel_copies_match_reference() {
     let mut pass = gpu.pass();
     assert!(slice_channels(&mut pass, &ga, 2, 2).is_err());
 }
+
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum()
+}
+
+/// The transposed convolution's gradients: the CPU twin against the
+/// adjoint identities (exact in real arithmetic), the device against the
+/// CPU twin, at odd sizes, with a stride and padding too.
+#[test]
+fn train_deconv_matches_reference_and_adjoint_identities() {
+    use dtp::ops::conv::deconv2d::deconv2d_ref;
+    use dtp::ops::conv::grad::{channel_sum_ref, deconv2d_backward_ref, TrainDeconv2d};
+    use dtp::ops::conv::weight_grad::WeightGradScratch;
+    let gpu = common::gpu();
+    for (k, &([n, cin, h, w], [kh, kw], s, p)) in [
+        ([5, 7, 1, 6], [1, 4], 1, 0),
+        ([3, 9, 1, 2], [1, 5], 1, 0),
+        ([2, 5, 3, 4], [3, 3], 2, 1),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let seed = common::seed(30 + k as u64);
+        let cout = 11 + k;
+        let x = Tensor::random(&[n, cin, h, w], seed, -1.0, 1.0);
+        let weight = Tensor::random(&[cin, cout, kh, kw], seed + 1, -0.5, 0.5);
+        let bias = Tensor::random(&[cout], seed + 2, -0.5, 0.5);
+        let y = deconv2d_ref(&x, &weight, Some(&bias), (s, s), (p, p)).unwrap();
+        let dy = Tensor::random(y.shape(), seed + 3, -1.0, 1.0);
+        let (dx, dw) = deconv2d_backward_ref(&x, &dy, &weight, (s, s), (p, p)).unwrap();
+        let db = channel_sum_ref(&dy).unwrap();
+        // <deconv_W(x), dy> = <x, dx> = <W, dw>: the map is linear in x and in W.
+        let y0 = deconv2d_ref(&x, &weight, None, (s, s), (p, p)).unwrap();
+        let lhs = dot(y0.data(), dy.data());
+        for (what, rhs) in [
+            ("dx", dot(x.data(), dx.data())),
+            ("dw", dot(weight.data(), dw.data())),
+        ] {
+            assert!(
+                (lhs - rhs).abs() <= 1e-5 * lhs.abs().max(1.0),
+                "case {k}: <y, dy> = {lhs} but <., {what}> = {rhs}"
+            );
+        }
+
+        let layer = TrainDeconv2d::new(gpu, &weight, &bias, (s, s), (p, p)).unwrap();
+        let (gx, gdy) = (gpu.upload(&x).unwrap(), gpu.upload(&dy).unwrap());
+        let mut scratch = WeightGradScratch::default();
+        let mut pass = gpu.pass();
+        layer.record_pack(&mut pass).unwrap();
+        let gy = layer.record_forward(&mut pass, &gx).unwrap();
+        let gdx = layer.record_backward_input(&mut pass, &gx, &gdy).unwrap();
+        let gdw = layer
+            .record_backward_weight(&mut pass, &gx, &gdy, &mut scratch)
+            .unwrap();
+        let out = pass.finish(&[&gy, &gdx, &gdw]).unwrap();
+        for ((what, got), want) in ["forward", "dx", "dw"].iter().zip(&out).zip([&y, &dx, &dw]) {
+            assert_eq!(got.shape(), want.shape(), "case {k} {what}");
+            common::assert_close(
+                &format!("case {k}: deconv {what}"),
+                got.data(),
+                want.data(),
+                1e-4,
+            );
+        }
+        assert_eq!(db.shape(), &[cout]);
+    }
+}
+
+fn model_values(fpl: &Fpl) -> Vec<f32> {
+    fpl.named_tensors()
+        .into_iter()
+        .flat_map(|(_, t)| t.into_data())
+        .collect()
+}
+
+/// Three training steps on the device against three on the CPU references:
+/// the losses, and each step's change of every tensor (the weights' and
+/// the running statistics') within 1e-4. Adam runs with eps 1, which makes
+/// its update nearly linear in the gradient: with FPL's eps its first steps
+/// move each weight by about lr times the sign of its gradient, and a
+/// gradient that is zero in exact arithmetic (a bias before a
+/// training-mode norm: the batch mean removes it; only the L2 term is left)
+/// flips sign with rounding. tests/fpl_pytorch.rs checks FPL's own settings
+/// against float64.
+#[test]
+fn training_steps_on_gpu_match_cpu() {
+    use dtp::ops::train::adam::AdamConfig;
+    use dtp::ops::Backend;
+    use dtp::train::{FplTrainer, FPL_ADAM};
+    let gpu = common::gpu();
+    let adam = AdamConfig {
+        lr: 0.1,
+        eps: 1.0,
+        ..FPL_ADAM
+    };
+    for (k, streams) in ["loc,ego,pose", "ego,pose"].into_iter().enumerate() {
+        let seed = common::seed(40 + k as u64);
+        let fpl = perturbed(streams, seed);
+        let xs = inputs(fpl.streams(), 13, seed ^ 3);
+        let target = Tensor::random(&[13, 3, 15], seed ^ 4, -1.0, 1.0);
+        let mut cpu = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
+        let mut dev = FplTrainer::new(Backend::Gpu(gpu), &fpl, adam).unwrap();
+        common::assert_close(
+            &format!("{streams}: the trainers' eval forward"),
+            dev.predict(&xs).unwrap().data(),
+            cpu.predict(&xs).unwrap().data(),
+            1e-4,
+        );
+        let mut before = model_values(&fpl);
+        for step in 1..=3 {
+            let (a, b) = (
+                cpu.step(&xs, &target).unwrap(),
+                dev.step(&xs, &target).unwrap(),
+            );
+            assert!(
+                ((a - b) / a).abs() < 1e-5,
+                "{streams} step {step}: loss CPU {a}, GPU {b}"
+            );
+            let (after_cpu, after_dev) = (
+                model_values(&cpu.to_model().unwrap()),
+                model_values(&dev.to_model().unwrap()),
+            );
+            let change = |after: &[f32]| -> Vec<f32> {
+                after.iter().zip(&before).map(|(a, b)| a - b).collect()
+            };
+            common::assert_close(
+                &format!("{streams}: change of the model in step {step}"),
+                &change(&after_dev),
+                &change(&after_cpu),
+                1e-4,
+            );
+            before = after_cpu;
+        }
+        let (ma, mb) = (cpu.adam_state().unwrap(), dev.adam_state().unwrap());
+        assert_eq!((ma.step, mb.step), (3, 3));
+        let flat = |m: &[(String, Tensor)]| -> Vec<f32> {
+            m.iter().flat_map(|(_, t)| t.data().to_vec()).collect()
+        };
+        common::assert_close(
+            &format!("{streams}: Adam m after 3 steps"),
+            &flat(&mb.m),
+            &flat(&ma.m),
+            1e-4,
+        );
+    }
+}
+
+/// 1 step, save, restore, 2 steps is bit-identical to 3 steps, on both
+/// backends; the lr set before saving comes back.
+#[test]
+fn resumed_training_is_exact() {
+    use dtp::ops::Backend;
+    use dtp::train::{FplTrainer, FPL_ADAM};
+    let dir = common::temp_dir("fpl", "resume");
+    let seed = common::seed(50);
+    let fpl = perturbed("loc,ego", seed);
+    let xs = inputs(fpl.streams(), 7, seed ^ 5);
+    let target = Tensor::random(&[7, 3, 15], seed ^ 6, -1.0, 1.0);
+    for (name, backend) in [("cpu", Backend::Cpu), ("gpu", Backend::Gpu(common::gpu()))] {
+        let mut straight = FplTrainer::new(backend, &fpl, FPL_ADAM).unwrap();
+        straight.set_lr(5e-4);
+        let mut resumed = FplTrainer::new(backend, &fpl, FPL_ADAM).unwrap();
+        resumed.set_lr(5e-4);
+        let mut losses = vec![straight.step(&xs, &target).unwrap()];
+        let first = resumed.step(&xs, &target).unwrap();
+        assert_eq!(first, losses[0]);
+        let path = dir.join(format!("{name}.safetensors"));
+        resumed
+            .save_state(&path, &[("epoch", "4".to_string())])
+            .unwrap();
+        let (mut resumed, meta) = FplTrainer::restore(backend, &path).unwrap();
+        assert_eq!(meta["epoch"], "4");
+        assert_eq!(resumed.lr(), 5e-4);
+        assert_eq!(resumed.steps(), 1);
+        for _ in 0..2 {
+            losses.push(straight.step(&xs, &target).unwrap());
+            let l = resumed.step(&xs, &target).unwrap();
+            assert_eq!(l, *losses.last().unwrap(), "{name}: resumed loss");
+        }
+        assert_eq!(
+            model_values(&resumed.to_model().unwrap()),
+            model_values(&straight.to_model().unwrap()),
+            "{name}: resumed model differs"
+        );
+        let (a, b) = (
+            straight.adam_state().unwrap(),
+            resumed.adam_state().unwrap(),
+        );
+        assert_eq!(a.step, b.step);
+        for ((na, ta), (nb, tb)) in a.m.iter().chain(&a.v).zip(b.m.iter().chain(&b.v)) {
+            assert_eq!(na, nb);
+            assert_eq!(ta.data(), tb.data(), "{name}: moment of `{na}`");
+        }
+    }
+    // A plain weights file is not a training state; a bad target is named.
+    let plain = dir.join("plain.safetensors");
+    fpl.save(&plain).unwrap();
+    let e = FplTrainer::restore(Backend::Cpu, &plain).err().unwrap();
+    assert!(e.to_string().contains("not an FPL training state"), "{e}");
+    let mut t = FplTrainer::new(Backend::Cpu, &fpl, FPL_ADAM).unwrap();
+    let e = t.step(&xs, &Tensor::zeros(&[7, 3, 10])).unwrap_err();
+    assert!(e.to_string().contains("[7, 3, 15]"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
