@@ -44,6 +44,8 @@ YOLOV3 := $(addprefix tools/out/yolov3/,yolov3.weights state.safetensors \
 	input.safetensors expected.safetensors)
 TRAIN := $(addprefix tools/out/train/,init.safetensors batch.safetensors meta.json \
 	$(foreach bn,partial train,expected_$(bn)_1.safetensors expected_$(bn)_3.safetensors))
+FPL := $(foreach c,all loc,$(addprefix tools/out/fpl/$(c)/,init.safetensors batch.safetensors meta.json \
+	$(foreach p,f64 f32,eval_$(p).safetensors steps1_$(p).safetensors steps3_$(p).safetensors)))
 FLOWNET := tools/out/flownet2css/weights.safetensors $(foreach s,128x192 192x256 120x200,\
 	tools/out/flownet2css/$(s)/input.safetensors tools/out/flownet2css/$(s)/expected.safetensors)
 OPENCV := $(addprefix tools/out/opencv/,hog_frame1.safetensors hog_det.txt \
@@ -60,13 +62,13 @@ PTH := $(addprefix tools/out/pth/,$(foreach m,resnet18 dtp flownet2css fasterrcn
 	refuse_os_system_zip.pth refuse_os_system_legacy.pth refuse_eval.pth refuse_short_storage.pth \
 	refuse_huge_size.pth refuse_huge_view.pth refuse_zip_bomb.pth refuse_no_tensors_zip.pth \
 	refuse_no_tensors_legacy.pth)
-REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH) $(VTEST)
+REFERENCE_FIXTURES := $(RESNET18) $(YOLOV3) $(TRAIN) $(FPL) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH) $(VTEST)
 
 # BINARY or BINARY:FILTER (the binary's tests whose names contain FILTER).
 # For pth only the parity test runs again: it requires every fixture its
 # binary reads, which `make test` then found too, so its slow `dtp infer`
 # tests (3 minutes in the test profile) are not run twice.
-REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch flownet2css_pytorch fasterrcnn_pytorch \
+REFERENCE_TESTS := pth:every_checkpoint_reads_as_its_safetensors resnet18_pytorch yolov3_pytorch train_pytorch fpl_pytorch flownet2css_pytorch fasterrcnn_pytorch \
 	detection_ops_torchvision farneback:flow_matches_opencv hog:match_opencv video:same_pixels_as_the_ffmpeg_command_line
 # The JAAD annotations cannot be made: they come with the workplace's
 # ../shared/data, outside the repository. Where that folder is absent their
@@ -90,6 +92,8 @@ $(YOLOV3) &: tools/yolov3_reference.py models/yolov3.cfg $(VENV)/installed
 	$(PY) $<
 $(TRAIN) &: tools/train_reference.py $(VENV)/installed
 	$(PY) $<
+$(FPL) &: tools/fpl_reference.py $(VENV)/installed
+	$(PY) $<
 $(FLOWNET) &: tools/flownet2css_reference.py $(VENV)/installed
 	$(PY) $<
 $(FASTERRCNN) &: tools/fasterrcnn_reference.py $(VENV)/installed
@@ -103,7 +107,7 @@ $(PTH) &: tools/pth_reference.py tools/out/flownet2css/weights.safetensors \
 $(OPENCV) &: tools/opencv_reference.py $(VTEST) $(VENV)/installed
 	$(PY) $<
 
-reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH)
+reference-fixtures: setup $(RESNET18) $(YOLOV3) $(TRAIN) $(FPL) $(FLOWNET) $(OPENCV) $(FASTERRCNN) $(DETECTION_OPS) $(PTH)
 
 test-references: reference-fixtures
 	$(MAKE) run-references
