@@ -11,7 +11,8 @@ use std::path::Path;
 use std::str::FromStr;
 
 use crate::error::{quote, Error, Result};
-use crate::models::weights::{save_with_metadata, SaveDtype};
+use crate::models::resnet18::PREFIXES;
+use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::ResNet18;
 use crate::ops::image::crop::CROP;
 
@@ -136,7 +137,7 @@ impl FromStr for DtpTarget {
 
 /// A file another model of dtp wrote (its metadata `model`, FPL's `fpl`) is
 /// not a DTP checkpoint: say which model it is before any tensor is missed.
-pub fn refuse_other_model(w: &crate::models::Weights) -> Result<()> {
+pub fn refuse_other_model(w: &Weights) -> Result<()> {
     match w.metadata().get("model").map(String::as_str) {
         None | Some("dtp") => Ok(()),
         Some("fpl") => Err(Error::file(
@@ -187,7 +188,11 @@ impl DtpModel {
     /// without them (a checkpoint of the public code) is read as the paper's
     /// model: flows (m from conv1), correction, 224.
     pub fn load(path: &Path) -> Result<DtpModel> {
-        let (net, meta) = ResNet18::load_with_metadata(path)?;
+        let (net, w) = Weights::load(path, &PREFIXES, |w| {
+            refuse_other_model(w)?;
+            ResNet18::from_weights(w)
+        })?;
+        let meta = w.metadata();
         let key = |k: &str| meta.get(k).map(String::as_str);
         let bad = |k: &str, msg: String| Error::file(path, format!("metadata `{k}`: {msg}"));
         let input = match key("input") {

@@ -316,25 +316,28 @@ impl<C, N, D> FplNet<C, N, D> {
         mut deconv: impl FnMut(&mut S, FplLayer) -> Result<D>,
         mut norm: impl FnMut(&mut S, FplLayer) -> Result<N>,
     ) -> Result<Self> {
-        let mut stage = |state: &mut S, l: FplLayer| -> Result<Stage<C, N>> {
-            let layer = conv(state, l)?;
-            Ok(Stage {
-                layer,
-                bn: norm(state, l)?,
-            })
+        // The closure borrows `conv` and `norm` until the block ends.
+        let (encoders, fusion) = {
+            let mut stage = |state: &mut S, l: FplLayer| -> Result<Stage<C, N>> {
+                let layer = conv(state, l)?;
+                Ok(Stage {
+                    layer,
+                    bn: norm(state, l)?,
+                })
+            };
+            let mut encoders = Vec::new();
+            for s in streams.iter() {
+                encoders.push(
+                    (0..ENCODER_WIDTHS.len())
+                        .map(|i| stage(state, FplLayer::Encoder(s, i)))
+                        .collect::<Result<Vec<_>>>()?,
+                );
+            }
+            let fusion = (0..FUSION_WIDTHS.len())
+                .map(|i| stage(state, FplLayer::Fusion(i)))
+                .collect::<Result<Vec<_>>>()?;
+            (encoders, fusion)
         };
-        let mut encoders = Vec::new();
-        for s in streams.iter() {
-            encoders.push(
-                (0..ENCODER_WIDTHS.len())
-                    .map(|i| stage(state, FplLayer::Encoder(s, i)))
-                    .collect::<Result<Vec<_>>>()?,
-            );
-        }
-        let fusion = (0..FUSION_WIDTHS.len())
-            .map(|i| stage(state, FplLayer::Fusion(i)))
-            .collect::<Result<Vec<_>>>()?;
-        drop(stage);
         let mut decoder = Vec::new();
         for i in 0..DECODER_WIDTHS.len() {
             let l = FplLayer::Decoder(i);

@@ -147,7 +147,6 @@ impl ResNet18 {
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self> {
-        crate::models::dtp::refuse_other_model(w)?;
         let root = w.root();
         let c1 = root.shape("conv1.weight")?;
         let in_channels = match c1.as_slice() {
