@@ -15,6 +15,7 @@ use super::cpu::CpuOps;
 use super::gpu::GpuOps;
 use super::graph::{BnLayer, ConvLayer, DeconvLayer, TrainOps};
 use super::step::AdamState;
+use crate::engine::StepTime;
 use crate::error::{Error, Result};
 use crate::models::fpl::{
     input_4d, prepare_inputs, Fpl, FplForward, FplLayer, FplNet, ENCODER_WIDTHS, FPL_BN_MOMENTUM,
@@ -487,12 +488,40 @@ impl<'g> FplTrainer<'g> {
     /// streams, in order) and the target `[N, 3, 15]`: the MSE loss before
     /// the update.
     pub fn step(&mut self, inputs: &[Tensor], target: &Tensor) -> Result<f64> {
+        self.run_step(inputs, target, false).map(|(loss, _)| loss)
+    }
+
+    /// `step` on the device with every dispatch timed on its own, labelled
+    /// by layer and phase: the loss and the times. Slower than `step`; for
+    /// finding hot spots (examples/fpl_step_times.rs --profile).
+    pub fn step_profiled(
+        &mut self,
+        inputs: &[Tensor],
+        target: &Tensor,
+    ) -> Result<(f64, Vec<StepTime>)> {
+        self.run_step(inputs, target, true)
+    }
+
+    fn run_step(
+        &mut self,
+        inputs: &[Tensor],
+        target: &Tensor,
+        profiled: bool,
+    ) -> Result<(f64, Vec<StepTime>)> {
         let n = self.check_batch(inputs, Some(target))?;
         let xs = inputs.iter().map(input_4d).collect::<Result<Vec<_>>>()?;
         let target = target.clone().reshape(&[n, FPL_OUT, 1, FPL_PRED])?;
         let step = self.step + 1;
-        let loss = match &mut self.engine {
-            Engine::Cpu(ops) => self.graph.train_step(ops, &xs, &target, step)?.data()[0],
+        let (loss, times) = match &mut self.engine {
+            Engine::Cpu(_) if profiled => {
+                return Err(Error::Invalid(
+                    "a profiled training step runs on the device".into(),
+                ))
+            }
+            Engine::Cpu(ops) => (
+                self.graph.train_step(ops, &xs, &target, step)?.data()[0],
+                Vec::new(),
+            ),
             Engine::Gpu(ops) => {
                 let xs = xs
                     .iter()
@@ -501,7 +530,12 @@ impl<'g> FplTrainer<'g> {
                 let t = ops.upload_whole(&target)?;
                 ops.begin()?;
                 let loss = self.graph.train_step(ops, &xs, &t, step)?;
-                ops.finish(&[&loss[0]])?[0].data()[0]
+                let (out, times) = if profiled {
+                    ops.finish_profiled(&[&loss[0]])?
+                } else {
+                    (ops.finish(&[&loss[0]])?, Vec::new())
+                };
+                (out[0].data()[0], times)
             }
         };
         if !loss.is_finite() {
@@ -510,7 +544,7 @@ impl<'g> FplTrainer<'g> {
             )));
         }
         self.step = step;
-        Ok(loss as f64)
+        Ok((loss as f64, times))
     }
 
     /// Eval-mode forward (running statistics): `[N, 3, 15]`.
