@@ -381,3 +381,35 @@ fn resumed_training_is_exact() {
     assert!(e.to_string().contains("[7, 3, 15]"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `Fpl::random` is Chainer's default init, the same for the same seed:
+/// LeCun normal weights (std 1/sqrt(shape[1] * k)), zero biases, identity norms.
+#[test]
+fn random_init_is_seeded_lecun_normal() {
+    let streams = FplStreams::all();
+    let a = Fpl::random(&streams, FplTarget::Displacement, 7);
+    let b = Fpl::random(&streams, FplTarget::Displacement, 7);
+    let c = Fpl::random(&streams, FplTarget::Displacement, 8);
+    assert_eq!(model_values(&a), model_values(&b));
+    assert_ne!(model_values(&a), model_values(&c));
+    for (name, t) in a.named_tensors() {
+        let d = t.data();
+        if name.ends_with("conv.weight") || name.ends_with("head.weight") {
+            let s = t.shape();
+            let want = 1.0 / ((s[1] * s[2]) as f64).sqrt();
+            let n = d.len() as f64;
+            let mean = d.iter().map(|v| *v as f64).sum::<f64>() / n;
+            let std = (d.iter().map(|v| (*v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+            // The sample std of n normals is within a few 1/sqrt(2n) of the truth.
+            let slack = 5.0 / (2.0 * n).sqrt();
+            assert!(
+                (std / want - 1.0).abs() < slack && mean.abs() < 5.0 * want / n.sqrt(),
+                "{name}: mean {mean}, std {std}, LeCun std {want}"
+            );
+        } else if name.ends_with("running_var") || name.ends_with("bn.weight") {
+            assert!(d.iter().all(|v| *v == 1.0), "{name}");
+        } else if !name.starts_with("norm.") {
+            assert!(d.iter().all(|v| *v == 0.0), "{name}");
+        }
+    }
+}
