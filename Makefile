@@ -45,7 +45,7 @@ YOLOV3 := $(addprefix tools/out/yolov3/,yolov3.weights state.safetensors \
 TRAIN := $(addprefix tools/out/train/,init.safetensors batch.safetensors meta.json \
 	$(foreach bn,partial train,expected_$(bn)_1.safetensors expected_$(bn)_3.safetensors))
 FPL := $(foreach c,all loc,$(addprefix tools/out/fpl/$(c)/,init.safetensors batch.safetensors meta.json \
-	$(foreach p,f64 f32,eval_$(p).safetensors steps1_$(p).safetensors steps3_$(p).safetensors)))
+	$(foreach p,f64 f32,eval_$(p).safetensors steps1_$(p).safetensors steps3_$(p).safetensors grads_$(p).safetensors)))
 FLOWNET := tools/out/flownet2css/weights.safetensors $(foreach s,128x192 192x256 120x200,\
 	tools/out/flownet2css/$(s)/input.safetensors tools/out/flownet2css/$(s)/expected.safetensors)
 OPENCV := $(addprefix tools/out/opencv/,hog_frame1.safetensors hog_det.txt \

@@ -1,6 +1,7 @@
 //! FPL against a float64 PyTorch port (tools/fpl_reference.py): the
-//! eval-mode forward and 1 and 3 training steps (Adam with coupled L2, every
-//! batch norm on batch statistics), on the device and on the CPU
+//! eval-mode forward, the gradients at the initial weights, and 1 and 3
+//! training steps (Adam with coupled L2, every batch norm on batch
+//! statistics), on the device and on the CPU
 //! references, for all three streams and for loc alone, N = 13. Each error
 //! (relative L2 against float64) is printed beside PyTorch float32's own
 //! on the same case, and must be within a few times it: dtp is held to
@@ -127,7 +128,38 @@ fn run_case(case: &str) {
     );
 
     let init = tensors(&dir.join("init.safetensors"));
+    let (want_g, torch_g) = (
+        tensors(&dir.join("grads_f64.safetensors")),
+        tensors(&dir.join("grads_f32.safetensors")),
+    );
     for (name, backend) in [("cpu", Backend::Cpu), ("gpu", Backend::Gpu(gpu))] {
+        // The gradients at the initial weights: what every update is made of.
+        let mut probe = FplTrainer::new(backend, &model, FPL_ADAM).unwrap();
+        let (loss, grads) = probe.loss_and_gradients(&xs, target).unwrap();
+        let got_g: BTreeMap<String, Tensor> = grads
+            .into_iter()
+            .map(|(n, g)| (format!("grad.{n}"), g))
+            .collect();
+        let names: Vec<&String> = want_g.keys().filter(|k| *k != "loss").collect();
+        assert_eq!(
+            got_g.keys().collect::<Vec<_>>(),
+            names,
+            "{case}: {name}: gradient names"
+        );
+        check_with(
+            &format!("{case}: {name} loss at the initial weights"),
+            &[loss as f32],
+            want_g["loss"].data(),
+            torch_g["loss"].data(),
+            LOSS_FLOOR,
+        );
+        check(
+            &format!("{case}: {name} gradients at the initial weights"),
+            &concat(&got_g, &names),
+            &concat(&want_g, &names),
+            &concat(&torch_g, &names),
+        );
+
         let mut trainer = FplTrainer::new(backend, &model, FPL_ADAM).unwrap();
         check(
             &format!("{case}: eval forward, {name} trainer"),

@@ -22,6 +22,9 @@ tools/out/fpl/<case>/ (or --out):
   steps{k}_f64.safetensors / steps{k}_f32.safetensors (k = 1, 3)
                        every model tensor after k steps and `loss` [k]
                        (each step's loss before its update)
+  grads_f64.safetensors / grads_f32.safetensors
+                       `loss` [1] and `grad.<name>` of every parameter at the
+                       initial weights (training mode), to locate a failure
 
     python3 tools/fpl_reference.py [--batch 13]
 """
@@ -108,16 +111,19 @@ def run_steps(init_state, streams, xs, target, steps, dtype):
                            weight_decay=1e-4, foreach=False)
     xs = [x.to(dtype) for x in xs]
     target = target.to(dtype)
-    losses = []
-    for _ in range(steps):
+    losses, grads = [], {}
+    for k in range(steps):
         opt.zero_grad()
         loss = torch.nn.functional.mse_loss(net(xs), target)
         loss.backward()
+        if k == 0:
+            grads = {f"grad.{n}": p.grad.detach().clone() for n, p in net.named_parameters()}
+            grads["loss"] = loss.detach().reshape(1).clone()
         losses.append(loss.item())
         opt.step()
     out = model_tensors(net)
     out["loss"] = torch.tensor(losses, dtype=dtype)
-    return out
+    return out, grads
 
 
 def eval_forward(init_state, streams, xs, dtype):
@@ -151,9 +157,12 @@ def write_case(out, streams, batch, seed):
         save_file(eval_forward(init_state, streams, xs, dtype),
                   os.path.join(out, f"eval_{name}.safetensors"))
         for steps in [1, 3]:
-            res = run_steps(init_state, streams, xs, target, steps, dtype)
+            res, grads = run_steps(init_state, streams, xs, target, steps, dtype)
             save_file({k: v.contiguous() for k, v in res.items()},
                       os.path.join(out, f"steps{steps}_{name}.safetensors"))
+            if steps == 1:
+                save_file({k: v.contiguous() for k, v in grads.items()},
+                          os.path.join(out, f"grads_{name}.safetensors"))
             print(f"{','.join(streams)} {name} x{steps}: losses {res['loss'].tolist()}")
     with open(os.path.join(out, "meta.json"), "w") as f:
         json.dump({"streams": streams, "batch": batch, "seed": seed, "lr": 1e-3,

@@ -547,6 +547,49 @@ impl<'g> FplTrainer<'g> {
         Ok((loss as f64, times))
     }
 
+    /// The loss and the gradient of every trained tensor (under the weights
+    /// file's names, in the trainer's height-1 shapes) at the current
+    /// weights, without updating them; the running statistics do update, as
+    /// in any training forward. Where a parity failure starts.
+    pub fn loss_and_gradients(
+        &mut self,
+        inputs: &[Tensor],
+        target: &Tensor,
+    ) -> Result<(f64, Vec<(String, Tensor)>)> {
+        let n = self.check_batch(inputs, Some(target))?;
+        let xs = inputs.iter().map(input_4d).collect::<Result<Vec<_>>>()?;
+        let target = target.clone().reshape(&[n, FPL_OUT, 1, FPL_PRED])?;
+        let graph = &self.graph;
+        let (loss, grads) = match &mut self.engine {
+            Engine::Cpu(ops) => {
+                let (y, saved) = graph.forward_train(ops, &xs, FPL_BN_MOMENTUM)?;
+                let (loss, dy) = ops.mse(&y, &target)?;
+                (loss, graph.backward(ops, saved, &dy)?)
+            }
+            Engine::Gpu(ops) => {
+                let xs = xs
+                    .iter()
+                    .map(|x| ops.upload_whole(x))
+                    .collect::<Result<Vec<_>>>()?;
+                let t = ops.upload_whole(&target)?;
+                ops.begin()?;
+                let (y, saved) = graph.forward_train(ops, &xs, FPL_BN_MOMENTUM)?;
+                let (loss, dy) = ops.mse(&y, &t)?;
+                let grads = graph.backward(ops, saved, &dy)?;
+                let mut outs = vec![&loss[0]];
+                outs.extend(grads.iter().map(|(_, g)| &g[0]));
+                let mut host = ops.finish(&outs)?.into_iter();
+                let loss = host.next().expect("the loss");
+                (loss, grads.iter().map(|(s, _)| *s).zip(host).collect())
+            }
+        };
+        let named = grads
+            .into_iter()
+            .map(|(slot, g)| (graph.names[slot].clone(), g))
+            .collect();
+        Ok((loss.data()[0] as f64, named))
+    }
+
     /// Eval-mode forward (running statistics): `[N, 3, 15]`.
     pub fn predict(&mut self, inputs: &[Tensor]) -> Result<Tensor> {
         let n = self.check_batch(inputs, None)?;
