@@ -1,7 +1,9 @@
 //! FPL (docs/fpl.md): the stream set's parsing, the weights file, the
-//! device forward (batch norms folded) against the CPU reference, and the
-//! channel-copy kernel its fusion uses, on random inputs with fresh seeds,
-//! N = 13, poisoned outputs.
+//! initialisation, the device forward (batch norms folded) against the CPU
+//! reference, the channel-copy kernel its fusion uses, the trainable
+//! transposed convolution, training steps on the device against the CPU
+//! references, and an exact resume; random inputs with fresh seeds, odd
+//! sizes (N = 13), poisoned outputs.
 
 mod common;
 
@@ -59,6 +61,8 @@ fn streams_parse_in_fixed_order_and_refuse_bad_sets() {
     assert!(e.contains("twice"), "{e}");
     let e = "".parse::<FplStreams>().unwrap_err();
     assert!(e.contains("no FPL stream"), "{e}");
+    let e = "loc,,ego".parse::<FplStreams>().unwrap_err();
+    assert!(e.contains("empty FPL stream name"), "{e}");
     assert_eq!(
         [FplStream::Loc, FplStream::Ego, FplStream::Pose].map(|s| (s.dim(), s.name())),
         [(3, "loc"), (24, "ego"), (36, "pose")]

@@ -152,11 +152,17 @@ impl FromStr for FplStreams {
     type Err = String;
     /// `loc,ego,pose` or any non-empty subset, in any order.
     fn from_str(s: &str) -> std::result::Result<Self, String> {
+        if s.trim().is_empty() {
+            return FplStreams::new(&[]);
+        }
         let parts = s
             .split(',')
-            .map(|p| p.trim())
-            .filter(|p| !p.is_empty())
-            .map(str::parse)
+            .map(|p| match p.trim() {
+                "" => Err(format!(
+                    "`{s}`: an empty FPL stream name; expected a subset of loc,ego,pose"
+                )),
+                p => p.parse(),
+            })
             .collect::<std::result::Result<Vec<FplStream>, String>>()?;
         FplStreams::new(&parts)
     }
