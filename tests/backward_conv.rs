@@ -15,8 +15,8 @@ use dtp::ops::conv::grad::{
 use dtp::ops::conv::policy::WeightGradAlgo;
 use dtp::ops::conv::weight_grad::{rows_plan, winograd_grad_plan, WeightGradScratch};
 use dtp::ops::nn::batch_norm::{
-    batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref,
-    batch_norm_fused, batch_norm_fused_ref, batch_norm_ref, BatchNorm, BnEpilogue,
+    batch_norm_apply, batch_norm_frozen_backward, batch_norm_frozen_backward_ref, batch_norm_fused,
+    batch_norm_fused_ref, batch_norm_ref, BatchNorm, BnEpilogue,
 };
 use dtp::ops::shape::ConvGeom;
 use dtp::ops::train::batch_norm::{
@@ -823,9 +823,8 @@ fn frozen_batch_norm_backward_matches_cpu() {
         let want = batch_norm_frozen_backward_ref(&dy, &gamma, &var, eps).unwrap();
         let up = |t: &Tensor| gpu().upload(t).unwrap();
         let mut pass = gpu().pass();
-        let dx =
-            batch_norm_frozen_backward(&mut pass, &up(&dy), &up(&gamma), &up(&var), eps, None)
-                .unwrap();
+        let dx = batch_norm_frozen_backward(&mut pass, &up(&dy), &up(&gamma), &up(&var), eps, None)
+            .unwrap();
         let got = pass.finish(&[&dx]).unwrap().remove(0);
         assert_close(
             &format!("bn frozen dx {shape:?}"),
@@ -856,7 +855,11 @@ fn fused_batch_norm_matches_cpu() {
         // About half the mask is not positive, and some of it exactly 0.
         let m = Tensor::from_fn(shape, |j| {
             let v = x.data()[(j * 7 + 3) % x.len()];
-            if j % 5 == 0 { 0.0 } else { v }
+            if j % 5 == 0 {
+                0.0
+            } else {
+                v
+            }
         });
         let up = |t: &Tensor| gpu().upload(t).unwrap();
         let (xg, rg, mg) = (up(&x), up(&r), up(&m));
@@ -879,19 +882,41 @@ fn fused_batch_norm_matches_cpu() {
                 residual: pick(1).then_some(&rg),
                 relu: pick(2),
             };
-            let y = batch_norm_fused(&mut pass, &xg, [&stats[0], &stats[1], &stats[2], &stats[3]], eps, e)
-                .unwrap();
+            let y = batch_norm_fused(
+                &mut pass,
+                &xg,
+                [&stats[0], &stats[1], &stats[2], &stats[3]],
+                eps,
+                e,
+            )
+            .unwrap();
             let got = pass.finish(&[&y]).unwrap().remove(0);
-            assert_close(&format!("fused bn {flags:03b} {shape:?}"), got.data(), want.data(), TOL);
+            assert_close(
+                &format!("fused bn {flags:03b} {shape:?}"),
+                got.data(),
+                want.data(),
+                TOL,
+            );
         }
         // The frozen backward with the mask is the fused kernel's scaling.
         let want = batch_norm_frozen_backward_ref(&x, &bn.gamma, &bn.var, eps).unwrap();
-        let masked = Tensor::from_fn(shape, |j| if m.data()[j] > 0.0 { want.data()[j] } else { 0.0 });
+        let masked = Tensor::from_fn(shape, |j| {
+            if m.data()[j] > 0.0 {
+                want.data()[j]
+            } else {
+                0.0
+            }
+        });
         let mut pass = gpu().pass();
         let dx = batch_norm_frozen_backward(&mut pass, &xg, &stats[2], &stats[1], eps, Some(&mg))
             .unwrap();
         let got = pass.finish(&[&dx]).unwrap().remove(0);
-        assert_close(&format!("masked frozen dx {shape:?}"), got.data(), masked.data(), TOL);
+        assert_close(
+            &format!("masked frozen dx {shape:?}"),
+            got.data(),
+            masked.data(),
+            TOL,
+        );
     }
 }
 

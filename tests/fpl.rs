@@ -120,7 +120,7 @@ fn forward_shapes_and_bad_inputs() {
     let fpl = perturbed("loc,pose", common::seed(2));
     let xs = inputs(fpl.streams(), 3, 5);
     let y = fpl.forward(&xs).unwrap();
-    assert_eq!(y.shape(), &[3, 3, 15]);
+    assert_eq!(y.shape(), &[3, 2, 15]);
     let e = fpl.forward(&xs[..1]).unwrap_err().to_string();
     assert!(e.contains("2 input tensors"), "{e}");
     let e = fpl
@@ -280,7 +280,7 @@ fn training_steps_on_gpu_match_cpu() {
         let seed = common::seed(40 + k as u64);
         let fpl = perturbed(streams, seed);
         let xs = inputs(fpl.streams(), 13, seed ^ 3);
-        let target = Tensor::random(&[13, 3, 15], seed ^ 4, -1.0, 1.0);
+        let target = Tensor::random(&[13, 2, 15], seed ^ 4, -1.0, 1.0);
         let mut cpu = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
         let mut dev = FplTrainer::new(Backend::Gpu(gpu), &fpl, adam).unwrap();
         common::assert_close(
@@ -338,7 +338,7 @@ fn resumed_training_is_exact() {
     let seed = common::seed(50);
     let fpl = perturbed("loc,ego", seed);
     let xs = inputs(fpl.streams(), 7, seed ^ 5);
-    let target = Tensor::random(&[7, 3, 15], seed ^ 6, -1.0, 1.0);
+    let target = Tensor::random(&[7, 2, 15], seed ^ 6, -1.0, 1.0);
     for (name, backend) in [("cpu", Backend::Cpu), ("gpu", Backend::Gpu(common::gpu()))] {
         let mut straight = FplTrainer::new(backend, &fpl, FPL_ADAM).unwrap();
         straight.set_lr(5e-4);
@@ -382,7 +382,7 @@ fn resumed_training_is_exact() {
     assert!(e.to_string().contains("not an FPL training state"), "{e}");
     let mut t = FplTrainer::new(Backend::Cpu, &fpl, FPL_ADAM).unwrap();
     let e = t.step(&xs, &Tensor::zeros(&[7, 3, 10])).unwrap_err();
-    assert!(e.to_string().contains("[7, 3, 15]"), "{e}");
+    assert!(e.to_string().contains("[7, 2, 15]"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

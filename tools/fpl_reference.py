@@ -9,16 +9,16 @@ Conv1d -> BN -> ReLU] (128 S -> 256 -> 256), 4 x [ConvTranspose1d -> BN ->
 ReLU] (256 -> 128 -> 64 -> 32 -> 32, kernels 4, 4, 4, 5: length 2 -> 15),
 a 1x1 Conv1d 32 -> 3. BN eps 2e-5, momentum 0.1 (Chainer's defaults). Adam
 lr 1e-3, betas 0.9/0.999, eps 1e-8, weight_decay 1e-4 (coupled L2); loss
-MSE over all N x 3 x 15 elements; every BN in training mode during steps.
+MSE over all N x 2 x 15 elements; every BN in training mode during steps.
 
 For each case (`all`: loc, ego, pose; `loc`: loc alone), N = 13, into
 tools/out/fpl/<case>/ (or --out):
 
   init.safetensors     the initial model as dtp reads it (F32, metadata
                        model=fpl, streams, target; norm.* tensors)
-  batch.safetensors    `input.<stream>` [N, D, 10] and `target` [N, 3, 15] (F32)
+  batch.safetensors    `input.<stream>` [N, D, 10] and `target` [N, 2, 15] (F32)
   eval_f64.safetensors / eval_f32.safetensors
-                       `output` [N, 3, 15]: the eval-mode forward
+                       `output` [N, 2, 15]: the eval-mode forward
   steps{k}_f64.safetensors / steps{k}_f32.safetensors (k = 1, 3)
                        every model tensor after k steps and `loss` [k]
                        (each step's loss before its update)
@@ -74,7 +74,7 @@ class Fpl(torch.nn.Module):
         self.decoder = torch.nn.Sequential(*[
             Stage(torch.nn.ConvTranspose1d(a, b, k), "deconv", b)
             for a, b, k in zip(chans[:-1], chans[1:], DEC_K)])
-        self.head = torch.nn.Conv1d(DEC[-1], 3, 1)
+        self.head = torch.nn.Conv1d(DEC[-1], 2, 1)
 
     def forward(self, xs):
         h = torch.cat([self.encoders[s](x) for s, x in zip(self.streams, xs)], dim=1)
@@ -149,7 +149,7 @@ def write_case(out, streams, batch, seed):
               metadata={"model": "fpl", "streams": ",".join(streams), "target": "correction"})
     g = torch.Generator().manual_seed(seed + 2)
     xs = [torch.randn(batch, STREAMS[s], OBS, generator=g) for s in streams]
-    target = torch.randn(batch, 3, PRED, generator=g)
+    target = torch.randn(batch, 2, PRED, generator=g)
     tensors = {f"input.{s}": x.contiguous() for s, x in zip(streams, xs)}
     tensors["target"] = target.contiguous()
     save_file(tensors, os.path.join(out, "batch.safetensors"))

@@ -17,12 +17,14 @@ use crate::data::csv::write_samples_csv;
 use crate::data::splits::Split;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::models::{DtpInput, DtpTarget};
+use crate::models::{DtpInput, DtpTarget, FplStreams, FplTarget};
 use crate::train::checkpoint::Augment;
+use crate::train::fpl_run::{train_fpl, FplOptions};
 use crate::train::init::InitSpec;
 use crate::train::run::{train, TrainOptions};
 use crate::train::score::{score_file, ScoreOptions, TestReport};
 use crate::train::summary::{summarize, t_975, Interval};
+use crate::train::FPL_ADAM;
 
 #[derive(clap::Args, Debug)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -80,6 +82,18 @@ pub struct SummaryArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
+    /// `dtp`, the paper's DTP ResNet-18, or `fpl`, the FPL baseline
+    /// (docs/fpl.md): a 1-D conv encoder-decoder over --streams.
+    #[arg(long, value_enum, default_value = "dtp")]
+    pub model: ModelArg,
+    /// FPL's input streams, any of loc, ego, pose (with --model fpl):
+    /// location-scale from the boxes, ego-motion from the videos' flow,
+    /// pose from --poses.
+    #[arg(long, default_value = "loc")]
+    pub streams: FplStreams,
+    /// A folder of `dtp pose` files, `<video>.csv` (FPL's pose stream).
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
     /// Training samples: the CSV of `dtp annotate --samples` or `dtp dataset`.
     #[arg(long, required_unless_present = "jaad_annotations")]
     pub samples: Option<PathBuf>,
@@ -96,8 +110,9 @@ pub struct RunArgs {
     #[arg(long, value_delimiter = ',', default_value = "pedestrian")]
     pub labels: Vec<String>,
     /// Directory of the videos, named as the samples' `video` column
-    /// (`NAME.mp4`, `.mkv`, `.avi` or `.mov`).
-    #[arg(long, required = true)]
+    /// (`NAME.mp4`, `.mkv`, `.avi` or `.mov`); FPL needs them only for the
+    /// ego stream.
+    #[arg(long)]
     pub videos: Option<PathBuf>,
     /// Validation samples (same format), scored every epoch beside CV.
     #[arg(long)]
@@ -115,8 +130,10 @@ pub struct RunArgs {
     #[arg(long, default_value = "farneback")]
     pub flow: FlowBackend,
     /// `imagenet:R` (TSN cross-modality), `random`
-    /// (torchvision's init) or a DTP `W.safetensors` to continue from.
-    #[arg(long, required = true)]
+    /// (torchvision's init) or a DTP `W.safetensors` to continue from; for
+    /// FPL `random` (Chainer's init, the default) or FPL weights to
+    /// fine-tune (their normalisation is kept).
+    #[arg(long)]
     pub init: Option<InitSpec>,
     /// Which batch norms train (partial: the paper's TSN partial BN).
     #[arg(long, value_enum, default_value = "partial")]
@@ -128,8 +145,10 @@ pub struct RunArgs {
     pub epochs: usize,
     #[arg(long, default_value_t = 64, value_parser = crate::cli::bounded::range(1_usize, 4096_usize))]
     pub batch: usize,
-    #[arg(long, default_value_t = 1e-5, value_parser = crate::cli::bounded::above(0.0_f64, 1.0_f64))]
-    pub lr: f64,
+    /// Default 1e-5 for DTP; 1e-3 for FPL (its Adam), halved after 5/17,
+    /// 10/17 and 15/17 of the run's batches.
+    #[arg(long, value_parser = crate::cli::bounded::above(0.0_f64, 1.0_f64))]
+    pub lr: Option<f64>,
     /// Divide lr by 10 from this (1-based) epoch on; without it lr drops once
     /// when validation MSE has not improved for --patience epochs.
     #[arg(long, value_parser = crate::cli::bounded::range(1_usize, 10000_usize))]
@@ -137,9 +156,10 @@ pub struct RunArgs {
     /// Epochs without a better validation MSE before the plateau rule drops lr.
     #[arg(long, default_value_t = 3, value_parser = crate::cli::bounded::range(0_usize, 1000_usize))]
     pub patience: usize,
-    /// L2 penalty added to the gradient (PyTorch `Adam(weight_decay=...)`).
-    #[arg(long, default_value_t = 1e-2, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
-    pub weight_decay: f64,
+    /// L2 penalty added to the gradient (PyTorch `Adam(weight_decay=...)`):
+    /// default 1e-2 for DTP, 1e-4 for FPL.
+    #[arg(long, value_parser = crate::cli::bounded::range(0.0_f64, 1.0_f64))]
+    pub weight_decay: Option<f64>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// `random-crop`: crops at --crop-size then a random --input-size window;
@@ -181,6 +201,12 @@ pub struct RunArgs {
     /// Stop after this many batches, as if killed (for tests of --resume).
     #[arg(long, hide = true, value_parser = crate::cli::bounded::range(1_usize, 100000000_usize))]
     pub stop_after_batches: Option<usize>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelArg {
+    Dtp,
+    Fpl,
 }
 
 /// The samples of a JAAD fold as OUTDIR/{train,val,test}.csv (what `dtp
@@ -350,7 +376,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         None => {}
     }
     let a = args.run;
-    let output = a.output.expect("required");
+    let output = a.output.clone().expect("required");
     // No file the run writes may be one it reads.
     let mut inputs: Vec<(&str, &Path)> = Vec::new();
     inputs.extend(a.samples.as_deref().map(|s| ("--samples", s)));
@@ -376,25 +402,45 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             (train, Some(val), Some(test))
         }
         // clap: --samples is required without --jaad-annotations.
-        _ => (a.samples.expect("required"), a.val_samples, a.test_samples),
+        _ => (
+            a.samples.clone().expect("required"),
+            a.val_samples.clone(),
+            a.test_samples.clone(),
+        ),
     };
-    // clap's `required` makes these present when there is no subcommand.
+    let gpu = match a.backend {
+        BackendChoice::Gpu => Some(global.gpu()?),
+        BackendChoice::Cpu => None,
+    };
+    if a.model == ModelArg::Fpl {
+        return run_fpl(a, samples, val_samples, test_samples, output, gpu.as_ref());
+    }
+    let fpl_only = [
+        ("--streams", a.streams.to_string() != "loc"),
+        ("--poses", a.poses.is_some()),
+    ];
+    if let Some(name) = fpl_only.iter().find_map(|&(n, g)| g.then_some(n)) {
+        return Err(Error::Invalid(format!(
+            "train: {name} is an FPL option (--model fpl); DTP sees flow crops (--input)"
+        )));
+    }
+    let missing = |what: &str| Error::Invalid(format!("train --model dtp: {what} is required"));
     let opts = TrainOptions {
         samples,
-        videos: a.videos.expect("required"),
+        videos: a.videos.ok_or_else(|| missing("--videos"))?,
         val_samples,
         val_fraction: a.val_fraction,
         test_samples,
         flow: a.flow,
-        init: a.init.expect("required"),
+        init: a.init.ok_or_else(|| missing("--init"))?,
         bn: a.bn.into(),
         output,
         epochs: a.epochs,
         batch: a.batch,
-        lr: a.lr,
+        lr: a.lr.unwrap_or(1e-5),
         lr_drop_epoch: a.lr_drop_epoch,
         patience: a.patience,
-        weight_decay: a.weight_decay,
+        weight_decay: a.weight_decay.unwrap_or(1e-2),
         seed: a.seed,
         augment: a.augment,
         crop_size: a.crop_size,
@@ -406,10 +452,6 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         zero_fc: a.zero_fc,
         checkpoint_every: a.checkpoint_every,
         stop_after_batches: a.stop_after_batches,
-    };
-    let gpu = match a.backend {
-        BackendChoice::Gpu => Some(global.gpu()?),
-        BackendChoice::Cpu => None,
     };
     let summary = train(&opts, gpu.as_ref())?;
     eprintln!(
@@ -423,6 +465,84 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             "test samples {}: {}",
             test.samples_file,
             opts.output.join("test.json").display()
+        );
+        let rows: Vec<Row> = test.rows.iter().map(Row::from).collect();
+        print_table(&rows);
+    }
+    Ok(())
+}
+
+/// `dtp train --model fpl`: DTP's own options (the crops, the ResNet's
+/// batch norms, the plateau rule) are refused rather than ignored.
+fn run_fpl(
+    a: RunArgs,
+    samples: PathBuf,
+    val_samples: Option<PathBuf>,
+    test_samples: Option<PathBuf>,
+    output: PathBuf,
+    gpu: Option<&crate::engine::Gpu>,
+) -> Result<()> {
+    let dtp_only = [
+        ("--input", a.input != DtpInput::Flow(9)),
+        ("--bn", a.bn != BnArg::Partial),
+        ("--zero-fc", a.zero_fc),
+        ("--lr-drop-epoch", a.lr_drop_epoch.is_some()),
+        ("--patience", a.patience != 3),
+        ("--augment", a.augment != Augment::RandomCrop),
+        ("--crop-size", a.crop_size != 256),
+        ("--input-size", a.input_size != 224),
+    ];
+    if let Some(name) = dtp_only.iter().find_map(|&(n, g)| g.then_some(n)) {
+        return Err(Error::Invalid(format!(
+            "train --model fpl: {name} is a DTP option; FPL's are --streams, --poses, --target"
+        )));
+    }
+    let init = match &a.init {
+        None | Some(InitSpec::Random) => None,
+        Some(InitSpec::Weights(p)) => Some(p.clone()),
+        Some(other) => return Err(Error::Invalid(format!(
+            "train --model fpl: --init {other} is for DTP; FPL starts from `random` or FPL weights"
+        ))),
+    };
+    let target = match a.target {
+        DtpTarget::Correction => FplTarget::Correction,
+        DtpTarget::Displacement => FplTarget::Displacement,
+    };
+    let o = FplOptions {
+        samples,
+        val_samples,
+        val_fraction: a.val_fraction,
+        test_samples,
+        videos: a.videos,
+        flow: a.flow,
+        poses: a.poses,
+        jaad: a.jaad_annotations.clone(),
+        streams: a.streams,
+        target,
+        init,
+        output,
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr.unwrap_or(FPL_ADAM.lr),
+        weight_decay: a.weight_decay.unwrap_or(FPL_ADAM.weight_decay),
+        seed: a.seed,
+        cache: a.cache,
+        resume: a.resume,
+        checkpoint_every: a.checkpoint_every,
+        stop_after_batches: a.stop_after_batches,
+    };
+    let summary = train_fpl(&o, gpu)?;
+    eprintln!(
+        "{} batches trained; best epoch {} -> {}",
+        summary.batches,
+        summary.best_epoch,
+        o.output.join("best.safetensors").display()
+    );
+    if let Some(test) = &summary.test {
+        println!(
+            "test samples {}: {}",
+            test.samples_file,
+            o.output.join("test.json").display()
         );
         let rows: Vec<Row> = test.rows.iter().map(Row::from).collect();
         print_table(&rows);

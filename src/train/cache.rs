@@ -33,11 +33,11 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::data::TrainSample;
+use super::flow_source::FlowSource;
 use crate::data::atomic::write_atomic;
 use crate::data::timebase::{WORK_H, WORK_W};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
-use super::flow_source::FlowSource;
 use crate::flow::FlowBackend;
 use crate::models::dtp::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::DtpInput;

@@ -92,20 +92,28 @@ impl EgoTable {
             }
             let int = |k: usize, name: &str| {
                 fields[k].trim().parse::<u64>().map_err(|_| {
-                    Error::line(path, n, format!("{name} `{}` is not a step number", fields[k]))
+                    Error::line(
+                        path,
+                        n,
+                        format!("{name} `{}` is not a step number", fields[k]),
+                    )
                 })
             };
             let (step, frame) = (int(0, "step")?, int(1, "frame")?);
             let mut g = [0f32; EGO_DIM];
             for (j, v) in g.iter_mut().enumerate() {
                 let f = fields[2 + j].trim();
-                *v = f.parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| {
-                    Error::line(
-                        path,
-                        n,
-                        format!("column {}: `{f}` is not a finite number", ego_columns()[j]),
-                    )
-                })?;
+                *v = f
+                    .parse::<f32>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| {
+                        Error::line(
+                            path,
+                            n,
+                            format!("column {}: `{f}` is not a finite number", ego_columns()[j]),
+                        )
+                    })?;
             }
             if table.rows.insert(step, (frame, g)).is_some() {
                 return Err(Error::line(path, n, format!("step {step} appears twice")));
@@ -293,7 +301,10 @@ mod tests {
     fn the_stream_accumulates_the_flows_since_the_first_observed_step() {
         let mut t = EgoTable::default();
         for s in 1..30u64 {
-            t.rows.insert(s, (2 * s, std::array::from_fn(|c| s as f32 + c as f32 * 0.5)));
+            t.rows.insert(
+                s,
+                (2 * s, std::array::from_fn(|c| s as f32 + c as f32 * 0.5)),
+            );
         }
         let e = ego_stream(&t, &sample(20), Path::new("s.csv")).unwrap();
         // Steps 11..=20 observed: zero at 11, then 12, 12+13, ...
@@ -313,10 +324,18 @@ mod tests {
         assert_eq!(EgoTable::read(&p).unwrap(), t);
         // A missing step names the file, line, video and step.
         t.rows.remove(&15);
-        let err = ego_stream(&t, &sample(20), Path::new("s.csv")).unwrap_err().to_string();
-        assert!(err.contains("s.csv") && err.contains('7') && err.contains("step 15"), "{err}");
+        let err = ego_stream(&t, &sample(20), Path::new("s.csv"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("s.csv") && err.contains('7') && err.contains("step 15"),
+            "{err}"
+        );
         std::fs::write(&p, "step,frame\n1,2\n").unwrap();
-        assert!(EgoTable::read(&p).unwrap_err().to_string().contains("header"));
+        assert!(EgoTable::read(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("header"));
         let mut text = t.to_csv();
         text.push_str("40,80,nan");
         text.push_str(&",0".repeat(EGO_DIM - 1));

@@ -39,7 +39,9 @@ impl<'g> FlowSource<'g> {
     pub fn field(&self, a: &RgbImage, b: &RgbImage) -> Result<Tensor> {
         let (w, h) = (a.width() as usize, a.height() as usize);
         match self {
-            FlowSource::Device(engine, gpu) => gpu.download(&engine.flow(a, b)?)?.reshape(&[2, h, w]),
+            FlowSource::Device(engine, gpu) => {
+                gpu.download(&engine.flow(a, b)?)?.reshape(&[2, h, w])
+            }
             FlowSource::Farneback(fb) => Ok(fb
                 .compute(&gray_from_rgb(a), &gray_from_rgb(b))?
                 .to_planar()),

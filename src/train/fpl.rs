@@ -285,7 +285,7 @@ pub struct FplSaved<T> {
 }
 
 impl FplGraph {
-    /// Forward in training mode: `[N, 3, 1, 15]` and what backward needs.
+    /// Forward in training mode: `[N, 2, 1, 15]` and what backward needs.
     pub fn forward_train<O: TrainOps>(
         &self,
         ops: &mut O,
@@ -319,7 +319,7 @@ impl FplGraph {
         self.net.forward(&mut run, inputs)
     }
 
-    /// Backward from `dy` (`[N, 3, 1, 15]`): (slot, gradient) for every
+    /// Backward from `dy` (`[N, 2, 1, 15]`): (slot, gradient) for every
     /// trained slot. Walks `FplNet::forward`'s order in reverse.
     pub fn backward<O: TrainOps>(
         &self,
@@ -469,7 +469,7 @@ impl<'g> FplTrainer<'g> {
         })
     }
 
-    /// `[N, D, 10]` per stream and, for a step, `[N, 3, 15]`: N.
+    /// `[N, D, 10]` per stream and, for a step, `[N, 2, 15]`: N.
     fn check_batch(&self, inputs: &[Tensor], target: Option<&Tensor>) -> Result<usize> {
         let n = prepare_inputs(self.template.streams(), inputs)?;
         if let Some(t) = target {
@@ -490,7 +490,7 @@ impl<'g> FplTrainer<'g> {
     }
 
     /// One Adam step on one `[N, D, 10]` tensor per stream (the model's
-    /// streams, in order) and the target `[N, 3, 15]`: the MSE loss before
+    /// streams, in order) and the target `[N, 2, 15]`: the MSE loss before
     /// the update.
     pub fn step(&mut self, inputs: &[Tensor], target: &Tensor) -> Result<f64> {
         self.run_step(inputs, target, false).map(|(loss, _)| loss)
@@ -595,7 +595,7 @@ impl<'g> FplTrainer<'g> {
         Ok((loss.data()[0] as f64, named))
     }
 
-    /// Eval-mode forward (running statistics): `[N, 3, 15]`.
+    /// Eval-mode forward (running statistics): `[N, 2, 15]`.
     pub fn predict(&mut self, inputs: &[Tensor]) -> Result<Tensor> {
         let n = self.check_batch(inputs, None)?;
         let xs = inputs.iter().map(input_4d).collect::<Result<Vec<_>>>()?;

@@ -27,13 +27,13 @@ use glam::Vec2;
 
 use super::data::TrainSample;
 use crate::error::{Error, Result};
+use crate::models::fpl::{FplTarget, FPL_OUT};
 use crate::trajectory::{apply_correction, constant_velocity, CvParams, FUTURE, PAST};
 
 /// loc's channels: x, y, s.
 pub const LOC_DIM: usize = 3;
-/// The target's channels: x, y.
-pub const OUT_DIM: usize = 2;
-pub const TARGET_LEN: usize = OUT_DIM * FUTURE;
+/// The target's length: (x, y) at the 15 future steps.
+pub const TARGET_LEN: usize = FPL_OUT * FUTURE;
 
 /// A sample's loc stream, `[x, y, s][t-9..=t]` in pixels.
 pub fn loc_stream(s: &TrainSample) -> [[f32; PAST]; LOC_DIM] {
@@ -101,23 +101,16 @@ impl ChannelStats {
     }
 }
 
-/// What the network's outputs mean (stored in the weights' metadata).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum FplTargetKind {
-    Displacement,
-    Correction,
-}
-
 /// The normalised target of `s`: see the module comment. `std` is the loc
 /// stream's (x, y) deviation.
-pub fn target(s: &TrainSample, kind: FplTargetKind, std: [f32; 2]) -> [f32; TARGET_LEN] {
+pub fn target(s: &TrainSample, kind: FplTarget, std: [f32; 2]) -> [f32; TARGET_LEN] {
     let last = s.past[PAST - 1];
     std::array::from_fn(|i| {
         let (axis, k) = (i / FUTURE, i % FUTURE);
         let v = match kind {
-            FplTargetKind::Displacement => (s.future[k] - last)[axis],
+            FplTarget::Displacement => (s.future[k] - last)[axis],
             // E = L - Lcv, the CSV's `e_*` columns, already in this layout.
-            FplTargetKind::Correction => s.target[i],
+            FplTarget::Correction => s.target[i],
         };
         v / std[axis]
     })
@@ -128,17 +121,17 @@ pub fn target(s: &TrainSample, kind: FplTargetKind, std: [f32; 2]) -> [f32; TARG
 /// samples' E) plus the correction.
 pub fn forecast(
     past: &[Vec2; PAST],
-    kind: FplTargetKind,
+    kind: FplTarget,
     std: [f32; 2],
     out: &[f32],
 ) -> [Vec2; FUTURE] {
     let px: [f32; TARGET_LEN] = std::array::from_fn(|i| out[i] * std[i / FUTURE]);
     match kind {
-        FplTargetKind::Displacement => {
+        FplTarget::Displacement => {
             let last = past[PAST - 1];
             std::array::from_fn(|k| last + Vec2::new(px[k], px[FUTURE + k]))
         }
-        FplTargetKind::Correction => {
+        FplTarget::Correction => {
             apply_correction(&constant_velocity(past, &CvParams::default()), &px)
         }
     }
@@ -153,7 +146,10 @@ mod tests {
         let past: [Vec2; PAST] =
             std::array::from_fn(|i| Vec2::new(100.0 + 3.0 * i as f32, 200.0 - i as f32));
         let future: [Vec2; FUTURE] = std::array::from_fn(|k| {
-            Vec2::new(130.0 + 3.5 * k as f32, 190.0 - 1.2 * k as f32 + 0.1 * (k * k) as f32)
+            Vec2::new(
+                130.0 + 3.5 * k as f32,
+                190.0 - 1.2 * k as f32 + 0.1 * (k * k) as f32,
+            )
         });
         let cv = constant_velocity(&past, &CvParams::default());
         let target: [f32; CORRECTION_DIM] = std::array::from_fn(|i| {
@@ -177,7 +173,7 @@ mod tests {
     #[test]
     fn both_targets_forecast_the_truth_back() {
         let s = sample();
-        for kind in [FplTargetKind::Displacement, FplTargetKind::Correction] {
+        for kind in [FplTarget::Displacement, FplTarget::Correction] {
             let std = [40.0, 12.5];
             let t = target(&s, kind, std);
             let f = forecast(&s.past, kind, std, &t);
@@ -187,9 +183,9 @@ mod tests {
         }
         // A zero correction is CV; a zero displacement stays at L[t].
         let zero = [0f32; TARGET_LEN];
-        let f = forecast(&s.past, FplTargetKind::Displacement, [1.0, 1.0], &zero);
+        let f = forecast(&s.past, FplTarget::Displacement, [1.0, 1.0], &zero);
         assert!(f.iter().all(|p| *p == s.past[PAST - 1]));
-        let f = forecast(&s.past, FplTargetKind::Correction, [1.0, 1.0], &zero);
+        let f = forecast(&s.past, FplTarget::Correction, [1.0, 1.0], &zero);
         assert_eq!(f, constant_velocity(&s.past, &CvParams::default()));
     }
 
@@ -218,8 +214,14 @@ mod tests {
                 .collect();
             let m = vals.iter().sum::<f64>() / vals.len() as f64;
             let v = vals.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / vals.len() as f64;
-            assert!(m.abs() < 1e-5 && (v.sqrt() - 1.0).abs() < 1e-4, "channel {c}: {m} {v}");
+            assert!(
+                m.abs() < 1e-5 && (v.sqrt() - 1.0).abs() < 1e-4,
+                "channel {c}: {m} {v}"
+            );
         }
-        assert!(ChannelStats::of(&[], 3, "fold 1").unwrap_err().to_string().contains("fold 1"));
+        assert!(ChannelStats::of(&[], 3, "fold 1")
+            .unwrap_err()
+            .to_string()
+            .contains("fold 1"));
     }
 }

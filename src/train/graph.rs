@@ -241,8 +241,12 @@ pub trait TrainOps {
     ) -> Result<(Self::T, BnBatchStats<Self::T>)>;
     /// Normalisation with the running statistics, then the epilogue's
     /// residual and ReLU.
-    fn bn_eval(&mut self, bn: &BnLayer, x: &Self::T, epilogue: BnEpilogue<Self::T>)
-        -> Result<Self::T>;
+    fn bn_eval(
+        &mut self,
+        bn: &BnLayer,
+        x: &Self::T,
+        epilogue: BnEpilogue<Self::T>,
+    ) -> Result<Self::T>;
     /// (dx, dgamma, dbeta) of a training-mode norm.
     fn bn_train_backward(
         &mut self,
@@ -486,7 +490,14 @@ impl Graph {
         let dr0 = ops.max_pool_backward(&pool_input, &dh)?;
         let stem = pop()?;
         let net = &self.net;
-        conv_norm_backward(ops, (&net.conv1, &net.bn1), stem, &dr0, (false, false), &mut grads)?;
+        conv_norm_backward(
+            ops,
+            (&net.conv1, &net.bn1),
+            stem,
+            &dr0,
+            (false, false),
+            &mut grads,
+        )?;
         Ok(grads)
     }
 

@@ -207,7 +207,7 @@ fn progress_message(epoch: usize, epochs: usize, done: usize, total: usize, rate
 
 /// OUTDIR/log.jsonl and OUTDIR/loss.png from the epochs so far, rewritten
 /// whole, so they always match the checkpoint written after them.
-fn write_log(output: &Path, history: &[EpochRecord]) -> Result<()> {
+pub(super) fn write_log(output: &Path, history: &[EpochRecord]) -> Result<()> {
     let mut text = String::new();
     for r in history {
         text.push_str(&serde_json::to_string(r).expect("plain data"));
@@ -558,7 +558,7 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
 }
 
 /// OUTDIR/validation_tracks.csv: the tracks `--val-fraction` held out.
-fn write_validation_tracks(path: &Path, val: &[TrainSample]) -> Result<()> {
+pub(super) fn write_validation_tracks(path: &Path, val: &[TrainSample]) -> Result<()> {
     let mut text = String::from("video,track_id,samples\n");
     let mut counts: std::collections::BTreeMap<(&str, &str), usize> = Default::default();
     for s in val {

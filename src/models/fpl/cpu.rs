@@ -54,7 +54,7 @@ impl Stats {
 
 /// How the data side normalised the inputs and the target when the network
 /// was trained, kept with the weights for inference: per stream, per
-/// feature, and per target channel (x, y, s). The network does not apply
+/// feature, and per target channel (x, y). The network does not apply
 /// them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FplNorm {
@@ -389,7 +389,7 @@ impl Fpl {
 
     /// Inference with running statistics on the CPU references: one
     /// `[N, D, FPL_OBS]` tensor per stream (normalised, in the network's
-    /// stream order) to `[N, 3, FPL_PRED]`.
+    /// stream order) to `[N, FPL_OUT, FPL_PRED]`.
     pub fn forward(&self, inputs: &[Tensor]) -> Result<Tensor> {
         let n = prepare_inputs(self.streams(), inputs)?;
         let xs = inputs.iter().map(input_4d).collect::<Result<Vec<_>>>()?;

@@ -97,7 +97,7 @@ impl GpuFpl {
     }
 
     /// Record the forward of `inputs` (`[N, D, 1, FPL_OBS]` each) into
-    /// `pass`; the result `[N, 3, 1, FPL_PRED]` stays on the device.
+    /// `pass`; the result `[N, FPL_OUT, 1, FPL_PRED]` stays on the device.
     pub fn record(&self, pass: &mut Pass, inputs: &[GpuTensor]) -> Result<GpuTensor> {
         let mut ops = Recorder {
             pass,
@@ -107,7 +107,7 @@ impl GpuFpl {
     }
 
     /// Upload, run in one submission, read back: one `[N, D, FPL_OBS]`
-    /// tensor per stream to `[N, 3, FPL_PRED]`.
+    /// tensor per stream to `[N, FPL_OUT, FPL_PRED]`.
     pub fn forward(&self, gpu: &Gpu, inputs: &[Tensor]) -> Result<Tensor> {
         let n = prepare_inputs(self.streams(), inputs)?;
         let xs = inputs

@@ -31,7 +31,7 @@ pub const FPL_OBS: usize = 10;
 /// Predicted steps: the DTP paper's 15 (1 s at 15 fps).
 pub const FPL_PRED: usize = 15;
 /// Output channels: x, y and scale of each future step.
-pub const FPL_OUT: usize = 3;
+pub const FPL_OUT: usize = 2;
 /// Each encoder's widths (4 layers of Conv1d k3 s1 p0: length 10 -> 2).
 pub const ENCODER_WIDTHS: [usize; 4] = [32, 64, 128, 128];
 pub const ENCODER_KERNEL: usize = 3;
@@ -168,7 +168,7 @@ impl FromStr for FplStreams {
     }
 }
 
-/// What the 3 x 15 outputs mean. The data side gives them their meaning;
+/// What the 2 x 15 outputs mean. The data side gives them their meaning;
 /// the network only carries the name in its weights file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FplTarget {

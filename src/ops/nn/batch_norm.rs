@@ -187,7 +187,11 @@ pub fn batch_norm_fused_ref(x: &Tensor, bn: &BatchNorm, e: BnEpilogue<Tensor>) -
             if t.shape() != x.shape() {
                 return Err(Error::op(
                     OP,
-                    format!("{name} has shape {:?}, the input {:?}", t.shape(), x.shape()),
+                    format!(
+                        "{name} has shape {:?}, the input {:?}",
+                        t.shape(),
+                        x.shape()
+                    ),
                 ));
             }
         }
