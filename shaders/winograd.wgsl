@@ -24,7 +24,7 @@ struct WinogradParams {
 }
 // end generated
 
-@group(0) @binding(0) var<uniform> p: WinogradParams;
+@group(0) @binding(0) var<storage, read> p: WinogradParams;
 
 // winograd_input, winograd_input_rows, winograd_grad_output_rows (input:
 // the output gradient there)
@@ -767,25 +767,19 @@ fn winograd_weights(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
 }
 
 // Bias, residual and activation for channel `co` at `r` = oy * wo + ox of
-// image `img`, then the store (as conv2d.wgsl's store).
+// image `img`, then the store (as conv2d.wgsl's store). Selects, not
+// branches: winograd_output inlines this 64 times, and lavapipe's LLVM
+// took half a minute over the branching version.
 fn store(img: u32, r: u32, co: u32, acc: f32) {
     let hw = p.ho * p.wo;
-    var v = acc;
-    if (p.has_bias != 0u) {
-        v += bias[co];
-    }
-    let res = (img * p.res_c_total + p.res_c_offset + co) * hw + r;
-    if (p.has_residual == RES_BEFORE_ACT) {
-        v += residual[res];
-    }
-    if (p.activation == ACT_RELU) {
-        v = max(v, 0.0);
-    } else if (p.activation == ACT_LEAKY) {
-        v = select(v * p.alpha, v, v >= 0.0);
-    }
-    if (p.has_residual == RES_AFTER_ACT) {
-        v += residual[res];
-    }
+    let b = bias[select(0u, co, p.has_bias != 0u)];
+    let res_i = (img * p.res_c_total + p.res_c_offset + co) * hw + r;
+    let res = residual[select(0u, res_i, p.has_residual != 0u)];
+    var v = acc + select(0.0, b, p.has_bias != 0u);
+    v += select(0.0, res, p.has_residual == RES_BEFORE_ACT);
+    let relu = select(v, max(v, 0.0), p.activation == ACT_RELU);
+    v = select(relu, select(v * p.alpha, v, v >= 0.0), p.activation == ACT_LEAKY);
+    v += select(0.0, res, p.has_residual == RES_AFTER_ACT);
     output[(img * p.out_c_total + p.out_c_offset + co) * hw + r] = v;
 }
 
@@ -877,22 +871,26 @@ fn winograd_output(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_w
     let s_5_1 = m_5_1 - m_5_2 + 2.0 * m_5_3 - 2.0 * m_5_4;
     let s_5_2 = m_5_1 + m_5_2 + 4.0 * m_5_3 + 4.0 * m_5_4;
     let s_5_3 = m_5_1 - m_5_2 + 8.0 * m_5_3 - 8.0 * m_5_4 + m_5_5;
-    put(img, ty * 4u + 0u, tx * 4u + 0u, cq * 4u, s_0_0 + s_1_0 + s_2_0 + s_3_0 + s_4_0);
-    put(img, ty * 4u + 0u, tx * 4u + 1u, cq * 4u, s_0_1 + s_1_1 + s_2_1 + s_3_1 + s_4_1);
-    put(img, ty * 4u + 0u, tx * 4u + 2u, cq * 4u, s_0_2 + s_1_2 + s_2_2 + s_3_2 + s_4_2);
-    put(img, ty * 4u + 0u, tx * 4u + 3u, cq * 4u, s_0_3 + s_1_3 + s_2_3 + s_3_3 + s_4_3);
-    put(img, ty * 4u + 1u, tx * 4u + 0u, cq * 4u, s_1_0 - s_2_0 + 2.0 * s_3_0 - 2.0 * s_4_0);
-    put(img, ty * 4u + 1u, tx * 4u + 1u, cq * 4u, s_1_1 - s_2_1 + 2.0 * s_3_1 - 2.0 * s_4_1);
-    put(img, ty * 4u + 1u, tx * 4u + 2u, cq * 4u, s_1_2 - s_2_2 + 2.0 * s_3_2 - 2.0 * s_4_2);
-    put(img, ty * 4u + 1u, tx * 4u + 3u, cq * 4u, s_1_3 - s_2_3 + 2.0 * s_3_3 - 2.0 * s_4_3);
-    put(img, ty * 4u + 2u, tx * 4u + 0u, cq * 4u, s_1_0 + s_2_0 + 4.0 * s_3_0 + 4.0 * s_4_0);
-    put(img, ty * 4u + 2u, tx * 4u + 1u, cq * 4u, s_1_1 + s_2_1 + 4.0 * s_3_1 + 4.0 * s_4_1);
-    put(img, ty * 4u + 2u, tx * 4u + 2u, cq * 4u, s_1_2 + s_2_2 + 4.0 * s_3_2 + 4.0 * s_4_2);
-    put(img, ty * 4u + 2u, tx * 4u + 3u, cq * 4u, s_1_3 + s_2_3 + 4.0 * s_3_3 + 4.0 * s_4_3);
-    put(img, ty * 4u + 3u, tx * 4u + 0u, cq * 4u, s_1_0 - s_2_0 + 8.0 * s_3_0 - 8.0 * s_4_0 + s_5_0);
-    put(img, ty * 4u + 3u, tx * 4u + 1u, cq * 4u, s_1_1 - s_2_1 + 8.0 * s_3_1 - 8.0 * s_4_1 + s_5_1);
-    put(img, ty * 4u + 3u, tx * 4u + 2u, cq * 4u, s_1_2 - s_2_2 + 8.0 * s_3_2 - 8.0 * s_4_2 + s_5_2);
-    put(img, ty * 4u + 3u, tx * 4u + 3u, cq * 4u, s_1_3 - s_2_3 + 8.0 * s_3_3 - 8.0 * s_4_3 + s_5_3);
+    var outs: array<vec4<f32>, 16>;
+    outs[0] = s_0_0 + s_1_0 + s_2_0 + s_3_0 + s_4_0;
+    outs[1] = s_0_1 + s_1_1 + s_2_1 + s_3_1 + s_4_1;
+    outs[2] = s_0_2 + s_1_2 + s_2_2 + s_3_2 + s_4_2;
+    outs[3] = s_0_3 + s_1_3 + s_2_3 + s_3_3 + s_4_3;
+    outs[4] = s_1_0 - s_2_0 + 2.0 * s_3_0 - 2.0 * s_4_0;
+    outs[5] = s_1_1 - s_2_1 + 2.0 * s_3_1 - 2.0 * s_4_1;
+    outs[6] = s_1_2 - s_2_2 + 2.0 * s_3_2 - 2.0 * s_4_2;
+    outs[7] = s_1_3 - s_2_3 + 2.0 * s_3_3 - 2.0 * s_4_3;
+    outs[8] = s_1_0 + s_2_0 + 4.0 * s_3_0 + 4.0 * s_4_0;
+    outs[9] = s_1_1 + s_2_1 + 4.0 * s_3_1 + 4.0 * s_4_1;
+    outs[10] = s_1_2 + s_2_2 + 4.0 * s_3_2 + 4.0 * s_4_2;
+    outs[11] = s_1_3 + s_2_3 + 4.0 * s_3_3 + 4.0 * s_4_3;
+    outs[12] = s_1_0 - s_2_0 + 8.0 * s_3_0 - 8.0 * s_4_0 + s_5_0;
+    outs[13] = s_1_1 - s_2_1 + 8.0 * s_3_1 - 8.0 * s_4_1 + s_5_1;
+    outs[14] = s_1_2 - s_2_2 + 8.0 * s_3_2 - 8.0 * s_4_2 + s_5_2;
+    outs[15] = s_1_3 - s_2_3 + 8.0 * s_3_3 - 8.0 * s_4_3 + s_5_3;
+    for (var k = 0u; k < 16u; k++) {
+        put(img, ty * 4u + k / 4u, tx * 4u + k % 4u, cq * 4u, outs[k]);
+    }
 }
 // end generated
 

@@ -656,16 +656,27 @@ fn winograd_output(name: &str) -> String {
             writeln!(w, "    let s_{i}_{c} = {e};").unwrap();
         }
     }
+    // The epilogue once, in a loop over the tile's pixels, instead of
+    // written out per pixel: lavapipe's LLVM spent most of this kernel's
+    // compile time on 16 copies of it; the array costs one spill.
+    writeln!(w, "    var outs: array<vec4<f32>, {}>;", TILE * TILE).unwrap();
     for r in 0..TILE {
         for c in 0..TILE {
             let e = lin(&AT[r], |i| format!("s_{i}_{c}"));
-            writeln!(
-                w,
-                "    put(img, ty * {TILE}u + {r}u, tx * {TILE}u + {c}u, cq * 4u, {e});"
-            )
-            .unwrap();
+            writeln!(w, "    outs[{}] = {e};", r * TILE + c).unwrap();
         }
     }
+    lines(
+        w,
+        1,
+        &[
+            &format!("for (var k = 0u; k < {}u; k++) {{", TILE * TILE),
+            &format!(
+                "    put(img, ty * {TILE}u + k / {TILE}u, tx * {TILE}u + k % {TILE}u, cq * 4u, outs[k]);"
+            ),
+            "}",
+        ],
+    );
     writeln!(w, "}}").unwrap();
     s
 }

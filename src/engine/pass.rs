@@ -139,6 +139,19 @@ impl<'g> Pass<'g> {
     }
 
     /// Number of dispatches recorded so far.
+    /// The kernels recorded so far, each once: what `Gpu::prepare` needs to
+    /// compile for this work (a model records a forward without submitting
+    /// it to learn them).
+    pub fn kernels(&self) -> Vec<Kernel> {
+        let mut out: Vec<Kernel> = Vec::new();
+        for s in &self.steps {
+            if !out.contains(&s.kernel) {
+                out.push(s.kernel);
+            }
+        }
+        out
+    }
+
     pub fn len(&self) -> usize {
         self.steps.len()
     }
@@ -156,7 +169,7 @@ impl<'g> Pass<'g> {
         buffers: &[&GpuTensor],
         groups: [u32; 3],
     ) {
-        let align = self.gpu.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
+        let align = self.gpu.limits.min_storage_buffer_offset_alignment.max(16) as usize;
         let offset = self.uniforms.len().div_ceil(align) * align;
         self.uniforms.resize(offset, 0);
         self.uniforms.extend_from_slice(bytemuck::bytes_of(params));
@@ -255,7 +268,7 @@ impl<'g> Pass<'g> {
         let uniform = gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params"),
             size: self.uniforms.len() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         gpu.queue.write_buffer(&uniform, 0, &self.uniforms);

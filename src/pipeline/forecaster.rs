@@ -205,6 +205,10 @@ impl<'g> Forecaster<'g> {
         if model.input != DtpInput::Rgb {
             device.reserve(fc.rows, fc.m, size)?;
         }
+        // The model's compile when it is built, not in the first step.
+        device
+            .model
+            .prepare(gpu, &[1, model.input.channels(), size, size])?;
         fc.device = Some(device);
         Ok(fc)
     }

@@ -66,6 +66,7 @@ pub fn run(args: ResnetArgs, gpu: &Gpu) -> Result<()> {
     let mut rows = Vec::new();
     for &batch in &args.batches {
         let x = Tensor::random(&[batch, model.in_channels, 224, 224], 7, 0.0, 1.0);
+        g.prepare(gpu, x.shape())?;
         let median_s = median_time(Runs::row(args.common.iters), || {
             g.forward(gpu, &x).map(|_| ())
         })?;

@@ -33,6 +33,17 @@ impl GpuResNet18 {
         })
     }
 
+    /// Compile every kernel a forward of a `shape` input dispatches, now
+    /// rather than inside the first forward (which on lavapipe would spend
+    /// most of its time in the compiler); returns the wall time. The
+    /// forward is recorded on an unfilled input and never submitted.
+    pub fn prepare(&self, gpu: &Gpu, shape: &[usize]) -> Result<std::time::Duration> {
+        let x = gpu.alloc(shape)?;
+        let mut pass = gpu.pass();
+        self.record(&mut pass, &x)?;
+        gpu.prepare(&pass.kernels())
+    }
+
     /// Choose the kernels by `kernels` instead of `KernelPolicy::for_gpu`'s.
     pub fn set_kernels(&mut self, kernels: KernelPolicy) {
         self.kernels = kernels;
