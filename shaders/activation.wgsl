@@ -8,7 +8,7 @@ struct ActivationParams {
     _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: ActivationParams;
+@group(0) @binding(0) var<uniform> p: ActivationParams;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 // The input of the forward kernels; the ReLU output for relu_backward.
 @group(0) @binding(2) var<storage, read> src: array<f32>;

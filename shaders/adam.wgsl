@@ -18,7 +18,7 @@ struct AdamParams {
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: AdamParams;
+@group(0) @binding(0) var<uniform> p: AdamParams;
 @group(0) @binding(1) var<storage, read_write> param: array<f32>;
 @group(0) @binding(2) var<storage, read> grad: array<f32>;
 @group(0) @binding(3) var<storage, read_write> m: array<f32>;

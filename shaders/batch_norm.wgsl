@@ -10,7 +10,7 @@ struct BatchNormParams {
     eps: f32,
 }
 
-@group(0) @binding(0) var<storage, read> p: BatchNormParams;
+@group(0) @binding(0) var<uniform> p: BatchNormParams;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> mean: array<f32>;
 @group(0) @binding(3) var<storage, read> variance: array<f32>;

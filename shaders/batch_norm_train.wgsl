@@ -21,7 +21,7 @@ struct BatchNormTrainParams {
     _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: BatchNormTrainParams;
+@group(0) @binding(0) var<uniform> p: BatchNormTrainParams;
 @group(0) @binding(1) var<storage, read_write> out: array<f32>;
 @group(0) @binding(2) var<storage, read> x: array<f32>;
 @group(0) @binding(3) var<storage, read> mean: array<f32>;

@@ -11,7 +11,7 @@ struct BoxDecodeParams {
     clamp: f32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: BoxDecodeParams;
+@group(0) @binding(0) var<uniform> p: BoxDecodeParams;
 @group(0) @binding(1) var<storage, read> deltas: array<f32>;
 @group(0) @binding(2) var<storage, read> boxes: array<f32>;
 @group(0) @binding(3) var<storage, read_write> decoded: array<f32>;

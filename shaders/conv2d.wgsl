@@ -22,7 +22,7 @@ struct ConvParams {
 }
 // end generated
 
-@group(0) @binding(0) var<storage, read> p: ConvParams;
+@group(0) @binding(0) var<uniform> p: ConvParams;
 @group(0) @binding(1) var<storage, read> input: array<f32>;
 @group(0) @binding(2) var<storage, read> wt: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;

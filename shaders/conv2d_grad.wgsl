@@ -29,7 +29,7 @@ struct ConvGradParams {
 }
 // end generated
 
-@group(0) @binding(0) var<storage, read> p: ConvGradParams;
+@group(0) @binding(0) var<uniform> p: ConvGradParams;
 @group(0) @binding(1) var<storage, read_write> out: array<f32>;
 @group(0) @binding(2) var<storage, read> src: array<f32>;
 @group(0) @binding(3) var<storage, read> dy: array<f32>;

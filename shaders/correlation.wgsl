@@ -16,7 +16,7 @@ struct CorrelationParams {
     out_c_total: u32, activation: u32, alpha: f32, _pad0: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: CorrelationParams;
+@group(0) @binding(0) var<uniform> p: CorrelationParams;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> output: array<f32>;

@@ -16,7 +16,7 @@ struct CropParams {
     _pad: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: CropParams;
+@group(0) @binding(0) var<uniform> p: CropParams;
 // Per job, 8 words: xa, ya, xb, yb (integer region, clamped, non-empty),
 // ring row, ring slot, unused, unused.
 @group(0) @binding(1) var<storage, read> jobs: array<u32>;

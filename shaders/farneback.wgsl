@@ -9,7 +9,7 @@ struct FbParams {
     mul: f32, _pad2: u32, _pad3: u32, _pad4: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: FbParams;
+@group(0) @binding(0) var<uniform> p: FbParams;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(2) var<storage, read> a: array<f32>;
 @group(0) @binding(3) var<storage, read> b: array<f32>;

@@ -7,7 +7,7 @@ struct FbBoxParams {
     w: u32, h: u32, radius: u32, block: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: FbBoxParams;
+@group(0) @binding(0) var<uniform> p: FbBoxParams;
 // Box sums (vertical pass), or the flow [H, W, 2] written as pixel pairs.
 @group(0) @binding(1) var<storage, read_write> dst: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> m: array<vec4<f32>>;

@@ -11,7 +11,7 @@ struct HeadParams {
     _pad: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: HeadParams;
+@group(0) @binding(0) var<uniform> p: HeadParams;
 // [n, 10, 2]: centroids L[t-9..=t], x then y.
 @group(0) @binding(1) var<storage, read> past: array<f32>;
 // [n, 30]: corrections [x_1..x_15, y_1..y_15].

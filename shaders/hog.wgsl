@@ -13,7 +13,7 @@ struct HogParams {
     nbx: u32, nby: u32, _pad0: u32, _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: HogParams;
+@group(0) @binding(0) var<uniform> p: HogParams;
 @group(0) @binding(1) var<storage, read_write> dst: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> src: array<vec4<f32>>;
 // Resize: coefficient table. Gradient and blocks: constant tables.

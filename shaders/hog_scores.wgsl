@@ -10,7 +10,7 @@ struct HogScoreParams {
     out_offset: u32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: HogScoreParams;
+@group(0) @binding(0) var<uniform> p: HogScoreParams;
 // Block dots [105, blocks], or the scores.
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 // Block histograms [blocks, 36] (bin-major), or the block dots.

@@ -9,7 +9,7 @@ struct LinearParams {
     has_bias: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: LinearParams;
+@group(0) @binding(0) var<uniform> p: LinearParams;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 // x for the forward; dy [N, out] for the backward kernels.
 @group(0) @binding(2) var<storage, read> a: array<f32>;

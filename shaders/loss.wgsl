@@ -8,7 +8,7 @@ struct LossParams {
     _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: LossParams;
+@group(0) @binding(0) var<uniform> p: LossParams;
 // The loss [1] for mse_loss, the gradient (shaped like pred) for mse_loss_grad.
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(2) var<storage, read> pred: array<f32>;

@@ -12,7 +12,7 @@ struct MatmulParams {
     _pad: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: MatmulParams;
+@group(0) @binding(0) var<uniform> p: MatmulParams;
 @group(0) @binding(1) var<storage, read> at: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bs: array<f32>;
 @group(0) @binding(3) var<storage, read_write> c: array<f32>;

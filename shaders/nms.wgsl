@@ -9,7 +9,7 @@ struct NmsParams {
     n: u32, words: u32, iou_threshold: f32, _pad0: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: NmsParams;
+@group(0) @binding(0) var<uniform> p: NmsParams;
 @group(0) @binding(1) var<storage, read> boxes: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> mask: array<u32>;
 

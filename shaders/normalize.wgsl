@@ -15,7 +15,7 @@ struct NormalizeParams {
     out_c_total: u32, rgb_max: f32, _pad0: u32, _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: NormalizeParams;
+@group(0) @binding(0) var<uniform> p: NormalizeParams;
 @group(0) @binding(1) var<storage, read> frames: array<f32>;
 @group(0) @binding(2) var<storage, read_write> means: array<f32>;
 @group(0) @binding(3) var<storage, read_write> output: array<f32>;

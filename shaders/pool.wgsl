@@ -7,7 +7,7 @@ struct PoolParams {
     pad: u32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: PoolParams;
+@group(0) @binding(0) var<uniform> p: PoolParams;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 // The pool's input x; dy for global_avg_pool_backward.
 @group(0) @binding(2) var<storage, read> src: array<f32>;

@@ -21,7 +21,7 @@ struct ResampleParams {
     u_scale: f32, v_scale: f32, _pad0: u32, _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: ResampleParams;
+@group(0) @binding(0) var<uniform> p: ResampleParams;
 @group(0) @binding(1) var<storage, read> input: array<f32>;
 @group(0) @binding(2) var<storage, read_write> output: array<f32>;
 

@@ -12,7 +12,7 @@ struct RoiAlignParams {
     total: u32, channel_major: u32, _pad0: u32, _pad1: u32,
 }
 
-@group(0) @binding(0) var<storage, read> p: RoiAlignParams;
+@group(0) @binding(0) var<uniform> p: RoiAlignParams;
 @group(0) @binding(1) var<storage, read> feature: array<f32>;
 @group(0) @binding(2) var<storage, read> boxes: array<f32>;
 @group(0) @binding(3) var<storage, read> rows: array<u32>;

@@ -63,7 +63,7 @@ fn bilinear(n: u32, ch: u32, s: Sample) -> f32 {
     return v;
 }
 
-@group(0) @binding(0) var<storage, read> p: WarpParams;
+@group(0) @binding(0) var<uniform> p: WarpParams;
 @group(0) @binding(1) var<storage, read> src: array<f32>;
 @group(0) @binding(2) var<storage, read> aux: array<f32>;
 @group(0) @binding(3) var<storage, read_write> output: array<f32>;

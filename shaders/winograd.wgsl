@@ -24,7 +24,7 @@ struct WinogradParams {
 }
 // end generated
 
-@group(0) @binding(0) var<storage, read> p: WinogradParams;
+@group(0) @binding(0) var<uniform> p: WinogradParams;
 
 // winograd_input, winograd_input_rows, winograd_grad_output_rows (input:
 // the output gradient there)

@@ -12,7 +12,7 @@ struct YoloParams {
     anchor_wh: array<vec4<f32>, 4>,
 }
 
-@group(0) @binding(0) var<storage, read> p: YoloParams;
+@group(0) @binding(0) var<uniform> p: YoloParams;
 @group(0) @binding(1) var<storage, read> head: array<f32>;
 @group(0) @binding(2) var<storage, read_write> decoded: array<f32>;
 

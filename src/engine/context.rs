@@ -74,9 +74,10 @@ pub struct Gpu {
 }
 
 impl Drop for Gpu {
-    /// `-v`: how many pipelines were created and the time it took. Drivers
-    /// that compile at creation (SwiftShader) count here; lavapipe compiles
-    /// at a kernel's first launch, which the first step's time shows.
+    /// `-v`: how many pipelines were created and the time creating them
+    /// took. Drivers that compile at creation (SwiftShader) count here;
+    /// lavapipe compiles at a kernel's first launch, which `Pass::compile`'s
+    /// own line shows.
     fn drop(&mut self) {
         let (n, t) = self.compile_stats();
         if n > 0 {
@@ -467,12 +468,12 @@ impl Gpu {
             .clone()
     }
 
-    /// Compile `kernels` now instead of at their first dispatch, and return
-    /// the wall time. The pipelines are created on all cores (one thread on
-    /// GL), which is where SwiftShader compiles; then each is launched once
-    /// with zero workgroups (`warm`), which is where lavapipe compiles (one
-    /// after another, on its queue's thread). `-v` logs the count and time.
-    pub fn prepare(&self, kernels: &[Kernel]) -> Result<std::time::Duration> {
+    /// Create the pipelines of `kernels` now, on all cores (one thread on
+    /// GL), instead of at their first dispatch, and return the wall time.
+    /// Drivers that compile at creation (SwiftShader) pay their compiler
+    /// here; lavapipe compiles at a kernel's first launch instead, for the
+    /// param values of that launch (`Pass::compile` does both).
+    pub fn prepare(&self, kernels: &[Kernel]) -> std::time::Duration {
         let start = std::time::Instant::now();
         let mut todo: Vec<Kernel> = {
             let have = self.pipelines.lock().unwrap();
@@ -484,9 +485,6 @@ impl Gpu {
         };
         todo.sort_by_key(|k| (k.shader.file, k.entry));
         todo.dedup();
-        if todo.is_empty() {
-            return Ok(start.elapsed());
-        }
         // GL has one context, locked per call: its compiles are serial.
         let threads = match self.info.backend {
             wgpu::Backend::Gl => 1,
@@ -494,7 +492,7 @@ impl Gpu {
         }
         .min(todo.len());
         if threads <= 1 {
-            for &k in &todo {
+            for k in todo {
                 self.pipeline(k);
             }
         } else {
@@ -513,18 +511,7 @@ impl Gpu {
                 }
             });
         }
-        let pipelines: Vec<(Kernel, wgpu::ComputePipeline)> =
-            todo.iter().map(|&k| (k, self.pipeline(k))).collect();
-        super::warm::launch_once(&self.device, &self.queue, &pipelines)?;
-        self.check_errors()?;
-        let took = start.elapsed();
-        log::debug!(
-            "compiled {} pipelines in {:.2} s on {}",
-            todo.len(),
-            took.as_secs_f64(),
-            self.info.name
-        );
-        Ok(took)
+        start.elapsed()
     }
 
     /// Pipelines compiled so far and the time spent compiling them (summed

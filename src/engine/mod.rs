@@ -6,7 +6,6 @@
 mod context;
 mod kernels;
 mod pass;
-mod warm;
 
 pub use context::{
     list_adapters, quiet_vulkan_layers, AdapterChoice, Gpu, GpuOptions, GpuTensor, LimitsChoice,

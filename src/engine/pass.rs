@@ -139,9 +139,7 @@ impl<'g> Pass<'g> {
     }
 
     /// Number of dispatches recorded so far.
-    /// The kernels recorded so far, each once: what `Gpu::prepare` needs to
-    /// compile for this work (a model records a forward without submitting
-    /// it to learn them).
+    /// The kernels recorded so far, each once.
     pub fn kernels(&self) -> Vec<Kernel> {
         let mut out: Vec<Kernel> = Vec::new();
         for s in &self.steps {
@@ -150,6 +148,43 @@ impl<'g> Pass<'g> {
             }
         }
         out
+    }
+
+    /// Compile what this pass will run, now, without running it: its
+    /// pipelines are created on all cores (`Gpu::prepare`; SwiftShader
+    /// compiles there), then every step is submitted with its real params
+    /// and buffers but zero workgroups, and waited for. That is where
+    /// lavapipe compiles: at a pipeline's first launch, for the param
+    /// values it inlines into the shader, so only a launch with the real
+    /// params builds the variant the real dispatch will use. A model
+    /// records a forward on an unfilled input and calls this when it is
+    /// built; `-v` logs the count and time.
+    pub fn compile(&self) -> Result<std::time::Duration> {
+        let start = std::time::Instant::now();
+        let gpu = self.gpu;
+        let kernels = self.kernels();
+        gpu.prepare(&kernels);
+        let (_params, prepared) = self.prepare();
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        {
+            let mut cpass = encoder.begin_compute_pass(&Default::default());
+            for (pipeline, bg) in &prepared {
+                cpass.set_pipeline(pipeline);
+                cpass.set_bind_group(0, bg, &[]);
+                cpass.dispatch_workgroups(0, 1, 1);
+            }
+        }
+        gpu.queue.submit([encoder.finish()]);
+        gpu.wait_idle()?;
+        let took = start.elapsed();
+        log::debug!(
+            "compiled {} pipelines ({} dispatches) in {:.2} s on {}",
+            kernels.len(),
+            self.steps.len(),
+            took.as_secs_f64(),
+            gpu.info.name
+        );
+        Ok(took)
     }
 
     pub fn len(&self) -> usize {
@@ -169,7 +204,7 @@ impl<'g> Pass<'g> {
         buffers: &[&GpuTensor],
         groups: [u32; 3],
     ) {
-        let align = self.gpu.limits.min_storage_buffer_offset_alignment.max(16) as usize;
+        let align = self.gpu.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
         let offset = self.uniforms.len().div_ceil(align) * align;
         self.uniforms.resize(offset, 0);
         self.uniforms.extend_from_slice(bytemuck::bytes_of(params));
@@ -268,7 +303,7 @@ impl<'g> Pass<'g> {
         let uniform = gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params"),
             size: self.uniforms.len() as u64,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         gpu.queue.write_buffer(&uniform, 0, &self.uniforms);

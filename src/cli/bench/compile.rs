@@ -93,10 +93,9 @@ pub fn run(args: CompileArgs, gpu: &Gpu) -> Result<()> {
     }
     for k in kernels {
         let before = resident_mb();
-        let t = gpu
-            .prepare(&[k])
-            .map_err(|e| Error::Gpu(format!("compiling {}: {e}", k.entry)))?
-            .as_secs_f64();
+        let t = gpu.prepare(&[k]).as_secs_f64();
+        gpu.check_errors()
+            .map_err(|e| Error::Gpu(format!("compiling {}: {e}", k.entry)))?;
         let row = CompileRow {
             kernel: k.entry,
             shader: k.shader.file,

@@ -69,6 +69,7 @@ pub fn run(args: FlowArgs, gpu: &Gpu) -> Result<()> {
         let (h64, w64) = run_size(size.h, size.w);
         let flop = 2.0 * macs(1, h64, w64)? as f64;
         let x = Tensor::random(&[1, 3, 2, size.h, size.w], 9, 0.0, 255.0);
+        model.prepare(gpu, x.shape())?;
         let mut peak = 0;
         let median_s = median_time(Runs::row(args.common.iters), || {
             let (_, mem) = model.forward_with_memory(gpu, &x)?;

@@ -340,6 +340,15 @@ impl GpuFlowNet2Css {
         self.forward_with_memory(gpu, input).map(|r| r.0)
     }
 
+    /// Compile every kernel a forward of a `[N, 3, 2, H, W]` input of
+    /// `shape` dispatches, now rather than in the first forward; returns the
+    /// wall time. The forward is recorded on zero frames and never
+    /// submitted (the workspace for that size stays, as after a forward).
+    pub fn prepare(&self, gpu: &Gpu, shape: &[usize]) -> Result<std::time::Duration> {
+        let zeros = Tensor::new(shape.to_vec(), vec![0.0; shape.iter().product()])?;
+        self.run(gpu, &zeros, false, |pass, _| pass.compile())
+    }
+
     /// Run with every dispatch submitted and timed on its own, for finding
     /// hot spots: the wall time of each, labelled by layer.
     pub fn forward_profiled(&self, gpu: &Gpu, input: &Tensor) -> Result<(Tensor, Vec<StepTime>)> {

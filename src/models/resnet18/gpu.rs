@@ -41,7 +41,7 @@ impl GpuResNet18 {
         let x = gpu.alloc(shape)?;
         let mut pass = gpu.pass();
         self.record(&mut pass, &x)?;
-        gpu.prepare(&pass.kernels())
+        pass.compile()
     }
 
     /// Choose the kernels by `kernels` instead of `KernelPolicy::for_gpu`'s.
