@@ -455,11 +455,12 @@ impl Gpu {
         if let Some(m) = self.modules.lock().unwrap().get(&shader) {
             return m.clone();
         }
-        let desc = wgpu::ShaderModuleDescriptor {
-            label: Some(shader.file),
-            source: wgpu::ShaderSource::Wgsl(shader.source.into()),
-        };
-        let module = self.device.create_shader_module(desc);
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(shader.file),
+                source: wgpu::ShaderSource::Wgsl(shader.source.into()),
+            });
         self.modules
             .lock()
             .unwrap()
