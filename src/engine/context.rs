@@ -74,9 +74,10 @@ pub struct Gpu {
 }
 
 impl Drop for Gpu {
-    /// `-v`: how many pipelines were created and the time it took. Drivers
-    /// that compile at creation (SwiftShader) count here; lavapipe compiles
-    /// at a kernel's first launch, which the first step's time shows.
+    /// `-v`: how many pipelines were created and the time creating them
+    /// took. Drivers that compile at creation (SwiftShader) count here;
+    /// lavapipe compiles at a kernel's first launch, which `Pass::compile`'s
+    /// own line shows.
     fn drop(&mut self) {
         let (n, t) = self.compile_stats();
         if n > 0 {
@@ -471,7 +472,8 @@ impl Gpu {
     /// Create the pipelines of `kernels` now, on all cores (one thread on
     /// GL), instead of at their first dispatch, and return the wall time.
     /// Drivers that compile at creation (SwiftShader) pay their compiler
-    /// here; lavapipe compiles at a kernel's first launch instead.
+    /// here; lavapipe compiles at a kernel's first launch instead, for the
+    /// param values of that launch (`Pass::compile` does both).
     pub fn prepare(&self, kernels: &[Kernel]) -> std::time::Duration {
         let start = std::time::Instant::now();
         let mut todo: Vec<Kernel> = {

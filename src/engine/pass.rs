@@ -139,6 +139,54 @@ impl<'g> Pass<'g> {
     }
 
     /// Number of dispatches recorded so far.
+    /// The kernels recorded so far, each once.
+    pub fn kernels(&self) -> Vec<Kernel> {
+        let mut out: Vec<Kernel> = Vec::new();
+        for s in &self.steps {
+            if !out.contains(&s.kernel) {
+                out.push(s.kernel);
+            }
+        }
+        out
+    }
+
+    /// Compile what this pass will run, now, without running it: its
+    /// pipelines are created on all cores (`Gpu::prepare`; SwiftShader
+    /// compiles there), then every step is submitted with its real params
+    /// and buffers but zero workgroups, and waited for. That is where
+    /// lavapipe compiles: at a pipeline's first launch, for the param
+    /// values it inlines into the shader, so only a launch with the real
+    /// params builds the variant the real dispatch will use. A model
+    /// records a forward on an unfilled input and calls this when it is
+    /// built; `-v` logs the count and time.
+    pub fn compile(&self) -> Result<std::time::Duration> {
+        let start = std::time::Instant::now();
+        let gpu = self.gpu;
+        let kernels = self.kernels();
+        gpu.prepare(&kernels);
+        let (_params, prepared) = self.prepare();
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        {
+            let mut cpass = encoder.begin_compute_pass(&Default::default());
+            for (pipeline, bg) in &prepared {
+                cpass.set_pipeline(pipeline);
+                cpass.set_bind_group(0, bg, &[]);
+                cpass.dispatch_workgroups(0, 1, 1);
+            }
+        }
+        gpu.queue.submit([encoder.finish()]);
+        gpu.wait_idle()?;
+        let took = start.elapsed();
+        log::debug!(
+            "compiled {} pipelines ({} dispatches) in {:.2} s on {}",
+            kernels.len(),
+            self.steps.len(),
+            took.as_secs_f64(),
+            gpu.info.name
+        );
+        Ok(took)
+    }
+
     pub fn len(&self) -> usize {
         self.steps.len()
     }
