@@ -143,8 +143,8 @@ def write_case(out, streams, batch, seed):
     for s in streams:
         files[f"norm.{s}.mean"] = torch.zeros(STREAMS[s])
         files[f"norm.{s}.std"] = torch.ones(STREAMS[s])
-    files["norm.target.mean"] = torch.zeros(3)
-    files["norm.target.std"] = torch.ones(3)
+    files["norm.target.mean"] = torch.zeros(2)
+    files["norm.target.std"] = torch.ones(2)
     save_file(files, os.path.join(out, "init.safetensors"),
               metadata={"model": "fpl", "streams": ",".join(streams), "target": "correction"})
     g = torch.Generator().manual_seed(seed + 2)

@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::{DtpInput, DtpTarget, FplStreams, FplTarget};
 use crate::train::checkpoint::Augment;
-use crate::train::fpl_run::{train_fpl, FplOptions};
+use crate::train::fpl_run::{score_fpl, train_fpl, FplOptions, FplScoreOptions};
 use crate::train::init::InitSpec;
 use crate::train::run::{train, TrainOptions};
 use crate::train::score::{score_file, ScoreOptions, TestReport};
@@ -53,16 +53,25 @@ pub struct ScoreArgs {
     pub weights: PathBuf,
     #[arg(long)]
     pub samples: PathBuf,
-    /// Directory of the videos, named as the samples' `video` column.
+    /// Directory of the videos, named as the samples' `video` column (FPL
+    /// weights of the loc stream alone need none).
     #[arg(long)]
-    pub videos: PathBuf,
+    pub videos: Option<PathBuf>,
     /// `farneback` (built in) or `flownet2css:W`: the flow the
     /// model was trained with.
     #[arg(long, default_value = "farneback")]
     pub flow: FlowBackend,
-    /// Crop cache directory (share it with the training run's).
+    /// Crop cache directory (share it with the training run's); FPL keeps
+    /// its ego-motion files under it.
     #[arg(long)]
     pub cache: PathBuf,
+    /// FPL weights with the pose stream: the folder of `dtp pose` files.
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
+    /// FPL with the pose stream on JAAD samples: the annotations, whose
+    /// order numbers `dtp pose`'s tracks.
+    #[arg(long)]
+    pub jaad_annotations: Option<PathBuf>,
     /// Write the report (test.json's format) here too.
     #[arg(short, long)]
     pub output: Option<PathBuf>,
@@ -294,16 +303,39 @@ fn score(a: &ScoreArgs, global: &Global) -> Result<()> {
         BackendChoice::Gpu => Some(global.gpu()?),
         BackendChoice::Cpu => None,
     };
-    let report = score_file(
-        &ScoreOptions {
-            weights: &a.weights,
-            samples: &a.samples,
-            videos: &a.videos,
-            flow: &a.flow,
-            cache: &a.cache,
-        },
-        gpu.as_ref(),
-    )?;
+    // The weights say which model they are (their metadata `model`).
+    let model = crate::models::weights::Weights::open(&a.weights)?
+        .metadata()
+        .get("model")
+        .cloned();
+    let report = if model.as_deref() == Some("fpl") {
+        score_fpl(
+            &FplScoreOptions {
+                weights: &a.weights,
+                samples: &a.samples,
+                videos: a.videos.as_deref(),
+                flow: &a.flow,
+                cache: &a.cache,
+                poses: a.poses.as_deref(),
+                jaad: a.jaad_annotations.as_deref(),
+            },
+            gpu.as_ref(),
+        )?
+    } else {
+        let videos = a.videos.as_ref().ok_or_else(|| {
+            Error::Invalid("train score: DTP weights need --videos (their flow crops)".into())
+        })?;
+        score_file(
+            &ScoreOptions {
+                weights: &a.weights,
+                samples: &a.samples,
+                videos,
+                flow: &a.flow,
+                cache: &a.cache,
+            },
+            gpu.as_ref(),
+        )?
+    };
     if let Some(out) = &a.output {
         report.write(out)?;
     }
@@ -500,9 +532,11 @@ fn run_fpl(
     let init = match &a.init {
         None | Some(InitSpec::Random) => None,
         Some(InitSpec::Weights(p)) => Some(p.clone()),
-        Some(other) => return Err(Error::Invalid(format!(
+        Some(other) => {
+            return Err(Error::Invalid(format!(
             "train --model fpl: --init {other} is for DTP; FPL starts from `random` or FPL weights"
-        ))),
+        )))
+        }
     };
     let target = match a.target {
         DtpTarget::Correction => FplTarget::Correction,

@@ -176,7 +176,7 @@ pub(super) fn save_tensors(
 }
 
 /// Structs as metadata: one key per field, its value as JSON text.
-pub(super) fn to_metadata(value: &impl Serialize, out: &mut HashMap<String, String>) {
+fn to_metadata(value: &impl Serialize, out: &mut HashMap<String, String>) {
     if let serde_json::Value::Object(map) = serde_json::to_value(value).expect("plain data") {
         for (k, v) in map {
             out.insert(k, v.to_string());
@@ -184,7 +184,7 @@ pub(super) fn to_metadata(value: &impl Serialize, out: &mut HashMap<String, Stri
     }
 }
 
-pub(super) fn from_metadata<T: for<'de> Deserialize<'de>>(
+fn from_metadata<T: for<'de> Deserialize<'de>>(
     path: &Path,
     meta: &HashMap<String, String>,
 ) -> Result<T> {

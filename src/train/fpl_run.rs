@@ -16,9 +16,9 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{from_metadata, to_metadata, EpochRecord, Plateau, RunState, Validation};
+use super::checkpoint::{EpochRecord, Plateau, RunState, Validation};
 use super::data::{find_videos, read_samples, split_by_track, TrainSample};
-use super::egomotion::{ego_stream, EgoCache};
+use super::egomotion::{ego_stream, EgoCache, EgoTable};
 use super::fpl::{FplTrainer, FPL_ADAM};
 use super::fpl_data::{forecast, loc_stream, target, ChannelStats, TARGET_LEN};
 use super::fpl_pose::{pose_stream, read_pose_files, JaadIds};
@@ -74,7 +74,6 @@ pub struct FplOptions {
 /// What a resumed run must share with the one it continues.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 struct FplSettings {
-    model: String,
     init: String,
     seed: u64,
     streams: String,
@@ -138,7 +137,7 @@ fn raw_streams(
     samples: &[TrainSample],
     file: &Path,
     streams: &FplStreams,
-    ego: &BTreeMap<String, super::egomotion::EgoTable>,
+    ego: &BTreeMap<String, EgoTable>,
     pose: &PoseInputs,
 ) -> Result<Vec<Vec<Vec<f32>>>> {
     streams
@@ -174,18 +173,18 @@ fn raw_streams(
 fn evaluate(
     trainer: &mut FplTrainer,
     set: &Prepared,
-    o: &FplOptions,
+    (streams, target): (&FplStreams, FplTarget),
     std: [f32; 2],
 ) -> Result<[MetricsAccumulator; 3]> {
     let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
     let (cv_params, ca_params) = (CvParams::default(), CaParams::default());
     let all: Vec<usize> = (0..set.samples.len()).collect();
-    for part in all.chunks(o.batch.max(256)) {
-        let out = trainer.predict(&set.inputs(&o.streams, part)?)?;
+    for part in all.chunks(1024) {
+        let out = trainer.predict(&set.inputs(streams, part)?)?;
         for (j, &i) in part.iter().enumerate() {
             let s = &set.samples[i];
             let y = &out.data()[j * TARGET_LEN..(j + 1) * TARGET_LEN];
-            acc[0].add(&forecast(&s.past, o.target, std, y), &s.future);
+            acc[0].add(&forecast(&s.past, target, std, y), &s.future);
             acc[1].add(&constant_velocity(&s.past, &cv_params), &s.future);
             acc[2].add(&constant_acceleration(&s.past, &ca_params), &s.future);
         }
@@ -208,6 +207,22 @@ fn validation(acc: &[MetricsAccumulator; 3]) -> Validation {
     }
 }
 
+const SETTINGS_KEY: &str = "fpl_run_settings";
+const STATE_KEY: &str = "fpl_run_state";
+
+/// A run-loop key of the checkpoint's metadata.
+fn from_key<T: for<'de> Deserialize<'de>>(
+    path: &Path,
+    meta: &HashMap<String, String>,
+    key: &str,
+) -> Result<T> {
+    let text = meta
+        .get(key)
+        .ok_or_else(|| Error::file(path, format!("checkpoint metadata `{key}` missing")))?;
+    serde_json::from_str(text)
+        .map_err(|e| Error::file(path, format!("checkpoint metadata `{key}`: {e}")))
+}
+
 /// The run loop's keys in the trainer's state file (`save_state`).
 fn write_checkpoint(
     path: &Path,
@@ -215,16 +230,22 @@ fn write_checkpoint(
     settings: &FplSettings,
     state: &RunState,
 ) -> Result<()> {
-    let mut meta = HashMap::new();
-    to_metadata(settings, &mut meta);
-    to_metadata(
-        &RunState {
-            adam_step: trainer.steps(),
-            ..state.clone()
-        },
-        &mut meta,
-    );
-    let extra: Vec<(&str, String)> = meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+    // Two keys of JSON: flattened, their fields would meet the weights'
+    // own metadata (`streams`, `target`).
+    let state = RunState {
+        adam_step: trainer.steps(),
+        ..state.clone()
+    };
+    let extra = [
+        (
+            SETTINGS_KEY,
+            serde_json::to_string(settings).expect("plain data"),
+        ),
+        (
+            STATE_KEY,
+            serde_json::to_string(&state).expect("plain data"),
+        ),
+    ];
     trainer.save_state(path, &extra)
 }
 
@@ -366,12 +387,126 @@ fn normalise(streams: &FplStreams, norm: &FplNorm, set: &mut Prepared) {
     }
 }
 
+/// Where the ego and pose streams come from.
+struct StreamSources<'a> {
+    videos: Option<&'a Path>,
+    flow: &'a FlowBackend,
+    /// The ego-motion files go under `cache/ego/`.
+    cache: &'a Path,
+    poses: Option<&'a Path>,
+    jaad: Option<&'a Path>,
+}
+
+impl StreamSources<'_> {
+    /// The ego-motion tables (computed into the cache where missing) and
+    /// the poses the samples of `sets` need.
+    fn read(
+        &self,
+        streams: &FplStreams,
+        sets: &[(&Path, &[TrainSample])],
+        gpu: Option<&Gpu>,
+    ) -> Result<(BTreeMap<String, EgoTable>, PoseInputs)> {
+        let needs = |s: FplStream, what: &str| -> Result<&Path> {
+            self.videos.ok_or_else(|| {
+                Error::Invalid(format!("the {} stream needs --videos ({what})", s.name()))
+            })
+        };
+        let mut videos: BTreeMap<String, (PathBuf, u64)> = BTreeMap::new();
+        if streams.contains(FplStream::Ego) || streams.contains(FplStream::Pose) {
+            let dir = needs(
+                if streams.contains(FplStream::Ego) {
+                    FplStream::Ego
+                } else {
+                    FplStream::Pose
+                },
+                "their flow, or their frame rate",
+            )?;
+            for &(path, set) in sets {
+                let found = find_videos(set, path, dir)?;
+                for s in set {
+                    let e = videos
+                        .entry(s.video.clone())
+                        .or_insert_with(|| (found[&s.video].clone(), 0));
+                    e.1 = e.1.max(s.step);
+                }
+            }
+        }
+        let ego = if streams.contains(FplStream::Ego) {
+            EgoCache::open(self.cache, self.flow).tables(&videos, self.flow, gpu)?
+        } else {
+            BTreeMap::new()
+        };
+        let pose = if streams.contains(FplStream::Pose) {
+            let dir = self.poses.ok_or_else(|| {
+                Error::Invalid("the pose stream needs --poses, a folder of `dtp pose` files".into())
+            })?;
+            let names: Vec<String> = videos.keys().cloned().collect();
+            let mut poses = BTreeMap::new();
+            for (name, p) in read_pose_files(dir, &names)? {
+                let video = &videos[&name].0;
+                let fps = crate::data::video::VideoReader::open(video)?
+                    .info()
+                    .frame_rate
+                    .ok_or_else(|| {
+                        Error::file(video, "no frame rate: the pose stream needs one")
+                    })?;
+                poses.insert(name, (p, fps));
+            }
+            let ids = self
+                .jaad
+                .map(JaadIds::read)
+                .transpose()?
+                .unwrap_or_default();
+            PoseInputs { poses, ids }
+        } else {
+            PoseInputs::default()
+        };
+        Ok((ego, pose))
+    }
+}
+
+/// FPL weights scored on a samples file beside CV and CA (`dtp train
+/// score` with FPL weights).
+pub struct FplScoreOptions<'a> {
+    pub weights: &'a Path,
+    pub samples: &'a Path,
+    pub videos: Option<&'a Path>,
+    pub flow: &'a FlowBackend,
+    pub cache: &'a Path,
+    pub poses: Option<&'a Path>,
+    pub jaad: Option<&'a Path>,
+}
+
+pub fn score_fpl(o: &FplScoreOptions, gpu: Option<&Gpu>) -> Result<TestReport> {
+    let model = Fpl::load(o.weights)?;
+    let samples = read_samples(o.samples, DtpInput::Rgb)?;
+    let sources = StreamSources {
+        videos: o.videos,
+        flow: o.flow,
+        cache: o.cache,
+        poses: o.poses,
+        jaad: o.jaad,
+    };
+    let streams = model.streams().clone();
+    let (ego, pose) = sources.read(&streams, &[(o.samples, &samples)], gpu)?;
+    let raw = raw_streams(&samples, o.samples, &streams, &ego, &pose)?;
+    let mut set = Prepared {
+        samples,
+        streams: raw,
+    };
+    normalise(&streams, &model.norm, &mut set);
+    let std = [model.norm.target.std[0], model.norm.target.std[1]];
+    let backend = gpu.map_or(Backend::Cpu, Backend::Gpu);
+    let mut t = FplTrainer::new(backend, &model, FPL_ADAM)?;
+    let acc = evaluate(&mut t, &set, (&streams, model.target), std)?;
+    Ok(report(o.weights, o.samples, &acc))
+}
+
 /// Runs `dtp train --model fpl`; `gpu` `None` trains on the CPU references.
 pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
     check_options(o)?;
     let [(train_path, train), (val_path, val), (test_path, test)] = read_sets(o)?;
     let settings = FplSettings {
-        model: "fpl".into(),
         init: o
             .init
             .as_ref()
@@ -409,59 +544,19 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
         super::run::write_validation_tracks(&o.output.join("validation_tracks.csv"), &val)?;
     }
 
-    // The ego-motion files first: the only slow part of the streams.
-    let ego = if o.streams.contains(FplStream::Ego) {
-        let dir = o.videos.as_ref().expect("checked");
-        let mut need: BTreeMap<String, (PathBuf, u64)> = BTreeMap::new();
-        for (path, set) in [
-            (&train_path, &train),
-            (&val_path, &val),
-            (&test_path, &test),
-        ] {
-            let found = find_videos(set, path, dir)?;
-            for s in set {
-                let e = need
-                    .entry(s.video.clone())
-                    .or_insert_with(|| (found[&s.video].clone(), 0));
-                e.1 = e.1.max(s.step);
-            }
-        }
-        let cache_dir = o.cache.clone().unwrap_or_else(|| o.output.join("cache"));
-        EgoCache::open(&cache_dir, &o.flow).tables(&need, &o.flow, gpu)?
-    } else {
-        BTreeMap::new()
+    let sources = StreamSources {
+        videos: o.videos.as_deref(),
+        flow: &o.flow,
+        cache: &o.cache.clone().unwrap_or_else(|| o.output.join("cache")),
+        poses: o.poses.as_deref(),
+        jaad: o.jaad.as_deref(),
     };
-    let pose = if o.streams.contains(FplStream::Pose) {
-        let dir = o.videos.as_ref().expect("checked");
-        let mut videos: BTreeMap<String, PathBuf> = BTreeMap::new();
-        for (path, set) in [
-            (&train_path, &train),
-            (&val_path, &val),
-            (&test_path, &test),
-        ] {
-            videos.extend(find_videos(set, path, dir)?);
-        }
-        let names: Vec<String> = videos.keys().cloned().collect();
-        let files = read_pose_files(o.poses.as_ref().expect("checked"), &names)?;
-        let mut poses = BTreeMap::new();
-        for (name, p) in files {
-            let video = &videos[&name];
-            let fps = crate::data::video::VideoReader::open(video)?
-                .info()
-                .frame_rate
-                .ok_or_else(|| Error::file(video, "no frame rate: the pose stream needs one"))?;
-            poses.insert(name, (p, fps));
-        }
-        let ids = o
-            .jaad
-            .as_deref()
-            .map(JaadIds::read)
-            .transpose()?
-            .unwrap_or_default();
-        PoseInputs { poses, ids }
-    } else {
-        PoseInputs::default()
-    };
+    let sets_in: [(&Path, &[TrainSample]); 3] = [
+        (&train_path, &train),
+        (&val_path, &val),
+        (&test_path, &test),
+    ];
+    let (ego, pose) = sources.read(&o.streams, &sets_in, gpu)?;
     let prepare = |path: &Path, samples: Vec<TrainSample>| -> Result<Prepared> {
         let streams = raw_streams(&samples, path, &o.streams, &ego, &pose)?;
         Ok(Prepared { samples, streams })
@@ -490,7 +585,7 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
             ));
         }
         let (trainer, meta) = FplTrainer::restore(backend, &checkpoint)?;
-        let saved: FplSettings = from_metadata(&checkpoint, &meta)?;
+        let saved: FplSettings = from_key(&checkpoint, &meta, SETTINGS_KEY)?;
         if saved != settings {
             return Err(Error::file(
                 &checkpoint,
@@ -502,7 +597,7 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
                 ),
             ));
         }
-        let state: RunState = from_metadata(&checkpoint, &meta)?;
+        let state: RunState = from_key(&checkpoint, &meta, STATE_KEY)?;
         (trainer, state)
     } else {
         if checkpoint.exists() {
@@ -634,7 +729,12 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
         let val = if sets.val.samples.is_empty() {
             None
         } else {
-            Some(validation(&evaluate(&mut trainer, &sets.val, o, std)?))
+            Some(validation(&evaluate(
+                &mut trainer,
+                &sets.val,
+                (&o.streams, o.target),
+                std,
+            )?))
         };
         let train_loss = state.loss_sum / batches_per_epoch as f64;
         // The best epoch by validation MSE, or by train loss without validation.
@@ -676,7 +776,11 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
             let best = o.output.join("best.safetensors");
             let model = Fpl::load(&best)?;
             let mut t = FplTrainer::new(backend, &model, adam)?;
-            let report = report(&best, path, &evaluate(&mut t, set, o, std)?);
+            let report = report(
+                &best,
+                path,
+                &evaluate(&mut t, set, (&o.streams, o.target), std)?,
+            );
             report.write(&o.output.join("test.json"))?;
             Some(report)
         }
