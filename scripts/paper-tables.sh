@@ -6,13 +6,18 @@
 #       --init imagenet:resnet18_imagenet.safetensors \
 #       --flow flownet2css:FlowNet2-CSS.safetensors --out OUT \
 #       [--pretrain-samples S.csv --pretrain-videos DIR] \
-#       [--tables 1,2,3] [--epochs N] [--dtp PATH] [--dry-run] [-- EXTRA dtp train ARGS]
+#       [--tables 1,2,3] [--epochs N] [--dtp PATH] [--dry-run]
+#       [--fpl-streams loc,ego,pose] [--poses POSES_DIR] [--fpl-epochs N]
+#       [-- EXTRA dtp train ARGS]
 #
 # Table I:   inputs rgb, flow1, flow5, flow9 (target correction), 5 folds each.
-# Table II:  flow9 with the correction target and with raw displacement.
+# Table II:  flow9 with the correction target and with raw displacement;
+#            FPL (--model fpl over --fpl-streams, default loc,ego; pose
+#            needs --poses, a folder of `dtp pose` files) with both targets.
 # Table III: flow9 without and with pre-training on machine-annotated
 #            samples (`dtp annotate --samples`), split 80/20 by track
-#            (--val-fraction 0.2), then fine-tuned on each fold.
+#            (--val-fraction 0.2), then fine-tuned on each fold; FPL
+#            (correction) the same way.
 # Every run is OUT/<table>/<variant>/fold<K>; a finished run (test.json) is
 # skipped and a killed one resumed, so the script can be re-run after an
 # interruption. Each table is `dtp train summary` over its 5 folds: the test
@@ -21,7 +26,7 @@ set -euo pipefail
 
 dtp=${DTP:-dtp}
 jaad="" videos="" init="" flow="farneback" out="" tables="1,2,3" epochs="" dry=0
-pre_samples="" pre_videos=""
+pre_samples="" pre_videos="" fpl_streams="loc,ego" poses="" fpl_epochs=""
 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -35,6 +40,9 @@ while [ $# -gt 0 ]; do
     --pretrain-samples) pre_samples=$2; shift 2 ;;
     --pretrain-videos) pre_videos=$2; shift 2 ;;
     --dtp) dtp=$2; shift 2 ;;
+    --fpl-streams) fpl_streams=$2; shift 2 ;;
+    --poses) poses=$2; shift 2 ;;
+    --fpl-epochs) fpl_epochs=$2; shift 2 ;;
     --dry-run) dry=1; shift ;;
     --) shift; extra=("$@"); break ;;
     *) echo "paper-tables.sh: unknown argument $1 (see the header of $0)" >&2; exit 2 ;;
@@ -46,7 +54,14 @@ done
 if [ -n "$pre_samples" ] && [ -z "$pre_videos" ]; then
   echo "paper-tables.sh: --pretrain-samples needs --pretrain-videos" >&2; exit 2
 fi
-[ -n "$epochs" ] && extra+=(--epochs "$epochs")
+case ",$fpl_streams," in
+  *,pose,*) [ -n "$poses" ] || { echo "paper-tables.sh: --fpl-streams with pose needs --poses" >&2; exit 2; } ;;
+esac
+# FPL's options: its streams, poses and epochs (default --epochs, else dtp's).
+fpl=(--model fpl --streams "$fpl_streams")
+[ -n "$poses" ] && fpl+=(--poses "$poses")
+[ -z "$fpl_epochs" ] && fpl_epochs=$epochs
+[ -n "$fpl_epochs" ] && fpl+=(--epochs "$fpl_epochs")
 
 run() {
   echo "+ $*" >&2
@@ -62,7 +77,10 @@ train() {
   # A finished run resumed returns at once (pre-training has no test.json).
   local resume=()
   [ -f "$dir/checkpoint.safetensors" ] && resume=(--resume)
-  run "$dtp" train --videos "$videos" --flow "$flow" -o "$dir" "${resume[@]}" "$@" "${extra[@]}"
+  # DTP's --epochs; FPL's come in its own options.
+  local ep=()
+  case " $* " in *" --model fpl "*) ;; *) [ -n "$epochs" ] && ep=(--epochs "$epochs") ;; esac
+  run "$dtp" train --videos "$videos" --flow "$flow" -o "$dir" "${resume[@]}" "$@" "${ep[@]}" "${extra[@]}"
 }
 
 # folds DIR ARGS...: the 5 JAAD folds of one variant.
@@ -110,6 +128,16 @@ if has 2; then
 EOF
   summary "displacement" "$out/table2/displacement"
   summary "CV correction" "$out/table1/flow9"
+  folds "$out/table2/fpl-displacement" "${fpl[@]}" --target displacement
+  folds "$out/table2/fpl-correction" "${fpl[@]}" --target correction
+  echo
+  echo "Table II (paper): FPL with and without the CV correction term"
+  cat <<'EOF'
+  FPL, displacement      MSE 1405 ± 182  DE@15 49.5 ± 2.9
+  FPL, CV correction     MSE  881 ± 44   DE@15 41.3 ± 1.2
+EOF
+  summary "FPL $fpl_streams, displacement" "$out/table2/fpl-displacement"
+  summary "FPL $fpl_streams, CV correction" "$out/table2/fpl-correction"
 fi
 
 if has 3; then
@@ -131,5 +159,22 @@ if has 3; then
 EOF
     summary "no pre-training" "$out/table1/flow9"
     summary "pre-trained, fine-tuned" "$out/table3/finetuned"
+    # FPL the same way: pre-trained on the machine annotation, fine-tuned
+    # on each fold from its best weights (their normalisation kept).
+    folds "$out/table2/fpl-correction" "${fpl[@]}" --target correction
+    videos=$pre_videos
+    train "$out/table3/fpl-pretrain" --samples "$pre_samples" --val-fraction 0.2 \
+      "${fpl[@]}" --target correction
+    videos=$videos_jaad
+    folds "$out/table3/fpl-finetuned" "${fpl[@]}" --target correction \
+      --init "$out/table3/fpl-pretrain/best.safetensors"
+    echo
+    echo "Table III (paper): FPL pre-trained on machine annotation"
+    cat <<'EOF'
+  FPL, CV correction     MSE 881 ± 44    DE@15 41.3 ± 1.2
+  FPL, pre-trained       MSE 805 ± 46    DE@15 40.1 ± 1.2
+EOF
+    summary "FPL, no pre-training" "$out/table2/fpl-correction"
+    summary "FPL, pre-trained, fine-tuned" "$out/table3/fpl-finetuned"
   fi
 fi
