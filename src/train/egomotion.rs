@@ -249,6 +249,8 @@ impl EgoCache {
 /// accumulated grid flow, zero at the first observed step t-9 and, at each
 /// later one, the sum of the grid flows into the steps since (the same 9
 /// flows the DTP stack uses). Errors name the samples file, line and step.
+// The stream is [channel][time], filled one time step at a time.
+#[allow(clippy::needless_range_loop)]
 pub fn ego_stream(
     table: &EgoTable,
     sample: &TrainSample,
@@ -308,12 +310,12 @@ mod tests {
         }
         let e = ego_stream(&t, &sample(20), Path::new("s.csv")).unwrap();
         // Steps 11..=20 observed: zero at 11, then 12, 12+13, ...
-        for c in 0..EGO_DIM {
-            assert_eq!(e[c][0], 0.0);
+        for (c, row) in e.iter().enumerate() {
+            assert_eq!(row[0], 0.0);
             let mut acc = 0.0;
-            for i in 1..PAST {
+            for (i, v) in row.iter().enumerate().skip(1) {
                 acc += (11 + i) as f32 + c as f32 * 0.5;
-                assert!((e[c][i] - acc).abs() < 1e-4);
+                assert!((v - acc).abs() < 1e-4);
             }
         }
         // Round trip through the file format.

@@ -177,8 +177,8 @@ mod tests {
             let std = [40.0, 12.5];
             let t = target(&s, kind, std);
             let f = forecast(&s.past, kind, std, &t);
-            for k in 0..FUTURE {
-                assert!((f[k] - s.future[k]).length() < 1e-3, "{kind:?} step {k}");
+            for (k, (got, want)) in f.iter().zip(&s.future).enumerate() {
+                assert!((*got - *want).length() < 1e-3, "{kind:?} step {k}");
             }
         }
         // A zero correction is CV; a zero displacement stays at L[t].

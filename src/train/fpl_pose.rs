@@ -81,6 +81,8 @@ impl JaadIds {
 
 /// A sample's pose stream `[POSE_DIM][PAST]` from its video's poses
 /// (`fps` the video's frame rate).
+// The stream is [channel][time], filled one time step at a time.
+#[allow(clippy::needless_range_loop)]
 pub fn pose_stream(
     poses: &Poses,
     fps: f64,

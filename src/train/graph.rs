@@ -381,6 +381,9 @@ impl<O: TrainOps> Forward for Recording<'_, O> {
     }
 }
 
+/// The gradient before a pair's ReLU (when asked for) and its input's.
+type Grads2<T> = (Option<T>, Option<T>);
+
 /// Backward through one convolution-and-norm pair from the gradient of its
 /// output (after the ReLU, where it has one): with `want_dsum` the gradient
 /// before the ReLU (what a residual receives), and with `input_grad` the
@@ -393,7 +396,7 @@ fn conv_norm_backward<O: TrainOps>(
     dy: &O::T,
     (want_dsum, input_grad): (bool, bool),
     grads: &mut Vec<(usize, O::T)>,
-) -> Result<(Option<O::T>, Option<O::T>)> {
+) -> Result<Grads2<O::T>> {
     let (dsum, da) = match (&saved.stats, &saved.relu) {
         (None, Some(y)) if !want_dsum => (None, ops.bn_frozen_backward(n, dy, Some(y))?),
         (stats, relu) => {
