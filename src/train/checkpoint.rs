@@ -14,6 +14,7 @@ use crate::error::{Error, Result};
 use crate::models::weights::{save_with_metadata, SaveDtype, Weights};
 use crate::models::{DtpInput, DtpTarget, ResNet18};
 use crate::tensor::Tensor;
+use crate::trajectory::Metrics;
 
 /// The training crops: the paper's random window, or the forecaster's crops.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
@@ -39,6 +40,38 @@ pub struct Validation {
     pub cv_de5: f64,
     pub cv_de10: f64,
     pub cv_de15: f64,
+}
+
+impl Validation {
+    /// A model's metrics beside CV's on the same samples.
+    pub fn new(model: &Metrics, cv: &Metrics) -> Validation {
+        Validation {
+            samples: model.samples,
+            mse: model.mse,
+            de5: model.de5(),
+            de10: model.de10(),
+            de15: model.de15(),
+            cv_mse: cv.mse,
+            cv_de5: cv.de5(),
+            cv_de10: cv.de10(),
+            cv_de15: cv.de15(),
+        }
+    }
+
+    /// The end of an epoch's progress line.
+    pub fn summary(&self) -> String {
+        format!(
+            "validation MSE {:.3} DE@5/10/15 {:.2}/{:.2}/{:.2} (CV {:.3}, {:.2}/{:.2}/{:.2})",
+            self.mse,
+            self.de5,
+            self.de10,
+            self.de15,
+            self.cv_mse,
+            self.cv_de5,
+            self.cv_de10,
+            self.cv_de15
+        )
+    }
 }
 
 /// One line of log.jsonl.
@@ -117,6 +150,32 @@ pub(super) struct RunState {
     pub(super) best_epoch: usize,
     pub(super) plateau: Plateau,
     pub(super) history: Vec<EpochRecord>,
+}
+
+impl RunState {
+    /// A run that has not trained yet, at `lr`.
+    pub(super) fn fresh(lr: f64) -> RunState {
+        RunState {
+            epoch: 0,
+            position: 0,
+            adam_step: 0,
+            lr,
+            loss_sum: 0.0,
+            seconds: 0.0,
+            best_epoch: 0,
+            plateau: Plateau::default(),
+            history: Vec::new(),
+        }
+    }
+
+    /// Records a finished epoch and moves to the start of the next.
+    pub(super) fn end_epoch(&mut self, record: EpochRecord) {
+        self.history.push(record);
+        self.epoch += 1;
+        self.position = 0;
+        self.loss_sum = 0.0;
+        self.seconds = 0.0;
+    }
 }
 
 /// The best score so far and the plateau rule: lr drops once, after

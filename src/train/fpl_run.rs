@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{EpochRecord, Plateau, RunState, Validation};
+use super::checkpoint::{EpochRecord, RunState, Validation};
 use super::data::{find_videos, read_samples, split_by_track, TrainSample};
 use super::egomotion::{ego_stream, EgoCache, EgoTable};
 use super::fpl::{FplTrainer, FPL_ADAM};
@@ -25,7 +25,7 @@ use super::fpl_pose::{pose_stream, read_pose_files, JaadIds};
 use super::run::{epoch_order, write_log};
 use crate::data::poses::Poses;
 
-use super::score::{Score, TestReport};
+use super::score::TestReport;
 use crate::data::lock::FolderLock;
 use crate::data::progress::{clock, Progress};
 use crate::engine::Gpu;
@@ -193,18 +193,7 @@ fn evaluate(
 }
 
 fn validation(acc: &[MetricsAccumulator; 3]) -> Validation {
-    let (f, c) = (acc[0].finish(), acc[1].finish());
-    Validation {
-        samples: f.samples,
-        mse: f.mse,
-        de5: f.de5(),
-        de10: f.de10(),
-        de15: f.de15(),
-        cv_mse: c.mse,
-        cv_de5: c.de5(),
-        cv_de10: c.de10(),
-        cv_de15: c.de15(),
-    }
+    Validation::new(&acc[0].finish(), &acc[1].finish())
 }
 
 const SETTINGS_KEY: &str = "fpl_run_settings";
@@ -630,17 +619,7 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
                 m
             }
         };
-        let state = RunState {
-            epoch: 0,
-            position: 0,
-            adam_step: 0,
-            lr: o.lr,
-            loss_sum: 0.0,
-            seconds: 0.0,
-            best_epoch: 0,
-            plateau: Plateau::default(),
-            history: Vec::new(),
-        };
+        let state = RunState::fresh(o.lr);
         (FplTrainer::new(backend, &model, adam)?, state)
     };
     let norm = trainer.to_model()?.norm;
@@ -758,16 +737,12 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
             "epoch {}: train loss {:.5}{}",
             epoch + 1,
             record.train_loss,
-            record.val.as_ref().map_or(String::new(), |v| format!(
-                ", validation MSE {:.3} DE@5/10/15 {:.2}/{:.2}/{:.2} (CV {:.3}, {:.2}/{:.2}/{:.2})",
-                v.mse, v.de5, v.de10, v.de15, v.cv_mse, v.cv_de5, v.cv_de10, v.cv_de15
-            ))
+            record
+                .val
+                .as_ref()
+                .map_or(String::new(), |v| format!(", {}", v.summary()))
         );
-        state.history.push(record);
-        state.epoch += 1;
-        state.position = 0;
-        state.loss_sum = 0.0;
-        state.seconds = 0.0;
+        state.end_epoch(record);
         write_log(&o.output, &state.history)?;
         write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
     }
@@ -796,15 +771,12 @@ pub fn train_fpl(o: &FplOptions, gpu: Option<&Gpu>) -> Result<FplSummary> {
 
 /// test.json's rows: FPL, CV, CA.
 fn report(weights: &Path, samples: &Path, acc: &[MetricsAccumulator; 3]) -> TestReport {
-    TestReport {
-        weights: weights.display().to_string(),
-        samples_file: samples.display().to_string(),
-        rows: ["FPL", "CV", "CA"]
-            .iter()
-            .zip(acc)
-            .map(|(name, a)| Score::new(name, &a.finish()))
-            .collect(),
-    }
+    TestReport::with_methods(
+        weights,
+        samples,
+        ["FPL", "CV", "CA"],
+        &acc.each_ref().map(|a| a.finish()),
+    )
 }
 
 #[cfg(test)]

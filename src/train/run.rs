@@ -18,8 +18,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::cache::{assemble, fill_cache, CropCache, FillReport};
 use super::checkpoint::{
-    read_checkpoint, write_checkpoint, Augment, EpochRecord, Plateau, RunState, Settings,
-    Validation,
+    read_checkpoint, write_checkpoint, Augment, EpochRecord, RunState, Settings, Validation,
 };
 use super::data::{find_videos, read_samples, split_by_track, TrainSample};
 use super::init::{init_model, InitSpec};
@@ -150,18 +149,7 @@ fn validate(
             cv.add(&zero, &unflatten(&s.target));
         }
     }
-    let (d, c) = (dtp.finish(), cv.finish());
-    Ok(Validation {
-        samples: d.samples,
-        mse: d.mse,
-        de5: d.de5(),
-        de10: d.de10(),
-        de15: d.de15(),
-        cv_mse: c.mse,
-        cv_de5: c.de5(),
-        cv_de10: c.de10(),
-        cv_de15: c.de15(),
-    })
+    Ok(Validation::new(&dtp.finish(), &cv.finish()))
 }
 
 fn check_options(o: &TrainOptions) -> Result<()> {
@@ -277,17 +265,7 @@ fn open_run<'g>(
         model.fc.weight = Tensor::zeros(model.fc.weight.shape());
         model.fc.bias = Tensor::zeros(model.fc.bias.shape());
     }
-    let state = RunState {
-        epoch: 0,
-        position: 0,
-        adam_step: 0,
-        lr: o.lr,
-        loss_sum: 0.0,
-        seconds: 0.0,
-        best_epoch: 0,
-        plateau: Plateau::default(),
-        history: Vec::new(),
-    };
+    let state = RunState::fresh(o.lr);
     Ok((Trainer::new(backend, &model, config)?, state))
 }
 
@@ -519,16 +497,12 @@ pub fn train(o: &TrainOptions, gpu: Option<&Gpu>) -> Result<TrainSummary> {
             "epoch {}: train MSE {:.3}{}",
             epoch + 1,
             record.train_mse,
-            record.val.as_ref().map_or(String::new(), |v| format!(
-                ", validation MSE {:.3} DE@5/10/15 {:.2}/{:.2}/{:.2} (CV {:.3}, {:.2}/{:.2}/{:.2})",
-                v.mse, v.de5, v.de10, v.de15, v.cv_mse, v.cv_de5, v.cv_de10, v.cv_de15
-            ))
+            record
+                .val
+                .as_ref()
+                .map_or(String::new(), |v| format!(", {}", v.summary()))
         );
-        state.history.push(record);
-        state.epoch += 1;
-        state.position = 0;
-        state.loss_sum = 0.0;
-        state.seconds = 0.0;
+        state.end_epoch(record);
         write_log(&o.output, &state.history)?;
         write_checkpoint(&checkpoint, &trainer, &settings, &state)?;
     }

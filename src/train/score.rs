@@ -189,10 +189,20 @@ pub fn score_file(o: &ScoreOptions, gpu: Option<&Gpu>) -> Result<TestReport> {
 
 impl TestReport {
     pub fn new(weights: &Path, samples: &Path, metrics: &[Metrics; 3]) -> TestReport {
+        Self::with_methods(weights, samples, ["DTP", "CV", "CA"], metrics)
+    }
+
+    /// Rows named `methods` (the model's name, then CV and CA).
+    pub fn with_methods(
+        weights: &Path,
+        samples: &Path,
+        methods: [&str; 3],
+        metrics: &[Metrics; 3],
+    ) -> TestReport {
         TestReport {
             weights: weights.display().to_string(),
             samples_file: samples.display().to_string(),
-            rows: ["DTP", "CV", "CA"]
+            rows: methods
                 .iter()
                 .zip(metrics)
                 .map(|(name, m)| Score::new(name, m))
