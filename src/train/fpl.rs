@@ -14,7 +14,7 @@ use std::path::Path;
 use super::cpu::CpuOps;
 use super::gpu::GpuOps;
 use super::graph::{BnLayer, ConvLayer, DeconvLayer, TrainOps};
-use super::step::AdamState;
+use super::step::{AdamState, Engine};
 use crate::engine::StepTime;
 use crate::error::{Error, Result};
 use crate::models::fpl::{
@@ -418,11 +418,6 @@ impl FplGraph {
     }
 }
 
-enum Engine<'g> {
-    Cpu(CpuOps),
-    Gpu(GpuOps<'g>),
-}
-
 /// Training FPL, on the device or the CPU references.
 pub struct FplTrainer<'g> {
     graph: FplGraph,
@@ -626,23 +621,13 @@ impl<'g> FplTrainer<'g> {
     /// The learning rate of the next steps (a schedule is the caller's).
     pub fn set_lr(&mut self, lr: f64) {
         self.adam.lr = lr;
-        match &mut self.engine {
-            Engine::Cpu(c) => c.adam.lr = lr,
-            Engine::Gpu(g) => g.adam.lr = lr,
-        }
-    }
-
-    fn slot_values(&self) -> Result<Vec<Tensor>> {
-        match &self.engine {
-            Engine::Cpu(c) => Ok(c.slots.clone()),
-            Engine::Gpu(g) => g.slots.iter().map(|t| g.gpu().download(t)).collect(),
-        }
+        self.engine.set_lr(lr);
     }
 
     /// The current weights and running statistics, with the model's
     /// streams, target and normalisation.
     pub fn to_model(&self) -> Result<Fpl> {
-        self.template.with_layer_tensors(self.slot_values()?)
+        self.template.with_layer_tensors(self.engine.slot_values()?)
     }
 
     /// Adam's state under the weights file's tensor names, moments in the
@@ -696,14 +681,14 @@ impl<'g> FplTrainer<'g> {
                 let value = map.remove(name.as_str()).ok_or_else(|| {
                     Error::Invalid(format!("FPL Adam state lacks `adam.{which}.{name}`"))
                 })?;
-                let shape = t.slot_shape(slot);
+                let shape = t.engine.slot_shape(slot);
                 let value = value.clone().reshape(&shape).map_err(|_| {
                     Error::Invalid(format!(
                         "FPL Adam state `adam.{which}.{name}` has shape {:?}, the tensor {shape:?}",
                         value.shape()
                     ))
                 })?;
-                t.set_moment(first, slot, &value)?;
+                t.engine.set_moment(first, slot, &value)?;
             }
             if let Some(extra) = map.keys().next() {
                 return Err(Error::Invalid(format!(
@@ -712,28 +697,6 @@ impl<'g> FplTrainer<'g> {
             }
         }
         Ok(t)
-    }
-
-    fn slot_shape(&self, slot: usize) -> Vec<usize> {
-        match &self.engine {
-            Engine::Cpu(c) => c.slots[slot].shape().to_vec(),
-            Engine::Gpu(g) => g.slots[slot].shape.clone(),
-        }
-    }
-
-    fn set_moment(&mut self, first: bool, slot: usize, value: &Tensor) -> Result<()> {
-        match &mut self.engine {
-            Engine::Cpu(c) => {
-                let dst = if first { &mut c.m } else { &mut c.v };
-                dst[slot] = Some(value.clone());
-            }
-            Engine::Gpu(g) => {
-                let t = g.gpu().upload(value)?;
-                let dst = if first { &mut g.m } else { &mut g.v };
-                dst[slot] = Some(t);
-            }
-        }
-        Ok(())
     }
 
     /// Write the model, Adam's moments (`adam.m.<name>`, `adam.v.<name>`

@@ -39,9 +39,50 @@ pub struct AdamState {
     pub v: Vec<(String, Tensor)>,
 }
 
-enum Engine<'g> {
+/// Where a trainer's slots and moments live (DTP's and FPL's).
+pub(super) enum Engine<'g> {
     Cpu(CpuOps),
     Gpu(GpuOps<'g>),
+}
+
+impl Engine<'_> {
+    /// Every slot's value, on the host.
+    pub(super) fn slot_values(&self) -> Result<Vec<Tensor>> {
+        match self {
+            Engine::Cpu(c) => Ok(c.slots.clone()),
+            Engine::Gpu(g) => g.slots.iter().map(|t| g.gpu().download(t)).collect(),
+        }
+    }
+
+    pub(super) fn slot_shape(&self, slot: usize) -> Vec<usize> {
+        match self {
+            Engine::Cpu(c) => c.slots[slot].shape().to_vec(),
+            Engine::Gpu(g) => g.slots[slot].shape.clone(),
+        }
+    }
+
+    /// Adam's first (`first`) or second moment of `slot`.
+    pub(super) fn set_moment(&mut self, first: bool, slot: usize, value: &Tensor) -> Result<()> {
+        match self {
+            Engine::Cpu(c) => {
+                let dst = if first { &mut c.m } else { &mut c.v };
+                dst[slot] = Some(value.clone());
+            }
+            Engine::Gpu(g) => {
+                let t = g.gpu().upload(value)?;
+                let dst = if first { &mut g.m } else { &mut g.v };
+                dst[slot] = Some(t);
+            }
+        }
+        Ok(())
+    }
+
+    pub(super) fn set_lr(&mut self, lr: f64) {
+        match self {
+            Engine::Cpu(c) => c.adam.lr = lr,
+            Engine::Gpu(g) => g.adam.lr = lr,
+        }
+    }
 }
 
 pub struct Trainer<'g> {
@@ -125,39 +166,17 @@ impl<'g> Trainer<'g> {
                     .ok_or_else(|| {
                         Error::Invalid(format!("Adam state lacks `adam.{which}.{name}`"))
                     })?;
-                let want = t.slot_shape(slot);
+                let want = t.engine.slot_shape(slot);
                 if value.shape() != want.as_slice() {
                     return Err(Error::Invalid(format!(
                         "Adam state `adam.{which}.{name}` has shape {:?}, the tensor {want:?}",
                         value.shape()
                     )));
                 }
-                t.set_moment(which == "m", slot, value)?;
+                t.engine.set_moment(which == "m", slot, value)?;
             }
         }
         Ok(t)
-    }
-
-    fn slot_shape(&self, slot: usize) -> Vec<usize> {
-        match &self.engine {
-            Engine::Cpu(c) => c.slots[slot].shape().to_vec(),
-            Engine::Gpu(g) => g.slots[slot].shape.clone(),
-        }
-    }
-
-    fn set_moment(&mut self, first: bool, slot: usize, value: &Tensor) -> Result<()> {
-        match &mut self.engine {
-            Engine::Cpu(c) => {
-                let dst = if first { &mut c.m } else { &mut c.v };
-                dst[slot] = Some(value.clone());
-            }
-            Engine::Gpu(g) => {
-                let t = g.gpu().upload(value)?;
-                let dst = if first { &mut g.m } else { &mut g.v };
-                dst[slot] = Some(t);
-            }
-        }
-        Ok(())
     }
 
     fn check_batch(&self, input: &Tensor, target: Option<&Tensor>) -> Result<()> {
@@ -325,10 +344,7 @@ impl<'g> Trainer<'g> {
 
     pub fn set_lr(&mut self, lr: f64) {
         self.config.adam.lr = lr;
-        match &mut self.engine {
-            Engine::Cpu(c) => c.adam.lr = lr,
-            Engine::Gpu(g) => g.adam.lr = lr,
-        }
+        self.engine.set_lr(lr);
     }
 
     pub fn config(&self) -> &StepConfig {
@@ -351,16 +367,11 @@ impl<'g> Trainer<'g> {
         }
     }
 
-    fn slot_values(&self) -> Result<Vec<Tensor>> {
-        match &self.engine {
-            Engine::Cpu(c) => Ok(c.slots.clone()),
-            Engine::Gpu(g) => g.slots.iter().map(|t| g.gpu().download(t)).collect(),
-        }
-    }
-
     /// The current weights and running statistics.
     pub fn model(&self) -> Result<ResNet18> {
-        Ok(self.graph.to_model(&self.template, self.slot_values()?))
+        Ok(self
+            .graph
+            .to_model(&self.template, self.engine.slot_values()?))
     }
 
     pub fn adam_state(&self) -> Result<AdamState> {
