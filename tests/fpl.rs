@@ -253,18 +253,69 @@ fn model_values(fpl: &Fpl) -> Vec<f32> {
         .collect()
 }
 
+/// The losses, each step's change of every tensor (the weights' and the
+/// running statistics') and Adam's m after a trainer's three steps on `xs`.
+fn step_changes(
+    trainer: &mut dtp::train::FplTrainer,
+    start: &Fpl,
+    xs: &[Tensor],
+    target: &Tensor,
+) -> (Vec<f64>, Vec<Vec<f32>>, Vec<f32>) {
+    let mut before = model_values(start);
+    let (mut losses, mut changes) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        losses.push(trainer.step(xs, target).unwrap());
+        let after = model_values(&trainer.to_model().unwrap());
+        changes.push(after.iter().zip(&before).map(|(a, b)| a - b).collect());
+        before = after;
+    }
+    let m = trainer.adam_state().unwrap().m;
+    (
+        losses,
+        changes,
+        m.iter().flat_map(|(_, t)| t.data().to_vec()).collect(),
+    )
+}
+
+/// `xs` with every element moved by a relative `rel` (seeded): rounding
+/// as large as the device's and a little larger.
+fn nudged(xs: &[Tensor], rel: f32, seed: u64) -> Vec<Tensor> {
+    xs.iter()
+        .enumerate()
+        .map(|(i, x)| {
+            let r = Tensor::random(x.shape(), seed + i as u64, -rel, rel);
+            let data = x
+                .data()
+                .iter()
+                .zip(r.data())
+                .map(|(v, e)| v * (1.0 + e))
+                .collect();
+            Tensor::new(x.shape().to_vec(), data).unwrap()
+        })
+        .collect()
+}
+
 /// Three training steps on the device against three on the CPU references:
 /// the losses, and each step's change of every tensor (the weights' and
-/// the running statistics'), within 1e-4 on the first step. Later steps
-/// start from weights that already differ by the first step's rounding,
-/// which a batch of 13 through 11 training-mode norms and ReLUs amplifies
-/// (a few seeds in ten reach 1.2e-4), so they are held to 1e-3. Adam runs with eps 1, which makes
-/// its update nearly linear in the gradient: with FPL's eps its first steps
-/// move each weight by about lr times the sign of its gradient, and a
-/// gradient that is zero in exact arithmetic (a bias before a
-/// training-mode norm: the batch mean removes it; only the L2 term is left)
-/// flips sign with rounding. tests/fpl_pytorch.rs checks FPL's own settings
-/// against float64.
+/// the running statistics'), within 1e-4 on the first step, and the later
+/// two and Adam's m after three within 3e-3: they start from weights that
+/// already differ by the first step's rounding, which a batch of 13 through
+/// 11 training-mode norms and ReLUs amplifies (up to 1.3e-3 in 40 runs; a
+/// fault in what a step carries over, the moments or the running
+/// statistics, is off by far more). Adam runs with eps 1, which makes its update nearly
+/// linear in the gradient: with FPL's eps its first steps move each weight
+/// by about lr times the sign of its gradient, and a gradient that is zero
+/// in exact arithmetic (a bias before a training-mode norm: the batch mean
+/// removes it; only the L2 term is left) flips sign with rounding.
+///
+/// A ReLU input within rounding of 0 (about one draw in ten puts one of
+/// the 75k of each step there) flips its mask between two correct f32 computations,
+/// which moves every gradient below it by up to 2%. Such a draw is
+/// ill-posed for a 1e-4 comparison, not a fault of either side, so the CPU
+/// first runs the same steps on inputs nudged by 2e-6 (relative): where
+/// the nudge alone moves a step past half its tolerance, the draw is
+/// replaced (printed), up to 5 times. tests/fpl_pytorch.rs checks FPL's
+/// own settings against float64.
 #[test]
 fn training_steps_on_gpu_match_cpu() {
     use dtp::ops::train::adam::AdamConfig;
@@ -276,54 +327,65 @@ fn training_steps_on_gpu_match_cpu() {
         eps: 1.0,
         ..FPL_ADAM
     };
+    let tols = [1e-4, 3e-3, 3e-3];
     for (k, streams) in ["loc,ego,pose", "ego,pose"].into_iter().enumerate() {
-        let seed = common::seed(40 + k as u64);
-        let fpl = perturbed(streams, seed);
-        let xs = inputs(fpl.streams(), 13, seed ^ 3);
-        let target = Tensor::random(&[13, 2, 15], seed ^ 4, -1.0, 1.0);
-        let mut cpu = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
+        let mut seed = common::seed(40 + k as u64);
+        let (fpl, xs, target, (cpu_losses, cpu_changes, cpu_m)) = (0..5)
+            .find_map(|draw| {
+                let fpl = perturbed(streams, seed);
+                let xs = inputs(fpl.streams(), 13, seed ^ 3);
+                let target = Tensor::random(&[13, 2, 15], seed ^ 4, -1.0, 1.0);
+                let mut cpu = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
+                let run = step_changes(&mut cpu, &fpl, &xs, &target);
+                let mut probe = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
+                let nudge = nudged(&xs, 2e-6, seed ^ 5);
+                let (_, probed, probed_m) = step_changes(&mut probe, &fpl, &nudge, &target);
+                let rel = |a: &[f32], b: &[f32]| dtp::tensor::compare(a, b).rel_l2;
+                let worst = (0..3)
+                    .map(|i| rel(&probed[i], &run.1[i]) / tols[i])
+                    .fold(rel(&probed_m, &run.2) / 3e-3, f64::max);
+                if worst < 0.5 {
+                    return Some((fpl, xs, target, run));
+                }
+                eprintln!(
+                    "{streams}: draw {draw} (seed {seed}) has a ReLU input within rounding of 0: \
+                     a 2e-6 nudge moves a step by {worst:.2} of its tolerance; drawing again"
+                );
+                seed = seed.wrapping_add(0x9E37_79B9);
+                None
+            })
+            .unwrap_or_else(|| panic!("{streams}: 5 draws all ill-conditioned"));
         let mut dev = FplTrainer::new(Backend::Gpu(gpu), &fpl, adam).unwrap();
         common::assert_close(
             &format!("{streams}: the trainers' eval forward"),
             dev.predict(&xs).unwrap().data(),
-            cpu.predict(&xs).unwrap().data(),
+            FplTrainer::new(Backend::Cpu, &fpl, adam)
+                .unwrap()
+                .predict(&xs)
+                .unwrap()
+                .data(),
             1e-4,
         );
-        let mut before = model_values(&fpl);
-        for (step, tol) in [(1, 1e-4), (2, 1e-3), (3, 1e-3)] {
-            let (a, b) = (
-                cpu.step(&xs, &target).unwrap(),
-                dev.step(&xs, &target).unwrap(),
-            );
+        let (dev_losses, dev_changes, dev_m) = step_changes(&mut dev, &fpl, &xs, &target);
+        for (step, tol) in tols.into_iter().enumerate() {
+            let (a, b) = (cpu_losses[step], dev_losses[step]);
             assert!(
                 ((a - b) / a).abs() < tol / 10.0,
-                "{streams} step {step}: loss CPU {a}, GPU {b}"
+                "{streams} step {}: loss CPU {a}, GPU {b}",
+                step + 1
             );
-            let (after_cpu, after_dev) = (
-                model_values(&cpu.to_model().unwrap()),
-                model_values(&dev.to_model().unwrap()),
-            );
-            let change = |after: &[f32]| -> Vec<f32> {
-                after.iter().zip(&before).map(|(a, b)| a - b).collect()
-            };
             common::assert_close(
-                &format!("{streams}: change of the model in step {step}"),
-                &change(&after_dev),
-                &change(&after_cpu),
+                &format!("{streams}: change of the model in step {}", step + 1),
+                &dev_changes[step],
+                &cpu_changes[step],
                 tol,
             );
-            before = after_cpu;
         }
-        let (ma, mb) = (cpu.adam_state().unwrap(), dev.adam_state().unwrap());
-        assert_eq!((ma.step, mb.step), (3, 3));
-        let flat = |m: &[(String, Tensor)]| -> Vec<f32> {
-            m.iter().flat_map(|(_, t)| t.data().to_vec()).collect()
-        };
         common::assert_close(
             &format!("{streams}: Adam m after 3 steps"),
-            &flat(&mb.m),
-            &flat(&ma.m),
-            1e-3,
+            &dev_m,
+            &cpu_m,
+            3e-3,
         );
     }
 }

@@ -4,7 +4,9 @@
 //! tracks, occluded and small boxes dropped, 25 consecutive steps); each is
 //! matched to the pipeline's forecast for the same pedestrian at the same
 //! step. CV and CA come out of the pipeline too, so on the samples that all
-//! get a forecast their rows equal `dtp baselines`'s.
+//! get a forecast their rows equal `dtp baselines`'s. With `--fpl-weights`
+//! FPL forecasts in the same pass (`pipeline::fpl`); each method's row is
+//! over the samples it forecast.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -14,11 +16,14 @@ use serde::Serialize;
 use super::baselines::{print_table, Row};
 use super::protocol::ProtocolArgs;
 use crate::cli::Global;
+use crate::data::poses::read_poses;
 use crate::data::splits::Split;
 use crate::data::tracks::jaad_boxes;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::models::fpl::{Fpl, FplStream};
 use crate::models::DtpModel;
+use crate::pipeline::fpl::FplSetup;
 use crate::pipeline::render::VIDEO_EXTENSIONS;
 use crate::pipeline::run::{run_with_tracks, RunOptions};
 use crate::pipeline::source::OnCorrupt;
@@ -39,6 +44,15 @@ pub struct Args {
     /// DTP ResNet-18 weights; without them only CV and CA are evaluated.
     #[arg(long)]
     pub dtp_weights: Option<PathBuf>,
+    /// FPL weights (`dtp train --model fpl`): an FPL row beside the others.
+    /// Its ego stream reads --flow's flow, its pose stream --poses.
+    #[arg(long)]
+    pub fpl_weights: Option<PathBuf>,
+    /// Folder of `dtp pose` files, one per video (`video_0001.csv`, made
+    /// with `--tracks` the video's JAAD XML), for an FPL model with the
+    /// pose stream.
+    #[arg(long, value_name = "DIR", requires = "fpl_weights")]
+    pub poses: Option<PathBuf>,
     /// Videos to evaluate on: test 250-346 (the paper's), train, val (needs --fold), all.
     #[arg(long, value_enum, default_value = "test")]
     pub split: Split,
@@ -95,26 +109,39 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         .as_deref()
         .map(DtpModel::load)
         .transpose()?;
+    let fpl = args.fpl_weights.as_deref().map(Fpl::load).transpose()?;
+    if let (Some(f), Some(w), None) = (&fpl, &args.fpl_weights, &args.poses) {
+        // Refused before any video is decoded.
+        FplSetup::new(f.clone(), None, w)?;
+    }
+    let fpl_flow = fpl
+        .as_ref()
+        .is_some_and(|f| f.streams().contains(FplStream::Ego));
     match (&model, &args.flow) {
-        (None, Some(flow)) => {
+        (None, Some(flow)) if !fpl_flow => {
             return Err(Error::Invalid(format!(
-                "--flow {flow} has no effect without --dtp-weights: flow feeds only DTP \
-                 (CV and CA come from the annotations); drop --flow or give --dtp-weights"
+                "--flow {flow} has no effect without --dtp-weights or an FPL model with the \
+                 ego stream: flow feeds only those (CV and CA come from the annotations); drop \
+                 --flow or give --dtp-weights"
             )))
         }
-        (Some(m), Some(flow)) if m.input == crate::models::dtp::DtpInput::Rgb => {
+        (Some(m), Some(flow)) if m.input == crate::models::dtp::DtpInput::Rgb && !fpl_flow => {
             return Err(Error::Invalid(format!(
                 "--flow {flow} has no effect with an RGB-input model (it reads RGB crops, \
                  not flow); drop --flow"
             )))
         }
-        (None, None) => eprintln!("no --dtp-weights: evaluating CV and CA only"),
         _ => {}
     }
+    if model.is_none() && fpl.is_none() {
+        eprintln!("no --dtp-weights or --fpl-weights: evaluating CV and CA only");
+    }
     let flow = args.flow.clone().unwrap_or(FlowBackend::Farneback);
-    // Only DTP needs the device.
-    let gpu = model.as_ref().map(|_| global.gpu()).transpose()?;
-    let mut acc = [(); 3].map(|()| MetricsAccumulator::new());
+    // Only DTP and FPL need the device.
+    let gpu = (model.is_some() || fpl.is_some())
+        .then(|| global.gpu())
+        .transpose()?;
+    let mut acc = [(); 4].map(|()| MetricsAccumulator::new());
     let (mut videos_run, mut samples, mut forecast) = (0, 0, 0);
     let mut missing = Vec::new();
     for (vi, video) in loaded.videos.iter().enumerate() {
@@ -123,9 +150,21 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             continue;
         };
         eprintln!("{}: {}", video.name, path.display());
+        let fpl = match (&fpl, &args.fpl_weights) {
+            (Some(f), Some(w)) => {
+                let poses = args
+                    .poses
+                    .as_ref()
+                    .map(|dir| read_poses(dir.join(format!("{}.csv", video.name))))
+                    .transpose()?;
+                Some(FplSetup::new(f.clone(), poses, w)?)
+            }
+            _ => None,
+        };
         let opts = RunOptions {
             flow: flow.clone(),
             on_corrupt: args.on_corrupt,
+            fpl,
             ..RunOptions::new(&path, &video.path)
         };
         let boxes = jaad_boxes(video, Some(&protocol.labels));
@@ -153,6 +192,9 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             if let Some(d) = &f.dtp {
                 acc[2].add(d, &s.future);
             }
+            if let Some(p) = &f.fpl {
+                acc[3].add(p, &s.future);
+            }
         }
     }
     if !missing.is_empty() {
@@ -175,11 +217,15 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             ),
         ));
     }
-    let names = ["CV", "CA", "DTP"];
+    let names = ["CV", "CA", "DTP", "FPL"];
     let rows: Vec<Row> = names
         .iter()
         .zip(&acc)
-        .filter(|(name, _)| **name != "DTP" || model.is_some())
+        .filter(|(name, _)| match **name {
+            "DTP" => model.is_some(),
+            "FPL" => fpl.is_some(),
+            _ => true,
+        })
         .map(|(&method, a)| Row::new(method, &a.finish(), false))
         .collect();
     let report = Report {
@@ -197,7 +243,7 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         return Ok(());
     }
     println!(
-        "JAAD {} ({}): {} of {} videos run, {} samples, {} forecast; flow {}, {}",
+        "JAAD {} ({}): {} of {} videos run, {} samples, {} forecast; flow {}, {}{}",
         report.split,
         loaded.subset.describe(),
         report.videos_run,
@@ -209,6 +255,10 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
             "DTP"
         } else {
             "no DTP weights"
+        },
+        match &fpl {
+            Some(f) => format!(", FPL ({}, {})", f.streams(), f.target.name()),
+            None => String::new(),
         }
     );
     print_table(&report.rows);

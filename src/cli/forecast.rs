@@ -13,12 +13,15 @@ use crate::cli::Global;
 use crate::data::atomic::{Outputs, Temporary};
 use crate::data::forecasts::forecasts_csv;
 use crate::data::mot::format_mot;
+use crate::data::poses::read_poses;
 use crate::detect::DetectorSpec;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
+use crate::models::fpl::Fpl;
 use crate::models::{DtpInput, DtpModel};
 use crate::online::jsonl::JsonLines;
 use crate::online::{run_video, OnlineConfig, VideoOptions};
+use crate::pipeline::fpl::FplSetup;
 use crate::pipeline::run::{run, RunOptions, RunSummary};
 use crate::pipeline::source::OnCorrupt;
 
@@ -72,6 +75,15 @@ pub struct Args {
     /// DTP ResNet-18 weights; without them only CV and CA are forecast.
     #[arg(long)]
     pub dtp_weights: Option<PathBuf>,
+    /// FPL weights (`dtp train --model fpl`): FPL's forecasts beside the
+    /// others (the CSV's `fpl_*` columns). With --tracks; its ego stream
+    /// reads --flow's flow, its pose stream --poses.
+    #[arg(long)]
+    pub fpl_weights: Option<PathBuf>,
+    /// The poses of --tracks' pedestrians (`dtp pose --video V --tracks T`),
+    /// for an FPL model with the pose stream.
+    #[arg(long, requires = "fpl_weights")]
+    pub poses: Option<PathBuf>,
     /// The forecasts CSV (header in README), written when the run ends.
     /// One of -o, --jsonl and --render is needed.
     #[arg(short, long)]
@@ -159,6 +171,8 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             .map(|p| ("--detector", p)),
     );
     inputs.extend(args.dtp_weights.as_deref().map(|w| ("--dtp-weights", w)));
+    inputs.extend(args.fpl_weights.as_deref().map(|w| ("--fpl-weights", w)));
+    inputs.extend(args.poses.as_deref().map(|p| ("--poses", p)));
     inputs.extend(
         args.flow
             .as_ref()
@@ -174,10 +188,11 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             crate::data::atomic::check_folder_keeps_inputs("--render", &dir, &ours, &inputs)?;
         }
     }
-    if let (Some(flow), None) = (&args.flow, &args.dtp_weights) {
+    if let (Some(w), None) = (&args.fpl_weights, &args.tracks) {
         return Err(Error::Invalid(format!(
-            "--flow {flow} has no effect without --dtp-weights: flow feeds only DTP \
-             (CV and CA come from the tracks); drop --flow or give --dtp-weights"
+            "--fpl-weights {} goes with --tracks: FPL does not run in the detect-and-track \
+             pass yet; write the tracks with `dtp annotate` first",
+            w.display()
         )));
     }
     // The weights before any decoding: a wrong file fails first.
@@ -186,15 +201,33 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         .as_deref()
         .map(DtpModel::load)
         .transpose()?;
-    if let (Some(flow), Some(m), Some(w)) = (&args.flow, &model, &args.dtp_weights) {
-        if m.input == DtpInput::Rgb {
-            return Err(Error::file(
-                w,
-                format!(
-                    "--flow {flow} has no effect with an RGB-input model (it reads RGB crops, \
-                     not flow); drop --flow"
-                ),
-            ));
+    let fpl = match &args.fpl_weights {
+        Some(w) => {
+            let poses = args.poses.as_deref().map(read_poses).transpose()?;
+            Some(FplSetup::new(Fpl::load(w)?, poses, w)?)
+        }
+        None => None,
+    };
+    if let Some(flow) = &args.flow {
+        let fpl_flow = fpl.as_ref().is_some_and(FplSetup::needs_flow);
+        match (&model, &args.dtp_weights) {
+            (None, _) if !fpl_flow => {
+                return Err(Error::Invalid(format!(
+                    "--flow {flow} has no effect without --dtp-weights or an FPL model with the \
+                     ego stream: flow feeds only those (CV and CA come from the tracks); drop \
+                     --flow or give --dtp-weights"
+                )))
+            }
+            (Some(m), Some(w)) if m.input == DtpInput::Rgb && !fpl_flow => {
+                return Err(Error::file(
+                    w,
+                    format!(
+                        "--flow {flow} has no effect with an RGB-input model (it reads RGB \
+                         crops, not flow); drop --flow"
+                    ),
+                ));
+            }
+            _ => {}
         }
     }
     // Errors name the user's --render, not the hidden file staged for it.
@@ -226,11 +259,11 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
     if model.is_none() {
         eprintln!("no --dtp-weights: forecasting CV and CA only");
     }
-    let gpu = (model.is_some() || detector_on_gpu)
+    let gpu = (model.is_some() || fpl.is_some() || detector_on_gpu)
         .then(|| global.gpu())
         .transpose()?;
     let mut jsonl = args.jsonl.as_deref().map(JsonLines::create).transpose()?;
-    let (summary, tracks, (made, with_dtp)) = match (&args.tracks, &detector) {
+    let (summary, tracks, (made, with_dtp, with_fpl)) = match (&args.tracks, &detector) {
         (Some(tracks), _) => {
             let summary = run(
                 gpu.as_ref(),
@@ -242,13 +275,15 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     render,
                     fps: args.fps,
                     on_corrupt: args.on_corrupt,
+                    fpl,
                 },
                 model.as_ref(),
             )
             .map_err(shown)?;
             let made = summary.forecasts.len() as u64;
             let dtp = summary.forecasts.iter().filter(|f| f.dtp.is_some()).count() as u64;
-            (summary, None, (made, dtp))
+            let fpl = summary.forecasts.iter().filter(|f| f.fpl.is_some()).count() as u64;
+            (summary, None, (made, dtp, Some(fpl)))
         }
         (None, Some(detector)) => {
             let config = OnlineConfig {
@@ -277,7 +312,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     s.dropped, s.lost_steps, s.steps
                 );
             }
-            let counts = (s.forecast_count, s.dtp_count);
+            let counts = (s.forecast_count, s.dtp_count, None);
             let summary = RunSummary {
                 steps: s.steps,
                 forecasts: s.forecasts,
@@ -312,10 +347,11 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
         wrote.push(format!("{n} JSON lines to {}", j.display()));
     }
     eprintln!(
-        "{} steps, {} forecasts ({} with DTP) in {:.1} s{}; wrote {}{}",
+        "{} steps, {} forecasts ({} with DTP{}) in {:.1} s{}; wrote {}{}",
         summary.steps,
         made,
         with_dtp,
+        with_fpl.map_or(String::new(), |n| format!(", {n} with FPL")),
         summary.seconds,
         match summary.warnings.len() {
             0 => String::new(),

@@ -15,6 +15,8 @@ pub const GRID_COLS: usize = 4;
 pub const GRID_ROWS: usize = 3;
 /// Numbers per frame pair: a (dx, dy) mean per cell.
 pub const EGO_DIM: usize = 2 * GRID_COLS * GRID_ROWS;
+// FPL's ego stream is this feature.
+const _: () = assert!(EGO_DIM == crate::models::fpl::EGO_DIM);
 
 /// The column names of the feature, in order (`r0c0_dx`, `r0c0_dy`, ...).
 pub fn ego_columns() -> Vec<String> {

@@ -148,7 +148,7 @@ impl<'g> OnlinePipeline<'g> {
         config: &OnlineConfig,
         model: Option<&DtpModel>,
     ) -> Result<Self> {
-        let stepper = Stepper::new(gpu, model, &config.flow)?;
+        let stepper = Stepper::new(gpu, model, None, &config.flow)?;
         Ok(OnlinePipeline {
             detector,
             tracker: FrameTracker::new(&config.source, config.fps, &config.params)?,
@@ -356,7 +356,7 @@ impl<'g> OnlinePipeline<'g> {
                     source: None,
                 },
             };
-            let forecasts = self.stepper.step(step, picture, &boxes)?;
+            let forecasts = self.stepper.step(step, index, picture, &boxes)?;
             if image.is_some() {
                 let t = &mut self.timing;
                 t.flow += self.stepper.last_flow_seconds;

@@ -533,6 +533,7 @@ impl<'g> Forecaster<'g> {
                 ca: constant_acceleration(&past, &self.config.ca),
                 past,
                 dtp,
+                fpl: None,
             })
             .collect())
     }

@@ -3,6 +3,7 @@
 //! CV-corrected head.
 
 pub mod forecaster;
+pub mod fpl;
 pub mod handoff;
 pub mod pose;
 pub mod render;

@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use super::fpl::FplSetup;
 use super::render::{RenderSink, RenderTarget};
 use super::source::{Decoder, Event, OnCorrupt, Picture, SourceOptions};
 use super::stepper::Stepper;
@@ -28,6 +29,8 @@ pub struct RunOptions {
     /// Frame rate of a folder of images; for a video it overrides the container's.
     pub fps: Option<f64>,
     pub on_corrupt: OnCorrupt,
+    /// An FPL model (and its poses) forecasting beside DTP, CV and CA.
+    pub fpl: Option<FplSetup>,
 }
 
 impl RunOptions {
@@ -41,6 +44,7 @@ impl RunOptions {
             render: None,
             fps: None,
             on_corrupt: OnCorrupt::Stop,
+            fpl: None,
         }
     }
 }
@@ -77,7 +81,7 @@ pub fn run_with_tracks(
     track_size: Option<(u32, u32)>,
 ) -> Result<RunSummary> {
     let start = std::time::Instant::now();
-    let mut stepper = Stepper::new(gpu, model, &opts.flow)?;
+    let mut stepper = Stepper::new(gpu, model, opts.fpl.clone(), &opts.flow)?;
     let mut warnings = Vec::new();
     let mut decoder = Decoder::spawn(SourceOptions {
         path: opts.video.clone(),
@@ -160,7 +164,7 @@ pub fn run_with_tracks(
                 outside.push((*id, f));
             }
         }
-        let out = stepper.step(sf.step, picture, &boxes)?;
+        let out = stepper.step(sf.step, f, picture, &boxes)?;
         if let Some(r) = &mut render {
             r.send(sf.step, source, &out)?;
         }

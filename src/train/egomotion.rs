@@ -29,6 +29,7 @@ use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::egomotion::{ego_columns, grid_flow, EGO_DIM};
 use crate::flow::FlowBackend;
+use crate::models::fpl::ego_stream;
 use crate::pipeline::source::{Decoder, Event, Picture, SourceOptions};
 use crate::trajectory::PAST;
 
@@ -245,22 +246,17 @@ impl EgoCache {
     }
 }
 
-/// A sample's ego stream `[EGO_DIM][PAST]` (channels, then time): FPL's
-/// accumulated grid flow, zero at the first observed step t-9 and, at each
-/// later one, the sum of the grid flows into the steps since (the same 9
-/// flows the DTP stack uses). Errors name the samples file, line and step.
-// The stream is [channel][time], filled one time step at a time.
-#[allow(clippy::needless_range_loop)]
-pub fn ego_stream(
+/// A sample's ego stream `[EGO_DIM][PAST]` (`models::fpl::ego_stream`)
+/// from its video's table. Errors name the samples file, line and step.
+pub fn sample_ego(
     table: &EgoTable,
     sample: &TrainSample,
     samples_file: &Path,
 ) -> Result<[[f32; PAST]; EGO_DIM]> {
-    let mut out = [[0f32; PAST]; EGO_DIM];
-    let mut acc = [0f64; EGO_DIM];
     let first = sample.step + 1 - PAST as u64;
-    for i in 1..PAST {
-        let step = first + i as u64;
+    let mut flows = [[0f32; EGO_DIM]; PAST - 1];
+    for (i, f) in flows.iter_mut().enumerate() {
+        let step = first + 1 + i as u64;
         let (_, g) = table.rows.get(&step).ok_or_else(|| {
             Error::line(
                 samples_file,
@@ -272,12 +268,9 @@ pub fn ego_stream(
                 ),
             )
         })?;
-        for (c, v) in g.iter().enumerate() {
-            acc[c] += *v as f64;
-            out[c][i] = acc[c] as f32;
-        }
+        *f = *g;
     }
-    Ok(out)
+    Ok(ego_stream(&flows))
 }
 
 #[cfg(test)]
@@ -308,7 +301,7 @@ mod tests {
                 (2 * s, std::array::from_fn(|c| s as f32 + c as f32 * 0.5)),
             );
         }
-        let e = ego_stream(&t, &sample(20), Path::new("s.csv")).unwrap();
+        let e = sample_ego(&t, &sample(20), Path::new("s.csv")).unwrap();
         // Steps 11..=20 observed: zero at 11, then 12, 12+13, ...
         for (c, row) in e.iter().enumerate() {
             assert_eq!(row[0], 0.0);
@@ -326,7 +319,7 @@ mod tests {
         assert_eq!(EgoTable::read(&p).unwrap(), t);
         // A missing step names the file, line, video and step.
         t.rows.remove(&15);
-        let err = ego_stream(&t, &sample(20), Path::new("s.csv"))
+        let err = sample_ego(&t, &sample(20), Path::new("s.csv"))
             .unwrap_err()
             .to_string();
         assert!(

@@ -1,6 +1,7 @@
 //! FPL's pose stream (docs/fpl.md, "Pose") from `dtp pose` files: per
 //! observed step, the 18 OpenPose keypoints relative to the hip midpoint
-//! over the neck-hip distance, as FPL normalises OpenPose's output.
+//! over the neck-hip distance, as FPL normalises OpenPose's output
+//! (`models::fpl::normalise_pose`).
 //!
 //! - A step's frame is the source frame the 15 fps time base keeps for it
 //!   (`data::timebase::frame_of_step`, at the video's frame rate).
@@ -19,42 +20,11 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use super::data::TrainSample;
-use crate::data::poses::{Pose, Poses};
+use crate::data::poses::Poses;
 use crate::data::timebase::frame_of_step;
 use crate::error::{Error, Result};
+use crate::models::fpl::{normalise_pose, POSE_DIM};
 use crate::trajectory::PAST;
-
-/// Channels: (x, y) of each of the 18 keypoints, `2 * k + {0, 1}`.
-pub const POSE_DIM: usize = 36;
-
-const NECK: usize = 1;
-const R_HIP: usize = 8;
-const L_HIP: usize = 11;
-/// FPL's floor on the scale, against a division by zero.
-const MIN_SCALE: f32 = 1e-8;
-
-/// One frame's 36 values (see the module comment).
-pub fn normalise_pose(p: &Pose) -> [f32; POSE_DIM] {
-    let k = &p.keypoints;
-    let mut out = [0f32; POSE_DIM];
-    if !(k[NECK].found && k[R_HIP].found && k[L_HIP].found) {
-        return out;
-    }
-    let (hx, hy) = (
-        (k[R_HIP].x + k[L_HIP].x) / 2.0,
-        (k[R_HIP].y + k[L_HIP].y) / 2.0,
-    );
-    let scale = ((k[NECK].x - hx).powi(2) + (k[NECK].y - hy).powi(2))
-        .sqrt()
-        .max(MIN_SCALE);
-    for (j, kp) in k.iter().enumerate() {
-        if kp.found {
-            out[2 * j] = (kp.x - hx) / scale;
-            out[2 * j + 1] = (kp.y - hy) / scale;
-        }
-    }
-    out
-}
 
 /// JAAD ped ids to `dtp pose`'s track numbers, per video.
 #[derive(Clone, Debug, Default)]
@@ -142,7 +112,8 @@ pub fn read_pose_files(dir: &Path, videos: &[String]) -> Result<BTreeMap<String,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::poses::{poses_csv, read_poses, Keypoint};
+    use crate::data::poses::{poses_csv, read_poses, Keypoint, Pose};
+    use crate::models::fpl::{L_HIP, NECK, R_HIP};
     use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE};
     use glam::Vec2;
 

@@ -18,9 +18,9 @@ use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{EpochRecord, RunState, Validation};
 use super::data::{find_videos, read_samples, split_by_track, TrainSample};
-use super::egomotion::{ego_stream, EgoCache, EgoTable};
+use super::egomotion::{sample_ego, EgoCache, EgoTable};
 use super::fpl::{FplTrainer, FPL_ADAM};
-use super::fpl_data::{forecast, loc_stream, target, ChannelStats, TARGET_LEN};
+use super::fpl_data::{channel_stats, sample_loc, target};
 use super::fpl_pose::{pose_stream, read_pose_files, JaadIds};
 use super::run::{epoch_order, write_log};
 use crate::data::poses::Poses;
@@ -31,7 +31,9 @@ use crate::data::progress::{clock, Progress};
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
-use crate::models::fpl::{Fpl, FplNorm, FplStream, FplStreams, FplTarget, Stats, FPL_OUT};
+use crate::models::fpl::{
+    forecast, Fpl, FplNorm, FplStream, FplStreams, FplTarget, Stats, FPL_OUT, TARGET_LEN,
+};
 use crate::models::DtpInput;
 use crate::ops::train::adam::AdamConfig;
 use crate::ops::Backend;
@@ -146,7 +148,7 @@ fn raw_streams(
             samples
                 .iter()
                 .map(|x| match s {
-                    FplStream::Loc => Ok(loc_stream(x).concat()),
+                    FplStream::Loc => Ok(sample_loc(x).concat()),
                     FplStream::Ego => {
                         let table = ego.get(&x.video).ok_or_else(|| {
                             Error::line(
@@ -155,7 +157,7 @@ fn raw_streams(
                                 format!("no ego-motion for video {}", x.video),
                             )
                         })?;
-                        Ok(ego_stream(table, x, file)?.concat())
+                        Ok(sample_ego(table, x, file)?.concat())
                     }
                     FplStream::Pose => {
                         let (poses, fps) = pose.poses.get(&x.video).ok_or_else(|| {
@@ -347,11 +349,7 @@ fn check_options(o: &FplOptions) -> Result<()> {
 fn fit_norm(streams: &FplStreams, train: &Prepared) -> Result<FplNorm> {
     let mut norm = FplNorm::identity(streams);
     for (k, s) in streams.iter().enumerate() {
-        let st = ChannelStats::of(&train.streams[k], s.dim(), s.name())?;
-        norm.streams[k].1 = Stats {
-            mean: st.mean,
-            std: st.std,
-        };
+        norm.streams[k].1 = channel_stats(&train.streams[k], s.dim(), s.name())?;
     }
     let loc = norm
         .stream(FplStream::Loc)
@@ -366,12 +364,8 @@ fn fit_norm(streams: &FplStreams, train: &Prepared) -> Result<FplNorm> {
 fn normalise(streams: &FplStreams, norm: &FplNorm, set: &mut Prepared) {
     for (k, s) in streams.iter().enumerate() {
         let stats = norm.stream(s).expect("every stream has its norm");
-        let st = ChannelStats {
-            mean: stats.mean.clone(),
-            std: stats.std.clone(),
-        };
         for row in &mut set.streams[k] {
-            st.normalise(row);
+            stats.normalise(row);
         }
     }
 }

@@ -125,4 +125,6 @@ pub struct Forecast {
     pub ca: [Vec2; FUTURE],
     /// With a model and its m consecutive flows (or, RGB, a crop now).
     pub dtp: Option<[Vec2; FUTURE]>,
+    /// With an FPL model and its streams' inputs (`pipeline::fpl`).
+    pub fpl: Option<[Vec2; FUTURE]>,
 }

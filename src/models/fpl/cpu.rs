@@ -402,7 +402,7 @@ fn dtp_file(path: &Path) -> Error {
     Error::file(
         path,
         "this is a DTP weights file (a ResNet-18), not an FPL one: load it as DTP (`dtp forecast \
-         --weights`), or give the FPL weights `dtp train --model fpl` wrote",
+         --dtp-weights`), or give the FPL weights `dtp train --model fpl` wrote",
     )
 }
 

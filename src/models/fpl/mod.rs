@@ -17,9 +17,14 @@
 
 mod cpu;
 mod gpu;
+mod streams;
 
 pub use cpu::{input_4d, prepare_inputs, Conv1d, ConvT1d, Fpl, FplNorm, Stats};
 pub use gpu::GpuFpl;
+pub use streams::{
+    ego_stream, forecast, loc_stream, normalise_pose, EGO_DIM, LOC_DIM, L_HIP, NECK, POSE_DIM,
+    R_HIP, TARGET_LEN,
+};
 
 use std::fmt;
 use std::str::FromStr;
@@ -63,7 +68,7 @@ impl FplStream {
     pub const ALL: [FplStream; 3] = [FplStream::Loc, FplStream::Ego, FplStream::Pose];
 
     /// Features per step.
-    pub fn dim(self) -> usize {
+    pub const fn dim(self) -> usize {
         match self {
             FplStream::Loc => 3,
             FplStream::Ego => 24,
