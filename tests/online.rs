@@ -119,7 +119,12 @@ fn dtp_forecasts_online_equal_offline() {
     let w = asset("models/dtp_vtest.safetensors");
     let forecast = ["--dtp-weights", w.to_str().unwrap(), "--frames", "11"];
     let (_, _, off, on) = both(&dir, &detections(), &["--min-steps", "1"], &forecast);
-    let with_dtp = off.lines().skip(1).filter(|l| !l.contains(",,")).count();
+    // Column 4 is dtp_x1, empty on a row without DTP.
+    let with_dtp = off
+        .lines()
+        .skip(1)
+        .filter(|l| !l.split(',').nth(4).unwrap().is_empty())
+        .count();
     assert!(with_dtp > 0, "no DTP forecasts to compare:\n{off}");
     assert_eq!(off, on);
     std::fs::remove_dir_all(&dir).ok();

@@ -344,12 +344,18 @@ fn check_options(o: &FplOptions) -> Result<()> {
     Ok(())
 }
 
-/// The normalisation from the training samples' raw streams; the target's
+/// The normalisation from the training samples' raw streams: loc by its
+/// mean and deviation, ego and pose raw (identity), as FPL feeds them (a
+/// per-channel scale would blow up a grid cell that barely moves in the
+/// training video, e.g. a static camera's empty corner, into values far out
+/// of range wherever a pedestrian later walks through it). The target's
 /// scale is the loc stream's x and y deviation.
 fn fit_norm(streams: &FplStreams, train: &Prepared) -> Result<FplNorm> {
     let mut norm = FplNorm::identity(streams);
     for (k, s) in streams.iter().enumerate() {
-        norm.streams[k].1 = channel_stats(&train.streams[k], s.dim(), s.name())?;
+        if s == FplStream::Loc {
+            norm.streams[k].1 = channel_stats(&train.streams[k], s.dim(), s.name())?;
+        }
     }
     let loc = norm
         .stream(FplStream::Loc)
