@@ -158,24 +158,46 @@ impl<'g> Pass<'g> {
     /// values it inlines into the shader, so only a launch with the real
     /// params builds the variant the real dispatch will use. A model
     /// records a forward on an unfilled input and calls this when it is
-    /// built; `-v` logs the count and time.
+    /// built; `-v` logs the count and time, `RUST_LOG=dtp=trace` each kernel's.
     pub fn compile(&self) -> Result<std::time::Duration> {
         let start = std::time::Instant::now();
         let gpu = self.gpu;
         let kernels = self.kernels();
         gpu.prepare(&kernels);
         let (_params, prepared) = self.prepare();
-        let mut encoder = gpu.device.create_command_encoder(&Default::default());
-        {
-            let mut cpass = encoder.begin_compute_pass(&Default::default());
-            for (pipeline, bg) in &prepared {
-                cpass.set_pipeline(pipeline);
-                cpass.set_bind_group(0, bg, &[]);
-                cpass.dispatch_workgroups(0, 1, 1);
+        let launch = |steps: &[(wgpu::ComputePipeline, wgpu::BindGroup)]| {
+            let mut encoder = gpu.device.create_command_encoder(&Default::default());
+            {
+                let mut cpass = encoder.begin_compute_pass(&Default::default());
+                for (pipeline, bg) in steps {
+                    cpass.set_pipeline(pipeline);
+                    cpass.set_bind_group(0, bg, &[]);
+                    cpass.dispatch_workgroups(0, 1, 1);
+                }
+            }
+            gpu.queue.submit([encoder.finish()]);
+            gpu.wait_idle()
+        };
+        if log::log_enabled!(log::Level::Trace) {
+            // Trace: each kernel's first launch alone, timed (where a
+            // driver's compile time goes), then the rest.
+            let mut seen = Vec::new();
+            for (step, pair) in self.steps.iter().zip(&prepared) {
+                if seen.contains(&step.kernel) {
+                    continue;
+                }
+                seen.push(step.kernel);
+                let t = std::time::Instant::now();
+                launch(std::slice::from_ref(pair))?;
+                log::trace!(
+                    "first launch of {} ({}): {:.2} s",
+                    step.kernel.entry,
+                    step.kernel.shader.file,
+                    t.elapsed().as_secs_f64()
+                );
             }
         }
-        gpu.queue.submit([encoder.finish()]);
-        gpu.wait_idle()?;
+        launch(&prepared)?;
         let took = start.elapsed();
         log::debug!(
             "compiled {} pipelines ({} dispatches) in {:.2} s on {}",
