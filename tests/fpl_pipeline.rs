@@ -249,7 +249,7 @@ fn pose_stream_reads_the_poses_file_by_frame() {
 }
 
 /// `dtp forecast --fpl-weights`: the CSV's fpl columns; a DTP file given
-/// as FPL weights and the reverse, and FPL with --detector, are refused.
+/// as FPL weights and the reverse, and --poses with --detector, are refused.
 #[test]
 fn forecast_cli_writes_fpl_columns_and_refuses_wrong_files() {
     let dir = common::temp_dir("fpl_pipeline", "cli");
@@ -306,8 +306,14 @@ fn forecast_cli_writes_fpl_columns_and_refuses_wrong_files() {
     assert!(e.contains("dtp.safetensors") && e.contains("DTP"), "{e}");
     let e = common::stderr_failed(&base(("--dtp-weights", &fpl_path), &["--tracks", &tracks]));
     assert!(e.contains("fpl.safetensors") && e.contains("FPL"), "{e}");
-    // FPL does not run in the detect-and-track pass.
-    let e = common::stderr_failed(&base(("--fpl-weights", &fpl_path), &["--detector", "hog"]));
-    assert!(e.contains("--fpl-weights") && e.contains("--tracks"), "{e}");
+    // A poses file names a tracks file's tracks, not the detect-and-track
+    // pass's own.
+    let poses = dir.join("poses.csv");
+    std::fs::write(&poses, "").unwrap();
+    let e = common::stderr_failed(&base(
+        ("--fpl-weights", &fpl_path),
+        &["--detector", "hog", "--poses", poses.to_str().unwrap()],
+    ));
+    assert!(e.contains("--poses") && e.contains("--tracks"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

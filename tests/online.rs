@@ -130,6 +130,34 @@ fn dtp_forecasts_online_equal_offline() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// FPL (loc and ego, random weights) in the one pass equals FPL over the
+/// annotated tracks: the same histories, flows and batches.
+#[test]
+fn fpl_forecasts_online_equal_offline() {
+    use dtp::models::fpl::{Fpl, FplTarget};
+    let dir = common::temp_dir("online", "fpl");
+    let w = dir.join("fpl.safetensors");
+    let streams = "loc,ego".parse().unwrap();
+    let mut fpl = Fpl::random(&streams, FplTarget::Correction, common::seed(90));
+    // Loc normalised as training would (pixels), ego raw.
+    fpl.norm.streams[0].1.mean = vec![640.0, 360.0, 150.0];
+    fpl.norm.streams[0].1.std = vec![200.0, 90.0, 60.0];
+    fpl.norm.target.std = vec![200.0, 90.0];
+    fpl.save(&w).unwrap();
+    let forecast = ["--fpl-weights", w.to_str().unwrap(), "--frames", "11"];
+    let (_, _, off, on) = both(&dir, &detections(), &["--min-steps", "1"], &forecast);
+    let header: Vec<&str> = off.lines().next().unwrap().split(',').collect();
+    let x1 = header.iter().position(|c| *c == "fpl_x1").unwrap();
+    let with_fpl = off
+        .lines()
+        .skip(1)
+        .filter(|l| !l.split(',').nth(x1).unwrap().is_empty())
+        .count();
+    assert!(with_fpl > 0, "no FPL forecasts to compare:\n{off}");
+    assert_eq!(off, on);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn push_frame_with_timestamps_gives_the_offline_forecasts() {
     let dir = common::temp_dir("online", "push");

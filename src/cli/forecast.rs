@@ -76,8 +76,8 @@ pub struct Args {
     #[arg(long)]
     pub dtp_weights: Option<PathBuf>,
     /// FPL weights (`dtp train --model fpl`): FPL's forecasts beside the
-    /// others (the CSV's `fpl_*` columns). With --tracks; its ego stream
-    /// reads --flow's flow, its pose stream --poses.
+    /// others (the CSV's `fpl_*` columns). Its ego stream reads --flow's
+    /// flow, its pose stream --poses (with --tracks only).
     #[arg(long)]
     pub fpl_weights: Option<PathBuf>,
     /// The poses of --tracks' pedestrians (`dtp pose --video V --tracks T`),
@@ -188,11 +188,11 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
             crate::data::atomic::check_folder_keeps_inputs("--render", &dir, &ours, &inputs)?;
         }
     }
-    if let (Some(w), None) = (&args.fpl_weights, &args.tracks) {
+    if let (Some(p), None) = (&args.poses, &args.tracks) {
         return Err(Error::Invalid(format!(
-            "--fpl-weights {} goes with --tracks: FPL does not run in the detect-and-track \
-             pass yet; write the tracks with `dtp annotate` first",
-            w.display()
+            "--poses {} goes with --tracks: a poses file names the tracks of a tracks file, \
+             and the detect-and-track pass makes its own",
+            p.display()
         )));
     }
     // The weights before any decoding: a wrong file fails first.
@@ -275,7 +275,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     render,
                     fps: args.fps,
                     on_corrupt: args.on_corrupt,
-                    fpl,
+                    fpl: fpl.clone(),
                 },
                 model.as_ref(),
             )
@@ -290,6 +290,7 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                 detector: detector.clone(),
                 flow,
                 params: args.chain.params(args.fps),
+                fpl: fpl.clone(),
                 ..OnlineConfig::new(args.fps.unwrap_or(15.0))
             };
             let opts = VideoOptions {
@@ -312,7 +313,11 @@ pub fn run_cli(args: Args, global: &Global) -> Result<()> {
                     s.dropped, s.lost_steps, s.steps
                 );
             }
-            let counts = (s.forecast_count, s.dtp_count, None);
+            // The forecasts are kept only for -o and --tracks-out.
+            let kept = args.output.is_some() || args.tracks_out.is_some();
+            let fpl = (fpl.is_some() && kept)
+                .then(|| s.forecasts.iter().filter(|f| f.fpl.is_some()).count() as u64);
+            let counts = (s.forecast_count, s.dtp_count, fpl);
             let summary = RunSummary {
                 steps: s.steps,
                 forecasts: s.forecasts,

@@ -6,9 +6,9 @@
 //! step), `latency_ms` (the frame's arrival to this line; `null` for a lost
 //! step), and `pedestrians`: per confirmed track of the step, `id`, `box`
 //! `[x1, y1, x2, y2]` and `centroid` `[x, y]` in 1280x720 pixels, and the
-//! `dtp`, `cv` and `ca` forecasts (15 `[x, y]` points each, the next second),
-//! `null` until the track has the history a forecast needs (and `dtp`
-//! without DTP weights or before 9 flows). Online no track's length is known
+//! `dtp`, `cv`, `ca` and `fpl` forecasts (15 `[x, y]` points each, the next
+//! second), `null` until the track has the history a forecast needs (and
+//! `dtp` without DTP weights or before 9 flows, `fpl` without FPL weights). Online no track's length is known
 //! yet, so tracks the length filter drops later (`--min-steps`) are here too.
 //!
 //! Where it goes: `-` is standard output; a FIFO or device is written in
@@ -46,6 +46,7 @@ struct Pedestrian<'a> {
     dtp: Option<Points<'a>>,
     cv: Option<Points<'a>>,
     ca: Option<Points<'a>>,
+    fpl: Option<Points<'a>>,
 }
 
 /// Forecast points as `[[x, y], ...]`.
@@ -135,6 +136,7 @@ impl JsonLines {
                     dtp: f.and_then(|f| f.dtp.as_ref()).map(|p| Points(p)),
                     cv: f.map(|f| Points(&f.cv)),
                     ca: f.map(|f| Points(&f.ca)),
+                    fpl: f.and_then(|f| f.fpl.as_ref()).map(|p| Points(p)),
                 }
             })
             .collect();

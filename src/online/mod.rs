@@ -53,6 +53,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowBackend;
 use crate::models::DtpModel;
 use crate::ops::Backend;
+use crate::pipeline::fpl::FplSetup;
 use crate::pipeline::source::{resize_bilinear, Picture};
 use crate::pipeline::stepper::Stepper;
 use crate::trajectory::{BBox, Forecast};
@@ -75,6 +76,9 @@ pub struct OnlineConfig {
     pub params: AnnotateParams,
     /// What errors name: the video, the camera.
     pub source: PathBuf,
+    /// An FPL model forecasting beside DTP, CV and CA (loc and ego: a
+    /// pose file cannot name the tracks this pass makes).
+    pub fpl: Option<FplSetup>,
 }
 
 impl OnlineConfig {
@@ -86,6 +90,7 @@ impl OnlineConfig {
             flow: FlowBackend::Farneback,
             params: AnnotateParams::default(),
             source: PathBuf::from("<pushed frames>"),
+            fpl: None,
         }
     }
 }
@@ -148,7 +153,7 @@ impl<'g> OnlinePipeline<'g> {
         config: &OnlineConfig,
         model: Option<&DtpModel>,
     ) -> Result<Self> {
-        let stepper = Stepper::new(gpu, model, None, &config.flow)?;
+        let stepper = Stepper::new(gpu, model, config.fpl.clone(), &config.flow)?;
         Ok(OnlinePipeline {
             detector,
             tracker: FrameTracker::new(&config.source, config.fps, &config.params)?,

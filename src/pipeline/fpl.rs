@@ -30,7 +30,7 @@ use crate::tensor::Tensor;
 use crate::trajectory::{BBox, FUTURE, PAST};
 
 /// What an FPL forecast needs besides the pipeline's boxes and flow.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct FplSetup {
     pub model: Fpl,
     /// `dtp pose`'s poses of the video's tracks: needed by a model with
