@@ -253,28 +253,50 @@ fn model_values(fpl: &Fpl) -> Vec<f32> {
         .collect()
 }
 
-/// The losses, each step's change of every tensor (the weights' and the
-/// running statistics') and Adam's m after a trainer's three steps on `xs`.
-fn step_changes(
-    trainer: &mut dtp::train::FplTrainer,
-    start: &Fpl,
-    xs: &[Tensor],
-    target: &Tensor,
-) -> (Vec<f64>, Vec<Vec<f32>>, Vec<f32>) {
-    let mut before = model_values(start);
-    let (mut losses, mut changes) = (Vec::new(), Vec::new());
-    for _ in 0..3 {
-        losses.push(trainer.step(xs, target).unwrap());
-        let after = model_values(&trainer.to_model().unwrap());
-        changes.push(after.iter().zip(&before).map(|(a, b)| a - b).collect());
-        before = after;
-    }
+/// One training step's outcome: the loss, the change of every tensor (the
+/// weights' and the running statistics') and Adam's m after it.
+struct StepOutcome {
+    loss: f64,
+    change: Vec<f32>,
+    m: Vec<f32>,
+}
+
+fn outcome(trainer: &dtp::train::FplTrainer, loss: f64, before: &[f32]) -> StepOutcome {
+    let after = model_values(&trainer.to_model().unwrap());
     let m = trainer.adam_state().unwrap().m;
-    (
-        losses,
-        changes,
-        m.iter().flat_map(|(_, t)| t.data().to_vec()).collect(),
-    )
+    StepOutcome {
+        loss,
+        change: after.iter().zip(before).map(|(a, b)| a - b).collect(),
+        m: m.iter().flat_map(|(_, t)| t.data().to_vec()).collect(),
+    }
+}
+
+/// Three steps of the CPU reference from `fpl`, and beside each a step of
+/// a trainer on `backend` on `other_xs`, restored from the reference's saved
+/// state just before that step (weights, running statistics, moments, step
+/// count): (reference, other) per step. Each comparison is then of one
+/// step from one state, where Adam's moments and the running statistics
+/// are no longer their initial zeros and ones.
+fn steps_from_reference_states(
+    backend: dtp::ops::Backend,
+    fpl: &Fpl,
+    adam: dtp::ops::train::adam::AdamConfig,
+    (xs, other_xs, target): (&[Tensor], &[Tensor], &Tensor),
+    state: &std::path::Path,
+) -> Vec<(StepOutcome, StepOutcome)> {
+    use dtp::ops::Backend;
+    use dtp::train::FplTrainer;
+    let mut cpu = FplTrainer::new(Backend::Cpu, fpl, adam).unwrap();
+    (0..3)
+        .map(|_| {
+            cpu.save_state(state, &[]).unwrap();
+            let before = model_values(&cpu.to_model().unwrap());
+            let (mut other, _) = FplTrainer::restore(backend, state).unwrap();
+            let a = cpu.step(xs, target).unwrap();
+            let b = other.step(other_xs, target).unwrap();
+            (outcome(&cpu, a, &before), outcome(&other, b, &before))
+        })
+        .collect()
 }
 
 /// `xs` with every element moved by a relative `rel` (seeded): rounding
@@ -295,57 +317,95 @@ fn nudged(xs: &[Tensor], rel: f32, seed: u64) -> Vec<Tensor> {
         .collect()
 }
 
-/// Three training steps on the device against three on the CPU references:
-/// the losses, and each step's change of every tensor (the weights' and
-/// the running statistics'), within 1e-4 on the first step, and the later
-/// two and Adam's m after three within 3e-3: they start from weights that
-/// already differ by the first step's rounding, which a batch of 13 through
-/// 11 training-mode norms and ReLUs amplifies (up to 1.3e-3 in 40 runs; a
-/// fault in what a step carries over, the moments or the running
-/// statistics, is off by far more). Adam runs with eps 1, which makes its update nearly
-/// linear in the gradient: with FPL's eps its first steps move each weight
-/// by about lr times the sign of its gradient, and a gradient that is zero
-/// in exact arithmetic (a bias before a training-mode norm: the batch mean
-/// removes it; only the L2 term is left) flips sign with rounding.
+/// `fpl` with every layer tensor moved by a relative `rel` (seeded).
+fn nudged_model(fpl: &Fpl, rel: f32, seed: u64) -> Fpl {
+    let values = fpl
+        .layer_tensors()
+        .iter()
+        .enumerate()
+        .map(|(i, (_, t))| nudged(&[(*t).clone()], rel, seed + 7 * i as u64).remove(0))
+        .collect();
+    fpl.with_layer_tensors(values).unwrap()
+}
+
+/// The worst of a step pair's relative L2 errors (change and m).
+fn step_error(a: &StepOutcome, b: &StepOutcome) -> f64 {
+    let rel = |x: &[f32], y: &[f32]| dtp::tensor::compare(x, y).rel_l2;
+    rel(&b.change, &a.change).max(rel(&b.m, &a.m))
+}
+
+/// Three training steps on the device against the CPU references, each
+/// from the same state (the reference's, saved and restored into a device
+/// trainer before each step): the losses, each step's change of every
+/// tensor (the weights' and the running statistics') and Adam's m after it.
+/// Adam runs with eps 1, which makes its update nearly linear in the
+/// gradient: with FPL's eps its first steps move each weight by about lr
+/// times the sign of its gradient, and a gradient that is zero in exact
+/// arithmetic (a bias before a training-mode norm: the batch mean removes
+/// it; only the L2 term is left) flips sign with rounding.
 ///
-/// A ReLU input within rounding of 0 (about one draw in ten puts one of
-/// the 75k of each step there) flips its mask between two correct f32 computations,
-/// which moves every gradient below it by up to 2%. Such a draw is
-/// ill-posed for a 1e-4 comparison, not a fault of either side, so the CPU
-/// first runs the same steps on inputs nudged by 2e-6 (relative): where
-/// the nudge alone moves a step past half its tolerance, the draw is
-/// replaced (printed), up to 5 times. tests/fpl_pytorch.rs checks FPL's
-/// own settings against float64.
+/// The first step is the numerical check, within 1e-4. A ReLU input within
+/// rounding of 0 (about one draw in ten puts one of the 75k of each step
+/// there) flips its mask between two correct f32 computations, which moves
+/// every gradient below it by up to 2%. Such a draw is ill-posed for a 1e-4
+/// comparison, not a fault of either side, so the CPU first runs the same
+/// step on inputs, and on inputs and every weight and statistic, nudged by
+/// 2e-6 (relative): where a nudge alone moves a step past half its
+/// tolerance, the draw is replaced (printed), up to 12 times (on GL about
+/// a third of the draws are replaced). The later two check what a step carries over (the moments, the
+/// step count in Adam's bias correction, the running statistics), which a
+/// fault gets wrong by 10% or more, within 2e-2: on GL a mask flip the
+/// input nudge does not reach reached 4.7e-3 there (1 run in 15), and
+/// every step starts from the reference's state, so such flips do not
+/// accumulate. tests/fpl_pytorch.rs checks FPL's own settings, and whole
+/// 3-step runs, against float64.
 #[test]
 fn training_steps_on_gpu_match_cpu() {
     use dtp::ops::train::adam::AdamConfig;
     use dtp::ops::Backend;
     use dtp::train::{FplTrainer, FPL_ADAM};
     let gpu = common::gpu();
+    let dir = common::temp_dir("fpl", "steps");
+    let state = dir.join("state.safetensors");
     let adam = AdamConfig {
         lr: 0.01,
         eps: 1.0,
         ..FPL_ADAM
     };
-    let tols = [1e-4, 3e-3, 3e-3];
+    let tols = [1e-4, 2e-2, 2e-2];
     for (k, streams) in ["loc,ego,pose", "ego,pose"].into_iter().enumerate() {
         let mut seed = common::seed(40 + k as u64);
-        let (fpl, xs, target, (cpu_losses, cpu_changes, cpu_m)) = (0..5)
+        let (fpl, xs, target) = (0..12)
             .find_map(|draw| {
                 let fpl = perturbed(streams, seed);
                 let xs = inputs(fpl.streams(), 13, seed ^ 3);
                 let target = Tensor::random(&[13, 2, 15], seed ^ 4, -1.0, 1.0);
-                let mut cpu = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
-                let run = step_changes(&mut cpu, &fpl, &xs, &target);
-                let mut probe = FplTrainer::new(Backend::Cpu, &fpl, adam).unwrap();
                 let nudge = nudged(&xs, 2e-6, seed ^ 5);
-                let (_, probed, probed_m) = step_changes(&mut probe, &fpl, &nudge, &target);
-                let rel = |a: &[f32], b: &[f32]| dtp::tensor::compare(a, b).rel_l2;
-                let worst = (0..3)
-                    .map(|i| rel(&probed[i], &run.1[i]) / tols[i])
-                    .fold(rel(&probed_m, &run.2) / 3e-3, f64::max);
+                let probe = steps_from_reference_states(
+                    Backend::Cpu,
+                    &fpl,
+                    adam,
+                    (&xs, &nudge, &target),
+                    &state,
+                );
+                // The first step again with every weight and statistic
+                // nudged too: a device's rounding enters at every layer,
+                // which an input nudge alone may not reach.
+                let shaken = nudged_model(&fpl, 2e-6, seed ^ 6);
+                let first = |model: &Fpl, xs: &[Tensor]| {
+                    let mut t = FplTrainer::new(Backend::Cpu, model, adam).unwrap();
+                    let before = model_values(model);
+                    let loss = t.step(xs, &target).unwrap();
+                    outcome(&t, loss, &before)
+                };
+                let everywhere = step_error(&first(&fpl, &xs), &first(&shaken, &nudge)) / tols[0];
+                let worst = probe
+                    .iter()
+                    .zip(tols)
+                    .map(|((a, b), tol)| step_error(a, b) / tol)
+                    .fold(everywhere, f64::max);
                 if worst < 0.5 {
-                    return Some((fpl, xs, target, run));
+                    return Some((fpl, xs, target));
                 }
                 eprintln!(
                     "{streams}: draw {draw} (seed {seed}) has a ReLU input within rounding of 0: \
@@ -354,11 +414,14 @@ fn training_steps_on_gpu_match_cpu() {
                 seed = seed.wrapping_add(0x9E37_79B9);
                 None
             })
-            .unwrap_or_else(|| panic!("{streams}: 5 draws all ill-conditioned"));
-        let mut dev = FplTrainer::new(Backend::Gpu(gpu), &fpl, adam).unwrap();
+            .unwrap_or_else(|| panic!("{streams}: 12 draws all ill-conditioned"));
         common::assert_close(
             &format!("{streams}: the trainers' eval forward"),
-            dev.predict(&xs).unwrap().data(),
+            FplTrainer::new(Backend::Gpu(gpu), &fpl, adam)
+                .unwrap()
+                .predict(&xs)
+                .unwrap()
+                .data(),
             FplTrainer::new(Backend::Cpu, &fpl, adam)
                 .unwrap()
                 .predict(&xs)
@@ -366,28 +429,31 @@ fn training_steps_on_gpu_match_cpu() {
                 .data(),
             1e-4,
         );
-        let (dev_losses, dev_changes, dev_m) = step_changes(&mut dev, &fpl, &xs, &target);
-        for (step, tol) in tols.into_iter().enumerate() {
-            let (a, b) = (cpu_losses[step], dev_losses[step]);
+        let steps =
+            steps_from_reference_states(Backend::Gpu(gpu), &fpl, adam, (&xs, &xs, &target), &state);
+        for (i, ((cpu, dev), tol)) in steps.iter().zip(tols).enumerate() {
+            let step = i + 1;
             assert!(
-                ((a - b) / a).abs() < tol / 10.0,
-                "{streams} step {}: loss CPU {a}, GPU {b}",
-                step + 1
+                ((cpu.loss - dev.loss) / cpu.loss).abs() < tol / 10.0,
+                "{streams} step {step}: loss CPU {}, GPU {}",
+                cpu.loss,
+                dev.loss
             );
             common::assert_close(
-                &format!("{streams}: change of the model in step {}", step + 1),
-                &dev_changes[step],
-                &cpu_changes[step],
+                &format!("{streams}: change of the model in step {step}"),
+                &dev.change,
+                &cpu.change,
+                tol,
+            );
+            common::assert_close(
+                &format!("{streams}: Adam m after step {step}"),
+                &dev.m,
+                &cpu.m,
                 tol,
             );
         }
-        common::assert_close(
-            &format!("{streams}: Adam m after 3 steps"),
-            &dev_m,
-            &cpu_m,
-            3e-3,
-        );
     }
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// 1 step, save, restore, 2 steps is bit-identical to 3 steps, on both
