@@ -1,5 +1,5 @@
-//! Drawing forecasts on frames: the box, the past track, and the DTP, CV and
-//! CA forecasts in distinct colours, with a legend; and the render thread
+//! Drawing forecasts on frames: the box, the past track, and the DTP, CV,
+//! CA and FPL forecasts in distinct colours, with a legend; and the render thread
 //! that writes the drawn frames as PNGs or a video.
 
 use std::path::{Path, PathBuf};
@@ -20,6 +20,7 @@ pub const PAST: Rgb<u8> = Rgb([255, 220, 0]);
 pub const DTP: Rgb<u8> = Rgb([230, 40, 40]);
 pub const CV: Rgb<u8> = Rgb([40, 200, 60]);
 pub const CA: Rgb<u8> = Rgb([40, 120, 255]);
+pub const FPL: Rgb<u8> = Rgb([220, 60, 220]);
 
 fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
     if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
@@ -69,6 +70,7 @@ fn glyph(ch: char) -> [u8; 5] {
         'H' => [0b101, 0b101, 0b111, 0b101, 0b101],
         'I' => [0b111, 0b010, 0b010, 0b010, 0b111],
         'L' => [0b100, 0b100, 0b100, 0b100, 0b111],
+        'F' => [0b111, 0b100, 0b110, 0b100, 0b100],
         'M' => [0b101, 0b111, 0b111, 0b101, 0b101],
         'N' => [0b101, 0b111, 0b111, 0b111, 0b101],
         'O' => [0b010, 0b101, 0b101, 0b101, 0b010],
@@ -127,7 +129,12 @@ pub fn draw(img: &mut RgbImage, forecasts: &[Forecast], scale: Vec2) {
         let past: Vec<Vec2> = f.past.iter().map(|&p| s(p)).collect();
         polyline(img, &past, PAST, thick);
         let now = s(*f.past.last().expect("10 past points"));
-        for (pts, c) in [(Some(f.ca), CA), (Some(f.cv), CV), (f.dtp, DTP)] {
+        for (pts, c) in [
+            (Some(f.ca), CA),
+            (Some(f.cv), CV),
+            (f.fpl, FPL),
+            (f.dtp, DTP),
+        ] {
             if let Some(pts) = pts {
                 let mut v = vec![now];
                 v.extend(pts.iter().map(|&p| s(p)));
@@ -137,7 +144,11 @@ pub fn draw(img: &mut RgbImage, forecasts: &[Forecast], scale: Vec2) {
     }
     // Legend, top left.
     let k = if img.width() >= 960 { 4 } else { 2 };
-    let entries = [("PAST", PAST), ("DTP", DTP), ("CV", CV), ("CA", CA)];
+    let mut entries = vec![("PAST", PAST), ("DTP", DTP), ("CV", CV), ("CA", CA)];
+    // FPL only where it runs: renders without it keep their legend.
+    if forecasts.iter().any(|f| f.fpl.is_some()) {
+        entries.push(("FPL", FPL));
+    }
     for (i, (name, c)) in entries.iter().enumerate() {
         let y = 6 + i as i64 * 8 * k;
         for dy in 0..5 * k {
