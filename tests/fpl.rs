@@ -299,31 +299,34 @@ fn steps_from_reference_states(
         .collect()
 }
 
-/// `xs` with every element moved by a relative `rel` (seeded): rounding
-/// as large as the device's and a little larger.
+/// `x` with every element moved by a relative `rel` (seeded): rounding as
+/// large as the device's and a little larger.
+fn nudged_tensor(x: &Tensor, rel: f32, seed: u64) -> Tensor {
+    let r = Tensor::random(x.shape(), seed, -rel, rel);
+    let data = x
+        .data()
+        .iter()
+        .zip(r.data())
+        .map(|(v, e)| v * (1.0 + e))
+        .collect();
+    Tensor::new(x.shape().to_vec(), data).unwrap()
+}
+
+/// Each of `xs` nudged (`nudged_tensor`, seeds `seed + i`).
 fn nudged(xs: &[Tensor], rel: f32, seed: u64) -> Vec<Tensor> {
     xs.iter()
         .enumerate()
-        .map(|(i, x)| {
-            let r = Tensor::random(x.shape(), seed + i as u64, -rel, rel);
-            let data = x
-                .data()
-                .iter()
-                .zip(r.data())
-                .map(|(v, e)| v * (1.0 + e))
-                .collect();
-            Tensor::new(x.shape().to_vec(), data).unwrap()
-        })
+        .map(|(i, x)| nudged_tensor(x, rel, seed + i as u64))
         .collect()
 }
 
-/// `fpl` with every layer tensor moved by a relative `rel` (seeded).
+/// `fpl` with every layer tensor nudged (seeds `seed + 7i`).
 fn nudged_model(fpl: &Fpl, rel: f32, seed: u64) -> Fpl {
     let values = fpl
         .layer_tensors()
         .iter()
         .enumerate()
-        .map(|(i, (_, t))| nudged(&[(*t).clone()], rel, seed + 7 * i as u64).remove(0))
+        .map(|(i, (_, t))| nudged_tensor(t, rel, seed + 7 * i as u64))
         .collect();
     fpl.with_layer_tensors(values).unwrap()
 }

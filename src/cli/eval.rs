@@ -110,9 +110,9 @@ pub fn run(args: Args, global: &Global) -> Result<()> {
         .map(DtpModel::load)
         .transpose()?;
     let fpl = args.fpl_weights.as_deref().map(Fpl::load).transpose()?;
-    if let (Some(f), Some(w), None) = (&fpl, &args.fpl_weights, &args.poses) {
+    if let (Some(f), Some(w)) = (&fpl, &args.fpl_weights) {
         // Refused before any video is decoded.
-        FplSetup::new(f.clone(), None, w)?;
+        FplSetup::check_poses(f, args.poses.is_some(), w)?;
     }
     let fpl_flow = fpl
         .as_ref()

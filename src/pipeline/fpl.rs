@@ -23,8 +23,7 @@ use crate::data::poses::Poses;
 use crate::engine::Gpu;
 use crate::error::{Error, Result};
 use crate::models::fpl::{
-    ego_stream, forecast, loc_stream, normalise_pose, Fpl, FplStream, GpuFpl, EGO_DIM, POSE_DIM,
-    TARGET_LEN,
+    ego_stream, forecast, loc_stream, pose_stream, Fpl, FplStream, GpuFpl, EGO_DIM, TARGET_LEN,
 };
 use crate::tensor::Tensor;
 use crate::trajectory::{BBox, FUTURE, PAST};
@@ -42,7 +41,15 @@ impl FplSetup {
     /// `model` (read from `weights`) with `poses`, refused when the pose
     /// stream has none.
     pub fn new(model: Fpl, poses: Option<Poses>, weights: &Path) -> Result<Self> {
-        if model.streams().contains(FplStream::Pose) && poses.is_none() {
+        Self::check_poses(&model, poses.is_some(), weights)?;
+        Ok(FplSetup { model, poses })
+    }
+
+    /// `new`'s check alone, for callers that read the poses later (one
+    /// file per video): a pose model without poses is an error naming
+    /// `weights`.
+    pub fn check_poses(model: &Fpl, has_poses: bool, weights: &Path) -> Result<()> {
+        if model.streams().contains(FplStream::Pose) && !has_poses {
             return Err(Error::file(
                 weights,
                 format!(
@@ -52,7 +59,7 @@ impl FplSetup {
                 ),
             ));
         }
-        Ok(FplSetup { model, poses })
+        Ok(())
     }
 
     /// Whether the ego stream needs the pipeline's flow.
@@ -181,14 +188,12 @@ impl<'g> FplForecaster<'g> {
             }
             FplStream::Pose => {
                 let poses = self.setup.poses.as_ref().expect("checked by FplSetup::new");
-                let mut out = vec![0f32; POSE_DIM * PAST];
-                for (i, (frame, _)) in h.steps.iter().enumerate() {
-                    let pose = poses.get(id, *frame)?;
-                    for (c, v) in normalise_pose(pose).into_iter().enumerate() {
-                        out[c * PAST + i] = v;
-                    }
-                }
-                out
+                let observed = h
+                    .steps
+                    .iter()
+                    .map(|(frame, _)| poses.get(id, *frame))
+                    .collect::<Result<Vec<_>>>()?;
+                pose_stream(&observed.try_into().expect("PAST steps")).concat()
             }
         })
     }

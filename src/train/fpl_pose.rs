@@ -23,7 +23,7 @@ use super::data::TrainSample;
 use crate::data::poses::Poses;
 use crate::data::timebase::frame_of_step;
 use crate::error::{Error, Result};
-use crate::models::fpl::{normalise_pose, POSE_DIM};
+use crate::models::fpl::{pose_stream, POSE_DIM};
 use crate::trajectory::PAST;
 
 /// JAAD ped ids to `dtp pose`'s track numbers, per video.
@@ -49,11 +49,9 @@ impl JaadIds {
     }
 }
 
-/// A sample's pose stream `[POSE_DIM][PAST]` from its video's poses
-/// (`fps` the video's frame rate).
-// The stream is [channel][time], filled one time step at a time.
-#[allow(clippy::needless_range_loop)]
-pub fn pose_stream(
+/// A sample's pose stream `[POSE_DIM][PAST]` (`models::fpl::pose_stream`)
+/// from its video's poses (`fps` the video's frame rate).
+pub fn sample_pose(
     poses: &Poses,
     fps: f64,
     sample: &TrainSample,
@@ -75,18 +73,18 @@ pub fn pose_stream(
                 ))
             })?,
     };
-    let mut out = [[0f32; PAST]; POSE_DIM];
-    for i in 0..PAST {
-        let step = sample.step + i as u64 + 1 - PAST as u64;
-        let frame = frame_of_step(step, fps, 15.0);
-        let pose = poses
-            .get(track, frame)
-            .map_err(|e| at_line(format!("step {step} of the sample: {e}")))?;
-        for (c, v) in normalise_pose(pose).into_iter().enumerate() {
-            out[c][i] = v;
-        }
-    }
-    Ok(out)
+    let observed = (0..PAST)
+        .map(|i| {
+            let step = sample.step + i as u64 + 1 - PAST as u64;
+            let frame = frame_of_step(step, fps, 15.0);
+            poses
+                .get(track, frame)
+                .map_err(|e| at_line(format!("step {step} of the sample: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(pose_stream(
+        &observed.try_into().expect("one pose per observed step"),
+    ))
 }
 
 /// The poses files of `videos` (name -> frame rate): `DIR/<video>.csv`.
@@ -113,7 +111,7 @@ pub fn read_pose_files(dir: &Path, videos: &[String]) -> Result<BTreeMap<String,
 mod tests {
     use super::*;
     use crate::data::poses::{poses_csv, read_poses, Keypoint, Pose};
-    use crate::models::fpl::{L_HIP, NECK, R_HIP};
+    use crate::models::fpl::{normalise_pose, L_HIP, NECK, R_HIP};
     use crate::trajectory::{BBox, CORRECTION_DIM, FUTURE};
     use glam::Vec2;
 
@@ -192,17 +190,17 @@ mod tests {
         let poses = read_poses(&path).unwrap();
         let s = Path::new("samples.csv");
         let none = JaadIds::default();
-        let p = pose_stream(&poses, 30.0, &sample("2", 20), s, &none).unwrap();
+        let p = sample_pose(&poses, 30.0, &sample("2", 20), s, &none).unwrap();
         // Translation does not change a normalised pose.
         assert_eq!(p[2 * NECK + 1], [-1.0; PAST]);
-        let e = pose_stream(&poses, 30.0, &sample("3", 12), s, &none)
+        let e = sample_pose(&poses, 30.0, &sample("3", 12), s, &none)
             .unwrap_err()
             .to_string();
         assert!(
             e.contains("samples.csv") && e.contains("track 3") && e.contains("frame 16"),
             "{e}"
         );
-        let e = pose_stream(&poses, 30.0, &sample("0_1_3b", 20), s, &none)
+        let e = sample_pose(&poses, 30.0, &sample("0_1_3b", 20), s, &none)
             .unwrap_err()
             .to_string();
         assert!(
@@ -214,7 +212,7 @@ mod tests {
             HashMap::from([("0_1_3b".to_string(), 2)]),
         )]));
         assert_eq!(
-            pose_stream(&poses, 30.0, &sample("0_1_3b", 20), s, &ids).unwrap(),
+            sample_pose(&poses, 30.0, &sample("0_1_3b", 20), s, &ids).unwrap(),
             p
         );
         let e = read_pose_files(&dir, &["video_0002".into()])

@@ -21,7 +21,7 @@ use super::data::{find_videos, read_samples, split_by_track, TrainSample};
 use super::egomotion::{sample_ego, EgoCache, EgoTable};
 use super::fpl::{FplTrainer, FPL_ADAM};
 use super::fpl_data::{channel_stats, sample_loc, target};
-use super::fpl_pose::{pose_stream, read_pose_files, JaadIds};
+use super::fpl_pose::{read_pose_files, sample_pose, JaadIds};
 use super::run::{epoch_order, write_log};
 use crate::data::poses::Poses;
 
@@ -163,7 +163,7 @@ fn raw_streams(
                         let (poses, fps) = pose.poses.get(&x.video).ok_or_else(|| {
                             Error::line(file, x.line, format!("no poses for video {}", x.video))
                         })?;
-                        Ok(pose_stream(poses, *fps, x, file, &pose.ids)?.concat())
+                        Ok(sample_pose(poses, *fps, x, file, &pose.ids)?.concat())
                     }
                 })
                 .collect()

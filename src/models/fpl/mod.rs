@@ -22,8 +22,8 @@ mod streams;
 pub use cpu::{input_4d, prepare_inputs, Conv1d, ConvT1d, Fpl, FplNorm, Stats};
 pub use gpu::GpuFpl;
 pub use streams::{
-    ego_stream, forecast, loc_stream, normalise_pose, EGO_DIM, LOC_DIM, L_HIP, NECK, POSE_DIM,
-    R_HIP, TARGET_LEN,
+    ego_stream, forecast, loc_stream, normalise_pose, pose_stream, EGO_DIM, LOC_DIM, L_HIP, NECK,
+    POSE_DIM, R_HIP, TARGET_LEN,
 };
 
 use std::fmt;

@@ -46,8 +46,6 @@ pub fn loc_stream(past: &[Vec2; PAST], boxes: &[BBox; PAST]) -> [[f32; PAST]; LO
 /// t-8..=t: FPL's accumulated grid flow, zero at the first observed step
 /// and, at each later one, the sum of the flows into the steps since (the
 /// same 9 flows DTP's stack uses).
-// The stream is [channel][time], filled one time step at a time.
-#[allow(clippy::needless_range_loop)]
 pub fn ego_stream(flows: &[[f32; EGO_DIM]; PAST - 1]) -> [[f32; PAST]; EGO_DIM] {
     let mut out = [[0f32; PAST]; EGO_DIM];
     let mut acc = [0f64; EGO_DIM];
@@ -90,6 +88,18 @@ pub fn normalise_pose(p: &Pose) -> [f32; POSE_DIM] {
         if kp.found {
             out[2 * j] = (kp.x - hx) / scale;
             out[2 * j + 1] = (kp.y - hy) / scale;
+        }
+    }
+    out
+}
+
+/// The pose stream `[POSE_DIM][t-9..=t]` of the poses at the 10 observed
+/// steps (`normalise_pose` each).
+pub fn pose_stream(poses: &[&Pose; PAST]) -> [[f32; PAST]; POSE_DIM] {
+    let mut out = [[0f32; PAST]; POSE_DIM];
+    for (i, p) in poses.iter().enumerate() {
+        for (c, v) in normalise_pose(p).into_iter().enumerate() {
+            out[c][i] = v;
         }
     }
     out
