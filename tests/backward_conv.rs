@@ -80,6 +80,8 @@ fn conv_cases() -> Vec<ConvCase> {
         c([2, 7, 9, 12], 13, 1, 2, 0, false),
         // More than 32 channels either way: several channel blocks.
         c([1, 37, 6, 7], 40, 3, 1, 1, true),
+        // Rows of 20 pixels: a multiple of 4, as BlockedWide needs.
+        c([1, 5, 10, 20], 35, 3, 1, 1, true),
     ]
 }
 
@@ -498,13 +500,19 @@ fn pack_then_forward_equals_conv2d_ref() {
             }
             let mut pass = gpu().pass();
             conv.record_pack(&mut pass).unwrap();
+            // BlockedWide takes rows of a multiple of 4 pixels only.
+            let wo = (case.input[3] + 2 * case.pad - case.k) / case.stride + 1;
+            let algos: Vec<ConvAlgo> = algos
+                .into_iter()
+                .filter(|&a| a != ConvAlgo::BlockedWide || wo % 4 == 0)
+                .collect();
             let outs: Vec<_> = algos
                 .iter()
                 .map(|&a| conv.record_forward(&mut pass, &xg, a).unwrap())
                 .collect();
             let got = pass.finish(&outs.iter().collect::<Vec<_>>()).unwrap();
             let want = conv2d_ref(&x, weight, b.as_ref(), s, p).unwrap();
-            for (g, a) in got.iter().zip(algos) {
+            for (g, a) in got.iter().zip(&algos) {
                 assert_eq!(g.shape(), want.shape());
                 assert_close(
                     &format!("packed forward {case:?} {a:?} round {round}"),

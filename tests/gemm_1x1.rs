@@ -307,7 +307,7 @@ fn deep_1x1_matches_reference() {
             ConvAlgo::Im2colGemm,
         ];
         for algo in algos {
-            if algo == ConvAlgo::Gemm1x1 && w_px % 4 != 0 {
+            if matches!(algo, ConvAlgo::Gemm1x1 | ConvAlgo::BlockedWide) && w_px % 4 != 0 {
                 continue;
             }
             let mut pass = gpu.pass();

@@ -44,6 +44,10 @@ fn conv_cases() -> Vec<ConvCase> {
         c([2, 16, 5, 6], 70, (3, 3), (1, 1), (1, 1), false),
         c([1, 1, 1, 1], 1, (1, 1), (1, 1), (0, 0), true),
         c([1, 2, 3, 3], 3, (5, 5), (1, 1), (2, 2), true),
+        // Rows of a multiple of 4 pixels (the only ones BlockedWide takes),
+        // not of its 16-pixel blocks, over more than one channel block.
+        c([1, 5, 7, 20], 37, (3, 3), (1, 1), (1, 1), true),
+        c([2, 3, 9, 24], 33, (3, 5), (2, 1), (1, 2), false),
     ]
 }
 
@@ -65,9 +69,13 @@ fn run_conv(algo: ConvAlgo, salt: u64) {
         let conv = GpuConv2d::new(gpu, &w, b.as_ref(), case.stride, case.pad).unwrap();
         let gx = gpu.upload(&x).unwrap();
         let mut pass = gpu.pass();
-        let y = conv
-            .record(&mut pass, &gx, None, Activation::None, algo)
-            .unwrap();
+        let y = conv.record(&mut pass, &gx, None, Activation::None, algo);
+        if !algo.applies(&conv.shape(x.shape()).unwrap()) {
+            let err = y.unwrap_err().to_string();
+            assert!(err.contains(&format!("{algo:?} needs")), "{err}");
+            continue;
+        }
+        let y = y.unwrap();
         let got = pass.finish(&[&y]).unwrap().remove(0);
         assert_eq!(got.shape(), expect.shape());
         assert_close(
@@ -119,32 +127,45 @@ fn conv2d_im2col_gemm_in_chunks_of_images() {
     // Five images, the column matrix capped at two images' worth: chunks
     // of 2, 2 and 1, each written to its own images of the output, with a
     // residual read from a channel slice.
+    // Output rows of 6 pixels (maps of 30: the GEMM with scalar stores) and
+    // of 8 (maps of 40: the vec4 one).
     let gpu = gpu();
     let s = seed(43);
-    let x = Tensor::random(&[5, 6, 9, 11], s, -1.0, 1.0);
     let w = Tensor::random(&[37, 6, 3, 3], s + 1, -0.5, 0.5);
     let b = Tensor::random(&[37], s + 2, -1.0, 1.0);
-    let big = Tensor::random(&[5, 40, 5, 6], s + 3, -1.0, 1.0);
-    let r = slice_channels_ref(&big, 3, 37).unwrap();
-    let mut conv = GpuConv2d::new(gpu, &w, Some(&b), (2, 2), (1, 1)).unwrap();
-    conv.limit_im2col_bytes((2 * 6 * 9 * 5 * 6 * 4) as u64);
     let act = Activation::LeakyRelu(0.1);
-    let base = conv2d_ref(&x, &w, Some(&b), (2, 2), (1, 1)).unwrap();
-    let expect = activation_ref(&add_ref(&base, &r).unwrap(), act);
-    let (gx, gbig) = (gpu.upload(&x).unwrap(), gpu.upload(&big).unwrap());
-    let mut pass = gpu.pass();
-    let out = gpu.alloc(&[5, 37, 5, 6]).unwrap();
-    conv.record_into(
-        &mut pass,
-        Channels::all(&gx),
-        Channels::all(&out),
-        Some(Residual::BeforeActivation(Channels::range(&gbig, 3, 37))),
-        act,
-        ConvAlgo::Im2colGemm,
-    )
-    .unwrap();
-    let got = pass.finish(&[&out]).unwrap().remove(0);
-    assert_close("im2col in chunks", got.data(), expect.data(), TOL);
+    for (in_w, out_w) in [(11, 6), (15, 8)] {
+        let x = Tensor::random(&[5, 6, 9, in_w], s + in_w as u64, -1.0, 1.0);
+        let big = Tensor::random(&[5, 40, 5, out_w], s + 3, -1.0, 1.0);
+        let r = slice_channels_ref(&big, 3, 37).unwrap();
+        let mut conv = GpuConv2d::new(gpu, &w, Some(&b), (2, 2), (1, 1)).unwrap();
+        // Two images' column matrices: 6 * 9 rows of the map padded to vec4s.
+        conv.limit_im2col_bytes((2 * 6 * 9 * (5 * out_w).next_multiple_of(4) * 4) as u64);
+        let base = conv2d_ref(&x, &w, Some(&b), (2, 2), (1, 1)).unwrap();
+        let expect = activation_ref(&add_ref(&base, &r).unwrap(), act);
+        let (gx, gbig) = (gpu.upload(&x).unwrap(), gpu.upload(&big).unwrap());
+        let mut pass = gpu.pass();
+        let out = gpu.alloc(&[5, 37, 5, out_w]).unwrap();
+        conv.record_into(
+            &mut pass,
+            Channels::all(&gx),
+            Channels::all(&out),
+            Some(Residual::BeforeActivation(Channels::range(&gbig, 3, 37))),
+            act,
+            ConvAlgo::Im2colGemm,
+        )
+        .unwrap();
+        let got = pass.finish(&[&out]).unwrap().remove(0);
+        assert_close(
+            &format!("im2col in chunks, rows of {out_w}"),
+            got.data(),
+            expect.data(),
+            TOL,
+        );
+    }
+    let x = Tensor::random(&[5, 6, 9, 11], s, -1.0, 1.0);
+    let gx = gpu.upload(&x).unwrap();
+    let mut conv = GpuConv2d::new(gpu, &w, Some(&b), (2, 2), (1, 1)).unwrap();
     // Under one image's worth it is refused, and the policy does not pick it.
     conv.limit_im2col_bytes(1000);
     let policy = dtp::ops::KernelPolicy {
@@ -166,10 +187,10 @@ fn conv2d_im2col_gemm_in_chunks_of_images() {
 fn conv2d_epilogue_residual_and_activations() {
     let gpu = gpu();
     let s = seed(40);
-    let x = Tensor::random(&[2, 6, 9, 10], s, -1.0, 1.0);
+    let x = Tensor::random(&[2, 6, 9, 12], s, -1.0, 1.0);
     let w = Tensor::random(&[11, 6, 3, 3], s + 1, -0.5, 0.5);
     let b = Tensor::random(&[11], s + 2, -1.0, 1.0);
-    let r = Tensor::random(&[2, 11, 9, 10], s + 3, -1.0, 1.0);
+    let r = Tensor::random(&[2, 11, 9, 12], s + 3, -1.0, 1.0);
     let conv = GpuConv2d::new(gpu, &w, Some(&b), (1, 1), (1, 1)).unwrap();
     let (gx, gr) = (gpu.upload(&x).unwrap(), gpu.upload(&r).unwrap());
     for act in [Activation::Relu, Activation::LeakyRelu(0.1)] {
@@ -203,10 +224,10 @@ fn conv2d_residual_after_activation_from_a_channel_slice() {
     // of a 17-channel tensor, the result written to channels 1..12 of 13.
     let gpu = gpu();
     let s = seed(45);
-    let x = Tensor::random(&[2, 6, 9, 10], s, -1.0, 1.0);
+    let x = Tensor::random(&[2, 6, 9, 12], s, -1.0, 1.0);
     let w = Tensor::random(&[11, 6, 3, 3], s + 1, -0.5, 0.5);
     let b = Tensor::random(&[11], s + 2, -1.0, 1.0);
-    let big = Tensor::random(&[2, 17, 9, 10], s + 3, -1.0, 1.0);
+    let big = Tensor::random(&[2, 17, 9, 12], s + 3, -1.0, 1.0);
     let r = slice_channels_ref(&big, 4, 11).unwrap();
     let conv = GpuConv2d::new(gpu, &w, Some(&b), (1, 1), (1, 1)).unwrap();
     let (gx, gbig) = (gpu.upload(&x).unwrap(), gpu.upload(&big).unwrap());
@@ -214,7 +235,7 @@ fn conv2d_residual_after_activation_from_a_channel_slice() {
     let base = conv2d_ref(&x, &w, Some(&b), (1, 1), (1, 1)).unwrap();
     let expect = add_ref(&activation_ref(&base, act), &r).unwrap();
     for algo in ALL_ALGOS {
-        let out = gpu.alloc(&[2, 13, 9, 10]).unwrap();
+        let out = gpu.alloc(&[2, 13, 9, 12]).unwrap();
         let mut pass = gpu.pass();
         conv.record_into(
             &mut pass,
@@ -235,7 +256,7 @@ fn conv2d_residual_after_activation_from_a_channel_slice() {
         );
     }
     // The residual may not alias the output.
-    let out = gpu.alloc(&[2, 22, 9, 10]).unwrap();
+    let out = gpu.alloc(&[2, 22, 9, 12]).unwrap();
     let mut pass = gpu.pass();
     let err = conv
         .record_into(
@@ -265,13 +286,13 @@ fn conv2d_reads_and_writes_channel_slices() {
     let gpu = gpu();
     let s = seed(50);
     // Read channels 2..7 of a 9-channel input, write channels 3..8 of a 12-channel output.
-    let x = Tensor::random(&[2, 9, 7, 6], s, -1.0, 1.0);
+    let x = Tensor::random(&[2, 9, 7, 8], s, -1.0, 1.0);
     let w = Tensor::random(&[5, 5, 3, 3], s + 1, -0.5, 0.5);
     let conv = GpuConv2d::new(gpu, &w, None, (1, 1), (1, 1)).unwrap();
     let gx = gpu.upload(&x).unwrap();
-    let xs = Tensor::from_fn(&[2, 5, 7, 6], |i| {
-        let (img, rest) = (i / (5 * 42), i % (5 * 42));
-        x.data()[img * 9 * 42 + 2 * 42 + rest]
+    let xs = Tensor::from_fn(&[2, 5, 7, 8], |i| {
+        let (img, rest) = (i / (5 * 56), i % (5 * 56));
+        x.data()[img * 9 * 56 + 2 * 56 + rest]
     });
     let expect = conv2d_ref(&xs, &w, None, (1, 1), (1, 1)).unwrap();
     for algo in [
@@ -283,7 +304,7 @@ fn conv2d_reads_and_writes_channel_slices() {
         ConvAlgo::BlockedWide,
         ConvAlgo::Im2colGemm,
     ] {
-        let out = gpu.alloc(&[2, 12, 7, 6]).unwrap();
+        let out = gpu.alloc(&[2, 12, 7, 8]).unwrap();
         let mut pass = gpu.pass();
         conv.record_into(
             &mut pass,
@@ -296,7 +317,7 @@ fn conv2d_reads_and_writes_channel_slices() {
         .unwrap();
         let got = pass.finish(&[&out]).unwrap().remove(0);
         let got_slice: Vec<f32> = (0..2)
-            .flat_map(|img| got.data()[img * 12 * 42 + 3 * 42..][..5 * 42].to_vec())
+            .flat_map(|img| got.data()[img * 12 * 56 + 3 * 56..][..5 * 56].to_vec())
             .collect();
         assert_close(
             &format!("conv2d slice {algo:?}"),
@@ -306,7 +327,7 @@ fn conv2d_reads_and_writes_channel_slices() {
         );
         // Channels outside the slice were not written: still the NaN poison.
         assert!(
-            got.data()[..3 * 42].iter().all(|v| v.is_nan()),
+            got.data()[..3 * 56].iter().all(|v| v.is_nan()),
             "{algo:?} wrote outside its slice"
         );
     }

@@ -47,9 +47,9 @@ const REGIONS: [(&str, &str); 16] = [
 fn region(name: &str) -> String {
     match name {
         "ConvParams" | "ConvGradParams" | "WinogradParams" => params(name),
-        "conv2d_blocked" => conv(name, BLOCKED),
-        "conv2d_blocked_deep" => conv(name, BLOCKED_DEEP),
-        "conv2d_blocked_wide" => conv(name, BLOCKED_WIDE),
+        "conv2d_blocked" => conv(name, BLOCKED, false),
+        "conv2d_blocked_deep" => conv(name, BLOCKED_DEEP, false),
+        "conv2d_blocked_wide" => conv(name, BLOCKED_WIDE, true),
         "conv2d_gemm_1x1" => gemm_1x1(name, GEMM_1X1, true, false),
         "conv2d_gemm_1x1_scalar" => gemm_1x1(name, GEMM_1X1, false, false),
         "conv2d_gemm_1x1_batched" => gemm_1x1(name, GEMM_1X1, true, true),
@@ -127,8 +127,9 @@ pub fn regenerate(file: &str, text: &str) -> String {
 }
 
 /// Convolution: `block.pixels` consecutive pixels of one output row x
-/// `block.channels` output channels per invocation.
-fn conv(name: &str, block: Block) -> String {
+/// `block.channels` output channels per invocation. With `quads` the rows
+/// are a multiple of 4 pixels and the block stores vec4s of them.
+fn conv(name: &str, block: Block, quads: bool) -> String {
     let (px, ch) = (block.pixels, block.channels);
     let mut s = entry_point(name);
     let w = &mut s;
@@ -182,11 +183,15 @@ fn conv(name: &str, block: Block) -> String {
         &[
             "    t = next_tap(t);",
             "}",
-            "let row = (img * p.ho + oy) * p.wo;",
             &format!("let co0 = cb * {ch}u;"),
         ],
     );
-    block_stores(w, px, ch, "store_block", "ox0");
+    if quads {
+        pixel_quad_stores(w, px, ch, "oy * p.wo + ox0", "ox0", "p.wo");
+    } else {
+        lines(w, 1, &["let row = (img * p.ho + oy) * p.wo;"]);
+        block_stores(w, px, ch, "store_block", "ox0");
+    }
     writeln!(w, "}}").unwrap();
     s
 }
@@ -396,11 +401,16 @@ fn gemm_1x1(name: &str, block: Block, vec4: bool, batched: bool) -> String {
             "    xk += hw4;",
             "    wk += wrow;",
             "}",
-            "let row = img * p.ho * p.wo;",
             &format!("let co0 = cb * {ch}u;"),
         ],
     );
-    block_stores(w, px, ch, "store_pixel_block", "q0");
+    if vec4 && !batched {
+        // Its maps, and so its output maps, are a multiple of 4 pixels.
+        pixel_quad_stores(w, px, ch, "q0", "q0", "ohw");
+    } else {
+        lines(w, 1, &["let row = img * p.ho * p.wo;"]);
+        block_stores(w, px, ch, "store_pixel_block", "q0");
+    }
     writeln!(w, "}}").unwrap();
     s
 }
@@ -422,6 +432,78 @@ fn block_stores(w: &mut String, px: usize, ch: usize, store: &str, x0: &str) {
             "{store}(row, {x0} + i / {pairs}u, co0 + 8u * (i % {pairs}u), block[2u * i], block[2u * i + 1u]);"
         ),
     );
+}
+
+/// The epilogue of a `px` x `ch` block on output maps of a multiple of 4
+/// pixels, as vec4 stores of 4 consecutive pixels of one channel
+/// (`store4_pixels`). The block's first pixel is `pix0` within its image's
+/// map; pixel j of the block is in range where `x0 + j < limit`.
+/// It has no branches: a store past the block's last channel or pixel quad
+/// in range repeats that one's store (its address, and its value, carried
+/// by selects), because SwiftShader compiles every branch into masked
+/// blocks (4.4 s and 90 MB of resident memory for the 1x1 GEMM with one
+/// `if` a store, against 0.6 s with the stores in one loop).
+fn pixel_quad_stores(w: &mut String, px: usize, ch: usize, pix0: &str, x0: &str, limit: &str) {
+    let quads = px / 4;
+    lines(
+        w,
+        1,
+        &[
+            "let ohw = p.ho * p.wo;",
+            "let ohw4 = ohw / 4u;",
+            "let oimg = p.img0 + img;",
+            &format!(
+                "let obase = ((oimg * p.out_c_total + p.out_c_offset + co0) * ohw + {pix0}) / 4u;"
+            ),
+            &format!(
+                "let rbase = ((oimg * p.res_c_total + p.res_c_offset + co0) * ohw + {pix0}) / 4u;"
+            ),
+            // The last channel and pixel quad in range (the block has one
+            // of each: invocations past the grid returned).
+            &format!("let kmax = min(p.cout - co0, {ch}u) - 1u;"),
+            &format!("let gmax = min(({limit} - {x0} + 3u) / 4u, {quads}u) - 1u;"),
+        ],
+    );
+    for g in 0..quads {
+        writeln!(w, "    let g{g} = min({g}u, gmax);").unwrap();
+    }
+    for k in 0..ch {
+        writeln!(w, "    let k{k} = min({k}u, kmax);").unwrap();
+        writeln!(w, "    let b{k} = bias_of(co0 + k{k});").unwrap();
+        let lane = ["x", "y", "z", "w"][k % 4];
+        for g in 0..quads {
+            let v: Vec<String> = (0..4)
+                .map(|t| format!("acc_{}_{}.{lane}", 4 * g + t, k / 4))
+                .collect();
+            let v = format!("vec4<f32>({})", v.join(", "));
+            // c: channel min(k, kmax)'s value; s: of pixel quad min(g, gmax).
+            if k == 0 {
+                writeln!(w, "    let c_{k}_{g} = {v};").unwrap();
+            } else {
+                writeln!(
+                    w,
+                    "    let c_{k}_{g} = select(c_{}_{g}, {v}, {k}u <= kmax);",
+                    k - 1
+                )
+                .unwrap();
+            }
+            if g == 0 {
+                writeln!(w, "    let s_{k}_{g} = c_{k}_{g};").unwrap();
+            } else {
+                writeln!(
+                    w,
+                    "    let s_{k}_{g} = select(s_{k}_{}, c_{k}_{g}, {g}u <= gmax);",
+                    g - 1
+                )
+                .unwrap();
+            }
+            writeln!(
+                w,
+                "    store4_pixels(obase + k{k} * ohw4 + g{g}, rbase + k{k} * ohw4 + g{g}, s_{k}_{g} + b{k});"
+            )
+            .unwrap();
+        }
+    }
 }
 
 /// The accumulators of a `px` x `ch` block copied into `block` (pixel-major,

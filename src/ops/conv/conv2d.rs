@@ -440,6 +440,15 @@ impl GpuConv2d {
         if algo == ConvAlgo::Im2colGemm {
             return self.record_im2col(pass, &g, x, out, residual, act);
         }
+        if algo == ConvAlgo::BlockedWide && !algo.applies(&self.shape(&x.tensor.shape)?) {
+            return Err(Error::op(
+                "conv2d",
+                format!(
+                    "BlockedWide needs output rows of a multiple of 4 pixels; this layer's are {}",
+                    g.wo
+                ),
+            ));
+        }
         if matches!(algo, ConvAlgo::Gemm1x1 | ConvAlgo::Gemm1x1Scalar)
             && !algo.applies(&self.shape(&x.tensor.shape)?)
         {
@@ -604,8 +613,15 @@ impl GpuConv2d {
                 img0: img0 as u32,
                 ..params
             };
+            // The vec4 kernel stores vec4s of the output maps, so only maps
+            // of 4k pixels; its column rows are whole vec4s either way.
+            let kernel = if (g.ho * g.wo).is_multiple_of(4) {
+                CONV2D_GEMM_1X1
+            } else {
+                CONV2D_GEMM_1X1_SCALAR
+            };
             pass.dispatch(
-                CONV2D_GEMM_1X1,
+                kernel,
                 &multiply,
                 &[&columns, &self.wt, bias, res, out.tensor],
                 grid_1d(

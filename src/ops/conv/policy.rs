@@ -77,6 +77,8 @@ impl ConvAlgo {
             }
             ConvAlgo::Gemm1x1 => s.is_pointwise() && (s.ho * s.wo).is_multiple_of(4),
             ConvAlgo::Gemm1x1Scalar => s.is_pointwise(),
+            // It stores vec4s of 4 consecutive pixels of a row.
+            ConvAlgo::BlockedWide => s.wo.is_multiple_of(4),
             ConvAlgo::Im2colGemm => s.im2col_fits,
             _ => true,
         }
@@ -197,7 +199,8 @@ impl KernelPolicy {
     /// GEMM on strided layers where `im2col_pays`; else the register-blocked
     /// kernels (8 channels per invocation below `DEEP_MIN_COUT` outputs, as
     /// in FlowNet's flow predictions, else 32; 16 pixels on rows of
-    /// `WIDE_MIN_WO`+, else 8). On GPUs workgroup tiling.
+    /// `WIDE_MIN_WO`+ that are a multiple of 4, else 8). On GPUs workgroup
+    /// tiling.
     pub fn non_winograd(&self, s: &ConvShape) -> ConvAlgo {
         match self.adapter {
             AdapterChoice::Cpu if s.cout >= GEMM_MIN_COUT && ConvAlgo::Gemm1x1.applies(s) => {
@@ -208,7 +211,9 @@ impl KernelPolicy {
             }
             AdapterChoice::Cpu if im2col_pays(s) => ConvAlgo::Im2colGemm,
             AdapterChoice::Cpu if s.cout < DEEP_MIN_COUT => ConvAlgo::Blocked,
-            AdapterChoice::Cpu if s.wo >= WIDE_MIN_WO => ConvAlgo::BlockedWide,
+            AdapterChoice::Cpu if s.wo >= WIDE_MIN_WO && ConvAlgo::BlockedWide.applies(s) => {
+                ConvAlgo::BlockedWide
+            }
             AdapterChoice::Cpu => ConvAlgo::BlockedDeep,
             AdapterChoice::Gpu => ConvAlgo::WorkgroupTiled,
         }
@@ -242,8 +247,8 @@ impl KernelPolicy {
             AdapterChoice::Gpu => String::new(),
         };
         let rest = format!(
-            "{gemm}{:?} on rows of {WIDE_MIN_WO}+, {:?} on narrower ones, {:?} where cout < \
-             {DEEP_MIN_COUT}",
+            "{gemm}{:?} on rows of {WIDE_MIN_WO}+ pixels, a multiple of 4, {:?} on others, \
+             {:?} where cout < {DEEP_MIN_COUT}",
             pick(64, WIDE_MIN_WO),
             pick(64, WIDE_MIN_WO - 1),
             pick(DEEP_MIN_COUT - 1, WIDE_MIN_WO)
