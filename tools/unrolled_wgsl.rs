@@ -440,9 +440,12 @@ fn block_stores(w: &mut String, px: usize, ch: usize, store: &str, x0: &str) {
 /// map; pixel j of the block is in range where `x0 + j < limit`.
 /// It has no branches: a store past the block's last channel or pixel quad
 /// in range repeats that one's store (its address, and its value, carried
-/// by selects), because SwiftShader compiles every branch into masked
-/// blocks (4.4 s and 90 MB of resident memory for the 1x1 GEMM with one
-/// `if` a store, against 0.6 s with the stores in one loop).
+/// by selects). SwiftShader compiles every branch into masked blocks: with
+/// one `if` a store the 1x1 GEMM took it 3.4 s and 92 MB of resident
+/// memory, without 2.9 s and 68 MB (lavapipe: 4 s either way). The old
+/// scalar stores in one loop took SwiftShader 0.5 s, but lavapipe unrolls
+/// that loop and spent 24 s on it; a vec4 store loop indexing the block
+/// dynamically took lavapipe 42 s.
 fn pixel_quad_stores(w: &mut String, px: usize, ch: usize, pix0: &str, x0: &str, limit: &str) {
     let quads = px / 4;
     lines(
