@@ -3,6 +3,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::kernels::{Kernel, Shader};
+use super::pipeline_cache::{self, DiskCache};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 
@@ -71,6 +72,8 @@ pub struct Gpu {
     compile_nanos: AtomicU64,
     /// See `loop_limit`; found from the adapter's name once.
     loop_limit: Option<u64>,
+    /// The driver's pipeline cache on disk, where the backend has one.
+    disk_cache: Option<DiskCache>,
 }
 
 impl Drop for Gpu {
@@ -79,6 +82,7 @@ impl Drop for Gpu {
     /// lavapipe compiles at a kernel's first launch, which `Pass::compile`'s
     /// own line shows.
     fn drop(&mut self) {
+        self.save_pipeline_cache();
         let (n, t) = self.compile_stats();
         if n > 0 {
             log::debug!(
@@ -304,10 +308,15 @@ impl Gpu {
                 webgpu
             }
         };
+        let cache_path = pipeline_cache::path_for(&adapter);
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("dtp"),
-                required_features: wgpu::Features::empty(),
+                required_features: if cache_path.is_some() {
+                    wgpu::Features::PIPELINE_CACHE
+                } else {
+                    wgpu::Features::empty()
+                },
                 required_limits: limits.clone(),
                 experimental_features: wgpu::ExperimentalFeatures::disabled(),
                 memory_hints: wgpu::MemoryHints::Performance,
@@ -317,6 +326,7 @@ impl Gpu {
             .map_err(|e| Error::Gpu(format!("cannot open device on `{}`: {e}", info.name)))?;
         // What the device holds to, which may differ from what was asked.
         let limits = device.limits();
+        let disk_cache = cache_path.map(|path| DiskCache::open(&device, path));
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -345,6 +355,7 @@ impl Gpu {
             memory: Arc::new(MemoryCounter::default()),
             compile_nanos: AtomicU64::new(0),
             loop_limit,
+            disk_cache,
         })
     }
 
@@ -437,7 +448,7 @@ impl Gpu {
                 module: &module,
                 entry_point: Some(kernel.entry),
                 compilation_options: Default::default(),
-                cache: None,
+                cache: self.disk_cache.as_ref().map(DiskCache::cache),
             });
         self.compile_nanos
             .fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
@@ -513,6 +524,15 @@ impl Gpu {
             });
         }
         start.elapsed()
+    }
+
+    /// Write the pipeline cache to disk where pipelines were created since
+    /// it was last written (models call this once built, and dropping the
+    /// device does).
+    pub fn save_pipeline_cache(&self) {
+        if let Some(c) = &self.disk_cache {
+            c.save(self.pipelines.lock().unwrap().len());
+        }
     }
 
     /// Pipelines compiled so far and the time spent compiling them (summed

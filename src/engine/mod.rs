@@ -1,11 +1,13 @@
 //! The GPU engine: device creation, device-resident tensors, a cache of
-//! compiled pipelines keyed by `Kernel`, and `Pass`, which records many
+//! compiled pipelines keyed by `Kernel` (and the driver's own cache kept on
+//! disk between runs), and `Pass`, which records many
 //! dispatches into one command submission. It knows no op: the op families
 //! in `ops` declare their `Shader`s and `Kernel`s.
 
 mod context;
 mod kernels;
 mod pass;
+mod pipeline_cache;
 
 pub use context::{
     list_adapters, quiet_vulkan_layers, AdapterChoice, Gpu, GpuOptions, GpuTensor, LimitsChoice,

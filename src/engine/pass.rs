@@ -198,6 +198,7 @@ impl<'g> Pass<'g> {
             }
         }
         launch(&prepared)?;
+        gpu.save_pipeline_cache();
         let took = start.elapsed();
         log::debug!(
             "compiled {} pipelines ({} dispatches) in {:.2} s on {}",
