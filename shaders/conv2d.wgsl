@@ -60,10 +60,9 @@ fn store(pix: u32, co: u32, acc: f32) {
     let hw = p.ho * p.wo;
     let img = p.img0 + pix / hw;
     let r = pix % hw;
-    let b = bias[select(0u, co, p.has_bias != 0u)];
     let res_i = (img * p.res_c_total + p.res_c_offset + co) * hw + r;
     let res = residual[select(0u, res_i, p.has_residual != 0u)];
-    var v = acc + select(0.0, b, p.has_bias != 0u);
+    var v = acc + bias_of(co);
     v += select(0.0, res, p.has_residual == RES_BEFORE_ACT);
     v = activate(v);
     v += select(0.0, res, p.has_residual == RES_AFTER_ACT);

@@ -480,26 +480,16 @@ fn pixel_quad_stores(w: &mut String, px: usize, ch: usize, pix0: &str, x0: &str,
                 .collect();
             let v = format!("vec4<f32>({})", v.join(", "));
             // c: channel min(k, kmax)'s value; s: of pixel quad min(g, gmax).
-            if k == 0 {
-                writeln!(w, "    let c_{k}_{g} = {v};").unwrap();
-            } else {
-                writeln!(
-                    w,
-                    "    let c_{k}_{g} = select(c_{}_{g}, {v}, {k}u <= kmax);",
-                    k - 1
-                )
-                .unwrap();
-            }
-            if g == 0 {
-                writeln!(w, "    let s_{k}_{g} = c_{k}_{g};").unwrap();
-            } else {
-                writeln!(
-                    w,
-                    "    let s_{k}_{g} = select(s_{k}_{}, c_{k}_{g}, {g}u <= gmax);",
-                    g - 1
-                )
-                .unwrap();
-            }
+            let c = match k {
+                0 => v,
+                _ => format!("select(c_{}_{g}, {v}, {k}u <= kmax)", k - 1),
+            };
+            let s = match g {
+                0 => format!("c_{k}_{g}"),
+                _ => format!("select(s_{k}_{}, c_{k}_{g}, {g}u <= gmax)", g - 1),
+            };
+            writeln!(w, "    let c_{k}_{g} = {c};").unwrap();
+            writeln!(w, "    let s_{k}_{g} = {s};").unwrap();
             writeln!(
                 w,
                 "    store4_pixels(obase + k{k} * ohw4 + g{g}, rbase + k{k} * ohw4 + g{g}, s_{k}_{g} + b{k});"

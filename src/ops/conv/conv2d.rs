@@ -440,34 +440,22 @@ impl GpuConv2d {
         if algo == ConvAlgo::Im2colGemm {
             return self.record_im2col(pass, &g, x, out, residual, act);
         }
-        if algo == ConvAlgo::BlockedWide && !algo.applies(&self.shape(&x.tensor.shape)?) {
+        // Winograd and im2col returned above; the other kernels that cover
+        // only some shapes are refused here, naming what they need.
+        if !algo.applies(&self.shape(&x.tensor.shape)?) {
+            let need = match algo {
+                ConvAlgo::BlockedWide => "output rows of a multiple of 4 pixels",
+                ConvAlgo::Gemm1x1 => {
+                    "a 1x1 stride-1 unpadded convolution on maps of a multiple of 4 pixels"
+                }
+                _ => "a 1x1 stride-1 unpadded convolution",
+            };
             return Err(Error::op(
                 "conv2d",
                 format!(
-                    "BlockedWide needs output rows of a multiple of 4 pixels; this layer's are {}",
-                    g.wo
-                ),
-            ));
-        }
-        if matches!(algo, ConvAlgo::Gemm1x1 | ConvAlgo::Gemm1x1Scalar)
-            && !algo.applies(&self.shape(&x.tensor.shape)?)
-        {
-            return Err(Error::op(
-                "conv2d",
-                format!(
-                    "{algo:?} needs a 1x1 stride-1 unpadded convolution{}; this is {}x{} \
-                     stride {:?} pad {:?} on {}x{}",
-                    if algo == ConvAlgo::Gemm1x1 {
-                        " on maps of a multiple of 4 pixels"
-                    } else {
-                        ""
-                    },
-                    self.kh,
-                    self.kw,
-                    self.stride,
-                    self.pad,
-                    g.h,
-                    g.w
+                    "{algo:?} needs {need}; this is {}x{} stride {:?} pad {:?} on {}x{} \
+                     (output {}x{})",
+                    self.kh, self.kw, self.stride, self.pad, g.h, g.w, g.ho, g.wo
                 ),
             ));
         }
